@@ -1,0 +1,84 @@
+"""Electro-hydrostatic test bench: paper eqs (1)-(3), (8)-(11), (13).
+
+State ``x_b = [x_p (m), omega_m (rad/s), p_h (Pa), v_p (m/s)]``: piston position, motor-pump
+speed, pressure across the hydraulic stiffness, piston speed. Input: the input-motor current
+``i_in`` [A] after the drive's saturation, and the REmSA damping ``c_em`` [N*s/m].
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+STATES = ("x_p_m", "omega_m_rad_s", "p_h_Pa", "v_p_m_s")
+NX = len(STATES)
+
+
+def saturate_current(i_cmd, p):
+    """Eq (13) drive limit: the applied input-motor current is i_cmd clipped to +-i_sat [A]."""
+    return ca.fmin(ca.fmax(i_cmd, -p.i_sat), p.i_sat)
+
+
+def remsa_force_on_piston_coeffs(c_em, p):
+    """Eqs (8)-(10) in translational form: (m_eq [kg], c_em + c_eq [N*s/m]).
+
+    T_r = -c_em,theta*omega_r (eq 9) with omega_r = v_p/(tau_r*l_r) (eq 8) acts on the piston
+    as -c_em*v_p, c_em = c_em,theta/(tau_r*l_r)^2; the REmSA's own inertia and losses add m_eq
+    and c_eq (eq 10).
+    """
+    return p.m_eq, c_em + p.c_eq
+
+
+def bench_rhs(x, i_in, c_em, p, friction: bool = True):
+    """State derivative of the bench, eqs (1)-(3) and (11), with T_in = K_in*i_in (eq 13).
+
+    (1) J_theta*d(omega_m) = -(c_theta + D_p^2 c_h) omega_m - D_p p_h + D_p A_p c_h v_p + T_in
+    (2) d(p_h)             = D_p k_h omega_m - A_p k_h v_p
+    (3) (m_p + m_eq) d(v_p) = D_p A_p c_h omega_m + A_p p_h
+                              - (A_p^2 c_h + c_p + c_eq + c_em) v_p  [- F_c tanh(v_p/v_c)]
+    (11) d(x_p) = v_p, theta_l = x_p/l_r.
+    The Coulomb seal friction F_c (smoothed by tanh over v_c) is not in the paper; it is 0 in
+    the nominal file and ``friction=False`` removes it for linear design.
+    """
+    x_p, w_m, p_h, v_p = x[0], x[1], x[2], x[3]
+    T_in = p.K_in * i_in
+    m_eq, c_load = remsa_force_on_piston_coeffs(c_em, p)
+    dw = (-(p.c_theta + p.D_p**2 * p.c_h) * w_m - p.D_p * p_h + p.D_p * p.A_p * p.c_h * v_p + T_in) / p.J_theta
+    dp = p.D_p * p.k_h * w_m - p.A_p * p.k_h * v_p
+    f_fric = p.F_c * ca.tanh(v_p / p.v_c) if friction else 0
+    dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric) / (p.m_p + m_eq)
+    return ca.vertcat(v_p, dw, dp, dv)
+
+
+def lever_angle(x, p):
+    """Eq (11): lever angle theta_l = x_p / l_r [rad]."""
+    return x[0] / p.l_r
+
+
+def load_cell_force(x, i_in, c_em, p):
+    """Eq (10): force the REmSA exchanges with the piston, measured by the load cell [N].
+
+    F_p = -(c_em + c_eq) v_p - m_eq dv_p/dt. This is the F_p fed to the quarter car (eqs 4-5).
+    """
+    m_eq, c_load = remsa_force_on_piston_coeffs(c_em, p)
+    dv = bench_rhs(x, i_in, c_em, p)[3]
+    return -c_load * x[3] - m_eq * dv
+
+
+def remsa_current(x, c_em, p):
+    """Eqs (8)-(9): REmSA winding current i_r = T_r/K_r [A], T_r = -c_em,theta*omega_r."""
+    omega_r = x[3] / (p.tau_r * p.l_r)
+    c_em_theta = c_em * (p.tau_r * p.l_r) ** 2
+    return -c_em_theta * omega_r / p.K_r
+
+
+def linearise(p, c_em, friction: bool = False):
+    """Continuous linear model (A, B, C) of theta_l[rad]/i_in[A] at rest, from bench_rhs."""
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u")
+    f = bench_rhs(x, u, c_em, p, friction=friction)
+    y = lever_angle(x, p)
+    at_rest = (ca.vertcat(x, u), ca.DM.zeros(NX + 1))
+    A = ca.substitute(ca.jacobian(f, x), *at_rest)
+    B = ca.substitute(ca.jacobian(f, u), *at_rest)
+    C = ca.substitute(ca.jacobian(y, x), *at_rest)
+    return A, B, C

@@ -1,0 +1,119 @@
+"""The HiL loop of Fig 4 / Fig 7 as ONE discrete-time step function at Ts.
+
+Sequence of one step k (what the real-time target does every 0.25 ms):
+
+1. sample the bench: lever angle theta_l (eq 11) and load-cell force F_p (eq 10);
+2. real-time model: stroke reference theta_l,ref = (z_s - z_u)/l_r (eq 12), compensation and
+   PID give the current command, saturated by the drive (eq 13);
+3. the bench integrates eqs (1)-(3) over Ts with that current held (RK4);
+4. the quarter car (eqs 4-5) and road (eq 14) integrate over Ts with F_p and the road noise
+   sample held (RK4).
+
+``rt_step`` is steps 1-2 and 4 (the code that runs on the real-time target and that code
+generation will emit); ``hil_step`` closes it with the bench model. ``bench_loop_step`` is the
+position-controlled bench alone with an external reference (Fig 5, sweeps).
+All take the flat parameter vector ``theta`` (see :class:`remsa_tune.params.Params`) and the
+controller coefficient vector from ``design`` as inputs, so one compiled function serves any
+parameter set.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+
+from . import bench, control, quarter_car, road
+from .lti import rk4
+from .symbols import ParamView, theta_symbol
+
+HIL_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A", "i_ff_A", "F_p_N",
+               "z_road_m", "z_s_m", "z_u_m", "x_p_m", "v_p_m_s", "p_h_Pa", "i_r_A")
+BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A", "F_p_N", "p_h_Pa")
+SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
+
+
+def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
+    """Bench over one Ts with i_in held: RK4 of eqs (1)-(3), (11)."""
+    return rk4(lambda x: bench.bench_rhs(x, i_in, c_em, p), xb, p.Ts, n_sub)
+
+
+def bench_measurements(xb, c_em, p):
+    """What the rig's sensors give at the start of a step: (theta_l [rad], F_p [N]).
+
+    dv_p/dt in eq (10) does not depend on the input current (eq 3), so F_p is a function of the
+    bench state alone.
+    """
+    return bench.lever_angle(xb, p), bench.load_cell_force(xb, 0, c_em, p)
+
+
+def vehicle_step(xv, F_p, w, b, omega0, p):
+    """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14)."""
+    def rhs(x):
+        z_r = x[quarter_car.NX]
+        dz_r = road.road_rhs(z_r, w, b, omega0)
+        return ca.vertcat(quarter_car.quarter_car_rhs(x[:quarter_car.NX], F_p, z_r, dz_r, p), dz_r)
+    return rk4(rhs, xv, p.Ts)
+
+
+class HilModel:
+    """Symbolic functions of the HiL loop for one compensation mode ("none", "inverse", "mf")."""
+
+    def __init__(self, mode: str = "mf"):
+        self.structure = control.structure(mode)
+        self.mode = mode
+        st = self.structure
+        theta = theta_symbol()
+        p = ParamView(theta)
+        self.n_coeffs = control.n_coeffs(st)
+        self.design = ca.Function("design_" + mode, [theta], [control.pack(control.discrete_blocks(p, mode))],
+                                  ["theta"], ["coeffs"])
+        coeffs = ca.SX.sym("coeffs", self.n_coeffs)
+        self.nx_rt = quarter_car.NX + 1 + st.nx
+        self.nx = bench.NX + self.nx_rt
+
+        # --- real-time step (quarter car + road + compensation + PID) ---
+        xrt = ca.SX.sym("x_rt", self.nx_rt)
+        meas = ca.SX.sym("meas", 2)  # theta_l [rad], F_p [N]
+        w = ca.SX.sym("w")
+        scen = ca.SX.sym("scenario", len(SCENARIO))
+        c_em, b, omega0 = scen[0], scen[1], scen[2]
+        xv = xrt[:quarter_car.NX + 1]
+        xc = xrt[quarter_car.NX + 1:]
+        theta_ref = quarter_car.stroke_reference(xv, p)
+        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p)
+        xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
+        rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
+        self.rt_step = ca.Function("rt_step_" + mode, [xrt, meas, w, scen, theta, coeffs],
+                                   [ca.vertcat(xv_next, xc_next), out["i_in"], rt_y],
+                                   ["x_rt", "meas", "w", "scenario", "theta", "coeffs"], ["x_rt_next", "i_in", "y"])
+
+        # --- full HiL step: rt_step closed with the bench model ---
+        x = ca.SX.sym("x", self.nx)
+        xb = x[:bench.NX]
+        th_l, F_p = bench_measurements(xb, c_em, p)
+        xrt_next, i_in, y_rt = self.rt_step(x[bench.NX:], ca.vertcat(th_l, F_p), w, scen, theta, coeffs)
+        xb_next = bench_step(xb, i_in, c_em, p)
+        y = ca.vertcat(y_rt[0], y_rt[1], th_l, y_rt[2], y_rt[3], y_rt[4], F_p, x[bench.NX + quarter_car.NX],
+                       x[bench.NX], x[bench.NX + 2], xb[0], xb[3], xb[2], bench.remsa_current(xb, c_em, p))
+        self.hil_step = ca.Function("hil_step_" + mode, [x, w, scen, theta, coeffs], [ca.vertcat(xb_next, xrt_next), y],
+                                    ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"])
+
+        # --- position-controlled bench with an external reference (Fig 5, sweeps) ---
+        xl = ca.SX.sym("x", bench.NX + st.nx)
+        ref = ca.SX.sym("theta_ref")
+        cem = ca.SX.sym("c_em")
+        xb = xl[:bench.NX]
+        th_l, F_p = bench_measurements(xb, cem, p)
+        xc_next, out = control.controller_step(xl[bench.NX:], ref, th_l, coeffs, st, p)
+        xb_next = bench_step(xb, out["i_in"], cem, p)
+        yl = ca.vertcat(ref, out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[2])
+        self.bench_loop_step = ca.Function("bench_loop_step_" + mode, [xl, ref, cem, theta, coeffs],
+                                           [ca.vertcat(xb_next, xc_next), yl],
+                                           ["x", "theta_ref", "c_em", "theta", "coeffs"], ["x_next", "y"])
+
+
+@lru_cache(maxsize=None)
+def hil_model(mode: str = "mf") -> HilModel:
+    """Cached :class:`HilModel` per compensation mode (building costs ~0.1 s)."""
+    return HilModel(mode)

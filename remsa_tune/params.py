@@ -1,0 +1,321 @@
+"""Typed, validated model parameters (paper Appendices A-D) and their TOML file format.
+
+The file format is one TOML table per group (``[bench]``, ``[remsa]``, ``[quarter_car]``,
+``[controller]``, ``[compensation]``, ``[road]``) plus an optional free ``[meta]`` table of
+strings. Every value is a plain number in SI units (the unit is in the schema below and in the
+comments of the files this module writes), except the PID gains, which act on the lever-angle
+error in degrees, as the paper's Appendix C does (see ``shared/notes/paper-model-notes.md``).
+
+Identification writes files in exactly this format, so every command that takes ``--params``
+accepts them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from .errors import UserError
+
+POSITIVE = "positive"
+NONNEG = "non-negative"
+
+
+def _p(unit: str, doc: str, check: str = POSITIVE) -> Any:
+    return field(metadata={"unit": unit, "doc": doc, "check": check})
+
+
+@dataclass(frozen=True)
+class BenchParams:
+    """Appendix A: electro-hydrostatic test bench (plus seal friction, which the paper omits)."""
+
+    K_in: float = _p("N*m/A", "input-motor torque constant (eq 13)")
+    i_sat: float = _p("A", "input-motor current saturation (eq 13)")
+    J_theta: float = _p("kg*m^2", "motor-pump inertia (eq 1)")
+    c_theta: float = _p("N*m*s/rad", "pump viscous damping (eq 1)", NONNEG)
+    D_p: float = _p("m^3/rad", "pump displacement (eqs 1-3)")
+    A_p: float = _p("m^2", "piston area (eqs 1-3)")
+    c_h: float = _p("N*s/m^5", "fluid viscous damping (eqs 1-3)", NONNEG)
+    k_h: float = _p("N/m^5", "fluid stiffness (eq 2)")
+    m_p: float = _p("kg", "piston mass (eq 3)")
+    c_p: float = _p("N*s/m", "piston viscous damping (eq 3)", NONNEG)
+    F_c: float = _p("N", "Coulomb seal friction on the piston (not in the paper; 0 = off)", NONNEG)
+    v_c: float = _p("m/s", "speed below which the Coulomb friction is smoothed (tanh)")
+
+
+@dataclass(frozen=True)
+class RemsaParams:
+    """Appendix B: the REmSA and its lever."""
+
+    l_r: float = _p("m", "lever length (eqs 8, 10-12)")
+    tau_r: float = _p("1", "gearbox transmission ratio (eqs 8, 10)")
+    K_r: float = _p("N*m/A", "REmSA motor torque constant (eq 9)")
+    m_eq: float = _p("kg", "REmSA equivalent mass J_eq/(tau_r*l_r)^2 (eq 10)", NONNEG)
+    c_eq: float = _p("N*s/m", "REmSA equivalent viscous damping (eq 10)", NONNEG)
+
+
+@dataclass(frozen=True)
+class QuarterCarParams:
+    """Appendix B: quarter-car model, eqs (4)-(7)."""
+
+    m_s: float = _p("kg", "sprung mass")
+    m_u: float = _p("kg", "unsprung mass")
+    k_s: float = _p("N/m", "suspension spring stiffness")
+    k_u: float = _p("N/m", "tyre stiffness")
+    c_s: float = _p("N*s/m", "passive suspension damping", NONNEG)
+    c_u: float = _p("N*s/m", "tyre damping", NONNEG)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Appendix C: position PID on the lever angle. Gains act on the error in DEGREES."""
+
+    P: float = _p("A/deg", "proportional gain", NONNEG)
+    I: float = _p("A/(deg*s)", "integral gain", NONNEG)
+    D: float = _p("A*s/deg", "derivative gain", NONNEG)
+    N: float = _p("1/s", "derivative filter coefficient")
+    Ts: float = _p("s", "controller sample time")
+    K_aw: float = _p("1/s", "anti-windup back-calculation gain (not in the paper)", NONNEG)
+
+
+@dataclass(frozen=True)
+class CompensationParams:
+    """Appendix D: desired model G_d (eq 16), and the load at which G_p (eq 15) is built."""
+
+    k2: float = _p("rad^4/s^4", "G_d gain (eq 16)")
+    p3: float = _p("rad/s", "G_d real pole (eq 16)")
+    p4: float = _p("rad/s", "G_d real pole (eq 16)")
+    a3: float = _p("rad/s", "G_d complex pair, s^1 coefficient (eq 16)")
+    a4: float = _p("rad^2/s^2", "G_d complex pair, s^0 coefficient (eq 16)")
+    gp_cem: float = _p("N*s/m", "REmSA damping c_em at which G_p is derived from the model", NONNEG)
+
+
+@dataclass(frozen=True)
+class RoadParams:
+    """ISO 8608 road model constants (eq 14, dimensionally consistent form)."""
+
+    n0: float = _p("cycles/m", "reference spatial frequency")
+    n_min: float = _p("cycles/m", "low cut-off spatial frequency (omega_0 = 2*pi*n_min*v)")
+
+
+GROUPS: dict[str, type] = {
+    "bench": BenchParams,
+    "remsa": RemsaParams,
+    "quarter_car": QuarterCarParams,
+    "controller": ControllerParams,
+    "compensation": CompensationParams,
+    "road": RoadParams,
+}
+
+
+@dataclass(frozen=True)
+class Params:
+    """All model parameters. ``vector()`` / ``names()`` give the flat order the models use."""
+
+    bench: BenchParams
+    remsa: RemsaParams
+    quarter_car: QuarterCarParams
+    controller: ControllerParams
+    compensation: CompensationParams
+    road: RoadParams
+    meta: Mapping[str, str] = field(default_factory=dict)
+    source: str = "<built-in>"
+
+    @staticmethod
+    def names() -> list[str]:
+        """Flat parameter names, in vector order (group order, then field order)."""
+        return [f.name for cls in GROUPS.values() for f in dataclasses.fields(cls)]
+
+    def vector(self) -> list[float]:
+        return [getattr(getattr(self, g), f.name) for g, cls in GROUPS.items() for f in dataclasses.fields(cls)]
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(self.names(), self.vector()))
+
+    def replace(self, **values: float) -> "Params":
+        """A copy with some parameters changed, by bare name (``k_h=2e13``). Validated."""
+        return apply_overrides(self, values, where="replace()")
+
+    def __getitem__(self, name: str) -> float:
+        return self.as_dict()[name]
+
+
+def param_info() -> dict[str, dict[str, str]]:
+    """name -> {group, unit, doc, check}."""
+    out = {}
+    for g, cls in GROUPS.items():
+        for f in dataclasses.fields(cls):
+            out[f.name] = {"group": g, **f.metadata}
+    return out
+
+
+def _check_value(group: str, name: str, value: Any, where: str) -> float:
+    meta = {f.name: f.metadata for f in dataclasses.fields(GROUPS[group])}[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}")
+    if meta["check"] == POSITIVE and v <= 0:
+        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}")
+    if meta["check"] == NONNEG and v < 0:
+        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}")
+    return v
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: parameter file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read parameter file ({exc})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[dict[str, dict[str, float]], dict[str, str]]:
+    tables: dict[str, dict[str, float]] = {}
+    meta: dict[str, str] = {}
+    for key, val in data.items():
+        if key == "meta":
+            if not isinstance(val, dict):
+                raise UserError(f"{where}: [meta] must be a table")
+            meta = {str(k): str(v) for k, v in val.items()}
+            continue
+        if key not in GROUPS:
+            raise UserError(f"{where}: unknown key '{key}' (known tables: {', '.join(GROUPS)}, meta)")
+        if not isinstance(val, dict):
+            raise UserError(f"{where}: '{key}' must be a table [{key}]")
+        known = [f.name for f in dataclasses.fields(GROUPS[key])]
+        tables[key] = {}
+        for name, v in val.items():
+            if name not in known:
+                raise UserError(f"{where}: unknown key '{key}.{name}'")
+            tables[key][name] = _check_value(key, name, v, where)
+    if not partial:
+        for g, cls in GROUPS.items():
+            for f in dataclasses.fields(cls):
+                if f.name not in tables.get(g, {}):
+                    raise UserError(f"{where}: missing key '{g}.{f.name}' ({f.metadata['unit']}, {f.metadata['doc']})")
+    return tables, meta
+
+
+def _build(tables: Mapping[str, Mapping[str, float]], meta: Mapping[str, str], source: str) -> Params:
+    groups = {g: cls(**tables[g]) for g, cls in GROUPS.items()}
+    return Params(**groups, meta=dict(meta), source=source)
+
+
+def load_params(path: str | Path) -> Params:
+    """Load a complete parameter file. Any defect raises UserError naming the key and the file."""
+    path = Path(path)
+    tables, meta = _parse_tables(_read_toml(path), str(path), partial=False)
+    return _build(tables, meta, str(path))
+
+
+def nominal_path() -> Path:
+    return Path(str(resources.files("remsa_tune.data").joinpath("nominal.toml")))
+
+
+def nominal() -> Params:
+    """The paper's nominal parameters, data/nominal.toml."""
+    return load_params(nominal_path())
+
+
+def _lookup(name: str, where: str) -> tuple[str, str]:
+    if "." in name:
+        g, n = name.split(".", 1)
+        if g in GROUPS and n in [f.name for f in dataclasses.fields(GROUPS[g])]:
+            return g, n
+        raise UserError(f"{where}: unknown parameter '{name}'")
+    hits = [(g, f.name) for g, cls in GROUPS.items() for f in dataclasses.fields(cls) if f.name == name]
+    if not hits:
+        raise UserError(f"{where}: unknown parameter '{name}'")
+    return hits[0]
+
+
+def apply_overrides(params: Params, values: Mapping[str, Any], where: str) -> Params:
+    """Return params with ``values`` (bare or dotted names) replaced, each one validated."""
+    tables = {g: dataclasses.asdict(getattr(params, g)) for g in GROUPS}
+    for name, v in values.items():
+        g, n = _lookup(name, where)
+        tables[g][n] = _check_value(g, n, v, where)
+    return _build(tables, params.meta, params.source)
+
+
+def apply_override_file(params: Params, path: str | Path) -> Params:
+    """Overlay a partial parameter file (any subset of keys) on ``params``."""
+    path = Path(path)
+    tables, meta = _parse_tables(_read_toml(path), str(path), partial=True)
+    flat = {f"{g}.{n}": v for g, t in tables.items() for n, v in t.items()}
+    out = apply_overrides(params, flat, str(path))
+    return dataclasses.replace(out, meta={**params.meta, **meta}, source=f"{params.source} + {path}")
+
+
+def parse_set(items: Iterable[str]) -> dict[str, float]:
+    """Parse ``--set name=value`` items into a dict of floats (validated later)."""
+    out: dict[str, float] = {}
+    for item in items:
+        if "=" not in item:
+            raise UserError(f"--set {item}: expected name=value, for example --set k_h=2e13")
+        name, raw = item.split("=", 1)
+        try:
+            out[name.strip()] = float(raw)
+        except ValueError:
+            raise UserError(f"--set {item}: '{raw}' is not a number") from None
+    return out
+
+
+def resolve(params_file: str | Path | None = None, override_files: Iterable[str | Path] = (),
+            sets: Iterable[str] = ()) -> Params:
+    """Nominal (or ``params_file``), then each override file, then each ``--set``, in that order."""
+    p = load_params(params_file) if params_file else nominal()
+    for f in override_files:
+        p = apply_override_file(p, f)
+    s = parse_set(sets)
+    if s:
+        p = apply_overrides(p, s, "--set")
+    return p
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
+    """Serialise to the TOML format that load_params reads, with units as comments."""
+    lines = ["# remsa-tune parameter file: SI units (PID gains act on degrees, see [controller])."]
+    m = dict(params.meta)
+    if meta:
+        m.update(meta)
+    if m:
+        lines += ["", "[meta]"]
+        for k, v in m.items():
+            lines.append(f"{k} = {_toml_str(str(v))}")
+    for g, cls in GROUPS.items():
+        lines += ["", f"[{g}]  # {cls.__doc__.strip().splitlines()[0]}"]
+        grp = getattr(params, g)
+        for f in dataclasses.fields(cls):
+            lines.append(f"{f.name} = {_fmt(getattr(grp, f.name))}  # [{f.metadata['unit']}] {f.metadata['doc']}")
+    return "\n".join(lines) + "\n"
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+
+
+def write_params(params: Params, path: str | Path, meta: Mapping[str, str] | None = None, force: bool = False) -> Path:
+    """Write a parameter file. Refuses to overwrite an existing file unless ``force``."""
+    path = Path(path)
+    if path.exists() and not force:
+        raise UserError(f"{path}: exists; pass --force to overwrite it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dumps_params(params, meta), encoding="utf-8")
+    return path

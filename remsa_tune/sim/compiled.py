@@ -1,0 +1,137 @@
+"""Compile CasADi step functions to native code with the system C compiler, cached on disk.
+
+The C comes from CasADi's code generation of the one symbolic step function; a small generic
+driver (``loop_driver.c.in``) loops over it in C, so a whole simulation is one call from Python
+with preallocated numpy buffers (no per-step Python or numpy overhead). The cache key is the
+hash of the generated source and the compiler command, so a changed model never reuses a stale
+library. Without a C compiler the CasADi virtual machine runs the same function (slower, same
+numbers).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+CFLAGS = ("-O2", "-fPIC", "-shared")
+
+
+def cache_dir() -> Path:
+    d = Path(os.environ.get("REMSA_TUNE_CACHE", Path.home() / ".cache" / "remsa-tune"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def generate_sources(fn: ca.Function, directory: Path) -> list[Path]:
+    """Write fn's C source and header (CasADi code generation) plus the loop driver."""
+    directory.mkdir(parents=True, exist_ok=True)
+    name = fn.name()
+    cg = ca.CodeGenerator(name + ".c", {"with_header": True})
+    cg.add(fn)
+    cwd = os.getcwd()
+    try:
+        os.chdir(directory)
+        cg.generate()
+    finally:
+        os.chdir(cwd)
+    driver = resources.files("remsa_tune.sim").joinpath("loop_driver.c.in").read_text()
+    (directory / f"{name}_loop.c").write_text(driver.replace("@NAME@", name))
+    return [directory / f"{name}.c", directory / f"{name}.h", directory / f"{name}_loop.c"]
+
+
+@dataclass
+class CompiledLoop:
+    """A compiled step function and its C loop. ``run`` is one native call for a whole run."""
+
+    fn: ca.Function
+    lib_path: Path | None
+
+    def __post_init__(self):
+        self.nx = self.fn.size1_out(0)
+        self.ny = self.fn.size1_out(1)
+        self.nu = self.fn.size1_in(1)
+        self._loop = None
+        if self.lib_path is not None:
+            lib = ctypes.CDLL(str(self.lib_path))
+            f = getattr(lib, self.fn.name() + "_loop")
+            dp = ctypes.POINTER(ctypes.c_double)
+            f.argtypes = [dp, dp, ctypes.c_int, ctypes.c_int, ctypes.POINTER(dp), ctypes.c_int, dp, dp]
+            f.restype = ctypes.c_int
+            self._lib, self._loop = lib, f
+
+    @property
+    def native(self) -> bool:
+        return self._loop is not None
+
+    def run(self, x0, u_seq, *consts) -> tuple[np.ndarray, np.ndarray, int]:
+        """Run len(u_seq) steps. Returns (x_final, Y[n_steps, ny], completed_steps)."""
+        u = np.ascontiguousarray(np.asarray(u_seq, dtype=float).reshape(-1, self.nu))
+        n = u.shape[0]
+        x0 = np.ascontiguousarray(np.asarray(x0, dtype=float).ravel())
+        cs = [np.ascontiguousarray(np.asarray(c, dtype=float).ravel()) for c in consts]
+        Y = np.full((n, self.ny), np.nan)
+        xf = np.empty(self.nx)
+        if self._loop is not None:
+            dp = ctypes.POINTER(ctypes.c_double)
+            ptr = lambda a: a.ctypes.data_as(dp)  # noqa: E731
+            carr = (dp * len(cs))(*[ptr(c) for c in cs])
+            done = self._loop(ptr(x0), ptr(u), self.nu, n, carr, len(cs), ptr(xf), ptr(Y))
+            return xf, Y, int(done)
+        F = self.fn.mapaccum(n)
+        X, Yc = F(x0, u.T, *cs)
+        X, Yc = np.array(X), np.array(Yc)
+        finite = np.all(np.isfinite(X), axis=0)
+        done = int(np.argmin(finite)) if not finite.all() else n
+        Y[:done] = Yc.T[:done]
+        xf = X[:, done - 1] if done else x0
+        return xf, Y, done
+
+
+def compile_loop(fn: ca.Function) -> CompiledLoop:
+    """Compile fn (signature (x, u_k, consts...) -> (x_next, y)) and its loop; cached on disk."""
+    cc = compiler()
+    if cc is None:
+        warnings.warn("no C compiler found: using the CasADi virtual machine (slower)", RuntimeWarning)
+        return CompiledLoop(fn, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        srcs = generate_sources(fn, Path(tmp))
+        blob = b"".join(p.read_bytes() for p in srcs)
+        cmd = [cc, *CFLAGS]
+        key = hashlib.sha256(blob + " ".join(cmd).encode()).hexdigest()[:16]
+        lib = cache_dir() / f"{fn.name()}_{key}.so"
+        if not lib.exists():
+            out = Path(tmp) / lib.name
+            res = subprocess.run([*cmd, "-I", tmp, str(srcs[0]), str(srcs[2]), "-o", str(out), "-lm"],
+                                 capture_output=True, text=True)
+            if res.returncode != 0:
+                warnings.warn(f"C compilation failed ({res.stderr.strip()[:300]}); using the CasADi VM", RuntimeWarning)
+                return CompiledLoop(fn, None)
+            tmp_lib = cache_dir() / (lib.name + f".{os.getpid()}.tmp")
+            shutil.copyfile(out, tmp_lib)
+            os.replace(tmp_lib, lib)  # atomic: concurrent builders never load a half-written library
+    return CompiledLoop(fn, lib)
+
+
+_LOOPS: dict[str, CompiledLoop] = {}
+
+
+def compiled_loop(fn: ca.Function) -> CompiledLoop:
+    """Process-wide cache of :func:`compile_loop` by function name."""
+    if fn.name() not in _LOOPS:
+        _LOOPS[fn.name()] = compile_loop(fn)
+    return _LOOPS[fn.name()]

@@ -1,0 +1,116 @@
+"""Time-domain runs of the HiL loop: the compiled step function over a seeded road."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+from .. import analysis, metrics
+from ..errors import UserError
+from ..models import road
+from ..models.control import DEG_PER_RAD, structure
+from ..models.hil import HIL_OUTPUTS, hil_model
+from ..params import Params
+from .compiled import compiled_loop
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One HiL test: REmSA load, compensation, road and duration (SI units, speed in km/h)."""
+
+    c_em_N_s_m: float = 0.0
+    compensation: str = "mf"
+    road_class: str = "B"
+    speed_kmh: float = 70.0
+    road_convention: str = "iso8608"
+    duration_s: float = 20.0
+    seed: int = 0
+
+    def validate(self) -> "Scenario":
+        structure(self.compensation)
+        road.roughness_coefficient(self.road_class, 0.1)
+        road.speed_m_s(self.speed_kmh)
+        if self.road_convention not in road.CONVENTIONS:
+            raise UserError(f"--road-convention {self.road_convention}: unknown (use one of {', '.join(road.CONVENTIONS)})")
+        if not (math.isfinite(self.c_em_N_s_m) and self.c_em_N_s_m >= 0):
+            raise UserError(f"--cem {self.c_em_N_s_m}: REmSA damping must be >= 0 N*s/m")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise UserError(f"--duration {self.duration_s}: must be > 0 s")
+        return self
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    time_s: np.ndarray
+    signals: dict  # name (with unit suffix) -> array; theta_gd_rad is G_d * theta_ref
+    metrics: dict
+    completed_steps: int
+    n_steps: int
+
+    def frame(self) -> pd.DataFrame:
+        """Time history in user units (angles in degrees, the paper's reporting unit)."""
+        cols = {"time_s": self.time_s}
+        for k, v in self.signals.items():
+            if k.endswith("_rad"):
+                cols[k[:-4] + "_deg"] = v * DEG_PER_RAD
+            else:
+                cols[k] = v
+        return pd.DataFrame(cols)
+
+    def summary(self) -> dict:
+        return {**self.metrics, "settings": asdict(self.scenario)}
+
+
+def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:
+    """theta_ref through the discretised G_d of the MF design (the target of MF and inverse)."""
+    from scipy.signal import dlsim
+
+    from ..models.control import unpack
+
+    mf = hil_model("mf")
+    ref_block = unpack(mf.design(params.vector()), mf.structure)[0]
+    A, B, C, D = [np.array(M) for M in ref_block]
+    if len(theta_ref) == 0:
+        return np.asarray(theta_ref)
+    _, y, _ = dlsim((A, B, C, D, params.controller.Ts), np.asarray(theta_ref))
+    return y.ravel()
+
+
+def simulate(params: Params, scenario: Scenario) -> SimResult:
+    """Run the HiL loop for a scenario. A diverging run is a result (``stable: False``)."""
+    sc = scenario.validate()
+    Ts = params.controller.Ts
+    model = hil_model(sc.compensation)
+    loop = compiled_loop(model.hil_step)
+    theta = np.array(params.vector())
+    coeffs = np.array(model.design(theta)).ravel()
+    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
+                                              params.road.n0, params.road.n_min, Ts)
+    n = int(round(sc.duration_s / Ts))
+    w = road.white_noise(n, sc.seed) * scale
+    _, Y, done = loop.run(np.zeros(model.nx), w, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
+    sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}
+    sig["theta_gd_rad"] = gd_filtered_reference(params, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
+        else sig["theta_d_rad"]
+    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh)
+    unstable = analysis.unstable_poles(poles)
+    finite = done == n and bool(np.all(np.isfinite(Y)))
+    m = {
+        "fit_ratio_pct": metrics.fit_ratio_pct(sig["theta_ref_rad"], sig["theta_l_rad"]) if done else float("nan"),
+        "fit_ratio_gd_pct": metrics.fit_ratio_pct(sig["theta_gd_rad"], sig["theta_l_rad"]) if done else float("nan"),
+        "rms_current_A": metrics.rms(sig["i_in_A"]),
+        "peak_current_A": float(np.max(np.abs(sig["i_in_A"]))) if done else float("nan"),
+        "peak_current_demand_A": float(np.max(np.abs(sig["i_cmd_A"]))) if done else float("nan"),
+        "saturated_pct": metrics.saturated_pct(sig["i_cmd_A"], params.bench.i_sat),
+        "rms_stroke_demand_mm": metrics.rms((sig["z_s_m"] - sig["z_u_m"])) * 1e3,
+        "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
+        "stable": bool(finite and not unstable),
+        "linear_stable": not unstable,
+        "unstable_poles": [p.as_dict() for p in unstable],
+        "completed_steps": int(done),
+    }
+    return SimResult(sc, np.arange(done) * Ts, sig, m, done, n)
