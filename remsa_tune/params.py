@@ -16,11 +16,11 @@ import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from .errors import UserError
+from .resources import data_path
 
 POSITIVE = "positive"
 NONNEG = "non-negative"
@@ -221,7 +221,7 @@ def load_params(path: str | Path) -> Params:
 
 
 def nominal_path() -> Path:
-    return Path(str(resources.files("remsa_tune.data").joinpath("nominal.toml")))
+    return data_path("nominal.toml")
 
 
 def nominal() -> Params:

@@ -45,21 +45,28 @@ def bode(frfs: dict, path: Path, title: str = "Closed-loop bench theta_l/theta_l
 
 
 def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0) -> Path:
-    """poles_by_mode: mode -> {c_em: [Pole]}. s-plane near the origin, one marker per c_em."""
-    fig, ax = plt.subplots(figsize=(7, 5))
+    """poles_by_mode: mode -> {c_em: [Pole]}. s-plane near the origin (left) and a zoom on the
+    imaginary axis around wheel hop (right), one marker per c_em."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), gridspec_kw={"width_ratios": [3, 2]})
     markers = "os^Dv<>"
-    for mode, by_cem in poles_by_mode.items():
-        for k, (cem, ps) in enumerate(sorted(by_cem.items())):
-            sel = [p for p in ps if abs(p.s) < 2 * np.pi * fmax_hz]
-            ax.scatter([p.s.real for p in sel], [p.s.imag / (2 * np.pi) for p in sel], marker=markers[k % len(markers)],
-                       color=COLORS.get(mode), facecolors="none" if k else COLORS.get(mode),
-                       label=f"{LABELS.get(mode, mode)}, c_em={cem:g} N·s/m")
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlabel("real part [1/s]")
-    ax.set_ylabel("imaginary part / 2π [Hz]")
-    ax.set_title("Poles of the HiL loop z_s/z_road (Fig 6)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    for ax in axes:
+        for mode, by_cem in poles_by_mode.items():
+            for k, (cem, ps) in enumerate(sorted(by_cem.items())):
+                sel = [p for p in ps if abs(p.s) < 2 * np.pi * fmax_hz]
+                ax.scatter([p.s.real for p in sel], [p.s.imag / (2 * np.pi) for p in sel],
+                           marker=markers[k % len(markers)], color=COLORS.get(mode),
+                           facecolors="none" if k else COLORS.get(mode),
+                           label=f"{LABELS.get(mode, mode)}, c_em={cem:g} N·s/m")
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_xlabel("real part [1/s]")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("imaginary part / 2π [Hz]")
+    axes[0].set_title("Poles of the HiL loop z_s/z_road (Fig 6)")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[1].set_xlim(-15, 5)
+    axes[1].set_ylim(9, 15)
+    axes[1].axvspan(0, 5, color="#d62728", alpha=0.08)
+    axes[1].set_title("zoom: wheel-hop poles (shaded: unstable)")
     return _save(fig, path)
 
 

@@ -1,0 +1,71 @@
+"""``remsa-tune demo``: the main job end to end on built-in defaults.
+
+For now: linear analysis (Fig 5, Fig 6) and HiL simulations (Fig 8) of the nominal model, with
+every figure written to one folder. Later stages (identification, robust tuning, code
+generation, the rig loop) extend it.
+"""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+from pathlib import Path
+
+from . import analysis
+from .params import Params
+from .reports import plots
+from .reports.output import run_dir, write_table
+from .sim.simulate import Scenario, simulate
+
+
+def _step(k: int, n: int, text: str) -> float:
+    print(f"[{k}/{n}] {text}", flush=True)
+    return time.perf_counter()
+
+
+def run_demo(params: Params, out: str | Path | None = None) -> dict:
+    """Run the demo; returns a dict of its figures and file paths."""
+    out = run_dir(out or Path("remsa-demo") / datetime.now().strftime("%Y%m%d-%H%M%S"), "demo")
+    n = 3
+    result: dict = {"folder": out}
+    t0 = _step(1, n, "linear analysis: closed-loop bench FRF (Fig 5) and HiL poles (Fig 6)")
+    cems = (0.0, 500.0, 1000.0, 1500.0)
+    freqs = analysis.default_freqs(params)
+    frfs = {m: (freqs, analysis.bench_frf(params, m, 0.0, freqs)) for m in ("none", "inverse", "mf")}
+    plots.bode(frfs, out / "bode_fig5.png")
+    poles = {m: {c: analysis.hil_poles(params, m, c) for c in cems} for m in ("none", "mf")}
+    plots.poles(poles, out / "poles_fig6.png")
+    for m in ("none", "mf"):
+        for c in cems:
+            up = analysis.unstable_poles(poles[m][c])
+            txt = ", ".join(f"{p.freq_hz:.2f} Hz (Re {p.real_per_s:+.2f}/s)" for p in up) or "stable"
+            print(f"      {plots.LABELS[m]:<16} c_em = {c:6g} N·s/m: {txt}")
+    pk = analysis.frf_peak(freqs, frfs["none"][1])
+    print(f"      uncompensated bench FRF peak: {pk['db']:+.1f} dB at {pk['freq_hz']:.2f} Hz "
+          f"(paper Fig 5: 15 Hz; see the README on this discrepancy)  [{time.perf_counter() - t0:.1f} s]")
+
+    t0 = _step(2, n, "HiL simulation, model following, ISO-B 70 km/h, paper road convention, 20 s (Fig 8)")
+    rows = []
+    for c in (0.0, 500.0, 1000.0, 1500.0):
+        r = simulate(params, Scenario(c_em_N_s_m=c, road_convention="paper"))
+        m = r.metrics
+        rows.append((c, m))
+        if c in (0.0, 1500.0):
+            plots.tracking(r, out / f"tracking_fig8_cem{c:g}.png")
+            write_table(r.frame(), out / f"history_cem{c:g}.csv", force=False)
+        print(f"      c_em = {c:6g} N·s/m: g = {m['fit_ratio_pct']:5.1f} %  (vs G_d ref {m['fit_ratio_gd_pct']:5.1f} %), "
+              f"RMS current {m['rms_current_A']:5.2f} A, peak {m['peak_current_A']:5.1f} A")
+    print(f"      paper Fig 8: g = 95.5 % at 0 and 75.2 % at 1500 N·s/m  [{time.perf_counter() - t0:.1f} s]")
+    result["paper_road"] = rows
+
+    t0 = _step(3, n, "the same scenario on a correctly scaled ISO 8608 class B road")
+    r = simulate(params, Scenario(road_convention="iso8608"))
+    m = r.metrics
+    plots.tracking(r, out / "tracking_iso8608_cem0.png")
+    print(f"      RMS road {m['rms_road_mm']:.1f} mm: needs a current peak of {m['peak_current_demand_A']:.0f} A, "
+          f"saturated {m['saturated_pct']:.0f} % of the time at ±{params.bench.i_sat:g} A -> g = "
+          f"{m['fit_ratio_pct']:.1f} % is not meaningful: this bench cannot run this scenario  "
+          f"[{time.perf_counter() - t0:.1f} s]")
+    result["iso8608"] = m
+    print(f"figures and time histories in {out}/")
+    return result
