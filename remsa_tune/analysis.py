@@ -46,6 +46,16 @@ def _bench_loop_jacobians(mode: str) -> ca.Function:
     return ca.Function("bench_loop_ABCD_" + mode, [cem, th, co], mats)
 
 
+def linear_params(params: Params) -> Params:
+    """The parameters for linear analysis: Coulomb friction left out.
+
+    A tanh-smoothed Coulomb force linearised at rest would act as a huge viscous damper
+    (F_c/v_c); once the piston slides its incremental stiffness is zero, so the linear loop
+    (poles, FRFs, G_p) is taken without it. Simulations keep it.
+    """
+    return params.replace(F_c=0.0) if params.bench.F_c else params
+
+
 def design_coeffs(params: Params, mode: str) -> np.ndarray:
     return np.array(hil_model(mode).design(params.vector())).ravel()
 
@@ -79,6 +89,7 @@ def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0) -
     not depend on the road.
     """
     omega0 = 2 * np.pi * params.road.n_min * speed_kmh / 3.6
+    params = linear_params(params)
     A = np.array(_hil_jacobian(mode)([c_em, 0.0, omega0], params.vector(), design_coeffs(params, mode)))
     z = np.linalg.eigvals(A).astype(complex)
     z = z[np.abs(z) > 1e-12]  # exact zeros (deadbeat states) have no continuous equivalent
@@ -97,6 +108,7 @@ def stability_margin_per_s(poles: list[Pole]) -> float:
 
 def bench_frf(params: Params, mode: str, c_em: float, freqs_hz) -> np.ndarray:
     """Closed-loop bench FRF theta_l/theta_l,ref (Fig 5) of the discrete loop at z = exp(j w Ts)."""
+    params = linear_params(params)
     A, B, C, D = [np.array(M) for M in _bench_loop_jacobians(mode)(c_em, params.vector(), design_coeffs(params, mode))]
     Ts = params.controller.Ts
     n = A.shape[0]

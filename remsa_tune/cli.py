@@ -58,6 +58,32 @@ def build_parser() -> argparse.ArgumentParser:
     _out_args(p)
     _param_args(p)
 
+    p = sub.add_parser("sweep", help="record the closed-loop sine sweep (section III-A) on the digital twin")
+    p.add_argument("--truth", metavar="FILE", help="truth parameter file with an optional [twin] table "
+                   "(default: built-in data/truth_hot.toml)")
+    p.add_argument("--out", metavar="FILE", required=True, help="sweep file to write (.csv or .csv.gz)")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
+    p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
+    p.add_argument("--force", action="store_true", help="allow overwriting an existing file")
+    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70")
+
+    p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
+    p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
+    p.add_argument("--validate", metavar="SWEEP", action="append", default=[], help="held-out recording(s) for the validation fit")
+    p.add_argument("--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; "
+                   "default free: k_h, c_h, c_p, F_c)")
+    p.add_argument("--fix", metavar="NAME", action="append", default=[], help="fix a default-free parameter (repeatable)")
+    p.add_argument("--bound", metavar="NAME=LO:HI", action="append", default=[], help="bound a free parameter (SI)")
+    p.add_argument("--map", metavar="STD=COLUMN", action="append", default=[], help="column map, e.g. theta_deg=LeverAngle")
+    p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
+    p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
+    p.add_argument("--truth", metavar="FILE", help="truth file of a twin recording: report the errors against it")
+    p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
+    _out_args(p)
+    _param_args(p)
+
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
     return ap
@@ -149,6 +175,85 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _truth(path, sets=()):
+    from .params import apply_overrides, load_params, parse_set
+    from .resources import data_path
+
+    t = load_params(path or data_path("truth_hot.toml"))
+    s = parse_set(sets)
+    return apply_overrides(t, s, "--set") if s else t
+
+
+def cmd_sweep(args) -> int:
+    from .identify.workflow import record
+
+    path = record(_truth(args.truth, args.sets), args.out, seed=args.seed, duration_s=args.duration, chirp=args.chirp,
+                  force=args.force)
+    print(f"wrote {path}")
+    return 0
+
+
+def _parse_bounds(items) -> dict:
+    out = {}
+    for item in items:
+        try:
+            name, rng = item.split("=", 1)
+            lo, hi = (float(v) for v in rng.split(":", 1))
+        except ValueError:
+            raise UserError(f"--bound {item}: expected NAME=LO:HI, for example --bound k_h=1e12:1e14") from None
+        out[name.strip()] = (lo, hi)
+    return out
+
+
+def cmd_identify(args) -> int:
+    from .identify.data import parse_map
+    from .identify.fit import DEFAULT_FREE, FitOptions
+    from .identify.workflow import run_identify
+    from .reports.output import run_dir, to_json
+
+    params = _params(args)
+    free = [n for n in DEFAULT_FREE if n not in args.fix]
+    for item in args.free:
+        free += [n.strip() for n in item.split(",") if n.strip() and n.strip() not in free]
+    unknown_fix = [n for n in args.fix if n not in DEFAULT_FREE and n not in free]
+    if unknown_fix:
+        raise UserError(f"--fix {unknown_fix[0]}: not a free parameter (free by default: {', '.join(DEFAULT_FREE)})")
+    bounds = _parse_bounds(args.bound)
+    for n in bounds:
+        if n not in free:
+            raise UserError(f"--bound {n}: not a free parameter; free it with --free {n}")
+    opts = FitOptions(free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet)
+    truth = _truth(args.truth) if args.truth else None
+    out = run_dir(args.out, "identify")
+    rep = run_identify(params, args.sweeps, out, validation_paths=args.validate, opts=opts, truth=truth,
+                       column_map=parse_map(args.map), resample=args.resample, force=args.force)
+    if args.json:
+        print(to_json(rep))
+        return 0
+    info = __import__("remsa_tune.params", fromlist=["param_info"]).param_info()
+    print(f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations)")
+    head = f"  {'parameter':<9} {'value':>12} {'95 % interval':>29}  {'unit':<9}"
+    if truth is not None:
+        head += f" {'truth':>12} {'error':>8}"
+    print(head)
+    for n, v in rep["parameters"].items():
+        line = f"  {n:<9} {v['value']:>12.5g} [{v['ci95'][0]:>12.5g}, {v['ci95'][1]:>12.5g}]  {info[n]['unit']:<9}"
+        if truth is not None:
+            line += f" {rep['truth'][n]:>12.5g} {rep['error_pct'][n]:>+7.2f}%"
+        print(line)
+    print(f"  fit (1 - NRMSE) of the lever angle: {rep['fit_pct'] if not isinstance(rep['fit_pct'], float) else round(rep['fit_pct'], 2)} %"
+          + (f", validation {rep['validation_fit_pct']:.2f} %" if isinstance(rep["validation_fit_pct"], float) else ""))
+    w = rep["whiteness"]
+    print(f"  residual whiteness: max |autocorrelation| {w['max_abs_autocorr']:.3f} over {w['lags']} lags "
+          f"(95 % bound {w['bound_95']:.4f}): {'white' if w['white'] else 'NOT white'}")
+    gp = rep["gp"]
+    print("  G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)): " +
+          ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root"))
+    for k, v in rep["files"].items():
+        print(f"wrote {v}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -157,7 +262,7 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
-            "params": cmd_params}
+            "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -103,6 +103,32 @@ class RoadParams:
     n_min: float = _p("cycles/m", "low cut-off spatial frequency (omega_0 = 2*pi*n_min*v)")
 
 
+def _t(default: float, unit: str, doc: str, check: str = NONNEG) -> Any:
+    return field(default=default, metadata={"unit": unit, "doc": doc, "check": check})
+
+
+@dataclass(frozen=True)
+class TwinParams:
+    """Digital-twin extras (optional [twin] table of a truth file): what a real rig adds.
+
+    The file's k_h and c_h hold at ``ref_temp_C``; at ``oil_temp_C`` the twin uses
+    k_h (1 + k_h_per_K dT) and c_h exp(-c_h_per_K dT) (hot oil: stiffer, less damped circuit,
+    as the paper observes in section III-A).
+    """
+
+    oil_temp_C: float = _t(40.0, "degC", "oil temperature during the test", "any")
+    ref_temp_C: float = _t(40.0, "degC", "temperature at which [bench] k_h and c_h hold", "any")
+    k_h_per_K: float = _t(0.008, "1/K", "relative change of k_h per kelvin", "any")
+    c_h_per_K: float = _t(0.03, "1/K", "viscosity exponent of c_h per kelvin", "any")
+    angle_noise_deg: float = _t(0.002, "deg", "lever-angle sensor noise (std)")
+    angle_lsb_deg: float = _t(0.0005, "deg", "lever-angle quantisation step (0 = none)")
+    force_noise_N: float = _t(2.0, "N", "load-cell noise (std)")
+    force_lsb_N: float = _t(0.5, "N", "load-cell quantisation step (0 = none)")
+    pressure_noise_bar: float = _t(0.05, "bar", "line-pressure sensor noise (std)")
+    pressure_lsb_bar: float = _t(0.01, "bar", "line-pressure quantisation step (0 = none)")
+    precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
+
+
 GROUPS: dict[str, type] = {
     "bench": BenchParams,
     "remsa": RemsaParams,
@@ -111,6 +137,13 @@ GROUPS: dict[str, type] = {
     "compensation": CompensationParams,
     "road": RoadParams,
 }
+
+
+OPTIONAL_GROUPS: dict[str, type] = {"twin": TwinParams}
+
+
+def _fields(group: str):
+    return dataclasses.fields(GROUPS.get(group) or OPTIONAL_GROUPS[group])
 
 
 @dataclass(frozen=True)
@@ -123,6 +156,7 @@ class Params:
     controller: ControllerParams
     compensation: CompensationParams
     road: RoadParams
+    twin: TwinParams | None = None
     meta: Mapping[str, str] = field(default_factory=dict)
     source: str = "<built-in>"
 
@@ -155,7 +189,7 @@ def param_info() -> dict[str, dict[str, str]]:
 
 
 def _check_value(group: str, name: str, value: Any, where: str) -> float:
-    meta = {f.name: f.metadata for f in dataclasses.fields(GROUPS[group])}[name]
+    meta = {f.name: f.metadata for f in _fields(group)}[name]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}")
     v = float(value)
@@ -190,11 +224,11 @@ def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[d
                 raise UserError(f"{where}: [meta] must be a table")
             meta = {str(k): str(v) for k, v in val.items()}
             continue
-        if key not in GROUPS:
-            raise UserError(f"{where}: unknown key '{key}' (known tables: {', '.join(GROUPS)}, meta)")
+        if key not in GROUPS and key not in OPTIONAL_GROUPS:
+            raise UserError(f"{where}: unknown key '{key}' (known tables: {', '.join([*GROUPS, *OPTIONAL_GROUPS])}, meta)")
         if not isinstance(val, dict):
             raise UserError(f"{where}: '{key}' must be a table [{key}]")
-        known = [f.name for f in dataclasses.fields(GROUPS[key])]
+        known = [f.name for f in _fields(key)]
         tables[key] = {}
         for name, v in val.items():
             if name not in known:
@@ -210,7 +244,8 @@ def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[d
 
 def _build(tables: Mapping[str, Mapping[str, float]], meta: Mapping[str, str], source: str) -> Params:
     groups = {g: cls(**tables[g]) for g, cls in GROUPS.items()}
-    return Params(**groups, meta=dict(meta), source=source)
+    opt = {g: cls(**tables[g]) for g, cls in OPTIONAL_GROUPS.items() if tables.get(g) is not None}
+    return Params(**groups, **opt, meta=dict(meta), source=source)
 
 
 def load_params(path: str | Path) -> Params:
@@ -232,7 +267,7 @@ def nominal() -> Params:
 def _lookup(name: str, where: str) -> tuple[str, str]:
     if "." in name:
         g, n = name.split(".", 1)
-        if g in GROUPS and n in [f.name for f in dataclasses.fields(GROUPS[g])]:
+        if (g in GROUPS or g in OPTIONAL_GROUPS) and n in [f.name for f in _fields(g)]:
             return g, n
         raise UserError(f"{where}: unknown parameter '{name}'")
     hits = [(g, f.name) for g, cls in GROUPS.items() for f in dataclasses.fields(cls) if f.name == name]
@@ -244,9 +279,12 @@ def _lookup(name: str, where: str) -> tuple[str, str]:
 def apply_overrides(params: Params, values: Mapping[str, Any], where: str) -> Params:
     """Return params with ``values`` (bare or dotted names) replaced, each one validated."""
     tables = {g: dataclasses.asdict(getattr(params, g)) for g in GROUPS}
+    for g in OPTIONAL_GROUPS:
+        if getattr(params, g) is not None:
+            tables[g] = dataclasses.asdict(getattr(params, g))
     for name, v in values.items():
         g, n = _lookup(name, where)
-        tables[g][n] = _check_value(g, n, v, where)
+        tables.setdefault(g, {})[n] = _check_value(g, n, v, where)
     return _build(tables, params.meta, params.source)
 
 
@@ -299,9 +337,11 @@ def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
         lines += ["", "[meta]"]
         for k, v in m.items():
             lines.append(f"{k} = {_toml_str(str(v))}")
-    for g, cls in GROUPS.items():
-        lines += ["", f"[{g}]  # {cls.__doc__.strip().splitlines()[0]}"]
+    for g, cls in {**GROUPS, **OPTIONAL_GROUPS}.items():
         grp = getattr(params, g)
+        if grp is None:
+            continue
+        lines += ["", f"[{g}]  # {cls.__doc__.strip().splitlines()[0]}"]
         for f in dataclasses.fields(cls):
             lines.append(f"{f.name} = {_fmt(getattr(grp, f.name))}  # [{f.metadata['unit']}] {f.metadata['doc']}")
     return "\n".join(lines) + "\n"

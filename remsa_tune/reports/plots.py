@@ -96,3 +96,32 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     ax2.legend(loc="upper right", fontsize=8)
     ax2.grid(True, alpha=0.3)
     return _save(fig, path)
+
+
+def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loop sweep (Fig 9)") -> Path:
+    """measured: key -> (f, H, coherence); models: label -> {key: H(f of that key)}.
+
+    Left column theta/theta_ref, right column theta/i_in; magnitude, phase, coherence.
+    """
+    keys = (("theta_over_ref", "θ_l/θ_l,ref", "[dB]"), ("theta_over_current", "θ_l/i_in", "[dB rad/A]"))
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True, gridspec_kw={"height_ratios": [3, 2, 1]})
+    styles = ["--", ":", "-."]
+    for col, (key, label, unit) in enumerate(keys):
+        f, H, coh = measured[key]
+        axes[0, col].semilogx(f, 20 * np.log10(np.abs(H)), color="k", lw=1.2, label="measured (H1)")
+        axes[1, col].semilogx(f, np.degrees(np.angle(H)), color="k", lw=1.2)
+        axes[2, col].semilogx(f, coh, color="k", lw=1.0)
+        for k, (mlabel, Hm) in enumerate(models.items()):
+            axes[0, col].semilogx(f, 20 * np.log10(np.abs(Hm[key])), styles[k % 3], lw=1.4, label=mlabel)
+            axes[1, col].semilogx(f, np.degrees(np.angle(Hm[key])), styles[k % 3], lw=1.4)
+        axes[0, col].set_title(f"{label}")
+        axes[0, col].set_ylabel(f"magnitude {unit}")
+        axes[1, col].set_ylabel("phase [deg]")
+        axes[2, col].set_ylabel("coherence")
+        axes[2, col].set_ylim(0, 1.05)
+        axes[2, col].set_xlabel("frequency [Hz]")
+        axes[0, col].legend(fontsize=8)
+        for ax in axes[:, col]:
+            ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -1,0 +1,1 @@
+"""Identification of the bench from measured closed-loop sweeps (section III-A)."""
