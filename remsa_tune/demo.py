@@ -1,8 +1,10 @@
 """``remsa-tune demo``: the main job end to end on built-in defaults.
 
-For now: linear analysis (Fig 5, Fig 6) and HiL simulations (Fig 8) of the nominal model, with
-every figure written to one folder. Later stages (identification, robust tuning, code
-generation, the rig loop) extend it.
+Linear analysis (Fig 5, Fig 6) and HiL simulations (Fig 8) of the nominal model; then the
+bench characterisation of section III-A: a closed-loop sweep recorded on the digital twin (hot
+oil, seal friction, sensor noise), identified, and compared with the twin's truth (Fig 9).
+Every figure goes to one folder. Later stages (robust tuning, code generation, the rig loop)
+extend it.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ def _step(k: int, n: int, text: str) -> float:
 def run_demo(params: Params, out: str | Path | None = None) -> dict:
     """Run the demo; returns a dict of its figures and file paths."""
     out = run_dir(out or Path("remsa-demo") / datetime.now().strftime("%Y%m%d-%H%M%S"), "demo")
-    n = 3
+    n = 4
     result: dict = {"folder": out}
     t0 = _step(1, n, "linear analysis: closed-loop bench FRF (Fig 5) and HiL poles (Fig 6)")
     cems = (0.0, 500.0, 1000.0, 1500.0)
@@ -67,5 +69,23 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
           f"{m['fit_ratio_pct']:.1f} % is not meaningful: this bench cannot run this scenario  "
           f"[{time.perf_counter() - t0:.1f} s]")
     result["iso8608"] = m
+
+    t0 = _step(4, n, "bench characterisation: 30 s closed-loop sweep on the digital twin (hot oil), identification")
+    from .identify.fit import FitOptions
+    from .identify.workflow import record, run_identify
+    from .params import load_params
+    from .resources import data_path
+
+    truth = load_params(data_path("truth_hot.toml"))
+    sweep = record(truth, out / "sweep_hot_seed10.csv.gz", seed=10)
+    held = record(truth, out / "sweep_hot_seed11_lin.csv.gz", seed=11, chirp="lin")
+    rep = run_identify(params, [sweep], out, validation_paths=[held], truth=truth, opts=FitOptions(progress=False))
+    print(f"      {'parameter':<6} {'start':>11} {'identified':>11} {'truth':>11} {'error':>8}   95 % interval")
+    for k, v in rep["parameters"].items():
+        print(f"      {k:<6} {params[k]:>11.4g} {v['value']:>11.4g} {rep['truth'][k]:>11.4g} "
+              f"{rep['error_pct'][k]:>+7.2f}%   [{v['ci95'][0]:.4g}, {v['ci95'][1]:.4g}]")
+    print(f"      fit {rep['fit_pct']:.2f} %, held-out validation fit {rep['validation_fit_pct']:.2f} %; "
+          f"identified in {rep['seconds']:.1f} s -> {rep['files']['identified']}  [{time.perf_counter() - t0:.1f} s]")
+    result["identify"] = rep
     print(f"figures and time histories in {out}/")
     return result

@@ -9,14 +9,15 @@ Exact derivatives come from forward sensitivities of the ONE discretised step fu
 sensitivities are generated to C and looped over in C, and a Levenberg-Marquardt iteration
 with bounds runs in numpy on the small normal equations.
 
-Why single shooting and why closed loop: the bench integrates current into position (x_p), so
-an open-loop simulation from the recorded current drifts without bound unless the record is
-cut into many shooting intervals (multiple shooting: hundreds of node states to estimate).
-The closed-loop simulation is stable by construction (the PID holds it on the reference), so a
-single shooting over the whole record has only the parameters and 6 initial states as unknowns,
-and its cost is one compiled pass of 120,000 steps per iteration. The recorded current enters
-as the second output, which carries the open-loop plant information. See
-``experiments/bench_identify.py`` for the measured comparison.
+Why single shooting and why closed loop (measured by ``experiments/bench_identify.py``): the
+bench integrates current into position (x_p), so a simulation driven open loop by the recorded
+current turns any offset on the current reading into a position ramp: at the TRUE parameters
+the open-loop fit falls from 99.6 % to -720 % with a 0.01 A offset (0.5 % of the RMS current).
+Open loop would need multiple shooting (hundreds of node states) to stay usable. The
+closed-loop simulation is stable by construction (the PID holds it on the reference), so one
+shooting over the whole record has only the free parameters and 6 initial states as unknowns,
+at the cost of one compiled pass of 120,000 steps per iteration. The recorded current enters
+as a second output, which carries the open-loop plant information.
 
 Confidence intervals: sandwich covariance H^-1 S H^-1 with H = J'J and S the sum over blocks
 (0.25 s) of the block-summed scores, which stays valid when the residuals are coloured (they
