@@ -16,8 +16,9 @@ with A = dx_next/dx and b_w = dx_next/dw where nothing saturates (at rest), and 
 response to the applied current with the command held. In the upper saturated region
 i_in = i_sat, so b_i = dx_next/d(i_sat) there; i_sat is an entry of the parameter vector
 the step function takes. The decomposition is checked (the Jacobian at the saturated point
-must equal A - b_i c_i) and then used in a numpy loop, plus a scipy ``dlsim`` run of the
-unsaturated linear system where that is valid.
+must equal A - b_i c_i) and then used in two numpy loops (as written, x = A x + B u with
+np.clip; and tuned, with fewer numpy calls per step), plus a scipy ``dlsim`` run of the
+unsaturated linear system where that is valid (no sample saturates).
 
 The script PRINTS timings (median over ``--repeats``) and the agreement of fit ratio and RMS
 current with the project; it asserts nothing about time.
@@ -109,9 +110,8 @@ class LinearisedStep:
 
         # unsaturated: at rest, i_cmd = 0
         A, b_w, _, C, D_w = (np.array(M) for M in jac(np.zeros(model.nx), 0.0, theta))
-        self.A, self.b_w, self.C, self.D_w = A, b_w.ravel(), C, D_w.ravel()
-        self.c_i = C[I_CMD].copy()
-        if np.any(self.D_w != 0):
+        self.A, self.b_w, self.C, self.c_i = A, b_w.ravel(), C, C[I_CMD].copy()
+        if np.any(D_w != 0):
             raise RuntimeError("outputs depend on the current noise sample: the baseline assumes they do not")
 
         # upper saturated region: a state whose command is twice the limit
@@ -123,7 +123,19 @@ class LinearisedStep:
                                             / np.max(np.abs(self.A)))
 
     def run_numpy(self, w):
-        """Python loop with numpy: returns Y[n_steps, len(HIL_OUTPUTS)] like the compiled loop."""
+        """Plain numpy loop, x = A x + B u with u = [w_k, i_in - i_cmd]: Y[n_steps, len(HIL_OUTPUTS)]."""
+        A, B, c_i, i_sat = self.A, np.column_stack([self.b_w, self.b_i]), self.c_i, self.i_sat
+        X = np.empty((len(w), A.shape[0]))
+        x = np.zeros(A.shape[0])
+        for k in range(len(w)):
+            X[k] = x
+            i_cmd = c_i @ x
+            i_in = np.clip(i_cmd, -i_sat, i_sat)
+            x = A @ x + B @ np.array([w[k], i_in - i_cmd])
+        return self.outputs(X)
+
+    def run_numpy_tuned(self, w):
+        """The same loop with fewer numpy calls per step: road input precomputed, scalar clip."""
         A, b_i, c_i, i_sat = self.A, self.b_i, self.c_i, self.i_sat
         road_in = np.outer(w, self.b_w)
         X = np.empty((len(w), A.shape[0]))
@@ -156,6 +168,7 @@ def figures(Y) -> tuple[float, float]:
 
 
 def rel(a: float, b: float) -> float:
+    """Relative difference of a from the reference b."""
     return abs(a - b) / abs(b)
 
 
@@ -185,58 +198,57 @@ def main(argv=None) -> int:
     project, t_first = timed(simulate, params, sc)
     w, scen, theta, coeffs = loop_inputs(params, sc)
     lin, t_lin = timed(LinearisedStep, scen, theta, coeffs)
-    n = len(w)
-
-    # --- agreement (untimed runs) ---
-    _, Y_loop, done = loop.run(np.zeros(model.nx), w, scen, theta, coeffs)
-    Y_np = lin.run_numpy(w)
+    n, x0 = len(w), np.zeros(model.nx)
     saturated = project.metrics["saturated_pct"] > 0
-    Y_dl = None if saturated else lin.run_dlsim(w, Ts)
-    g_p, rms_p = project.metrics["fit_ratio_pct"], project.metrics["rms_current_A"]
+
+    # every variant below returns Y[n_steps, len(HIL_OUTPUTS)] for the same loop
+    variants = {"project compiled loop only": lambda: loop.run(x0, w, scen, theta, coeffs)[1],
+                "baseline numpy loop": lambda: lin.run_numpy(w),
+                "baseline numpy loop, tuned": lambda: lin.run_numpy_tuned(w)}
+    if not saturated:
+        variants["baseline scipy dlsim (linear)"] = lambda: lin.run_dlsim(w, Ts)
 
     print(f"remsa-tune HiL loop benchmark: {MODE} compensation, c_em = 0, ISO-{sc.road_class} "
           f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}")
     print(f"steps: {n} (Ts = {Ts * 1e3:g} ms), state size {model.nx}, repeats {args.repeats}, "
-          f"compiled loop native: {loop.native}, completed steps {done}")
+          f"compiled loop native: {loop.native}, completed steps {project.completed_steps}")
     print()
     print("one-off costs (not in the timings below)")
-    print(f"  build symbolic model hil_model('{MODE}')          {t_build * 1e3:8.1f} ms")
+    print(f"  build symbolic model hil_model('{MODE}')            {t_build * 1e3:8.1f} ms")
     print(f"  generate C + compile, cold cache (native: {cold.native})  {t_compile * 1e3:8.1f} ms")
-    print(f"  first simulate() call (load library, Jacobians) {t_first * 1e3:8.1f} ms")
-    print(f"  baseline: CasADi Jacobians -> numpy matrices    {t_lin * 1e3:8.1f} ms")
+    print(f"  first simulate() call (load library, Jacobians)   {t_first * 1e3:8.1f} ms")
+    print(f"  baseline: CasADi Jacobians -> numpy matrices      {t_lin * 1e3:8.1f} ms")
     print(f"  decomposition check |A_sat - (A - b_i c_i)|/|A| = {lin.decomposition_residual:.1e}")
     print()
-    print(f"agreement with the project (saturated samples: {project.metrics['saturated_pct']:.2f} %)")
-    print(f"  {'variant':<28}{'g [%]':>16}{'RMS i_in [A]':>16}{'rel. diff g':>13}{'rel. diff RMS':>15}"
-          f"{'max|dY|/max|Y| theta_l':>25}")
-    theta_scale = np.max(np.abs(Y_loop[:, THETA_L]))
-    rows = [("project simulate()", g_p, rms_p, None), ("project compiled loop", *figures(Y_loop), Y_loop),
-            ("baseline numpy loop", *figures(Y_np), Y_np)]
-    if Y_dl is not None:
-        rows.append(("baseline scipy dlsim", *figures(Y_dl), Y_dl))
-    for name, g, r, Y in rows:
-        dy = "" if Y is None else f"{np.max(np.abs(Y[:, THETA_L] - Y_loop[:, THETA_L])) / theta_scale:.1e}"
-        print(f"  {name:<28}{g:16.10f}{r:16.10f}{rel(g, g_p):13.1e}{rel(r, rms_p):15.1e}{dy:>25}")
-    if Y_dl is None:
+
+    # --- agreement (untimed runs) ---
+    g_ref, rms_ref = project.metrics["fit_ratio_pct"], project.metrics["rms_current_A"]
+    theta_l_ref = project.signals["theta_l_rad"]
+    print(f"agreement with project simulate() (saturated samples: {project.metrics['saturated_pct']:.2f} %)")
+    print(f"  {'variant':<32}{'g [%]':>15}{'RMS i_in [A]':>15}{'rel. diff g':>13}{'rel. diff RMS':>15}"
+          f"{'max|d theta_l|/max|theta_l|':>29}")
+    print(f"  {'project simulate()':<32}{g_ref:15.10f}{rms_ref:15.10f}")
+    for name, run in variants.items():
+        Y = run()
+        g, r = figures(Y)
+        d_theta = np.max(np.abs(Y[:, THETA_L] - theta_l_ref)) / np.max(np.abs(theta_l_ref))
+        print(f"  {name:<32}{g:15.10f}{r:15.10f}{rel(g, g_ref):13.1e}{rel(r, rms_ref):15.1e}{d_theta:29.1e}")
+    if saturated:
         print("  (scipy dlsim skipped: the current saturates, so the linear system is not the model)")
     print()
 
     # --- timings, once the model is built ---
-    x0 = np.zeros(model.nx)
-    timings = [("project simulate()", median_time(lambda: simulate(params, sc), args.repeats)),
-               ("project compiled loop only", median_time(lambda: loop.run(x0, w, scen, theta, coeffs), args.repeats)),
-               ("baseline numpy loop", median_time(lambda: lin.run_numpy(w), args.repeats))]
-    if Y_dl is not None:
-        timings.append(("baseline scipy dlsim (linear)", median_time(lambda: lin.run_dlsim(w, Ts), args.repeats)))
-    t_sim = timings[0][1]
+    t_sim = median_time(lambda: simulate(params, sc), args.repeats)
+    times = {name: median_time(run, args.repeats) for name, run in variants.items()}
     print(f"wall time once the model is built (median of {args.repeats})")
     print(f"  {'variant':<32}{'total [ms]':>12}{'per step [us]':>15}{'x simulate()':>14}")
-    for name, t in timings:
+    for name, t in {"project simulate()": t_sim, **times}.items():
         print(f"  {name:<32}{t * 1e3:12.2f}{t / n * 1e6:15.3f}{t / t_sim:14.1f}")
-    t_np = timings[2][1]
     print()
-    print(f"speed ratio baseline numpy / project simulate():     {t_np / t_sim:6.1f}x  (target >= 20x)")
-    print(f"speed ratio baseline numpy / project compiled loop:  {t_np / timings[1][1]:6.1f}x")
+    t_loop = times["project compiled loop only"]
+    for name in ("baseline numpy loop", "baseline numpy loop, tuned"):
+        print(f"speed ratio {name + ' / project':<37} simulate(): {times[name] / t_sim:5.1f}x (target >= 20x), "
+              f"compiled loop: {times[name] / t_loop:5.1f}x")
     return 0
 
 

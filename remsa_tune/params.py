@@ -192,7 +192,10 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
     meta = {f.name: f.metadata for f in _fields(group)}[name]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}") from None
     if not math.isfinite(v):
         raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}")
     if meta["check"] == POSITIVE and v <= 0:
@@ -336,7 +339,7 @@ def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
     if m:
         lines += ["", "[meta]"]
         for k, v in m.items():
-            lines.append(f"{k} = {_toml_str(str(v))}")
+            lines.append(f"{_toml_str(str(k))} = {_toml_str(str(v))}")
     for g, cls in {**GROUPS, **OPTIONAL_GROUPS}.items():
         grp = getattr(params, g)
         if grp is None:
@@ -348,7 +351,16 @@ def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
 
 
 def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    """A TOML basic string: quotes, backslashes and every control character escaped."""
+    out = []
+    for ch in s:
+        if ch in ('"', "\\"):
+            out.append("\\" + ch)
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
 
 
 def write_params(params: Params, path: str | Path, meta: Mapping[str, str] | None = None, force: bool = False) -> Path:

@@ -115,5 +115,5 @@ class HilModel:
 
 @lru_cache(maxsize=None)
 def hil_model(mode: str = "mf") -> HilModel:
-    """Cached :class:`HilModel` per compensation mode (building costs ~0.1 s)."""
+    """Cached :class:`HilModel` per compensation mode (building costs ~20 ms)."""
     return HilModel(mode)

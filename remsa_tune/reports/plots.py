@@ -66,6 +66,7 @@ def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0) -> Path:
     axes[1].set_xlim(-15, 5)
     axes[1].set_ylim(9, 15)
     axes[1].axvspan(0, 5, color="#d62728", alpha=0.08)
+    axes[1].set_ylabel("imaginary part / 2π [Hz]")
     axes[1].set_title("zoom: wheel-hop poles (shaded: unstable)")
     return _save(fig, path)
 
@@ -79,6 +80,10 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
         end = t[-1] if len(t) else 1.0
         window_s = (max(0.0, end - 4.0), end)
     sel = (t >= window_s[0]) & (t <= window_s[1])
+    # a run that diverged ends with enormous values: show what can be drawn, flag the rest
+    sane = (np.abs(df["theta_l_deg"]) < 1e4) & (np.abs(df["i_cmd_A"]) < 1e7) & (np.abs(df["theta_ref_deg"]) < 1e4)
+    diverged = not bool(sane[sel].all())
+    sel &= sane.to_numpy()
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     ax1.plot(t[sel], df["theta_ref_deg"][sel], "k", lw=1.2, label="reference θ_l,ref (quarter car)")
     ax1.plot(t[sel], df["theta_l_deg"][sel], color="#d62728", lw=0.9, label="measured θ_l")
@@ -87,6 +92,9 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     ax1.set_title(title or (f"{LABELS.get(sc.compensation, sc.compensation)}, c_em = {sc.c_em_N_s_m:g} N·s/m, "
                             f"ISO-{sc.road_class} {sc.speed_kmh:g} km/h ({sc.road_convention}): "
                             f"g = {m['fit_ratio_pct']:.1f} %"))
+    if diverged or not sel.any():
+        ax1.text(0.5, 0.5, "the run diverged: values beyond plotting range omitted", transform=ax1.transAxes,
+                 ha="center", color="#d62728")
     ax1.legend(loc="upper right", fontsize=8)
     ax1.grid(True, alpha=0.3)
     ax2.plot(t[sel], df["i_cmd_A"][sel], color="0.6", lw=0.7, label="commanded")

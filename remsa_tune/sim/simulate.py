@@ -91,9 +91,12 @@ def simulate(params: Params, scenario: Scenario) -> SimResult:
     b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
                                               params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
+    if n < 2:
+        raise UserError(f"--duration {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s")
     w = road.white_noise(n, sc.seed) * scale
     _, Y, done = loop.run(np.zeros(model.nx), w, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
-    sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}
+    Yc = np.ascontiguousarray(Y[:done].T)  # one contiguous row per signal (fast, thread-safe reductions)
+    sig = {name: Yc[i] for i, name in enumerate(HIL_OUTPUTS)}
     sig["theta_gd_rad"] = gd_filtered_reference(params, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
         else sig["theta_d_rad"]
     poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh)

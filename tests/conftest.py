@@ -1,0 +1,91 @@
+"""Shared fixtures and helpers for the remsa-tune test suite."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from remsa_tune import params as P
+from remsa_tune.cli import main
+from remsa_tune.models.symbols import ParamView
+
+
+@pytest.fixture(scope="session")
+def nominal() -> P.Params:
+    """The built-in nominal parameters (immutable, so one copy serves the whole session)."""
+    return P.nominal()
+
+
+@pytest.fixture(scope="session")
+def pv(nominal) -> ParamView:
+    """Numeric ParamView of the nominal parameters (for the symbolic model functions)."""
+    return ParamView(ca.DM(nominal.vector()))
+
+
+@pytest.fixture(scope="session")
+def Ts(nominal) -> float:
+    return nominal.controller.Ts
+
+
+def nominal_tables() -> dict:
+    """The nominal parameter file as nested dicts (fresh copy each call, safe to mutate)."""
+    return tomllib.loads(P.dumps_params(P.nominal()))
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    return str(v)
+
+
+def toml_text(tables: dict) -> str:
+    """Minimal TOML writer for test fixtures: top-level scalars first, then one [table] per dict."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in tables.items() if not isinstance(v, dict)]
+    for name, tab in tables.items():
+        if isinstance(tab, dict):
+            lines.append(f"[{name}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in tab.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_toml(path: Path, tables: dict) -> Path:
+    path.write_text(toml_text(tables), encoding="utf-8")
+    return path
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    """Run the real CLI entry point in-process; returns (exit code, stdout, stderr)."""
+    capsys.readouterr()  # drop anything printed before
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code: int, err: str, *needles: str) -> str:
+    """Exit 2, exactly one stderr line with the CLI's error prefix, no traceback, mentions needles."""
+    assert code == 2, err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("remsa-tune: error:"), err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], (n, err)
+    return lines[0]
+
+
+def rms(x) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x**2)))
