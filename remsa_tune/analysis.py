@@ -57,6 +57,7 @@ def linear_params(params: Params) -> Params:
 
 
 def design_coeffs(params: Params, mode: str) -> np.ndarray:
+    """The controller coefficients that ``params`` (as the model) design for a mode."""
     return np.array(hil_model(mode).design(params.vector())).ravel()
 
 
@@ -82,15 +83,17 @@ class Pole:
                 "damping_ratio": self.damping}
 
 
-def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0) -> list[Pole]:
+def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, model: Params | None = None) -> list[Pole]:
     """All poles of the linearised HiL loop (Fig 4/7 with quarter car) at REmSA damping c_em.
 
+    ``params`` is the plant; the compensation is designed from ``model`` (default: the plant).
     The road filter contributes its own real pole at -omega_0 (speed dependent); the others do
     not depend on the road.
     """
     omega0 = 2 * np.pi * params.road.n_min * speed_kmh / 3.6
     params = linear_params(params)
-    A = np.array(_hil_jacobian(mode)([c_em, 0.0, omega0], params.vector(), design_coeffs(params, mode)))
+    co = design_coeffs(model or params, mode)
+    A = np.array(_hil_jacobian(mode)([c_em, 0.0, omega0], params.vector(), co))
     z = np.linalg.eigvals(A).astype(complex)
     z = z[np.abs(z) > 1e-12]  # exact zeros (deadbeat states) have no continuous equivalent
     return [Pole(complex(s)) for s in np.log(z) / params.controller.Ts]
@@ -106,10 +109,14 @@ def stability_margin_per_s(poles: list[Pole]) -> float:
     return max(p.s.real for p in poles)
 
 
-def bench_frf(params: Params, mode: str, c_em: float, freqs_hz) -> np.ndarray:
-    """Closed-loop bench FRF theta_l/theta_l,ref (Fig 5) of the discrete loop at z = exp(j w Ts)."""
+def bench_frf(params: Params, mode: str, c_em: float, freqs_hz, model: Params | None = None) -> np.ndarray:
+    """Closed-loop bench FRF theta_l/theta_l,ref (Fig 5) of the discrete loop at z = exp(j w Ts).
+
+    ``params`` is the plant; the compensation is designed from ``model`` (default: the plant).
+    """
+    co = design_coeffs(model or params, mode)
     params = linear_params(params)
-    A, B, C, D = [np.array(M) for M in _bench_loop_jacobians(mode)(c_em, params.vector(), design_coeffs(params, mode))]
+    A, B, C, D = [np.array(M) for M in _bench_loop_jacobians(mode)(c_em, params.vector(), co)]
     Ts = params.controller.Ts
     n = A.shape[0]
     out = np.empty(len(freqs_hz), dtype=complex)
@@ -137,16 +144,24 @@ def gp_report(params: Params) -> dict:
     return control.gp_coefficients([float(c) for c in num], [float(c) for c in den])
 
 
-def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MODES, freqs_hz=None) -> dict:
-    """Poles and FRF peak for every compensation mode and c_em; JSON-ready."""
+def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MODES, freqs_hz=None,
+            tuning=None) -> dict:
+    """Poles and FRF peak for every compensation mode and c_em; JSON-ready.
+
+    With a tuning, its controller runs every mode and its model designs the compensation.
+    """
+    from .tuning import controller_setup
+
     freqs = default_freqs(params) if freqs_hz is None else np.asarray(freqs_hz)
     rows = []
     for mode in modes:
         for cem in cems:
-            poles = hil_poles(params, mode, cem)
-            H = bench_frf(params, mode, cem, freqs)
+            plant, model = controller_setup(params, mode, cem, tuning)
+            poles = hil_poles(plant, mode, cem, model=model)
+            H = bench_frf(plant, mode, cem, freqs, model=model)
             rows.append({"compensation": mode, "cem": float(cem),
                          "unstable_poles": [p.as_dict() for p in unstable_poles(poles)],
                          "stability_margin_per_s": stability_margin_per_s(poles),
                          "frf_peak": frf_peak(freqs, H)})
-    return {"hil": rows, "gp": gp_report(params)}
+    gp_src = controller_setup(params, "mf", params.compensation.gp_cem, tuning)[1] if tuning else params
+    return {"hil": rows, "gp": gp_report(gp_src)}

@@ -84,6 +84,34 @@ def build_parser() -> argparse.ArgumentParser:
     _out_args(p)
     _param_args(p)
 
+    p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
+    p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, "
+                   "as the paper does)")
+    p.add_argument("--out", metavar="FILE", default="tuning.json", help="tuning file to write (default tuning.json)")
+    p.add_argument("--report", metavar="DIR", help="report folder (default: <out>_report/ beside the tuning)")
+    p.add_argument("--cem", type=float, nargs="+", default=[0.0, 500.0, 1000.0, 1500.0], metavar="N*s/m",
+                   help="loads to tune on with --robust (default 0 500 1000 1500)")
+    p.add_argument("--seeds", type=int, default=5, help="road seeds of the time-domain check (default 5)")
+    p.add_argument("--no-schedule", action="store_true", help="one fixed G_p (its load optimised) instead of G_p "
+                   "scheduled on the commanded c_em")
+    p.add_argument("--objective", default="worst", choices=("worst", "mean"), help="over the loads (default worst)")
+    p.add_argument("--rms-ratio", type=float, default=1.3, help="RMS current limit at every load, relative to the "
+                   "paper tuning at c_em = 0 (default 1.3)")
+    p.add_argument("--min-damping", type=float, default=0.01, help="least damping ratio of any HiL pole (default 0.01)")
+    p.add_argument("--no-variants", action="store_true", help="do not require robustness to oil-temperature drift "
+                   "(k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)")
+    p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the scenario map (default: a local "
+                   "cluster; 'synchronous' runs in-process)")
+    p.add_argument("--road-class", default="B", metavar="A-H")
+    p.add_argument("--speed-kmh", type=float, default=70.0)
+    p.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
+                   help="road amplitude (default paper: the paper's operating point)")
+    p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _param_args(p)
+
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
     return ap
@@ -254,6 +282,53 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_optimise(args) -> int:
+    from .optimise.robust import RobustOptions
+    from .optimise.workflow import run_robust
+    from .reports.output import to_json
+
+    params = _params(args)
+    cems = tuple(args.cem) if args.robust else (0.0,)
+    for c in cems:
+        if not c >= 0:
+            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    if args.seeds < 1:
+        raise UserError(f"--seeds {args.seeds}: need at least 1")
+    if not args.rms_ratio > 0:
+        raise UserError(f"--rms-ratio {args.rms_ratio}: must be > 0")
+    opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
+                         min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
+                         road_convention=args.road_convention, progress=not args.quiet,
+                         variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants)
+    truth = _truth(args.truth) if args.truth else None
+    if truth is not None:
+        from .twin import effective_params
+
+        truth = effective_params(truth)
+    rep = run_robust(params, args.out, opts, seeds=args.seeds, truth=truth, scheduler=args.scheduler,
+                     report_dir=args.report, force=args.force)
+    if args.json:
+        print(to_json(rep))
+        return 0
+    a = rep["achieved"]
+    gp = "scheduled on the commanded c_em" if rep["scheduled"] else f"built at c_em = {rep['gp_cem']:g} N·s/m"
+    print(f"tuned in {rep['optimiser']['seconds']:.1f} s ({rep['optimiser']['iterations']} iterations); G_p {gp}")
+    print("  PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in rep["pid"].items()))
+    print("  G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in rep["gd"].items()))
+    print(f"  {'c_em [kN·s/m]':>13}  {'paper RMS [A]':>13} {'paper g [%]':>11}  {'optimised RMS [A]':>17} {'g [%] mean (worst)':>19}")
+    for c, v in rep["tables"]["optimised"].items():
+        p = rep["tables"]["paper"].get(c, {})
+        print(f"  {c / 1000:>13g}  {p.get('rms_current_A_mean', float('nan')):>13.2f} {p.get('fit_ratio_pct_mean', float('nan')):>11.1f}"
+              f"  {v['rms_current_A_mean']:>17.2f} {v['fit_ratio_pct_mean']:>10.2f} ({v['fit_ratio_pct_worst']:.2f})")
+    print(f"  worst g: tuned loads/seeds {a['worst_fit_ratio_pct_tuned']:.2f} %, held-out loads/seeds "
+          f"{a['worst_fit_ratio_pct_held_out']:.2f} %; RMS current <= {a['max_rms_ratio_to_baseline_cem0']:.2f} x the paper "
+          f"tuning at c_em = 0 ({a['baseline_rms_current_A_cem0']:.2f} A)")
+    if "worst_fit_ratio_pct_on_truth" in a:
+        print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
+    print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -262,7 +337,8 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
-            "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify}
+            "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
+            "optimize": cmd_optimise}
 
 
 def main(argv: list[str] | None = None) -> int:

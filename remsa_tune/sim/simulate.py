@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -65,7 +65,7 @@ class SimResult:
         return {**self.metrics, "settings": asdict(self.scenario)}
 
 
-def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:
+def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: the design model
     """theta_ref through the discretised G_d of the MF design (the target of MF and inverse)."""
     from scipy.signal import dlsim
 
@@ -80,14 +80,25 @@ def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:
     return y.ravel()
 
 
-def simulate(params: Params, scenario: Scenario) -> SimResult:
-    """Run the HiL loop for a scenario. A diverging run is a result (``stable: False``)."""
+def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
+    """Run the HiL loop for a scenario. A diverging run is a result (``stable: False``).
+
+    ``params`` is the plant (the bench that is there). Without a tuning the controller and its
+    compensation come from ``params`` too; with one (:class:`remsa_tune.tuning.Tuning`), the
+    controller is the tuning's and G_p comes from the tuning's model.
+    """
+    from ..tuning import controller_setup
+
+    if tuning is not None:
+        scenario = replace(scenario, compensation=tuning.compensation)
     sc = scenario.validate()
+    plant, design_model = controller_setup(params, sc.compensation, sc.c_em_N_s_m, tuning)
+    params = plant
     Ts = params.controller.Ts
     model = hil_model(sc.compensation)
     loop = compiled_loop(model.hil_step)
     theta = np.array(params.vector())
-    coeffs = np.array(model.design(theta)).ravel()
+    coeffs = np.array(model.design(design_model.vector())).ravel()
     b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
                                               params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
@@ -97,9 +108,9 @@ def simulate(params: Params, scenario: Scenario) -> SimResult:
     _, Y, done = loop.run(np.zeros(model.nx), w, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     Yc = np.ascontiguousarray(Y[:done].T)  # one contiguous row per signal (fast, thread-safe reductions)
     sig = {name: Yc[i] for i, name in enumerate(HIL_OUTPUTS)}
-    sig["theta_gd_rad"] = gd_filtered_reference(params, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
+    sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
         else sig["theta_d_rad"]
-    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh)
+    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
     unstable = analysis.unstable_poles(poles)
     finite = done == n and bool(np.all(np.isfinite(Y)))
     m = {

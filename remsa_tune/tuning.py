@@ -1,0 +1,150 @@
+"""A controller tuning: everything needed to rebuild the real-time controller (tuning.json).
+
+It holds the PID gains, the desired model G_d, where G_p comes from (the model parameters it
+is derived from and the load c_em it is built at, or "scheduled": built at the commanded c_em
+of each test), the scenario set and objective it was optimised for, and the figures achieved.
+``simulate --tuning``, ``analyse --tuning`` and code generation read it.
+
+A tuning separates the two parameter sets of a HiL test: the PLANT (the bench that is really
+there: nominal, identified or a twin's truth) and the MODEL the compensation is derived from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+from .params import GROUPS, Params
+from .reports.output import claim, to_json
+
+FORMAT = "remsa-tune tuning 1"
+PID_KEYS = ("P", "I", "D", "N", "K_aw")
+GD_KEYS = ("k2", "p3", "p4", "a3", "a4")
+MODEL_GROUPS = ("bench", "remsa")
+
+
+@dataclass(frozen=True)
+class Tuning:
+    compensation: str
+    pid: dict
+    gd: dict
+    gp_cem: float
+    scheduled: bool
+    model: dict  # bench + remsa parameters G_p is derived from
+    model_source: str = ""
+    #: statistical linearisation of the model's seal friction: c_em [N*s/m] -> equivalent viscous
+    #: damping sqrt(2/pi) F_c / sigma_v [N*s/m] added to c_p when G_p is derived (empty: none)
+    friction_damping: dict = field(default_factory=dict)
+    scenarios: dict = field(default_factory=dict)
+    objective: dict = field(default_factory=dict)
+    achieved: dict = field(default_factory=dict)
+    baseline: dict = field(default_factory=dict)
+
+    @staticmethod
+    def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> "Tuning":
+        """The tuning a parameter file describes (the paper's, for the nominal file)."""
+        d = params.as_dict()
+        model = {k: d[k] for g in MODEL_GROUPS for k in (f.name for f in dataclasses.fields(GROUPS[g]))}
+        return Tuning(compensation, {k: d[k] for k in PID_KEYS}, {k: d[k] for k in GD_KEYS},
+                      params.compensation.gp_cem, scheduled, model, params.source)
+
+    def with_values(self, **kw) -> "Tuning":
+        return dataclasses.replace(self, **kw)
+
+    # --- the two parameter sets -----------------------------------------------------------
+    def plant(self, plant: Params) -> Params:
+        """The plant with this tuning's controller settings (the real-time target's own)."""
+        return plant.replace(**self.pid, **self.gd, gp_cem=self.gp_cem)
+
+    def model_params(self, plant: Params, c_em: float) -> Params:
+        """The model the compensation is designed from, at the test's commanded c_em."""
+        gp_cem = c_em if self.scheduled else self.gp_cem
+        m = self.plant(plant).replace(**self.model, gp_cem=gp_cem)
+        if self.friction_damping:
+            loads = sorted(float(k) for k in self.friction_damping)
+            vals = [self.friction_damping[k] for k in sorted(self.friction_damping, key=float)]
+            m = m.replace(c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals)))
+        return m
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.as_dict(with_figures=False), sort_keys=True).encode()).hexdigest()[:16]
+
+    # --- file -------------------------------------------------------------------------------
+    def as_dict(self, with_figures: bool = True) -> dict:
+        d = {"format": FORMAT, "compensation": self.compensation, "pid": self.pid, "gd": self.gd,
+             "gp": {"c_em_N_s_m": self.gp_cem, "scheduled": self.scheduled, "source": self.model_source,
+                    "params": self.model, "friction_damping_N_s_m": self.friction_damping}}
+        if with_figures:
+            d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
+        return d
+
+    def write(self, path: str | Path, force: bool = False) -> Path:
+        path = claim(path, force)
+        d = self.as_dict()
+        d["digest"] = self.digest()
+        path.write_text(to_json(d) + "\n", encoding="utf-8")
+        return path
+
+
+def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
+    if key not in d:
+        raise UserError(f"{where}: missing key '{key}'")
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise UserError(f"{where}: '{key}' must be a finite number, got {v!r}")
+    if positive and v <= 0:
+        raise UserError(f"{where}: '{key}' = {v!r} must be > 0")
+    return float(v)
+
+
+def load_tuning(path: str | Path) -> Tuning:
+    """Read tuning.json; any defect is one UserError naming the key and the file."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"{path}: tuning file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: not a readable JSON tuning file ({exc})") from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise UserError(f"{path}: not a remsa-tune tuning file (format must be '{FORMAT}')")
+    for sect in ("pid", "gd", "gp"):
+        if not isinstance(d.get(sect), dict):
+            raise UserError(f"{path}: missing table '{sect}'")
+    pid = {k: _num(d["pid"], k, f"{path}: pid", positive=k in ("N",)) for k in PID_KEYS}
+    gd = {k: _num(d["gd"], k, f"{path}: gd") for k in GD_KEYS}
+    gp = d["gp"]
+    if not isinstance(gp.get("params"), dict):
+        raise UserError(f"{path}: missing table 'gp.params'")
+    names = [f.name for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
+    model = {k: _num(gp["params"], k, f"{path}: gp.params", positive=False) for k in names}
+    comp = d.get("compensation", "mf")
+    if comp not in ("mf", "inverse", "none"):
+        raise UserError(f"{path}: compensation '{comp}' unknown")
+    fd = gp.get("friction_damping_N_s_m", {}) or {}
+    if not isinstance(fd, dict):
+        raise UserError(f"{path}: gp.friction_damping_N_s_m must be a table of c_em -> N*s/m")
+    fd = {str(float(k)): _num(fd, k, f"{path}: gp.friction_damping_N_s_m", positive=False) for k in fd}
+    return Tuning(comp, pid, gd, _num(gp, "c_em_N_s_m", f"{path}: gp", positive=False), bool(gp.get("scheduled", False)),
+                  model, str(gp.get("source", "")), fd, d.get("scenarios", {}), d.get("objective", {}),
+                  d.get("achieved", {}), d.get("baseline", {}))
+
+
+def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | None = None):
+    """(plant Params, model Params) for a test at c_em: the one place tuning meets plant."""
+    if tuning is None:
+        return params, params
+    return tuning.plant(params), tuning.model_params(params, c_em)
+
+
+def design_vector(model: Params, mode: str) -> np.ndarray:
+    from .models.hil import hil_model
+
+    return np.array(hil_model(mode).design(model.vector())).ravel()
