@@ -49,11 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("analyse", aliases=["analyze"], help="bench FRF (Fig 5) and HiL poles (Fig 6)")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0, 500.0, 1000.0, 1500.0], metavar="N*s/m",
                    help="REmSA damping values (default 0 500 1000 1500)")
+    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
     _out_args(p)
     _param_args(p)
 
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
+    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     _out_args(p)
     _param_args(p)
@@ -112,9 +114,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _param_args(p)
 
+    p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
+    p.add_argument("--tuning", metavar="FILE", help="tuning.json (default: the parameter file's own controller)")
+    p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
+    p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
+    p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
+    p.add_argument("--road-convention", default="iso8608", choices=("iso8608", "paper"), help="default iso8608")
+    p.add_argument("--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is "
+                   "infeasible (default 0.1 %%)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
+    p.add_argument("--quiet", action="store_true")
+    _out_args(p)
+    _param_args(p)
+
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
     return ap
+
+
+def _tuning(path):
+    if not path:
+        return None
+    from .tuning import load_tuning
+
+    return load_tuning(path)
+
+
+def _setup(params, mode, c_em, tuning):
+    from .tuning import controller_setup
+
+    return controller_setup(params, mode, c_em, tuning)
 
 
 def _params(args):
@@ -139,14 +168,23 @@ def cmd_analyse(args) -> int:
     for c in args.cem:
         if not c >= 0:
             raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
-    res = analysis.analyse(params, cems=args.cem)
+    tuning = _tuning(args.tuning)
+    res = analysis.analyse(params, cems=args.cem, tuning=tuning)
     out = run_dir(args.out, "analyse")
     freqs = analysis.default_freqs(params)
-    frfs = {m: (freqs, analysis.bench_frf(params, m, args.cem[0], freqs)) for m in ("none", "inverse", "mf")}
+    frfs = {}
+    for m in ("none", "inverse", "mf"):
+        plant, model = _setup(params, m, args.cem[0], tuning)
+        frfs[m] = (freqs, analysis.bench_frf(plant, m, args.cem[0], freqs, model=model))
+    poles = {}
+    for m in ("none", "mf"):
+        poles[m] = {}
+        for c in args.cem:
+            plant, model = _setup(params, m, c, tuning)
+            poles[m][c] = analysis.hil_poles(plant, m, c, model=model)
     files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force),
                                     title=f"Closed-loop bench θ_l/θ_l,ref, c_em = {args.cem[0]:g} N·s/m (Fig 5)"),
-             "poles_png": plots.poles({m: {c: analysis.hil_poles(params, m, c) for c in args.cem} for m in ("none", "mf")},
-                                      claim(out / "poles_fig6.png", args.force))}
+             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force))}
     res["files"] = files
     if args.json:
         print(to_json(res))
@@ -175,12 +213,14 @@ def cmd_simulate(args) -> int:
     sc = Scenario(c_em_N_s_m=args.cem, compensation=args.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
                   seed=args.seed).validate()
-    res = simulate(params, sc)
+    tuning = _tuning(args.tuning)
+    res = simulate(params, sc, tuning=tuning)
+    sc = res.scenario
     out = run_dir(args.out, "simulate")
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
     files = {"history": write_table(res.frame(), out / f"{stem}.{args.format}", args.force),
              "tracking_png": plots.tracking(res, claim(out / f"{stem}.png", args.force))}
-    summary = {**res.summary(), "params": params.source, "files": files}
+    summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
     if args.json:
         print(to_json(summary))
         return 0
@@ -329,6 +369,43 @@ def cmd_optimise(args) -> int:
     return 0
 
 
+def cmd_capability(args) -> int:
+    from .capability import capability_map, plot_map
+    from .models.road import roughness_coefficient
+    from .reports.output import claim, run_dir, to_json
+
+    params = _params(args)
+    tuning = _tuning(args.tuning)
+    for c in args.classes:
+        roughness_coefficient(c, params.road.n0)
+    for v in args.speeds:
+        if not v > 0:
+            raise UserError(f"--speeds {v}: speeds must be > 0 km/h")
+    for c in args.cem:
+        if not c >= 0:
+            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    rows = capability_map(params, tuning, [c.upper() for c in args.classes], args.speeds, args.cem, args.road_convention,
+                          max_saturated_pct=args.max_saturated_pct, scheduler=args.scheduler, progress=not args.quiet)
+    out = run_dir(args.out, "capability")
+    files = {}
+    for c in args.cem:
+        files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
+                                          f"{'tuning ' + args.tuning if args.tuning else params.source}, c_em = {c:g} N·s/m, "
+                                          f"{args.road_convention} road")
+    if args.json:
+        print(to_json({"scenarios": rows, "files": files}))
+        return 0
+    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
+    for r in rows:
+        g = f"{r['fit_ratio_pct']:.1f}" if r["feasible"] else "—"
+        verdict = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
+        print(f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
+              f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}")
+    for v in files.values():
+        print(f"wrote {v}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -338,7 +415,7 @@ def cmd_demo(args) -> int:
 
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
-            "optimize": cmd_optimise}
+            "optimize": cmd_optimise, "capability": cmd_capability}
 
 
 def main(argv: list[str] | None = None) -> int:

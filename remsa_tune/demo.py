@@ -2,9 +2,9 @@
 
 Linear analysis (Fig 5, Fig 6) and HiL simulations (Fig 8) of the nominal model; then the
 bench characterisation of section III-A: a closed-loop sweep recorded on the digital twin (hot
-oil, seal friction, sensor noise), identified, and compared with the twin's truth (Fig 9).
-Every figure goes to one folder. Later stages (robust tuning, code generation, the rig loop)
-extend it.
+oil, seal friction, sensor noise), identified, and compared with the twin's truth (Fig 9); then
+robust tuning on the identified model, compared with the paper tuning in a Table 1-style table
+and checked on the twin's true plant. Every figure goes to one folder.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def _step(k: int, n: int, text: str) -> float:
 def run_demo(params: Params, out: str | Path | None = None) -> dict:
     """Run the demo; returns a dict of its figures and file paths."""
     out = run_dir(out or Path("remsa-demo") / datetime.now().strftime("%Y%m%d-%H%M%S"), "demo")
-    n = 4
+    n = 5
     result: dict = {"folder": out}
     t0 = _step(1, n, "linear analysis: closed-loop bench FRF (Fig 5) and HiL poles (Fig 6)")
     cems = (0.0, 500.0, 1000.0, 1500.0)
@@ -87,5 +87,24 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     print(f"      fit {rep['fit_pct']:.2f} %, held-out validation fit {rep['validation_fit_pct']:.2f} %; "
           f"identified in {rep['seconds']:.1f} s -> {rep['files']['identified']}  [{time.perf_counter() - t0:.1f} s]")
     result["identify"] = rep
+
+    t0 = _step(5, n, "robust tuning on the identified model (loads 0-1500 N·s/m), checked on the twin's true plant")
+    from .optimise.robust import RobustOptions
+    from .optimise.workflow import run_robust
+    from .twin import effective_params
+
+    ident = load_params(rep["files"]["identified"])
+    rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False), seeds=3, truth=effective_params(truth),
+                     report_dir=out / "tuning_report")
+    print(f"      {'c_em [kN·s/m]':>13}  {'paper tuning':>22}  {'optimised tuning':>22}  {'optimised, true plant':>22}")
+    for c, v in rob["tables"]["optimised"].items():
+        p_ = rob["tables"]["paper"][c]
+        t_ = rob["tables"]["optimised on truth"].get(c, {})
+        print(f"      {c / 1000:>13g}  {p_['fit_ratio_pct_mean']:>8.1f} % {p_['rms_current_A_mean']:>8.2f} A   "
+              f"{v['fit_ratio_pct_mean']:>8.1f} % {v['rms_current_A_mean']:>8.2f} A   "
+              f"{t_.get('fit_ratio_pct_mean', float('nan')):>8.1f} % {t_.get('rms_current_A_mean', float('nan')):>8.2f} A")
+    print(f"      (g mean over 3 road seeds, paper road convention; the twin's 40 N seal friction, which no linear "
+          f"compensation cancels, costs the true plant its last points)  [{time.perf_counter() - t0:.1f} s]")
+    result["robust"] = rob
     print(f"figures and time histories in {out}/")
     return result
