@@ -135,3 +135,43 @@ def compiled_loop(fn: ca.Function) -> CompiledLoop:
     if fn.name() not in _LOOPS:
         _LOOPS[fn.name()] = compile_loop(fn)
     return _LOOPS[fn.name()]
+
+
+class NativeFunction:
+    """Direct ctypes call of one CasADi-generated function, with preallocated buffers.
+
+    ``inputs[i]`` and ``outputs[j]`` are ctypes double arrays sized like the function's inputs and
+    outputs: write inputs in place, ``call()``, read outputs. No numpy and no allocation per call,
+    about a microsecond of overhead from Python.
+    """
+
+    def __init__(self, library: str | Path, name: str, sizes_in, sizes_out):
+        self._lib = ctypes.CDLL(str(library))
+        self._fn = getattr(self._lib, name)
+        ci = ctypes.c_longlong
+        sz = [ci() for _ in range(4)]
+        getattr(self._lib, name + "_work")(*[ctypes.byref(s) for s in sz])
+        D = ctypes.c_double
+        P = ctypes.POINTER(D)
+        self.inputs = [(D * max(1, n))() for n in sizes_in]
+        self.outputs = [(D * max(1, n))() for n in sizes_out]
+        self._arg = (P * max(len(sizes_in), sz[0].value))(*[ctypes.cast(a, P) for a in self.inputs])
+        self._res = (P * max(len(sizes_out), sz[1].value))(*[ctypes.cast(a, P) for a in self.outputs])
+        self._iw = (ci * max(1, sz[2].value))()
+        self._w = (D * max(1, sz[3].value))()
+        self._fn.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int]
+        self._fn.restype = ctypes.c_int
+        self._args = (self._arg, self._res, self._iw, self._w, 0)
+
+    @staticmethod
+    def of(fn: ca.Function) -> "NativeFunction":
+        """Compile (cached) and bind a CasADi function."""
+        loop = compiled_loop(fn)
+        if loop.lib_path is None:
+            raise RuntimeError("no C compiler: cannot bind a native function")
+        return NativeFunction(loop.lib_path, fn.name(), [fn.size1_in(i) * fn.size2_in(i) for i in range(fn.n_in())],
+                              [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())])
+
+    def call(self) -> None:
+        if self._fn(*self._args):
+            raise RuntimeError("native function returned an error")

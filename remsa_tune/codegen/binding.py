@@ -1,0 +1,67 @@
+"""ctypes binding of the generated real-time step (``libremsa_rt.so``), preallocated buffers.
+
+Per call it writes the measured values into ctypes arrays, calls the compiled function and
+reads the current back: no numpy, no allocation, a few microseconds from Python.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import UserError
+from ..sim.compiled import NativeFunction
+from .build import LIMITS
+
+
+class RtStep:
+    """The compiled rt_tick of a build folder, with its constants (theta, coeffs, limits)."""
+
+    def __init__(self, library: str | Path, function: str, nx: int, n_theta: int, n_coeffs: int):
+        self.nf = NativeFunction(library, function, [nx, 4, 1, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, 5, 4])
+        self.x, self.meas, self.w, self.scen, self.theta, self.coeffs, self.limits = self.nf.inputs
+        self.xn, self.i_in, self.y, self.flags = self.nf.outputs
+        self.nx = nx
+        self._nbytes = ctypes.sizeof(ctypes.c_double) * nx
+        self._call = self.nf._fn
+        self._args = self.nf._args
+
+    @staticmethod
+    def from_build(folder: str | Path, theta=None, coeffs=None) -> "RtStep":
+        folder = Path(folder)
+        try:
+            man = json.loads((folder / "manifest.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{folder}: not a remsa-tune codegen build (manifest.json: {exc})") from None
+        rt = RtStep(folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"])
+        rt.load(theta if theta is not None else list(man["parameters"].values()), coeffs, list(man["limits"].values()))
+        rt.manifest = man
+        return rt
+
+    def load(self, theta, coeffs, limits) -> None:
+        for dst, src in ((self.theta, theta), (self.coeffs, coeffs), (self.limits, limits)):
+            if src is not None:
+                for i, v in enumerate(src):
+                    dst[i] = float(v)
+
+    def set_scenario(self, c_em: float, road_gain: float, omega0: float) -> None:
+        self.scen[0], self.scen[1], self.scen[2] = c_em, road_gain, omega0
+
+    def step(self, theta_rad: float, force_N: float, p_a_Pa: float, p_b_Pa: float, w: float) -> float:
+        """One tick; returns the applied current [A]. Outputs stay in self.y, flags in self.flags."""
+        m = self.meas
+        m[0] = theta_rad
+        m[1] = force_N
+        m[2] = p_a_Pa
+        m[3] = p_b_Pa
+        self.w[0] = w
+        if self._call(*self._args):
+            raise RuntimeError("the real-time step returned an error")
+        ctypes.memmove(self.x, self.xn, self._nbytes)
+        return self.i_in[0]
+
+    def state(self) -> np.ndarray:
+        return np.array(self.x[:])

@@ -1,0 +1,171 @@
+"""`remsa-tune codegen`: C sources for the real-time step, a header, a shared library, a small
+C test program, and a manifest.
+
+The generated function ``rt_tick_<mode>`` is the real-time half of the ONE HiL step
+(``HilModel.rt_step``: quarter car, road, G_d, G_p^-1 feedforward, PID with anti-windup and the
+drive saturation) plus the limit checks of the rig's watchdog, so the real-time target, the rig
+loop and ``simulate`` run the same equations. ``design_<mode>`` (the compensation design from
+the model parameters) is emitted too, for a target that schedules G_p on c_em itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..errors import UserError
+from ..models.hil import hil_model
+from ..models.symbols import theta_symbol
+from ..params import Params
+from ..tuning import Tuning
+
+CFLAGS = ["-O2", "-fPIC"]
+LIMITS = ("angle_max_rad", "pressure_max_Pa", "pressure_min_Pa", "current_fault_A")
+FLAGS = ("angle_limit", "pressure_high", "pressure_low", "current_limit")
+RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")
+
+
+@lru_cache(maxsize=None)
+def rt_tick(mode: str) -> ca.Function:
+    """(x_rt, meas=[theta_l rad, F_p N, p_a Pa, p_b Pa], w, scenario, theta, coeffs, limits)
+    -> (x_rt_next, i_in, y, flags): rt_step plus the watchdog's limit checks."""
+    m = hil_model(mode)
+    theta = theta_symbol()
+    x = ca.SX.sym("x_rt", m.nx_rt)
+    meas = ca.SX.sym("meas", 4)
+    w = ca.SX.sym("w")
+    scen = ca.SX.sym("scenario", 3)
+    co = ca.SX.sym("coeffs", m.n_coeffs)
+    lim = ca.SX.sym("limits", len(LIMITS))
+    xn, i_in, y = m.rt_step(x, meas[:2], w, scen, theta, co)
+    flags = ca.vertcat(ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1],
+                       ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(y[2]) > lim[3])
+    return ca.Function("rt_tick_" + mode, [x, meas, w, scen, theta, co, lim], [xn, i_in, y, flags],
+                       ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
+                       ["x_rt_next", "i_in", "y", "flags"])
+
+
+def _c_array(name: str, values) -> str:
+    vals = ",\n  ".join(f"{float(v)!r}" for v in values)
+    return f"const double {name}[{len(values)}] = {{\n  {vals}\n}};\n"
+
+
+TEST_MAIN = r'''/* remsa-tune generated test program: runs the real-time step over a pseudo-random input
+ * sequence, prints a checksum of the outputs and the time per call. */
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "@NAME@.h"
+#include "remsa_rt_data.h"
+
+int main(int argc, char** argv) {
+  long n = argc > 1 ? atol(argv[1]) : 1000000;
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  const casadi_real* arg[16]; casadi_real* res[16];
+  casadi_int iw[64]; casadi_real* w = (casadi_real*)malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
+  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[4] = {0, 0, 18e5, 18e5}, wn = 0, i_in, y[5], flags[4];
+  unsigned long long s = 88172645463325252ULL;
+  double sum = 0;
+  struct timespec t0, t1;
+  clock_gettime(CLOCK_MONOTONIC, &t0);
+  for (long k = 0; k < n; ++k) {
+    s ^= s << 13; s ^= s >> 7; s ^= s << 17;
+    wn = ((double)(s % 2000001) / 1000000.0 - 1.0);
+    meas[0] = 0.5 * y[0] * (k > 0); meas[1] = 0.0;
+    arg[0] = x; arg[1] = meas; arg[2] = &wn; arg[3] = remsa_rt_scenario; arg[4] = remsa_rt_theta;
+    arg[5] = remsa_rt_coeffs; arg[6] = remsa_rt_limits;
+    res[0] = xn; res[1] = &i_in; res[2] = y; res[3] = flags;
+    if (@NAME@(arg, res, iw, w, 0)) { fprintf(stderr, "step failed\n"); return 1; }
+    for (int i = 0; i < REMSA_RT_NX; ++i) x[i] = xn[i];
+    sum += i_in;
+  }
+  clock_gettime(CLOCK_MONOTONIC, &t1);
+  double ns = ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / (double)n;
+  printf("steps %ld checksum %.17g ns_per_step %.1f\n", n, sum, ns);
+  free(w);
+  return 0;
+}
+'''
+
+
+@dataclass
+class Build:
+    folder: Path
+    library: Path
+    test_program: Path
+    manifest: dict
+
+
+def default_limits(params: Params) -> np.ndarray:
+    """Watchdog limits: lever angle 8 deg, line pressure 2..60 bar, current command 3 x i_sat."""
+    return np.array([np.radians(8.0), 60e5, 2e5, 3 * params.bench.i_sat])
+
+
+def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None,
+             force: bool = False, road_gain: float = 0.0, omega0: float = 0.0) -> Build:
+    """Write sources, compile the shared library and the test program, write manifest.json."""
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()) and not force:
+        raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    mode = tuning.compensation
+    m = hil_model(mode)
+    plant, model = tuning.plant(params), tuning.model_params(params, c_em)
+    theta = np.array(plant.vector())
+    coeffs = np.array(m.design(model.vector())).ravel()
+    lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
+    fn = rt_tick(mode)
+    name = fn.name()
+    cg = ca.CodeGenerator(name + ".c", {"with_header": True})
+    cg.add(fn)
+    cg.add(m.design)
+    cwd = os.getcwd()
+    try:
+        os.chdir(out)
+        cg.generate()
+    finally:
+        os.chdir(cwd)
+    data_h = (f"/* remsa-tune: constants of tuning {tuning.digest()} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
+              f"#define REMSA_RT_NX {m.nx_rt}\n#define REMSA_RT_NCOEFFS {m.n_coeffs}\n"
+              "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
+              "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n")
+    (out / "remsa_rt_data.h").write_text(data_h)
+    (out / "remsa_rt_data.c").write_text('#include "remsa_rt_data.h"\n' + _c_array("remsa_rt_theta", theta)
+                                         + _c_array("remsa_rt_coeffs", coeffs) + _c_array("remsa_rt_limits", lim)
+                                         + _c_array("remsa_rt_scenario", [c_em, road_gain, omega0]))
+    (out / "remsa_rt_test.c").write_text(TEST_MAIN.replace("@NAME@", name))
+    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        raise UserError("codegen needs a C compiler (gcc); none found on PATH")
+    lib = out / "libremsa_rt.so"
+    exe = out / "remsa_rt_test"
+    for cmd in ([cc, *CFLAGS, "-shared", f"{name}.c", "remsa_rt_data.c", "-o", lib.name, "-lm"],
+                [cc, "-O2", "remsa_rt_test.c", f"{name}.c", "remsa_rt_data.c", "-o", exe.name, "-lm"]):
+        r = subprocess.run(cmd, cwd=out, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
+    manifest = {
+        "tuning_digest": tuning.digest(), "compensation": mode, "c_em_N_s_m": c_em, "scheduled": tuning.scheduled,
+        "function": name, "design_function": m.design.name(), "nx_rt": m.nx_rt, "n_coeffs": m.n_coeffs,
+        "inputs": ["x_rt", "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]", "w", "scenario [c_em, road_gain, omega0]",
+                   "theta", "coeffs", "limits " + str(list(LIMITS))],
+        "outputs": ["x_rt_next", "i_in", "y " + str(list(RT_OUTPUTS)), "flags " + str(list(FLAGS))],
+        "parameters": dict(zip(Params.names(), theta.tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
+        "casadi_version": ca.__version__, "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
+        "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return Build(out, lib, exe, manifest)

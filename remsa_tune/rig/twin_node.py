@@ -1,0 +1,152 @@
+"""The digital twin as a CAN node: it answers on the bus as the rig would.
+
+It receives DRIVE_CMD (current), REMSA_CMD (damping) and ESTOP frames and sends SENSOR frames
+(lever angle, load-cell force, line pressures multiplexed A/B, counter, checksum). ``lockstep``
+steps the plant once per drive command (tests, twins slower than real time); ``wall`` steps at
+4 kHz on its own clock with the latest command. Fault injection (for the watchdog's tests):
+stop sending, freeze the counter, or corrupt the checksum after a given time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from .. import twin as twin_model
+from ..models.control import DEG_PER_RAD
+from ..params import Params
+from ..sim.compiled import NativeFunction
+from .can_io import codecs
+
+
+@dataclass
+class TwinFaults:
+    drop_after_s: float | None = None
+    freeze_counter_after_s: float | None = None
+    corrupt_checksum_after_s: float | None = None
+
+
+class TwinNode:
+    def __init__(self, bus: can.BusABC, truth: Params, seed: int = 0, clock: str = "lockstep",
+                 faults: TwinFaults | None = None, max_steps: int = 10_000_000):
+        self.bus, self.clock, self.faults = bus, clock, faults or TwinFaults()
+        eff = twin_model.effective_params(truth)
+        self.Ts = eff.controller.Ts
+        self.nf = NativeFunction.of(twin_model.plant_step())
+        self.x, self.u, self.cem, self.theta, self.tv = self.nf.inputs
+        self.xn, self.sens = self.nf.outputs
+        for i, v in enumerate(eff.vector()):
+            self.theta[i] = v
+        for i, v in enumerate(twin_model.twin_vector(eff)):
+            self.tv[i] = v
+        self.rng = np.random.default_rng(seed)
+        self.noise = self.rng.standard_normal((65536, 4))
+        self.codec = codecs()
+        self.k = 0
+        self.current = 0.0
+        self.estopped = False
+        self.stop_event = threading.Event()
+        self.thread: threading.Thread | None = None
+        self.max_steps = max_steps
+        self.drive_checksum_errors = 0
+
+    # --- the plant ------------------------------------------------------------------------
+    def _step(self, current: float) -> None:
+        nz = self.noise[self.k % 65536]
+        u = self.u
+        u[0] = 0.0 if self.estopped else current
+        u[1], u[2], u[3], u[4] = float(nz[0]), float(nz[1]), float(nz[2]), float(nz[3])
+        self.nf.call()
+        for i in range(len(self.x)):
+            self.x[i] = self.xn[i]
+        self.k += 1
+
+    def _sensor_frame(self) -> can.Message:
+        # sensors of the current state: call the function for its outputs without advancing
+        nz = self.noise[self.k % 65536]
+        u = self.u
+        u[0] = self.current
+        u[1], u[2], u[3], u[4] = float(nz[0]), float(nz[1]), float(nz[2]), float(nz[3])
+        self.nf.call()
+        th, F, pa, pb = self.sens[0], self.sens[1], self.sens[2], self.sens[3]
+        t = self.k * self.Ts
+        f = self.faults
+        counter = self.k % 16
+        if f.freeze_counter_after_s is not None and t >= f.freeze_counter_after_s:
+            counter = int(f.freeze_counter_after_s / self.Ts) % 16
+        sel = self.k % 2
+        vals = {"SNS_LeverAngle": th * DEG_PER_RAD, "SNS_Force": F, "SNS_Counter": counter, "SNS_PressureSel": sel,
+                ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa) / 1e5}
+        c = self.codec["SENSOR"]
+        data = bytearray(c.encode(vals))
+        if f.corrupt_checksum_after_s is not None and t >= f.corrupt_checksum_after_s:
+            data[4] ^= 0x0F
+        return can.Message(arbitration_id=c.frame_id, data=bytes(data), is_extended_id=False)
+
+    def _send_sensor(self) -> None:
+        f = self.faults
+        if f.drop_after_s is not None and self.k * self.Ts >= f.drop_after_s:
+            return
+        try:
+            self.bus.send(self._sensor_frame())
+        except can.CanError:
+            pass
+
+    def _handle(self, msg: can.Message) -> bool:
+        """Process one received frame; True when it was a drive command."""
+        fid = msg.arbitration_id
+        if fid == self.codec["DRIVE_CMD"].frame_id:
+            c = self.codec["DRIVE_CMD"]
+            if c.checksum_ok(msg.data):
+                self.current = c.decode(msg.data)["DRV_Current"]
+            else:
+                self.drive_checksum_errors += 1  # a real drive ignores a corrupt command
+            return True
+        if fid == self.codec["REMSA_CMD"].frame_id:
+            d = self.codec["REMSA_CMD"].decode(msg.data)
+            self.cem[0] = d["REM_Damping"] if d["REM_Enable"] else 0.0
+        elif fid == self.codec["ESTOP"].frame_id:
+            self.estopped = True
+        return False
+
+    # --- running ----------------------------------------------------------------------------
+    def run(self) -> None:
+        """Serve until stop() (or max_steps)."""
+        self._send_sensor()
+        next_t = time.perf_counter()
+        while not self.stop_event.is_set() and self.k < self.max_steps:
+            if self.clock == "lockstep":
+                msg = self.bus.recv(timeout=0.2)
+                if msg is None:
+                    continue
+                if self._handle(msg):
+                    self._step(self.current)
+                    self._send_sensor()
+            else:
+                msg = self.bus.recv(timeout=0)
+                while msg is not None:
+                    self._handle(msg)
+                    msg = self.bus.recv(timeout=0)
+                next_t += self.Ts
+                while True:
+                    dt = next_t - time.perf_counter()
+                    if dt <= 0:
+                        break
+                    if dt > 4e-4:
+                        time.sleep(dt - 3e-4)
+                self._step(self.current)
+                self._send_sensor()
+
+    def start(self) -> "TwinNode":
+        self.thread = threading.Thread(target=self.run, name="remsa-twin", daemon=True)
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        if self.thread is not None:
+            self.thread.join(timeout=2)
