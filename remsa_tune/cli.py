@@ -127,6 +127,60 @@ def build_parser() -> argparse.ArgumentParser:
     _out_args(p)
     _param_args(p)
 
+    p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
+    p.add_argument("tuning", metavar="TUNING", help="tuning.json from optimise")
+    p.add_argument("--out", metavar="DIR", default="build", help="build folder (default build/)")
+    p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
+    p.add_argument("--json", action="store_true")
+    _param_args(p)
+
+    p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
+    p.add_argument("--bitrate", type=float, default=1e6, help="nominal bit rate [bit/s] (default 1e6)")
+    p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
+    p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
+    p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
+    p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
+    p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise")
+    p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
+                   "default: python-can's configuration")
+    p.add_argument("--channel", metavar="NAME", help="python-can channel")
+    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
+    p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"), help="wall: 4 kHz real time; lockstep: "
+                   "one tick per sensor frame (default)")
+    p.add_argument("--arm", action="store_true", help="required to command current on a non-virtual interface")
+    p.add_argument("--no-twin", action="store_true", help="on the virtual interface, do not start the in-process twin "
+                   "(another process serves it)")
+    p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
+    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
+                   "remsa-out/run-<time>/run.blf; decoded signals go beside it (.csv)")
+    p.add_argument("--build", metavar="DIR", help="use this codegen build (default: generate one)")
+    p.add_argument("--angle-limit-deg", type=float, default=8.0, help="watchdog lever-angle limit (default 8 deg)")
+    p.add_argument("--pressure-max-bar", type=float, default=60.0)
+    p.add_argument("--pressure-min-bar", type=float, default=2.0)
+    p.add_argument("--force", action="store_true", help="allow overwriting existing log files")
+    p.add_argument("--json", action="store_true")
+    g = p.add_argument_group("scenario")
+    g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
+    g.add_argument("--road-class", default="B", metavar="A-H")
+    g.add_argument("--speed-kmh", type=float, default=70.0)
+    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
+    g.add_argument("--duration", type=float, default=20.0, metavar="S")
+    g.add_argument("--seed", type=int, default=0)
+    _param_args(p)
+
+    p = sub.add_parser("twin", help="serve the digital twin on a CAN bus as its own process")
+    p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
+    p.add_argument("--channel", metavar="NAME", help="e.g. 127.0.0.1:54701 for python-can-remote")
+    p.add_argument("--bitrate", type=int)
+    p.add_argument("--truth", metavar="FILE", help="truth parameter file (default: the nominal file)")
+    p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
     return ap
@@ -406,6 +460,96 @@ def cmd_capability(args) -> int:
     return 0
 
 
+def cmd_codegen(args) -> int:
+    from .codegen.build import generate
+    from .reports.output import to_json
+    from .tuning import load_tuning
+
+    b = generate(load_tuning(args.tuning), _params(args), args.out, c_em=args.cem, force=args.force)
+    if args.json:
+        print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
+        return 0
+    print(f"generated {b.manifest['function']} ({b.manifest['nx_rt']} states) for tuning {b.manifest['tuning_digest']}")
+    for f in b.manifest["files"]:
+        print(f"  {b.folder / f}")
+    print(f"  {b.folder / 'manifest.json'}")
+    return 0
+
+
+def cmd_busload(args) -> int:
+    from .reports.output import to_json
+    from .rig.can_io import bus_load
+
+    r = bus_load(args.bitrate, args.fd, args.data_bitrate, worst_case=not args.typical)
+    over = r["load_pct"] > 80.0
+    if args.json:
+        print(to_json({**r, "accepted": not over or args.force}))
+    else:
+        kind = f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else \
+            f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
+        print(f"{kind}, {'typical' if args.typical else 'worst-case'} bit stuffing, 4 kHz loop:")
+        for f in r["frames"]:
+            print(f"  {f['frame']:<10} {f['dlc']} B at {f['rate_hz']:>6g} Hz: {f['frame_us']:6.1f} us/frame, {f['load_pct']:5.1f} %")
+        print(f"  bus load {r['load_pct']:.1f} %")
+    if over and not args.force:
+        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_run(args) -> int:
+    import math
+
+    from .reports.output import run_dir, to_json
+    from .rig.workflow import run_rig
+    from .sim.simulate import Scenario
+
+    params = _params(args)
+    tuning = _tuning(args.tuning)
+    sc = Scenario(c_em_N_s_m=args.cem, compensation=tuning.compensation, road_class=args.road_class,
+                  speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
+                  seed=args.seed).validate()
+    log = args.log or str(run_dir(None, "run") / "run.blf")
+    truth = None
+    if args.truth:
+        from .twin import effective_params
+
+        truth = effective_params(_truth(args.truth))
+    limits = [math.radians(args.angle_limit_deg), args.pressure_max_bar * 1e5, args.pressure_min_bar * 1e5,
+              3 * params.bench.i_sat]
+    res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+                  clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
+                  limits=limits, build_dir=args.build, force=args.force)
+    s = res.summary
+    if args.json:
+        print(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code}))
+    else:
+        print(f"rig loop ({args.clock} clock, {args.interface or 'configured'} bus): {res.reason}"
+              + (f" — {s['detail']}" if s["detail"] else ""))
+        if "fit_ratio_pct" in s:
+            t = s["timing"]
+            print(f"  {s['duration_s']:.2f} s: g = {s['fit_ratio_pct']:.2f} %, RMS current {s['rms_current_A']:.2f} A, "
+                  f"peak {s['peak_current_A']:.1f} A")
+            print(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
+                  f"{t['work_us_max']:.0f} us" + (f"; deadline misses {t['deadline_misses']}" if "deadline_misses" in t else ""))
+        print(f"  safe stop: current ramped from {s['safe_stop'].get('ramp_from_A', float('nan')):.2f} A to 0, REmSA off")
+        for k, v in res.files.items():
+            print(f"wrote {v}")
+    if res.exit_code:
+        print(f"remsa-tune: rig loop stopped: {res.reason}: {s['detail']}", file=sys.stderr)
+    return res.exit_code
+
+
+def cmd_twin(args) -> int:
+    from .rig.workflow import serve_twin
+
+    truth = _truth(args.truth) if args.truth else __import__("remsa_tune.params", fromlist=["nominal"]).nominal()
+    k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
+    print(f"twin served {k} steps")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -415,7 +559,8 @@ def cmd_demo(args) -> int:
 
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
-            "optimize": cmd_optimise, "capability": cmd_capability}
+            "optimize": cmd_optimise, "capability": cmd_capability,
+            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}
 
 
 def main(argv: list[str] | None = None) -> int:

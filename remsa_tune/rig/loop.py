@@ -33,7 +33,7 @@ from ..sim.simulate import Scenario
 from .can_io import FAULTS, STATES, codecs
 
 COLUMNS = ("time_s", "tick", "theta_ref_deg", "theta_d_deg", "theta_meas_deg", "force_N", "p_a_bar", "p_b_bar",
-           "i_cmd_A", "i_in_A", "sensor_counter", "work_us")
+           "i_cmd_A", "i_in_A", "sensor_counter", "work_us", "late_us")
 
 
 @dataclass
@@ -109,6 +109,17 @@ class RigLoop:
 
     # --- the loop ---------------------------------------------------------------------------
     def run(self) -> RunResult:
+        import sys
+
+        switch = sys.getswitchinterval()
+        if self.clock == "wall":
+            sys.setswitchinterval(5e-5)  # threads (bus, twin) hand over within a tick, not every 5 ms
+        try:
+            return self._run()
+        finally:
+            sys.setswitchinterval(switch)
+
+    def _run(self) -> RunResult:
         logger = can.Logger(str(self.log_path))
         reason, detail, code = "completed", "", 0
         last_i = 0.0
@@ -155,6 +166,7 @@ class RigLoop:
                 if msg is None:
                     raise Fault("sensor_timeout", f"no sensor frame for {timeout * 1e3:.0f} ms at tick {k}")
                 t0 = time.perf_counter_ns()
+                late = (t0 / 1e9 - next_tick) * 1e6 if self.clock == "wall" else 0.0
                 if not sens.checksum_ok(msg.data):
                     bad_ck += 1
                     if bad_ck >= self.wd.checksum_failures:
@@ -190,7 +202,7 @@ class RigLoop:
                 work = (time.perf_counter_ns() - t0) / 1e3
                 y = rt.y
                 rec[self.row] = (k * self.Ts, k, y[0] * DEG_PER_RAD, y[1] * DEG_PER_RAD, d["SNS_LeverAngle"],
-                                 d["SNS_Force"], p_a / 1e5, p_b / 1e5, y[2], i_in, ctr, work)
+                                 d["SNS_Force"], p_a / 1e5, p_b / 1e5, y[2], i_in, ctr, work, late)
                 self.row += 1
                 if k % 40 == 0:
                     self._status("running", "none", logger)
@@ -201,8 +213,7 @@ class RigLoop:
                         dt = next_tick - time.perf_counter()
                         if dt <= 0:
                             break
-                        if dt > 4e-4:
-                            time.sleep(dt - 3e-4)
+                        time.sleep(dt - 3e-4 if dt > 4e-4 else 0)  # sleep(0) yields the GIL to the bus threads
         except Fault as f:
             reason, detail, code = f.reason, f.detail, 3
         except KeyboardInterrupt:
@@ -250,9 +261,11 @@ class RigLoop:
                              "work_us_max": float(np.max(w)), "rt_factor": ticks * self.Ts / elapsed if elapsed else None}
             if self.clock == "wall":
                 per_tick = elapsed / max(ticks, 1)
+                late = r[:, 12]
                 out["timing"].update(tick_us_mean=per_tick * 1e6,
-                                     deadline_misses=int(np.sum(w > self.Ts * 1e6)),
-                                     late_ticks_estimate=int(max(0, ticks - elapsed / self.Ts)))
+                                     deadline_misses=int(np.sum(w + np.clip(late, 0, None) > self.Ts * 1e6)),
+                                     late_start_us_p99=float(np.percentile(late, 99)),
+                                     latency_us_p99=float(np.percentile(w + np.clip(late, 0, None), 99)))
         out["last_ticks"] = [dict(zip(COLUMNS, map(float, row))) for row in r[-10:]]
         return out
 

@@ -136,8 +136,7 @@ class TwinNode:
                     dt = next_t - time.perf_counter()
                     if dt <= 0:
                         break
-                    if dt > 4e-4:
-                        time.sleep(dt - 3e-4)
+                    time.sleep(dt - 3e-4 if dt > 4e-4 else 0)  # sleep(0) yields the GIL
                 self._step(self.current)
                 self._send_sensor()
 

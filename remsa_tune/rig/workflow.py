@@ -53,7 +53,9 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
     try:
         if interface == "virtual" and with_twin:
             twin_bus = open_bus("virtual", channel, bitrate, True)
-            node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock=clock, faults=twin_faults).start()
+            # the in-process twin steps once per drive command: a Python thread cannot free-run a plant
+            # at 4 kHz beside the loop, so with --clock wall the loop's own 4 kHz schedule sets the pace
+            node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock="lockstep", faults=twin_faults).start()
         loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks)
         return loop.run()
