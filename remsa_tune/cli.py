@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-variants", action="store_true", help="do not require robustness to oil-temperature drift "
                    "(k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)")
     p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
+    p.add_argument("--sensor-noise", type=float, nargs=2, default=[0.0, 0.0], metavar=("DEG", "N"),
+                   help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default 0 0)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the scenario map (default: a local "
                    "cluster; 'synchronous' runs in-process)")
     p.add_argument("--road-class", default="B", metavar="A-H")
@@ -393,7 +395,8 @@ def cmd_optimise(args) -> int:
     opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
                          min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
                          road_convention=args.road_convention, progress=not args.quiet,
-                         variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants)
+                         variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants,
+                         sensor_noise=tuple(args.sensor_noise))
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params

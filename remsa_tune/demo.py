@@ -9,6 +9,7 @@ and checked on the twin's true plant. Every figure goes to one folder.
 
 from __future__ import annotations
 
+import math
 import time
 from datetime import datetime
 from pathlib import Path
@@ -28,7 +29,7 @@ def _step(k: int, n: int, text: str) -> float:
 def run_demo(params: Params, out: str | Path | None = None) -> dict:
     """Run the demo; returns a dict of its figures and file paths."""
     out = run_dir(out or Path("remsa-demo") / datetime.now().strftime("%Y%m%d-%H%M%S"), "demo")
-    n = 5
+    n = 6
     result: dict = {"folder": out}
     t0 = _step(1, n, "linear analysis: closed-loop bench FRF (Fig 5) and HiL poles (Fig 6)")
     cems = (0.0, 500.0, 1000.0, 1500.0)
@@ -94,8 +95,10 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     from .twin import effective_params
 
     ident = load_params(rep["files"]["identified"])
-    rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False), seeds=3, truth=effective_params(truth),
-                     report_dir=out / "tuning_report")
+    tw = truth.twin  # the twin's sensors: the tuning must live with their noise (quantisation included)
+    noise = (math.hypot(tw.angle_noise_deg, tw.angle_lsb_deg / math.sqrt(12)), math.hypot(tw.force_noise_N, 1 / math.sqrt(12)))
+    rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False, sensor_noise=noise), seeds=3,
+                     truth=effective_params(truth), report_dir=out / "tuning_report")
     print(f"      {'c_em [kN·s/m]':>13}  {'paper tuning':>22}  {'optimised tuning':>22}  {'optimised, true plant':>22}")
     for c, v in rob["tables"]["optimised"].items():
         p_ = rob["tables"]["paper"][c]
@@ -106,5 +109,27 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     print(f"      (g mean over 3 road seeds, paper road convention; the twin's 40 N seal friction, which no linear "
           f"compensation cancels, costs the true plant its last points)  [{time.perf_counter() - t0:.1f} s]")
     result["robust"] = rob
+
+    t0 = _step(6, n, "code generation of the real-time step, and the rig loop over the virtual CAN bus against the twin")
+    from .codegen.build import generate
+    from .rig.workflow import run_rig
+    from .tuning import load_tuning
+
+    tuning = load_tuning(rob["tuning"])
+    build = generate(tuning, ident, out / "build")
+    print(f"      generated {build.manifest['function']} -> {build.library}")
+    print(f"      {'c_em [kN·s/m]':>13}  {'simulate (true plant)':>22}  {'rig loop on the twin':>22}  {'median tick work':>16}")
+    rows = []
+    for c in (0.0, 500.0, 1000.0, 1500.0):
+        sc = Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0)
+        sim = simulate(effective_params(truth), sc, tuning=tuning).metrics
+        res = run_rig(tuning, ident, sc, log_path=out / f"rig_cem{c:g}.blf", twin_truth=truth, build_dir=out / "build")
+        s = res.summary
+        rows.append((c, sim, s))
+        print(f"      {c / 1000:>13g}  {sim['fit_ratio_pct']:>8.1f} % {sim['rms_current_A']:>8.2f} A   "
+              f"{s['fit_ratio_pct']:>8.1f} % {s['rms_current_A']:>8.2f} A   {s['timing']['work_us_median']:>13.0f} us"
+              + ("" if res.reason == "completed" else f"  stopped: {res.reason}"))
+    print(f"      (10 s each, lockstep; the twin adds sensor noise and CAN quantisation)  [{time.perf_counter() - t0:.1f} s]")
+    result["rig"] = rows
     print(f"figures and time histories in {out}/")
     return result

@@ -118,21 +118,38 @@ def load_tuning(path: str | Path) -> Tuning:
     for sect in ("pid", "gd", "gp"):
         if not isinstance(d.get(sect), dict):
             raise UserError(f"{path}: missing table '{sect}'")
-    pid = {k: _num(d["pid"], k, f"{path}: pid", positive=k in ("N",)) for k in PID_KEYS}
-    gd = {k: _num(d["gd"], k, f"{path}: gd") for k in GD_KEYS}
+    from .params import _check_value, param_info
+
+    info = param_info()
+
+    def checked(table: dict, k: str, where: str) -> float:
+        v = _num(table, k, where, positive=False)
+        return _check_value(info[k]["group"], k, v, where)
+
+    pid = {k: checked(d["pid"], k, f"{path}: pid") for k in PID_KEYS}
+    gd = {k: checked(d["gd"], k, f"{path}: gd") for k in GD_KEYS}
     gp = d["gp"]
     if not isinstance(gp.get("params"), dict):
         raise UserError(f"{path}: missing table 'gp.params'")
     names = [f.name for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
-    model = {k: _num(gp["params"], k, f"{path}: gp.params", positive=False) for k in names}
+    model = {k: checked(gp["params"], k, f"{path}: gp.params") for k in names}
     comp = d.get("compensation", "mf")
     if comp not in ("mf", "inverse", "none"):
         raise UserError(f"{path}: compensation '{comp}' unknown")
     fd = gp.get("friction_damping_N_s_m", {}) or {}
     if not isinstance(fd, dict):
         raise UserError(f"{path}: gp.friction_damping_N_s_m must be a table of c_em -> N*s/m")
-    fd = {str(float(k)): _num(fd, k, f"{path}: gp.friction_damping_N_s_m", positive=False) for k in fd}
-    return Tuning(comp, pid, gd, _num(gp, "c_em_N_s_m", f"{path}: gp", positive=False), bool(gp.get("scheduled", False)),
+    try:
+        fd = {str(float(k)): _num(fd, k, f"{path}: gp.friction_damping_N_s_m", positive=False) for k in fd}
+    except ValueError:
+        raise UserError(f"{path}: gp.friction_damping_N_s_m keys must be loads in N*s/m") from None
+    sched = gp.get("scheduled", False)
+    if not isinstance(sched, bool):
+        raise UserError(f"{path}: gp.scheduled must be true or false, got {sched!r}")
+    cem = _num(gp, "c_em_N_s_m", f"{path}: gp", positive=False)
+    if cem < 0:
+        raise UserError(f"{path}: gp.c_em_N_s_m = {cem!r} must be >= 0 N*s/m")
+    return Tuning(comp, pid, gd, cem, sched,
                   model, str(gp.get("source", "")), fd, d.get("scenarios", {}), d.get("objective", {}),
                   d.get("achieved", {}), d.get("baseline", {}))
 

@@ -122,7 +122,8 @@ def test_simulate_json_has_the_documented_keys(sim_run):
     assert SIM_KEYS <= set(res)
     assert res["stable"] is True
     assert res["settings"] == {"c_em_N_s_m": 0.0, "compensation": "mf", "road_class": "B", "speed_kmh": 70.0,
-                               "road_convention": "paper", "duration_s": 2.0, "seed": 1}
+                               "road_convention": "paper", "duration_s": 2.0, "seed": 1,
+                               "sensor_noise_deg": 0.0, "sensor_noise_N": 0.0}
     assert 80.0 < res["fit_ratio_pct"] <= 100.0
     assert 0 < res["rms_current_A"] <= res["peak_current_A"] <= 70.0
 

@@ -120,7 +120,7 @@ def test_lyap_doubling_equals_scipy_on_a_well_conditioned_system():
 
 def test_lyap_doubling_refuses_an_unstable_system():
     """An unstable A has no stationary covariance: ArithmeticError, not a wrong number."""
-    with pytest.raises(ArithmeticError):
+    with pytest.raises(ArithmeticError), np.errstate(over="ignore", invalid="ignore"):
         lyap_doubling(np.diag([0.5, 1.01]), np.eye(2))
 
 
@@ -132,8 +132,8 @@ def _random_loop(rng, n=6):
     A *= 0.8 / np.max(np.abs(np.linalg.eigvals(A)))
     B = rng.standard_normal((n, 1))
     c0 = rng.standard_normal(n)
-    C = np.vstack([c0, c0 + 0.1 * rng.standard_normal(n), rng.standard_normal(n)])
-    D = np.array([[0.0], [0.02], [0.3]])
+    C = np.vstack([c0, c0 + 0.1 * rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n)])
+    D = np.array([[0.0], [0.02], [0.3], [0.1]])
     return A, B, C, D
 
 
@@ -201,6 +201,14 @@ def test_robust_problem_gradient_of_g_is_accurate_at_the_wide_gd_start(problem):
 
 # ---------------------------------------------------------------- 3. the tuning file
 
+def test_optimise_json_quiet_prints_only_the_summary(robust_run):
+    """optimise --json --quiet: exit 0, nothing on stderr, the summary names the tuning file it wrote."""
+    code, rep, folder, err = robust_run
+    assert code == 0 and err == ""
+    assert rep["tuning"] == str(folder / "tuning.json") and rep["scheduled"] is True and rep["gp_cem"] == 0.0
+    assert {"achieved", "tables", "optimiser", "pid", "gd", "report"} <= set(rep)
+
+
 def test_written_tuning_loads_and_round_trips(robust_run, tuning_path, tuning_dict, tmp_path):
     """tuning.json loads; as_dict() is the file minus its digest; write then load gives the same as_dict()."""
     _, rep, _, _ = robust_run
@@ -233,7 +241,7 @@ BAD_TUNINGS = {
     "wrong format": (lambda d: d.__setitem__("format", "remsa-tune tuning 2"), "format"),
     "non-number": (lambda d: d["pid"].__setitem__("P", "3"), "'P'"),
     "null": (lambda d: d["gd"].__setitem__("k2", None), "'k2'"),
-    "negative N": (lambda d: d["pid"].__setitem__("N", -5), "'N'"),
+    "negative N": (lambda d: d["pid"].__setitem__("N", -5), "controller.N"),
     "missing model key": (lambda d: d["gp"]["params"].pop("k_h"), "'k_h'"),
 }
 
@@ -275,8 +283,6 @@ def test_missing_tuning_file_is_one_line_exit_2(capsys, tmp_path):
     assert_one_line_error(code, err, str(path), "not found")
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason="BUG tuning.load_tuning line 134: float(k) of a "
-                   "non-numeric friction_damping key raises ValueError (a traceback in the CLI)")
 def test_non_numeric_friction_damping_load_is_a_user_error(tuning_dict, tmp_path):
     """A friction_damping_N_s_m key that is not a load in N*s/m is a UserError naming the table and the file."""
     path = _bad_file(tuning_dict, tmp_path, lambda d: d["gp"].__setitem__("friction_damping_N_s_m", {"hot": 50.0}))
@@ -285,9 +291,6 @@ def test_non_numeric_friction_damping_load_is_a_user_error(tuning_dict, tmp_path
     assert str(path) in str(exc.value) and "friction_damping_N_s_m" in str(exc.value)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG tuning.load_tuning lines 121-135: physical ranges are not checked "
-                   "(P < 0, K_aw < 0, J_theta = 0, gp c_em < 0 load); the later error is 'replace(): ...' "
-                   "without the tuning file's name")
 @pytest.mark.parametrize("mutate, key", [
     (lambda d: d["pid"].__setitem__("P", -3.0), "P"),
     (lambda d: d["pid"].__setitem__("K_aw", -1.0), "K_aw"),
@@ -395,17 +398,12 @@ def test_infeasible_damping_exits_1_and_writes_no_tuning(infeasible_run):
     assert not out.exists()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG optimise.robust.optimise lines 313-317: results that miss min_damping are "
-                   "dropped as infeasible, so it raises 'no starting point gives a stable loop' (untrue, no loads) "
-                   "and the load-naming message at line 321 is unreachable")
 def test_infeasible_damping_message_names_the_loads(infeasible_run):
     """The infeasibility message names the loads that cannot be damped, in N*s/m."""
     _, _, err, _ = infeasible_run
     assert re.search(r"c_em = 0, 1500 N\*s/m", err), err
 
 
-@pytest.mark.xfail(strict=True, reason="ODDITY optimise.workflow.run_robust line 52: the report folder is created "
-                   "before optimising, so a failed run leaves an empty <out>_report/ behind")
 def test_infeasible_run_leaves_no_report_folder(infeasible_run):
     """A failed optimisation leaves no report folder behind."""
     _, _, _, out = infeasible_run
@@ -426,18 +424,15 @@ def no_zero_load_run(tmp_path_factory):
     return code, stdout, err, report
 
 
-@pytest.mark.xfail(strict=True, reason="BUG optimise.workflow.run_robust line 65: the paper baseline at c_em = 0 is "
-                   "only simulated when 0 is among --cem, else baseline_rms_current_A_cem0 is NaN (null)")
-def test_baseline_at_cem0_is_reported_when_0_is_not_a_tuned_load(no_zero_load_run):
+def test_baseline_at_cem0_is_reported_when_0_is_not_a_tuned_load(tmp_path):
     """The current budget's reference (paper tuning at c_em = 0) is reported whatever loads are tuned."""
-    code, stdout, err, _ = no_zero_load_run
+    code, stdout, err = _main_captured(["optimise", "--robust", "--cem", "500", "--no-variants", "--seeds", "1",
+                                        "--out", tmp_path / "t.json", "--json", "--quiet"])
     a = json.loads(stdout)["achieved"] if code == 0 else {}
     assert isinstance(a.get("baseline_rms_current_A_cem0"), float), err
     assert isinstance(a.get("max_rms_ratio_to_baseline_cem0"), float)
 
 
-@pytest.mark.xfail(strict=True, reason="ODDITY optimise.workflow.write_report: report files are written without "
-                   "claim(), so an existing report.md is overwritten without --force")
 def test_existing_report_is_not_overwritten_without_force(no_zero_load_run):
     """optimise into a --report folder that holds a report.md refuses (exit 2) or keeps it."""
     code, _, _, report = no_zero_load_run
@@ -498,8 +493,6 @@ def test_local_cluster_gives_the_synchronous_figures_in_order(nominal):
     assert local == sync  # identical floats, not approximately equal ones
 
 
-@pytest.mark.xfail(strict=True, reason="ODDITY optimise.scenarios.run_cases line 55: dashboard_address=None still "
-                   "starts the scheduler's HTTP server on port 8787; when that port is taken it warns on stderr")
 def test_local_cluster_is_silent_when_port_8787_is_taken(nominal):
     """A busy port 8787 (another Dask, a notebook) adds no warning to a run: the map has no dashboard."""
     with socket.socket() as sock:
@@ -548,8 +541,6 @@ def test_optimise_unreachable_scheduler_is_one_line_exit_2(tmp_path):
     assert r.stdout == "" and not out.exists()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG optimise.scenarios.run_cases line 62: Client('bogus') raises ValueError, "
-                   "which is not caught: a traceback instead of a one-line error")
 def test_malformed_scheduler_address_is_one_line_exit_2(tmp_path):
     """--scheduler with a malformed address (a typo of 'synchronous') exits 2 with one line naming --scheduler."""
     r = _cli_subprocess(["capability", "--classes", "A", "--speeds", "10", "--scheduler", "synchronus", "--out",

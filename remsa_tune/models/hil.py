@@ -89,14 +89,25 @@ class HilModel:
                                    ["x_rt", "meas", "w", "scenario", "theta", "coeffs"], ["x_rt_next", "i_in", "y"])
 
         # --- full HiL step: rt_step closed with the bench model ---
+        # (hil_step_noisy adds sensor noise [angle rad, force N] to what the real-time side
+        # measures; the linear covariance uses it to see the current that sensor noise costs)
         x = ca.SX.sym("x", self.nx)
+        noise = ca.SX.sym("sensor_noise", 2)
         xb = x[:bench.NX]
         th_l, F_p = bench_measurements(xb, c_em, p)
-        xrt_next, i_in, y_rt = self.rt_step(x[bench.NX:], ca.vertcat(th_l, F_p), w, scen, theta, coeffs)
+        xrt_next, i_in, y_rt = self.rt_step(x[bench.NX:], ca.vertcat(th_l, F_p) + noise, w, scen, theta, coeffs)
         xb_next = bench_step(xb, i_in, c_em, p)
         y = ca.vertcat(y_rt[0], y_rt[1], th_l, y_rt[2], y_rt[3], y_rt[4], F_p, x[bench.NX + quarter_car.NX],
                        x[bench.NX], x[bench.NX + 2], xb[0], xb[3], xb[2], bench.remsa_current(xb, c_em, p))
-        self.hil_step = ca.Function("hil_step_" + mode, [x, w, scen, theta, coeffs], [ca.vertcat(xb_next, xrt_next), y],
+        self.hil_step_noisy = ca.Function("hil_step_noisy_" + mode, [x, w, noise, scen, theta, coeffs],
+                                          [ca.vertcat(xb_next, xrt_next), y],
+                                          ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"], ["x_next", "y"])
+        u3 = ca.SX.sym("u", 3)  # [road sample, angle noise, force noise]: one per-step input for loops
+        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:], scen, theta, coeffs)
+        self.hil_step_u = ca.Function("hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu],
+                                      ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"])
+        xn0, y0 = self.hil_step_noisy(x, w, ca.DM.zeros(2), scen, theta, coeffs)
+        self.hil_step = ca.Function("hil_step_" + mode, [x, w, scen, theta, coeffs], [xn0, y0],
                                     ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"])
 
         # --- position-controlled bench with an external reference (Fig 5, sweeps) ---

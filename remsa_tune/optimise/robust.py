@@ -8,7 +8,8 @@ future work: the HiL model knows c_em at every step). G_d's DC gain is set to ex
 
 Objective: the worst case (or the mean) over the loads of 100 - g, plus a small weight on the
 RMS current, subject at every load to RMS current <= ratio x the paper tuning's RMS current at
-c_em = 0 and to a damping ratio >= min_damping for every pole of the HiL loop. g and the RMS
+c_em = 0, to line pressures that keep a cavitation margin (4.3 sigma of p_h/2 within
+pre-charge - minimum), and to a damping ratio >= min_damping for every pole of the HiL loop. g and the RMS
 current are the stationary expectations of the linear covariance (``covariance.py``), exact for
 the linear part of the same step function, so they hold for every road seed; the time-domain
 check over seeds and unseen loads follows in ``evaluate``.
@@ -60,6 +61,14 @@ class RobustOptions:
     #: plant variants the tuning must hold on, as (k_h factor, c_h factor) of the model's values:
     #: the oil-temperature drift of section III-A (hot oil: stiffer, less damped) both ways
     variants: tuple = ((1.0, 1.0), (1.1, 0.7), (0.9, 1.3))
+    #: sensor noise the real-time side sees: lever angle [deg] and load-cell force [N] (std);
+    #: the feed-forward amplifies it into current, so a noisy rig wants a gentler G_d
+    sensor_noise: tuple = (0.0, 0.0)
+    #: line pressures stay within pre-charge -/+ p_h/2: keep PEAK_SIGMA x RMS(p_h)/2 below
+    #: pre-charge - minimum (cavitation margin; the rig loop's watchdog trips at the minimum)
+    precharge_bar: float = 18.0
+    pressure_min_bar: float = 2.0
+    peak_sigma: float = 4.3
     max_iter: int = 80
     progress: bool = True
     extra: dict = field(default_factory=dict)
@@ -101,7 +110,7 @@ class _Problem:
         th_model[names.index("gp_cem")] = th[names.index("gp_cem")]
         b, omega0, scale = road.road_coefficients(opts.road_class, opts.speed_kmh, opts.road_convention,
                                                   model.road.n0, model.road.n_min, model.controller.Ts)
-        self.noise_var = scale**2
+        self.noise_var = [scale**2, math.radians(opts.sensor_noise[0]) ** 2, opts.sensor_noise[1] ** 2]
         th_plant[names.index("gp_cem")] = 0  # the plant's own gp_cem is irrelevant
         th_plant[names.index("k_h")] = base[names.index("k_h")] * var[0]
         th_plant[names.index("c_h")] = base[names.index("c_h")] * var[1]
@@ -138,7 +147,10 @@ class _Problem:
         return out
 
     def at(self, v, cem, variant=(1.0, 1.0)):
-        res = self.fn(v, cem, variant, float(np.interp(cem, *zip(*sorted(self.friction.items())))))
+        load = cem if self.opts.scheduled else None
+        cf = float(np.interp(load, *zip(*sorted(self.friction.items())))) if load is not None else \
+            float(np.mean(list(self.friction.values())))
+        res = self.fn(v, cem, variant, cf)
         mats = [np.array(M) for M in res[:4]]
         jacs = []
         for (r, c), J in zip(self.shapes, res[4:]):
@@ -202,7 +214,8 @@ def _baseline(prob: _Problem, model: Params):
 
     b, omega0, scale = road.road_coefficients(prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention,
                                               model.road.n0, model.road.n_min, model.controller.Ts)
-    return {c: expected_performance(model, model, "mf", c, b, omega0, scale) for c in sorted({0.0, *prob.opts.cems})}
+    sn = (math.radians(prob.opts.sensor_noise[0]), prob.opts.sensor_noise[1])
+    return {c: expected_performance(model, model, "mf", c, b, omega0, scale, sn) for c in sorted({0.0, *prob.opts.cems})}
 
 
 def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, dict]:
@@ -266,12 +279,16 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
             r = np.zeros(len(x))
             r[:nv] = -s["drms_i"]
             yield opts.rms_ratio * rms_base - s["rms_i"], r
+            r = np.zeros(len(x))
+            r[:nv] = -opts.peak_sigma * s["drms_p"] / 2 / p_budget
+            yield 1 - opts.peak_sigma * s["rms_p"] / 2 / p_budget, r
             for z, dz in zip(s["damping"], s["ddamping"]):
                 r = np.zeros(len(x))
                 r[:nv] = dz
                 yield z - opts.min_damping, r
 
-    n_cons = len(cases) * ((1 if n_t else 0) + 1 + 3)
+    n_cons = len(cases) * ((1 if n_t else 0) + 2 + 3)
+    p_budget = (opts.precharge_bar - opts.pressure_min_bar) * 1e5
 
     def cons(x):
         st = ev(x)
@@ -297,7 +314,7 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
                 print(f"  iter {it[0]:2d}  expected g {gs} % over {len(st)} load x plant cases, max RMS {rm:.2f} A "
                       f"(budget {opts.rms_ratio * rms_base:.2f} A)", file=sys.stderr, flush=True)
 
-    best = None
+    best, best_viol = None, None
     for k, bw in enumerate(opts.starts):
         v0 = prob.v0(bw)
         st0 = [prob.evaluate(v0, c, grad=False, variant=var) for c, var in cases]
@@ -310,11 +327,14 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
             print(f"  start {k + 1}/{len(opts.starts)}: G_d bandwidth x{bw:g}", file=sys.stderr, flush=True)
         res = minimize(f, x0, jac=fgrad, bounds=bounds, constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
                        method="SLSQP", options={"maxiter": opts.max_iter, "ftol": 1e-7}, callback=report)
-        feasible = np.all(cons(res.x) >= -1e-6)
-        if feasible and (best is None or f(res.x) < f(best.x)):
-            best = res
+        viol = float(max(0.0, -np.min(cons(res.x))))
+        # the feasible result with the best objective; failing any, the least violating one
+        if best is None or (viol <= 1e-6 and (best_viol > 1e-6 or f(res.x) < f(best.x))) or \
+                (best_viol > 1e-6 and viol < best_viol):
+            best, best_viol = res, viol
     if best is None:
-        raise InfeasibleError("no starting point gives a stable loop at every load; cannot tune")
+        raise InfeasibleError("every starting tuning is unstable at some load; cannot tune "
+                              f"(loads {', '.join(f'{c:g}' for c in opts.cems)} N*s/m)")
     res = best
     v = res.x[:nv]
     final = [prob.evaluate(v, c, grad=False, variant=var) for c, var in cases]
@@ -322,10 +342,17 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
     if bad:
         raise InfeasibleError("no stable tuning with pole damping >= "
                               f"{opts.min_damping:g} found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m")
+    if best_viol > 1e-3:
+        worst = min(range(len(cases)), key=lambda i: min(cons(res.x)[i * (n_cons // len(cases)):
+                                                                     (i + 1) * (n_cons // len(cases))]))
+        raise InfeasibleError(f"no tuning meets the current ({opts.rms_ratio:g} x baseline) and pressure limits at "
+                              f"c_em = {cases[worst][0]:g} N*s/m (plant variant k_h x{cases[worst][1][0]:g}, "
+                              f"c_h x{cases[worst][1][1]:g})")
     tuning = _tuning_from(v, prob, model, opts)
     info = {"seconds": time.perf_counter() - t0, "iterations": it[0], "optimizer": str(res.message),
             "expected": [{"c_em_N_s_m": c, "k_h_factor": var[0], "c_h_factor": var[1], "fit_ratio_pct": s["g"],
-                          "rms_current_A": s["rms_i"], "min_damping": float(min(s["damping"]))}
+                          "rms_current_A": s["rms_i"], "rms_pressure_delta_bar": s["rms_p"] / 1e5,
+                          "min_damping": float(min(s["damping"]))}
                          for (c, var), s in zip(cases, final)],
             "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": opts.rms_ratio * rms_base}
     return tuning, info
@@ -338,5 +365,10 @@ def _tuning_from(v, prob: _Problem, model: Params, opts: RobustOptions) -> Tunin
     pid = {**base.pid, **{k: math.exp(val[k]) for k in ("P", "I", "D", "N")}}
     gd = {"k2": p3 * p4 * a4, "p3": p3, "p4": p4, "a3": a3, "a4": a4}
     gp_cem = 0.0 if opts.scheduled else 1000 * val["gp_cem_kNs_m"]
-    fd = {str(float(c)): float(v) for c, v in prob.friction.items()} if model.bench.F_c > 0 else {}
+    if model.bench.F_c <= 0:
+        fd = {}
+    elif opts.scheduled:
+        fd = {str(float(c)): float(v) for c, v in prob.friction.items()}
+    else:  # one G_p: one equivalent damping (the loads' mean), as the optimiser used it
+        fd = {"0.0": float(np.mean(list(prob.friction.values())))}
     return base.with_values(pid=pid, gd=gd, gp_cem=gp_cem, friction_damping=fd)

@@ -53,13 +53,14 @@ def run_cases(cases: list[Case], scheduler: str | None = None, progress: bool = 
         if scheduler in (None, "", "local"):
             cluster = LocalCluster(n_workers=max(1, min(len(cases), os.cpu_count() or 1)), threads_per_worker=1,
                                    processes=True, host="127.0.0.1", dashboard_address=None,
+                                   scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
         else:
             cluster = None
             try:
                 client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
+            except (OSError, TimeoutError, ValueError) as exc:
                 raise UserError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         try:
             futures = client.map(evaluate_case, cases, pure=False)

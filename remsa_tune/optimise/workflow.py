@@ -19,7 +19,8 @@ from .scenarios import Case, run_cases
 
 def _scenario(opts: RobustOptions, c_em: float, seed: int) -> Scenario:
     return Scenario(c_em_N_s_m=c_em, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
-                    road_convention=opts.road_convention, duration_s=20.0, seed=seed)
+                    road_convention=opts.road_convention, duration_s=20.0, seed=seed,
+                    sensor_noise_deg=opts.sensor_noise[0], sensor_noise_N=opts.sensor_noise[1])
 
 
 def _held_out_loads(cems) -> list:
@@ -49,14 +50,16 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
     opts = opts or RobustOptions()
     out_path = claim(out_path, force)
     report_dir = Path(report_dir) if report_dir else out_path.with_name(out_path.stem + "_report")
-    report_dir.mkdir(parents=True, exist_ok=True)
+    if (report_dir / "report.md").exists() and not force:
+        claim(report_dir / "report.md", force)  # refuse before spending minutes on the run
     tuning, info = optimise(model, opts)
+    report_dir.mkdir(parents=True, exist_ok=True)
     paper = Tuning.from_params(model, "mf", scheduled=False)
     tuned, held = list(opts.cems), _held_out_loads(opts.cems)
     s_t, s_h = list(range(seeds)), list(range(100, 100 + seeds))
     cases = [Case(model, tuning, _scenario(opts, c, s), "optimised") for c in tuned for s in s_t]
     cases += [Case(model, tuning, _scenario(opts, c, s), "optimised held-out") for c in held for s in s_h]
-    cases += [Case(model, paper, _scenario(opts, c, s), "paper") for c in tuned for s in s_t]
+    cases += [Case(model, paper, _scenario(opts, c, s), "paper") for c in sorted({0.0, *tuned}) for s in s_t]
     if truth is not None:
         cases += [Case(truth, tuning, _scenario(opts, c, s), "optimised on truth") for c in sorted(tuned + held) for s in s_t]
         cases += [Case(truth, paper, _scenario(opts, c, s), "paper on truth") for c in tuned for s in s_t]
@@ -127,5 +130,5 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
               f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
               "", "Figures: " + ", ".join(f"`{Path(p).name}`" for p in files.values())]
     files["report_md"] = folder / "report.md"
-    files["report_md"].write_text("\n".join(lines) + "\n", encoding="utf-8")
+    files["report_md"].write_text("\n".join(lines) + "\n", encoding="utf-8")  # run_robust checked --force
     return files

@@ -28,6 +28,8 @@ class Scenario:
     road_convention: str = "iso8608"
     duration_s: float = 20.0
     seed: int = 0
+    sensor_noise_deg: float = 0.0  # std of the lever-angle reading the real-time side gets
+    sensor_noise_N: float = 0.0  # std of the load-cell reading
 
     def validate(self) -> "Scenario":
         structure(self.compensation)
@@ -39,6 +41,8 @@ class Scenario:
             raise UserError(f"--cem {self.c_em_N_s_m}: REmSA damping must be >= 0 N*s/m")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise UserError(f"--duration {self.duration_s}: must be > 0 s")
+        if not (self.sensor_noise_deg >= 0 and self.sensor_noise_N >= 0):
+            raise UserError("--sensor-noise: standard deviations must be >= 0")
         return self
 
 
@@ -96,7 +100,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     params = plant
     Ts = params.controller.Ts
     model = hil_model(sc.compensation)
-    loop = compiled_loop(model.hil_step)
+    loop = compiled_loop(model.hil_step_u)
     theta = np.array(params.vector())
     coeffs = np.array(model.design(design_model.vector())).ravel()
     b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
@@ -104,8 +108,13 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"--duration {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s")
-    w = road.white_noise(n, sc.seed) * scale
-    _, Y, done = loop.run(np.zeros(model.nx), w, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
+    u = np.zeros((n, 3))
+    u[:, 0] = road.white_noise(n, sc.seed) * scale
+    if sc.sensor_noise_deg or sc.sensor_noise_N:  # an independent stream: the road does not change
+        sn = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2))
+        u[:, 1] = sn[:, 0] * sc.sensor_noise_deg / DEG_PER_RAD
+        u[:, 2] = sn[:, 1] * sc.sensor_noise_N
+    _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     Yc = np.ascontiguousarray(Y[:done].T)  # one contiguous row per signal (fast, thread-safe reductions)
     sig = {name: Yc[i] for i, name in enumerate(HIL_OUTPUTS)}
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
