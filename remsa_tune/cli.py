@@ -468,7 +468,14 @@ def cmd_codegen(args) -> int:
     from .reports.output import to_json
     from .tuning import load_tuning
 
-    b = generate(load_tuning(args.tuning), _params(args), args.out, c_em=args.cem, force=args.force)
+    from .models.road import road_coefficients
+
+    tuning, params = load_tuning(args.tuning), _params(args)
+    sc = tuning.scenarios or {}
+    gain, omega0, _ = road_coefficients(sc.get("road_class", "B"), sc.get("speed_kmh", 70.0),
+                                        sc.get("road_convention", "paper"), params.road.n0, params.road.n_min,
+                                        params.controller.Ts)
+    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0)
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
