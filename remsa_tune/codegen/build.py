@@ -27,6 +27,7 @@ from ..errors import UserError
 from ..models.hil import hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params
+from ..sim.compiled import emit_c
 from ..tuning import Tuning
 
 CFLAGS = ["-O2", "-fPIC"]
@@ -127,15 +128,7 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
     fn = rt_tick(mode)
     name = fn.name()
-    cg = ca.CodeGenerator(name + ".c", {"with_header": True})
-    cg.add(fn)
-    cg.add(m.design)
-    cwd = os.getcwd()
-    try:
-        os.chdir(out)
-        cg.generate()
-    finally:
-        os.chdir(cwd)
+    emit_c(name, [fn, m.design], out)
     data_h = (f"/* remsa-tune: constants of tuning {tuning.digest()} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
               f"#define REMSA_RT_NX {m.nx_rt}\n#define REMSA_RT_NCOEFFS {m.n_coeffs}\n"
               "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"

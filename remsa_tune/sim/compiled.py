@@ -37,18 +37,20 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
+def emit_c(name: str, functions, directory: Path) -> Path:
+    """CasADi code generation of ``functions`` into directory/name.c with its header name.h."""
+    directory.mkdir(parents=True, exist_ok=True)
+    cg = ca.CodeGenerator(name + ".c", {"with_header": True})
+    for fn in functions:
+        cg.add(fn)
+    cg.generate(str(directory) + os.sep)
+    return directory / (name + ".c")
+
+
 def generate_sources(fn: ca.Function, directory: Path) -> list[Path]:
     """Write fn's C source and header (CasADi code generation) plus the loop driver."""
-    directory.mkdir(parents=True, exist_ok=True)
     name = fn.name()
-    cg = ca.CodeGenerator(name + ".c", {"with_header": True})
-    cg.add(fn)
-    cwd = os.getcwd()
-    try:
-        os.chdir(directory)
-        cg.generate()
-    finally:
-        os.chdir(cwd)
+    emit_c(name, [fn], directory)
     driver = resources.files("remsa_tune.sim").joinpath("loop_driver.c.in").read_text()
     (directory / f"{name}_loop.c").write_text(driver.replace("@NAME@", name))
     return [directory / f"{name}.c", directory / f"{name}.h", directory / f"{name}_loop.c"]
