@@ -520,6 +520,9 @@ def cmd_run(args) -> int:
     sc = Scenario(c_em_N_s_m=args.cem, compensation=tuning.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
                   seed=args.seed).validate()
+    from .rig.loop import bus_config
+
+    bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = None
     if args.truth:

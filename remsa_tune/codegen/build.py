@@ -75,7 +75,8 @@ int main(int argc, char** argv) {
   @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
   const casadi_real* arg[16]; casadi_real* res[16];
   casadi_int iw[64]; casadi_real* w = (casadi_real*)malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
-  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[4] = {0, 0, 18e5, 18e5}, wn = 0, i_in, y[5], flags[4];
+  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[4] = {0, 0, 18e5, 18e5}, wn = 0, i_in = 0, y[5] = {0}, flags[4];
+  if (sz_arg > 16 || sz_res > 16 || sz_iw > 64) { fprintf(stderr, "work sizes exceed the test's buffers\n"); return 1; }
   unsigned long long s = 88172645463325252ULL;
   double sum = 0;
   struct timespec t0, t1;
@@ -117,6 +118,8 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
              force: bool = False, road_gain: float = 0.0, omega0: float = 0.0) -> Build:
     """Write sources, compile the shared library and the test program, write manifest.json."""
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
     out.mkdir(parents=True, exist_ok=True)

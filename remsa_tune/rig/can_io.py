@@ -37,8 +37,8 @@ def frame_checksum(payload: int, length: int, frame_id: int, start: int, width: 
     m = (1 << width) - 1
     payload &= ~(m << start)
     s = frame_id & 0xFF
-    for k in range(2 * length):
-        s += (payload >> (4 * k)) & 0xF
+    for k in range(8 * length // width):
+        s += (payload >> (width * k)) & m
     return m - (s & m)
 
 

@@ -143,7 +143,13 @@ class RigLoop:
                 deadline = time.perf_counter() + timeout
                 msg = None
                 while True:
-                    m = self.bus.recv(timeout=max(0.0, deadline - time.perf_counter()))
+                    wait = max(0.0, deadline - time.perf_counter())
+                    if k == 0 and self.clock == "lockstep":
+                        wait = min(wait, 0.2)
+                    m = self.bus.recv(timeout=wait)
+                    if m is None and k == 0 and self.clock == "lockstep" and time.perf_counter() < deadline:
+                        self._remsa(self.sc.c_em_N_s_m, True, logger)  # the twin may have joined late
+                        continue
                     if m is None:
                         break
                     logger.on_message_received(m)
@@ -234,7 +240,7 @@ class RigLoop:
         n_ramp = max(1, int(round(self.wd.ramp_s / self.Ts)))
         sent = []
         try:
-            self._status("stopping", reason if reason in FAULTS else "error", logger)
+            self._status("stopping", "none" if reason == "completed" else (reason if reason in FAULTS else "error"), logger)
             for j in range(1, n_ramp + 1):
                 i = last_i * (1 - j / n_ramp)
                 self._drive(i, logger)
@@ -281,6 +287,16 @@ class RigLoop:
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None, arm: bool) -> can.BusABC:
     """A python-can bus from the usual configuration; a real interface needs ``arm``."""
+    resolved = bus_config(interface, channel, bitrate, arm)
+    iface = resolved["interface"]
+    try:
+        return can.Bus(**resolved)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise UserError(f"--interface {iface} --channel {resolved.get('channel')}: cannot open the bus ({exc})") from None
+
+
+def bus_config(interface, channel, bitrate, arm) -> dict:
+    """The resolved python-can configuration; refuses a real interface without ``arm`` (opens nothing)."""
     cfg = {}
     if interface:
         cfg["interface"] = interface
@@ -294,7 +310,4 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None, ar
         raise UserError("no CAN interface: pass --interface (virtual for the digital twin) or configure python-can")
     if iface != "virtual" and not arm:
         raise UserError(f"--interface {iface}: refusing to command current on a real bus without --arm")
-    try:
-        return can.Bus(**resolved)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise UserError(f"--interface {iface} --channel {resolved.get('channel')}: cannot open the bus ({exc})") from None
+    return resolved

@@ -49,6 +49,8 @@ class TwinNode:
         self.k = 0
         self.current = 0.0
         self.estopped = False
+        self.cem_enable = False
+        self.enabled_now = False
         self.stop_event = threading.Event()
         self.thread: threading.Thread | None = None
         self.max_steps = max_steps
@@ -109,6 +111,8 @@ class TwinNode:
         if fid == self.codec["REMSA_CMD"].frame_id:
             d = self.codec["REMSA_CMD"].decode(msg.data)
             self.cem[0] = d["REM_Damping"] if d["REM_Enable"] else 0.0
+            self.enabled_now = bool(d["REM_Enable"]) and not self.cem_enable  # a test starts
+            self.cem_enable = bool(d["REM_Enable"])
         elif fid == self.codec["ESTOP"].frame_id:
             self.estopped = True
         return False
@@ -116,7 +120,8 @@ class TwinNode:
     # --- running ----------------------------------------------------------------------------
     def run(self) -> None:
         """Serve until stop() (or max_steps)."""
-        self._send_sensor()
+        if self.clock != "lockstep":
+            self._send_sensor()
         next_t = time.perf_counter()
         while not self.stop_event.is_set() and self.k < self.max_steps:
             if self.clock == "lockstep":
@@ -126,6 +131,9 @@ class TwinNode:
                 if self._handle(msg):
                     self._step(self.current)
                     self._send_sensor()
+                elif self.enabled_now:
+                    self.enabled_now = False
+                    self._send_sensor()  # a test starts: the loop waits for the frame of this state
             else:
                 msg = self.bus.recv(timeout=0)
                 while msg is not None:

@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..codegen.binding import RtStep
+from ..errors import UserError
 from ..codegen.build import default_limits, generate
 from ..models import road
 from ..models.hil import hil_model
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning
-from .loop import RigLoop, RunResult, Watchdog, open_bus
+from .loop import RigLoop, RunResult, Watchdog, bus_config, open_bus
 from .twin_node import TwinFaults, TwinNode
 
 DEFAULT_CHANNEL = "remsa-rig"
@@ -27,9 +29,13 @@ def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: 
     Ts = params.controller.Ts
     b, om, _ = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
                                       params.road.n0, params.road.n_min, Ts)
-    folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))
+    folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))  # removed by run_rig
     if not (folder / "manifest.json").exists():
         generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=limits, force=True, road_gain=b, omega0=om)
+    man = json.loads((folder / "manifest.json").read_text())
+    if man.get("compensation") != tuning.compensation:
+        raise UserError(f"{folder}: a build for compensation {man.get('compensation')}, the tuning is "
+                        f"{tuning.compensation}; regenerate it (remsa-tune codegen) or use another --build")
     plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
     coeffs = np.array(hil_model(tuning.compensation).design(model.vector())).ravel()
     rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
@@ -45,7 +51,14 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
             interrupt_after_ticks: int | None = None, twin_seed: int = 0) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False)."""
     scenario = scenario.validate()
+    cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
+    interface = cfg["interface"]
+    channel = channel or cfg.get("channel")
     rt = prepare_step(tuning, params, scenario, build_dir, limits)
+    if build_dir is None:  # the library is loaded; its temporary folder can go
+        import shutil
+
+        shutil.rmtree(Path(rt.nf.library_path).parent, ignore_errors=True)
     if interface == "virtual" and not channel:
         channel = DEFAULT_CHANNEL
     bus = open_bus(interface, channel, bitrate, arm)

@@ -148,6 +148,7 @@ class NativeFunction:
     """
 
     def __init__(self, library: str | Path, name: str, sizes_in, sizes_out):
+        self.library_path = str(library)
         self._lib = ctypes.CDLL(str(library))
         self._fn = getattr(self._lib, name)
         ci = ctypes.c_longlong
