@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument("--sensor-noise", type=float, nargs=2, default=[0.0, 0.0], metavar=("DEG", "N"),
+                   help="std of the lever-angle [deg] and force [N] readings of the real-time side (default 0 0)")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     _out_args(p)
     _param_args(p)
@@ -268,7 +270,7 @@ def cmd_simulate(args) -> int:
     params = _params(args)
     sc = Scenario(c_em_N_s_m=args.cem, compensation=args.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
-                  seed=args.seed).validate()
+                  seed=args.seed, sensor_noise_deg=args.sensor_noise[0], sensor_noise_N=args.sensor_noise[1]).validate()
     tuning = _tuning(args.tuning)
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario

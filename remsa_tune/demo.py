@@ -119,10 +119,13 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     build = generate(tuning, ident, out / "build")
     print(f"      generated {build.manifest['function']} -> {build.library}")
     print(f"      {'c_em [kN·s/m]':>13}  {'simulate (true plant)':>22}  {'rig loop on the twin':>22}  {'median tick work':>16}")
+    print(f"      {'':>13}  {'with its sensor noise':>22}")
     rows = []
     for c in (0.0, 500.0, 1000.0, 1500.0):
         sc = Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0)
-        sim = simulate(effective_params(truth), sc, tuning=tuning).metrics
+        sim = simulate(effective_params(truth), Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0,
+                                                         sensor_noise_deg=noise[0], sensor_noise_N=noise[1]),
+                       tuning=tuning).metrics
         res = run_rig(tuning, ident, sc, log_path=out / f"rig_cem{c:g}.blf", twin_truth=truth, build_dir=out / "build")
         s = res.summary
         rows.append((c, sim, s))
