@@ -81,18 +81,21 @@ class CompiledLoop:
         return self._loop is not None
 
     def run(self, x0, u_seq, *consts) -> tuple[np.ndarray, np.ndarray, int]:
-        """Run len(u_seq) steps. Returns (x_final, Y[n_steps, ny], completed_steps)."""
+        """Run len(u_seq) steps. Returns (x_final, Y[n_steps, ny], completed_steps).
+
+        Y is a view of signal-major storage: each output's column Y[:, i] is contiguous."""
         u = np.ascontiguousarray(np.asarray(u_seq, dtype=float).reshape(-1, self.nu))
         n = u.shape[0]
         x0 = np.ascontiguousarray(np.asarray(x0, dtype=float).ravel())
         cs = [np.ascontiguousarray(np.asarray(c, dtype=float).ravel()) for c in consts]
-        Y = np.full((n, self.ny), np.nan)
+        Yt = np.full((self.ny, n), np.nan)  # signal-major: what the C loop writes
+        Y = Yt.T
         xf = np.empty(self.nx)
         if self._loop is not None:
             dp = ctypes.POINTER(ctypes.c_double)
             ptr = lambda a: a.ctypes.data_as(dp)  # noqa: E731
             carr = (dp * len(cs))(*[ptr(c) for c in cs])
-            done = self._loop(ptr(x0), ptr(u), self.nu, n, carr, len(cs), ptr(xf), ptr(Y))
+            done = self._loop(ptr(x0), ptr(u), self.nu, n, carr, len(cs), ptr(xf), ptr(Yt))
             return xf, Y, int(done)
         F = self.fn.mapaccum(n)
         X, Yc = F(x0, u.T, *cs)

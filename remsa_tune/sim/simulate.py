@@ -115,8 +115,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         u[:, 1] = sn[:, 0] * sc.sensor_noise_deg / DEG_PER_RAD
         u[:, 2] = sn[:, 1] * sc.sensor_noise_N
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
-    Yc = np.ascontiguousarray(Y[:done].T)  # one contiguous row per signal (fast, thread-safe reductions)
-    sig = {name: Yc[i] for i, name in enumerate(HIL_OUTPUTS)}
+    sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
         else sig["theta_d_rad"]
     poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
