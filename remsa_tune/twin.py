@@ -9,7 +9,7 @@ On top of eqs (1)-(3), (10), (11), (13) (``models.bench``) the twin has
 * a finer integration (RK4 with substeps) than the 1-step model the tools fit.
 
 ``plant_step`` is the reusable part: bench + sensors, driven by the current command, as the rig
-loop will put it on a CAN bus. ``sweep_step`` closes it with the rig's own position PID for the
+loop puts it on a CAN bus (``rig.twin_node``). ``sweep_step`` closes it with the rig's own position PID for the
 closed-loop sine sweep of section III-A.
 """
 

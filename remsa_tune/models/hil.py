@@ -10,7 +10,7 @@ Sequence of one step k (what the real-time target does every 0.25 ms):
    sample held (RK4).
 
 ``rt_step`` is steps 1-2 and 4 (the code that runs on the real-time target and that code
-generation will emit); ``hil_step`` closes it with the bench model. ``bench_loop_step`` is the
+generation emits, see ``codegen.build.rt_tick``); ``hil_step`` closes it with the bench model. ``bench_loop_step`` is the
 position-controlled bench alone with an external reference (Fig 5, sweeps).
 All take the flat parameter vector ``theta`` (see :class:`remsa_tune.params.Params`) and the
 controller coefficient vector from ``design`` as inputs, so one compiled function serves any
