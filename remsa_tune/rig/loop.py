@@ -64,7 +64,8 @@ class Fault(Exception):
 class RigLoop:
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
-                 watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None):
+                 watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
+                 peer=None):
         from ..reports.output import claim
 
         self.bus, self.rt, self.params, self.sc = bus, rt, params, scenario
@@ -85,6 +86,8 @@ class RigLoop:
         self.interrupt_after_ticks = interrupt_after_ticks
         self._status_counter = 0
         self._drive_counter = 0
+        self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
+        self.peer_ns = 0  # time spent in the peer: the plant's, not the loop's work
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, values: dict, logger) -> None:
@@ -93,6 +96,10 @@ class RigLoop:
                           timestamp=time.time())
         self.bus.send(msg)
         logger.on_message_received(msg)
+        if self.peer is not None:
+            t = time.perf_counter_ns()
+            self.peer()
+            self.peer_ns += time.perf_counter_ns() - t
 
     def _drive(self, current: float, logger) -> None:
         self._drive_counter = (self._drive_counter + 1) % 4
@@ -172,6 +179,7 @@ class RigLoop:
                 if msg is None:
                     raise Fault("sensor_timeout", f"no sensor frame for {timeout * 1e3:.0f} ms at tick {k}")
                 t0 = time.perf_counter_ns()
+                self.peer_ns = 0
                 late = (t0 / 1e9 - next_tick) * 1e6 if self.clock == "wall" else 0.0
                 if not sens.checksum_ok(msg.data):
                     bad_ck += 1
@@ -205,7 +213,7 @@ class RigLoop:
                     raise Fault("current_limit", f"current command beyond {rt.limits[3]:g} A for {over_i} ticks at tick {k}")
                 self._drive(i_in, logger)
                 last_i = i_in
-                work = (time.perf_counter_ns() - t0) / 1e3
+                work = (time.perf_counter_ns() - t0 - self.peer_ns) / 1e3  # the loop's own work
                 y = rt.y
                 rec[self.row] = (k * self.Ts, k, y[0] * DEG_PER_RAD, y[1] * DEG_PER_RAD, d["SNS_LeverAngle"],
                                  d["SNS_Force"], p_a / 1e5, p_b / 1e5, y[2], i_in, ctr, work, late)

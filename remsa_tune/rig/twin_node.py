@@ -148,6 +148,22 @@ class TwinNode:
                 self._step(self.current)
                 self._send_sensor()
 
+    def service(self) -> None:
+        """Answer every frame waiting on the bus, in the caller's thread (lockstep semantics).
+
+        The rig loop calls it right after each frame it sends, so an in-process twin needs no
+        thread of its own: no GIL hand-over between loop and twin inside a 250 us tick.
+        """
+        msg = self.bus.recv(timeout=0)
+        while msg is not None:
+            if self._handle(msg):
+                self._step(self.current)
+                self._send_sensor()
+            elif self.enabled_now:
+                self.enabled_now = False
+                self._send_sensor()
+            msg = self.bus.recv(timeout=0)
+
     def start(self) -> "TwinNode":
         self.thread = threading.Thread(target=self.run, name="remsa-twin", daemon=True)
         self.thread.start()

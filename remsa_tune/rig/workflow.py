@@ -66,15 +66,16 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
     try:
         if interface == "virtual" and with_twin:
             twin_bus = open_bus("virtual", channel, bitrate, True)
-            # the in-process twin steps once per drive command: a Python thread cannot free-run a plant
-            # at 4 kHz beside the loop, so with --clock wall the loop's own 4 kHz schedule sets the pace
-            node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock="lockstep", faults=twin_faults).start()
+            # the in-process twin answers each frame in the loop's own thread (TwinNode.service): a
+            # Python thread cannot free-run a plant at 4 kHz beside the loop, so with --clock wall
+            # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
+            node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock="lockstep", faults=twin_faults)
         loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
-                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks)
+                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
+                       peer=node.service if node is not None else None)
         return loop.run()
     finally:
         if node is not None:
-            node.stop()
             node.bus.shutdown()
         bus.shutdown()
 
