@@ -160,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(another process serves it)")
     p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
     p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
-                   "remsa-out/run-<time>/run.blf; decoded signals go beside it (.csv)")
+                   "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv "
+                   "when the log itself is .csv)")
     p.add_argument("--build", metavar="DIR", help="use this codegen build (default: generate one)")
     p.add_argument("--angle-limit-deg", type=float, default=8.0, help="watchdog lever-angle limit (default 8 deg)")
     p.add_argument("--pressure-max-bar", type=float, default=60.0)
@@ -548,7 +549,9 @@ def cmd_run(args) -> int:
                   f"peak {s['peak_current_A']:.1f} A")
             print(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
                   f"{t['work_us_max']:.0f} us" + (f"; deadline misses {t['deadline_misses']}" if "deadline_misses" in t else ""))
-        print(f"  safe stop: current ramped from {s['safe_stop'].get('ramp_from_A', float('nan')):.2f} A to 0, REmSA off")
+        ss = s["safe_stop"]
+        print(f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off" if ss.get("ok") else
+              f"  SAFE STOP FAILED: {ss.get('error', 'unknown')}; zero current and REmSA off were re-sent")
         for k, v in res.files.items():
             print(f"wrote {v}")
     if res.exit_code:

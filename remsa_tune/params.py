@@ -40,7 +40,7 @@ class BenchParams:
     c_theta: float = _p("N*m*s/rad", "pump viscous damping (eq 1)", NONNEG)
     D_p: float = _p("m^3/rad", "pump displacement (eqs 1-3)")
     A_p: float = _p("m^2", "piston area (eqs 1-3)")
-    c_h: float = _p("N*s/m^5", "fluid viscous damping (eqs 1-3)", NONNEG)
+    c_h: float = _p("N*s/m^5", "fluid viscous damping (eqs 1-3); > 0: G_p's zero k_h/c_h is its inverse's pole")
     k_h: float = _p("N/m^5", "fluid stiffness (eq 2)")
     m_p: float = _p("kg", "piston mass (eq 3)")
     c_p: float = _p("N*s/m", "piston viscous damping (eq 3)", NONNEG)

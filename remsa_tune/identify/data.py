@@ -113,7 +113,8 @@ def load_sweep(path: str | Path, column_map: dict[str, str] | None = None, *, Ts
         raise UserError(f"{path}: no header line and no data")
     header_line = k + 1  # 1-based line number of the header
     try:
-        df = pd.read_csv(io.StringIO("\n".join(lines[k:])), dtype=str, keep_default_na=False, skip_blank_lines=True)
+        df = pd.read_csv(io.StringIO("\n".join(lines[k:]).rstrip("\n")), dtype=str, keep_default_na=False,
+                         skip_blank_lines=False)
     except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         raise UserError(f"{path}: not a valid CSV table ({str(exc).splitlines()[0]})") from None
     df.columns = [c.strip() for c in df.columns]
@@ -145,7 +146,7 @@ def load_sweep(path: str | Path, column_map: dict[str, str] | None = None, *, Ts
     dt_med = float(np.median(dt))
     uneven = np.flatnonzero(np.abs(dt - dt_med) > 0.01 * dt_med)
     target = Ts if Ts is not None else dt_med
-    if uneven.size or abs(dt_med - target) > 0.01 * target:
+    if uneven.size or abs(dt_med - target) > 1e-4 * target:  # a 1 % rate error would bias k_h by ~2 %
         if not resample:
             why = (f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at line "
                    f"{_rows(uneven + 1, first_data_line)})") if uneven.size else \
@@ -176,6 +177,9 @@ def load_sweep(path: str | Path, column_map: dict[str, str] | None = None, *, Ts
             raise UserError(f"{path}: column '{cmap[std]}' reaches {amp:.3g} deg, beyond any lever stroke "
                             "(wrong unit or scale?)")
     i_in = cols["i_in_A"]
+    for std in ("theta_ref_deg", "theta_deg", "i_in_A"):
+        if np.ptp(cols[std]) == 0:
+            raise UserError(f"{path}: column '{cmap[std]}' is constant: the record carries no excitation to fit")
     if i_sat is not None:
         if float(np.max(np.abs(i_in))) > 10 * i_sat:
             raise UserError(f"{path}: column '{cmap['i_in_A']}' reaches {np.max(np.abs(i_in)):.4g}, implausible for "

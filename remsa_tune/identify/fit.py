@@ -92,6 +92,9 @@ def _check_free(free, bounds):
             raise UserError(f"--bound {n}: unknown parameter")
         if not lo < hi:
             raise UserError(f"--bound {n}={lo}:{hi}: need lower < upper")
+        if lo < 0 or (lo == 0 and info[n]["check"] == "positive"):
+            raise UserError(f"--bound {n}={lo}:{hi}: {n} must stay {'> 0' if info[n]['check'] == 'positive' else '>= 0'} "
+                            f"{info[n]['unit']}")
 
 
 @lru_cache(maxsize=None)

@@ -78,8 +78,12 @@ class RigLoop:
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
         self.noise = road.white_noise(self.n, scenario.seed) * scale
         self.log_path = claim(log_path, force)
-        self.table_path = claim(table_path or self.log_path.with_suffix(".csv"), force)
+        default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv"
+                                                                      else ".csv"))
+        self.table_path = claim(table_path or default_table, force)
         self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
+        if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
+            raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
         self.codec = codecs()
         self.rec = np.full((self.n + int(self.wd.ramp_s / self.Ts) + 8, len(COLUMNS)), np.nan)
         self.row = 0
@@ -135,7 +139,7 @@ class RigLoop:
         try:
             self._status("running", "none", logger)
             self._remsa(self.sc.c_em_N_s_m, True, logger)
-            last_counter, stale, bad_ck, over_i = None, 0, 0, 0
+            last_counter, stale, bad_ck, over_i, last_d = None, 0, 0, 0, None
             p_a = p_b = self.params.twin.precharge_bar * 1e5 if self.params.twin else 18e5
             sensor_id = self.codec["SENSOR"].frame_id
             estop_id = self.codec["ESTOP"].frame_id
@@ -185,13 +189,15 @@ class RigLoop:
                     bad_ck += 1
                     if bad_ck >= self.wd.checksum_failures:
                         raise Fault("checksum", f"{bad_ck} consecutive sensor checksum failures at tick {k}")
-                    self._drive(last_i, logger)  # hold the last command for this tick
-                    k += 1
-                    continue
-                bad_ck = 0
-                d = sens.decode(msg.data)
+                    if last_d is None:
+                        raise Fault("checksum", f"the first sensor frame fails its checksum (tick {k})")
+                    d = last_d  # the model keeps time: step it on the last good reading
+                else:
+                    bad_ck = 0
+                    d = sens.decode(msg.data)
+                    last_d = d
                 ctr = d["SNS_Counter"]
-                stale = stale + 1 if ctr == last_counter else 0
+                stale = stale + 1 if (ctr == last_counter and not bad_ck) else 0
                 last_counter = ctr
                 if stale >= self.wd.stale_ticks:
                     raise Fault("stale_counter", f"sensor counter frozen at {ctr} for {stale + 1} frames at tick {k}")
@@ -235,12 +241,18 @@ class RigLoop:
         except Exception as exc:  # noqa: BLE001 - any error must still end in a safe state
             reason, detail, code = "error", f"{type(exc).__name__}: {exc}", 4
         finally:
-            safe_detail = self._safe_stop(last_i, reason, logger)
-            logger.stop()
-            elapsed = time.perf_counter() - t_start
-            summary = self._summary(reason, detail, k, elapsed)
-            summary["safe_stop"] = safe_detail
-            files = self._write_tables(summary)
+            try:
+                safe_detail = self._safe_stop(last_i, reason, logger)
+            finally:
+                try:
+                    logger.stop()
+                finally:
+                    elapsed = time.perf_counter() - t_start
+                    summary = self._summary(reason, detail, k, elapsed)
+                    summary["safe_stop"] = safe_detail if "safe_detail" in locals() else {"ok": False}
+                    files = self._write_tables(summary)
+        if not summary["safe_stop"].get("ok"):
+            code = code or 5  # the safe stop itself failed: never report success
         return RunResult(reason, code, k, summary, files)
 
     def _safe_stop(self, last_i: float, reason: str, logger) -> dict:
@@ -258,7 +270,13 @@ class RigLoop:
             self._remsa(0.0, False, logger)
             ok = reason == "completed"
             self._status("safe" if ok else "fault", "none" if ok else (reason if reason in FAULTS else "error"), logger)
-        except Exception as exc:  # noqa: BLE001
+        except BaseException as exc:  # noqa: BLE001 - even a second Ctrl-C: try zero current, REmSA off
+            for name, vals in (("DRIVE_CMD", {"DRV_Current": 0.0, "DRV_Counter": 0}),
+                               ("REMSA_CMD", {"REM_Damping": 0.0, "REM_Enable": 0, "REM_Counter": 0})):
+                try:
+                    self._send(name, vals, logger)
+                except BaseException:  # noqa: BLE001
+                    pass
             return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "ramp": sent}
         return {"ok": True, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0}
 
