@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from .models import control
-from .models.hil import hil_model
+from .models.hil import design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
 from .params import Params
 
 
@@ -54,11 +54,6 @@ def linear_params(params: Params) -> Params:
     (poles, FRFs, G_p) is taken without it. Simulations keep it.
     """
     return params.replace(F_c=0.0) if params.bench.F_c else params
-
-
-def design_coeffs(params: Params, mode: str) -> np.ndarray:
-    """The controller coefficients that ``params`` (as the model) design for a mode."""
-    return np.array(hil_model(mode).design(params.vector())).ravel()
 
 
 @dataclass(frozen=True)

@@ -160,8 +160,3 @@ def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | No
         return params, params
     return tuning.plant(params), tuning.model_params(params, c_em)
 
-
-def design_vector(model: Params, mode: str) -> np.ndarray:
-    from .models.hil import hil_model
-
-    return np.array(hil_model(mode).design(model.vector())).ravel()

@@ -26,7 +26,7 @@ import pandas as pd
 from .errors import UserError
 from .models import bench, control
 from .models.control import DEG_PER_RAD
-from .models.hil import bench_measurements, bench_step, hil_model
+from .models.hil import bench_measurements, bench_step, design_coeffs
 from .models.symbols import ParamView, theta_symbol
 from .params import Params, TwinParams
 from .sim.compiled import compiled_loop
@@ -141,7 +141,7 @@ def record_sweep(truth: Params, seed: int = 0, duration_s: float = 30.0, chirp: 
     ref = chirp_reference_deg(t, amplitude_deg, f0_hz, f1_hz, chirp) / DEG_PER_RAD
     noise = np.random.default_rng(seed).standard_normal((n, 4))
     theta = np.array(eff.vector())
-    coeffs = np.array(hil_model("none").design(theta)).ravel()
+    coeffs = design_coeffs(theta, "none")
     loop = compiled_loop(sweep_step())
     x0 = np.zeros(sweep_step().size1_in(0))
     _, Y, done = loop.run(x0, np.column_stack([ref, noise]), [c_em], theta, coeffs, twin_vector(eff))

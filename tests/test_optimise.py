@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.errors import UserError
 from remsa_tune.models.road import road_coefficients

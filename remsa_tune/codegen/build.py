@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
-from ..models.hil import hil_model
+from ..models.hil import design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params
 from ..sim.compiled import emit_c
@@ -127,7 +127,7 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     m = hil_model(mode)
     plant, model = tuning.plant(params), tuning.model_params(params, c_em)
     theta = np.array(plant.vector())
-    coeffs = np.array(m.design(model.vector())).ravel()
+    coeffs = design_coeffs(model, mode)
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
     fn = rt_tick(mode)
     name = fn.name()

@@ -37,7 +37,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
-from ..models.hil import hil_model
+from ..models.hil import design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params, param_info
 from ..sim.compiled import compiled_loop
@@ -167,7 +167,7 @@ class _Problem:
         """(y [n, 2], dy [n, 2, nz_local]) for recording k; dy w.r.t. unscaled (p, x0_k)."""
         sw = self.sweeps[k]
         th = self.theta(z)
-        co = np.array(hil_model("none").design(th)).ravel()
+        co = design_coeffs(th, "none")
         x0 = z[self.np + k * self.nx: self.np + (k + 1) * self.nx] * self.xscale
         nzl = self.np + self.nx
         S0 = np.zeros((self.nx, nzl))

@@ -6,10 +6,9 @@ import casadi as ca
 import numpy as np
 from scipy import signal
 
-from .. import analysis
 from ..models import control
 from ..models.symbols import ParamView
-from ..models.hil import hil_model
+from ..models.hil import design_coeffs, hil_model
 from ..params import Params
 from ..sim.compiled import compiled_loop
 from .data import Sweep
@@ -44,17 +43,11 @@ def gp_frf(params: Params, freqs_hz) -> np.ndarray:
     return np.polyval([float(c) for c in num], s) / np.polyval([float(c) for c in den], s)
 
 
-def model_frfs(params: Params, freqs_hz, c_em: float = 0.0) -> dict:
-    """Linear model FRFs (Coulomb friction left out, see ``analysis.linear_params``)."""
-    return {"theta_over_ref": analysis.bench_frf(params, "none", c_em, freqs_hz),
-            "theta_over_current": gp_frf(params, freqs_hz)}
-
-
 def simulated_sweep(params: Params, sw: Sweep, c_em: float = 0.0) -> Sweep:
     """The model's noise-free closed-loop response to the recorded reference (friction included)."""
     m = hil_model("none")
     theta = np.array(params.vector())
-    co = np.array(m.design(theta)).ravel()
+    co = design_coeffs(theta, "none")
     _, Y, _ = compiled_loop(m.bench_loop_step).run(np.zeros(m.bench_loop_step.size1_in(0)), sw.theta_ref_rad,
                                                   [c_em], theta, co)
     return Sweep(f"{sw.path} (model)", sw.time_s, sw.theta_ref_rad, Y[:, 2], Y[:, 4])

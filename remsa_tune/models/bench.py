@@ -39,7 +39,7 @@ def bench_rhs(x, i_in, c_em, p, friction: bool = True):
     The Coulomb seal friction F_c (smoothed by tanh over v_c) is not in the paper; it is 0 in
     the nominal file and ``friction=False`` removes it for linear design.
     """
-    x_p, w_m, p_h, v_p = x[0], x[1], x[2], x[3]
+    w_m, p_h, v_p = x[1], x[2], x[3]
     T_in = p.K_in * i_in
     m_eq, c_load = remsa_force_on_piston_coeffs(c_em, p)
     dw = (-(p.c_theta + p.D_p**2 * p.c_h) * w_m - p.D_p * p_h + p.D_p * p.A_p * p.c_h * v_p + T_in) / p.J_theta

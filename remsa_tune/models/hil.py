@@ -22,6 +22,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import casadi as ca
+import numpy as np
 
 from . import bench, control, quarter_car, road
 from .lti import rk4
@@ -128,3 +129,9 @@ class HilModel:
 def hil_model(mode: str = "mf") -> HilModel:
     """Cached :class:`HilModel` per compensation mode (building costs ~20 ms)."""
     return HilModel(mode)
+
+
+def design_coeffs(params, mode: str) -> np.ndarray:
+    """The controller coefficients that ``params`` (the design model: Params or its vector) give."""
+    vec = params.vector() if hasattr(params, "vector") else params
+    return np.array(hil_model(mode).design(vec)).ravel()

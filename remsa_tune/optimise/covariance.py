@@ -21,7 +21,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ..models.hil import HIL_OUTPUTS, hil_model
+from ..models.hil import HIL_OUTPUTS, design_coeffs, hil_model
 from ..params import Params
 
 Y_ROWS = [HIL_OUTPUTS.index(n) for n in ("theta_ref_rad", "theta_l_rad", "i_cmd_A", "p_h_Pa")]
@@ -125,7 +125,7 @@ def expected_performance(plant: Params, model: Params, mode: str, c_em: float, r
     ``sensor_noise``: standard deviations of the lever-angle [rad] and force [N] readings."""
     from ..analysis import linear_params
 
-    co = np.array(hil_model(mode).design(model.vector())).ravel()
+    co = design_coeffs(model, mode)
     A, B, C, D = (np.array(M) for M in linearised_hil(mode)([c_em, road_gain, omega0], linear_params(plant).vector(), co))
     if max(abs(np.linalg.eigvals(A))) >= 1:
         return {"fit_ratio_pct": float("nan"), "rms_current_A": float("inf"), "stable": False}

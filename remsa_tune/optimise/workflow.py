@@ -125,7 +125,7 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
             p = tables.get("paper on truth", {}).get(c, {})
             lines.append(f"| {c / 1000:g} | {p.get('fit_ratio_pct_mean', float('nan')):.1f} | {v['rms_current_A_mean']:.2f} | "
                          f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
-    lines += ["", "## The tuning", "", f"- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
+    lines += ["", "## The tuning", "", "- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
               "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
               f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
               "", "Figures: " + ", ".join(f"`{Path(p).name}`" for p in files.values())]

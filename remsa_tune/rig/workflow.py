@@ -6,13 +6,11 @@ import json
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from ..codegen.binding import RtStep
 from ..errors import UserError
 from ..codegen.build import default_limits, generate
 from ..models import road
-from ..models.hil import hil_model
+from ..models.hil import design_coeffs
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning
@@ -37,7 +35,7 @@ def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: 
         raise UserError(f"{folder}: a build for compensation {man.get('compensation')}, the tuning is "
                         f"{tuning.compensation}; regenerate it (remsa-tune codegen) or use another --build")
     plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
-    coeffs = np.array(hil_model(tuning.compensation).design(model.vector())).ravel()
+    coeffs = design_coeffs(model, tuning.compensation)
     rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
     rt.load(None, None, default_limits(params) if limits is None else limits)
     return rt

@@ -12,7 +12,7 @@ from .. import analysis, metrics
 from ..errors import UserError
 from ..models import road
 from ..models.control import DEG_PER_RAD, structure
-from ..models.hil import HIL_OUTPUTS, hil_model
+from ..models.hil import HIL_OUTPUTS, design_coeffs, hil_model
 from ..params import Params
 from .compiled import compiled_loop
 
@@ -102,7 +102,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     model = hil_model(sc.compensation)
     loop = compiled_loop(model.hil_step_u)
     theta = np.array(params.vector())
-    coeffs = np.array(model.design(design_model.vector())).ravel()
+    coeffs = design_coeffs(design_model, sc.compensation)
     b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
                                               params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
