@@ -65,7 +65,7 @@ class RigLoop:
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
-                 peer=None):
+                 peer=None, gd_model: Params | None = None):
         from ..reports.output import claim
 
         self.bus, self.rt, self.params, self.sc = bus, rt, params, scenario
@@ -92,6 +92,7 @@ class RigLoop:
         self._drive_counter = 0
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
         self.peer_ns = 0  # time spent in the peer: the plant's, not the loop's work
+        self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, values: dict, logger) -> None:
@@ -285,8 +286,13 @@ class RigLoop:
         out = {"reason": reason, "detail": detail, "ticks": ticks, "duration_s": ticks * self.Ts, "elapsed_s": elapsed,
                "clock": self.clock, "scenario": asdict(self.sc)}
         if self.row > 10:
+            gd_ref = r[:, 3]
+            if self.sc.compensation == "inverse" and self.gd_model is not None:  # theta_d is pre-distorted there
+                from ..sim.simulate import gd_filtered_reference
+
+                gd_ref = np.degrees(gd_filtered_reference(self.gd_model, np.radians(r[:, 2])))
             out.update(fit_ratio_pct=metrics.fit_ratio_pct(r[:, 2], r[:, 4]),
-                       fit_ratio_gd_pct=metrics.fit_ratio_pct(r[:, 3], r[:, 4]),
+                       fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, 4]),
                        rms_current_A=metrics.rms(r[:, 9]), peak_current_A=float(np.max(np.abs(r[:, 9]))))
             w = r[:, 11]
             out["timing"] = {"work_us_median": float(np.median(w)), "work_us_p99": float(np.percentile(w, 99)),

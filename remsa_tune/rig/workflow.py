@@ -70,7 +70,8 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
             node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock="lockstep", faults=twin_faults)
         loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
-                       peer=node.service if node is not None else None)
+                       peer=node.service if node is not None else None,
+                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m))
         return loop.run()
     finally:
         if node is not None:
