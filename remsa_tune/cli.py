@@ -37,12 +37,14 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="remsa-tune", description=__doc__.splitlines()[0] + "\n"
-                                 "HiL testing of rotary electromagnetic shock absorbers (Tornabene et al. 2024).")
+    ap = argparse.ArgumentParser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
+                                 "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
+                                 "2024): model, identify, tune, generate code, run the rig loop over CAN.")
     ap.add_argument("--version", action="version", version=f"remsa-tune {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    p = sub.add_parser("demo", help="end-to-end demo on built-in defaults: analysis, simulation, plots")
+    p = sub.add_parser("demo", help="the whole chain on built-in defaults: analysis, simulation, sweep, identify, "
+                       "robust tuning, codegen, rig loop on the twin")
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-demo/<time>/)")
     _param_args(p)
 
