@@ -70,10 +70,13 @@ def main() -> None:
     identify(start, [sw], FitOptions(progress=False))  # warm-up: builds and compiles once
     rows = []
     times, res = [], None
-    for _ in range(args.repeats):
+    for _ in range(args.repeats):  # the fit alone, as scipy does it (no covariance)
         t0 = time.perf_counter()
-        res = identify(start, [sw], FitOptions(progress=False))
+        res = identify(start, [sw], FitOptions(progress=False, noise_replicates=0))
         times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    identify(start, [sw], FitOptions(progress=False))
+    print(f"with the closed-loop noise covariance (40 replicates): {time.perf_counter() - t0:.2f} s in all")
     rows.append(("remsa-tune LM, exact sensitivities", statistics.median(times),
                  np.array([res.values[n] for n in DEFAULT_FREE]), res.iterations))
 

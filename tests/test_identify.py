@@ -274,9 +274,9 @@ def test_gzip_round_trip(tmp_path, good_df):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured target miss: over seeds 100-109 the c_h interval covers the truth in "
-                   "8 of 10 (k_h 10, c_p 10, F_c 9): the k_h and c_h intervals are ~30 % too narrow (z-score spread "
-                   "1.3 over 16 other seeds); see the README")
+@pytest.mark.xfail(strict=True, reason="measured target miss: over seeds 100-109 the c_h and F_c intervals cover the "
+                   "truth in 8 of 10 (k_h 10, c_p 9); over 16 other seeds the closed-loop noise covariance is "
+                   "calibrated (z spreads 1.02/0.97/1.07/0.94, 1 miss in 64); see the README")
 def test_interval_coverage_over_ten_seeds(tmp_path, truth, eff):
     """Each 95 % interval covers its truth in at least 9 of 10 noise seeds."""
     hits = {n: 0 for n in DEFAULT_FREE}

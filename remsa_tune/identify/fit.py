@@ -62,6 +62,7 @@ class FitOptions:
     hac_block_s: float = 0.25
     progress: bool = True
     c_em: float = 0.0
+    noise_replicates: int = 40  # closed-loop noise covariance (0: the sandwich alone)
 
 
 @dataclass
@@ -295,6 +296,8 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         Smat += G.T @ G
         offset += n_ch * sw.n
     cov = Hinv @ Smat @ Hinv
+    if opts.noise_replicates > 0 and prob.np:
+        cov = _closed_loop_noise_covariance(prob, z, J, Hinv, sims, opts)
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
     values = dict(zip(prob.free, pvals.tolist()))
@@ -307,6 +310,40 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
            "i_in_A": [float(np.std(sims[k][:, 1] - s.i_in_A)) for k, s in enumerate(sweeps)]}
     return FitResult(fitted, prob.free, values, ci, dict(zip(prob.free, pstd.tolist())), fits, it1 + it2,
                      time.perf_counter() - t0, _whiteness(res_th), x0, rms, history)
+
+
+def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOptions) -> np.ndarray:
+    """Covariance of the estimate under the recording's own noise path, by Monte Carlo.
+
+    On a closed-loop record the angle sensor's noise also drives the PID, so the residual holds
+    the loop's response to it, with the loop's slow modes (tens of seconds): no block or kernel
+    estimator sees that within one 30 s record. Here the fitted model is re-run with K white
+    angle-noise sequences (the level read off the residual's sample-to-sample differences) fed
+    to its PID; each replicate's residual r_k = (theta_noisy - theta_fit) + noise, and likewise
+    for the current, maps to an estimate shift -H^-1 J' r_k (the Gauss-Newton step), whose
+    second moment is the covariance.
+    """
+    fn = hil_model("none").bench_loop_step_noisy
+    loop = compiled_loop(fn)
+    th = prob.theta(z)
+    co = design_coeffs(th, "none")
+    rng = np.random.default_rng(20241213)
+    levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, 0])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
+    deltas = []
+    for _ in range(opts.noise_replicates):
+        parts = []
+        for k, sw in enumerate(prob.sweeps):
+            x0 = z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale
+            n = rng.standard_normal(sw.n) * levels[k]
+            _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n]), [opts.c_em], th, co)
+            s_th, s_i = prob.sigma[k]
+            parts.append(((Y[:, 2] - sims[k][:, 0]) + n) / s_th)
+            if opts.use_current:
+                parts.append((Y[:, 4] - sims[k][:, 1]) / s_i)
+        r = np.concatenate(parts)
+        deltas.append(-Hinv @ (J.T @ r))
+    D = np.array(deltas)
+    return D.T @ D / len(D)
 
 
 def validate(params: Params, sweep: Sweep, c_em: float = 0.0) -> float:
