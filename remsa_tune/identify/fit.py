@@ -19,10 +19,13 @@ shooting over the whole record has only the free parameters and 6 initial states
 at the cost of one compiled pass of 120,000 steps per iteration. The recorded current enters
 as a second output, which carries the open-loop plant information.
 
-Confidence intervals: sandwich covariance H^-1 S H^-1 with H = J'J and S the sum over blocks
-(0.25 s) of the block-summed scores, which stays valid when the residuals are coloured (they
-are: sensor noise circulates through the PID). A whiteness check of the angle residual is
-reported alongside.
+Confidence intervals: from the Jacobian, through the closed-loop noise covariance
+(``_closed_loop_noise_covariance``): the angle sensor's noise also drives the PID, so the
+residual carries the loop's response to it with the loop's slow modes, which block or kernel
+estimators cannot see within one record. The fitted model is re-run with white angle noise at the
+residual's level fed to its own PID, and each replicate's residual is mapped through the
+Gauss-Newton step. (``noise_replicates=0`` falls back to the sandwich H^-1 S H^-1 with 0.25 s
+block-summed scores.) A whiteness check of the angle residual is reported alongside.
 """
 
 from __future__ import annotations
