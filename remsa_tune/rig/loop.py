@@ -85,6 +85,7 @@ class RigLoop:
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
         self.codec = codecs()
+        self._sensor_id, self._estop_id = self.codec["SENSOR"].frame_id, self.codec["ESTOP"].frame_id
         self.rec = np.full((self.n + int(self.wd.ramp_s / self.Ts) + 8, len(COLUMNS)), np.nan)
         self.row = 0
         self.interrupt_after_ticks = interrupt_after_ticks
@@ -105,6 +106,36 @@ class RigLoop:
             t = time.perf_counter_ns()
             self.peer()
             self.peer_ns += time.perf_counter_ns() - t
+
+    def _take(self, m: can.Message, k: int, logger) -> bool:
+        """Log a received frame; stop on ESTOP; True when it is a sensor frame."""
+        logger.on_message_received(m)
+        if m.arbitration_id == self._estop_id:
+            raise Fault("estop", f"emergency-stop frame received at tick {k}")
+        return m.arbitration_id == self._sensor_id
+
+    def _next_sensor_frame(self, k: int, timeout: float, logger) -> can.Message | None:
+        """This tick's sensor frame (lockstep: the next one; wall clock: the newest one waiting)."""
+        deadline = time.perf_counter() + timeout
+        while True:
+            wait = max(0.0, deadline - time.perf_counter())
+            if k == 0 and self.clock == "lockstep":
+                wait = min(wait, 0.2)
+            m = self.bus.recv(timeout=wait)
+            if m is None and k == 0 and self.clock == "lockstep" and time.perf_counter() < deadline:
+                self._remsa(self.sc.c_em_N_s_m, True, logger)  # the twin may have joined late
+                continue
+            if m is None:
+                return None
+            if not self._take(m, k, logger):
+                continue
+            if self.clock == "wall":
+                m2 = self.bus.recv(timeout=0)
+                while m2 is not None:
+                    if self._take(m2, k, logger):
+                        m = m2
+                    m2 = self.bus.recv(timeout=0)
+            return m
 
     def _drive(self, current: float, logger) -> None:
         self._drive_counter = (self._drive_counter + 1) % 4
@@ -142,8 +173,6 @@ class RigLoop:
             self._remsa(self.sc.c_em_N_s_m, True, logger)
             last_counter, stale, bad_ck, over_i, last_d = None, 0, 0, 0, None
             p_a = p_b = self.params.twin.precharge_bar * 1e5 if self.params.twin else 18e5
-            sensor_id = self.codec["SENSOR"].frame_id
-            estop_id = self.codec["ESTOP"].frame_id
             sens = self.codec["SENSOR"]
             timeout = self.wd.lockstep_timeout_s if self.clock == "lockstep" else self.wd.sensor_timeout_s
             next_tick = time.perf_counter()
@@ -151,36 +180,7 @@ class RigLoop:
             while k < self.n:
                 if self.interrupt_after_ticks is not None and k >= self.interrupt_after_ticks:
                     raise KeyboardInterrupt
-                # wait for this tick's sensor frame
-                deadline = time.perf_counter() + timeout
-                msg = None
-                while True:
-                    wait = max(0.0, deadline - time.perf_counter())
-                    if k == 0 and self.clock == "lockstep":
-                        wait = min(wait, 0.2)
-                    m = self.bus.recv(timeout=wait)
-                    if m is None and k == 0 and self.clock == "lockstep" and time.perf_counter() < deadline:
-                        self._remsa(self.sc.c_em_N_s_m, True, logger)  # the twin may have joined late
-                        continue
-                    if m is None:
-                        break
-                    logger.on_message_received(m)
-                    if m.arbitration_id == estop_id:
-                        raise Fault("estop", f"emergency-stop frame received at tick {k}")
-                    if m.arbitration_id == sensor_id:
-                        msg = m
-                        if self.clock == "lockstep":
-                            break
-                        # wall clock: take the newest frame available now
-                        m2 = self.bus.recv(timeout=0)
-                        while m2 is not None:
-                            logger.on_message_received(m2)
-                            if m2.arbitration_id == estop_id:
-                                raise Fault("estop", f"emergency-stop frame received at tick {k}")
-                            if m2.arbitration_id == sensor_id:
-                                msg = m2
-                            m2 = self.bus.recv(timeout=0)
-                        break
+                msg = self._next_sensor_frame(k, timeout, logger)
                 if msg is None:
                     raise Fault("sensor_timeout", f"no sensor frame for {timeout * 1e3:.0f} ms at tick {k}")
                 t0 = time.perf_counter_ns()
