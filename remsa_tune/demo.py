@@ -95,8 +95,8 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     from .twin import effective_params
 
     ident = load_params(rep["files"]["identified"])
-    tw = truth.twin  # the twin's sensors: the tuning must live with their noise (quantisation included)
-    noise = (math.hypot(tw.angle_noise_deg, tw.angle_lsb_deg / math.sqrt(12)), math.hypot(tw.force_noise_N, 1 / math.sqrt(12)))
+    sn = truth.sensors  # the twin's sensors: the tuning must live with their noise (quantisation included)
+    noise = (sn.angle_std_deg, sn.force_std_N)
     rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False, sensor_noise=noise), seeds=3,
                      truth=effective_params(truth), report_dir=out / "tuning_report")
     print(f"      {'c_em [kN·s/m]':>13}  {'paper tuning':>22}  {'optimised tuning':>22}  {'optimised, true plant':>22}")

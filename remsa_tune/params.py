@@ -46,6 +46,8 @@ class BenchParams:
     c_p: float = _p("N*s/m", "piston viscous damping (eq 3)", NONNEG)
     F_c: float = _p("N", "Coulomb seal friction on the piston (not in the paper; 0 = off)", NONNEG)
     v_c: float = _p("m/s", "speed below which the Coulomb friction is smoothed (tanh)")
+    tau_drive: float = field(default=0.0, metadata={"unit": "s", "check": NONNEG, "doc":
+                             "drive current-loop lag, first order (not in the paper; 0 = none; optional key)"})
 
 
 @dataclass(frozen=True)
@@ -120,13 +122,39 @@ class TwinParams:
     ref_temp_C: float = _t(40.0, "degC", "temperature at which [bench] k_h and c_h hold", "any")
     k_h_per_K: float = _t(0.008, "1/K", "relative change of k_h per kelvin", "any")
     c_h_per_K: float = _t(0.03, "1/K", "viscosity exponent of c_h per kelvin", "any")
+    precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Sensors of the rig: noise (std) and quantisation step of what the real-time side reads.
+
+    Optional [sensors] table; its defaults are a typical rig's. The twin draws its sensor noise
+    from it, and simulate, optimise, capability and run's predictions assume it by default.
+    """
+
     angle_noise_deg: float = _t(0.002, "deg", "lever-angle sensor noise (std)")
     angle_lsb_deg: float = _t(0.0005, "deg", "lever-angle quantisation step (0 = none)")
     force_noise_N: float = _t(2.0, "N", "load-cell noise (std)")
     force_lsb_N: float = _t(0.5, "N", "load-cell quantisation step (0 = none)")
     pressure_noise_bar: float = _t(0.05, "bar", "line-pressure sensor noise (std)")
     pressure_lsb_bar: float = _t(0.01, "bar", "line-pressure quantisation step (0 = none)")
-    precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
+
+    @property
+    def angle_std_deg(self) -> float:
+        """Effective white-noise std of the angle reading: noise and quantisation (lsb/sqrt 12)."""
+        return math.hypot(self.angle_noise_deg, self.angle_lsb_deg / math.sqrt(12))
+
+    @property
+    def force_std_N(self) -> float:
+        """Effective white-noise std of the load-cell reading: noise and quantisation."""
+        return math.hypot(self.force_noise_N, self.force_lsb_N / math.sqrt(12))
+
+    def scaled(self, factor: float) -> "SensorParams":
+        return SensorParams(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
+
+    def as_dict(self) -> dict[str, float]:
+        return {**dataclasses.asdict(self), "angle_std_deg": self.angle_std_deg, "force_std_N": self.force_std_N}
 
 
 GROUPS: dict[str, type] = {
@@ -140,10 +168,18 @@ GROUPS: dict[str, type] = {
 
 
 OPTIONAL_GROUPS: dict[str, type] = {"twin": TwinParams}
+#: tables that may be left out of a file and then take their defaults (always present in Params)
+DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams}
+#: keys that moved to another table: a file that still has them is told where they are now
+MOVED = {f"twin.{f.name}": "sensors" for f in dataclasses.fields(SensorParams)}
 
 
 def _fields(group: str):
-    return dataclasses.fields(GROUPS.get(group) or OPTIONAL_GROUPS[group])
+    return dataclasses.fields(GROUPS.get(group) or OPTIONAL_GROUPS.get(group) or DEFAULTED_GROUPS[group])
+
+
+def _required(f) -> bool:
+    return f.default is dataclasses.MISSING
 
 
 @dataclass(frozen=True)
@@ -157,6 +193,7 @@ class Params:
     compensation: CompensationParams
     road: RoadParams
     twin: TwinParams | None = None
+    sensors: SensorParams = field(default_factory=SensorParams)
     meta: Mapping[str, str] = field(default_factory=dict)
     source: str = "<built-in>"
 
@@ -227,20 +264,23 @@ def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[d
                 raise UserError(f"{where}: [meta] must be a table")
             meta = {str(k): str(v) for k, v in val.items()}
             continue
-        if key not in GROUPS and key not in OPTIONAL_GROUPS:
-            raise UserError(f"{where}: unknown key '{key}' (known tables: {', '.join([*GROUPS, *OPTIONAL_GROUPS])}, meta)")
+        if key not in GROUPS and key not in OPTIONAL_GROUPS and key not in DEFAULTED_GROUPS:
+            raise UserError(f"{where}: unknown key '{key}' (known tables: "
+                            f"{', '.join([*GROUPS, *OPTIONAL_GROUPS, *DEFAULTED_GROUPS])}, meta)")
         if not isinstance(val, dict):
             raise UserError(f"{where}: '{key}' must be a table [{key}]")
         known = [f.name for f in _fields(key)]
         tables[key] = {}
         for name, v in val.items():
             if name not in known:
-                raise UserError(f"{where}: unknown key '{key}.{name}'")
+                moved = MOVED.get(f"{key}.{name}")
+                hint = f" (it is now in the [{moved}] table)" if moved else ""
+                raise UserError(f"{where}: unknown key '{key}.{name}'{hint}")
             tables[key][name] = _check_value(key, name, v, where)
     if not partial:
         for g, cls in GROUPS.items():
             for f in dataclasses.fields(cls):
-                if f.name not in tables.get(g, {}):
+                if f.name not in tables.get(g, {}) and _required(f):
                     raise UserError(f"{where}: missing key '{g}.{f.name}' ({f.metadata['unit']}, {f.metadata['doc']})")
     return tables, meta
 
@@ -248,7 +288,8 @@ def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[d
 def _build(tables: Mapping[str, Mapping[str, float]], meta: Mapping[str, str], source: str) -> Params:
     groups = {g: cls(**tables[g]) for g, cls in GROUPS.items()}
     opt = {g: cls(**tables[g]) for g, cls in OPTIONAL_GROUPS.items() if tables.get(g) is not None}
-    return Params(**groups, **opt, meta=dict(meta), source=source)
+    dflt = {g: cls(**tables.get(g, {})) for g, cls in DEFAULTED_GROUPS.items()}
+    return Params(**groups, **opt, **dflt, meta=dict(meta), source=source)
 
 
 def load_params(path: str | Path) -> Params:
@@ -270,7 +311,7 @@ def nominal() -> Params:
 def _lookup(name: str, where: str) -> tuple[str, str]:
     if "." in name:
         g, n = name.split(".", 1)
-        if (g in GROUPS or g in OPTIONAL_GROUPS) and n in [f.name for f in _fields(g)]:
+        if (g in GROUPS or g in OPTIONAL_GROUPS or g in DEFAULTED_GROUPS) and n in [f.name for f in _fields(g)]:
             return g, n
         raise UserError(f"{where}: unknown parameter '{name}'")
     hits = [(g, f.name) for g, cls in GROUPS.items() for f in dataclasses.fields(cls) if f.name == name]
@@ -281,7 +322,7 @@ def _lookup(name: str, where: str) -> tuple[str, str]:
 
 def apply_overrides(params: Params, values: Mapping[str, Any], where: str) -> Params:
     """Return params with ``values`` (bare or dotted names) replaced, each one validated."""
-    tables = {g: dataclasses.asdict(getattr(params, g)) for g in GROUPS}
+    tables = {g: dataclasses.asdict(getattr(params, g)) for g in (*GROUPS, *DEFAULTED_GROUPS)}
     for g in OPTIONAL_GROUPS:
         if getattr(params, g) is not None:
             tables[g] = dataclasses.asdict(getattr(params, g))
@@ -340,7 +381,7 @@ def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
         lines += ["", "[meta]"]
         for k, v in m.items():
             lines.append(f"{_toml_str(str(k))} = {_toml_str(str(v))}")
-    for g, cls in {**GROUPS, **OPTIONAL_GROUPS}.items():
+    for g, cls in {**GROUPS, **DEFAULTED_GROUPS, **OPTIONAL_GROUPS}.items():
         grp = getattr(params, g)
         if grp is None:
             continue

@@ -4,7 +4,9 @@ On top of eqs (1)-(3), (10), (11), (13) (``models.bench``) the twin has
 
 * Coulomb seal friction F_c on the piston, smoothed by tanh near zero speed (in ``bench_rhs``);
 * oil temperature moving k_h and c_h (``[twin]`` table, see :class:`params.TwinParams`);
-* sensor noise and quantisation on lever angle, load-cell force and both line pressures;
+* sensor noise and quantisation on lever angle, load-cell force and both line pressures
+  (the ``[sensors]`` table, :class:`params.SensorParams`);
+* the drive's current-loop lag (``bench.tau_drive``, ``models.drive``; in the one bench step);
 * the drive's +-i_sat saturation (eq 13);
 * a finer integration (RK4 with substeps) than the 1-step model the tools fit.
 
@@ -55,9 +57,9 @@ def effective_params(params: Params) -> Params:
 
 
 def twin_vector(params: Params) -> np.ndarray:
-    tw = twin_settings(params)
-    return np.array([tw.angle_noise_deg / DEG_PER_RAD, tw.angle_lsb_deg / DEG_PER_RAD, tw.force_noise_N,
-                     tw.force_lsb_N, tw.pressure_noise_bar * BAR, tw.pressure_lsb_bar * BAR, tw.precharge_bar * BAR])
+    tw, sn = twin_settings(params), params.sensors
+    return np.array([sn.angle_noise_deg / DEG_PER_RAD, sn.angle_lsb_deg / DEG_PER_RAD, sn.force_noise_N,
+                     sn.force_lsb_N, sn.pressure_noise_bar * BAR, sn.pressure_lsb_bar * BAR, tw.precharge_bar * BAR])
 
 
 def _quantise(x, lsb):

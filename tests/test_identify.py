@@ -180,7 +180,7 @@ def test_twin_is_seeded_and_noisy(truth):
     c = twin.record_sweep(truth, seed=2, duration_s=5)
     assert a.equals(b)
     assert not np.allclose(a["theta_deg"], c["theta_deg"])
-    lsb = truth.twin.angle_lsb_deg
+    lsb = truth.sensors.angle_lsb_deg
     assert np.allclose(np.round(a["theta_deg"] / lsb) * lsb, a["theta_deg"], atol=1e-9)
     assert a["p_a_bar"].mean() == pytest.approx(truth.twin.precharge_bar, abs=0.05)
 

@@ -140,7 +140,7 @@ def test_gp_equals_state_space_frequency_response(gp, pv, w):
     """G_p(jw) from Faddeev-LeVerrier equals C (jwI - A)^-1 B of bench.linearise."""
     A, B, C = (np.array(ca.evalf(M)) for M in bench.linearise(pv, 0.0))
     s = 1j * w
-    ss = (C @ np.linalg.solve(s * np.eye(bench.NX) - A, B)).item()
+    ss = (C @ np.linalg.solve(s * np.eye(bench.NX_MECH) - A, B)).item()
     tf = np.polyval(gp[0], s) / np.polyval(gp[1], s)
     assert abs(tf - ss) / abs(ss) < 1e-9
 

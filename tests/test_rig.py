@@ -87,8 +87,7 @@ def build(codegen_run) -> Path:
 @pytest.fixture(scope="module")
 def quiet_truth() -> Params:
     """The nominal plant as a twin without sensor noise or quantisation."""
-    return dataclasses.replace(P.nominal(), twin=P.TwinParams(
-        angle_noise_deg=0, angle_lsb_deg=0, force_noise_N=0, force_lsb_N=0, pressure_noise_bar=0, pressure_lsb_bar=0))
+    return dataclasses.replace(P.nominal(), twin=P.TwinParams(), sensors=P.SensorParams().scaled(0.0))
 
 
 def _scenario(c_em: float = 0.0, duration_s: float = 2.0, seed: int = 0) -> Scenario:

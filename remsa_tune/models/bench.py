@@ -1,16 +1,21 @@
 """Electro-hydrostatic test bench: paper eqs (1)-(3), (8)-(11), (13).
 
-State ``x_b = [x_p (m), omega_m (rad/s), p_h (Pa), v_p (m/s)]``: piston position, motor-pump
-speed, pressure across the hydraulic stiffness, piston speed. Input: the input-motor current
-``i_in`` [A] after the drive's saturation, and the REmSA damping ``c_em`` [N*s/m].
+State ``x_b = [x_p (m), omega_m (rad/s), p_h (Pa), v_p (m/s), i_m (A)]``: piston position,
+motor-pump speed, pressure across the hydraulic stiffness, piston speed (the mechanical states
+of eqs 1-3, 11) and the current the drive applies (its lag, ``models.drive``; with
+tau_drive = 0 it is the command). Input: the input-motor current ``i_in`` [A] after the drive's
+saturation, and the REmSA damping ``c_em`` [N*s/m].
 """
 
 from __future__ import annotations
 
 import casadi as ca
 
-STATES = ("x_p_m", "omega_m_rad_s", "p_h_Pa", "v_p_m_s")
+MECH_STATES = ("x_p_m", "omega_m_rad_s", "p_h_Pa", "v_p_m_s")
+STATES = (*MECH_STATES, "i_m_A")
+NX_MECH = len(MECH_STATES)  # eqs (1)-(3), (11)
 NX = len(STATES)
+IX = {n: i for i, n in enumerate(STATES)}
 
 
 def saturate_current(i_cmd, p):
@@ -72,12 +77,16 @@ def remsa_current(x, c_em, p):
 
 
 def linearise(p, c_em, friction: bool = False):
-    """Continuous linear model (A, B, C) of theta_l[rad]/i_in[A] at rest, from bench_rhs."""
-    x = ca.SX.sym("x", NX)
+    """Continuous linear model (A, B, C) of theta_l[rad]/i_in[A] at rest, from bench_rhs.
+
+    The mechanical states only (eqs 1-3, 11): the drive lag is left out of G_p (eq 15), so that
+    G_d/G_p stays strictly proper; the design sees the lag through the loop's delay margin.
+    """
+    x = ca.SX.sym("x", NX_MECH)
     u = ca.SX.sym("u")
     f = bench_rhs(x, u, c_em, p, friction=friction)
     y = lever_angle(x, p)
-    at_rest = (ca.vertcat(x, u), ca.DM.zeros(NX + 1))
+    at_rest = (ca.vertcat(x, u), ca.DM.zeros(NX_MECH + 1))
     A = ca.substitute(ca.jacobian(f, x), *at_rest)
     B = ca.substitute(ca.jacobian(f, u), *at_rest)
     C = ca.substitute(ca.jacobian(y, x), *at_rest)

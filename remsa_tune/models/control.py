@@ -56,7 +56,7 @@ def gp_tf(p, c_em=None):
     """
     A, B, C = bench.linearise(p, p.gp_cem if c_em is None else c_em, friction=False)
     num, den = ss2tf(A, B, C)
-    return trim(num, bench.NX - GP_RELATIVE_DEGREE), den
+    return trim(num, bench.NX_MECH - GP_RELATIVE_DEGREE), den
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from . import bench, control, quarter_car, road
+from .drive import drive_lag_step
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
 
@@ -35,8 +36,11 @@ SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
 
 
 def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
-    """Bench over one Ts with i_in held: RK4 of eqs (1)-(3), (11)."""
-    return rk4(lambda x: bench.bench_rhs(x, i_in, c_em, p), xb, p.Ts, n_sub)
+    """Bench over one Ts with the command i_in held: the drive lag (``models.drive``, exact) and
+    RK4 of eqs (1)-(3), (11) with the step's mean applied current held."""
+    i_m_next, i_mean = drive_lag_step(xb[bench.IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
+    xm = rk4(lambda x: bench.bench_rhs(x, i_mean, c_em, p), xb[:bench.NX_MECH], p.Ts, n_sub)
+    return ca.vertcat(xm, i_m_next)
 
 
 def bench_measurements(xb, c_em, p):
