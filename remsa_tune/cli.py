@@ -58,8 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
-    p.add_argument("--sensor-noise", type=float, nargs=2, default=[0.0, 0.0], metavar=("DEG", "N"),
-                   help="std of the lever-angle [deg] and force [N] readings of the real-time side (default 0 0)")
+    p.add_argument("--sensor-noise", type=float, nargs=2, default=None, metavar=("DEG", "N"),
+                   help="std of the lever-angle [deg] and force [N] readings of the real-time side (default: the "
+                   "parameter file's [sensors] table, noise and quantisation; 0 0 for ideal sensors)")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     _out_args(p)
     _param_args(p)
@@ -107,8 +108,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-variants", action="store_true", help="do not require robustness to oil-temperature drift "
                    "(k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)")
     p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
-    p.add_argument("--sensor-noise", type=float, nargs=2, default=[0.0, 0.0], metavar=("DEG", "N"),
-                   help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default 0 0)")
+    p.add_argument("--sensor-noise", type=float, nargs=2, default=None, metavar=("DEG", "N"),
+                   help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default: "
+                   "the parameter file's [sensors] table; 0 0 for ideal sensors)")
+    p.add_argument("--delay-margin-ms", type=float, default=1.0, metavar="MS",
+                   help="delay margin at the drive input every load must keep (default 1 ms)")
+    p.add_argument("--rms-max", type=float, default=12.0, metavar="A",
+                   help="absolute RMS current budget beside --rms-ratio (default 12 A)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the scenario map (default: a local "
                    "cluster; 'synchronous' runs in-process)")
     p.add_argument("--road-class", default="B", metavar="A-H")
@@ -273,7 +279,8 @@ def cmd_simulate(args) -> int:
     params = _params(args)
     sc = Scenario(c_em_N_s_m=args.cem, compensation=args.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
-                  seed=args.seed, sensor_noise_deg=args.sensor_noise[0], sensor_noise_N=args.sensor_noise[1]).validate()
+                  seed=args.seed, sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
+                  sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None).validate()
     tuning = _tuning(args.tuning)
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
@@ -397,11 +404,16 @@ def cmd_optimise(args) -> int:
         raise UserError(f"--seeds {args.seeds}: need at least 1")
     if not args.rms_ratio > 0:
         raise UserError(f"--rms-ratio {args.rms_ratio}: must be > 0")
+    if not 0 <= args.delay_margin_ms < 1e3:
+        raise UserError(f"--delay-margin-ms {args.delay_margin_ms}: must be between 0 and 1000 ms")
+    if not 0 < args.rms_max < 1e4:
+        raise UserError(f"--rms-max {args.rms_max}: must be a positive current in A")
     opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
                          min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
                          road_convention=args.road_convention, progress=not args.quiet,
                          variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants,
-                         sensor_noise=tuple(args.sensor_noise))
+                         sensor_noise=tuple(args.sensor_noise) if args.sensor_noise else None,
+                         delay_margin_min_s=args.delay_margin_ms * 1e-3, rms_max_A=args.rms_max)
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params
@@ -468,6 +480,18 @@ def cmd_capability(args) -> int:
     return 0
 
 
+def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
+    """The deployment gate (remsa_tune.gate) before code generation or arming; --force overrides it."""
+    from . import gate
+
+    rep = gate.check(tuning, params, loads, road=road)
+    if not rep.ok and not force:
+        gate.require(rep)
+    if not rep.ok:
+        print(f"remsa-tune: warning: deployment gate overridden by --force: {rep.failures[0].line()}", file=sys.stderr)
+    return {**rep.as_dict(), "forced": not rep.ok}
+
+
 def cmd_codegen(args) -> int:
     from .codegen.build import generate
     from .reports.output import to_json
@@ -477,10 +501,12 @@ def cmd_codegen(args) -> int:
 
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}
-    gain, omega0, _ = road_coefficients(sc.get("road_class", "B"), sc.get("speed_kmh", 70.0),
-                                        sc.get("road_convention", "paper"), params.road.n0, params.road.n_min,
-                                        params.controller.Ts)
-    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0)
+    road = (sc.get("road_class", "B"), sc.get("speed_kmh", 70.0), sc.get("road_convention", "paper"))
+    gain, omega0, _ = road_coefficients(*road, params.road.n0, params.road.n_min, params.controller.Ts)
+    loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
+    deployment = _deployment_gate(tuning, params, loads, road, args.force)
+    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0,
+                 deployment=deployment)
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
@@ -528,6 +554,8 @@ def cmd_run(args) -> int:
     from .rig.loop import bus_config
 
     bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention),
+                                  args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = None
     if args.truth:
@@ -541,7 +569,8 @@ def cmd_run(args) -> int:
                   limits=limits, build_dir=args.build, force=args.force)
     s = res.summary
     if args.json:
-        print(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code}))
+        print(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code,
+                       "deployment_gate": deployment}))
     else:
         print(f"rig loop ({args.clock} clock, {args.interface or 'configured'} bus): {res.reason}"
               + (f" — {s['detail']}" if s["detail"] else ""))

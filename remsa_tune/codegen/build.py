@@ -115,8 +115,11 @@ def default_limits(params: Params) -> np.ndarray:
 
 
 def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None,
-             force: bool = False, road_gain: float = 0.0, omega0: float = 0.0) -> Build:
-    """Write sources, compile the shared library and the test program, write manifest.json."""
+             force: bool = False, road_gain: float = 0.0, omega0: float = 0.0, deployment: dict | None = None) -> Build:
+    """Write sources, compile the shared library and the test program, write manifest.json.
+
+    ``deployment``: the deployment gate's figures (``remsa_tune.gate``) and whether it was
+    overridden, recorded in the manifest."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
@@ -154,6 +157,7 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
+        "deployment_gate": deployment,
         "tuning_digest": tuning.digest(), "compensation": mode, "c_em_N_s_m": c_em, "scheduled": tuning.scheduled,
         "function": name, "design_function": m.design.name(), "nx_rt": m.nx_rt, "n_coeffs": m.n_coeffs,
         "inputs": ["x_rt", "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]", "w", "scenario [c_em, road_gain, omega0]",

@@ -33,16 +33,18 @@ def remsa_force_on_piston_coeffs(c_em, p):
     return p.m_eq, c_em + p.c_eq
 
 
-def bench_rhs(x, i_in, c_em, p, friction: bool = True):
+def bench_rhs(x, i_in, c_em, p, friction: bool = True, f_ext=0):
     """State derivative of the bench, eqs (1)-(3) and (11), with T_in = K_in*i_in (eq 13).
 
     (1) J_theta*d(omega_m) = -(c_theta + D_p^2 c_h) omega_m - D_p p_h + D_p A_p c_h v_p + T_in
     (2) d(p_h)             = D_p k_h omega_m - A_p k_h v_p
     (3) (m_p + m_eq) d(v_p) = D_p A_p c_h omega_m + A_p p_h
-                              - (A_p^2 c_h + c_p + c_eq + c_em) v_p  [- F_c tanh(v_p/v_c)]
+                              - (A_p^2 c_h + c_p + c_eq + c_em) v_p  [- F_c tanh(v_p/v_c)] [+ f_ext]
     (11) d(x_p) = v_p, theta_l = x_p/l_r.
     The Coulomb seal friction F_c (smoothed by tanh over v_c) is not in the paper; it is 0 in
-    the nominal file and ``friction=False`` removes it for linear design.
+    the nominal file and ``friction=False`` removes it for linear design. ``f_ext`` [N] is an
+    external force on the piston (0 in every simulation; the friction feed-forward's design
+    differentiates with respect to it).
     """
     w_m, p_h, v_p = x[1], x[2], x[3]
     T_in = p.K_in * i_in
@@ -50,7 +52,8 @@ def bench_rhs(x, i_in, c_em, p, friction: bool = True):
     dw = (-(p.c_theta + p.D_p**2 * p.c_h) * w_m - p.D_p * p_h + p.D_p * p.A_p * p.c_h * v_p + T_in) / p.J_theta
     dp = p.D_p * p.k_h * w_m - p.A_p * p.k_h * v_p
     f_fric = p.F_c * ca.tanh(v_p / p.v_c) if friction else 0
-    dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric) / (p.m_p + m_eq)
+    dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric + f_ext) \
+        / (p.m_p + m_eq)
     return ca.vertcat(v_p, dw, dp, dv)
 
 
@@ -76,15 +79,17 @@ def remsa_current(x, c_em, p):
     return -c_em_theta * omega_r / p.K_r
 
 
-def linearise(p, c_em, friction: bool = False):
+def linearise(p, c_em, friction: bool = False, input_: str = "current"):
     """Continuous linear model (A, B, C) of theta_l[rad]/i_in[A] at rest, from bench_rhs.
 
     The mechanical states only (eqs 1-3, 11): the drive lag is left out of G_p (eq 15), so that
     G_d/G_p stays strictly proper; the design sees the lag through the loop's delay margin.
+    ``input_="force"`` gives theta_l[rad]/f_ext[N] instead: an external force on the piston.
     """
     x = ca.SX.sym("x", NX_MECH)
     u = ca.SX.sym("u")
-    f = bench_rhs(x, u, c_em, p, friction=friction)
+    f = bench_rhs(x, u, c_em, p, friction=friction) if input_ == "current" else \
+        bench_rhs(x, 0, c_em, p, friction=friction, f_ext=u)
     y = lever_angle(x, p)
     at_rest = (ca.vertcat(x, u), ca.DM.zeros(NX_MECH + 1))
     A = ca.substitute(ca.jacobian(f, x), *at_rest)

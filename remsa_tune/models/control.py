@@ -10,6 +10,12 @@ discretised at Ts:
 * G_d (eq 16) and the feedforward G_d/G_p (Fig 7), discretised by Tustin;
 * G_p (eq 15) is NOT copied from Appendix D: it is the transfer function theta_l[rad]/i_in[A]
   of the linearised bench model (eqs 1-3, 11, 13) at c_em = ``gp_cem``, by Faddeev-LeVerrier;
+* friction feed-forward (MF, not in the paper): the current that cancels the design model's
+  Coulomb seal friction along the DESIRED motion, i_fr = H_F(s) [F_c tanh(v_d / v_c)], with
+  v_d = l_r (d/dt + T_p d^2/dt^2) theta_d read exactly off G_d's state (same Tustin state,
+  outputs C A and C A^2; T_p a short preview) and H_F = G_thF / G_p the current that moves the lever as a piston force does
+  (G_thF: theta_l/f_ext of the same linearised bench), low-passed at FRICTION_FF_BANDWIDTH so
+  that it is proper. Zero when the model has no friction (F_c = 0);
 * inverse compensation replaces G_d by "the inverse of the closed-loop model". The causal
   approximation used here is G_d / G_cl: the exact inverse of the closed-loop bench model
   (continuous PID + G_p) low-passed by G_d itself, which has the relative degree (4) that
@@ -30,6 +36,12 @@ from .lti import forward_euler, poly_add, poly_mul, ss2tf, tf2ss, trim, tustin
 DEG_PER_RAD = 180.0 / math.pi
 MODES = ("none", "inverse", "mf")
 GP_RELATIVE_DEGREE = 3  # theta_l/i_in: 4 states (x_p, omega_m, p_h, v_p), one zero (k_h/c_h)
+GF_RELATIVE_DEGREE = 2  # theta_l/f_ext: the force acts on the piston speed
+# Friction feed-forward settings, chosen by time-domain runs on the twin (hot oil, 40 N, 0.2 ms lag,
+# rig sensor noise; experiments/bench_deployable.py): a sharper or earlier one chatters on noise
+FRICTION_FF_BANDWIDTH = 2 * math.pi * 100.0  # [rad/s] low-pass that makes H_F = G_thF/G_p proper
+FRICTION_FF_PREVIEW_S = 0.003  # [s] the speed is taken this far ahead (v_d + T a_d): pressure takes time to build
+FRICTION_FF_VC_FACTOR = 5.0  # the tanh is smoothed over this many times the model's v_c
 
 
 def pid_continuous(p):
@@ -59,6 +71,20 @@ def gp_tf(p, c_em=None):
     return trim(num, bench.NX_MECH - GP_RELATIVE_DEGREE), den
 
 
+def friction_ff_tf(p):
+    """H_F(s) F_c: the current [A] per unit of tanh(v_d/v_c) that cancels the seal friction.
+
+    H_F = G_thF / G_p (both from the linearised bench at gp_cem, the same denominator cancels),
+    times the low-pass w_f/(s + w_f) that makes it proper.
+    """
+    A, B, C = bench.linearise(p, p.gp_cem, friction=False, input_="force")
+    f_num, _ = ss2tf(A, B, C)
+    f_num = trim(f_num, bench.NX_MECH - GF_RELATIVE_DEGREE)
+    gp_num, _ = gp_tf(p)
+    wf = FRICTION_FF_BANDWIDTH
+    return [p.F_c * wf * c for c in f_num], poly_mul(gp_num, [1, wf])
+
+
 @dataclass(frozen=True)
 class Structure:
     """Sizes of the discrete controller blocks for one compensation mode."""
@@ -67,13 +93,25 @@ class Structure:
     n_ref: int  # reference filter theta_ref -> theta_d
     n_ff: int  # feedforward filter theta_ref -> i_ff
     n_pid: int = 2
+    n_fric: int = 0  # friction feed-forward filter tanh(v_d/v_c) -> i_fr (MF)
+
+    @property
+    def blocks(self) -> tuple[int, ...]:
+        """State sizes of the (A, B, C, D) blocks, in coefficient and state order."""
+        return (self.n_ref, self.n_ff, self.n_pid) + ((self.n_fric,) if self.n_fric else ())
+
+    @property
+    def n_extra(self) -> int:
+        """Coefficients after the blocks: G_d's speed output (C_v, D_v) and 1/v_c (friction)."""
+        return self.n_ref + 2 if self.n_fric else 0
 
     @property
     def nx(self) -> int:
-        return self.n_ref + self.n_ff + self.n_pid
+        return sum(self.blocks)
 
 
-STRUCTURES = {"none": Structure("none", 0, 0), "mf": Structure("mf", 4, 5), "inverse": Structure("inverse", 7, 0)}
+STRUCTURES = {"none": Structure("none", 0, 0), "mf": Structure("mf", 4, 5, n_fric=2),
+              "inverse": Structure("inverse", 7, 0)}
 
 
 def structure(mode: str) -> Structure:
@@ -104,35 +142,63 @@ def continuous_blocks(p, mode: str):
 
 
 def discrete_blocks(p, mode: str):
-    """Discrete (Ad, Bd, Cd, Dd) of [reference filter, feedforward filter, PID] at Ts."""
+    """Discrete (Ad, Bd, Cd, Dd) of [reference filter, feedforward filter, PID(, friction ff)] at Ts."""
     (rn, rd), (fn, fd) = continuous_blocks(p, mode)
     w = 2 / p.Ts
     ref = tustin(*tf2ss(rn, rd, w), p.Ts)
     ff = tustin(*tf2ss(fn, fd, w), p.Ts)
     Ap, Bp, Cp, Dp = pid_continuous(p)
     Apd, Bpd = forward_euler(Ap, Bp, p.Ts)
-    return [ref, ff, (Apd, Bpd, Cp, ca.SX(Dp))]
+    blocks = [ref, ff, (Apd, Bpd, Cp, ca.SX(Dp))]
+    if structure(mode).n_fric:
+        blocks.append(tustin(*tf2ss(*friction_ff_tf(p), w), p.Ts))
+    return blocks
 
 
-def pack(blocks) -> ca.SX:
-    """Flatten discrete blocks into one coefficient vector (column-major per matrix)."""
-    return ca.vertcat(*[ca.vec(ca.SX(M)) for blk in blocks for M in blk])
+def speed_output(p, mode: str):
+    """(C_v, D_v): desired piston speed v_d [m/s] = C_v x_ref + D_v theta_ref, exact on G_d's state.
+
+    d(theta_d)/dt = C A x + C B u (C B = 0: relative degree 4); Tustin maps the continuous
+    output (C A, 0) onto the same discrete state as theta_d, by the output equations of
+    :func:`~remsa_tune.models.lti.tustin`. Times l_r: lever angle to piston stroke (eq 11).
+    """
+    (rn, rd), _ = continuous_blocks(p, mode)
+    A, B, C, _ = tf2ss(rn, rd, 2 / p.Ts)
+    CA = ca.mtimes(C, A)
+    _, _, Cv, Dv = tustin(A, B, CA + FRICTION_FF_PREVIEW_S * ca.mtimes(CA, A), ca.SX(0), p.Ts)
+    return p.l_r * Cv, p.l_r * Dv
+
+
+def design_vector(p, mode: str) -> ca.SX:
+    """The controller coefficient vector of a compensation mode, designed from the model ``p``."""
+    extra = []
+    if structure(mode).n_fric:
+        Cv, Dv = speed_output(p, mode)
+        extra = [Cv, Dv, 1 / (p.v_c * FRICTION_FF_VC_FACTOR)]
+    return pack(discrete_blocks(p, mode), extra)
+
+
+def pack(blocks, extra=()) -> ca.SX:
+    """Flatten discrete blocks (and extra coefficients) into one vector (column-major per matrix)."""
+    return ca.vertcat(*[ca.vec(ca.SX(M)) for blk in blocks for M in blk], *[ca.vec(ca.SX(M)) for M in extra])
 
 
 def unpack(coeffs, st: Structure):
-    """Inverse of :func:`pack` for a known structure."""
+    """Inverse of :func:`pack`: the (A, B, C, D) blocks, then (C_v, D_v, 1/v_c) when there is friction ff."""
     out, k = [], 0
-    for n in (st.n_ref, st.n_ff, st.n_pid):
+    for n in st.blocks:
         mats = []
         for r, c in ((n, n), (n, 1), (1, n), (1, 1)):
             mats.append(ca.reshape(coeffs[k:k + r * c], r, c))
             k += r * c
         out.append(tuple(mats))
+    if st.n_fric:
+        out.append((ca.reshape(coeffs[k:k + st.n_ref], 1, st.n_ref), coeffs[k + st.n_ref], coeffs[k + st.n_ref + 1]))
     return out
 
 
 def n_coeffs(st: Structure) -> int:
-    return sum(n * n + 2 * n + 1 for n in (st.n_ref, st.n_ff, st.n_pid))
+    return sum(n * n + 2 * n + 1 for n in st.blocks) + st.n_extra
 
 
 def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p):
@@ -142,12 +208,19 @@ def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p):
     drive applies after the eq (13) saturation, with back-calculation anti-windup (gain K_aw)
     on the PID integrator.
     """
-    (Ar, Br, Cr, Dr), (Af, Bf, Cf, Df), (Ap, Bp, Cp, Dp) = unpack(coeffs, st)
-    xr = xc[:st.n_ref]
-    xf = xc[st.n_ref:st.n_ref + st.n_ff]
-    xp = xc[st.n_ref + st.n_ff:]
+    blocks = unpack(coeffs, st)
+    (Ar, Br, Cr, Dr), (Af, Bf, Cf, Df), (Ap, Bp, Cp, Dp) = blocks[:3]
+    edges = np.cumsum((0,) + st.blocks)
+    xr, xf, xp = (xc[int(a):int(b)] for a, b in zip(edges[:3], edges[1:4]))
     theta_d = ca.mtimes(Cr, xr) + Dr * theta_ref if st.n_ref else Dr * theta_ref
     i_ff = ca.mtimes(Cf, xf) + Df * theta_ref if st.n_ff else Df * theta_ref
+    parts_fric = []
+    if st.n_fric:
+        (Aq, Bq, Cq, Dq), (Cv, Dv, inv_vc) = blocks[3], blocks[4]
+        xq = xc[int(edges[3]):int(edges[4])]
+        u_fr = ca.tanh((ca.mtimes(Cv, xr) + Dv * theta_ref) * inv_vc)  # tanh(v_d / v_c)
+        i_ff = i_ff + ca.mtimes(Cq, xq) + Dq * u_fr
+        parts_fric = [ca.mtimes(Aq, xq) + Bq * u_fr]
     e_deg = (theta_d - theta_meas) * DEG_PER_RAD
     i_pid = ca.mtimes(Cp, xp) + Dp * e_deg
     i_cmd = i_pid + i_ff
@@ -160,6 +233,7 @@ def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p):
     if st.n_ff:
         parts.append(ca.mtimes(Af, xf) + Bf * theta_ref)
     parts.append(xp_next)
+    parts += parts_fric
     out = {"theta_d": theta_d, "i_ff": i_ff, "i_pid": i_pid, "i_cmd": i_cmd, "i_in": i_in, "e_deg": e_deg}
     return ca.vertcat(*parts), out
 

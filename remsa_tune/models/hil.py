@@ -33,6 +33,8 @@ HIL_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A
                "z_road_m", "z_s_m", "z_u_m", "x_p_m", "v_p_m_s", "p_h_Pa", "i_r_A")
 BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A", "F_p_N", "p_h_Pa")
 SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
+RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")  # rt_step's y
+MEASUREMENTS = ("theta_l_rad", "F_p_N")  # what the real-time side samples (rt_step's meas)
 
 
 def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
@@ -71,7 +73,7 @@ class HilModel:
         theta = theta_symbol()
         p = ParamView(theta)
         self.n_coeffs = control.n_coeffs(st)
-        self.design = ca.Function("design_" + mode, [theta], [control.pack(control.discrete_blocks(p, mode))],
+        self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)],
                                   ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
         self.nx_rt = quarter_car.NX + 1 + st.nx

@@ -95,7 +95,7 @@ def stats_from_matrices(A, B, C, D, noise_var, dA=None, dB=None, dC=None, dD=Non
     Pa = lyap_doubling(Aa, Ba @ W @ Ba.T)
     Y = Pa[-NZ:, -NZ:] + Dz @ W @ Dz.T
     var_ref, var_e, var_i, var_p = Y[0, 0], Y[1, 1], Y[2, 2], Y[3, 3]
-    ratio = np.sqrt(max(var_e, 0.0) / var_ref)
+    ratio = np.sqrt(max(var_e, 0.0) / var_ref) if var_ref > 0 else float("nan")
     out = {"g": 100 * (1 - ratio), "rms_i": np.sqrt(var_i), "rms_ref": np.sqrt(var_ref), "rms_p": np.sqrt(var_p)}
     if dA is None:
         return out
@@ -125,7 +125,7 @@ def expected_performance(plant: Params, model: Params, mode: str, c_em: float, r
     ``sensor_noise``: standard deviations of the lever-angle [rad] and force [N] readings."""
     from ..analysis import linear_params
 
-    co = design_coeffs(model, mode)
+    co = design_coeffs(linear_params(model), mode)
     A, B, C, D = (np.array(M) for M in linearised_hil(mode)([c_em, road_gain, omega0], linear_params(plant).vector(), co))
     if max(abs(np.linalg.eigvals(A))) >= 1:
         return {"fit_ratio_pct": float("nan"), "rms_current_A": float("inf"), "stable": False}
@@ -133,3 +133,17 @@ def expected_performance(plant: Params, model: Params, mode: str, c_em: float, r
     return {"fit_ratio_pct": float(s["g"]), "rms_current_A": float(s["rms_i"]),
             "rms_stroke_deg": float(np.degrees(s["rms_ref"])), "rms_pressure_delta_bar": float(s["rms_p"] / 1e5),
             "stable": True}
+
+
+def noise_current_gain(plant: Params, model: Params, mode: str, c_em: float, road_gain: float = 0.0,
+                       omega0: float = 1.0) -> tuple[float, float]:
+    """RMS current command per unit (std) of white sensor noise: [A/deg] on the lever-angle
+    reading and [A/N] on the load-cell reading."""
+    from ..analysis import linear_params
+
+    co = design_coeffs(linear_params(model), mode)
+    A, B, C, D = (np.array(M) for M in linearised_hil(mode)([c_em, road_gain, omega0], linear_params(plant).vector(), co))
+    if max(abs(np.linalg.eigvals(A))) >= 1:
+        return float("inf"), float("inf")
+    return (float(stats_from_matrices(A, B, C, D, [0.0, np.radians(1.0) ** 2, 0.0])["rms_i"]),
+            float(stats_from_matrices(A, B, C, D, [0.0, 0.0, 1.0])["rms_i"]))

@@ -17,8 +17,8 @@ check over seeds and unseen loads follows in ``evaluate``.
 
 from __future__ import annotations
 
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -31,6 +31,7 @@ from ..errors import InfeasibleError
 from ..models import road
 from ..models.hil import hil_model
 from ..params import Params
+from ..reports.progress import progress_bar
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
 
@@ -62,8 +63,22 @@ class RobustOptions:
     #: the oil-temperature drift of section III-A (hot oil: stiffer, less damped) both ways
     variants: tuple = ((1.0, 1.0), (1.1, 0.7), (0.9, 1.3))
     #: sensor noise the real-time side sees: lever angle [deg] and load-cell force [N] (std);
-    #: the feed-forward amplifies it into current, so a noisy rig wants a gentler G_d
-    sensor_noise: tuple = (0.0, 0.0)
+    #: the feed-forward amplifies it into current, so a noisy rig wants a gentler G_d.
+    #: None: the model's [sensors] table (noise and quantisation), as the rig will have it
+    sensor_noise: tuple | None = None
+    #: delay margin at the drive input [s]: at every load the loop must stay stable (pole
+    #: damping >= min_damping) with this much extra drive lag (first order) on the model's;
+    #: the delay margin itself is then computed with python-control and reported
+    delay_margin_min_s: float = 1e-3
+    #: absolute RMS current budget [A], beside rms_ratio x the paper tuning's
+    rms_max_A: float = 12.0
+    #: the PID's derivative filter (forward Euler) keeps N*Ts <= this (pole at 1 - N*Ts >= 0.5)
+    max_n_ts: float = 0.5
+    #: every G_d pole stays below this fraction of the Nyquist frequency pi/Ts
+    max_gd_pole_nyquist: float = 0.5
+    #: add the seal friction to G_p's model as statistical-linearisation damping (the friction
+    #: feed-forward of models.control compensates it instead; True is the older design)
+    friction_linearisation: bool = False
     #: line pressures stay within pre-charge -/+ p_h/2: keep PEAK_SIGMA x RMS(p_h)/2 below
     #: pre-charge - minimum (cavitation margin; the rig loop's watchdog trips at the minimum)
     precharge_bar: float = 18.0
@@ -94,7 +109,7 @@ class _Problem:
         base = np.array(linear_params(model).vector())
         v = ca.SX.sym("v", len(self.free))
         cem = ca.SX.sym("cem")
-        var = ca.SX.sym("variant", 2)  # plant k_h and c_h factors
+        var = ca.SX.sym("variant", 3)  # plant k_h and c_h factors, extra drive lag [s]
         cf = ca.SX.sym("c_friction")  # statistical linearisation of the seal friction [N*s/m]
         val = {n: v[i] for i, n in enumerate(self.free)}
         th = [ca.SX(x) for x in base]
@@ -110,10 +125,12 @@ class _Problem:
         th_model[names.index("gp_cem")] = th[names.index("gp_cem")]
         b, omega0, scale = road.road_coefficients(opts.road_class, opts.speed_kmh, opts.road_convention,
                                                   model.road.n0, model.road.n_min, model.controller.Ts)
-        self.noise_var = [scale**2, math.radians(opts.sensor_noise[0]) ** 2, opts.sensor_noise[1] ** 2]
+        self.sensor_noise = sensor_noise(model, opts)
+        self.noise_var = [scale**2, math.radians(self.sensor_noise[0]) ** 2, self.sensor_noise[1] ** 2]
         th_plant[names.index("gp_cem")] = 0  # the plant's own gp_cem is irrelevant
         th_plant[names.index("k_h")] = base[names.index("k_h")] * var[0]
         th_plant[names.index("c_h")] = base[names.index("c_h")] * var[1]
+        th_plant[names.index("tau_drive")] = base[names.index("tau_drive")] + var[2]
         co = hil_model(self.mode).design(th_model)
         A, B, C, D = linearised_hil(self.mode)(ca.vertcat(cem, b, omega0), th_plant, co)
         mats = [A, B, C, D]
@@ -139,14 +156,22 @@ class _Problem:
             if n in ("P", "I", "D") and self.opts.pid_floor > 0:
                 lo = max(lo, self.opts.pid_floor * self.model[n])
             if n == "N":
-                hi = 1.9 / self.Ts  # forward-Euler derivative filter stays stable
+                hi = self.opts.max_n_ts / self.Ts  # forward-Euler derivative filter well damped
+            if n in GD_POLE_OF:
+                hi = min(hi, self.opts.max_gd_pole_nyquist * math.pi / self.Ts / self.gd_pole_rad_s(n))
+                lo = min(lo, hi)
             if n in ("gp_cem_kNs_m",):
                 out.append((lo, hi))
             else:
                 out.append((math.log(lo), math.log(hi)))
         return out
 
-    def at(self, v, cem, variant=(1.0, 1.0)):
+    def gd_pole_rad_s(self, var: str) -> float:
+        """The model's G_d pole (magnitude, rad/s) that a scale variable multiplies."""
+        m = self.model
+        return {"p3": m["p3"], "p4": m["p4"], "pair": m["a4"] ** 0.5}[GD_POLE_OF[var]]
+
+    def at(self, v, cem, variant=(1.0, 1.0, 0.0)):
         load = cem if self.opts.scheduled else None
         cf = float(np.interp(load, *zip(*sorted(self.friction.items())))) if load is not None else \
             float(np.mean(list(self.friction.values())))
@@ -158,7 +183,7 @@ class _Problem:
             jacs.append(np.stack([J[:, j].reshape(c, r).T for j in range(J.shape[1])]))
         return mats, jacs
 
-    def evaluate(self, v, cem, grad=True, variant=(1.0, 1.0)):
+    def evaluate(self, v, cem, grad=True, variant=(1.0, 1.0, 0.0)):
         (A, B, C, D), (dA, dB, dC, dD) = self.at(v, cem, variant)
         z = np.linalg.eigvals(A)
         if np.max(np.abs(z)) >= 1:
@@ -189,6 +214,17 @@ class _Problem:
         return out, np.array(grads)
 
 
+GD_POLE_OF = {"gd_p3_scale": "p3", "gd_p4_scale": "p4", "gd_pair_freq_scale": "pair"}
+
+
+def sensor_noise(model: Params, opts: RobustOptions) -> tuple[float, float]:
+    """(angle [deg], force [N]) white-noise std the design assumes: the options', or the model's
+    [sensors] table (noise and quantisation)."""
+    if opts.sensor_noise is not None:
+        return float(opts.sensor_noise[0]), float(opts.sensor_noise[1])
+    return model.sensors.angle_std_deg, model.sensors.force_std_N
+
+
 def friction_damping(model: Params, opts: RobustOptions) -> dict:
     """c_em -> equivalent viscous damping of the model's seal friction, sqrt(2/pi) F_c / sigma_v.
 
@@ -197,7 +233,7 @@ def friction_damping(model: Params, opts: RobustOptions) -> dict:
     """
     from ..sim.simulate import Scenario, simulate
 
-    if model.bench.F_c <= 0:
+    if model.bench.F_c <= 0 or not opts.friction_linearisation:
         return {c: 0.0 for c in opts.cems}
     out = {}
     for c in opts.cems:
@@ -214,8 +250,131 @@ def _baseline(prob: _Problem, model: Params):
 
     b, omega0, scale = road.road_coefficients(prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention,
                                               model.road.n0, model.road.n_min, model.controller.Ts)
-    sn = (math.radians(prob.opts.sensor_noise[0]), prob.opts.sensor_noise[1])
+    sn = (math.radians(prob.sensor_noise[0]), prob.sensor_noise[1])
     return {c: expected_performance(model, model, "mf", c, b, omega0, scale, sn) for c in sorted({0.0, *prob.opts.cems})}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One linear case of the design: a load, a plant variant, and what it enters."""
+
+    c_em: float
+    variant: tuple  # (k_h factor, c_h factor, extra drive lag [s])
+    performance: bool  # enters the objective and the current/pressure limits (else: stability only)
+
+    @property
+    def nominal(self) -> bool:
+        return tuple(self.variant) == (1.0, 1.0, 0.0)
+
+
+class RobustNLP:
+    """The nonlinear program of robust tuning over the cases, in SLSQP's terms.
+
+    x = [decision variables v (log-scaled, see VARS), epigraph variables t (objective "worst":
+    t_nominal >= 100 - g over the nominal-plant cases, t_variant over the variant cases)].
+    Constraints (>= 0), per performance case: the epigraph rows, RMS current <= budget, the
+    cavitation margin; per case (performance and delay-margin): pole damping >= min_damping.
+    """
+
+    def __init__(self, prob: _Problem, rms_budget_A: float):
+        opts = prob.opts
+        self.prob, self.opts, self.budget = prob, opts, rms_budget_A
+        perf = [Case(c, (*v, 0.0), True) for c in opts.cems for v in opts.variants]
+        lag = [Case(c, (1.0, 1.0, opts.delay_margin_min_s), False) for c in opts.cems] \
+            if opts.delay_margin_min_s > 0 else []
+        self.cases = perf + lag
+        self.nv = len(prob.free)
+        self.n_t = 2 if opts.objective == "worst" else 0
+        self.p_budget = (opts.precharge_bar - opts.pressure_min_bar) * 1e5
+        self._key, self._stats = None, None
+
+    def stats(self, x):
+        """Linear statistics of every case at x (cached for the last x: SLSQP asks f, g, c, J)."""
+        key = np.asarray(x).tobytes()
+        if key != self._key:
+            self._key = key
+            self._stats = [self.prob.evaluate(x[:self.nv], c.c_em, variant=c.variant) for c in self.cases]
+        return self._stats
+
+    def _perf(self, st):
+        return [(c, s) for c, s in zip(self.cases, st) if c.performance]
+
+    def objective(self, x) -> float:
+        st = self.stats(x)
+        if any(s is None for s in st):
+            return 1e3
+        perf = self._perf(st)
+        rms = np.mean([s["rms_i"] for _, s in perf]) / self.budget
+        if self.n_t:
+            return x[self.nv] + self.opts.variant_weight * x[self.nv + 1] + self.opts.current_weight * rms
+        w = np.array([1.0 if c.nominal else self.opts.variant_weight for c, _ in perf])
+        return np.sum(w * [100 - s["g"] for _, s in perf]) / np.sum(w) + self.opts.current_weight * rms
+
+    def gradient(self, x) -> np.ndarray:
+        st = self.stats(x)
+        g = np.zeros(len(x))
+        if any(s is None for s in st):
+            return g
+        perf = self._perf(st)
+        g[:self.nv] = self.opts.current_weight * np.mean([s["drms_i"] for _, s in perf], axis=0) / self.budget
+        if self.n_t:
+            g[self.nv], g[self.nv + 1] = 1.0, self.opts.variant_weight
+        else:
+            w = np.array([1.0 if c.nominal else self.opts.variant_weight for c, _ in perf])
+            g[:self.nv] += np.sum([-wk * s["dg"] for wk, (_, s) in zip(w, perf)], axis=0) / np.sum(w)
+        return g
+
+    def rows(self, x):
+        """(case index, kind, value, gradient) of every inequality constraint value >= 0."""
+        st = self.stats(x)
+        nv, o = self.nv, self.opts
+        for k, (c, s) in enumerate(zip(self.cases, st)):
+            def row(dv, extra=None):
+                r = np.zeros(len(x))
+                r[:nv] = dv
+                if extra is not None:
+                    r[extra] = 1
+                return r
+            if c.performance:
+                if self.n_t:
+                    it = nv + (0 if c.nominal else 1)
+                    yield k, "fit ratio", x[it] - (100 - s["g"]), row(s["dg"], it)
+                yield k, "RMS current", self.budget - s["rms_i"], row(-s["drms_i"])
+                yield k, "cavitation", 1 - o.peak_sigma * s["rms_p"] / 2 / self.p_budget, \
+                    row(-o.peak_sigma * s["drms_p"] / 2 / self.p_budget)
+            for z, dz in zip(s["damping"], s["ddamping"]):
+                yield k, "pole damping", z - o.min_damping, row(dz)
+
+    @property
+    def n_cons(self) -> int:
+        per_perf = (1 if self.n_t else 0) + 2 + 3
+        return sum(per_perf if c.performance else 3 for c in self.cases)
+
+    def constraints(self, x) -> np.ndarray:
+        if any(s is None for s in self.stats(x)):
+            return -np.ones(self.n_cons)
+        return np.array([v for _, _, v, _ in self.rows(x)])
+
+    def jacobian(self, x) -> np.ndarray:
+        if any(s is None for s in self.stats(x)):
+            return np.zeros((self.n_cons, len(x)))
+        return np.array([r for _, _, _, r in self.rows(x)])
+
+    def worst_violation(self, x):
+        """(case, constraint kind, value) of the most violated constraint at x."""
+        k, kind, v, _ = min(self.rows(x), key=lambda r: r[2])
+        return self.cases[k], kind, v
+
+    def start(self, bandwidth: float):
+        """x0 and bounds from the starting G_d bandwidth factor, or None if it is unstable somewhere."""
+        v0 = self.prob.v0(bandwidth)
+        bounds = self.prob.bounds()
+        v0 = np.clip(v0, [b[0] for b in bounds], [b[1] for b in bounds])
+        st0 = [self.prob.evaluate(v0, c.c_em, grad=False, variant=c.variant) for c in self.cases]
+        if any(s is None for s in st0):
+            return None
+        t0 = max(100 - s["g"] for c, s in zip(self.cases, st0) if c.performance)
+        return np.concatenate([v0, [t0 + 1.0] * self.n_t]), bounds + [(0.0, 100.0)] * self.n_t
 
 
 def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, dict]:
@@ -228,133 +387,58 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
     rms_base = base[0.0]["rms_current_A"]
     if not math.isfinite(rms_base):
         raise InfeasibleError("the starting (paper) tuning is unstable at c_em = 0 N*s/m; cannot set the current budget")
-    cases = [(c, var) for c in opts.cems for var in opts.variants]
-    cems = [c for c, _ in cases]
-    nv = len(prob.free)
-    cache: dict = {}
-
-    def ev(x):
-        key = x.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = [prob.evaluate(x[:nv], c, variant=var) for c, var in cases]
-        return cache[key]
-
-    big = 1e3
-
-    # the nominal plant's cases and the variants' cases: two epigraph variables (worst) or means
-    nominal = np.array([tuple(var) == (1.0, 1.0) for _, var in cases])
-    wts = np.where(nominal, 1.0, opts.variant_weight)
-    n_t = 2 if opts.objective == "worst" else 0
-
-    def f(x):
-        st = ev(x)
-        if any(s is None for s in st):
-            return big
-        rms = np.mean([s["rms_i"] for s in st]) / rms_base
-        if opts.objective == "worst":
-            return x[nv] + opts.variant_weight * x[nv + 1] + opts.current_weight * rms
-        return np.sum(wts * [100 - s["g"] for s in st]) / np.sum(wts) + opts.current_weight * rms
-
-    def fgrad(x):
-        st = ev(x)
-        g = np.zeros(len(x))
-        if any(s is None for s in st):
-            return g
-        g[:nv] = opts.current_weight * np.mean([s["drms_i"] for s in st], axis=0) / rms_base
-        if opts.objective == "worst":
-            g[nv], g[nv + 1] = 1.0, opts.variant_weight
-        else:
-            g[:nv] += np.sum([-w * s["dg"] for w, s in zip(wts, st)], axis=0) / np.sum(wts)
-        return g
-
-    def _rows(x, st):
-        """(value, gradient) of every inequality constraint >= 0."""
-        for k, s in enumerate(st):
-            if opts.objective == "worst":
-                r = np.zeros(len(x))
-                r[:nv] = s["dg"]
-                r[nv + (0 if nominal[k] else 1)] = 1
-                yield x[nv + (0 if nominal[k] else 1)] - (100 - s["g"]), r
-            r = np.zeros(len(x))
-            r[:nv] = -s["drms_i"]
-            yield opts.rms_ratio * rms_base - s["rms_i"], r
-            r = np.zeros(len(x))
-            r[:nv] = -opts.peak_sigma * s["drms_p"] / 2 / p_budget
-            yield 1 - opts.peak_sigma * s["rms_p"] / 2 / p_budget, r
-            for z, dz in zip(s["damping"], s["ddamping"]):
-                r = np.zeros(len(x))
-                r[:nv] = dz
-                yield z - opts.min_damping, r
-
-    n_cons = len(cases) * ((1 if n_t else 0) + 2 + 3)
-    p_budget = (opts.precharge_bar - opts.pressure_min_bar) * 1e5
-
-    def cons(x):
-        st = ev(x)
-        if any(s is None for s in st):
-            return -np.ones(n_cons)
-        return np.array([v for v, _ in _rows(x, st)])
-
-    def cjac(x):
-        st = ev(x)
-        if any(s is None for s in st):
-            return np.zeros((n_cons, len(x)))
-        return np.array([r for _, r in _rows(x, st)])
-
-    it = [0]
-
-    def report(x):
-        it[0] += 1
-        if opts.progress:
-            st = ev(x)
-            if all(s is not None for s in st):
-                gs = f"{min(s['g'] for s in st):.2f}..{max(s['g'] for s in st):.2f}"
-                rm = max(s["rms_i"] for s in st)
-                print(f"  iter {it[0]:2d}  expected g {gs} % over {len(st)} load x plant cases, max RMS {rm:.2f} A "
-                      f"(budget {opts.rms_ratio * rms_base:.2f} A)", file=sys.stderr, flush=True)
-
-    best, best_viol = None, None
+    budget = min(opts.rms_ratio * rms_base, opts.rms_max_A)
+    nlp = RobustNLP(prob, budget)
+    log = logging.getLogger(__name__)
+    best, best_viol, iters = None, None, 0
     for k, bw in enumerate(opts.starts):
-        v0 = prob.v0(bw)
-        st0 = [prob.evaluate(v0, c, grad=False, variant=var) for c, var in cases]
-        if any(s is None for s in st0):
+        start = nlp.start(bw)
+        if start is None:
             continue
-        t_start = max(100 - s["g"] for s in st0)
-        x0 = np.concatenate([v0, [t_start + 1.0] * n_t])
-        bounds = prob.bounds() + [(0.0, 100.0)] * n_t
-        if opts.progress:
-            print(f"  start {k + 1}/{len(opts.starts)}: G_d bandwidth x{bw:g}", file=sys.stderr, flush=True)
-        res = minimize(f, x0, jac=fgrad, bounds=bounds, constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                       method="SLSQP", options={"maxiter": opts.max_iter, "ftol": 1e-7}, callback=report)
-        viol = float(max(0.0, -np.min(cons(res.x))))
+        x0, bounds = start
+        log.info("start %d/%d: G_d bandwidth x%g", k + 1, len(opts.starts), bw)
+        bar = progress_bar(opts.max_iter, f"tuning, start {k + 1}/{len(opts.starts)}", opts.progress)
+
+        def report(x, bar=bar):
+            st = nlp.stats(x)
+            if all(s is not None for s in st):
+                gs = [s["g"] for c, s in zip(nlp.cases, st) if c.performance]
+                bar.set_postfix_str(f"g {min(gs):.2f}..{max(gs):.2f} %, max RMS "
+                                    f"{max(s['rms_i'] for s in st):.2f} A of {budget:.2f} A")
+            bar.update(1)
+        res = minimize(nlp.objective, x0, jac=nlp.gradient, bounds=bounds, method="SLSQP", callback=report,
+                       constraints=[{"type": "ineq", "fun": nlp.constraints, "jac": nlp.jacobian}],
+                       options={"maxiter": opts.max_iter, "ftol": 1e-7})
+        bar.close()
+        iters += int(res.nit)
+        viol = float(max(0.0, -np.min(nlp.constraints(res.x))))
         # the feasible result with the best objective; failing any, the least violating one
-        if best is None or (viol <= 1e-6 and (best_viol > 1e-6 or f(res.x) < f(best.x))) or \
+        if best is None or (viol <= 1e-6 and (best_viol > 1e-6 or nlp.objective(res.x) < nlp.objective(best.x))) or \
                 (best_viol > 1e-6 and viol < best_viol):
             best, best_viol = res, viol
     if best is None:
         raise InfeasibleError("every starting tuning is unstable at some load; cannot tune "
                               f"(loads {', '.join(f'{c:g}' for c in opts.cems)} N*s/m)")
     res = best
-    v = res.x[:nv]
-    final = [prob.evaluate(v, c, grad=False, variant=var) for c, var in cases]
-    bad = sorted({c for c, s in zip(cems, final) if s is None or min(s["damping"]) < opts.min_damping - 1e-6})
+    v = res.x[:nv] if (nv := nlp.nv) else res.x
+    final = [prob.evaluate(v, c.c_em, grad=False, variant=c.variant) for c in nlp.cases]
+    bad = sorted({c.c_em for c, s in zip(nlp.cases, final) if s is None or min(s["damping"]) < opts.min_damping - 1e-6})
     if bad:
         raise InfeasibleError("no stable tuning with pole damping >= "
-                              f"{opts.min_damping:g} found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m")
+                              f"{opts.min_damping:g} (and {opts.delay_margin_min_s * 1e3:g} ms of extra drive lag) "
+                              f"found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m")
     if best_viol > 1e-3:
-        worst = min(range(len(cases)), key=lambda i: min(cons(res.x)[i * (n_cons // len(cases)):
-                                                                     (i + 1) * (n_cons // len(cases))]))
-        raise InfeasibleError(f"no tuning meets the current ({opts.rms_ratio:g} x baseline) and pressure limits at "
-                              f"c_em = {cases[worst][0]:g} N*s/m (plant variant k_h x{cases[worst][1][0]:g}, "
-                              f"c_h x{cases[worst][1][1]:g})")
+        case, kind, _ = nlp.worst_violation(res.x)
+        raise InfeasibleError(f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A) at c_em = {case.c_em:g} "
+                              f"N*s/m (plant variant k_h x{case.variant[0]:g}, c_h x{case.variant[1]:g})")
     tuning = _tuning_from(v, prob, model, opts)
-    info = {"seconds": time.perf_counter() - t0, "iterations": it[0], "optimizer": str(res.message),
-            "expected": [{"c_em_N_s_m": c, "k_h_factor": var[0], "c_h_factor": var[1], "fit_ratio_pct": s["g"],
-                          "rms_current_A": s["rms_i"], "rms_pressure_delta_bar": s["rms_p"] / 1e5,
-                          "min_damping": float(min(s["damping"]))}
-                         for (c, var), s in zip(cases, final)],
-            "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": opts.rms_ratio * rms_base}
+    info = {"seconds": time.perf_counter() - t0, "iterations": iters, "optimizer": str(res.message),
+            "sensor_noise": {"angle_std_deg": prob.sensor_noise[0], "force_std_N": prob.sensor_noise[1]},
+            "expected": [{"c_em_N_s_m": c.c_em, "k_h_factor": c.variant[0], "c_h_factor": c.variant[1],
+                          "extra_drive_lag_s": c.variant[2], "fit_ratio_pct": s["g"], "rms_current_A": s["rms_i"],
+                          "rms_pressure_delta_bar": s["rms_p"] / 1e5, "min_damping": float(min(s["damping"]))}
+                         for c, s in zip(nlp.cases, final)],
+            "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": budget}
     return tuning, info
 
 

@@ -20,7 +20,8 @@ from .scenarios import Case, run_cases
 def _scenario(opts: RobustOptions, c_em: float, seed: int) -> Scenario:
     return Scenario(c_em_N_s_m=c_em, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
                     road_convention=opts.road_convention, duration_s=20.0, seed=seed,
-                    sensor_noise_deg=opts.sensor_noise[0], sensor_noise_N=opts.sensor_noise[1])
+                    sensor_noise_deg=None if opts.sensor_noise is None else opts.sensor_noise[0],
+                    sensor_noise_N=None if opts.sensor_noise is None else opts.sensor_noise[1])
 
 
 def _held_out_loads(cems) -> list:

@@ -28,8 +28,16 @@ class Scenario:
     road_convention: str = "iso8608"
     duration_s: float = 20.0
     seed: int = 0
-    sensor_noise_deg: float = 0.0  # std of the lever-angle reading the real-time side gets
-    sensor_noise_N: float = 0.0  # std of the load-cell reading
+    #: std of the lever-angle [deg] and load-cell [N] readings the real-time side gets (white);
+    #: None: the plant's [sensors] table, noise and quantisation (params.SensorParams)
+    sensor_noise_deg: float | None = None
+    sensor_noise_N: float | None = None
+
+    def sensor_noise(self, plant: Params) -> tuple[float, float]:
+        """(angle [deg], force [N]) noise std of this scenario on ``plant``."""
+        sn = plant.sensors
+        return (sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
+                sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N)
 
     def validate(self) -> "Scenario":
         structure(self.compensation)
@@ -41,8 +49,9 @@ class Scenario:
             raise UserError(f"--cem {self.c_em_N_s_m}: REmSA damping must be >= 0 N*s/m")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise UserError(f"--duration {self.duration_s}: must be > 0 s")
-        if not (self.sensor_noise_deg >= 0 and self.sensor_noise_N >= 0):
-            raise UserError("--sensor-noise: standard deviations must be >= 0")
+        for v in (self.sensor_noise_deg, self.sensor_noise_N):
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise UserError(f"sensor noise {v}: standard deviations must be finite and >= 0")
         return self
 
 
@@ -110,10 +119,11 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         raise UserError(f"--duration {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s")
     u = np.zeros((n, 3))
     u[:, 0] = road.white_noise(n, sc.seed) * scale
-    if sc.sensor_noise_deg or sc.sensor_noise_N:  # an independent stream: the road does not change
+    noise_deg, noise_N = sc.sensor_noise(params)
+    if noise_deg or noise_N:  # an independent stream: the road does not change
         sn = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2))
-        u[:, 1] = sn[:, 0] * sc.sensor_noise_deg / DEG_PER_RAD
-        u[:, 2] = sn[:, 1] * sc.sensor_noise_N
+        u[:, 1] = sn[:, 0] * noise_deg / DEG_PER_RAD
+        u[:, 2] = sn[:, 1] * noise_N
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
@@ -134,5 +144,6 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "linear_stable": not unstable,
         "unstable_poles": [p.as_dict() for p in unstable],
         "completed_steps": int(done),
+        "sensor_noise": {"angle_std_deg": noise_deg, "force_std_N": noise_N},
     }
     return SimResult(sc, np.arange(done) * Ts, sig, m, done, n)

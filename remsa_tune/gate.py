@@ -1,0 +1,115 @@
+"""The deployment gate: what a tuning must show before its code goes on a bench.
+
+``check`` evaluates a tuning on a plant (a parameter file: nominal, identified, or the bench's
+own) at each load and returns every figure with its limit; ``require`` raises
+:class:`GateRefused` (exit code 1, one line naming the load and the figure) when one fails.
+``codegen`` and ``run`` call ``require`` unless forced, and record the override. The figures:
+
+* the linearised HiL loop is stable at the load (poles of the one model, ``analysis``);
+* the delay margin at the drive input >= ``delay_margin_min_s`` (``margins``, python-control);
+* the RMS current predicted by the linear covariance WITH the parameter file's sensor noise
+  ([sensors]: noise and quantisation) on the scenario's road <= the budget (the tuning's own,
+  stored by optimise, else ``rms_budget_A``);
+* the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
+  and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+from .errors import InfeasibleError
+from .params import Params
+
+
+class GateRefused(InfeasibleError):
+    """A tuning that must not be deployed; the message names the load and the figure. Exit 1."""
+
+
+@dataclass(frozen=True)
+class GateLimits:
+    delay_margin_min_s: float = 1e-3
+    rms_budget_A: float = 12.0  # used when the tuning carries no budget of its own
+    max_n_ts: float = 0.5
+    max_gd_pole_nyquist: float = 0.8
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str  # what is checked, with its unit in the name
+    c_em_N_s_m: float | None
+    value: float
+    limit: float
+    ok: bool
+
+    def line(self) -> str:
+        where = f" at c_em = {self.c_em_N_s_m:g} N*s/m" if self.c_em_N_s_m is not None else ""
+        return f"{self.name}{where} is {self.value:.4g}, limit {self.limit:.4g}"
+
+
+@dataclass
+class GateReport:
+    checks: list = field(default_factory=list)
+    sensor_noise: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    @property
+    def failures(self) -> list:
+        return [c for c in self.checks if not c.ok]
+
+    def as_dict(self) -> dict:
+        def clean(v):
+            return None if isinstance(v, float) and not math.isfinite(v) else v
+        return {"ok": self.ok, "sensor_noise": self.sensor_noise,
+                "checks": [{k: clean(v) for k, v in asdict(c).items()} for c in self.checks]}
+
+
+def gd_poles_rad_s(gd: dict) -> list[float]:
+    """|poles| of G_d (eq 16): p3, p4 and the pair's natural frequency sqrt(a4) [rad/s]."""
+    return [abs(gd["p3"]), abs(gd["p4"]), math.sqrt(abs(gd["a4"]))]
+
+
+def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: GateLimits | None = None) -> GateReport:
+    """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
+    from . import analysis
+    from .margins import margins
+    from .models import road as road_model
+    from .optimise.covariance import expected_performance
+    from .tuning import controller_setup
+
+    lim = limits or GateLimits()
+    Ts = plant.controller.Ts
+    rep = GateReport(sensor_noise={"angle_std_deg": plant.sensors.angle_std_deg, "force_std_N": plant.sensors.force_std_N})
+    n_ts = tuning.pid["N"] * Ts
+    rep.checks.append(Check("derivative filter N*Ts", None, n_ts, lim.max_n_ts, n_ts <= lim.max_n_ts))
+    top = max(gd_poles_rad_s(tuning.gd)) / (math.pi / Ts)
+    rep.checks.append(Check("fastest G_d pole / Nyquist", None, top, lim.max_gd_pole_nyquist, top <= lim.max_gd_pole_nyquist))
+    budget = float((tuning.objective or {}).get("rms_budget_A") or lim.rms_budget_A)
+    b, om, scale = road_model.road_coefficients(road[0], road[1], road[2], plant.road.n0, plant.road.n_min, Ts)
+    noise = (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
+    for c in c_ems:
+        pl, md = controller_setup(plant, tuning.compensation, c, tuning)
+        unstable = analysis.unstable_poles(analysis.hil_poles(pl, tuning.compensation, c, road[1], model=md))
+        worst = max((p.s.real for p in unstable), default=0.0)
+        rep.checks.append(Check("unstable poles' largest real part [1/s]", c, worst, 0.0, not unstable))
+        if unstable:
+            continue
+        m = margins(pl, md, tuning.compensation, c, b, om)
+        rep.checks.append(Check("delay margin [s]", c, m.delay_margin_s, lim.delay_margin_min_s,
+                                m.delay_margin_s >= lim.delay_margin_min_s))
+        rms = expected_performance(pl, md, tuning.compensation, c, b, om, scale, noise)["rms_current_A"]
+        rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
+    return rep
+
+
+def require(report: GateReport) -> None:
+    """Raise GateRefused with the first failing figure (the others follow on the same line)."""
+    if report.ok:
+        return
+    fails = report.failures
+    more = f" (and {len(fails) - 1} more)" if len(fails) > 1 else ""
+    raise GateRefused(f"deployment refused: {fails[0].line()}{more}; --force deploys it anyway and records that")
