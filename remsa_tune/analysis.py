@@ -87,7 +87,7 @@ def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, m
     """
     omega0 = 2 * np.pi * params.road.n_min * speed_kmh / 3.6
     params = linear_params(params)
-    co = design_coeffs(model or params, mode)
+    co = design_coeffs(linear_params(model) if model is not None else params, mode)  # friction ff: see margins
     A = np.array(_hil_jacobian(mode)([c_em, 0.0, omega0], params.vector(), co))
     z = np.linalg.eigvals(A).astype(complex)
     z = z[np.abs(z) > 1e-12]  # exact zeros (deadbeat states) have no continuous equivalent
@@ -109,7 +109,7 @@ def bench_frf(params: Params, mode: str, c_em: float, freqs_hz, model: Params | 
 
     ``params`` is the plant; the compensation is designed from ``model`` (default: the plant).
     """
-    co = design_coeffs(model or params, mode)
+    co = design_coeffs(linear_params(model or params), mode)
     params = linear_params(params)
     A, B, C, D = [np.array(M) for M in _bench_loop_jacobians(mode)(c_em, params.vector(), co)]
     Ts = params.controller.Ts

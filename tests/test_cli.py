@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from remsa_tune import __version__, metrics
+from remsa_tune import params as P
 from remsa_tune.cli import main
 
 from conftest import assert_one_line_error, run_cli
@@ -121,9 +122,11 @@ def test_simulate_json_has_the_documented_keys(sim_run):
     assert code == 0
     assert SIM_KEYS <= set(res)
     assert res["stable"] is True
+    sn = P.nominal().sensors  # the parameter file's [sensors], noise and quantisation, by default
     assert res["settings"] == {"c_em_N_s_m": 0.0, "compensation": "mf", "road_class": "B", "speed_kmh": 70.0,
                                "road_convention": "paper", "duration_s": 2.0, "seed": 1,
-                               "sensor_noise_deg": 0.0, "sensor_noise_N": 0.0}
+                               "sensor_noise_deg": pytest.approx(sn.angle_std_deg),
+                               "sensor_noise_N": pytest.approx(sn.force_std_N)}
     assert 80.0 < res["fit_ratio_pct"] <= 100.0
     assert 0 < res["rms_current_A"] <= res["peak_current_A"] <= 70.0
 

@@ -166,9 +166,10 @@ def test_inverse_compensation_tracks_gd_like_model_following(nominal, mf_paper_r
 
 
 def test_fit_ratio_does_not_depend_on_road_amplitude_in_the_linear_regime(nominal):
-    """Without saturation the loop is linear: paper vs iso8608 road give the same g, current x ratio."""
+    """Without saturation (and sensor noise) the loop is linear: paper vs iso8608 road give the same g, current x ratio."""
     p = nominal.replace(i_sat=1e9)
-    runs = {c: simulate(p, Scenario(road_convention=c, duration_s=3.0, seed=2)) for c in road.CONVENTIONS}
+    runs = {c: simulate(p, Scenario(road_convention=c, duration_s=3.0, seed=2, sensor_noise_deg=0, sensor_noise_N=0))
+            for c in road.CONVENTIONS}
     assert runs["iso8608"].metrics["saturated_pct"] == 0.0
     assert runs["paper"].metrics["fit_ratio_pct"] == pytest.approx(runs["iso8608"].metrics["fit_ratio_pct"], abs=1e-7)
     ratio = road.amplitude_ratio_paper_to_iso(70.0, p.controller.Ts)

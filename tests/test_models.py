@@ -238,7 +238,7 @@ def _discrete_response(blk, f_hz, Ts):
 
 def test_mf_reference_block_is_discretised_gd(pv, nominal, Ts):
     """The MF reference filter has G_d's DC gain and follows G_d(jw) at low frequency (Tustin)."""
-    ref, ff, _ = control.discrete_blocks(pv, "mf")
+    ref, ff = control.discrete_blocks(pv, "mf")[:2]
     num, den = (_poly(c) for c in control.gd_tf(pv))
     assert _discrete_response(ref, 0.0, Ts) == pytest.approx(num[-1] / den[-1], rel=1e-10)
     for f in (1.0, 10.0, 50.0):
@@ -249,7 +249,7 @@ def test_mf_reference_block_is_discretised_gd(pv, nominal, Ts):
 @pytest.mark.parametrize("f", [0.5, 5.0, 20.0])
 def test_mf_feedforward_is_gd_over_gp(pv, gp, Ts, f):
     """Fig 7 feedforward: the discrete i_ff filter matches G_d/G_p [A/rad] at low frequency."""
-    _, ff, _ = control.discrete_blocks(pv, "mf")
+    ff = control.discrete_blocks(pv, "mf")[1]
     num, den = (_poly(c) for c in control.gd_tf(pv))
     s = 2j * np.pi * f
     expected = (np.polyval(num, s) / np.polyval(den, s)) / (np.polyval(gp[0], s) / np.polyval(gp[1], s))

@@ -172,6 +172,7 @@ class _Problem:
         return {"p3": m["p3"], "p4": m["p4"], "pair": m["a4"] ** 0.5}[GD_POLE_OF[var]]
 
     def at(self, v, cem, variant=(1.0, 1.0, 0.0)):
+        variant = (*variant, 0.0)[:3]  # (k_h factor, c_h factor[, extra drive lag s])
         load = cem if self.opts.scheduled else None
         cf = float(np.interp(load, *zip(*sorted(self.friction.items())))) if load is not None else \
             float(np.mean(list(self.friction.values())))

@@ -120,6 +120,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     u = np.zeros((n, 3))
     u[:, 0] = road.white_noise(n, sc.seed) * scale
     noise_deg, noise_N = sc.sensor_noise(params)
+    sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
     if noise_deg or noise_N:  # an independent stream: the road does not change
         sn = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2))
         u[:, 1] = sn[:, 0] * noise_deg / DEG_PER_RAD
