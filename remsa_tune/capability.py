@@ -13,6 +13,8 @@ the time: its g then describes the saturation, not the bench, and is not reporte
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +41,8 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
         for cls in classes:
             for v in speeds_kmh:
                 b, om, scale = road.road_coefficients(cls, v, convention, params.road.n0, params.road.n_min, Ts)
-                lin = expected_performance(plant, model, mode, c_em, b, om, scale)
+                lin = expected_performance(plant, model, mode, c_em, b, om, scale,
+                                           (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N))
                 rows.append({"road_class": cls, "speed_kmh": float(v), "c_em_N_s_m": float(c_em),
                              "expected_fit_ratio_pct": lin["fit_ratio_pct"], "expected_rms_current_A": lin["rms_current_A"],
                              "expected_peak_current_A": PEAK_SIGMA * lin["rms_current_A"], "linear_stable": lin["stable"]})

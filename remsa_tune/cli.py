@@ -237,6 +237,9 @@ def cmd_analyse(args) -> int:
             raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
     tuning = _tuning(args.tuning)
     res = analysis.analyse(params, cems=args.cem, tuning=tuning)
+    from .margins import margins_over_loads
+
+    res["margins"] = [m.as_dict() for m in margins_over_loads(params, tuning, args.cem)]  # MF, drive input
     out = run_dir(args.out, "analyse")
     freqs = analysis.default_freqs(params)
     frfs = {}
@@ -266,6 +269,12 @@ def cmd_analyse(args) -> int:
     print("G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)), theta_l[rad]/i_in[A], from the model at c_em = "
           f"{params.compensation.gp_cem:g} N·s/m:")
     print("  " + ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root"))
+    print("margins of the MF loop at the drive input (python-control):")
+    for m in res["margins"]:
+        fmt = lambda v, k=1.0: "inf" if v is None else f"{v * k:.2f}"  # noqa: E731
+        print(f"  c_em {m['c_em_N_s_m']:>6g} N·s/m: gain {fmt(m['gain_margin_db'])} dB, phase {fmt(m['phase_margin_deg'])} "
+              f"deg, delay {fmt(m['delay_margin_s'], 1e3)} ms at {m['crossover_hz']:.2f} Hz; sensor noise costs "
+              f"{m['noise_current_A_per_deg']:.1f} A/deg and {m['noise_current_A_per_N']:.3f} A/N (RMS)")
     for k, v in files.items():
         print(f"wrote {v}")
     return 0

@@ -95,9 +95,11 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     from .twin import effective_params
 
     ident = load_params(rep["files"]["identified"])
-    sn = truth.sensors  # the twin's sensors: the tuning must live with their noise (quantisation included)
-    noise = (sn.angle_std_deg, sn.force_std_N)
-    rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False, sensor_noise=noise), seeds=3,
+    sn = ident.sensors  # identified from the recording: the tuning must live with that noise
+    print(f"      tuning with the identified sensor noise: angle {sn.angle_std_deg:.4g} deg, force {sn.force_std_N:.3g} N "
+          f"(std, quantisation included), the identified seal friction F_c = {ident.bench.F_c:.3g} N "
+          f"(friction feed-forward) and >= 1 ms of delay margin")
+    rob = run_robust(ident, out / "tuning.json", RobustOptions(progress=False), seeds=3,
                      truth=effective_params(truth), report_dir=out / "tuning_report")
     print(f"      {'c_em [kN·s/m]':>13}  {'paper tuning':>22}  {'optimised tuning':>22}  {'optimised, true plant':>22}")
     for c, v in rob["tables"]["optimised"].items():
@@ -106,8 +108,9 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
         print(f"      {c / 1000:>13g}  {p_['fit_ratio_pct_mean']:>8.1f} % {p_['rms_current_A_mean']:>8.2f} A   "
               f"{v['fit_ratio_pct_mean']:>8.1f} % {v['rms_current_A_mean']:>8.2f} A   "
               f"{t_.get('fit_ratio_pct_mean', float('nan')):>8.1f} % {t_.get('rms_current_A_mean', float('nan')):>8.2f} A")
-    print(f"      (g mean over 3 road seeds, paper road convention; the twin's 40 N seal friction, which no linear "
-          f"compensation cancels, costs the true plant its last points)  [{time.perf_counter() - t0:.1f} s]")
+    dms = [m["delay_margin_s"] for m in rob["achieved"]["margins"]]
+    print(f"      (g mean over 3 road seeds, paper road convention; delay margin {min(dms) * 1e3:.1f} ms or more at "
+          f"every load)  [{time.perf_counter() - t0:.1f} s]")
     result["robust"] = rob
 
     t0 = _step(6, n, "code generation of the real-time step, and the rig loop over the virtual CAN bus against the twin")
@@ -115,16 +118,20 @@ def run_demo(params: Params, out: str | Path | None = None) -> dict:
     from .rig.workflow import run_rig
     from .tuning import load_tuning
 
+    from . import gate
+
     tuning = load_tuning(rob["tuning"])
-    build = generate(tuning, ident, out / "build")
+    report = gate.check(tuning, ident, [0.0, 1500.0])
+    gate.require(report)  # the demo deploys only what the deployment gate accepts
+    print("      deployment gate passed: " + "; ".join(c.line() for c in report.checks if c.c_em_N_s_m == 0.0))
+    build = generate(tuning, ident, out / "build", deployment={**report.as_dict(), "forced": False})
     print(f"      generated {build.manifest['function']} -> {build.library}")
     print(f"      {'c_em [kN·s/m]':>13}  {'simulate (true plant)':>22}  {'rig loop on the twin':>22}  {'median tick work':>16}")
     print(f"      {'':>13}  {'with its sensor noise':>22}")
     rows = []
     for c in (0.0, 500.0, 1000.0, 1500.0):
         sc = Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0)
-        sim = simulate(effective_params(truth), Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0,
-                                                         sensor_noise_deg=noise[0], sensor_noise_N=noise[1]),
+        sim = simulate(effective_params(truth), Scenario(c_em_N_s_m=c, road_convention="paper", duration_s=10.0),
                        tuning=tuning).metrics
         res = run_rig(tuning, ident, sc, log_path=out / f"rig_cem{c:g}.blf", twin_truth=truth, build_dir=out / "build")
         s = res.summary

@@ -131,8 +131,9 @@ def load_tuning(path: str | Path) -> Tuning:
     gp = d["gp"]
     if not isinstance(gp.get("params"), dict):
         raise UserError(f"{path}: missing table 'gp.params'")
-    names = [f.name for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
-    model = {k: checked(gp["params"], k, f"{path}: gp.params") for k in names}
+    fields = [f for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
+    model = {f.name: checked(gp["params"], f.name, f"{path}: gp.params") if f.name in gp["params"]
+             or f.default is dataclasses.MISSING else f.default for f in fields}  # optional keys take their default
     comp = d.get("compensation", "mf")
     if comp not in ("mf", "inverse", "none"):
         raise UserError(f"{path}: compensation '{comp}' unknown")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from datetime import datetime
 from pathlib import Path
 
@@ -22,6 +24,29 @@ def _scenario(opts: RobustOptions, c_em: float, seed: int) -> Scenario:
                     road_convention=opts.road_convention, duration_s=20.0, seed=seed,
                     sensor_noise_deg=None if opts.sensor_noise is None else opts.sensor_noise[0],
                     sensor_noise_N=None if opts.sensor_noise is None else opts.sensor_noise[1])
+
+
+def _interval(model: Params, name: str):
+    """The 95 % interval that identification wrote into the file's [meta] (ci95_<name>), if any."""
+    m = re.fullmatch(r"\[\s*([-+0-9.eE]+)\s*,\s*([-+0-9.eE]+)\s*\]", str(model.meta.get(f"ci95_{name}", "")))
+    return (float(m.group(1)), float(m.group(2))) if m else None
+
+
+def robustness_family(plant: Params, model: Params) -> list[tuple[str, Params]]:
+    """Plant variants that identification cannot see, around ``plant`` (the truth, or the model):
+    drive lag +0 / 0.25 / 0.5 ms, sensor noise x0.5 and x2, seal friction -/+50 %, and k_h and c_h
+    at the ends of the model's identified 95 % intervals (when the model file carries them)."""
+    out = [(f"drive lag +{lag * 1e3:g} ms", plant.replace(tau_drive=plant.bench.tau_drive + lag))
+           for lag in (0.0, 2.5e-4, 5e-4)]
+    out += [(f"sensor noise x{f:g}", dataclasses.replace(plant, sensors=plant.sensors.scaled(f))) for f in (0.5, 2.0)]
+    if plant.bench.F_c > 0:
+        out += [(f"friction x{f:g}", plant.replace(F_c=plant.bench.F_c * f)) for f in (0.5, 1.5)]
+    for name in ("k_h", "c_h"):
+        ci = _interval(model, name)
+        if ci:
+            out += [(f"{name} at its interval's {end} ({v:.4g})", plant.replace(**{name: v}))
+                    for end, v in (("low end", ci[0]), ("high end", ci[1])) if v > 0]
+    return out
 
 
 def _held_out_loads(cems) -> list:
@@ -64,6 +89,9 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
     if truth is not None:
         cases += [Case(truth, tuning, _scenario(opts, c, s), "optimised on truth") for c in sorted(tuned + held) for s in s_t]
         cases += [Case(truth, paper, _scenario(opts, c, s), "paper on truth") for c in tuned for s in s_t]
+    family = robustness_family(truth if truth is not None else model, model)
+    cases += [Case(pl, tuning, _scenario(opts, c, s), f"robustness: {name}") for name, pl in family
+              for c in tuned for s in s_t[:2]]
     results = run_cases(cases, scheduler=scheduler, progress=opts.progress)
     tables = {lab: _table(results, lab) for lab in dict.fromkeys(c.label for c in cases)}
     base_rms = tables["paper"][0.0]["rms_current_A_mean"] if 0.0 in tables["paper"] else float("nan")
@@ -77,11 +105,22 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
     }
     if truth is not None:
         achieved["worst_fit_ratio_pct_on_truth"] = min(v["fit_ratio_pct_worst"] for v in tables["optimised on truth"].values())
+    from ..margins import margins_over_loads
+
+    achieved["margins"] = [m.as_dict() for m in margins_over_loads(model, tuning, tuned)]
+    achieved["robustness"] = {lab[len("robustness: "):]: {
+        "fit_ratio_pct_worst": min(v["fit_ratio_pct_worst"] for v in t.values()),
+        "rms_current_A_max": max(v["rms_current_A_mean"] for v in t.values()),
+        "saturated_pct_max": max(v["saturated_pct_max"] for v in t.values())}
+        for lab, t in tables.items() if lab.startswith("robustness: ")}
+    achieved["sensor_noise"] = info["sensor_noise"]
     tuning = tuning.with_values(
         scenarios={"c_em_N_s_m": tuned, "held_out_c_em_N_s_m": held, "seeds": s_t, "held_out_seeds": s_h,
                    "road_class": opts.road_class, "speed_kmh": opts.speed_kmh, "road_convention": opts.road_convention,
                    "duration_s": 20.0, "plant_variants_kh_ch": [list(v) for v in opts.variants]},
-        objective={"kind": opts.objective, "rms_ratio_max": opts.rms_ratio, "current_weight": opts.current_weight,
+        objective={"kind": opts.objective, "rms_ratio_max": opts.rms_ratio, "rms_budget_A": info["rms_budget_A"],
+                   "delay_margin_min_s": opts.delay_margin_min_s, "sensor_noise": info["sensor_noise"],
+                   "current_weight": opts.current_weight,
                    "variant_weight": opts.variant_weight, "min_damping": opts.min_damping, "scheduled": opts.scheduled,
                    "created": datetime.now().isoformat(timespec="seconds"), "model": model.source},
         achieved=achieved, baseline={"tables": {k: {f"{c:g}": v for c, v in t.items()} for k, t in tables.items()}})
@@ -126,6 +165,24 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
             p = tables.get("paper on truth", {}).get(c, {})
             lines.append(f"| {c / 1000:g} | {p.get('fit_ratio_pct_mean', float('nan')):.1f} | {v['rms_current_A_mean']:.2f} | "
                          f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
+    ach = tuning.achieved
+    sn = ach.get("sensor_noise", {})
+    lines += ["", "## Margins at the drive input (python-control, on the model; friction left out)", "",
+              f"Sensor noise assumed: angle {sn.get('angle_std_deg', float('nan')):.4g} deg, force "
+              f"{sn.get('force_std_N', float('nan')):.4g} N (std, quantisation included).", "",
+              "| c_em [kN·s/m] | gain margin [dB] | phase margin [deg] | delay margin [ms] | noise current [A/deg] | "
+              "noise current [A/N] |", "|---|---|---|---|---|---|"]
+    for m in ach.get("margins", []):
+        def f(v, scale=1.0, fmt=".2f"):
+            return "∞" if v is None else format(v * scale, fmt)
+        lines.append(f"| {m['c_em_N_s_m'] / 1000:g} | {f(m['gain_margin_db'])} | {f(m['phase_margin_deg'])} | "
+                     f"{f(m['delay_margin_s'], 1e3)} | {f(m['noise_current_A_per_deg'], fmt='.1f')} | "
+                     f"{f(m['noise_current_A_per_N'], fmt='.3f')} |")
+    lines += ["", f"## Robustness: plant variants identification cannot see (on {'the truth' if truth is not None else 'the model'}, "
+              "tuned loads x 2 seeds)", "", "| variant | worst g [%] | max RMS current [A] | max saturated [%] |",
+              "|---|---|---|---|"]
+    for name, v in ach.get("robustness", {}).items():
+        lines.append(f"| {name} | {v['fit_ratio_pct_worst']:.1f} | {v['rms_current_A_max']:.2f} | {v['saturated_pct_max']:.2f} |")
     lines += ["", "## The tuning", "", "- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
               "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
               f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
