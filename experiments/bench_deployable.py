@@ -94,6 +94,15 @@ def main() -> None:
     for m in margins_over_loads(eff, tuning, LOADS):
         print(f"  c_em {m.c_em_N_s_m:6.0f}: gain {m.gain_margin_db:6.2f} dB, phase {m.phase_margin_deg:7.2f} deg, delay "
               f"{m.delay_margin_s * 1e3:6.2f} ms, noise {m.noise_current_A_per_deg:7.1f} A/deg, {m.noise_current_A_per_N:.3f} A/N")
+    print("\nfriction compensation compared (the same identified model, on the truth):")
+    no_ff = tuning.with_values(model={**tuning.model, "F_c": 0.0})
+    t_sl, _ = optimise(ident, RobustOptions(progress=False, friction_linearisation=True))
+    t_sl = t_sl.with_values(model={**t_sl.model, "F_c": 0.0})  # its friction only as linearised damping
+    for name, tn in (("friction feed-forward (default)", tuning), ("the same tuning, feed-forward off", no_ff),
+                     ("statistical linearisation, no feed-forward", t_sl)):
+        rows = evaluate(eff, tn, seeds)
+        print(f"  {name:<45} worst g {min(v[0] for v in rows.values()):6.2f} %, mean g "
+              f"{np.mean([v[1] for v in rows.values()]):6.2f} %, max RMS {max(v[2] for v in rows.values()):5.2f} A")
     # no regression: ideal sensors, no friction, nominal model
     ideal = nominal
     t_ideal, _ = optimise(ideal, RobustOptions(progress=False, sensor_noise=(0.0, 0.0)))
@@ -102,10 +111,12 @@ def main() -> None:
     if not args.no_bound:
         from remsa_tune.optimise.bound import tracking_bound
 
+        print()
         for c in (0.0, 1500.0):
-            b = tracking_bound(eff, c, seed=0)
-            print(f"\noptimal-control bound on the truth at c_em = {c:g}: g = {b['fit_ratio_pct']:.2f} % at "
-                  f"{b['rms_current_A']:.2f} A RMS over {b['horizon_s']:g} s (tuned tuning there: {tuned[c][1]:.2f} %)")
+            b = tracking_bound(eff, c, tuning=tuning, seed=0)
+            print(f"optimal-control bound on the truth at c_em = {c:g}: g = {b['fit_ratio_pct']:.2f} % at "
+                  f"{b['rms_current_A']:.2f} A RMS over {b['horizon_s']:g} s; the tuning on the same stretch: "
+                  f"{b['tuning_fit_ratio_pct']:.2f} % at {b['tuning_rms_current_A']:.2f} A")
 
 
 if __name__ == "__main__":

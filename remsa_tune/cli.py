@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="delay margin at the drive input every load must keep (default 1 ms)")
     p.add_argument("--rms-max", type=float, default=12.0, metavar="A",
                    help="absolute RMS current budget beside --rms-ratio (default 12 A)")
+    p.add_argument("--no-bound", action="store_true",
+                   help="skip the optimal-control tracking bound in the report (saves ~30 s)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the scenario map (default: a local "
                    "cluster; 'synchronous' runs in-process)")
     p.add_argument("--road-class", default="B", metavar="A-H")
@@ -428,7 +430,7 @@ def cmd_optimise(args) -> int:
         from .twin import effective_params
 
         truth = effective_params(truth)
-    rep = run_robust(params, args.out, opts, seeds=args.seeds, truth=truth, scheduler=args.scheduler,
+    rep = run_robust(params, args.out, opts, seeds=args.seeds, truth=truth, scheduler=args.scheduler, bound=not args.no_bound,
                      report_dir=args.report, force=args.force)
     if args.json:
         print(to_json(rep))

@@ -7,9 +7,10 @@ own) at each load and returns every figure with its limit; ``require`` raises
 
 * the linearised HiL loop is stable at the load (poles of the one model, ``analysis``);
 * the delay margin at the drive input >= ``delay_margin_min_s`` (``margins``, python-control);
-* the RMS current predicted by the linear covariance WITH the parameter file's sensor noise
-  ([sensors]: noise and quantisation) on the scenario's road <= the budget (the tuning's own,
-  stored by optimise, else ``rms_budget_A``);
+* the RMS current predicted WITH the parameter file's sensor noise ([sensors]: noise and
+  quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
+  else ``rms_budget_A``): a 20 s run of the one nonlinear model (``simulate``: seal friction
+  and its feed-forward, drive lag, saturation), beside the linear covariance's figure;
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
 """
@@ -79,6 +80,7 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
     from .margins import margins
     from .models import road as road_model
     from .optimise.covariance import expected_performance
+    from .sim.simulate import Scenario, simulate
     from .tuning import controller_setup
 
     lim = limits or GateLimits()
@@ -101,7 +103,10 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
         m = margins(pl, md, tuning.compensation, c, b, om)
         rep.checks.append(Check("delay margin [s]", c, m.delay_margin_s, lim.delay_margin_min_s,
                                 m.delay_margin_s >= lim.delay_margin_min_s))
-        rms = expected_performance(pl, md, tuning.compensation, c, b, om, scale, noise)["rms_current_A"]
+        lin = expected_performance(pl, md, tuning.compensation, c, b, om, scale, noise)["rms_current_A"]
+        run = simulate(plant, Scenario(c_em_N_s_m=c, road_class=road[0], speed_kmh=road[1], road_convention=road[2],
+                                       duration_s=20.0, seed=0), tuning=tuning).metrics
+        rms = max(lin, run["rms_current_A"]) if math.isfinite(run["rms_current_A"]) else math.inf
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
     return rep
 

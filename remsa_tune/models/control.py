@@ -41,7 +41,9 @@ GF_RELATIVE_DEGREE = 2  # theta_l/f_ext: the force acts on the piston speed
 # rig sensor noise; experiments/bench_deployable.py): a sharper or earlier one chatters on noise
 FRICTION_FF_BANDWIDTH = 2 * math.pi * 100.0  # [rad/s] low-pass that makes H_F = G_thF/G_p proper
 FRICTION_FF_PREVIEW_S = 0.003  # [s] the speed is taken this far ahead (v_d + T a_d): pressure takes time to build
-FRICTION_FF_VC_FACTOR = 5.0  # the tanh is smoothed over this many times the model's v_c
+FRICTION_FF_VC_FACTOR = (5.0, 2.0)  # the tanh is smoothed over this many times the model's v_c, at c_em = 0 and
+FRICTION_FF_VC_CEM = 1500.0  # at (and above) this c_em [N*s/m], linear in between: a damped REmSA moves the piston
+#                              slower, so it needs a sharper friction model; an undamped one chatters on a sharp one
 
 
 def pid_continuous(p):
@@ -174,7 +176,9 @@ def design_vector(p, mode: str) -> ca.SX:
     extra = []
     if structure(mode).n_fric:
         Cv, Dv = speed_output(p, mode)
-        extra = [Cv, Dv, 1 / (p.v_c * FRICTION_FF_VC_FACTOR)]
+        lo, hi = FRICTION_FF_VC_FACTOR
+        factor = lo + (hi - lo) * ca.fmin(p.gp_cem / FRICTION_FF_VC_CEM, 1)
+        extra = [Cv, Dv, 1 / (p.v_c * factor)]
     return pack(discrete_blocks(p, mode), extra)
 
 

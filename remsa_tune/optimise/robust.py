@@ -245,6 +245,25 @@ def friction_damping(model: Params, opts: RobustOptions) -> dict:
     return out
 
 
+def friction_current_var(model: Params, opts: RobustOptions) -> dict:
+    """c_em -> the variance [A^2] that the seal friction and its feed-forward add to the drive
+    current, which the linear covariance cannot see: two time-domain runs of the model's own
+    tuning per load, with and without the friction (feed-forward and plant alike)."""
+    from ..sim.simulate import Scenario, simulate
+    from ..tuning import Tuning
+
+    if model.bench.F_c <= 0:
+        return {c: 0.0 for c in opts.cems}
+    out = {}
+    for c in opts.cems:
+        sc = Scenario(c_em_N_s_m=c, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
+                      road_convention=opts.road_convention, duration_s=20.0, seed=0)
+        rms = [simulate(m, sc, tuning=Tuning.from_params(m, "mf", scheduled=opts.scheduled)).metrics["rms_current_A"]
+               for m in (model, model.replace(F_c=0.0))]
+        out[c] = max(rms[0] ** 2 - rms[1] ** 2, 0.0) if all(map(math.isfinite, rms)) else 0.0
+    return out
+
+
 def _baseline(prob: _Problem, model: Params):
     """The paper tuning (nominal PID/G_d, G_p at gp_cem, not scheduled) at c_em = 0 and each load."""
     from .covariance import expected_performance
@@ -277,9 +296,12 @@ class RobustNLP:
     cavitation margin; per case (performance and delay-margin): pole damping >= min_damping.
     """
 
-    def __init__(self, prob: _Problem, rms_budget_A: float):
+    def __init__(self, prob: _Problem, rms_budget_A: float, extra_var: dict | None = None):
         opts = prob.opts
         self.prob, self.opts, self.budget = prob, opts, rms_budget_A
+        #: per load, what the linear part may use: the budget less the friction feed-forward's share
+        self.linear_budget = {c: math.sqrt(max(rms_budget_A**2 - (extra_var or {}).get(c, 0.0), (0.5 * rms_budget_A) ** 2))
+                              for c in opts.cems}
         perf = [Case(c, (*v, 0.0), True) for c in opts.cems for v in opts.variants]
         lag = [Case(c, (1.0, 1.0, opts.delay_margin_min_s), False) for c in opts.cems] \
             if opts.delay_margin_min_s > 0 else []
@@ -340,7 +362,7 @@ class RobustNLP:
                 if self.n_t:
                     it = nv + (0 if c.nominal else 1)
                     yield k, "fit ratio", x[it] - (100 - s["g"]), row(s["dg"], it)
-                yield k, "RMS current", self.budget - s["rms_i"], row(-s["drms_i"])
+                yield k, "RMS current", self.linear_budget[c.c_em] - s["rms_i"], row(-s["drms_i"])
                 yield k, "cavitation", 1 - o.peak_sigma * s["rms_p"] / 2 / self.p_budget, \
                     row(-o.peak_sigma * s["drms_p"] / 2 / self.p_budget)
             for z, dz in zip(s["damping"], s["ddamping"]):
@@ -389,7 +411,8 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
     if not math.isfinite(rms_base):
         raise InfeasibleError("the starting (paper) tuning is unstable at c_em = 0 N*s/m; cannot set the current budget")
     budget = min(opts.rms_ratio * rms_base, opts.rms_max_A)
-    nlp = RobustNLP(prob, budget)
+    fric_var = friction_current_var(model, opts)
+    nlp = RobustNLP(prob, budget, fric_var)
     log = logging.getLogger(__name__)
     best, best_viol, iters = None, None, 0
     for k, bw in enumerate(opts.starts):
@@ -439,7 +462,9 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
                           "extra_drive_lag_s": c.variant[2], "fit_ratio_pct": s["g"], "rms_current_A": s["rms_i"],
                           "rms_pressure_delta_bar": s["rms_p"] / 1e5, "min_damping": float(min(s["damping"]))}
                          for c, s in zip(nlp.cases, final)],
-            "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": budget}
+            "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": budget,
+            "linear_rms_budget_A": {f"{c:g}": v for c, v in nlp.linear_budget.items()},
+            "friction_current_rms_A": {f"{c:g}": math.sqrt(v) for c, v in fric_var.items()}}
     return tuning, info
 
 

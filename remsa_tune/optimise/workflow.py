@@ -70,7 +70,7 @@ def _table(results, label) -> dict:
 
 def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None = None, *, seeds: int = 5,
                truth: Params | None = None, scheduler: str | None = None, report_dir: str | Path | None = None,
-               force: bool = False) -> dict:
+               force: bool = False, bound: bool = True) -> dict:
     """Optimise on ``model``; evaluate (Dask map) on the tuned loads/seeds, on held-out loads and
     seeds, and on ``truth`` if given; write tuning.json and the report. Returns the summary."""
     opts = opts or RobustOptions()
@@ -114,6 +114,13 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
         "saturated_pct_max": max(v["saturated_pct_max"] for v in t.values())}
         for lab, t in tables.items() if lab.startswith("robustness: ")}
     achieved["sensor_noise"] = info["sensor_noise"]
+    if bound:  # how far from the physical limit: the optimal-control bound over 1 s of the same demand
+        from .bound import tracking_bound
+
+        plant = truth if truth is not None else model
+        achieved["tracking_bound"] = [tracking_bound(plant, c, tuning=tuning, horizon_s=1.0, seed=0,
+                                                     road_convention=opts.road_convention)
+                                      for c in sorted({min(tuned), max(tuned)})]
     tuning = tuning.with_values(
         scenarios={"c_em_N_s_m": tuned, "held_out_c_em_N_s_m": held, "seeds": s_t, "held_out_seeds": s_h,
                    "road_class": opts.road_class, "speed_kmh": opts.speed_kmh, "road_convention": opts.road_convention,
@@ -183,6 +190,17 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
               "|---|---|---|---|"]
     for name, v in ach.get("robustness", {}).items():
         lines.append(f"| {name} | {v['fit_ratio_pct_worst']:.1f} | {v['rms_current_A_max']:.2f} | {v['saturated_pct_max']:.2f} |")
+    if ach.get("tracking_bound"):
+        lines += ["", f"## Distance to the physical limit (on {'the truth' if truth is not None else 'the model'})", "",
+                  "The optimal-control bound: the best g any current sequence within ±i_sat reaches over the same 1 s "
+                  "of stroke demand, with full preview (`remsa_tune/optimise/bound.py`). A causal controller sees no "
+                  "preview: the gap is mostly the lag of G_d and of the loop, not the bench.", "",
+                  "| c_em [kN·s/m] | bound g [%] | bound RMS [A] | tuning g, same 1 s [%] | tuning RMS [A] | gap [points] |",
+                  "|---|---|---|---|---|---|"]
+        for b in ach["tracking_bound"]:
+            lines.append(f"| {b['c_em_N_s_m'] / 1000:g} | {b['fit_ratio_pct']:.2f} | {b['rms_current_A']:.2f} | "
+                         f"{b['tuning_fit_ratio_pct']:.2f} | {b['tuning_rms_current_A']:.2f} | "
+                         f"{b['fit_ratio_pct'] - b['tuning_fit_ratio_pct']:.2f} |")
     lines += ["", "## The tuning", "", "- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
               "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
               f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
