@@ -48,6 +48,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-demo/<time>/)")
     _param_args(p)
 
+    p = sub.add_parser("campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, "
+                       "codegen, verification runs, HTML report")
+    p.add_argument("file", metavar="campaign.toml", help="the campaign file (see the README)")
+    p.add_argument("--out", metavar="DIR", help="campaign folder (default remsa-out/campaign-<file name>/; a second "
+                   "call with the same folder resumes and repeats no finished stage)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan with the predicted current and feasibility "
+                   "of every run; move nothing")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the tuning's scenario maps")
+    p.add_argument("--json", action="store_true", help="print the plan or the stage records as JSON")
+
     p = sub.add_parser("analyse", aliases=["analyze"], help="bench FRF (Fig 5) and HiL poles (Fig 6)")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0, 500.0, 1000.0, 1500.0], metavar="N*s/m",
                    help="REmSA damping values (default 0 500 1000 1500)")
@@ -610,6 +620,40 @@ def cmd_twin(args) -> int:
     return 0
 
 
+def cmd_campaign(args) -> int:
+    from pathlib import Path
+
+    from .campaign import Campaign, load_campaign
+    from .reports.output import to_json
+
+    spec = load_campaign(args.file)
+    folder = Path(args.out) if args.out else Path("remsa-out") / f"campaign-{Path(args.file).stem}"
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--out {folder}: exists and is not a folder")
+    camp = Campaign(spec, folder, scheduler=args.scheduler)
+    if args.dry_run:
+        rows = camp.plan()
+        if args.json:
+            print(to_json({"folder": folder, "plan": rows}))
+            return 0
+        print(f"campaign {spec.source} -> {folder}  (bench: {spec.bench.interface}{', armed' if spec.bench.arm else ''})")
+        for r in rows:
+            pred = ""
+            if "predicted_rms_current_A" in r:
+                pred = (f"  predicted {r['predicted_rms_current_A']:.2f} A RMS, {r['predicted_peak_current_A']:.1f} A peak"
+                        + (f", g {r['predicted_fit_ratio_pct']:.1f} %" if "predicted_fit_ratio_pct" in r else "")
+                        + f", {'feasible' if r['feasible'] else 'NOT FEASIBLE'} ({r['note']})")
+            print(f"  {r['stage']:<16} {'done' if r['done'] else 'to run':<7}{pred}")
+        return 0
+    print(f"campaign {spec.source} -> {folder}", file=sys.stderr)
+    recs = camp.run(progress=lambda line: print(line, file=sys.stderr, flush=True))
+    if args.json:
+        print(to_json({"folder": folder, "stages": recs}))
+        return 0
+    print(f"report: {recs['report']['outputs']['report']}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -617,7 +661,7 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
+COMMANDS = {"demo": cmd_demo, "campaign": cmd_campaign, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
             "optimize": cmd_optimise, "capability": cmd_capability,
             "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}

@@ -10,7 +10,8 @@ own) at each load and returns every figure with its limit; ``require`` raises
 * the RMS current predicted WITH the parameter file's sensor noise ([sensors]: noise and
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
   else ``rms_budget_A``): a 20 s run of the one nonlinear model (``simulate``: seal friction
-  and its feed-forward, drive lag, saturation), beside the linear covariance's figure;
+  and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
+  same run's share of time at the drive limit <= 0.1 %;
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
 """
@@ -34,6 +35,7 @@ class GateLimits:
     rms_budget_A: float = 12.0  # used when the tuning carries no budget of its own
     max_n_ts: float = 0.5
     max_gd_pole_nyquist: float = 0.8
+    max_saturated_pct: float = 0.1  # share of the predicted run with the command beyond +-i_sat
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,9 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
                                        duration_s=20.0, seed=0), tuning=tuning).metrics
         rms = max(lin, run["rms_current_A"]) if math.isfinite(run["rms_current_A"]) else math.inf
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
+        sat = run["saturated_pct"] if math.isfinite(run["saturated_pct"]) else 100.0
+        rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct,
+                                sat <= lim.max_saturated_pct))
     return rep
 
 

@@ -1,0 +1,520 @@
+"""A test campaign as one resumable command: sweep, identify, tune, deploy, verify, report.
+
+``campaign.toml`` declares the bench (python-can interface, channel, arming, clock; for the
+digital twin its truth file), the sweeps (amplitude, band, chirp, duration, repeats), the
+identification, the tuning and the verification runs (loads, road, duration, seeds). ``run``
+executes the stages in order into one campaign folder:
+
+    sweep-<k>  ->  identify  ->  tune  ->  codegen  ->  verify-<c_em>-<seed>  ->  report.html
+
+Every stage is keyed by a content hash of its inputs (its section of the file, the keys of the
+stages it reads, the parameter and truth files' contents, the package version). A stage's
+folder ``stages/<name>-<key>/`` gets its ``stage.json`` last, written to a temporary name and
+renamed; a stage whose ``stage.json`` exists with that key is done and is not repeated. After a
+stop, a fault or a kill, the next call resumes at the first stage that is not done.
+
+``plan`` (``--dry-run``) computes what would run, with the predicted current and feasibility
+of every run on the bench (from the one model: the sweep on the starting parameters, each
+verification run with the tuning, or the paper tuning while there is none yet), before anything
+moves.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import html
+import json
+import logging
+import math
+import os
+import platform
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import InfeasibleError, UserError
+from .params import Params, load_params, nominal
+from .resources import data_path
+
+log = logging.getLogger(__name__)
+
+INTERFACES_OFFLINE = ("offline",)  # the twin simulated without a bus (quick studies)
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    interface: str = "virtual"  # python-can interface; "virtual" answers with the in-process twin
+    channel: str = ""
+    bitrate: int = 0  # 0: the interface's default
+    arm: bool = False  # required by any interface but virtual/offline
+    clock: str = "lockstep"
+    truth: str = ""  # the twin's truth file (virtual/offline); default: the built-in hot-oil twin
+    params: str = ""  # the starting parameter file; default: the built-in nominal
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    amplitude_deg: float = 0.5
+    f0_hz: float = 1.0
+    f1_hz: float = 30.0
+    chirp: str = "log"
+    duration_s: float = 30.0
+    c_em_N_s_m: float = 0.0
+    repeats: int = 1
+
+
+@dataclass(frozen=True)
+class IdentifySpec:
+    free: tuple = ("k_h", "c_h", "c_p", "F_c")
+    validate_last: bool = True  # hold the last recording out for validation when there are several
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    cems: tuple = (0.0, 500.0, 1000.0, 1500.0)
+    seeds: int = 3
+    delay_margin_ms: float = 1.0
+    rms_max_A: float = 12.0
+    bound: bool = True
+
+
+@dataclass(frozen=True)
+class VerifySpec:
+    cems: tuple = (0.0, 500.0, 1000.0, 1500.0)
+    seeds: tuple = (0,)
+    road_class: str = "B"
+    speed_kmh: float = 70.0
+    road_convention: str = "paper"
+    duration_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    bench: BenchSpec = field(default_factory=BenchSpec)
+    sweeps: tuple = (SweepSpec(),)
+    identify: IdentifySpec = field(default_factory=IdentifySpec)
+    tune: TuneSpec = field(default_factory=TuneSpec)
+    verify: VerifySpec = field(default_factory=VerifySpec)
+    source: str = "<defaults>"
+    folder: Path = Path(".")  # relative file names in the campaign file are read from here
+
+    # --- the plant files -------------------------------------------------------------------
+    def start_params(self) -> Params:
+        return load_params(self._path(self.bench.params)) if self.bench.params else nominal()
+
+    def truth(self) -> Params | None:
+        if self.bench.interface not in ("virtual", *INTERFACES_OFFLINE):
+            return None
+        return load_params(self._path(self.bench.truth) if self.bench.truth else data_path("truth_hot.toml"))
+
+    def _path(self, name: str) -> Path:
+        p = Path(name)
+        return p if p.is_absolute() else self.folder / p
+
+
+# ------------------------------------------------------------------------------ the file
+def _coerce(cls, table: Any, where: str):
+    """A dataclass from a TOML table: unknown keys and wrong types refused, naming the key."""
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: must be a table")
+    known = {f.name: f for f in fields(cls)}
+    out = {}
+    for k, v in table.items():
+        if k not in known:
+            raise UserError(f"{where}: unknown key '{k}' (known: {', '.join(known)})")
+        default = getattr(cls(), k)
+        if isinstance(default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(default, (int, float)):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
+            v = type(default)(v) if ok else v
+        elif isinstance(default, tuple):
+            ok = isinstance(v, list) and all(isinstance(x, type(default[0]) if default else object) or
+                                             (isinstance(x, (int, float)) and not isinstance(x, bool)) for x in v)
+            v = tuple(float(x) if default and isinstance(default[0], float) else x for x in v) if ok else v
+        else:
+            ok = isinstance(v, str)
+        if not ok:
+            raise UserError(f"{where}: '{k}' = {v!r} is not a valid {type(default).__name__}")
+        out[k] = v
+    return cls(**out)
+
+
+def _check(spec: CampaignSpec) -> CampaignSpec:
+    w = spec.source
+    if spec.bench.clock not in ("lockstep", "wall"):
+        raise UserError(f"{w}: bench.clock '{spec.bench.clock}' unknown (lockstep or wall)")
+    for k, s in enumerate(spec.sweeps):
+        if not (0 < s.f0_hz < s.f1_hz and s.amplitude_deg > 0 and s.duration_s > 0 and s.repeats >= 1):
+            raise UserError(f"{w}: sweeps[{k}]: need 0 < f0_hz < f1_hz, amplitude_deg > 0, duration_s > 0, repeats >= 1")
+        if s.chirp not in ("lin", "log"):
+            raise UserError(f"{w}: sweeps[{k}].chirp '{s.chirp}' unknown (lin or log)")
+    for name, cems in (("tune.cems", spec.tune.cems), ("verify.cems", spec.verify.cems)):
+        if not cems or any(c < 0 for c in cems):
+            raise UserError(f"{w}: {name} must list loads >= 0 N*s/m")
+    if spec.tune.seeds < 1 or not spec.verify.seeds or spec.verify.duration_s <= 0:
+        raise UserError(f"{w}: tune.seeds >= 1, verify.seeds not empty and verify.duration_s > 0 are required")
+    return spec
+
+
+def load_campaign(path: str | Path) -> CampaignSpec:
+    """Read campaign.toml; any defect is one UserError naming the file and the key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise UserError(f"{path}: campaign file not found") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise UserError(f"{path}: not a readable TOML campaign file ({exc})") from None
+    known = {"bench", "sweeps", "identify", "tune", "verify"}
+    for k in data:
+        if k not in known:
+            raise UserError(f"{path}: unknown table '{k}' (known: {', '.join(sorted(known))})")
+    sweeps = data.get("sweeps", [{}])
+    if not isinstance(sweeps, list) or not sweeps:
+        raise UserError(f"{path}: [[sweeps]] must be one or more tables")
+    spec = CampaignSpec(bench=_coerce(BenchSpec, data.get("bench", {}), f"{path}: [bench]"),
+                        sweeps=tuple(_coerce(SweepSpec, s, f"{path}: sweeps[{k}]") for k, s in enumerate(sweeps)),
+                        identify=_coerce(IdentifySpec, data.get("identify", {}), f"{path}: [identify]"),
+                        tune=_coerce(TuneSpec, data.get("tune", {}), f"{path}: [tune]"),
+                        verify=_coerce(VerifySpec, data.get("verify", {}), f"{path}: [verify]"),
+                        source=str(path), folder=path.resolve().parent)
+    return _check(spec)
+
+
+# ------------------------------------------------------------------------------ stages
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+@dataclass
+class Stage:
+    name: str
+    inputs: dict  # what the key is made of (besides the upstream stages' keys)
+    after: tuple  # upstream stage names
+    action: Callable  # (folder, upstream stage records) -> outputs dict
+    key: str = ""
+
+
+class Campaign:
+    """The stages of a campaign in order, their keys, and where they live in ``folder``."""
+
+    def __init__(self, spec: CampaignSpec, folder: str | Path, scheduler: str | None = None):
+        from . import __version__
+
+        self.spec, self.folder, self.scheduler = spec, Path(folder), scheduler
+        self.stages: list[Stage] = []
+        base = {"version": __version__, "start": self._params_digest(spec.start_params()),
+                "truth": self._params_digest(spec.truth()), "bench": asdict(spec.bench)}
+        sweeps = []
+        for k, s in enumerate(spec.sweeps):
+            for r in range(s.repeats):
+                name = f"sweep-{len(sweeps) + 1}"
+                sweeps.append(name)
+                self._add(Stage(name, {**base, "sweep": asdict(s), "seed": 1000 * k + r}, (), self._sweep))
+        self._add(Stage("identify", {**base, "identify": asdict(spec.identify)}, tuple(sweeps), self._identify))
+        self._add(Stage("tune", {**base, "tune": asdict(spec.tune)}, ("identify",), self._tune))
+        self._add(Stage("codegen", {**base, "verify_cems": spec.verify.cems}, ("identify", "tune"), self._codegen))
+        verifies = []
+        for c in spec.verify.cems:
+            for s in spec.verify.seeds:
+                name = f"verify-{c:g}-{s}"
+                verifies.append(name)
+                self._add(Stage(name, {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s},
+                                ("identify", "tune", "codegen"), self._verify))
+        self._add(Stage("report", {**base}, tuple(st.name for st in self.stages), self._report))
+
+    @staticmethod
+    def _params_digest(p: Params | None):
+        return None if p is None else _digest(p.as_dict() | {"sensors": asdict(p.sensors), "twin": str(p.twin)})
+
+    def _add(self, st: Stage) -> None:
+        up = {n: self.stage(n).key for n in st.after}
+        st.key = _digest({"name": st.name, "inputs": st.inputs, "after": up})
+        self.stages.append(st)
+
+    def stage(self, name: str) -> Stage:
+        return next(s for s in self.stages if s.name == name)
+
+    def stage_dir(self, st: Stage) -> Path:
+        return self.folder / "stages" / f"{st.name}-{st.key}"
+
+    def record(self, st: Stage) -> dict | None:
+        """The finished stage's record, or None if it has not finished with this key."""
+        f = self.stage_dir(st) / "stage.json"
+        if not f.exists():
+            return None
+        try:
+            rec = json.loads(f.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            return None
+        return rec if rec.get("key") == st.key else None
+
+    # --- running --------------------------------------------------------------------------
+    def run(self, progress: Callable[[str], None] = print) -> dict:
+        """Run every stage not done yet, in order. Returns {stage: record}."""
+        from .reports.output import to_json
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        done = {}
+        for st in self.stages:
+            rec = self.record(st)
+            if rec is not None:
+                progress(f"  {st.name:<16} done before, reused ({self.stage_dir(st).name})")
+                done[st.name] = rec
+                continue
+            d = self.stage_dir(st)
+            d.mkdir(parents=True, exist_ok=True)
+            progress(f"  {st.name:<16} running ...")
+            outputs = st.action(d, {n: done[n] for n in st.after})
+            rec = {"name": st.name, "key": st.key, "inputs": st.inputs, "after": list(st.after), "outputs": outputs}
+            tmp = d / "stage.json.tmp"
+            tmp.write_text(to_json(rec) + "\n", encoding="utf-8")
+            os.replace(tmp, d / "stage.json")  # the stage is done only once this rename happened
+            done[st.name] = json.loads((d / "stage.json").read_text(encoding="utf-8"))
+            progress(f"  {st.name:<16} done")
+        return done
+
+    # --- the stages ------------------------------------------------------------------------
+    def _sweep(self, d: Path, up: dict) -> dict:
+        spec = self.spec
+        st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
+        sw, seed = SweepSpec(**{k: v for k, v in st.inputs["sweep"].items()}), st.inputs["seed"]
+        path = d / "sweep.csv"
+        truth = spec.truth()
+        if spec.bench.interface in INTERFACES_OFFLINE:
+            from .identify.data import write_sweep
+            from .twin import record_sweep
+
+            df = record_sweep(truth, seed=seed, duration_s=sw.duration_s, chirp=sw.chirp, amplitude_deg=sw.amplitude_deg,
+                              f0_hz=sw.f0_hz, f1_hz=sw.f1_hz, c_em=sw.c_em_N_s_m)
+            write_sweep(df, path, [f"remsa-tune campaign {spec.source}: offline twin sweep, seed {seed}",
+                                   f"c_em_N_s_m = {sw.c_em_N_s_m:g}"], force=True)
+            return {"sweep": str(path), "sha256": _file_digest(path), "seed": seed, "c_em_N_s_m": sw.c_em_N_s_m}
+        from .rig.sweep import SweepSpec as RigSweepSpec
+        from .rig.sweep import run_sweep
+
+        b = spec.bench
+        res = run_sweep(spec.start_params(), RigSweepSpec(amplitude_deg=sw.amplitude_deg, f0_hz=sw.f0_hz, f1_hz=sw.f1_hz,
+                                                           chirp=sw.chirp, duration_s=sw.duration_s,
+                                                           c_em_N_s_m=sw.c_em_N_s_m),
+                        out_path=path, interface=b.interface, channel=b.channel or None, bitrate=b.bitrate or None,
+                        clock=b.clock, arm=b.arm, twin_truth=truth, seed=seed, force=True)
+        if res.exit_code != 0:
+            raise InfeasibleError(f"campaign stage {d.name}: the sweep ended with '{res.reason}' "
+                                  f"(exit {res.exit_code}); logs in {d}")
+        return {"sweep": str(res.files.get("sweep", path)), "sha256": _file_digest(Path(res.files.get("sweep", path))),
+                "seed": seed, "c_em_N_s_m": sw.c_em_N_s_m, "files": {k: str(v) for k, v in res.files.items()}}
+
+    def _identify(self, d: Path, up: dict) -> dict:
+        from .identify.fit import FitOptions
+        from .identify.workflow import run_identify
+
+        sweeps = [up[n]["outputs"]["sweep"] for n in self.stage("identify").after]
+        held = sweeps[-1:] if self.spec.identify.validate_last and len(sweeps) > 1 else []
+        est = sweeps[:-1] if held else sweeps
+        c_em = up[self.stage("identify").after[0]]["outputs"].get("c_em_N_s_m", 0.0)
+        truth = self.spec.truth()
+        opts = FitOptions(free=tuple(self.spec.identify.free), c_em=c_em, progress=False)
+        rep = run_identify(self.spec.start_params(), est, d, validation_paths=held, opts=opts, truth=truth, force=True)
+        return {"identified": str(rep["files"]["identified"]), "frf_png": str(rep["files"]["frf_png"]),
+                "report": {k: v for k, v in rep.items() if k != "files"}}
+
+    def _tune(self, d: Path, up: dict) -> dict:
+        from .optimise.robust import RobustOptions
+        from .optimise.workflow import run_robust
+        from .twin import effective_params
+
+        ident = load_params(up["identify"]["outputs"]["identified"])
+        t = self.spec.tune
+        truth = self.spec.truth()
+        opts = RobustOptions(cems=tuple(t.cems), delay_margin_min_s=t.delay_margin_ms * 1e-3, rms_max_A=t.rms_max_A,
+                             progress=False)
+        rob = run_robust(ident, d / "tuning.json", opts, seeds=t.seeds, scheduler=self.scheduler, bound=t.bound,
+                         truth=effective_params(truth) if truth is not None else None, force=True)
+        return {"tuning": str(rob["tuning"]), "report_md": str(rob["report"]["report_md"]),
+                "tables": {lab: {f"{c:g}": v for c, v in tab.items()} for lab, tab in rob["tables"].items()},
+                "achieved": rob["achieved"]}
+
+    def _codegen(self, d: Path, up: dict) -> dict:
+        from . import gate
+        from .codegen.build import generate
+        from .tuning import load_tuning
+
+        tuning = load_tuning(up["tune"]["outputs"]["tuning"])
+        ident = load_params(up["identify"]["outputs"]["identified"])
+        v = self.spec.verify
+        rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
+        gate.require(rep)  # a campaign deploys only what the gate accepts
+        b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "forced": False})
+        return {"build": str(b.folder), "manifest": str(Path(b.folder) / "manifest.json"),
+                "tuning_digest": b.manifest.get("tuning_digest"), "gate": rep.as_dict()}
+
+    def _verify(self, d: Path, up: dict) -> dict:
+        from .rig.workflow import run_rig
+        from .sim.simulate import Scenario, simulate
+        from .tuning import load_tuning
+
+        st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
+        v, b = self.spec.verify, self.spec.bench
+        tuning = load_tuning(up["tune"]["outputs"]["tuning"])
+        ident = load_params(up["identify"]["outputs"]["identified"])
+        sc = Scenario(c_em_N_s_m=st.inputs["c_em"], compensation=tuning.compensation, road_class=v.road_class,
+                      speed_kmh=v.speed_kmh, road_convention=v.road_convention, duration_s=v.duration_s,
+                      seed=st.inputs["seed"])
+        predicted = simulate(ident, sc, tuning=tuning).metrics
+        if b.interface in INTERFACES_OFFLINE:
+            from .twin import effective_params
+
+            measured = simulate(effective_params(self.spec.truth()), sc, tuning=tuning).metrics
+            reason, files = "completed (offline twin)", {}
+        else:
+            res = run_rig(tuning, ident, sc, interface=b.interface, channel=b.channel or None, bitrate=b.bitrate or None,
+                          clock=b.clock, log_path=d / "run.blf", arm=b.arm, twin_truth=self.spec.truth(),
+                          build_dir=up["codegen"]["outputs"]["build"], force=True)
+            if res.exit_code != 0:
+                raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code});"
+                                      f" logs in {d}")
+            measured, reason, files = res.summary, res.reason, {k: str(p) for k, p in res.files.items()}
+        keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "saturated_pct")
+        return {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "reason": reason, "files": files,
+                "predicted": {k: predicted.get(k) for k in keep}, "measured": {k: measured.get(k) for k in keep}}
+
+    def _report(self, d: Path, up: dict) -> dict:
+        path = d / "report.html"
+        tmp = d / "report.html.tmp"
+        tmp.write_text(render_report(self, up), encoding="utf-8")
+        os.replace(tmp, path)
+        final = self.folder / "report.html"
+        tmp2 = self.folder / "report.html.tmp"
+        tmp2.write_bytes(path.read_bytes())
+        os.replace(tmp2, final)
+        return {"report": str(final)}
+
+    # --- the plan ------------------------------------------------------------------------
+    def plan(self) -> list[dict]:
+        """Every stage with its state and, for what moves the bench, the predicted current and feasibility."""
+        from .sim.simulate import Scenario, simulate
+        from .tuning import Tuning, load_tuning
+        from .twin import record_sweep
+
+        start = self.spec.start_params()
+        i_sat = start.bench.i_sat
+        tune_rec = self.record(self.stage("tune"))
+        ident_rec = self.record(self.stage("identify"))
+        plant = load_params(ident_rec["outputs"]["identified"]) if ident_rec else start
+        tuning = load_tuning(tune_rec["outputs"]["tuning"]) if tune_rec else Tuning.from_params(start, "mf", scheduled=True)
+        rows = []
+        for st in self.stages:
+            row = {"stage": st.name, "done": self.record(st) is not None, "key": st.key}
+            if st.name.startswith("sweep-"):
+                sw = SweepSpec(**st.inputs["sweep"])
+                quiet = start.replace()  # the sweep on the starting model (noise as its [sensors])
+                df = record_sweep(quiet, seed=st.inputs["seed"], duration_s=min(sw.duration_s, 10.0), chirp=sw.chirp,
+                                  amplitude_deg=sw.amplitude_deg, f0_hz=sw.f0_hz, f1_hz=sw.f1_hz, c_em=sw.c_em_N_s_m)
+                peak = float(df["i_in_A"].abs().max())
+                row.update(predicted_rms_current_A=float((df["i_in_A"] ** 2).mean() ** 0.5), predicted_peak_current_A=peak,
+                           feasible=peak < 0.9 * i_sat, note="sweep on the starting parameters")
+            elif st.name.startswith("verify-"):
+                v = self.spec.verify
+                sc = Scenario(c_em_N_s_m=st.inputs["c_em"], road_class=v.road_class, speed_kmh=v.speed_kmh,
+                              road_convention=v.road_convention, duration_s=v.duration_s, seed=st.inputs["seed"])
+                m = simulate(plant, sc, tuning=tuning).metrics
+                row.update(predicted_rms_current_A=m["rms_current_A"], predicted_peak_current_A=m["peak_current_A"],
+                           predicted_fit_ratio_pct=m["fit_ratio_pct"],
+                           feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
+                           note="with the campaign's tuning" if tune_rec else "with the paper tuning (no tuning yet)")
+            rows.append(row)
+        return rows
+
+
+# ------------------------------------------------------------------------------ the report
+def _img(path: str | Path) -> str:
+    p = Path(path)
+    if not p.exists():
+        return "<p><em>(figure missing)</em></p>"
+    data = base64.b64encode(p.read_bytes()).decode()
+    return f'<img alt="{html.escape(p.name)}" src="data:image/png;base64,{data}">'
+
+
+def _table(head, rows) -> str:
+    h = "".join(f"<th>{html.escape(str(x))}</th>" for x in head)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _f(v, fmt=".2f") -> str:
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def render_report(c: Campaign, recs: dict) -> str:
+    """One self-contained HTML page: figures embedded, no network."""
+    import casadi
+    import numpy
+
+    from . import __version__
+
+    ident = recs["identify"]["outputs"]
+    rep = ident["report"]
+    par_rows = [[n, f"{v['value']:.6g}", f"[{v['ci95'][0]:.6g}, {v['ci95'][1]:.6g}]",
+                 _f((rep.get("error_pct") or {}).get(n), "+.2f")] for n, v in rep["parameters"].items()]
+    tune = recs["tune"]["outputs"]
+    tabs = tune["tables"]
+    t1 = []
+    for cem, v in tabs["optimised"].items():
+        p = tabs["paper"].get(cem, {})
+        t1.append([f"{float(cem) / 1000:g}", _f(p.get("rms_current_A_mean")), _f(p.get("fit_ratio_pct_mean"), ".1f"),
+                   _f(v["rms_current_A_mean"]), f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f})"])
+    rob = [[k, _f(v["fit_ratio_pct_worst"], ".1f"), _f(v["rms_current_A_max"]), _f(v["saturated_pct_max"])]
+           for k, v in tune["achieved"].get("robustness", {}).items()]
+    mar = [[f"{m['c_em_N_s_m'] / 1000:g}", _f(m["gain_margin_db"]), _f(m["phase_margin_deg"]),
+            _f(None if m["delay_margin_s"] is None else m["delay_margin_s"] * 1e3), _f(m["noise_current_A_per_deg"], ".1f")]
+           for m in tune["achieved"].get("margins", [])]
+    ver = []
+    for name, r in recs.items():
+        if name.startswith("verify-"):
+            o = r["outputs"]
+            ver.append([f"{o['c_em_N_s_m'] / 1000:g}", o["seed"], _f(o["predicted"]["fit_ratio_pct"]),
+                        _f(o["measured"]["fit_ratio_pct"]), _f(o["predicted"]["rms_current_A"]),
+                        _f(o["measured"]["rms_current_A"]), o["reason"]])
+    sweeps = [[n, r["outputs"]["sweep"], r["outputs"]["sha256"]] for n, r in recs.items() if n.startswith("sweep-")]
+    cg = recs["codegen"]["outputs"]
+    tuning_report = Path(tune["report_md"]).parent
+    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
+           "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
+           "img{max-width:100%}code{background:#f4f4f4;padding:1px 4px}")
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>remsa-tune campaign</title><style>{css}</style>"
+             "</head><body>", "<h1>remsa-tune campaign report</h1>",
+             f"<p>Campaign file <code>{html.escape(c.spec.source)}</code>, bench interface "
+             f"<code>{html.escape(c.spec.bench.interface)}</code>, folder <code>{html.escape(str(c.folder))}</code>.</p>",
+             "<h2>1. Identification</h2>",
+             _table(["parameter", "value (SI)", "95 % interval", "error vs truth [%]"], par_rows),
+             f"<p>fit {_f(rep['fit_pct'] if isinstance(rep['fit_pct'], float) else None)} %, validation "
+             f"{_f(rep['validation_fit_pct'] if isinstance(rep.get('validation_fit_pct'), float) else None)} %; "
+             f"residual whiteness: {'white' if rep['whiteness'].get('white') else 'NOT white'}.</p>",
+             _img(ident["frf_png"]),
+             "<h2>2. Tuning (Table 1 style; robustness; margins)</h2>",
+             _table(["c_em [kN·s/m]", "paper RMS [A]", "paper g [%]", "optimised RMS [A]", "optimised g mean (worst) [%]"], t1),
+             _table(["plant variant", "worst g [%]", "max RMS [A]", "max saturated [%]"], rob),
+             _table(["c_em [kN·s/m]", "gain margin [dB]", "phase margin [deg]", "delay margin [ms]", "noise [A/deg]"], mar),
+             *[_img(p) for p in sorted(tuning_report.glob("tracking_*.png"))],
+             "<h2>3. Verification runs on the bench (measured beside the model's prediction)</h2>",
+             _table(["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]",
+                     "measured RMS [A]", "end"], ver),
+             "<h2>4. Provenance</h2>",
+             _table(["sweep", "file", "sha256"], sweeps),
+             f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "
+             f"<code>{html.escape(cg['build'])}</code>; deployment gate "
+             f"{'passed' if cg['gate']['ok'] else 'FAILED'}.</p>",
+             f"<p>remsa-tune {__version__}, CasADi {casadi.__version__}, numpy {numpy.__version__}, Python "
+             f"{platform.python_version()} on {html.escape(platform.platform())}.</p>",
+             "<p>Reproduce: <code>remsa-tune campaign " + html.escape(c.spec.source) + " --out " +
+             html.escape(str(c.folder)) + "</code> (finished stages are reused; delete a stage's folder to redo it).</p>",
+             "</body></html>"]
+    return "\n".join(parts)
