@@ -1,0 +1,106 @@
+"""remsa-tune campaign: the file, the plan, the stages, resuming after a kill, the report."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from remsa_tune.campaign import Campaign, load_campaign
+from remsa_tune.cli import main
+
+FAST = """
+[bench]
+interface = "offline"
+
+[[sweeps]]
+duration_s = 8.0
+repeats = 2
+
+[tune]
+cems = [0.0]
+seeds = 1
+bound = false
+
+[verify]
+cems = [0.0]
+duration_s = 2.0
+"""
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    f = tmp_path / "campaign.toml"
+    f.write_text(text, encoding="utf-8")
+    return f
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[bench]\ninterface = 3\n", "[bench]: 'interface' = 3 is not a valid str"),
+    ("[benchh]\n", "unknown table 'benchh'"),
+    ("[bench]\nspeed = 1\n", "[bench]: unknown key 'speed'"),
+    ("[[sweeps]]\nchirp = \"sine\"\n", "sweeps[0].chirp 'sine' unknown"),
+    ("[[sweeps]]\nf0_hz = 30.0\nf1_hz = 1.0\n", "need 0 < f0_hz < f1_hz"),
+    ("[tune]\ncems = [-1.0]\n", "tune.cems must list loads >= 0"),
+    ("[verify]\nseeds = []\n", "verify.seeds not empty"),
+    ("[bench]\nclock = \"fast\"\n", "bench.clock 'fast' unknown"),
+    ("not toml = = 1\n", "not a readable TOML campaign file"),
+])
+def test_bad_campaign_files_are_one_line_exit_2(tmp_path, capsys, text, needle):
+    f = _write(tmp_path, text)
+    assert main(["campaign", str(f), "--out", str(tmp_path / "c"), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and str(f) in err[0]
+    assert not (tmp_path / "c").exists()
+
+
+def test_stage_keys_follow_their_inputs(tmp_path):
+    a = Campaign(load_campaign(_write(tmp_path, FAST)), tmp_path / "c")
+    b = Campaign(load_campaign(_write(tmp_path, FAST.replace("duration_s = 2.0", "duration_s = 3.0"))), tmp_path / "c")
+    keys_a, keys_b = ({s.name: s.key for s in c.stages} for c in (a, b))
+    assert [s.name for s in a.stages] == ["sweep-1", "sweep-2", "identify", "tune", "codegen", "verify-0-0", "report"]
+    assert all(keys_a[n] == keys_b[n] for n in ("sweep-1", "sweep-2", "identify", "tune", "codegen"))
+    assert keys_a["verify-0-0"] != keys_b["verify-0-0"] and keys_a["report"] != keys_b["report"]
+
+
+def test_dry_run_plans_with_predicted_current_and_moves_nothing(tmp_path, capsys):
+    f = _write(tmp_path, FAST)
+    assert main(["campaign", str(f), "--out", str(tmp_path / "c"), "--dry-run", "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)["plan"]
+    assert [r["stage"] for r in plan][:2] == ["sweep-1", "sweep-2"] and not any(r["done"] for r in plan)
+    moving = [r for r in plan if r["stage"].startswith(("sweep-", "verify-"))]
+    assert all(0 < r["predicted_rms_current_A"] < r["predicted_peak_current_A"] < 70 and r["feasible"] for r in moving)
+    assert not (tmp_path / "c" / "stages").exists()
+
+
+def test_a_killed_campaign_resumes_without_redoing_finished_stages(tmp_path, capsys):
+    f = _write(tmp_path, FAST)
+    out = tmp_path / "c"
+    proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "campaign", str(f), "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 300
+    try:
+        while time.time() < deadline and not list(out.glob("stages/identify-*/stage.json")):
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finished = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("stages/*/stage.json")}
+    assert any(n.startswith("identify-") for n in finished) and not any(n.startswith("report-") for n in finished)
+    assert main(["campaign", str(f), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    for name in finished:
+        stage = name.rsplit("-", 1)[0]
+        assert f"{stage:<16} done before, reused" in err, err
+        assert (out / "stages" / name / "stage.json").stat().st_mtime_ns == finished[name]  # not redone
+    report = (out / "report.html").read_text(encoding="utf-8")
+    assert "Verification runs" in report and "data:image/png;base64," in report and "http" not in report.split("<body>")[1]
+    # a third call finds everything done
+    assert main(["campaign", str(f), "--out", str(out)]) == 0
+    assert capsys.readouterr().err.count("done before, reused") == 7
