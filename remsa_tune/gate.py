@@ -9,7 +9,7 @@ own) at each load and returns every figure with its limit; ``require`` raises
 * the delay margin at the drive input >= ``delay_margin_min_s`` (``margins``, python-control);
 * the RMS current predicted WITH the parameter file's sensor noise ([sensors]: noise and
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
-  else ``rms_budget_A``): a 20 s run of the one nonlinear model (``simulate``: seal friction
+  else ``rms_budget_A``; plus 5 % for the run's road seed): a 20 s run of the one nonlinear model (``simulate``: seal friction
   and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
   same run's share of time at the drive limit <= 0.1 %;
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
@@ -36,6 +36,8 @@ class GateLimits:
     max_n_ts: float = 0.5
     max_gd_pole_nyquist: float = 0.8
     max_saturated_pct: float = 0.1  # share of the predicted run with the command beyond +-i_sat
+    #: allowance on the RMS budget for the predicting run's road seed (one 20 s run varies by a few %)
+    rms_tolerance: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,7 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
     rep.checks.append(Check("derivative filter N*Ts", None, n_ts, lim.max_n_ts, n_ts <= lim.max_n_ts))
     top = max(gd_poles_rad_s(tuning.gd)) / (math.pi / Ts)
     rep.checks.append(Check("fastest G_d pole / Nyquist", None, top, lim.max_gd_pole_nyquist, top <= lim.max_gd_pole_nyquist))
-    budget = float((tuning.objective or {}).get("rms_budget_A") or lim.rms_budget_A)
+    budget = float((tuning.objective or {}).get("rms_budget_A") or lim.rms_budget_A) * (1 + lim.rms_tolerance)
     b, om, scale = road_model.road_coefficients(road[0], road[1], road[2], plant.road.n0, plant.road.n_min, Ts)
     noise = (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
     for c in c_ems:
