@@ -61,15 +61,14 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
 
 
 def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
-    import matplotlib.pyplot as plt
-
-    from .reports.plots import _save
+    from .reports.plots import _figure, _save
 
     sel = [r for r in rows if r["c_em_N_s_m"] == c_em]
     classes = list(dict.fromkeys(r["road_class"] for r in sel))
     speeds = list(dict.fromkeys(r["speed_kmh"] for r in sel))
     G = np.full((len(classes), len(speeds)), np.nan)
-    fig, ax = plt.subplots(figsize=(1.3 * len(speeds) + 2, 0.8 * len(classes) + 1.8))
+    fig = _figure(figsize=(1.3 * len(speeds) + 2, 0.8 * len(classes) + 1.8))
+    ax = fig.subplots()
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
         if r["feasible"]:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import re
 import sys
 
 from . import __version__
@@ -30,10 +32,11 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
     g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
     g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
     g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
-    g.add_argument("--road-convention", default="iso8608", choices=("iso8608", "paper"),
-                   help="road amplitude: iso8608 (correct, default) or paper (eq 14 as printed)")
-    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20)")
-    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0)")
+    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
+                   help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
+                   "(a correctly scaled ISO 8608 road, which saturates this bench's drive)")
+    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20, at most 3600)")
+    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0; 0 to 2**63-1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensor-noise", type=float, nargs=2, default=[0.0, 0.0], metavar=("DEG", "N"),
                    help="std of the lever-angle [deg] and force [N] readings of the real-time side (default 0 0)")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
+    p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
     _param_args(p)
 
@@ -125,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
     p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
-    p.add_argument("--road-convention", default="iso8608", choices=("iso8608", "paper"), help="default iso8608")
+    p.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
+                   help="default paper (the paper's operating point); iso8608: correctly scaled roads")
     p.add_argument("--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is "
                    "infeasible (default 0.1 %%)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
@@ -191,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
     return ap
+
+
+def _warn(warnings) -> None:
+    """Each warning of a result (metrics.result_warnings) as one line on stderr."""
+    for w in warnings:
+        print(f"remsa-tune: warning: {w}", file=sys.stderr)
 
 
 def _tuning(path):
@@ -279,9 +290,12 @@ def cmd_simulate(args) -> int:
     sc = res.scenario
     out = run_dir(args.out, "simulate")
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
-    files = {"history": write_table(res.frame(), out / f"{stem}.{args.format}", args.force),
-             "tracking_png": plots.tracking(res, claim(out / f"{stem}.png", args.force))}
+    files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
+    if args.plot:
+        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force),
+                                               plant=plots.plant_label(params))
     summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
+    _warn(res.metrics["warnings"])
     if args.json:
         print(to_json(summary))
         return 0
@@ -296,9 +310,6 @@ def cmd_simulate(args) -> int:
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
     up = ", ".join(f"{p['freq_hz']:.2f} Hz (Re {p['real_per_s']:+.2f}/s)" for p in m["unstable_poles"])
     print(f"  stable                                   : {'yes' if m['stable'] else 'NO'}" + (f" — unstable poles {up}" if up else ""))
-    if m["saturated_pct"] > 1.0:
-        print(f"  warning: the drive saturates {m['saturated_pct']:.1f} % of the time: g is not meaningful for this "
-              "scenario at this current limit")
     for k, v in files.items():
         print(f"wrote {v}")
     return 0
@@ -583,12 +594,54 @@ COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "s
             "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}
 
 
+#: library field names (errors.UserError.fields) -> this command line's options
+FLAGS = {"force": "--force", "duration_s": "--duration", "seed": "--seed", "c_em_N_s_m": "--cem",
+         "speed_kmh": "--speed-kmh", "road_class": "--road-class", "road_convention": "--road-convention",
+         "compensation": "--compensation", "sensor_noise_deg": "--sensor-noise", "sensor_noise_N": "--sensor-noise",
+         "scheduler": "--scheduler"}
+
+
+def cli_message(exc: UserError) -> str:
+    """The library's message with the fields it names said as this CLI's options."""
+    msg = str(exc)
+    for f in getattr(exc, "fields", ()):
+        if f in FLAGS:
+            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", lambda m, f=f: FLAGS[f] + (" " if m.group(1) else ""), msg)
+    return msg
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at the time (tests and notebooks swap it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value):
+        pass
+
+    def format(self, record):
+        kind = "" if record.levelno < logging.WARNING else f"{record.levelname.lower()}: "
+        return f"remsa-tune: {kind}{record.getMessage()}"
+
+
+def _setup_logging(quiet: bool) -> None:
+    """The library's progress log (logger ``remsa_tune``) on stderr: INFO, or WARNING with --quiet."""
+    lg = logging.getLogger("remsa_tune")
+    if not any(isinstance(h, _StderrHandler) for h in lg.handlers):
+        lg.addHandler(_StderrHandler())
+        lg.propagate = False
+    lg.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _setup_logging(getattr(args, "quiet", False))
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:
-        print(f"remsa-tune: error: {exc}", file=sys.stderr)
+        print(f"remsa-tune: error: {cli_message(exc)}", file=sys.stderr)
         return exc.exit_code
     except InfeasibleError as exc:
         print(f"remsa-tune: {exc}", file=sys.stderr)
@@ -596,6 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("remsa-tune: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file the library did not expect to fail (full disk, read-only, gone)
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"remsa-tune: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

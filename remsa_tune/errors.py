@@ -1,4 +1,9 @@
-"""Errors that reach the user as one line and an exit code, never a traceback."""
+"""Errors that reach the user as one line and an exit code, never a traceback.
+
+Library errors name what the library knows: a file, a key, a field (``duration_s``,
+``force``). ``fields`` lists the field names a message mentions, so that a front end can say
+them in its own terms (the CLI turns ``duration_s`` into ``--duration``, see ``cli.FLAGS``).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,10 @@ class UserError(Exception):
     """Bad input from the user (file, option, value). The CLI prints it as one line, exit 2."""
 
     exit_code = 2
+
+    def __init__(self, message: str, *fields: str) -> None:
+        super().__init__(message)
+        self.fields = fields
 
 
 class InfeasibleError(Exception):

@@ -26,3 +26,30 @@ def saturated_pct(i_cmd, i_sat: float) -> float:
     """Share of samples [%] where the commanded current exceeds the drive limit."""
     i_cmd = np.asarray(i_cmd, dtype=float)
     return float(np.mean(np.abs(i_cmd) > i_sat) * 100.0) if i_cmd.size else float("nan")
+
+
+#: share of time [%] the drive may sit at its current limit before a result is flagged
+SATURATION_WARN_PCT = 1.0
+#: the bench's lever-angle travel [deg]: the rig loop's watchdog stops the test beyond it
+LEVER_ANGLE_LIMIT_DEG = 8.0
+
+
+def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: float = LEVER_ANGLE_LIMIT_DEG) -> list[str]:
+    """The reasons not to trust a result's figures, one sentence each (empty: none).
+
+    ``m`` holds a run's figures: ``saturated_pct`` (share of samples with the commanded current
+    beyond the drive limit) and ``peak_lever_angle_deg`` (largest |lever angle| demanded or
+    reached). simulate, capability and the rig loop's summary put this list in their JSON as
+    ``warnings`` and print each entry on stderr.
+    """
+    out = []
+    sat = m.get("saturated_pct")
+    if sat is not None and np.isfinite(sat) and sat > SATURATION_WARN_PCT:
+        lim = f" at {i_sat_A:g} A" if i_sat_A is not None else ""
+        out.append(f"the drive saturates{lim} {sat:.1f} % of the time (more than {SATURATION_WARN_PCT:g} %): "
+                   "g and the RMS current describe the saturation, not the bench")
+    ang = m.get("peak_lever_angle_deg")
+    if ang is not None and np.isfinite(ang) and ang > angle_limit_deg:
+        out.append(f"the stroke needs a lever angle of {ang:.1f} deg, beyond the bench's {angle_limit_deg:g} deg: "
+                   "the rig's watchdog would stop this test")
+    return out

@@ -4,7 +4,11 @@ The file format is one TOML table per group (``[bench]``, ``[remsa]``, ``[quarte
 ``[controller]``, ``[compensation]``, ``[road]``) plus an optional free ``[meta]`` table of
 strings. Every value is a plain number in SI units (the unit is in the schema below and in the
 comments of the files this module writes), except the PID gains, which act on the lever-angle
-error in degrees, as the paper's Appendix C does (see ``shared/notes/paper-model-notes.md``).
+error in degrees, as the paper's Appendix C does (see ``docs/model.md``).
+
+Every value is checked when it is read: a number, finite, of the right sign and within
+:data:`PLAUSIBLE`, a range no real bench leaves (a k_h of 1e300 N/m^5 is a typing error, and it
+would otherwise surface much later as a singular matrix).
 
 Identification writes files in exactly this format, so every command that takes ``--params``
 accepts them.
@@ -129,6 +133,24 @@ class TwinParams:
     precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
 
 
+#: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
+#: paper's value), they exist to refuse typing errors and overflow, not to second-guess a bench.
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "K_in": (1e-3, 1e3), "i_sat": (1e-2, 1e4), "J_theta": (1e-5, 1e2), "c_theta": (0.0, 1e3),
+    "D_p": (1e-9, 1e-3), "A_p": (1e-7, 1e-1), "c_h": (1e6, 1e15), "k_h": (1e9, 1e17), "m_p": (1e-3, 1e4),
+    "c_p": (0.0, 1e7), "F_c": (0.0, 1e5), "v_c": (1e-6, 1.0),
+    "l_r": (1e-3, 10.0), "tau_r": (1e-4, 1e2), "K_r": (1e-5, 1e2), "m_eq": (0.0, 1e4), "c_eq": (0.0, 1e7),
+    "m_s": (1.0, 1e5), "m_u": (0.1, 1e4), "k_s": (1.0, 1e8), "k_u": (1.0, 1e9), "c_s": (0.0, 1e7), "c_u": (0.0, 1e7),
+    "P": (0.0, 1e4), "I": (0.0, 1e6), "D": (0.0, 1e3), "N": (1e-3, 1e7), "Ts": (1e-7, 0.1), "K_aw": (0.0, 1e7),
+    "k2": (1e-6, 1e30), "p3": (1e-3, 1e8), "p4": (1e-3, 1e8), "a3": (1e-3, 1e8), "a4": (1e-6, 1e16),
+    "gp_cem": (0.0, 1e6), "n0": (1e-3, 10.0), "n_min": (1e-5, 10.0),
+    "oil_temp_C": (-60.0, 250.0), "ref_temp_C": (-60.0, 250.0), "k_h_per_K": (-1.0, 1.0), "c_h_per_K": (-1.0, 1.0),
+    "angle_noise_deg": (0.0, 10.0), "angle_lsb_deg": (0.0, 10.0), "force_noise_N": (0.0, 1e5),
+    "force_lsb_N": (0.0, 1e5), "pressure_noise_bar": (0.0, 100.0), "pressure_lsb_bar": (0.0, 100.0),
+    "precharge_bar": (0.0, 1e3),
+}
+
+
 GROUPS: dict[str, type] = {
     "bench": BenchParams,
     "remsa": RemsaParams,
@@ -171,9 +193,10 @@ class Params:
     def as_dict(self) -> dict[str, float]:
         return dict(zip(self.names(), self.vector()))
 
-    def replace(self, **values: float) -> "Params":
-        """A copy with some parameters changed, by bare name (``k_h=2e13``). Validated."""
-        return apply_overrides(self, values, where="replace()")
+    def replace(self, _where: str | None = None, **values: float) -> "Params":
+        """A copy with some parameters changed, by bare name (``k_h=2e13``). Validated; an error
+        names ``_where`` (what asked for the change), by default these parameters' source."""
+        return apply_overrides(self, values, where=_where or f"{self.source}, changed by replace()")
 
     def __getitem__(self, name: str) -> float:
         return self.as_dict()[name]
@@ -202,6 +225,9 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
         raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}")
     if meta["check"] == NONNEG and v < 0:
         raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}")
+    lo, hi = PLAUSIBLE[name]
+    if not lo <= v <= hi:
+        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}")
     return v
 
 
@@ -367,7 +393,7 @@ def write_params(params: Params, path: str | Path, meta: Mapping[str, str] | Non
     """Write a parameter file. Refuses to overwrite an existing file unless ``force``."""
     path = Path(path)
     if path.exists() and not force:
-        raise UserError(f"{path}: exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dumps_params(params, meta), encoding="utf-8")
-    return path
+        raise UserError(f"{path}: exists; set force to overwrite it", "force")
+    from .reports.output import write_text
+
+    return write_text(path, dumps_params(params, meta), force=True)

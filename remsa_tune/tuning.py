@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import UserError
 from .params import GROUPS, Params
-from .reports.output import claim, to_json
+from .reports.output import to_json, write_text
 
 FORMAT = "remsa-tune tuning 1"
 PID_KEYS = ("P", "I", "D", "N", "K_aw")
@@ -61,16 +61,18 @@ class Tuning:
     # --- the two parameter sets -----------------------------------------------------------
     def plant(self, plant: Params) -> Params:
         """The plant with this tuning's controller settings (the real-time target's own)."""
-        return plant.replace(**self.pid, **self.gd, gp_cem=self.gp_cem)
+        return plant.replace(f"{plant.source} with the tuning's pid, gd and gp.c_em_N_s_m", **self.pid, **self.gd,
+                             gp_cem=self.gp_cem)
 
     def model_params(self, plant: Params, c_em: float) -> Params:
         """The model the compensation is designed from, at the test's commanded c_em."""
         gp_cem = c_em if self.scheduled else self.gp_cem
-        m = self.plant(plant).replace(**self.model, gp_cem=gp_cem)
+        m = self.plant(plant).replace(f"the tuning's gp.params at c_em = {c_em:g} N*s/m", **self.model, gp_cem=gp_cem)
         if self.friction_damping:
             loads = sorted(float(k) for k in self.friction_damping)
             vals = [self.friction_damping[k] for k in sorted(self.friction_damping, key=float)]
-            m = m.replace(c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals)))
+            m = m.replace("the tuning's gp.friction_damping_N_s_m added to bench.c_p",
+                          c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals)))
         return m
 
     def digest(self) -> str:
@@ -86,11 +88,20 @@ class Tuning:
         return d
 
     def write(self, path: str | Path, force: bool = False) -> Path:
-        path = claim(path, force)
         d = self.as_dict()
         d["digest"] = self.digest()
-        path.write_text(to_json(d) + "\n", encoding="utf-8")
-        return path
+        return write_text(path, to_json(d) + "\n", force)
+
+
+TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "scenarios", "objective", "achieved", "baseline", "digest")
+GP_KEYS = ("c_em_N_s_m", "scheduled", "source", "params", "friction_damping_N_s_m")
+
+
+def _known(d: dict, known, where: str, prefix: str) -> None:
+    """Refuse unknown keys, as parameter files do (a misspelt key would silently be ignored)."""
+    for k in d:
+        if k not in known:
+            raise UserError(f"{where}: unknown key '{prefix}{k}' (known: {', '.join(known)})")
 
 
 def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
@@ -118,6 +129,13 @@ def load_tuning(path: str | Path) -> Tuning:
     for sect in ("pid", "gd", "gp"):
         if not isinstance(d.get(sect), dict):
             raise UserError(f"{path}: missing table '{sect}'")
+    _known(d, TOP_KEYS, str(path), "")
+    _known(d["pid"], PID_KEYS, str(path), "pid.")
+    _known(d["gd"], GD_KEYS, str(path), "gd.")
+    _known(d["gp"], GP_KEYS, str(path), "gp.")
+    for sect in ("scenarios", "objective", "achieved", "baseline"):
+        if not isinstance(d.get(sect, {}), dict):
+            raise UserError(f"{path}: '{sect}' must be a table")
     from .params import _check_value, param_info
 
     info = param_info()
@@ -132,6 +150,7 @@ def load_tuning(path: str | Path) -> Tuning:
     if not isinstance(gp.get("params"), dict):
         raise UserError(f"{path}: missing table 'gp.params'")
     names = [f.name for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
+    _known(gp["params"], names, str(path), "gp.params.")
     model = {k: checked(gp["params"], k, f"{path}: gp.params") for k in names}
     comp = d.get("compensation", "mf")
     if comp not in ("mf", "inverse", "none"):

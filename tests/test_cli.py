@@ -111,7 +111,7 @@ def sim_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("simulate")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = main([*SIM_ARGS, "--json", "--out", str(out)])
+        code = main([*SIM_ARGS, "--json", "--plot", "--out", str(out)])
     return code, json.loads(buf.getvalue()), out
 
 
@@ -143,30 +143,31 @@ def test_simulate_csv_reproduces_the_printed_fit_ratio(sim_run):
 
 
 def test_simulate_text_report(capsys, tmp_path):
-    """Without --json, simulate prints the fit ratios, current and stability in words."""
+    """Without --json, simulate prints the fit ratios, current and stability in words; without
+    --plot it writes the time history only."""
     code, out, err = run_cli(capsys, *SIM_ARGS, "--out", tmp_path)
     assert code == 0 and err == ""
     assert "fit ratio g vs quarter-car stroke demand" in out
     assert "stable                                   : yes" in out
-    assert out.count("wrote ") == 2
+    assert out.count("wrote ") == 1 and [p.suffix for p in tmp_path.iterdir()] == [".csv"]
 
 
 def test_simulate_twice_needs_force_and_overwrites_nothing(capsys, tmp_path):
     """Same simulate into the same --out: second run exit 2 naming --force, files kept; --force replaces them."""
-    code, out, _ = run_cli(capsys, *SIM_ARGS, "--json", "--out", tmp_path)
+    code, out, _ = run_cli(capsys, *SIM_ARGS, "--json", "--plot", "--out", tmp_path)
     assert code == 0
     files = json.loads(out)["files"]
     csv = tmp_path / files["history"].rsplit("/", 1)[-1]
     csv.write_text("sentinel\n", encoding="utf-8")  # a recorded file the user would not want lost
     png_before = (tmp_path / files["tracking_png"].rsplit("/", 1)[-1]).read_bytes()
 
-    code, out, err = run_cli(capsys, *SIM_ARGS, "--json", "--out", tmp_path)
+    code, out, err = run_cli(capsys, *SIM_ARGS, "--json", "--plot", "--out", tmp_path)
     assert_one_line_error(code, err, "--force", str(csv))
     assert out == ""
     assert csv.read_text(encoding="utf-8") == "sentinel\n"
     assert (tmp_path / files["tracking_png"].rsplit("/", 1)[-1]).read_bytes() == png_before
 
-    code, out, err = run_cli(capsys, *SIM_ARGS, "--json", "--out", tmp_path, "--force")
+    code, out, err = run_cli(capsys, *SIM_ARGS, "--json", "--plot", "--out", tmp_path, "--force")
     assert code == 0 and err == ""
     assert list(pd.read_csv(csv).columns)[0] == "time_s"
 

@@ -98,7 +98,8 @@ def test_write_params_refuses_to_overwrite_without_force(nominal, tmp_path):
     f.write_text("keep me", encoding="utf-8")
     with pytest.raises(UserError) as exc:
         P.write_params(nominal, f)
-    assert "--force" in str(exc.value) and str(f) in str(exc.value)
+    assert "force" in str(exc.value) and exc.value.fields == ("force",) and str(f) in str(exc.value)
+    assert "--force" not in str(exc.value)  # the library names the field; the CLI says the flag
     assert f.read_text(encoding="utf-8") == "keep me"
     P.write_params(nominal, f, force=True)
     assert P.load_params(f).as_dict() == nominal.as_dict()

@@ -1,15 +1,32 @@
-"""Output folders and files: nothing a user recorded is overwritten without asking (--force)."""
+"""Output folders and files: nothing a user recorded is overwritten without asking (``force``),
+and nothing is left half-written under its final name.
+
+Every file is written to a temporary name beside its destination and renamed into place when
+it is complete (:func:`atomic_path`); a failure (full disk, read-only folder, Ctrl-C) removes
+the temporary file and raises one :class:`UserError` naming the file.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import math
+import os
 from datetime import datetime
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from ..errors import UserError
+
+
+def _os_error(path: Path, exc: OSError, what: str = "cannot write") -> UserError:
+    reason = exc.strerror or str(exc)
+    if exc.errno == errno.ENOSPC:
+        reason = "no space left on the device"
+    return UserError(f"{path}: {what} ({reason})")
 
 
 def run_dir(out: str | Path | None, command: str) -> Path:
@@ -25,7 +42,12 @@ def run_dir(out: str | Path | None, command: str) -> Path:
             k += 1
     if d.exists() and not d.is_dir():
         raise UserError(f"{d}: exists and is not a folder")
-    d.mkdir(parents=True, exist_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _os_error(d, exc, "cannot create the output folder") from None
+    if not os.access(d, os.W_OK):
+        raise UserError(f"{d}: output folder is not writable")
     return d
 
 
@@ -33,22 +55,66 @@ def claim(path: str | Path, force: bool) -> Path:
     """A path that may be written: refuses an existing file unless ``force``."""
     path = Path(path)
     if path.exists() and not force:
-        raise UserError(f"{path}: exists; pass --force to overwrite it, or choose another --out")
-    path.parent.mkdir(parents=True, exist_ok=True)
+        raise UserError(f"{path}: exists; set force to overwrite it, or choose another output folder", "force")
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _os_error(path.parent, exc, "cannot create the folder") from None
     return path
 
 
-def write_table(df, path: Path, force: bool) -> Path:
-    """Write a time history as CSV or Parquet, by the file's extension."""
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same extension); rename it to ``path`` when the
+    block completes, remove it if the block fails. OSError becomes one UserError."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise _os_error(path, exc) from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def write_text(path: str | Path, text: str, force: bool = False) -> Path:
+    """Write a text file atomically (refusing an existing file unless ``force``)."""
     path = claim(path, force)
-    if path.suffix == ".parquet":
-        try:
-            df.to_parquet(path, index=False)
-        except ImportError:
-            raise UserError(f"{path}: writing Parquet needs pyarrow (pip install 'remsa-tune[parquet]'); "
-                            "use --format csv") from None
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return path
+
+
+def write_table(columns, path: Path, force: bool) -> Path:
+    """Write a table (a dict of name -> 1-D array, or a pandas DataFrame) as CSV or Parquet, by
+    the file's extension, with pyarrow's writers."""
+    import pyarrow as pa
+
+    path = claim(path, force)
+    if isinstance(columns, dict):
+        table = pa.table({k: np.asarray(v) for k, v in columns.items()})
     else:
-        df.to_csv(path, index=False, float_format="%.9g")
+        table = pa.Table.from_pandas(columns, preserve_index=False)
+    with atomic_path(path) as tmp:
+        if path.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            pq.write_table(table, tmp)
+        else:
+            import csv
+            import io
+
+            import pyarrow.csv as pc
+
+            head = io.StringIO()
+            csv.writer(head, lineterminator="\n").writerow(table.column_names)  # quoted only where needed
+            with open(tmp, "wb") as fh:
+                fh.write(head.getvalue().encode("utf-8"))
+                pc.write_csv(table, fh, pc.WriteOptions(include_header=False))
     return path
 
 

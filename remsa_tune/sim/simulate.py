@@ -6,12 +6,11 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-import pandas as pd
 
 from .. import analysis, metrics
 from ..errors import UserError
 from ..models import road
-from ..models.control import DEG_PER_RAD, structure
+from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_OUTPUTS, design_coeffs, hil_model
 from ..params import Params
 from .compiled import compiled_loop
@@ -25,25 +24,45 @@ class Scenario:
     compensation: str = "mf"
     road_class: str = "B"
     speed_kmh: float = 70.0
-    road_convention: str = "iso8608"
+    road_convention: str = "paper"  # the paper's operating point; see DEFAULT in the README
     duration_s: float = 20.0
     seed: int = 0
     sensor_noise_deg: float = 0.0  # std of the lever-angle reading the real-time side gets
     sensor_noise_N: float = 0.0  # std of the load-cell reading
 
     def validate(self) -> "Scenario":
-        structure(self.compensation)
-        road.roughness_coefficient(self.road_class, 0.1)
-        road.speed_m_s(self.speed_kmh)
+        """This scenario if every field is usable; else one UserError naming the field."""
+        if self.compensation not in ("mf", "inverse", "none"):
+            raise UserError(f"compensation {self.compensation!r}: unknown (use one of mf, inverse, none)", "compensation")
+        if not isinstance(self.road_class, str) or self.road_class.strip().upper() not in road.ISO8608_GD_N0:
+            raise UserError(f"road_class {self.road_class!r}: unknown ISO 8608 class (use one of A-H)", "road_class")
         if self.road_convention not in road.CONVENTIONS:
-            raise UserError(f"--road-convention {self.road_convention}: unknown (use one of {', '.join(road.CONVENTIONS)})")
-        if not (math.isfinite(self.c_em_N_s_m) and self.c_em_N_s_m >= 0):
-            raise UserError(f"--cem {self.c_em_N_s_m}: REmSA damping must be >= 0 N*s/m")
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise UserError(f"--duration {self.duration_s}: must be > 0 s")
-        if not (self.sensor_noise_deg >= 0 and self.sensor_noise_N >= 0):
-            raise UserError("--sensor-noise: standard deviations must be >= 0")
+            raise UserError(f"road_convention {self.road_convention!r}: unknown (use one of "
+                            f"{', '.join(road.CONVENTIONS)})", "road_convention")
+        _bounded("speed_kmh", self.speed_kmh, 0.0, MAX_SPEED_KMH, "km/h", low_open=True)
+        _bounded("c_em_N_s_m", self.c_em_N_s_m, 0.0, MAX_CEM_N_S_M, "N*s/m")
+        _bounded("duration_s", self.duration_s, 0.0, MAX_DURATION_S, "s", low_open=True,
+                 why=" (one run holds every sample in memory; split longer tests)")
+        _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
+        _bounded("sensor_noise_N", self.sensor_noise_N, 0.0, 1e5, "N")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
+            raise UserError(f"seed {self.seed!r}: must be an integer from 0 to 2**63-1", "seed")
         return self
+
+
+#: bounds of a scenario: a test longer than an hour at 4 kHz (14.4 M samples, ~2 GB of history)
+#: does not fit one in-memory run; speeds and loads beyond these are no road and no damper.
+MAX_DURATION_S = 3600.0
+MAX_SPEED_KMH = 400.0
+MAX_CEM_N_S_M = 1e6
+
+
+def _bounded(name: str, v, lo: float, hi: float, unit: str, low_open: bool = False, why: str = "") -> None:
+    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and math.isfinite(v)
+    ok = ok and (v > lo if low_open else v >= lo) and v <= hi
+    if not ok:
+        rel = ">" if low_open else ">="
+        raise UserError(f"{name} = {v!r}: must be a number {rel} {lo:g} and <= {hi:g} {unit}{why}", name)
 
 
 @dataclass
@@ -55,15 +74,21 @@ class SimResult:
     completed_steps: int
     n_steps: int
 
-    def frame(self) -> pd.DataFrame:
-        """Time history in user units (angles in degrees, the paper's reporting unit)."""
+    def columns(self) -> dict:
+        """Time history in user units (angles in degrees, the paper's reporting unit): name -> array."""
         cols = {"time_s": self.time_s}
         for k, v in self.signals.items():
             if k.endswith("_rad"):
                 cols[k[:-4] + "_deg"] = v * DEG_PER_RAD
             else:
                 cols[k] = v
-        return pd.DataFrame(cols)
+        return cols
+
+    def frame(self):
+        """:meth:`columns` as a pandas DataFrame."""
+        import pandas as pd
+
+        return pd.DataFrame(self.columns())
 
     def summary(self) -> dict:
         return {**self.metrics, "settings": asdict(self.scenario)}
@@ -107,7 +132,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
                                               params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
     if n < 2:
-        raise UserError(f"--duration {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s")
+        raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
     u = np.zeros((n, 3))
     u[:, 0] = road.white_noise(n, sc.seed) * scale
     if sc.sensor_noise_deg or sc.sensor_noise_N:  # an independent stream: the road does not change
@@ -130,9 +155,12 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "saturated_pct": metrics.saturated_pct(sig["i_cmd_A"], params.bench.i_sat),
         "rms_stroke_demand_mm": metrics.rms((sig["z_s_m"] - sig["z_u_m"])) * 1e3,
         "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
+        "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
+        if done else float("nan"),
         "stable": bool(finite and not unstable),
         "linear_stable": not unstable,
         "unstable_poles": [p.as_dict() for p in unstable],
         "completed_steps": int(done),
     }
+    m["warnings"] = metrics.result_warnings(m, i_sat_A=params.bench.i_sat)
     return SimResult(sc, np.arange(done) * Ts, sig, m, done, n)
