@@ -23,7 +23,7 @@ unsaturated linear system where that is valid (no sample saturates).
 The script PRINTS timings (median over ``--repeats``) and the agreement of fit ratio and RMS
 current with the project; it asserts nothing about time.
 
-    /tmp/venv/bin/python experiments/bench_simulate.py [--repeats 7]
+    python3 experiments/bench_simulate.py [--repeats 7]
 """
 
 from __future__ import annotations

@@ -9,9 +9,11 @@ electromagnetic shock absorber (REmSA). Writes into one folder:
   (paper road convention), seed 0;
 * ``tracking_mf_cem0_iso8608.png``: the same with the correctly scaled ISO 8608 road;
 * ``summary.md``: every anchor number of the paper beside ours, each discrepancy named with
-  its cause (after shared/notes/paper-model-notes.md).
+  its cause (the causes are explained in docs/model.md).
 
-    /tmp/venv/bin/python experiments/reproduce_paper.py [--out DIR] [--force] [--seeds N]
+    python3 experiments/reproduce_paper.py [--out DIR] [--force] [--seeds N]
+
+(with the environment remsa-tune is installed in, e.g. after ``python3 -m pip install .``).
 
 The folder defaults to ``remsa-out/reproduce-<timestamp>``. An existing non-empty folder is
 refused (exit 2) unless ``--force``.
@@ -40,9 +42,9 @@ from remsa_tune.sim.simulate import Scenario, simulate
 CEMS = (0.0, 500.0, 1000.0, 1500.0)  # N*s/m: Fig 6 and Table 1 loads
 FIG8_LETTER = {0.0: "a", 1500.0: "b"}  # c_em [N*s/m] -> Fig 8 panel
 FIG8_CEMS = tuple(FIG8_LETTER)
-NOTES = "shared/notes/paper-model-notes.md"
+NOTES = "docs/model.md"
 
-# The paper's anchor numbers (see the notes, section 5) and Appendix D's G_p.
+# The paper's anchor numbers (docs/model.md, § Anchors) and Appendix D's G_p.
 PAPER_FIG5_PEAK_HZ = 15.0  # uncompensated model; 17 Hz measured (Fig 9)
 PAPER_FIG5_MEASURED_PEAK_HZ = 17.0
 PAPER_MF_BANDWIDTH_HZ = 100.0  # "heavy attenuation ... above 100 Hz"
@@ -51,7 +53,7 @@ PAPER_FIG8_G = {0.0: 95.5, 1500.0: 75.2}
 PAPER_TABLE1 = {0.0: (84.7, 11.12), 500.0: (83.1, 19.07), 1000.0: (87.6, 21.07), 1500.0: (82.4, 21.66)}  # g %, RMS A
 PAPER_GP = {"k1": 2.145e9, "z1_rad_s": 211.9, "p1_rad_s": 11.3, "a1_rad_s": 114.9, "a2_rad2_s2": 1.082e4}
 PAPER_GP_P2 = 6.283e4
-NOTES_FIG5 = (4.5, 9.0, 18.0)  # notes: peak Hz, peak dB, phase margin deg
+NOTES_FIG5 = (4.5, 10.0, 18.0)  # docs/model.md: peak Hz, peak dB, phase margin deg
 NOTES_ISO_RMS_A = 50.0
 
 
@@ -211,7 +213,7 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
         f"ISO class B, 70 km/h, 20 s at Ts = {params.controller.Ts * 1e3:g} ms, MF and inverse compensation "
         f"designed at c_em = {params.compensation.gp_cem:g} N·s/m. g is eq (17) against the quarter-car stroke demand "
         f"θ_l,ref (before G_d); g_Gd is against the G_d-filtered reference. Causes refer to `{NOTES}` "
-        f"(§ = its section).")
+        f"(§ = its section of that name).")
     add("")
 
     # --- overview ---
@@ -226,23 +228,23 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
          "agrees" if peak_ok else
          "**differs**. Appendices A + C give a loop with ≈18° phase margin that peaks near 4.5 Hz. No unit "
          "reading of the PID gives a stable 15 Hz peak, and the nominal parameters are not tuned to force "
-         "it (§2). The paper's own 15 vs 17 Hz gap is hot, less viscous oil on the rig (§5)."],
+         "it (§ Discrepancies). The paper's own 15 vs 17 Hz gap is hot, less viscous oil on the rig (§ Anchors)."],
         ["Fig 5: MF bandwidth (−3 dB)", f"attenuation above {PAPER_MF_BANDWIDTH_HZ:g} Hz",
          f"{mf5['bandwidth_hz']:.1f} Hz (peak {mf5['db']:+.2f} dB)",
-         "agrees: set by G_d's pole at 613 rad/s = 97.6 Hz (§2)" if bw_ok else "**differs**"],
+         "agrees: set by G_d's pole at 613 rad/s = 97.6 Hz (§ Discrepancies)" if bw_ok else "**differs**"],
         ["Fig 5: inverse compensation", "comparable to MF, MF slightly better",
          f"−3 dB at {inv5['bandwidth_hz']:.1f} Hz (peak {inv5['db']:+.2f} dB)",
          "comparable, though not worse than MF: see *Inverse compensation*" if inv_ok else "**differs**"],
         ["Fig 6: unstable HiL pole pair, no compensation, c_em = 0", f"{PAPER_UNSTABLE_HZ:g} Hz",
          ", ".join(f"{p.freq_hz:.2f} Hz (Re s = {p.real_per_s:+.2f} 1/s)" for p in unstable0) or "none",
-         "agrees (§1: the PID gains act on degrees)" if pole_ok else "**differs**"],
+         "agrees (§ PID units: the PID gains act on degrees)" if pole_ok else "**differs**"],
         ["Fig 6: MF HiL loop", "stable", "stable at every c_em" if mf_stable else "**unstable**",
          "agrees" if mf_stable else "**differs**"],
     ]
     for cem, letter in FIG8_LETTER.items():
         verdict = spread_verdict(PAPER_FIG8_G[cem], g[cem])
         if not verdict.startswith("agrees"):
-            verdict = (f"**{verdict}**. The notes give no cause. Candidates: the paper's own G_p (Appendix D, "
+            verdict = (f"**{verdict}**. docs/model.md gives no cause. Candidates: the paper's own G_p (Appendix D, "
                        f"p1 = 11.3 rad/s against our {gp['p1_rad_s']:.2f}) reacts differently to the load "
                        "mismatch, and its road realisation is unknown.") if cem else f"**{verdict}**"
         rows.append([f"Fig 8{letter}: MF g, c_em = {cem / 1000:g} kNs/m (simulated)", f"{PAPER_FIG8_G[cem]:g} %",
@@ -253,11 +255,11 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
                  "for reference only (measurement vs model): see *Fig 8 and Table 1*"])
     rows.append(["G_p (eq 15) vs Appendix D", "k1 = 2.145e9, p1 = 11.3, p2 = 6.283e4",
                  f"k1 = {gp['k1']:.4g}, p1 = {gp['p1_rad_s']:.3g}, no p2",
-                 "**differs** by design: derived from the model, not copied (§2); see *G_p*"])
+                 "**differs** by design: derived from the model, not copied (§ Discrepancies); see *G_p*"])
     rows.append(["ISO 8608 road (correctly scaled), MF, c_em = 0", "not reported",
                  f"{lin_rms['mean']:.0f} A RMS needed; at the 70 A limit g = "
                  f"{iso_g['min']:.0f} to {iso_g['max']:.0f} %",
-                 "infeasible at 70 A; the paper's operating point is eq (14) as printed (§3); see *Road amplitude*"])
+                 "infeasible at 70 A; the paper's operating point is eq (14) as printed (§ Road); see *Road amplitude*"])
     add("## Paper vs remsa-tune")
     add("")
     add(md_table(["quantity", "paper", "remsa-tune", "agreement / cause"], rows))
@@ -270,10 +272,9 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
                  [[mode, f"{r['freq_hz']:.2f}", f"{r['db']:+.2f}", f"{r['bandwidth_hz']:.1f}"]
                   for mode, r in fig5.items()]))
     add("")
-    add(f"The notes (§2) give ≈{notes_peak_hz:g} Hz and +{notes_peak_db:g} dB for the uncompensated peak; we find "
-        f"{none5['freq_hz']:.2f} Hz and {none5['db']:+.1f} dB. The frequency agrees. The notes' +{notes_peak_db:g} dB "
-        f"looks low: the ≈{notes_pm:g}° phase margin they quote implies a peak of about 1/(2 sin(PM/2)) = "
-        f"{pm_peak_db:+.1f} dB, close to ours.")
+    add(f"The uncompensated peak is {none5['freq_hz']:.2f} Hz and {none5['db']:+.1f} dB (docs/model.md, § Discrepancies: "
+        f"≈{notes_peak_hz:g} Hz, about +{notes_peak_db:g} dB). The ≈{notes_pm:g}° phase margin implies a peak of about "
+        f"1/(2 sin(PM/2)) = {pm_peak_db:+.1f} dB, consistent with it.")
     add("")
 
     # --- Fig 6 ---
@@ -310,8 +311,8 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     rms_trend = "falls" if rms[CEMS[-1]]["mean"] < rms[CEMS[0]]["mean"] else "rises"
     add("Table 1 is measured on the rig. Our values are simulations of the nominal model, put beside it for "
         "reference, not as a target. Causes of the differences: in the measured runs the current saturated at "
-        "70 A and chattered, and its RMS rose with c_em (§5); the rig's oil runs hotter, so the circuit is stiffer "
-        "and less damped than the nominal model (§5). "
+        "70 A and chattered, and its RMS rose with c_em (§ Anchors); the rig's oil runs hotter, so the circuit is stiffer "
+        "and less damped than the nominal model (§ Anchors). "
         + ("The simulated loop never reaches the 70 A limit on this road, " if not paper_road_saturates else
            "The simulated loop reaches the limit only in a few samples, ")
         + f"and its RMS current {rms_trend} with c_em ({rms[CEMS[0]]['mean']:.2f} → {rms[CEMS[-1]]['mean']:.2f} A). "
@@ -331,7 +332,7 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     add(md_table(["c_em [kNs/m]", "inverse g [%]", "MF g [%]"],
                  [[f"{cem / 1000:g}", fmt_stats(g_inv[cem]), fmt_stats(g[cem])] for cem in FIG8_CEMS]))
     add("")
-    add("The paper describes it only in words (§2: \"G_d replaced by the inverse of the closed-loop model\"). "
+    add("The paper describes it only in words (§ Discrepancies: \"G_d replaced by the inverse of the closed-loop model\"). "
         "The causal choice in remsa_tune.models.control is G_d/G_cl: the exact inverse of the continuous "
         "closed-loop bench model, low-passed by G_d itself. Its ideal closed loop is therefore G_d, the same "
         "target as MF. That is why it tracks as well as MF here, and not slightly worse as in the paper.")
@@ -348,8 +349,8 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     ]))
     add("")
     add(f"The correctly scaled road needs {lin_rms['mean']:.0f} A RMS, with peaks of {lin_peak['mean']:.0f} A, once "
-        f"the drive limit is lifted. The notes (§3) say roughly {NOTES_ISO_RMS_A:g} A RMS with peaks above 200 A. "
-        f"Our {lin_rms['mean']:.0f} A is higher; {NOTES_ISO_RMS_A:g} A is rather what the saturated drive delivers "
+        f"the drive limit is lifted. An estimate of roughly {NOTES_ISO_RMS_A:g} A RMS "
+        f"(docs/model.md, § Road) is rather what the saturated drive delivers "
         f"({iso_rms['mean']:.1f} A). Either way it is infeasible at 70 A: {iso_sat['mean']:.0f} % of samples "
         f"saturate, the lever drifts several degrees off the reference (see the plot), and g ranges from "
         f"{iso_g['min']:.0f} to {iso_g['max']:.0f} % across seeds. An offset left by saturation decays only with "
@@ -360,7 +361,7 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
         add(f"In the linear regime g does not depend on the amplitude (paper road {g[0.0]['mean']:.3f} %, ISO road "
             f"with the limit lifted {lin_g['mean']:.3f} %), and the current scales with it: the RMS ratio "
             f"{rms[0.0]['mean'] / lin_rms['mean']:.4f} matches the amplitude ratio √v·√(2 Ts) = "
-            f"{amplitude_ratio:.4f} (§3).")
+            f"{amplitude_ratio:.4f} (§ Road).")
     add("")
 
     # --- G_p, G_d ---
@@ -373,9 +374,9 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     paper_gain = PAPER_GP["k1"] / PAPER_GP_P2
     gprow = [["k1", f"{PAPER_GP['k1']:.4g} (k1/p2 = {paper_gain:.4g})", f"{gp['k1']:.4g}",
               f"{paper_gain / gp['k1']:.1f} (k1/p2 vs ours)",
-              f"gain inconsistent with Appendix A (§2); {paper_gain / (gp['k1'] * control.DEG_PER_RAD):.2f}× our "
+              f"gain inconsistent with Appendix A (§ Discrepancies); {paper_gain / (gp['k1'] * control.DEG_PER_RAD):.2f}× our "
               "θ[deg]/i gain"]]
-    for key, label, note in (("z1_rad_s", "z1 [rad/s]", "= k_h/c_h"), ("p1_rad_s", "p1 [rad/s]", "differs (§2)"),
+    for key, label, note in (("z1_rad_s", "z1 [rad/s]", "= k_h/c_h"), ("p1_rad_s", "p1 [rad/s]", "differs (§ Discrepancies)"),
                              ("a1_rad_s", "a1 [rad/s]", "complex pair agrees"),
                              ("a2_rad2_s2", "a2 [rad²/s²]", "complex pair agrees")):
         gprow.append([label, f"{PAPER_GP[key]:.4g}", f"{gp[key]:.4g}", f"{PAPER_GP[key] / gp[key]:.3f}", note])
@@ -384,7 +385,7 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     add("")
     add("G_d (eq 16) is used as printed in Appendix D (DC gain "
         f"{params.compensation.k2 / np.real(np.prod(-np.array(gd_poles))):.4f}). It is not the 500 Hz "
-        "4th-order Bessel filter the text describes (§2). Its poles: "
+        "4th-order Bessel filter the text describes (§ Discrepancies). Its poles: "
         + ", ".join(f"{abs(z):.0f} rad/s" + (f" (ζ = {-z.real / abs(z):.2f})" if abs(z.imag) > 0 else "")
                     for z in gd_poles if z.imag >= 0) + ".")
     add("")
@@ -392,10 +393,10 @@ def summary(params, n_seeds, fig5, fig6, mf, inverse, uncompensated, iso, iso_li
     add("## Other discrepancies in the paper (no figure)")
     add("")
     add("- Piston area: the text gives 6.4 cm², Appendix A 1.05e-4 m². Only the appendix value matches G_p's complex "
-        "pair, so it is used (§2).")
+        "pair, so it is used (§ Discrepancies).")
     add("- PID units: the Appendix C gains act on the lever-angle error in degrees. Read in A/rad, the bench "
-        "could not track anything (≈0.5 Hz bandwidth) (§1).")
-    add("- Eq (14) as printed is dimensionally inconsistent. Both road conventions are named and used above (§3).")
+        "could not track anything (≈0.5 Hz bandwidth) (§ PID units).")
+    add("- Eq (14) as printed is dimensionally inconsistent. Both road conventions are named and used above (§ Road).")
     add("")
     return "\n".join(L) + "\n"
 

@@ -52,7 +52,8 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
         feasible = bool(r["stable"] and r["saturated_pct"] <= max_saturated_pct)
         row.update(fit_ratio_pct=r["fit_ratio_pct"] if feasible else None, rms_current_A=r["rms_current_A"],
                    peak_current_demand_A=r["peak_current_demand_A"], saturated_pct=r["saturated_pct"],
-                   feasible=feasible, stable=r["stable"])
+                   peak_lever_angle_deg=r["peak_lever_angle_deg"], feasible=feasible, stable=r["stable"],
+                   warnings=r["warnings"])
         if not feasible:
             why = (f"needs {r['peak_current_demand_A']:.0f} A peaks (limit {i_sat:g} A), saturated "
                    f"{r['saturated_pct']:.1f} % of the time") if r["stable"] else "the HiL loop is unstable"

@@ -20,6 +20,15 @@ def _param_args(p: argparse.ArgumentParser) -> None:
                    help="override one parameter, e.g. --set k_h=2e13 (repeatable; SI units)")
 
 
+def _truth_overrides(p: argparse.ArgumentParser) -> None:
+    """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
+    g = p.add_argument_group("truth parameters")
+    g.add_argument("--override", metavar="FILE", action="append", default=[],
+                   help="partial parameter file laid over --truth (repeatable)")
+    g.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70 (repeatable)")
+
+
 def _out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
@@ -76,8 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
     p.add_argument("--force", action="store_true", help="allow overwriting an existing file")
-    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70")
+    p.add_argument("--json", action="store_true", help="print {\"file\": ...} as JSON on stdout")
+    _truth_overrides(p)
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
     p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
@@ -192,8 +201,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--json", action="store_true", help="print {\"steps\": ...} as JSON on stdout when it stops")
+    _truth_overrides(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
+    p.add_argument("--json", action="store_true", help="print {name: {value, unit, group}} as JSON instead of TOML")
     _param_args(p)
     return ap
 
@@ -225,9 +237,17 @@ def _params(args):
 
 
 def cmd_params(args) -> int:
-    from .params import dumps_params
+    from .params import dumps_params, param_info
 
-    sys.stdout.write(dumps_params(_params(args)))
+    p = _params(args)
+    if args.json:
+        from .reports.output import to_json
+
+        info = param_info()
+        print(to_json({"source": p.source, "parameters": {k: {"value": v, "unit": info[k]["unit"], "group": info[k]["group"]}
+                                                          for k, v in p.as_dict().items()}}))
+        return 0
+    sys.stdout.write(dumps_params(p))
     return 0
 
 
@@ -315,21 +335,24 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _truth(path, sets=()):
-    from .params import apply_overrides, load_params, parse_set
+def _truth(path, sets=(), overrides=(), default="truth_hot.toml"):
+    from .params import resolve
     from .resources import data_path
 
-    t = load_params(path or data_path("truth_hot.toml"))
-    s = parse_set(sets)
-    return apply_overrides(t, s, "--set") if s else t
+    return resolve(path or data_path(default), overrides, sets)
 
 
 def cmd_sweep(args) -> int:
     from .identify.workflow import record
 
-    path = record(_truth(args.truth, args.sets), args.out, seed=args.seed, duration_s=args.duration, chirp=args.chirp,
-                  force=args.force)
-    print(f"wrote {path}")
+    path = record(_truth(args.truth, args.sets, args.override), args.out, seed=args.seed, duration_s=args.duration,
+                  chirp=args.chirp, force=args.force)
+    if args.json:
+        from .reports.output import to_json
+
+        print(to_json({"file": path}))
+    else:
+        print(f"wrote {path}")
     return 0
 
 
@@ -465,6 +488,10 @@ def cmd_capability(args) -> int:
         files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
                                           f"{'tuning ' + args.tuning if args.tuning else params.source}, c_em = {c:g} N·s/m, "
                                           f"{args.road_convention} road")
+    flagged = [r for r in rows if r["warnings"]]
+    if flagged:
+        _warn([f"{len(flagged)} of {len(rows)} scenarios saturate the drive more than 1 % of the time or exceed the "
+               "bench's stroke (each row's 'warnings' says which)"])
     if args.json:
         print(to_json({"scenarios": rows, "files": files}))
         return 0
@@ -575,9 +602,10 @@ def cmd_run(args) -> int:
 def cmd_twin(args) -> int:
     from .rig.workflow import serve_twin
 
-    truth = _truth(args.truth) if args.truth else __import__("remsa_tune.params", fromlist=["nominal"]).nominal()
+    truth = _truth(args.truth, args.sets, args.override, default="nominal.toml")
     k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
-    print(f"twin served {k} steps")
+    print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json
+          else f"twin served {k} steps")
     return 0
 
 

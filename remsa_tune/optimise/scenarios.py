@@ -21,7 +21,7 @@ from ..sim.simulate import Scenario, simulate
 from ..tuning import Tuning
 
 KEEP = ("fit_ratio_pct", "fit_ratio_gd_pct", "rms_current_A", "peak_current_A", "peak_current_demand_A",
-        "saturated_pct", "stable", "rms_road_mm", "rms_stroke_demand_mm")
+        "saturated_pct", "stable", "rms_road_mm", "rms_stroke_demand_mm", "peak_lever_angle_deg", "warnings")
 
 
 @dataclass(frozen=True)
