@@ -227,8 +227,9 @@ def test_tuning_write_refuses_an_existing_file(tuning_path, tmp_path):
     t = load_tuning(tuning_path)
     target = tmp_path / "t.json"
     target.write_text("sentinel\n", encoding="utf-8")
-    with pytest.raises(UserError, match="--force"):
+    with pytest.raises(UserError, match="force") as exc:
         t.write(target)
+    assert exc.value.fields == ("force",)
     assert target.read_text(encoding="utf-8") == "sentinel\n"
     t.write(target, force=True)
     assert load_tuning(target).as_dict() == t.as_dict()
@@ -449,14 +450,16 @@ def _capability(capsys, out, *extra):
 
 
 def test_capability_iso_b_70_is_infeasible_at_the_70_A_limit(capsys, tmp_path):
-    """ISO-B 70 km/h (iso8608 road) saturates the 70 A drive: infeasible, reason names 70 A, g null; PNG written."""
-    rows, files = _capability(capsys, tmp_path)
+    """ISO-B 70 km/h (iso8608 road) saturates the 70 A drive: infeasible, reason names 70 A, g null, a warning
+    in the row; PNG written."""
+    rows, files = _capability(capsys, tmp_path, "--road-convention", "iso8608")
     assert sorted(rows) == [("A", 10.0), ("A", 70.0), ("B", 10.0), ("B", 70.0)]
     b70 = rows[("B", 70.0)]
     assert b70["feasible"] is False and b70["fit_ratio_pct"] is None
     assert "70 A" in b70["reason"]
     assert b70["peak_current_demand_A"] > 70.0 and b70["saturated_pct"] > 0.1
     assert b70["expected_rms_current_A"] > 20.0  # the linear view agrees that it is far beyond the drive
+    assert any("saturates" in w for w in b70["warnings"])
     a10 = rows[("A", 10.0)]
     assert a10["feasible"] is True and 90.0 < a10["fit_ratio_pct"] <= 100.0 and "reason" not in a10
     assert set(files) == {"map_cem0"} and _is_png(files["map_cem0"])
@@ -464,13 +467,14 @@ def test_capability_iso_b_70_is_infeasible_at_the_70_A_limit(capsys, tmp_path):
 
 
 def test_capability_paper_road_b_70_is_feasible(capsys, tmp_path):
-    """With --road-convention paper, ISO-B 70 km/h is feasible with a numeric g (the paper's operating point)."""
-    rows, files = _capability(capsys, tmp_path, "--road-convention", "paper")
+    """By default (the paper road convention), ISO-B 70 km/h is feasible with a numeric g (the paper's operating
+    point) and no warning."""
+    rows, files = _capability(capsys, tmp_path)
     b70 = rows[("B", 70.0)]
     assert b70["feasible"] is True and b70["saturated_pct"] == 0.0
     assert 90.0 < b70["fit_ratio_pct"] <= 100.0
     assert b70["peak_current_demand_A"] < 70.0
-    assert all(r["feasible"] for r in rows.values())
+    assert all(r["feasible"] for r in rows.values()) and b70["warnings"] == []
     assert _is_png(files["map_cem0"])
 
 
