@@ -95,8 +95,10 @@ def write_table(columns, path: Path, force: bool) -> Path:
     import pyarrow as pa
 
     path = claim(path, force)
-    if isinstance(columns, dict):
-        table = pa.table({k: np.asarray(v) for k, v in columns.items()})
+    if isinstance(columns, dict):  # float columns straight from their buffers (pa.array would import pandas)
+        arrays = [np.ascontiguousarray(v, dtype=np.float64) for v in columns.values()]
+        table = pa.Table.from_arrays([pa.Array.from_buffers(pa.float64(), len(a), [None, pa.py_buffer(a)])
+                                      for a in arrays], names=list(columns))
     else:
         table = pa.Table.from_pandas(columns, preserve_index=False)
     with atomic_path(path) as tmp:
