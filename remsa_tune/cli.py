@@ -11,6 +11,14 @@ from . import __version__
 from .errors import InfeasibleError, UserError
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a bad option as one line (what, where, and where to look), exit 2."""
+
+    def error(self, message):
+        cmd = self.prog.split(" ", 1)[1] + ": " if " " in self.prog else ""
+        raise UserError(f"{cmd}{message} (see {self.prog} --help)")
+
+
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
     g.add_argument("--params", metavar="FILE", help="complete parameter file (default: built-in nominal, data/nominal.toml)")
@@ -49,7 +57,7 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
+    ap = _Parser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
                                  "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
                                  "2024): model, identify, tune, generate code, run the rig loop over CAN.")
     ap.add_argument("--version", action="version", version=f"remsa-tune {__version__}")
@@ -261,8 +269,8 @@ def cmd_analyse(args) -> int:
         if not c >= 0:
             raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
     tuning = _tuning(args.tuning)
+    out = run_dir(args.out, "analyse")  # refuse an unusable folder before the work
     res = analysis.analyse(params, cems=args.cem, tuning=tuning)
-    out = run_dir(args.out, "analyse")
     freqs = analysis.default_freqs(params)
     frfs = {}
     for m in ("none", "inverse", "mf"):
@@ -480,9 +488,9 @@ def cmd_capability(args) -> int:
     for c in args.cem:
         if not c >= 0:
             raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
     rows = capability_map(params, tuning, [c.upper() for c in args.classes], args.speeds, args.cem, args.road_convention,
                           max_saturated_pct=args.max_saturated_pct, scheduler=args.scheduler, progress=not args.quiet)
-    out = run_dir(args.out, "capability")
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
@@ -664,7 +672,11 @@ def _setup_logging(quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UserError as exc:
+        print(f"remsa-tune: error: {exc}", file=sys.stderr)
+        return 2
     _setup_logging(getattr(args, "quiet", False))
     try:
         return COMMANDS[args.command](args)

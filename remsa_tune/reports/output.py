@@ -54,10 +54,10 @@ def run_dir(out: str | Path | None, command: str) -> Path:
 def claim(path: str | Path, force: bool) -> Path:
     """A path that may be written: refuses an existing file unless ``force``."""
     path = Path(path)
-    if path.exists() and not force:
-        raise UserError(f"{path}: exists; set force to overwrite it, or choose another output folder", "force")
     if path.is_dir():
         raise UserError(f"{path}: is a folder, not a file")
+    if path.exists() and not force:
+        raise UserError(f"{path}: exists; set force to overwrite it, or choose another output folder", "force")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -1,0 +1,378 @@
+"""Bad input, table-driven, over every command: one line on stderr naming what and where, exit 2,
+no traceback, nothing written.
+
+Each case is (command line, needles): the command runs in-process through ``cli.main`` (fast);
+a few run as real subprocesses to prove that no traceback reaches a terminal. Files are built
+per test in a temporary folder: ``{d}`` in an argument is that folder, ``{p:NAME}`` a parameter
+file with one defect, ``{t:NAME}`` a tuning file with one defect.
+
+Rig-loop faults and sweep-file loader cases live beside their code (tests/test_rig.py,
+tests/test_identify.py).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from remsa_tune import params as P
+from remsa_tune.tuning import Tuning
+
+from conftest import nominal_tables, run_cli, toml_text
+
+# ------------------------------------------------------------------ defective files
+
+
+def _set(group, key, value):
+    def f(t):
+        t[group][key] = value
+    return f
+
+
+def _del(group, key):
+    def f(t):
+        del t[group][key]
+    return f
+
+
+#: parameter-file defects: name -> (mutation of the nominal tables or raw text, needles in the message)
+PARAM_DEFECTS = {
+    "unknown_table": (lambda t: t.update(foo={"a": 1.0}), ["unknown key 'foo'"]),
+    "unknown_key": (_set("bench", "k_hh", 1.0), ["unknown key 'bench.k_hh'"]),
+    "missing_key": (_del("bench", "k_h"), ["missing key 'bench.k_h'"]),
+    "string_value": (_set("bench", "k_h", "stiff"), ["bench.k_h", "must be a number"]),
+    "bool_value": (_set("controller", "P", True), ["controller.P", "must be a number"]),
+    "nan_value": (_set("bench", "c_h", float("nan")), ["bench.c_h", "finite"]),
+    "inf_value": (_set("quarter_car", "k_u", float("inf")), ["quarter_car.k_u", "finite"]),
+    "negative_mass": (_set("quarter_car", "m_s", -416.5), ["quarter_car.m_s", "> 0"]),
+    "zero_Ts": (_set("controller", "Ts", 0.0), ["controller.Ts", "> 0"]),
+    "overflow_k_h": (_set("bench", "k_h", 1e300), ["bench.k_h", "implausible"]),
+    "huge_k_h": (_set("bench", "k_h", 1e30), ["bench.k_h", "implausible"]),
+    "tiny_mass": (_set("bench", "m_p", 1e-12), ["bench.m_p", "implausible"]),
+    "huge_Ts": (_set("controller", "Ts", 5.0), ["controller.Ts", "implausible"]),
+    "group_not_table": (lambda t: t.update(bench=5.0), ["'bench' must be a table"]),
+    "not_toml": ("[bench\nk_h = = 3\n", ["not valid TOML"]),
+    "latin1_byte": (b"[bench]\nk_h = 1.695e13 # \xe9\n", ["cannot read parameter file"]),
+    "empty_file": ("", ["missing key"]),
+}
+
+TUNING_DEFECTS = {
+    "unknown_top_key": (lambda d: d.update(pidd={}), ["unknown key 'pidd'"]),
+    "unknown_pid_key": (lambda d: d["pid"].update(Q=1.0), ["unknown key 'pid.Q'"]),
+    "unknown_gp_key": (lambda d: d["gp"].update(shceduled=True), ["unknown key 'gp.shceduled'"]),
+    "unknown_model_key": (lambda d: d["gp"]["params"].update(k_hh=1.0), ["unknown key 'gp.params.k_hh'"]),
+    "missing_pid_key": (lambda d: d["pid"].pop("P"), ["missing key 'P'"]),
+    "string_gain": (lambda d: d["pid"].update(P="3"), ["'P' must be a finite number"]),
+    "negative_gain": (lambda d: d["pid"].update(P=-3.0), ["controller.P", ">= 0"]),
+    "overflow_model": (lambda d: d["gp"]["params"].update(k_h=1e300), ["bench.k_h", "implausible"]),
+    "wrong_format": (lambda d: d.update(format="remsa-tune tuning 0"), ["not a remsa-tune tuning file"]),
+    "scheduled_not_bool": (lambda d: d["gp"].update(scheduled="yes"), ["gp.scheduled must be true or false"]),
+    "negative_gp_cem": (lambda d: d["gp"].update(c_em_N_s_m=-5.0), ["gp.c_em_N_s_m", ">= 0"]),
+    "friction_key": (lambda d: d["gp"].update(friction_damping_N_s_m={"abc": 1.0}), ["friction_damping_N_s_m"]),
+    "unknown_compensation": (lambda d: d.update(compensation="pid"), ["compensation 'pid' unknown"]),
+    "missing_gd": (lambda d: d.pop("gd"), ["missing table 'gd'"]),
+    "not_json": ("{not json", ["not a readable JSON tuning file"]),
+    "json_list": ("[1, 2]", ["not a remsa-tune tuning file"]),
+}
+
+
+def _param_file(d: Path, name: str) -> Path:
+    defect, _ = PARAM_DEFECTS[name]
+    f = d / f"params_{name}.toml"
+    if isinstance(defect, bytes):
+        f.write_bytes(defect)
+    elif isinstance(defect, str):
+        f.write_text(defect, encoding="utf-8")
+    else:
+        t = nominal_tables()
+        t.pop("meta", None)
+        defect(t)
+        f.write_text(toml_text(t), encoding="utf-8")
+    return f
+
+
+def _tuning_file(d: Path, name: str) -> Path:
+    defect, _ = TUNING_DEFECTS[name]
+    f = d / f"tuning_{name}.json"
+    if isinstance(defect, str):
+        f.write_text(defect, encoding="utf-8")
+    else:
+        good = d / "tuning_good.json"
+        if not good.exists():
+            Tuning.from_params(P.nominal()).write(good)
+        t = copy.deepcopy(json.loads(good.read_text(encoding="utf-8")))
+        defect(t)
+        f.write_text(json.dumps(t), encoding="utf-8")
+    return f
+
+
+def _expand(arg: str, d: Path) -> str:
+    if arg.startswith("{p:"):
+        return str(_param_file(d, arg[3:-1]))
+    if arg.startswith("{t:"):
+        return str(_tuning_file(d, arg[3:-1]))
+    return arg.replace("{d}", str(d))
+
+
+# ------------------------------------------------------------------ the table
+
+SIM = ("simulate", "--duration", "0.5")
+CASES: list[tuple[str, tuple, list[str]]] = []
+
+
+def case(cid: str, argv: tuple, *needles: str) -> None:
+    CASES.append((cid, argv, list(needles)))
+
+
+# parameter files through every command that takes --params (they fail before any work)
+for name, (_, needles) in PARAM_DEFECTS.items():
+    case(f"params-{name}", ("params", "--params", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
+for name in ("overflow_k_h", "missing_key", "not_toml", "latin1_byte", "negative_mass", "unknown_key"):
+    needles = PARAM_DEFECTS[name][1]
+    for cmd in (SIM, ("analyse",), ("capability", "--classes", "A", "--speeds", "10"), ("optimise", "--robust"),
+                ("identify", "{d}/none.csv"), ("demo",), ("run", "--tuning", "{d}/none.json")):
+        out = ("--log", "{d}/out/run.blf") if cmd[0] == "run" else ("--out", "{d}/out")
+        case(f"{cmd[0]}-params-{name}", (*cmd, "--params", f"{{p:{name}}}", *out),
+             f"params_{name}.toml", *needles)
+    if name != "missing_key":  # an override file may hold any subset
+        case(f"params-override-{name}", ("params", "--override", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
+    case(f"sweep-truth-{name}", ("sweep", "--truth", f"{{p:{name}}}", "--out", "{d}/s.csv"), f"params_{name}.toml",
+         *needles)
+    case(f"twin-truth-{name}", ("twin", "--interface", "virtual", "--truth", f"{{p:{name}}}"), f"params_{name}.toml",
+         *needles)
+case("params-missing-file", ("params", "--params", "{d}/nope.toml"), "nope.toml", "not found")
+case("params-folder-as-file", ("params", "--params", "{d}"), "cannot read parameter file")
+case("override-missing-file", ("params", "--override", "{d}/nope.toml"), "nope.toml", "not found")
+
+# --set, on several commands
+SET_DEFECTS = {"k_h=stiff": ["--set k_h=stiff", "not a number"], "k_h": ["--set k_h", "expected name=value"],
+               "kh=1": ["--set", "unknown parameter 'kh'"], "k_h=1e300": ["--set", "bench.k_h", "implausible"],
+               "k_h=-1": ["--set", "bench.k_h", "> 0"], "Ts=0": ["--set", "controller.Ts", "> 0"],
+               "k_h=nan": ["--set", "bench.k_h", "finite"], "k_h=inf": ["--set", "bench.k_h", "finite"],
+               "bench.nope=1": ["--set", "unknown parameter 'bench.nope'"], "m_s=1e12": ["--set", "quarter_car.m_s"]}
+for item, needles in SET_DEFECTS.items():
+    case(f"params-set-{item}", ("params", "--set", item), *needles)
+for item in ("k_h=1e300", "kh=1", "Ts=0"):
+    for cmd in (SIM, ("analyse",), ("codegen", "{d}/tuning_good.json"), ("capability",)):
+        case(f"{cmd[0]}-set-{item}", (*cmd, "--set", item, "--out", "{d}/out"), *SET_DEFECTS[item])
+case("sweep-set-oil-temp", ("sweep", "--set", "twin.oil_temp_C=1e9", "--out", "{d}/s.csv"), "twin.oil_temp_C",
+     "implausible")
+case("sweep-set-unknown", ("sweep", "--set", "twin.oil=1", "--out", "{d}/s.csv"), "unknown parameter 'twin.oil'")
+case("twin-set-unknown", ("twin", "--interface", "virtual", "--set", "nope=1"), "unknown parameter 'nope'")
+
+# scenario values of simulate (and of run, which shares the Scenario)
+SCENARIO_DEFECTS = {
+    ("--duration", "1e7"): ["--duration", "3600"], ("--duration", "0"): ["--duration", "> 0"],
+    ("--duration", "-1"): ["--duration"], ("--duration", "nan"): ["--duration"], ("--duration", "inf"): ["--duration"],
+    ("--duration", "0.0001"): ["--duration", "two samples"],
+    ("--seed=-1",): ["--seed -1", "0 to 2**63-1"], ("--seed", "18446744073709551616"): ["--seed"],
+    ("--cem", "-1"): ["--cem -1", ">= 0"], ("--cem", "nan"): ["--cem nan"], ("--cem", "inf"): ["--cem inf"],
+    ("--cem", "1e9"): ["--cem", "1e+06"], ("--speed-kmh", "0"): ["--speed-kmh", "> 0"],
+    ("--speed-kmh", "-5"): ["--speed-kmh"], ("--speed-kmh", "nan"): ["--speed-kmh"],
+    ("--speed-kmh", "1e4"): ["--speed-kmh", "400"], ("--road-class", "Z"): ["--road-class 'Z'", "A-H"],
+    ("--road-class", ""): ["--road-class"], ("--road-class", "AB"): ["--road-class 'AB'"],
+}
+for argv, needles in SCENARIO_DEFECTS.items():
+    case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
+for argv in (("--duration", "1e7"), ("--seed=-1",), ("--cem", "-1"), ("--road-class", "Z")):
+    case(f"run{''.join(argv)}", ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", *argv,
+                                "--log", "{d}/out/run.blf"), *SCENARIO_DEFECTS[argv])
+for argv, needles in {("--sensor-noise", "-1", "0"): ["--sensor-noise -1"], ("--sensor-noise", "0", "-1"): ["--sensor-noise"],
+                      ("--sensor-noise", "nan", "0"): ["--sensor-noise nan"], ("--sensor-noise", "100", "0"): ["--sensor-noise"]}.items():
+    case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
+
+# options argparse refuses: one line too, naming the option and the command
+for cmd, argv, needles in (
+        ("simulate", ("--cem", "abc"), ["simulate: argument --cem", "invalid float value"]),
+        ("simulate", ("--compensation", "pid"), ["--compensation", "invalid choice"]),
+        ("simulate", ("--road-convention", "matlab"), ["--road-convention", "invalid choice"]),
+        ("simulate", ("--format", "xlsx"), ["--format", "invalid choice"]),
+        ("simulate", ("--seed", "1.5"), ["--seed", "invalid int value"]),
+        ("simulate", ("--sensor-noise", "1"), ["--sensor-noise", "expected 2 arguments"]),
+        ("simulate", ("--frobnicate",), ["unrecognized arguments: --frobnicate"]),
+        ("analyse", ("--cem",), ["--cem", "expected at least one argument"]),
+        ("optimise", ("--objective", "best"), ["--objective", "invalid choice"]),
+        ("capability", ("--speeds", "fast"), ["--speeds", "invalid float value"]),
+        ("codegen", (), ["codegen", "required: TUNING"]),
+        ("run", (), ["run", "--tuning"]),
+        ("twin", (), ["twin", "--interface"]),
+        ("identify", (), ["identify", "SWEEP"]),
+        ("busload", ("--bitrate", "fast"), ["--bitrate", "invalid float value"]),
+        ("frobnicate", (), ["invalid choice: 'frobnicate'"]),
+):
+    case(f"argparse-{cmd}-{'-'.join(argv) or 'none'}", (cmd, *argv), *needles)
+case("argparse-no-command", (), "required: COMMAND")
+
+# tuning files through every command that reads one
+for name, (_, needles) in TUNING_DEFECTS.items():
+    case(f"simulate-tuning-{name}", (*SIM, "--tuning", f"{{t:{name}}}", "--out", "{d}/out"), f"tuning_{name}.json",
+         *needles)
+for name in ("unknown_top_key", "overflow_model", "not_json", "unknown_pid_key"):
+    needles = TUNING_DEFECTS[name][1]
+    for cmd in (("analyse", "--tuning"), ("capability", "--tuning"), ("codegen",),
+                ("run", "--interface", "virtual", "--tuning")):
+        case(f"{cmd[0]}-tuning-{name}", (*cmd, f"{{t:{name}}}", "--out" if cmd[0] != "run" else "--log",
+                                        "{d}/out/x"), f"tuning_{name}.json", *needles)
+for cmd in (("simulate", "--tuning"), ("analyse", "--tuning"), ("codegen",), ("run", "--interface", "virtual", "--tuning")):
+    case(f"{cmd[0]}-tuning-missing", (*cmd, "{d}/none.json"), "none.json", "tuning file not found")
+
+# values each command checks itself
+for cmd, argv, needles in (
+        ("analyse", ("--cem", "-1"), ["--cem -1", ">= 0"]),
+        ("analyse", ("--cem", "nan"), ["--cem nan"]),
+        ("capability", ("--classes", "Z"), ["--road-class Z"]),
+        ("capability", ("--speeds", "0"), ["--speeds 0", "> 0"]),
+        ("capability", ("--speeds", "-10"), ["--speeds -10"]),
+        ("capability", ("--cem", "-1"), ["--cem -1"]),
+        ("optimise", ("--robust", "--cem", "-5"), ["--cem -5"]),
+        ("optimise", ("--robust", "--seeds", "0"), ["--seeds 0"]),
+        ("optimise", ("--robust", "--rms-ratio", "0"), ["--rms-ratio 0"]),
+        ("optimise", ("--robust", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+        ("identify", ("{d}/none.csv", "--fix", "k_hh"), ["--fix k_hh", "not a free parameter"]),
+        ("identify", ("{d}/none.csv", "--bound", "k_h=1:"), ["--bound k_h=1:", "NAME=LO:HI"]),
+        ("identify", ("{d}/none.csv", "--bound", "k_h"), ["--bound k_h", "NAME=LO:HI"]),
+        ("identify", ("{d}/none.csv", "--bound", "m_s=1:2"), ["--bound m_s", "not a free parameter"]),
+        ("identify", ("{d}/none.csv", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+        ("busload", ("--bitrate", "0"), ["--bitrate"]),
+        ("busload", ("--bitrate", "-1"), ["--bitrate"]),
+        ("sweep", ("--truth", "{d}/none.toml", "--out", "{d}/s.csv"), ["none.toml", "not found"]),
+        ("twin", ("--interface", "virtual", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+):
+    case(f"{cmd}-{'-'.join(a.replace('{d}/', '') for a in argv)}", (cmd, *argv, *(("--out", "{d}/out")
+         if cmd in ("analyse", "capability", "identify") else ())), *needles)
+
+# outputs that cannot be written
+case("simulate-out-is-a-file", (*SIM, "--out", "{d}/tuning_good.json"), "tuning_good.json", "not a folder")
+case("analyse-out-is-a-file", ("analyse", "--out", "{d}/tuning_good.json"), "not a folder")
+case("capability-out-is-a-file", ("capability", "--classes", "A", "--speeds", "10", "--out", "{d}/tuning_good.json"),
+     "not a folder")
+case("simulate-out-dev-full", (*SIM, "--out", "/dev/full"), "/dev/full", "not a folder")
+case("optimise-out-is-a-folder", ("optimise", "--robust", "--out", "{d}"), "is a folder")
+
+
+@pytest.fixture
+def folder(tmp_path):
+    Tuning.from_params(P.nominal()).write(tmp_path / "tuning_good.json")
+    return tmp_path
+
+
+def test_there_are_enough_cases():
+    """The table covers every command at least once, with well over 100 cases."""
+    assert len(CASES) >= 150, len(CASES)
+    assert len({c[0] for c in CASES}) == len(CASES), "case ids must be unique"
+    commands = {argv[0] for _, argv, _ in CASES if argv}
+    assert commands >= {"demo", "analyse", "simulate", "sweep", "identify", "optimise", "capability", "codegen",
+                        "busload", "run", "twin", "params"}, commands
+
+
+@pytest.mark.parametrize("cid, argv, needles", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_exit_2(capsys, folder, cid, argv, needles):
+    """Exit 2, exactly one stderr line 'remsa-tune: error: ...' naming what and where, no traceback, no stdout,
+    and no output folder left behind."""
+    args = [_expand(a, folder) for a in argv]
+    before = {p.name for p in folder.iterdir()}
+    code, out, err = run_cli(capsys, *args)
+    assert code == 2, (code, err)
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("remsa-tune: error: "), err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    assert out == ""
+    made = {p.name for p in folder.iterdir()} - before
+    assert made <= {"out"}, made
+    assert not (folder / "out").exists() or not any((folder / "out").iterdir()), list((folder / "out").iterdir())
+
+
+# ------------------------------------------------------------------ unwritable and full disks
+
+def _can_mount() -> bool:
+    return hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("mount") is not None
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 kB tmpfs (root only): a disk that fills up in the middle of a write."""
+    if not _can_mount():
+        pytest.skip("needs root to mount a small tmpfs")
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder nobody can write to: a read-only tmpfs as root (root ignores mode bits), else mode 0555."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if _can_mount() and not subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
+                                           capture_output=True).returncode:
+        yield ro
+        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
+        return
+    if hasattr(os, "geteuid") and os.geteuid() == 0:
+        pytest.skip("root without mount: no read-only folder to test with")
+    ro.chmod(0o555)
+    yield ro
+    ro.chmod(0o755)
+
+
+def test_full_disk_gives_one_line_and_no_truncated_file(capsys, small_disk):
+    """simulate onto a disk that fills up: exit 2, one line naming the file and the full disk, and no
+    file (neither the final name nor a temporary one) left behind."""
+    code, out, err = run_cli(capsys, *SIM, "--out", small_disk)
+    assert code == 2 and "Traceback" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and "no space left" in lines[0] and str(small_disk) in lines[0], err
+    assert list(small_disk.iterdir()) == []
+
+
+def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_disk):
+    """write_params onto a full disk raises one UserError; no partial file remains."""
+    from remsa_tune.errors import UserError
+
+    big = nominal.replace()
+    (small_disk / "filler").write_bytes(b"x" * 60_000)
+    with pytest.raises(UserError, match="no space left"):
+        P.write_params(big, small_disk / "p.toml", meta={"note": "x" * 10_000})
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
+
+
+@pytest.mark.parametrize("argv", [SIM, ("analyse", "--cem", "0"), ("capability", "--classes", "A", "--speeds", "10")],
+                         ids=["simulate", "analyse", "capability"])
+@pytest.mark.parametrize("sub", ["x", ""], ids=["new-subfolder", "the-folder"])
+def test_read_only_output_folder_is_one_line_exit_2(capsys, read_only_dir, argv, sub):
+    """Outputs into a read-only folder (or a new folder inside one): one line naming it, exit 2."""
+    code, out, err = run_cli(capsys, *argv, "--out", read_only_dir / sub if sub else read_only_dir)
+    assert code == 2 and "Traceback" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and str(read_only_dir) in lines[0], err
+
+
+# ------------------------------------------------------------------ real processes: no traceback on a terminal
+
+@pytest.mark.parametrize("argv, needle", [
+    (("simulate", "--duration", "1e7"), "--duration"),
+    (("simulate", "--set", "k_h=1e300"), "bench.k_h"),
+    (("simulate", "--seed=-1"), "--seed"),
+    (("params", "--params", "/nonexistent/p.toml"), "not found"),
+    (("simulate", "--cem", "abc"), "--cem"),
+])
+def test_subprocess_bad_input_has_no_traceback(tmp_path, argv, needle):
+    """The installed entry point, as a user runs it: exit 2, one line, no traceback."""
+    extra = ("--out", str(tmp_path / "o")) if argv[0] == "simulate" else ()
+    r = subprocess.run([sys.executable, "-m", "remsa_tune.cli", *argv, *extra], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1 and needle in r.stderr, r.stderr
+    assert r.stdout == ""
