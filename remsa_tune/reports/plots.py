@@ -91,12 +91,13 @@ def _outside(ps, xlim, ylim_hz) -> list:
 
 
 def _outside_note(ps) -> str:
-    """'outside the axes: 7 poles, e.g. -4100/s at 0 Hz; ...' (conjugates counted once)."""
-    up = sorted({(round(p.s.real, 1), round(abs(p.s.imag) / (2 * np.pi), 1)) for p in ps}, key=lambda x: x[0])
+    """'not shown: 19 poles (pairs once), Re -17798 to -230 1/s, 0-2000 Hz' for the poles outside the axes."""
+    up = {(round(p.s.real, 1), round(abs(p.s.imag) / (2 * np.pi), 1)) for p in ps}
     if not up:
-        return "every pole is inside the axes"
-    shown = "; ".join(f"{re:g}/s at {f:g} Hz" for re, f in up[:4])
-    return f"outside these axes: {len(up)} pole(s) (pairs once), e.g. {shown}" + (" …" if len(up) > 4 else "")
+        return "every pole is inside these axes"
+    re_, f = [u[0] for u in up], [u[1] for u in up]
+    return (f"not shown: {len(up)} pole(s) (pairs once), Re {min(re_):g} to {max(re_):g} 1/s, "
+            f"{min(f):g}-{max(f):g} Hz")
 
 
 def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | None = None) -> Path:
@@ -121,14 +122,13 @@ def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | N
         ax.axvline(0, color="k", lw=0.8)
         ax.set_xlim(*xl)
         ax.set_ylim(*yl)
-        ax.set_xlabel("real part [1/s]")
+        ax.set_xlabel(f"real part [1/s]\n{_outside_note(_outside(everything, xl, yl))}", fontsize=8)
         ax.grid(True, alpha=0.3)
-        ax.text(0.01, 0.01, _outside_note(_outside(everything, xl, yl)), transform=ax.transAxes, fontsize=6.5,
-                va="bottom", wrap=True, bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
     cems = sorted({c for by_cem in poles_by_mode.values() for c in by_cem})
     axes[0].set_ylabel("imaginary part / 2π [Hz]")
-    axes[0].set_title(f"Poles of the HiL loop z_s/z_road (Fig 6)\nplant {plant or 'nominal'}, c_em = "
-                      f"{', '.join(f'{c:g}' for c in cems)} N·s/m; {LINEAR}", fontsize=9)
+    axes[0].set_title("s-plane up to 40 Hz", fontsize=9)
+    fig.suptitle(f"Poles of the HiL loop z_s/z_road (Fig 6): plant {plant or 'nominal'}, c_em = "
+                 f"{', '.join(f'{c:g}' for c in cems)} N·s/m; {LINEAR}", fontsize=10)
     axes[0].legend(fontsize=7, loc="upper left")
     axes[1].axvspan(0, 5, color="#d62728", alpha=0.08)
     axes[1].set_ylabel("imaginary part / 2π [Hz]")
@@ -162,8 +162,8 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     ax1.set_ylabel("lever angle [deg]")
     m = result.metrics
     head = title or f"{LABELS.get(sc.compensation, sc.compensation)}: g = {m['fit_ratio_pct']:.1f} %"
-    ax1.set_title(f"{head}\n{scenario_caption(sc, plant)}\nshown: {window_s[0]:g}–{window_s[1]:g} s of "
-                  f"{sc.duration_s:g} s", fontsize=9)
+    ax1.set_title(f"{head}\n{scenario_caption(sc, plant)}\nshown: {window_s[0]:.2f}–{window_s[1]:.2f} s of a "
+                  f"{sc.duration_s:g} s run", fontsize=9)
     if diverged or not sel.any():
         ax1.text(0.5, 0.5, "the run diverged: values beyond plotting range omitted", transform=ax1.transAxes,
                  ha="center", color="#d62728")
@@ -216,6 +216,6 @@ def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loo
         axes[0, col].legend(fontsize=8)
         for ax in axes[:, col]:
             ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(f"{title}\nplant {plant or 'identified'}, c_em = {c_em:g} N·s/m, no road (sweep), sensor noise "
-                 f"{noise}", fontsize=10)
+    fig.suptitle(f"{title}\nmeasured bench vs model ({plant or 'starting and identified parameters'}), c_em = "
+                 f"{c_em:g} N·s/m, no road (a sweep), sensor noise {noise}; grey: coherence < 0.5", fontsize=10)
     return _save(fig, path)

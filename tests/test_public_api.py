@@ -1,0 +1,165 @@
+"""The public API, the README's notebook example, packaging of the data files, warnings and progress."""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import subprocess
+import sys
+import tomllib
+from fnmatch import fnmatch
+from pathlib import Path
+
+import pytest
+
+import remsa_tune
+from remsa_tune import metrics
+from remsa_tune.cli import FLAGS, cli_message
+from remsa_tune.errors import UserError
+
+from conftest import run_cli
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_every_public_name_resolves():
+    """Every name in remsa_tune.__all__ loads (lazily) and is what its module defines."""
+    for name in remsa_tune.__all__:
+        assert getattr(remsa_tune, name) is not None, name
+    assert remsa_tune.simulate is remsa_tune.sim.simulate.simulate
+    assert remsa_tune.fit_sweeps is remsa_tune.identify.fit.identify
+    with pytest.raises(AttributeError):
+        remsa_tune.no_such_name  # noqa: B018
+
+
+def test_import_is_lean():
+    """`import remsa_tune` and the CLI module load neither matplotlib, pandas, dask, scipy nor cantools."""
+    code = ("import sys, remsa_tune, remsa_tune.cli; heavy = [m for m in ('matplotlib', 'pandas', 'dask', 'scipy', "
+            "'cantools') if m in sys.modules]; print(heavy)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
+
+
+def test_no_module_selects_a_matplotlib_backend():
+    """Importing every module leaves matplotlib's backend choice alone (no matplotlib.use at import)."""
+    code = ("import importlib, pkgutil, remsa_tune, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
+            "[importlib.import_module(m.name) for m in pkgutil.walk_packages(remsa_tune.__path__, 'remsa_tune.')]; "
+            "print(b == matplotlib.rcParams._get_backend_or_none())")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "True", (r.stdout, r.stderr)
+
+
+def _readme_notebook_block() -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("## From a notebook", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_readme_notebook_example_runs():
+    """The README's 'From a notebook' block runs as written and gives the documented objects."""
+    ns: dict = {}
+    exec(compile(_readme_notebook_block(), "README.md", "exec"), ns)  # noqa: S102
+    assert 70.0 < ns["g"] <= 100.0 and ns["warnings"] == []
+    assert {"time_s", "theta_ref_deg", "theta_l_deg"} <= set(ns["history"].columns)
+    assert len(ns["unstable"]) >= 1  # the uncompensated loop is unstable (Fig 6)
+
+
+def test_data_files_are_installed():
+    """Every file in data/ is matched by the package-data globs (so a wheel carries the .csv.gz too)."""
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]
+    globs = cfg["package-data"]["remsa_tune.data"]
+    for f in (ROOT / "data").iterdir():
+        if f.is_file() and f.suffix != ".py":
+            assert any(fnmatch(f.name, g) for g in globs), f.name
+
+
+@pytest.mark.slow
+def test_build_carries_the_data_files(tmp_path):
+    """setuptools' build_py (what a wheel is made of) puts every data file into remsa_tune/data."""
+    r = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "build_py", "--build-lib",
+                        str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    built = {p.name for p in (tmp_path / "remsa_tune" / "data").iterdir()}
+    assert {p.name for p in (ROOT / "data").iterdir() if p.is_file()} <= built
+
+
+def test_missing_data_file_is_a_clear_error():
+    """A built-in data file that is not there is an incomplete installation, said so (no silent fallback)."""
+    from remsa_tune.resources import data_path
+
+    assert data_path("sweep_hot.csv.gz").is_file()
+    with pytest.raises(UserError, match="missing.*reinstall"):
+        data_path("no_such_file.toml")
+
+
+# ------------------------------------------------------------------ library errors name fields
+
+def test_library_errors_name_fields_and_the_cli_says_flags():
+    """Scenario errors name the dataclass field; the CLI's mapping turns it into the option."""
+    from remsa_tune.sim.simulate import Scenario
+
+    with pytest.raises(UserError) as exc:
+        Scenario(duration_s=1e7).validate()
+    assert str(exc.value).startswith("duration_s = ") and "--" not in str(exc.value)
+    assert cli_message(exc.value).startswith("--duration 10000000.0: ")
+    assert set(exc.value.fields) <= set(FLAGS)
+
+
+def test_field_mapping_leaves_other_words_alone():
+    """Only the fields an error names are rewritten, whole words only (a path containing 'seed' stays)."""
+    e = UserError("/data/seed_runs/out.csv: exists; set force to overwrite it", "force")
+    assert cli_message(e) == "/data/seed_runs/out.csv: exists; set --force to overwrite it"
+
+
+# ------------------------------------------------------------------ warnings
+
+@pytest.mark.parametrize("m, expect", [
+    ({"saturated_pct": 0.5, "peak_lever_angle_deg": 1.0}, []),
+    ({"saturated_pct": 32.0, "peak_lever_angle_deg": 1.0}, ["saturates"]),
+    ({"saturated_pct": 0.0, "peak_lever_angle_deg": 9.0}, ["lever angle of 9.0 deg"]),
+    ({"saturated_pct": float("nan")}, []),
+])
+def test_result_warnings(m, expect):
+    """Saturation above 1 % and a stroke beyond the bench's lever travel are flagged, one sentence each."""
+    w = metrics.result_warnings(m, i_sat_A=70.0)
+    assert len(w) == len(expect) and all(e in x for e, x in zip(expect, w))
+
+
+def test_simulate_iso_road_warns_in_json_and_on_stderr(capsys, tmp_path):
+    """A saturating scenario: 'warnings' in the JSON and one 'remsa-tune: warning:' line per warning."""
+    code, out, err = run_cli(capsys, "simulate", "--road-convention", "iso8608", "--duration", "2", "--json",
+                             "--out", tmp_path)
+    assert code == 0
+    res = json.loads(out)
+    assert any("saturates" in w for w in res["warnings"])
+    assert [ln for ln in err.splitlines() if ln.startswith("remsa-tune: warning:")] == \
+        [f"remsa-tune: warning: {w}" for w in res["warnings"]]
+
+
+def test_default_scenario_is_the_papers(capsys, tmp_path):
+    """simulate with no scenario options runs the paper's operating point: paper road, no warning."""
+    code, out, err = run_cli(capsys, "simulate", "--duration", "2", "--json", "--out", tmp_path)
+    res = json.loads(out)
+    assert code == 0 and err == "" and res["warnings"] == []
+    assert res["settings"]["road_convention"] == "paper" and res["saturated_pct"] == 0.0
+
+
+# ------------------------------------------------------------------ progress
+
+def test_scenario_map_logs_its_progress_and_draws_no_bar_off_a_terminal(caplog, capsys, nominal):
+    """run_cases reports through logging (one line at the end), and draws no tqdm bar when stderr is not a TTY."""
+    from remsa_tune.optimise.scenarios import Case, run_cases
+    from remsa_tune.sim.simulate import Scenario
+
+    cases = [Case(nominal, None, Scenario(duration_s=0.2, seed=s)) for s in range(3)]
+    lg = logging.getLogger("remsa_tune")
+    lg.addHandler(caplog.handler)  # the CLI may have stopped propagation to the root logger
+    try:
+        with caplog.at_level(logging.INFO, logger="remsa_tune"):
+            run_cases(cases, scheduler="synchronous", progress=True)
+    finally:
+        lg.removeHandler(caplog.handler)
+    assert [r.getMessage().split(" in ")[0] for r in caplog.records] == ["scenarios: 3 runs"]
+    err = capsys.readouterr().err
+    assert "\r" not in err and "run/s" not in err and "3/3" not in err  # no progress bar off a terminal
