@@ -36,7 +36,7 @@ HERE = Path(__file__).resolve().parent
 def wall(cmd: list[str]) -> tuple[float, str]:
     """(wall time [s], stdout) of one subprocess run; a failure stops the benchmark."""
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, check=False)
     dt = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"bench_outputs: {' '.join(cmd)} failed ({r.returncode}): {r.stderr.strip()[-400:]}")

@@ -43,7 +43,35 @@ _EXPORTS: dict[str, str | tuple[str, str]] = {
     "UserError": "errors", "InfeasibleError": "errors",
 }
 
-__all__ = ["__version__", *_EXPORTS]
+__all__ = [  # the keys of _EXPORTS (a test checks), spelt out for static tools
+    "Build",
+    "FitOptions",
+    "FitResult",
+    "InfeasibleError",
+    "Params",
+    "RobustOptions",
+    "Scenario",
+    "SimResult",
+    "Tuning",
+    "UserError",
+    "__version__",
+    "analyse",
+    "bench_frf",
+    "fit_ratio_pct",
+    "fit_sweeps",
+    "generate",
+    "hil_poles",
+    "load_params",
+    "load_sweep",
+    "load_tuning",
+    "nominal",
+    "result_warnings",
+    "run_identify",
+    "run_rig",
+    "run_robust",
+    "simulate",
+    "write_params",
+]
 
 
 def __getattr__(name: str):

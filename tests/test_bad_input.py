@@ -21,11 +21,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import nominal_tables, run_cli, toml_text
 
 from remsa_tune import params as P
 from remsa_tune.tuning import Tuning
-
-from conftest import nominal_tables, run_cli, toml_text
 
 # ------------------------------------------------------------------ defective files
 
@@ -304,10 +303,10 @@ def small_disk(tmp_path):
         pytest.skip("needs root to mount a small tmpfs")
     mnt = tmp_path / "small"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True).returncode:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True, check=False).returncode:
         pytest.skip("cannot mount a tmpfs here")
     yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True, check=False)
 
 
 @pytest.fixture
@@ -316,9 +315,9 @@ def read_only_dir(tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()
     if _can_mount() and not subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
-                                           capture_output=True).returncode:
+                                           capture_output=True, check=False).returncode:
         yield ro
-        subprocess.run(["umount", "-l", str(ro)], capture_output=True)
+        subprocess.run(["umount", "-l", str(ro)], capture_output=True, check=False)
         return
     if hasattr(os, "geteuid") and os.geteuid() == 0:
         pytest.skip("root without mount: no read-only folder to test with")
@@ -330,7 +329,7 @@ def read_only_dir(tmp_path):
 def test_full_disk_gives_one_line_and_no_truncated_file(capsys, small_disk):
     """simulate onto a disk that fills up: exit 2, one line naming the file and the full disk, and no
     file (neither the final name nor a temporary one) left behind."""
-    code, out, err = run_cli(capsys, *SIM, "--out", small_disk)
+    code, _out, err = run_cli(capsys, *SIM, "--out", small_disk)
     assert code == 2 and "Traceback" not in err, err
     lines = err.splitlines()
     assert len(lines) == 1 and "no space left" in lines[0] and str(small_disk) in lines[0], err
@@ -353,7 +352,7 @@ def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_dis
 @pytest.mark.parametrize("sub", ["x", ""], ids=["new-subfolder", "the-folder"])
 def test_read_only_output_folder_is_one_line_exit_2(capsys, read_only_dir, argv, sub):
     """Outputs into a read-only folder (or a new folder inside one): one line naming it, exit 2."""
-    code, out, err = run_cli(capsys, *argv, "--out", read_only_dir / sub if sub else read_only_dir)
+    code, _out, err = run_cli(capsys, *argv, "--out", read_only_dir / sub if sub else read_only_dir)
     assert code == 2 and "Traceback" not in err, err
     lines = err.splitlines()
     assert len(lines) == 1 and str(read_only_dir) in lines[0], err
@@ -372,7 +371,7 @@ def test_subprocess_bad_input_has_no_traceback(tmp_path, argv, needle):
     """The installed entry point, as a user runs it: exit 2, one line, no traceback."""
     extra = ("--out", str(tmp_path / "o")) if argv[0] == "simulate" else ()
     r = subprocess.run([sys.executable, "-m", "remsa_tune.cli", *argv, *extra], capture_output=True, text=True,
-                       timeout=120, cwd=tmp_path)
+                       timeout=120, cwd=tmp_path, check=False)
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1 and needle in r.stderr, r.stderr
     assert r.stdout == ""

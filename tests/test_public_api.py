@@ -12,19 +12,19 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
+from conftest import run_cli
 
 import remsa_tune
 from remsa_tune import metrics
 from remsa_tune.cli import FLAGS, cli_message
 from remsa_tune.errors import UserError
 
-from conftest import run_cli
-
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_every_public_name_resolves():
     """Every name in remsa_tune.__all__ loads (lazily) and is what its module defines."""
+    assert sorted(remsa_tune.__all__) == sorted(["__version__", *remsa_tune._EXPORTS])
     for name in remsa_tune.__all__:
         assert getattr(remsa_tune, name) is not None, name
     assert remsa_tune.simulate is remsa_tune.sim.simulate.simulate
@@ -37,7 +37,7 @@ def test_import_is_lean():
     """`import remsa_tune` and the CLI module load neither matplotlib, pandas, dask, scipy nor cantools."""
     code = ("import sys, remsa_tune, remsa_tune.cli; heavy = [m for m in ('matplotlib', 'pandas', 'dask', 'scipy', "
             "'cantools') if m in sys.modules]; print(heavy)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
 
 
@@ -46,14 +46,14 @@ def test_no_module_selects_a_matplotlib_backend():
     code = ("import importlib, pkgutil, remsa_tune, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
             "[importlib.import_module(m.name) for m in pkgutil.walk_packages(remsa_tune.__path__, 'remsa_tune.')]; "
             "print(b == matplotlib.rcParams._get_backend_or_none())")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "True", (r.stdout, r.stderr)
 
 
 def _readme_notebook_block() -> str:
     text = (ROOT / "README.md").read_text(encoding="utf-8")
     section = text.split("## From a notebook", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    return re.search(r"```python\n(.*?)```", section, re.DOTALL).group(1)
 
 
 def test_readme_notebook_example_runs():
@@ -78,7 +78,7 @@ def test_data_files_are_installed():
 def test_build_carries_the_data_files(tmp_path):
     """setuptools' build_py (what a wheel is made of) puts every data file into remsa_tune/data."""
     r = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "build_py", "--build-lib",
-                        str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr
     built = {p.name for p in (tmp_path / "remsa_tune" / "data").iterdir()}
     assert {p.name for p in (ROOT / "data").iterdir() if p.is_file()} <= built

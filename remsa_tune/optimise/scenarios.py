@@ -61,7 +61,7 @@ def _probe_scheduler(address: str, timeout_s: float) -> None:
     with ThreadPoolExecutor(1) as ex:  # its own event loop: safe inside a notebook's running loop
         try:
             ex.submit(asyncio.run, handshake()).result(timeout=timeout_s + 5)
-        except (asyncio.TimeoutError, TimeoutError):
+        except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
             raise UserError(f"scheduler {address}: no Dask scheduler answered within {timeout_s:g} s", "scheduler") from None
         except (OSError, ValueError, TypeError) as exc:
             raise UserError(f"scheduler {address}: cannot connect ({exc})", "scheduler") from None

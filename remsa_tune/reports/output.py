@@ -13,9 +13,9 @@ import errno
 import json
 import math
 import os
+from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
