@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -375,3 +376,55 @@ def test_subprocess_bad_input_has_no_traceback(tmp_path, argv, needle):
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1 and needle in r.stderr, r.stderr
     assert r.stdout == ""
+
+
+# ------------------------------------------------------------------ Dask schedulers that do not behave
+
+@pytest.fixture
+def http_port():
+    """A loopback port that answers HTTP (not the Dask protocol)."""
+    import http.server
+    import threading
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    yield srv.server_address[1]
+    srv.shutdown()
+    srv.server_close()
+
+
+def test_scheduler_port_that_answers_http_does_not_hang(http_port, monkeypatch):
+    """A --scheduler address where an HTTP server listens: one UserError naming the scheduler within the
+    connect timeout, instead of waiting forever for a Dask handshake."""
+    import time
+
+    from remsa_tune.errors import UserError
+    from remsa_tune.optimise import scenarios
+
+    monkeypatch.setattr(scenarios, "CONNECT_TIMEOUT_S", 2.0)
+    t0 = time.perf_counter()
+    with pytest.raises(UserError, match=f"scheduler tcp://127.0.0.1:{http_port}: no Dask scheduler answered") as exc:
+        scenarios.run_cases([], scheduler=f"tcp://127.0.0.1:{http_port}", progress=False)
+    assert exc.value.fields == ("scheduler",)
+    assert time.perf_counter() - t0 < 30  # bounded (2 s asked); not a timing target, a hang detector
+
+
+def test_scheduler_without_workers_says_it_waits_and_gives_up(nominal, caplog):
+    """A real scheduler with no worker: a warning that it waits for one, then a UserError after the bound."""
+    from distributed import LocalCluster
+
+    from remsa_tune.errors import UserError
+    from remsa_tune.optimise.scenarios import Case, run_cases
+    from remsa_tune.sim.simulate import Scenario
+
+    lg = logging.getLogger("remsa_tune")
+    lg.addHandler(caplog.handler)
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=None,
+                      scheduler_kwargs={"dashboard": False}) as cluster:
+        try:
+            with pytest.raises(UserError, match="no worker joined within 2 s"):
+                run_cases([Case(nominal, None, Scenario(duration_s=0.1))], scheduler=cluster.scheduler_address,
+                          progress=False, worker_wait_s=2.0)
+        finally:
+            lg.removeHandler(caplog.handler)
+    assert any("has no workers yet: waiting up to 2 s" in r.getMessage() for r in caplog.records)

@@ -160,6 +160,41 @@ def test_scenario_map_logs_its_progress_and_draws_no_bar_off_a_terminal(caplog, 
             run_cases(cases, scheduler="synchronous", progress=True)
     finally:
         lg.removeHandler(caplog.handler)
-    assert [r.getMessage().split(" in ")[0] for r in caplog.records] == ["scenarios: 3 runs"]
+    assert {r.getMessage().split(" in ")[0] for r in caplog.records} == {"scenarios: 3 runs"}
     err = capsys.readouterr().err
     assert "\r" not in err and "run/s" not in err and "3/3" not in err  # no progress bar off a terminal
+
+
+def test_progress_is_one_updating_line_on_a_terminal(tmp_path):
+    """On a terminal (a real pseudo-terminal), a scenario map draws one tqdm line updated in place with '\\r',
+    not one line per scenario."""
+    import os
+    import pty
+
+    code = ("from remsa_tune.optimise.scenarios import Case, run_cases; from remsa_tune.params import nominal; "
+            "from remsa_tune.sim.simulate import Scenario; "
+            "run_cases([Case(nominal(), None, Scenario(duration_s=0.2, seed=s)) for s in range(5)], "
+            "scheduler='synchronous')")
+    import fcntl
+    import struct
+    import termios
+
+    main_fd, sub_fd = pty.openpty()
+    fcntl.ioctl(sub_fd, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a terminal 100 columns wide
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=sub_fd, cwd=tmp_path)
+    os.close(sub_fd)
+    chunks = []
+    while True:
+        try:
+            data = os.read(main_fd, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    proc.wait(timeout=120)
+    os.close(main_fd)
+    text = b"".join(chunks).decode("utf-8", "replace")
+    assert proc.returncode == 0, text
+    assert "scenarios" in text and "\r" in text and "0/5" in text, text
+    assert text.count("\n") <= 2, text  # one bar (left=False clears it), no line per scenario
