@@ -136,7 +136,8 @@ class TwinParams:
 #: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
 #: paper's value), they exist to refuse typing errors and overflow, not to second-guess a bench.
 PLAUSIBLE: dict[str, tuple[float, float]] = {
-    "K_in": (1e-3, 1e3), "i_sat": (1e-2, 1e4), "J_theta": (1e-5, 1e2), "c_theta": (0.0, 1e3),
+    "K_in": (1e-3, 1e3), "i_sat": (1e-2, 1e12),  # a huge i_sat lifts the drive limit (linear analysis)
+    "J_theta": (1e-5, 1e2), "c_theta": (0.0, 1e3),
     "D_p": (1e-9, 1e-3), "A_p": (1e-7, 1e-1), "c_h": (1e6, 1e15), "k_h": (1e9, 1e17), "m_p": (1e-3, 1e4),
     "c_p": (0.0, 1e7), "F_c": (0.0, 1e5), "v_c": (1e-6, 1.0),
     "l_r": (1e-3, 10.0), "tau_r": (1e-4, 1e2), "K_r": (1e-5, 1e2), "m_eq": (0.0, 1e4), "c_eq": (0.0, 1e7),

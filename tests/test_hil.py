@@ -266,21 +266,25 @@ def test_compiled_loop_registry_reuses_by_name(nominal):
 
 # ---------------------------------------------------------------- scenario validation
 
-@pytest.mark.parametrize("kwargs, option", [
-    ({"compensation": "pid"}, "--compensation"),
-    ({"road_class": "Z"}, "--road-class"),
-    ({"speed_kmh": -5.0}, "--speed-kmh"),
-    ({"road_convention": "eq14"}, "--road-convention"),
-    ({"c_em_N_s_m": -1.0}, "--cem"),
-    ({"c_em_N_s_m": float("nan")}, "--cem"),
-    ({"duration_s": 0.0}, "--duration"),
-    ({"duration_s": float("inf")}, "--duration"),
-    ({"duration_s": 1e-4}, "--duration"),  # shorter than one 0.25 ms sample: zero steps
+@pytest.mark.parametrize("kwargs, field, option", [
+    ({"compensation": "pid"}, "compensation", "--compensation"),
+    ({"road_class": "Z"}, "road_class", "--road-class"),
+    ({"speed_kmh": -5.0}, "speed_kmh", "--speed-kmh"),
+    ({"road_convention": "eq14"}, "road_convention", "--road-convention"),
+    ({"c_em_N_s_m": -1.0}, "c_em_N_s_m", "--cem"),
+    ({"c_em_N_s_m": float("nan")}, "c_em_N_s_m", "--cem"),
+    ({"duration_s": 0.0}, "duration_s", "--duration"),
+    ({"duration_s": float("inf")}, "duration_s", "--duration"),
+    ({"duration_s": 1e-4}, "duration_s", "--duration"),  # shorter than one 0.25 ms sample: zero steps
 ])
-def test_bad_scenario_is_a_user_error(nominal, kwargs, option):
-    """simulate refuses scenarios that cannot be run, with a message naming the CLI option."""
-    with pytest.raises(UserError, match=option):
+def test_bad_scenario_is_a_user_error(nominal, kwargs, field, option):
+    """simulate refuses scenarios that cannot be run, with a message naming the field (the library's
+    word), which the CLI says as its option."""
+    from remsa_tune.cli import cli_message
+
+    with pytest.raises(UserError, match=field) as exc:
         simulate(nominal, Scenario(**kwargs))
+    assert exc.value.fields == (field,) and cli_message(exc.value).startswith(option)
 
 
 # ---------------------------------------------------------------- metrics
