@@ -282,9 +282,9 @@ def cmd_analyse(args) -> int:
         for c in args.cem:
             plant, model = _setup(params, m, c, tuning)
             poles[m][c] = analysis.hil_poles(plant, m, c, model=model)
-    files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force),
-                                    title=f"Closed-loop bench θ_l/θ_l,ref, c_em = {args.cem[0]:g} N·s/m (Fig 5)"),
-             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force))}
+    plant = plots.plant_label(params) + (f", tuning {args.tuning}" if args.tuning else "")
+    files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force), c_em=args.cem[0], plant=plant),
+             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force), plant=plant)}
     res["files"] = files
     if args.json:
         print(to_json(res))
@@ -488,14 +488,17 @@ def cmd_capability(args) -> int:
     for c in args.cem:
         if not c >= 0:
             raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    from .reports.plots import plant_label
+
+    plot_label = plant_label(params)
     out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
     rows = capability_map(params, tuning, [c.upper() for c in args.classes], args.speeds, args.cem, args.road_convention,
                           max_saturated_pct=args.max_saturated_pct, scheduler=args.scheduler, progress=not args.quiet)
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
-                                          f"{'tuning ' + args.tuning if args.tuning else params.source}, c_em = {c:g} N·s/m, "
-                                          f"{args.road_convention} road")
+                                          f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
+                                          f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise")
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
         _warn([f"{len(flagged)} of {len(rows)} scenarios saturate the drive more than 1 % of the time or exceed the "

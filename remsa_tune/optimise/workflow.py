@@ -10,7 +10,7 @@ import numpy as np
 from .. import analysis
 from ..params import Params
 from ..reports import plots
-from ..reports.output import claim
+from ..reports.output import claim, write_text
 from ..sim.simulate import Scenario, simulate
 from ..tuning import Tuning
 from .robust import RobustOptions, optimise
@@ -97,14 +97,16 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
     for c in (min(opts.cems), max(opts.cems)):
         r = simulate(model, _scenario(opts, c, 0), tuning=tuning)
         files[f"tracking_cem{c:g}"] = plots.tracking(r, folder / f"tracking_optimised_cem{c:g}.png",
-                                                     title=f"optimised tuning, c_em = {c:g} N·s/m: g = {r.metrics['fit_ratio_pct']:.1f} %")
+                                                     title=f"optimised tuning: g = {r.metrics['fit_ratio_pct']:.1f} %",
+                                                     plant=plots.plant_label(model))
     freqs = analysis.default_freqs(model)
     frfs = {}
     for lab, tun in (("paper MF", paper), ("optimised MF", tuning)):
         for c in (min(opts.cems), max(opts.cems)):
             plant, mdl = tun.plant(model), tun.model_params(model, c)
             frfs[f"{lab}, c_em={c:g}"] = (freqs, analysis.bench_frf(plant, "mf", c, freqs, model=mdl))
-    files["bode"] = plots.bode(frfs, folder / "bode_fig5_tuning.png", title="Closed-loop bench θ_l/θ_l,ref (Fig 5), tunings")
+    files["bode"] = plots.bode(frfs, folder / "bode_fig5_tuning.png", title="Closed-loop bench θ_l/θ_l,ref (Fig 5), tunings",
+                               plant=plots.plant_label(model))
     lines = ["# Robust tuning report", "", f"Model: `{model.source}`; scenario ISO-{opts.road_class} {opts.speed_kmh:g} km/h, "
              f"{opts.road_convention} road convention, 20 s; figures are means (worst) over the seeds.", "",
              "## Table 1 style: paper tuning beside the optimised tuning", "",
@@ -129,6 +131,5 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
               "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
               f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
               "", "Figures: " + ", ".join(f"`{Path(p).name}`" for p in files.values())]
-    files["report_md"] = folder / "report.md"
-    files["report_md"].write_text("\n".join(lines) + "\n", encoding="utf-8")  # run_robust checked --force
+    files["report_md"] = write_text(folder / "report.md", "\n".join(lines) + "\n", force=True)  # run_robust checked force
     return files
