@@ -121,7 +121,7 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
-        raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
+        raise UserError(f"{out}: exists and is not empty; set force to overwrite it", "force")
     out.mkdir(parents=True, exist_ok=True)
     mode = tuning.compensation
     m = hil_model(mode)
