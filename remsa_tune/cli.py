@@ -224,6 +224,22 @@ def _warn(warnings) -> None:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
 
 
+def _check(option: str, values, lo: float, hi: float, unit: str = "", low_open: bool = False) -> None:
+    """Each value of an option is a finite number within [lo, hi] (or (lo, hi]); else one UserError."""
+    import math
+
+    for v in values if isinstance(values, (list, tuple)) else [values]:
+        if not (math.isfinite(v) and (v > lo if low_open else v >= lo) and v <= hi):
+            raise UserError(f"{option} {v:g}: must be {'>' if low_open else '>='} {lo:g} and <= {hi:g}{' ' + unit if unit else ''}")
+
+
+def _limits():
+    """The scenario bounds (``sim.simulate.MAX_*``), imported when a command checks its options."""
+    from .sim import simulate
+
+    return simulate
+
+
 def _tuning(path):
     if not path:
         return None
@@ -265,9 +281,7 @@ def cmd_analyse(args) -> int:
     from .reports.output import claim, run_dir, to_json
 
     params = _params(args)
-    for c in args.cem:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     tuning = _tuning(args.tuning)
     out = run_dir(args.out, "analyse")  # refuse an unusable folder before the work
     res = analysis.analyse(params, cems=args.cem, tuning=tuning)
@@ -353,6 +367,8 @@ def _truth(path, sets=(), overrides=(), default="truth_hot.toml"):
 def cmd_sweep(args) -> int:
     from .identify.workflow import record
 
+    _check("--seed", args.seed, 0, 2**63 - 1)
+    _check("--duration", args.duration, 0.0, _limits().MAX_DURATION_S, "s", low_open=True)
     path = record(_truth(args.truth, args.sets, args.override), args.out, seed=args.seed, duration_s=args.duration,
                   chirp=args.chirp, force=args.force)
     if args.json:
@@ -432,13 +448,12 @@ def cmd_optimise(args) -> int:
 
     params = _params(args)
     cems = tuple(args.cem) if args.robust else (0.0,)
-    for c in cems:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--cem", cems, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     if args.seeds < 1:
         raise UserError(f"--seeds {args.seeds}: need at least 1")
-    if not args.rms_ratio > 0:
-        raise UserError(f"--rms-ratio {args.rms_ratio}: must be > 0")
+    _check("--rms-ratio", args.rms_ratio, 0.0, 1e3, low_open=True)
+    _check("--min-damping", args.min_damping, 0.0, 0.99)
+    _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
     opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
                          min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
                          road_convention=args.road_convention, progress=not args.quiet,
@@ -482,12 +497,9 @@ def cmd_capability(args) -> int:
     tuning = _tuning(args.tuning)
     for c in args.classes:
         roughness_coefficient(c, params.road.n0)
-    for v in args.speeds:
-        if not v > 0:
-            raise UserError(f"--speeds {v}: speeds must be > 0 km/h")
-    for c in args.cem:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--speeds", args.speeds, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
+    _check("--max-saturated-pct", args.max_saturated_pct, 0.0, 100.0, "%")
     from .reports.plots import plant_label
 
     plot_label = plant_label(params)
@@ -613,6 +625,7 @@ def cmd_run(args) -> int:
 def cmd_twin(args) -> int:
     from .rig.workflow import serve_twin
 
+    _check("--seed", args.seed, 0, 2**63 - 1)
     truth = _truth(args.truth, args.sets, args.override, default="nominal.toml")
     k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
     print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json

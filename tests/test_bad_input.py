@@ -243,6 +243,17 @@ for cmd, argv, needles in (
         ("busload", ("--bitrate", "0"), ["--bitrate"]),
         ("busload", ("--bitrate", "-1"), ["--bitrate"]),
         ("sweep", ("--truth", "{d}/none.toml", "--out", "{d}/s.csv"), ["none.toml", "not found"]),
+        ("sweep", ("--seed=-1", "--out", "{d}/s.csv"), ["--seed -1", ">= 0"]),
+        ("sweep", ("--duration", "1e7", "--out", "{d}/s.csv"), ["--duration 1e+07", "3600 s"]),
+        ("twin", ("--interface", "virtual", "--seed=-1"), ["--seed -1"]),
+        ("analyse", ("--cem", "1e30"), ["--cem 1e+30", "1e+06"]),
+        ("capability", ("--speeds", "1e9"), ["--speeds 1e+09", "400 km/h"]),
+        ("capability", ("--max-saturated-pct", "nan"), ["--max-saturated-pct nan"]),
+        ("capability", ("--max-saturated-pct", "101"), ["--max-saturated-pct 101"]),
+        ("optimise", ("--robust", "--min-damping", "nan"), ["--min-damping nan"]),
+        ("optimise", ("--robust", "--min-damping", "1.5"), ["--min-damping 1.5"]),
+        ("optimise", ("--robust", "--speed-kmh", "0"), ["--speed-kmh 0"]),
+        ("optimise", ("--robust", "--rms-ratio", "inf"), ["--rms-ratio inf"]),
         ("twin", ("--interface", "virtual", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
 ):
     case(f"{cmd}-{'-'.join(a.replace('{d}/', '') for a in argv)}", (cmd, *argv, *(("--out", "{d}/out")
