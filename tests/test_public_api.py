@@ -198,3 +198,12 @@ def test_progress_is_one_updating_line_on_a_terminal(tmp_path):
     assert proc.returncode == 0, text
     assert "scenarios" in text and "\r" in text and "0/5" in text, text
     assert text.count("\n") <= 2, text  # one bar (left=False clears it), no line per scenario
+
+
+def test_params_json(capsys):
+    """params --json prints every parameter with its value, unit and group; --set shows through."""
+    code, out, err = run_cli(capsys, "params", "--json", "--set", "k_h=2e13")
+    assert code == 0 and err == ""
+    res = json.loads(out)
+    assert res["parameters"]["k_h"] == {"value": 2e13, "unit": "N/m^5", "group": "bench"}
+    assert set(res["parameters"]) == set(remsa_tune.nominal().as_dict())
