@@ -83,6 +83,8 @@ def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
     ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
     ax.set_yticks(range(len(classes)), [f"ISO-{c}" for c in classes])
     ax.set_xlabel("speed [km/h]")
-    ax.set_title(title, fontsize=9)
+    import textwrap
+
+    ax.set_title(textwrap.fill(title, width=max(30, int(fig.get_figwidth() * 10))), fontsize=9)
     fig.colorbar(im, ax=ax, label="fit ratio g [%] (feasible only)")
     return _save(fig, path)
