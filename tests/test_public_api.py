@@ -207,3 +207,14 @@ def test_params_json(capsys):
     res = json.loads(out)
     assert res["parameters"]["k_h"] == {"value": 2e13, "unit": "N/m^5", "group": "bench"}
     assert set(res["parameters"]) == set(remsa_tune.nominal().as_dict())
+
+
+def test_simulate_command_stays_lean(tmp_path):
+    """A `simulate --json` (CSV, no plot) imports neither pandas, scipy, matplotlib nor dask: start-up is
+    part of the command's wall time (experiments/bench_outputs.py measures it)."""
+    code = ("import sys, io, contextlib; from remsa_tune.cli import main; buf = io.StringIO(); "
+            f"ctx = contextlib.redirect_stdout(buf); ctx.__enter__(); rc = main(['simulate', '--duration', '0.5', "
+            f"'--json', '--out', {str(tmp_path)!r}]); ctx.__exit__(None, None, None); "
+            "print(rc, [m for m in ('pandas', 'scipy', 'matplotlib', 'dask') if m in sys.modules])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0 and r.stdout.strip() == "0 []", (r.stdout, r.stderr)
