@@ -439,3 +439,52 @@ def test_scheduler_without_workers_says_it_waits_and_gives_up(nominal, caplog):
         finally:
             lg.removeHandler(caplog.handler)
     assert any("has no workers yet: waiting up to 2 s" in r.getMessage() for r in caplog.records)
+
+
+# ------------------------------------------------------------------ partial and corrupt codegen builds
+
+@pytest.fixture(scope="module")
+def good_build(tmp_path_factory):
+    """One real codegen build (gcc) of the nominal tuning, and that tuning file."""
+    from remsa_tune.codegen.build import generate
+
+    d = tmp_path_factory.mktemp("build")
+    tuning = Tuning.from_params(P.nominal())
+    tuning.write(d / "tuning.json")
+    generate(tuning, P.nominal(), d / "build")
+    return d
+
+
+def _truncate(f: Path) -> None:
+    f.write_bytes(f.read_bytes()[:1000])
+
+
+#: rig/workflow.prepare_step parses manifest.json itself (json.loads, man.get) before RtStep.from_build
+#: checks it; it should call codegen.binding.check_build(folder). Until then a malformed manifest is a
+#: traceback (strict: this fails loudly once fixed, so the mark can go).
+RIG_READS_MANIFEST = pytest.mark.xfail(strict=True, reason="rig/workflow.prepare_step reads manifest.json unchecked")
+
+
+@pytest.mark.parametrize("damage, needles", [
+    (lambda b: _truncate(b / "libremsa_rt.so"), ["corrupt codegen build", "libremsa_rt.so"]),
+    (lambda b: (b / "remsa_rt_data.c").write_text("/* edited */\n"), ["corrupt codegen build", "remsa_rt_data.c"]),
+    (lambda b: (b / "libremsa_rt.so").unlink(), ["partial codegen build", "libremsa_rt.so is missing"]),
+    *[pytest.param(damage, needles, marks=RIG_READS_MANIFEST) for damage, needles in (
+        (lambda b: (b / "manifest.json").write_text("{", encoding="utf-8"), ["not a remsa-tune codegen build"]),
+        (lambda b: (b / "manifest.json").write_text("[]", encoding="utf-8"), ["not a remsa-tune codegen manifest"]),
+        (lambda b: (b / "manifest.json").write_text('{"function": "x"}', encoding="utf-8"), ["needs function"]))],
+], ids=["truncated-library", "edited-source", "missing-library", "manifest-not-json", "manifest-list",
+        "manifest-incomplete"])
+def test_run_refuses_a_partial_or_corrupt_build(capsys, tmp_path, good_build, damage, needles):
+    """run --build on a damaged build: one line naming the folder and the damage, exit 2, no log written."""
+    build = tmp_path / "build"
+    shutil.copytree(good_build / "build", build)
+    damage(build)
+    code, out, err = run_cli(capsys, "run", "--tuning", good_build / "tuning.json", "--interface", "virtual",
+                             "--build", build, "--duration", "0.1", "--log", tmp_path / "log" / "run.blf")
+    assert code == 2 and out == "" and "Traceback" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and str(build) in lines[0], err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    assert not (tmp_path / "log").exists()

@@ -17,6 +17,33 @@ from ..sim.compiled import NativeFunction
 from .build import LIMITS
 
 
+MANIFEST_KEYS = ("function", "nx_rt", "n_coeffs", "parameters", "files")
+
+
+def check_build(folder: str | Path) -> dict:
+    """The manifest of a complete, unmodified codegen build; else one UserError naming the folder and
+    what is wrong (no manifest: an interrupted or foreign folder; a file missing or not matching its
+    recorded SHA-256: a partial or corrupt build)."""
+    import hashlib
+
+    folder = Path(folder)
+    try:
+        man = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{folder}: not a remsa-tune codegen build (manifest.json: {exc})") from None
+    if not isinstance(man, dict) or any(k not in man for k in MANIFEST_KEYS) or not isinstance(man["files"], dict):
+        raise UserError(f"{folder}: manifest.json is not a remsa-tune codegen manifest (needs {', '.join(MANIFEST_KEYS)})")
+    for name, digest in man["files"].items():
+        try:
+            actual = hashlib.sha256((folder / name).read_bytes()).hexdigest()
+        except OSError:
+            raise UserError(f"{folder}: partial codegen build: {name} is missing; regenerate it with codegen") from None
+        if actual != digest:
+            raise UserError(f"{folder}: corrupt codegen build: {name} does not match its manifest; regenerate it "
+                            "with codegen")
+    return man
+
+
 class RtStep:
     """The compiled rt_tick of a build folder, with its constants (theta, coeffs, limits)."""
 
@@ -32,10 +59,7 @@ class RtStep:
     @staticmethod
     def from_build(folder: str | Path, theta=None, coeffs=None) -> "RtStep":
         folder = Path(folder)
-        try:
-            man = json.loads((folder / "manifest.json").read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise UserError(f"{folder}: not a remsa-tune codegen build (manifest.json: {exc})") from None
+        man = check_build(folder)
         rt = RtStep(folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"])
         lib = rt.nf._lib
         const = lambda name, n: list((ctypes.c_double * n).in_dll(lib, name))  # noqa: E731

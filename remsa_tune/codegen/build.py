@@ -27,6 +27,7 @@ from ..errors import UserError
 from ..models.hil import design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params
+from ..reports.output import write_text
 from ..sim.compiled import emit_c
 from ..tuning import Tuning
 
@@ -123,6 +124,7 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     if out.exists() and any(out.iterdir()) and not force:
         raise UserError(f"{out}: exists and is not empty; set force to overwrite it", "force")
     out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").unlink(missing_ok=True)  # written last: a build without it is incomplete
     mode = tuning.compensation
     m = hil_model(mode)
     plant, model = tuning.plant(params), tuning.model_params(params, c_em)
@@ -163,5 +165,5 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
         "casadi_version": ca.__version__, "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)
     return Build(out, lib, exe, manifest)
