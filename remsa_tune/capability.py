@@ -55,7 +55,8 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
         feasible = bool(r["stable"] and r["saturated_pct"] <= max_saturated_pct)
         row.update(fit_ratio_pct=r["fit_ratio_pct"] if feasible else None, rms_current_A=r["rms_current_A"],
                    peak_current_demand_A=r["peak_current_demand_A"], saturated_pct=r["saturated_pct"],
-                   feasible=feasible, stable=r["stable"])
+                   peak_lever_angle_deg=r["peak_lever_angle_deg"], feasible=feasible, stable=r["stable"],
+                   warnings=r["warnings"])
         if not feasible:
             why = (f"needs {r['peak_current_demand_A']:.0f} A peaks (limit {i_sat:g} A), saturated "
                    f"{r['saturated_pct']:.1f} % of the time") if r["stable"] else "the HiL loop is unstable"
@@ -64,15 +65,14 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
 
 
 def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
-    import matplotlib.pyplot as plt
-
-    from .reports.plots import _save
+    from .reports.plots import _figure, _save
 
     sel = [r for r in rows if r["c_em_N_s_m"] == c_em]
     classes = list(dict.fromkeys(r["road_class"] for r in sel))
     speeds = list(dict.fromkeys(r["speed_kmh"] for r in sel))
     G = np.full((len(classes), len(speeds)), np.nan)
-    fig, ax = plt.subplots(figsize=(1.3 * len(speeds) + 2, 0.8 * len(classes) + 1.8))
+    fig = _figure(figsize=(1.3 * len(speeds) + 2, 0.8 * len(classes) + 1.8))
+    ax = fig.subplots()
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
         if r["feasible"]:
@@ -86,6 +86,8 @@ def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
     ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
     ax.set_yticks(range(len(classes)), [f"ISO-{c}" for c in classes])
     ax.set_xlabel("speed [km/h]")
-    ax.set_title(title, fontsize=9)
+    import textwrap
+
+    ax.set_title(textwrap.fill(title, width=max(30, int(fig.get_figwidth() * 10))), fontsize=9)
     fig.colorbar(im, ax=ax, label="fit ratio g [%] (feasible only)")
     return _save(fig, path)

@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import re
 import sys
 
 from . import __version__
 from .errors import InfeasibleError, UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a bad option as one line (what, where, and where to look), exit 2."""
+
+    def error(self, message):
+        cmd = self.prog.split(" ", 1)[1] + ": " if " " in self.prog else ""
+        raise UserError(f"{cmd}{message} (see {self.prog} --help)")
 
 
 def _param_args(p: argparse.ArgumentParser) -> None:
@@ -16,6 +26,15 @@ def _param_args(p: argparse.ArgumentParser) -> None:
                    help="partial parameter file laid over --params (repeatable)")
     g.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
                    help="override one parameter, e.g. --set k_h=2e13 (repeatable; SI units)")
+
+
+def _truth_overrides(p: argparse.ArgumentParser) -> None:
+    """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
+    g = p.add_argument_group("truth parameters")
+    g.add_argument("--override", metavar="FILE", action="append", default=[],
+                   help="partial parameter file laid over --truth (repeatable)")
+    g.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70 (repeatable)")
 
 
 def _out_args(p: argparse.ArgumentParser) -> None:
@@ -30,14 +49,15 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
     g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
     g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
     g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
-    g.add_argument("--road-convention", default="iso8608", choices=("iso8608", "paper"),
-                   help="road amplitude: iso8608 (correct, default) or paper (eq 14 as printed)")
-    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20)")
-    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0)")
+    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
+                   help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
+                   "(a correctly scaled ISO 8608 road, which saturates this bench's drive)")
+    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20, at most 3600)")
+    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0; 0 to 2**63-1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
+    ap = _Parser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
                                  "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
                                  "2024): model, identify, tune, generate code, run the rig loop over CAN.")
     ap.add_argument("--version", action="version", version=f"remsa-tune {__version__}")
@@ -72,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="std of the lever-angle [deg] and force [N] readings of the real-time side (default: the "
                    "parameter file's [sensors] table, noise and quantisation; 0 0 for ideal sensors)")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
+    p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
     _param_args(p)
 
@@ -83,8 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
     p.add_argument("--force", action="store_true", help="allow overwriting an existing file")
-    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70")
+    p.add_argument("--json", action="store_true", help="print {\"file\": ...} as JSON on stdout")
+    _truth_overrides(p)
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
     p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
@@ -143,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
     p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
-    p.add_argument("--road-convention", default="iso8608", choices=("iso8608", "paper"), help="default iso8608")
+    p.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
+                   help="default paper (the paper's operating point); iso8608: correctly scaled roads")
     p.add_argument("--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is "
                    "infeasible (default 0.1 %%)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
@@ -205,10 +227,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--json", action="store_true", help="print {\"steps\": ...} as JSON on stdout when it stops")
+    _truth_overrides(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
+    p.add_argument("--json", action="store_true", help="print {name: {value, unit, group}} as JSON instead of TOML")
     _param_args(p)
     return ap
+
+
+def _warn(warnings) -> None:
+    """Each warning of a result (metrics.result_warnings) as one line on stderr."""
+    for w in warnings:
+        print(f"remsa-tune: warning: {w}", file=sys.stderr)
+
+
+def _check(option: str, values, lo: float, hi: float, unit: str = "", low_open: bool = False) -> None:
+    """Each value of an option is a finite number within [lo, hi] (or (lo, hi]); else one UserError."""
+    import math
+
+    for v in values if isinstance(values, (list, tuple)) else [values]:
+        if not (math.isfinite(v) and (v > lo if low_open else v >= lo) and v <= hi):
+            raise UserError(f"{option} {v:g}: must be {'>' if low_open else '>='} {lo:g} and <= {hi:g}{' ' + unit if unit else ''}")
+
+
+def _limits():
+    """The scenario bounds (``sim.simulate.MAX_*``), imported when a command checks its options."""
+    from .sim import simulate
+
+    return simulate
 
 
 def _tuning(path):
@@ -232,9 +279,17 @@ def _params(args):
 
 
 def cmd_params(args) -> int:
-    from .params import dumps_params
+    from .params import dumps_params, param_info
 
-    sys.stdout.write(dumps_params(_params(args)))
+    p = _params(args)
+    if args.json:
+        from .reports.output import to_json
+
+        info = param_info()
+        print(to_json({"source": p.source, "parameters": {k: {"value": v, "unit": info[k]["unit"], "group": info[k]["group"]}
+                                                          for k, v in p.as_dict().items()}}))
+        return 0
+    sys.stdout.write(dumps_params(p))
     return 0
 
 
@@ -244,15 +299,13 @@ def cmd_analyse(args) -> int:
     from .reports.output import claim, run_dir, to_json
 
     params = _params(args)
-    for c in args.cem:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     tuning = _tuning(args.tuning)
+    out = run_dir(args.out, "analyse")  # refuse an unusable folder before the work
     res = analysis.analyse(params, cems=args.cem, tuning=tuning)
     from .margins import margins_over_loads
 
     res["margins"] = [m.as_dict() for m in margins_over_loads(params, tuning, args.cem)]  # MF, drive input
-    out = run_dir(args.out, "analyse")
     freqs = analysis.default_freqs(params)
     frfs = {}
     for m in ("none", "inverse", "mf"):
@@ -264,9 +317,9 @@ def cmd_analyse(args) -> int:
         for c in args.cem:
             plant, model = _setup(params, m, c, tuning)
             poles[m][c] = analysis.hil_poles(plant, m, c, model=model)
-    files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force),
-                                    title=f"Closed-loop bench θ_l/θ_l,ref, c_em = {args.cem[0]:g} N·s/m (Fig 5)"),
-             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force))}
+    plant = plots.plant_label(params) + (f", tuning {args.tuning}" if args.tuning else "")
+    files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force), c_em=args.cem[0], plant=plant),
+             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force), plant=plant)}
     res["files"] = files
     if args.json:
         print(to_json(res))
@@ -307,9 +360,12 @@ def cmd_simulate(args) -> int:
     sc = res.scenario
     out = run_dir(args.out, "simulate")
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
-    files = {"history": write_table(res.frame(), out / f"{stem}.{args.format}", args.force),
-             "tracking_png": plots.tracking(res, claim(out / f"{stem}.png", args.force))}
+    files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
+    if args.plot:
+        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force),
+                                               plant=plots.plant_label(params))
     summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
+    _warn(res.metrics["warnings"])
     if args.json:
         print(to_json(summary))
         return 0
@@ -324,29 +380,31 @@ def cmd_simulate(args) -> int:
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
     up = ", ".join(f"{p['freq_hz']:.2f} Hz (Re {p['real_per_s']:+.2f}/s)" for p in m["unstable_poles"])
     print(f"  stable                                   : {'yes' if m['stable'] else 'NO'}" + (f" — unstable poles {up}" if up else ""))
-    if m["saturated_pct"] > 1.0:
-        print(f"  warning: the drive saturates {m['saturated_pct']:.1f} % of the time: g is not meaningful for this "
-              "scenario at this current limit")
     for k, v in files.items():
         print(f"wrote {v}")
     return 0
 
 
-def _truth(path, sets=()):
-    from .params import apply_overrides, load_params, parse_set
+def _truth(path, sets=(), overrides=(), default="truth_hot.toml"):
+    from .params import resolve
     from .resources import data_path
 
-    t = load_params(path or data_path("truth_hot.toml"))
-    s = parse_set(sets)
-    return apply_overrides(t, s, "--set") if s else t
+    return resolve(path or data_path(default), overrides, sets)
 
 
 def cmd_sweep(args) -> int:
     from .identify.workflow import record
 
-    path = record(_truth(args.truth, args.sets), args.out, seed=args.seed, duration_s=args.duration, chirp=args.chirp,
-                  force=args.force)
-    print(f"wrote {path}")
+    _check("--seed", args.seed, 0, 2**63 - 1)
+    _check("--duration", args.duration, 0.0, _limits().MAX_DURATION_S, "s", low_open=True)
+    path = record(_truth(args.truth, args.sets, args.override), args.out, seed=args.seed, duration_s=args.duration,
+                  chirp=args.chirp, force=args.force)
+    if args.json:
+        from .reports.output import to_json
+
+        print(to_json({"file": path}))
+    else:
+        print(f"wrote {path}")
     return 0
 
 
@@ -418,17 +476,14 @@ def cmd_optimise(args) -> int:
 
     params = _params(args)
     cems = tuple(args.cem) if args.robust else (0.0,)
-    for c in cems:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--cem", cems, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     if args.seeds < 1:
         raise UserError(f"--seeds {args.seeds}: need at least 1")
-    if not args.rms_ratio > 0:
-        raise UserError(f"--rms-ratio {args.rms_ratio}: must be > 0")
-    if not 0 <= args.delay_margin_ms < 1e3:
-        raise UserError(f"--delay-margin-ms {args.delay_margin_ms}: must be between 0 and 1000 ms")
-    if not 0 < args.rms_max < 1e4:
-        raise UserError(f"--rms-max {args.rms_max}: must be a positive current in A")
+    _check("--rms-ratio", args.rms_ratio, 0.0, 1e3, low_open=True)
+    _check("--min-damping", args.min_damping, 0.0, 0.99)
+    _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
+    _check("--delay-margin-ms", args.delay_margin_ms, 0.0, 1e3, "ms")
+    _check("--rms-max", args.rms_max, 0.0, 1e4, "A", low_open=True)
     opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
                          min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
                          road_convention=args.road_convention, progress=not args.quiet,
@@ -473,20 +528,24 @@ def cmd_capability(args) -> int:
     tuning = _tuning(args.tuning)
     for c in args.classes:
         roughness_coefficient(c, params.road.n0)
-    for v in args.speeds:
-        if not v > 0:
-            raise UserError(f"--speeds {v}: speeds must be > 0 km/h")
-    for c in args.cem:
-        if not c >= 0:
-            raise UserError(f"--cem {c}: REmSA damping must be >= 0 N*s/m")
+    _check("--speeds", args.speeds, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
+    _check("--max-saturated-pct", args.max_saturated_pct, 0.0, 100.0, "%")
+    from .reports.plots import plant_label
+
+    plot_label = plant_label(params)
+    out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
     rows = capability_map(params, tuning, [c.upper() for c in args.classes], args.speeds, args.cem, args.road_convention,
                           max_saturated_pct=args.max_saturated_pct, scheduler=args.scheduler, progress=not args.quiet)
-    out = run_dir(args.out, "capability")
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
-                                          f"{'tuning ' + args.tuning if args.tuning else params.source}, c_em = {c:g} N·s/m, "
-                                          f"{args.road_convention} road")
+                                          f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
+                                          f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise")
+    flagged = [r for r in rows if r["warnings"]]
+    if flagged:
+        _warn([f"{len(flagged)} of {len(rows)} scenarios saturate the drive more than 1 % of the time or exceed the "
+               "bench's stroke (each row's 'warnings' says which)"])
     if args.json:
         print(to_json({"scenarios": rows, "files": files}))
         return 0
@@ -614,9 +673,11 @@ def cmd_run(args) -> int:
 def cmd_twin(args) -> int:
     from .rig.workflow import serve_twin
 
-    truth = _truth(args.truth) if args.truth else __import__("remsa_tune.params", fromlist=["nominal"]).nominal()
+    _check("--seed", args.seed, 0, 2**63 - 1)
+    truth = _truth(args.truth, args.sets, args.override, default="nominal.toml")
     k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
-    print(f"twin served {k} steps")
+    print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json
+          else f"twin served {k} steps")
     return 0
 
 
@@ -667,12 +728,58 @@ COMMANDS = {"demo": cmd_demo, "campaign": cmd_campaign, "analyse": cmd_analyse, 
             "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}
 
 
+#: library field names (errors.UserError.fields) -> this command line's options
+FLAGS = {"force": "--force", "duration_s": "--duration", "seed": "--seed", "c_em_N_s_m": "--cem",
+         "speed_kmh": "--speed-kmh", "road_class": "--road-class", "road_convention": "--road-convention",
+         "compensation": "--compensation", "sensor_noise_deg": "--sensor-noise", "sensor_noise_N": "--sensor-noise",
+         "scheduler": "--scheduler"}
+
+
+def cli_message(exc: UserError) -> str:
+    """The library's message with the fields it names said as this CLI's options."""
+    msg = str(exc)
+    for f in getattr(exc, "fields", ()):
+        if f in FLAGS:
+            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", lambda m, f=f: FLAGS[f] + (" " if m.group(1) else ""), msg)
+    return msg
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at the time (tests and notebooks swap it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value):
+        pass
+
+    def format(self, record):
+        kind = "" if record.levelno < logging.WARNING else f"{record.levelname.lower()}: "
+        return f"remsa-tune: {kind}{record.getMessage()}"
+
+
+def _setup_logging(quiet: bool) -> None:
+    """The library's progress log (logger ``remsa_tune``) on stderr: INFO, or WARNING with --quiet."""
+    lg = logging.getLogger("remsa_tune")
+    if not any(isinstance(h, _StderrHandler) for h in lg.handlers):
+        lg.addHandler(_StderrHandler())
+        lg.propagate = False
+    lg.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UserError as exc:
+        print(f"remsa-tune: error: {exc}", file=sys.stderr)
+        return 2
+    _setup_logging(getattr(args, "quiet", False))
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:
-        print(f"remsa-tune: error: {exc}", file=sys.stderr)
+        print(f"remsa-tune: error: {cli_message(exc)}", file=sys.stderr)
         return exc.exit_code
     except InfeasibleError as exc:
         print(f"remsa-tune: {exc}", file=sys.stderr)
@@ -680,6 +787,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("remsa-tune: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file the library did not expect to fail (full disk, read-only, gone)
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"remsa-tune: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

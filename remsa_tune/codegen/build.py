@@ -24,9 +24,11 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
+from ..metrics import LEVER_ANGLE_LIMIT_DEG
 from ..models.hil import design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params
+from ..reports.output import write_text
 from ..sim.compiled import emit_c
 from ..tuning import Tuning
 
@@ -111,7 +113,7 @@ class Build:
 
 def default_limits(params: Params) -> np.ndarray:
     """Watchdog limits: lever angle 8 deg, line pressure 2..60 bar, current command 3 x i_sat."""
-    return np.array([np.radians(8.0), 60e5, 2e5, 3 * params.bench.i_sat])
+    return np.array([np.radians(LEVER_ANGLE_LIMIT_DEG), 60e5, 2e5, 3 * params.bench.i_sat])
 
 
 def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None,
@@ -124,8 +126,9 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
-        raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
+        raise UserError(f"{out}: exists and is not empty; set force to overwrite it", "force")
     out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").unlink(missing_ok=True)  # written last: a build without it is incomplete
     mode = tuning.compensation
     m = hil_model(mode)
     plant, model = tuning.plant(params), tuning.model_params(params, c_em)
@@ -167,5 +170,5 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
         "casadi_version": ca.__version__, "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)
     return Build(out, lib, exe, manifest)
