@@ -187,7 +187,7 @@ def main(argv=None) -> int:
         print("bench_simulate: the baseline is exact only without Coulomb friction (F_c = 0)", file=sys.stderr)
         return 2
     sc = Scenario(c_em_N_s_m=0.0, compensation=MODE, road_convention=args.road_convention, road_class="B",
-                  speed_kmh=70.0, duration_s=20.0, seed=args.seed)
+                  speed_kmh=70.0, duration_s=20.0, seed=args.seed, sensor_noise_deg=0.0, sensor_noise_N=0.0)
     Ts = params.controller.Ts
 
     # --- one-off costs ---

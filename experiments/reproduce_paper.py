@@ -90,7 +90,8 @@ def campaign(params: Params, seeds, plot_path: Path | None = None, **scenario) -
     """Metrics of one scenario over several road seeds; the first seed's tracking is plotted."""
     out = []
     for k, seed in enumerate(seeds):
-        res = simulate(params, Scenario(seed=seed, **scenario))
+        # the paper's simulations have ideal sensors: no [sensors] noise in the reproduction
+        res = simulate(params, Scenario(seed=seed, **{"sensor_noise_deg": 0.0, "sensor_noise_N": 0.0, **scenario}))
         if k == 0 and plot_path is not None:
             plots.tracking(res, plot_path)
         out.append(res.metrics)
