@@ -302,3 +302,12 @@ def test_cli_missing_override_file_is_one_line_exit_2(capsys, tmp_path):
     code, out, err = run_cli(capsys, "params", "--override", missing)
     assert_one_line_error(code, err, str(missing), "not found")
     assert out == ""
+
+
+def test_every_parameter_has_a_plausible_range():
+    """A key without a range would pass every file check and then fail at run time."""
+    import dataclasses
+
+    names = {f.name for groups in (P.GROUPS, P.OPTIONAL_GROUPS, P.DEFAULTED_GROUPS)
+             for cls in groups.values() for f in dataclasses.fields(cls)}
+    assert names <= set(P.PLAUSIBLE), sorted(names - set(P.PLAUSIBLE))
