@@ -76,18 +76,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one truth parameter, e.g. --set twin.oil_temp_C=70")
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
-    p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
+    p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
+                   "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly")
     p.add_argument("--validate", metavar="SWEEP", action="append", default=[], help="held-out recording(s) for the validation fit")
     p.add_argument("--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; "
                    "default free: k_h, c_h, c_p, F_c)")
     p.add_argument("--fix", metavar="NAME", action="append", default=[], help="fix a default-free parameter (repeatable)")
     p.add_argument("--bound", metavar="NAME=LO:HI", action="append", default=[], help="bound a free parameter (SI)")
-    p.add_argument("--map", metavar="STD=COLUMN", action="append", default=[], help="column map, e.g. theta_deg=LeverAngle")
+    p.add_argument("--map", metavar="STD=NAME[:UNIT]", action="append", default=[], help="signal names and units, "
+                   "e.g. i_in_A=Iq:mA,theta_deg=Angle:rad,p_a_bar=PA:kPa")
+    p.add_argument("--reference", metavar="SPEC", help="CAN logs: the sweep reference, chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log "
+                   "or a table with a theta_ref_deg column (default: the log's <stem>.signals.csv)")
+    p.add_argument("--cem", type=float, metavar="N*s/m", help="REmSA damping during the sweep (default: the recording's "
+                   "header c_em_N_s_m, else 0; a contradicting header is refused)")
+    p.add_argument("--structure", default="auto", choices=("auto", "base", "lag", "vc", "lag+vc"),
+                   help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c; "
+                   "auto (default) picks by BIC and reports why")
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
     p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
     p.add_argument("--truth", metavar="FILE", help="truth file of a twin recording: report the errors against it")
     p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
-    _out_args(p)
+    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/identify-<time>/)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs, and write identified.toml even "
+                   "when the fit is plausibly wrong (below 90 %% or parameters at their bounds)")
     _param_args(p)
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
@@ -334,7 +346,20 @@ def _parse_bounds(items) -> dict:
     return out
 
 
+def _sig(lo: float, hi: float, v: float) -> int:
+    """Significant digits that make an interval's ends and its centre differ when printed."""
+    import math
+
+    half = abs(hi - lo) / 2
+    if not (half > 0 and math.isfinite(half)) or v == 0:
+        return 5
+    return max(4, min(12, math.ceil(math.log10(abs(v) / half)) + 2))
+
+
 def cmd_identify(args) -> int:
+    import logging
+    import math
+
     from .identify.data import parse_map
     from .identify.fit import DEFAULT_FREE, FitOptions
     from .identify.workflow import run_identify
@@ -351,34 +376,59 @@ def cmd_identify(args) -> int:
     for n in bounds:
         if n not in free:
             raise UserError(f"--bound {n}: not a free parameter; free it with --free {n}")
-    opts = FitOptions(free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet)
+    if args.cem is not None and not (math.isfinite(args.cem) and args.cem >= 0):
+        raise UserError(f"--cem {args.cem}: must be a damping >= 0 N*s/m")
+    opts = FitOptions(free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet,
+                      c_em=args.cem, structure=args.structure)
+    if not args.quiet:
+        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     truth = _truth(args.truth) if args.truth else None
     out = run_dir(args.out, "identify")
     rep = run_identify(params, args.sweeps, out, validation_paths=args.validate, opts=opts, truth=truth,
-                       column_map=parse_map(args.map), resample=args.resample, force=args.force)
+                       column_map=parse_map(args.map), resample=args.resample, force=args.force,
+                       reference=args.reference)
+    for w in rep["warnings"]:
+        print(f"remsa-tune: warning: {w}", file=sys.stderr)
     if args.json:
         print(to_json(rep))
         return 0
     info = __import__("remsa_tune.params", fromlist=["param_info"]).param_info()
-    print(f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations)")
-    head = f"  {'parameter':<9} {'value':>12} {'95 % interval':>29}  {'unit':<9}"
-    if truth is not None:
-        head += f" {'truth':>12} {'error':>8}"
-    print(head)
+    print(f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations), "
+          f"c_em = {rep['c_em_N_s_m']} N*s/m")
+    print(f"  structure {rep['structure']['reason']}")
+    rows = []
     for n, v in rep["parameters"].items():
-        line = f"  {n:<9} {v['value']:>12.5g} [{v['ci95'][0]:>12.5g}, {v['ci95'][1]:>12.5g}]  {info[n]['unit']:<9}"
+        d = max(_sig(*v["ci95"], v["value"]), _sig(*v["ci95_model"], v["value"]))
+        row = [n, f"{v['value']:.{d}g}", f"[{v['ci95'][0]:.{d}g}, {v['ci95'][1]:.{d}g}]",
+               f"[{v['ci95_model'][0]:.{d}g}, {v['ci95_model'][1]:.{d}g}]", info[n]["unit"]]
         if truth is not None:
-            line += f" {rep['truth'][n]:>12.5g} {rep['error_pct'][n]:>+7.2f}%"
-        print(line)
-    print(f"  fit (1 - NRMSE) of the lever angle: {rep['fit_pct'] if not isinstance(rep['fit_pct'], float) else round(rep['fit_pct'], 2)} %"
-          + (f", validation {rep['validation_fit_pct']:.2f} %" if isinstance(rep["validation_fit_pct"], float) else ""))
+            row += [f"{rep['truth'][n]:.{d}g}", f"{rep['error_pct'][n]:+.2f} %" if rep["error_pct"][n] is not None else "-"]
+        rows.append(row)
+    head = ["parameter", "value", "95 % interval (noise)", "95 % interval (model error)", "unit"]
+    if truth is not None:
+        head += ["truth", "error"]
+    widths = [max(len(r[c]) for r in [head, *rows]) for c in range(len(head))]
+    for r in [head, *rows]:
+        print("  " + "  ".join(c.ljust(w) if k in (0, len(head) - 1 - (2 if truth is not None else 0)) else c.rjust(w)
+                               for k, (c, w) in enumerate(zip(r, widths))))
+    val = rep["validation_fit_pct"]
+    fit = rep["fit_pct"]
+    print("  fit (1 - NRMSE) of the lever angle: " + (f"{fit:.2f}" if isinstance(fit, float) else
+                                                        ", ".join(f"{f:.2f}" for f in fit)) + " %"
+          + (f", validation {val:.2f} %" if isinstance(val, float) else ""))
     w = rep["whiteness"]
-    print(f"  residual whiteness: max |autocorrelation| {w['max_abs_autocorr']:.3f} over {w['lags']} lags "
-          f"(95 % bound {w['bound_95']:.4f}): {'white' if w['white'] else 'NOT white'}")
+    print(f"  residual autocorrelation: max {w['max_abs_autocorr']:.3f} over {w['lags']} lags (white-noise bound "
+          f"{w['bound_95']:.4f}, the sensor noise through the loop alone {w.get('noise_autocorr_max', float('nan')):.4f}): "
+          + ("consistent with the sensor noise" if rep["intervals_trustworthy"] else
+             "NOT consistent with the sensor noise: the noise intervals are NOT trustworthy, use the model-error ones"))
+    sn = rep["sensors"]
+    print("  sensors: " + ", ".join(f"{k} = {sn[k]:.4g}" for k in ("angle_noise_deg", "angle_lsb_deg", "force_noise_N",
+                                                                    "force_lsb_N", "pressure_noise_bar", "pressure_lsb_bar"))
+          + (f" (defaults kept: {', '.join(sn['defaults_kept'])})" if sn["defaults_kept"] else ""))
     gp = rep["gp"]
     print("  G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)): " +
           ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root"))
-    for k, v in rep["files"].items():
+    for v in rep["files"].values():
         print(f"wrote {v}")
     return 0
 

@@ -30,29 +30,54 @@ block-summed scores.) A whiteness check of the angle residual is reported alongs
 
 from __future__ import annotations
 
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
 
 from ..errors import UserError
-from ..models.hil import design_coeffs, hil_model
+from ..metrics import fit_ratio_pct
+from ..models import bench
+from ..models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params, param_info
 from ..sim.compiled import compiled_loop
 from .data import Sweep
 
+log = logging.getLogger(__name__)
+
 DEFAULT_FREE = ("k_h", "c_h", "c_p", "F_c")
 FREEABLE_GROUPS = ("bench", "remsa")
 #: typical magnitudes used to scale parameters that may start at 0
-PARAM_FLOOR = {"F_c": 10.0, "c_p": 100.0, "c_theta": 0.01, "c_h": 1e9, "c_eq": 10.0, "m_eq": 0.1}
-#: initial-state scales: x_p [m], omega_m [rad/s], p_h [Pa], v_p [m/s], PID int(e) [deg s], filter [deg]
-STATE_SCALE = np.array([1e-3, 1.0, 1e5, 1e-2, 1e-2, 1.0])
+PARAM_FLOOR = {"F_c": 10.0, "c_p": 100.0, "c_theta": 0.01, "c_h": 1e9, "c_eq": 10.0, "m_eq": 0.1, "tau_drive": 1e-4,
+               "v_c": 1e-3}
+#: initial-state scales of the bench states (``bench.STATES``) and the PID's [int(e) deg s, filter deg]
+BENCH_STATE_SCALE = {"x_p_m": 1e-3, "omega_m_rad_s": 1.0, "p_h_Pa": 1e5, "v_p_m_s": 1e-2, "i_m_A": 1.0}
+PID_STATE_SCALE = (1e-2, 1.0)
+#: rows of the bench-loop step's output, by name, and the two the fit compares with the recording
+OUT = {n: i for i, n in enumerate(BENCH_LOOP_OUTPUTS)}
+FIT_OUTPUTS = ("theta_l_rad", "i_in_A")
+
+
+def state_scale(nx: int) -> np.ndarray:
+    sc = [BENCH_STATE_SCALE[n] for n in bench.STATES] + list(PID_STATE_SCALE)
+    if len(sc) != nx:
+        raise RuntimeError(f"bench-loop state has {nx} entries, the fit scales {len(sc)}: update STATE scales")
+    return np.array(sc)
 Z95 = 1.959963984540054
+
+
+#: model structures the fit chooses among: extra free parameters on top of ``FitOptions.free``
+STRUCTURES = {"base": (), "lag": ("tau_drive",), "vc": ("v_c",), "lag+vc": ("tau_drive", "v_c")}
+#: where an extension starts when its parameter sits at 0 (d/d tau_drive vanishes at tau_drive = 0)
+EXTENSION_START = {"tau_drive": 1e-4}
+#: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force
+FIT_MIN_PCT = 90.0
+WHITENESS_LAGS = 50
 
 
 @dataclass
@@ -64,8 +89,10 @@ class FitOptions:
     use_current: bool = True
     hac_block_s: float = 0.25
     progress: bool = True
-    c_em: float = 0.0
+    c_em: float | None = None  # None: each recording's header c_em_N_s_m, else 0
     noise_replicates: int = 40  # closed-loop noise covariance (0: the sandwich alone)
+    structure: str = "base"  # one of STRUCTURES, or "auto": chosen by BIC and residual whiteness
+    model_error_s: float = 1.0  # Newey-West bandwidth of the model-error (HAC) covariance [s]
 
 
 @dataclass
@@ -73,7 +100,7 @@ class FitResult:
     params: Params
     free: tuple
     values: dict
-    ci95: dict
+    ci95: dict  # from the sensor noise (closed-loop Monte Carlo)
     std: dict
     fit_pct: list  # per recording
     iterations: int
@@ -82,6 +109,18 @@ class FitResult:
     x0: list
     residual_rms: dict
     cost_history: list
+    ci95_model: dict = field(default_factory=dict)  # model-error (HAC sandwich) interval, widened if not white
+    std_model: dict = field(default_factory=dict)
+    structure: str = "base"
+    selection: list = field(default_factory=list)  # one row per structure tried: BIC, AIC, whiteness, fit
+    selection_reason: str = ""
+    implausible: list = field(default_factory=list)  # reasons the result is plausibly wrong
+    c_em: list = field(default_factory=list)  # per recording [N*s/m]
+    sims: list = field(default_factory=list, repr=False)  # fitted model's (theta, i_in) per recording
+
+    @property
+    def trustworthy(self) -> bool:
+        return bool(self.whiteness.get("trusted"))
 
 
 def _check_free(free, bounds):
@@ -101,7 +140,7 @@ def _check_free(free, bounds):
                             f"{info[n]['unit']}")
 
 
-@lru_cache(maxsize=None)
+@cache
 def sensitivity_step(free: tuple) -> ca.Function:
     """The bench-loop step augmented with forward sensitivities w.r.t. free params and x0.
 
@@ -120,7 +159,7 @@ def sensitivity_step(free: tuple) -> ca.Function:
     cem = ca.SX.sym("c_em")
     co = ca.SX.sym("coeffs", m.n_coeffs)
     xn, y = m.bench_loop_step(x, r, cem, theta, co)
-    yo = ca.vertcat(y[2], y[4])  # lever angle [rad], applied current [A]
+    yo = ca.vertcat(*(y[OUT[n]] for n in FIT_OUTPUTS))
     pad = ca.SX.zeros(nx, nx)
     fth = ca.jacobian(xn, theta)[:, idx] if idx else ca.SX.zeros(nx, 0)
     hth = ca.jacobian(yo, theta)[:, idx] if idx else ca.SX.zeros(2, 0)
@@ -145,7 +184,8 @@ class _Problem:
         self.idx = [self.names.index(f) for f in self.free]
         p0 = np.array([params[f] for f in self.free])
         self.pscale = np.array([max(abs(v), PARAM_FLOOR.get(f, 0.0), 1e-12) for f, v in zip(self.free, p0)])
-        self.xscale = STATE_SCALE[: self.nx] if self.nx <= len(STATE_SCALE) else np.ones(self.nx)
+        self.xscale = state_scale(self.nx)
+        self.c_em = [recording_c_em(sw, opts) for sw in sweeps]
         info = param_info()
         lo, hi = [], []
         for f in self.free:
@@ -177,7 +217,7 @@ class _Problem:
         S0 = np.zeros((self.nx, nzl))
         S0[:, self.np:] = np.eye(self.nx)
         xa0 = np.concatenate([x0, S0.ravel(order="F")])
-        _, Y, done = self.loop.run(xa0, sw.theta_ref_rad, [self.opts.c_em], th, co)
+        _, Y, done = self.loop.run(xa0, sw.theta_ref_rad, [self.c_em[k]], th, co)
         if done < sw.n:
             return None, None
         y = Y[:, :2]
@@ -241,78 +281,243 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
         history.append(cost)
         if opts.progress:
             vals = ", ".join(f"{n}={v:.4g}" for n, v in zip(prob.free, z[: prob.np] * prob.pscale))
-            print(f"  {label} iter {it:2d}  cost {cost:.6g}  {vals}", file=sys.stderr, flush=True)
+            log.info("  %s iter %2d  cost %.6g  %s", label, it, cost, vals)
         if rel < opts.rtol:
             break
     return z, it
 
 
-def _whiteness(res: np.ndarray, max_lag: int = 50) -> dict:
+def _autocorr(res: np.ndarray, max_lag: int) -> np.ndarray:
     e = res - res.mean()
-    n = len(e)
     c0 = float(e @ e)
-    rho = np.array([float(e[:-k] @ e[k:]) / c0 for k in range(1, max_lag + 1)])
+    return np.array([float(e[:-k] @ e[k:]) / c0 for k in range(1, max_lag + 1)])
+
+
+def _whiteness(res: np.ndarray, max_lag: int = 50, reference: np.ndarray | None = None) -> dict:
+    """Autocorrelation of the angle residual over ``max_lag`` lags: white (within +-1.96/sqrt(n)
+    at 90 % of the lags; Ljung-Box Q) and, with ``reference`` (the residual autocorrelations the
+    fitted model gives under its own closed-loop sensor noise, one row per replicate), whether it
+    is consistent with that noise: the angle noise also drives the PID, so even the exact model
+    leaves a slightly coloured residual, and only a departure from that colour is model error."""
+    n = len(res)
+    rho = _autocorr(res, max_lag)
     bound = Z95 / math.sqrt(n)
     frac = float(np.mean(np.abs(rho) > bound))
     q = n * (n + 2) * float(np.sum(rho**2 / (n - np.arange(1, max_lag + 1))))
-    return {"lags": max_lag, "max_abs_autocorr": float(np.max(np.abs(rho))), "bound_95": bound,
-            "fraction_outside": frac, "ljung_box_Q": q, "white": frac <= 0.1}
+    out = {"lags": max_lag, "max_abs_autocorr": float(np.max(np.abs(rho))), "bound_95": bound,
+           "fraction_outside": frac, "ljung_box_Q": q, "white": frac <= 0.1}
+    if reference is not None and len(reference) > 1:
+        mu, sd = reference.mean(axis=0), reference.std(axis=0, ddof=1)
+        tol = np.maximum(bound, 3 * sd)
+        off = float(np.mean(np.abs(rho - mu) > tol))
+        out.update(noise_autocorr_max=float(np.max(np.abs(mu))), fraction_beyond_noise=off,
+                   consistent_with_noise=off <= 0.1)
+    out["trusted"] = bool(out.get("consistent_with_noise", out["white"]))
+    return out
 
 
-def fit_pct(measured, simulated) -> float:
-    """1 - NRMSE, in % (MATLAB ``compare``): 100 (1 - ||y - y_sim|| / ||y - mean(y)||)."""
-    y = np.asarray(measured)
-    return float(100 * (1 - np.linalg.norm(y - simulated) / np.linalg.norm(y - y.mean())))
+def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
+    """The REmSA damping of a recording: its header's ``c_em_N_s_m``, else ``opts.c_em``, else 0.
+    A stated value that contradicts ``opts.c_em`` is refused (a fit at the wrong load moves c_p)."""
+    stated = sw.c_em_N_s_m
+    if stated is not None and opts.c_em is not None and abs(stated - opts.c_em) > 1e-6 * max(1.0, abs(stated)):
+        raise UserError(f"{sw.path}: recorded at c_em = {stated:g} N*s/m (its header), but c_em = {opts.c_em:g} "
+                        "was asked for; fitting at the wrong load biases c_p")
+    return stated if stated is not None else (opts.c_em or 0.0)
+
+
+def _info_criteria(prob: _Problem, sims) -> dict:
+    """-2 log L of Gaussian residuals with one variance per channel and recording, AIC and BIC."""
+    m2ll, n_tot = 0.0, 0
+    for k, sw in enumerate(prob.sweeps):
+        chans = [sims[k][:, 0] - sw.theta_rad] + ([sims[k][:, 1] - sw.i_in_A] if prob.opts.use_current else [])
+        for res in chans:
+            m2ll += len(res) * math.log(max(float(res @ res) / len(res), 1e-300))
+            n_tot += len(res)
+    kpar = prob.np + prob.nx * len(prob.sweeps)
+    return {"m2loglik": m2ll, "n": n_tot, "k": kpar, "aic": m2ll + 2 * kpar, "bic": m2ll + kpar * math.log(n_tot)}
+
+
+def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
+    """LM fit of one structure; ``start`` = (values, x0 list, sigma) warm-starts from another fit."""
+    o = FitOptions(**{**opts.__dict__, "free": free})
+    prob = _Problem(params if start is None else params.replace(**start[0]), sweeps, o)
+    history: list = []
+    if start is None:
+        z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
+        _, _, sims = prob.residuals(z, with_jac=False)
+        prob.sigma = [(max(np.std(sims[k][:, 0] - s.theta_rad), 1e-12),
+                       max(np.std(sims[k][:, 1] - s.i_in_A), 1e-12) if o.use_current else np.inf)
+                      for k, s in enumerate(sweeps)]
+    else:  # same weights as the structure it extends, so that the criteria compare like with like
+        z = prob.z0()
+        for k, x0 in enumerate(start[1]):
+            z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] = np.asarray(x0) / prob.xscale
+        prob.sigma = start[2]
+        it1 = 0
+    z, it2 = _lm(prob, z, o, "pass 2" if start is None else "+".join(free[len(opts.free):]) or "refit", history)
+    return prob, z, it1 + it2, history
 
 
 def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None) -> FitResult:
-    """Fit the free parameters (and each recording's initial state) to the sweeps."""
+    """Fit the free parameters (and each recording's initial state) to the sweeps.
+
+    ``opts.structure = "auto"`` fits the base structure and its extensions (``STRUCTURES``: a
+    free drive lag tau_drive, a free friction smoothing speed v_c, both), warm-started from the
+    base fit with the same channel weights, and keeps the one with the lowest BIC; the residual
+    whiteness of each is reported beside it.
+    """
     opts = opts or FitOptions()
     _check_free(opts.free, opts.bounds)
     if not sweeps:
         raise UserError("identify: no recording given")
+    if opts.structure != "auto" and opts.structure not in STRUCTURES:
+        raise UserError(f"structure {opts.structure!r}: unknown (use auto or one of {', '.join(STRUCTURES)})")
     t0 = time.perf_counter()
-    prob = _Problem(params, sweeps, opts)
-    history: list = []
-    z, it1 = _lm(prob, prob.z0(), opts, "pass 1", history)
-    # pass 2: weight each channel by its own residual level (maximum likelihood for Gaussian noise)
-    _, _, sims = prob.residuals(z, with_jac=False)
-    prob.sigma = [(max(np.std(sims[k][:, 0] - s.theta_rad), 1e-12),
-                   max(np.std(sims[k][:, 1] - s.i_in_A), 1e-12) if opts.use_current else np.inf)
-                  for k, s in enumerate(sweeps)]
-    z, it2 = _lm(prob, z, opts, "pass 2", history)
+    base_free = tuple(opts.free)
+    names = [opts.structure] if opts.structure != "auto" else list(STRUCTURES)
+    friction = "F_c" in base_free or params.bench.F_c > 0
+    names = [n for n in names if friction or "v_c" not in STRUCTURES[n]] or ["base"]
+    fits = {}
+    prob, z, iters, history = _fit_one(params, sweeps, opts, base_free + tuple(
+        f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free)
+    fits["base" if len(names) > 1 else names[0]] = (prob, z, iters, history)
+    if len(names) > 1:
+        vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
+        x0s = [z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(sweeps))]
+        for name in names[1:]:
+            extra = tuple(f for f in STRUCTURES[name] if f not in base_free)
+            start = {**vals, **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
+            fits[name] = _fit_one(params, sweeps, opts, base_free + extra, (start, x0s, prob.sigma))
+    rows = []
+    for name, (pr, zz, _, _) in fits.items():
+        _, _, sims = pr.residuals(zz, with_jac=False)
+        ic = _info_criteria(pr, sims)
+        w = _whiteness(sims[0][:, 0] - sweeps[0].theta_rad)
+        rows.append({"structure": name, "free": list(pr.free), **ic, "white": w["white"],
+                     "fraction_outside": w["fraction_outside"],
+                     "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, 0]),
+                     "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist()))})
+    best = min(rows, key=lambda r: r["bic"])
+    for r in rows:
+        r["delta_bic"] = r["bic"] - best["bic"]
+    prob, z, iters, history = fits[best["structure"]]
+    res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
+    w = res.whiteness
+    colour = ("consistent with the closed-loop sensor noise" if w.get("consistent_with_noise") else
+              "NOT consistent with the closed-loop sensor noise (model error)") if "consistent_with_noise" in w else \
+        ("white" if w["white"] else "NOT white")
+    if len(rows) > 1:
+        runner = sorted(rows, key=lambda r: r["bic"])[1]
+        reason = (f"{best['structure']}: lowest BIC ({runner['delta_bic']:.4g} below {runner['structure']}, "
+                  f"AIC {runner['aic'] - best['aic']:.4g} below); residual {colour}")
+    else:
+        reason = f"{best['structure']}: the structure asked for; residual {colour}"
+    res.structure, res.selection, res.selection_reason = best["structure"], rows, reason
+    return res
+
+
+def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
+    """Intervals (noise and model error), fit figures and plausibility of one fitted structure."""
     r, J, sims = prob.residuals(z)
-    # sandwich covariance with block-summed scores (robust to coloured residuals): the score of
-    # time t sums over the channels of its recording, then scores are summed over 0.25 s blocks
     H = J.T @ J
     Hinv = np.linalg.pinv(H)
-    n_ch = 2 if opts.use_current else 1
-    Smat = np.zeros_like(H)
-    offset = 0
-    for sw in sweeps:
-        g = sum(J[offset + c * sw.n: offset + (c + 1) * sw.n] * r[offset + c * sw.n: offset + (c + 1) * sw.n, None]
-                for c in range(n_ch))
-        B = max(1, int(round(opts.hac_block_s / sw.dt_s)))
-        nb = -(-sw.n // B)
-        g = np.vstack([g, np.zeros((nb * B - sw.n, g.shape[1]))])
-        G = g.reshape(nb, B, -1).sum(axis=1)
-        Smat += G.T @ G
-        offset += n_ch * sw.n
-    cov = Hinv @ Smat @ Hinv
+    cov_hac = _newey_west_cov(prob, J, r, Hinv, opts.model_error_s)
+    rho_noise = None
     if opts.noise_replicates > 0 and prob.np:
-        cov = _closed_loop_noise_covariance(prob, z, J, Hinv, sims, opts)
+        cov, rho_noise = _closed_loop_noise_covariance(prob, z, J, Hinv, sims, opts)
+    else:  # the sandwich with block-summed scores
+        cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
+    res_th = sims[0][:, 0] - sweeps[0].theta_rad
+    white = _whiteness(res_th, WHITENESS_LAGS, rho_noise)
+    # model error: the HAC sandwich (never below the noise interval); a residual that fails the
+    # whiteness test carries structure the model misses: widen by the variance-inflation factor
+    # of its autocorrelation (Bartlett, over the model-error bandwidth)
+    mstd = np.maximum(np.sqrt(np.maximum(np.diag(cov_hac), 0)) * prob.pscale, pstd)
+    white["inflation"] = 1.0
+    if not white["trusted"]:
+        white["inflation"] = _variance_inflation(res_th, round(opts.model_error_s / sweeps[0].dt_s))
+        mstd = mstd * white["inflation"]
     values = dict(zip(prob.free, pvals.tolist()))
     ci = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, pstd)}
-    fitted = params.replace(**values) if values else params
-    fits = [fit_pct(s.theta_rad, sims[k][:, 0]) for k, s in enumerate(sweeps)]
-    res_th = sims[0][:, 0] - sweeps[0].theta_rad
+    ci_m = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, mstd)}
+    fitted = prob.params.replace(**values) if values else prob.params
+    fits = [fit_ratio_pct(s.theta_rad, sims[k][:, 0]) for k, s in enumerate(sweeps)]
     x0 = [(z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale).tolist() for k in range(len(sweeps))]
     rms = {"theta_deg": [float(np.std(sims[k][:, 0] - s.theta_rad) * 180 / math.pi) for k, s in enumerate(sweeps)],
            "i_in_A": [float(np.std(sims[k][:, 1] - s.i_in_A)) for k, s in enumerate(sweeps)]}
-    return FitResult(fitted, prob.free, values, ci, dict(zip(prob.free, pstd.tolist())), fits, it1 + it2,
-                     time.perf_counter() - t0, _whiteness(res_th), x0, rms, history)
+    implausible = []
+    for k, f in enumerate(fits):
+        if f < FIT_MIN_PCT:
+            implausible.append(f"{sweeps[k].path}: fit {f:.1f} % of the lever angle, below {FIT_MIN_PCT:g} % "
+                               "(wrong sign or unit of a signal, or the wrong load c_em?)")
+    zp = z[: prob.np]
+    for j, n in enumerate(prob.free):
+        lo, hi = prob.lo[j], prob.hi[j]
+        tol = 1e-6 * max(abs(zp[j]), 1.0)
+        if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or \
+                (np.isfinite(hi) and hi - zp[j] <= tol):
+            implausible.append(f"{n} = {pvals[j]:.6g} sits at its bound [{lo * prob.pscale[j]:.4g}, "
+                               f"{hi * prob.pscale[j]:.4g}]: the data push it beyond what is allowed")
+    return FitResult(fitted, prob.free, values, ci, dict(zip(prob.free, pstd.tolist())), fits, iters,
+                     time.perf_counter() - t0, white, x0, rms, history, ci_m, dict(zip(prob.free, mstd.tolist())),
+                     implausible=implausible, c_em=list(prob.c_em), sims=sims)
+
+
+def _scores(prob: _Problem, J, r):
+    """Per recording, the scores g_t = sum over channels of J_t r_t [n, nz]."""
+    n_ch = 2 if prob.opts.use_current else 1
+    offset = 0
+    for sw in prob.sweeps:
+        yield sw, sum(J[offset + c * sw.n: offset + (c + 1) * sw.n] * r[offset + c * sw.n: offset + (c + 1) * sw.n, None]
+                      for c in range(n_ch))
+        offset += n_ch * sw.n
+
+
+def _block_scores(prob: _Problem, J, r, block_s: float) -> np.ndarray:
+    """Score covariance from scores summed over blocks of ``block_s``."""
+    S = np.zeros((J.shape[1], J.shape[1]))
+    for sw, g in _scores(prob, J, r):
+        B = max(1, round(block_s / sw.dt_s))
+        nb = -(-sw.n // B)
+        G = np.vstack([g, np.zeros((nb * B - sw.n, g.shape[1]))]).reshape(nb, B, -1).sum(axis=1)
+        S += G.T @ G
+    return S
+
+
+def _newey_west_cov(prob: _Problem, J, r, Hinv, bandwidth_s: float) -> np.ndarray:
+    """Parameter block of the HAC sandwich H^-1 S H^-1, S the Newey-West long-run covariance of
+    the scores (Bartlett weights up to ``bandwidth_s``; autocovariances by FFT, one pair at a time)."""
+    npar = prob.np
+    cov = np.zeros((npar, npar))
+    for sw, g in _scores(prob, J, r):
+        q = g @ Hinv[:npar].T  # each time step's contribution to the estimate
+        L = max(1, round(bandwidth_s / sw.dt_s))
+        nfft = 1 << math.ceil(math.log2(2 * sw.n))
+        F = np.fft.rfft(q, nfft, axis=0)
+        lags = np.arange(1, L + 1)
+        w = 1 - lags / (L + 1)
+        for i in range(npar):
+            for j in range(i, npar):
+                c = np.fft.irfft(np.conj(F[:, i]) * F[:, j], nfft)
+                v = c[0] + float(w @ c[lags]) + float(w @ c[nfft - lags])
+                cov[i, j] += v
+                cov[j, i] = cov[i, j]
+    return cov
+
+
+def _variance_inflation(res: np.ndarray, max_lag: int) -> float:
+    """sqrt(1 + 2 sum_k (1 - k/(L+1)) rho_k): how much correlated residuals inflate a mean's variance."""
+    e = res - res.mean()
+    n = len(e)
+    nfft = 1 << math.ceil(math.log2(2 * n))
+    F = np.fft.rfft(e, nfft)
+    ac = np.fft.irfft(np.abs(F) ** 2, nfft)[: max_lag + 1]
+    rho = ac / ac[0]
+    k = np.arange(1, max_lag + 1)
+    return float(math.sqrt(max(1.0, 1 + 2 * np.sum((1 - k / (max_lag + 1)) * rho[1:]))))
 
 
 def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOptions) -> np.ndarray:
@@ -332,28 +537,29 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     co = design_coeffs(th, "none")
     rng = np.random.default_rng(20241213)
     levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, 0])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
-    deltas = []
+    deltas, rhos = [], []
     for _ in range(opts.noise_replicates):
         parts = []
         for k, sw in enumerate(prob.sweeps):
             x0 = z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale
             n = rng.standard_normal(sw.n) * levels[k]
-            _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n]), [opts.c_em], th, co)
+            _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n]), [prob.c_em[k]], th, co)
             s_th, s_i = prob.sigma[k]
-            parts.append(((Y[:, 2] - sims[k][:, 0]) + n) / s_th)
+            parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, 0]) + n) / s_th)
             if opts.use_current:
-                parts.append((Y[:, 4] - sims[k][:, 1]) / s_i)
+                parts.append((Y[:, OUT["i_in_A"]] - sims[k][:, 1]) / s_i)
+        rhos.append(_autocorr(parts[0], WHITENESS_LAGS))
         r = np.concatenate(parts)
         deltas.append(-Hinv @ (J.T @ r))
     D = np.array(deltas)
-    return D.T @ D / len(D)
+    return D.T @ D / len(D), np.array(rhos)
 
 
-def validate(params: Params, sweep: Sweep, c_em: float = 0.0) -> float:
+def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
     """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording."""
     opts = FitOptions(free=(), progress=False, c_em=c_em)
     prob = _Problem(params, [sweep], opts)
     z, _ = _lm(prob, prob.z0(), opts, "validate", [])
     _, _, sims = prob.residuals(z, with_jac=False)
-    return fit_pct(sweep.theta_rad, sims[0][:, 0])
+    return fit_ratio_pct(sweep.theta_rad, sims[0][:, 0])
 

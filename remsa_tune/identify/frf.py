@@ -7,8 +7,8 @@ import numpy as np
 from scipy import signal
 
 from ..models import control
+from ..models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import ParamView
-from ..models.hil import design_coeffs, hil_model
 from ..params import Params
 from ..sim.compiled import compiled_loop
 from .data import Sweep
@@ -50,7 +50,8 @@ def simulated_sweep(params: Params, sw: Sweep, c_em: float = 0.0) -> Sweep:
     co = design_coeffs(theta, "none")
     _, Y, _ = compiled_loop(m.bench_loop_step).run(np.zeros(m.bench_loop_step.size1_in(0)), sw.theta_ref_rad,
                                                   [c_em], theta, co)
-    return Sweep(f"{sw.path} (model)", sw.time_s, sw.theta_ref_rad, Y[:, 2], Y[:, 4])
+    out = BENCH_LOOP_OUTPUTS.index
+    return Sweep(f"{sw.path} (model)", sw.time_s, sw.theta_ref_rad, Y[:, out("theta_l_rad")], Y[:, out("i_in_A")])
 
 
 def simulated_frfs(params: Params, sw: Sweep, band_hz=(1.0, 30.0), c_em: float = 0.0) -> dict:

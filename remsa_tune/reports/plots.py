@@ -106,6 +106,18 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     return _save(fig, path)
 
 
+def _runs(f, mask):
+    """(start, end) frequencies of the runs where mask is true."""
+    out, start = [], None
+    for k, m in enumerate(mask):
+        if m and start is None:
+            start = k
+        if start is not None and (not m or k == len(mask) - 1):
+            out.append((f[start], f[k]))
+            start = None
+    return out
+
+
 def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loop sweep (Fig 9)") -> Path:
     """measured: key -> (f, H, coherence); models: label -> {key: H(f of that key)}.
 
@@ -116,12 +128,21 @@ def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loo
     styles = ["--", ":", "-."]
     for col, (key, label, unit) in enumerate(keys):
         f, H, coh = measured[key]
-        axes[0, col].semilogx(f, 20 * np.log10(np.abs(H)), color="k", lw=1.2, label="measured (H1)")
-        axes[1, col].semilogx(f, np.degrees(np.angle(H)), color="k", lw=1.2)
+        mag, ph = 20 * np.log10(np.abs(H)), np.degrees(np.unwrap(np.angle(H)))
+        low = coh < 0.5  # the measured FRF is not trusted there: greyed, the band shaded
+        for row, y in ((0, mag), (1, ph)):
+            axes[row, col].semilogx(f, np.where(low, np.nan, y), color="k", lw=1.2,
+                                    label="measured (H1)" if row == 0 else None)
+            axes[row, col].semilogx(f, np.where(low, y, np.nan), color="0.7", lw=1.0,
+                                    label="measured, coherence < 0.5" if row == 0 and low.any() else None)
         axes[2, col].semilogx(f, coh, color="k", lw=1.0)
+        axes[2, col].axhline(0.5, color="0.6", lw=0.8, ls=":")
+        for ax in axes[:, col]:
+            for a, b in _runs(f, low):
+                ax.axvspan(a, b, color="0.9", zorder=0)
         for k, (mlabel, Hm) in enumerate(models.items()):
             axes[0, col].semilogx(f, 20 * np.log10(np.abs(Hm[key])), styles[k % 3], lw=1.4, label=mlabel)
-            axes[1, col].semilogx(f, np.degrees(np.angle(Hm[key])), styles[k % 3], lw=1.4)
+            axes[1, col].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[key]))), styles[k % 3], lw=1.4)
         axes[0, col].set_title(f"{label}")
         axes[0, col].set_ylabel(f"magnitude {unit}")
         axes[1, col].set_ylabel("phase [deg]")
