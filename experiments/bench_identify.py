@@ -29,7 +29,8 @@ from scipy.optimize import least_squares
 from remsa_tune import params as P
 from remsa_tune import twin
 from remsa_tune.identify import data
-from remsa_tune.identify.fit import DEFAULT_FREE, FitOptions, _Problem, fit_pct, identify
+from remsa_tune.identify.fit import DEFAULT_FREE, FitOptions, _Problem, identify
+from remsa_tune.metrics import fit_ratio_pct as fit_pct
 from remsa_tune.models import bench
 from remsa_tune.models.hil import bench_step
 from remsa_tune.models.symbols import ParamView, theta_symbol

@@ -77,6 +77,8 @@ STRUCTURES = {"base": (), "lag": ("tau_drive",), "vc": ("v_c",), "lag+vc": ("tau
 EXTENSION_START = {"tau_drive": 1e-4}
 #: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force
 FIT_MIN_PCT = 90.0
+#: plausibility: a parameter further than this factor from its starting value is refused without force
+START_FACTOR = 2.0
 WHITENESS_LAGS = 50
 
 
@@ -455,6 +457,12 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
                                "(wrong sign or unit of a signal, or the wrong load c_em?)")
     zp = z[: prob.np]
     for j, n in enumerate(prob.free):
+        p0 = params[n]
+        if p0 > 0 and n not in EXTENSION_START and not 1 / START_FACTOR <= pvals[j] / p0 <= START_FACTOR:
+            why = (" (c_p absorbs the REmSA damping: was the sweep recorded at another c_em than "
+                   f"{', '.join(f'{c:g}' for c in prob.c_em)} N*s/m?)") if n == "c_p" else ""
+            implausible.append(f"{n} = {pvals[j]:.4g} is {pvals[j] / p0:.3g}x its starting value {p0:.4g}{why}")
+
         lo, hi = prob.lo[j], prob.hi[j]
         tol = 1e-6 * max(abs(zp[j]), 1.0)
         if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or \

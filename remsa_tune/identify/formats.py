@@ -327,9 +327,11 @@ def read_mdf(path: Path, wanted: list[str]) -> RawTable:
         comment = str(getattr(mdf.header, "comment", "") or "")
     finally:
         mdf.close()
-    t = RawTable("MDF", cols, units, meta_from_lines(re.sub(r"<[^>]+>", "\n", comment).splitlines()))
-    t.timestamps = stamps  # per channel: the loader checks they share one time base
-    return t
+    if cols.get("time_s") is None and stamps:  # no time channel asked for: the channels' own master time
+        first = next(iter(stamps))
+        cols["time_s"], units["time_s"] = stamps[first], "s"
+    return RawTable("MDF", cols, units, meta_from_lines(re.sub(r"<[^>]+>", "\n", comment).splitlines()),
+                    timestamps=stamps)
 
 
 # --- CAN logs ---------------------------------------------------------------------------------------

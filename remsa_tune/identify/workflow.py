@@ -78,6 +78,9 @@ def run_identify(params: Params, sweep_paths, out_dir: Path, *, validation_paths
     plots.sweep_frf(meas, models, frf_path, title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), "
                     f"c_em = {c0:g} N*s/m, structure {res.structure}")
     warnings = list(res.implausible)
+    if opts.c_em is None:
+        warnings += [f"{sw.path}: states no c_em_N_s_m in its header; fitted at c_em = 0 (c_p absorbs any REmSA "
+                     "damping: state it in the recording or as an option)" for sw in sweeps if sw.c_em_N_s_m is None]
     if not res.trustworthy:
         warnings.append("the angle residual is not consistent with the sensor noise: the model misses part of the "
                         f"bench; the model-error intervals are widened x{res.whiteness['inflation']:.3g} and "
