@@ -162,9 +162,6 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
             raise UserError(f"{path}: {noun} '{col}' has empty, NaN or non-numeric cells at {where(bad)}")
         raw_cols[std] = v
         cols[std] = v * _factor(path, std, col, unit, table.units.get(col))
-    lengths = {std: len(v) for std, v in cols.items()}
-    if len(set(lengths.values())) > 1:
-        raise UserError(f"{path}: signals of different lengths ({', '.join(f'{cmap[s][0]}: {n}' for s, n in lengths.items())})")
     if table.timestamps:  # MDF: every channel on the time base of the lever angle, or resampled onto it
         base = table.timestamps[cmap["theta_deg"][0]]
         for std in list(cols):
@@ -172,6 +169,9 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
             if ts is not None and not (len(ts) == len(base) and np.array_equal(ts, base)):
                 raise UserError(f"{path}: channel '{cmap[std][0]}' is sampled on another time base than "
                                 f"'{cmap['theta_deg'][0]}'; export the signals on one raster")
+    lengths = {std: len(v) for std, v in cols.items()}
+    if len(set(lengths.values())) > 1:
+        raise UserError(f"{path}: signals of different lengths ({', '.join(f'{cmap[s][0]}: {n}' for s, n in lengths.items())})")
     t = cols["time_s"]
     dt = np.diff(t)
     nonincr = np.flatnonzero(dt <= 0)

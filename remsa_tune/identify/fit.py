@@ -290,9 +290,11 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
 
 
 def _autocorr(res: np.ndarray, max_lag: int) -> np.ndarray:
-    e = res - res.mean()
-    c0 = float(e @ e)
-    return np.array([float(e[:-k] @ e[k:]) / c0 for k in range(1, max_lag + 1)])
+    """Sample autocorrelation at lags 1..max_lag (by FFT)."""
+    e = np.asarray(res, dtype=float) - np.mean(res)
+    nfft = 1 << math.ceil(math.log2(2 * len(e)))
+    ac = np.fft.irfft(np.abs(np.fft.rfft(e, nfft)) ** 2, nfft)[: max_lag + 1]
+    return ac[1:] / ac[0]
 
 
 def _whiteness(res: np.ndarray, max_lag: int = 50, reference: np.ndarray | None = None) -> dict:
@@ -518,14 +520,9 @@ def _newey_west_cov(prob: _Problem, J, r, Hinv, bandwidth_s: float) -> np.ndarra
 
 def _variance_inflation(res: np.ndarray, max_lag: int) -> float:
     """sqrt(1 + 2 sum_k (1 - k/(L+1)) rho_k): how much correlated residuals inflate a mean's variance."""
-    e = res - res.mean()
-    n = len(e)
-    nfft = 1 << math.ceil(math.log2(2 * n))
-    F = np.fft.rfft(e, nfft)
-    ac = np.fft.irfft(np.abs(F) ** 2, nfft)[: max_lag + 1]
-    rho = ac / ac[0]
+    rho = _autocorr(res, max_lag)
     k = np.arange(1, max_lag + 1)
-    return float(math.sqrt(max(1.0, 1 + 2 * np.sum((1 - k / (max_lag + 1)) * rho[1:]))))
+    return float(math.sqrt(max(1.0, 1 + 2 * np.sum((1 - k / (max_lag + 1)) * rho))))
 
 
 def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOptions) -> np.ndarray:

@@ -206,8 +206,10 @@ def read_csv(path: Path, wanted: list[str]) -> RawTable:
     use = [n for n in names if n in wanted]
     try:
         with (gzip.open(path, "rt", encoding="utf-8-sig") if gz else open(path, encoding="utf-8-sig")) as fh:
-            df = pd.read_csv(fh, skiprows=header_no - 1, header=0, usecols=lambda c: c.strip() in use,
-                             skip_blank_lines=False, float_precision="round_trip", low_memory=False)
+            df = pd.read_csv(fh, skiprows=header_no - 1, header=0, skip_blank_lines=False,
+                             float_precision="round_trip", low_memory=False)  # all columns: a ragged row is an error
+            df.columns = [str(c).strip() for c in df.columns]
+            df = df[[c for c in df.columns if c in use]]
     except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as exc:
         raise UserError(f"{path}: not a valid CSV table ({str(exc).strip().splitlines()[0]})") from None
     cols: dict[str, np.ndarray | None] = {n: None for n in names}  # present; None: not loaded
