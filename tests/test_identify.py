@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -18,6 +21,7 @@ from remsa_tune.identify.fit import DEFAULT_FREE, FitOptions, identify, validate
 from remsa_tune.resources import data_path
 
 TS = 2.5e-4
+TMP = Path(tempfile.mkdtemp(prefix="remsa-ident-test-"))
 
 
 @pytest.fixture(scope="module")
@@ -252,10 +256,52 @@ def test_identify_cli_json_and_file_round_trip(tmp_path, capsys, recordings, eff
     assert {"k1", "z1_rad_s", "p1_rad_s", "a1_rad_s", "a2_rad2_s2"} <= set(rep["gp"])
     ident = P.load_params(out / "identified.toml")
     assert ident.bench.k_h == pytest.approx(rep["parameters"]["k_h"]["value"])
+    # the recording's sensor noise lands in [sensors] (the twin's truth: data/truth_hot.toml's defaults)
+    sn = P.load_params(P.nominal_path()).sensors
+    assert ident.sensors.angle_lsb_deg == pytest.approx(sn.angle_lsb_deg, rel=1e-6)
+    assert ident.sensors.angle_noise_deg == pytest.approx(sn.angle_noise_deg, rel=0.05)
+    assert rep["sensors"]["angle_noise_deg"] == ident.sensors.angle_noise_deg
+    for v in rep["parameters"].values():  # model-error intervals beside the noise ones, never narrower
+        assert v["ci95_model"][0] <= v["ci95"][0] and v["ci95_model"][1] >= v["ci95"][1]
     assert (out / "frf_fig9.png").stat().st_size > 10000
     assert main(["simulate", "--params", str(out / "identified.toml"), "--duration", "1", "--out", str(tmp_path / "sim"),
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["stable"] is True
+
+
+def test_sensor_noise_estimated_against_the_twins_sensors(truth):
+    """Noise std (residual floor above 500 Hz) within 5 %, quantisation steps exact, for the angle,
+    the force and both pressures of a twin with non-default [sensors]."""
+    from remsa_tune.identify.noise import estimate_sensor_noise
+
+    sens = P.SensorParams(angle_noise_deg=0.003, angle_lsb_deg=0.001, force_noise_N=3.0, force_lsb_N=1.0,
+                          pressure_noise_bar=0.08, pressure_lsb_bar=0.02)
+    t = dataclasses.replace(truth, sensors=sens)
+    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=8, duration_s=6), TMP / "sn.csv", force=True),
+                         Ts=TS, i_sat=70)
+    r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=0))
+    est = estimate_sensor_noise(r.params, [sw], r.x0, r.c_em).sensors
+    for f in ("angle_noise_deg", "force_noise_N", "pressure_noise_bar"):
+        assert getattr(est, f) == pytest.approx(getattr(sens, f), rel=0.05), f
+    for f in ("angle_lsb_deg", "force_lsb_N", "pressure_lsb_bar"):
+        assert getattr(est, f) == pytest.approx(getattr(sens, f), rel=1e-6), f
+
+
+def test_structure_choice_finds_the_drive_lag_and_v_c(truth):
+    """On a twin with a 0.2 ms drive lag and v_c = 5 mm/s (model: none, 2 mm/s), the automatic
+    choice keeps lag+vc, says why, and recovers both; the base fit's model-error intervals are
+    far wider than its noise ones (its residual is not consistent with the sensor noise)."""
+    t = truth.replace(tau_drive=2e-4, v_c=0.005)
+    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=9, duration_s=8), TMP / "lag.csv", force=True),
+                         Ts=TS, i_sat=70)
+    r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="auto"))
+    assert r.structure == "lag+vc" and "lowest BIC" in r.selection_reason
+    assert {row["structure"] for row in r.selection} == {"base", "lag", "vc", "lag+vc"}
+    assert r.values["tau_drive"] == pytest.approx(2e-4, rel=0.05) and r.values["v_c"] == pytest.approx(0.005, rel=0.05)
+    assert r.trustworthy
+    base = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="base"))
+    assert not base.trustworthy and base.whiteness["inflation"] > 1
+    assert all(base.std_model[n] > 10 * base.std[n] for n in DEFAULT_FREE)
 
 
 def test_fixing_a_parameter_keeps_it(recordings, eff):
@@ -286,3 +332,30 @@ def test_interval_coverage_over_ten_seeds(tmp_path, truth, eff):
         for n in DEFAULT_FREE:
             hits[n] += r.ci95[n][0] <= eff[n] <= r.ci95[n][1]
     assert all(h >= 9 for h in hits.values()), hits
+
+
+def _variant(truth):
+    """An 'independently written' twin: a 0.2 ms drive lag the model does not start with, another
+    friction smoothing (v_c 5 mm/s; the model starts at 2 mm/s), a coarser angle quantisation
+    (0.001 deg), and the twin's 4 RK4 substeps against the model's 1."""
+    t = truth.replace(tau_drive=2e-4, v_c=0.005)
+    return dataclasses.replace(t, sensors=dataclasses.replace(t.sensors, angle_lsb_deg=0.001))
+
+
+@pytest.mark.slow
+def test_model_error_intervals_cover_on_the_variant_twin(tmp_path, truth):
+    """Over 10 seeds of 30 s on the variant twin, each parameter's model-error 95 % interval
+    (automatic structure) covers the truth at least 9 times; on the matched twin those
+    intervals are at most 3x the noise-based ones (experiments/identify_coverage.py)."""
+    for kind, t in (("variant", _variant(truth)), ("matched", truth)):
+        e = twin.effective_params(t)
+        hits: dict = {}
+        for seed in range(100, 110):
+            path = data.write_sweep(twin.record_sweep(t, seed=seed), tmp_path / f"{kind}{seed}.csv", force=True)
+            r = identify(_start(e), [data.load_sweep(path, Ts=TS, i_sat=70)], FitOptions(progress=False, structure="auto"))
+            for n in r.free:
+                hits.setdefault(n, []).append(r.ci95_model[n][0] <= e[n] <= r.ci95_model[n][1])
+                if kind == "matched":
+                    assert r.std_model[n] <= 3 * r.std[n], (seed, n)
+        if kind == "variant":
+            assert all(sum(h) >= 9 for h in hits.values()), {n: sum(h) for n, h in hits.items()}

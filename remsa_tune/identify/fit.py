@@ -428,7 +428,8 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     Hinv = np.linalg.pinv(H)
     cov_hac = _newey_west_cov(prob, J, r, Hinv, opts.model_error_s)
     rho_noise = None
-    if opts.noise_replicates > 0 and prob.np:
+    failed = any(fit_ratio_pct(s.theta_rad, sims[k][:, 0]) < FIT_MIN_PCT for k, s in enumerate(sweeps))
+    if opts.noise_replicates > 0 and prob.np and not failed:  # (a failed fit gets the cheap sandwich)
         cov, rho_noise = _closed_loop_noise_covariance(prob, z, J, Hinv, sims, opts)
     else:  # the sandwich with block-summed scores
         cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
