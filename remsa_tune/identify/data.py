@@ -107,7 +107,7 @@ def parse_map(items) -> dict[str, tuple[str, str | None]]:
 
 
 def _norm_map(column_map) -> dict[str, tuple[str, str | None]]:
-    cmap = {std: (std, None) for std in REQUIRED + OPTIONAL}
+    cmap: dict[str, tuple[str, str | None]] = {std: (std, None) for std in REQUIRED + OPTIONAL}
     for std, v in (column_map or {}).items():
         cmap[std] = (v, None) if isinstance(v, str) else (v[0], v[1])
     return cmap

@@ -61,6 +61,7 @@ PID_STATE_SCALE = (1e-2, 1.0)
 #: rows of the bench-loop step's output, by name, and the two the fit compares with the recording
 OUT = {n: i for i, n in enumerate(BENCH_LOOP_OUTPUTS)}
 FIT_OUTPUTS = ("theta_l_rad", "i_in_A")
+TH, CUR = FIT_OUTPUTS.index("theta_l_rad"), FIT_OUTPUTS.index("i_in_A")  # columns of the fit's simulations
 
 
 def state_scale(nx: int) -> np.ndarray:
@@ -164,9 +165,9 @@ def sensitivity_step(free: tuple) -> ca.Function:
     yo = ca.vertcat(*(y[OUT[n]] for n in FIT_OUTPUTS))
     pad = ca.SX.zeros(nx, nx)
     fth = ca.jacobian(xn, theta)[:, idx] if idx else ca.SX.zeros(nx, 0)
-    hth = ca.jacobian(yo, theta)[:, idx] if idx else ca.SX.zeros(2, 0)
+    hth = ca.jacobian(yo, theta)[:, idx] if idx else ca.SX.zeros(len(FIT_OUTPUTS), 0)
     Sn = ca.mtimes(ca.jacobian(xn, x), S) + ca.horzcat(fth, pad)
-    dy = ca.mtimes(ca.jacobian(yo, x), S) + ca.horzcat(hth, ca.SX.zeros(2, nx))
+    dy = ca.mtimes(ca.jacobian(yo, x), S) + ca.horzcat(hth, ca.SX.zeros(len(FIT_OUTPUTS), nx))
     name = "ident_sens_" + ("_".join(free) if free else "x0")
     return ca.Function(name, [ca.vertcat(x, ca.vec(S)), r, cem, theta, co],
                        [ca.vertcat(xn, ca.vec(Sn)), ca.vertcat(yo, ca.vec(dy))])
@@ -222,8 +223,9 @@ class _Problem:
         _, Y, done = self.loop.run(xa0, sw.theta_ref_rad, [self.c_em[k]], th, co)
         if done < sw.n:
             return None, None
-        y = Y[:, :2]
-        dy = Y[:, 2:].reshape(sw.n, 2, nzl, order="F")
+        ny = len(FIT_OUTPUTS)
+        y = Y[:, :ny]
+        dy = Y[:, ny:].reshape(sw.n, ny, nzl, order="F")
         return y, dy
 
     def residuals(self, z, with_jac: bool = True):
@@ -234,9 +236,9 @@ class _Problem:
                 return None, None, None
             sims.append(y)
             s_th, s_i = self.sigma[k]
-            chans = [(y[:, 0] - sw.theta_rad, dy[:, 0, :], s_th)]
+            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th)]
             if self.opts.use_current:
-                chans.append((y[:, 1] - sw.i_in_A, dy[:, 1, :], s_i))
+                chans.append((y[:, CUR] - sw.i_in_A, dy[:, CUR, :], s_i))
             for res, d, s in chans:
                 rs.append(res / s)
                 if with_jac:
@@ -334,7 +336,7 @@ def _info_criteria(prob: _Problem, sims) -> dict:
     """-2 log L of Gaussian residuals with one variance per channel and recording, AIC and BIC."""
     m2ll, n_tot = 0.0, 0
     for k, sw in enumerate(prob.sweeps):
-        chans = [sims[k][:, 0] - sw.theta_rad] + ([sims[k][:, 1] - sw.i_in_A] if prob.opts.use_current else [])
+        chans = [sims[k][:, TH] - sw.theta_rad] + ([sims[k][:, CUR] - sw.i_in_A] if prob.opts.use_current else [])
         for res in chans:
             m2ll += len(res) * math.log(max(float(res @ res) / len(res), 1e-300))
             n_tot += len(res)
@@ -350,8 +352,8 @@ def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
         _, _, sims = prob.residuals(z, with_jac=False)
-        prob.sigma = [(max(np.std(sims[k][:, 0] - s.theta_rad), 1e-12),
-                       max(np.std(sims[k][:, 1] - s.i_in_A), 1e-12) if o.use_current else np.inf)
+        prob.sigma = [(max(np.std(sims[k][:, TH] - s.theta_rad), 1e-12),
+                       max(np.std(sims[k][:, CUR] - s.i_in_A), 1e-12) if o.use_current else np.inf)
                       for k, s in enumerate(sweeps)]
     else:  # same weights as the structure it extends, so that the criteria compare like with like
         z = prob.z0()
@@ -397,10 +399,10 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     for name, (pr, zz, _, _) in fits.items():
         _, _, sims = pr.residuals(zz, with_jac=False)
         ic = _info_criteria(pr, sims)
-        w = _whiteness(sims[0][:, 0] - sweeps[0].theta_rad)
+        w = _whiteness(sims[0][:, TH] - sweeps[0].theta_rad)
         rows.append({"structure": name, "free": list(pr.free), **ic, "white": w["white"],
                      "fraction_outside": w["fraction_outside"],
-                     "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, 0]),
+                     "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, TH]),
                      "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist()))})
     best = min(rows, key=lambda r: r["bic"])
     for r in rows:
@@ -428,14 +430,14 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     Hinv = np.linalg.pinv(H)
     cov_hac = _newey_west_cov(prob, J, r, Hinv, opts.model_error_s)
     rho_noise = None
-    failed = any(fit_ratio_pct(s.theta_rad, sims[k][:, 0]) < FIT_MIN_PCT for k, s in enumerate(sweeps))
+    failed = any(fit_ratio_pct(s.theta_rad, sims[k][:, TH]) < FIT_MIN_PCT for k, s in enumerate(sweeps))
     if opts.noise_replicates > 0 and prob.np and not failed:  # (a failed fit gets the cheap sandwich)
         cov, rho_noise = _closed_loop_noise_covariance(prob, z, J, Hinv, sims, opts)
     else:  # the sandwich with block-summed scores
         cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
-    res_th = sims[0][:, 0] - sweeps[0].theta_rad
+    res_th = sims[0][:, TH] - sweeps[0].theta_rad
     white = _whiteness(res_th, WHITENESS_LAGS, rho_noise)
     # model error: the HAC sandwich (never below the noise interval); a residual that fails the
     # whiteness test carries structure the model misses: widen by the variance-inflation factor
@@ -449,10 +451,10 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     ci = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, pstd)}
     ci_m = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, mstd)}
     fitted = prob.params.replace(**values) if values else prob.params
-    fits = [fit_ratio_pct(s.theta_rad, sims[k][:, 0]) for k, s in enumerate(sweeps)]
+    fits = [fit_ratio_pct(s.theta_rad, sims[k][:, TH]) for k, s in enumerate(sweeps)]
     x0 = [(z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale).tolist() for k in range(len(sweeps))]
-    rms = {"theta_deg": [float(np.std(sims[k][:, 0] - s.theta_rad) * 180 / math.pi) for k, s in enumerate(sweeps)],
-           "i_in_A": [float(np.std(sims[k][:, 1] - s.i_in_A)) for k, s in enumerate(sweeps)]}
+    rms = {"theta_deg": [float(np.std(sims[k][:, TH] - s.theta_rad) * 180 / math.pi) for k, s in enumerate(sweeps)],
+           "i_in_A": [float(np.std(sims[k][:, CUR] - s.i_in_A)) for k, s in enumerate(sweeps)]}
     implausible = []
     for k, f in enumerate(fits):
         if f < FIT_MIN_PCT:
@@ -526,7 +528,7 @@ def _variance_inflation(res: np.ndarray, max_lag: int) -> float:
     return float(math.sqrt(max(1.0, 1 + 2 * np.sum((1 - k / (max_lag + 1)) * rho))))
 
 
-def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOptions) -> np.ndarray:
+def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOptions) -> tuple[np.ndarray, np.ndarray]:
     """Covariance of the estimate under the recording's own noise path, by Monte Carlo.
 
     On a closed-loop record the angle sensor's noise also drives the PID, so the residual holds
@@ -542,7 +544,7 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     th = prob.theta(z)
     co = design_coeffs(th, "none")
     rng = np.random.default_rng(20241213)
-    levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, 0])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
+    levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, TH])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
     deltas, rhos = [], []
     for _ in range(opts.noise_replicates):
         parts = []
@@ -551,9 +553,9 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
             n = rng.standard_normal(sw.n) * levels[k]
             _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n]), [prob.c_em[k]], th, co)
             s_th, s_i = prob.sigma[k]
-            parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, 0]) + n) / s_th)
+            parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, TH]) + n) / s_th)
             if opts.use_current:
-                parts.append((Y[:, OUT["i_in_A"]] - sims[k][:, 1]) / s_i)
+                parts.append((Y[:, OUT["i_in_A"]] - sims[k][:, CUR]) / s_i)
         rhos.append(_autocorr(parts[0], WHITENESS_LAGS))
         r = np.concatenate(parts)
         deltas.append(-Hinv @ (J.T @ r))
@@ -567,5 +569,5 @@ def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
     prob = _Problem(params, [sweep], opts)
     z, _ = _lm(prob, prob.z0(), opts, "validate", [])
     _, _, sims = prob.residuals(z, with_jac=False)
-    return fit_ratio_pct(sweep.theta_rad, sims[0][:, 0])
+    return fit_ratio_pct(sweep.theta_rad, sims[0][:, TH])
 

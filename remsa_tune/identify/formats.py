@@ -41,7 +41,7 @@ META_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*=\s*(.+?)\s*$")
 @dataclass
 class RawTable:
     kind: str
-    columns: dict[str, np.ndarray]
+    columns: dict[str, np.ndarray | None]  # None: the file has the signal, not loaded
     units: dict[str, str] = field(default_factory=dict)
     meta: dict[str, str] = field(default_factory=dict)
     comments: list[str] = field(default_factory=list)
@@ -256,7 +256,8 @@ def _mat_columns(path: Path, variables: dict, wanted) -> RawTable:
     structs = [v for v in variables.values() if isinstance(v, dict)]
     if not any(n in variables for n in wanted) and len(structs) == 1:
         variables = structs[0]
-    cols, meta = {}, {}
+    cols: dict[str, np.ndarray | None] = {}
+    meta: dict[str, str] = {}
     for n, v in variables.items():
         if isinstance(v, str):
             meta[n] = v
@@ -407,7 +408,12 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     cd = dbc_codecs()
     sens, drv, rem = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"]
     reader_cls = can.BLFReader if kind == "blf" else can.ASCReader
-    ang, frc, pa, pb, cur, sel = [], [], [], [], [], []
+    ang: list[float] = []
+    frc: list[float] = []
+    pa: list[float] = []
+    pb: list[float] = []
+    cur: list[float] = []
+    sel: list[int] = []
     c_em = None
     want_drive = False
     last_ctr = None
@@ -473,8 +479,9 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
         idx[: ok[0]] = ok[0]
         return a[idx]
 
-    cols = {"time_s": np.arange(n) * Ts, "theta_ref_deg": np.asarray(_reference_deg(path, ref, n, Ts), dtype=float),
-            "theta_deg": np.array(ang), "i_in_A": np.array(cur, dtype=float), "force_N": np.array(frc, dtype=float)}
+    cols: dict[str, np.ndarray | None] = {
+        "time_s": np.arange(n) * Ts, "theta_ref_deg": np.asarray(_reference_deg(path, ref, n, Ts), dtype=float),
+        "theta_deg": np.array(ang), "i_in_A": np.array(cur, dtype=float), "force_N": np.array(frc, dtype=float)}
     for name, v in (("p_a_bar", pa), ("p_b_bar", pb)):
         h = hold(v)
         if h is not None:

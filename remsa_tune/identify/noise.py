@@ -72,7 +72,8 @@ def estimate_sensor_noise(params: Params, sweeps: list[Sweep], x0s, c_ems, f_flo
                 continue
             total, band = floor_std(meas - model[name], fs, f_floor_hz)
             acc.setdefault(name, []).append((total, band, sw.quantisation.get(name, 0.0)))
-    measured, values = {}, {}
+    measured: dict[str, dict] = {}
+    values: dict[str, list[float]] = {}
     for name, rows in acc.items():
         total = math.sqrt(float(np.mean([r[0] ** 2 for r in rows])))
         lsb = float(max(r[2] for r in rows))

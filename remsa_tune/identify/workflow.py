@@ -39,11 +39,12 @@ def record(truth: Params, out: str | Path, seed: int = 0, duration_s: float = 30
     claim(out, force)  # refuse before spending time on the run
     df = twin.record_sweep(truth, seed=seed, duration_s=duration_s, chirp=chirp, c_em=c_em)
     eff = twin.effective_params(truth)
+    tw = twin.twin_settings(eff)
     comments = [f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
-                (f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
+                (f"truth: {truth.source}; oil {tw.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
                  f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"),
                 f"reference: 0.5 deg {chirp} chirp 1-30 Hz, {duration_s:g} s, Ts = {eff.controller.Ts:g} s, seed {seed}",
-                f"c_em_N_s_m = {c_em:g}", f"oil_temp_C = {eff.twin.oil_temp_C:g}"]
+                f"c_em_N_s_m = {c_em:g}", f"oil_temp_C = {tw.oil_temp_C:g}"]
     return write_sweep(df, out, comments, force=True)
 
 
