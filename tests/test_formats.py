@@ -80,10 +80,10 @@ def files(tmp_path_factory, sweep_df):
     out["csv"].write_text(f"# c_em_N_s_m = {C_EM:g}\n" + df.to_csv(index=False))  # full precision
     out["blf"] = d / "run.blf"
     formats.write_can_log(df, out["blf"], c_em=C_EM)
-    df[["time_s", "theta_ref_deg"]].to_csv(d / "run.signals.csv", index=False)  # the rig loop's table beside
+    df[["time_s", "theta_ref_deg"]].to_csv(d / "run.csv", index=False)  # the rig loop's table beside
     out["asc"] = d / "run2.asc"
     formats.write_can_log(df, out["asc"], c_em=C_EM)
-    df[["time_s", "theta_ref_deg"]].to_csv(d / "run2.signals.csv", index=False)
+    df[["time_s", "theta_ref_deg"]].to_csv(d / "run2.csv", index=False)
     out["mf4"] = d / "sweep.mf4"
     write_mdf(df, out["mf4"], comment=f"c_em_N_s_m = {C_EM:g}")
     out["mat"] = d / "sweep.mat"
@@ -163,3 +163,29 @@ def test_identify_cli_reads_a_blf(files, tmp_path, capsys):
                  "--structure", "base"])
     rep = json.loads(capsys.readouterr().out)
     assert code == 0 and rep["c_em_N_s_m"] == C_EM and rep["fit_pct"] > 95
+
+
+def test_a_real_rig_loop_log_decodes_to_its_signal_table(tmp_path):
+    """The BLF that `run` writes (lockstep, virtual bus, noise-free twin) loads as a sweep: one
+    sample per tick, the angle and current of its frames within the DBC's half step of the run's
+    own table, the reference from the table beside it, and c_em from the REmSA frame."""
+    from remsa_tune.rig.workflow import run_rig
+    from remsa_tune.sim.simulate import Scenario
+    from remsa_tune.tuning import Tuning
+
+    tuning = Tuning.from_params(P.nominal(), "mf", scheduled=True)
+    quiet = P.nominal()
+    quiet = P.Params(**{**{f: getattr(quiet, f) for f in quiet.__dataclass_fields__},
+                        "twin": P.TwinParams(), "sensors": P.SensorParams().scaled(0.0)})
+    sc = Scenario(c_em_N_s_m=1000.0, compensation="mf", road_convention="paper", duration_s=6.0, seed=0)
+    log = tmp_path / "run.blf"
+    res = run_rig(tuning, P.nominal(), sc, log_path=log, build_dir=tmp_path / "build", channel="remsa-test-formats",
+                  twin_truth=quiet)
+    assert res.exit_code == 0
+    table = pd.read_csv(res.files["table"])
+    sw = data.load_sweep(log, Ts=TS, i_sat=70, band_hz=(1.0, 30.0))
+    assert sw.n == res.ticks == len(table) and sw.c_em_N_s_m == 1000.0
+    assert np.array_equal(np.degrees(sw.theta_ref_rad), table["theta_ref_deg"].to_numpy()) or \
+        np.allclose(np.degrees(sw.theta_ref_rad), table["theta_ref_deg"], rtol=1e-12, atol=1e-12)
+    assert np.max(np.abs(np.degrees(sw.theta_rad) - table["theta_meas_deg"])) <= 0.0005 / 2 + 1e-9
+    assert np.max(np.abs(sw.i_in_A - table["i_in_A"])) <= 0.04 / 2 + 1e-9

@@ -64,7 +64,7 @@ def _can(tmp, df, name="run.blf", ref=True, mutate=None):
     p = tmp / name
     formats.write_can_log(df, p)
     if ref:
-        df[["time_s", "theta_ref_deg"]].to_csv(p.with_name(p.stem + ".signals.csv"), index=False)
+        df[["time_s", "theta_ref_deg"]].to_csv(p.with_name(p.stem + ".csv"), index=False)
     if mutate:
         import can
 

@@ -360,7 +360,7 @@ def parse_reference(spec) -> dict:
 
 def _sibling_reference(path: Path):
     stem = path.name[: -len(path.suffix)] if path.suffix else path.name
-    for suffix in (".signals.csv", ".signals.parquet"):
+    for suffix in (".csv", ".parquet", ".signals.csv", ".signals.parquet"):  # the rig loop's table: <stem>.csv
         p = path.with_name(stem + suffix)
         if p.exists():
             return {"table": str(p)}
@@ -393,11 +393,13 @@ def _reference_deg(path: Path, ref: dict, n: int, Ts: float) -> np.ndarray:
 
 
 def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> RawTable:
-    """A rig-loop log: one sample per SENSOR frame, with the first DRIVE_CMD that follows it.
+    """A rig-loop log: one sample per SENSOR frame, with the first DRIVE_CMD that follows it,
+    until the STATUS frame that starts the safe stop.
 
     The rig loop logs no reference (theta_ref is computed on the real-time side and never put on
     the bus), so the reference comes from ``reference`` (``parse_reference``), else from the
-    log's sibling signal table (``<stem>.signals.csv``) or a ``sweep`` entry of its events file.
+    log's sibling signal table (``<stem>.csv``, as ``run`` writes it) or a ``sweep`` entry of its
+    events file.
     Time is the sample count at Ts (lockstep logs carry no wall time); a lost frame (a gap in
     the sensor counter) or a frame failing its checksum is refused with its sample.
     """
@@ -405,8 +407,11 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
 
     from ..rig.can_io import codecs as dbc_codecs
 
+    from ..rig.can_io import STATES as RIG_STATES
+
     cd = dbc_codecs()
-    sens, drv, rem = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"]
+    sens, drv, rem, status = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"], cd["STATUS"]
+    ended = {RIG_STATES[s] for s in ("stopping", "safe", "fault")}
     reader_cls = can.BLFReader if kind == "blf" else can.ASCReader
     ang: list[float] = []
     frc: list[float] = []
@@ -448,6 +453,8 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
             elif aid == drv.frame_id and want_drive:
                 cur.append(drv.decode(bytes(msg.data))["DRV_Current"])
                 want_drive = False
+            elif aid == status.frame_id and ang and int(status.decode(bytes(msg.data))["ST_State"]) in ended:
+                break  # the safe stop: later sensor frames answer the ramp, not the run
             elif aid == rem.frame_id and c_em is None:
                 d = rem.decode(bytes(msg.data))
                 if d["REM_Enable"]:
@@ -468,7 +475,7 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     if ref is None:
         raise UserError(f"{path}: the rig loop does not put the reference on CAN; give it with "
                         "--reference chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log or --reference TABLE (theta_ref_deg column), "
-                        "or keep the run's <log>.signals.csv beside the log")
+                        "or keep the run's signal table (<log stem>.csv) beside the log")
 
     def hold(v):
         a = np.array(v, dtype=float)
