@@ -79,6 +79,7 @@ def estimate_sensor_noise(params: Params, sweeps: list[Sweep], x0s, c_ems, f_flo
         lsb = float(max(r[2] for r in rows))
         lsb = float(f"{lsb:.6g}")
         noise = math.sqrt(max(total**2 - lsb**2 / 12, 0.0))
+        noise = float(f"{noise:.4g}")  # 4 digits: the estimate is good to a few per cent
         measured[name] = {"noise": noise, "lsb": lsb, "total_std": total, "band_hz": list(rows[0][1])}
         nf, lf = FIELDS[name]
         values.setdefault(nf, []).append(noise)
