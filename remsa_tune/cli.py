@@ -399,18 +399,19 @@ def cmd_identify(args) -> int:
     rows = []
     for n, v in rep["parameters"].items():
         d = max(_sig(*v["ci95"], v["value"]), _sig(*v["ci95_model"], v["value"]))
-        row = [n, f"{v['value']:.{d}g}", f"[{v['ci95'][0]:.{d}g}, {v['ci95'][1]:.{d}g}]",
-               f"[{v['ci95_model'][0]:.{d}g}, {v['ci95_model'][1]:.{d}g}]", info[n]["unit"]]
+        row = [n, f"{v['value']:#.{d}g}", f"[{v['ci95'][0]:#.{d}g}, {v['ci95'][1]:#.{d}g}]",
+               f"[{v['ci95_model'][0]:#.{d}g}, {v['ci95_model'][1]:#.{d}g}]", info[n]["unit"]]
         if truth is not None:
-            row += [f"{rep['truth'][n]:.{d}g}", f"{rep['error_pct'][n]:+.2f} %" if rep["error_pct"][n] is not None else "-"]
+            row += [f"{rep['truth'][n]:#.{d}g}", f"{rep['error_pct'][n]:+.2f} %" if rep["error_pct"][n] is not None else "-"]
         rows.append(row)
     head = ["parameter", "value", "95 % interval (noise)", "95 % interval (model error)", "unit"]
     if truth is not None:
         head += ["truth", "error"]
     widths = [max(len(r[c]) for r in [head, *rows]) for c in range(len(head))]
+    unit_col = head.index("unit")
     for r in [head, *rows]:
-        print("  " + "  ".join(c.ljust(w) if k in (0, len(head) - 1 - (2 if truth is not None else 0)) else c.rjust(w)
-                               for k, (c, w) in enumerate(zip(r, widths))))
+        print(("  " + "  ".join(c.ljust(w) if k in (0, unit_col) else c.rjust(w)
+                                for k, (c, w) in enumerate(zip(r, widths)))).rstrip())
     val = rep["validation_fit_pct"]
     fit = rep["fit_pct"]
     print("  fit (1 - NRMSE) of the lever angle: " + (f"{fit:.2f}" if isinstance(fit, float) else

@@ -158,11 +158,23 @@ def test_units_through_the_map_and_the_file(files, sweep_df, tmp_path):
 
 
 def test_identify_cli_reads_a_blf(files, tmp_path, capsys):
-    """The identify command on the BLF: exit 0, c_em from the log's REmSA frame."""
-    code = main(["identify", str(files["blf"]), "--out", str(tmp_path / "o"), "--json", "--quiet",
-                 "--structure", "base"])
-    rep = json.loads(capsys.readouterr().out)
-    assert code == 0 and rep["c_em_N_s_m"] == C_EM and rep["fit_pct"] > 95
+    """The identify command on the BLF: exit 0, c_em from the log's REmSA frame; its console
+    table is aligned and prints each interval to enough digits that its ends differ."""
+    code = main(["identify", str(files["blf"]), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base"])
+    out = capsys.readouterr().out.splitlines()
+    assert code == 0 and f"c_em = {C_EM} N*s/m" in out[0]
+    k = next(i for i, line in enumerate(out) if line.lstrip().startswith("parameter"))
+    table = out[k: k + 5]
+    assert [r.split()[0] for r in table[1:]] == ["k_h", "c_h", "c_p", "F_c"]
+    for col in ("value", "unit"):  # right-aligned values end, left-aligned units start, in one column
+        pos = table[0].index(col)
+        edge = [pos + len(col) if col == "value" else pos] * 4
+        assert [(r.index(r.split()[1]) + len(r.split()[1])) if col == "value" else r.index(r.split()[-1])
+                for r in table[1:]] == edge, table
+    for r in table[1:]:
+        lo, hi = (c.strip("[],") for c in r.split()[2:4])
+        assert lo != hi and float(lo) < float(r.split()[1]) < float(hi), r
+    assert any(line.startswith("  sensors: angle_noise_deg = ") for line in out)
 
 
 def test_a_real_rig_loop_log_decodes_to_its_signal_table(tmp_path):
