@@ -405,9 +405,8 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     """
     import can
 
-    from ..rig.can_io import codecs as dbc_codecs
-
     from ..rig.can_io import STATES as RIG_STATES
+    from ..rig.can_io import codecs as dbc_codecs
 
     cd = dbc_codecs()
     sens, drv, rem, status = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"], cd["STATUS"]
