@@ -271,8 +271,10 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
                 lam *= 10
                 continue
             z_new = np.clip(z + step, prob.lo, prob.hi)
-            r_new, J_new, _ = prob.residuals(z_new)
-            if r_new is not None and 0.5 * float(r_new @ r_new) < cost:
+            with np.errstate(over="ignore", invalid="ignore"):  # a diverging trial step is simply rejected
+                r_new, J_new, _ = prob.residuals(z_new)
+                trial = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
+            if math.isfinite(trial) and trial < cost:
                 accepted = True
                 break
             lam *= 4
