@@ -81,6 +81,7 @@ FIT_MIN_PCT = 90.0
 #: plausibility: a parameter further than this factor from its starting value is refused without force
 START_FACTOR = 2.0
 WHITENESS_LAGS = 50
+FIT_HOPELESS_PCT = 50.0  # below this after pass 1, pass 2 is skipped
 
 
 @dataclass
@@ -354,6 +355,8 @@ def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
         _, _, sims = prob.residuals(z, with_jac=False)
+        if min(fit_ratio_pct(s.theta_rad, sims[k][:, TH]) for k, s in enumerate(sweeps)) < FIT_HOPELESS_PCT:
+            return prob, z, it1, history  # re-weighting will not rescue it; the plausibility check reports it
         prob.sigma = [(max(np.std(sims[k][:, TH] - s.theta_rad), 1e-12),
                        max(np.std(sims[k][:, CUR] - s.i_in_A), 1e-12) if o.use_current else np.inf)
                       for k, s in enumerate(sweeps)]
