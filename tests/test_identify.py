@@ -246,7 +246,7 @@ def test_identify_cli_json_and_file_round_trip(tmp_path, capsys, recordings, eff
     """identify --json has the documented shape; the written file is accepted by simulate."""
     out = tmp_path / "ident"
     code = main(["identify", str(recordings[0]), "--validate", str(recordings[1]), "--out", str(out), "--json",
-                 "--quiet", "--set", f"k_h={0.7 * eff['k_h']}"])
+                 "--quiet", "--set", f"k_h={0.7 * eff['k_h']}", "--structure", "base"])  # auto: its own test
     assert code == 0
     rep = json.loads(capsys.readouterr().out)
     assert set(rep["parameters"]) == set(DEFAULT_FREE)
