@@ -362,7 +362,7 @@ def cmd_identify(args) -> int:
 
     from .identify.data import parse_map
     from .identify.fit import DEFAULT_FREE, FitOptions
-    from .identify.workflow import run_identify
+    from .identify.workflow import ImplausibleIdentification, run_identify
     from .reports.output import run_dir, to_json
 
     params = _params(args)
@@ -384,9 +384,13 @@ def cmd_identify(args) -> int:
         logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     truth = _truth(args.truth) if args.truth else None
     out = run_dir(args.out, "identify")
-    rep = run_identify(params, args.sweeps, out, validation_paths=args.validate, opts=opts, truth=truth,
-                       column_map=parse_map(args.map), resample=args.resample, force=args.force,
-                       reference=args.reference)
+    try:
+        rep = run_identify(params, args.sweeps, out, validation_paths=args.validate, opts=opts, truth=truth,
+                           column_map=parse_map(args.map), resample=args.resample, force=args.force,
+                           reference=args.reference)
+    except ImplausibleIdentification as exc:
+        exc.args = (f"{exc}; --force writes it anyway",)
+        raise
     for w in rep["warnings"]:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
     if args.json:

@@ -244,7 +244,8 @@ CASES = {
                                   ["x.blf", "not a BLF file"]),
     "asc truncated mid-line": (lambda t, d: _truncate(_can(t, d, "run.asc"), 0.5), [], 2, ["run.asc"]),
     # --- plausibly wrong fits (exit 1, identified.toml not written)
-    "current sign flipped": (_flip, [], 1, ["identified.toml not written", "plausibly wrong", "fit", "below 90 %"]),
+    "current sign flipped": (_flip, [], 1, ["identified.toml not written", "plausibly wrong", "fit", "below 90 %",
+                                            "--force writes it anyway"]),
     "c_em 1500 fitted as 0": (_cem1500_unstated, [], 1, ["identified.toml not written", "c_p =",
                                                           "its starting value", "another c_em"]),
 }
