@@ -224,8 +224,11 @@ def read_csv(path: Path, wanted: list[str]) -> RawTable:
 # --- Parquet ------------------------------------------------------------------------------------
 
 def read_parquet(path: Path, wanted: list[str]) -> RawTable:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise UserError(f"{path}: reading Parquet needs pyarrow (pip install 'remsa-tune[parquet]')") from None
 
     try:
         pf = pq.ParquetFile(path)
