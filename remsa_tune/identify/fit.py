@@ -95,7 +95,7 @@ class FitOptions:
     progress: bool = True
     c_em: float | None = None  # None: each recording's header c_em_N_s_m, else 0
     noise_replicates: int = 40  # closed-loop noise covariance (0: the sandwich alone)
-    structure: str = "base"  # one of STRUCTURES, or "auto": chosen by BIC and residual whiteness
+    structure: str = "auto"  # one of STRUCTURES, or "auto" (the default, as on the CLI): chosen by BIC and whiteness
     model_error_s: float = 1.0  # Newey-West bandwidth of the model-error (HAC) covariance [s]
 
 
