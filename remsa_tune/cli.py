@@ -150,13 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
-    p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise")
+    p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
     p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
                    "default: python-can's configuration")
     p.add_argument("--channel", metavar="NAME", help="python-can channel")
     p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
-    p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"), help="wall: 4 kHz real time; lockstep: "
-                   "one tick per sensor frame (default)")
+    p.add_argument("--clock", choices=("wall", "lockstep"), help="wall: 4 kHz real time (default on a real "
+                   "interface); lockstep: one tick per sensor frame (default on virtual)")
     p.add_argument("--arm", action="store_true", help="required to command current on a non-virtual interface")
     p.add_argument("--no-twin", action="store_true", help="on the virtual interface, do not start the in-process twin "
                    "(another process serves it)")
@@ -164,11 +164,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
                    "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv "
                    "when the log itself is .csv)")
-    p.add_argument("--build", metavar="DIR", help="use this codegen build (default: generate one)")
+    p.add_argument("--build", metavar="DIR", help="use this codegen build of the tuning (default: generate one); a "
+                   "folder that is not one is refused unless --force")
     p.add_argument("--angle-limit-deg", type=float, default=8.0, help="watchdog lever-angle limit (default 8 deg)")
-    p.add_argument("--pressure-max-bar", type=float, default=60.0)
-    p.add_argument("--pressure-min-bar", type=float, default=2.0)
-    p.add_argument("--force", action="store_true", help="allow overwriting existing log files")
+    p.add_argument("--pressure-max-bar", type=float, default=60.0, help="over-pressure limit (default 60 bar)")
+    p.add_argument("--pressure-min-bar", type=float, default=2.0, help="cavitation limit (default 2 bar)")
+    g = p.add_argument_group("real time (wall clock)")
+    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked "
+                   "memory")
+    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
+    g.add_argument("--require-rt", action="store_true", help="refuse to run when real-time scheduling is refused "
+                   "(default: one warning line, then run)")
+    p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
     p.add_argument("--json", action="store_true")
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
@@ -187,6 +194,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+
+    p = sub.add_parser("rtcheck", help="this machine's scheduling latency at 4 kHz (cyclictest-like), with and "
+                       "without the real-time options: is 4 kHz realistic here?")
+    p.add_argument("--seconds", type=float, default=3.0, help="measuring time per mode (default 3 s)")
+    p.add_argument("--rt-priority", type=int, default=50, metavar="N", help="SCHED_FIFO priority (default 50)")
+    p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
+    p.add_argument("--work-us", type=float, default=100.0, help="time the loop's work needs per tick (default 100 us)")
+    p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
@@ -513,20 +528,29 @@ def cmd_busload(args) -> int:
     return 0
 
 
-def cmd_run(args) -> int:
-    import math
+def _say(*lines: str, err: bool = False) -> None:
+    """Print, but never fail on a closed terminal (SIGHUP): the run's files hold the result."""
+    try:
+        print(*lines, sep="\n", file=sys.stderr if err else sys.stdout, flush=True)
+    except OSError:
+        pass
 
+
+def cmd_run(args) -> int:
     from .reports.output import run_dir, to_json
-    from .rig.workflow import run_rig
+    from .rig.loop import bus_config
+    from .rig.rt import RtOptions
+    from .rig.safety import EXIT_CODES, LIMIT_OPTIONS, Limits
+    from .rig.workflow import load_verified_tuning, run_rig
     from .sim.simulate import Scenario
 
     params = _params(args)
-    tuning = _tuning(args.tuning)
+    tuning = load_verified_tuning(args.tuning)
     sc = Scenario(c_em_N_s_m=args.cem, compensation=tuning.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
                   seed=args.seed).validate()
-    from .rig.loop import bus_config
-
+    limits = Limits(args.angle_limit_deg, args.pressure_max_bar, args.pressure_min_bar).checked(params, LIMIT_OPTIONS)
+    rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=args.require_rt).checked()
     bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = None
@@ -534,31 +558,33 @@ def cmd_run(args) -> int:
         from .twin import effective_params
 
         truth = effective_params(_truth(args.truth))
-    limits = [math.radians(args.angle_limit_deg), args.pressure_max_bar * 1e5, args.pressure_min_bar * 1e5,
-              3 * params.bench.i_sat]
     res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
                   clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
-                  limits=limits, build_dir=args.build, force=args.force)
+                  limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts)
     s = res.summary
     if args.json:
-        print(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code}))
+        _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files}))
     else:
-        print(f"rig loop ({args.clock} clock, {args.interface or 'configured'} bus): {res.reason}"
-              + (f" — {s['detail']}" if s["detail"] else ""))
+        lines = [f"rig loop ({s['clock']} clock, {args.interface or 'configured'} bus): {res.reason}"
+                 + (f" — {s['detail']}" if s["detail"] else "")]
         if "fit_ratio_pct" in s:
             t = s["timing"]
-            print(f"  {s['duration_s']:.2f} s: g = {s['fit_ratio_pct']:.2f} %, RMS current {s['rms_current_A']:.2f} A, "
-                  f"peak {s['peak_current_A']:.1f} A")
-            print(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
-                  f"{t['work_us_max']:.0f} us" + (f"; deadline misses {t['deadline_misses']}" if "deadline_misses" in t else ""))
+            lines.append(f"  {s['duration_s']:.2f} s: g = {s['fit_ratio_pct']:.2f} %, RMS current {s['rms_current_A']:.2f} A, "
+                         f"peak {s['peak_current_A']:.1f} A")
+            lat = t.get("latency")
+            lines.append(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
+                         f"{t['work_us_max']:.0f} us" + (f"; deadline misses {lat['misses']} ({lat['miss_pct']:.2f} %), "
+                                                         f"tick-to-command p99 {lat['p99_us']:.0f} us" if lat else ""))
         ss = s["safe_stop"]
-        print(f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off" if ss.get("ok") else
-              f"  SAFE STOP FAILED: {ss.get('error', 'unknown')}; zero current and REmSA off were re-sent")
-        for k, v in res.files.items():
-            print(f"wrote {v}")
-    if res.exit_code:
-        print(f"remsa-tune: rig loop stopped: {res.reason}: {s['detail']}", file=sys.stderr)
-    return res.exit_code
+        lines.append(f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off" if ss["ok"] else
+                     f"  SAFE STOP INCOMPLETE: {ss['failed_sends']} frames could not be sent ({ss.get('error')})")
+        lines += [f"wrote {v}" for v in res.files.values()]
+        _say(*lines)
+    problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
+    if res.exit_code or problems:
+        _say(f"remsa-tune: rig loop stopped: {res.reason}: {s['detail'] or 'completed'}"
+             + (f"; {'; '.join(problems)}" if problems else ""), err=True)
+    return res.exit_code or (EXIT_CODES["disk_full"] if problems else 0)
 
 
 def cmd_twin(args) -> int:
@@ -567,6 +593,27 @@ def cmd_twin(args) -> int:
     truth = _truth(args.truth) if args.truth else __import__("remsa_tune.params", fromlist=["nominal"]).nominal()
     k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
     print(f"twin served {k} steps")
+    return 0
+
+
+def cmd_rtcheck(args) -> int:
+    from .reports.output import to_json
+    from .rig.rt import RtOptions, rt_check
+
+    rep = rt_check(args.seconds, opts=RtOptions(priority=args.rt_priority, cpu=args.cpu), work_budget_us=args.work_us)
+    if args.json:
+        print(to_json(rep))
+        return 0
+    print(f"wake-up latency at {rep['rate_hz']:.0f} Hz, {rep['seconds']:g} s per mode:")
+    print(f"  {'mode':<14} {'settings':<52} {'p50':>6} {'p99':>6} {'p99.9':>7} {'max':>7}  over budget")
+    for name, m in rep["modes"].items():
+        got = ", ".join(m["options"]["granted"]) or "none"
+        if m["spin_us"]:
+            got += f", spin {m['spin_us']:.0f} us"
+        print(f"  {name:<14} {got:<52} {m['p50_us']:>6.0f} {m['p99_us']:>6.0f} {m['p999_us']:>7.0f} {m['max_us']:>7.0f}"
+              f"  {m['miss_pct']:.3f} %")
+    print(f"  (us; over budget: later than one tick minus {rep['work_budget_us']:.0f} us of work)")
+    print(rep["verdict"])
     return 0
 
 
@@ -580,7 +627,8 @@ def cmd_demo(args) -> int:
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
             "optimize": cmd_optimise, "capability": cmd_capability,
-            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}
+            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin,
+            "rtcheck": cmd_rtcheck}
 
 
 def main(argv: list[str] | None = None) -> int:

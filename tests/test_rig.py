@@ -36,7 +36,8 @@ from remsa_tune.models import road
 from remsa_tune.models.hil import hil_model
 from remsa_tune.params import Params
 from remsa_tune.rig.can_io import FAULTS, STATES, bus_load, classic_frame_bits, codecs, database
-from remsa_tune.rig.loop import COLUMNS, Watchdog
+from remsa_tune.rig.loop import COLUMNS
+from remsa_tune.rig.safety import EXIT_CODES, Limits, Watchdog
 from remsa_tune.rig.twin_node import TwinFaults
 from remsa_tune.rig.workflow import run_rig
 from remsa_tune.sim.simulate import Scenario, simulate
@@ -114,12 +115,16 @@ def _frames(blf: Path) -> list[tuple[str, dict]]:
 
 
 def _assert_safe_tail(frames, reason: str) -> list[float]:
-    """The log ends in a safe state: STATUS stopping, the DRIVE_CMD ramp to exactly 0 A, REmSA off,
-    then STATUS safe (completed) or fault with the reason's code. Returns the ramp currents."""
-    stop = max(i for i, (n, d) in enumerate(frames) if n == "STATUS" and d["ST_State"] == STATES["stopping"])
+    """The log ends in a safe state: STATUS stopping, the DRIVE_CMD ramp to exactly 0 A (STATUS stopping
+    every 10 ms meanwhile), REmSA off, then STATUS safe (completed) or fault with the reason's code.
+    Returns the ramp currents. The rig's SENSOR frames received meanwhile are logged too (skipped here)."""
+    frames = [(n, d) for n, d in frames if n != "SENSOR"]
+    stop = min(i for i, (n, d) in enumerate(frames) if n == "STATUS" and d["ST_State"] == STATES["stopping"])
     code = FAULTS["none"] if reason == "completed" else FAULTS[reason]
-    assert frames[stop][1]["ST_Fault"] == code
     tail = frames[stop + 1:]
+    for n, d in [frames[stop], *tail[:-1]]:
+        if n == "STATUS":
+            assert d["ST_State"] == STATES["stopping"] and d["ST_Fault"] == code, d
     ramp = [d["DRV_Current"] for n, d in tail if n == "DRIVE_CMD"]
     assert len(ramp) == RAMP_TICKS + 1
     assert all(abs(b) <= abs(a) + 1e-12 for a, b in zip(ramp, ramp[1:])), ramp
@@ -438,7 +443,7 @@ def test_blf_log_reproduces_the_csv(lockstep_runs):
     angle = np.array([d["SNS_LeverAngle"] for d in sensors])
     assert np.max(np.abs(angle - df["theta_meas_deg"].to_numpy())) <= 0.0005 / 2 + 1e-9
     assert np.array_equal(df["sensor_counter"].to_numpy(), np.arange(res.ticks) % 16)
-    stop = max(i for i, (n, d) in enumerate(frames) if n == "STATUS" and d["ST_State"] == STATES["stopping"])
+    stop = min(i for i, (n, d) in enumerate(frames) if n == "STATUS" and d["ST_State"] == STATES["stopping"])
     drive = [d["DRV_Current"] for n, d in frames[:stop] if n == "DRIVE_CMD"]
     assert len(drive) == res.ticks
     assert np.max(np.abs(np.array(drive) - df["i_in_A"].to_numpy())) <= 0.04 / 2 + 1e-9
@@ -458,9 +463,9 @@ FAULT_CASES = {
     "sensor_timeout": dict(twin_faults=TwinFaults(drop_after_s=0.5), watchdog=Watchdog(lockstep_timeout_s=0.2)),
     "stale_counter": dict(twin_faults=TwinFaults(freeze_counter_after_s=0.5)),
     "checksum": dict(twin_faults=TwinFaults(corrupt_checksum_after_s=0.5)),
-    "angle_limit": dict(limits=[math.radians(0.2), 60e5, 2e5, 210]),
-    "pressure_limit": dict(limits=[math.radians(8), 60e5, 17.5e5, 210]),
-    "current_limit": dict(limits=[math.radians(8), 60e5, 2e5, 5.0]),
+    "angle_limit": dict(limits=Limits(angle_max_deg=0.2)),
+    "pressure_limit": dict(limits=Limits(pressure_min_bar=17.5)),
+    "current_limit": dict(limits=Limits(current_fault_A=5.0)),
     "interrupted": dict(interrupt_after_ticks=500),
 }
 
@@ -470,7 +475,7 @@ def test_fault_ends_in_a_safe_state(rig_dir, tuning, build, reason):
     """A watchdog fault (or a stop request) ends with the ramp to 0 A, REmSA off, STATUS fault, the reason logged."""
     res, log = _rig(tuning, build, rig_dir, f"fault-{reason}", _scenario(duration_s=2.0), **FAULT_CASES[reason])
     assert res.reason == reason, res.summary["detail"]
-    assert res.exit_code == (130 if reason == "interrupted" else 3)
+    assert res.exit_code == EXIT_CODES[reason] == (130 if reason == "interrupted" else 3)
     assert 0 < res.ticks < 8000
     if reason in ("sensor_timeout", "stale_counter", "checksum"):
         assert 2000 <= res.ticks <= 2010  # the twin's fault starts at 0.5 s = tick 2000
@@ -658,7 +663,7 @@ def test_twin_and_loop_as_separate_processes(rig_dir, tuning_file, build, capsys
             monitor = None
             log = rig_dir / "multiprocess.blf"
             code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "remote", "--channel",
-                                     channel, "--no-twin", "--arm", "--duration", "1", "--seed", "1", "--log", log,
+                                     channel, "--no-twin", "--arm", "--clock", "lockstep", "--duration", "1", "--seed", "1", "--log", log,
                                      "--build", build, "--json")
             res = json.loads(out)
             assert code == 0 and res["reason"] == "completed", (res["reason"], res["detail"])
@@ -677,6 +682,7 @@ def test_loop_started_before_the_twin_process_completes(rig_dir, tuning, build):
         def target():
             done["result"] = run_rig(tuning, P.nominal(), _scenario(duration_s=1.0, seed=1), interface="remote",
                                      channel=channel, arm=True, with_twin=False, log_path=log, build_dir=build,
+                                     clock="lockstep",
                                      watchdog=Watchdog(lockstep_timeout_s=60))
 
         th = threading.Thread(target=target, daemon=True)

@@ -4,6 +4,9 @@ codecs derived from it, the counter/checksum rules, and bus-load arithmetic.
 cantools is the reference for every frame (tests decode the logs with it); the per-tick path
 uses :class:`FrameCodec`, which packs and unpacks the same signals with integer bit operations
 (start bit, length, sign, scale and offset taken from the DBC), a few microseconds per frame.
+The DBC is the one source of the frame rates (attribute ``CycleTime_us``), the counter and
+checksum rules (signal comments, attributes ``CounterModulo`` and ``ChecksumGroupBits``), and the
+state and fault codes of STATUS (its value tables).
 """
 
 from __future__ import annotations
@@ -17,11 +20,6 @@ import cantools
 from ..errors import UserError
 from ..resources import data_path
 
-STATES = {"idle": 0, "armed": 1, "running": 2, "stopping": 3, "safe": 4, "fault": 5}
-FAULTS = {"none": 0, "sensor_timeout": 1, "stale_counter": 2, "checksum": 3, "angle_limit": 4,
-          "pressure_limit": 5, "current_limit": 6, "estop": 7, "interrupted": 8, "error": 9}
-
-
 @lru_cache(maxsize=None)
 def database(path: str | None = None) -> cantools.database.can.Database:
     p = path or str(data_path("remsa_rig.dbc"))
@@ -31,9 +29,28 @@ def database(path: str | None = None) -> cantools.database.can.Database:
         raise UserError(f"{p}: cannot load the DBC ({exc})") from None
 
 
+def _choices(signal: str) -> dict:
+    sig = database().get_message_by_name("STATUS").get_signal_by_name(signal)
+    return {str(name): int(code) for code, name in sig.choices.items()}
+
+
+#: STATUS codes, from the DBC's value tables: state name -> code, fault name -> code
+STATES = _choices("ST_State")
+FAULTS = _choices("ST_Fault")
+#: frames the rig loop itself sends (transmitter RT in the DBC): seen on the bus, another controller sent them
+OWN_FRAMES = tuple(m.name for m in database().messages if "RT" in m.senders)
+
+
+def cycle_ticks(name: str, Ts: float = 2.5e-4) -> int:
+    """Ticks between two frames of a message: its DBC ``CycleTime_us`` over the sample time."""
+    us = database().get_message_by_name(name).dbc.attributes["CycleTime_us"].value
+    return max(1, int(round(us * 1e-6 / Ts)))
+
+
 def frame_checksum(payload: int, length: int, frame_id: int, start: int, width: int) -> int:
-    """width-bit checksum: the complement of (sum of the frame's nibbles, checksum bits zeroed,
-    + the ID's low byte) mod 2^width."""
+    """width-bit checksum, the rule in the DBC's comment of each checksum signal:
+    (2^width - 1) - ((sum of the frame's width-bit groups, checksum bits zeroed) + the ID's low
+    byte) mod 2^width. SENSOR sums 4-bit groups (nibbles), DRIVE_CMD 2-bit groups."""
     m = (1 << width) - 1
     payload &= ~(m << start)
     s = frame_id & 0xFF
@@ -107,12 +124,83 @@ class FrameCodec:
             out[s.name] = q * s.scale + s.offset if (s.scale != 1 or s.offset) else q
         return out
 
+    def packer(self, names: tuple) -> "Packer":
+        return Packer(self, names)
+
+    def unpacker(self, fields: dict) -> "Unpacker":
+        return Unpacker(self, fields)
+
     def checksum_ok(self, data: bytes) -> bool:
         if self.checksum is None:
             return True
         raw = int.from_bytes(data, "little")
         ck = self.checksum
         return (raw >> ck.start) & ck.mask == frame_checksum(raw, self.length, self.frame_id, ck.start, ck.length)
+
+
+class Packer:
+    """The per-tick encoder of one message: writes up to three named signals (the first, by the
+    loop's convention, its counter) and the checksum into a frame's preallocated ``bytearray``.
+    No dict, no new frame; values saturate at the signal's range as in ``FrameCodec.encode``."""
+
+    def __init__(self, codec: FrameCodec, names: tuple):
+        sigs = [codec.sigs[n] for n in names]
+        self._sigs = tuple((s.start, s.mask, s.scale, s.offset, *((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1)
+                                                                   if s.signed else (0, s.mask))) for s in sigs)
+        self._n = len(sigs)
+        ck = codec.checksum
+        self._ck = None if ck is None else (ck.start, ck.length, ck.mask)
+        self.frame_id, self.length = codec.frame_id, codec.length
+
+    def _field(self, j: int, v: float) -> int:
+        start, mask, scale, offset, lo, hi = self._sigs[j]
+        q = int(round((v - offset) / scale))
+        q = lo if q < lo else hi if q > hi else q
+        return (q & mask) << start
+
+    def __call__(self, data: bytearray, v0: float, v1: float = 0.0, v2: float = 0.0) -> None:
+        raw = self._field(0, v0)
+        if self._n > 1:
+            raw |= self._field(1, v1)
+        if self._n > 2:
+            raw |= self._field(2, v2)
+        if self._ck is not None:
+            start, width, mask = self._ck
+            raw |= frame_checksum(raw, self.length, self.frame_id, start, width) << start
+        data[:] = raw.to_bytes(self.length, "little")
+
+
+class Unpacker:
+    """The per-tick decoder of one message into the named attributes of an object (``fields``:
+    signal -> attribute); multiplexed signals only when their selector is in the frame. A frame
+    that fails its checksum is not decoded (the object keeps the last good values)."""
+
+    def __init__(self, codec: FrameCodec, fields: dict):
+        self._sigs = tuple((attr, s.start, s.mask, (1 << (s.length - 1)) if s.signed else 0, s.scale, s.offset,
+                            -1 if s.mux is None else s.mux, s.scale == 1 and s.offset == 0)
+                           for name, attr in fields.items() for s in (codec.sigs[name],))
+        m = codec.sigs[codec._mux] if codec._mux else None
+        self._mux = None if m is None else (m.start, m.mask)
+        ck = codec.checksum
+        self._ck = None if ck is None else (ck.start, ck.length, ck.mask)
+        self.frame_id, self.length = codec.frame_id, codec.length
+
+    def __call__(self, data, out) -> bool:
+        """Decode ``data`` into ``out``; False (and nothing decoded) when the checksum fails."""
+        raw = int.from_bytes(data, "little")
+        if self._ck is not None:
+            start, width, mask = self._ck
+            if (raw >> start) & mask != frame_checksum(raw, self.length, self.frame_id, start, width):
+                return False
+        mux = -1 if self._mux is None else (raw >> self._mux[0]) & self._mux[1]
+        for attr, start, mask, sign, scale, offset, m, plain in self._sigs:
+            if m >= 0 and m != mux:
+                continue
+            q = (raw >> start) & mask
+            if q & sign:
+                q -= sign << 1
+            setattr(out, attr, q if plain else q * scale + offset)
+        return True
 
 
 @lru_cache(maxsize=None)
@@ -123,8 +211,8 @@ def codecs(path: str | None = None) -> dict:
 
 # --- bus load ------------------------------------------------------------------------------------
 
-#: frames and rates of the rig loop: name -> ticks between frames (1 = every 0.25 ms)
-SCHEDULE = {"SENSOR": 1, "DRIVE_CMD": 1, "STATUS": 40, "REMSA_CMD": 40}
+#: frames and rates of the rig loop (the DBC's CycleTime_us): name -> ticks between frames (1 = every 0.25 ms)
+SCHEDULE = {name: cycle_ticks(name) for name in ("SENSOR", "DRIVE_CMD", "STATUS", "REMSA_CMD")}
 
 
 def classic_frame_bits(dlc: int, worst_case: bool) -> int:

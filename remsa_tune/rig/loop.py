@@ -1,22 +1,24 @@
 """The rig loop: the compiled real-time step against the bench (or its twin) over CAN.
 
-Every tick: receive the SENSOR frame, check it (checksum, counter, limits), call the compiled
-step (ctypes, preallocated buffers), send the DRIVE_CMD frame. Every frame received or sent
-goes to a python-can log (BLF by default); the decoded signals go to a CSV (or Parquet) file.
+Every tick: wait for the tick's deadline (wall clock) or the next sensor frame (lockstep),
+receive and decode the SENSOR frame, check it (:class:`Watch`), call the controller
+(:meth:`RigLoop.tick`, the compiled step through ctypes), check the limit flags, send the
+DRIVE_CMD frame, record the tick. STATUS and REMSA_CMD go out every 10 ms (the DBC's cycle
+times). Every frame received or sent goes to a python-can log (BLF by default); the decoded
+signals go to a CSV (or Parquet) file, the reason, timing and last ticks to an events file.
 
-Safety: a non-virtual interface needs explicit arming; the watchdog stops the test when sensor
-frames stop or go stale, checksums fail repeatedly, the lever angle, a line pressure or the
-current command leave their limits, or an ESTOP frame arrives. Stopping ramps the current
-command to 0, switches the REmSA command off and sends a status frame; the reason and the last
-ticks are logged; both logs are flushed and closed on every exit path (normal end, Ctrl-C,
-fault, error).
+Safety: every way a run can end (completed, a watchdog fault, an ESTOP frame, a foreign
+controller on the bus, an overrun, bus loss, a full disk, SIGINT/SIGTERM/SIGHUP, the monitor's
+Stop, an internal error) goes through ONE safe stop: ramp the current to 0, REmSA off, STATUS
+with the fault code, every log finished; one reason and a distinct exit code (safety.EXIT_CODES).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
+from array import array
+from collections import namedtuple
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,25 +27,107 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
+from ..codegen.build import FLAGS, LIMITS, RT_OUTPUTS
 from ..errors import UserError
 from ..models import road
 from ..models.control import DEG_PER_RAD
 from ..params import Params
 from ..sim.simulate import Scenario
-from .can_io import FAULTS, STATES, codecs
+from .can_io import FAULTS, OWN_FRAMES, STATES, codecs, cycle_ticks, database
+from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
+from .rt import Pacer, RtOptions, latency_report, realtime
+from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
 
 COLUMNS = ("time_s", "tick", "theta_ref_deg", "theta_d_deg", "theta_meas_deg", "force_N", "p_a_bar", "p_b_bar",
-           "i_cmd_A", "i_in_A", "sensor_counter", "work_us", "late_us")
+           "i_cmd_A", "i_in_A", "sensor_counter", "work_us", "late_us", "latency_us")
 
 
-@dataclass
-class Watchdog:
-    sensor_timeout_s: float = 0.05  # wall clock; lockstep waits lockstep_timeout_s
-    lockstep_timeout_s: float = 1.0
-    stale_ticks: int = 4
-    checksum_failures: int = 3
-    current_ticks: int = 40  # consecutive ticks over the current limit
-    ramp_s: float = 0.05
+def _index(name: str, names) -> tuple:
+    """name -> position, as attributes: ``_index("Y", ("a", "b")).b == 1``."""
+    return namedtuple(name, names)(*range(len(names)))
+
+
+COL = _index("Column", COLUMNS)
+Y = _index("Output", RT_OUTPUTS)
+FLAG = _index("Flag", FLAGS)
+LIMIT = _index("Limit", LIMITS)
+#: SENSOR signal -> SensorReading field
+SENSOR_FIELDS = {"SNS_LeverAngle": "angle_deg", "SNS_Force": "force_N", "SNS_PressureA": "p_a_bar",
+                 "SNS_PressureB": "p_b_bar", "SNS_Counter": "counter"}
+FRESH, BAD_CHECKSUM, NO_FRAME = 0, 1, 2  # what a tick received
+TELEMETRY_EVERY = 100  # ticks between telemetry snapshots (40 Hz)
+
+
+class SensorReading:
+    """The last good SENSOR frame, decoded in place every tick (the multiplexed pressure not in
+    this frame keeps its last value)."""
+
+    __slots__ = tuple(SENSOR_FIELDS.values())
+
+    def __init__(self, precharge_bar: float):
+        self.angle_deg = self.force_N = 0.0
+        self.p_a_bar = self.p_b_bar = precharge_bar
+        self.counter = -1
+
+
+class Watch:
+    """The watchdog's checks and counters: each check raises :class:`Fault` when a limit trips."""
+
+    def __init__(self, wd: Watchdog, lockstep: bool, Ts: float, limits):
+        self.wd, self.lockstep, self.Ts, self.limits = wd, lockstep, Ts, limits
+        self.missing = self.bad = self.stale = self.over_i = self.misses_in_row = self.missed = 0
+        self.last_counter = None
+        self.have_reading = False
+
+    def sensor(self, k: int, status: int, counter: int) -> None:
+        """No frame too long, checksum failures in a row, a frozen counter."""
+        wd = self.wd
+        if status == NO_FRAME:
+            self.missing += 1
+            if self.lockstep or self.missing >= wd.sensor_timeout_ticks or not self.have_reading:
+                wait = f"{wd.lockstep_timeout_s * 1e3:.0f} ms" if self.lockstep else f"{self.missing} ticks"
+                raise Fault("sensor_timeout", f"no sensor frame for {wait} at tick {k}")
+            return  # the model keeps time: step on the last good reading
+        self.missing = 0
+        if status == BAD_CHECKSUM:
+            self.bad += 1
+            if self.bad >= wd.checksum_failures or not self.have_reading:
+                raise Fault("checksum", f"{self.bad} consecutive sensor checksum failures at tick {k}")
+            return
+        self.bad = 0
+        self.have_reading = True
+        self.stale = self.stale + 1 if counter == self.last_counter else 0
+        self.last_counter = counter
+        if self.stale >= wd.stale_ticks:
+            raise Fault("stale_counter", f"sensor counter frozen at {counter} for {self.stale + 1} frames at tick {k}")
+
+    def flags(self, k: int, flags, s: SensorReading) -> None:
+        """The compiled step's limit flags: lever angle, line pressures, current command."""
+        lim = self.limits
+        if flags[FLAG.angle_limit]:
+            raise Fault("angle_limit", f"lever angle {s.angle_deg:.3f} deg beyond "
+                                       f"{math.degrees(lim[LIMIT.angle_max_rad]):.3f} deg at tick {k}")
+        if flags[FLAG.pressure_high] or flags[FLAG.pressure_low]:
+            raise Fault("pressure_limit", f"line pressure {s.p_a_bar:.2f}/{s.p_b_bar:.2f} bar outside "
+                                          f"{lim[LIMIT.pressure_min_Pa] / 1e5:g}..{lim[LIMIT.pressure_max_Pa] / 1e5:g} "
+                                          f"bar at tick {k}")
+        self.over_i = self.over_i + 1 if flags[FLAG.current_limit] else 0
+        if self.over_i >= self.wd.current_ticks:
+            raise Fault("current_limit", f"current command beyond {lim[LIMIT.current_fault_A]:g} A for {self.over_i} "
+                                         f"ticks at tick {k}")
+
+    def timing(self, k: int, late_s: float, latency_s: float) -> None:
+        """Wall clock: a tick that starts too late, or too many commands in a row after their deadline."""
+        if self.lockstep:
+            return
+        if latency_s > self.Ts:
+            self.missed += 1
+            self.misses_in_row += 1
+        else:
+            self.misses_in_row = 0
+        if late_s > self.wd.overrun_late_s or self.misses_in_row >= self.wd.overrun_misses:
+            raise Fault("overrun", f"tick {k} started {late_s * 1e3:.2f} ms late, {self.misses_in_row} deadline "
+                                   f"misses in a row")
 
 
 @dataclass
@@ -55,28 +139,44 @@ class RunResult:
     files: dict = field(default_factory=dict)
 
 
-class Fault(Exception):
-    def __init__(self, reason: str, detail: str):
-        super().__init__(detail)
-        self.reason, self.detail = reason, detail
-
-
 class RigLoop:
+    """The rig loop on an open python-can bus with a loaded :class:`~remsa_tune.codegen.binding.RtStep`.
+
+    ``clock``: ``"lockstep"`` ticks on each sensor frame (twins, tests); ``"wall"`` runs its own
+    4 kHz schedule (``rt_options``: SCHED_FIFO, locked memory, CPU, spin tail; see rig.rt).
+
+    ``telemetry``: None, or an object with a non-blocking ``publish(snapshot: dict) -> None``,
+    called from the loop's own thread between ticks, every 100th tick (40 Hz), and once after the
+    safe stop, with the SI fields ``time_s, tick, theta_ref_deg, theta_meas_deg, i_cmd_A, i_in_A,
+    i_limit_A, p_a_bar, p_b_bar, p_min_bar, p_max_bar, watchdog_state`` (str: "ok" while running,
+    then the stop reason), ``fit_ratio_pct`` (running, eq 17 over the ticks so far) and
+    ``missed_ticks`` (int, deadline misses so far). A publish that raises ends the telemetry,
+    not the run.
+
+    ``stop_event``: None, or a ``threading.Event``-like object; when ``is_set()``, the loop makes
+    the same safe stop as Ctrl-C, with reason ``operator_stop`` and exit code 10.
+    """
+
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
-                 peer=None, gd_model: Params | None = None):
+                 peer=None, gd_model: Params | None = None, rt_options: RtOptions | None = None,
+                 telemetry=None, stop_event=None):
         from ..reports.output import claim
 
+        if clock not in ("lockstep", "wall"):
+            raise UserError(f"--clock {clock}: must be wall or lockstep")
         self.bus, self.rt, self.params, self.sc = bus, rt, params, scenario
-        self.clock = clock
-        self.wd = watchdog or Watchdog()
+        self.clock, self.lockstep = clock, clock == "lockstep"
         self.Ts = params.controller.Ts
+        self.wd = (watchdog or Watchdog()).checked(self.Ts)
+        self.rt_options = (rt_options or RtOptions()).checked()
+        self.telemetry, self.stop_event = telemetry, stop_event
         self.n = int(round(scenario.duration_s / self.Ts))
         b, om, scale = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
                                               params.road.n0, params.road.n_min, self.Ts)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
-        self.noise = road.white_noise(self.n, scenario.seed) * scale
+        self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale)
         self.log_path = claim(log_path, force)
         default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv"
                                                                       else ".csv"))
@@ -84,237 +184,307 @@ class RigLoop:
         self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
-        self.codec = codecs()
-        self._sensor_id, self._estop_id = self.codec["SENSOR"].frame_id, self.codec["ESTOP"].frame_id
-        self.rec = np.full((self.n + int(self.wd.ramp_s / self.Ts) + 8, len(COLUMNS)), np.nan)
-        self.row = 0
         self.interrupt_after_ticks = interrupt_after_ticks
-        self._status_counter = 0
-        self._drive_counter = 0
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
-        self.peer_ns = 0  # time spent in the peer: the plant's, not the loop's work
         self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
+        self.precharge_bar = params.twin.precharge_bar if params.twin else 18.0
+        # frames: codecs, preallocated messages, counters (modulo from the DBC)
+        c = codecs()
+        self._sensor_id, self._estop_id = c["SENSOR"].frame_id, c["ESTOP"].frame_id
+        self._own_ids = frozenset(c[name].frame_id for name in OWN_FRAMES)
+        self._unpack = c["SENSOR"].unpacker(SENSOR_FIELDS)
+        self._tx = {}
+        for name, signals in (("DRIVE_CMD", ("DRV_Counter", "DRV_Current")),
+                              ("STATUS", ("ST_Counter", "ST_State", "ST_Fault")),
+                              ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable"))):
+            msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False,
+                              is_rx=False)
+            modulo = database().get_message_by_name(name).get_signal_by_name(signals[0]).dbc.attributes
+            self._tx[name] = [msg, c[name].packer(signals), 0, modulo["CounterModulo"].value]
+        self._heartbeat_ticks = cycle_ticks("STATUS", self.Ts)
+        # the record: one row per tick, written through a flat memoryview (no allocation per tick)
+        self.rec = np.full((self.n + 1, len(COLUMNS)), np.nan)
+        self._mv = memoryview(self.rec.reshape(-1))
+        self.row = 0
+        self.reading = SensorReading(self.precharge_bar)
+        self.peer_s = 0.0
+        self.t_sent = 0.0
+        self._fit = [0.0, 0.0, 0.0, 0, 0]  # running fit ratio: sum (ref-meas)^2, sum ref, sum ref^2, n, rows done
 
     # --- frames -----------------------------------------------------------------------------
-    def _send(self, name: str, values: dict, logger) -> None:
-        c = self.codec[name]
-        msg = can.Message(arbitration_id=c.frame_id, data=c.encode(values), is_extended_id=False, is_rx=False,
-                          timestamp=time.time())
-        self.bus.send(msg)
-        logger.on_message_received(msg)
+    def _send(self, name: str, log, v0: float, v1: float = 0.0) -> None:
+        """Send one of our frames (its counter advanced, its checksum computed) and log it."""
+        entry = self._tx[name]
+        msg, pack, counter, modulo = entry
+        counter = (counter + 1) % modulo
+        entry[2] = counter
+        pack(msg.data, counter, v0, v1)
+        msg.timestamp = time.time()
+        try:
+            self.bus.send(msg)
+        except Exception as exc:  # noqa: BLE001 - any failure of the interface is a lost bus
+            raise Fault("bus_lost", f"sending {name}: {type(exc).__name__}: {exc}") from None
+        self.t_sent = time.perf_counter()
+        log(msg)
         if self.peer is not None:
-            t = time.perf_counter_ns()
+            t = time.perf_counter()
             self.peer()
-            self.peer_ns += time.perf_counter_ns() - t
+            self.peer_s += time.perf_counter() - t
 
-    def _take(self, m: can.Message, k: int, logger) -> bool:
-        """Log a received frame; stop on ESTOP; True when it is a sensor frame."""
-        logger.on_message_received(m)
-        if m.arbitration_id == self._estop_id:
-            raise Fault("estop", f"emergency-stop frame received at tick {k}")
-        return m.arbitration_id == self._sensor_id
+    def _drive(self, current_A: float, log) -> None:
+        self._send("DRIVE_CMD", log, current_A)
 
-    def _next_sensor_frame(self, k: int, timeout: float, logger) -> can.Message | None:
-        """This tick's sensor frame (lockstep: the next one; wall clock: the newest one waiting)."""
-        deadline = time.perf_counter() + timeout
+    def _status(self, state: str, fault: str, log) -> None:
+        self._send("STATUS", log, STATES[state], FAULTS[fault])
+
+    def _remsa(self, enable: bool, log) -> None:
+        self._send("REMSA_CMD", log, self.sc.c_em_N_s_m if enable else 0.0, int(enable))
+
+    def _recv(self, timeout: float):
+        try:
+            return self.bus.recv(timeout=timeout)
+        except Exception as exc:  # noqa: BLE001
+            raise Fault("bus_lost", f"receiving: {type(exc).__name__}: {exc}") from None
+
+    def _receive(self, k: int, wait_s: float, log) -> can.Message | None:
+        """Log every frame waiting; the newest SENSOR frame (lockstep: wait up to wait_s for the next one)."""
+        newest = None
+        end = time.perf_counter() + wait_s
+        m = self._recv(wait_s)
+        while m is not None:
+            log(m)
+            fid = m.arbitration_id
+            if fid == self._sensor_id:
+                newest = m
+                if self.lockstep:
+                    return m
+            elif fid == self._estop_id:
+                raise Fault("estop", f"emergency-stop frame received at tick {k}")
+            elif fid in self._own_ids:
+                raise Fault("foreign_controller", f"a {database().get_message_by_frame_id(fid).name} frame from "
+                                                  f"another node at tick {k}: a second controller is on the bus")
+            m = self._recv(0.0 if newest is not None else max(0.0, end - time.perf_counter()))
+        return newest
+
+    def _first_sensor(self, log) -> can.Message | None:
+        """Start the test (STATUS running, REmSA on) and wait for the rig's first sensor frame;
+        the start frames are repeated every 0.2 s (a twin may join late)."""
+        end = time.perf_counter() + self.wd.lockstep_timeout_s
         while True:
-            wait = max(0.0, deadline - time.perf_counter())
-            if k == 0 and self.clock == "lockstep":
-                wait = min(wait, 0.2)
-            m = self.bus.recv(timeout=wait)
-            if m is None and k == 0 and self.clock == "lockstep" and time.perf_counter() < deadline:
-                self._remsa(self.sc.c_em_N_s_m, True, logger)  # the twin may have joined late
-                continue
-            if m is None:
-                return None
-            if not self._take(m, k, logger):
-                continue
-            if self.clock == "wall":
-                m2 = self.bus.recv(timeout=0)
-                while m2 is not None:
-                    if self._take(m2, k, logger):
-                        m = m2
-                    m2 = self.bus.recv(timeout=0)
-            return m
+            self._status("running", "none", log)
+            self._remsa(True, log)
+            m = self._receive(0, min(0.2, max(0.0, end - time.perf_counter())), log)
+            if m is not None or time.perf_counter() >= end:
+                return m
 
-    def _drive(self, current: float, logger) -> None:
-        self._drive_counter = (self._drive_counter + 1) % 4
-        self._send("DRIVE_CMD", {"DRV_Current": current, "DRV_Counter": self._drive_counter}, logger)
+    # --- one tick ----------------------------------------------------------------------------
+    def tick(self, k: int, s: SensorReading) -> float:
+        """The controller for tick k on one decoded reading: the compiled step (quarter car and road,
+        G_d, G_p^-1 feed-forward, PID with anti-windup, saturation). No bus, no clock, no log."""
+        return self.rt.step(s.angle_deg / DEG_PER_RAD, s.force_N, s.p_a_bar * 1e5, s.p_b_bar * 1e5, self.noise[k])
 
-    def _status(self, state: str, fault: str, logger) -> None:
-        self._status_counter = (self._status_counter + 1) % 256
-        self._send("STATUS", {"ST_State": STATES[state], "ST_Fault": FAULTS[fault], "ST_Counter": self._status_counter},
-                   logger)
+    def _record(self, k: int, s: SensorReading, i_in: float, work_s: float, late_s: float, latency_s: float) -> None:
+        mv, y, b = self._mv, self.rt.y, self.row * len(COLUMNS)
+        mv[b + COL.time_s] = k * self.Ts
+        mv[b + COL.tick] = k
+        mv[b + COL.theta_ref_deg] = y[Y.theta_ref_rad] * DEG_PER_RAD
+        mv[b + COL.theta_d_deg] = y[Y.theta_d_rad] * DEG_PER_RAD
+        mv[b + COL.theta_meas_deg] = s.angle_deg
+        mv[b + COL.force_N] = s.force_N
+        mv[b + COL.p_a_bar] = s.p_a_bar
+        mv[b + COL.p_b_bar] = s.p_b_bar
+        mv[b + COL.i_cmd_A] = y[Y.i_cmd_A]
+        mv[b + COL.i_in_A] = i_in
+        mv[b + COL.sensor_counter] = s.counter
+        mv[b + COL.work_us] = work_s * 1e6
+        mv[b + COL.late_us] = late_s * 1e6
+        mv[b + COL.latency_us] = latency_s * 1e6
+        self.row += 1
 
-    def _remsa(self, c_em: float, enable: bool, logger) -> None:
-        self._send("REMSA_CMD", {"REM_Damping": c_em, "REM_Enable": int(enable), "REM_Counter": self._status_counter % 16},
-                   logger)
-
-    # --- the loop ---------------------------------------------------------------------------
-    def run(self) -> RunResult:
-        import sys
-
-        switch = sys.getswitchinterval()
-        if self.clock == "wall":
-            sys.setswitchinterval(5e-5)  # threads (bus, twin) hand over within a tick, not every 5 ms
+    # --- the loop ----------------------------------------------------------------------------
+    def _ticks(self, log, watch: Watch) -> tuple[str, str, float, int]:
+        """Tick until the scenario ends or something stops the run: (reason, detail, last current, ticks)."""
+        k, last_i = 0, 0.0
+        s, rt, stop, stop_event, tel = self.reading, self.rt, self.stop, self.stop_event, self.telemetry
+        pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
+        wait_s = self.wd.lockstep_timeout_s if self.lockstep else 0.0
+        perf = time.perf_counter
         try:
-            return self._run()
-        finally:
-            sys.setswitchinterval(switch)
-
-    def _run(self) -> RunResult:
-        logger = can.Logger(str(self.log_path))
-        reason, detail, code = "completed", "", 0
-        last_i = 0.0
-        k = 0
-        t_start = time.perf_counter()
-        try:
-            self._status("running", "none", logger)
-            self._remsa(self.sc.c_em_N_s_m, True, logger)
-            last_counter, stale, bad_ck, over_i, last_d = None, 0, 0, 0, None
-            p_a = p_b = self.params.twin.precharge_bar * 1e5 if self.params.twin else 18e5
-            sens = self.codec["SENSOR"]
-            timeout = self.wd.lockstep_timeout_s if self.clock == "lockstep" else self.wd.sensor_timeout_s
-            next_tick = time.perf_counter()
-            rt, rec = self.rt, self.rec
-            while k < self.n:
-                if self.interrupt_after_ticks is not None and k >= self.interrupt_after_ticks:
-                    raise KeyboardInterrupt
-                msg = self._next_sensor_frame(k, timeout, logger)
-                if msg is None:
-                    raise Fault("sensor_timeout", f"no sensor frame for {timeout * 1e3:.0f} ms at tick {k}")
-                t0 = time.perf_counter_ns()
-                self.peer_ns = 0
-                late = (t0 / 1e9 - next_tick) * 1e6 if self.clock == "wall" else 0.0
-                if not sens.checksum_ok(msg.data):
-                    bad_ck += 1
-                    if bad_ck >= self.wd.checksum_failures:
-                        raise Fault("checksum", f"{bad_ck} consecutive sensor checksum failures at tick {k}")
-                    if last_d is None:
-                        raise Fault("checksum", f"the first sensor frame fails its checksum (tick {k})")
-                    d = last_d  # the model keeps time: step it on the last good reading
-                else:
-                    bad_ck = 0
-                    d = sens.decode(msg.data)
-                    last_d = d
-                ctr = d["SNS_Counter"]
-                stale = stale + 1 if (ctr == last_counter and not bad_ck) else 0
-                last_counter = ctr
-                if stale >= self.wd.stale_ticks:
-                    raise Fault("stale_counter", f"sensor counter frozen at {ctr} for {stale + 1} frames at tick {k}")
-                if d["SNS_PressureSel"]:
-                    p_b = d["SNS_PressureB"] * 1e5
-                else:
-                    p_a = d["SNS_PressureA"] * 1e5
-                th = d["SNS_LeverAngle"] / DEG_PER_RAD
-                i_in = rt.step(th, d["SNS_Force"], p_a, p_b, self.noise[k])
-                fl = rt.flags
-                if fl[0]:
-                    raise Fault("angle_limit", f"lever angle {d['SNS_LeverAngle']:.3f} deg beyond "
-                                               f"{math.degrees(rt.limits[0]):.3f} deg at tick {k}")
-                if fl[1] or fl[2]:
-                    raise Fault("pressure_limit", f"line pressure {p_a / 1e5:.2f}/{p_b / 1e5:.2f} bar outside "
-                                                  f"{rt.limits[2] / 1e5:g}..{rt.limits[1] / 1e5:g} bar at tick {k}")
-                over_i = over_i + 1 if fl[3] else 0
-                if over_i >= self.wd.current_ticks:
-                    raise Fault("current_limit", f"current command beyond {rt.limits[3]:g} A for {over_i} ticks at tick {k}")
-                self._drive(i_in, logger)
+            frame = self._first_sensor(log)
+            pacer.start()
+            for k in range(self.n):
+                if k == self.interrupt_after_ticks:
+                    stop.request("interrupted", "stop requested by the caller")
+                if stop_event is not None and stop_event.is_set():
+                    stop.request("operator_stop", "Stop pressed on the monitor")
+                if stop.reason is not None:
+                    raise Fault(stop.reason, f"{stop.detail} at tick {k}")
+                deadline = pacer.wait(k)
+                late = perf() - deadline
+                if k:
+                    frame = self._receive(k, wait_s, log)
+                t0 = perf()
+                self.peer_s = 0.0
+                watch.sensor(k, NO_FRAME if frame is None else FRESH if self._unpack(frame.data, s) else BAD_CHECKSUM,
+                             s.counter)
+                i_in = self.tick(k, s)
+                watch.flags(k, rt.flags, s)
+                if k % self._heartbeat_ticks == 0:
+                    self._status("running", "none", log)
+                    self._remsa(True, log)
+                self._drive(i_in, log)
                 last_i = i_in
-                work = (time.perf_counter_ns() - t0 - self.peer_ns) / 1e3  # the loop's own work
-                y = rt.y
-                rec[self.row] = (k * self.Ts, k, y[0] * DEG_PER_RAD, y[1] * DEG_PER_RAD, d["SNS_LeverAngle"],
-                                 d["SNS_Force"], p_a / 1e5, p_b / 1e5, y[2], i_in, ctr, work, late)
-                self.row += 1
-                if k % 40 == 0:
-                    self._status("running", "none", logger)
-                k += 1
-                if self.clock == "wall":
-                    next_tick += self.Ts
-                    while True:
-                        dt = next_tick - time.perf_counter()
-                        if dt <= 0:
-                            break
-                        time.sleep(dt - 3e-4 if dt > 4e-4 else 0)  # sleep(0) yields the GIL to the bus threads
+                work = perf() - t0 - self.peer_s
+                watch.timing(k, late, self.t_sent - deadline)
+                self._record(k, s, i_in, work, late, self.t_sent - deadline)
+                if tel is not None and k % TELEMETRY_EVERY == 0:
+                    self._publish(k, "ok", watch)
+            k = self.n
+            if log.error is not None:  # the last frames could not be logged
+                raise Fault("disk_full", log.error)
+            return "completed", "", last_i, k
         except Fault as f:
-            reason, detail, code = f.reason, f.detail, 3
-        except KeyboardInterrupt:
-            reason, detail, code = "interrupted", f"Ctrl-C at tick {k}", 130
+            return f.reason, f.detail, last_i, k
+        except KeyboardInterrupt:  # a loop run outside the main thread cannot catch SIGINT itself
+            return "interrupted", f"KeyboardInterrupt at tick {k}", last_i, k
         except Exception as exc:  # noqa: BLE001 - any error must still end in a safe state
-            reason, detail, code = "error", f"{type(exc).__name__}: {exc}", 4
-        finally:
+            return "error", f"{type(exc).__name__}: {exc} at tick {k}", last_i, k
+
+    def _drain(self, log) -> None:
+        """Log the frames waiting (never waits; errors ignored: the bus may be gone)."""
+        try:
+            m = self.bus.recv(timeout=0)
+            while m is not None:
+                log(m)
+                m = self.bus.recv(timeout=0)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _safe_stop(self, last_i: float, reason: str, log) -> dict:
+        """Ramp the current command to 0 over ramp_s, REmSA off, STATUS safe (completed) or fault with the
+        fault code; STATUS stopping every 10 ms meanwhile. Never raises and never waits for the bus: a
+        send that fails is counted and the next one is still tried."""
+        fault = "none" if reason == "completed" else reason if reason in FAULTS else "error"
+        n_ramp = max(1, int(round(self.wd.ramp_s / self.Ts)))
+        failed = []
+
+        def attempt(send, *args):
             try:
-                safe_detail = self._safe_stop(last_i, reason, logger)
-            finally:
+                send(*args, log)
+            except Exception as exc:  # noqa: BLE001
+                failed.append(f"{type(exc).__name__}: {exc}")
+
+        pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
+        pacer.start()
+        self._drain(log)  # frames before the stop go first in the log
+        attempt(self._status, "stopping", fault)
+        currents = []
+        for j in range(1, n_ramp + 1):
+            pacer.wait(j)
+            self._drain(log)
+            if j % self._heartbeat_ticks == 0:
+                attempt(self._status, "stopping", fault)
+                attempt(self._remsa, True)
+            currents.append(last_i * (1 - j / n_ramp))
+            attempt(self._drive, currents[-1])
+        attempt(self._drive, 0.0)
+        self._drain(log)
+        attempt(self._remsa, False)
+        attempt(self._status, "safe" if reason == "completed" else "fault", fault)
+        self._drain(log)
+        out = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0,
+               "failed_sends": len(failed)}
+        if failed:
+            out["error"] = failed[0]
+        return out
+
+    def run(self) -> RunResult:
+        """Run the scenario; whatever happens, end in the safe state and write every file."""
+        self.stop = stop = StopRequest()
+        t_start = time.perf_counter()
+        with stop_on_signals(stop):
+            with realtime(self.rt_options) as rt_report:  # refused with require: UserError, nothing armed yet
+                rows, frames_per_row = self.n + 1, 2 + 2 / self._heartbeat_ticks
+                tail, total = reserve_sizes(rows, len(COLUMNS), frames_per_row)
+                reserve = Reserve(self.log_path.with_name(f".{self.log_path.name}.reserve"), tail, total,
+                                  lambda: stop.request("disk_full", f"{self.log_path.parent}: the disk is full"))
                 try:
-                    logger.stop()
-                finally:
-                    elapsed = time.perf_counter() - t_start
-                    summary = self._summary(reason, detail, k, elapsed)
-                    summary["safe_stop"] = safe_detail if "safe_detail" in locals() else {"ok": False}
-                    files = self._write_tables(summary)
-        if not summary["safe_stop"].get("ok"):
-            code = code or 5  # the safe stop itself failed: never report success
+                    log = Recorder(self.log_path, reserve)
+                except OSError as exc:
+                    reserve.discard()
+                    raise UserError(f"{self.log_path}: cannot write the CAN log ({exc.strerror})") from None
+                watch = Watch(self.wd, self.lockstep, self.Ts, self.rt.limits)
+                reason, detail, last_i, k = self._ticks(log, watch)
+                safe = self._safe_stop(last_i, reason, log)
+            elapsed = time.perf_counter() - t_start
+            log_error = log.close()
+            reserve.discard()
+            summary = self._summary(reason, detail, k, elapsed, watch)
+            summary.update(safe_stop=safe, realtime=rt_report.as_dict(), later_stop_requests=list(stop.later),
+                           log={"timestamps_raised": log.clamped, "error": log_error})
+            code = EXIT_CODES.get(reason, EXIT_CODES["error"])
+            if not safe["ok"] and code == 0:
+                code = EXIT_CODES["safe_stop_failed"]  # never report success
+            summary["exit_code"] = code
+            if self.telemetry is not None:
+                self._publish(k, reason, watch)
+            df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
+            summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
+        files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
         return RunResult(reason, code, k, summary, files)
 
-    def _safe_stop(self, last_i: float, reason: str, logger) -> dict:
-        """Ramp the current command to 0, REmSA off, status frame. Never raises."""
-        n_ramp = max(1, int(round(self.wd.ramp_s / self.Ts)))
-        sent = []
+    # --- reporting ----------------------------------------------------------------------------
+    def _publish(self, k: int, state: str, watch: Watch) -> None:
+        """One telemetry snapshot (named SI fields, see the class docstring); a failing publish ends the telemetry."""
+        r = self.rec[max(self.row - 1, 0)]
+        f = self._fit
+        new = self.rec[f[4]: self.row]
+        if len(new):
+            ref, meas = new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg]
+            f[0] += float(np.sum((ref - meas) ** 2))
+            f[1] += float(np.sum(ref))
+            f[2] += float(np.sum(ref ** 2))
+            f[3] += len(new)
+            f[4] = self.row
+        spread = f[2] - f[1] ** 2 / f[3] if f[3] else 0.0
+        lim = self.rt.limits
+        snap = {"time_s": k * self.Ts, "tick": k, "theta_ref_deg": float(r[COL.theta_ref_deg]),
+                "theta_meas_deg": float(r[COL.theta_meas_deg]), "i_cmd_A": float(r[COL.i_cmd_A]),
+                "i_in_A": float(r[COL.i_in_A]), "i_limit_A": self.params.bench.i_sat,
+                "p_a_bar": float(r[COL.p_a_bar]), "p_b_bar": float(r[COL.p_b_bar]),
+                "p_min_bar": lim[LIMIT.pressure_min_Pa] / 1e5, "p_max_bar": lim[LIMIT.pressure_max_Pa] / 1e5,
+                "watchdog_state": state,
+                "fit_ratio_pct": 100.0 * (1.0 - math.sqrt(f[0] / spread)) if spread > 0 else float("nan"),
+                "missed_ticks": int(watch.missed)}
         try:
-            self._status("stopping", "none" if reason == "completed" else (reason if reason in FAULTS else "error"), logger)
-            for j in range(1, n_ramp + 1):
-                i = last_i * (1 - j / n_ramp)
-                self._drive(i, logger)
-                sent.append(i)
-                time.sleep(self.Ts if self.clock == "wall" else 0)
-            self._drive(0.0, logger)
-            self._remsa(0.0, False, logger)
-            ok = reason == "completed"
-            self._status("safe" if ok else "fault", "none" if ok else (reason if reason in FAULTS else "error"), logger)
-        except BaseException as exc:  # noqa: BLE001 - even a second Ctrl-C: try zero current, REmSA off
-            for name, vals in (("DRIVE_CMD", {"DRV_Current": 0.0, "DRV_Counter": 0}),
-                               ("REMSA_CMD", {"REM_Damping": 0.0, "REM_Enable": 0, "REM_Counter": 0})):
-                try:
-                    self._send(name, vals, logger)
-                except BaseException:  # noqa: BLE001
-                    pass
-            return {"ok": False, "error": f"{type(exc).__name__}: {exc}", "ramp": sent}
-        return {"ok": True, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0}
+            self.telemetry.publish(snap)
+        except Exception:  # noqa: BLE001 - the monitor is a view; the run goes on without it
+            self.telemetry = None
 
-    def _summary(self, reason: str, detail: str, ticks: int, elapsed: float) -> dict:
+    def _summary(self, reason: str, detail: str, ticks: int, elapsed: float, watch: Watch) -> dict:
         r = self.rec[: self.row]
         out = {"reason": reason, "detail": detail, "ticks": ticks, "duration_s": ticks * self.Ts, "elapsed_s": elapsed,
                "clock": self.clock, "scenario": asdict(self.sc)}
         if self.row > 10:
-            gd_ref = r[:, 3]
+            gd_ref = r[:, COL.theta_d_deg]
             if self.sc.compensation == "inverse" and self.gd_model is not None:  # theta_d is pre-distorted there
                 from ..sim.simulate import gd_filtered_reference
 
-                gd_ref = np.degrees(gd_filtered_reference(self.gd_model, np.radians(r[:, 2])))
-            out.update(fit_ratio_pct=metrics.fit_ratio_pct(r[:, 2], r[:, 4]),
-                       fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, 4]),
-                       rms_current_A=metrics.rms(r[:, 9]), peak_current_A=float(np.max(np.abs(r[:, 9]))))
-            w = r[:, 11]
+                gd_ref = np.degrees(gd_filtered_reference(self.gd_model, np.radians(r[:, COL.theta_ref_deg])))
+            out.update(fit_ratio_pct=metrics.fit_ratio_pct(r[:, COL.theta_ref_deg], r[:, COL.theta_meas_deg]),
+                       fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
+                       rms_current_A=metrics.rms(r[:, COL.i_in_A]),
+                       peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))))
+            w = r[:, COL.work_us]
             out["timing"] = {"work_us_median": float(np.median(w)), "work_us_p99": float(np.percentile(w, 99)),
                              "work_us_max": float(np.max(w)), "rt_factor": ticks * self.Ts / elapsed if elapsed else None}
-            if self.clock == "wall":
-                per_tick = elapsed / max(ticks, 1)
-                late = r[:, 12]
-                out["timing"].update(tick_us_mean=per_tick * 1e6,
-                                     deadline_misses=int(np.sum(w + np.clip(late, 0, None) > self.Ts * 1e6)),
-                                     late_start_us_p99=float(np.percentile(late, 99)),
-                                     latency_us_p99=float(np.percentile(w + np.clip(late, 0, None), 99)))
+            if not self.lockstep:
+                lat = latency_report(r[:, COL.latency_us], self.Ts * 1e6)
+                out["timing"].update(tick_us_mean=elapsed / max(ticks, 1) * 1e6, deadline_misses=lat["misses"],
+                                     late_start_us_p99=float(np.percentile(r[:, COL.late_us], 99)),
+                                     latency_us_p99=lat["p99_us"], latency=lat)
         out["last_ticks"] = [dict(zip(COLUMNS, map(float, row))) for row in r[-10:]]
         return out
-
-    def _write_tables(self, summary: dict) -> dict:
-        df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
-        if self.table_path.suffix == ".parquet":
-            df.to_parquet(self.table_path, index=False)
-        else:
-            df.to_csv(self.table_path, index=False, float_format="%.9g")
-        self.events_path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
-        return {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
 
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None, arm: bool) -> can.BusABC:
@@ -323,7 +493,7 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None, ar
     iface = resolved["interface"]
     try:
         return can.Bus(**resolved)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
+    except Exception as exc:  # noqa: BLE001 - interfaces raise all sorts; each is one line for the user
         raise UserError(f"--interface {iface} --channel {resolved.get('channel')}: cannot open the bus ({exc})") from None
 
 
@@ -343,3 +513,18 @@ def bus_config(interface, channel, bitrate, arm) -> dict:
     if iface != "virtual" and not arm:
         raise UserError(f"--interface {iface}: refusing to command current on a real bus without --arm")
     return resolved
+
+
+def shutdown_quietly(bus: can.BusABC, bound_s: float = 2.0) -> None:
+    """Shut a bus down without letting a lost interface hang or raise (a daemon thread, bounded)."""
+    import threading
+
+    def close():
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+
+    th = threading.Thread(target=close, name="remsa-bus-shutdown", daemon=True)
+    th.start()
+    th.join(bound_s)

@@ -2,57 +2,109 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import tempfile
 from pathlib import Path
 
 from ..codegen.binding import RtStep
 from ..errors import UserError
-from ..codegen.build import default_limits, generate
+from ..codegen.build import generate
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
 from ..sim.simulate import Scenario
-from ..tuning import Tuning
-from .loop import RigLoop, RunResult, Watchdog, bus_config, open_bus
+from ..tuning import Tuning, load_tuning
+from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
+from .rt import RtOptions
+from .safety import Limits, Watchdog
 from .twin_node import TwinFaults, TwinNode
 
 DEFAULT_CHANNEL = "remsa-rig"
 
 
+def load_verified_tuning(path: str | Path) -> Tuning:
+    """A tuning file whose recorded digest matches its contents (a missing or wrong digest: UserError)."""
+    tuning = load_tuning(path)
+    try:
+        recorded = json.loads(Path(path).read_text(encoding="utf-8")).get("digest")
+    except (OSError, ValueError):  # load_tuning has read it already
+        recorded = None
+    if not isinstance(recorded, str) or not recorded:
+        raise UserError(f"{path}: no digest; a tuning that goes on the rig must be written by remsa-tune optimise")
+    if recorded != tuning.digest():
+        raise UserError(f"{path}: digest {recorded} does not match the contents ({tuning.digest()}): the file was "
+                        "changed after it was written; re-run remsa-tune optimise")
+    return tuning
+
+
+def build_problem(folder: Path, tuning: Tuning) -> str | None:
+    """Why ``folder`` is not an intact codegen build of ``tuning`` (None: it is)."""
+    try:
+        man = json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return "not a remsa-tune codegen build (no readable manifest.json)"
+    if man.get("tuning_digest") != tuning.digest() or man.get("compensation") != tuning.compensation:
+        return (f"a build of tuning {man.get('tuning_digest')} ({man.get('compensation')}), not of this tuning "
+                f"{tuning.digest()} ({tuning.compensation})")
+    for name, digest in (man.get("files") or {}).items():
+        try:
+            if hashlib.sha256((folder / name).read_bytes()).hexdigest() != digest:
+                return f"{name} differs from the build's manifest"
+        except OSError:
+            return f"{name} is missing"
+    return None
+
+
 def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: str | Path | None = None,
-                 limits=None) -> RtStep:
-    """The compiled real-time step for this tuning and scenario (codegen into build_dir, or a
-    temporary folder), with theta, coeffs (G_p at the scenario's c_em when scheduled) and limits."""
+                 limits: Limits | None = None, force: bool = False) -> RtStep:
+    """The compiled real-time step for this tuning and scenario, with theta, coeffs (G_p at the
+    scenario's c_em when scheduled) and the checked limits. ``build_dir``: an intact build of this
+    tuning is used as it is; an empty or missing folder gets a new build; anything else is refused
+    unless ``force`` (then it is rebuilt). Without ``build_dir``: a temporary build."""
+    lim = (limits or Limits()).checked(params)
     Ts = params.controller.Ts
     b, om, _ = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
                                       params.road.n0, params.road.n_min, Ts)
     folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))  # removed by run_rig
-    if not (folder / "manifest.json").exists():
-        generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=limits, force=True, road_gain=b, omega0=om)
-    man = json.loads((folder / "manifest.json").read_text())
-    if man.get("compensation") != tuning.compensation:
-        raise UserError(f"{folder}: a build for compensation {man.get('compensation')}, the tuning is "
-                        f"{tuning.compensation}; regenerate it (remsa-tune codegen) or use another --build")
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"--build {folder}: exists and is not a folder")
+    if folder.exists() and any(folder.iterdir()):
+        problem = build_problem(folder, tuning)
+        if problem is not None and not force:
+            raise UserError(f"--build {folder}: {problem}; pass --force to rebuild it, or choose another folder")
+        rebuild = problem is not None
+    else:
+        rebuild = True
+    if rebuild:
+        generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=lim.vector(), force=True, road_gain=b,
+                 omega0=om)
     plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
     coeffs = design_coeffs(model, tuning.compensation)
     rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
-    rt.load(None, None, default_limits(params) if limits is None else limits)
+    rt.load(None, None, lim.vector())
     return rt
 
 
 def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: str | None = "virtual",
-            channel: str | None = None, bitrate: int | None = None, clock: str = "lockstep",
+            channel: str | None = None, bitrate: int | None = None, clock: str | None = None,
             log_path: str | Path = "run.blf", table_path: str | Path | None = None, arm: bool = False,
             twin_truth: Params | None = None, with_twin: bool = True, twin_faults: TwinFaults | None = None,
-            watchdog: Watchdog | None = None, limits=None, build_dir=None, force: bool = False,
-            interrupt_after_ticks: int | None = None, twin_seed: int = 0) -> RunResult:
-    """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False)."""
+            watchdog: Watchdog | None = None, limits: Limits | None = None, build_dir=None, force: bool = False,
+            force_build: bool = False, interrupt_after_ticks: int | None = None, twin_seed: int = 0,
+            rt_options: RtOptions | None = None, telemetry=None, stop_event=None) -> RunResult:
+    """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
+
+    ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry`` and
+    ``stop_event``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
-    rt = prepare_step(tuning, params, scenario, build_dir, limits)
+    clock = clock or ("lockstep" if interface == "virtual" else "wall")
+    (watchdog or Watchdog()).checked(params.controller.Ts)
+    (rt_options or RtOptions()).checked()
+    rt = prepare_step(tuning, params, scenario, build_dir, limits, force=force_build)
     if build_dir is None:  # the library is loaded; its temporary folder can go
         import shutil
 
@@ -71,12 +123,13 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
         loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
                        peer=node.service if node is not None else None,
-                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m))
+                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m), rt_options=rt_options,
+                       telemetry=telemetry, stop_event=stop_event)
         return loop.run()
     finally:
         if node is not None:
-            node.bus.shutdown()
-        bus.shutdown()
+            shutdown_quietly(node.bus)
+        shutdown_quietly(bus)
 
 
 def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int | None = None, clock: str = "lockstep",
@@ -95,5 +148,5 @@ def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int 
         pass
     finally:
         node.stop()
-        bus.shutdown()
+        shutdown_quietly(bus)
     return node.k
