@@ -537,6 +537,15 @@ def _say(*lines: str, err: bool = False) -> None:
 
 
 def cmd_run(args) -> int:
+    from .rig.safety import StopRequest, stop_on_signals
+
+    stop = StopRequest()
+    with stop_on_signals(stop):  # from here on a signal is a stop request, never a traceback or a kill
+        code = _run(args, stop)
+    return code
+
+
+def _run(args, stop) -> int:
     from .reports.output import run_dir, to_json
     from .rig.loop import bus_config
     from .rig.rt import RtOptions
@@ -560,7 +569,8 @@ def cmd_run(args) -> int:
         truth = effective_params(_truth(args.truth))
     res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
                   clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
-                  limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts)
+                  limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
+                  stop_request=stop)
     s = res.summary
     if args.json:
         _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files}))

@@ -130,6 +130,35 @@ class Watch:
                                    f"misses in a row")
 
 
+class _TxFrame:
+    """One frame the loop sends: its preallocated message, packer, rolling counter and its modulo."""
+
+    __slots__ = ("msg", "pack", "counter", "modulo")
+
+    def __init__(self, msg: can.Message, pack, modulo: int):
+        self.msg, self.pack, self.counter, self.modulo = msg, pack, 0, modulo
+
+
+class _RunningFit:
+    """Eq (17) over the ticks recorded so far, from running sums (for the telemetry)."""
+
+    def __init__(self):
+        self.err2 = self.ref = self.ref2 = 0.0
+        self.n = self.rows = 0
+
+    def update(self, rec: np.ndarray, rows: int) -> float:
+        new = rec[self.rows: rows]
+        if len(new):
+            ref, meas = new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg]
+            self.err2 += float(np.sum((ref - meas) ** 2))
+            self.ref += float(np.sum(ref))
+            self.ref2 += float(np.sum(ref ** 2))
+            self.n += len(new)
+            self.rows = rows
+        spread = self.ref2 - self.ref ** 2 / self.n if self.n else 0.0
+        return 100.0 * (1.0 - math.sqrt(self.err2 / spread)) if spread > 0 else float("nan")
+
+
 @dataclass
 class RunResult:
     reason: str
@@ -155,13 +184,17 @@ class RigLoop:
 
     ``stop_event``: None, or a ``threading.Event``-like object; when ``is_set()``, the loop makes
     the same safe stop as Ctrl-C, with reason ``operator_stop`` and exit code 10.
+
+    ``stop_request``: a :class:`~remsa_tune.rig.safety.StopRequest` shared with the caller's own
+    signal handlers (the CLI installs them for the whole command, so a signal while compiling or
+    writing files is not lost); a request made before the loop starts stops it at tick 0.
     """
 
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
                  peer=None, gd_model: Params | None = None, rt_options: RtOptions | None = None,
-                 telemetry=None, stop_event=None):
+                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None):
         from ..reports.output import claim
 
         if clock not in ("lockstep", "wall"):
@@ -185,6 +218,7 @@ class RigLoop:
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
         self.interrupt_after_ticks = interrupt_after_ticks
+        self.stop = stop_request or StopRequest()
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
         self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
         self.precharge_bar = params.twin.precharge_bar if params.twin else 18.0
@@ -199,8 +233,8 @@ class RigLoop:
                               ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable"))):
             msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False,
                               is_rx=False)
-            modulo = database().get_message_by_name(name).get_signal_by_name(signals[0]).dbc.attributes
-            self._tx[name] = [msg, c[name].packer(signals), 0, modulo["CounterModulo"].value]
+            counter = database().get_message_by_name(name).get_signal_by_name(signals[0])
+            self._tx[name] = _TxFrame(msg, c[name].packer(signals), counter.dbc.attributes["CounterModulo"].value)
         self._heartbeat_ticks = cycle_ticks("STATUS", self.Ts)
         # the record: one row per tick, written through a flat memoryview (no allocation per tick)
         self.rec = np.full((self.n + 1, len(COLUMNS)), np.nan)
@@ -209,16 +243,15 @@ class RigLoop:
         self.reading = SensorReading(self.precharge_bar)
         self.peer_s = 0.0
         self.t_sent = 0.0
-        self._fit = [0.0, 0.0, 0.0, 0, 0]  # running fit ratio: sum (ref-meas)^2, sum ref, sum ref^2, n, rows done
+        self._fit = _RunningFit()
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, log, v0: float, v1: float = 0.0) -> None:
         """Send one of our frames (its counter advanced, its checksum computed) and log it."""
-        entry = self._tx[name]
-        msg, pack, counter, modulo = entry
-        counter = (counter + 1) % modulo
-        entry[2] = counter
-        pack(msg.data, counter, v0, v1)
+        tx = self._tx[name]
+        tx.counter = (tx.counter + 1) % tx.modulo
+        msg = tx.msg
+        tx.pack(msg.data, tx.counter, v0, v1)
         msg.timestamp = time.time()
         try:
             self.bus.send(msg)
@@ -303,13 +336,16 @@ class RigLoop:
 
     # --- the loop ----------------------------------------------------------------------------
     def _ticks(self, log, watch: Watch) -> tuple[str, str, float, int]:
-        """Tick until the scenario ends or something stops the run: (reason, detail, last current, ticks)."""
+        """Tick until the scenario ends or something stops the run: (reason, detail, last current, ticks
+        done: each sent its command and is recorded)."""
         k, last_i = 0, 0.0
         s, rt, stop, stop_event, tel = self.reading, self.rt, self.stop, self.stop_event, self.telemetry
         pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
         wait_s = self.wd.lockstep_timeout_s if self.lockstep else 0.0
         perf = time.perf_counter
         try:
+            if stop.reason is not None:  # before the first frame: stop before the test starts
+                raise Fault(stop.reason, f"{stop.detail} before the first tick")
             frame = self._first_sensor(log)
             pacer.start()
             for k in range(self.n):
@@ -335,20 +371,19 @@ class RigLoop:
                 self._drive(i_in, log)
                 last_i = i_in
                 work = perf() - t0 - self.peer_s
-                watch.timing(k, late, self.t_sent - deadline)
                 self._record(k, s, i_in, work, late, self.t_sent - deadline)
+                watch.timing(k, late, self.t_sent - deadline)
                 if tel is not None and k % TELEMETRY_EVERY == 0:
                     self._publish(k, "ok", watch)
-            k = self.n
             if log.error is not None:  # the last frames could not be logged
                 raise Fault("disk_full", log.error)
-            return "completed", "", last_i, k
+            return "completed", "", last_i, self.row
         except Fault as f:
-            return f.reason, f.detail, last_i, k
+            return f.reason, f.detail, last_i, self.row
         except KeyboardInterrupt:  # a loop run outside the main thread cannot catch SIGINT itself
-            return "interrupted", f"KeyboardInterrupt at tick {k}", last_i, k
+            return "interrupted", f"KeyboardInterrupt at tick {k}", last_i, self.row
         except Exception as exc:  # noqa: BLE001 - any error must still end in a safe state
-            return "error", f"{type(exc).__name__}: {exc} at tick {k}", last_i, k
+            return "error", f"{type(exc).__name__}: {exc} at tick {k}", last_i, self.row
 
     def _drain(self, log) -> None:
         """Log the frames waiting (never waits; errors ignored: the bus may be gone)."""
@@ -376,17 +411,14 @@ class RigLoop:
 
         pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
         pacer.start()
-        self._drain(log)  # frames before the stop go first in the log
-        attempt(self._status, "stopping", fault)
-        currents = []
-        for j in range(1, n_ramp + 1):
+        for j in range(n_ramp):
             pacer.wait(j)
-            self._drain(log)
+            self._drain(log)  # what the rig sent meanwhile goes first in the log
             if j % self._heartbeat_ticks == 0:
                 attempt(self._status, "stopping", fault)
                 attempt(self._remsa, True)
-            currents.append(last_i * (1 - j / n_ramp))
-            attempt(self._drive, currents[-1])
+            attempt(self._drive, last_i * (1 - (j + 1) / n_ramp))
+        pacer.wait(n_ramp)
         attempt(self._drive, 0.0)
         self._drain(log)
         attempt(self._remsa, False)
@@ -400,7 +432,7 @@ class RigLoop:
 
     def run(self) -> RunResult:
         """Run the scenario; whatever happens, end in the safe state and write every file."""
-        self.stop = stop = StopRequest()
+        stop = self.stop
         t_start = time.perf_counter()
         with stop_on_signals(stop):
             with realtime(self.rt_options) as rt_report:  # refused with require: UserError, nothing armed yet
@@ -437,16 +469,6 @@ class RigLoop:
     def _publish(self, k: int, state: str, watch: Watch) -> None:
         """One telemetry snapshot (named SI fields, see the class docstring); a failing publish ends the telemetry."""
         r = self.rec[max(self.row - 1, 0)]
-        f = self._fit
-        new = self.rec[f[4]: self.row]
-        if len(new):
-            ref, meas = new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg]
-            f[0] += float(np.sum((ref - meas) ** 2))
-            f[1] += float(np.sum(ref))
-            f[2] += float(np.sum(ref ** 2))
-            f[3] += len(new)
-            f[4] = self.row
-        spread = f[2] - f[1] ** 2 / f[3] if f[3] else 0.0
         lim = self.rt.limits
         snap = {"time_s": k * self.Ts, "tick": k, "theta_ref_deg": float(r[COL.theta_ref_deg]),
                 "theta_meas_deg": float(r[COL.theta_meas_deg]), "i_cmd_A": float(r[COL.i_cmd_A]),
@@ -454,7 +476,7 @@ class RigLoop:
                 "p_a_bar": float(r[COL.p_a_bar]), "p_b_bar": float(r[COL.p_b_bar]),
                 "p_min_bar": lim[LIMIT.pressure_min_Pa] / 1e5, "p_max_bar": lim[LIMIT.pressure_max_Pa] / 1e5,
                 "watchdog_state": state,
-                "fit_ratio_pct": 100.0 * (1.0 - math.sqrt(f[0] / spread)) if spread > 0 else float("nan"),
+                "fit_ratio_pct": self._fit.update(self.rec, self.row),
                 "missed_ticks": int(watch.missed)}
         try:
             self.telemetry.publish(snap)
@@ -522,8 +544,8 @@ def shutdown_quietly(bus: can.BusABC, bound_s: float = 2.0) -> None:
     def close():
         try:
             bus.shutdown()
-        except Exception:  # noqa: BLE001
-            pass
+        except Exception:  # noqa: BLE001 - the interface is gone; python-can would retry from __del__ and print
+            bus._is_shutdown = True  # a traceback at exit: mark it shut down
 
     th = threading.Thread(target=close, name="remsa-bus-shutdown", daemon=True)
     th.start()

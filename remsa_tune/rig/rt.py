@@ -149,14 +149,16 @@ class Pacer:
 # --- latency statistics ----------------------------------------------------------------------
 
 def worst_stretches(latency_us: np.ndarray, budget_us: float, top: int = 5) -> list[dict]:
-    """The longest runs of consecutive ticks over budget: start tick, length, worst latency."""
+    """The worst runs of consecutive ticks over budget (by their summed latency): start tick, length,
+    worst and summed latency."""
     miss = np.asarray(latency_us) > budget_us
     if not miss.any():
         return []
     edges = np.flatnonzero(np.diff(np.concatenate([[0], miss.astype(np.int8), [0]])))
-    runs = [(int(a), int(b - a), float(np.max(latency_us[a:b]))) for a, b in zip(edges[::2], edges[1::2])]
-    runs.sort(key=lambda r: (-r[1], -r[2]))
-    return [{"start_tick": a, "ticks": n, "worst_latency_us": w} for a, n, w in runs[:top]]
+    lat = np.asarray(latency_us, dtype=float)
+    runs = [(int(a), int(b - a), float(np.max(lat[a:b])), float(np.sum(lat[a:b]))) for a, b in zip(edges[::2], edges[1::2])]
+    runs.sort(key=lambda r: -r[3])
+    return [{"start_tick": a, "ticks": n, "worst_latency_us": w, "summed_latency_us": t} for a, n, w, t in runs[:top]]
 
 
 def latency_report(latency_us, budget_us: float) -> dict:

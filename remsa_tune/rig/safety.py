@@ -100,7 +100,7 @@ class Watchdog:
     checksum_failures: int = 3  # consecutive SENSOR frames failing their checksum
     current_ticks: int = 40  # consecutive ticks with the current command beyond the limit
     ramp_s: float = 0.05  # the safe stop's ramp of the current to 0
-    overrun_late_s: float = 0.01  # wall clock: a tick that starts later than this after its deadline
+    overrun_late_s: float = 0.02  # wall clock: a tick that starts later than this after its deadline
     overrun_misses: int = 80  # wall clock: consecutive ticks whose command misses the deadline
 
     def checked(self, Ts: float) -> "Watchdog":

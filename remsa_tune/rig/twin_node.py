@@ -4,13 +4,15 @@ It receives DRIVE_CMD (current), REMSA_CMD (damping) and ESTOP frames and sends 
 (lever angle, load-cell force, line pressures multiplexed A/B, counter, checksum). ``lockstep``
 steps the plant once per drive command (tests, twins slower than real time); ``wall`` steps at
 4 kHz on its own clock with the latest command. Fault injection (for the watchdog's tests):
-stop sending, freeze the counter, or corrupt the checksum after a given time.
+stop sending, freeze the counter, or corrupt the checksum after a given time, or (in-process)
+hold the loop's thread once.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections import namedtuple
 from dataclasses import dataclass
 
 import can
@@ -22,12 +24,20 @@ from ..params import Params
 from ..sim.compiled import NativeFunction
 from .can_io import codecs
 
+#: twin.plant_step's input u and output sensors, by name (twin.plant_step's docstring and sensors())
+PLANT_INPUTS = ("i_cmd_A", "noise_angle", "noise_force", "noise_p_a", "noise_p_b")
+PLANT_SENSORS = ("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_l_rad")
+U = namedtuple("PlantInput", PLANT_INPUTS)(*range(len(PLANT_INPUTS)))
+S = namedtuple("PlantSensor", PLANT_SENSORS)(*range(len(PLANT_SENSORS)))
+
 
 @dataclass
 class TwinFaults:
     drop_after_s: float | None = None
     freeze_counter_after_s: float | None = None
     corrupt_checksum_after_s: float | None = None
+    stall_at_s: float | None = None  # the in-process twin holds the loop's thread once, for stall_s
+    stall_s: float = 0.0
 
 
 class TwinNode:
@@ -57,24 +67,28 @@ class TwinNode:
         self.drive_checksum_errors = 0
 
     # --- the plant ------------------------------------------------------------------------
-    def _step(self, current: float) -> None:
+    def _inputs(self, current: float) -> None:
         nz = self.noise[self.k % 65536]
         u = self.u
-        u[0] = 0.0 if self.estopped else current
-        u[1], u[2], u[3], u[4] = float(nz[0]), float(nz[1]), float(nz[2]), float(nz[3])
+        u[U.i_cmd_A] = current
+        u[U.noise_angle], u[U.noise_force], u[U.noise_p_a], u[U.noise_p_b] = nz.tolist()
+
+    def _step(self, current: float) -> None:
+        self._inputs(0.0 if self.estopped else current)
         self.nf.call()
         for i in range(len(self.x)):
             self.x[i] = self.xn[i]
         self.k += 1
+        f = self.faults
+        if f.stall_at_s is not None and self.k == int(round(f.stall_at_s / self.Ts)):
+            time.sleep(f.stall_s)
 
     def _sensor_frame(self) -> can.Message:
         # sensors of the current state: call the function for its outputs without advancing
-        nz = self.noise[self.k % 65536]
-        u = self.u
-        u[0] = self.current
-        u[1], u[2], u[3], u[4] = float(nz[0]), float(nz[1]), float(nz[2]), float(nz[3])
+        self._inputs(self.current)
         self.nf.call()
-        th, F, pa, pb = self.sens[0], self.sens[1], self.sens[2], self.sens[3]
+        sens = self.sens
+        th, F, pa, pb = sens[S.theta_m_rad], sens[S.force_N], sens[S.p_a_Pa], sens[S.p_b_Pa]
         t = self.k * self.Ts
         f = self.faults
         counter = self.k % 16

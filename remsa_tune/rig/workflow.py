@@ -92,11 +92,11 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
             twin_truth: Params | None = None, with_twin: bool = True, twin_faults: TwinFaults | None = None,
             watchdog: Watchdog | None = None, limits: Limits | None = None, build_dir=None, force: bool = False,
             force_build: bool = False, interrupt_after_ticks: int | None = None, twin_seed: int = 0,
-            rt_options: RtOptions | None = None, telemetry=None, stop_event=None) -> RunResult:
+            rt_options: RtOptions | None = None, telemetry=None, stop_event=None, stop_request=None) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
 
-    ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry`` and
-    ``stop_event``: see :class:`RigLoop`."""
+    ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry``,
+    ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     interface = cfg["interface"]
@@ -124,7 +124,7 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
                        peer=node.service if node is not None else None,
                        gd_model=tuning.model_params(params, scenario.c_em_N_s_m), rt_options=rt_options,
-                       telemetry=telemetry, stop_event=stop_event)
+                       telemetry=telemetry, stop_event=stop_event, stop_request=stop_request)
         return loop.run()
     finally:
         if node is not None:
