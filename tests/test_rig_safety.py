@@ -527,7 +527,7 @@ def test_refused_rt_scheduling_is_one_line_unless_required(tmp_path, tuning_file
         pytest.skip("needs root and setpriv to drop CAP_SYS_NICE")
     base = [setpriv, "--bounding-set=-sys_nice", "--inh-caps=-sys_nice", sys.executable, "-m", "remsa_tune.cli", "run",
             "--tuning", str(tuning_file), "--interface", "virtual", "--duration", "0.25", "--build", str(build),
-            "--clock", "wall", "--rt-priority", "50"]
+            "--clock", "lockstep", "--rt-priority", "50"]
     r = subprocess.run([*base, "--log", str(tmp_path / "a.blf")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stderr.count("\n") == 1 and "SCHED_FIFO 50" in r.stderr and "refused" in r.stderr, r.stderr
