@@ -170,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pressure-max-bar", type=float, default=60.0, help="over-pressure limit (default 60 bar)")
     p.add_argument("--pressure-min-bar", type=float, default=2.0, help="cavitation limit (default 2 bar)")
     g = p.add_argument_group("real time (wall clock)")
+    g.add_argument("--overrun-ms", type=float, default=20.0, metavar="MS", help="stop when a tick starts this late, or "
+                   "this long of commands in a row miss their deadline (default 20 ms, at most 100)")
     g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked "
                    "memory")
     g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
@@ -546,10 +548,12 @@ def cmd_run(args) -> int:
 
 
 def _run(args, stop) -> int:
+    import math
+
     from .reports.output import run_dir, to_json
     from .rig.loop import bus_config
     from .rig.rt import RtOptions
-    from .rig.safety import EXIT_CODES, LIMIT_OPTIONS, Limits
+    from .rig.safety import EXIT_CODES, LIMIT_OPTIONS, Limits, Watchdog
     from .rig.workflow import load_verified_tuning, run_rig
     from .sim.simulate import Scenario
 
@@ -560,6 +564,10 @@ def _run(args, stop) -> int:
                   seed=args.seed).validate()
     limits = Limits(args.angle_limit_deg, args.pressure_max_bar, args.pressure_min_bar).checked(params, LIMIT_OPTIONS)
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=args.require_rt).checked()
+    Ts = params.controller.Ts
+    if not (math.isfinite(args.overrun_ms) and Ts * 1e3 <= args.overrun_ms <= 100):
+        raise UserError(f"--overrun-ms {args.overrun_ms:g}: must be in {Ts * 1e3:g}..100 ms")
+    watchdog = Watchdog(overrun_late_s=args.overrun_ms / 1e3, overrun_misses=max(1, round(args.overrun_ms / 1e3 / Ts)))
     bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = None
@@ -570,7 +578,7 @@ def _run(args, stop) -> int:
     res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
                   clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
                   limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
-                  stop_request=stop)
+                  watchdog=watchdog, stop_request=stop)
     s = res.summary
     if args.json:
         _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files}))

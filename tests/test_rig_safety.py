@@ -377,7 +377,8 @@ def _cli(tuning_file, build, log: Path, *extra: str) -> subprocess.Popen:
 def _signalled_run(tuning_file, build, log: Path, sigs, delay_s: float, clock: str, between_s: float = 0.0):
     """Start `run`, wait until its log exists, wait delay_s, send the signals (between_s apart); returns
     (exit code, stderr)."""
-    proc = _cli(tuning_file, build, log, "--clock", clock, *(RT_ARGS if clock == "wall" else ()))
+    # the overrun bound at its widest: this shared machine stalls even a SCHED_FIFO thread for ~20 ms at times
+    proc = _cli(tuning_file, build, log, "--clock", clock, "--overrun-ms", "100", *(RT_ARGS if clock == "wall" else ()))
     try:
         bound = time.monotonic() + 60
         while not log.exists() and proc.poll() is None and time.monotonic() < bound:
@@ -466,6 +467,7 @@ def test_fifty_interrupted_runs_end_safe(rig_dir, tuning_file, build):
     ("--angle-limit-deg", "nan", "--angle-limit-deg"), ("--pressure-max-bar", "1e9", "--pressure-max-bar"),
     ("--pressure-min-bar", "-1e9", "--pressure-min-bar"), ("--pressure-min-bar", "20", "pre-charge"),
     ("--pressure-max-bar", "inf", "--pressure-max-bar"), ("--rt-priority", "0", "--rt-priority"),
+    ("--overrun-ms", "1e9", "--overrun-ms"),
     ("--cpu", "99", "--cpu")])
 def test_bad_limits_are_refused(tmp_path, tuning_file, build, capsys, option, value, needle):
     """Limits beyond the hard limits of the parameter file and the DBC, non-finite or of the wrong sign: exit 2,
