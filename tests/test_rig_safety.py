@@ -1,3 +1,4 @@
+
 """The rig loop on a bench: every fault and signal ends in the one safe stop (checked on the bus by a
 second listener and in the files), limits and deployments that are refused, frames against the DBC's
 own text, real-time options, and interrupted runs of the real CLI at random times."""
@@ -22,6 +23,20 @@ import cantools
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import assert_one_line_error, run_cli
+from test_rig import (
+    DBC,
+    _assert_logs_complete,
+    _assert_safe_tail,
+    _events,
+    _frames,
+    _free_port,
+    _remote_server,
+    _scenario,
+    _stop,
+    _twin_process,
+    _wait_listening,
+)
 
 from remsa_tune import params as P
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs
@@ -30,12 +45,6 @@ from remsa_tune.rig.rt import RtOptions
 from remsa_tune.rig.safety import EXIT_CODES, Watchdog
 from remsa_tune.rig.twin_node import TwinFaults
 from remsa_tune.rig.workflow import prepare_step, run_rig
-from remsa_tune.tuning import Tuning
-
-from conftest import assert_one_line_error, run_cli
-from test_rig import (DBC, _assert_logs_complete, _assert_safe_tail, _events, _frames, _free_port, _remote_server,
-                      _scenario, _stop, _twin_process, _wait_listening, build, codegen_run, rig_dir, tuning,  # noqa: F401
-                      tuning_file)
 
 # ---------------------------------------------------------------- helpers
 

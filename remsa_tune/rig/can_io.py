@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import cantools
 
 from ..errors import UserError
 from ..resources import data_path
 
-@lru_cache(maxsize=None)
+
+@cache
 def database(path: str | None = None) -> cantools.database.can.Database:
     p = path or str(data_path("remsa_rig.dbc"))
     try:
@@ -124,10 +125,10 @@ class FrameCodec:
             out[s.name] = q * s.scale + s.offset if (s.scale != 1 or s.offset) else q
         return out
 
-    def packer(self, names: tuple) -> "Packer":
+    def packer(self, names: tuple) -> Packer:
         return Packer(self, names)
 
-    def unpacker(self, fields: dict) -> "Unpacker":
+    def unpacker(self, fields: dict) -> Unpacker:
         return Unpacker(self, fields)
 
     def checksum_ok(self, data: bytes) -> bool:
@@ -155,7 +156,7 @@ class Packer:
     def _field(self, j: int, v: float) -> int:
         start, mask, scale, offset, lo, hi = self._sigs[j]
         q = int(round((v - offset) / scale))
-        q = lo if q < lo else hi if q > hi else q
+        q = lo if q < lo else min(q, hi)
         return (q & mask) << start
 
     def __call__(self, data: bytearray, v0: float, v1: float = 0.0, v2: float = 0.0) -> None:
@@ -203,7 +204,7 @@ class Unpacker:
         return True
 
 
-@lru_cache(maxsize=None)
+@cache
 def codecs(path: str | None = None) -> dict:
     db = database(path)
     return {m.name: FrameCodec(m) for m in db.messages}

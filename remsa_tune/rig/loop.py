@@ -133,7 +133,7 @@ class Watch:
 class _TxFrame:
     """One frame the loop sends: its preallocated message, packer, rolling counter and its modulo."""
 
-    __slots__ = ("msg", "pack", "counter", "modulo")
+    __slots__ = ("counter", "modulo", "msg", "pack")
 
     def __init__(self, msg: can.Message, pack, modulo: int):
         self.msg, self.pack, self.counter, self.modulo = msg, pack, 0, modulo
@@ -304,6 +304,8 @@ class RigLoop:
         the start frames are repeated every 0.2 s (a twin may join late)."""
         end = time.perf_counter() + self.wd.lockstep_timeout_s
         while True:
+            if self.stop.reason is not None:
+                raise Fault(self.stop.reason, f"{self.stop.detail} while waiting for the rig's first frame")
             self._status("running", "none", log)
             self._remsa(True, log)
             m = self._receive(0, min(0.2, max(0.0, end - time.perf_counter())), log)

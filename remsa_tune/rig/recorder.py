@@ -39,10 +39,8 @@ class Reserve:
         if free < need_total:
             raise UserError(f"{path.parent}: {free / 1e6:.1f} MB free, the logs of this run need up to "
                             f"{need_total / 1e6:.1f} MB; free some space or log elsewhere (--log)")
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        except FileExistsError:
-            raise UserError(f"{path}: exists (left by a run that was killed?); remove it") from None
+        path.unlink(missing_ok=True)  # a reserve left by a killed run holds nothing
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         try:
             os.posix_fallocate(fd, 0, self.nbytes)
         except OSError as exc:

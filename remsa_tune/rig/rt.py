@@ -39,7 +39,7 @@ class RtOptions:
     spin_s: float = 1e-4  # wall clock: busy-wait this long before each deadline
     require: bool = False  # refused scheduling is an error (before anything is armed), not a warning
 
-    def checked(self) -> "RtOptions":
+    def checked(self) -> RtOptions:
         if self.priority is not None:
             lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
             if isinstance(self.priority, bool) or not isinstance(self.priority, int) or not lo <= self.priority <= hi:

@@ -44,7 +44,7 @@ class StopRequest:
     are kept in ``later`` for the events file and change nothing else.
     """
 
-    __slots__ = ("reason", "detail", "later")
+    __slots__ = ("detail", "later", "reason")
 
     def __init__(self):
         self.reason: str | None = None
@@ -103,7 +103,7 @@ class Watchdog:
     overrun_late_s: float = 0.02  # wall clock: a tick that starts later than this after its deadline
     overrun_misses: int = 80  # wall clock: consecutive ticks whose command misses the deadline
 
-    def checked(self, Ts: float) -> "Watchdog":
+    def checked(self, Ts: float) -> Watchdog:
         """This watchdog if every setting is within its hard bounds, else a UserError naming it."""
         bounds = {"sensor_timeout_ticks": (1, 40, "ticks", "at most 10 ms without a reading", True),
                   "lockstep_timeout_s": (0, 600, "s", "a wait, not a hold", False),
@@ -147,7 +147,7 @@ class Limits:
                 "pressure_min_bar": (0.0, p0, "bar", f"above 0, below the {p0:g} bar pre-charge"),
                 "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat")}
 
-    def checked(self, params: Params, names: dict | None = None) -> "Limits":
+    def checked(self, params: Params, names: dict | None = None) -> Limits:
         """These limits if finite and within the hard bounds, else a UserError naming the field
         (or its ``names`` label, e.g. the CLI option)."""
         names = names or {}

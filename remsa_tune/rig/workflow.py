@@ -8,8 +8,8 @@ import tempfile
 from pathlib import Path
 
 from ..codegen.binding import RtStep
-from ..errors import UserError
 from ..codegen.build import generate
+from ..errors import UserError
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
