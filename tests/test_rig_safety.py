@@ -37,6 +37,7 @@ from test_rig import (
     _twin_process,
     _wait_listening,
 )
+from test_rig import build, codegen_run, rig_dir, tuning, tuning_file  # noqa: F401 - fixtures, found by name
 
 from remsa_tune import params as P
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs
@@ -132,6 +133,7 @@ def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build
     msgs = _blf_complete(log)
     stamps = np.array([m.timestamp for m in msgs])
     assert np.all(np.diff(stamps) >= 0)
+    assert _events(log)["log"]["timestamps_raised"] == 0  # in log order by construction, none had to be raised
     sent = [m for m in msgs if not m.is_rx]
     assert {db.get_message_by_frame_id(m.arbitration_id).name for m in sent} == {"DRIVE_CMD", "STATUS", "REMSA_CMD"}
     counters = {}
@@ -319,11 +321,18 @@ def test_twin_killed_ends_in_a_sensor_timeout(rig_dir, tuning, build):
         twin = _twin_process(channel, rig_dir)
         other = Listener("remote", channel)
         try:
+            drive = codecs()["DRIVE_CMD"]
+            probe = can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}),
+                                is_extended_id=False)
+            bound = time.monotonic() + 60
+            while other.count("SENSOR") == 0 and time.monotonic() < bound and twin.poll() is None:
+                other.bus.send(probe)  # a twin at rest stays at rest
+                time.sleep(0.2)
+            assert other.count("SENSOR") > 0, "the twin process never answered"
             th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=30.0), interface="remote",
                                                   channel=channel, arm=True, with_twin=False, log_path=log,
-                                                  build_dir=build, clock="lockstep",
-                                                  watchdog=Watchdog(lockstep_timeout_s=20)))
-            other.wait_for("SENSOR", 1000, bound_s=90)
+                                                  build_dir=build, clock="lockstep"))
+            other.wait_for("SENSOR", 2000, bound_s=90)
             twin.kill()
             th.join(timeout=90)
             time.sleep(0.5)

@@ -421,6 +421,7 @@ class RigLoop:
                 attempt(self._remsa, True)
             attempt(self._drive, last_i * (1 - (j + 1) / n_ramp))
         pacer.wait(n_ramp)
+        self._drain(log)
         attempt(self._drive, 0.0)
         self._drain(log)
         attempt(self._remsa, False)

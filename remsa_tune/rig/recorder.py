@@ -82,6 +82,14 @@ class ReservedFile(io.FileIO):
                     raise
         return done
 
+    def close(self) -> None:
+        if not self.closed:
+            try:
+                os.fsync(self.fileno())  # on the disk, not only in the page cache
+            except OSError:
+                pass
+        super().close()
+
 
 def retry_on_full_disk(reserve: Reserve, write, *args):
     """Call ``write``; on a full disk free the reserve and call it once more."""
@@ -141,6 +149,8 @@ def write_atomically(path: Path, write) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
