@@ -34,18 +34,28 @@ from remsa_tune.tuning import Tuning
 BUSY = "while True: pass"
 
 
-def wall_run(tuning, params, sc, folder: Path, name: str, rt: RtOptions) -> str:
+def wall_run(tuning, params, sc, folder: Path, name: str, rt: RtOptions) -> dict:
     res = run_rig(tuning, params, sc, clock="wall", log_path=folder / f"{name}.blf", build_dir=folder / "build",
                   force=True, rt_options=rt, watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400))
     s = res.summary
-    t, lat = s["timing"], s["timing"]["latency"]
+    lat = s["timing"]["latency"]
     worst = lat["worst_stretches"][0] if lat["worst_stretches"] else None
-    return (f"{name:<24} {res.reason:<10} {res.ticks:>6} ticks  misses {lat['misses']:>5} ({lat['miss_pct']:6.3f} %)  "
+    line = (f"    {res.reason:<10} {res.ticks:>6} ticks  misses {lat['misses']:>5} ({lat['miss_pct']:6.3f} %)  "
             f"tick-to-command p50 {lat['p50_us']:5.0f} us p99 {lat['p99_us']:6.0f} us max {lat['max_us']:7.0f} us  "
-            f"work median {t['work_us_median']:4.1f} us"
+            f"work median {s['timing']['work_us_median']:4.1f} us"
             + (f"  worst stretch {worst['ticks']} ticks from {worst['start_tick']} (max {worst['worst_latency_us']:.0f} us)"
                if worst else "")
             + ("" if not s["realtime"]["refused"] else f"  RT REFUSED: {s['realtime']['refused']}"))
+    print(line, flush=True)
+    return {"miss_pct": lat["miss_pct"], "p99_us": lat["p99_us"], "completed": res.reason == "completed"}
+
+
+def configuration(tuning, params, sc, folder, name, rt, repeats) -> None:
+    print(f"  {name}:", flush=True)
+    runs = [wall_run(tuning, params, sc, folder, name.replace(" ", "_"), rt) for _ in range(repeats)]
+    print(f"  {name}: median of {repeats}: misses {statistics.median(r['miss_pct'] for r in runs):.3f} %, "
+          f"p99 {statistics.median(r['p99_us'] for r in runs):.0f} us; {sum(r['completed'] for r in runs)} of "
+          f"{repeats} ran all their ticks", flush=True)
 
 
 def main() -> None:
@@ -92,8 +102,8 @@ def main() -> None:
             try:
                 time.sleep(0.5 if load else 0)
                 tag = "idle" if not load else f"{load} busy processes"
-                print(wall_run(tuning, params, sc, tmp, f"{tag}, no RT", plain))
-                print(wall_run(tuning, params, sc, tmp, f"{tag}, SCHED_FIFO {args.rt_priority}", fifo))
+                configuration(tuning, params, sc, tmp, f"{tag}, no RT", plain, args.repeats)
+                configuration(tuning, params, sc, tmp, f"{tag}, SCHED_FIFO {args.rt_priority}", fifo, args.repeats)
             finally:
                 for p in busy:
                     p.kill()
