@@ -1,4 +1,5 @@
-
+# ruff: noqa: F811
+# (the rig's module fixtures are imported from test_rig by name, which is how pytest finds them)
 """The rig loop on a bench: every fault and signal ends in the one safe stop (checked on the bus by a
 second listener and in the files), limits and deployments that are refused, frames against the DBC's
 own text, real-time options, and interrupted runs of the real CLI at random times."""
@@ -24,7 +25,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import assert_one_line_error, run_cli
-from test_rig import (
+from test_rig import (  # noqa: F401 - fixtures, found by name
     DBC,
     _assert_logs_complete,
     _assert_safe_tail,
@@ -36,8 +37,12 @@ from test_rig import (
     _stop,
     _twin_process,
     _wait_listening,
+    build,
+    codegen_run,
+    rig_dir,
+    tuning,
+    tuning_file,
 )
-from test_rig import build, codegen_run, rig_dir, tuning, tuning_file  # noqa: F401 - fixtures, found by name
 
 from remsa_tune import params as P
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs
