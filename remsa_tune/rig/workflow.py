@@ -24,16 +24,23 @@ DEFAULT_CHANNEL = "remsa-rig"
 
 
 def load_verified_tuning(path: str | Path) -> Tuning:
-    """A tuning file whose recorded digest matches its contents (a missing or wrong digest: UserError)."""
+    """A tuning file whose recorded digest matches its contents (a missing or wrong digest: UserError).
+
+    The digest is recomputed from the file's own tables as written (``Tuning.digest`` over them),
+    so a file written by an older version, before a parameter with a default was added, still
+    verifies."""
     tuning = load_tuning(path)
     try:
-        recorded = json.loads(Path(path).read_text(encoding="utf-8")).get("digest")
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):  # load_tuning has read it already
-        recorded = None
+        raw = {}
+    recorded = raw.get("digest")
     if not isinstance(recorded, str) or not recorded:
         raise UserError(f"{path}: no digest; a tuning that goes on the rig must be written by remsa-tune optimise")
-    if recorded != tuning.digest():
-        raise UserError(f"{path}: digest {recorded} does not match the contents ({tuning.digest()}): the file was "
+    as_written = {k: raw.get(k) for k in tuning.as_dict(with_figures=False)}
+    own = hashlib.sha256(json.dumps(as_written, sort_keys=True).encode()).hexdigest()[:16]
+    if recorded not in (own, tuning.digest()):
+        raise UserError(f"{path}: digest {recorded} does not match the contents ({own}): the file was "
                         "changed after it was written; re-run remsa-tune optimise")
     return tuning
 
