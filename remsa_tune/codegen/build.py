@@ -24,7 +24,6 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
-from ..metrics import LEVER_ANGLE_LIMIT_DEG
 from ..models.hil import design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params
@@ -112,8 +111,10 @@ class Build:
 
 
 def default_limits(params: Params) -> np.ndarray:
-    """Watchdog limits: lever angle 8 deg, line pressure 2..60 bar, current command 3 x i_sat."""
-    return np.array([np.radians(LEVER_ANGLE_LIMIT_DEG), 60e5, 2e5, 3 * params.bench.i_sat])
+    """The watchdog's default limits (``rig.safety.Limits``) as the compiled step's ``limits`` input."""
+    from ..rig.safety import Limits
+
+    return np.array(Limits().checked(params).vector())
 
 
 def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None,

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, fields
 
 from ..errors import UserError
+from ..metrics import LEVER_ANGLE_LIMIT_DEG
 from ..params import Params, TwinParams
 from .can_io import database
 
@@ -133,7 +134,7 @@ def _signal_max(name: str) -> float:
 class Limits:
     """The watchdog's limits on the readings and the current command (the compiled step flags them)."""
 
-    angle_max_deg: float = 8.0  # |lever angle|
+    angle_max_deg: float = LEVER_ANGLE_LIMIT_DEG  # |lever angle|
     pressure_max_bar: float = 60.0  # over-pressure, either line
     pressure_min_bar: float = 2.0  # cavitation, either line
     current_fault_A: float | None = None  # |current command| for current_ticks; None: 3 x i_sat
