@@ -462,17 +462,15 @@ def _truncate(f: Path) -> None:
 #: rig/workflow.prepare_step parses manifest.json itself (json.loads, man.get) before RtStep.from_build
 #: checks it; it should call codegen.binding.check_build(folder). Until then a malformed manifest is a
 #: traceback (strict: this fails loudly once fixed, so the mark can go).
-RIG_READS_MANIFEST = pytest.mark.xfail(strict=True, reason="rig/workflow.prepare_step reads manifest.json unchecked")
 
 
 @pytest.mark.parametrize("damage, needles", [
     (lambda b: _truncate(b / "libremsa_rt.so"), ["corrupt codegen build", "libremsa_rt.so"]),
     (lambda b: (b / "remsa_rt_data.c").write_text("/* edited */\n"), ["corrupt codegen build", "remsa_rt_data.c"]),
     (lambda b: (b / "libremsa_rt.so").unlink(), ["partial codegen build", "libremsa_rt.so is missing"]),
-    *[pytest.param(damage, needles, marks=RIG_READS_MANIFEST) for damage, needles in (
-        (lambda b: (b / "manifest.json").write_text("{", encoding="utf-8"), ["not a remsa-tune codegen build"]),
-        (lambda b: (b / "manifest.json").write_text("[]", encoding="utf-8"), ["not a remsa-tune codegen manifest"]),
-        (lambda b: (b / "manifest.json").write_text('{"function": "x"}', encoding="utf-8"), ["needs function"]))],
+    (lambda b: (b / "manifest.json").write_text("{", encoding="utf-8"), ["not a remsa-tune codegen build"]),
+    (lambda b: (b / "manifest.json").write_text("[]", encoding="utf-8"), ["not a remsa-tune codegen manifest"]),
+    (lambda b: (b / "manifest.json").write_text('{"function": "x"}', encoding="utf-8"), ["needs function"]),
 ], ids=["truncated-library", "edited-source", "missing-library", "manifest-not-json", "manifest-list",
         "manifest-incomplete"])
 def test_run_refuses_a_partial_or_corrupt_build(capsys, tmp_path, good_build, damage, needles):

@@ -20,27 +20,35 @@ from .build import LIMITS
 MANIFEST_KEYS = ("function", "nx_rt", "n_coeffs", "parameters", "files")
 
 
-def check_build(folder: str | Path) -> dict:
-    """The manifest of a complete, unmodified codegen build; else one UserError naming the folder and
-    what is wrong (no manifest: an interrupted or foreign folder; a file missing or not matching its
-    recorded SHA-256: a partial or corrupt build)."""
+def build_defect(folder: str | Path) -> tuple[dict | None, str | None]:
+    """(manifest, None) for a complete, unmodified codegen build; else (None, what is wrong): no
+    manifest (an interrupted or foreign folder), or a file missing or not matching its recorded
+    SHA-256 (a partial or corrupt build)."""
     import hashlib
 
     folder = Path(folder)
     try:
         man = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UserError(f"{folder}: not a remsa-tune codegen build (manifest.json: {exc})") from None
+        return None, f"not a remsa-tune codegen build (manifest.json: {exc})"
     if not isinstance(man, dict) or any(k not in man for k in MANIFEST_KEYS) or not isinstance(man["files"], dict):
-        raise UserError(f"{folder}: manifest.json is not a remsa-tune codegen manifest (needs {', '.join(MANIFEST_KEYS)})")
+        return None, f"manifest.json is not a remsa-tune codegen manifest (needs {', '.join(MANIFEST_KEYS)})"
     for name, digest in man["files"].items():
         try:
             actual = hashlib.sha256((folder / name).read_bytes()).hexdigest()
         except OSError:
-            raise UserError(f"{folder}: partial codegen build: {name} is missing; regenerate it with codegen") from None
+            return None, f"partial codegen build: {name} is missing"
         if actual != digest:
-            raise UserError(f"{folder}: corrupt codegen build: {name} does not match its manifest; regenerate it "
-                            "with codegen")
+            return None, f"corrupt codegen build: {name} does not match its manifest"
+    return man, None
+
+
+def check_build(folder: str | Path) -> dict:
+    """The manifest of a complete, unmodified codegen build; else one UserError naming the folder
+    and what is wrong (see :func:`build_defect`)."""
+    man, problem = build_defect(folder)
+    if problem:
+        raise UserError(f"{folder}: {problem}; regenerate it with codegen")
     return man
 
 

@@ -7,7 +7,7 @@ import json
 import tempfile
 from pathlib import Path
 
-from ..codegen.binding import RtStep
+from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
 from ..errors import UserError
 from ..models import road
@@ -47,19 +47,12 @@ def load_verified_tuning(path: str | Path) -> Tuning:
 
 def build_problem(folder: Path, tuning: Tuning) -> str | None:
     """Why ``folder`` is not an intact codegen build of ``tuning`` (None: it is)."""
-    try:
-        man = json.loads((folder / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return "not a remsa-tune codegen build (no readable manifest.json)"
+    man, problem = build_defect(folder)
+    if problem:
+        return problem
     if man.get("tuning_digest") != tuning.digest() or man.get("compensation") != tuning.compensation:
         return (f"a build of tuning {man.get('tuning_digest')} ({man.get('compensation')}), not of this tuning "
                 f"{tuning.digest()} ({tuning.compensation})")
-    for name, digest in (man.get("files") or {}).items():
-        try:
-            if hashlib.sha256((folder / name).read_bytes()).hexdigest() != digest:
-                return f"{name} differs from the build's manifest"
-        except OSError:
-            return f"{name} is missing"
     return None
 
 
