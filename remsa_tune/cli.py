@@ -170,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pressure-min-bar", type=float, default=2.0)
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--monitor", nargs="?", type=int, const=5006, metavar="PORT", help="serve the live monitor page "
+                   "on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does")
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
     g.add_argument("--road-class", default="B", metavar="A-H")
@@ -187,6 +189,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
+
+    p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
+    p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
+    p.add_argument("--port", type=int, default=5006, help="serve on http://127.0.0.1:PORT/ (default 5006; 0: free)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
+    p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until "
+                   "Stop or Ctrl-C)")
+    _param_args(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     _param_args(p)
@@ -470,10 +480,9 @@ def cmd_capability(args) -> int:
 
 def cmd_codegen(args) -> int:
     from .codegen.build import generate
+    from .models.road import road_coefficients
     from .reports.output import to_json
     from .tuning import load_tuning
-
-    from .models.road import road_coefficients
 
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}
@@ -536,9 +545,20 @@ def cmd_run(args) -> int:
         truth = effective_params(_truth(args.truth))
     limits = [math.radians(args.angle_limit_deg), args.pressure_max_bar * 1e5, args.pressure_min_bar * 1e5,
               3 * params.bench.i_sat]
-    res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
-                  clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
-                  limits=limits, build_dir=args.build, force=args.force)
+    mon = None
+    if args.monitor is not None:  # the live monitor, in its own process
+        from .monitor.process import Monitor
+
+        mon = Monitor(args.monitor, title=log).start()
+        print(f"live monitor: {mon.url}", file=sys.stderr, flush=True)
+    try:
+        res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+                      clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
+                      limits=limits, build_dir=args.build, force=args.force,
+                      telemetry=mon.link if mon else None, stop_event=mon.link.stop_event if mon else None)
+    finally:
+        if mon is not None:
+            mon.close()
     s = res.summary
     if args.json:
         print(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code}))
@@ -570,6 +590,14 @@ def cmd_twin(args) -> int:
     return 0
 
 
+def cmd_monitor(args) -> int:
+    from .monitor.replay import replay
+
+    n = replay(args.log, _params(args), port=args.port, speed=args.speed, exit_at_end=args.exit_at_end)
+    print(f"replayed {n} snapshots of {args.log}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -580,7 +608,8 @@ def cmd_demo(args) -> int:
 COMMANDS = {"demo": cmd_demo, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
             "optimize": cmd_optimise, "capability": cmd_capability,
-            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin}
+            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin,
+            "monitor": cmd_monitor}
 
 
 def main(argv: list[str] | None = None) -> int:

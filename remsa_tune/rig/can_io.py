@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import cantools
 
@@ -19,10 +19,11 @@ from ..resources import data_path
 
 STATES = {"idle": 0, "armed": 1, "running": 2, "stopping": 3, "safe": 4, "fault": 5}
 FAULTS = {"none": 0, "sensor_timeout": 1, "stale_counter": 2, "checksum": 3, "angle_limit": 4,
-          "pressure_limit": 5, "current_limit": 6, "estop": 7, "interrupted": 8, "error": 9}
+          "pressure_limit": 5, "current_limit": 6, "estop": 7, "interrupted": 8, "error": 9,
+          "operator_stop": 10}
 
 
-@lru_cache(maxsize=None)
+@cache
 def database(path: str | None = None) -> cantools.database.can.Database:
     p = path or str(data_path("remsa_rig.dbc"))
     try:
@@ -115,7 +116,7 @@ class FrameCodec:
         return (raw >> ck.start) & ck.mask == frame_checksum(raw, self.length, self.frame_id, ck.start, ck.length)
 
 
-@lru_cache(maxsize=None)
+@cache
 def codecs(path: str | None = None) -> dict:
     db = database(path)
     return {m.name: FrameCodec(m) for m in db.messages}

@@ -61,11 +61,15 @@ class Fault(Exception):
         self.reason, self.detail = reason, detail
 
 
+class OperatorStop(Exception):
+    """The monitor's Stop button (``stop_event``): the same safe stop as Ctrl-C."""
+
+
 class RigLoop:
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
-                 peer=None, gd_model: Params | None = None):
+                 peer=None, gd_model: Params | None = None, telemetry=None, stop_event=None):
         from ..reports.output import claim
 
         self.bus, self.rt, self.params, self.sc = bus, rt, params, scenario
@@ -94,6 +98,11 @@ class RigLoop:
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
         self.peer_ns = 0  # time spent in the peer: the plant's, not the loop's work
         self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
+        # --- live monitor hook (issue 10.4): telemetry.publish() every 100th tick; stop_event.is_set() stops
+        from ..monitor.feed import TelemetryFeed
+
+        self.stop_event = stop_event
+        self.telemetry = TelemetryFeed(self, telemetry, COLUMNS) if telemetry is not None else None
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, values: dict, logger) -> None:
@@ -227,6 +236,11 @@ class RigLoop:
                 self.row += 1
                 if k % 40 == 0:
                     self._status("running", "none", logger)
+                if k % 100 == 0:  # live monitor hook (issue 10.4), between ticks
+                    if self.telemetry is not None:
+                        self.telemetry.tick(k, over_i, bad_ck, stale)
+                    if self.stop_event is not None and self.stop_event.is_set():
+                        raise OperatorStop(f"Stop pressed on the monitor at tick {k}")
                 k += 1
                 if self.clock == "wall":
                     next_tick += self.Ts
@@ -239,11 +253,15 @@ class RigLoop:
             reason, detail, code = f.reason, f.detail, 3
         except KeyboardInterrupt:
             reason, detail, code = "interrupted", f"Ctrl-C at tick {k}", 130
+        except OperatorStop as stop:  # live monitor hook (issue 10.4): as Ctrl-C
+            reason, detail, code = "operator_stop", str(stop), 130
         except Exception as exc:  # noqa: BLE001 - any error must still end in a safe state
             reason, detail, code = "error", f"{type(exc).__name__}: {exc}", 4
         finally:
             try:
                 safe_detail = self._safe_stop(last_i, reason, logger)
+                if self.telemetry is not None:  # live monitor hook (issue 10.4): the outcome
+                    self.telemetry.final(reason, safe_detail)
             finally:
                 try:
                     logger.stop()

@@ -7,8 +7,8 @@ import tempfile
 from pathlib import Path
 
 from ..codegen.binding import RtStep
-from ..errors import UserError
 from ..codegen.build import default_limits, generate
+from ..errors import UserError
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
@@ -46,8 +46,10 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
             log_path: str | Path = "run.blf", table_path: str | Path | None = None, arm: bool = False,
             twin_truth: Params | None = None, with_twin: bool = True, twin_faults: TwinFaults | None = None,
             watchdog: Watchdog | None = None, limits=None, build_dir=None, force: bool = False,
-            interrupt_after_ticks: int | None = None, twin_seed: int = 0) -> RunResult:
-    """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False)."""
+            interrupt_after_ticks: int | None = None, twin_seed: int = 0, telemetry=None,
+            stop_event=None) -> RunResult:
+    """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
+    ``telemetry``/``stop_event``: the live monitor's link (remsa_tune.monitor), passed to RigLoop."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     interface = cfg["interface"]
@@ -71,7 +73,8 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
         loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
                        peer=node.service if node is not None else None,
-                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m))
+                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m), telemetry=telemetry,
+                       stop_event=stop_event)
         return loop.run()
     finally:
         if node is not None:

@@ -1,0 +1,85 @@
+"""Benchmark of the live monitor: the rig loop's per-tick work without the monitor, with the
+monitor process serving but no browser, and with a headless Chromium showing the page.
+
+The configurations alternate in one process (A, B, C, A, B, C, ...), each a wall-clock run on the
+virtual bus against the in-process twin; the figures are medians over the repeats. Prints
+figures; asserts nothing (this machine is shared: rerun and quote medians).
+
+    python experiments/bench_monitor.py [--duration 10] [--repeats 3] [--clock wall]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from remsa_tune import params as P
+from remsa_tune.monitor.browser import chromium, open_page, page_rate_hz
+from remsa_tune.monitor.process import Monitor
+from remsa_tune.rig.workflow import run_rig
+from remsa_tune.sim.simulate import Scenario
+from remsa_tune.tuning import Tuning
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--clock", default="wall", choices=("wall", "lockstep"))
+    args = ap.parse_args()
+    params = P.nominal()
+    tuning = Tuning.from_params(params, "mf", scheduled=True)
+    sc = Scenario(road_convention="paper", duration_s=args.duration)
+    names = ("no monitor", "monitor, no browser", "monitor + Chromium")
+    res = {n: [] for n in names}
+    rates = []
+    with tempfile.TemporaryDirectory() as tmp:
+        build = Path(tmp) / "build"
+        for rep in range(args.repeats):
+            for j, name in enumerate(names):
+                mon, drv = None, None
+                try:
+                    if j:
+                        mon = Monitor(0, title="bench").start()
+                    if j == 2:
+                        drv = chromium()
+                        open_page(drv, mon.url)
+                        time.sleep(1.0)
+                    if drv is not None:  # the page's own update rate, during the run, from a thread
+                        import threading
+
+                        box = {}
+                        th = threading.Thread(target=lambda: box.update(hz=page_rate_hz(drv)), daemon=True)
+                        th.start()
+                    r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
+                                build_dir=build, force=True,
+                                telemetry=mon.link if mon else None, stop_event=mon.link.stop_event if mon else None)
+                    if drv is not None:
+                        th.join()
+                        rates.append(box.get("hz", float("nan")))
+                finally:
+                    if drv is not None:
+                        drv.quit()
+                    if mon is not None:
+                        mon.close(0.2)
+                t = r.summary["timing"]
+                res[name].append((t["work_us_median"], t["work_us_p99"], t.get("deadline_misses", 0), r.ticks))
+                print(f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
+                      f"misses {t.get('deadline_misses', 0)} of {r.ticks}", flush=True)
+    print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats):")
+    base = statistics.median(v[0] for v in res[names[0]])
+    for name in names:
+        med = statistics.median(v[0] for v in res[name])
+        p99 = statistics.median(v[1] for v in res[name])
+        miss = statistics.median(100 * v[2] / v[3] for v in res[name])
+        print(f"  {name:<22} tick work median {med:6.2f} us (rise {med - base:+5.2f} us; target <= +5), "
+              f"p99 {p99:6.1f} us, deadline misses {miss:5.2f} %")
+    if rates:
+        print(f"  page update rate seen in Chromium: median {statistics.median(rates):.1f} Hz (target >= 10)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""`remsa-tune monitor run.blf`: a finished run's CAN log, decoded through the DBC, played in
+the live monitor's page.
+
+The bus carries what the rig saw (lever angle, line pressures, the applied current, the STATUS
+state and fault); the reference θ_ref, the PID command and the loop's timing are not on the bus
+and come from the run's signal table beside the log (``run.csv`` / ``run.parquet``) when it is
+there. The watchdog limits are those of the parameter file (``codegen.build.default_limits``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pandas as pd
+
+from ..codegen.build import default_limits
+from ..errors import UserError
+from ..params import Params
+from ..rig.can_io import FAULTS, STATES, codecs
+from .feed import EVERY_TICKS, RunningFit
+from .process import Monitor
+
+_STATE_NAMES = {v: k for k, v in STATES.items()}
+_FAULT_NAMES = {v: k for k, v in FAULTS.items()}
+
+
+def _table(log: Path) -> pd.DataFrame | None:
+    for p in (log.with_suffix(".csv"), log.with_name(log.stem + ".signals.csv"), log.with_suffix(".parquet")):
+        if p.exists() and p != log:
+            return pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+    return None
+
+
+def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
+    """The snapshots the live loop would have published (every 100th tick, plus the outcome)."""
+    log = Path(log_path)
+    if not log.is_file():
+        raise UserError(f"{log}: no such CAN log")
+    Ts = params.controller.Ts
+    lim = default_limits(params)
+    table = _table(log)
+    ev_path = log.with_suffix(".events.json")
+    wall = ev_path.exists() and json.loads(ev_path.read_text()).get("clock") == "wall"
+    c = codecs()
+    ids = {c[n].frame_id: n for n in ("SENSOR", "DRIVE_CMD", "STATUS")}
+    sens, drive, status = c["SENSOR"], c["DRIVE_CMD"], c["STATUS"]
+    ref = table["theta_ref_deg"].to_numpy() if table is not None else None
+    fit, missed, done = RunningFit(), 0, 0
+    base = {"i_limit_A": float(lim[3]), "p_min_bar": lim[2] / 1e5, "p_max_bar": lim[1] / 1e5}
+    out: list[dict] = []
+    k, theta, p_a, p_b, i_in, pending = -1, math.nan, math.nan, math.nan, 0.0, False
+    st_state, st_fault = "idle", "none"
+    try:
+        reader = can.BLFReader(str(log))
+        for m in reader:
+            name = ids.get(m.arbitration_id)
+            if name == "SENSOR":
+                if not sens.checksum_ok(m.data):
+                    continue
+                d = sens.decode(m.data)
+                k += 1
+                theta = d["SNS_LeverAngle"]
+                if d["SNS_PressureSel"]:
+                    p_b = d["SNS_PressureB"]
+                else:
+                    p_a = d["SNS_PressureA"]
+                pending = k % EVERY_TICKS == 0
+            elif name == "DRIVE_CMD":
+                i_in = drive.decode(m.data)["DRV_Current"]
+                if pending and st_state == "running":
+                    pending = False
+                    row = table.iloc[k] if table is not None and k < len(table) else None
+                    if ref is not None:
+                        n = min(k + 1, len(table))
+                        fit.update(ref[done:n], table["theta_meas_deg"].to_numpy()[done:n])
+                        if wall:
+                            w = table["work_us"].to_numpy()[done:n] + np.clip(table["late_us"].to_numpy()[done:n], 0, None)
+                            missed += int(np.count_nonzero(w > Ts * 1e6))
+                        done = n
+                    out.append({**base, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a,
+                                "p_b_bar": p_b, "i_in_A": i_in,
+                                "theta_ref_deg": float(row["theta_ref_deg"]) if row is not None else math.nan,
+                                "i_cmd_A": float(row["i_cmd_A"]) if row is not None else math.nan,
+                                "watchdog_state": "running (replay)", "fit_ratio_pct": fit.pct,
+                                "missed_ticks": missed})
+            elif name == "STATUS":
+                d = status.decode(m.data)
+                st_state = _STATE_NAMES.get(d["ST_State"], str(d["ST_State"]))
+                st_fault = _FAULT_NAMES.get(d["ST_Fault"], str(d["ST_Fault"]))
+        reader.stop()
+    except Exception as exc:  # noqa: BLE001 - a damaged log: one line
+        raise UserError(f"{log}: cannot read the CAN log ({type(exc).__name__}: {exc})") from None
+    if k < 0:
+        raise UserError(f"{log}: no SENSOR frame in the log (is it a remsa-tune run log?)")
+    final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
+    last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan,
+                                "missed_ticks": 0}
+    out.append({**last, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a, "p_b_bar": p_b,
+                "i_in_A": i_in, "watchdog_state": final + " (replay)"})
+    return out
+
+
+def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float = 1.0,
+           exit_at_end: bool = False) -> int:
+    """Serve the monitor page and play the log into it at ``speed`` x real time; returns the
+    number of snapshots played. Ends on Stop, Ctrl-C or (exit_at_end) the end of the log."""
+    if not (speed > 0 and math.isfinite(speed)):
+        raise UserError(f"--speed {speed}: must be > 0")
+    snaps = blf_snapshots(log_path, params)
+    mon = Monitor(port, title=f"{log_path} (replay)", live=False).start()
+    import sys
+
+    print(f"monitor replay: {mon.url}", file=sys.stderr, flush=True)
+    played = 0
+    try:
+        t0, s0 = time.monotonic(), snaps[0]["time_s"]
+        for snap in snaps:
+            if mon.link.stop_event.is_set():
+                break
+            wait = t0 + (snap["time_s"] - s0) / speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            while mon.link.pending >= mon.link.capacity and not mon.link.stop_event.is_set():
+                time.sleep(0.01)  # a replay may wait for the page; the live loop never does
+            mon.link.publish(snap)
+            played += 1
+        while not exit_at_end and not mon.link.stop_event.is_set():
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        mon.close()
+    return played
