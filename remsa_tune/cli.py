@@ -480,9 +480,10 @@ def cmd_capability(args) -> int:
 
 def cmd_codegen(args) -> int:
     from .codegen.build import generate
-    from .models.road import road_coefficients
     from .reports.output import to_json
     from .tuning import load_tuning
+
+    from .models.road import road_coefficients
 
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}

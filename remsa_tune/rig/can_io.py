@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cache
+from functools import lru_cache
 
 import cantools
 
@@ -23,7 +23,7 @@ FAULTS = {"none": 0, "sensor_timeout": 1, "stale_counter": 2, "checksum": 3, "an
           "operator_stop": 10}
 
 
-@cache
+@lru_cache(maxsize=None)
 def database(path: str | None = None) -> cantools.database.can.Database:
     p = path or str(data_path("remsa_rig.dbc"))
     try:
@@ -116,7 +116,7 @@ class FrameCodec:
         return (raw >> ck.start) & ck.mask == frame_checksum(raw, self.length, self.frame_id, ck.start, ck.length)
 
 
-@cache
+@lru_cache(maxsize=None)
 def codecs(path: str | None = None) -> dict:
     db = database(path)
     return {m.name: FrameCodec(m) for m in db.messages}

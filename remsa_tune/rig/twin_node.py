@@ -164,7 +164,7 @@ class TwinNode:
                 self._send_sensor()
             msg = self.bus.recv(timeout=0)
 
-    def start(self) -> TwinNode:
+    def start(self) -> "TwinNode":
         self.thread = threading.Thread(target=self.run, name="remsa-twin", daemon=True)
         self.thread.start()
         return self

@@ -7,8 +7,8 @@ import tempfile
 from pathlib import Path
 
 from ..codegen.binding import RtStep
-from ..codegen.build import default_limits, generate
 from ..errors import UserError
+from ..codegen.build import default_limits, generate
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
