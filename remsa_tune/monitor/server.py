@@ -116,8 +116,8 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
                         f"running g = <b>{_fmt(last['fit_ratio_pct'], '.2f')} %</b> &nbsp; "
                         f"missed ticks <b>{int(last['missed_ticks']) if not math.isnan(last['missed_ticks']) else 0}</b>"
                         f" &nbsp; monitor drops {history.link.dropped}")
-        if not st.startswith("running"):
-            stop.disabled = True
+        if live and not st.startswith("running"):
+            stop.disabled = True  # the run is over
 
     doc.add_periodic_callback(update, PAGE_PERIOD_MS)
     doc.title = f"remsa-tune monitor — {title}"

@@ -189,6 +189,8 @@ class RigLoop:
             while k < self.n:
                 if self.interrupt_after_ticks is not None and k >= self.interrupt_after_ticks:
                     raise KeyboardInterrupt
+                if self.stop_event is not None and k % 100 == 0 and self.stop_event.is_set():  # monitor hook
+                    raise OperatorStop(f"Stop pressed on the monitor at tick {k}")
                 msg = self._next_sensor_frame(k, timeout, logger)
                 if msg is None:
                     raise Fault("sensor_timeout", f"no sensor frame for {timeout * 1e3:.0f} ms at tick {k}")
@@ -236,11 +238,8 @@ class RigLoop:
                 self.row += 1
                 if k % 40 == 0:
                     self._status("running", "none", logger)
-                if k % 100 == 0:  # live monitor hook (issue 10.4), between ticks
-                    if self.telemetry is not None:
-                        self.telemetry.tick(k, over_i, bad_ck, stale)
-                    if self.stop_event is not None and self.stop_event.is_set():
-                        raise OperatorStop(f"Stop pressed on the monitor at tick {k}")
+                if self.telemetry is not None and k % 100 == 0:  # live monitor hook (issue 10.4)
+                    self.telemetry.tick(k, over_i, bad_ck, stale)
                 k += 1
                 if self.clock == "wall":
                     next_tick += self.Ts
