@@ -14,6 +14,7 @@ import os
 import signal
 
 WINDOW_S = 5.0
+WIDTH_PX = 1200  # fixed sizes: a text update does not re-lay out the page
 PAGE_PERIOD_MS = 100  # each tab updates at 10 Hz
 DRAIN_PERIOD_MS = 25  # the loop publishes at 40 Hz
 HISTORY = 240  # rows kept and plotted: 6 s at 40 Hz (the page shows the last 5 s)
@@ -54,7 +55,7 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
     xr = DataRange1d(follow="end", follow_interval=WINDOW_S, range_padding=0)
 
     def fig(title_text: str, y_label: str):
-        f = figure(title=title_text, height=230, sizing_mode="stretch_width", x_range=xr, x_axis_label="time [s]",
+        f = figure(title=title_text, height=230, width=WIDTH_PX, x_range=xr, x_axis_label="time [s]",
                    y_axis_label=y_label, tools="xpan,xwheel_zoom,reset,save", toolbar_location="right")
         f.title.text_font_size = "13pt"
         return f
@@ -80,10 +81,10 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
         f.legend.orientation = "horizontal"
         f.legend.background_fill_alpha = 0.6
 
-    head = Div(text=f"<h2 style='margin:4px 0'>remsa-tune live monitor — {title}</h2>", sizing_mode="stretch_width")
-    state = Div(text="waiting for the rig loop…", name="watchdog_state",
+    head = Div(text=f"<h2 style='margin:4px 0'>remsa-tune live monitor — {title}</h2>", width=WIDTH_PX, height=40)
+    state = Div(text="waiting for the rig loop…", name="watchdog_state", width=WIDTH_PX - 280, height=44,
                 styles={"font-size": "16pt", "padding": "6px 12px", "border-radius": "6px", "background": "#ddd"})
-    figures = Div(text="", name="figures", styles={"font-size": "14pt", "padding": "6px 12px"})
+    figures = Div(text="", name="figures", width=WIDTH_PX, height=36, styles={"font-size": "14pt", "padding": "6px 12px"})
     stop = Button(label="STOP (safe stop, as Ctrl-C)" if live else "STOP (end the replay)", button_type="danger",
                   name="stop", width=260, height=48)
     seen = {"seq": 0}
@@ -107,11 +108,18 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
                     "p_b_bar": [r["p_b_bar"] for r in rows], "p_min_bar": [r["p_min_bar"] for r in rows],
                     "p_max_bar": [r["p_max_bar"] for r in rows]}, rollover=HISTORY)
         last = rows[-1]
+        lim = (last["i_limit_A"], last["p_min_bar"], last["p_max_bar"])
+        if lim != seen.get("lim"):  # the limits in the titles (once: they do not change during a run)
+            seen["lim"] = lim
+            f2.title.text = f"Input-motor current; watchdog limit ±{lim[0]:g} A"
+            f3.title.text = f"Line pressures; cavitation limit {lim[1]:g} bar, over-pressure limit {lim[2]:g} bar"
         st = last["watchdog_state"]
         colour = ("#c8f0c8" if st.startswith("safe") or st == "running" else "#ffe08a" if st.startswith("running")
                   else "#bcd7f5" if "safe stop done" in st else "#f5b5b5")
-        state.text = f"watchdog: <b>{st}</b>"
-        state.styles = {**state.styles, "background": colour}
+        text = f"watchdog: <b>{st}</b>"
+        if text != state.text:  # restyle only on a change: each change costs the browser a re-layout
+            state.text = text
+            state.styles = {**state.styles, "background": colour}
         figures.text = (f"t = <b>{_fmt(last['time_s'], '.2f')} s</b> &nbsp; tick <b>{int(last['tick'])}</b> &nbsp; "
                         f"running g = <b>{_fmt(last['fit_ratio_pct'], '.2f')} %</b> &nbsp; "
                         f"missed ticks <b>{int(last['missed_ticks']) if not math.isnan(last['missed_ticks']) else 0}</b>"
@@ -121,7 +129,7 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
 
     doc.add_periodic_callback(update, PAGE_PERIOD_MS)
     doc.title = f"remsa-tune monitor — {title}"
-    doc.add_root(column(head, row(state, stop), figures, f1, f2, f3, sizing_mode="stretch_width"))
+    doc.add_root(column(head, row(state, stop), figures, f1, f2, f3))
 
 
 def serve(link, port: int, title: str, live: bool, conn) -> None:
