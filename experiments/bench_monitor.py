@@ -16,12 +16,44 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from remsa_tune import params as P
 from remsa_tune.monitor.browser import chromium, open_page, page_rate_hz
 from remsa_tune.monitor.process import Monitor
 from remsa_tune.rig.workflow import run_rig
 from remsa_tune.sim.simulate import Scenario
 from remsa_tune.tuning import Tuning
+
+
+def hook_cost_us(n: int = 2000) -> tuple[float, float]:
+    """The loop-side cost of one monitor hook call (every 100th tick): TelemetryFeed.tick (100
+    recorded rows accounted, snapshot built, published into the shared-memory queue), median us;
+    and the Stop flag's is_set()."""
+    from types import SimpleNamespace
+
+    from remsa_tune.monitor.feed import EVERY_TICKS, TelemetryFeed
+    from remsa_tune.monitor.link import MonitorLink
+    from remsa_tune.rig.loop import COLUMNS, Watchdog
+
+    rec = np.random.default_rng(0).standard_normal((n * EVERY_TICKS + 1, len(COLUMNS)))
+    loop = SimpleNamespace(rec=rec, row=0, rt=SimpleNamespace(limits=[0.14, 60e5, 2e5, 210.0]), wd=Watchdog(),
+                           clock="wall", Ts=2.5e-4)
+    link = MonitorLink(capacity=4096)
+    feed = TelemetryFeed(loop, link, list(COLUMNS))
+    t_tick, t_flag = [], []
+    for j in range(n):
+        loop.row = (j + 1) * EVERY_TICKS
+        t0 = time.perf_counter_ns()
+        feed.tick(loop.row - 1, 0, 0, 0)
+        t1 = time.perf_counter_ns()
+        link.stop_event.is_set()
+        t2 = time.perf_counter_ns()
+        t_tick.append((t1 - t0) / 1e3)
+        t_flag.append((t2 - t1) / 1e3)
+        if link.pending > 1000:
+            link.drain()
+    return statistics.median(t_tick), statistics.median(t_flag)
 
 
 def main() -> None:
@@ -33,6 +65,9 @@ def main() -> None:
     params = P.nominal()
     tuning = Tuning.from_params(params, "mf", scheduled=True)
     sc = Scenario(road_convention="paper", duration_s=args.duration)
+    hook, flag = hook_cost_us()
+    print(f"loop-side hook, every 100th tick: {hook:.1f} us per call (median of 2000), i.e. {hook / 100:.2f} us "
+          f"per tick on average; Stop flag is_set() {flag:.2f} us", flush=True)
     names = ("no monitor", "monitor, no browser", "monitor + Chromium")
     res = {n: [] for n in names}
     rates = []
@@ -52,7 +87,7 @@ def main() -> None:
                         import threading
 
                         box = {}
-                        th = threading.Thread(target=lambda: box.update(hz=page_rate_hz(drv)), daemon=True)
+                        th = threading.Thread(target=lambda b=box, d=drv: b.update(hz=page_rate_hz(d)), daemon=True)
                         th.start()
                     r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
                                 build_dir=build, force=True,

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import assert_one_line_error, run_cli
+from test_rig import _assert_safe_tail, _frames
 
 from remsa_tune import metrics
 from remsa_tune import params as P
@@ -29,9 +31,6 @@ from remsa_tune.monitor.process import free_port
 from remsa_tune.monitor.replay import blf_snapshots
 from remsa_tune.rig.can_io import FAULTS
 from remsa_tune.tuning import Tuning
-
-from conftest import assert_one_line_error, run_cli
-from test_rig import _assert_safe_tail, _frames
 
 pytestmark = pytest.mark.skipif(shutil.which("chromedriver") is None and not Path("/usr/bin/chromedriver").exists(),
                                 reason="needs chromedriver")
@@ -153,7 +152,13 @@ def _until(cond, bound_s: float = 30.0, what: str = ""):
 def live(mon_dir, tuning_file, build):
     """`remsa-tune run --monitor PORT` (lockstep, long enough), watched from two tabs, stopped
     with the page's Stop button. Returns what was observed."""
-    from remsa_tune.monitor.browser import chromium, model_value, open_page, press_stop, rows_plotted
+    from remsa_tune.monitor.browser import (
+        chromium,
+        model_value,
+        open_page,
+        press_stop,
+        rows_plotted,
+    )
 
     port, log, err_path = free_port(), mon_dir / "live" / "run.blf", mon_dir / "live.stderr"
     log.parent.mkdir()

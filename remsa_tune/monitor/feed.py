@@ -10,6 +10,7 @@ the last snapshot (numpy over <= 100 rows), and hands a dict of SI fields to
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -18,6 +19,7 @@ import numpy as np
 _COLS = ("time_s", "tick", "theta_ref_deg", "theta_meas_deg", "p_a_bar", "p_b_bar", "i_cmd_A", "i_in_A",
          "work_us", "late_us")
 EVERY_TICKS = 100
+log = logging.getLogger(__name__)
 
 
 class RunningFit:
@@ -102,5 +104,5 @@ class TelemetryFeed:
             state = f"stopped: {reason}; " + ("safe stop done, REmSA off" if ok else "SAFE STOP FAILED")
         try:
             self.telemetry.publish(self._snapshot(state))
-        except Exception:  # noqa: BLE001 - the monitor must never change how a run ends
-            pass
+        except Exception as exc:  # noqa: BLE001 - the monitor must never change how a run ends
+            log.warning("monitor: the final snapshot was not published (%s)", exc)

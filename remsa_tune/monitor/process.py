@@ -6,6 +6,7 @@ import logging
 import multiprocessing as mp
 import socket
 import time
+from typing import Self
 
 from ..errors import UserError
 from .link import MonitorLink
@@ -41,7 +42,7 @@ class Monitor:
         self.proc = None
         self.url: str | None = None
 
-    def start(self) -> Monitor:
+    def start(self) -> Self:
         from .server import serve
 
         here, there = self.ctx.Pipe(duplex=False)
@@ -79,7 +80,7 @@ class Monitor:
             self.proc.join(5)
         self.proc = None
 
-    def __enter__(self) -> Monitor:
+    def __enter__(self) -> Self:
         return self.start() if self.proc is None else self
 
     def __exit__(self, *exc) -> None:
