@@ -1,11 +1,11 @@
 """The live monitor: the snapshot queue and running fit, then a real `remsa-tune run --monitor`
 against the twin on the virtual bus, watched and stopped from a headless Chromium (two tabs),
 the logs it leaves, and the replay of that log in the same page."""
+# ruff: noqa: F811 - the rig's module fixtures (rig_dir, tuning_file, build) are imported from test_rig
 
 from __future__ import annotations
 
 import contextlib
-import io
 import math
 import re
 import shutil
@@ -20,17 +20,22 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import assert_one_line_error, run_cli
-from test_rig import _assert_safe_tail, _frames
+from test_rig import (  # noqa: F401 - fixtures
+    _assert_safe_tail,
+    _frames,
+    build,
+    codegen_run,
+    rig_dir,
+    tuning_file,
+)
 
 from remsa_tune import metrics
 from remsa_tune import params as P
-from remsa_tune.cli import main
 from remsa_tune.monitor.feed import RunningFit
 from remsa_tune.monitor.link import FIELDS, MonitorLink
 from remsa_tune.monitor.process import free_port
 from remsa_tune.monitor.replay import blf_snapshots
 from remsa_tune.rig.can_io import FAULTS
-from remsa_tune.tuning import Tuning
 
 pytestmark = pytest.mark.skipif(shutil.which("chromedriver") is None and not Path("/usr/bin/chromedriver").exists(),
                                 reason="needs chromedriver")
@@ -76,44 +81,26 @@ def test_running_fit_equals_eq17_on_every_prefix():
 
 # ---------------------------------------------------------------- bad input
 
-@pytest.fixture(scope="module")
-def mon_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("monitor")
-
-
-@pytest.fixture(scope="module")
-def tuning_file(mon_dir) -> Path:
-    return Tuning.from_params(P.nominal(), "mf", scheduled=True).write(mon_dir / "tuning.json")
-
-
-@pytest.fixture(scope="module")
-def build(mon_dir, tuning_file) -> Path:
-    out = mon_dir / "build"
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert main(["codegen", str(tuning_file), "--out", str(out)]) == 0
-    return out
-
-
-def test_monitor_port_out_of_range_is_a_one_line_error(mon_dir, tuning_file, capsys):
+def test_monitor_port_out_of_range_is_a_one_line_error(rig_dir, tuning_file, capsys):
     code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--log",
-                           mon_dir / "bad-port.blf", "--monitor", "70000")
+                           rig_dir / "bad-port.blf", "--monitor", "70000")
     assert_one_line_error(code, err, "--monitor 70000", "0..65535")
-    assert not (mon_dir / "bad-port.blf").exists()
+    assert not (rig_dir / "bad-port.blf").exists()
 
 
-def test_monitor_port_in_use_is_refused_before_the_loop_runs(mon_dir, tuning_file, build, capsys):
+def test_monitor_port_in_use_is_refused_before_the_loop_runs(rig_dir, tuning_file, build, capsys):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
         code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--build", build,
-                               "--log", mon_dir / "busy.blf", "--monitor", port)
+                               "--log", rig_dir / "busy.blf", "--monitor", port)
     assert_one_line_error(code, err, f"--monitor {port}", "cannot serve on 127.0.0.1")
-    assert not (mon_dir / "busy.blf").exists()  # nothing armed, nothing written
+    assert not (rig_dir / "busy.blf").exists()  # nothing armed, nothing written
 
 
-def test_replay_of_a_missing_log_is_a_one_line_error(mon_dir, capsys):
-    code, _, err = run_cli(capsys, "monitor", mon_dir / "nope.blf", "--port", "0", "--exit-at-end")
+def test_replay_of_a_missing_log_is_a_one_line_error(rig_dir, capsys):
+    code, _, err = run_cli(capsys, "monitor", rig_dir / "nope.blf", "--port", "0", "--exit-at-end")
     assert_one_line_error(code, err, "nope.blf", "no such CAN log")
 
 
@@ -148,31 +135,46 @@ def _until(cond, bound_s: float = 30.0, what: str = ""):
     raise AssertionError(f"not within {bound_s} s: {what}")
 
 
+@contextlib.contextmanager
+def _cli_and_chromium(args: list[str], err_path: Path):
+    """A `remsa-tune` subprocess (stderr to a file) and a headless Chromium; both ended on exit."""
+    from remsa_tune.monitor.browser import chromium
+
+    with open(err_path, "w") as err_f:
+        proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", *args], stdout=subprocess.PIPE, stderr=err_f,
+                                text=True)
+    drv = None
+    try:
+        drv = chromium()
+        yield proc, drv
+    finally:
+        if drv is not None:
+            drv.quit()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 @pytest.fixture(scope="module")
-def live(mon_dir, tuning_file, build):
+def live(rig_dir, tuning_file, build):
     """`remsa-tune run --monitor PORT` (lockstep, long enough), watched from two tabs, stopped
     with the page's Stop button. Returns what was observed."""
     from remsa_tune.monitor.browser import (
-        chromium,
         model_value,
         open_page,
         press_stop,
         rows_plotted,
     )
 
-    port, log, err_path = free_port(), mon_dir / "live" / "run.blf", mon_dir / "live.stderr"
+    port, log, err_path = free_port(), rig_dir / "live" / "run.blf", rig_dir / "live.stderr"
     log.parent.mkdir()
-    cmd = [sys.executable, "-m", "remsa_tune.cli", "run", "--tuning", str(tuning_file), "--interface", "virtual",
-           "--duration", "600", "--log", str(log), "--build", str(build), "--monitor", str(port)]
+    args = ["run", "--tuning", str(tuning_file), "--interface", "virtual", "--duration", "600", "--log", str(log),
+            "--build", str(build), "--monitor", str(port)]
     obs = {"log": log, "port": port}
-    with open(err_path, "w") as err_f:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_f, text=True, cwd=mon_dir)
-    drv = None
-    try:
+    with _cli_and_chromium(args, err_path) as (proc, drv):
         url = _wait_line(err_path, r"live monitor: (http://127\.0\.0\.1:\d+/)", proc).group(1)
         obs["url"] = url
         obs["html"] = urllib.request.urlopen(url, timeout=10).read().decode()
-        drv = chromium()
         open_page(drv, url)
         first_tab = drv.current_window_handle
         t1 = _until(lambda: _tick(drv) if _tick(drv) > 0 else None, what="a first tick on the page")
@@ -189,18 +191,12 @@ def live(mon_dir, tuning_file, build):
         drv.switch_to.window(first_tab)
         t3 = _tick(drv)
         obs["ticks_after_tab2"] = (t3, _until(lambda: _tick(drv) if _tick(drv) > t3 else None, what="tab 1 after"))
-        drv.save_screenshot(str(mon_dir / "live.png"))  # for a look when this fails
+        drv.save_screenshot(str(rig_dir / "live.png"))  # for a look when this fails
         obs["running_before_stop"] = proc.poll() is None
         press_stop(drv)
         obs["stdout"], _ = proc.communicate(timeout=60)
         obs["code"] = proc.returncode
         obs["final_state"] = model_value(drv, "watchdog_state")  # the page keeps what it was sent last
-    finally:
-        if drv is not None:
-            drv.quit()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     obs["stderr"] = err_path.read_text()
     return obs
 
@@ -253,27 +249,17 @@ def test_replay_snapshots_are_the_logged_run(live):
     assert "operator_stop" in final["watchdog_state"] and final["i_in_A"] == 0.0
 
 
-def test_replay_plays_the_log_in_the_same_page(live, mon_dir):
-    from remsa_tune.monitor.browser import chromium, model_value, open_page, press_stop
+def test_replay_plays_the_log_in_the_same_page(live, rig_dir):
+    from remsa_tune.monitor.browser import model_value, open_page, press_stop
 
-    port, err_path = free_port(), mon_dir / "replay.stderr"
-    with open(err_path, "w") as err_f:
-        proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "monitor", str(live["log"]), "--port",
-                                 str(port), "--speed", "4"], stdout=subprocess.PIPE, stderr=err_f, text=True)
-    drv = None
-    try:
+    port, err_path = free_port(), rig_dir / "replay.stderr"
+    args = ["monitor", str(live["log"]), "--port", str(port), "--speed", "100"]
+    with _cli_and_chromium(args, err_path) as (proc, drv):
         url = _wait_line(err_path, r"monitor replay: (http://127\.0\.0\.1:\d+/)", proc).group(1)
-        drv = chromium()
         open_page(drv, url)
         _until(lambda: "operator_stop" in (model_value(drv, "watchdog_state") or ""), what="the log's outcome")
         assert "(replay)" in model_value(drv, "watchdog_state") and _tick(drv) > 0
         press_stop(drv)
         out, _ = proc.communicate(timeout=30)
-    finally:
-        if drv is not None:
-            drv.quit()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, err_path.read_text()
     assert re.search(r"replayed \d+ snapshots", out)
