@@ -11,6 +11,7 @@ figures; asserts nothing (this machine is shared: rerun and quote medians).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
@@ -104,7 +105,8 @@ def main() -> None:
                 res[name].append((t["work_us_median"], t["work_us_p99"], t.get("deadline_misses", 0), r.ticks))
                 print(f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
                       f"misses {t.get('deadline_misses', 0)} of {r.ticks}", flush=True)
-    print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats):")
+    print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats); "
+          f"load average {os.getloadavg()[0]:.1f} (other processes share this machine):")
     base = statistics.median(v[0] for v in res[names[0]])
     for name in names:
         med = statistics.median(v[0] for v in res[name])

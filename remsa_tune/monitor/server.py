@@ -138,7 +138,7 @@ def serve(link, port: int, title: str, live: bool, conn) -> None:
     os.environ["BOKEH_RESOURCES"] = "server"  # BokehJS from this server's /static, never a CDN
     import logging
 
-    logging.getLogger("bokeh").setLevel(logging.WARNING)
+    logging.getLogger("bokeh").setLevel(logging.ERROR)  # a tab closing mid-send is not news
     logging.getLogger("tornado.access").setLevel(logging.WARNING)
     from bokeh.application import Application
     from bokeh.application.handlers.function import FunctionHandler
