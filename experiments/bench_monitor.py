@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -57,12 +59,29 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
     return statistics.median(t_tick), statistics.median(t_flag)
 
 
+def browser_process(url: str, seconds: float) -> None:
+    """The browser side, in its own process (selenium is not in the loop's process): open the
+    page, say so, measure the page's update rate for ``seconds``, print it, stay until stdin ends."""
+    drv = chromium()
+    try:
+        open_page(drv, url)
+        print("ready", flush=True)
+        print(f"{page_rate_hz(drv, seconds):.2f}", flush=True)
+        sys.stdin.read()
+    finally:
+        drv.quit()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--browser", metavar="URL", help=argparse.SUPPRESS)  # the browser process
+    ap.add_argument("--rate-seconds", type=float, default=2.0, help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--clock", default="wall", choices=("wall", "lockstep"))
     args = ap.parse_args()
+    if args.browser:
+        return browser_process(args.browser, args.rate_seconds)
     params = P.nominal()
     tuning = Tuning.from_params(params, "mf", scheduled=True)
     sc = Scenario(road_convention="paper", duration_s=args.duration)
@@ -76,29 +95,25 @@ def main() -> None:
         build = Path(tmp) / "build"
         for rep in range(args.repeats):
             for j, name in enumerate(names):
-                mon, drv = None, None
+                mon, browser = None, None
                 try:
                     if j:
                         mon = Monitor(0, title="bench").start()
                     if j == 2:
-                        drv = chromium()
-                        open_page(drv, mon.url)
+                        browser = subprocess.Popen([sys.executable, __file__, "--browser", mon.url, "--rate-seconds",
+                                                    str(max(1.0, args.duration - 3))], stdin=subprocess.PIPE,
+                                                   stdout=subprocess.PIPE, text=True)
+                        assert browser.stdout.readline().strip() == "ready"
                         time.sleep(1.0)
-                    if drv is not None:  # the page's own update rate, during the run, from a thread
-                        import threading
-
-                        box = {}
-                        th = threading.Thread(target=lambda b=box, d=drv: b.update(hz=page_rate_hz(d)), daemon=True)
-                        th.start()
                     r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
                                 build_dir=build, force=True,
                                 telemetry=mon.link if mon else None, stop_event=mon.link.stop_event if mon else None)
-                    if drv is not None:
-                        th.join()
-                        rates.append(box.get("hz", float("nan")))
+                    if browser is not None:
+                        rates.append(float(browser.stdout.readline() or "nan"))
                 finally:
-                    if drv is not None:
-                        drv.quit()
+                    if browser is not None:
+                        browser.stdin.close()
+                        browser.wait(30)
                     if mon is not None:
                         mon.close(0.2)
                 t = r.summary["timing"]
@@ -115,7 +130,8 @@ def main() -> None:
         print(f"  {name:<22} tick work median {med:6.2f} us (rise {med - base:+5.2f} us; target <= +5), "
               f"p99 {p99:6.1f} us, deadline misses {miss:5.2f} %")
     if rates:
-        print(f"  page update rate seen in Chromium: median {statistics.median(rates):.1f} Hz (target >= 10)")
+        print(f"  page update rate seen in Chromium (its own process): median {statistics.median(rates):.1f} Hz "
+          f"(target >= 10); runs {', '.join(f'{v:.1f}' for v in rates)}")
 
 
 if __name__ == "__main__":

@@ -38,15 +38,19 @@ def rows_plotted(drv) -> int:
                               "if (m.data && m.data.time_s) return m.data.time_s.length; } return 0;")
 
 
-def page_rate_hz(drv, seconds: float = 2.0) -> float:
-    """How often the browser's copy of the status line changes, per second."""
-    script = """const done = arguments[arguments.length - 1], t0 = performance.now(); let last = null, n = 0;
-      const poll = () => { const m = Bokeh.documents[0].get_model_by_name('figures'); const v = m ? m.text : null;
-        if (v !== last) { n++; last = v; }
-        if (performance.now() - t0 < arguments[0] * 1000) setTimeout(poll, 5); else done(n / arguments[0]); };
+def page_rate_hz(drv, seconds: float = 2.0, wait_s: float = 30.0) -> float:
+    """How often the browser's copy of the status line changes, per second, counted from its
+    first change (so the time before the run starts publishing does not count)."""
+    script = """const done = arguments[arguments.length - 1], secs = arguments[0], wait = arguments[1];
+      const text = () => { const m = Bokeh.documents[0].get_model_by_name('figures'); return m ? m.text : null; };
+      const first = text(), t_start = performance.now(); let t0 = null, last = first, n = 0;
+      const poll = () => { const v = text(), now = performance.now();
+        if (v !== last) { last = v; if (t0 === null) t0 = now; else n++; }
+        if (t0 === null && now - t_start > wait * 1000) return done(0);
+        if (t0 === null || now - t0 < secs * 1000) setTimeout(poll, 5); else done(n / secs); };
       poll();"""
-    drv.set_script_timeout(seconds + 10)
-    return drv.execute_async_script(script, seconds)
+    drv.set_script_timeout(seconds + wait_s + 10)
+    return drv.execute_async_script(script, seconds, wait_s)
 
 
 def press_stop(drv) -> None:
