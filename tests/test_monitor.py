@@ -12,6 +12,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -23,9 +24,12 @@ from conftest import assert_one_line_error, run_cli
 from test_rig import (  # noqa: F401 - fixtures
     _assert_safe_tail,
     _frames,
+    _rig,
+    _scenario,
     build,
     codegen_run,
     rig_dir,
+    tuning,
     tuning_file,
 )
 
@@ -77,6 +81,69 @@ def test_running_fit_equals_eq17_on_every_prefix():
     flat = RunningFit()
     flat.update(np.ones(10), np.ones(10))
     assert math.isnan(flat.pct)  # eq 17 is undefined for a constant reference, as metrics says
+
+
+# ---------------------------------------------------------------- the loop's side of the interface
+
+class _Recorder:
+    """Any object with publish() is a telemetry sink; this one sets a threading.Event at a tick."""
+
+    def __init__(self, stop_at_tick=None):
+        self.snaps, self.stop_at_tick, self.stop_event = [], stop_at_tick, threading.Event()
+
+    def publish(self, snapshot: dict) -> None:
+        self.snaps.append(dict(snapshot))
+        if self.stop_at_tick is not None and snapshot["tick"] >= self.stop_at_tick:
+            self.stop_event.set()
+
+
+INTERFACE = {"time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_limit_A", "p_a_bar",
+             "p_b_bar", "p_min_bar", "p_max_bar", "watchdog_state", "fit_ratio_pct", "missed_ticks"}
+
+
+def test_loop_publishes_every_100th_tick_with_the_named_si_fields(rig_dir, tuning, build):
+    rec = _Recorder()
+    res, log = _rig(tuning, build, rig_dir, "tele", _scenario(duration_s=1.0), telemetry=rec)
+    assert res.reason == "completed"
+    body, final = rec.snaps[:-1], rec.snaps[-1]
+    assert all(set(s) == INTERFACE for s in rec.snaps)
+    assert [s["tick"] for s in body] == list(range(0, res.ticks, 100))
+    df = pd.read_csv(log.with_suffix(".csv"))
+    for s in body[1::17]:  # the values are the recorded tick's, in the table's units
+        row = df.iloc[s["tick"]]
+        assert s["time_s"] == pytest.approx(row["time_s"]) and s["p_a_bar"] == pytest.approx(row["p_a_bar"])
+        assert s["theta_meas_deg"] == pytest.approx(row["theta_meas_deg"]) and s["i_in_A"] == pytest.approx(row["i_in_A"])
+    assert body[5]["i_limit_A"] == pytest.approx(3 * P.nominal().bench.i_sat)
+    assert (body[5]["p_min_bar"], body[5]["p_max_bar"]) == pytest.approx((2.0, 60.0))
+    assert {s["watchdog_state"] for s in body} == {"running"} and final["watchdog_state"] == "safe: completed"
+    assert final["fit_ratio_pct"] == pytest.approx(res.summary["fit_ratio_pct"], abs=1e-9)  # all ticks: eq 17
+    assert all(s["missed_ticks"] == 0 for s in rec.snaps)  # lockstep has no deadlines
+
+
+def test_stop_event_ends_the_run_at_the_next_100th_tick_as_an_operator_stop(rig_dir, tuning, build):
+    rec = _Recorder(stop_at_tick=1000)
+    res, log = _rig(tuning, build, rig_dir, "opstop", _scenario(duration_s=2.0), telemetry=rec,
+                    stop_event=rec.stop_event)
+    assert (res.reason, res.exit_code, res.ticks) == ("operator_stop", 130, 1100)
+    _assert_safe_tail(_frames(log), "operator_stop")
+    assert len(pd.read_csv(log.with_suffix(".csv"))) == 1100
+    assert rec.snaps[-1]["watchdog_state"] == "stopped: operator_stop; safe stop done, REmSA off"
+
+
+def test_a_dead_monitor_never_holds_the_loop(rig_dir, tuning, build):
+    """The monitor process killed before the run: the queue fills, snapshots are dropped, the run completes."""
+    from remsa_tune.monitor.process import Monitor
+
+    mon = Monitor(0, capacity=16).start()
+    mon.proc.kill()
+    mon.proc.join(10)
+    try:
+        res, _ = _rig(tuning, build, rig_dir, "deadmon", _scenario(duration_s=1.0), telemetry=mon.link,
+                      stop_event=mon.link.stop_event)
+    finally:
+        mon.close(0)
+    assert res.reason == "completed" and res.exit_code == 0
+    assert mon.link.pending == 16 and mon.link.dropped == 40 + 1 - 16  # 40 ticks' snapshots and the outcome
 
 
 # ---------------------------------------------------------------- bad input
