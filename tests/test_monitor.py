@@ -6,6 +6,7 @@ the logs it leaves, and the replay of that log in the same page."""
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import re
 import shutil
@@ -293,7 +294,7 @@ def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
     frames = _frames(live["log"])  # the BLF decodes to its last frame with python-can and the DBC
     _assert_safe_tail(frames, "operator_stop")
     assert frames[-1][0] == "STATUS" and frames[-1][1]["ST_Fault"] == FAULTS["operator_stop"]
-    ev = __import__("json").loads(live["log"].with_suffix(".events.json").read_text())
+    ev = json.loads(live["log"].with_suffix(".events.json").read_text())
     assert ev["reason"] == "operator_stop" and ev["safe_stop"]["ok"]
     df = pd.read_csv(live["log"].with_suffix(".csv"))
     assert len(df) == ev["ticks"] and np.isfinite(df.to_numpy()).all()
@@ -314,6 +315,8 @@ def test_replay_snapshots_are_the_logged_run(live):
     g = metrics.fit_ratio_pct(df["theta_ref_deg"][: k[-1] + 1], df["theta_meas_deg"][: k[-1] + 1])
     assert body[-1]["fit_ratio_pct"] == pytest.approx(g, abs=1e-6)
     assert "operator_stop" in final["watchdog_state"] and final["i_in_A"] == 0.0
+    ev = json.loads(live["log"].with_suffix(".events.json").read_text())
+    assert final["fit_ratio_pct"] == pytest.approx(ev["fit_ratio_pct"], abs=1e-9)  # every tick, as the summary
 
 
 def test_replay_plays_the_log_in_the_same_page(live, rig_dir):

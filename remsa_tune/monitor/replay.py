@@ -53,6 +53,15 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     fit, missed, done = RunningFit(), 0, 0
     base = {"i_limit_A": float(lim[3]), "p_min_bar": lim[2] / 1e5, "p_max_bar": lim[1] / 1e5}
     out: list[dict] = []
+
+    def account(a: int, b: int) -> int:
+        """Rows a..b of the table into the running fit; their deadline misses (wall clock)."""
+        fit.update(ref[a:b], table["theta_meas_deg"].to_numpy()[a:b])
+        if not wall:
+            return 0
+        w = table["work_us"].to_numpy()[a:b] + np.clip(table["late_us"].to_numpy()[a:b], 0, None)
+        return int(np.count_nonzero(w > Ts * 1e6))
+
     k, theta, p_a, p_b, i_in, pending = -1, math.nan, math.nan, math.nan, 0.0, False
     st_state, st_fault = "idle", "none"
     try:
@@ -76,12 +85,8 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                     pending = False
                     row = table.iloc[k] if table is not None and k < len(table) else None
                     if ref is not None:
-                        n = min(k + 1, len(table))
-                        fit.update(ref[done:n], table["theta_meas_deg"].to_numpy()[done:n])
-                        if wall:
-                            w = table["work_us"].to_numpy()[done:n] + np.clip(table["late_us"].to_numpy()[done:n], 0, None)
-                            missed += int(np.count_nonzero(w > Ts * 1e6))
-                        done = n
+                        missed += account(done, min(k + 1, len(table)))
+                        done = min(k + 1, len(table))
                     out.append({**base, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a,
                                 "p_b_bar": p_b, "i_in_A": i_in,
                                 "theta_ref_deg": float(row["theta_ref_deg"]) if row is not None else math.nan,
@@ -97,11 +102,13 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
         raise UserError(f"{log}: cannot read the CAN log ({type(exc).__name__}: {exc})") from None
     if k < 0:
         raise UserError(f"{log}: no SENSOR frame in the log (is it a remsa-tune run log?)")
+    if ref is not None:  # the outcome counts every recorded tick
+        missed += account(done, len(table))
     final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
     last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan,
                                 "missed_ticks": 0}
     out.append({**last, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a, "p_b_bar": p_b,
-                "i_in_A": i_in, "watchdog_state": final + " (replay)"})
+                "i_in_A": i_in, "watchdog_state": final + " (replay)", "fit_ratio_pct": fit.pct, "missed_ticks": missed})
     return out
 
 
