@@ -69,10 +69,13 @@ class Monitor:
         if self.proc is None:
             return
         end = time.monotonic() + linger_s
-        while self.proc.is_alive() and self.link.pending and time.monotonic() < end:
-            time.sleep(0.02)
-        if self.proc.is_alive() and linger_s > 0:
-            time.sleep(min(0.3, linger_s))  # one page update after the last drain
+        try:
+            while self.proc.is_alive() and self.link.pending and time.monotonic() < end:
+                time.sleep(0.02)
+            if self.proc.is_alive() and linger_s > 0:
+                time.sleep(min(0.3, linger_s))  # one page update after the last drain
+        except KeyboardInterrupt:  # a second Ctrl-C: the run has ended already; do not wait for the page
+            pass
         self.proc.terminate()
         self.proc.join(5)
         if self.proc.is_alive():
