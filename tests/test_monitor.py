@@ -186,6 +186,19 @@ def _wait_line(path: Path, pattern: str, proc, bound_s: float = 60.0) -> re.Matc
     raise AssertionError(f"{pattern!r} not in {path}: {path.read_text() if path.exists() else ''}")
 
 
+def _listening_on(port: int) -> set[str]:
+    """The local addresses of the TCP sockets listening on ``port`` (from /proc/net/tcp and tcp6)."""
+    found = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(FileNotFoundError), open(name) as f:
+            for line in f.readlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                addr, hexport = local.split(":")
+                if state == "0A" and int(hexport, 16) == port:  # 0A: LISTEN
+                    found.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]) if len(addr) == 8 else addr)
+    return found
+
+
 def _tick(drv) -> int:
     from remsa_tune.monitor.browser import model_value
 
@@ -243,6 +256,7 @@ def live(rig_dir, tuning_file, build):
         url = _wait_line(err_path, r"live monitor: (http://127\.0\.0\.1:\d+/)", proc).group(1)
         obs["url"] = url
         obs["html"] = urllib.request.urlopen(url, timeout=10).read().decode()
+        obs["listening"] = _listening_on(port)
         open_page(drv, url)
         first_tab = drv.current_window_handle
         t1 = _until(lambda: _tick(drv) if _tick(drv) > 0 else None, what="a first tick on the page")
@@ -271,6 +285,7 @@ def live(rig_dir, tuning_file, build):
 
 def test_live_page_is_served_locally_and_updates(live):
     assert live["url"] == f"http://127.0.0.1:{live['port']}/"
+    assert live["listening"] == {"127.0.0.1"}  # loopback only, no other interface
     scripts = re.findall(r'<script[^>]+src="([^"]+)"', live["html"])
     assert scripts and all(s.startswith("/static/") for s in scripts), scripts  # BokehJS from this server, no CDN
     assert "http://" not in " ".join(scripts) and "https://" not in live["html"]
