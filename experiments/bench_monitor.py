@@ -72,6 +72,42 @@ def browser_process(url: str, seconds: float) -> None:
         drv.quit()
 
 
+def open_browser(url: str, seconds: float) -> subprocess.Popen:
+    browser = subprocess.Popen([sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds)],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert browser.stdout.readline().strip() == "ready"
+    return browser
+
+
+def page_rate_without_loop(seconds: float = 4.0) -> float:
+    """The page's update rate with a synthetic 40 Hz feed and no rig loop competing for the CPU."""
+    import threading
+
+    mon = Monitor(0, title="bench, synthetic feed").start()
+    done = threading.Event()
+
+    def feed() -> None:
+        k = 0
+        while not done.is_set():
+            mon.link.publish({"time_s": k / 40, "tick": 100 * k, "theta_ref_deg": np.sin(k / 10), "theta_meas_deg":
+                              np.sin(k / 10 - 0.1), "i_cmd_A": 1.0, "i_in_A": 1.0, "i_limit_A": 210.0, "p_a_bar": 18.0,
+                              "p_b_bar": 19.0, "p_min_bar": 2.0, "p_max_bar": 60.0, "watchdog_state": "running",
+                              "fit_ratio_pct": 90.0, "missed_ticks": 0})
+            k += 1
+            time.sleep(0.025)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    browser = open_browser(mon.url, seconds)
+    try:
+        return float(browser.stdout.readline() or "nan")
+    finally:
+        done.set()
+        browser.stdin.close()
+        browser.wait(30)
+        mon.close(0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--browser", metavar="URL", help=argparse.SUPPRESS)  # the browser process
@@ -88,6 +124,8 @@ def main() -> None:
     hook, flag = hook_cost_us()
     print(f"loop-side hook, every 100th tick: {hook:.1f} us per call (median of 2000), i.e. {hook / 100:.2f} us "
           f"per tick on average; Stop flag is_set() {flag:.2f} us", flush=True)
+    print(f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: "
+          f"{page_rate_without_loop():.1f} Hz (target >= 10)", flush=True)
     names = ("no monitor", "monitor, no browser", "monitor + Chromium")
     res = {n: [] for n in names}
     rates = []
@@ -100,10 +138,7 @@ def main() -> None:
                     if j:
                         mon = Monitor(0, title="bench").start()
                     if j == 2:
-                        browser = subprocess.Popen([sys.executable, __file__, "--browser", mon.url, "--rate-seconds",
-                                                    str(max(1.0, args.duration - 3))], stdin=subprocess.PIPE,
-                                                   stdout=subprocess.PIPE, text=True)
-                        assert browser.stdout.readline().strip() == "ready"
+                        browser = open_browser(mon.url, max(1.0, args.duration - 3))
                         time.sleep(1.0)
                     r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
                                 build_dir=build, force=True,

@@ -2,7 +2,7 @@
 
 One reader on the server's event loop drains the :class:`~.link.MonitorLink` every 25 ms into
 a 5 s history; every browser tab is its own Bokeh session that streams the new rows into its
-plots 10 times a second. The Stop button sets the link's stop flag, which the rig loop checks
+plots 12.5 times a second. The Stop button sets the link's stop flag, which the rig loop checks
 between ticks (the same safe stop as Ctrl-C).
 """
 
@@ -15,7 +15,7 @@ import signal
 
 WINDOW_S = 5.0
 WIDTH_PX = 1200  # fixed sizes: a text update does not re-lay out the page
-PAGE_PERIOD_MS = 100  # each tab updates at 10 Hz
+PAGE_PERIOD_MS = 80  # each tab updates at 12.5 Hz: >= 10 Hz with the event loop's jitter
 DRAIN_PERIOD_MS = 25  # the loop publishes at 40 Hz
 HISTORY = 240  # rows kept and plotted: 6 s at 40 Hz (the page shows the last 5 s)
 _COLS = ("time_s", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_lim_pos_A", "i_lim_neg_A",
