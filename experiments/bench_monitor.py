@@ -59,9 +59,10 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
     return statistics.median(t_tick), statistics.median(t_flag)
 
 
-def browser_process(url: str, seconds: float) -> None:
+def browser_process(url: str, seconds: float, nice: int) -> None:
     """The browser side, in its own process (selenium is not in the loop's process): open the
     page, say so, measure the page's update rate for ``seconds``, print it, stay until stdin ends."""
+    os.nice(nice)  # Chromium inherits it
     drv = chromium()
     try:
         open_page(drv, url)
@@ -72,8 +73,9 @@ def browser_process(url: str, seconds: float) -> None:
         drv.quit()
 
 
-def open_browser(url: str, seconds: float) -> subprocess.Popen:
-    browser = subprocess.Popen([sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds)],
+def open_browser(url: str, seconds: float, nice: int = 0) -> subprocess.Popen:
+    browser = subprocess.Popen([sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds),
+                                "--browser-nice", str(nice)],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert browser.stdout.readline().strip() == "ready"
     return browser
@@ -115,9 +117,10 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--clock", default="wall", choices=("wall", "lockstep"))
+    ap.add_argument("--browser-nice", type=int, default=0, help="run Chromium at this nice value (default 0)")
     args = ap.parse_args()
     if args.browser:
-        return browser_process(args.browser, args.rate_seconds)
+        return browser_process(args.browser, args.rate_seconds, args.browser_nice)
     params = P.nominal()
     tuning = Tuning.from_params(params, "mf", scheduled=True)
     sc = Scenario(road_convention="paper", duration_s=args.duration)
@@ -138,7 +141,7 @@ def main() -> None:
                     if j:
                         mon = Monitor(0, title="bench").start()
                     if j == 2:
-                        browser = open_browser(mon.url, max(1.0, args.duration - 3))
+                        browser = open_browser(mon.url, max(1.0, args.duration - 3), args.browser_nice)
                         time.sleep(1.0)
                     r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
                                 build_dir=build, force=True,
@@ -156,6 +159,7 @@ def main() -> None:
                 print(f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
                       f"misses {t.get('deadline_misses', 0)} of {r.ticks}", flush=True)
     print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats); "
+          f"Chromium at nice {args.browser_nice}; "
           f"load average {os.getloadavg()[0]:.1f} (other processes share this machine):")
     base = statistics.median(v[0] for v in res[names[0]])
     for name in names:
