@@ -231,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: one warning line, then run)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--monitor", nargs="?", type=int, const=5006, metavar="PORT", help="serve the live monitor page "
+                   "on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does")
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
     g.add_argument("--road-class", default="B", metavar="A-H")
@@ -258,6 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
     p.add_argument("--work-us", type=float, default=100.0, help="time the loop's work needs per tick (default 100 us)")
     p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
+    p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
+    p.add_argument("--port", type=int, default=5006, help="serve on http://127.0.0.1:PORT/ (default 5006; 0: free)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
+    p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until "
+                   "Stop or Ctrl-C)")
+    _param_args(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
     p.add_argument("--json", action="store_true", help="print {name: {value, unit, group}} as JSON instead of TOML")
@@ -738,10 +748,21 @@ def _run(args, stop) -> int:
         from .twin import effective_params
 
         truth = effective_params(_truth(args.truth))
-    res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
-                  clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
-                  limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
-                  watchdog=watchdog, stop_request=stop)
+    mon = None
+    if args.monitor is not None:  # the live monitor, in its own process
+        from .monitor.process import Monitor
+
+        mon = Monitor(args.monitor, title=log).start()
+        print(f"live monitor: {mon.url}", file=sys.stderr, flush=True)
+    try:
+        res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+                      clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
+                      limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
+                      watchdog=watchdog, stop_request=stop, telemetry=mon.link if mon else None,
+                      stop_event=mon.link.stop_event if mon else None)
+    finally:
+        if mon is not None:
+            mon.close()
     s = res.summary
     if args.json:
         _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files,
@@ -835,6 +856,14 @@ def cmd_rtcheck(args) -> int:
     return 0
 
 
+def cmd_monitor(args) -> int:
+    from .monitor.replay import replay
+
+    n = replay(args.log, _params(args), port=args.port, speed=args.speed, exit_at_end=args.exit_at_end)
+    print(f"replayed {n} snapshots of {args.log}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -846,7 +875,7 @@ COMMANDS = {"demo": cmd_demo, "campaign": cmd_campaign, "analyse": cmd_analyse, 
             "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
             "optimize": cmd_optimise, "capability": cmd_capability,
             "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin,
-            "rtcheck": cmd_rtcheck}
+            "rtcheck": cmd_rtcheck, "monitor": cmd_monitor}
 
 
 #: library field names (errors.UserError.fields) -> this command line's options

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -53,3 +55,31 @@ def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: floa
         out.append(f"the stroke needs a lever angle of {ang:.1f} deg, beyond the bench's {angle_limit_deg:g} deg: "
                    "the rig's watchdog would stop this test")
     return out
+
+
+class RunningFit:
+    """The fit ratio g of eq (17), ``metrics.fit_ratio_pct``, of every sample seen so far,
+    updated block by block from running sums (shifted by the first reference sample, so the
+    spread is not lost to cancellation)."""
+
+    def __init__(self):
+        self.n, self.shift, self.s1, self.s2, self.e2 = 0, None, 0.0, 0.0, 0.0
+
+    def update(self, ref: np.ndarray, meas: np.ndarray) -> None:
+        if ref.size == 0:
+            return
+        if self.shift is None:
+            self.shift = float(ref[0])
+        r = ref - self.shift
+        self.n += ref.size
+        self.s1 += float(r.sum())
+        self.s2 += float(r @ r)
+        e = ref - meas
+        self.e2 += float(e @ e)
+
+    @property
+    def pct(self) -> float:
+        spread2 = self.s2 - self.s1 * self.s1 / self.n if self.n else 0.0
+        if spread2 <= 0:
+            return math.nan
+        return (1.0 - math.sqrt(self.e2 / spread2)) * 100.0

@@ -246,13 +246,14 @@ def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
     _check_stop_on_bus(other, "operator_stop")
     _assert_logs_complete(res, log)
     ticks = [s["tick"] for s in tel.snaps]
-    assert ticks[:-1] == list(range(0, 1001, 100)) and tel.snaps[-1]["watchdog_state"] == "operator_stop"
+    assert ticks[:-1] == list(range(0, 1001, 100)) and tel.snaps[-1]["watchdog_state"] == \
+        "stopped: operator_stop; safe stop done, REmSA off"
     fields = {"time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_limit_A", "p_a_bar",
               "p_b_bar", "p_min_bar", "p_max_bar", "watchdog_state", "fit_ratio_pct", "missed_ticks"}
     assert all(set(s) == fields for s in tel.snaps)
     mid = tel.snaps[5]
-    assert mid["watchdog_state"] == "ok" and mid["p_min_bar"] == 2.0 and mid["p_max_bar"] == 60.0
-    assert mid["i_limit_A"] == P.nominal().bench.i_sat and isinstance(mid["missed_ticks"], int)
+    assert mid["watchdog_state"] == "running" and mid["p_min_bar"] == 2.0 and mid["p_max_bar"] == 60.0
+    assert mid["i_limit_A"] == 3 * P.nominal().bench.i_sat and isinstance(mid["missed_ticks"], int)  # the watchdog's
     df = pd.read_csv(log.with_suffix(".csv"))
     assert mid["theta_meas_deg"] == pytest.approx(df["theta_meas_deg"].iloc[500])
 

@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
+from ..metrics import RunningFit
 from ..codegen.build import FLAGS, LIMITS, RT_OUTPUTS
 from ..errors import UserError
 from ..models import road
@@ -129,6 +130,15 @@ class Watch:
             raise Fault("overrun", f"tick {k} started {late_s * 1e3:.2f} ms late, {self.misses_in_row} deadline "
                                    f"misses in a row")
 
+    def state_text(self) -> str:
+        """The watchdog's state for the live monitor: "running", with the counts that are on their way to a stop."""
+        wd = self.wd
+        warn = [f"current over limit {self.over_i}/{wd.current_ticks} ticks" if self.over_i else "",
+                f"checksum failures {self.bad}/{wd.checksum_failures}" if self.bad else "",
+                f"sensor counter frozen {self.stale}/{wd.stale_ticks}" if self.stale else ""]
+        warn = [w for w in warn if w]
+        return "running" + (": " + "; ".join(warn) if warn else "")
+
 
 class _TxFrame:
     """One frame the loop sends: its preallocated message, packer, rolling counter and its modulo."""
@@ -140,23 +150,16 @@ class _TxFrame:
 
 
 class _RunningFit:
-    """Eq (17) over the ticks recorded so far, from running sums (for the telemetry)."""
+    """Eq (17) over the ticks recorded so far (``metrics.RunningFit``), for the telemetry."""
 
     def __init__(self):
-        self.err2 = self.ref = self.ref2 = 0.0
-        self.n = self.rows = 0
+        self.fit, self.rows = RunningFit(), 0
 
     def update(self, rec: np.ndarray, rows: int) -> float:
         new = rec[self.rows: rows]
-        if len(new):
-            ref, meas = new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg]
-            self.err2 += float(np.sum((ref - meas) ** 2))
-            self.ref += float(np.sum(ref))
-            self.ref2 += float(np.sum(ref ** 2))
-            self.n += len(new)
-            self.rows = rows
-        spread = self.ref2 - self.ref ** 2 / self.n if self.n else 0.0
-        return 100.0 * (1.0 - math.sqrt(self.err2 / spread)) if spread > 0 else float("nan")
+        self.fit.update(new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg])
+        self.rows = rows
+        return self.fit.pct
 
 
 @dataclass
@@ -376,7 +379,7 @@ class RigLoop:
                 self._record(k, s, i_in, work, late, self.t_sent - deadline)
                 watch.timing(k, late, self.t_sent - deadline)
                 if tel is not None and k % TELEMETRY_EVERY == 0:
-                    self._publish(k, "ok", watch)
+                    self._publish(k, watch.state_text(), watch)
             if log.error is not None:  # the last frames could not be logged
                 raise Fault("disk_full", log.error)
             return "completed", "", last_i, self.row
@@ -461,8 +464,10 @@ class RigLoop:
             if not safe["ok"] and code == 0:
                 code = EXIT_CODES["safe_stop_failed"]  # never report success
             summary["exit_code"] = code
-            if self.telemetry is not None:
-                self._publish(k, reason, watch)
+            if self.telemetry is not None:  # the outcome, once
+                outcome = "safe: completed" if reason == "completed" and safe["ok"] else \
+                    f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
+                self._publish(k, outcome, watch)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
@@ -475,7 +480,7 @@ class RigLoop:
         lim = self.rt.limits
         snap = {"time_s": k * self.Ts, "tick": k, "theta_ref_deg": float(r[COL.theta_ref_deg]),
                 "theta_meas_deg": float(r[COL.theta_meas_deg]), "i_cmd_A": float(r[COL.i_cmd_A]),
-                "i_in_A": float(r[COL.i_in_A]), "i_limit_A": self.params.bench.i_sat,
+                "i_in_A": float(r[COL.i_in_A]), "i_limit_A": float(lim[LIMIT.current_fault_A]),
                 "p_a_bar": float(r[COL.p_a_bar]), "p_b_bar": float(r[COL.p_b_bar]),
                 "p_min_bar": lim[LIMIT.pressure_min_Pa] / 1e5, "p_max_bar": lim[LIMIT.pressure_max_Pa] / 1e5,
                 "watchdog_state": state,
