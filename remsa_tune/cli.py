@@ -752,8 +752,7 @@ def _run(args, stop) -> int:
     if args.monitor is not None:  # the live monitor, in its own process
         from .monitor.process import Monitor
 
-        mon = Monitor(args.monitor, title=log).start()
-        print(f"live monitor: {mon.url}", file=sys.stderr, flush=True)
+        mon = Monitor(args.monitor, title=log).start()  # logs "live monitor on URL"
     try:
         res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
                       clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,

@@ -253,7 +253,7 @@ def live(rig_dir, tuning_file, build):
             "--build", str(build), "--monitor", str(port)]
     obs = {"log": log, "port": port}
     with _cli_and_chromium(args, err_path) as (proc, drv):
-        url = _wait_line(err_path, r"live monitor: (http://127\.0\.0\.1:\d+/)", proc).group(1)
+        url = _wait_line(err_path, r"live monitor on (http://127\.0\.0\.1:\d+/)", proc).group(1)
         obs["url"] = url
         obs["html"] = urllib.request.urlopen(url, timeout=10).read().decode()
         obs["listening"] = _listening_on(port)
@@ -304,7 +304,7 @@ def test_a_second_tab_sees_the_same_run_and_does_not_disturb_it(live):
 
 def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
     assert live["code"] == 10, live["stderr"]
-    err = [ln for ln in live["stderr"].splitlines() if ln.startswith("remsa-tune:")]
+    err = [ln for ln in live["stderr"].splitlines() if ln.startswith("remsa-tune:") and "live monitor on" not in ln]
     assert len(err) == 1 and "operator_stop" in err[0] and "Traceback" not in live["stderr"]
     frames = _frames(live["log"])  # the BLF decodes to its last frame with python-can and the DBC
     _assert_safe_tail(frames, "operator_stop")
