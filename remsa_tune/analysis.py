@@ -8,7 +8,7 @@ about the model. Discrete poles z are mapped to s = ln(z)/Ts.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -18,7 +18,7 @@ from .models.hil import design_coeffs, hil_model  # noqa: F401 (design_coeffs: p
 from .params import Params
 
 
-@lru_cache(maxsize=None)
+@cache
 def _hil_jacobian(mode: str) -> ca.Function:
     m = hil_model(mode)
     x = ca.SX.sym("x", m.nx)
@@ -30,7 +30,7 @@ def _hil_jacobian(mode: str) -> ca.Function:
     return ca.Function("hil_A_" + mode, [scen, th, co], [A])
 
 
-@lru_cache(maxsize=None)
+@cache
 def _bench_loop_jacobians(mode: str) -> ca.Function:
     m = hil_model(mode)
     nx = m.bench_loop_step.size1_in(0)

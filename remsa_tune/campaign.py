@@ -30,9 +30,10 @@ import math
 import os
 import platform
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .errors import InfeasibleError, UserError
 from .params import Params, load_params, nominal

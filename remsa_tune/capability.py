@@ -14,7 +14,6 @@ the time: its g then describes the saturation, not the bench, and is not reporte
 from __future__ import annotations
 
 import math
-
 from pathlib import Path
 
 import numpy as np

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, dataclass
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -48,7 +48,7 @@ class Margins:
         return {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in asdict(self).items()}
 
 
-@lru_cache(maxsize=None)
+@cache
 def loop_halves(mode: str) -> ca.Function:
     """(scenario, theta_plant, coeffs) -> plant (A, B, C, D) and controller (A, B, C, D) at rest."""
     m = hil_model(mode)

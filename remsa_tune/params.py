@@ -19,9 +19,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from .errors import UserError
 from .resources import data_path
@@ -82,7 +83,7 @@ class ControllerParams:
     """Appendix C: position PID on the lever angle. Gains act on the error in DEGREES."""
 
     P: float = _p("A/deg", "proportional gain", NONNEG)
-    I: float = _p("A/(deg*s)", "integral gain", NONNEG)
+    I: float = _p("A/(deg*s)", "integral gain", NONNEG)  # noqa: E741 (the paper's P, I, D)
     D: float = _p("A*s/deg", "derivative gain", NONNEG)
     N: float = _p("1/s", "derivative filter coefficient")
     Ts: float = _p("s", "controller sample time")
@@ -154,7 +155,7 @@ class SensorParams:
         """Effective white-noise std of the load-cell reading: noise and quantisation."""
         return math.hypot(self.force_noise_N, self.force_lsb_N / math.sqrt(12))
 
-    def scaled(self, factor: float) -> "SensorParams":
+    def scaled(self, factor: float) -> SensorParams:
         return SensorParams(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
 
     def as_dict(self) -> dict[str, float]:
@@ -231,7 +232,7 @@ class Params:
     def as_dict(self) -> dict[str, float]:
         return dict(zip(self.names(), self.vector()))
 
-    def replace(self, _where: str | None = None, **values: float) -> "Params":
+    def replace(self, _where: str | None = None, **values: float) -> Params:
         """A copy with some parameters changed, by bare name (``k_h=2e13``). Validated; an error
         names ``_where`` (what asked for the change), by default these parameters' source."""
         return apply_overrides(self, values, where=_where or f"{self.source}, changed by replace()")

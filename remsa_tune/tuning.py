@@ -48,14 +48,14 @@ class Tuning:
     baseline: dict = field(default_factory=dict)
 
     @staticmethod
-    def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> "Tuning":
+    def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> Tuning:
         """The tuning a parameter file describes (the paper's, for the nominal file)."""
         d = params.as_dict()
         model = {k: d[k] for g in MODEL_GROUPS for k in (f.name for f in dataclasses.fields(GROUPS[g]))}
         return Tuning(compensation, {k: d[k] for k in PID_KEYS}, {k: d[k] for k in GD_KEYS},
                       params.compensation.gp_cem, scheduled, model, params.source)
 
-    def with_values(self, **kw) -> "Tuning":
+    def with_values(self, **kw) -> Tuning:
         return dataclasses.replace(self, **kw)
 
     # --- the two parameter sets -----------------------------------------------------------

@@ -22,10 +22,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import nominal_tables, run_cli, toml_text
 
 from remsa_tune import params as P
 from remsa_tune.tuning import Tuning
+
+from conftest import nominal_tables, run_cli, toml_text
 
 # ------------------------------------------------------------------ defective files
 

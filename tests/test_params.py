@@ -12,7 +12,6 @@ from remsa_tune.errors import UserError
 
 from conftest import assert_one_line_error, nominal_tables, run_cli, toml_text, write_toml
 
-
 # ---------------------------------------------------------------- nominal values
 
 def test_nominal_has_the_paper_appendix_values(nominal):

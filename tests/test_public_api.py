@@ -12,12 +12,13 @@ from fnmatch import fnmatch
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
 
 import remsa_tune
 from remsa_tune import metrics
 from remsa_tune.cli import FLAGS, cli_message
 from remsa_tune.errors import UserError
+
+from conftest import run_cli
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -185,8 +185,11 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
     if 900 * target < dt_med < 1100 * target and cmap["time_s"][1] is None:
         ms_hint = f" (it looks like milliseconds: --map time_s={cmap['time_s'][0]}:ms)"
     if uneven.size or abs(dt_med - target) > 1e-4 * target:  # a 1 % rate error would bias k_h by ~2 %
-        why = (f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at "
-               f"{where(uneven + 1)})") if uneven.size else             f"is sampled every {dt_med:.6g} s but the model runs at Ts = {target:.6g} s{ms_hint}"
+        if uneven.size:
+            why = (f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at "
+                   f"{where(uneven + 1)})")
+        else:
+            why = f"is sampled every {dt_med:.6g} s but the model runs at Ts = {target:.6g} s{ms_hint}"
         if not resample:
             raise UserError(f"{path}: time_s {why}; pass --resample to resample onto a uniform {target:.6g} s grid")
         n_new = int(np.floor((t[-1] - t[0]) / target)) + 1

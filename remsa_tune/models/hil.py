@@ -19,7 +19,7 @@ parameter set.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -136,7 +136,7 @@ class HilModel:
                                            ["x", "theta_ref", "c_em", "theta", "coeffs"], ["x_next", "y"])
 
 
-@lru_cache(maxsize=None)
+@cache
 def hil_model(mode: str = "mf") -> HilModel:
     """Cached :class:`HilModel` per compensation mode (building costs ~20 ms)."""
     return HilModel(mode)

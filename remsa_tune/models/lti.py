@@ -7,7 +7,7 @@ Polynomials are lists of coefficients in DESCENDING powers of s.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import casadi as ca
 

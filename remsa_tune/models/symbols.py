@@ -23,7 +23,7 @@ class ParamView:
         except KeyError:
             raise AttributeError(name) from None
 
-    def with_value(self, **values) -> "ParamView":
+    def with_value(self, **values) -> ParamView:
         """A view in which some entries are replaced (symbolically), e.g. friction switched off."""
         th = ca.vertcat(*[self.theta[i] for i in range(self.theta.shape[0])])
         for k, v in values.items():

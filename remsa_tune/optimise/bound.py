@@ -14,7 +14,6 @@ free. Multiple shooting, solved by IPOPT through CasADi (exact derivatives). g o
 from __future__ import annotations
 
 import logging
-import math
 
 import casadi as ca
 import numpy as np

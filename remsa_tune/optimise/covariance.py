@@ -16,7 +16,7 @@ derivative is one more Lyapunov solve per direction (dP = A dP A' + dA P A' + A 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -28,7 +28,7 @@ Y_ROWS = [HIL_OUTPUTS.index(n) for n in ("theta_ref_rad", "theta_l_rad", "i_cmd_
 NZ = 4  # outputs carried as extra states: theta_ref, theta_ref - theta_l, i_cmd, p_h
 
 
-@lru_cache(maxsize=None)
+@cache
 def linearised_hil(mode: str) -> ca.Function:
     """(scenario, theta_plant, coeffs) -> (A, B, C_y, D_y) of the HiL step at rest.
 

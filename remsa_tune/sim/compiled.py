@@ -111,7 +111,7 @@ def compile_loop(fn: ca.Function) -> CompiledLoop:
     """Compile fn (signature (x, u_k, consts...) -> (x_next, y)) and its loop; cached on disk."""
     cc = compiler()
     if cc is None:
-        warnings.warn("no C compiler found: using the CasADi virtual machine (slower)", RuntimeWarning)
+        warnings.warn("no C compiler found: using the CasADi virtual machine (slower)", RuntimeWarning, stacklevel=1)
         return CompiledLoop(fn, None)
     with tempfile.TemporaryDirectory() as tmp:
         srcs = generate_sources(fn, Path(tmp))
@@ -124,7 +124,7 @@ def compile_loop(fn: ca.Function) -> CompiledLoop:
             res = subprocess.run([*cmd, "-I", tmp, str(srcs[0]), str(srcs[2]), "-o", str(out), "-lm"],
                                  capture_output=True, text=True)
             if res.returncode != 0:
-                warnings.warn(f"C compilation failed ({res.stderr.strip()[:300]}); using the CasADi VM", RuntimeWarning)
+                warnings.warn(f"C compilation failed ({res.stderr.strip()[:300]}); using the CasADi VM", RuntimeWarning, stacklevel=1)
                 return CompiledLoop(fn, None)
             tmp_lib = cache_dir() / (lib.name + f".{os.getpid()}.tmp")
             shutil.copyfile(out, tmp_lib)
@@ -170,7 +170,7 @@ class NativeFunction:
         self._args = (self._arg, self._res, self._iw, self._w, 0)
 
     @staticmethod
-    def of(fn: ca.Function) -> "NativeFunction":
+    def of(fn: ca.Function) -> NativeFunction:
         """Compile (cached) and bind a CasADi function."""
         loop = compiled_loop(fn)
         if loop.lib_path is None:

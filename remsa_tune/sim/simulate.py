@@ -38,7 +38,7 @@ class Scenario:
         return (sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
                 sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N)
 
-    def validate(self) -> "Scenario":
+    def validate(self) -> Scenario:
         """This scenario if every field is usable; else one UserError naming the field."""
         if self.compensation not in ("mf", "inverse", "none"):
             raise UserError(f"compensation {self.compensation!r}: unknown (use one of mf, inverse, none)", "compensation")
@@ -165,7 +165,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "peak_current_A": float(np.max(np.abs(sig["i_in_A"]))) if done else float("nan"),
         "peak_current_demand_A": float(np.max(np.abs(sig["i_cmd_A"]))) if done else float("nan"),
         "saturated_pct": metrics.saturated_pct(sig["i_cmd_A"], params.bench.i_sat),
-        "rms_stroke_demand_mm": metrics.rms((sig["z_s_m"] - sig["z_u_m"])) * 1e3,
+        "rms_stroke_demand_mm": metrics.rms(sig["z_s_m"] - sig["z_u_m"]) * 1e3,
         "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
         "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
         if done else float("nan"),
