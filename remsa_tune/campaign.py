@@ -213,7 +213,7 @@ class Campaign:
         self.stages: list[Stage] = []
         base = {"version": __version__, "start": self._params_digest(spec.start_params()),
                 "truth": self._params_digest(spec.truth()), "bench": asdict(spec.bench)}
-        sweeps = []
+        sweeps: list[str] = []
         for k, s in enumerate(spec.sweeps):
             for r in range(s.repeats):
                 name = f"sweep-{len(sweeps) + 1}"
@@ -293,6 +293,7 @@ class Campaign:
             from .identify.data import write_sweep
             from .twin import record_sweep
 
+            assert truth is not None  # an offline bench is always a twin with a truth model
             df = record_sweep(truth, seed=seed, duration_s=sw.duration_s, chirp=sw.chirp, amplitude_deg=sw.amplitude_deg,
                               f0_hz=sw.f0_hz, f1_hz=sw.f1_hz, c_em=sw.c_em_N_s_m)
             write_sweep(df, path, [f"remsa-tune campaign {spec.source}: offline twin sweep, seed {seed}",
@@ -373,7 +374,9 @@ class Campaign:
         if b.interface in INTERFACES_OFFLINE:
             from .twin import effective_params
 
-            measured = simulate(effective_params(self.spec.truth()), sc, tuning=tuning).metrics
+            truth = self.spec.truth()
+            assert truth is not None  # an offline bench is always a twin with a truth model
+            measured = simulate(effective_params(truth), sc, tuning=tuning).metrics
             reason, files = "completed (offline twin)", {}
         else:
             res = run_rig(tuning, ident, sc, interface=b.interface, channel=b.channel or None, bitrate=b.bitrate or None,
@@ -461,6 +464,7 @@ def render_report(c: Campaign, recs: dict) -> str:
 
     from . import __version__
 
+    casadi_version = casadi.__version__  # type: ignore[attr-defined]  # the stubs casadi ships omit it
     ident = recs["identify"]["outputs"]
     rep = ident["report"]
     par_rows = [[n, f"{v['value']:.6g}", f"[{v['ci95'][0]:.6g}, {v['ci95'][1]:.6g}]",
@@ -513,7 +517,7 @@ def render_report(c: Campaign, recs: dict) -> str:
              f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "
              f"<code>{html.escape(cg['build'])}</code>; deployment gate "
              f"{'passed' if cg['gate']['ok'] else 'FAILED'}.</p>",
-             f"<p>remsa-tune {__version__}, CasADi {casadi.__version__}, numpy {numpy.__version__}, Python "
+             f"<p>remsa-tune {__version__}, CasADi {casadi_version}, numpy {numpy.__version__}, Python "
              f"{platform.python_version()} on {html.escape(platform.platform())}.</p>",
              "<p>Reproduce: <code>remsa-tune campaign " + html.escape(c.spec.source) + " --out " +
              html.escape(str(c.folder)) + "</code> (finished stages are reused; delete a stage's folder to redo it).</p>",

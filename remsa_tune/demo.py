@@ -28,7 +28,7 @@ from .sim.simulate import Scenario, simulate
 class _Console:
     """The demo's console: each line printed and kept for summary.md."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.lines: list[str] = []
 
     def __call__(self, text: str = "") -> None:
@@ -57,11 +57,11 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
     plots.bode(frfs, out / "bode_fig5.png")
     poles = {m: {c: analysis.hil_poles(params, m, c) for c in cems} for m in ("none", "mf")}
     plots.poles(poles, out / "poles_fig6.png")
-    for m in ("none", "mf"):
+    for mode in ("none", "mf"):
         for c in cems:
-            up = analysis.unstable_poles(poles[m][c])
+            up = analysis.unstable_poles(poles[mode][c])
             txt = ", ".join(f"{p.freq_hz:.2f} Hz (Re {p.real_per_s:+.2f}/s)" for p in up) or "stable"
-            say(f"      {plots.LABELS[m]:<16} c_em = {c:6g} N·s/m: {txt}")
+            say(f"      {plots.LABELS[mode]:<16} c_em = {c:6g} N·s/m: {txt}")
     pk = analysis.frf_peak(freqs, frfs["none"][1])
     say(f"      uncompensated bench FRF peak: {pk['db']:+.1f} dB at {pk['freq_hz']:.2f} Hz "
           f"(paper Fig 5: 15 Hz; see the README on this discrepancy)  [{time.perf_counter() - t0:.1f} s]")

@@ -413,7 +413,7 @@ def dumps_params(params: Params, meta: Mapping[str, str] | None = None) -> str:
         grp = getattr(params, g)
         if grp is None:
             continue
-        lines += ["", f"[{g}]  # {cls.__doc__.strip().splitlines()[0]}"]
+        lines += ["", f"[{g}]  # {(cls.__doc__ or '').strip().splitlines()[0]}"]
         for f in dataclasses.fields(cls):
             lines.append(f"{f.name} = {_fmt(getattr(grp, f.name))}  # [{f.metadata['unit']}] {f.metadata['doc']}")
     return "\n".join(lines) + "\n"

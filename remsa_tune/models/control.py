@@ -73,7 +73,7 @@ def gp_tf(p, c_em=None):
     return trim(num, bench.NX_MECH - GP_RELATIVE_DEGREE), den
 
 
-def friction_ff_tf(p):
+def friction_ff_tf(p) -> tuple[list, list]:
     """H_F(s) F_c: the current [A] per unit of tanh(v_d/v_c) that cancels the seal friction.
 
     H_F = G_thF / G_p (both from the linearised bench at gp_cem, the same denominator cancels),
@@ -252,7 +252,8 @@ def gp_coefficients(num, den) -> dict:
     roots = roots[np.argsort(np.abs(roots))]
     real = [r.real for r in roots[1:] if abs(r.imag) < 1e-9 * max(1, abs(r))]
     cplx = [r for r in roots if r.imag > 1e-9 * max(1, abs(r))]
-    out = {"k1": float(k1), "z1_rad_s": float(z1), "integrator_root": float(roots[0].real)}
+    out: dict[str, float | list[list[float]]] = {"k1": float(k1), "z1_rad_s": float(z1),
+                                                 "integrator_root": float(roots[0].real)}
     if len(real) == 1 and len(cplx) == 1:
         r = cplx[0]
         out.update(p1_rad_s=float(-real[0]), a1_rad_s=float(-2 * r.real), a2_rad2_s2=float(abs(r) ** 2))

@@ -11,6 +11,8 @@ from collections.abc import Callable, Sequence
 
 import casadi as ca
 
+StateSpace = tuple[ca.SX, ca.SX, ca.SX, ca.SX]  # (A, B, C, D)
+
 
 def poly_mul(a: Sequence, b: Sequence) -> list:
     """Product of two polynomials (descending coefficients)."""
@@ -58,7 +60,7 @@ def trim(poly: Sequence, degree: int) -> list:
     return list(poly[len(poly) - degree - 1:])
 
 
-def tf2ss(num: Sequence, den: Sequence, w_scale: float):
+def tf2ss(num: Sequence, den: Sequence, w_scale: float) -> StateSpace:
     """Proper SISO transfer function -> controllable canonical state space (A, B, C, D).
 
     The realisation is frequency-scaled by ``w_scale`` [rad/s] (state ``x_k`` carries the
@@ -90,7 +92,7 @@ def tf2ss(num: Sequence, den: Sequence, w_scale: float):
     return w_scale * A, w_scale * B, C, ca.SX(Dm)
 
 
-def tustin(A, B, C, D, Ts):
+def tustin(A, B, C, D, Ts) -> StateSpace:
     """Bilinear (Tustin) discretisation: (Ad, Bd, Cd, Dd) for x+ = Ad x + Bd u, y = Cd x + Dd u."""
     n = A.shape[0]
     if n == 0:

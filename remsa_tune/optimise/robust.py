@@ -414,7 +414,7 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
     fric_var = friction_current_var(model, opts)
     nlp = RobustNLP(prob, budget, fric_var)
     log = logging.getLogger(__name__)
-    best, best_viol, iters = None, None, 0
+    best, best_viol, iters = None, math.inf, 0  # best_viol is read only once best is set
     for k, bw in enumerate(opts.starts):
         start = nlp.start(bw)
         if start is None:

@@ -56,7 +56,7 @@ def _held_out_loads(cems) -> list:
 
 def _table(results, label) -> dict:
     """c_em -> {mean and worst g, mean RMS current} over the seeds of one label."""
-    out = {}
+    out: dict[float, list[dict]] = {}
     for r in results:
         if r["label"] != label:
             continue
