@@ -1,0 +1,176 @@
+"""Benchmark of the live monitor: the rig loop's per-tick work without the monitor, with the
+monitor process serving but no browser, and with a headless Chromium showing the page.
+
+The configurations alternate in one process (A, B, C, A, B, C, ...), each a wall-clock run on the
+virtual bus against the in-process twin; the figures are medians over the repeats. Prints
+figures; asserts nothing (this machine is shared: rerun and quote medians).
+
+    python experiments/bench_monitor.py [--duration 10] [--repeats 3] [--clock wall]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from remsa_tune import params as P
+from remsa_tune.monitor.browser import chromium, open_page, page_rate_hz
+from remsa_tune.monitor.process import Monitor
+from remsa_tune.rig.workflow import run_rig
+from remsa_tune.sim.simulate import Scenario
+from remsa_tune.tuning import Tuning
+
+
+def hook_cost_us(n: int = 2000) -> tuple[float, float]:
+    """The loop-side cost of one telemetry call (every 100th tick): RigLoop._publish (the running
+    fit over 100 new rows, the snapshot, published into the shared-memory queue), median us; and
+    the Stop flag's is_set()."""
+    from types import SimpleNamespace
+
+    from remsa_tune.monitor.link import MonitorLink
+    from remsa_tune.rig.loop import COLUMNS, TELEMETRY_EVERY, RigLoop, _RunningFit
+
+    rec = np.random.default_rng(0).standard_normal((n * TELEMETRY_EVERY + 1, len(COLUMNS)))
+    link = MonitorLink(capacity=4096)
+    loop = SimpleNamespace(rec=rec, row=0, rt=SimpleNamespace(limits=[0.14, 60e5, 2e5, 210.0]), Ts=2.5e-4,
+                           params=P.nominal(), _fit=_RunningFit(), telemetry=link)
+    watch = SimpleNamespace(missed=0)
+    t_tick, t_flag = [], []
+    for j in range(n):
+        loop.row = (j + 1) * TELEMETRY_EVERY
+        t0 = time.perf_counter_ns()
+        RigLoop._publish(loop, loop.row - 1, "running", watch)
+        t1 = time.perf_counter_ns()
+        link.stop_event.is_set()
+        t2 = time.perf_counter_ns()
+        t_tick.append((t1 - t0) / 1e3)
+        t_flag.append((t2 - t1) / 1e3)
+        if link.pending > 1000:
+            link.drain()
+    return statistics.median(t_tick), statistics.median(t_flag)
+
+
+def browser_process(url: str, seconds: float, nice: int) -> None:
+    """The browser side, in its own process (selenium is not in the loop's process): open the
+    page, say so, measure the page's update rate for ``seconds``, print it, stay until stdin ends."""
+    os.nice(nice)  # Chromium inherits it
+    drv = chromium()
+    try:
+        open_page(drv, url)
+        print("ready", flush=True)
+        print(f"{page_rate_hz(drv, seconds):.2f}", flush=True)
+        sys.stdin.read()
+    finally:
+        drv.quit()
+
+
+def open_browser(url: str, seconds: float, nice: int = 0) -> subprocess.Popen:
+    browser = subprocess.Popen([sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds),
+                                "--browser-nice", str(nice)],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert browser.stdout.readline().strip() == "ready"
+    return browser
+
+
+def page_rate_without_loop(seconds: float = 4.0) -> float:
+    """The page's update rate with a synthetic 40 Hz feed and no rig loop competing for the CPU."""
+    import threading
+
+    mon = Monitor(0, title="bench, synthetic feed").start()
+    done = threading.Event()
+
+    def feed() -> None:
+        k = 0
+        while not done.is_set():
+            mon.link.publish({"time_s": k / 40, "tick": 100 * k, "theta_ref_deg": np.sin(k / 10), "theta_meas_deg":
+                              np.sin(k / 10 - 0.1), "i_cmd_A": 1.0, "i_in_A": 1.0, "i_limit_A": 210.0, "p_a_bar": 18.0,
+                              "p_b_bar": 19.0, "p_min_bar": 2.0, "p_max_bar": 60.0, "watchdog_state": "running",
+                              "fit_ratio_pct": 90.0, "missed_ticks": 0})
+            k += 1
+            time.sleep(0.025)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    browser = open_browser(mon.url, seconds)
+    try:
+        return float(browser.stdout.readline() or "nan")
+    finally:
+        done.set()
+        browser.stdin.close()
+        browser.wait(30)
+        mon.close(0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--browser", metavar="URL", help=argparse.SUPPRESS)  # the browser process
+    ap.add_argument("--rate-seconds", type=float, default=2.0, help=argparse.SUPPRESS)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--clock", default="wall", choices=("wall", "lockstep"))
+    ap.add_argument("--browser-nice", type=int, default=0, help="run Chromium at this nice value (default 0)")
+    args = ap.parse_args()
+    if args.browser:
+        return browser_process(args.browser, args.rate_seconds, args.browser_nice)
+    params = P.nominal()
+    tuning = Tuning.from_params(params, "mf", scheduled=True)
+    sc = Scenario(road_convention="paper", duration_s=args.duration)
+    hook, flag = hook_cost_us()
+    print(f"loop-side hook, every 100th tick: {hook:.1f} us per call (median of 2000), i.e. {hook / 100:.2f} us "
+          f"per tick on average; Stop flag is_set() {flag:.2f} us", flush=True)
+    print(f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: "
+          f"{page_rate_without_loop():.1f} Hz (target >= 10)", flush=True)
+    names = ("no monitor", "monitor, no browser", "monitor + Chromium")
+    res = {n: [] for n in names}
+    rates = []
+    with tempfile.TemporaryDirectory() as tmp:
+        build = Path(tmp) / "build"
+        for rep in range(args.repeats):
+            for j, name in enumerate(names):
+                mon, browser = None, None
+                try:
+                    if j:
+                        mon = Monitor(0, title="bench").start()
+                    if j == 2:
+                        browser = open_browser(mon.url, max(1.0, args.duration - 3), args.browser_nice)
+                        time.sleep(1.0)
+                    r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
+                                build_dir=build, force=True,
+                                telemetry=mon.link if mon else None, stop_event=mon.link.stop_event if mon else None)
+                    if browser is not None:
+                        rates.append(float(browser.stdout.readline() or "nan"))
+                finally:
+                    if browser is not None:
+                        browser.stdin.close()
+                        browser.wait(30)
+                    if mon is not None:
+                        mon.close(0.2)
+                t = r.summary["timing"]
+                res[name].append((t["work_us_median"], t["work_us_p99"], t.get("deadline_misses", 0), r.ticks))
+                print(f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
+                      f"misses {t.get('deadline_misses', 0)} of {r.ticks}", flush=True)
+    print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats); "
+          f"Chromium at nice {args.browser_nice}; "
+          f"load average {os.getloadavg()[0]:.1f} (other processes share this machine):")
+    base = statistics.median(v[0] for v in res[names[0]])
+    for name in names:
+        med = statistics.median(v[0] for v in res[name])
+        p99 = statistics.median(v[1] for v in res[name])
+        miss = statistics.median(100 * v[2] / v[3] for v in res[name])
+        print(f"  {name:<22} tick work median {med:6.2f} us (rise {med - base:+5.2f} us; target <= +5), "
+              f"p99 {p99:6.1f} us, deadline misses {miss:5.2f} %")
+    if rates:
+        print(f"  page update rate seen in Chromium (its own process): median {statistics.median(rates):.1f} Hz "
+          f"(target >= 10); runs {', '.join(f'{v:.1f}' for v in rates)}")
+
+
+if __name__ == "__main__":
+    main()
