@@ -12,7 +12,7 @@ On top of eqs (1)-(3), (10), (11), (13) (``models.bench``) the twin has
 
 ``plant_step`` is the reusable part: bench + sensors, driven by the current command, as the rig
 loop puts it on a CAN bus (``rig.twin_node``). ``sweep_step`` closes it with the rig's own position PID for the
-closed-loop sine sweep of section III-A.
+closed-loop sine sweep of section III-A, through the CAN frames' encoding (what a sweep over the bus records).
 """
 
 from __future__ import annotations
@@ -93,12 +93,43 @@ def plant_step() -> ca.Function:
                        ["x_b", "u", "c_em", "theta", "twin"], ["x_b_next", "sensors"])
 
 
+def pressure_in_frame(k):
+    """The SENSOR frame's multiplexer (SNS_PressureSel) at step k: line A on even steps, B on odd ones
+    (the twin node's rule; the rig loop holds the line a frame does not carry)."""
+    return k % 2
+
+
+def sensor_frame(sens):
+    """What the SENSOR frame carries of the readings ``sens`` (plant_step's output): lever angle
+    [deg], force [N], line pressures A and B [bar], each at its frame resolution and range
+    (``rig.can_io.frame_value``: the codec's rounding, symbolically)."""
+    from .rig.can_io import frame_value
+
+    return (frame_value(sens[0] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"), frame_value(sens[1], "SENSOR", "SNS_Force"),
+            frame_value(sens[2] / BAR, "SENSOR", "SNS_PressureA"), frame_value(sens[3] / BAR, "SENSOR", "SNS_PressureB"))
+
+
+SWEEP_OUTPUTS = ("theta_ref_rad", "angle_deg", "force_N", "p_a_bar", "p_b_bar", "i_drive_A", "theta_true_rad")
+
+
 @lru_cache(maxsize=None)
 def sweep_step() -> ca.Function:
-    """Closed-loop sweep of section III-A: the rig's PID (no compensation) on the twin's sensors.
+    """Closed-loop sweep of section III-A as the rig loop records it over CAN: the rig's PID (no
+    compensation) on the twin's sensors, every value through its CAN frame.
 
-    (x, [theta_ref, 4 noise samples], c_em, theta, coeffs, twin) -> (x_next, [theta_ref, sensors...]).
+    (x, [theta_ref, 4 noise samples], c_em, theta, coeffs, twin) -> (x_next, y = SWEEP_OUTPUTS).
+
+    Why the frames are in the model: over the bus the PID reads the SENSOR frame (lever angle at
+    0.0005 deg, force at 1 N, pressures at 0.05 bar, one line per frame) and the drive applies the
+    DRIVE_CMD frame's current (0.04 A), whatever the sensors' own resolution ([sensors]). The twin
+    node on the bus is :func:`plant_step` and the rig loop's sweep tick is
+    ``codegen.build.sweep_tick`` (the same ``control.controller_step``); this offline step is the
+    same two functions with the frames' encoding (``rig.can_io.frame_value``) between them instead
+    of a bus. With the twin node's noise stream (the seed's standard-normal draws, in step order)
+    a lockstep sweep over CAN reproduces this recording sample for sample, bit for bit.
     """
+    from .rig.can_io import frame_value
+
     st = control.structure("none")
     theta = theta_symbol()
     p = ParamView(theta)
@@ -108,10 +139,13 @@ def sweep_step() -> ca.Function:
     co = ca.SX.sym("coeffs", control.n_coeffs(st))
     tv = ca.SX.sym("twin", len(TWIN_VECTOR))
     xb = x[:bench.NX]
-    th_m, F_m, p_a, p_b, th_l = sensors(xb, cem, u[1:], tv, p)
-    xc_next, out = control.controller_step(x[bench.NX:], u[0], th_m, co, st, p)
-    xn = bench_step(xb, out["i_in"], cem, p, n_sub=SUBSTEPS)
-    y = ca.vertcat(u[0], th_m, F_m, p_a, p_b, out["i_in"], th_l)
+    plant = plant_step()
+    _, sens = plant(xb, ca.vertcat(0, u[1:]), cem, theta, tv)  # the readings of x_k do not depend on the current
+    angle_deg, force_N, p_a_bar, p_b_bar = sensor_frame(sens)
+    xc_next, out = control.controller_step(x[bench.NX:], u[0], angle_deg / DEG_PER_RAD, co, st, p)
+    i_drive = frame_value(out["i_in"], "DRIVE_CMD", "DRV_Current")
+    xn, _ = plant(xb, ca.vertcat(i_drive, u[1:]), cem, theta, tv)
+    y = ca.vertcat(u[0], angle_deg, force_N, p_a_bar, p_b_bar, i_drive, sens[5])
     return ca.Function("twin_sweep_step", [x, u, cem, theta, co, tv], [ca.vertcat(xn, xc_next), y],
                        ["x", "u", "c_em", "theta", "coeffs", "twin"], ["x_next", "y"])
 
@@ -129,32 +163,72 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
     return amplitude_deg * np.sin(phase)
 
 
+def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float,
+                c_em: float) -> None:
+    """A UserError naming the first sweep setting that is not usable."""
+    finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (amplitude_deg, f0_hz, f1_hz, duration_s, c_em))
+    if not (finite and duration_s > 0 and round(duration_s / Ts) >= 2):
+        raise UserError(f"--duration {duration_s}: must be > 0 s (at least 2 samples of {Ts:g} s)")
+    if not (finite and 0 < amplitude_deg <= 10):
+        raise UserError(f"--amplitude-deg {amplitude_deg}: must be in (0, 10] deg")
+    if not (finite and 0 < f0_hz < f1_hz <= 0.25 / Ts):
+        raise UserError(f"sweep band {f0_hz}-{f1_hz} Hz: need 0 < f0 < f1 <= {0.25 / Ts:g} Hz (4 samples a period)")
+    if chirp not in ("lin", "log"):
+        raise UserError(f"--chirp {chirp}: unknown (use lin or log)")
+    if not (finite and c_em >= 0):
+        raise UserError(f"--cem {c_em}: REmSA damping must be >= 0 N*s/m")
+
+
+def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str,
+                        duration_s: float) -> np.ndarray:
+    """theta_ref [rad] of every step of a sweep (:func:`chirp_reference_deg` on the Ts grid)."""
+    t = np.arange(int(round(duration_s / Ts))) * Ts
+    return chirp_reference_deg(t, amplitude_deg, f0_hz, f1_hz, chirp) / DEG_PER_RAD
+
+
+def sweep_noise(seed: int, n: int) -> np.ndarray:
+    """The twin's sensor noise, (n, 4) standard-normal draws of ``seed`` in step order (the twin
+    node draws the same stream in blocks)."""
+    return np.random.default_rng(seed).standard_normal((n, 4))
+
+
+def remsa_damping_in_frame(c_em: float) -> float:
+    """c_em as the REMSA_CMD frame carries it (0.1 N*s/m): the damping the twin's REmSA applies."""
+    from .rig.can_io import codecs
+
+    c = codecs()["REMSA_CMD"]
+    return c.decode(c.encode({"REM_Damping": c_em, "REM_Enable": 1, "REM_Counter": 0}))["REM_Damping"]
+
+
+def sweep_frame(time_s, theta_ref_deg, theta_deg, i_in_A, force_N, p_a_bar, p_b_bar) -> pd.DataFrame:
+    """A recording in the sweep-file schema. A line pressure not received yet (NaN: the first SENSOR
+    frame carries one line only) is taken from the first frame that carries it; the rig loop holds
+    a line between the frames that carry it (NaN here is also held from the last one)."""
+    df = pd.DataFrame({"time_s": time_s, "theta_ref_deg": theta_ref_deg, "theta_deg": theta_deg, "i_in_A": i_in_A,
+                       "force_N": force_N, "p_a_bar": p_a_bar, "p_b_bar": p_b_bar})
+    df[["p_a_bar", "p_b_bar"]] = df[["p_a_bar", "p_b_bar"]].ffill().bfill()
+    return df
+
+
 def record_sweep(truth: Params, seed: int = 0, duration_s: float = 30.0, chirp: str = "log",
                  amplitude_deg: float = 0.5, f0_hz: float = 1.0, f1_hz: float = 30.0, c_em: float = 0.0) -> pd.DataFrame:
-    """Run the closed-loop sweep on the twin; returns the recording in the sweep file format."""
-    if not (duration_s > 0 and math.isfinite(duration_s)):
-        raise UserError(f"--duration {duration_s}: must be > 0 s")
-    if not (0 < f0_hz < f1_hz):
-        raise UserError(f"sweep band {f0_hz}-{f1_hz} Hz: need 0 < f0 < f1")
+    """Run the closed-loop sweep on the twin; returns the recording in the sweep file format: what
+    the rig loop records over CAN from the twin node (:func:`sweep_step`)."""
     eff = effective_params(truth)
     Ts = eff.controller.Ts
-    n = int(round(duration_s / Ts))
-    t = np.arange(n) * Ts
-    ref = chirp_reference_deg(t, amplitude_deg, f0_hz, f1_hz, chirp) / DEG_PER_RAD
-    noise = np.random.default_rng(seed).standard_normal((n, 4))
+    check_sweep(Ts, amplitude_deg, f0_hz, f1_hz, chirp, duration_s, c_em)
+    ref = sweep_reference_rad(Ts, amplitude_deg, f0_hz, f1_hz, chirp, duration_s)
+    n = len(ref)
+    noise = sweep_noise(seed, n)
     theta = np.array(eff.vector())
     coeffs = design_coeffs(theta, "none")
     loop = compiled_loop(sweep_step())
     x0 = np.zeros(sweep_step().size1_in(0))
-    _, Y, done = loop.run(x0, np.column_stack([ref, noise]), [c_em], theta, coeffs, twin_vector(eff))
+    _, Y, done = loop.run(x0, np.column_stack([ref, noise]), [remsa_damping_in_frame(c_em)], theta, coeffs,
+                          twin_vector(eff))
     if done < n:
         raise UserError(f"{truth.source}: the twin diverged after {done * Ts:.3f} s of the sweep")
-    return pd.DataFrame({
-        "time_s": t,
-        "theta_ref_deg": Y[:, 0] * DEG_PER_RAD,
-        "theta_deg": Y[:, 1] * DEG_PER_RAD,
-        "i_in_A": Y[:, 5],
-        "force_N": Y[:, 2],
-        "p_a_bar": Y[:, 3] / BAR,
-        "p_b_bar": Y[:, 4] / BAR,
-    })
+    Y = {name: Y[:, i] for i, name in enumerate(SWEEP_OUTPUTS)}
+    sel = pressure_in_frame(np.arange(n))
+    return sweep_frame(np.arange(n) * Ts, Y["theta_ref_rad"] * DEG_PER_RAD, Y["angle_deg"], Y["i_drive_A"],
+                       Y["force_N"], np.where(sel == 0, Y["p_a_bar"], np.nan), np.where(sel == 1, Y["p_b_bar"], np.nan))

@@ -24,8 +24,9 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
+from ..models import control
 from ..models.hil import design_coeffs, hil_model
-from ..models.symbols import theta_symbol
+from ..models.symbols import ParamView, theta_symbol
 from ..params import Params
 from ..sim.compiled import emit_c
 from ..tuning import Tuning
@@ -49,9 +50,37 @@ def rt_tick(mode: str) -> ca.Function:
     co = ca.SX.sym("coeffs", m.n_coeffs)
     lim = ca.SX.sym("limits", len(LIMITS))
     xn, i_in, y = m.rt_step(x, meas[:2], w, scen, theta, co)
-    flags = ca.vertcat(ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1],
-                       ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(y[2]) > lim[3])
-    return ca.Function("rt_tick_" + mode, [x, meas, w, scen, theta, co, lim], [xn, i_in, y, flags],
+    return ca.Function("rt_tick_" + mode, [x, meas, w, scen, theta, co, lim], [xn, i_in, y, limit_flags(meas, y[2], lim)],
+                       ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
+                       ["x_rt_next", "i_in", "y", "flags"])
+
+
+def limit_flags(meas, i_cmd, lim):
+    """The watchdog's limit checks (FLAGS) on the readings and the current command. A line pressure
+    not received yet (NaN) is not checked: C99 fmax/fmin return the other one."""
+    return ca.vertcat(ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1],
+                      ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(i_cmd) > lim[3])
+
+
+@lru_cache(maxsize=None)
+def sweep_tick() -> ca.Function:
+    """The real-time step of the closed-loop sweep (section III-A): the PID of
+    ``control.controller_step`` in mode "none" (no compensation), with the reference theta_ref
+    [rad] as its scalar input ``w``, and the watchdog's limit checks. The same signature as
+    :func:`rt_tick` (``scenario`` unused), so the rig loop and a target's harness call either."""
+    st = control.structure("none")
+    theta = theta_symbol()
+    p = ParamView(theta)
+    x = ca.SX.sym("x_rt", st.nx)
+    meas = ca.SX.sym("meas", 4)
+    w = ca.SX.sym("w")
+    scen = ca.SX.sym("scenario", 3)
+    co = ca.SX.sym("coeffs", control.n_coeffs(st))
+    lim = ca.SX.sym("limits", len(LIMITS))
+    xn, out = control.controller_step(x, w, meas[0], co, st, p)
+    y = ca.vertcat(w, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])  # RT_OUTPUTS
+    return ca.Function("sweep_tick", [x, meas, w, scen, theta, co, lim], [xn, out["i_in"], y,
+                                                                           limit_flags(meas, out["i_cmd"], lim)],
                        ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
                        ["x_rt_next", "i_in", "y", "flags"])
 
@@ -120,29 +149,54 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
 
     ``deployment``: the deployment gate's figures (``remsa_tune.gate``) and whether it was
     overridden, recorded in the manifest."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
-    if out.exists() and any(out.iterdir()) and not force:
-        raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
-    out.mkdir(parents=True, exist_ok=True)
+    out = _folder(out_dir, force)
     mode = tuning.compensation
     m = hil_model(mode)
     plant, model = tuning.plant(params), tuning.model_params(params, c_em)
     theta = np.array(plant.vector())
     coeffs = design_coeffs(model, mode)
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
-    fn = rt_tick(mode)
+    head = {"deployment_gate": deployment, "tuning_digest": tuning.digest(), "compensation": mode, "c_em_N_s_m": c_em,
+            "scheduled": tuning.scheduled}
+    return _build(out, rt_tick(mode), [m.design], theta, coeffs, lim, [c_em, road_gain, omega0], head,
+                  f"tuning {tuning.digest()}", "w")
+
+
+def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None, force: bool = False) -> Build:
+    """The sweep tick (:func:`sweep_tick`) of ``params``' PID: sources, library, test program, manifest."""
+    out = _folder(out_dir, force)
+    theta = np.array(params.vector())
+    coeffs = design_coeffs(theta, "none")
+    lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
+    head = {"tuning_digest": None, "compensation": "none", "c_em_N_s_m": c_em, "scheduled": False,
+            "params_source": params.source}
+    return _build(out, sweep_tick(), [], theta, coeffs, lim, [c_em, 0.0, 0.0], head, f"the sweep PID of {params.source}",
+                  "w = theta_ref [rad]")
+
+
+def _folder(out_dir, force: bool) -> Path:
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not force:
+        raise UserError(f"{out}: exists and is not empty; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str) -> Build:
+    """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
-    emit_c(name, [fn, m.design], out)
-    data_h = (f"/* remsa-tune: constants of tuning {tuning.digest()} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
-              f"#define REMSA_RT_NX {m.nx_rt}\n#define REMSA_RT_NCOEFFS {m.n_coeffs}\n"
+    nx = fn.size1_in(0)
+    emit_c(name, [fn, *extra], out)
+    data_h = (f"/* remsa-tune: constants of {what} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
+              f"#define REMSA_RT_NX {nx}\n#define REMSA_RT_NCOEFFS {len(coeffs)}\n"
               "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
               "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n")
     (out / "remsa_rt_data.h").write_text(data_h)
     (out / "remsa_rt_data.c").write_text('#include "remsa_rt_data.h"\n' + _c_array("remsa_rt_theta", theta)
                                          + _c_array("remsa_rt_coeffs", coeffs) + _c_array("remsa_rt_limits", lim)
-                                         + _c_array("remsa_rt_scenario", [c_em, road_gain, omega0]))
+                                         + _c_array("remsa_rt_scenario", scenario))
     (out / "remsa_rt_test.c").write_text(TEST_MAIN.replace("@NAME@", name))
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if cc is None:
@@ -157,13 +211,12 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
-        "deployment_gate": deployment,
-        "tuning_digest": tuning.digest(), "compensation": mode, "c_em_N_s_m": c_em, "scheduled": tuning.scheduled,
-        "function": name, "design_function": m.design.name(), "nx_rt": m.nx_rt, "n_coeffs": m.n_coeffs,
-        "inputs": ["x_rt", "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]", "w", "scenario [c_em, road_gain, omega0]",
+        **head,
+        "function": name, "design_function": extra[0].name() if extra else None, "nx_rt": nx, "n_coeffs": len(coeffs),
+        "inputs": ["x_rt", "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]", w_doc, "scenario [c_em, road_gain, omega0]",
                    "theta", "coeffs", "limits " + str(list(LIMITS))],
         "outputs": ["x_rt_next", "i_in", "y " + str(list(RT_OUTPUTS)), "flags " + str(list(FLAGS))],
-        "parameters": dict(zip(Params.names(), theta.tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
+        "parameters": dict(zip(Params.names(), np.asarray(theta).tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
         "casadi_version": ca.__version__, "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }

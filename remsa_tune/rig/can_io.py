@@ -204,6 +204,26 @@ class Unpacker:
         return True
 
 
+def frame_value(x, message: str, signal: str):
+    """What ``signal`` of ``message`` carries for the value x, as a CasADi expression: the
+    :class:`FrameCodec` encode (round half to even of (x - offset) / scale, as Python's ``round``;
+    saturated at the signal's range) followed by its decode (q * scale + offset), the same
+    floating-point operations in the same order. Models that record what a CAN frame carries (the
+    offline sweep, :func:`remsa_tune.twin.sweep_step`) quantise through this, so that a recording
+    over the bus and one without it agree to the last bit (tests/test_rig_sweep.py checks it
+    against the codec on random values and exact ties)."""
+    import casadi as ca
+
+    s = codecs()[message].sigs[signal]
+    v = (x - s.offset) / s.scale if s.offset else (x / s.scale if s.scale != 1 else x)
+    r = ca.floor(v)
+    d = v - r  # exact: v and floor(v) are within a factor 2 of each other (Sterbenz)
+    q = r + (d > 0.5) + (d == 0.5) * (ca.fmod(r, 2) != 0)  # ties to even
+    lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)
+    q = ca.fmin(ca.fmax(q, lo), hi)
+    return q * s.scale + s.offset if (s.scale != 1 or s.offset) else q
+
+
 @cache
 def codecs(path: str | None = None) -> dict:
     db = database(path)

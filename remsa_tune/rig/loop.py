@@ -188,13 +188,16 @@ class RigLoop:
     ``stop_request``: a :class:`~remsa_tune.rig.safety.StopRequest` shared with the caller's own
     signal handlers (the CLI installs them for the whole command, so a signal while compiling or
     writing files is not lost); a request made before the loop starts stops it at tick 0.
+
+    ``external``: the compiled step's input ``w`` for every tick, instead of the road noise (the
+    sweep passes its reference, see rig.sweep).
     """
 
     def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
                  peer=None, gd_model: Params | None = None, rt_options: RtOptions | None = None,
-                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None):
+                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None, external=None):
         from ..reports.output import claim
 
         if clock not in ("lockstep", "wall"):
@@ -209,7 +212,11 @@ class RigLoop:
         b, om, scale = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
                                               params.road.n0, params.road.n_min, self.Ts)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
-        self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale)
+        # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
+        # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
+        self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale if external is None else external)
+        if len(self.noise) < self.n:
+            raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
         default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv"
                                                                       else ".csv"))

@@ -27,6 +27,7 @@ from .can_io import codecs
 #: twin.plant_step's input u and output sensors, by name (twin.plant_step's docstring and sensors())
 PLANT_INPUTS = ("i_cmd_A", "noise_angle", "noise_force", "noise_p_a", "noise_p_b")
 PLANT_SENSORS = ("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_l_rad")
+NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
 U = namedtuple("PlantInput", PLANT_INPUTS)(*range(len(PLANT_INPUTS)))
 S = namedtuple("PlantSensor", PLANT_SENSORS)(*range(len(PLANT_SENSORS)))
 
@@ -53,8 +54,11 @@ class TwinNode:
             self.theta[i] = v
         for i, v in enumerate(twin_model.twin_vector(eff)):
             self.tv[i] = v
+        # the sensor noise: the seed's standard-normal stream in step order, drawn in blocks (the
+        # offline sweep, twin.sweep_noise, draws the same stream at once: same numbers)
         self.rng = np.random.default_rng(seed)
-        self.noise = self.rng.standard_normal((65536, 4))
+        self.noise = self.rng.standard_normal((NOISE_BLOCK, 4))
+        self._noise_block = 0
         self.codec = codecs()
         self.k = 0
         self.current = 0.0
@@ -68,7 +72,11 @@ class TwinNode:
 
     # --- the plant ------------------------------------------------------------------------
     def _inputs(self, current: float) -> None:
-        nz = self.noise[self.k % 65536]
+        block, row = divmod(self.k, NOISE_BLOCK)
+        if block != self._noise_block:  # every 16 s: the next block of the same stream
+            self.noise = self.rng.standard_normal((NOISE_BLOCK, 4))
+            self._noise_block = block
+        nz = self.noise[row]
         u = self.u
         u[U.i_cmd_A] = current
         u[U.noise_angle], u[U.noise_force], u[U.noise_p_a], u[U.noise_p_b] = nz.tolist()
@@ -94,7 +102,7 @@ class TwinNode:
         counter = self.k % 16
         if f.freeze_counter_after_s is not None and t >= f.freeze_counter_after_s:
             counter = int(f.freeze_counter_after_s / self.Ts) % 16
-        sel = self.k % 2
+        sel = twin_model.pressure_in_frame(self.k)
         vals = {"SNS_LeverAngle": th * DEG_PER_RAD, "SNS_Force": F, "SNS_Counter": counter, "SNS_PressureSel": sel,
                 ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa) / 1e5}
         c = self.codec["SENSOR"]

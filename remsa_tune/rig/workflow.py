@@ -109,27 +109,49 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
         import shutil
 
         shutil.rmtree(Path(rt.nf.library_path).parent, ignore_errors=True)
-    if interface == "virtual" and not channel:
-        channel = DEFAULT_CHANNEL
-    bus = open_bus(interface, channel, bitrate, arm)
-    node = None
-    try:
-        if interface == "virtual" and with_twin:
-            twin_bus = open_bus("virtual", channel, bitrate, True)
-            # the in-process twin answers each frame in the loop's own thread (TwinNode.service): a
-            # Python thread cannot free-run a plant at 4 kHz beside the loop, so with --clock wall
-            # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
-            node = TwinNode(twin_bus, twin_truth or params, seed=twin_seed, clock="lockstep", faults=twin_faults)
-        loop = RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
-                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks,
-                       peer=node.service if node is not None else None,
+
+    def make_loop(bus, peer):
+        return RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
+                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks, peer=peer,
                        gd_model=tuning.model_params(params, scenario.c_em_N_s_m), rt_options=rt_options,
                        telemetry=telemetry, stop_event=stop_event, stop_request=stop_request)
-        return loop.run()
-    finally:
-        if node is not None:
-            shutdown_quietly(node.bus)
-        shutdown_quietly(bus)
+
+    return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed,
+                      twin_faults).run()
+
+
+class BusSession:
+    """The bus of one loop (on ``virtual`` with an in-process twin of ``twin_truth`` unless not
+    ``with_twin``) and the loop built on it by ``make_loop(bus, peer)`` (``.loop``); ``run()`` runs
+    it and closes the bus and the twin whatever happens."""
+
+    def __init__(self, make_loop, interface, channel, bitrate, arm, twin_truth, with_twin, twin_seed, twin_faults):
+        if interface == "virtual" and not channel:
+            channel = DEFAULT_CHANNEL
+        self.bus = open_bus(interface, channel, bitrate, arm)
+        self.node = None
+        try:
+            if interface == "virtual" and with_twin:
+                twin_bus = open_bus("virtual", channel, bitrate, True)
+                # the in-process twin answers each frame in the loop's own thread (TwinNode.service): a
+                # Python thread cannot free-run a plant at 4 kHz beside the loop, so with --clock wall
+                # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
+                self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
+            self.loop = make_loop(self.bus, self.node.service if self.node is not None else None)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self.node is not None:
+            shutdown_quietly(self.node.bus)
+        shutdown_quietly(self.bus)
+
+    def run(self) -> RunResult:
+        try:
+            return self.loop.run()
+        finally:
+            self.close()
 
 
 def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int | None = None, clock: str = "lockstep",
