@@ -36,6 +36,65 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
     g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0)")
 
 
+#: the rig options of run and sweep (a sweep with any of them runs over CAN)
+RIG_OPTIONS = ("interface", "channel", "bitrate", "clock", "arm", "no_twin", "log", "angle_limit_deg",
+               "pressure_max_bar", "pressure_min_bar", "overrun_ms", "rt_priority", "cpu", "require_rt")
+
+
+def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool = True, title: str | None = None):
+    """The bus, watchdog-limit and real-time options of the rig loop (run, sweep), in a group
+    ``title`` (returned) if given. ``defaults`` False: every option defaults to None (so that a
+    command can tell whether one was given)."""
+    d = (lambda v: v) if defaults else (lambda v: None)  # noqa: E731
+    p = parser.add_argument_group(title) if title else parser
+    p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
+                   "default: python-can's configuration")
+    p.add_argument("--channel", metavar="NAME", help="python-can channel")
+    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
+    p.add_argument("--clock", choices=("wall", "lockstep"), help="wall: 4 kHz real time (default on a real "
+                   "interface); lockstep: one tick per sensor frame (default on virtual)")
+    p.add_argument("--arm", action="store_true", default=d(False),
+                   help="required to command current on a non-virtual interface")
+    p.add_argument("--no-twin", action="store_true", default=d(False), help="on the virtual interface, do not start "
+                   "the in-process twin (another process serves it)")
+    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
+                   + log_default)
+    p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
+    p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
+    p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
+    g = parser.add_argument_group("real time (wall clock)")
+    g.add_argument("--overrun-ms", type=float, default=d(20.0), metavar="MS", help="stop when a tick starts this late, "
+                   "or this long of commands in a row miss their deadline (default 20 ms, at most 100)")
+    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked "
+                   "memory")
+    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
+    g.add_argument("--require-rt", action="store_true", default=d(False), help="refuse to run when real-time "
+                   "scheduling is refused (default: one warning line, then run)")
+    return p
+
+
+def _rig_settings(args, params):
+    """(Limits, RtOptions, Watchdog) of the rig options, checked (UserError naming the option)."""
+    import math
+
+    from .rig.rt import RtOptions
+    from .rig.safety import LIMIT_OPTIONS, Limits, Watchdog
+
+    def given(name, default):
+        v = getattr(args, name)
+        return default if v is None else v
+
+    limits = Limits(given("angle_limit_deg", 8.0), given("pressure_max_bar", 60.0),
+                    given("pressure_min_bar", 2.0)).checked(params, LIMIT_OPTIONS)
+    rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
+    Ts = params.controller.Ts
+    overrun_ms = given("overrun_ms", 20.0)
+    if not (math.isfinite(overrun_ms) and Ts * 1e3 <= overrun_ms <= 100):
+        raise UserError(f"--overrun-ms {overrun_ms:g}: must be in {Ts * 1e3:g}..100 ms")
+    watchdog = Watchdog(overrun_late_s=overrun_ms / 1e3, overrun_misses=max(1, round(overrun_ms / 1e3 / Ts)))
+    return limits, rt_opts, watchdog
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
                                  "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
@@ -65,16 +124,27 @@ def build_parser() -> argparse.ArgumentParser:
     _out_args(p)
     _param_args(p)
 
-    p = sub.add_parser("sweep", help="record the closed-loop sine sweep (section III-A) on the digital twin")
-    p.add_argument("--truth", metavar="FILE", help="truth parameter file with an optional [twin] table "
-                   "(default: built-in data/truth_hot.toml)")
+    p = sub.add_parser("sweep", help="record the closed-loop sine sweep (section III-A): on the digital twin, or "
+                       "over CAN through the rig loop with any rig option")
+    p.add_argument("--truth", metavar="FILE", help="truth parameter file with an optional [twin] table: the offline "
+                   "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)")
     p.add_argument("--out", metavar="FILE", required=True, help="sweep file to write (.csv or .csv.gz)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
-    p.add_argument("--force", action="store_true", help="allow overwriting an existing file")
+    p.add_argument("--amplitude-deg", type=float, default=0.5, metavar="DEG", help="reference amplitude (default 0.5)")
+    p.add_argument("--f0-hz", type=float, default=1.0, metavar="HZ", help="start frequency (default 1)")
+    p.add_argument("--f1-hz", type=float, default=30.0, metavar="HZ", help="end frequency (default 30)")
+    p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping during the sweep (default 0)")
+    p.add_argument("--force", action="store_true", help="allow overwriting existing files")
     p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
                    help="override one truth parameter, e.g. --set twin.oil_temp_C=70")
+    g = _rig_args(p, "<out>.blf beside the sweep; the loop's signals go to <log>.signals.csv, the events to "
+                  "<log>.events.json", defaults=False,
+                  title="over CAN (any of these runs the sweep through the rig loop, as run does)")
+    g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the "
+                   "built-in nominal)")
+    g.add_argument("--json", action="store_true", help="print the loop's summary as JSON")
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
     p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
@@ -159,32 +229,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
     p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
-    p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
-                   "default: python-can's configuration")
-    p.add_argument("--channel", metavar="NAME", help="python-can channel")
-    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
-    p.add_argument("--clock", choices=("wall", "lockstep"), help="wall: 4 kHz real time (default on a real "
-                   "interface); lockstep: one tick per sensor frame (default on virtual)")
-    p.add_argument("--arm", action="store_true", help="required to command current on a non-virtual interface")
-    p.add_argument("--no-twin", action="store_true", help="on the virtual interface, do not start the in-process twin "
-                   "(another process serves it)")
+    _rig_args(p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv "
+              "when the log itself is .csv)")
     p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
-    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
-                   "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv "
-                   "when the log itself is .csv)")
     p.add_argument("--build", metavar="DIR", help="use this codegen build of the tuning (default: generate one); a "
                    "folder that is not one is refused unless --force")
-    p.add_argument("--angle-limit-deg", type=float, default=8.0, help="watchdog lever-angle limit (default 8 deg)")
-    p.add_argument("--pressure-max-bar", type=float, default=60.0, help="over-pressure limit (default 60 bar)")
-    p.add_argument("--pressure-min-bar", type=float, default=2.0, help="cavitation limit (default 2 bar)")
-    g = p.add_argument_group("real time (wall clock)")
-    g.add_argument("--overrun-ms", type=float, default=20.0, metavar="MS", help="stop when a tick starts this late, or "
-                   "this long of commands in a row miss their deadline (default 20 ms, at most 100)")
-    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked "
-                   "memory")
-    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
-    g.add_argument("--require-rt", action="store_true", help="refuse to run when real-time scheduling is refused "
-                   "(default: one warning line, then run)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
     p.add_argument("--json", action="store_true")
     g = p.add_argument_group("scenario")
@@ -349,12 +398,41 @@ def _truth(path, sets=()):
 
 
 def cmd_sweep(args) -> int:
-    from .identify.workflow import record
+    if any(getattr(args, name) not in (None, False) for name in (*RIG_OPTIONS, "params", "json")):
+        from .rig.safety import StopRequest, stop_on_signals
 
-    path = record(_truth(args.truth, args.sets), args.out, seed=args.seed, duration_s=args.duration, chirp=args.chirp,
-                  force=args.force)
+        stop = StopRequest()
+        with stop_on_signals(stop):  # a signal is a stop request from here on (as for run)
+            return _sweep_over_can(args, stop)
+    from .rig.sweep import record_on_twin
+
+    path = record_on_twin(_truth(args.truth, args.sets), _sweep_spec(args), args.out, seed=args.seed, force=args.force)
     print(f"wrote {path}")
     return 0
+
+
+def _sweep_spec(args):
+    from .rig.sweep import SweepSpec
+
+    return SweepSpec(amplitude_deg=args.amplitude_deg, f0_hz=args.f0_hz, f1_hz=args.f1_hz, chirp=args.chirp,
+                     duration_s=args.duration, c_em_N_s_m=args.cem)
+
+
+def _sweep_over_can(args, stop) -> int:
+    from .params import resolve
+    from .rig.sweep import run_sweep
+
+    params = resolve(args.params, [], [])
+    limits, rt_opts, watchdog = _rig_settings(args, params)
+    res = run_sweep(params, _sweep_spec(args), out_path=args.out, interface=args.interface, channel=args.channel,
+                    bitrate=args.bitrate, clock=args.clock, arm=bool(args.arm), twin_truth=_truth(args.truth, args.sets),
+                    with_twin=not args.no_twin, seed=args.seed, force=args.force, log_path=args.log, watchdog=watchdog,
+                    limits=limits, rt_options=rt_opts, stop_request=stop)
+    sw = res.summary["sweep"]
+    code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"sweep": sw}, what="sweep")
+    if not args.json and not sw["complete"] and sw["file"]:
+        _say(f"  the sweep did not complete: what it recorded is in {sw['file']} (not under {args.out})")
+    return code or res.exit_code
 
 
 def _parse_bounds(items) -> dict:
@@ -585,12 +663,8 @@ def cmd_run(args) -> int:
 
 
 def _run(args, stop) -> int:
-    import math
-
-    from .reports.output import run_dir, to_json
+    from .reports.output import run_dir
     from .rig.loop import bus_config
-    from .rig.rt import RtOptions
-    from .rig.safety import EXIT_CODES, LIMIT_OPTIONS, Limits, Watchdog
     from .rig.workflow import load_verified_tuning, run_rig
     from .sim.simulate import Scenario
 
@@ -599,35 +673,35 @@ def _run(args, stop) -> int:
     sc = Scenario(c_em_N_s_m=args.cem, compensation=tuning.compensation, road_class=args.road_class,
                   speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
                   seed=args.seed).validate()
-    limits = Limits(args.angle_limit_deg, args.pressure_max_bar, args.pressure_min_bar).checked(params, LIMIT_OPTIONS)
-    rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=args.require_rt).checked()
-    Ts = params.controller.Ts
-    if not (math.isfinite(args.overrun_ms) and Ts * 1e3 <= args.overrun_ms <= 100):
-        raise UserError(f"--overrun-ms {args.overrun_ms:g}: must be in {Ts * 1e3:g}..100 ms")
-    watchdog = Watchdog(overrun_late_s=args.overrun_ms / 1e3, overrun_misses=max(1, round(args.overrun_ms / 1e3 / Ts)))
+    limits, rt_opts, watchdog = _rig_settings(args, params)
     bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention),
                                   args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
-    truth = None
-    if args.truth:
-        from .twin import effective_params
-
-        truth = effective_params(_truth(args.truth))
+    truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
     res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
                   clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
                   limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
                   watchdog=watchdog, stop_request=stop)
-    s = res.summary
+    return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"deployment_gate": deployment})
+
+
+def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: dict, what: str = "rig loop") -> int:
+    """What run and sweep print: the JSON summary, or the reason, figures, safe stop and files; the
+    stop reason on stderr (one line) when the loop did not complete."""
+    from .reports.output import to_json
+    from .rig.safety import EXIT_CODES
+
     if args.json:
-        _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": res.files, "exit_code": res.exit_code,
-                      "deployment_gate": deployment}))
+        _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": files, "exit_code": exit_code,
+                      **extra}))
     else:
-        lines = [f"rig loop ({s['clock']} clock, {args.interface or 'configured'} bus): {res.reason}"
+        lines = [f"{what} ({s['clock']} clock, {args.interface or 'configured'} bus): {reason}"
                  + (f" — {s['detail']}" if s["detail"] else "")]
         if "fit_ratio_pct" in s:
             t = s["timing"]
-            lines.append(f"  {s['duration_s']:.2f} s: g = {s['fit_ratio_pct']:.2f} %, RMS current {s['rms_current_A']:.2f} A, "
+            g = f"g = {s['fit_ratio_pct']:.2f} %, " if what == "rig loop" else ""  # a sweep's g says nothing
+            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, "
                          f"peak {s['peak_current_A']:.1f} A")
             lat = t.get("latency")
             lines.append(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
@@ -636,13 +710,13 @@ def _run(args, stop) -> int:
         ss = s["safe_stop"]
         lines.append(f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off" if ss["ok"] else
                      f"  SAFE STOP INCOMPLETE: {ss['failed_sends']} frames could not be sent ({ss.get('error')})")
-        lines += [f"wrote {v}" for v in res.files.values()]
+        lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
-    if res.exit_code or problems:
-        _say(f"remsa-tune: rig loop stopped: {res.reason}: {s['detail'] or 'completed'}"
+    if exit_code or problems:
+        _say(f"remsa-tune: {what} stopped: {reason}: {s['detail'] or 'completed'}"
              + (f"; {'; '.join(problems)}" if problems else ""), err=True)
-    return res.exit_code or (EXIT_CODES["disk_full"] if problems else 0)
+    return exit_code or (EXIT_CODES["disk_full"] if problems else 0)
 
 
 def cmd_twin(args) -> int:

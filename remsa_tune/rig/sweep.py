@@ -196,6 +196,22 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     return SweepResult(res.reason, code, frame, files, summary)
 
 
+def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: int = 0, force: bool = False) -> Path:
+    """The offline form: the sweep on the twin without a bus (twin.record_sweep), into a sweep file."""
+    from ..identify.data import write_sweep
+
+    out = claim(out_path, force)  # refuse before spending time on the run
+    eff = twin.effective_params(truth)
+    spec = spec.checked(eff.controller.Ts)
+    df = twin.record_sweep(truth, seed=seed, duration_s=spec.duration_s, chirp=spec.chirp,
+                           amplitude_deg=spec.amplitude_deg, f0_hz=spec.f0_hz, f1_hz=spec.f1_hz, c_em=spec.c_em_N_s_m)
+    comments = [f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
+                f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
+                f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N",
+                f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}"]
+    return write_sweep(df, out, comments, force=True)
+
+
 def drive_frame_current(i_A):
     """The current as the DRIVE_CMD frame carries it (the codec's rounding and range), per sample."""
     c = codecs()["DRIVE_CMD"]
