@@ -138,7 +138,7 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     (watchdog or Watchdog()).checked(Ts)
     (rt_options or RtOptions()).checked()
     paths = sweep_paths(out_path, log_path)
-    for key in ("sweep", "incomplete"):
+    for key in ("sweep", "incomplete", "blf", "table", "events"):  # refused before anything is compiled or sent
         claim(paths[key], force)
     rt = prepare_sweep_step(params, spec, lim)
     sc = Scenario(c_em_N_s_m=spec.c_em_N_s_m, compensation="none", duration_s=spec.duration_s, seed=seed).validate()
