@@ -45,7 +45,7 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
     """The bus, watchdog-limit and real-time options of the rig loop (run, sweep), in a group
     ``title`` (returned) if given. ``defaults`` False: every option defaults to None (so that a
     command can tell whether one was given)."""
-    d = (lambda v: v) if defaults else (lambda v: None)  # noqa: E731
+    d = (lambda v: v) if defaults else (lambda v: None)
     p = parser.add_argument_group(title) if title else parser
     p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
                    "default: python-can's configuration")

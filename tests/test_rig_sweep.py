@@ -22,6 +22,8 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import assert_one_line_error, run_cli
+from test_rig import _remote_server, _stop
 
 from remsa_tune import params as P
 from remsa_tune import twin
@@ -32,11 +34,8 @@ from remsa_tune.resources import data_path
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs, database, frame_value
 from remsa_tune.rig.safety import EXIT_CODES, Watchdog
 from remsa_tune.rig.sweep import SweepSpec, record_on_twin, run_sweep
-from remsa_tune.rig.twin_node import NOISE_BLOCK, U, TwinNode
+from remsa_tune.rig.twin_node import NOISE_BLOCK, TwinNode, U
 from remsa_tune.sim.compiled import compiled_loop
-
-from conftest import assert_one_line_error, run_cli
-from test_rig import _remote_server, _stop
 
 SEED = 4
 SPEC = SweepSpec(duration_s=5.0, c_em_N_s_m=500.0)  # the identify loader needs 5 periods of f0 = 1 Hz
@@ -130,7 +129,7 @@ def test_lockstep_sweep_on_virtual_equals_the_offline_sweep(offline, over_can):
     assert over_can.reason == "completed" and over_can.exit_code == 0, over_can.summary["detail"]
     _assert_equal_columns(over_can.frame, twin.record_sweep(P.load_params(data_path("truth_hot.toml")), seed=SEED,
                                                             duration_s=SPEC.duration_s, c_em=SPEC.c_em_N_s_m))
-    body = lambda p: [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]  # noqa: E731
+    body = lambda p: [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]
     assert body(over_can.files["sweep"]) == body(offline)
     assert len(over_can.frame) == round(SPEC.duration_s / 2.5e-4)
 
@@ -210,6 +209,23 @@ def test_stopped_sweep_keeps_what_it_recorded_under_its_incomplete_name(truth, t
                                                                                       float_format="%.9g"))))
     ev = json.loads(Path(res.files["events"]).read_text())
     assert ev["sweep"]["complete"] is False and ev["safe_stop"]["ok"] is True and ev["ticks"] == 4000
+
+
+def test_operator_stop_before_the_first_tick_writes_no_sweep(truth, tmp_path):
+    """The monitor's Stop already pressed: operator_stop at tick 0, exit 10, the safe stop and its logs, and no sweep
+    file at all (nothing was recorded)."""
+    stop = threading.Event()
+    stop.set()
+    res = run_sweep(P.nominal(), SweepSpec(duration_s=1.0, f0_hz=5.0), out_path=tmp_path / "o.csv", twin_truth=truth,
+                    stop_event=stop)
+    assert res.reason == "operator_stop" and res.exit_code == EXIT_CODES["operator_stop"]
+    assert res.frame is None and res.files["sweep"] is None
+    assert not (tmp_path / "o.csv").exists() and not (tmp_path / "o.incomplete.csv").exists()
+    ev = json.loads(Path(res.files["events"]).read_text())
+    assert ev["reason"] == "operator_stop" and ev["ticks"] == 0 and ev["safe_stop"]["ok"] is True
+    assert ev["sweep"]["complete"] is False and ev["sweep"]["file"] is None
+    last = [d for name, d in _frames(res.files["blf"]) if name == "STATUS"][-1]
+    assert last["ST_State"] == STATES["fault"] and last["ST_Fault"] == FAULTS["operator_stop"]
 
 
 def test_ctrl_c_of_the_sweep_command_is_a_safe_stop(tmp_path):

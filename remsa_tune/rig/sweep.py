@@ -138,6 +138,8 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     (watchdog or Watchdog()).checked(Ts)
     (rt_options or RtOptions()).checked()
     paths = sweep_paths(out_path, log_path)
+    if len({p.resolve() for p in paths.values()}) < len(paths):
+        raise UserError(f"--log {log_path}: the CAN log must not be the sweep file or one of its companions")
     for key in ("sweep", "incomplete", "blf", "table", "events"):  # refused before anything is compiled or sent
         claim(paths[key], force)
     rt = prepare_sweep_step(params, spec, lim)
@@ -169,12 +171,11 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     sweep = {"spec": asdict(spec), "seed": seed, "complete": complete, "file": None, "error": None}
     if frame is not None:
         path = paths["sweep"] if complete else paths["incomplete"]
-        head = [] if complete else [f"INCOMPLETE sweep: stopped by {res.reason} after {len(rec)} of {loop.n} ticks "
-                                    f"({summary.get('detail') or res.reason})"]
-        comments = head + [f"remsa-tune sweep over CAN ({interface}, {clock} clock), "
-                           f"{datetime.now().isoformat(timespec='seconds')}",
-                           f"controller: PID of {params.source}, no compensation; twin: "
-                           f"{(twin_truth or params).source if interface == 'virtual' and with_twin else 'none (the rig)'}",
+        plant = (twin_truth or params).source if interface == "virtual" and with_twin else "none (the rig)"
+        head = [] if complete else [(f"INCOMPLETE sweep: stopped by {res.reason} after {len(rec)} of {loop.n} ticks "
+                                     f"({summary.get('detail') or res.reason})")]
+        comments = head + [f"remsa-tune sweep over CAN ({interface}, {clock} clock), {datetime.now().isoformat(timespec='seconds')}",
+                           f"controller: PID of {params.source}, no compensation; twin: {plant}",
                            f"reference: {spec.line()}, Ts = {Ts:g} s, seed {seed}",
                            f"CAN log: {paths['blf'].name}; events: {paths['events'].name}"]
         try:
@@ -206,8 +207,8 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
     df = twin.record_sweep(truth, seed=seed, duration_s=spec.duration_s, chirp=spec.chirp,
                            amplitude_deg=spec.amplitude_deg, f0_hz=spec.f0_hz, f1_hz=spec.f1_hz, c_em=spec.c_em_N_s_m)
     comments = [f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
-                f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
-                f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N",
+                (f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
+                 f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"),
                 f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}"]
     return write_sweep(df, out, comments, force=True)
 
