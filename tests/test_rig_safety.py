@@ -1,4 +1,5 @@
-
+# ruff: noqa: F811
+# (the rig's module fixtures are imported from test_rig by name, which is how pytest finds them)
 """The rig loop on a bench: every fault and signal ends in the one safe stop (checked on the bus by a
 second listener and in the files), limits and deployments that are refused, frames against the DBC's
 own text, real-time options, and interrupted runs of the real CLI at random times."""
@@ -24,7 +25,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import assert_one_line_error, run_cli
-from test_rig import (
+from test_rig import (  # noqa: F401 - fixtures, found by name
     DBC,
     _assert_logs_complete,
     _assert_safe_tail,
@@ -36,6 +37,11 @@ from test_rig import (
     _stop,
     _twin_process,
     _wait_listening,
+    build,
+    codegen_run,
+    rig_dir,
+    tuning,
+    tuning_file,
 )
 
 from remsa_tune import params as P
@@ -132,6 +138,7 @@ def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build
     msgs = _blf_complete(log)
     stamps = np.array([m.timestamp for m in msgs])
     assert np.all(np.diff(stamps) >= 0)
+    assert _events(log)["log"]["timestamps_raised"] == 0  # in log order by construction, none had to be raised
     sent = [m for m in msgs if not m.is_rx]
     assert {db.get_message_by_frame_id(m.arbitration_id).name for m in sent} == {"DRIVE_CMD", "STATUS", "REMSA_CMD"}
     counters = {}
@@ -319,11 +326,18 @@ def test_twin_killed_ends_in_a_sensor_timeout(rig_dir, tuning, build):
         twin = _twin_process(channel, rig_dir)
         other = Listener("remote", channel)
         try:
+            drive = codecs()["DRIVE_CMD"]
+            probe = can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}),
+                                is_extended_id=False)
+            bound = time.monotonic() + 60
+            while other.count("SENSOR") == 0 and time.monotonic() < bound and twin.poll() is None:
+                other.bus.send(probe)  # a twin at rest stays at rest
+                time.sleep(0.2)
+            assert other.count("SENSOR") > 0, "the twin process never answered"
             th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=30.0), interface="remote",
                                                   channel=channel, arm=True, with_twin=False, log_path=log,
-                                                  build_dir=build, clock="lockstep",
-                                                  watchdog=Watchdog(lockstep_timeout_s=20)))
-            other.wait_for("SENSOR", 1000, bound_s=90)
+                                                  build_dir=build, clock="lockstep"))
+            other.wait_for("SENSOR", 2000, bound_s=90)
             twin.kill()
             th.join(timeout=90)
             time.sleep(0.5)
