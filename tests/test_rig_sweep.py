@@ -34,7 +34,7 @@ from remsa_tune.resources import data_path
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs, database, frame_value
 from remsa_tune.rig.safety import EXIT_CODES, Watchdog
 from remsa_tune.rig.sweep import SweepSpec, record_on_twin, run_sweep
-from remsa_tune.rig.twin_node import NOISE_BLOCK, TwinNode, U
+from remsa_tune.rig.twin_node import NOISE_BLOCK, TwinFaults, TwinNode, U
 from remsa_tune.sim.compiled import compiled_loop
 
 SEED = 4
@@ -209,6 +209,20 @@ def test_stopped_sweep_keeps_what_it_recorded_under_its_incomplete_name(truth, t
                                                                                       float_format="%.9g"))))
     ev = json.loads(Path(res.files["events"]).read_text())
     assert ev["sweep"]["complete"] is False and ev["safe_stop"]["ok"] is True and ev["ticks"] == 4000
+
+
+def test_sweep_ending_on_a_watchdog_fault_is_flagged(truth, tmp_path):
+    """The twin stops sending at 0.5 s: sensor_timeout, exit 3, the ramp; the 2000 ticks recorded are the offline
+    sweep's first 2000 rows, kept under the incomplete name."""
+    spec = SweepSpec(duration_s=2.0, f0_hz=2.5)
+    res = run_sweep(P.nominal(), spec, out_path=tmp_path / "f.csv", twin_truth=truth, seed=SEED,
+                    twin_faults=TwinFaults(drop_after_s=0.5), watchdog=Watchdog(lockstep_timeout_s=0.2))
+    assert res.reason == "sensor_timeout" and res.exit_code == EXIT_CODES["sensor_timeout"]
+    assert res.files["sweep"].endswith("f.incomplete.csv") and not (tmp_path / "f.csv").exists()
+    full = twin.record_sweep(truth, seed=SEED, duration_s=2.0, f0_hz=2.5)
+    _assert_equal_columns(res.frame, full.iloc[:2000])
+    ev = json.loads(Path(res.files["events"]).read_text())
+    assert ev["reason"] == "sensor_timeout" and ev["safe_stop"]["ok"] is True and ev["sweep"]["complete"] is False
 
 
 def test_operator_stop_before_the_first_tick_writes_no_sweep(truth, tmp_path):
