@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                   title="over CAN (any of these runs the sweep through the rig loop, as run does)")
     g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the "
                    "built-in nominal)")
-    g.add_argument("--json", action="store_true", help="print the loop's summary as JSON")
+    p.add_argument("--json", action="store_true", help="print the result (over CAN: the loop's summary) as JSON")
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
     p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep file(s) (CSV, see README); several are fitted jointly")
@@ -398,7 +398,7 @@ def _truth(path, sets=()):
 
 
 def cmd_sweep(args) -> int:
-    if any(getattr(args, name) not in (None, False) for name in (*RIG_OPTIONS, "params", "json")):
+    if any(getattr(args, name) not in (None, False) for name in (*RIG_OPTIONS, "params")):
         from .rig.safety import StopRequest, stop_on_signals
 
         stop = StopRequest()
@@ -407,7 +407,12 @@ def cmd_sweep(args) -> int:
     from .rig.sweep import record_on_twin
 
     path = record_on_twin(_truth(args.truth, args.sets), _sweep_spec(args), args.out, seed=args.seed, force=args.force)
-    print(f"wrote {path}")
+    if args.json:
+        from .reports.output import to_json
+
+        print(to_json({"files": {"sweep": path}}))
+    else:
+        print(f"wrote {path}")
     return 0
 
 

@@ -315,3 +315,34 @@ def test_sweep_command_json_and_load(tmp_path, capsys):
     assert rep["reason"] == "completed" and rep["sweep"]["complete"] is True and rep["files"]["sweep"] == str(out)
     sw = load_sweep(out, Ts=2.5e-4, i_sat=70.0, band_hz=(2.0, 30.0))
     assert sw.n == 10000 and set(sw.extra) == {"force_N", "p_a_bar", "p_b_bar"}
+
+
+def test_compiled_sweep_tick_is_the_pid_of_controller_step(tmp_path):
+    """The generated, compiled sweep tick (codegen, gcc, ctypes) equals control.controller_step in mode "none" with
+    theta_ref as its input, over a random sequence (states carried); its C test program runs."""
+    from remsa_tune.codegen.binding import RtStep
+    from remsa_tune.codegen.build import generate_sweep
+    from remsa_tune.models import control
+    from remsa_tune.models.hil import design_coeffs
+    from remsa_tune.models.symbols import ParamView
+
+    params = P.nominal()
+    b = generate_sweep(params, tmp_path / "build")
+    rt = RtStep.from_build(tmp_path / "build")
+    st = control.structure("none")
+    theta = np.array(params.vector())
+    xc, ref, meas = ca.SX.sym("xc", st.nx), ca.SX.sym("ref"), ca.SX.sym("meas")
+    xn, out = control.controller_step(xc, ref, meas, design_coeffs(params, "none"), st, ParamView(ca.DM(theta)))
+    pid = ca.Function("pid", [xc, ref, meas], [xn, out["i_in"]])
+    rng = np.random.default_rng(3)
+    x = np.zeros(st.nx)
+    for k in range(300):
+        r, m = rng.normal(0, 0.01), rng.normal(0, 0.01)
+        x_next, i_ref = (np.array(v).ravel() for v in pid(x, r, m))
+        i_c = rt.step(m, 0.0, 18e5, 18e5, r)
+        assert i_c == pytest.approx(float(i_ref[0]), rel=1e-12, abs=1e-12), k
+        assert rt.state() == pytest.approx(x_next, rel=1e-12, abs=1e-15)
+        x = x_next
+    assert b.manifest["function"] == "sweep_tick" and b.manifest["inputs"][2] == "w = theta_ref [rad]"
+    r = subprocess.run([str(b.test_program), "10000"], capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0 and r.stdout.startswith("steps 10000 checksum"), r.stderr
