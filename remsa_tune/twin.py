@@ -182,7 +182,7 @@ def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chi
 def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str,
                         duration_s: float) -> np.ndarray:
     """theta_ref [rad] of every step of a sweep (:func:`chirp_reference_deg` on the Ts grid)."""
-    t = np.arange(int(round(duration_s / Ts))) * Ts
+    t = np.arange(round(duration_s / Ts)) * Ts
     return chirp_reference_deg(t, amplitude_deg, f0_hz, f1_hz, chirp) / DEG_PER_RAD
 
 
