@@ -427,7 +427,7 @@ def cmd_analyse(args) -> int:
         print(f"  c_em {m['c_em_N_s_m']:>6g} N·s/m: gain {fmt(m['gain_margin_db'])} dB, phase {fmt(m['phase_margin_deg'])} "
               f"deg, delay {fmt(m['delay_margin_s'], 1e3)} ms at {m['crossover_hz']:.2f} Hz; sensor noise costs "
               f"{m['noise_current_A_per_deg']:.1f} A/deg and {m['noise_current_A_per_N']:.3f} A/N (RMS)")
-    for k, v in files.items():
+    for v in files.values():
         print(f"wrote {v}")
     return 0
 
@@ -467,7 +467,7 @@ def cmd_simulate(args) -> int:
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
     up = ", ".join(f"{p['freq_hz']:.2f} Hz (Re {p['real_per_s']:+.2f}/s)" for p in m["unstable_poles"])
     print(f"  stable                                   : {'yes' if m['stable'] else 'NO'}" + (f" — unstable poles {up}" if up else ""))
-    for k, v in files.items():
+    for v in files.values():
         print(f"wrote {v}")
     return 0
 
@@ -734,10 +734,9 @@ def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
 
 def cmd_codegen(args) -> int:
     from .codegen.build import generate
+    from .models.road import road_coefficients
     from .reports.output import to_json
     from .tuning import load_tuning
-
-    from .models.road import road_coefficients
 
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import lru_cache
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -77,7 +77,7 @@ def sensors(xb, c_em, noise, tv, p):
     return th_m, F_m, p_a, p_b, th_l
 
 
-@lru_cache(maxsize=None)
+@cache
 def plant_step() -> ca.Function:
     """(x_b, [i_cmd, 4 noise samples], c_em, theta, twin) -> (x_b_next, sensors): the rig as seen from CAN."""
     theta = theta_symbol()
@@ -112,7 +112,7 @@ def sensor_frame(sens):
 SWEEP_OUTPUTS = ("theta_ref_rad", "angle_deg", "force_N", "p_a_bar", "p_b_bar", "i_drive_A", "theta_true_rad")
 
 
-@lru_cache(maxsize=None)
+@cache
 def sweep_step() -> ca.Function:
     """Closed-loop sweep of section III-A as the rig loop records it over CAN: the rig's PID (no
     compensation) on the twin's sensors, every value through its CAN frame.

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import assert_one_line_error, run_cli
 from test_rig import (  # noqa: F401 - fixtures
     _assert_safe_tail,
     _frames,
@@ -41,6 +40,8 @@ from remsa_tune.monitor.link import FIELDS, MonitorLink
 from remsa_tune.monitor.process import free_port
 from remsa_tune.monitor.replay import blf_snapshots
 from remsa_tune.rig.can_io import FAULTS
+
+from conftest import assert_one_line_error, run_cli
 
 pytestmark = pytest.mark.skipif(shutil.which("chromedriver") is None and not Path("/usr/bin/chromedriver").exists(),
                                 reason="needs chromedriver")

@@ -236,7 +236,7 @@ def test_compiled_step_equals_the_casadi_function(build, tuning):
     meas = np.column_stack([np.where(big, rng.uniform(-0.2, 0.2, n), rng.uniform(-3e-3, 3e-3, n)),
                             rng.uniform(-2000, 2000, n), rng.uniform(1e5, 65e5, n), rng.uniform(1e5, 65e5, n)])
     w = rng.standard_normal(n) * scale
-    X, XN, Y, FL, I = (np.empty((n, rt.nx)), np.empty((n, rt.nx)), np.empty((n, 5)), np.empty((n, 4)), np.empty(n))
+    X, XN, Y, FL, I = (np.empty((n, rt.nx)), np.empty((n, rt.nx)), np.empty((n, 5)), np.empty((n, 4)), np.empty(n))  # noqa: E741
     for k in range(n):
         X[k] = rt.x[:]
         I[k] = rt.step(*meas[k], w[k])

@@ -24,7 +24,6 @@ import cantools
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import assert_one_line_error, run_cli
 from test_rig import (  # noqa: F401 - fixtures, found by name
     DBC,
     _assert_logs_complete,
@@ -51,6 +50,8 @@ from remsa_tune.rig.rt import RtOptions
 from remsa_tune.rig.safety import EXIT_CODES, Watchdog
 from remsa_tune.rig.twin_node import TwinFaults
 from remsa_tune.rig.workflow import prepare_step, run_rig
+
+from conftest import assert_one_line_error, run_cli
 
 # ---------------------------------------------------------------- helpers
 

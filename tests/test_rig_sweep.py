@@ -22,7 +22,6 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import assert_one_line_error, run_cli
 from test_rig import _remote_server, _stop
 
 from remsa_tune import params as P
@@ -36,6 +35,8 @@ from remsa_tune.rig.safety import EXIT_CODES, Watchdog
 from remsa_tune.rig.sweep import SweepSpec, record_on_twin, run_sweep
 from remsa_tune.rig.twin_node import NOISE_BLOCK, TwinFaults, TwinNode, U
 from remsa_tune.sim.compiled import compiled_loop
+
+from conftest import assert_one_line_error, run_cli
 
 SEED = 4
 SPEC = SweepSpec(duration_s=5.0, c_em_N_s_m=500.0)  # the identify loader needs 5 periods of f0 = 1 Hz
@@ -129,7 +130,9 @@ def test_lockstep_sweep_on_virtual_equals_the_offline_sweep(offline, over_can):
     assert over_can.reason == "completed" and over_can.exit_code == 0, over_can.summary["detail"]
     _assert_equal_columns(over_can.frame, twin.record_sweep(P.load_params(data_path("truth_hot.toml")), seed=SEED,
                                                             duration_s=SPEC.duration_s, c_em=SPEC.c_em_N_s_m))
-    body = lambda p: [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]
+    def body(p):
+        return [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]
+
     assert body(over_can.files["sweep"]) == body(offline)
     assert len(over_can.frame) == round(SPEC.duration_s / 2.5e-4)
 

@@ -16,7 +16,6 @@ from ..errors import UserError
 from ..sim.compiled import NativeFunction
 from .build import LIMITS
 
-
 MANIFEST_KEYS = ("function", "nx_rt", "n_coeffs", "parameters", "files")
 
 
@@ -65,7 +64,7 @@ class RtStep:
         self._args = self.nf._args
 
     @staticmethod
-    def from_build(folder: str | Path, theta=None, coeffs=None) -> "RtStep":
+    def from_build(folder: str | Path, theta=None, coeffs=None) -> RtStep:
         folder = Path(folder)
         man = check_build(folder)
         rt = RtStep(folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"])

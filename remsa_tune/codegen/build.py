@@ -17,7 +17,7 @@ import platform
 import shutil
 import subprocess
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import casadi as ca
@@ -38,7 +38,7 @@ FLAGS = ("angle_limit", "pressure_high", "pressure_low", "current_limit")
 RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")
 
 
-@lru_cache(maxsize=None)
+@cache
 def rt_tick(mode: str) -> ca.Function:
     """(x_rt, meas=[theta_l rad, F_p N, p_a Pa, p_b Pa], w, scenario, theta, coeffs, limits)
     -> (x_rt_next, i_in, y, flags): rt_step plus the watchdog's limit checks."""
@@ -63,7 +63,7 @@ def limit_flags(meas, i_cmd, lim):
                       ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(i_cmd) > lim[3])
 
 
-@lru_cache(maxsize=None)
+@cache
 def sweep_tick() -> ca.Function:
     """The real-time step of the closed-loop sweep (section III-A): the PID of
     ``control.controller_step`` in mode "none" (no compensation), with the reference theta_ref

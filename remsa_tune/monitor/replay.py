@@ -20,9 +20,9 @@ import pandas as pd
 
 from ..codegen.build import default_limits
 from ..errors import UserError
+from ..metrics import RunningFit
 from ..params import Params
 from ..rig.can_io import FAULTS, STATES, codecs
-from ..metrics import RunningFit
 from ..rig.loop import TELEMETRY_EVERY as EVERY_TICKS
 from .process import Monitor
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 import time
 from array import array
-from collections import namedtuple
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -27,11 +26,12 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
-from ..metrics import RunningFit
 from ..codegen.build import FLAGS, LIMITS, RT_OUTPUTS
 from ..errors import UserError
+from ..metrics import RunningFit
 from ..models import road
 from ..models.control import DEG_PER_RAD
+from ..names import index_map
 from ..params import Params
 from ..sim.simulate import Scenario
 from .can_io import FAULTS, OWN_FRAMES, STATES, codecs, cycle_ticks, database
@@ -43,15 +43,10 @@ COLUMNS = ("time_s", "tick", "theta_ref_deg", "theta_d_deg", "theta_meas_deg", "
            "i_cmd_A", "i_in_A", "sensor_counter", "work_us", "late_us", "latency_us")
 
 
-def _index(name: str, names) -> tuple:
-    """name -> position, as attributes: ``_index("Y", ("a", "b")).b == 1``."""
-    return namedtuple(name, names)(*range(len(names)))
-
-
-COL = _index("Column", COLUMNS)
-Y = _index("Output", RT_OUTPUTS)
-FLAG = _index("Flag", FLAGS)
-LIMIT = _index("Limit", LIMITS)
+COL = index_map("Column", COLUMNS)
+Y = index_map("Output", RT_OUTPUTS)
+FLAG = index_map("Flag", FLAGS)
+LIMIT = index_map("Limit", LIMITS)
 #: SENSOR signal -> SensorReading field
 SENSOR_FIELDS = {"SNS_LeverAngle": "angle_deg", "SNS_Force": "force_N", "SNS_PressureA": "p_a_bar",
                  "SNS_PressureB": "p_b_bar", "SNS_Counter": "counter"}

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import namedtuple
 from dataclasses import dataclass
 
 import can
@@ -20,6 +19,7 @@ import numpy as np
 
 from .. import twin as twin_model
 from ..models.control import DEG_PER_RAD
+from ..names import index_map
 from ..params import Params
 from ..sim.compiled import NativeFunction
 from .can_io import codecs
@@ -28,8 +28,8 @@ from .can_io import codecs
 PLANT_INPUTS = ("i_cmd_A", "noise_angle", "noise_force", "noise_p_a", "noise_p_b")
 PLANT_SENSORS = ("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_l_rad")
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
-U = namedtuple("PlantInput", PLANT_INPUTS)(*range(len(PLANT_INPUTS)))
-S = namedtuple("PlantSensor", PLANT_SENSORS)(*range(len(PLANT_SENSORS)))
+U = index_map("PlantInput", PLANT_INPUTS)
+S = index_map("PlantSensor", PLANT_SENSORS)
 
 
 @dataclass
