@@ -631,3 +631,27 @@ def test_the_tick_allocates_no_tracked_object(tmp_path, tuning, build):
     finally:
         bus.shutdown()
     assert grown < 20, f"{grown} GC-tracked objects in 2,000 ticks"  # one per tick would be 2,000
+
+
+def test_the_twin_process_says_it_serves_and_ends_cleanly_when_its_bus_is_lost(rig_dir):
+    """`remsa-tune twin` over python-can-remote: a line when it serves; the CAN server killed, it ends by
+    itself with the bus-lost exit code and one stderr line, no traceback."""
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-twinlost-{port}",
+                               "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, cwd=rig_dir)
+    twin = None
+    try:
+        _wait_listening(port, server)
+        twin = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel",
+                                 f"127.0.0.1:{port}", "--max-seconds", "60"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=rig_dir)
+        first = twin.stderr.readline()
+        assert "twin serving on remote 127.0.0.1:" in first, first
+        server.kill()
+        out, err = twin.communicate(timeout=60)
+    finally:
+        _stop(twin)
+        _stop(server)
+    assert twin.returncode == EXIT_CODES["bus_lost"], err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and "the bus was lost" in err, err

@@ -237,7 +237,7 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
     extra = {std: cols[std] for std in OPTIONAL if std in cols}
     quant = dict(table.quantisation)
     for std, v in raw_cols.items():  # grids seen in the recorded values, in the sweep's units
-        if std in ("theta_deg", "force_N", "p_a_bar", "p_b_bar") and std not in quant:
+        if std in ("theta_deg", "force_N", "p_a_bar", "p_b_bar", "i_in_A") and std not in quant:
             f = _factor(path, std, cmap[std][0], cmap[std][1], table.units.get(cmap[std][0]))
             step = quantisation_step(v)
             if step:

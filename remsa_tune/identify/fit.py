@@ -23,8 +23,9 @@ Confidence intervals: from the Jacobian, through the closed-loop noise covarianc
 (``_closed_loop_noise_covariance``): the angle sensor's noise also drives the PID, so the
 residual carries the loop's response to it with the loop's slow modes, which block or kernel
 estimators cannot see within one record. The fitted model is re-run with white angle noise at the
-residual's level fed to its own PID, and each replicate's residual is mapped through the
-Gauss-Newton step. (``noise_replicates=0`` falls back to the sandwich H^-1 S H^-1 with 0.25 s
+residual's level fed to its own PID (and, where the recorded current sits on a grid, the drive
+command's rounding to it as a uniform disturbance at the plant input), and each replicate's
+residual is mapped through the Gauss-Newton step. (``noise_replicates=0`` falls back to the sandwich H^-1 S H^-1 with 0.25 s
 block-summed scores.) A whiteness check of the angle residual is reported alongside.
 """
 
@@ -556,11 +557,13 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
         for k, sw in enumerate(prob.sweeps):
             x0 = z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale
             n = rng.standard_normal(sw.n) * levels[k]
-            _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n]), [prob.c_em[k]], th, co)
+            q = sw.quantisation.get("i_in_A", 0.0)  # the drive command's resolution: what the plant gets is rounded
+            qi = rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)
+            _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n, qi]), [prob.c_em[k]], th, co)
             s_th, s_i = prob.sigma[k]
             parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, TH]) + n) / s_th)
             if opts.use_current:
-                parts.append((Y[:, OUT["i_in_A"]] - sims[k][:, CUR]) / s_i)
+                parts.append((Y[:, OUT["i_in_A"]] + qi - sims[k][:, CUR]) / s_i)
         rhos.append(_autocorr(parts[0], WHITENESS_LAGS))
         r = np.concatenate(parts)
         deltas.append(-Hinv @ (J.T @ r))

@@ -118,20 +118,22 @@ class HilModel:
                                     ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"])
 
         # --- position-controlled bench with an external reference (Fig 5, sweeps) ---
-        # (bench_loop_step_noisy: u = [theta_ref, angle-sensor noise]; the noise reaches the PID only)
+        # (bench_loop_step_noisy: u = [theta_ref, angle-sensor noise, drive-current disturbance]: the
+        # angle noise reaches the PID only; the current disturbance [A] is what the drive applies
+        # beyond the command, e.g. the rounding of the command to the drive frame's resolution)
         xl = ca.SX.sym("x", bench.NX + st.nx)
-        ul = ca.SX.sym("u", 2)
+        ul = ca.SX.sym("u", 3)
         cem = ca.SX.sym("c_em")
         xb = xl[:bench.NX]
         th_l, F_p = bench_measurements(xb, cem, p)
         xc_next, out = control.controller_step(xl[bench.NX:], ul[0], th_l + ul[1], coeffs, st, p)
-        xb_next = bench_step(xb, out["i_in"], cem, p)
+        xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
         yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[2])
         self.bench_loop_step_noisy = ca.Function("bench_loop_step_noisy_" + mode, [xl, ul, cem, theta, coeffs],
                                                  [ca.vertcat(xb_next, xc_next), yl],
                                                  ["x", "u", "c_em", "theta", "coeffs"], ["x_next", "y"])
         ref = ca.SX.sym("theta_ref")
-        xn_l, y_l = self.bench_loop_step_noisy(xl, ca.vertcat(ref, 0), cem, theta, coeffs)
+        xn_l, y_l = self.bench_loop_step_noisy(xl, ca.vertcat(ref, 0, 0), cem, theta, coeffs)
         self.bench_loop_step = ca.Function("bench_loop_step_" + mode, [xl, ref, cem, theta, coeffs], [xn_l, y_l],
                                            ["x", "theta_ref", "c_em", "theta", "coeffs"], ["x_next", "y"])
 

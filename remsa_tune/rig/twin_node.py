@@ -45,6 +45,8 @@ class TwinNode:
     def __init__(self, bus: can.BusABC, truth: Params, seed: int = 0, clock: str = "lockstep",
                  faults: TwinFaults | None = None, max_steps: int = 10_000_000):
         self.bus, self.clock, self.faults = bus, clock, faults or TwinFaults()
+        self.error: str | None = None  # why serving ended early
+        self.bus_lost = False
         eff = twin_model.effective_params(truth)
         self.Ts = eff.controller.Ts
         self.nf = NativeFunction.of(twin_model.plant_step())
@@ -141,7 +143,15 @@ class TwinNode:
 
     # --- running ----------------------------------------------------------------------------
     def run(self) -> None:
-        """Serve until stop() (or max_steps)."""
+        """Serve until stop() (or max_steps); a lost bus ends it with ``self.error`` set, never a traceback."""
+        try:
+            self._serve()
+        except Exception as exc:  # noqa: BLE001 - reported by the caller in one line (serve_twin)
+            self.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            # python-can's own errors, the OS's, and python-can-remote's closed websocket
+            self.bus_lost = isinstance(exc, (can.CanError, OSError)) or type(exc).__name__ == "WebsocketClosed"
+
+    def _serve(self) -> None:
         if self.clock != "lockstep":
             self._send_sensor()
         next_t = time.perf_counter()

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
-from ..errors import UserError
+from ..errors import InfeasibleError, UserError
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
@@ -154,14 +154,25 @@ class BusSession:
             self.close()
 
 
+class TwinBusLost(InfeasibleError):
+    """The twin's bus went away while it served: one line, the rig loop's bus_lost exit code."""
+
+    exit_code = 6
+
+
 def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int | None = None, clock: str = "lockstep",
                seed: int = 0, max_seconds: float | None = None) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import time
 
-    bus = open_bus(interface, channel or (DEFAULT_CHANNEL if interface == "virtual" else None), bitrate, True)
+    import logging
+
+    channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
+    bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
     node.start()
+    logging.getLogger(__name__).info("twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface,
+                                     channel or "", clock, truth.source)
     t0 = time.time()
     try:
         while node.thread.is_alive() and (max_seconds is None or time.time() - t0 < max_seconds):
@@ -171,4 +182,8 @@ def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int 
     finally:
         node.stop()
         shutdown_quietly(bus)
+    if node.error is not None and node.bus_lost:
+        raise TwinBusLost(f"twin: the bus was lost after {node.k} steps ({node.error})")
+    if node.error is not None:
+        raise InfeasibleError(f"twin: stopped after {node.k} steps by an internal error ({node.error})")
     return node.k
