@@ -19,6 +19,7 @@ import shutil
 from pathlib import Path
 
 import can
+from can.io.generic import MessageWriter
 
 from ..errors import UserError
 
@@ -111,6 +112,8 @@ class Recorder:
         self.error: str | None = None
         self.last_ts = 0.0
         self.clamped = 0
+        self._file: ReservedFile | None
+        self.writer: MessageWriter
         if self.path.suffix.lower() == ".blf":
             self._file = ReservedFile(self.path, reserve)
             # uncompressed, 32 KB containers: zlib on python-can's 128 KB containers stalls a tick by up to 3 ms

@@ -110,7 +110,12 @@ def realtime(opts: RtOptions):
             gc.collect()
             gc.freeze()
             gc.disable()
-            undo.append(lambda: (gc.enable(), gc.unfreeze()))
+
+            def _gc_back() -> None:
+                gc.enable()
+                gc.unfreeze()
+
+            undo.append(_gc_back)
             rep.granted.append("gc frozen")
         yield rep
     finally:
