@@ -25,13 +25,17 @@ from ..resources import data_path
 def database(path: str | None = None) -> cantools.database.can.Database:
     p = path or str(data_path("remsa_rig.dbc"))
     try:
-        return cantools.database.load_file(p)
+        db = cantools.database.load_file(p)
     except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
         raise UserError(f"{p}: cannot load the DBC ({exc})") from None
+    if not isinstance(db, cantools.database.can.Database):
+        raise UserError(f"{p}: not a CAN database (a diagnostics file?); give a DBC")
+    return db
 
 
 def _choices(signal: str) -> dict:
     sig = database().get_message_by_name("STATUS").get_signal_by_name(signal)
+    assert sig.choices is not None, f"the DBC has no value table for STATUS.{signal}"
     return {str(name): int(code) for code, name in sig.choices.items()}
 
 
@@ -44,7 +48,10 @@ OWN_FRAMES = tuple(m.name for m in database().messages if "RT" in m.senders)
 
 def cycle_ticks(name: str, Ts: float = 2.5e-4) -> int:
     """Ticks between two frames of a message: its DBC ``CycleTime_us`` over the sample time."""
-    us = database().get_message_by_name(name).dbc.attributes["CycleTime_us"].value
+    dbc = database().get_message_by_name(name).dbc
+    assert dbc is not None  # a message read from a DBC carries its DBC attributes
+    us = dbc.attributes["CycleTime_us"].value
+    assert isinstance(us, (int, float)), f"{name}: CycleTime_us is not a number"
     return max(1, int(round(us * 1e-6 / Ts)))
 
 
