@@ -224,11 +224,11 @@ def record_sweep(truth: Params, seed: int = 0, duration_s: float = 30.0, chirp: 
     coeffs = design_coeffs(theta, "none")
     loop = compiled_loop(sweep_step())
     x0 = np.zeros(sweep_step().size1_in(0))
-    _, Y, done = loop.run(x0, np.column_stack([ref, noise]), [remsa_damping_in_frame(c_em)], theta, coeffs,
-                          twin_vector(eff))
+    _, Yarr, done = loop.run(x0, np.column_stack([ref, noise]), [remsa_damping_in_frame(c_em)], theta, coeffs,
+                             twin_vector(eff))
     if done < n:
         raise UserError(f"{truth.source}: the twin diverged after {done * Ts:.3f} s of the sweep")
-    Y = {name: Y[:, i] for i, name in enumerate(SWEEP_OUTPUTS)}
+    Y = {name: Yarr[:, i] for i, name in enumerate(SWEEP_OUTPUTS)}
     sel = pressure_in_frame(np.arange(n))
     return sweep_frame(np.arange(n) * Ts, Y["theta_ref_rad"] * DEG_PER_RAD, Y["angle_deg"], Y["i_drive_A"],
                        Y["force_N"], np.where(sel == 0, Y["p_a_bar"], np.nan), np.where(sel == 1, Y["p_b_bar"], np.nan))
