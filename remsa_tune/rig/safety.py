@@ -47,7 +47,7 @@ class StopRequest:
 
     __slots__ = ("detail", "later", "reason")
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.reason: str | None = None
         self.detail = ""
         self.later: list[str] = []
@@ -127,7 +127,9 @@ LIMIT_OPTIONS = {"angle_max_deg": "--angle-limit-deg", "pressure_max_bar": "--pr
 
 def _signal_max(name: str) -> float:
     msg = database().get_message_by_name("SENSOR")
-    return float(msg.get_signal_by_name(name).maximum)
+    maximum = msg.get_signal_by_name(name).maximum
+    assert maximum is not None, f"the DBC gives SENSOR.{name} no maximum"
+    return float(maximum)
 
 
 @dataclass(frozen=True)
@@ -165,6 +167,7 @@ class Limits:
         """The compiled step's ``limits`` input, in codegen's LIMITS order (SI)."""
         from ..codegen.build import LIMITS
 
+        assert self.current_fault_A is not None, "vector() of checked() limits (current_fault_A resolved)"
         si = {"angle_max_rad": math.radians(self.angle_max_deg), "pressure_max_Pa": self.pressure_max_bar * 1e5,
               "pressure_min_Pa": self.pressure_min_bar * 1e5, "current_fault_A": self.current_fault_A}
         return [si[n] for n in LIMITS]
