@@ -221,7 +221,8 @@ def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head
                    "theta", "coeffs", "limits " + str(list(LIMITS))],
         "outputs": ["x_rt_next", "i_in", "y " + str(list(RT_OUTPUTS)), "flags " + str(list(FLAGS))],
         "parameters": dict(zip(Params.names(), np.asarray(theta).tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
-        "casadi_version": ca.__version__, "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
+        "casadi_version": ca.__version__,  # type: ignore[attr-defined]  # casadi has it; its stubs do not
+        "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
     write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)
