@@ -20,6 +20,7 @@ import time
 from array import array
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -72,7 +73,7 @@ class Watch:
     def __init__(self, wd: Watchdog, lockstep: bool, Ts: float, limits):
         self.wd, self.lockstep, self.Ts, self.limits = wd, lockstep, Ts, limits
         self.missing = self.bad = self.stale = self.over_i = self.misses_in_row = self.missed = 0
-        self.last_counter = None
+        self.last_counter: int | None = None
         self.have_reading = False
 
     def sensor(self, k: int, status: int, counter: int) -> None:
@@ -239,11 +240,14 @@ class RigLoop:
             msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False,
                               is_rx=False)
             counter = database().get_message_by_name(name).get_signal_by_name(signals[0])
-            self._tx[name] = _TxFrame(msg, c[name].packer(signals), counter.dbc.attributes["CounterModulo"].value)
+            modulo = counter.dbc.attributes["CounterModulo"].value
+            assert isinstance(modulo, int), f"{name}.{signals[0]}: CounterModulo is not an integer"
+            self._tx[name] = _TxFrame(msg, c[name].packer(signals), modulo)
         self._heartbeat_ticks = cycle_ticks("STATUS", self.Ts)
         # the record: one row per tick, written through a flat memoryview (no allocation per tick)
         self.rec = np.full((self.n + 1, len(COLUMNS)), np.nan)
-        self._mv = memoryview(self.rec.reshape(-1))
+        # numpy's stubs give ndarray the buffer protocol only for Python >= 3.12 (the project targets 3.11)
+        self._mv: memoryview[float] = memoryview(self.rec.reshape(-1))  # type: ignore[arg-type]
         self.row = 0
         self.reading = SensorReading(self.precharge_bar)
         self.peer_s = 0.0
@@ -495,7 +499,7 @@ class RigLoop:
 
     def _summary(self, reason: str, detail: str, ticks: int, elapsed: float, watch: Watch) -> dict:
         r = self.rec[: self.row]
-        out = {"reason": reason, "detail": detail, "ticks": ticks, "duration_s": ticks * self.Ts, "elapsed_s": elapsed,
+        out: dict[str, Any] = {"reason": reason, "detail": detail, "ticks": ticks, "duration_s": ticks * self.Ts, "elapsed_s": elapsed,
                "clock": self.clock, "scenario": asdict(self.sc)}
         if self.row > 10:
             gd_ref = r[:, COL.theta_d_deg]
