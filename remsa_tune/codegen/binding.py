@@ -48,11 +48,14 @@ def check_build(folder: str | Path) -> dict:
     man, problem = build_defect(folder)
     if problem:
         raise UserError(f"{folder}: {problem}; regenerate it with codegen")
+    assert man is not None  # build_defect gives a manifest or a problem
     return man
 
 
 class RtStep:
     """The compiled rt_tick of a build folder, with its constants (theta, coeffs, limits)."""
+
+    manifest: dict  # set by from_build
 
     def __init__(self, library: str | Path, function: str, nx: int, n_theta: int, n_coeffs: int):
         self.nf = NativeFunction(library, function, [nx, 4, 1, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, 5, 4])
