@@ -50,6 +50,7 @@ def build_problem(folder: Path, tuning: Tuning) -> str | None:
     man, problem = build_defect(folder)
     if problem:
         return problem
+    assert man is not None  # build_defect gives a manifest or a problem
     if man.get("tuning_digest") != tuning.digest() or man.get("compensation") != tuning.compensation:
         return (f"a build of tuning {man.get('tuning_digest')} ({man.get('compensation')}), not of this tuning "
                 f"{tuning.digest()} ({tuning.compensation})")
@@ -162,10 +163,12 @@ def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int 
     bus = open_bus(interface, channel or (DEFAULT_CHANNEL if interface == "virtual" else None), bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
     node.start()
+    thread = node.thread
+    assert thread is not None  # start() made and started it
     t0 = time.time()
     try:
-        while node.thread.is_alive() and (max_seconds is None or time.time() - t0 < max_seconds):
-            node.thread.join(timeout=0.2)
+        while thread.is_alive() and (max_seconds is None or time.time() - t0 < max_seconds):
+            thread.join(timeout=0.2)
     except KeyboardInterrupt:
         pass
     finally:
