@@ -203,6 +203,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
 
     out = claim(out_path, force)  # refuse before spending time on the run
     eff = twin.effective_params(truth)
+    assert eff.twin is not None  # effective_params sets the twin settings it used
     spec = spec.checked(eff.controller.Ts)
     df = twin.record_sweep(truth, seed=seed, duration_s=spec.duration_s, chirp=spec.chirp,
                            amplitude_deg=spec.amplitude_deg, f0_hz=spec.f0_hz, f1_hz=spec.f1_hz, c_em=spec.c_em_N_s_m)
