@@ -12,6 +12,7 @@ import collections
 import math
 import os
 import signal
+from typing import Any
 
 WINDOW_S = 5.0
 WIDTH_PX = 1200  # fixed sizes: a text update does not re-lay out the page
@@ -25,7 +26,7 @@ _COLS = ("time_s", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_li
 class History:
     """The rows drained so far (last HISTORY), numbered, shared by every session."""
 
-    def __init__(self, link):
+    def __init__(self, link) -> None:
         self.link = link
         self.rows: collections.deque = collections.deque(maxlen=HISTORY)
         self.seq = 0
@@ -48,7 +49,9 @@ def _fmt(v: float, spec: str) -> str:
 
 def make_document(doc, history: History, title: str, live: bool) -> None:
     from bokeh.layouts import column, row
-    from bokeh.models import Button, ColumnDataSource, DataRange1d, Div
+    from bokeh.models import ColumnDataSource, DataRange1d
+    from bokeh.models.annotations import Title  # bokeh.models re-exports it, but not to the type checker
+    from bokeh.models.widgets import Button, Div  # (same)
     from bokeh.plotting import figure
 
     src = ColumnDataSource({c: [] for c in _COLS})
@@ -57,6 +60,7 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
     def fig(title_text: str, y_label: str):
         f = figure(title=title_text, height=230, width=WIDTH_PX, x_range=xr, x_axis_label="time [s]",
                    y_axis_label=y_label, tools="xpan,xwheel_zoom,reset,save", toolbar_location="right")
+        assert isinstance(f.title, Title)  # figure(title=text) makes a Title
         f.title.text_font_size = "13pt"
         return f
 
@@ -87,7 +91,7 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
     figures = Div(text="", name="figures", width=WIDTH_PX, height=36, styles={"font-size": "14pt", "padding": "6px 12px"})
     stop = Button(label="STOP (safe stop, as Ctrl-C)" if live else "STOP (end the replay)", button_type="danger",
                   name="stop", width=260, height=48)
-    seen = {"seq": 0}
+    seen: dict[str, Any] = {"seq": 0}
 
     def on_stop() -> None:
         history.link.stop_event.set()
@@ -119,6 +123,7 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
         text = f"watchdog: <b>{st}</b>"
         if text != state.text:  # restyle only on a change: each change costs the browser a re-layout
             state.text = text
+            assert isinstance(state.styles, dict)  # given as a dict above
             state.styles = {**state.styles, "background": colour}
         figures.text = (f"t = <b>{_fmt(last['time_s'], '.2f')} s</b> &nbsp; tick <b>{int(last['tick'])}</b> &nbsp; "
                         f"running g = <b>{_fmt(last['fit_ratio_pct'], '.2f')} %</b> &nbsp; "
