@@ -39,16 +39,16 @@ class Monitor:
         self.title, self.live, self.start_timeout_s = title, live, start_timeout_s
         self.ctx = mp.get_context("spawn")
         self.link = MonitorLink(capacity, self.ctx)
-        self.proc = None
+        self.proc: mp.process.BaseProcess | None = None
         self.url: str | None = None
 
     def start(self) -> Self:
         from .server import serve
 
         here, there = self.ctx.Pipe(duplex=False)
-        self.proc = self.ctx.Process(target=serve, args=(self.link, self.port, self.title, self.live, there),
-                                     name="remsa-monitor", daemon=True)
-        self.proc.start()
+        proc = self.proc = self.ctx.Process(target=serve, args=(self.link, self.port, self.title, self.live, there),
+                                            name="remsa-monitor", daemon=True)
+        proc.start()
         there.close()
         if not here.poll(self.start_timeout_s):
             self.close(0)
@@ -56,7 +56,7 @@ class Monitor:
         try:
             kind, text = here.recv()
         except EOFError:
-            kind, text = "error", f"the monitor process exited with code {self.proc.exitcode}"
+            kind, text = "error", f"the monitor process exited with code {proc.exitcode}"
         if kind != "ok":
             self.close(0)
             raise UserError(f"--monitor {self.port}: cannot serve on 127.0.0.1:{self.port} ({text})")

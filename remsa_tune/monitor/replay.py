@@ -57,6 +57,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
 
     def account(a: int, b: int) -> int:
         """Rows a..b of the table into the running fit; their deadline misses (wall clock)."""
+        assert table is not None and ref is not None  # called only when there is a signal table
         fit.update(ref[a:b], table["theta_meas_deg"].to_numpy()[a:b])
         if not wall:
             return 0
@@ -85,7 +86,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                 if pending and st_state == "running":
                     pending = False
                     row = table.iloc[k] if table is not None and k < len(table) else None
-                    if ref is not None:
+                    if table is not None:  # (and so ref, read from it)
                         missed += account(done, min(k + 1, len(table)))
                         done = min(k + 1, len(table))
                     out.append({**base, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a,
@@ -103,7 +104,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
         raise UserError(f"{log}: cannot read the CAN log ({type(exc).__name__}: {exc})") from None
     if k < 0:
         raise UserError(f"{log}: no SENSOR frame in the log (is it a remsa-tune run log?)")
-    if ref is not None:  # the outcome counts every recorded tick
+    if table is not None:  # the outcome counts every recorded tick
         missed += account(done, len(table))
     final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
     last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan,
