@@ -398,7 +398,7 @@ def cmd_analyse(args) -> int:
     for m in ("none", "inverse", "mf"):
         plant, model = _setup(params, m, args.cem[0], tuning)
         frfs[m] = (freqs, analysis.bench_frf(plant, m, args.cem[0], freqs, model=model))
-    poles = {}
+    poles: dict[str, dict] = {}
     for m in ("none", "mf"):
         poles[m] = {}
         for c in args.cem:
@@ -593,7 +593,8 @@ def cmd_identify(args) -> int:
     print(f"  structure {rep['structure']['reason']}")
     rows = []
     for n, v in rep["parameters"].items():
-        d = max(_sig(*v["ci95"], v["value"]), _sig(*v["ci95_model"], v["value"]))
+        (lo, hi), (lo_m, hi_m) = v["ci95"], v["ci95_model"]
+        d = max(_sig(lo, hi, v["value"]), _sig(lo_m, hi_m, v["value"]))
         row = [n, f"{v['value']:#.{d}g}", f"[{v['ci95'][0]:#.{d}g}, {v['ci95'][1]:#.{d}g}]",
                f"[{v['ci95_model'][0]:#.{d}g}, {v['ci95_model'][1]:#.{d}g}]", info[n]["unit"]]
         if truth is not None:
@@ -962,7 +963,10 @@ def cli_message(exc: UserError) -> str:
     msg = str(exc)
     for f in getattr(exc, "fields", ()):
         if f in FLAGS:
-            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", lambda m, f=f: FLAGS[f] + (" " if m.group(1) else ""), msg)
+            def as_option(m: re.Match[str], f: str = f) -> str:
+                return FLAGS[f] + (" " if m.group(1) else "")
+
+            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", as_option, msg)
     return msg
 
 
