@@ -221,7 +221,7 @@ def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head
                    "theta", "coeffs", "limits " + str(list(LIMITS))],
         "outputs": ["x_rt_next", "i_in", "y " + str(list(RT_OUTPUTS)), "flags " + str(list(FLAGS))],
         "parameters": dict(zip(Params.names(), np.asarray(theta).tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
-        "casadi_version": ca.__version__,  # type: ignore[attr-defined]  # casadi has it; its stubs do not
+        "casadi_version": ca.__version__,  # type: ignore[attr-defined]  # the stubs casadi ships omit it
         "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
