@@ -271,11 +271,13 @@ def test_identify_cli_json_and_file_round_trip(tmp_path, capsys, recordings, eff
 
 def test_sensor_noise_estimated_against_the_twins_sensors(truth):
     """Noise std (residual floor above 500 Hz) within 5 %, quantisation steps exact, for the angle,
-    the force and both pressures of a twin with non-default [sensors]."""
+    the force and both pressures (multiplexed on the SENSOR frame: each held over two ticks) of a
+    twin with non-default [sensors]; each step a multiple of its frame signal's resolution, as a
+    recording over CAN carries them."""
     from remsa_tune.identify.noise import estimate_sensor_noise
 
     sens = P.SensorParams(angle_noise_deg=0.003, angle_lsb_deg=0.001, force_noise_N=3.0, force_lsb_N=1.0,
-                          pressure_noise_bar=0.08, pressure_lsb_bar=0.02)
+                          pressure_noise_bar=0.08, pressure_lsb_bar=0.1)
     t = dataclasses.replace(truth, sensors=sens)
     sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=8, duration_s=6), TMP / "sn.csv", force=True),
                          Ts=TS, i_sat=70)

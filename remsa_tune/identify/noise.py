@@ -58,6 +58,18 @@ def floor_std(res: np.ndarray, fs: float, f_floor_hz: float) -> tuple[float, tup
     return math.sqrt(float(np.mean(S[band])) * fs / 2), (float(f[band][0]), float(f[band][-1]))
 
 
+def fresh_samples(meas: np.ndarray) -> tuple[slice, int]:
+    """(the samples that carry a new reading, the hold factor): all of them, or every other one
+    when the signal is held over pairs of samples (a multiplexed frame: the rig's SENSOR frame
+    carries line pressure A and B on alternate ticks)."""
+    same = np.diff(meas) == 0
+    if len(same) >= 4 and same.mean() > 0.4:
+        for phase in (0, 1):  # sample 2j + phase + 1 repeats sample 2j + phase
+            if same[phase::2].mean() > 0.9:
+                return slice(phase, None, 2), 2
+    return slice(None), 1
+
+
 def estimate_sensor_noise(params: Params, sweeps: list[Sweep], x0s, c_ems, f_floor_hz: float = 500.0) -> SensorEstimate:
     """Sensor noise and quantisation of the recordings (pooled), against the fitted ``params``."""
     acc: dict[str, list] = {}
@@ -70,7 +82,8 @@ def estimate_sensor_noise(params: Params, sweeps: list[Sweep], x0s, c_ems, f_flo
         for name, meas in rec.items():
             if name not in model:
                 continue
-            total, band = floor_std(meas - model[name], fs, f_floor_hz)
+            sl, hold = fresh_samples(meas)
+            total, band = floor_std((meas - model[name])[sl], fs / hold, f_floor_hz)
             acc.setdefault(name, []).append((total, band, sw.quantisation.get(name, 0.0)))
     measured: dict[str, dict] = {}
     values: dict[str, list[float]] = {}
