@@ -823,7 +823,7 @@ def _run(args, stop) -> int:
                       clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
                       limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
                       watchdog=watchdog, stop_request=stop, telemetry=mon.link if mon else None,
-                      stop_event=mon.link.stop_event if mon else None)
+                      stop_event=mon.link.stop_event if mon else None, events_extra={"deployment_gate": deployment})
     finally:
         if mon is not None:
             mon.close()

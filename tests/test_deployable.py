@@ -117,3 +117,18 @@ def test_gate_passes_the_paper_tuning():
     assert rep.ok, [c.line() for c in rep.failures]
     dm = [c for c in rep.checks if c.name == "delay margin [s]"]
     assert len(dm) == 2 and all(c.value > 1e-3 for c in dm)
+
+
+def test_run_refuses_the_noisy_tuning_and_force_records_it_in_the_events(tmp_path, capsys):
+    tf = _noisy_tuning(tmp_path)
+    log = tmp_path / "run" / "run.blf"
+    args = ["run", "--tuning", str(tf), "--interface", "virtual", "--duration", "0.1", "--log", str(log)]
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "deployment refused" in err[0]
+    assert not log.parent.exists()  # refused before anything was armed or written
+    main([*args, "--force"])
+    err = capsys.readouterr().err
+    assert "deployment gate overridden by --force" in err
+    ev = json.loads(log.with_suffix(".events.json").read_text())
+    assert ev["deployment_gate"]["forced"] is True and ev["deployment_gate"]["ok"] is False

@@ -188,6 +188,7 @@ class RigLoop:
     signal handlers (the CLI installs them for the whole command, so a signal while compiling or
     writing files is not lost); a request made before the loop starts stops it at tick 0.
 
+    ``events_extra``: entries added to the run's events file (the CLI records the deployment gate there).
     ``external``: the compiled step's input ``w`` for every tick, instead of the road noise (the
     sweep passes its reference, see rig.sweep).
     """
@@ -196,7 +197,8 @@ class RigLoop:
                  log_path: str | Path = "run.blf", table_path: str | Path | None = None,
                  watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
                  peer=None, gd_model: Params | None = None, rt_options: RtOptions | None = None,
-                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None, external=None):
+                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None, external=None,
+                 events_extra: dict | None = None):
         from ..reports.output import claim
 
         if clock not in ("lockstep", "wall"):
@@ -211,6 +213,7 @@ class RigLoop:
         b, om, scale = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
                                               params.road.n0, params.road.n_min, self.Ts)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
+        self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
         # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
         self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale if external is None else external)
@@ -474,6 +477,7 @@ class RigLoop:
                 outcome = "safe: completed" if reason == "completed" and safe["ok"] else \
                     f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
                 self._publish(k, outcome, watch)
+            summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}

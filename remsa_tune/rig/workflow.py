@@ -93,7 +93,8 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
             twin_truth: Params | None = None, with_twin: bool = True, twin_faults: TwinFaults | None = None,
             watchdog: Watchdog | None = None, limits: Limits | None = None, build_dir=None, force: bool = False,
             force_build: bool = False, interrupt_after_ticks: int | None = None, twin_seed: int = 0,
-            rt_options: RtOptions | None = None, telemetry=None, stop_event=None, stop_request=None) -> RunResult:
+            rt_options: RtOptions | None = None, telemetry=None, stop_event=None, stop_request=None,
+            events_extra: dict | None = None) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
 
     ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry``,
@@ -115,7 +116,8 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
         return RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
                        watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks, peer=peer,
                        gd_model=tuning.model_params(params, scenario.c_em_N_s_m), rt_options=rt_options,
-                       telemetry=telemetry, stop_event=stop_event, stop_request=stop_request)
+                       telemetry=telemetry, stop_event=stop_event, stop_request=stop_request,
+                       events_extra=events_extra)
 
     return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed,
                       twin_faults).run()
