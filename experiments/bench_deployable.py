@@ -44,12 +44,26 @@ def bench_truth() -> P.Params:
 def evaluate(plant, tuning, seeds, noise=None):
     rows = {}
     for c in LOADS:
-        ms = [simulate(plant, Scenario(c_em_N_s_m=c, road_convention="paper", seed=s,
-                                       sensor_noise_deg=None if noise is None else noise[0],
-                                       sensor_noise_N=None if noise is None else noise[1]), tuning=tuning).metrics
-              for s in seeds]
-        rows[c] = (min(m["fit_ratio_pct"] for m in ms), float(np.mean([m["fit_ratio_pct"] for m in ms])),
-                   float(np.mean([m["rms_current_A"] for m in ms])), max(m["saturated_pct"] for m in ms))
+        ms = [
+            simulate(
+                plant,
+                Scenario(
+                    c_em_N_s_m=c,
+                    road_convention="paper",
+                    seed=s,
+                    sensor_noise_deg=None if noise is None else noise[0],
+                    sensor_noise_N=None if noise is None else noise[1],
+                ),
+                tuning=tuning,
+            ).metrics
+            for s in seeds
+        ]
+        rows[c] = (
+            min(m["fit_ratio_pct"] for m in ms),
+            float(np.mean([m["fit_ratio_pct"] for m in ms])),
+            float(np.mean([m["rms_current_A"] for m in ms])),
+            max(m["saturated_pct"] for m in ms),
+        )
     return rows
 
 
@@ -75,34 +89,49 @@ def main() -> None:
         rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth)
         ident = P.load_params(rep["files"]["identified"])
         t_id = time.perf_counter() - t0
-    print(f"identified in {t_id:.1f} s: " + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)"
-                                                    for n, v in rep["parameters"].items()))
-    print(f"identified sensors: angle std {ident.sensors.angle_std_deg:.5f} deg, force std {ident.sensors.force_std_N:.3f} N; "
-          f"truth: {truth.sensors.angle_std_deg:.5f} deg, {truth.sensors.force_std_N:.3f} N")
+    print(
+        f"identified in {t_id:.1f} s: "
+        + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" for n, v in rep["parameters"].items())
+    )
+    print(
+        f"identified sensors: angle std {ident.sensors.angle_std_deg:.5f} deg, force std {ident.sensors.force_std_N:.3f} N; "
+        f"truth: {truth.sensors.angle_std_deg:.5f} deg, {truth.sensors.force_std_N:.3f} N"
+    )
     t0 = time.perf_counter()
     tuning, info = optimise(ident, RobustOptions(progress=False))
-    print(f"optimised in {time.perf_counter() - t0:.1f} s; budget {info['rms_budget_A']:.2f} A; PID "
-          + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items()))
+    print(
+        f"optimised in {time.perf_counter() - t0:.1f} s; budget {info['rms_budget_A']:.2f} A; PID "
+        + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
+    )
     paper = Tuning.from_params(nominal)
     show("paper tuning on the truth (hot oil, 40 N friction, 0.2 ms lag, rig sensors)", base := evaluate(eff, paper, seeds))
     show("tuning from the identified model, on the truth", tuned := evaluate(eff, tuning, seeds))
     worst = min(v[0] for v in tuned.values())
     ratio = max(v[2] for v in tuned.values()) / max(v[2] for v in base.values())
-    print(f"\nworst g {worst:.2f} % (target >= 95); max RMS {max(v[2] for v in tuned.values()):.2f} A, "
-          f"{ratio:.2f} x the paper tuning's (targets <= 12 A, <= 1.3 x)")
+    print(
+        f"\nworst g {worst:.2f} % (target >= 95); max RMS {max(v[2] for v in tuned.values()):.2f} A, "
+        f"{ratio:.2f} x the paper tuning's (targets <= 12 A, <= 1.3 x)"
+    )
     print("\nmargins of the deployed loop on the truth (python-control, friction left out):")
     for m in margins_over_loads(eff, tuning, LOADS):
-        print(f"  c_em {m.c_em_N_s_m:6.0f}: gain {m.gain_margin_db:6.2f} dB, phase {m.phase_margin_deg:7.2f} deg, delay "
-              f"{m.delay_margin_s * 1e3:6.2f} ms, noise {m.noise_current_A_per_deg:7.1f} A/deg, {m.noise_current_A_per_N:.3f} A/N")
+        print(
+            f"  c_em {m.c_em_N_s_m:6.0f}: gain {m.gain_margin_db:6.2f} dB, phase {m.phase_margin_deg:7.2f} deg, delay "
+            f"{m.delay_margin_s * 1e3:6.2f} ms, noise {m.noise_current_A_per_deg:7.1f} A/deg, {m.noise_current_A_per_N:.3f} A/N"
+        )
     print("\nfriction compensation compared (the same identified model, on the truth):")
     no_ff = tuning.with_values(model={**tuning.model, "F_c": 0.0})
     t_sl, _ = optimise(ident, RobustOptions(progress=False, friction_linearisation=True))
     t_sl = t_sl.with_values(model={**t_sl.model, "F_c": 0.0})  # its friction only as linearised damping
-    for name, tn in (("friction feed-forward (default)", tuning), ("the same tuning, feed-forward off", no_ff),
-                     ("statistical linearisation, no feed-forward", t_sl)):
+    for name, tn in (
+        ("friction feed-forward (default)", tuning),
+        ("the same tuning, feed-forward off", no_ff),
+        ("statistical linearisation, no feed-forward", t_sl),
+    ):
         rows = evaluate(eff, tn, seeds)
-        print(f"  {name:<45} worst g {min(v[0] for v in rows.values()):6.2f} %, mean g "
-              f"{np.mean([v[1] for v in rows.values()]):6.2f} %, max RMS {max(v[2] for v in rows.values()):5.2f} A")
+        print(
+            f"  {name:<45} worst g {min(v[0] for v in rows.values()):6.2f} %, mean g "
+            f"{np.mean([v[1] for v in rows.values()]):6.2f} %, max RMS {max(v[2] for v in rows.values()):5.2f} A"
+        )
     # no regression: ideal sensors, no friction, nominal model
     ideal = nominal
     t_ideal, _ = optimise(ideal, RobustOptions(progress=False, sensor_noise=(0.0, 0.0)))
@@ -114,9 +143,11 @@ def main() -> None:
         print()
         for c in (0.0, 1500.0):
             b = tracking_bound(eff, c, tuning=tuning, seed=0)
-            print(f"optimal-control bound on the truth at c_em = {c:g}: g = {b['fit_ratio_pct']:.2f} % at "
-                  f"{b['rms_current_A']:.2f} A RMS over {b['horizon_s']:g} s; the tuning on the same stretch: "
-                  f"{b['tuning_fit_ratio_pct']:.2f} % at {b['tuning_rms_current_A']:.2f} A")
+            print(
+                f"optimal-control bound on the truth at c_em = {c:g}: g = {b['fit_ratio_pct']:.2f} % at "
+                f"{b['rms_current_A']:.2f} A RMS over {b['horizon_s']:g} s; the tuning on the same stretch: "
+                f"{b['tuning_fit_ratio_pct']:.2f} % at {b['tuning_rms_current_A']:.2f} A"
+            )
 
 
 if __name__ == "__main__":

@@ -78,15 +78,18 @@ def main() -> None:
     t0 = time.perf_counter()
     identify(start, [sw], FitOptions(progress=False))
     print(f"with the closed-loop noise covariance (40 replicates): {time.perf_counter() - t0:.2f} s in all")
-    rows.append(("remsa-tune LM, exact sensitivities", statistics.median(times),
-                 np.array([res.values[n] for n in DEFAULT_FREE]), res.iterations))
+    rows.append(
+        ("remsa-tune LM, exact sensitivities", statistics.median(times), np.array([res.values[n] for n in DEFAULT_FREE]), res.iterations)
+    )
 
     prob = _Problem(start, [sw], FitOptions(progress=False))
     z0 = prob.z0()
     fun = lambda z: prob.residuals(z, with_jac=False)[0]  # noqa: E731
     jac = lambda z: prob.residuals(z)[1]  # noqa: E731
-    for label, kw in (("scipy least_squares TRF, 2-point FD", {"jac": "2-point"}),
-                      ("scipy least_squares TRF, exact Jacobian", {"jac": jac})):
+    for label, kw in (
+        ("scipy least_squares TRF, 2-point FD", {"jac": "2-point"}),
+        ("scipy least_squares TRF, exact Jacobian", {"jac": jac}),
+    ):
         times = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
@@ -95,8 +98,7 @@ def main() -> None:
         rows.append((label, statistics.median(times), sol.x[: prob.np] * prob.pscale, sol.nfev))
 
     base = rows[0][1]
-    print(f"\n{'method':<42} {'median s':>9} {'x slower':>9} {'evals':>6}  " +
-          "  ".join(f"{n + ' err':>10}" for n in DEFAULT_FREE))
+    print(f"\n{'method':<42} {'median s':>9} {'x slower':>9} {'evals':>6}  " + "  ".join(f"{n + ' err':>10}" for n in DEFAULT_FREE))
     for label, t, vals, nev in rows:
         errs = 100 * (vals / truth_v - 1)
         print(f"{label:<42} {t:>9.2f} {t / base:>9.1f} {nev:>6}  " + "  ".join(f"{e:>+9.3f}%" for e in errs))
@@ -110,8 +112,10 @@ def main() -> None:
 
     biased = copy.copy(sw)
     biased.i_in_A = sw.i_in_A + 0.01
-    print(f"  open loop at the TRUE parameters, current +0.01 A   : {open_loop_fit(eff, biased):8.2f} %"
-          "   (a 0.5 %-of-RMS current offset: the bench integrates it into position)")
+    print(
+        f"  open loop at the TRUE parameters, current +0.01 A   : {open_loop_fit(eff, biased):8.2f} %"
+        "   (a 0.5 %-of-RMS current offset: the bench integrates it into position)"
+    )
 
 
 if __name__ == "__main__":

@@ -40,8 +40,15 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
 
     rec = np.random.default_rng(0).standard_normal((n * TELEMETRY_EVERY + 1, len(COLUMNS)))
     link = MonitorLink(capacity=4096)
-    loop = SimpleNamespace(rec=rec, row=0, rt=SimpleNamespace(limits=[0.14, 60e5, 2e5, 210.0]), Ts=2.5e-4,
-                           params=P.nominal(), _fit=_RunningFit(), telemetry=link)
+    loop = SimpleNamespace(
+        rec=rec,
+        row=0,
+        rt=SimpleNamespace(limits=[0.14, 60e5, 2e5, 210.0]),
+        Ts=2.5e-4,
+        params=P.nominal(),
+        _fit=_RunningFit(),
+        telemetry=link,
+    )
     watch = SimpleNamespace(missed=0)
     t_tick, t_flag = [], []
     for j in range(n):
@@ -73,9 +80,12 @@ def browser_process(url: str, seconds: float, nice: int) -> None:
 
 
 def open_browser(url: str, seconds: float, nice: int = 0) -> subprocess.Popen:
-    browser = subprocess.Popen([sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds),
-                                "--browser-nice", str(nice)],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    browser = subprocess.Popen(
+        [sys.executable, __file__, "--browser", url, "--rate-seconds", str(seconds), "--browser-nice", str(nice)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert browser.stdout.readline().strip() == "ready"
     return browser
 
@@ -90,10 +100,24 @@ def page_rate_without_loop(seconds: float = 4.0) -> float:
     def feed() -> None:
         k = 0
         while not done.is_set():
-            mon.link.publish({"time_s": k / 40, "tick": 100 * k, "theta_ref_deg": np.sin(k / 10), "theta_meas_deg":
-                              np.sin(k / 10 - 0.1), "i_cmd_A": 1.0, "i_in_A": 1.0, "i_limit_A": 210.0, "p_a_bar": 18.0,
-                              "p_b_bar": 19.0, "p_min_bar": 2.0, "p_max_bar": 60.0, "watchdog_state": "running",
-                              "fit_ratio_pct": 90.0, "missed_ticks": 0})
+            mon.link.publish(
+                {
+                    "time_s": k / 40,
+                    "tick": 100 * k,
+                    "theta_ref_deg": np.sin(k / 10),
+                    "theta_meas_deg": np.sin(k / 10 - 0.1),
+                    "i_cmd_A": 1.0,
+                    "i_in_A": 1.0,
+                    "i_limit_A": 210.0,
+                    "p_a_bar": 18.0,
+                    "p_b_bar": 19.0,
+                    "p_min_bar": 2.0,
+                    "p_max_bar": 60.0,
+                    "watchdog_state": "running",
+                    "fit_ratio_pct": 90.0,
+                    "missed_ticks": 0,
+                }
+            )
             k += 1
             time.sleep(0.025)
 
@@ -124,10 +148,15 @@ def main() -> None:
     tuning = Tuning.from_params(params, "mf", scheduled=True)
     sc = Scenario(road_convention="paper", duration_s=args.duration)
     hook, flag = hook_cost_us()
-    print(f"loop-side hook, every 100th tick: {hook:.1f} us per call (median of 2000), i.e. {hook / 100:.2f} us "
-          f"per tick on average; Stop flag is_set() {flag:.2f} us", flush=True)
-    print(f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: "
-          f"{page_rate_without_loop():.1f} Hz (target >= 10)", flush=True)
+    print(
+        f"loop-side hook, every 100th tick: {hook:.1f} us per call (median of 2000), i.e. {hook / 100:.2f} us "
+        f"per tick on average; Stop flag is_set() {flag:.2f} us",
+        flush=True,
+    )
+    print(
+        f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: {page_rate_without_loop():.1f} Hz (target >= 10)",
+        flush=True,
+    )
     names = ("no monitor", "monitor, no browser", "monitor + Chromium")
     res = {n: [] for n in names}
     rates = []
@@ -142,9 +171,17 @@ def main() -> None:
                     if j == 2:
                         browser = open_browser(mon.url, max(1.0, args.duration - 3), args.browser_nice)
                         time.sleep(1.0)
-                    r = run_rig(tuning, params, sc, clock=args.clock, log_path=Path(tmp) / f"{rep}-{j}.blf",
-                                build_dir=build, force=True,
-                                telemetry=mon.link if mon else None, stop_event=mon.link.stop_event if mon else None)
+                    r = run_rig(
+                        tuning,
+                        params,
+                        sc,
+                        clock=args.clock,
+                        log_path=Path(tmp) / f"{rep}-{j}.blf",
+                        build_dir=build,
+                        force=True,
+                        telemetry=mon.link if mon else None,
+                        stop_event=mon.link.stop_event if mon else None,
+                    )
                     if browser is not None:
                         rates.append(float(browser.stdout.readline() or "nan"))
                 finally:
@@ -155,21 +192,30 @@ def main() -> None:
                         mon.close(0.2)
                 t = r.summary["timing"]
                 res[name].append((t["work_us_median"], t["work_us_p99"], t.get("deadline_misses", 0), r.ticks))
-                print(f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
-                      f"misses {t.get('deadline_misses', 0)} of {r.ticks}", flush=True)
-    print(f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats); "
-          f"Chromium at nice {args.browser_nice}; "
-          f"load average {os.getloadavg()[0]:.1f} (other processes share this machine):")
+                print(
+                    f"  repeat {rep + 1}, {name}: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, "
+                    f"misses {t.get('deadline_misses', 0)} of {r.ticks}",
+                    flush=True,
+                )
+    print(
+        f"\n{args.clock} clock, {args.duration:g} s runs, {args.repeats} repeats each (medians over repeats); "
+        f"Chromium at nice {args.browser_nice}; "
+        f"load average {os.getloadavg()[0]:.1f} (other processes share this machine):"
+    )
     base = statistics.median(v[0] for v in res[names[0]])
     for name in names:
         med = statistics.median(v[0] for v in res[name])
         p99 = statistics.median(v[1] for v in res[name])
         miss = statistics.median(100 * v[2] / v[3] for v in res[name])
-        print(f"  {name:<22} tick work median {med:6.2f} us (rise {med - base:+5.2f} us; target <= +5), "
-              f"p99 {p99:6.1f} us, deadline misses {miss:5.2f} %")
+        print(
+            f"  {name:<22} tick work median {med:6.2f} us (rise {med - base:+5.2f} us; target <= +5), "
+            f"p99 {p99:6.1f} us, deadline misses {miss:5.2f} %"
+        )
     if rates:
-        print(f"  page update rate seen in Chromium (its own process): median {statistics.median(rates):.1f} Hz "
-          f"(target >= 10); runs {', '.join(f'{v:.1f}' for v in rates)}")
+        print(
+            f"  page update rate seen in Chromium (its own process): median {statistics.median(rates):.1f} Hz "
+            f"(target >= 10); runs {', '.join(f'{v:.1f}' for v in rates)}"
+        )
 
 
 if __name__ == "__main__":

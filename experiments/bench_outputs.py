@@ -58,8 +58,14 @@ def baseline_child(out_dir: str) -> int:
     w, scen, theta, coeffs = loop_inputs(params, sc)
     Y = LinearisedStep(scen, theta, coeffs).run_numpy(w)
     t = np.arange(len(w)) * params.controller.Ts
-    np.savetxt(Path(out_dir) / "baseline.csv", np.column_stack([t, Y]), delimiter=",", fmt="%.17g",
-               header=",".join(("time_s", *HIL_OUTPUTS)), comments="")
+    np.savetxt(
+        Path(out_dir) / "baseline.csv",
+        np.column_stack([t, Y]),
+        delimiter=",",
+        fmt="%.17g",
+        header=",".join(("time_s", *HIL_OUTPUTS)),
+        comments="",
+    )
     g, rms = figures(Y)
     print(json.dumps({"fit_ratio_pct": g, "rms_current_A": rms}))
     return 0
@@ -96,9 +102,11 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         cli = [py, "-m", "remsa_tune.cli", "simulate", "--json", "--out", str(tmp / "sim"), "--force"]
-        variants = {"remsa-tune simulate --json (CSV)": cli,
-                    "remsa-tune simulate --json --plot": [*cli, "--plot"],
-                    "baseline: numpy loop + np.savetxt": [py, str(Path(__file__).resolve()), "--baseline-child", str(tmp)]}
+        variants = {
+            "remsa-tune simulate --json (CSV)": cli,
+            "remsa-tune simulate --json --plot": [*cli, "--plot"],
+            "baseline: numpy loop + np.savetxt": [py, str(Path(__file__).resolve()), "--baseline-child", str(tmp)],
+        }
         wall(cli)  # warm the compiled-library cache and the OS file cache; not timed
         times, outputs = {}, {}
         for _ in range(args.repeats):  # interleaved, so that load from other processes hits all alike
@@ -112,8 +120,10 @@ def main(argv=None) -> int:
     print(f"wall time per process, start-up included (median of {args.repeats}; min-max)")
     for name, t in med.items():
         o = outputs[name]
-        print(f"  {name:<38}{t:7.2f} s  ({min(times[name]):.2f}-{max(times[name]):.2f})   g = {o['fit_ratio_pct']:.6f} %, "
-              f"RMS {o['rms_current_A']:.6f} A")
+        print(
+            f"  {name:<38}{t:7.2f} s  ({min(times[name]):.2f}-{max(times[name]):.2f})   g = {o['fit_ratio_pct']:.6f} %, "
+            f"RMS {o['rms_current_A']:.6f} A"
+        )
     proj, base = med["remsa-tune simulate --json (CSV)"], med["baseline: numpy loop + np.savetxt"]
     print(f"project command: {proj:.2f} s (target <= 1.0 s); baseline / project = {base / proj:.1f}x (target >= 3x)")
     print("project, in this process: " + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in parts.items()))

@@ -35,17 +35,27 @@ BUSY = "while True: pass"
 
 
 def wall_run(tuning, params, sc, folder: Path, name: str, rt: RtOptions) -> dict:
-    res = run_rig(tuning, params, sc, clock="wall", log_path=folder / f"{name}.blf", build_dir=folder / "build",
-                  force=True, rt_options=rt, watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400))
+    res = run_rig(
+        tuning,
+        params,
+        sc,
+        clock="wall",
+        log_path=folder / f"{name}.blf",
+        build_dir=folder / "build",
+        force=True,
+        rt_options=rt,
+        watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400),
+    )
     s = res.summary
     lat = s["timing"]["latency"]
     worst = lat["worst_stretches"][0] if lat["worst_stretches"] else None
-    line = (f"    {res.reason:<10} {res.ticks:>6} ticks  misses {lat['misses']:>5} ({lat['miss_pct']:6.3f} %)  "
-            f"tick-to-command p50 {lat['p50_us']:5.0f} us p99 {lat['p99_us']:6.0f} us max {lat['max_us']:7.0f} us  "
-            f"work median {s['timing']['work_us_median']:4.1f} us"
-            + (f"  worst stretch {worst['ticks']} ticks from {worst['start_tick']} (max {worst['worst_latency_us']:.0f} us)"
-               if worst else "")
-            + ("" if not s["realtime"]["refused"] else f"  RT REFUSED: {s['realtime']['refused']}"))
+    line = (
+        f"    {res.reason:<10} {res.ticks:>6} ticks  misses {lat['misses']:>5} ({lat['miss_pct']:6.3f} %)  "
+        f"tick-to-command p50 {lat['p50_us']:5.0f} us p99 {lat['p99_us']:6.0f} us max {lat['max_us']:7.0f} us  "
+        f"work median {s['timing']['work_us_median']:4.1f} us"
+        + (f"  worst stretch {worst['ticks']} ticks from {worst['start_tick']} (max {worst['worst_latency_us']:.0f} us)" if worst else "")
+        + ("" if not s["realtime"]["refused"] else f"  RT REFUSED: {s['realtime']['refused']}")
+    )
     print(line, flush=True)
     return {"miss_pct": lat["miss_pct"], "p99_us": lat["p99_us"], "completed": res.reason == "completed"}
 
@@ -53,9 +63,12 @@ def wall_run(tuning, params, sc, folder: Path, name: str, rt: RtOptions) -> dict
 def configuration(tuning, params, sc, folder, name, rt, repeats) -> None:
     print(f"  {name}:", flush=True)
     runs = [wall_run(tuning, params, sc, folder, name.replace(" ", "_"), rt) for _ in range(repeats)]
-    print(f"  {name}: median of {repeats}: misses {statistics.median(r['miss_pct'] for r in runs):.3f} %, "
-          f"p99 {statistics.median(r['p99_us'] for r in runs):.0f} us; {sum(r['completed'] for r in runs)} of "
-          f"{repeats} ran all their ticks", flush=True)
+    print(
+        f"  {name}: median of {repeats}: misses {statistics.median(r['miss_pct'] for r in runs):.3f} %, "
+        f"p99 {statistics.median(r['p99_us'] for r in runs):.0f} us; {sum(r['completed'] for r in runs)} of "
+        f"{repeats} ran all their ticks",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -75,8 +88,10 @@ def main() -> None:
         for _ in range(args.repeats):
             out = subprocess.run([str(build.test_program), "2000000"], capture_output=True, text=True).stdout
             ns.append(float(re.search(r"ns_per_step ([0-9.]+)", out).group(1)))
-        print(f"compiled step in a C loop (2,000,000 calls): median {statistics.median(ns) / 1e3:.3f} us per call "
-              f"(target <= 2 us); runs {', '.join(f'{v / 1e3:.3f}' for v in ns)}")
+        print(
+            f"compiled step in a C loop (2,000,000 calls): median {statistics.median(ns) / 1e3:.3f} us per call "
+            f"(target <= 2 us); runs {', '.join(f'{v / 1e3:.3f}' for v in ns)}"
+        )
 
         rt = prepare_step(tuning, params, sc, tmp / "build")
         n = 200_000
@@ -85,17 +100,19 @@ def main() -> None:
         t0 = time.perf_counter()
         for r in rows:
             rt.step(r[0], r[1], r[2], r[3], r[4])
-        print(f"compiled step from Python (ctypes, preallocated buffers): {(time.perf_counter() - t0) / n * 1e6:.2f} us "
-              "per call")
+        print(f"compiled step from Python (ctypes, preallocated buffers): {(time.perf_counter() - t0) / n * 1e6:.2f} us per call")
 
-        res = run_rig(tuning, params, sc, clock="lockstep", log_path=tmp / "lockstep.blf", build_dir=tmp / "build",
-                      force=True)
+        res = run_rig(tuning, params, sc, clock="lockstep", log_path=tmp / "lockstep.blf", build_dir=tmp / "build", force=True)
         t = res.summary["timing"]
-        print(f"lockstep, {args.duration:g} s: {res.reason}; elapsed {res.summary['elapsed_s']:.1f} s; per-tick work "
-              f"median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us; g {res.summary['fit_ratio_pct']:.2f} %")
+        print(
+            f"lockstep, {args.duration:g} s: {res.reason}; elapsed {res.summary['elapsed_s']:.1f} s; per-tick work "
+            f"median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us; g {res.summary['fit_ratio_pct']:.2f} %"
+        )
 
-        print(f"wall clock, {args.duration:g} s = {int(args.duration * 4000)} ticks at 4 kHz each; a miss is a DRIVE_CMD "
-              f"sent more than 250 us after its tick's deadline; load average before: {open('/proc/loadavg').read().split()[:3]}")
+        print(
+            f"wall clock, {args.duration:g} s = {int(args.duration * 4000)} ticks at 4 kHz each; a miss is a DRIVE_CMD "
+            f"sent more than 250 us after its tick's deadline; load average before: {open('/proc/loadavg').read().split()[:3]}"
+        )
         plain, fifo = RtOptions(), RtOptions(priority=args.rt_priority)
         for load in (0, 2):
             busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(load)]

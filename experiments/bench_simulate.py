@@ -84,8 +84,7 @@ def fresh_compile_cache():
 def loop_inputs(params: Params, sc: Scenario):
     """What simulate() feeds the compiled loop: noise sequence, scenario vector, theta, coeffs."""
     Ts = params.controller.Ts
-    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
-                                              params.road.n0, params.road.n_min, Ts)
+    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention, params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
     w = road.white_noise(n, sc.seed) * scale
     theta = np.array(params.vector())
@@ -103,9 +102,11 @@ class LinearisedStep:
         w = ca.SX.sym("w")
         th = ca.SX.sym("theta", len(theta))
         x_next, y = model.hil_step(x, w, scen, th, coeffs)
-        jac = ca.Function("hil_step_jacobians", [x, w, th],
-                          [ca.jacobian(x_next, x), ca.jacobian(x_next, w), ca.jacobian(x_next, th)[:, i_sat_index],
-                           ca.jacobian(y, x), ca.jacobian(y, w)])
+        jac = ca.Function(
+            "hil_step_jacobians",
+            [x, w, th],
+            [ca.jacobian(x_next, x), ca.jacobian(x_next, w), ca.jacobian(x_next, th)[:, i_sat_index], ca.jacobian(y, x), ca.jacobian(y, w)],
+        )
         self.i_sat = float(theta[i_sat_index])
 
         # unsaturated: at rest, i_cmd = 0
@@ -119,8 +120,7 @@ class LinearisedStep:
         A_sat, _, b_i, _, _ = (np.array(M) for M in jac(x_sat, 0.0, theta))
         self.b_i = b_i.ravel()
         # exactness check of the decomposition: d x_next/dx with i_in held = A - b_i c_i
-        self.decomposition_residual = float(np.max(np.abs(A_sat - (self.A - np.outer(self.b_i, self.c_i))))
-                                            / np.max(np.abs(self.A)))
+        self.decomposition_residual = float(np.max(np.abs(A_sat - (self.A - np.outer(self.b_i, self.c_i)))) / np.max(np.abs(self.A)))
 
     def run_numpy(self, w):
         """Plain numpy loop, x = A x + B u with u = [w_k, i_in - i_cmd]: Y[n_steps, len(HIL_OUTPUTS)]."""
@@ -151,8 +151,7 @@ class LinearisedStep:
 
     def run_dlsim(self, w, Ts):
         """scipy.signal.dlsim of the unsaturated linear loop (exact only if nothing saturates)."""
-        _, _, X = dlsim((self.A, self.b_w[:, None], np.eye(self.A.shape[0]), np.zeros((self.A.shape[0], 1)), Ts),
-                        w[:, None])
+        _, _, X = dlsim((self.A, self.b_w[:, None], np.eye(self.A.shape[0]), np.zeros((self.A.shape[0], 1)), Ts), w[:, None])
         return self.outputs(X)
 
     def outputs(self, X):
@@ -176,8 +175,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=7, help="timed runs per variant; the median is printed (default 7)")
     ap.add_argument("--seed", type=int, default=0, help="road noise seed (default 0)")
-    ap.add_argument("--road-convention", choices=road.CONVENTIONS, default="paper",
-                    help="'paper' (default, no saturation) or 'iso8608' (saturates: exercises the clip path)")
+    ap.add_argument(
+        "--road-convention",
+        choices=road.CONVENTIONS,
+        default="paper",
+        help="'paper' (default, no saturation) or 'iso8608' (saturates: exercises the clip path)",
+    )
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
@@ -186,8 +189,17 @@ def main(argv=None) -> int:
     if params.bench.F_c != 0:
         print("bench_simulate: the baseline is exact only without Coulomb friction (F_c = 0)", file=sys.stderr)
         return 2
-    sc = Scenario(c_em_N_s_m=0.0, compensation=MODE, road_convention=args.road_convention, road_class="B",
-                  speed_kmh=70.0, duration_s=20.0, seed=args.seed, sensor_noise_deg=0.0, sensor_noise_N=0.0)
+    sc = Scenario(
+        c_em_N_s_m=0.0,
+        compensation=MODE,
+        road_convention=args.road_convention,
+        road_class="B",
+        speed_kmh=70.0,
+        duration_s=20.0,
+        seed=args.seed,
+        sensor_noise_deg=0.0,
+        sensor_noise_N=0.0,
+    )
     Ts = params.controller.Ts
 
     # --- one-off costs ---
@@ -202,16 +214,22 @@ def main(argv=None) -> int:
     saturated = project.metrics["saturated_pct"] > 0
 
     # every variant below returns Y[n_steps, len(HIL_OUTPUTS)] for the same loop
-    variants = {"project compiled loop only": lambda: loop.run(x0, w, scen, theta, coeffs)[1],
-                "baseline numpy loop": lambda: lin.run_numpy(w),
-                "baseline numpy loop, tuned": lambda: lin.run_numpy_tuned(w)}
+    variants = {
+        "project compiled loop only": lambda: loop.run(x0, w, scen, theta, coeffs)[1],
+        "baseline numpy loop": lambda: lin.run_numpy(w),
+        "baseline numpy loop, tuned": lambda: lin.run_numpy_tuned(w),
+    }
     if not saturated:
         variants["baseline scipy dlsim (linear)"] = lambda: lin.run_dlsim(w, Ts)
 
-    print(f"remsa-tune HiL loop benchmark: {MODE} compensation, c_em = 0, ISO-{sc.road_class} "
-          f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}")
-    print(f"steps: {n} (Ts = {Ts * 1e3:g} ms), state size {model.nx}, repeats {args.repeats}, "
-          f"compiled loop native: {loop.native}, completed steps {project.completed_steps}")
+    print(
+        f"remsa-tune HiL loop benchmark: {MODE} compensation, c_em = 0, ISO-{sc.road_class} "
+        f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}"
+    )
+    print(
+        f"steps: {n} (Ts = {Ts * 1e3:g} ms), state size {model.nx}, repeats {args.repeats}, "
+        f"compiled loop native: {loop.native}, completed steps {project.completed_steps}"
+    )
     print()
     print("one-off costs (not in the timings below)")
     print(f"  build symbolic model hil_model('{MODE}')            {t_build * 1e3:8.1f} ms")
@@ -225,8 +243,7 @@ def main(argv=None) -> int:
     g_ref, rms_ref = project.metrics["fit_ratio_pct"], project.metrics["rms_current_A"]
     theta_l_ref = project.signals["theta_l_rad"]
     print(f"agreement with project simulate() (saturated samples: {project.metrics['saturated_pct']:.2f} %)")
-    print(f"  {'variant':<32}{'g [%]':>15}{'RMS i_in [A]':>15}{'rel. diff g':>13}{'rel. diff RMS':>15}"
-          f"{'max|d theta_l|/max|theta_l|':>29}")
+    print(f"  {'variant':<32}{'g [%]':>15}{'RMS i_in [A]':>15}{'rel. diff g':>13}{'rel. diff RMS':>15}{'max|d theta_l|/max|theta_l|':>29}")
     print(f"  {'project simulate()':<32}{g_ref:15.10f}{rms_ref:15.10f}")
     for name, run in variants.items():
         Y = run()
@@ -247,8 +264,10 @@ def main(argv=None) -> int:
     print()
     t_loop = times["project compiled loop only"]
     for name in ("baseline numpy loop", "baseline numpy loop, tuned"):
-        print(f"speed ratio {name + ' / project':<37} simulate(): {times[name] / t_sim:5.1f}x (target >= 20x), "
-              f"compiled loop: {times[name] / t_loop:5.1f}x")
+        print(
+            f"speed ratio {name + ' / project':<37} simulate(): {times[name] / t_sim:5.1f}x (target >= 20x), "
+            f"compiled loop: {times[name] / t_loop:5.1f}x"
+        )
     return 0
 
 

@@ -51,18 +51,30 @@ def start_from(eff: P.Params) -> P.Params:
 
 def run_seed(truth: P.Params, seed: int, duration_s: float, structure: str, folder: Path) -> dict:
     eff = twin.effective_params(truth)
-    path = data.write_sweep(twin.record_sweep(truth, seed=seed, duration_s=duration_s), folder / f"s{seed}.csv",
-                            ["c_em_N_s_m = 0"], force=True)
+    path = data.write_sweep(
+        twin.record_sweep(truth, seed=seed, duration_s=duration_s), folder / f"s{seed}.csv", ["c_em_N_s_m = 0"], force=True
+    )
     sw = data.load_sweep(path, Ts=eff.controller.Ts, i_sat=eff.bench.i_sat)
     r = identify(start_from(eff), [sw], FitOptions(progress=False, structure=structure))
-    row = {"seed": seed, "structure": r.structure, "trusted": bool(r.trustworthy), "inflation": r.whiteness["inflation"],
-           "fit_pct": r.fit_pct[0], "seconds": r.seconds, "params": {}}
+    row = {
+        "seed": seed,
+        "structure": r.structure,
+        "trusted": bool(r.trustworthy),
+        "inflation": r.whiteness["inflation"],
+        "fit_pct": r.fit_pct[0],
+        "seconds": r.seconds,
+        "params": {},
+    }
     for n in r.free:
         tv = eff[n]
-        row["params"][n] = {"value": r.values[n], "truth": tv, "error_pct": 100 * (r.values[n] / tv - 1) if tv else None,
-                            "noise_covers": bool(r.ci95[n][0] <= tv <= r.ci95[n][1]),
-                            "model_covers": bool(r.ci95_model[n][0] <= tv <= r.ci95_model[n][1]),
-                            "width_ratio": r.std_model[n] / r.std[n] if r.std[n] else None}
+        row["params"][n] = {
+            "value": r.values[n],
+            "truth": tv,
+            "error_pct": 100 * (r.values[n] / tv - 1) if tv else None,
+            "noise_covers": bool(r.ci95[n][0] <= tv <= r.ci95[n][1]),
+            "model_covers": bool(r.ci95_model[n][0] <= tv <= r.ci95_model[n][1]),
+            "width_ratio": r.std_model[n] / r.std[n] if r.std[n] else None,
+        }
     return row
 
 
@@ -71,11 +83,14 @@ def summary(rows: list[dict]) -> dict:
     out = {}
     for n in names:
         rs = [r["params"][n] for r in rows if n in r["params"]]
-        out[n] = {"seeds": len(rs), "noise_covers": sum(p["noise_covers"] for p in rs),
-                  "model_covers": sum(p["model_covers"] for p in rs),
-                  "width_ratio_median": statistics.median(p["width_ratio"] for p in rs if p["width_ratio"]),
-                  "width_ratio_max": max(p["width_ratio"] for p in rs if p["width_ratio"]),
-                  "abs_error_pct_median": statistics.median(abs(p["error_pct"]) for p in rs if p["error_pct"] is not None)}
+        out[n] = {
+            "seeds": len(rs),
+            "noise_covers": sum(p["noise_covers"] for p in rs),
+            "model_covers": sum(p["model_covers"] for p in rs),
+            "width_ratio_median": statistics.median(p["width_ratio"] for p in rs if p["width_ratio"]),
+            "width_ratio_max": max(p["width_ratio"] for p in rs if p["width_ratio"]),
+            "abs_error_pct_median": statistics.median(abs(p["error_pct"]) for p in rs if p["error_pct"] is not None),
+        }
     return out
 
 
@@ -95,22 +110,31 @@ def main() -> None:
         for seed in range(args.first, args.first + args.seeds):
             row = run_seed(truth, seed, args.duration, structure, Path(tmp))
             rows.append(row)
-            cells = "  ".join(f"{n} {p['error_pct']:+.2f}% {'N' if p['noise_covers'] else '-'}"
-                              f"{'M' if p['model_covers'] else '-'} x{p['width_ratio']:.2f}"
-                              for n, p in row["params"].items())
-            print(f"seed {seed}: {row['structure']:<7} fit {row['fit_pct']:.2f} %  trusted {row['trusted']!s:<5} "
-                  f"{row['seconds']:.0f} s  {cells}", flush=True)
+            cells = "  ".join(
+                f"{n} {p['error_pct']:+.2f}% {'N' if p['noise_covers'] else '-'}{'M' if p['model_covers'] else '-'} x{p['width_ratio']:.2f}"
+                for n, p in row["params"].items()
+            )
+            print(
+                f"seed {seed}: {row['structure']:<7} fit {row['fit_pct']:.2f} %  trusted {row['trusted']!s:<5} "
+                f"{row['seconds']:.0f} s  {cells}",
+                flush=True,
+            )
     if args.json:
         p = Path(args.json)
         old = json.loads(p.read_text()) if p.exists() else []
-        p.write_text(json.dumps(old + [{"twin": args.twin, "structure": structure, "duration_s": args.duration, **r}
-                                       for r in rows], indent=1))
-    print(f"\n{args.twin} twin, {len(rows)} seeds of {args.duration:g} s, structure {structure}; "
-          "95 % intervals covering the truth (noise | model error), model-error width / noise width:")
+        p.write_text(
+            json.dumps(old + [{"twin": args.twin, "structure": structure, "duration_s": args.duration, **r} for r in rows], indent=1)
+        )
+    print(
+        f"\n{args.twin} twin, {len(rows)} seeds of {args.duration:g} s, structure {structure}; "
+        "95 % intervals covering the truth (noise | model error), model-error width / noise width:"
+    )
     for n, s in summary(rows).items():
-        print(f"  {n:<10} {s['noise_covers']:>2}/{s['seeds']} | {s['model_covers']:>2}/{s['seeds']}   "
-              f"width x{s['width_ratio_median']:.2f} median, x{s['width_ratio_max']:.2f} max   "
-              f"|error| {s['abs_error_pct_median']:.3f} % median")
+        print(
+            f"  {n:<10} {s['noise_covers']:>2}/{s['seeds']} | {s['model_covers']:>2}/{s['seeds']}   "
+            f"width x{s['width_ratio_median']:.2f} median, x{s['width_ratio_max']:.2f} max   "
+            f"|error| {s['abs_error_pct_median']:.3f} % median"
+        )
 
 
 if __name__ == "__main__":

@@ -74,8 +74,7 @@ class Pole:
         return float(-self.s.real / abs(self.s)) if abs(self.s) > 0 else 1.0
 
     def as_dict(self) -> dict:
-        return {"freq_hz": self.freq_hz, "real_per_s": self.real_per_s, "imag_rad_s": float(self.s.imag),
-                "damping_ratio": self.damping}
+        return {"freq_hz": self.freq_hz, "real_per_s": self.real_per_s, "imag_rad_s": float(self.s.imag), "damping_ratio": self.damping}
 
 
 def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, model: Params | None = None) -> list[Pole]:
@@ -139,8 +138,7 @@ def gp_report(params: Params) -> dict:
     return control.gp_coefficients([float(c) for c in num], [float(c) for c in den])
 
 
-def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MODES, freqs_hz=None,
-            tuning=None) -> dict:
+def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MODES, freqs_hz=None, tuning=None) -> dict:
     """Poles and FRF peak for every compensation mode and c_em; JSON-ready.
 
     With a tuning, its controller runs every mode and its model designs the compensation.
@@ -154,9 +152,14 @@ def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MOD
             plant, model = controller_setup(params, mode, cem, tuning)
             poles = hil_poles(plant, mode, cem, model=model)
             H = bench_frf(plant, mode, cem, freqs, model=model)
-            rows.append({"compensation": mode, "cem": float(cem),
-                         "unstable_poles": [p.as_dict() for p in unstable_poles(poles)],
-                         "stability_margin_per_s": stability_margin_per_s(poles),
-                         "frf_peak": frf_peak(freqs, H)})
+            rows.append(
+                {
+                    "compensation": mode,
+                    "cem": float(cem),
+                    "unstable_poles": [p.as_dict() for p in unstable_poles(poles)],
+                    "stability_margin_per_s": stability_margin_per_s(poles),
+                    "frf_peak": frf_peak(freqs, H),
+                }
+            )
     gp_src = controller_setup(params, "mf", params.compensation.gp_cem, tuning)[1] if tuning else params
     return {"hil": rows, "gp": gp_report(gp_src)}

@@ -132,8 +132,10 @@ def _coerce(cls, table: Any, where: str):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
             v = type(default)(v) if ok else v
         elif isinstance(default, tuple):
-            ok = isinstance(v, list) and all(isinstance(x, type(default[0]) if default else object) or
-                                             (isinstance(x, (int, float)) and not isinstance(x, bool)) for x in v)
+            ok = isinstance(v, list) and all(
+                isinstance(x, type(default[0]) if default else object) or (isinstance(x, (int, float)) and not isinstance(x, bool))
+                for x in v
+            )
             v = tuple(float(x) if default and isinstance(default[0], float) else x for x in v) if ok else v
         else:
             ok = isinstance(v, str)
@@ -176,12 +178,15 @@ def load_campaign(path: str | Path) -> CampaignSpec:
     sweeps = data.get("sweeps", [{}])
     if not isinstance(sweeps, list) or not sweeps:
         raise UserError(f"{path}: [[sweeps]] must be one or more tables")
-    spec = CampaignSpec(bench=_coerce(BenchSpec, data.get("bench", {}), f"{path}: [bench]"),
-                        sweeps=tuple(_coerce(SweepSpec, s, f"{path}: sweeps[{k}]") for k, s in enumerate(sweeps)),
-                        identify=_coerce(IdentifySpec, data.get("identify", {}), f"{path}: [identify]"),
-                        tune=_coerce(TuneSpec, data.get("tune", {}), f"{path}: [tune]"),
-                        verify=_coerce(VerifySpec, data.get("verify", {}), f"{path}: [verify]"),
-                        source=str(path), folder=path.resolve().parent)
+    spec = CampaignSpec(
+        bench=_coerce(BenchSpec, data.get("bench", {}), f"{path}: [bench]"),
+        sweeps=tuple(_coerce(SweepSpec, s, f"{path}: sweeps[{k}]") for k, s in enumerate(sweeps)),
+        identify=_coerce(IdentifySpec, data.get("identify", {}), f"{path}: [identify]"),
+        tune=_coerce(TuneSpec, data.get("tune", {}), f"{path}: [tune]"),
+        verify=_coerce(VerifySpec, data.get("verify", {}), f"{path}: [verify]"),
+        source=str(path),
+        folder=path.resolve().parent,
+    )
     return _check(spec)
 
 
@@ -211,8 +216,12 @@ class Campaign:
 
         self.spec, self.folder, self.scheduler = spec, Path(folder), scheduler
         self.stages: list[Stage] = []
-        base = {"version": __version__, "start": self._params_digest(spec.start_params()),
-                "truth": self._params_digest(spec.truth()), "bench": asdict(spec.bench)}
+        base = {
+            "version": __version__,
+            "start": self._params_digest(spec.start_params()),
+            "truth": self._params_digest(spec.truth()),
+            "bench": asdict(spec.bench),
+        }
         sweeps: list[str] = []
         for k, s in enumerate(spec.sweeps):
             for r in range(s.repeats):
@@ -227,8 +236,11 @@ class Campaign:
             for s in spec.verify.seeds:
                 name = f"verify-{c:g}-{s}"
                 verifies.append(name)
-                self._add(Stage(name, {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s},
-                                ("identify", "tune", "codegen"), self._verify))
+                self._add(
+                    Stage(
+                        name, {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s}, ("identify", "tune", "codegen"), self._verify
+                    )
+                )
         self._add(Stage("report", {**base}, tuple(st.name for st in self.stages), self._report))
 
     @staticmethod
@@ -294,25 +306,56 @@ class Campaign:
             from .twin import record_sweep
 
             assert truth is not None  # an offline bench is always a twin with a truth model
-            df = record_sweep(truth, seed=seed, duration_s=sw.duration_s, chirp=sw.chirp, amplitude_deg=sw.amplitude_deg,
-                              f0_hz=sw.f0_hz, f1_hz=sw.f1_hz, c_em=sw.c_em_N_s_m)
-            write_sweep(df, path, [f"remsa-tune campaign {spec.source}: offline twin sweep, seed {seed}",
-                                   f"c_em_N_s_m = {sw.c_em_N_s_m:g}"], force=True)
+            df = record_sweep(
+                truth,
+                seed=seed,
+                duration_s=sw.duration_s,
+                chirp=sw.chirp,
+                amplitude_deg=sw.amplitude_deg,
+                f0_hz=sw.f0_hz,
+                f1_hz=sw.f1_hz,
+                c_em=sw.c_em_N_s_m,
+            )
+            write_sweep(
+                df,
+                path,
+                [f"remsa-tune campaign {spec.source}: offline twin sweep, seed {seed}", f"c_em_N_s_m = {sw.c_em_N_s_m:g}"],
+                force=True,
+            )
             return {"sweep": str(path), "sha256": _file_digest(path), "seed": seed, "c_em_N_s_m": sw.c_em_N_s_m}
         from .rig.sweep import SweepSpec as RigSweepSpec
         from .rig.sweep import run_sweep
 
         b = spec.bench
-        res = run_sweep(spec.start_params(), RigSweepSpec(amplitude_deg=sw.amplitude_deg, f0_hz=sw.f0_hz, f1_hz=sw.f1_hz,
-                                                           chirp=sw.chirp, duration_s=sw.duration_s,
-                                                           c_em_N_s_m=sw.c_em_N_s_m),
-                        out_path=path, interface=b.interface, channel=b.channel or None, bitrate=b.bitrate or None,
-                        clock=b.clock, arm=b.arm, twin_truth=truth, seed=seed, force=True)
+        res = run_sweep(
+            spec.start_params(),
+            RigSweepSpec(
+                amplitude_deg=sw.amplitude_deg,
+                f0_hz=sw.f0_hz,
+                f1_hz=sw.f1_hz,
+                chirp=sw.chirp,
+                duration_s=sw.duration_s,
+                c_em_N_s_m=sw.c_em_N_s_m,
+            ),
+            out_path=path,
+            interface=b.interface,
+            channel=b.channel or None,
+            bitrate=b.bitrate or None,
+            clock=b.clock,
+            arm=b.arm,
+            twin_truth=truth,
+            seed=seed,
+            force=True,
+        )
         if res.exit_code != 0:
-            raise InfeasibleError(f"campaign stage {d.name}: the sweep ended with '{res.reason}' "
-                                  f"(exit {res.exit_code}); logs in {d}")
-        return {"sweep": str(res.files.get("sweep", path)), "sha256": _file_digest(Path(res.files.get("sweep", path))),
-                "seed": seed, "c_em_N_s_m": sw.c_em_N_s_m, "files": {k: str(v) for k, v in res.files.items()}}
+            raise InfeasibleError(f"campaign stage {d.name}: the sweep ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
+        return {
+            "sweep": str(res.files.get("sweep", path)),
+            "sha256": _file_digest(Path(res.files.get("sweep", path))),
+            "seed": seed,
+            "c_em_N_s_m": sw.c_em_N_s_m,
+            "files": {k: str(v) for k, v in res.files.items()},
+        }
 
     def _identify(self, d: Path, up: dict) -> dict:
         from .identify.fit import FitOptions
@@ -325,8 +368,11 @@ class Campaign:
         truth = self.spec.truth()
         opts = FitOptions(free=tuple(self.spec.identify.free), c_em=c_em, progress=False)
         rep = run_identify(self.spec.start_params(), est, d, validation_paths=held, opts=opts, truth=truth, force=True)
-        return {"identified": str(rep["files"]["identified"]), "frf_png": str(rep["files"]["frf_png"]),
-                "report": {k: v for k, v in rep.items() if k != "files"}}
+        return {
+            "identified": str(rep["files"]["identified"]),
+            "frf_png": str(rep["files"]["frf_png"]),
+            "report": {k: v for k, v in rep.items() if k != "files"},
+        }
 
     def _tune(self, d: Path, up: dict) -> dict:
         from .optimise.robust import RobustOptions
@@ -336,13 +382,23 @@ class Campaign:
         ident = load_params(up["identify"]["outputs"]["identified"])
         t = self.spec.tune
         truth = self.spec.truth()
-        opts = RobustOptions(cems=tuple(t.cems), delay_margin_min_s=t.delay_margin_ms * 1e-3, rms_max_A=t.rms_max_A,
-                             progress=False)
-        rob = run_robust(ident, d / "tuning.json", opts, seeds=t.seeds, scheduler=self.scheduler, bound=t.bound,
-                         truth=effective_params(truth) if truth is not None else None, force=True)
-        return {"tuning": str(rob["tuning"]), "report_md": str(rob["report"]["report_md"]),
-                "tables": {lab: {f"{c:g}": v for c, v in tab.items()} for lab, tab in rob["tables"].items()},
-                "achieved": rob["achieved"]}
+        opts = RobustOptions(cems=tuple(t.cems), delay_margin_min_s=t.delay_margin_ms * 1e-3, rms_max_A=t.rms_max_A, progress=False)
+        rob = run_robust(
+            ident,
+            d / "tuning.json",
+            opts,
+            seeds=t.seeds,
+            scheduler=self.scheduler,
+            bound=t.bound,
+            truth=effective_params(truth) if truth is not None else None,
+            force=True,
+        )
+        return {
+            "tuning": str(rob["tuning"]),
+            "report_md": str(rob["report"]["report_md"]),
+            "tables": {lab: {f"{c:g}": v for c, v in tab.items()} for lab, tab in rob["tables"].items()},
+            "achieved": rob["achieved"],
+        }
 
     def _codegen(self, d: Path, up: dict) -> dict:
         from . import gate
@@ -355,8 +411,12 @@ class Campaign:
         rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
         gate.require(rep)  # a campaign deploys only what the gate accepts
         b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "forced": False})
-        return {"build": str(b.folder), "manifest": str(Path(b.folder) / "manifest.json"),
-                "tuning_digest": b.manifest.get("tuning_digest"), "gate": rep.as_dict()}
+        return {
+            "build": str(b.folder),
+            "manifest": str(Path(b.folder) / "manifest.json"),
+            "tuning_digest": b.manifest.get("tuning_digest"),
+            "gate": rep.as_dict(),
+        }
 
     def _verify(self, d: Path, up: dict) -> dict:
         from .rig.workflow import run_rig
@@ -367,9 +427,15 @@ class Campaign:
         v, b = self.spec.verify, self.spec.bench
         tuning = load_tuning(up["tune"]["outputs"]["tuning"])
         ident = load_params(up["identify"]["outputs"]["identified"])
-        sc = Scenario(c_em_N_s_m=st.inputs["c_em"], compensation=tuning.compensation, road_class=v.road_class,
-                      speed_kmh=v.speed_kmh, road_convention=v.road_convention, duration_s=v.duration_s,
-                      seed=st.inputs["seed"])
+        sc = Scenario(
+            c_em_N_s_m=st.inputs["c_em"],
+            compensation=tuning.compensation,
+            road_class=v.road_class,
+            speed_kmh=v.speed_kmh,
+            road_convention=v.road_convention,
+            duration_s=v.duration_s,
+            seed=st.inputs["seed"],
+        )
         predicted = simulate(ident, sc, tuning=tuning).metrics
         if b.interface in INTERFACES_OFFLINE:
             from .twin import effective_params
@@ -379,16 +445,32 @@ class Campaign:
             measured = simulate(effective_params(truth), sc, tuning=tuning).metrics
             reason, files = "completed (offline twin)", {}
         else:
-            res = run_rig(tuning, ident, sc, interface=b.interface, channel=b.channel or None, bitrate=b.bitrate or None,
-                          clock=b.clock, log_path=d / "run.blf", arm=b.arm, twin_truth=self.spec.truth(),
-                          build_dir=up["codegen"]["outputs"]["build"], force=True)
+            res = run_rig(
+                tuning,
+                ident,
+                sc,
+                interface=b.interface,
+                channel=b.channel or None,
+                bitrate=b.bitrate or None,
+                clock=b.clock,
+                log_path=d / "run.blf",
+                arm=b.arm,
+                twin_truth=self.spec.truth(),
+                build_dir=up["codegen"]["outputs"]["build"],
+                force=True,
+            )
             if res.exit_code != 0:
-                raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code});"
-                                      f" logs in {d}")
+                raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
             measured, reason, files = res.summary, res.reason, {k: str(p) for k, p in res.files.items()}
         keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "saturated_pct")
-        return {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "reason": reason, "files": files,
-                "predicted": {k: predicted.get(k) for k in keep}, "measured": {k: measured.get(k) for k in keep}}
+        return {
+            "c_em_N_s_m": sc.c_em_N_s_m,
+            "seed": sc.seed,
+            "reason": reason,
+            "files": files,
+            "predicted": {k: predicted.get(k) for k in keep},
+            "measured": {k: measured.get(k) for k in keep},
+        }
 
     def _report(self, d: Path, up: dict) -> dict:
         path = d / "report.html"
@@ -420,20 +502,41 @@ class Campaign:
             if st.name.startswith("sweep-"):
                 sw = SweepSpec(**st.inputs["sweep"])
                 quiet = start.replace()  # the sweep on the starting model (noise as its [sensors])
-                df = record_sweep(quiet, seed=st.inputs["seed"], duration_s=min(sw.duration_s, 10.0), chirp=sw.chirp,
-                                  amplitude_deg=sw.amplitude_deg, f0_hz=sw.f0_hz, f1_hz=sw.f1_hz, c_em=sw.c_em_N_s_m)
+                df = record_sweep(
+                    quiet,
+                    seed=st.inputs["seed"],
+                    duration_s=min(sw.duration_s, 10.0),
+                    chirp=sw.chirp,
+                    amplitude_deg=sw.amplitude_deg,
+                    f0_hz=sw.f0_hz,
+                    f1_hz=sw.f1_hz,
+                    c_em=sw.c_em_N_s_m,
+                )
                 peak = float(df["i_in_A"].abs().max())
-                row.update(predicted_rms_current_A=float((df["i_in_A"] ** 2).mean() ** 0.5), predicted_peak_current_A=peak,
-                           feasible=peak < 0.9 * i_sat, note="sweep on the starting parameters")
+                row.update(
+                    predicted_rms_current_A=float((df["i_in_A"] ** 2).mean() ** 0.5),
+                    predicted_peak_current_A=peak,
+                    feasible=peak < 0.9 * i_sat,
+                    note="sweep on the starting parameters",
+                )
             elif st.name.startswith("verify-"):
                 v = self.spec.verify
-                sc = Scenario(c_em_N_s_m=st.inputs["c_em"], road_class=v.road_class, speed_kmh=v.speed_kmh,
-                              road_convention=v.road_convention, duration_s=v.duration_s, seed=st.inputs["seed"])
+                sc = Scenario(
+                    c_em_N_s_m=st.inputs["c_em"],
+                    road_class=v.road_class,
+                    speed_kmh=v.speed_kmh,
+                    road_convention=v.road_convention,
+                    duration_s=v.duration_s,
+                    seed=st.inputs["seed"],
+                )
                 m = simulate(plant, sc, tuning=tuning).metrics
-                row.update(predicted_rms_current_A=m["rms_current_A"], predicted_peak_current_A=m["peak_current_A"],
-                           predicted_fit_ratio_pct=m["fit_ratio_pct"],
-                           feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
-                           note="with the campaign's tuning" if tune_rec else "with the paper tuning (no tuning yet)")
+                row.update(
+                    predicted_rms_current_A=m["rms_current_A"],
+                    predicted_peak_current_A=m["peak_current_A"],
+                    predicted_fit_ratio_pct=m["fit_ratio_pct"],
+                    feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
+                    note="with the campaign's tuning" if tune_rec else "with the paper tuning (no tuning yet)",
+                )
             rows.append(row)
         return rows
 
@@ -467,59 +570,91 @@ def render_report(c: Campaign, recs: dict) -> str:
     casadi_version = casadi.__version__  # type: ignore[attr-defined]  # the stubs casadi ships omit it
     ident = recs["identify"]["outputs"]
     rep = ident["report"]
-    par_rows = [[n, f"{v['value']:.6g}", f"[{v['ci95'][0]:.6g}, {v['ci95'][1]:.6g}]",
-                 _f((rep.get("error_pct") or {}).get(n), "+.2f")] for n, v in rep["parameters"].items()]
+    par_rows = [
+        [n, f"{v['value']:.6g}", f"[{v['ci95'][0]:.6g}, {v['ci95'][1]:.6g}]", _f((rep.get("error_pct") or {}).get(n), "+.2f")]
+        for n, v in rep["parameters"].items()
+    ]
     tune = recs["tune"]["outputs"]
     tabs = tune["tables"]
     t1 = []
     for cem, v in tabs["optimised"].items():
         p = tabs["paper"].get(cem, {})
-        t1.append([f"{float(cem) / 1000:g}", _f(p.get("rms_current_A_mean")), _f(p.get("fit_ratio_pct_mean"), ".1f"),
-                   _f(v["rms_current_A_mean"]), f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f})"])
-    rob = [[k, _f(v["fit_ratio_pct_worst"], ".1f"), _f(v["rms_current_A_max"]), _f(v["saturated_pct_max"])]
-           for k, v in tune["achieved"].get("robustness", {}).items()]
-    mar = [[f"{m['c_em_N_s_m'] / 1000:g}", _f(m["gain_margin_db"]), _f(m["phase_margin_deg"]),
-            _f(None if m["delay_margin_s"] is None else m["delay_margin_s"] * 1e3), _f(m["noise_current_A_per_deg"], ".1f")]
-           for m in tune["achieved"].get("margins", [])]
+        t1.append(
+            [
+                f"{float(cem) / 1000:g}",
+                _f(p.get("rms_current_A_mean")),
+                _f(p.get("fit_ratio_pct_mean"), ".1f"),
+                _f(v["rms_current_A_mean"]),
+                f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f})",
+            ]
+        )
+    rob = [
+        [k, _f(v["fit_ratio_pct_worst"], ".1f"), _f(v["rms_current_A_max"]), _f(v["saturated_pct_max"])]
+        for k, v in tune["achieved"].get("robustness", {}).items()
+    ]
+    mar = [
+        [
+            f"{m['c_em_N_s_m'] / 1000:g}",
+            _f(m["gain_margin_db"]),
+            _f(m["phase_margin_deg"]),
+            _f(None if m["delay_margin_s"] is None else m["delay_margin_s"] * 1e3),
+            _f(m["noise_current_A_per_deg"], ".1f"),
+        ]
+        for m in tune["achieved"].get("margins", [])
+    ]
     ver = []
     for name, r in recs.items():
         if name.startswith("verify-"):
             o = r["outputs"]
-            ver.append([f"{o['c_em_N_s_m'] / 1000:g}", o["seed"], _f(o["predicted"]["fit_ratio_pct"]),
-                        _f(o["measured"]["fit_ratio_pct"]), _f(o["predicted"]["rms_current_A"]),
-                        _f(o["measured"]["rms_current_A"]), o["reason"]])
+            ver.append(
+                [
+                    f"{o['c_em_N_s_m'] / 1000:g}",
+                    o["seed"],
+                    _f(o["predicted"]["fit_ratio_pct"]),
+                    _f(o["measured"]["fit_ratio_pct"]),
+                    _f(o["predicted"]["rms_current_A"]),
+                    _f(o["measured"]["rms_current_A"]),
+                    o["reason"],
+                ]
+            )
     sweeps = [[n, r["outputs"]["sweep"], r["outputs"]["sha256"]] for n, r in recs.items() if n.startswith("sweep-")]
     cg = recs["codegen"]["outputs"]
     tuning_report = Path(tune["report_md"]).parent
-    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
-           "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
-           "img{max-width:100%}code{background:#f4f4f4;padding:1px 4px}")
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>remsa-tune campaign</title><style>{css}</style>"
-             "</head><body>", "<h1>remsa-tune campaign report</h1>",
-             f"<p>Campaign file <code>{html.escape(c.spec.source)}</code>, bench interface "
-             f"<code>{html.escape(c.spec.bench.interface)}</code>, folder <code>{html.escape(str(c.folder))}</code>.</p>",
-             "<h2>1. Identification</h2>",
-             _table(["parameter", "value (SI)", "95 % interval", "error vs truth [%]"], par_rows),
-             f"<p>fit {_f(rep['fit_pct'] if isinstance(rep['fit_pct'], float) else None)} %, validation "
-             f"{_f(rep['validation_fit_pct'] if isinstance(rep.get('validation_fit_pct'), float) else None)} %; "
-             f"residual whiteness: {'white' if rep['whiteness'].get('white') else 'NOT white'}.</p>",
-             _img(ident["frf_png"]),
-             "<h2>2. Tuning (Table 1 style; robustness; margins)</h2>",
-             _table(["c_em [kN·s/m]", "paper RMS [A]", "paper g [%]", "optimised RMS [A]", "optimised g mean (worst) [%]"], t1),
-             _table(["plant variant", "worst g [%]", "max RMS [A]", "max saturated [%]"], rob),
-             _table(["c_em [kN·s/m]", "gain margin [dB]", "phase margin [deg]", "delay margin [ms]", "noise [A/deg]"], mar),
-             *[_img(p) for p in sorted(tuning_report.glob("tracking_*.png"))],
-             "<h2>3. Verification runs on the bench (measured beside the model's prediction)</h2>",
-             _table(["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]",
-                     "measured RMS [A]", "end"], ver),
-             "<h2>4. Provenance</h2>",
-             _table(["sweep", "file", "sha256"], sweeps),
-             f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "
-             f"<code>{html.escape(cg['build'])}</code>; deployment gate "
-             f"{'passed' if cg['gate']['ok'] else 'FAILED'}.</p>",
-             f"<p>remsa-tune {__version__}, CasADi {casadi_version}, numpy {numpy.__version__}, Python "
-             f"{platform.python_version()} on {html.escape(platform.platform())}.</p>",
-             "<p>Reproduce: <code>remsa-tune campaign " + html.escape(c.spec.source) + " --out " +
-             html.escape(str(c.folder)) + "</code> (finished stages are reused; delete a stage's folder to redo it).</p>",
-             "</body></html>"]
+    css = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
+        "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
+        "img{max-width:100%}code{background:#f4f4f4;padding:1px 4px}"
+    )
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>remsa-tune campaign</title><style>{css}</style></head><body>",
+        "<h1>remsa-tune campaign report</h1>",
+        f"<p>Campaign file <code>{html.escape(c.spec.source)}</code>, bench interface "
+        f"<code>{html.escape(c.spec.bench.interface)}</code>, folder <code>{html.escape(str(c.folder))}</code>.</p>",
+        "<h2>1. Identification</h2>",
+        _table(["parameter", "value (SI)", "95 % interval", "error vs truth [%]"], par_rows),
+        f"<p>fit {_f(rep['fit_pct'] if isinstance(rep['fit_pct'], float) else None)} %, validation "
+        f"{_f(rep['validation_fit_pct'] if isinstance(rep.get('validation_fit_pct'), float) else None)} %; "
+        f"residual whiteness: {'white' if rep['whiteness'].get('white') else 'NOT white'}.</p>",
+        _img(ident["frf_png"]),
+        "<h2>2. Tuning (Table 1 style; robustness; margins)</h2>",
+        _table(["c_em [kN·s/m]", "paper RMS [A]", "paper g [%]", "optimised RMS [A]", "optimised g mean (worst) [%]"], t1),
+        _table(["plant variant", "worst g [%]", "max RMS [A]", "max saturated [%]"], rob),
+        _table(["c_em [kN·s/m]", "gain margin [dB]", "phase margin [deg]", "delay margin [ms]", "noise [A/deg]"], mar),
+        *[_img(p) for p in sorted(tuning_report.glob("tracking_*.png"))],
+        "<h2>3. Verification runs on the bench (measured beside the model's prediction)</h2>",
+        _table(["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]", "measured RMS [A]", "end"], ver),
+        "<h2>4. Provenance</h2>",
+        _table(["sweep", "file", "sha256"], sweeps),
+        f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "
+        f"<code>{html.escape(cg['build'])}</code>; deployment gate "
+        f"{'passed' if cg['gate']['ok'] else 'FAILED'}.</p>",
+        f"<p>remsa-tune {__version__}, CasADi {casadi_version}, numpy {numpy.__version__}, Python "
+        f"{platform.python_version()} on {html.escape(platform.platform())}.</p>",
+        "<p>Reproduce: <code>remsa-tune campaign "
+        + html.escape(c.spec.source)
+        + " --out "
+        + html.escape(str(c.folder))
+        + "</code> (finished stages are reused; delete a stage's folder to redo it).</p>",
+        "</body></html>",
+    ]
     return "\n".join(parts)

@@ -28,10 +28,19 @@ from .tuning import Tuning, controller_setup
 PEAK_SIGMA = 4.3
 
 
-def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "B", "C", "D"),
-                   speeds_kmh=(30.0, 50.0, 70.0, 90.0, 110.0, 130.0), cems=(0.0,), convention: str = "iso8608",
-                   duration_s: float = 20.0, seed: int = 0, max_saturated_pct: float = 0.1,
-                   scheduler: str | None = None, progress: bool = True) -> list[dict]:
+def capability_map(
+    params: Params,
+    tuning: Tuning | None = None,
+    classes=("A", "B", "C", "D"),
+    speeds_kmh=(30.0, 50.0, 70.0, 90.0, 110.0, 130.0),
+    cems=(0.0,),
+    convention: str = "iso8608",
+    duration_s: float = 20.0,
+    seed: int = 0,
+    max_saturated_pct: float = 0.1,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
     mode = tuning.compensation if tuning else "mf"
     Ts = params.controller.Ts
     rows, cases = [], []
@@ -40,25 +49,55 @@ def capability_map(params: Params, tuning: Tuning | None = None, classes=("A", "
         for cls in classes:
             for v in speeds_kmh:
                 b, om, scale = road.road_coefficients(cls, v, convention, params.road.n0, params.road.n_min, Ts)
-                lin = expected_performance(plant, model, mode, c_em, b, om, scale,
-                                           (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N))
-                rows.append({"road_class": cls, "speed_kmh": float(v), "c_em_N_s_m": float(c_em),
-                             "expected_fit_ratio_pct": lin["fit_ratio_pct"], "expected_rms_current_A": lin["rms_current_A"],
-                             "expected_peak_current_A": PEAK_SIGMA * lin["rms_current_A"], "linear_stable": lin["stable"]})
-                cases.append(Case(params, tuning, Scenario(c_em_N_s_m=c_em, compensation=mode, road_class=cls,
-                                                           speed_kmh=v, road_convention=convention,
-                                                           duration_s=duration_s, seed=seed)))
+                lin = expected_performance(
+                    plant, model, mode, c_em, b, om, scale, (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
+                )
+                rows.append(
+                    {
+                        "road_class": cls,
+                        "speed_kmh": float(v),
+                        "c_em_N_s_m": float(c_em),
+                        "expected_fit_ratio_pct": lin["fit_ratio_pct"],
+                        "expected_rms_current_A": lin["rms_current_A"],
+                        "expected_peak_current_A": PEAK_SIGMA * lin["rms_current_A"],
+                        "linear_stable": lin["stable"],
+                    }
+                )
+                cases.append(
+                    Case(
+                        params,
+                        tuning,
+                        Scenario(
+                            c_em_N_s_m=c_em,
+                            compensation=mode,
+                            road_class=cls,
+                            speed_kmh=v,
+                            road_convention=convention,
+                            duration_s=duration_s,
+                            seed=seed,
+                        ),
+                    )
+                )
     results = run_cases(cases, scheduler=scheduler, progress=progress)
     i_sat = params.bench.i_sat
     for row, r in zip(rows, results):
         feasible = bool(r["stable"] and r["saturated_pct"] <= max_saturated_pct)
-        row.update(fit_ratio_pct=r["fit_ratio_pct"] if feasible else None, rms_current_A=r["rms_current_A"],
-                   peak_current_demand_A=r["peak_current_demand_A"], saturated_pct=r["saturated_pct"],
-                   peak_lever_angle_deg=r["peak_lever_angle_deg"], feasible=feasible, stable=r["stable"],
-                   warnings=r["warnings"])
+        row.update(
+            fit_ratio_pct=r["fit_ratio_pct"] if feasible else None,
+            rms_current_A=r["rms_current_A"],
+            peak_current_demand_A=r["peak_current_demand_A"],
+            saturated_pct=r["saturated_pct"],
+            peak_lever_angle_deg=r["peak_lever_angle_deg"],
+            feasible=feasible,
+            stable=r["stable"],
+            warnings=r["warnings"],
+        )
         if not feasible:
-            why = (f"needs {r['peak_current_demand_A']:.0f} A peaks (limit {i_sat:g} A), saturated "
-                   f"{r['saturated_pct']:.1f} % of the time") if r["stable"] else "the HiL loop is unstable"
+            why = (
+                (f"needs {r['peak_current_demand_A']:.0f} A peaks (limit {i_sat:g} A), saturated {r['saturated_pct']:.1f} % of the time")
+                if r["stable"]
+                else "the HiL loop is unstable"
+            )
             row["reason"] = why
     return rows
 
@@ -79,8 +118,11 @@ def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
     im = ax.imshow(G, cmap="RdYlGn", vmin=80, vmax=100, aspect="auto")
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
-        txt = (f"{r['fit_ratio_pct']:.1f} %\n{r['rms_current_A']:.1f} A" if r["feasible"]
-               else f"SATURATES\n{r['peak_current_demand_A']:.0f} A pk")
+        txt = (
+            f"{r['fit_ratio_pct']:.1f} %\n{r['rms_current_A']:.1f} A"
+            if r["feasible"]
+            else f"SATURATES\n{r['peak_current_demand_A']:.0f} A pk"
+        )
         ax.text(j, i, txt, ha="center", va="center", fontsize=7, color="k" if r["feasible"] else "#b00000")
     ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
     ax.set_yticks(range(len(classes)), [f"ISO-{c}" for c in classes])

@@ -22,19 +22,29 @@ class _Parser(argparse.ArgumentParser):
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
     g.add_argument("--params", metavar="FILE", help="complete parameter file (default: built-in nominal, data/nominal.toml)")
-    g.add_argument("--override", metavar="FILE", action="append", default=[],
-                   help="partial parameter file laid over --params (repeatable)")
-    g.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override one parameter, e.g. --set k_h=2e13 (repeatable; SI units)")
+    g.add_argument("--override", metavar="FILE", action="append", default=[], help="partial parameter file laid over --params (repeatable)")
+    g.add_argument(
+        "--set",
+        metavar="NAME=VALUE",
+        action="append",
+        default=[],
+        dest="sets",
+        help="override one parameter, e.g. --set k_h=2e13 (repeatable; SI units)",
+    )
 
 
 def _truth_overrides(p: argparse.ArgumentParser) -> None:
     """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
     g = p.add_argument_group("truth parameters")
-    g.add_argument("--override", metavar="FILE", action="append", default=[],
-                   help="partial parameter file laid over --truth (repeatable)")
-    g.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override one truth parameter, e.g. --set twin.oil_temp_C=70 (repeatable)")
+    g.add_argument("--override", metavar="FILE", action="append", default=[], help="partial parameter file laid over --truth (repeatable)")
+    g.add_argument(
+        "--set",
+        metavar="NAME=VALUE",
+        action="append",
+        default=[],
+        dest="sets",
+        help="override one truth parameter, e.g. --set twin.oil_temp_C=70 (repeatable)",
+    )
 
 
 def _out_args(p: argparse.ArgumentParser) -> None:
@@ -49,16 +59,34 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None
     g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
     g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
     g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
-    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
-                   help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
-                   "(a correctly scaled ISO 8608 road, which saturates this bench's drive)")
+    g.add_argument(
+        "--road-convention",
+        default="paper",
+        choices=("iso8608", "paper"),
+        help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
+        "(a correctly scaled ISO 8608 road, which saturates this bench's drive)",
+    )
     g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20, at most 3600)")
     g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0; 0 to 2**63-1)")
 
 
 #: the rig options of run and sweep (a sweep with any of them runs over CAN)
-RIG_OPTIONS = ("interface", "channel", "bitrate", "clock", "arm", "no_twin", "log", "angle_limit_deg",
-               "pressure_max_bar", "pressure_min_bar", "overrun_ms", "rt_priority", "cpu", "require_rt")
+RIG_OPTIONS = (
+    "interface",
+    "channel",
+    "bitrate",
+    "clock",
+    "arm",
+    "no_twin",
+    "log",
+    "angle_limit_deg",
+    "pressure_max_bar",
+    "pressure_min_bar",
+    "overrun_ms",
+    "rt_priority",
+    "cpu",
+    "require_rt",
+)
 
 
 def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool = True, title: str | None = None):
@@ -67,29 +95,45 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
     command can tell whether one was given)."""
     d = (lambda v: v) if defaults else (lambda v: None)
     p = parser.add_argument_group(title) if title else parser
-    p.add_argument("--interface", metavar="NAME", help="python-can interface (virtual: the twin answers in-process); "
-                   "default: python-can's configuration")
+    p.add_argument(
+        "--interface",
+        metavar="NAME",
+        help="python-can interface (virtual: the twin answers in-process); default: python-can's configuration",
+    )
     p.add_argument("--channel", metavar="NAME", help="python-can channel")
     p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
-    p.add_argument("--clock", choices=("wall", "lockstep"), help="wall: 4 kHz real time (default on a real "
-                   "interface); lockstep: one tick per sensor frame (default on virtual)")
-    p.add_argument("--arm", action="store_true", default=d(False),
-                   help="required to command current on a non-virtual interface")
-    p.add_argument("--no-twin", action="store_true", default=d(False), help="on the virtual interface, do not start "
-                   "the in-process twin (another process serves it)")
-    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default "
-                   + log_default)
+    p.add_argument(
+        "--clock",
+        choices=("wall", "lockstep"),
+        help="wall: 4 kHz real time (default on a real interface); lockstep: one tick per sensor frame (default on virtual)",
+    )
+    p.add_argument("--arm", action="store_true", default=d(False), help="required to command current on a non-virtual interface")
+    p.add_argument(
+        "--no-twin",
+        action="store_true",
+        default=d(False),
+        help="on the virtual interface, do not start the in-process twin (another process serves it)",
+    )
+    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default)
     p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
     p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
     p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
     g = parser.add_argument_group("real time (wall clock)")
-    g.add_argument("--overrun-ms", type=float, default=d(20.0), metavar="MS", help="stop when a tick starts this late, "
-                   "or this long of commands in a row miss their deadline (default 20 ms, at most 100)")
-    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked "
-                   "memory")
+    g.add_argument(
+        "--overrun-ms",
+        type=float,
+        default=d(20.0),
+        metavar="MS",
+        help="stop when a tick starts this late, or this long of commands in a row miss their deadline (default 20 ms, at most 100)",
+    )
+    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked memory")
     g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
-    g.add_argument("--require-rt", action="store_true", default=d(False), help="refuse to run when real-time "
-                   "scheduling is refused (default: one warning line, then run)")
+    g.add_argument(
+        "--require-rt",
+        action="store_true",
+        default=d(False),
+        help="refuse to run when real-time scheduling is refused (default: one warning line, then run)",
+    )
     return p
 
 
@@ -104,8 +148,9 @@ def _rig_settings(args, params):
         v = getattr(args, name)
         return default if v is None else v
 
-    limits = Limits(given("angle_limit_deg", 8.0), given("pressure_max_bar", 60.0),
-                    given("pressure_min_bar", 2.0)).checked(params, LIMIT_OPTIONS)
+    limits = Limits(given("angle_limit_deg", 8.0), given("pressure_max_bar", 60.0), given("pressure_min_bar", 2.0)).checked(
+        params, LIMIT_OPTIONS
+    )
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
     Ts = params.controller.Ts
     overrun_ms = given("overrun_ms", 20.0)
@@ -116,30 +161,47 @@ def _rig_settings(args, params):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="remsa-tune", description="Hardware-in-the-loop testing of rotary electromagnetic "
-                                 "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
-                                 "2024): model, identify, tune, generate code, run the rig loop over CAN.")
+    ap = _Parser(
+        prog="remsa-tune",
+        description="Hardware-in-the-loop testing of rotary electromagnetic "
+        "shock absorbers on an electro-hydrostatic bench (after Tornabene et al., IEEE Access "
+        "2024): model, identify, tune, generate code, run the rig loop over CAN.",
+    )
     ap.add_argument("--version", action="version", version=f"remsa-tune {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    p = sub.add_parser("demo", help="the whole chain on built-in defaults: analysis, simulation, sweep, identify, "
-                       "robust tuning, codegen, rig loop on the twin")
+    p = sub.add_parser(
+        "demo",
+        help="the whole chain on built-in defaults: analysis, simulation, sweep, identify, robust tuning, codegen, rig loop on the twin",
+    )
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-demo/<time>/)")
     _param_args(p)
 
-    p = sub.add_parser("campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, "
-                       "codegen, verification runs, HTML report")
+    p = sub.add_parser(
+        "campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, codegen, verification runs, HTML report"
+    )
     p.add_argument("file", metavar="campaign.toml", help="the campaign file (see the README)")
-    p.add_argument("--out", metavar="DIR", help="campaign folder (default remsa-out/campaign-<file name>/; a second "
-                   "call with the same folder resumes and repeats no finished stage)")
-    p.add_argument("--dry-run", action="store_true", help="print the plan with the predicted current and feasibility "
-                   "of every run; move nothing")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="campaign folder (default remsa-out/campaign-<file name>/; a second "
+        "call with the same folder resumes and repeats no finished stage)",
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="print the plan with the predicted current and feasibility of every run; move nothing"
+    )
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the tuning's scenario maps")
     p.add_argument("--json", action="store_true", help="print the plan or the stage records as JSON")
 
     p = sub.add_parser("analyse", aliases=["analyze"], help="bench FRF (Fig 5) and HiL poles (Fig 6)")
-    p.add_argument("--cem", type=float, nargs="+", default=[0.0, 500.0, 1000.0, 1500.0], metavar="N*s/m",
-                   help="REmSA damping values (default 0 500 1000 1500)")
+    p.add_argument(
+        "--cem",
+        type=float,
+        nargs="+",
+        default=[0.0, 500.0, 1000.0, 1500.0],
+        metavar="N*s/m",
+        help="REmSA damping values (default 0 500 1000 1500)",
+    )
     p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
     _out_args(p)
     _param_args(p)
@@ -147,18 +209,30 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
-    p.add_argument("--sensor-noise", type=float, nargs=2, default=None, metavar=("DEG", "N"),
-                   help="std of the lever-angle [deg] and force [N] readings of the real-time side (default: the "
-                   "parameter file's [sensors] table, noise and quantisation; 0 0 for ideal sensors)")
+    p.add_argument(
+        "--sensor-noise",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("DEG", "N"),
+        help="std of the lever-angle [deg] and force [N] readings of the real-time side (default: the "
+        "parameter file's [sensors] table, noise and quantisation; 0 0 for ideal sensors)",
+    )
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
     _param_args(p)
 
-    p = sub.add_parser("sweep", help="record the closed-loop sine sweep (section III-A): on the digital twin, or "
-                       "over CAN through the rig loop with any rig option")
-    p.add_argument("--truth", metavar="FILE", help="truth parameter file with an optional [twin] table: the offline "
-                   "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)")
+    p = sub.add_parser(
+        "sweep",
+        help="record the closed-loop sine sweep (section III-A): on the digital twin, or over CAN through the rig loop with any rig option",
+    )
+    p.add_argument(
+        "--truth",
+        metavar="FILE",
+        help="truth parameter file with an optional [twin] table: the offline "
+        "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)",
+    )
     p.add_argument("--out", metavar="FILE", required=True, help="sweep file to write (.csv or .csv.gz)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
@@ -168,73 +242,131 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--f1-hz", type=float, default=30.0, metavar="HZ", help="end frequency (default 30)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping during the sweep (default 0)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing files")
-    g = _rig_args(p, "<out>.blf beside the sweep; the loop's signals go to <log>.signals.csv, the events to "
-                  "<log>.events.json", defaults=False,
-                  title="over CAN (any of these runs the sweep through the rig loop, as run does)")
-    g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the "
-                   "built-in nominal)")
+    g = _rig_args(
+        p,
+        "<out>.blf beside the sweep; the loop's signals go to <log>.signals.csv, the events to <log>.events.json",
+        defaults=False,
+        title="over CAN (any of these runs the sweep through the rig loop, as run does)",
+    )
+    g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)")
     p.add_argument("--json", action="store_true", help="print the result (over CAN: the loop's summary) as JSON")
     _truth_overrides(p)
 
     p = sub.add_parser("identify", help="fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings")
-    p.add_argument("sweeps", nargs="+", metavar="SWEEP", help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
-                   "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly")
+    p.add_argument(
+        "sweeps",
+        nargs="+",
+        metavar="SWEEP",
+        help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
+        "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly",
+    )
     p.add_argument("--validate", metavar="SWEEP", action="append", default=[], help="held-out recording(s) for the validation fit")
-    p.add_argument("--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; "
-                   "default free: k_h, c_h, c_p, F_c)")
+    p.add_argument(
+        "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
+    )
     p.add_argument("--fix", metavar="NAME", action="append", default=[], help="fix a default-free parameter (repeatable)")
     p.add_argument("--bound", metavar="NAME=LO:HI", action="append", default=[], help="bound a free parameter (SI)")
-    p.add_argument("--map", metavar="STD=NAME[:UNIT]", action="append", default=[], help="signal names and units, "
-                   "e.g. i_in_A=Iq:mA,theta_deg=Angle:rad,p_a_bar=PA:kPa")
-    p.add_argument("--reference", metavar="SPEC", help="CAN logs: the sweep reference, chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log "
-                   "or a table with a theta_ref_deg column (default: the log's <stem>.signals.csv)")
-    p.add_argument("--cem", type=float, metavar="N*s/m", help="REmSA damping during the sweep (default: the recording's "
-                   "header c_em_N_s_m, else 0; a contradicting header is refused)")
-    p.add_argument("--structure", default="auto", choices=("auto", "base", "lag", "vc", "lag+vc"),
-                   help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c; "
-                   "auto (default) picks by BIC and reports why")
+    p.add_argument(
+        "--map",
+        metavar="STD=NAME[:UNIT]",
+        action="append",
+        default=[],
+        help="signal names and units, e.g. i_in_A=Iq:mA,theta_deg=Angle:rad,p_a_bar=PA:kPa",
+    )
+    p.add_argument(
+        "--reference",
+        metavar="SPEC",
+        help="CAN logs: the sweep reference, chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log "
+        "or a table with a theta_ref_deg column (default: the log's <stem>.signals.csv)",
+    )
+    p.add_argument(
+        "--cem",
+        type=float,
+        metavar="N*s/m",
+        help="REmSA damping during the sweep (default: the recording's header c_em_N_s_m, else 0; a contradicting header is refused)",
+    )
+    p.add_argument(
+        "--structure",
+        default="auto",
+        choices=("auto", "base", "lag", "vc", "lag+vc"),
+        help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c; "
+        "auto (default) picks by BIC and reports why",
+    )
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
     p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
     p.add_argument("--truth", metavar="FILE", help="truth file of a twin recording: report the errors against it")
     p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
     p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/identify-<time>/)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--force", action="store_true", help="overwrite existing outputs, and write identified.toml even "
-                   "when the fit is plausibly wrong (below 90 %% or parameters at their bounds)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite existing outputs, and write identified.toml even "
+        "when the fit is plausibly wrong (below 90 %% or parameters at their bounds)",
+    )
     _param_args(p)
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
-    p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, "
-                   "as the paper does)")
+    p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, as the paper does)")
     p.add_argument("--out", metavar="FILE", default="tuning.json", help="tuning file to write (default tuning.json)")
     p.add_argument("--report", metavar="DIR", help="report folder (default: <out>_report/ beside the tuning)")
-    p.add_argument("--cem", type=float, nargs="+", default=[0.0, 500.0, 1000.0, 1500.0], metavar="N*s/m",
-                   help="loads to tune on with --robust (default 0 500 1000 1500)")
+    p.add_argument(
+        "--cem",
+        type=float,
+        nargs="+",
+        default=[0.0, 500.0, 1000.0, 1500.0],
+        metavar="N*s/m",
+        help="loads to tune on with --robust (default 0 500 1000 1500)",
+    )
     p.add_argument("--seeds", type=int, default=5, help="road seeds of the time-domain check (default 5)")
-    p.add_argument("--no-schedule", action="store_true", help="one fixed G_p (its load optimised) instead of G_p "
-                   "scheduled on the commanded c_em")
+    p.add_argument(
+        "--no-schedule", action="store_true", help="one fixed G_p (its load optimised) instead of G_p scheduled on the commanded c_em"
+    )
     p.add_argument("--objective", default="worst", choices=("worst", "mean"), help="over the loads (default worst)")
-    p.add_argument("--rms-ratio", type=float, default=1.3, help="RMS current limit at every load, relative to the "
-                   "paper tuning at c_em = 0 (default 1.3)")
+    p.add_argument(
+        "--rms-ratio",
+        type=float,
+        default=1.3,
+        help="RMS current limit at every load, relative to the paper tuning at c_em = 0 (default 1.3)",
+    )
     p.add_argument("--min-damping", type=float, default=0.01, help="least damping ratio of any HiL pole (default 0.01)")
-    p.add_argument("--no-variants", action="store_true", help="do not require robustness to oil-temperature drift "
-                   "(k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)")
+    p.add_argument(
+        "--no-variants",
+        action="store_true",
+        help="do not require robustness to oil-temperature drift (k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)",
+    )
     p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
-    p.add_argument("--sensor-noise", type=float, nargs=2, default=None, metavar=("DEG", "N"),
-                   help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default: "
-                   "the parameter file's [sensors] table; 0 0 for ideal sensors)")
-    p.add_argument("--delay-margin-ms", type=float, default=1.0, metavar="MS",
-                   help="delay margin at the drive input every load must keep (default 1 ms)")
-    p.add_argument("--rms-max", type=float, default=12.0, metavar="A",
-                   help="absolute RMS current budget beside --rms-ratio (default 12 A)")
-    p.add_argument("--no-bound", action="store_true",
-                   help="skip the optimal-control tracking bound in the report (saves ~30 s)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the scenario map (default: a local "
-                   "cluster; 'synchronous' runs in-process)")
+    p.add_argument(
+        "--sensor-noise",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("DEG", "N"),
+        help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default: "
+        "the parameter file's [sensors] table; 0 0 for ideal sensors)",
+    )
+    p.add_argument(
+        "--delay-margin-ms",
+        type=float,
+        default=1.0,
+        metavar="MS",
+        help="delay margin at the drive input every load must keep (default 1 ms)",
+    )
+    p.add_argument("--rms-max", type=float, default=12.0, metavar="A", help="absolute RMS current budget beside --rms-ratio (default 12 A)")
+    p.add_argument("--no-bound", action="store_true", help="skip the optimal-control tracking bound in the report (saves ~30 s)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="Dask scheduler for the scenario map (default: a local cluster; 'synchronous' runs in-process)",
+    )
     p.add_argument("--road-class", default="B", metavar="A-H")
     p.add_argument("--speed-kmh", type=float, default=70.0)
-    p.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
-                   help="road amplitude (default paper: the paper's operating point)")
+    p.add_argument(
+        "--road-convention",
+        default="paper",
+        choices=("iso8608", "paper"),
+        help="road amplitude (default paper: the paper's operating point)",
+    )
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -245,10 +377,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
     p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
-    p.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"),
-                   help="default paper (the paper's operating point); iso8608: correctly scaled roads")
-    p.add_argument("--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is "
-                   "infeasible (default 0.1 %%)")
+    p.add_argument(
+        "--road-convention",
+        default="paper",
+        choices=("iso8608", "paper"),
+        help="default paper (the paper's operating point); iso8608: correctly scaled roads",
+    )
+    p.add_argument(
+        "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
+    )
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
     p.add_argument("--quiet", action="store_true")
     _out_args(p)
@@ -272,15 +409,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
     p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
-    _rig_args(p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv "
-              "when the log itself is .csv)")
+    _rig_args(
+        p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv when the log itself is .csv)"
+    )
     p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
-    p.add_argument("--build", metavar="DIR", help="use this codegen build of the tuning (default: generate one); a "
-                   "folder that is not one is refused unless --force")
+    p.add_argument(
+        "--build",
+        metavar="DIR",
+        help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
+    )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--monitor", nargs="?", type=int, const=5006, metavar="PORT", help="serve the live monitor page "
-                   "on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does")
+    p.add_argument(
+        "--monitor",
+        nargs="?",
+        type=int,
+        const=5006,
+        metavar="PORT",
+        help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
+    )
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
     g.add_argument("--road-class", default="B", metavar="A-H")
@@ -298,11 +445,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    p.add_argument("--json", action="store_true", help="print {\"steps\": ...} as JSON on stdout when it stops")
+    p.add_argument("--json", action="store_true", help='print {"steps": ...} as JSON on stdout when it stops')
     _truth_overrides(p)
 
-    p = sub.add_parser("rtcheck", help="this machine's scheduling latency at 4 kHz (cyclictest-like), with and "
-                       "without the real-time options: is 4 kHz realistic here?")
+    p = sub.add_parser(
+        "rtcheck",
+        help="this machine's scheduling latency at 4 kHz (cyclictest-like), with and "
+        "without the real-time options: is 4 kHz realistic here?",
+    )
     p.add_argument("--seconds", type=float, default=3.0, help="measuring time per mode (default 3 s)")
     p.add_argument("--rt-priority", type=int, default=50, metavar="N", help="SCHED_FIFO priority (default 50)")
     p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
@@ -313,8 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
     p.add_argument("--port", type=int, default=5006, help="serve on http://127.0.0.1:PORT/ (default 5006; 0: free)")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
-    p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until "
-                   "Stop or Ctrl-C)")
+    p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until Stop or Ctrl-C)")
     _param_args(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
@@ -373,8 +522,14 @@ def cmd_params(args) -> int:
         from .reports.output import to_json
 
         info = param_info()
-        print(to_json({"source": p.source, "parameters": {k: {"value": v, "unit": info[k]["unit"], "group": info[k]["group"]}
-                                                          for k, v in p.as_dict().items()}}))
+        print(
+            to_json(
+                {
+                    "source": p.source,
+                    "parameters": {k: {"value": v, "unit": info[k]["unit"], "group": info[k]["group"]} for k, v in p.as_dict().items()},
+                }
+            )
+        )
         return 0
     sys.stdout.write(dumps_params(p))
     return 0
@@ -405,8 +560,10 @@ def cmd_analyse(args) -> int:
             plant, model = _setup(params, m, c, tuning)
             poles[m][c] = analysis.hil_poles(plant, m, c, model=model)
     plant = plots.plant_label(params) + (f", tuning {args.tuning}" if args.tuning else "")
-    files = {"bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force), c_em=args.cem[0], plant=plant),
-             "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force), plant=plant)}
+    files = {
+        "bode_png": plots.bode(frfs, claim(out / "bode_fig5.png", args.force), c_em=args.cem[0], plant=plant),
+        "poles_png": plots.poles(poles, claim(out / "poles_fig6.png", args.force), plant=plant),
+    }
     res["files"] = files
     if args.json:
         print(to_json(res))
@@ -418,15 +575,19 @@ def cmd_analyse(args) -> int:
         pk = r["frf_peak"]
         print(f"{r['compensation']:<13} {r['cem']:>12g}  {pk['db']:+6.1f} dB @ {pk['freq_hz']:5.2f} Hz  {up}")
     gp = res["gp"]
-    print("G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)), theta_l[rad]/i_in[A], from the model at c_em = "
-          f"{params.compensation.gp_cem:g} N·s/m:")
+    print(
+        "G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)), theta_l[rad]/i_in[A], from the model at c_em = "
+        f"{params.compensation.gp_cem:g} N·s/m:"
+    )
     print("  " + ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root"))
     print("margins of the MF loop at the drive input (python-control):")
     for m in res["margins"]:
         fmt = lambda v, k=1.0: "inf" if v is None else f"{v * k:.2f}"  # noqa: E731
-        print(f"  c_em {m['c_em_N_s_m']:>6g} N·s/m: gain {fmt(m['gain_margin_db'])} dB, phase {fmt(m['phase_margin_deg'])} "
-              f"deg, delay {fmt(m['delay_margin_s'], 1e3)} ms at {m['crossover_hz']:.2f} Hz; sensor noise costs "
-              f"{m['noise_current_A_per_deg']:.1f} A/deg and {m['noise_current_A_per_N']:.3f} A/N (RMS)")
+        print(
+            f"  c_em {m['c_em_N_s_m']:>6g} N·s/m: gain {fmt(m['gain_margin_db'])} dB, phase {fmt(m['phase_margin_deg'])} "
+            f"deg, delay {fmt(m['delay_margin_s'], 1e3)} ms at {m['crossover_hz']:.2f} Hz; sensor noise costs "
+            f"{m['noise_current_A_per_deg']:.1f} A/deg and {m['noise_current_A_per_N']:.3f} A/N (RMS)"
+        )
     for v in files.values():
         print(f"wrote {v}")
     return 0
@@ -438,10 +599,17 @@ def cmd_simulate(args) -> int:
     from .sim.simulate import Scenario, simulate
 
     params = _params(args)
-    sc = Scenario(c_em_N_s_m=args.cem, compensation=args.compensation, road_class=args.road_class,
-                  speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
-                  seed=args.seed, sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
-                  sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None).validate()
+    sc = Scenario(
+        c_em_N_s_m=args.cem,
+        compensation=args.compensation,
+        road_class=args.road_class,
+        speed_kmh=args.speed_kmh,
+        road_convention=args.road_convention,
+        duration_s=args.duration,
+        seed=args.seed,
+        sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
+        sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
+    ).validate()
     tuning = _tuning(args.tuning)
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
@@ -449,20 +617,23 @@ def cmd_simulate(args) -> int:
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
     files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
     if args.plot:
-        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force),
-                                               plant=plots.plant_label(params))
+        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params))
     summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
     _warn(res.metrics["warnings"])
     if args.json:
         print(to_json(summary))
         return 0
     m = res.metrics
-    print(f"HiL simulation: {plots.LABELS[sc.compensation]}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
-          f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}")
+    print(
+        f"HiL simulation: {plots.LABELS[sc.compensation]}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
+        f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}"
+    )
     print(f"  fit ratio g vs quarter-car stroke demand : {m['fit_ratio_pct']:.2f} %")
     print(f"  fit ratio g vs G_d-filtered reference    : {m['fit_ratio_gd_pct']:.2f} %")
-    print(f"  input-motor current RMS / peak           : {m['rms_current_A']:.2f} A / {m['peak_current_A']:.1f} A"
-          f"  (demand peak {m['peak_current_demand_A']:.1f} A, limit {params.bench.i_sat:g} A)")
+    print(
+        f"  input-motor current RMS / peak           : {m['rms_current_A']:.2f} A / {m['peak_current_A']:.1f} A"
+        f"  (demand peak {m['peak_current_demand_A']:.1f} A, limit {params.bench.i_sat:g} A)"
+    )
     print(f"  time saturated                           : {m['saturated_pct']:.2f} %")
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
     up = ", ".join(f"{p['freq_hz']:.2f} Hz (Re {p['real_per_s']:+.2f}/s)" for p in m["unstable_poles"])
@@ -490,8 +661,7 @@ def cmd_sweep(args) -> int:
             return _sweep_over_can(args, stop)
     from .rig.sweep import record_on_twin
 
-    path = record_on_twin(_truth(args.truth, args.sets, args.override), _sweep_spec(args), args.out, seed=args.seed,
-                          force=args.force)
+    path = record_on_twin(_truth(args.truth, args.sets, args.override), _sweep_spec(args), args.out, seed=args.seed, force=args.force)
     if args.json:
         from .reports.output import to_json
 
@@ -504,8 +674,14 @@ def cmd_sweep(args) -> int:
 def _sweep_spec(args):
     from .rig.sweep import SweepSpec
 
-    return SweepSpec(amplitude_deg=args.amplitude_deg, f0_hz=args.f0_hz, f1_hz=args.f1_hz, chirp=args.chirp,
-                     duration_s=args.duration, c_em_N_s_m=args.cem)
+    return SweepSpec(
+        amplitude_deg=args.amplitude_deg,
+        f0_hz=args.f0_hz,
+        f1_hz=args.f1_hz,
+        chirp=args.chirp,
+        duration_s=args.duration,
+        c_em_N_s_m=args.cem,
+    )
 
 
 def _sweep_over_can(args, stop) -> int:
@@ -514,10 +690,25 @@ def _sweep_over_can(args, stop) -> int:
 
     params = resolve(args.params, [], [])
     limits, rt_opts, watchdog = _rig_settings(args, params)
-    res = run_sweep(params, _sweep_spec(args), out_path=args.out, interface=args.interface, channel=args.channel,
-                    bitrate=args.bitrate, clock=args.clock, arm=bool(args.arm), twin_truth=_truth(args.truth, args.sets),
-                    with_twin=not args.no_twin, seed=args.seed, force=args.force, log_path=args.log, watchdog=watchdog,
-                    limits=limits, rt_options=rt_opts, stop_request=stop)
+    res = run_sweep(
+        params,
+        _sweep_spec(args),
+        out_path=args.out,
+        interface=args.interface,
+        channel=args.channel,
+        bitrate=args.bitrate,
+        clock=args.clock,
+        arm=bool(args.arm),
+        twin_truth=_truth(args.truth, args.sets),
+        with_twin=not args.no_twin,
+        seed=args.seed,
+        force=args.force,
+        log_path=args.log,
+        watchdog=watchdog,
+        limits=limits,
+        rt_options=rt_opts,
+        stop_request=stop,
+    )
     sw = res.summary["sweep"]
     code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"sweep": sw}, what="sweep")
     if not args.json and not sw["complete"] and sw["file"]:
@@ -569,16 +760,26 @@ def cmd_identify(args) -> int:
             raise UserError(f"--bound {n}: not a free parameter; free it with --free {n}")
     if args.cem is not None and not (math.isfinite(args.cem) and args.cem >= 0):
         raise UserError(f"--cem {args.cem}: must be a damping >= 0 N*s/m")
-    opts = FitOptions(free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet,
-                      c_em=args.cem, structure=args.structure)
+    opts = FitOptions(
+        free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet, c_em=args.cem, structure=args.structure
+    )
     if not args.quiet:
         logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     truth = _truth(args.truth) if args.truth else None
     out = run_dir(args.out, "identify")
     try:
-        rep = run_identify(params, args.sweeps, out, validation_paths=args.validate, opts=opts, truth=truth,
-                           column_map=parse_map(args.map), resample=args.resample, force=args.force,
-                           reference=args.reference)
+        rep = run_identify(
+            params,
+            args.sweeps,
+            out,
+            validation_paths=args.validate,
+            opts=opts,
+            truth=truth,
+            column_map=parse_map(args.map),
+            resample=args.resample,
+            force=args.force,
+            reference=args.reference,
+        )
     except ImplausibleIdentification as exc:
         exc.args = (f"{exc}; --force writes it anyway",)
         raise
@@ -588,15 +789,22 @@ def cmd_identify(args) -> int:
         print(to_json(rep))
         return 0
     info = __import__("remsa_tune.params", fromlist=["param_info"]).param_info()
-    print(f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations), "
-          f"c_em = {rep['c_em_N_s_m']} N*s/m")
+    print(
+        f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations), "
+        f"c_em = {rep['c_em_N_s_m']} N*s/m"
+    )
     print(f"  structure {rep['structure']['reason']}")
     rows = []
     for n, v in rep["parameters"].items():
         (lo, hi), (lo_m, hi_m) = v["ci95"], v["ci95_model"]
         d = max(_sig(lo, hi, v["value"]), _sig(lo_m, hi_m, v["value"]))
-        row = [n, f"{v['value']:#.{d}g}", f"[{v['ci95'][0]:#.{d}g}, {v['ci95'][1]:#.{d}g}]",
-               f"[{v['ci95_model'][0]:#.{d}g}, {v['ci95_model'][1]:#.{d}g}]", info[n]["unit"]]
+        row = [
+            n,
+            f"{v['value']:#.{d}g}",
+            f"[{v['ci95'][0]:#.{d}g}, {v['ci95'][1]:#.{d}g}]",
+            f"[{v['ci95_model'][0]:#.{d}g}, {v['ci95_model'][1]:#.{d}g}]",
+            info[n]["unit"],
+        ]
         if truth is not None:
             row += [f"{rep['truth'][n]:#.{d}g}", f"{rep['error_pct'][n]:+.2f} %" if rep["error_pct"][n] is not None else "-"]
         rows.append(row)
@@ -606,25 +814,38 @@ def cmd_identify(args) -> int:
     widths = [max(len(r[c]) for r in [head, *rows]) for c in range(len(head))]
     unit_col = head.index("unit")
     for r in [head, *rows]:
-        print(("  " + "  ".join(c.ljust(w) if k in (0, unit_col) else c.rjust(w)
-                                for k, (c, w) in enumerate(zip(r, widths)))).rstrip())
+        print(("  " + "  ".join(c.ljust(w) if k in (0, unit_col) else c.rjust(w) for k, (c, w) in enumerate(zip(r, widths)))).rstrip())
     val = rep["validation_fit_pct"]
     fit = rep["fit_pct"]
-    print("  fit (1 - NRMSE) of the lever angle: " + (f"{fit:.2f}" if isinstance(fit, float) else
-                                                        ", ".join(f"{f:.2f}" for f in fit)) + " %"
-          + (f", validation {val:.2f} %" if isinstance(val, float) else ""))
+    print(
+        "  fit (1 - NRMSE) of the lever angle: "
+        + (f"{fit:.2f}" if isinstance(fit, float) else ", ".join(f"{f:.2f}" for f in fit))
+        + " %"
+        + (f", validation {val:.2f} %" if isinstance(val, float) else "")
+    )
     w = rep["whiteness"]
-    print(f"  residual autocorrelation: max {w['max_abs_autocorr']:.3f} over {w['lags']} lags (white-noise bound "
-          f"{w['bound_95']:.4f}, the sensor noise through the loop alone {w.get('noise_autocorr_max', float('nan')):.4f}): "
-          + ("consistent with the sensor noise" if rep["intervals_trustworthy"] else
-             "NOT consistent with the sensor noise: the noise intervals are NOT trustworthy, use the model-error ones"))
+    print(
+        f"  residual autocorrelation: max {w['max_abs_autocorr']:.3f} over {w['lags']} lags (white-noise bound "
+        f"{w['bound_95']:.4f}, the sensor noise through the loop alone {w.get('noise_autocorr_max', float('nan')):.4f}): "
+        + (
+            "consistent with the sensor noise"
+            if rep["intervals_trustworthy"]
+            else "NOT consistent with the sensor noise: the noise intervals are NOT trustworthy, use the model-error ones"
+        )
+    )
     sn = rep["sensors"]
-    print("  sensors: " + ", ".join(f"{k} = {sn[k]:.4g}" for k in ("angle_noise_deg", "angle_lsb_deg", "force_noise_N",
-                                                                    "force_lsb_N", "pressure_noise_bar", "pressure_lsb_bar"))
-          + (f" (defaults kept: {', '.join(sn['defaults_kept'])})" if sn["defaults_kept"] else ""))
+    print(
+        "  sensors: "
+        + ", ".join(
+            f"{k} = {sn[k]:.4g}"
+            for k in ("angle_noise_deg", "angle_lsb_deg", "force_noise_N", "force_lsb_N", "pressure_noise_bar", "pressure_lsb_bar")
+        )
+        + (f" (defaults kept: {', '.join(sn['defaults_kept'])})" if sn["defaults_kept"] else "")
+    )
     gp = rep["gp"]
-    print("  G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)): " +
-          ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root"))
+    print(
+        "  G_p(s) = k1 (s+z1) / (s (s+p1) (s^2+a1 s+a2)): " + ", ".join(f"{k} = {v:.4g}" for k, v in gp.items() if k != "integrator_root")
+    )
     for v in rep["files"].values():
         print(f"wrote {v}")
     return 0
@@ -645,19 +866,37 @@ def cmd_optimise(args) -> int:
     _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
     _check("--delay-margin-ms", args.delay_margin_ms, 0.0, 1e3, "ms")
     _check("--rms-max", args.rms_max, 0.0, 1e4, "A", low_open=True)
-    opts = RobustOptions(cems=cems, scheduled=not args.no_schedule, objective=args.objective, rms_ratio=args.rms_ratio,
-                         min_damping=args.min_damping, road_class=args.road_class, speed_kmh=args.speed_kmh,
-                         road_convention=args.road_convention, progress=not args.quiet,
-                         variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants,
-                         sensor_noise=tuple(args.sensor_noise) if args.sensor_noise else None,
-                         delay_margin_min_s=args.delay_margin_ms * 1e-3, rms_max_A=args.rms_max)
+    opts = RobustOptions(
+        cems=cems,
+        scheduled=not args.no_schedule,
+        objective=args.objective,
+        rms_ratio=args.rms_ratio,
+        min_damping=args.min_damping,
+        road_class=args.road_class,
+        speed_kmh=args.speed_kmh,
+        road_convention=args.road_convention,
+        progress=not args.quiet,
+        variants=((1.0, 1.0),) if args.no_variants else RobustOptions().variants,
+        sensor_noise=tuple(args.sensor_noise) if args.sensor_noise else None,
+        delay_margin_min_s=args.delay_margin_ms * 1e-3,
+        rms_max_A=args.rms_max,
+    )
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params
 
         truth = effective_params(truth)
-    rep = run_robust(params, args.out, opts, seeds=args.seeds, truth=truth, scheduler=args.scheduler, bound=not args.no_bound,
-                     report_dir=args.report, force=args.force)
+    rep = run_robust(
+        params,
+        args.out,
+        opts,
+        seeds=args.seeds,
+        truth=truth,
+        scheduler=args.scheduler,
+        bound=not args.no_bound,
+        report_dir=args.report,
+        force=args.force,
+    )
     if args.json:
         print(to_json(rep))
         return 0
@@ -669,11 +908,15 @@ def cmd_optimise(args) -> int:
     print(f"  {'c_em [kN·s/m]':>13}  {'paper RMS [A]':>13} {'paper g [%]':>11}  {'optimised RMS [A]':>17} {'g [%] mean (worst)':>19}")
     for c, v in rep["tables"]["optimised"].items():
         p = rep["tables"]["paper"].get(c, {})
-        print(f"  {c / 1000:>13g}  {p.get('rms_current_A_mean', float('nan')):>13.2f} {p.get('fit_ratio_pct_mean', float('nan')):>11.1f}"
-              f"  {v['rms_current_A_mean']:>17.2f} {v['fit_ratio_pct_mean']:>10.2f} ({v['fit_ratio_pct_worst']:.2f})")
-    print(f"  worst g: tuned loads/seeds {a['worst_fit_ratio_pct_tuned']:.2f} %, held-out loads/seeds "
-          f"{a['worst_fit_ratio_pct_held_out']:.2f} %; RMS current <= {a['max_rms_ratio_to_baseline_cem0']:.2f} x the paper "
-          f"tuning at c_em = 0 ({a['baseline_rms_current_A_cem0']:.2f} A)")
+        print(
+            f"  {c / 1000:>13g}  {p.get('rms_current_A_mean', float('nan')):>13.2f} {p.get('fit_ratio_pct_mean', float('nan')):>11.1f}"
+            f"  {v['rms_current_A_mean']:>17.2f} {v['fit_ratio_pct_mean']:>10.2f} ({v['fit_ratio_pct_worst']:.2f})"
+        )
+    print(
+        f"  worst g: tuned loads/seeds {a['worst_fit_ratio_pct_tuned']:.2f} %, held-out loads/seeds "
+        f"{a['worst_fit_ratio_pct_held_out']:.2f} %; RMS current <= {a['max_rms_ratio_to_baseline_cem0']:.2f} x the paper "
+        f"tuning at c_em = 0 ({a['baseline_rms_current_A_cem0']:.2f} A)"
+    )
     if "worst_fit_ratio_pct_on_truth" in a:
         print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
@@ -696,17 +939,34 @@ def cmd_capability(args) -> int:
 
     plot_label = plant_label(params)
     out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
-    rows = capability_map(params, tuning, [c.upper() for c in args.classes], args.speeds, args.cem, args.road_convention,
-                          max_saturated_pct=args.max_saturated_pct, scheduler=args.scheduler, progress=not args.quiet)
+    rows = capability_map(
+        params,
+        tuning,
+        [c.upper() for c in args.classes],
+        args.speeds,
+        args.cem,
+        args.road_convention,
+        max_saturated_pct=args.max_saturated_pct,
+        scheduler=args.scheduler,
+        progress=not args.quiet,
+    )
     files = {}
     for c in args.cem:
-        files[f"map_cem{c:g}"] = plot_map(rows, claim(out / f"capability_cem{c:g}.png", args.force), c,
-                                          f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
-                                          f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise")
+        files[f"map_cem{c:g}"] = plot_map(
+            rows,
+            claim(out / f"capability_cem{c:g}.png", args.force),
+            c,
+            f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
+            f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise",
+        )
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
-        _warn([f"{len(flagged)} of {len(rows)} scenarios saturate the drive more than 1 % of the time or exceed the "
-               "bench's stroke (each row's 'warnings' says which)"])
+        _warn(
+            [
+                f"{len(flagged)} of {len(rows)} scenarios saturate the drive more than 1 % of the time or exceed the "
+                "bench's stroke (each row's 'warnings' says which)"
+            ]
+        )
     if args.json:
         print(to_json({"scenarios": rows, "files": files}))
         return 0
@@ -714,8 +974,10 @@ def cmd_capability(args) -> int:
     for r in rows:
         g = f"{r['fit_ratio_pct']:.1f}" if r["feasible"] else "—"
         verdict = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
-        print(f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
-              f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}")
+        print(
+            f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
+            f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}"
+        )
     for v in files.values():
         print(f"wrote {v}")
     return 0
@@ -745,8 +1007,7 @@ def cmd_codegen(args) -> int:
     gain, omega0, _ = road_coefficients(*road, params.road.n0, params.road.n_min, params.controller.Ts)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
     deployment = _deployment_gate(tuning, params, loads, road, args.force)
-    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0,
-                 deployment=deployment)
+    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
@@ -766,15 +1027,15 @@ def cmd_busload(args) -> int:
     if args.json:
         print(to_json({**r, "accepted": not over or args.force}))
     else:
-        kind = f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else \
-            f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
+        kind = (
+            f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
+        )
         print(f"{kind}, {'typical' if args.typical else 'worst-case'} bit stuffing, 4 kHz loop:")
         for f in r["frames"]:
             print(f"  {f['frame']:<10} {f['dlc']} B at {f['rate_hz']:>6g} Hz: {f['frame_us']:6.1f} us/frame, {f['load_pct']:5.1f} %")
         print(f"  bus load {r['load_pct']:.1f} %")
     if over and not args.force:
-        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force",
-              file=sys.stderr)
+        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force", file=sys.stderr)
         return 2
     return 0
 
@@ -804,13 +1065,18 @@ def _run(args, stop) -> int:
 
     params = _params(args)
     tuning = load_verified_tuning(args.tuning)
-    sc = Scenario(c_em_N_s_m=args.cem, compensation=tuning.compensation, road_class=args.road_class,
-                  speed_kmh=args.speed_kmh, road_convention=args.road_convention, duration_s=args.duration,
-                  seed=args.seed).validate()
+    sc = Scenario(
+        c_em_N_s_m=args.cem,
+        compensation=tuning.compensation,
+        road_class=args.road_class,
+        speed_kmh=args.speed_kmh,
+        road_convention=args.road_convention,
+        duration_s=args.duration,
+        seed=args.seed,
+    ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
-    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention),
-                                  args.force)
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
     mon = None
@@ -819,11 +1085,29 @@ def _run(args, stop) -> int:
 
         mon = Monitor(args.monitor, title=log).start()  # logs "live monitor on URL"
     try:
-        res = run_rig(tuning, params, sc, interface=args.interface, channel=args.channel, bitrate=args.bitrate,
-                      clock=args.clock, log_path=log, arm=args.arm, twin_truth=truth, with_twin=not args.no_twin,
-                      limits=limits, build_dir=args.build, force=args.force, force_build=args.force, rt_options=rt_opts,
-                      watchdog=watchdog, stop_request=stop, telemetry=mon.link if mon else None,
-                      stop_event=mon.link.stop_event if mon else None, events_extra={"deployment_gate": deployment})
+        res = run_rig(
+            tuning,
+            params,
+            sc,
+            interface=args.interface,
+            channel=args.channel,
+            bitrate=args.bitrate,
+            clock=args.clock,
+            log_path=log,
+            arm=args.arm,
+            twin_truth=truth,
+            with_twin=not args.no_twin,
+            limits=limits,
+            build_dir=args.build,
+            force=args.force,
+            force_build=args.force,
+            rt_options=rt_opts,
+            watchdog=watchdog,
+            stop_request=stop,
+            telemetry=mon.link if mon else None,
+            stop_event=mon.link.stop_event if mon else None,
+            events_extra={"deployment_gate": deployment},
+        )
     finally:
         if mon is not None:
             mon.close()
@@ -837,29 +1121,39 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
     from .rig.safety import EXIT_CODES
 
     if args.json:
-        _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": files, "exit_code": exit_code,
-                      **extra}))
+        _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": files, "exit_code": exit_code, **extra}))
     else:
-        lines = [f"{what} ({s['clock']} clock, {args.interface or 'configured'} bus): {reason}"
-                 + (f" — {s['detail']}" if s["detail"] else "")]
+        lines = [
+            f"{what} ({s['clock']} clock, {args.interface or 'configured'} bus): {reason}" + (f" — {s['detail']}" if s["detail"] else "")
+        ]
         if "fit_ratio_pct" in s:
             t = s["timing"]
             g = f"g = {s['fit_ratio_pct']:.2f} %, " if what == "rig loop" else ""  # a sweep's g says nothing
-            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, "
-                         f"peak {s['peak_current_A']:.1f} A")
+            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, peak {s['peak_current_A']:.1f} A")
             lat = t.get("latency")
-            lines.append(f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
-                         f"{t['work_us_max']:.0f} us" + (f"; deadline misses {lat['misses']} ({lat['miss_pct']:.2f} %), "
-                                                         f"tick-to-command p99 {lat['p99_us']:.0f} us" if lat else ""))
+            lines.append(
+                f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
+                f"{t['work_us_max']:.0f} us"
+                + (
+                    f"; deadline misses {lat['misses']} ({lat['miss_pct']:.2f} %), tick-to-command p99 {lat['p99_us']:.0f} us"
+                    if lat
+                    else ""
+                )
+            )
         ss = s["safe_stop"]
-        lines.append(f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off" if ss["ok"] else
-                     f"  SAFE STOP INCOMPLETE: {ss['failed_sends']} frames could not be sent ({ss.get('error')})")
+        lines.append(
+            f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off"
+            if ss["ok"]
+            else f"  SAFE STOP INCOMPLETE: {ss['failed_sends']} frames could not be sent ({ss.get('error')})"
+        )
         lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
-        _say(f"remsa-tune: {what} stopped: {reason}: {s['detail'] or 'completed'}"
-             + (f"; {'; '.join(problems)}" if problems else ""), err=True)
+        _say(
+            f"remsa-tune: {what} stopped: {reason}: {s['detail'] or 'completed'}" + (f"; {'; '.join(problems)}" if problems else ""),
+            err=True,
+        )
     return exit_code or (EXIT_CODES["disk_full"] if problems else 0)
 
 
@@ -869,8 +1163,7 @@ def cmd_twin(args) -> int:
     _check("--seed", args.seed, 0, 2**63 - 1)
     truth = _truth(args.truth, args.sets, args.override, default="nominal.toml")
     k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
-    print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json
-          else f"twin served {k} steps")
+    print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json else f"twin served {k} steps")
     return 0
 
 
@@ -894,9 +1187,11 @@ def cmd_campaign(args) -> int:
         for r in rows:
             pred = ""
             if "predicted_rms_current_A" in r:
-                pred = (f"  predicted {r['predicted_rms_current_A']:.2f} A RMS, {r['predicted_peak_current_A']:.1f} A peak"
-                        + (f", g {r['predicted_fit_ratio_pct']:.1f} %" if "predicted_fit_ratio_pct" in r else "")
-                        + f", {'feasible' if r['feasible'] else 'NOT FEASIBLE'} ({r['note']})")
+                pred = (
+                    f"  predicted {r['predicted_rms_current_A']:.2f} A RMS, {r['predicted_peak_current_A']:.1f} A peak"
+                    + (f", g {r['predicted_fit_ratio_pct']:.1f} %" if "predicted_fit_ratio_pct" in r else "")
+                    + f", {'feasible' if r['feasible'] else 'NOT FEASIBLE'} ({r['note']})"
+                )
             print(f"  {r['stage']:<16} {'done' if r['done'] else 'to run':<7}{pred}")
         return 0
     print(f"campaign {spec.source} -> {folder}", file=sys.stderr)
@@ -922,8 +1217,10 @@ def cmd_rtcheck(args) -> int:
         got = ", ".join(m["options"]["granted"]) or "none"
         if m["spin_us"]:
             got += f", spin {m['spin_us']:.0f} us"
-        print(f"  {name:<14} {got:<52} {m['p50_us']:>6.0f} {m['p99_us']:>6.0f} {m['p999_us']:>7.0f} {m['max_us']:>7.0f}"
-              f"  {m['miss_pct']:.3f} %")
+        print(
+            f"  {name:<14} {got:<52} {m['p50_us']:>6.0f} {m['p99_us']:>6.0f} {m['p999_us']:>7.0f} {m['max_us']:>7.0f}"
+            f"  {m['miss_pct']:.3f} %"
+        )
     print(f"  (us; over budget: later than one tick minus {rep['work_budget_us']:.0f} us of work)")
     print(rep["verdict"])
     return 0
@@ -944,18 +1241,41 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"demo": cmd_demo, "campaign": cmd_campaign, "analyse": cmd_analyse, "analyze": cmd_analyse, "simulate": cmd_simulate,
-            "params": cmd_params, "sweep": cmd_sweep, "identify": cmd_identify, "optimise": cmd_optimise,
-            "optimize": cmd_optimise, "capability": cmd_capability,
-            "codegen": cmd_codegen, "busload": cmd_busload, "run": cmd_run, "twin": cmd_twin,
-            "rtcheck": cmd_rtcheck, "monitor": cmd_monitor}
+COMMANDS = {
+    "demo": cmd_demo,
+    "campaign": cmd_campaign,
+    "analyse": cmd_analyse,
+    "analyze": cmd_analyse,
+    "simulate": cmd_simulate,
+    "params": cmd_params,
+    "sweep": cmd_sweep,
+    "identify": cmd_identify,
+    "optimise": cmd_optimise,
+    "optimize": cmd_optimise,
+    "capability": cmd_capability,
+    "codegen": cmd_codegen,
+    "busload": cmd_busload,
+    "run": cmd_run,
+    "twin": cmd_twin,
+    "rtcheck": cmd_rtcheck,
+    "monitor": cmd_monitor,
+}
 
 
 #: library field names (errors.UserError.fields) -> this command line's options
-FLAGS = {"force": "--force", "duration_s": "--duration", "seed": "--seed", "c_em_N_s_m": "--cem",
-         "speed_kmh": "--speed-kmh", "road_class": "--road-class", "road_convention": "--road-convention",
-         "compensation": "--compensation", "sensor_noise_deg": "--sensor-noise", "sensor_noise_N": "--sensor-noise",
-         "scheduler": "--scheduler"}
+FLAGS = {
+    "force": "--force",
+    "duration_s": "--duration",
+    "seed": "--seed",
+    "c_em_N_s_m": "--cem",
+    "speed_kmh": "--speed-kmh",
+    "road_class": "--road-class",
+    "road_convention": "--road-convention",
+    "compensation": "--compensation",
+    "sensor_noise_deg": "--sensor-noise",
+    "sensor_noise_N": "--sensor-noise",
+    "scheduler": "--scheduler",
+}
 
 
 def cli_message(exc: UserError) -> str:
@@ -963,6 +1283,7 @@ def cli_message(exc: UserError) -> str:
     msg = str(exc)
     for f in getattr(exc, "fields", ()):
         if f in FLAGS:
+
             def as_option(m: re.Match[str], f: str = f) -> str:
                 return FLAGS[f] + (" " if m.group(1) else "")
 

@@ -63,8 +63,10 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
             txt = ", ".join(f"{p.freq_hz:.2f} Hz (Re {p.real_per_s:+.2f}/s)" for p in up) or "stable"
             say(f"      {plots.LABELS[mode]:<16} c_em = {c:6g} N·s/m: {txt}")
     pk = analysis.frf_peak(freqs, frfs["none"][1])
-    say(f"      uncompensated bench FRF peak: {pk['db']:+.1f} dB at {pk['freq_hz']:.2f} Hz "
-          f"(paper Fig 5: 15 Hz; see the README on this discrepancy)  [{time.perf_counter() - t0:.1f} s]")
+    say(
+        f"      uncompensated bench FRF peak: {pk['db']:+.1f} dB at {pk['freq_hz']:.2f} Hz "
+        f"(paper Fig 5: 15 Hz; see the README on this discrepancy)  [{time.perf_counter() - t0:.1f} s]"
+    )
 
     t0 = _step(2, n, "HiL simulation, model following, ISO-B 70 km/h, paper road convention, 20 s (Fig 8)")
     rows = []
@@ -75,8 +77,10 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
         if c in (0.0, 1500.0):
             plots.tracking(r, out / f"tracking_fig8_cem{c:g}.png")
             write_table(r.frame(), out / f"history_cem{c:g}.csv", force=False)
-        say(f"      c_em = {c:6g} N·s/m: g = {m['fit_ratio_pct']:5.1f} %  (vs G_d ref {m['fit_ratio_gd_pct']:5.1f} %), "
-              f"RMS current {m['rms_current_A']:5.2f} A, peak {m['peak_current_A']:5.1f} A")
+        say(
+            f"      c_em = {c:6g} N·s/m: g = {m['fit_ratio_pct']:5.1f} %  (vs G_d ref {m['fit_ratio_gd_pct']:5.1f} %), "
+            f"RMS current {m['rms_current_A']:5.2f} A, peak {m['peak_current_A']:5.1f} A"
+        )
     say(f"      paper Fig 8: g = 95.5 % at 0 and 75.2 % at 1500 N·s/m  [{time.perf_counter() - t0:.1f} s]")
     result["paper_road"] = rows
 
@@ -84,14 +88,20 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
     r = simulate(params, Scenario(road_convention="iso8608"))
     m = r.metrics
     plots.tracking(r, out / "tracking_iso8608_cem0.png")
-    say(f"      RMS road {m['rms_road_mm']:.1f} mm: needs a current peak of {m['peak_current_demand_A']:.0f} A, "
-          f"saturated {m['saturated_pct']:.0f} % of the time at ±{params.bench.i_sat:g} A -> g = "
-          f"{m['fit_ratio_pct']:.1f} % is not meaningful: this bench cannot run this scenario  "
-          f"[{time.perf_counter() - t0:.1f} s]")
+    say(
+        f"      RMS road {m['rms_road_mm']:.1f} mm: needs a current peak of {m['peak_current_demand_A']:.0f} A, "
+        f"saturated {m['saturated_pct']:.0f} % of the time at ±{params.bench.i_sat:g} A -> g = "
+        f"{m['fit_ratio_pct']:.1f} % is not meaningful: this bench cannot run this scenario  "
+        f"[{time.perf_counter() - t0:.1f} s]"
+    )
     result["iso8608"] = m
 
-    t0 = _step(4, n, "the default campaign on the digital twin over the virtual CAN bus (data/campaign_twin.toml): "
-                     "sweeps, identify, tune, codegen, verification runs, report")
+    t0 = _step(
+        4,
+        n,
+        "the default campaign on the digital twin over the virtual CAN bus (data/campaign_twin.toml): "
+        "sweeps, identify, tune, codegen, verification runs, report",
+    )
     from .campaign import Campaign, load_campaign
     from .resources import data_path
 
@@ -104,25 +114,33 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
     rep = recs["identify"]["outputs"]["report"]
     say(f"      {'parameter':<6} {'identified':>11} {'truth':>11} {'error':>8}   95 % interval")
     for k, v in rep["parameters"].items():
-        say(f"      {k:<6} {v['value']:>11.4g} {rep['truth'][k]:>11.4g} {rep['error_pct'][k]:>+7.2f}%   "
-            f"[{v['ci95'][0]:.5g}, {v['ci95'][1]:.5g}]")
+        say(
+            f"      {k:<6} {v['value']:>11.4g} {rep['truth'][k]:>11.4g} {rep['error_pct'][k]:>+7.2f}%   "
+            f"[{v['ci95'][0]:.5g}, {v['ci95'][1]:.5g}]"
+        )
     val = rep.get("validation_fit_pct")
     say(f"      fit {rep['fit_pct']:.2f} %" + (f", held-out validation fit {val:.2f} %" if isinstance(val, float) else ""))
     ident = load_params(recs["identify"]["outputs"]["identified"])
-    say(f"      tuned with the identified sensor noise: angle {ident.sensors.angle_std_deg:.4g} deg, force "
+    say(
+        f"      tuned with the identified sensor noise: angle {ident.sensors.angle_std_deg:.4g} deg, force "
         f"{ident.sensors.force_std_N:.3g} N (std, quantisation included), and the identified seal friction "
-        f"F_c = {ident.bench.F_c:.3g} N (friction feed-forward)")
+        f"F_c = {ident.bench.F_c:.3g} N (friction feed-forward)"
+    )
     tabs = recs["tune"]["outputs"]["tables"]
     say(f"      {'c_em [kN·s/m]':>13}  {'paper tuning':>22}  {'optimised tuning':>22}  {'optimised, true plant':>22}")
     for c, v in tabs["optimised"].items():
         p_, t_ = tabs["paper"][c], tabs.get("optimised on truth", {}).get(c, {})
-        say(f"      {float(c) / 1000:>13g}  {p_['fit_ratio_pct_mean']:>8.1f} % {p_['rms_current_A_mean']:>8.2f} A   "
+        say(
+            f"      {float(c) / 1000:>13g}  {p_['fit_ratio_pct_mean']:>8.1f} % {p_['rms_current_A_mean']:>8.2f} A   "
             f"{v['fit_ratio_pct_mean']:>8.1f} % {v['rms_current_A_mean']:>8.2f} A   "
-            f"{t_.get('fit_ratio_pct_mean', float('nan')):>8.1f} % {t_.get('rms_current_A_mean', float('nan')):>8.2f} A")
+            f"{t_.get('fit_ratio_pct_mean', float('nan')):>8.1f} % {t_.get('rms_current_A_mean', float('nan')):>8.2f} A"
+        )
     margins = recs["tune"]["outputs"]["achieved"].get("margins", [])
     if margins:
-        say(f"      delay margin at the drive input: {min(m['delay_margin_s'] for m in margins) * 1e3:.1f} ms or more "
-            "at every load (python-control)")
+        say(
+            f"      delay margin at the drive input: {min(m['delay_margin_s'] for m in margins) * 1e3:.1f} ms or more "
+            "at every load (python-control)"
+        )
     gate_ok = recs["codegen"]["outputs"]["gate"]["ok"]
     say(f"      deployment gate {'passed' if gate_ok else 'FAILED'}; generated code in {recs['codegen']['outputs']['build']}")
     say(f"      {'c_em [kN·s/m]':>13}  {'predicted (model)':>22}  {'measured on the twin':>22}")
@@ -130,8 +148,10 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
         if name.startswith("verify-"):
             o = r["outputs"]
             pr, me = o["predicted"], o["measured"]
-            say(f"      {o['c_em_N_s_m'] / 1000:>13g}  {pr['fit_ratio_pct']:>8.1f} % {pr['rms_current_A']:>8.2f} A   "
-                f"{me['fit_ratio_pct']:>8.1f} % {me['rms_current_A']:>8.2f} A   {o['reason']}")
+            say(
+                f"      {o['c_em_N_s_m'] / 1000:>13g}  {pr['fit_ratio_pct']:>8.1f} % {pr['rms_current_A']:>8.2f} A   "
+                f"{me['fit_ratio_pct']:>8.1f} % {me['rms_current_A']:>8.2f} A   {o['reason']}"
+            )
     say(f"      campaign report: {recs['report']['outputs']['report']}  [{time.perf_counter() - t0:.1f} s]")
     say(f"figures and time histories in {out}/")
     summary = out / "summary.md"

@@ -69,8 +69,12 @@ class GateReport:
     def as_dict(self) -> dict:
         def clean(v):
             return None if isinstance(v, float) and not math.isfinite(v) else v
-        return {"ok": self.ok, "sensor_noise": self.sensor_noise,
-                "checks": [{k: clean(v) for k, v in asdict(c).items()} for c in self.checks]}
+
+        return {
+            "ok": self.ok,
+            "sensor_noise": self.sensor_noise,
+            "checks": [{k: clean(v) for k, v in asdict(c).items()} for c in self.checks],
+        }
 
 
 def gd_poles_rad_s(gd: dict) -> list[float]:
@@ -105,16 +109,19 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
         if unstable:
             continue
         m = margins(pl, md, tuning.compensation, c, b, om)
-        rep.checks.append(Check("delay margin [s]", c, m.delay_margin_s, lim.delay_margin_min_s,
-                                m.delay_margin_s >= lim.delay_margin_min_s))
+        rep.checks.append(
+            Check("delay margin [s]", c, m.delay_margin_s, lim.delay_margin_min_s, m.delay_margin_s >= lim.delay_margin_min_s)
+        )
         lin = expected_performance(pl, md, tuning.compensation, c, b, om, scale, noise)["rms_current_A"]
-        run = simulate(plant, Scenario(c_em_N_s_m=c, road_class=road[0], speed_kmh=road[1], road_convention=road[2],
-                                       duration_s=20.0, seed=0), tuning=tuning).metrics
+        run = simulate(
+            plant,
+            Scenario(c_em_N_s_m=c, road_class=road[0], speed_kmh=road[1], road_convention=road[2], duration_s=20.0, seed=0),
+            tuning=tuning,
+        ).metrics
         rms = max(lin, run["rms_current_A"]) if math.isfinite(run["rms_current_A"]) else math.inf
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
         sat = run["saturated_pct"] if math.isfinite(run["saturated_pct"]) else 100.0
-        rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct,
-                                sat <= lim.max_saturated_pct))
+        rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct, sat <= lim.max_saturated_pct))
     return rep
 
 

@@ -64,15 +64,22 @@ def loop_halves(mode: str) -> ca.Function:
     xr_next, _, y_rt = m.rt_step(xr, meas, 0, scen, theta, co)
     i_cmd = y_rt[RT_OUTPUTS.index("i_cmd_A")]
     jac = ca.jacobian
-    mats = [jac(xb_next, xb), jac(xb_next, i), jac(yb, xb), jac(yb, i),
-            jac(xr_next, xr), jac(xr_next, meas), jac(i_cmd, xr), jac(i_cmd, meas)]
+    mats = [
+        jac(xb_next, xb),
+        jac(xb_next, i),
+        jac(yb, xb),
+        jac(yb, i),
+        jac(xr_next, xr),
+        jac(xr_next, meas),
+        jac(i_cmd, xr),
+        jac(i_cmd, meas),
+    ]
     rest = (ca.vertcat(xb, i, xr, meas), ca.DM.zeros(bench.NX + 1 + m.nx_rt + len(MEASUREMENTS)))
     mats = [ca.substitute(M, *rest) for M in mats]
     return ca.Function("loop_halves_" + mode, [scen, theta, co], mats)
 
 
-def loop_transfer(plant: Params, model: Params, mode: str, c_em: float, road_gain: float = 0.0,
-                  omega0: float = 1.0):
+def loop_transfer(plant: Params, model: Params, mode: str, c_em: float, road_gain: float = 0.0, omega0: float = 1.0):
     """python-control StateSpace L(z) = -K(z) P(z) of the loop broken at the drive input."""
     import control as ct
 
@@ -130,9 +137,16 @@ def margins(plant: Params, model: Params, mode: str, c_em: float, b: float = 0.0
     stable = bool(np.all(np.abs(np.linalg.eigvals(cl.A)) < 1)) if cl.A.size else True
     dm, f_c = delay_margin_s(F)
     gm_db = 20 * math.log10(gm) if gm is not None and np.isfinite(gm) and gm > 0 else math.inf
-    return Margins(float(c_em), float(gm_db), float(pm) if np.isfinite(pm) else math.inf, float(dm),
-                   float(sm) if np.isfinite(sm) else math.inf, float(f_c),
-                   *noise_current_gain(plant, model, mode, c_em, b, omega0), stable)
+    return Margins(
+        float(c_em),
+        float(gm_db),
+        float(pm) if np.isfinite(pm) else math.inf,
+        float(dm),
+        float(sm) if np.isfinite(sm) else math.inf,
+        float(f_c),
+        *noise_current_gain(plant, model, mode, c_em, b, omega0),
+        stable,
+    )
 
 
 def margins_over_loads(plant: Params, tuning, c_ems) -> list[Margins]:

@@ -48,12 +48,16 @@ def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: floa
     sat = m.get("saturated_pct")
     if sat is not None and np.isfinite(sat) and sat > SATURATION_WARN_PCT:
         lim = f" at {i_sat_A:g} A" if i_sat_A is not None else ""
-        out.append(f"the drive saturates{lim} {sat:.1f} % of the time (more than {SATURATION_WARN_PCT:g} %): "
-                   "g and the RMS current describe the saturation, not the bench")
+        out.append(
+            f"the drive saturates{lim} {sat:.1f} % of the time (more than {SATURATION_WARN_PCT:g} %): "
+            "g and the RMS current describe the saturation, not the bench"
+        )
     ang = m.get("peak_lever_angle_deg")
     if ang is not None and np.isfinite(ang) and ang > angle_limit_deg:
-        out.append(f"the stroke needs a lever angle of {ang:.1f} deg, beyond the bench's {angle_limit_deg:g} deg: "
-                   "the rig's watchdog would stop this test")
+        out.append(
+            f"the stroke needs a lever angle of {ang:.1f} deg, beyond the bench's {angle_limit_deg:g} deg: "
+            "the rig's watchdog would stop this test"
+        )
     return out
 
 

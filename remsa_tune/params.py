@@ -51,8 +51,10 @@ class BenchParams:
     c_p: float = _p("N*s/m", "piston viscous damping (eq 3)", NONNEG)
     F_c: float = _p("N", "Coulomb seal friction on the piston (not in the paper; 0 = off)", NONNEG)
     v_c: float = _p("m/s", "speed below which the Coulomb friction is smoothed (tanh)")
-    tau_drive: float = field(default=0.0, metadata={"unit": "s", "check": NONNEG, "doc":
-                             "drive current-loop lag, first order (not in the paper; 0 = none; optional key)"})
+    tau_drive: float = field(
+        default=0.0,
+        metadata={"unit": "s", "check": NONNEG, "doc": "drive current-loop lag, first order (not in the paper; 0 = none; optional key)"},
+    )
 
 
 @dataclass(frozen=True)
@@ -165,18 +167,54 @@ class SensorParams:
 #: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
 #: paper's value), they exist to refuse typing errors and overflow, not to second-guess a bench.
 PLAUSIBLE: dict[str, tuple[float, float]] = {
-    "K_in": (1e-3, 1e3), "i_sat": (1e-2, 1e12),  # a huge i_sat lifts the drive limit (linear analysis)
-    "J_theta": (1e-5, 1e2), "c_theta": (0.0, 1e3),
-    "D_p": (1e-9, 1e-3), "A_p": (1e-7, 1e-1), "c_h": (1e6, 1e15), "k_h": (1e9, 1e17), "m_p": (1e-3, 1e4),
-    "c_p": (0.0, 1e7), "F_c": (0.0, 1e5), "v_c": (1e-6, 1.0), "tau_drive": (0.0, 0.1),
-    "l_r": (1e-3, 10.0), "tau_r": (1e-4, 1e2), "K_r": (1e-5, 1e2), "m_eq": (0.0, 1e4), "c_eq": (0.0, 1e7),
-    "m_s": (1.0, 1e5), "m_u": (0.1, 1e4), "k_s": (1.0, 1e8), "k_u": (1.0, 1e9), "c_s": (0.0, 1e7), "c_u": (0.0, 1e7),
-    "P": (0.0, 1e4), "I": (0.0, 1e6), "D": (0.0, 1e3), "N": (1e-3, 1e7), "Ts": (1e-7, 0.1), "K_aw": (0.0, 1e7),
-    "k2": (1e-6, 1e30), "p3": (1e-3, 1e8), "p4": (1e-3, 1e8), "a3": (1e-3, 1e8), "a4": (1e-6, 1e16),
-    "gp_cem": (0.0, 1e6), "n0": (1e-3, 10.0), "n_min": (1e-5, 10.0),
-    "oil_temp_C": (-60.0, 250.0), "ref_temp_C": (-60.0, 250.0), "k_h_per_K": (-1.0, 1.0), "c_h_per_K": (-1.0, 1.0),
-    "angle_noise_deg": (0.0, 10.0), "angle_lsb_deg": (0.0, 10.0), "force_noise_N": (0.0, 1e5),
-    "force_lsb_N": (0.0, 1e5), "pressure_noise_bar": (0.0, 100.0), "pressure_lsb_bar": (0.0, 100.0),
+    "K_in": (1e-3, 1e3),
+    "i_sat": (1e-2, 1e12),  # a huge i_sat lifts the drive limit (linear analysis)
+    "J_theta": (1e-5, 1e2),
+    "c_theta": (0.0, 1e3),
+    "D_p": (1e-9, 1e-3),
+    "A_p": (1e-7, 1e-1),
+    "c_h": (1e6, 1e15),
+    "k_h": (1e9, 1e17),
+    "m_p": (1e-3, 1e4),
+    "c_p": (0.0, 1e7),
+    "F_c": (0.0, 1e5),
+    "v_c": (1e-6, 1.0),
+    "tau_drive": (0.0, 0.1),
+    "l_r": (1e-3, 10.0),
+    "tau_r": (1e-4, 1e2),
+    "K_r": (1e-5, 1e2),
+    "m_eq": (0.0, 1e4),
+    "c_eq": (0.0, 1e7),
+    "m_s": (1.0, 1e5),
+    "m_u": (0.1, 1e4),
+    "k_s": (1.0, 1e8),
+    "k_u": (1.0, 1e9),
+    "c_s": (0.0, 1e7),
+    "c_u": (0.0, 1e7),
+    "P": (0.0, 1e4),
+    "I": (0.0, 1e6),
+    "D": (0.0, 1e3),
+    "N": (1e-3, 1e7),
+    "Ts": (1e-7, 0.1),
+    "K_aw": (0.0, 1e7),
+    "k2": (1e-6, 1e30),
+    "p3": (1e-3, 1e8),
+    "p4": (1e-3, 1e8),
+    "a3": (1e-3, 1e8),
+    "a4": (1e-6, 1e16),
+    "gp_cem": (0.0, 1e6),
+    "n0": (1e-3, 10.0),
+    "n_min": (1e-5, 10.0),
+    "oil_temp_C": (-60.0, 250.0),
+    "ref_temp_C": (-60.0, 250.0),
+    "k_h_per_K": (-1.0, 1.0),
+    "c_h_per_K": (-1.0, 1.0),
+    "angle_noise_deg": (0.0, 10.0),
+    "angle_lsb_deg": (0.0, 10.0),
+    "force_noise_N": (0.0, 1e5),
+    "force_lsb_N": (0.0, 1e5),
+    "pressure_noise_bar": (0.0, 100.0),
+    "pressure_lsb_bar": (0.0, 100.0),
     "precharge_bar": (0.0, 1e3),
 }
 
@@ -293,8 +331,9 @@ def _parse_tables(data: Mapping[str, Any], where: str, partial: bool) -> tuple[d
             meta = {str(k): str(v) for k, v in val.items()}
             continue
         if key not in GROUPS and key not in OPTIONAL_GROUPS and key not in DEFAULTED_GROUPS:
-            raise UserError(f"{where}: unknown key '{key}' (known tables: "
-                            f"{', '.join([*GROUPS, *OPTIONAL_GROUPS, *DEFAULTED_GROUPS])}, meta)")
+            raise UserError(
+                f"{where}: unknown key '{key}' (known tables: {', '.join([*GROUPS, *OPTIONAL_GROUPS, *DEFAULTED_GROUPS])}, meta)"
+            )
         if not isinstance(val, dict):
             raise UserError(f"{where}: '{key}' must be a table [{key}]")
         known = [f.name for f in _fields(key)]
@@ -383,8 +422,7 @@ def parse_set(items: Iterable[str]) -> dict[str, float]:
     return out
 
 
-def resolve(params_file: str | Path | None = None, override_files: Iterable[str | Path] = (),
-            sets: Iterable[str] = ()) -> Params:
+def resolve(params_file: str | Path | None = None, override_files: Iterable[str | Path] = (), sets: Iterable[str] = ()) -> Params:
     """Nominal (or ``params_file``), then each override file, then each ``--set``, in that order."""
     p = load_params(params_file) if params_file else nominal()
     for f in override_files:

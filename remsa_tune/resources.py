@@ -17,10 +17,14 @@ def data_path(name: str) -> Path:
     try:
         root = resources.files("remsa_tune.data")
     except ModuleNotFoundError:
-        raise UserError("the built-in data package remsa_tune.data is not installed (a source tree on the path "
-                        "without installing it?); install remsa-tune with: python3 -m pip install .") from None
+        raise UserError(
+            "the built-in data package remsa_tune.data is not installed (a source tree on the path "
+            "without installing it?); install remsa-tune with: python3 -m pip install ."
+        ) from None
     p = Path(str(root.joinpath(name)))
     if not p.is_file():
-        raise UserError(f"built-in data file '{name}' is missing from {root}: the installation is incomplete; "
-                        "reinstall remsa-tune (python3 -m pip install .)")
+        raise UserError(
+            f"built-in data file '{name}' is missing from {root}: the installation is incomplete; "
+            "reinstall remsa-tune (python3 -m pip install .)"
+        )
     return p

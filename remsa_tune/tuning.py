@@ -52,8 +52,15 @@ class Tuning:
         """The tuning a parameter file describes (the paper's, for the nominal file)."""
         d = params.as_dict()
         model = {k: d[k] for g in MODEL_GROUPS for k in (f.name for f in dataclasses.fields(GROUPS[g]))}
-        return Tuning(compensation, {k: d[k] for k in PID_KEYS}, {k: d[k] for k in GD_KEYS},
-                      params.compensation.gp_cem, scheduled, model, params.source)
+        return Tuning(
+            compensation,
+            {k: d[k] for k in PID_KEYS},
+            {k: d[k] for k in GD_KEYS},
+            params.compensation.gp_cem,
+            scheduled,
+            model,
+            params.source,
+        )
 
     def with_values(self, **kw) -> Tuning:
         return dataclasses.replace(self, **kw)
@@ -61,8 +68,7 @@ class Tuning:
     # --- the two parameter sets -----------------------------------------------------------
     def plant(self, plant: Params) -> Params:
         """The plant with this tuning's controller settings (the real-time target's own)."""
-        return plant.replace(f"{plant.source} with the tuning's pid, gd and gp.c_em_N_s_m", **self.pid, **self.gd,
-                             gp_cem=self.gp_cem)
+        return plant.replace(f"{plant.source} with the tuning's pid, gd and gp.c_em_N_s_m", **self.pid, **self.gd, gp_cem=self.gp_cem)
 
     def model_params(self, plant: Params, c_em: float) -> Params:
         """The model the compensation is designed from, at the test's commanded c_em."""
@@ -71,8 +77,9 @@ class Tuning:
         if self.friction_damping:
             loads = sorted(float(k) for k in self.friction_damping)
             vals = [self.friction_damping[k] for k in sorted(self.friction_damping, key=float)]
-            m = m.replace("the tuning's gp.friction_damping_N_s_m added to bench.c_p",
-                          c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals)))
+            m = m.replace(
+                "the tuning's gp.friction_damping_N_s_m added to bench.c_p", c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals))
+            )
         return m
 
     def digest(self) -> str:
@@ -80,9 +87,19 @@ class Tuning:
 
     # --- file -------------------------------------------------------------------------------
     def as_dict(self, with_figures: bool = True) -> dict:
-        d = {"format": FORMAT, "compensation": self.compensation, "pid": self.pid, "gd": self.gd,
-             "gp": {"c_em_N_s_m": self.gp_cem, "scheduled": self.scheduled, "source": self.model_source,
-                    "params": self.model, "friction_damping_N_s_m": self.friction_damping}}
+        d = {
+            "format": FORMAT,
+            "compensation": self.compensation,
+            "pid": self.pid,
+            "gd": self.gd,
+            "gp": {
+                "c_em_N_s_m": self.gp_cem,
+                "scheduled": self.scheduled,
+                "source": self.model_source,
+                "params": self.model,
+                "friction_damping_N_s_m": self.friction_damping,
+            },
+        }
         if with_figures:
             d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
         return d
@@ -151,8 +168,12 @@ def load_tuning(path: str | Path) -> Tuning:
         raise UserError(f"{path}: missing table 'gp.params'")
     fields = [f for g in MODEL_GROUPS for f in dataclasses.fields(GROUPS[g])]
     _known(gp["params"], [f.name for f in fields], str(path), "gp.params.")
-    model = {f.name: checked(gp["params"], f.name, f"{path}: gp.params") if f.name in gp["params"]
-             or f.default is dataclasses.MISSING else f.default for f in fields}  # optional keys take their default
+    model = {
+        f.name: checked(gp["params"], f.name, f"{path}: gp.params")
+        if f.name in gp["params"] or f.default is dataclasses.MISSING
+        else f.default
+        for f in fields
+    }  # optional keys take their default
     comp = d.get("compensation", "mf")
     if comp not in ("mf", "inverse", "none"):
         raise UserError(f"{path}: compensation '{comp}' unknown")
@@ -169,9 +190,20 @@ def load_tuning(path: str | Path) -> Tuning:
     cem = _num(gp, "c_em_N_s_m", f"{path}: gp", positive=False)
     if cem < 0:
         raise UserError(f"{path}: gp.c_em_N_s_m = {cem!r} must be >= 0 N*s/m")
-    return Tuning(comp, pid, gd, cem, sched,
-                  model, str(gp.get("source", "")), fd, d.get("scenarios", {}), d.get("objective", {}),
-                  d.get("achieved", {}), d.get("baseline", {}))
+    return Tuning(
+        comp,
+        pid,
+        gd,
+        cem,
+        sched,
+        model,
+        str(gp.get("source", "")),
+        fd,
+        d.get("scenarios", {}),
+        d.get("objective", {}),
+        d.get("achieved", {}),
+        d.get("baseline", {}),
+    )
 
 
 def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | None = None):
@@ -179,4 +211,3 @@ def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | No
     if tuning is None:
         return params, params
     return tuning.plant(params), tuning.model_params(params, c_em)
-

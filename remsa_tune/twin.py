@@ -34,8 +34,7 @@ from .params import Params, TwinParams
 from .sim.compiled import compiled_loop
 
 SENSORS = ("theta_meas_rad", "F_meas_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_true_rad")
-TWIN_VECTOR = ("angle_noise_rad", "angle_lsb_rad", "force_noise_N", "force_lsb_N",
-               "pressure_noise_Pa", "pressure_lsb_Pa", "precharge_Pa")
+TWIN_VECTOR = ("angle_noise_rad", "angle_lsb_rad", "force_noise_N", "force_lsb_N", "pressure_noise_Pa", "pressure_lsb_Pa", "precharge_Pa")
 SUBSTEPS = 4
 BAR = 1e5
 
@@ -58,8 +57,17 @@ def effective_params(params: Params) -> Params:
 
 def twin_vector(params: Params) -> np.ndarray:
     tw, sn = twin_settings(params), params.sensors
-    return np.array([sn.angle_noise_deg / DEG_PER_RAD, sn.angle_lsb_deg / DEG_PER_RAD, sn.force_noise_N,
-                     sn.force_lsb_N, sn.pressure_noise_bar * BAR, sn.pressure_lsb_bar * BAR, tw.precharge_bar * BAR])
+    return np.array(
+        [
+            sn.angle_noise_deg / DEG_PER_RAD,
+            sn.angle_lsb_deg / DEG_PER_RAD,
+            sn.force_noise_N,
+            sn.force_lsb_N,
+            sn.pressure_noise_bar * BAR,
+            sn.pressure_lsb_bar * BAR,
+            tw.precharge_bar * BAR,
+        ]
+    )
 
 
 def _quantise(x, lsb):
@@ -89,8 +97,13 @@ def plant_step() -> ca.Function:
     th_m, F_m, p_a, p_b, th_l = sensors(xb, cem, u[1:], tv, p)
     i_in = bench.saturate_current(u[0], p)
     xn = bench_step(xb, i_in, cem, p, n_sub=SUBSTEPS)
-    return ca.Function("twin_plant_step", [xb, u, cem, theta, tv], [xn, ca.vertcat(th_m, F_m, p_a, p_b, i_in, th_l)],
-                       ["x_b", "u", "c_em", "theta", "twin"], ["x_b_next", "sensors"])
+    return ca.Function(
+        "twin_plant_step",
+        [xb, u, cem, theta, tv],
+        [xn, ca.vertcat(th_m, F_m, p_a, p_b, i_in, th_l)],
+        ["x_b", "u", "c_em", "theta", "twin"],
+        ["x_b_next", "sensors"],
+    )
 
 
 def pressure_in_frame(k):
@@ -105,8 +118,12 @@ def sensor_frame(sens):
     (``rig.can_io.frame_value``: the codec's rounding, symbolically)."""
     from .rig.can_io import frame_value
 
-    return (frame_value(sens[0] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"), frame_value(sens[1], "SENSOR", "SNS_Force"),
-            frame_value(sens[2] / BAR, "SENSOR", "SNS_PressureA"), frame_value(sens[3] / BAR, "SENSOR", "SNS_PressureB"))
+    return (
+        frame_value(sens[0] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"),
+        frame_value(sens[1], "SENSOR", "SNS_Force"),
+        frame_value(sens[2] / BAR, "SENSOR", "SNS_PressureA"),
+        frame_value(sens[3] / BAR, "SENSOR", "SNS_PressureB"),
+    )
 
 
 SWEEP_OUTPUTS = ("theta_ref_rad", "angle_deg", "force_N", "p_a_bar", "p_b_bar", "i_drive_A", "theta_true_rad")
@@ -138,16 +155,21 @@ def sweep_step() -> ca.Function:
     cem = ca.SX.sym("c_em")
     co = ca.SX.sym("coeffs", control.n_coeffs(st))
     tv = ca.SX.sym("twin", len(TWIN_VECTOR))
-    xb = x[:bench.NX]
+    xb = x[: bench.NX]
     plant = plant_step()
     _, sens = plant(xb, ca.vertcat(0, u[1:]), cem, theta, tv)  # the readings of x_k do not depend on the current
     angle_deg, force_N, p_a_bar, p_b_bar = sensor_frame(sens)
-    xc_next, out = control.controller_step(x[bench.NX:], u[0], angle_deg / DEG_PER_RAD, co, st, p)
+    xc_next, out = control.controller_step(x[bench.NX :], u[0], angle_deg / DEG_PER_RAD, co, st, p)
     i_drive = frame_value(out["i_in"], "DRIVE_CMD", "DRV_Current")
     xn, _ = plant(xb, ca.vertcat(i_drive, u[1:]), cem, theta, tv)
     y = ca.vertcat(u[0], angle_deg, force_N, p_a_bar, p_b_bar, i_drive, sens[5])
-    return ca.Function("twin_sweep_step", [x, u, cem, theta, co, tv], [ca.vertcat(xn, xc_next), y],
-                       ["x", "u", "c_em", "theta", "coeffs", "twin"], ["x_next", "y"])
+    return ca.Function(
+        "twin_sweep_step",
+        [x, u, cem, theta, co, tv],
+        [ca.vertcat(xn, xc_next), y],
+        ["x", "u", "c_em", "theta", "coeffs", "twin"],
+        ["x_next", "y"],
+    )
 
 
 def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kind: str) -> np.ndarray:
@@ -163,8 +185,7 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
     return amplitude_deg * np.sin(phase)
 
 
-def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float,
-                c_em: float) -> None:
+def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float, c_em: float) -> None:
     """A UserError naming the first sweep setting that is not usable."""
     finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (amplitude_deg, f0_hz, f1_hz, duration_s, c_em))
     if not (finite and duration_s > 0 and round(duration_s / Ts) >= 2):
@@ -179,8 +200,7 @@ def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chi
         raise UserError(f"--cem {c_em}: REmSA damping must be >= 0 N*s/m")
 
 
-def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str,
-                        duration_s: float) -> np.ndarray:
+def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float) -> np.ndarray:
     """theta_ref [rad] of every step of a sweep (:func:`chirp_reference_deg` on the Ts grid)."""
     t = np.arange(round(duration_s / Ts)) * Ts
     return chirp_reference_deg(t, amplitude_deg, f0_hz, f1_hz, chirp) / DEG_PER_RAD
@@ -204,14 +224,31 @@ def sweep_frame(time_s, theta_ref_deg, theta_deg, i_in_A, force_N, p_a_bar, p_b_
     """A recording in the sweep-file schema. A line pressure not received yet (NaN: the first SENSOR
     frame carries one line only) is taken from the first frame that carries it; the rig loop holds
     a line between the frames that carry it (NaN here is also held from the last one)."""
-    df = pd.DataFrame({"time_s": time_s, "theta_ref_deg": theta_ref_deg, "theta_deg": theta_deg, "i_in_A": i_in_A,
-                       "force_N": force_N, "p_a_bar": p_a_bar, "p_b_bar": p_b_bar})
+    df = pd.DataFrame(
+        {
+            "time_s": time_s,
+            "theta_ref_deg": theta_ref_deg,
+            "theta_deg": theta_deg,
+            "i_in_A": i_in_A,
+            "force_N": force_N,
+            "p_a_bar": p_a_bar,
+            "p_b_bar": p_b_bar,
+        }
+    )
     df[["p_a_bar", "p_b_bar"]] = df[["p_a_bar", "p_b_bar"]].ffill().bfill()
     return df
 
 
-def record_sweep(truth: Params, seed: int = 0, duration_s: float = 30.0, chirp: str = "log",
-                 amplitude_deg: float = 0.5, f0_hz: float = 1.0, f1_hz: float = 30.0, c_em: float = 0.0) -> pd.DataFrame:
+def record_sweep(
+    truth: Params,
+    seed: int = 0,
+    duration_s: float = 30.0,
+    chirp: str = "log",
+    amplitude_deg: float = 0.5,
+    f0_hz: float = 1.0,
+    f1_hz: float = 30.0,
+    c_em: float = 0.0,
+) -> pd.DataFrame:
     """Run the closed-loop sweep on the twin; returns the recording in the sweep file format: what
     the rig loop records over CAN from the twin node (:func:`sweep_step`)."""
     eff = effective_params(truth)
@@ -224,11 +261,17 @@ def record_sweep(truth: Params, seed: int = 0, duration_s: float = 30.0, chirp: 
     coeffs = design_coeffs(theta, "none")
     loop = compiled_loop(sweep_step())
     x0 = np.zeros(sweep_step().size1_in(0))
-    _, Yarr, done = loop.run(x0, np.column_stack([ref, noise]), [remsa_damping_in_frame(c_em)], theta, coeffs,
-                             twin_vector(eff))
+    _, Yarr, done = loop.run(x0, np.column_stack([ref, noise]), [remsa_damping_in_frame(c_em)], theta, coeffs, twin_vector(eff))
     if done < n:
         raise UserError(f"{truth.source}: the twin diverged after {done * Ts:.3f} s of the sweep")
     Y = {name: Yarr[:, i] for i, name in enumerate(SWEEP_OUTPUTS)}
     sel = pressure_in_frame(np.arange(n))
-    return sweep_frame(np.arange(n) * Ts, Y["theta_ref_rad"] * DEG_PER_RAD, Y["angle_deg"], Y["i_drive_A"],
-                       Y["force_N"], np.where(sel == 0, Y["p_a_bar"], np.nan), np.where(sel == 1, Y["p_b_bar"], np.nan))
+    return sweep_frame(
+        np.arange(n) * Ts,
+        Y["theta_ref_rad"] * DEG_PER_RAD,
+        Y["angle_deg"],
+        Y["i_drive_A"],
+        Y["force_N"],
+        np.where(sel == 0, Y["p_a_bar"], np.nan),
+        np.where(sel == 1, Y["p_b_bar"], np.nan),
+    )

@@ -34,12 +34,14 @@ from conftest import nominal_tables, run_cli, toml_text
 def _set(group, key, value):
     def f(t):
         t[group][key] = value
+
     return f
 
 
 def _del(group, key):
     def f(t):
         del t[group][key]
+
     return f
 
 
@@ -137,134 +139,165 @@ for name, (_, needles) in PARAM_DEFECTS.items():
     case(f"params-{name}", ("params", "--params", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
 for name in ("overflow_k_h", "missing_key", "not_toml", "latin1_byte", "negative_mass", "unknown_key"):
     needles = PARAM_DEFECTS[name][1]
-    for cmd in (SIM, ("analyse",), ("capability", "--classes", "A", "--speeds", "10"), ("optimise", "--robust"),
-                ("identify", "{d}/none.csv"), ("demo",), ("run", "--tuning", "{d}/none.json")):
+    for cmd in (
+        SIM,
+        ("analyse",),
+        ("capability", "--classes", "A", "--speeds", "10"),
+        ("optimise", "--robust"),
+        ("identify", "{d}/none.csv"),
+        ("demo",),
+        ("run", "--tuning", "{d}/none.json"),
+    ):
         out = ("--log", "{d}/out/run.blf") if cmd[0] == "run" else ("--out", "{d}/out")
-        case(f"{cmd[0]}-params-{name}", (*cmd, "--params", f"{{p:{name}}}", *out),
-             f"params_{name}.toml", *needles)
+        case(f"{cmd[0]}-params-{name}", (*cmd, "--params", f"{{p:{name}}}", *out), f"params_{name}.toml", *needles)
     if name != "missing_key":  # an override file may hold any subset
         case(f"params-override-{name}", ("params", "--override", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
-    case(f"sweep-truth-{name}", ("sweep", "--truth", f"{{p:{name}}}", "--out", "{d}/s.csv"), f"params_{name}.toml",
-         *needles)
-    case(f"twin-truth-{name}", ("twin", "--interface", "virtual", "--truth", f"{{p:{name}}}"), f"params_{name}.toml",
-         *needles)
+    case(f"sweep-truth-{name}", ("sweep", "--truth", f"{{p:{name}}}", "--out", "{d}/s.csv"), f"params_{name}.toml", *needles)
+    case(f"twin-truth-{name}", ("twin", "--interface", "virtual", "--truth", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
 case("params-missing-file", ("params", "--params", "{d}/nope.toml"), "nope.toml", "not found")
 case("params-folder-as-file", ("params", "--params", "{d}"), "cannot read parameter file")
 case("override-missing-file", ("params", "--override", "{d}/nope.toml"), "nope.toml", "not found")
 
 # --set, on several commands
-SET_DEFECTS = {"k_h=stiff": ["--set k_h=stiff", "not a number"], "k_h": ["--set k_h", "expected name=value"],
-               "kh=1": ["--set", "unknown parameter 'kh'"], "k_h=1e300": ["--set", "bench.k_h", "implausible"],
-               "k_h=-1": ["--set", "bench.k_h", "> 0"], "Ts=0": ["--set", "controller.Ts", "> 0"],
-               "k_h=nan": ["--set", "bench.k_h", "finite"], "k_h=inf": ["--set", "bench.k_h", "finite"],
-               "bench.nope=1": ["--set", "unknown parameter 'bench.nope'"], "m_s=1e12": ["--set", "quarter_car.m_s"]}
+SET_DEFECTS = {
+    "k_h=stiff": ["--set k_h=stiff", "not a number"],
+    "k_h": ["--set k_h", "expected name=value"],
+    "kh=1": ["--set", "unknown parameter 'kh'"],
+    "k_h=1e300": ["--set", "bench.k_h", "implausible"],
+    "k_h=-1": ["--set", "bench.k_h", "> 0"],
+    "Ts=0": ["--set", "controller.Ts", "> 0"],
+    "k_h=nan": ["--set", "bench.k_h", "finite"],
+    "k_h=inf": ["--set", "bench.k_h", "finite"],
+    "bench.nope=1": ["--set", "unknown parameter 'bench.nope'"],
+    "m_s=1e12": ["--set", "quarter_car.m_s"],
+}
 for item, needles in SET_DEFECTS.items():
     case(f"params-set-{item}", ("params", "--set", item), *needles)
 for item in ("k_h=1e300", "kh=1", "Ts=0"):
     for cmd in (SIM, ("analyse",), ("codegen", "{d}/tuning_good.json"), ("capability",)):
         case(f"{cmd[0]}-set-{item}", (*cmd, "--set", item, "--out", "{d}/out"), *SET_DEFECTS[item])
-case("sweep-set-oil-temp", ("sweep", "--set", "twin.oil_temp_C=1e9", "--out", "{d}/s.csv"), "twin.oil_temp_C",
-     "implausible")
+case("sweep-set-oil-temp", ("sweep", "--set", "twin.oil_temp_C=1e9", "--out", "{d}/s.csv"), "twin.oil_temp_C", "implausible")
 case("sweep-set-unknown", ("sweep", "--set", "twin.oil=1", "--out", "{d}/s.csv"), "unknown parameter 'twin.oil'")
 case("twin-set-unknown", ("twin", "--interface", "virtual", "--set", "nope=1"), "unknown parameter 'nope'")
 
 # scenario values of simulate (and of run, which shares the Scenario)
 SCENARIO_DEFECTS = {
-    ("--duration", "1e7"): ["--duration", "3600"], ("--duration", "0"): ["--duration", "> 0"],
-    ("--duration", "-1"): ["--duration"], ("--duration", "nan"): ["--duration"], ("--duration", "inf"): ["--duration"],
+    ("--duration", "1e7"): ["--duration", "3600"],
+    ("--duration", "0"): ["--duration", "> 0"],
+    ("--duration", "-1"): ["--duration"],
+    ("--duration", "nan"): ["--duration"],
+    ("--duration", "inf"): ["--duration"],
     ("--duration", "0.0001"): ["--duration", "two samples"],
-    ("--seed=-1",): ["--seed -1", "0 to 2**63-1"], ("--seed", "18446744073709551616"): ["--seed"],
-    ("--cem", "-1"): ["--cem -1", ">= 0"], ("--cem", "nan"): ["--cem nan"], ("--cem", "inf"): ["--cem inf"],
-    ("--cem", "1e9"): ["--cem", "1e+06"], ("--speed-kmh", "0"): ["--speed-kmh", "> 0"],
-    ("--speed-kmh", "-5"): ["--speed-kmh"], ("--speed-kmh", "nan"): ["--speed-kmh"],
-    ("--speed-kmh", "1e4"): ["--speed-kmh", "400"], ("--road-class", "Z"): ["--road-class 'Z'", "A-H"],
-    ("--road-class", ""): ["--road-class"], ("--road-class", "AB"): ["--road-class 'AB'"],
+    ("--seed=-1",): ["--seed -1", "0 to 2**63-1"],
+    ("--seed", "18446744073709551616"): ["--seed"],
+    ("--cem", "-1"): ["--cem -1", ">= 0"],
+    ("--cem", "nan"): ["--cem nan"],
+    ("--cem", "inf"): ["--cem inf"],
+    ("--cem", "1e9"): ["--cem", "1e+06"],
+    ("--speed-kmh", "0"): ["--speed-kmh", "> 0"],
+    ("--speed-kmh", "-5"): ["--speed-kmh"],
+    ("--speed-kmh", "nan"): ["--speed-kmh"],
+    ("--speed-kmh", "1e4"): ["--speed-kmh", "400"],
+    ("--road-class", "Z"): ["--road-class 'Z'", "A-H"],
+    ("--road-class", ""): ["--road-class"],
+    ("--road-class", "AB"): ["--road-class 'AB'"],
 }
 for argv, needles in SCENARIO_DEFECTS.items():
     case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
 for argv in (("--duration", "1e7"), ("--seed=-1",), ("--cem", "-1"), ("--road-class", "Z")):
-    case(f"run{''.join(argv)}", ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", *argv,
-                                "--log", "{d}/out/run.blf"), *SCENARIO_DEFECTS[argv])
-for argv, needles in {("--sensor-noise", "-1", "0"): ["--sensor-noise -1"], ("--sensor-noise", "0", "-1"): ["--sensor-noise"],
-                      ("--sensor-noise", "nan", "0"): ["--sensor-noise nan"], ("--sensor-noise", "100", "0"): ["--sensor-noise"]}.items():
+    case(
+        f"run{''.join(argv)}",
+        ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", *argv, "--log", "{d}/out/run.blf"),
+        *SCENARIO_DEFECTS[argv],
+    )
+for argv, needles in {
+    ("--sensor-noise", "-1", "0"): ["--sensor-noise -1"],
+    ("--sensor-noise", "0", "-1"): ["--sensor-noise"],
+    ("--sensor-noise", "nan", "0"): ["--sensor-noise nan"],
+    ("--sensor-noise", "100", "0"): ["--sensor-noise"],
+}.items():
     case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
 
 # options argparse refuses: one line too, naming the option and the command
 for cmd, argv, needles in (
-        ("simulate", ("--cem", "abc"), ["simulate: argument --cem", "invalid float value"]),
-        ("simulate", ("--compensation", "pid"), ["--compensation", "invalid choice"]),
-        ("simulate", ("--road-convention", "matlab"), ["--road-convention", "invalid choice"]),
-        ("simulate", ("--format", "xlsx"), ["--format", "invalid choice"]),
-        ("simulate", ("--seed", "1.5"), ["--seed", "invalid int value"]),
-        ("simulate", ("--sensor-noise", "1"), ["--sensor-noise", "expected 2 arguments"]),
-        ("simulate", ("--frobnicate",), ["unrecognized arguments: --frobnicate"]),
-        ("analyse", ("--cem",), ["--cem", "expected at least one argument"]),
-        ("optimise", ("--objective", "best"), ["--objective", "invalid choice"]),
-        ("capability", ("--speeds", "fast"), ["--speeds", "invalid float value"]),
-        ("codegen", (), ["codegen", "required: TUNING"]),
-        ("run", (), ["run", "--tuning"]),
-        ("twin", (), ["twin", "--interface"]),
-        ("identify", (), ["identify", "SWEEP"]),
-        ("busload", ("--bitrate", "fast"), ["--bitrate", "invalid float value"]),
-        ("frobnicate", (), ["invalid choice: 'frobnicate'"]),
+    ("simulate", ("--cem", "abc"), ["simulate: argument --cem", "invalid float value"]),
+    ("simulate", ("--compensation", "pid"), ["--compensation", "invalid choice"]),
+    ("simulate", ("--road-convention", "matlab"), ["--road-convention", "invalid choice"]),
+    ("simulate", ("--format", "xlsx"), ["--format", "invalid choice"]),
+    ("simulate", ("--seed", "1.5"), ["--seed", "invalid int value"]),
+    ("simulate", ("--sensor-noise", "1"), ["--sensor-noise", "expected 2 arguments"]),
+    ("simulate", ("--frobnicate",), ["unrecognized arguments: --frobnicate"]),
+    ("analyse", ("--cem",), ["--cem", "expected at least one argument"]),
+    ("optimise", ("--objective", "best"), ["--objective", "invalid choice"]),
+    ("capability", ("--speeds", "fast"), ["--speeds", "invalid float value"]),
+    ("codegen", (), ["codegen", "required: TUNING"]),
+    ("run", (), ["run", "--tuning"]),
+    ("twin", (), ["twin", "--interface"]),
+    ("identify", (), ["identify", "SWEEP"]),
+    ("busload", ("--bitrate", "fast"), ["--bitrate", "invalid float value"]),
+    ("frobnicate", (), ["invalid choice: 'frobnicate'"]),
 ):
     case(f"argparse-{cmd}-{'-'.join(argv) or 'none'}", (cmd, *argv), *needles)
 case("argparse-no-command", (), "required: COMMAND")
 
 # tuning files through every command that reads one
 for name, (_, needles) in TUNING_DEFECTS.items():
-    case(f"simulate-tuning-{name}", (*SIM, "--tuning", f"{{t:{name}}}", "--out", "{d}/out"), f"tuning_{name}.json",
-         *needles)
+    case(f"simulate-tuning-{name}", (*SIM, "--tuning", f"{{t:{name}}}", "--out", "{d}/out"), f"tuning_{name}.json", *needles)
 for name in ("unknown_top_key", "overflow_model", "not_json", "unknown_pid_key"):
     needles = TUNING_DEFECTS[name][1]
-    for cmd in (("analyse", "--tuning"), ("capability", "--tuning"), ("codegen",),
-                ("run", "--interface", "virtual", "--tuning")):
-        case(f"{cmd[0]}-tuning-{name}", (*cmd, f"{{t:{name}}}", "--out" if cmd[0] != "run" else "--log",
-                                        "{d}/out/x"), f"tuning_{name}.json", *needles)
+    for cmd in (("analyse", "--tuning"), ("capability", "--tuning"), ("codegen",), ("run", "--interface", "virtual", "--tuning")):
+        case(
+            f"{cmd[0]}-tuning-{name}",
+            (*cmd, f"{{t:{name}}}", "--out" if cmd[0] != "run" else "--log", "{d}/out/x"),
+            f"tuning_{name}.json",
+            *needles,
+        )
 for cmd in (("simulate", "--tuning"), ("analyse", "--tuning"), ("codegen",), ("run", "--interface", "virtual", "--tuning")):
     case(f"{cmd[0]}-tuning-missing", (*cmd, "{d}/none.json"), "none.json", "tuning file not found")
 
 # values each command checks itself
 for cmd, argv, needles in (
-        ("analyse", ("--cem", "-1"), ["--cem -1", ">= 0"]),
-        ("analyse", ("--cem", "nan"), ["--cem nan"]),
-        ("capability", ("--classes", "Z"), ["--road-class Z"]),
-        ("capability", ("--speeds", "0"), ["--speeds 0", "> 0"]),
-        ("capability", ("--speeds", "-10"), ["--speeds -10"]),
-        ("capability", ("--cem", "-1"), ["--cem -1"]),
-        ("optimise", ("--robust", "--cem", "-5"), ["--cem -5"]),
-        ("optimise", ("--robust", "--seeds", "0"), ["--seeds 0"]),
-        ("optimise", ("--robust", "--rms-ratio", "0"), ["--rms-ratio 0"]),
-        ("optimise", ("--robust", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
-        ("identify", ("{d}/none.csv", "--fix", "k_hh"), ["--fix k_hh", "not a free parameter"]),
-        ("identify", ("{d}/none.csv", "--bound", "k_h=1:"), ["--bound k_h=1:", "NAME=LO:HI"]),
-        ("identify", ("{d}/none.csv", "--bound", "k_h"), ["--bound k_h", "NAME=LO:HI"]),
-        ("identify", ("{d}/none.csv", "--bound", "m_s=1:2"), ["--bound m_s", "not a free parameter"]),
-        ("identify", ("{d}/none.csv", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
-        ("busload", ("--bitrate", "0"), ["--bitrate"]),
-        ("busload", ("--bitrate", "-1"), ["--bitrate"]),
-        ("sweep", ("--truth", "{d}/none.toml", "--out", "{d}/s.csv"), ["none.toml", "not found"]),
-        ("sweep", ("--seed=-1", "--out", "{d}/s.csv"), ["--seed -1", ">= 0"]),
-        ("sweep", ("--duration", "1e7", "--out", "{d}/s.csv"), ["--duration 1e+07", "3600 s"]),
-        ("twin", ("--interface", "virtual", "--seed=-1"), ["--seed -1"]),
-        ("analyse", ("--cem", "1e30"), ["--cem 1e+30", "1e+06"]),
-        ("capability", ("--speeds", "1e9"), ["--speeds 1e+09", "400 km/h"]),
-        ("capability", ("--max-saturated-pct", "nan"), ["--max-saturated-pct nan"]),
-        ("capability", ("--max-saturated-pct", "101"), ["--max-saturated-pct 101"]),
-        ("optimise", ("--robust", "--min-damping", "nan"), ["--min-damping nan"]),
-        ("optimise", ("--robust", "--min-damping", "1.5"), ["--min-damping 1.5"]),
-        ("optimise", ("--robust", "--speed-kmh", "0"), ["--speed-kmh 0"]),
-        ("optimise", ("--robust", "--rms-ratio", "inf"), ["--rms-ratio inf"]),
-        ("twin", ("--interface", "virtual", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+    ("analyse", ("--cem", "-1"), ["--cem -1", ">= 0"]),
+    ("analyse", ("--cem", "nan"), ["--cem nan"]),
+    ("capability", ("--classes", "Z"), ["--road-class Z"]),
+    ("capability", ("--speeds", "0"), ["--speeds 0", "> 0"]),
+    ("capability", ("--speeds", "-10"), ["--speeds -10"]),
+    ("capability", ("--cem", "-1"), ["--cem -1"]),
+    ("optimise", ("--robust", "--cem", "-5"), ["--cem -5"]),
+    ("optimise", ("--robust", "--seeds", "0"), ["--seeds 0"]),
+    ("optimise", ("--robust", "--rms-ratio", "0"), ["--rms-ratio 0"]),
+    ("optimise", ("--robust", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+    ("identify", ("{d}/none.csv", "--fix", "k_hh"), ["--fix k_hh", "not a free parameter"]),
+    ("identify", ("{d}/none.csv", "--bound", "k_h=1:"), ["--bound k_h=1:", "NAME=LO:HI"]),
+    ("identify", ("{d}/none.csv", "--bound", "k_h"), ["--bound k_h", "NAME=LO:HI"]),
+    ("identify", ("{d}/none.csv", "--bound", "m_s=1:2"), ["--bound m_s", "not a free parameter"]),
+    ("identify", ("{d}/none.csv", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
+    ("busload", ("--bitrate", "0"), ["--bitrate"]),
+    ("busload", ("--bitrate", "-1"), ["--bitrate"]),
+    ("sweep", ("--truth", "{d}/none.toml", "--out", "{d}/s.csv"), ["none.toml", "not found"]),
+    ("sweep", ("--seed=-1", "--out", "{d}/s.csv"), ["--seed -1", ">= 0"]),
+    ("sweep", ("--duration", "1e7", "--out", "{d}/s.csv"), ["--duration 1e+07", "3600 s"]),
+    ("twin", ("--interface", "virtual", "--seed=-1"), ["--seed -1"]),
+    ("analyse", ("--cem", "1e30"), ["--cem 1e+30", "1e+06"]),
+    ("capability", ("--speeds", "1e9"), ["--speeds 1e+09", "400 km/h"]),
+    ("capability", ("--max-saturated-pct", "nan"), ["--max-saturated-pct nan"]),
+    ("capability", ("--max-saturated-pct", "101"), ["--max-saturated-pct 101"]),
+    ("optimise", ("--robust", "--min-damping", "nan"), ["--min-damping nan"]),
+    ("optimise", ("--robust", "--min-damping", "1.5"), ["--min-damping 1.5"]),
+    ("optimise", ("--robust", "--speed-kmh", "0"), ["--speed-kmh 0"]),
+    ("optimise", ("--robust", "--rms-ratio", "inf"), ["--rms-ratio inf"]),
+    ("twin", ("--interface", "virtual", "--truth", "{d}/none.toml"), ["none.toml", "not found"]),
 ):
-    case(f"{cmd}-{'-'.join(a.replace('{d}/', '') for a in argv)}", (cmd, *argv, *(("--out", "{d}/out")
-         if cmd in ("analyse", "capability", "identify") else ())), *needles)
+    case(
+        f"{cmd}-{'-'.join(a.replace('{d}/', '') for a in argv)}",
+        (cmd, *argv, *(("--out", "{d}/out") if cmd in ("analyse", "capability", "identify") else ())),
+        *needles,
+    )
 
 # outputs that cannot be written
 case("simulate-out-is-a-file", (*SIM, "--out", "{d}/tuning_good.json"), "tuning_good.json", "not a folder")
 case("analyse-out-is-a-file", ("analyse", "--out", "{d}/tuning_good.json"), "not a folder")
-case("capability-out-is-a-file", ("capability", "--classes", "A", "--speeds", "10", "--out", "{d}/tuning_good.json"),
-     "not a folder")
+case("capability-out-is-a-file", ("capability", "--classes", "A", "--speeds", "10", "--out", "{d}/tuning_good.json"), "not a folder")
 case("simulate-out-dev-full", (*SIM, "--out", "/dev/full"), "/dev/full", "not a folder")
 case("optimise-out-is-a-folder", ("optimise", "--robust", "--out", "{d}"), "is a folder")
 
@@ -280,8 +313,20 @@ def test_there_are_enough_cases():
     assert len(CASES) >= 150, len(CASES)
     assert len({c[0] for c in CASES}) == len(CASES), "case ids must be unique"
     commands = {argv[0] for _, argv, _ in CASES if argv}
-    assert commands >= {"demo", "analyse", "simulate", "sweep", "identify", "optimise", "capability", "codegen",
-                        "busload", "run", "twin", "params"}, commands
+    assert commands >= {
+        "demo",
+        "analyse",
+        "simulate",
+        "sweep",
+        "identify",
+        "optimise",
+        "capability",
+        "codegen",
+        "busload",
+        "run",
+        "twin",
+        "params",
+    }, commands
 
 
 @pytest.mark.parametrize("cid, argv, needles", CASES, ids=[c[0] for c in CASES])
@@ -305,6 +350,7 @@ def test_bad_input_is_one_line_exit_2(capsys, folder, cid, argv, needles):
 
 # ------------------------------------------------------------------ unwritable and full disks
 
+
 def _can_mount() -> bool:
     return hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("mount") is not None
 
@@ -327,8 +373,10 @@ def read_only_dir(tmp_path):
     """A folder nobody can write to: a read-only tmpfs as root (root ignores mode bits), else mode 0555."""
     ro = tmp_path / "ro"
     ro.mkdir()
-    if _can_mount() and not subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)],
-                                           capture_output=True, check=False).returncode:
+    if (
+        _can_mount()
+        and not subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(ro)], capture_output=True, check=False).returncode
+    ):
         yield ro
         subprocess.run(["umount", "-l", str(ro)], capture_output=True, check=False)
         return
@@ -360,8 +408,9 @@ def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_dis
     assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]
 
 
-@pytest.mark.parametrize("argv", [SIM, ("analyse", "--cem", "0"), ("capability", "--classes", "A", "--speeds", "10")],
-                         ids=["simulate", "analyse", "capability"])
+@pytest.mark.parametrize(
+    "argv", [SIM, ("analyse", "--cem", "0"), ("capability", "--classes", "A", "--speeds", "10")], ids=["simulate", "analyse", "capability"]
+)
 @pytest.mark.parametrize("sub", ["x", ""], ids=["new-subfolder", "the-folder"])
 def test_read_only_output_folder_is_one_line_exit_2(capsys, read_only_dir, argv, sub):
     """Outputs into a read-only folder (or a new folder inside one): one line naming it, exit 2."""
@@ -373,24 +422,30 @@ def test_read_only_output_folder_is_one_line_exit_2(capsys, read_only_dir, argv,
 
 # ------------------------------------------------------------------ real processes: no traceback on a terminal
 
-@pytest.mark.parametrize("argv, needle", [
-    (("simulate", "--duration", "1e7"), "--duration"),
-    (("simulate", "--set", "k_h=1e300"), "bench.k_h"),
-    (("simulate", "--seed=-1"), "--seed"),
-    (("params", "--params", "/nonexistent/p.toml"), "not found"),
-    (("simulate", "--cem", "abc"), "--cem"),
-])
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (("simulate", "--duration", "1e7"), "--duration"),
+        (("simulate", "--set", "k_h=1e300"), "bench.k_h"),
+        (("simulate", "--seed=-1"), "--seed"),
+        (("params", "--params", "/nonexistent/p.toml"), "not found"),
+        (("simulate", "--cem", "abc"), "--cem"),
+    ],
+)
 def test_subprocess_bad_input_has_no_traceback(tmp_path, argv, needle):
     """The installed entry point, as a user runs it: exit 2, one line, no traceback."""
     extra = ("--out", str(tmp_path / "o")) if argv[0] == "simulate" else ()
-    r = subprocess.run([sys.executable, "-m", "remsa_tune.cli", *argv, *extra], capture_output=True, text=True,
-                       timeout=120, cwd=tmp_path, check=False)
+    r = subprocess.run(
+        [sys.executable, "-m", "remsa_tune.cli", *argv, *extra], capture_output=True, text=True, timeout=120, cwd=tmp_path, check=False
+    )
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1 and needle in r.stderr, r.stderr
     assert r.stdout == ""
 
 
 # ------------------------------------------------------------------ Dask schedulers that do not behave
+
 
 @pytest.fixture
 def http_port():
@@ -431,18 +486,21 @@ def test_scheduler_without_workers_says_it_waits_and_gives_up(nominal, caplog):
 
     lg = logging.getLogger("remsa_tune")
     lg.addHandler(caplog.handler)
-    with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=None,
-                      scheduler_kwargs={"dashboard": False}) as cluster:
+    with LocalCluster(
+        n_workers=0, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=None, scheduler_kwargs={"dashboard": False}
+    ) as cluster:
         try:
             with pytest.raises(UserError, match="no worker joined within 2 s"):
-                run_cases([Case(nominal, None, Scenario(duration_s=0.1))], scheduler=cluster.scheduler_address,
-                          progress=False, worker_wait_s=2.0)
+                run_cases(
+                    [Case(nominal, None, Scenario(duration_s=0.1))], scheduler=cluster.scheduler_address, progress=False, worker_wait_s=2.0
+                )
         finally:
             lg.removeHandler(caplog.handler)
     assert any("has no workers yet: waiting up to 2 s" in r.getMessage() for r in caplog.records)
 
 
 # ------------------------------------------------------------------ partial and corrupt codegen builds
+
 
 @pytest.fixture(scope="module")
 def good_build(tmp_path_factory):
@@ -465,22 +523,37 @@ def _truncate(f: Path) -> None:
 #: traceback (strict: this fails loudly once fixed, so the mark can go).
 
 
-@pytest.mark.parametrize("damage, needles", [
-    (lambda b: _truncate(b / "libremsa_rt.so"), ["corrupt codegen build", "libremsa_rt.so"]),
-    (lambda b: (b / "remsa_rt_data.c").write_text("/* edited */\n"), ["corrupt codegen build", "remsa_rt_data.c"]),
-    (lambda b: (b / "libremsa_rt.so").unlink(), ["partial codegen build", "libremsa_rt.so is missing"]),
-    (lambda b: (b / "manifest.json").write_text("{", encoding="utf-8"), ["not a remsa-tune codegen build"]),
-    (lambda b: (b / "manifest.json").write_text("[]", encoding="utf-8"), ["not a remsa-tune codegen manifest"]),
-    (lambda b: (b / "manifest.json").write_text('{"function": "x"}', encoding="utf-8"), ["needs function"]),
-], ids=["truncated-library", "edited-source", "missing-library", "manifest-not-json", "manifest-list",
-        "manifest-incomplete"])
+@pytest.mark.parametrize(
+    "damage, needles",
+    [
+        (lambda b: _truncate(b / "libremsa_rt.so"), ["corrupt codegen build", "libremsa_rt.so"]),
+        (lambda b: (b / "remsa_rt_data.c").write_text("/* edited */\n"), ["corrupt codegen build", "remsa_rt_data.c"]),
+        (lambda b: (b / "libremsa_rt.so").unlink(), ["partial codegen build", "libremsa_rt.so is missing"]),
+        (lambda b: (b / "manifest.json").write_text("{", encoding="utf-8"), ["not a remsa-tune codegen build"]),
+        (lambda b: (b / "manifest.json").write_text("[]", encoding="utf-8"), ["not a remsa-tune codegen manifest"]),
+        (lambda b: (b / "manifest.json").write_text('{"function": "x"}', encoding="utf-8"), ["needs function"]),
+    ],
+    ids=["truncated-library", "edited-source", "missing-library", "manifest-not-json", "manifest-list", "manifest-incomplete"],
+)
 def test_run_refuses_a_partial_or_corrupt_build(capsys, tmp_path, good_build, damage, needles):
     """run --build on a damaged build: one line naming the folder and the damage, exit 2, no log written."""
     build = tmp_path / "build"
     shutil.copytree(good_build / "build", build)
     damage(build)
-    code, out, err = run_cli(capsys, "run", "--tuning", good_build / "tuning.json", "--interface", "virtual",
-                             "--build", build, "--duration", "0.1", "--log", tmp_path / "log" / "run.blf")
+    code, out, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        good_build / "tuning.json",
+        "--interface",
+        "virtual",
+        "--build",
+        build,
+        "--duration",
+        "0.1",
+        "--log",
+        tmp_path / "log" / "run.blf",
+    )
     assert code == 2 and out == "" and "Traceback" not in err, err
     lines = err.splitlines()
     assert len(lines) == 1 and str(build) in lines[0], err

@@ -40,17 +40,20 @@ def _write(tmp_path: Path, text: str) -> Path:
     return f
 
 
-@pytest.mark.parametrize("text, needle", [
-    ("[bench]\ninterface = 3\n", "[bench]: 'interface' = 3 is not a valid str"),
-    ("[benchh]\n", "unknown table 'benchh'"),
-    ("[bench]\nspeed = 1\n", "[bench]: unknown key 'speed'"),
-    ("[[sweeps]]\nchirp = \"sine\"\n", "sweeps[0].chirp 'sine' unknown"),
-    ("[[sweeps]]\nf0_hz = 30.0\nf1_hz = 1.0\n", "need 0 < f0_hz < f1_hz"),
-    ("[tune]\ncems = [-1.0]\n", "tune.cems must list loads >= 0"),
-    ("[verify]\nseeds = []\n", "verify.seeds not empty"),
-    ("[bench]\nclock = \"fast\"\n", "bench.clock 'fast' unknown"),
-    ("not toml = = 1\n", "not a readable TOML campaign file"),
-])
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("[bench]\ninterface = 3\n", "[bench]: 'interface' = 3 is not a valid str"),
+        ("[benchh]\n", "unknown table 'benchh'"),
+        ("[bench]\nspeed = 1\n", "[bench]: unknown key 'speed'"),
+        ('[[sweeps]]\nchirp = "sine"\n', "sweeps[0].chirp 'sine' unknown"),
+        ("[[sweeps]]\nf0_hz = 30.0\nf1_hz = 1.0\n", "need 0 < f0_hz < f1_hz"),
+        ("[tune]\ncems = [-1.0]\n", "tune.cems must list loads >= 0"),
+        ("[verify]\nseeds = []\n", "verify.seeds not empty"),
+        ('[bench]\nclock = "fast"\n', "bench.clock 'fast' unknown"),
+        ("not toml = = 1\n", "not a readable TOML campaign file"),
+    ],
+)
 def test_bad_campaign_files_are_one_line_exit_2(tmp_path, capsys, text, needle):
     f = _write(tmp_path, text)
     assert main(["campaign", str(f), "--out", str(tmp_path / "c"), "--dry-run"]) == 2
@@ -81,8 +84,12 @@ def test_dry_run_plans_with_predicted_current_and_moves_nothing(tmp_path, capsys
 def test_a_killed_campaign_resumes_without_redoing_finished_stages(tmp_path, capsys):
     f = _write(tmp_path, FAST)
     out = tmp_path / "c"
-    proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "campaign", str(f), "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "remsa_tune.cli", "campaign", str(f), "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     deadline = time.time() + 300
     try:
         while time.time() < deadline and not list(out.glob("stages/identify-*/stage.json")):

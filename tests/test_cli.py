@@ -25,6 +25,7 @@ def _is_png(path) -> bool:
 
 # ---------------------------------------------------------------- analyse
 
+
 @pytest.fixture(scope="module")
 def analyse_run(tmp_path_factory):
     """One `analyse --json --cem 0 1500` run into a fresh folder: (exit code, JSON, folder)."""
@@ -44,8 +45,7 @@ def test_analyse_json_has_the_documented_shape(analyse_run):
     assert code == 0 and err == ""
     res = json.loads(out)
     rows = res["hil"]
-    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted(
-        (m, c) for m in ("none", "inverse", "mf") for c in (0.0, 1500.0))
+    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in ("none", "inverse", "mf") for c in (0.0, 1500.0))
     for r in rows:
         assert set(r["frf_peak"]) >= {"freq_hz", "db"}
         assert isinstance(r["unstable_poles"], list)
@@ -123,10 +123,17 @@ def test_simulate_json_has_the_documented_keys(sim_run):
     assert SIM_KEYS <= set(res)
     assert res["stable"] is True
     sn = P.nominal().sensors  # the parameter file's [sensors], noise and quantisation, by default
-    assert res["settings"] == {"c_em_N_s_m": 0.0, "compensation": "mf", "road_class": "B", "speed_kmh": 70.0,
-                               "road_convention": "paper", "duration_s": 2.0, "seed": 1,
-                               "sensor_noise_deg": pytest.approx(sn.angle_std_deg),
-                               "sensor_noise_N": pytest.approx(sn.force_std_N)}
+    assert res["settings"] == {
+        "c_em_N_s_m": 0.0,
+        "compensation": "mf",
+        "road_class": "B",
+        "speed_kmh": 70.0,
+        "road_convention": "paper",
+        "duration_s": 2.0,
+        "seed": 1,
+        "sensor_noise_deg": pytest.approx(sn.angle_std_deg),
+        "sensor_noise_N": pytest.approx(sn.force_std_N),
+    }
     assert 80.0 < res["fit_ratio_pct"] <= 100.0
     assert 0 < res["rms_current_A"] <= res["peak_current_A"] <= 70.0
 
@@ -177,8 +184,7 @@ def test_simulate_twice_needs_force_and_overwrites_nothing(capsys, tmp_path):
 
 def test_simulate_uncompensated_exits_0_with_stable_false(capsys, tmp_path):
     """A diverging HiL run is a result: simulate --compensation none exits 0 and reports stable: false."""
-    code, out, err = run_cli(capsys, "simulate", "--compensation", "none", "--road-convention", "paper",
-                             "--json", "--out", tmp_path)
+    code, out, err = run_cli(capsys, "simulate", "--compensation", "none", "--road-convention", "paper", "--json", "--out", tmp_path)
     assert code == 0 and "Traceback" not in err
     res = json.loads(out)
     assert res["stable"] is False
@@ -195,15 +201,18 @@ def test_simulate_run_that_stops_early_exits_0_with_stable_false(capsys, tmp_pat
     assert res["stable"] is False and 0 < res["completed_steps"] < 8000
 
 
-@pytest.mark.parametrize("option, value", [
-    ("--road-class", "Z"),
-    ("--speed-kmh", "-5"),
-    ("--cem", "-1"),
-    ("--duration", "0"),
-    ("--duration", "nan"),
-    ("--duration", "0.0001"),  # shorter than one sample: zero steps
-    ("--speed-kmh", "inf"),
-])
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("--road-class", "Z"),
+        ("--speed-kmh", "-5"),
+        ("--cem", "-1"),
+        ("--duration", "0"),
+        ("--duration", "nan"),
+        ("--duration", "0.0001"),  # shorter than one sample: zero steps
+        ("--speed-kmh", "inf"),
+    ],
+)
 def test_simulate_bad_scenario_is_one_line_exit_2(capsys, tmp_path, option, value):
     """Bad scenario options exit 2 with one 'remsa-tune: error:' line naming the option; nothing written."""
     out = tmp_path / "never"

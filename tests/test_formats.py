@@ -33,12 +33,10 @@ def grid(x, name: str, msg: str = "SENSOR"):
 
 
 def write_mdf(df: pd.DataFrame, path, units: dict | None = None, comment: str = "") -> None:
-    units = units or {"theta_ref_deg": "deg", "theta_deg": "deg", "i_in_A": "A", "force_N": "N", "p_a_bar": "bar",
-                      "p_b_bar": "bar"}
+    units = units or {"theta_ref_deg": "deg", "theta_deg": "deg", "i_in_A": "A", "force_N": "N", "p_a_bar": "bar", "p_b_bar": "bar"}
     m = asammdf.MDF(version="4.10")
     t = df["time_s"].to_numpy()
-    m.append([asammdf.Signal(df[c].to_numpy(), t, name=c, unit=units.get(c, "")) for c in df.columns if c != "time_s"],
-             comment="sweep")
+    m.append([asammdf.Signal(df[c].to_numpy(), t, name=c, unit=units.get(c, "")) for c in df.columns if c != "time_s"], comment="sweep")
     if comment:
         m.header.comment = comment
     m.save(str(path), overwrite=True)
@@ -58,10 +56,15 @@ def sweep_df():
     """A 6 s twin sweep at c_em = 500, put on the rig DBC's grids (what the rig loop's CAN log holds)."""
     truth = P.load_params(data_path("truth_hot.toml"))
     df = twin.record_sweep(truth, seed=21, duration_s=6.0, c_em=C_EM)
-    out = pd.DataFrame({"time_s": df["time_s"], "theta_ref_deg": df["theta_ref_deg"],
-                        "theta_deg": grid(df["theta_deg"], "SNS_LeverAngle"),
-                        "i_in_A": grid(df["i_in_A"], "DRV_Current", "DRIVE_CMD"),
-                        "force_N": grid(df["force_N"], "SNS_Force")})
+    out = pd.DataFrame(
+        {
+            "time_s": df["time_s"],
+            "theta_ref_deg": df["theta_ref_deg"],
+            "theta_deg": grid(df["theta_deg"], "SNS_LeverAngle"),
+            "i_in_A": grid(df["i_in_A"], "DRV_Current", "DRIVE_CMD"),
+            "force_N": grid(df["force_N"], "SNS_Force"),
+        }
+    )
     # the SENSOR frame carries p_a on even ticks and p_b on odd ones: the others hold
     k = np.arange(len(df))
     pa_, pb_ = grid(df["p_a_bar"], "SNS_PressureA"), grid(df["p_b_bar"], "SNS_PressureB")
@@ -164,13 +167,12 @@ def test_identify_cli_reads_a_blf(files, tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert code == 0 and f"c_em = {C_EM} N*s/m" in out[0]
     k = next(i for i, line in enumerate(out) if line.lstrip().startswith("parameter"))
-    table = out[k: k + 5]
+    table = out[k : k + 5]
     assert [r.split()[0] for r in table[1:]] == ["k_h", "c_h", "c_p", "F_c"]
     for col in ("value", "unit"):  # right-aligned values end, left-aligned units start, in one column
         pos = table[0].index(col)
         edge = [pos + len(col) if col == "value" else pos] * 4
-        assert [(r.index(r.split()[1]) + len(r.split()[1])) if col == "value" else r.index(r.split()[-1])
-                for r in table[1:]] == edge, table
+        assert [(r.index(r.split()[1]) + len(r.split()[1])) if col == "value" else r.index(r.split()[-1]) for r in table[1:]] == edge, table
     for r in table[1:]:
         lo, hi = (c.strip("[],") for c in r.split()[2:4])
         assert lo != hi and float(lo) < float(r.split()[1]) < float(hi), r
@@ -187,17 +189,18 @@ def test_a_real_rig_loop_log_decodes_to_its_signal_table(tmp_path):
 
     tuning = Tuning.from_params(P.nominal(), "mf", scheduled=True)
     quiet = P.nominal()
-    quiet = P.Params(**{**{f: getattr(quiet, f) for f in quiet.__dataclass_fields__},
-                        "twin": P.TwinParams(), "sensors": P.SensorParams().scaled(0.0)})
+    quiet = P.Params(
+        **{**{f: getattr(quiet, f) for f in quiet.__dataclass_fields__}, "twin": P.TwinParams(), "sensors": P.SensorParams().scaled(0.0)}
+    )
     sc = Scenario(c_em_N_s_m=1000.0, compensation="mf", road_convention="paper", duration_s=6.0, seed=0)
     log = tmp_path / "run.blf"
-    res = run_rig(tuning, P.nominal(), sc, log_path=log, build_dir=tmp_path / "build", channel="remsa-test-formats",
-                  twin_truth=quiet)
+    res = run_rig(tuning, P.nominal(), sc, log_path=log, build_dir=tmp_path / "build", channel="remsa-test-formats", twin_truth=quiet)
     assert res.exit_code == 0
     table = pd.read_csv(res.files["table"])
     sw = data.load_sweep(log, Ts=TS, i_sat=70, band_hz=(1.0, 30.0))
     assert sw.n == res.ticks == len(table) and sw.c_em_N_s_m == 1000.0
-    assert np.array_equal(np.degrees(sw.theta_ref_rad), table["theta_ref_deg"].to_numpy()) or \
-        np.allclose(np.degrees(sw.theta_ref_rad), table["theta_ref_deg"], rtol=1e-12, atol=1e-12)
+    assert np.array_equal(np.degrees(sw.theta_ref_rad), table["theta_ref_deg"].to_numpy()) or np.allclose(
+        np.degrees(sw.theta_ref_rad), table["theta_ref_deg"], rtol=1e-12, atol=1e-12
+    )
     assert np.max(np.abs(np.degrees(sw.theta_rad) - table["theta_meas_deg"])) <= 0.0005 / 2 + 1e-9
     assert np.max(np.abs(sw.i_in_A - table["i_in_A"])) <= 0.04 / 2 + 1e-9

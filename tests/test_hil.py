@@ -21,6 +21,7 @@ CEMS = [0.0, 250.0, 500.0, 750.0, 1000.0, 1250.0, 1500.0]
 
 # ---------------------------------------------------------------- poles (Fig 6)
 
+
 def test_uncompensated_hil_has_one_unstable_pair_near_12_6_hz(nominal):
     """No compensation, c_em = 0: exactly one unstable complex pair, at 12.6 +- 0.3 Hz."""
     poles = analysis.hil_poles(nominal, "none", 0.0)
@@ -63,6 +64,7 @@ def test_pole_dict_fields_are_consistent():
 
 
 # ---------------------------------------------------------------- bench FRF (Fig 5)
+
 
 @pytest.fixture(scope="module")
 def frfs(nominal):
@@ -116,6 +118,7 @@ def test_bench_frf_agrees_with_a_time_domain_sine(nominal, Ts):
 
 # ---------------------------------------------------------------- simulation anchors (Fig 8)
 
+
 @pytest.fixture(scope="module")
 def mf_paper_runs(nominal):
     """MF, c_em = 0, paper road, ISO-B 70 km/h, 20 s, seeds 0..4."""
@@ -168,8 +171,9 @@ def test_inverse_compensation_tracks_gd_like_model_following(nominal, mf_paper_r
 def test_fit_ratio_does_not_depend_on_road_amplitude_in_the_linear_regime(nominal):
     """Without saturation (and sensor noise) the loop is linear: paper vs iso8608 road give the same g, current x ratio."""
     p = nominal.replace(i_sat=1e9)
-    runs = {c: simulate(p, Scenario(road_convention=c, duration_s=3.0, seed=2, sensor_noise_deg=0, sensor_noise_N=0))
-            for c in road.CONVENTIONS}
+    runs = {
+        c: simulate(p, Scenario(road_convention=c, duration_s=3.0, seed=2, sensor_noise_deg=0, sensor_noise_N=0)) for c in road.CONVENTIONS
+    }
     assert runs["iso8608"].metrics["saturated_pct"] == 0.0
     assert runs["paper"].metrics["fit_ratio_pct"] == pytest.approx(runs["iso8608"].metrics["fit_ratio_pct"], abs=1e-7)
     ratio = road.amplitude_ratio_paper_to_iso(70.0, p.controller.Ts)
@@ -197,6 +201,7 @@ def test_numerically_diverging_run_stops_early_and_reports_it(nominal):
 
 
 # ---------------------------------------------------------------- compiled C loop vs CasADi VM
+
 
 @pytest.fixture(scope="module")
 def mf_inputs(nominal):
@@ -267,17 +272,21 @@ def test_compiled_loop_registry_reuses_by_name(nominal):
 
 # ---------------------------------------------------------------- scenario validation
 
-@pytest.mark.parametrize("kwargs, field, option", [
-    ({"compensation": "pid"}, "compensation", "--compensation"),
-    ({"road_class": "Z"}, "road_class", "--road-class"),
-    ({"speed_kmh": -5.0}, "speed_kmh", "--speed-kmh"),
-    ({"road_convention": "eq14"}, "road_convention", "--road-convention"),
-    ({"c_em_N_s_m": -1.0}, "c_em_N_s_m", "--cem"),
-    ({"c_em_N_s_m": float("nan")}, "c_em_N_s_m", "--cem"),
-    ({"duration_s": 0.0}, "duration_s", "--duration"),
-    ({"duration_s": float("inf")}, "duration_s", "--duration"),
-    ({"duration_s": 1e-4}, "duration_s", "--duration"),  # shorter than one 0.25 ms sample: zero steps
-])
+
+@pytest.mark.parametrize(
+    "kwargs, field, option",
+    [
+        ({"compensation": "pid"}, "compensation", "--compensation"),
+        ({"road_class": "Z"}, "road_class", "--road-class"),
+        ({"speed_kmh": -5.0}, "speed_kmh", "--speed-kmh"),
+        ({"road_convention": "eq14"}, "road_convention", "--road-convention"),
+        ({"c_em_N_s_m": -1.0}, "c_em_N_s_m", "--cem"),
+        ({"c_em_N_s_m": float("nan")}, "c_em_N_s_m", "--cem"),
+        ({"duration_s": 0.0}, "duration_s", "--duration"),
+        ({"duration_s": float("inf")}, "duration_s", "--duration"),
+        ({"duration_s": 1e-4}, "duration_s", "--duration"),  # shorter than one 0.25 ms sample: zero steps
+    ],
+)
 def test_bad_scenario_is_a_user_error(nominal, kwargs, field, option):
     """simulate refuses scenarios that cannot be run, with a message naming the field (the library's
     word), which the CLI says as its option."""
@@ -289,6 +298,7 @@ def test_bad_scenario_is_a_user_error(nominal, kwargs, field, option):
 
 
 # ---------------------------------------------------------------- metrics
+
 
 def test_fit_ratio_perfect_tracking_is_100():
     """g = 100 % when the measurement equals the reference."""

@@ -70,6 +70,7 @@ def _cli_error(capsys, argv):
 
 # --- the sweep format ------------------------------------------------------------------------
 
+
 def test_example_recordings_load(truth):
     """The shipped cold and hot recordings load: 120,000 uniform samples at Ts, comments kept."""
     for name in ("sweep_cold.csv.gz", "sweep_hot.csv.gz"):
@@ -177,6 +178,7 @@ def test_bad_cli_options(tmp_path, capsys, recordings):
 
 # --- the twin ----------------------------------------------------------------------------------
 
+
 def test_twin_is_seeded_and_noisy(truth):
     """Same seed, same recording; another seed, other noise; the angle carries the sensor LSB."""
     a = twin.record_sweep(truth, seed=1, duration_s=5)
@@ -205,6 +207,7 @@ def test_sweep_command_never_overwrites(tmp_path, capsys):
 
 
 # --- the fit -----------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def fitted(recordings, eff):
@@ -245,8 +248,22 @@ def test_joint_fit_of_two_recordings(recordings, eff):
 def test_identify_cli_json_and_file_round_trip(tmp_path, capsys, recordings, eff):
     """identify --json has the documented shape; the written file is accepted by simulate."""
     out = tmp_path / "ident"
-    code = main(["identify", str(recordings[0]), "--validate", str(recordings[1]), "--out", str(out), "--json",
-                 "--quiet", "--set", f"k_h={0.7 * eff['k_h']}", "--structure", "base"])  # auto: its own test
+    code = main(
+        [
+            "identify",
+            str(recordings[0]),
+            "--validate",
+            str(recordings[1]),
+            "--out",
+            str(out),
+            "--json",
+            "--quiet",
+            "--set",
+            f"k_h={0.7 * eff['k_h']}",
+            "--structure",
+            "base",
+        ]
+    )  # auto: its own test
     assert code == 0
     rep = json.loads(capsys.readouterr().out)
     assert set(rep["parameters"]) == set(DEFAULT_FREE)
@@ -264,8 +281,7 @@ def test_identify_cli_json_and_file_round_trip(tmp_path, capsys, recordings, eff
     for v in rep["parameters"].values():  # model-error intervals beside the noise ones, never narrower
         assert v["ci95_model"][0] <= v["ci95"][0] and v["ci95_model"][1] >= v["ci95"][1]
     assert (out / "frf_fig9.png").stat().st_size > 10000
-    assert main(["simulate", "--params", str(out / "identified.toml"), "--duration", "1", "--out", str(tmp_path / "sim"),
-                 "--json"]) == 0
+    assert main(["simulate", "--params", str(out / "identified.toml"), "--duration", "1", "--out", str(tmp_path / "sim"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["stable"] is True
 
 
@@ -276,11 +292,11 @@ def test_sensor_noise_estimated_against_the_twins_sensors(truth):
     recording over CAN carries them."""
     from remsa_tune.identify.noise import estimate_sensor_noise
 
-    sens = P.SensorParams(angle_noise_deg=0.003, angle_lsb_deg=0.001, force_noise_N=3.0, force_lsb_N=1.0,
-                          pressure_noise_bar=0.08, pressure_lsb_bar=0.1)
+    sens = P.SensorParams(
+        angle_noise_deg=0.003, angle_lsb_deg=0.001, force_noise_N=3.0, force_lsb_N=1.0, pressure_noise_bar=0.08, pressure_lsb_bar=0.1
+    )
     t = dataclasses.replace(truth, sensors=sens)
-    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=8, duration_s=6), TMP / "sn.csv", force=True),
-                         Ts=TS, i_sat=70)
+    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=8, duration_s=6), TMP / "sn.csv", force=True), Ts=TS, i_sat=70)
     r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=0))
     est = estimate_sensor_noise(r.params, [sw], r.x0, r.c_em).sensors
     for f in ("angle_noise_deg", "force_noise_N", "pressure_noise_bar"):
@@ -294,8 +310,7 @@ def test_structure_choice_finds_the_drive_lag_and_v_c(truth):
     choice keeps lag+vc, says why, and recovers both; the base fit's model-error intervals are
     far wider than its noise ones (its residual is not consistent with the sensor noise)."""
     t = truth.replace(tau_drive=2e-4, v_c=0.005)
-    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=9, duration_s=8), TMP / "lag.csv", force=True),
-                         Ts=TS, i_sat=70)
+    sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=9, duration_s=8), TMP / "lag.csv", force=True), Ts=TS, i_sat=70)
     r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="auto"))
     assert r.structure == "lag+vc" and "lowest BIC" in r.selection_reason
     assert {row["structure"] for row in r.selection} == {"base", "lag", "vc", "lag+vc"}
@@ -322,9 +337,12 @@ def test_gzip_round_trip(tmp_path, good_df):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured target miss: over seeds 100-109 the c_h and F_c intervals cover the "
-                   "truth in 8 of 10 (k_h 10, c_p 9); over 16 other seeds the closed-loop noise covariance is "
-                   "calibrated (z spreads 1.02/0.97/1.07/0.94, 1 miss in 64); see the README")
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured target miss: over seeds 100-109 the c_h and F_c intervals cover the "
+    "truth in 8 of 10 (k_h 10, c_p 9); over 16 other seeds the closed-loop noise covariance is "
+    "calibrated (z spreads 1.02/0.97/1.07/0.94, 1 miss in 64); see the README",
+)
 def test_interval_coverage_over_ten_seeds(tmp_path, truth, eff):
     """Each 95 % interval covers its truth in at least 9 of 10 noise seeds."""
     hits = {n: 0 for n in DEFAULT_FREE}

@@ -82,7 +82,7 @@ def _drop_sensor(msgs):
     sid = codecs()["SENSOR"].frame_id
     idx = [k for k, m in enumerate(msgs) if m.arbitration_id == sid]
     k = idx[300]
-    return msgs[:k] + msgs[k + 2:]  # the sensor frame and its command
+    return msgs[:k] + msgs[k + 2 :]  # the sensor frame and its command
 
 
 def _bad_checksum(msgs):
@@ -120,8 +120,9 @@ def _dupes(tmp, df):
     d = df.copy()
     d.insert(3, "theta_deg_copy", d["theta_deg"])
     p = tmp / "dupes.csv"
-    p.write_text("\ufeff# BOM, comments, then a duplicate column\n" + d.to_csv(index=False).replace("theta_deg_copy", "theta_deg"),
-                 encoding="utf-8")
+    p.write_text(
+        "\ufeff# BOM, comments, then a duplicate column\n" + d.to_csv(index=False).replace("theta_deg_copy", "theta_deg"), encoding="utf-8"
+    )
     return p
 
 
@@ -175,79 +176,160 @@ CASES = {
     "gzip corrupt": (_gzip_corrupt, [], 2, ["corrupt.csv.gz", "gzip stream"]),
     "latin-1 byte": (_latin1, [], 2, ["latin1.csv", "byte 0xe9 at byte", "line 2, column", "UTF-8"]),
     "BOM, comments, duplicate column": (_dupes, [], 2, ["dupes.csv", "'theta_deg' appears more than once"]),
-    "UTF-16": (lambda t, d: (t / "u16.csv").write_text("time_s,theta_deg\n1,2\n", encoding="utf-16") and t / "u16.csv",
-               [], 2, ["u16.csv", "UTF-16"]),
+    "UTF-16": (
+        lambda t, d: (t / "u16.csv").write_text("time_s,theta_deg\n1,2\n", encoding="utf-16") and t / "u16.csv",
+        [],
+        2,
+        ["u16.csv", "UTF-16"],
+    ),
     "sparse 200 MB": (_sparse, [], 2, ["sparse.csv", "NUL byte at byte", "never completely written"]),
     "time in ms": (_ms, [], 2, ["ms.csv", "looks like milliseconds", "--map time_s=time_s:ms"]),
     "time in ms + resample": (_ms, ["--resample"], 2, ["ms.csv", "would make", "refused", "milliseconds"]),
-    "map: unit of another quantity": (lambda t, d: _csv(t, d), ["--map", "theta_deg=theta_deg:A"], 2,
-                                      ["--map theta_deg=theta_deg:A", "'A' is not a unit of angle"]),
+    "map: unit of another quantity": (
+        lambda t, d: _csv(t, d),
+        ["--map", "theta_deg=theta_deg:A"],
+        2,
+        ["--map theta_deg=theta_deg:A", "'A' is not a unit of angle"],
+    ),
     "map: unknown unit": (lambda t, d: _csv(t, d), ["--map", "i_in_A=i_in_A:V"], 2, ["'V' is not a unit of current"]),
-    "map: wrong signal name": (lambda t, d: _csv(t, d), ["--map", "i_in_A=Iq:mA"], 2,
-                               ["s.csv", "missing column 'Iq'", "mapped from --map i_in_A=Iq"]),
-    "map: kA for amperes": (lambda t, d: _csv(t, d, "big.csv"), ["--map", "i_in_A=i_in_A:kA"], 2,
-                            ["big.csv", "implausible for a drive limited to 70 A", "--map i_in_A=NAME:mA"]),
-    "header c_em contradicts --cem": (lambda t, d: _csv(t, d, head="# c_em_N_s_m = 1500\n"), ["--cem", "0"], 2,
-                                      ["s.csv", "recorded at c_em = 1500", "c_em = 0 was asked for"]),
-    "header c_em not a number": (lambda t, d: _csv(t, d, head="# c_em_N_s_m = hard\n"), [], 2,
-                                 ["s.csv", "c_em_N_s_m = 'hard'", "not a number"]),
+    "map: wrong signal name": (
+        lambda t, d: _csv(t, d),
+        ["--map", "i_in_A=Iq:mA"],
+        2,
+        ["s.csv", "missing column 'Iq'", "mapped from --map i_in_A=Iq"],
+    ),
+    "map: kA for amperes": (
+        lambda t, d: _csv(t, d, "big.csv"),
+        ["--map", "i_in_A=i_in_A:kA"],
+        2,
+        ["big.csv", "implausible for a drive limited to 70 A", "--map i_in_A=NAME:mA"],
+    ),
+    "header c_em contradicts --cem": (
+        lambda t, d: _csv(t, d, head="# c_em_N_s_m = 1500\n"),
+        ["--cem", "0"],
+        2,
+        ["s.csv", "recorded at c_em = 1500", "c_em = 0 was asked for"],
+    ),
+    "header c_em not a number": (
+        lambda t, d: _csv(t, d, head="# c_em_N_s_m = hard\n"),
+        [],
+        2,
+        ["s.csv", "c_em_N_s_m = 'hard'", "not a number"],
+    ),
     "--cem negative": (lambda t, d: _csv(t, d), ["--cem", "-5"], 2, ["--cem -5"]),
     "non-uniform time (CSV)": (lambda t, d: _csv(t, _drop_row(d)), [], 2, ["s.csv", "not uniformly sampled", "line 503"]),
-    "ragged row": (lambda t, d: (t / "rag.csv").write_text(d.to_csv(index=False) + "6.0,0,0,0,0,0,0,0,9\n") and t / "rag.csv",
-                   [], 2, ["rag.csv", "not a valid CSV table"]),
+    "ragged row": (
+        lambda t, d: (t / "rag.csv").write_text(d.to_csv(index=False) + "6.0,0,0,0,0,0,0,0,9\n") and t / "rag.csv",
+        [],
+        2,
+        ["rag.csv", "not a valid CSV table"],
+    ),
     "folder": (lambda t, d: t, [], 2, ["is a folder"]),
     # --- Parquet
     "parquet truncated": (lambda t, d: _truncate(_parquet(t, d)), [], 2, ["s.parquet", "not a readable Parquet file"]),
-    "parquet wrong names": (lambda t, d: _parquet(t, d.rename(columns={"theta_deg": "Angle"})), [], 2,
-                            ["s.parquet", "missing column 'theta_deg'", "Angle"]),
-    "parquet text column": (lambda t, d: _parquet(t, d.assign(i_in_A=d["i_in_A"].astype(str))), [], 2,
-                            ["s.parquet", "'i_in_A' holds string"]),
-    "parquet unit metadata": (lambda t, d: _parquet(t, d, unit=("theta_deg", "V")), [], 2,
-                              ["s.parquet", "'theta_deg' is in 'V', not a unit of angle"]),
+    "parquet wrong names": (
+        lambda t, d: _parquet(t, d.rename(columns={"theta_deg": "Angle"})),
+        [],
+        2,
+        ["s.parquet", "missing column 'theta_deg'", "Angle"],
+    ),
+    "parquet text column": (
+        lambda t, d: _parquet(t, d.assign(i_in_A=d["i_in_A"].astype(str))),
+        [],
+        2,
+        ["s.parquet", "'i_in_A' holds string"],
+    ),
+    "parquet unit metadata": (
+        lambda t, d: _parquet(t, d, unit=("theta_deg", "V")),
+        [],
+        2,
+        ["s.parquet", "'theta_deg' is in 'V', not a unit of angle"],
+    ),
     "parquet non-uniform time": (lambda t, d: _parquet(t, _drop_row(d)), [], 2, ["s.parquet", "not uniformly", "sample 500"]),
-    "parquet is CSV inside": (lambda t, d: (t / "x.parquet").write_text(d.to_csv(index=False)) and t / "x.parquet", [], 2,
-                              ["x.parquet", "not a PARQUET file"]),
+    "parquet is CSV inside": (
+        lambda t, d: (t / "x.parquet").write_text(d.to_csv(index=False)) and t / "x.parquet",
+        [],
+        2,
+        ["x.parquet", "not a PARQUET file"],
+    ),
     # --- MATLAB
     "mat truncated": (lambda t, d: _truncate(_mat(t, d)), [], 2, ["s.mat", "not a readable MATLAB file"]),
-    "mat wrong names": (lambda t, d: _mat(t, d.rename(columns={"i_in_A": "Iq"})), [], 2,
-                        ["s.mat", "missing variable 'i_in_A'", "Iq"]),
-    "mat matrix": (lambda t, d: _mat(t, d.drop(columns=["theta_deg"]), extra={"theta_deg": np.ones((3, 4))}), [], 2,
-                   ["s.mat", "'theta_deg' is a 3x4 matrix"]),
+    "mat wrong names": (lambda t, d: _mat(t, d.rename(columns={"i_in_A": "Iq"})), [], 2, ["s.mat", "missing variable 'i_in_A'", "Iq"]),
+    "mat matrix": (
+        lambda t, d: _mat(t, d.drop(columns=["theta_deg"]), extra={"theta_deg": np.ones((3, 4))}),
+        [],
+        2,
+        ["s.mat", "'theta_deg' is a 3x4 matrix"],
+    ),
     "mat non-uniform time": (lambda t, d: _mat(t, _drop_row(d)), [], 2, ["s.mat", "not uniformly sampled"]),
-    "mat v7.3 truncated": (lambda t, d: _truncate((t / "v73.mat").write_bytes(b"MATLAB 7.3 MAT-file".ljust(512, b" ")
-                                                                               + b"\x89HDF\r\n\x1a\n" + b"\0" * 4000)
-                                                  and t / "v73.mat"), [], 2, ["v73.mat", "not a readable MATLAB v7.3"]),
+    "mat v7.3 truncated": (
+        lambda t, d: _truncate(
+            (t / "v73.mat").write_bytes(b"MATLAB 7.3 MAT-file".ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + b"\0" * 4000) and t / "v73.mat"
+        ),
+        [],
+        2,
+        ["v73.mat", "not a readable MATLAB v7.3"],
+    ),
     # --- MDF4
     "mf4 truncated": (lambda t, d: _truncate(_mdf(t, d), 0.3), [], 2, ["s.mf4", "MDF"]),
-    "mf4 wrong names": (lambda t, d: _mdf(t, d.rename(columns={"theta_deg": "LeverAngle"})), [], 2,
-                        ["s.mf4", "missing channel 'theta_deg'", "LeverAngle"]),
-    "mf4 wrong unit": (lambda t, d: _mdf(t, d, units={"theta_deg": "V"}), [], 2,
-                       ["s.mf4", "signal 'theta_deg' is in 'V', not a unit of angle"]),
-    "mf4 unit overridden by the map": (lambda t, d: _mdf(t, d, units={"i_in_A": "V"}), ["--map", "i_in_A=i_in_A:kA"], 2,
-                                       ["s.mf4", "implausible for a drive limited to 70 A"]),
-    "mf4 two time bases": (lambda t, d: _mdf(t, d, stamps=d["time_s"].to_numpy()[:1000] + 1e-4),
-                           ["--map", "force_N=late_force"], 2, ["s.mf4", "'late_force' is sampled on another time base"]),
+    "mf4 wrong names": (
+        lambda t, d: _mdf(t, d.rename(columns={"theta_deg": "LeverAngle"})),
+        [],
+        2,
+        ["s.mf4", "missing channel 'theta_deg'", "LeverAngle"],
+    ),
+    "mf4 wrong unit": (
+        lambda t, d: _mdf(t, d, units={"theta_deg": "V"}),
+        [],
+        2,
+        ["s.mf4", "signal 'theta_deg' is in 'V', not a unit of angle"],
+    ),
+    "mf4 unit overridden by the map": (
+        lambda t, d: _mdf(t, d, units={"i_in_A": "V"}),
+        ["--map", "i_in_A=i_in_A:kA"],
+        2,
+        ["s.mf4", "implausible for a drive limited to 70 A"],
+    ),
+    "mf4 two time bases": (
+        lambda t, d: _mdf(t, d, stamps=d["time_s"].to_numpy()[:1000] + 1e-4),
+        ["--map", "force_N=late_force"],
+        2,
+        ["s.mf4", "'late_force' is sampled on another time base"],
+    ),
     "mf4 non-uniform time": (lambda t, d: _mdf(t, _drop_row(d)), [], 2, ["s.mf4", "not uniformly sampled", "sample 500"]),
     # --- CAN logs
     "blf truncated": (lambda t, d: _truncate(_can(t, d)), [], 2, ["run.blf"]),
-    "blf no reference": (lambda t, d: _can(t, d, ref=False), [], 2,
-                         ["run.blf", "does not put the reference on CAN", "--reference chirp:"]),
-    "blf bad reference spec": (lambda t, d: _can(t, d, ref=False), ["--reference", "chirp:0.5:1"], 2,
-                               ["--reference chirp:0.5:1", "expected chirp:AMP_DEG:F0_HZ:F1_HZ"]),
-    "blf lost frame": (lambda t, d: _can(t, d, mutate=_drop_sensor), [], 2, ["run.blf", "sensor counter jumps",
-                                                                           "sample 300", "frames were lost"]),
+    "blf no reference": (lambda t, d: _can(t, d, ref=False), [], 2, ["run.blf", "does not put the reference on CAN", "--reference chirp:"]),
+    "blf bad reference spec": (
+        lambda t, d: _can(t, d, ref=False),
+        ["--reference", "chirp:0.5:1"],
+        2,
+        ["--reference chirp:0.5:1", "expected chirp:AMP_DEG:F0_HZ:F1_HZ"],
+    ),
+    "blf lost frame": (
+        lambda t, d: _can(t, d, mutate=_drop_sensor),
+        [],
+        2,
+        ["run.blf", "sensor counter jumps", "sample 300", "frames were lost"],
+    ),
     "blf bad checksum": (lambda t, d: _can(t, d, mutate=_bad_checksum), [], 2, ["run.blf", "sample 200 fails its checksum"]),
-    "blf not a rig log": (lambda t, d: _can(t, d, mutate=lambda ms: [m for m in ms if m.arbitration_id != 256]), [], 2,
-                          ["run.blf", "no SENSOR frames"]),
+    "blf not a rig log": (
+        lambda t, d: _can(t, d, mutate=lambda ms: [m for m in ms if m.arbitration_id != 256]),
+        [],
+        2,
+        ["run.blf", "no SENSOR frames"],
+    ),
     "blf with --map": (lambda t, d: _can(t, d), ["--map", "theta_deg=Angle"], 2, ["run.blf", "--map does not apply"]),
-    "blf extension, CSV inside": (lambda t, d: (t / "x.blf").write_text("time_s\n0\n") and t / "x.blf", [], 2,
-                                  ["x.blf", "not a BLF file"]),
+    "blf extension, CSV inside": (lambda t, d: (t / "x.blf").write_text("time_s\n0\n") and t / "x.blf", [], 2, ["x.blf", "not a BLF file"]),
     "asc truncated mid-line": (lambda t, d: _truncate(_can(t, d, "run.asc"), 0.5), [], 2, ["run.asc"]),
     # --- plausibly wrong fits (exit 1, identified.toml not written)
-    "current sign flipped": (_flip, [], 1, ["identified.toml not written", "plausibly wrong", "fit", "below 90 %",
-                                            "--force writes it anyway"]),
-    "c_em 1500 fitted as 0": (_cem1500_unstated, [], 1, ["identified.toml not written", "c_p =",
-                                                          "its starting value", "another c_em"]),
+    "current sign flipped": (
+        _flip,
+        [],
+        1,
+        ["identified.toml not written", "plausibly wrong", "fit", "below 90 %", "--force writes it anyway"],
+    ),
+    "c_em 1500 fitted as 0": (_cem1500_unstated, [], 1, ["identified.toml not written", "c_p =", "its starting value", "another c_em"]),
 }
 
 
@@ -294,8 +376,7 @@ def test_plausibly_wrong_fit_is_written_with_force(tmp_path, good, capsys):
     import json
 
     path = _flip(tmp_path, good)
-    rc = main(["identify", str(path), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base", "--force",
-               "--json"])
+    rc = main(["identify", str(path), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base", "--force", "--json"])
     cap = capsys.readouterr()
     assert rc == 0
     rep = json.loads(cap.out)

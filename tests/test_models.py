@@ -26,6 +26,7 @@ def _poly(coeffs) -> np.ndarray:
 
 # ---------------------------------------------------------------- quarter car
 
+
 def test_quarter_car_natural_frequencies_eqs_6_7(nominal):
     """Eqs (6)-(7) with the Appendix B values give f_s = 1.13 Hz and f_u = 12.5 Hz (paper's rounding)."""
     f_s = qc.sprung_frequency_hz(nominal.quarter_car)
@@ -99,6 +100,7 @@ def test_stroke_reference_is_suspension_stroke_over_lever(pv, nominal):
 
 # ---------------------------------------------------------------- bench, G_p
 
+
 @pytest.fixture(scope="module")
 def gp(pv):
     num, den = control.gp_tf(pv)
@@ -128,7 +130,7 @@ def test_gp_coefficients_match_roots_and_appendix_d_pair(gp):
     assert c["p1_rad_s"] == pytest.approx(6.347, abs=1e-3)
     assert c["a1_rad_s"] == pytest.approx(2 * 56.398, rel=1e-3)
     assert c["a2_rad2_s2"] == pytest.approx(56.398**2 + 85.791**2, rel=1e-3)
-    assert c["a1_rad_s"] == pytest.approx(114.9, rel=0.03)   # Appendix D a1
+    assert c["a1_rad_s"] == pytest.approx(114.9, rel=0.03)  # Appendix D a1
     assert c["a2_rad2_s2"] == pytest.approx(1.082e4, rel=0.03)  # Appendix D a2
     s = 1j * 30.0
     gp_form = c["k1"] * (s + c["z1_rad_s"]) / (s * (s + c["p1_rad_s"]) * (s**2 + c["a1_rad_s"] * s + c["a2_rad2_s2"]))
@@ -210,11 +212,11 @@ def test_remsa_current_eqs_8_9(pv, nominal):
 
 def test_current_saturation_eq_13(pv):
     """The drive clips the current at +-i_sat and passes it unchanged inside."""
-    assert [float(bench.saturate_current(i, pv)) for i in (-500.0, -70.0, 12.5, 70.0, 1e6)] == \
-        [-70.0, -70.0, 12.5, 70.0, 70.0]
+    assert [float(bench.saturate_current(i, pv)) for i in (-500.0, -70.0, 12.5, 70.0, 1e6)] == [-70.0, -70.0, 12.5, 70.0, 70.0]
 
 
 # ---------------------------------------------------------------- G_d, compensation blocks
+
 
 def test_gd_dc_gain_and_poles(pv):
     """G_d (eq 16): DC gain 1.0066, poles at 613 and 8516 rad/s and a pair |p| = 6389 rad/s, zeta 0.52."""
@@ -279,6 +281,7 @@ def test_paramview_rejects_wrong_length():
 
 
 # ---------------------------------------------------------------- LTI tools vs scipy
+
 
 def test_ss2tf_matches_scipy_on_random_stable_system():
     """Faddeev-LeVerrier ss2tf equals scipy.signal.ss2tf (with a direct term)."""

@@ -43,18 +43,33 @@ from remsa_tune.rig.can_io import FAULTS
 
 from conftest import assert_one_line_error, run_cli
 
-pytestmark = pytest.mark.skipif(shutil.which("chromedriver") is None and not Path("/usr/bin/chromedriver").exists(),
-                                reason="needs chromedriver")
+pytestmark = pytest.mark.skipif(
+    shutil.which("chromedriver") is None and not Path("/usr/bin/chromedriver").exists(), reason="needs chromedriver"
+)
 TICK = re.compile(r"tick <b>(\d+)</b>")
 
 
 def _snap(k: int, state: str = "running") -> dict:
-    return {"time_s": k * 0.025, "tick": 100 * k, "theta_ref_deg": math.sin(k), "theta_meas_deg": math.cos(k),
-            "i_cmd_A": 1.0, "i_in_A": 1.0, "i_limit_A": 210.0, "p_a_bar": 18.0, "p_b_bar": 19.0, "p_min_bar": 2.0,
-            "p_max_bar": 60.0, "watchdog_state": state, "fit_ratio_pct": 50.0, "missed_ticks": k}
+    return {
+        "time_s": k * 0.025,
+        "tick": 100 * k,
+        "theta_ref_deg": math.sin(k),
+        "theta_meas_deg": math.cos(k),
+        "i_cmd_A": 1.0,
+        "i_in_A": 1.0,
+        "i_limit_A": 210.0,
+        "p_a_bar": 18.0,
+        "p_b_bar": 19.0,
+        "p_min_bar": 2.0,
+        "p_max_bar": 60.0,
+        "watchdog_state": state,
+        "fit_ratio_pct": 50.0,
+        "missed_ticks": k,
+    }
 
 
 # ---------------------------------------------------------------- the link and the running fit
+
 
 def test_link_keeps_order_and_drops_when_full_without_blocking():
     link = MonitorLink(capacity=8)
@@ -78,14 +93,15 @@ def test_running_fit_equals_eq17_on_every_prefix():
     meas = ref + 0.05 * rng.standard_normal(5000)
     fit = RunningFit()
     for a in range(0, 5000, 100):
-        fit.update(ref[a:a + 100], meas[a:a + 100])
-        assert fit.pct == pytest.approx(metrics.fit_ratio_pct(ref[:a + 100], meas[:a + 100]), abs=1e-9)
+        fit.update(ref[a : a + 100], meas[a : a + 100])
+        assert fit.pct == pytest.approx(metrics.fit_ratio_pct(ref[: a + 100], meas[: a + 100]), abs=1e-9)
     flat = RunningFit()
     flat.update(np.ones(10), np.ones(10))
     assert math.isnan(flat.pct)  # eq 17 is undefined for a constant reference, as metrics says
 
 
 # ---------------------------------------------------------------- the loop's side of the interface
+
 
 class _Recorder:
     """Any object with publish() is a telemetry sink; this one sets a threading.Event at a tick."""
@@ -99,8 +115,22 @@ class _Recorder:
             self.stop_event.set()
 
 
-INTERFACE = {"time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_limit_A", "p_a_bar",
-             "p_b_bar", "p_min_bar", "p_max_bar", "watchdog_state", "fit_ratio_pct", "missed_ticks"}
+INTERFACE = {
+    "time_s",
+    "tick",
+    "theta_ref_deg",
+    "theta_meas_deg",
+    "i_cmd_A",
+    "i_in_A",
+    "i_limit_A",
+    "p_a_bar",
+    "p_b_bar",
+    "p_min_bar",
+    "p_max_bar",
+    "watchdog_state",
+    "fit_ratio_pct",
+    "missed_ticks",
+}
 
 
 def test_loop_publishes_every_100th_tick_with_the_named_si_fields(rig_dir, tuning, build):
@@ -124,8 +154,7 @@ def test_loop_publishes_every_100th_tick_with_the_named_si_fields(rig_dir, tunin
 
 def test_stop_event_ends_the_run_at_the_next_tick_as_an_operator_stop(rig_dir, tuning, build):
     rec = _Recorder(stop_at_tick=1000)
-    res, log = _rig(tuning, build, rig_dir, "opstop", _scenario(duration_s=2.0), telemetry=rec,
-                    stop_event=rec.stop_event)
+    res, log = _rig(tuning, build, rig_dir, "opstop", _scenario(duration_s=2.0), telemetry=rec, stop_event=rec.stop_event)
     assert (res.reason, res.exit_code, res.ticks) == ("operator_stop", 10, 1001)
     _assert_safe_tail(_frames(log), "operator_stop")
     assert len(pd.read_csv(log.with_suffix(".csv"))) == 1001
@@ -140,8 +169,7 @@ def test_a_dead_monitor_never_holds_the_loop(rig_dir, tuning, build):
     mon.proc.kill()
     mon.proc.join(10)
     try:
-        res, _ = _rig(tuning, build, rig_dir, "deadmon", _scenario(duration_s=1.0), telemetry=mon.link,
-                      stop_event=mon.link.stop_event)
+        res, _ = _rig(tuning, build, rig_dir, "deadmon", _scenario(duration_s=1.0), telemetry=mon.link, stop_event=mon.link.stop_event)
     finally:
         mon.close(0)
     assert res.reason == "completed" and res.exit_code == 0
@@ -150,9 +178,11 @@ def test_a_dead_monitor_never_holds_the_loop(rig_dir, tuning, build):
 
 # ---------------------------------------------------------------- bad input
 
+
 def test_monitor_port_out_of_range_is_a_one_line_error(rig_dir, tuning_file, capsys):
-    code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--log",
-                           rig_dir / "bad-port.blf", "--monitor", "70000")
+    code, _, err = run_cli(
+        capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--log", rig_dir / "bad-port.blf", "--monitor", "70000"
+    )
     assert_one_line_error(code, err, "--monitor 70000", "0..65535")
     assert not (rig_dir / "bad-port.blf").exists()
 
@@ -162,8 +192,20 @@ def test_monitor_port_in_use_is_refused_before_the_loop_runs(rig_dir, tuning_fil
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--build", build,
-                               "--log", rig_dir / "busy.blf", "--monitor", port)
+        code, _, err = run_cli(
+            capsys,
+            "run",
+            "--tuning",
+            tuning_file,
+            "--interface",
+            "virtual",
+            "--build",
+            build,
+            "--log",
+            rig_dir / "busy.blf",
+            "--monitor",
+            port,
+        )
     assert_one_line_error(code, err, f"--monitor {port}", "cannot serve on 127.0.0.1")
     assert not (rig_dir / "busy.blf").exists()  # nothing armed, nothing written
 
@@ -174,6 +216,7 @@ def test_replay_of_a_missing_log_is_a_one_line_error(rig_dir, capsys):
 
 
 # ---------------------------------------------------------------- a live run in Chromium
+
 
 def _wait_line(path: Path, pattern: str, proc, bound_s: float = 60.0) -> re.Match:
     end = time.monotonic() + bound_s
@@ -223,8 +266,7 @@ def _cli_and_chromium(args: list[str], err_path: Path):
     from remsa_tune.monitor.browser import chromium
 
     with open(err_path, "w") as err_f:
-        proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", *args], stdout=subprocess.PIPE, stderr=err_f,
-                                text=True)
+        proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", *args], stdout=subprocess.PIPE, stderr=err_f, text=True)
     drv = None
     try:
         drv = chromium()
@@ -250,8 +292,21 @@ def live(rig_dir, tuning_file, build):
 
     port, log, err_path = free_port(), rig_dir / "live" / "run.blf", rig_dir / "live.stderr"
     log.parent.mkdir()
-    args = ["run", "--tuning", str(tuning_file), "--interface", "virtual", "--duration", "600", "--log", str(log),
-            "--build", str(build), "--monitor", str(port)]
+    args = [
+        "run",
+        "--tuning",
+        str(tuning_file),
+        "--interface",
+        "virtual",
+        "--duration",
+        "600",
+        "--log",
+        str(log),
+        "--build",
+        str(build),
+        "--monitor",
+        str(port),
+    ]
     obs = {"log": log, "port": port}
     with _cli_and_chromium(args, err_path) as (proc, drv):
         url = _wait_line(err_path, r"live monitor on (http://127\.0\.0\.1:\d+/)", proc).group(1)
@@ -319,6 +374,7 @@ def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
 
 
 # ---------------------------------------------------------------- replay of that log
+
 
 def test_replay_snapshots_are_the_logged_run(live):
     snaps = blf_snapshots(live["log"], P.nominal())

@@ -54,8 +54,9 @@ def _main_captured(argv) -> tuple[int, str, str]:
 def _cli_subprocess(argv, cwd, timeout_s: float = 90.0) -> subprocess.CompletedProcess:
     """The real CLI in a child process, so a hang (or a blocking Dask client at exit) stays bounded."""
     try:
-        return subprocess.run([sys.executable, "-m", "remsa_tune.cli", *map(str, argv)], cwd=cwd,
-                              capture_output=True, text=True, timeout=timeout_s)
+        return subprocess.run(
+            [sys.executable, "-m", "remsa_tune.cli", *map(str, argv)], cwd=cwd, capture_output=True, text=True, timeout=timeout_s
+        )
     except subprocess.TimeoutExpired:
         pytest.fail(f"remsa-tune {' '.join(map(str, argv))} did not finish within {timeout_s:g} s")
 
@@ -71,8 +72,7 @@ def _assert_one_line_stderr(err: str, prefix: str = "remsa-tune:") -> str:
 def robust_run(tmp_path_factory):
     """One `optimise --robust --seeds 3 --json --quiet` into a fresh folder: (code, summary, folder, stderr)."""
     folder = tmp_path_factory.mktemp("robust")
-    code, out, err = _main_captured(["optimise", "--robust", "--out", folder / "tuning.json", "--json", "--quiet",
-                                     "--seeds", "3"])
+    code, out, err = _main_captured(["optimise", "--robust", "--out", folder / "tuning.json", "--json", "--quiet", "--seeds", "3"])
     assert code == 0, err
     return code, json.loads(out), folder, err
 
@@ -90,14 +90,14 @@ def tuning_dict(tuning_path):
 
 # ---------------------------------------------------------------- 1. linear covariance vs time domain
 
+
 @pytest.mark.parametrize("c_em", [0.0, 1500.0])
 def test_expected_performance_matches_the_seed_mean_of_simulations(nominal, c_em):
     """The covariance's expected g and RMS current equal the mean of 8 seeded 60 s runs (paper road, nominal)."""
     b, omega0, scale = road_coefficients("B", 70, "paper", nominal.road.n0, nominal.road.n_min, nominal.controller.Ts)
     exp = expected_performance(nominal, nominal, "mf", c_em, b, omega0, scale)
     assert exp["stable"] is True
-    runs = [simulate(nominal, Scenario(c_em_N_s_m=c_em, road_convention="paper", duration_s=60.0, seed=s)).metrics
-            for s in range(8)]
+    runs = [simulate(nominal, Scenario(c_em_N_s_m=c_em, road_convention="paper", duration_s=60.0, seed=s)).metrics for s in range(8)]
     assert all(r["stable"] and r["saturated_pct"] == 0.0 for r in runs)  # the linear regime the covariance describes
     g = np.mean([r["fit_ratio_pct"] for r in runs])
     i_rms = np.mean([r["rms_current_A"] for r in runs])
@@ -124,6 +124,7 @@ def test_lyap_doubling_refuses_an_unstable_system():
 
 
 # ---------------------------------------------------------------- 2. gradients
+
 
 def _random_loop(rng, n=6):
     """A small stable (A, B, C, D) whose outputs look like (theta_ref, theta_l ~ theta_ref, current)."""
@@ -184,9 +185,12 @@ def test_robust_problem_gradients_match_finite_differences_at_v0(problem, c_em):
         assert np.linalg.norm(st[dkey] - fd) <= 1e-3 * np.linalg.norm(fd), (key, st[dkey], fd)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG covariance.stats_from_matrices: the float64 gradient dg loses ~3 digits "
-                   "on the HiL loop (|A| ~ 1e10); errors of 0.2-0.7 % at the G_d bandwidth x2 start of optimise, "
-                   "up to 14 % in the G_d-scale components")
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG covariance.stats_from_matrices: the float64 gradient dg loses ~3 digits "
+    "on the HiL loop (|A| ~ 1e10); errors of 0.2-0.7 % at the G_d bandwidth x2 start of optimise, "
+    "up to 14 % in the G_d-scale components",
+)
 def test_robust_problem_gradient_of_g_is_accurate_at_the_wide_gd_start(problem):
     """At the optimiser's third start (G_d bandwidth x2, hot-oil plant variant) dg equals finite differences to 1e-3."""
     v = problem.v0(2.0)
@@ -199,6 +203,7 @@ def test_robust_problem_gradient_of_g_is_accurate_at_the_wide_gd_start(problem):
 
 
 # ---------------------------------------------------------------- 3. the tuning file
+
 
 def test_optimise_json_quiet_prints_only_the_summary(robust_run):
     """optimise --json --quiet: exit 0, nothing on stderr, the summary names the tuning file it wrote."""
@@ -270,8 +275,9 @@ def test_simulate_with_bad_tuning_is_one_line_exit_2(capsys, tuning_dict, tmp_pa
     mutate, key = BAD_TUNINGS[case]
     path = _bad_file(tuning_dict, tmp_path, mutate)
     out = tmp_path / "never"
-    code, stdout, err = run_cli(capsys, "simulate", "--tuning", path, "--road-convention", "paper", "--duration", "1",
-                                "--json", "--out", out)
+    code, stdout, err = run_cli(
+        capsys, "simulate", "--tuning", path, "--road-convention", "paper", "--duration", "1", "--json", "--out", out
+    )
     assert_one_line_error(code, err, str(path), key)
     assert stdout == "" and not out.exists()
 
@@ -291,12 +297,16 @@ def test_non_numeric_friction_damping_load_is_a_user_error(tuning_dict, tmp_path
     assert str(path) in str(exc.value) and "friction_damping_N_s_m" in str(exc.value)
 
 
-@pytest.mark.parametrize("mutate, key", [
-    (lambda d: d["pid"].__setitem__("P", -3.0), "P"),
-    (lambda d: d["pid"].__setitem__("K_aw", -1.0), "K_aw"),
-    (lambda d: d["gp"]["params"].__setitem__("J_theta", 0.0), "J_theta"),
-    (lambda d: d["gp"].__setitem__("c_em_N_s_m", -500.0), "c_em_N_s_m"),
-], ids=["P<0", "K_aw<0", "J_theta=0", "gp c_em<0"])
+@pytest.mark.parametrize(
+    "mutate, key",
+    [
+        (lambda d: d["pid"].__setitem__("P", -3.0), "P"),
+        (lambda d: d["pid"].__setitem__("K_aw", -1.0), "K_aw"),
+        (lambda d: d["gp"]["params"].__setitem__("J_theta", 0.0), "J_theta"),
+        (lambda d: d["gp"].__setitem__("c_em_N_s_m", -500.0), "c_em_N_s_m"),
+    ],
+    ids=["P<0", "K_aw<0", "J_theta=0", "gp c_em<0"],
+)
 def test_unphysical_tuning_values_are_refused_at_load(tuning_dict, tmp_path, mutate, key):
     """A tuning value the parameter checks would refuse is a UserError of load_tuning naming key and file."""
     path = _bad_file(tuning_dict, tmp_path, mutate)
@@ -306,6 +316,7 @@ def test_unphysical_tuning_values_are_refused_at_load(tuning_dict, tmp_path, mut
 
 
 # ---------------------------------------------------------------- 4. must-show figures
+
 
 def test_optimised_tuning_meets_fit_and_current_targets_at_every_tuned_load(robust_run):
     """At each tuned c_em the seed-mean g >= 97 % and mean RMS current <= 1.3 x the paper tuning's at c_em = 0."""
@@ -336,8 +347,21 @@ def test_optimised_tuning_holds_on_held_out_loads_and_seeds(robust_run):
 
 def test_simulate_with_the_tuning_on_an_untuned_load_and_seed(capsys, tuning_path, tmp_path):
     """simulate --tuning tuning.json --cem 750 --seed 7 (paper road) tracks with g >= 96.5 %."""
-    code, out, err = run_cli(capsys, "simulate", "--tuning", tuning_path, "--cem", "750", "--road-convention", "paper",
-                             "--seed", "7", "--json", "--out", tmp_path)
+    code, out, err = run_cli(
+        capsys,
+        "simulate",
+        "--tuning",
+        tuning_path,
+        "--cem",
+        "750",
+        "--road-convention",
+        "paper",
+        "--seed",
+        "7",
+        "--json",
+        "--out",
+        tmp_path,
+    )
     assert code == 0, err
     res = json.loads(out)
     assert res["tuning"] == str(tuning_path) and res["settings"]["seed"] == 7
@@ -354,8 +378,7 @@ def test_report_folder_has_table_1_and_figures(robust_run):
     for key in ("tracking_cem0", "tracking_cem1500", "bode"):
         assert _is_png(files[key]) and str(report_dir) in files[key]
     md = (report_dir / "report.md").read_text(encoding="utf-8")
-    assert ("| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | "
-            "optimised: g [%] |") in md
+    assert ("| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |") in md
     rows = [ln for ln in md.splitlines() if re.match(r"\| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \([0-9.]+\) \| [0-9.]+ \|", ln)]
     assert [float(r.split("|")[1]) for r in rows] == [c / 1000 for c in TUNED_LOADS]
     opt0 = rep["tables"]["optimised"]["0.0"]
@@ -364,11 +387,11 @@ def test_report_folder_has_table_1_and_figures(robust_run):
 
 # ---------------------------------------------------------------- 5. analyse --tuning
 
+
 def test_analyse_with_the_tuning_is_stable_at_every_load(capsys, tuning_path, tmp_path):
     """analyse --tuning tuning.json: the MF loop has no unstable pole at any tuned or held-out c_em."""
     loads = sorted(TUNED_LOADS + HELD_OUT_LOADS)
-    code, out, err = run_cli(capsys, "analyse", "--tuning", tuning_path, "--json", "--out", tmp_path,
-                             "--cem", *[f"{c:g}" for c in loads])
+    code, out, err = run_cli(capsys, "analyse", "--tuning", tuning_path, "--json", "--out", tmp_path, "--cem", *[f"{c:g}" for c in loads])
     assert code == 0, err
     mf = {r["cem"]: r for r in json.loads(out)["hil"] if r["compensation"] == "mf"}
     assert sorted(mf) == loads
@@ -378,14 +401,16 @@ def test_analyse_with_the_tuning_is_stable_at_every_load(capsys, tuning_path, tm
 
 # ---------------------------------------------------------------- 6. an infeasible request
 
+
 @pytest.fixture(scope="module")
 def infeasible_run(tmp_path_factory):
     """optimise --robust --min-damping 0.5 --seeds 1 on loads 0 and 1500, nominal plant only (cheaper than all
     four loads x three plants; the same code path) into a folder that does not exist yet."""
     root = tmp_path_factory.mktemp("infeasible")
     out = root / "sub" / "tuning.json"
-    code, stdout, err = _main_captured(["optimise", "--robust", "--min-damping", "0.5", "--seeds", "1", "--cem", "0",
-                                        "1500", "--no-variants", "--out", out, "--quiet"])
+    code, stdout, err = _main_captured(
+        ["optimise", "--robust", "--min-damping", "0.5", "--seeds", "1", "--cem", "0", "1500", "--no-variants", "--out", out, "--quiet"]
+    )
     return code, stdout, err, out
 
 
@@ -412,6 +437,7 @@ def test_infeasible_run_leaves_no_report_folder(infeasible_run):
 
 # ---------------------------------------------------------------- tuned loads without c_em = 0
 
+
 @pytest.fixture(scope="module")
 def no_zero_load_run(tmp_path_factory):
     """optimise --robust --cem 500 (one load, nominal plant, 1 seed) into a --report folder holding a report.md."""
@@ -419,15 +445,31 @@ def no_zero_load_run(tmp_path_factory):
     report = root / "report"
     report.mkdir()
     (report / "report.md").write_text("sentinel\n", encoding="utf-8")
-    code, stdout, err = _main_captured(["optimise", "--robust", "--cem", "500", "--no-variants", "--seeds", "1",
-                                        "--out", root / "t.json", "--report", report, "--json", "--quiet"])
+    code, stdout, err = _main_captured(
+        [
+            "optimise",
+            "--robust",
+            "--cem",
+            "500",
+            "--no-variants",
+            "--seeds",
+            "1",
+            "--out",
+            root / "t.json",
+            "--report",
+            report,
+            "--json",
+            "--quiet",
+        ]
+    )
     return code, stdout, err, report
 
 
 def test_baseline_at_cem0_is_reported_when_0_is_not_a_tuned_load(tmp_path):
     """The current budget's reference (paper tuning at c_em = 0) is reported whatever loads are tuned."""
-    code, stdout, err = _main_captured(["optimise", "--robust", "--cem", "500", "--no-variants", "--seeds", "1",
-                                        "--out", tmp_path / "t.json", "--json", "--quiet"])
+    code, stdout, err = _main_captured(
+        ["optimise", "--robust", "--cem", "500", "--no-variants", "--seeds", "1", "--out", tmp_path / "t.json", "--json", "--quiet"]
+    )
     a = json.loads(stdout)["achieved"] if code == 0 else {}
     assert isinstance(a.get("baseline_rms_current_A_cem0"), float), err
     assert isinstance(a.get("max_rms_ratio_to_baseline_cem0"), float)
@@ -441,9 +483,11 @@ def test_existing_report_is_not_overwritten_without_force(no_zero_load_run):
 
 # ---------------------------------------------------------------- 7. capability
 
+
 def _capability(capsys, out, *extra):
-    code, stdout, err = run_cli(capsys, "capability", "--classes", "A", "B", "--speeds", "10", "70", "--json",
-                                "--out", out, "--quiet", *extra)
+    code, stdout, err = run_cli(
+        capsys, "capability", "--classes", "A", "B", "--speeds", "10", "70", "--json", "--out", out, "--quiet", *extra
+    )
     assert code == 0, err
     res = json.loads(stdout)
     return {(r["road_class"], r["speed_kmh"]): r for r in res["scenarios"]}, res["files"]
@@ -480,11 +524,14 @@ def test_capability_paper_road_b_70_is_feasible(capsys, tmp_path):
 
 # ---------------------------------------------------------------- 8. the Dask map
 
+
 def _few_cases(nominal):
     sched = Tuning.from_params(nominal, "mf", scheduled=True)
-    return [Case(nominal, None, Scenario(c_em_N_s_m=0.0, road_convention="paper", duration_s=2.0, seed=3), "a"),
-            Case(nominal, sched, Scenario(c_em_N_s_m=1500.0, road_convention="paper", duration_s=2.0, seed=4), "b"),
-            Case(nominal, None, Scenario(c_em_N_s_m=500.0, road_class="A", speed_kmh=30.0, duration_s=2.0, seed=5), "c")]
+    return [
+        Case(nominal, None, Scenario(c_em_N_s_m=0.0, road_convention="paper", duration_s=2.0, seed=3), "a"),
+        Case(nominal, sched, Scenario(c_em_N_s_m=1500.0, road_convention="paper", duration_s=2.0, seed=4), "b"),
+        Case(nominal, None, Scenario(c_em_N_s_m=500.0, road_class="A", speed_kmh=30.0, duration_s=2.0, seed=5), "c"),
+    ]
 
 
 def test_local_cluster_gives_the_synchronous_figures_in_order(nominal):
@@ -511,6 +558,7 @@ def test_local_cluster_is_silent_when_port_8787_is_taken(nominal):
 
 # ---------------------------------------------------------------- 9. bad inputs
 
+
 @pytest.mark.parametrize("option, value", [("--cem", "-5"), ("--seeds", "0"), ("--rms-ratio", "0")])
 def test_optimise_bad_option_is_one_line_exit_2(capsys, tmp_path, option, value):
     """optimise --robust with a bad --cem, --seeds or --rms-ratio exits 2 naming it and writes nothing."""
@@ -536,8 +584,24 @@ def test_optimise_unreachable_scheduler_is_one_line_exit_2(tmp_path):
     process with a time bound, so a hanging connection fails the test instead of the suite.
     """
     out = tmp_path / "tuning.json"
-    r = _cli_subprocess(["optimise", "--robust", "--cem", "0", "--no-variants", "--seeds", "1", "--scheduler",
-                         "tcp://127.0.0.1:1", "--out", out, "--quiet"], cwd=tmp_path, timeout_s=60)
+    r = _cli_subprocess(
+        [
+            "optimise",
+            "--robust",
+            "--cem",
+            "0",
+            "--no-variants",
+            "--seeds",
+            "1",
+            "--scheduler",
+            "tcp://127.0.0.1:1",
+            "--out",
+            out,
+            "--quiet",
+        ],
+        cwd=tmp_path,
+        timeout_s=60,
+    )
     assert r.returncode == 2, r.stderr
     line = _assert_one_line_stderr(r.stderr, "remsa-tune: error:")
     assert "--scheduler tcp://127.0.0.1:1" in line
@@ -546,7 +610,10 @@ def test_optimise_unreachable_scheduler_is_one_line_exit_2(tmp_path):
 
 def test_malformed_scheduler_address_is_one_line_exit_2(tmp_path):
     """--scheduler with a malformed address (a typo of 'synchronous') exits 2 with one line naming --scheduler."""
-    r = _cli_subprocess(["capability", "--classes", "A", "--speeds", "10", "--scheduler", "synchronus", "--out",
-                         tmp_path / "cap", "--quiet", "--json"], cwd=tmp_path, timeout_s=60)
+    r = _cli_subprocess(
+        ["capability", "--classes", "A", "--speeds", "10", "--scheduler", "synchronus", "--out", tmp_path / "cap", "--quiet", "--json"],
+        cwd=tmp_path,
+        timeout_s=60,
+    )
     assert r.returncode == 2, r.stderr
     assert "--scheduler" in _assert_one_line_stderr(r.stderr, "remsa-tune: error:")

@@ -14,6 +14,7 @@ from conftest import assert_one_line_error, nominal_tables, run_cli, toml_text, 
 
 # ---------------------------------------------------------------- nominal values
 
+
 def test_nominal_has_the_paper_appendix_values(nominal):
     """The built-in file carries the Appendix A-D numbers the notes anchor on."""
     d = nominal.as_dict()
@@ -42,10 +43,10 @@ def test_flat_names_are_unique_and_match_vector(nominal):
 
 # ---------------------------------------------------------------- round trips
 
+
 def _awkward(nominal):
     """Values whose decimal form is not short: a round trip must keep every bit."""
-    return nominal.replace(k_h=1.695e13 * (1 + 2**-50), tau_r=1 / 87.35, c_p=0.1 + 0.2,
-                           F_c=5e-324, P=3.0000000000000004, n_min=1 / 3)
+    return nominal.replace(k_h=1.695e13 * (1 + 2**-50), tau_r=1 / 87.35, c_p=0.1 + 0.2, F_c=5e-324, P=3.0000000000000004, n_min=1 / 3)
 
 
 def test_write_load_round_trip_is_exact(nominal, tmp_path):
@@ -77,12 +78,16 @@ def test_meta_strings_with_quotes_backslashes_newlines_round_trip(nominal, tmp_p
     assert q.meta["note"] == meta["note"] and q.meta["unicode"] == meta["unicode"]
 
 
-@pytest.mark.parametrize("meta", [
-    {"fitted by": "identification run 3"},   # key with a space (needs quoting in TOML)
-    {"rig.oil": "hot"},                      # dotted key would become a nested table
-    {"log": "line1\r\nline2"},               # carriage return must be escaped in TOML
-    {"raw": "bell\x07"},                     # control character must be escaped in TOML
-], ids=["key-with-space", "dotted-key", "carriage-return", "control-char"])
+@pytest.mark.parametrize(
+    "meta",
+    [
+        {"fitted by": "identification run 3"},  # key with a space (needs quoting in TOML)
+        {"rig.oil": "hot"},  # dotted key would become a nested table
+        {"log": "line1\r\nline2"},  # carriage return must be escaped in TOML
+        {"raw": "bell\x07"},  # control character must be escaped in TOML
+    ],
+    ids=["key-with-space", "dotted-key", "carriage-return", "control-char"],
+)
 def test_any_meta_table_round_trips(nominal, tmp_path, meta):
     """write_params writes a file load_params reads back, whatever free-text meta it was given."""
     path = P.write_params(nominal, tmp_path / "p.toml", meta=meta)
@@ -106,15 +111,18 @@ def test_write_params_refuses_to_overwrite_without_force(nominal, tmp_path):
 
 # ---------------------------------------------------------------- bad files
 
+
 def _set(group, key, value):
     def mutate(t):
         t.setdefault(group, {})[key] = value
+
     return mutate
 
 
 def _delete(group, key):
     def mutate(t):
         del t[group][key]
+
     return mutate
 
 
@@ -198,6 +206,7 @@ def test_replace_validates(nominal):
 
 # ---------------------------------------------------------------- through the CLI
 
+
 @pytest.mark.parametrize("case", list(BAD_FILES))
 def test_cli_params_bad_file_is_one_line_exit_2(tmp_path, capsys, case):
     """`params --params BAD` exits 2 with one 'remsa-tune: error:' line naming the file, no traceback."""
@@ -247,14 +256,17 @@ def test_cli_set_dotted_name(capsys):
     assert got["k_h"] == 3.5e13 and got["P"] == 2.5
 
 
-@pytest.mark.parametrize("item, needles", [
-    ("nope=1", ["nope", "unknown"]),
-    ("remsa.k_h=1", ["remsa.k_h", "unknown"]),
-    ("k_h=abc", ["abc", "not a number"]),
-    ("m_s=-1", ["quarter_car.m_s", "> 0"]),
-    ("k_h=inf", ["bench.k_h", "finite"]),
-    ("k_h", ["name=value"]),
-])
+@pytest.mark.parametrize(
+    "item, needles",
+    [
+        ("nope=1", ["nope", "unknown"]),
+        ("remsa.k_h=1", ["remsa.k_h", "unknown"]),
+        ("k_h=abc", ["abc", "not a number"]),
+        ("m_s=-1", ["quarter_car.m_s", "> 0"]),
+        ("k_h=inf", ["bench.k_h", "finite"]),
+        ("k_h", ["name=value"]),
+    ],
+)
 def test_cli_bad_set_is_one_line_exit_2(capsys, item, needles):
     """A bad --set (unknown name, not a number, unphysical, non-finite, no '=') exits 2 with one line."""
     code, out, err = run_cli(capsys, "params", "--set", item)
@@ -264,8 +276,7 @@ def test_cli_bad_set_is_one_line_exit_2(capsys, item, needles):
 
 def test_cli_override_overlays_only_given_keys(capsys, tmp_path, nominal):
     """--override partial.toml changes exactly the keys it names; --set applies after it."""
-    partial = write_toml(tmp_path / "partial.toml", {"bench": {"k_h": 2.2e13, "c_h": 9e10},
-                                                     "quarter_car": {"m_s": 400.0}})
+    partial = write_toml(tmp_path / "partial.toml", {"bench": {"k_h": 2.2e13, "c_h": 9e10}, "quarter_car": {"m_s": 400.0}})
     code, out, _ = run_cli(capsys, "params", "--override", partial)
     assert code == 0
     got = _printed(out)
@@ -307,6 +318,7 @@ def test_every_parameter_has_a_plausible_range():
     """A key without a range would pass every file check and then fail at run time."""
     import dataclasses
 
-    names = {f.name for groups in (P.GROUPS, P.OPTIONAL_GROUPS, P.DEFAULTED_GROUPS)
-             for cls in groups.values() for f in dataclasses.fields(cls)}
+    names = {
+        f.name for groups in (P.GROUPS, P.OPTIONAL_GROUPS, P.DEFAULTED_GROUPS) for cls in groups.values() for f in dataclasses.fields(cls)
+    }
     assert names <= set(P.PLAUSIBLE), sorted(names - set(P.PLAUSIBLE))

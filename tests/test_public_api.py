@@ -36,17 +36,21 @@ def test_every_public_name_resolves():
 
 def test_import_is_lean():
     """`import remsa_tune` and the CLI module load neither matplotlib, pandas, dask, scipy nor cantools."""
-    code = ("import sys, remsa_tune, remsa_tune.cli; heavy = [m for m in ('matplotlib', 'pandas', 'dask', 'scipy', "
-            "'cantools') if m in sys.modules]; print(heavy)")
+    code = (
+        "import sys, remsa_tune, remsa_tune.cli; heavy = [m for m in ('matplotlib', 'pandas', 'dask', 'scipy', "
+        "'cantools') if m in sys.modules]; print(heavy)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
 
 
 def test_no_module_selects_a_matplotlib_backend():
     """Importing every module leaves matplotlib's backend choice alone (no matplotlib.use at import)."""
-    code = ("import importlib, pkgutil, remsa_tune, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
-            "[importlib.import_module(m.name) for m in pkgutil.walk_packages(remsa_tune.__path__, 'remsa_tune.')]; "
-            "print(b == matplotlib.rcParams._get_backend_or_none())")
+    code = (
+        "import importlib, pkgutil, remsa_tune, matplotlib; b = matplotlib.rcParams._get_backend_or_none(); "
+        "[importlib.import_module(m.name) for m in pkgutil.walk_packages(remsa_tune.__path__, 'remsa_tune.')]; "
+        "print(b == matplotlib.rcParams._get_backend_or_none())"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "True", (r.stdout, r.stderr)
 
@@ -78,8 +82,14 @@ def test_data_files_are_installed():
 @pytest.mark.slow
 def test_build_carries_the_data_files(tmp_path):
     """setuptools' build_py (what a wheel is made of) puts every data file into remsa_tune/data."""
-    r = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "build_py", "--build-lib",
-                        str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
+    r = subprocess.run(
+        [sys.executable, "-c", "from setuptools import setup; setup()", "build_py", "--build-lib", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert r.returncode == 0, r.stderr
     built = {p.name for p in (tmp_path / "remsa_tune" / "data").iterdir()}
     assert {p.name for p in (ROOT / "data").iterdir() if p.is_file()} <= built
@@ -95,6 +105,7 @@ def test_missing_data_file_is_a_clear_error():
 
 
 # ------------------------------------------------------------------ library errors name fields
+
 
 def test_library_errors_name_fields_and_the_cli_says_flags():
     """Scenario errors name the dataclass field; the CLI's mapping turns it into the option."""
@@ -115,12 +126,16 @@ def test_field_mapping_leaves_other_words_alone():
 
 # ------------------------------------------------------------------ warnings
 
-@pytest.mark.parametrize("m, expect", [
-    ({"saturated_pct": 0.5, "peak_lever_angle_deg": 1.0}, []),
-    ({"saturated_pct": 32.0, "peak_lever_angle_deg": 1.0}, ["saturates"]),
-    ({"saturated_pct": 0.0, "peak_lever_angle_deg": 9.0}, ["lever angle of 9.0 deg"]),
-    ({"saturated_pct": float("nan")}, []),
-])
+
+@pytest.mark.parametrize(
+    "m, expect",
+    [
+        ({"saturated_pct": 0.5, "peak_lever_angle_deg": 1.0}, []),
+        ({"saturated_pct": 32.0, "peak_lever_angle_deg": 1.0}, ["saturates"]),
+        ({"saturated_pct": 0.0, "peak_lever_angle_deg": 9.0}, ["lever angle of 9.0 deg"]),
+        ({"saturated_pct": float("nan")}, []),
+    ],
+)
 def test_result_warnings(m, expect):
     """Saturation above 1 % and a stroke beyond the bench's lever travel are flagged, one sentence each."""
     w = metrics.result_warnings(m, i_sat_A=70.0)
@@ -129,13 +144,13 @@ def test_result_warnings(m, expect):
 
 def test_simulate_iso_road_warns_in_json_and_on_stderr(capsys, tmp_path):
     """A saturating scenario: 'warnings' in the JSON and one 'remsa-tune: warning:' line per warning."""
-    code, out, err = run_cli(capsys, "simulate", "--road-convention", "iso8608", "--duration", "2", "--json",
-                             "--out", tmp_path)
+    code, out, err = run_cli(capsys, "simulate", "--road-convention", "iso8608", "--duration", "2", "--json", "--out", tmp_path)
     assert code == 0
     res = json.loads(out)
     assert any("saturates" in w for w in res["warnings"])
-    assert [ln for ln in err.splitlines() if ln.startswith("remsa-tune: warning:")] == \
-        [f"remsa-tune: warning: {w}" for w in res["warnings"]]
+    assert [ln for ln in err.splitlines() if ln.startswith("remsa-tune: warning:")] == [
+        f"remsa-tune: warning: {w}" for w in res["warnings"]
+    ]
 
 
 def test_default_scenario_is_the_papers(capsys, tmp_path):
@@ -147,6 +162,7 @@ def test_default_scenario_is_the_papers(capsys, tmp_path):
 
 
 # ------------------------------------------------------------------ progress
+
 
 def test_scenario_map_logs_its_progress_and_draws_no_bar_off_a_terminal(caplog, capsys, nominal):
     """run_cases reports through logging (one line at the end), and draws no tqdm bar when stderr is not a TTY."""
@@ -172,10 +188,12 @@ def test_progress_is_one_updating_line_on_a_terminal(tmp_path):
     import os
     import pty
 
-    code = ("from remsa_tune.optimise.scenarios import Case, run_cases; from remsa_tune.params import nominal; "
-            "from remsa_tune.sim.simulate import Scenario; "
-            "run_cases([Case(nominal(), None, Scenario(duration_s=0.2, seed=s)) for s in range(5)], "
-            "scheduler='synchronous')")
+    code = (
+        "from remsa_tune.optimise.scenarios import Case, run_cases; from remsa_tune.params import nominal; "
+        "from remsa_tune.sim.simulate import Scenario; "
+        "run_cases([Case(nominal(), None, Scenario(duration_s=0.2, seed=s)) for s in range(5)], "
+        "scheduler='synchronous')"
+    )
     import fcntl
     import struct
     import termios
@@ -213,9 +231,11 @@ def test_params_json(capsys):
 def test_simulate_command_stays_lean(tmp_path):
     """A `simulate --json` (CSV, no plot) imports neither pandas, scipy, matplotlib nor dask: start-up is
     part of the command's wall time (experiments/bench_outputs.py measures it)."""
-    code = ("import sys, io, contextlib; from remsa_tune.cli import main; buf = io.StringIO(); "
-            f"ctx = contextlib.redirect_stdout(buf); ctx.__enter__(); rc = main(['simulate', '--duration', '0.5', "
-            f"'--json', '--out', {str(tmp_path)!r}]); ctx.__exit__(None, None, None); "
-            "print(rc, [m for m in ('pandas', 'scipy', 'matplotlib', 'dask') if m in sys.modules])")
+    code = (
+        "import sys, io, contextlib; from remsa_tune.cli import main; buf = io.StringIO(); "
+        f"ctx = contextlib.redirect_stdout(buf); ctx.__enter__(); rc = main(['simulate', '--duration', '0.5', "
+        f"'--json', '--out', {str(tmp_path)!r}]); ctx.__exit__(None, None, None); "
+        "print(rc, [m for m in ('pandas', 'scipy', 'matplotlib', 'dask') if m in sys.modules])"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "0 []", (r.stdout, r.stderr)

@@ -52,6 +52,7 @@ RAMP_TICKS = round(Watchdog().ramp_s / P.nominal().controller.Ts)  # 200 ticks o
 
 # ---------------------------------------------------------------- fixtures and helpers
 
+
 @pytest.fixture(scope="module")
 def rig_dir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("rig")
@@ -109,8 +110,9 @@ def _frames(blf: Path) -> list[tuple[str, dict]]:
     db = cantools.database.load_file(DBC)
     with can.BLFReader(str(blf)) as reader:
         msgs = list(reader)
-    return [(db.get_message_by_frame_id(m.arbitration_id).name,
-             db.decode_message(m.arbitration_id, m.data, decode_choices=False)) for m in msgs]
+    return [
+        (db.get_message_by_frame_id(m.arbitration_id).name, db.decode_message(m.arbitration_id, m.data, decode_choices=False)) for m in msgs
+    ]
 
 
 def _assert_safe_tail(frames, reason: str) -> list[float]:
@@ -120,7 +122,7 @@ def _assert_safe_tail(frames, reason: str) -> list[float]:
     frames = [(n, d) for n, d in frames if n != "SENSOR"]
     stop = min(i for i, (n, d) in enumerate(frames) if n == "STATUS" and d["ST_State"] == STATES["stopping"])
     code = FAULTS["none"] if reason == "completed" else FAULTS[reason]
-    tail = frames[stop + 1:]
+    tail = frames[stop + 1 :]
     for n, d in [frames[stop], *tail[:-1]]:
         if n == "STATUS":
             assert d["ST_State"] == STATES["stopping"] and d["ST_Fault"] == code, d
@@ -129,7 +131,7 @@ def _assert_safe_tail(frames, reason: str) -> list[float]:
     assert all(abs(b) <= abs(a) + 1e-12 for a, b in zip(ramp, ramp[1:])), ramp
     assert ramp[-1] == 0.0
     last_drive = max(i for i, (n, _) in enumerate(tail) if n == "DRIVE_CMD")
-    after = tail[last_drive + 1:]
+    after = tail[last_drive + 1 :]
     assert [n for n, _ in after] == ["REMSA_CMD", "STATUS"]
     assert after[0][1]["REM_Enable"] == 0 and after[0][1]["REM_Damping"] == 0.0
     final = STATES["safe"] if reason == "completed" else STATES["fault"]
@@ -139,8 +141,7 @@ def _assert_safe_tail(frames, reason: str) -> list[float]:
 
 def _assert_logs_complete(result, blf: Path) -> pd.DataFrame:
     """CSV, BLF and events JSON are there and readable; every recorded tick has its SENSOR frame."""
-    assert result.files == {"can_log": str(blf), "table": str(blf.with_suffix(".csv")),
-                            "events": str(blf.with_suffix(".events.json"))}
+    assert result.files == {"can_log": str(blf), "table": str(blf.with_suffix(".csv")), "events": str(blf.with_suffix(".events.json"))}
     df = pd.read_csv(blf.with_suffix(".csv"))
     assert list(df.columns) == list(COLUMNS)
     assert len(df) > 10 and np.isfinite(df.to_numpy()).all()
@@ -156,6 +157,7 @@ def _events(blf: Path) -> dict:
 
 # ---------------------------------------------------------------- 1. codegen
 
+
 def test_codegen_writes_sources_library_program_and_manifest(codegen_run, tuning, build):
     """codegen writes the C sources, headers, libremsa_rt.so, the test program and manifest.json."""
     code, out, err, folder = codegen_run
@@ -164,8 +166,16 @@ def test_codegen_writes_sources_library_program_and_manifest(codegen_run, tuning
     fn = res["manifest"]["function"]
     assert fn == "rt_tick_mf"
     names = {p.name for p in folder.iterdir()}
-    assert names == {f"{fn}.c", f"{fn}.h", "remsa_rt_data.c", "remsa_rt_data.h", "remsa_rt_test.c", "remsa_rt_test",
-                     "libremsa_rt.so", "manifest.json"}
+    assert names == {
+        f"{fn}.c",
+        f"{fn}.h",
+        "remsa_rt_data.c",
+        "remsa_rt_data.h",
+        "remsa_rt_test.c",
+        "remsa_rt_test",
+        "libremsa_rt.so",
+        "manifest.json",
+    }
     assert Path(res["library"]) == folder / "libremsa_rt.so" and Path(res["test_program"]) == folder / "remsa_rt_test"
     assert os.access(folder / "remsa_rt_test", os.X_OK)
     header = (folder / f"{fn}.h").read_text()
@@ -220,6 +230,7 @@ def test_codegen_out_that_is_a_file_is_a_one_line_error(rig_dir, tuning_file, ca
 
 # ---------------------------------------------------------------- 2. compiled step == CasADi VM
 
+
 def test_compiled_step_equals_the_casadi_function(build, tuning):
     """RtStep over 20,000 random inputs equals rt_tick('mf') in CasADi's VM: i_in, state, y and flags within 1e-9."""
     params = P.nominal()
@@ -233,8 +244,14 @@ def test_compiled_step_equals_the_casadi_function(build, tuning):
     rng = np.random.default_rng(7)
     n = 20_000
     big = rng.random(n) < 0.3  # some angles beyond the 8 deg limit, most inside it
-    meas = np.column_stack([np.where(big, rng.uniform(-0.2, 0.2, n), rng.uniform(-3e-3, 3e-3, n)),
-                            rng.uniform(-2000, 2000, n), rng.uniform(1e5, 65e5, n), rng.uniform(1e5, 65e5, n)])
+    meas = np.column_stack(
+        [
+            np.where(big, rng.uniform(-0.2, 0.2, n), rng.uniform(-3e-3, 3e-3, n)),
+            rng.uniform(-2000, 2000, n),
+            rng.uniform(1e5, 65e5, n),
+            rng.uniform(1e5, 65e5, n),
+        ]
+    )
     w = rng.standard_normal(n) * scale
     X, XN, Y, FL, I = (np.empty((n, rt.nx)), np.empty((n, rt.nx)), np.empty((n, 5)), np.empty((n, 4)), np.empty(n))  # noqa: E741
     for k in range(n):
@@ -243,8 +260,9 @@ def test_compiled_step_equals_the_casadi_function(build, tuning):
         XN[k], Y[k], FL[k] = rt.x[:], rt.y[:], rt.flags[:]
     assert np.array_equal(XN[:-1], X[1:])  # step() carries its state over
     tile = lambda v: np.tile(np.asarray(v, dtype=float), (n, 1)).T  # noqa: E731
-    xn, i_in, y, fl = (np.array(a).T for a in rt_tick("mf").map(n)(
-        X.T, meas.T, w[None, :], tile([c_em, b, om]), tile(theta), tile(coeffs), tile(lim)))
+    xn, i_in, y, fl = (
+        np.array(a).T for a in rt_tick("mf").map(n)(X.T, meas.T, w[None, :], tile([c_em, b, om]), tile(theta), tile(coeffs), tile(lim))
+    )
     assert np.max(np.abs(i_in.ravel() - I)) <= 1e-9
     assert np.max(np.abs(xn - XN)) <= 1e-9
     assert np.max(np.abs(y - Y)) <= 1e-9
@@ -262,6 +280,7 @@ def test_from_build_loads_the_builds_own_constants(build, tuning):
 
 
 # ---------------------------------------------------------------- 3. DBC and codecs
+
 
 def _random_values(msg, rng) -> dict:
     """Random in-range physical values on the signal grid (one multiplexed branch chosen at random)."""
@@ -366,6 +385,7 @@ def test_drive_checksum_catches_every_single_bit_flip():
 
 # ---------------------------------------------------------------- 4. bus load
 
+
 def test_busload_classic_1mbit_is_under_80_percent(capsys):
     """busload at classic 1 Mbit/s (worst-case stuffing): at most 80 %, accepted, exit 0."""
     code, out, err = run_cli(capsys, "busload", "--json")
@@ -408,6 +428,7 @@ def test_two_8_byte_frames_per_tick_overload_1mbit():
 
 # ---------------------------------------------------------------- 5./6. lockstep on the twin
 
+
 @pytest.fixture(scope="module")
 def lockstep_runs(rig_dir, tuning, build, quiet_truth):
     """3 s lockstep runs on the noise-free twin at c_em 0 and 1500, with simulate on the same tuning and plant."""
@@ -436,7 +457,7 @@ def test_blf_log_reproduces_the_csv(lockstep_runs):
     assert len(df) == res.ticks
     sensors = [d for n, d in frames if n == "SENSOR"]
     assert len(sensors) >= res.ticks
-    sensors = sensors[:res.ticks]
+    sensors = sensors[: res.ticks]
     assert [d["SNS_Counter"] for d in sensors] == [k % 16 for k in range(res.ticks)]  # none lost, none repeated
     assert [d["SNS_PressureSel"] for d in sensors] == [k % 2 for k in range(res.ticks)]  # A/B alternate
     angle = np.array([d["SNS_LeverAngle"] for d in sensors])
@@ -505,8 +526,7 @@ def test_estop_frame_stops_the_run(rig_dir, tuning, build):
             seen += m is not None and m.arbitration_id == drive_id
         assert seen == 2000
         estop = codecs()["ESTOP"]
-        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}),
-                                  is_extended_id=False))
+        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}), is_extended_id=False))
         th.join(timeout=60)
     finally:
         operator.shutdown()
@@ -523,8 +543,22 @@ def test_estop_frame_stops_the_run(rig_dir, tuning, build):
 def test_ctrl_c_of_the_cli_run_is_a_safe_stop(rig_dir, tuning_file, build):
     """SIGINT to `python -m remsa_tune.cli run` mid-run: exit 130, events say interrupted, the BLF ends with the ramp."""
     log = rig_dir / "ctrlc.blf"
-    cmd = [sys.executable, "-m", "remsa_tune.cli", "run", "--tuning", str(tuning_file), "--interface", "virtual",
-           "--duration", "30", "--log", str(log), "--build", str(build)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "remsa_tune.cli",
+        "run",
+        "--tuning",
+        str(tuning_file),
+        "--interface",
+        "virtual",
+        "--duration",
+        "30",
+        "--log",
+        str(log),
+        "--build",
+        str(build),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=rig_dir)
     try:
         bound = time.monotonic() + 60
@@ -550,12 +584,25 @@ def test_ctrl_c_of_the_cli_run_is_a_safe_stop(rig_dir, tuning_file, build):
 
 # ---------------------------------------------------------------- 8. arming and configuration
 
+
 def test_real_interface_needs_arm(tmp_path, tuning_file, capsys, monkeypatch):
     """run --interface socketcan without --arm: exit 2, one line about --arm, refused before any bus is opened."""
     monkeypatch.chdir(tmp_path)
     log = tmp_path / "x.blf"
-    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "socketcan", "--channel",
-                             "remsa-no-such-can", "--duration", "1", "--log", log)
+    code, out, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        tuning_file,
+        "--interface",
+        "socketcan",
+        "--channel",
+        "remsa-no-such-can",
+        "--duration",
+        "1",
+        "--log",
+        log,
+    )
     line = assert_one_line_error(code, err, "--arm")
     assert "cannot open" not in line  # refused by the arming rule, not by a failed open
     assert list(tmp_path.iterdir()) == []  # no log, table or events file claimed
@@ -564,8 +611,9 @@ def test_real_interface_needs_arm(tmp_path, tuning_file, capsys, monkeypatch):
 def test_refused_run_leaves_no_output_folder(tmp_path, tuning_file, capsys, monkeypatch):
     """run refused for a missing --arm (no --log) creates nothing: no empty remsa-out/run-<time>/ folder."""
     monkeypatch.chdir(tmp_path)
-    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "socketcan", "--channel",
-                             "remsa-no-such-can", "--duration", "1")
+    code, out, err = run_cli(
+        capsys, "run", "--tuning", tuning_file, "--interface", "socketcan", "--channel", "remsa-no-such-can", "--duration", "1"
+    )
     assert_one_line_error(code, err, "--arm")
     assert list(tmp_path.iterdir()) == []
 
@@ -574,8 +622,22 @@ def test_run_with_a_build_of_another_compensation_is_a_one_line_error(rig_dir, b
     """run --build with a build of another compensation (mf build, inverse tuning): exit 2, one line, no traceback."""
     inv = Tuning.from_params(P.nominal(), "inverse", scheduled=True).write(rig_dir / "tuning_inverse.json")
     log = rig_dir / "inverse.blf"
-    code, out, err = run_cli(capsys, "run", "--tuning", inv, "--interface", "virtual", "--channel", "remsa-test-inv",
-                             "--duration", "0.25", "--log", log, "--build", build)
+    code, out, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        inv,
+        "--interface",
+        "virtual",
+        "--channel",
+        "remsa-test-inv",
+        "--duration",
+        "0.25",
+        "--log",
+        log,
+        "--build",
+        build,
+    )
     assert_one_line_error(code, err, str(build))
 
 
@@ -584,13 +646,13 @@ def test_configured_virtual_interface_starts_the_twin(rig_dir, tuning_file, buil
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "remsa-test-configured")
     log = rig_dir / "configured.blf"
-    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--duration", "0.25", "--log", log,
-                             "--build", build, "--json")
+    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--duration", "0.25", "--log", log, "--build", build, "--json")
     assert code == 0, err
     assert json.loads(out)["reason"] == "completed"
 
 
 # ---------------------------------------------------------------- 9. multi-process over python-can-remote
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -623,9 +685,12 @@ def _stop(proc) -> None:
 def _remote_server(cwd: Path):
     """python-can-remote serving a virtual bus on 127.0.0.1:<free port>; yields the channel string."""
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-mp-{port}",
-                               "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, cwd=cwd)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-mp-{port}", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=cwd,
+    )
     try:
         _wait_listening(port, server)
         yield f"127.0.0.1:{port}"
@@ -634,9 +699,12 @@ def _remote_server(cwd: Path):
 
 
 def _twin_process(channel: str, cwd: Path):
-    return subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote",
-                             "--channel", channel, "--max-seconds", "60"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, cwd=cwd)
+    return subprocess.Popen(
+        [sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel", channel, "--max-seconds", "60"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=cwd,
+    )
 
 
 def test_twin_and_loop_as_separate_processes(rig_dir, tuning_file, build, capsys):
@@ -648,8 +716,9 @@ def test_twin_and_loop_as_separate_processes(rig_dir, tuning_file, build, capsys
             twin = _twin_process(channel, rig_dir)
             # probe with a 0 A drive command until the twin answers (a twin at rest stays at rest)
             drive, sensor_id = codecs()["DRIVE_CMD"], codecs()["SENSOR"].frame_id
-            probe = can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}),
-                                is_extended_id=False)
+            probe = can.Message(
+                arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}), is_extended_id=False
+            )
             up, bound = False, time.monotonic() + 60
             while not up and time.monotonic() < bound and twin.poll() is None:
                 monitor.send(probe)
@@ -661,9 +730,29 @@ def test_twin_and_loop_as_separate_processes(rig_dir, tuning_file, build, capsys
             monitor.shutdown()
             monitor = None
             log = rig_dir / "multiprocess.blf"
-            code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "remote", "--channel",
-                                     channel, "--no-twin", "--arm", "--clock", "lockstep", "--duration", "1", "--seed", "1", "--log", log,
-                                     "--build", build, "--json")
+            code, out, err = run_cli(
+                capsys,
+                "run",
+                "--tuning",
+                tuning_file,
+                "--interface",
+                "remote",
+                "--channel",
+                channel,
+                "--no-twin",
+                "--arm",
+                "--clock",
+                "lockstep",
+                "--duration",
+                "1",
+                "--seed",
+                "1",
+                "--log",
+                log,
+                "--build",
+                build,
+                "--json",
+            )
             res = json.loads(out)
             assert code == 0 and res["reason"] == "completed", (res["reason"], res["detail"])
             assert res["ticks"] == 4000 and res["fit_ratio_pct"] > 90.0
@@ -678,11 +767,21 @@ def test_loop_started_before_the_twin_process_completes(rig_dir, tuning, build):
     twin, done = None, {}
     log = rig_dir / "loop_first.blf"
     with _remote_server(rig_dir) as channel:
+
         def target():
-            done["result"] = run_rig(tuning, P.nominal(), _scenario(duration_s=1.0, seed=1), interface="remote",
-                                     channel=channel, arm=True, with_twin=False, log_path=log, build_dir=build,
-                                     clock="lockstep",
-                                     watchdog=Watchdog(lockstep_timeout_s=60))
+            done["result"] = run_rig(
+                tuning,
+                P.nominal(),
+                _scenario(duration_s=1.0, seed=1),
+                interface="remote",
+                channel=channel,
+                arm=True,
+                with_twin=False,
+                log_path=log,
+                build_dir=build,
+                clock="lockstep",
+                watchdog=Watchdog(lockstep_timeout_s=60),
+            )
 
         th = threading.Thread(target=target, daemon=True)
         th.start()

@@ -91,8 +91,10 @@ class Listener:
 
     def decoded(self) -> list[tuple[str, dict]]:
         db = cantools.database.load_file(DBC)
-        return [(db.get_message_by_frame_id(m.arbitration_id).name,
-                 db.decode_message(m.arbitration_id, m.data, decode_choices=False)) for m in self.frames]
+        return [
+            (db.get_message_by_frame_id(m.arbitration_id).name, db.decode_message(m.arbitration_id, m.data, decode_choices=False))
+            for m in self.frames
+        ]
 
     def close(self):
         self._run = False
@@ -127,13 +129,13 @@ def _check_stop_on_bus(listener: Listener, reason: str) -> None:
 
 # ---------------------------------------------------------------- frames against the DBC's own text
 
+
 def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build):
     """Every frame the loop sends follows the checksum and counter rules as the DBC's comments state them
     (parsed from the text here), STATUS and REMSA_CMD go out every CycleTime_us while running, and the
     log's timestamps never go back."""
     res, log = None, rig_dir / "dbc-rules.blf"
-    res = run_rig(tuning, P.nominal(), _scenario(duration_s=1.0), log_path=log, build_dir=build,
-                  channel="remsa-test-dbc-rules")
+    res = run_rig(tuning, P.nominal(), _scenario(duration_s=1.0), log_path=log, build_dir=build, channel="remsa-test-dbc-rules")
     assert res.reason == "completed"
     db = cantools.database.load_file(DBC)
     msgs = _blf_complete(log)
@@ -148,8 +150,11 @@ def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build
         raw = int.from_bytes(m.data, "little")
         for s in msg.signals:
             if s.name.endswith("Checksum"):
-                rule = re.fullmatch(r"Checksum: (\d+) - \(\(sum of the frame's \w+ (\d+)-bit groups, this field "
-                                    r"zeroed\) \+ \(frame ID AND 0xFF\)\) modulo (\d+)\.", s.comment)
+                rule = re.fullmatch(
+                    r"Checksum: (\d+) - \(\(sum of the frame's \w+ (\d+)-bit groups, this field "
+                    r"zeroed\) \+ \(frame ID AND 0xFF\)\) modulo (\d+)\.",
+                    s.comment,
+                )
                 assert rule, s.comment
                 top, bits, mod = (int(g) for g in rule.groups())
                 assert bits == s.dbc.attributes["ChecksumGroupBits"].value and mod == top + 1 == 1 << s.length
@@ -160,8 +165,11 @@ def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build
                 mod = int(re.search(r"previous value \+ 1 modulo (\d+)", s.comment).group(1))
                 assert mod == s.dbc.attributes["CounterModulo"].value
                 value = (raw >> s.start) & ((1 << s.length) - 1)
-                expect = 1 if "first frame of a run carries 1" in s.comment and s.name not in counters \
+                expect = (
+                    1
+                    if "first frame of a run carries 1" in s.comment and s.name not in counters
                     else (counters.get(s.name, value - 1) + 1) % mod
+                )
                 assert value == expect, (s.name, value, expect)
                 counters[s.name] = value
     assert set(counters) == {"DRV_Counter", "ST_Counter", "REM_Counter"}
@@ -176,18 +184,18 @@ def test_frames_follow_the_dbc_rules_rates_and_timestamps(rig_dir, tuning, build
 
 # ---------------------------------------------------------------- faults, checked on the bus
 
+
 def test_foreign_drive_command_stops_the_run(rig_dir, tuning, build):
     """A DRIVE_CMD from another node (a second controller): reason foreign_controller, exit 8, safe tail on the bus."""
     channel, log = "remsa-test-foreign", rig_dir / "foreign.blf"
     other = Listener("virtual", channel)
-    th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=10.0), log_path=log,
-                                          build_dir=build, channel=channel))
+    th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=10.0), log_path=log, build_dir=build, channel=channel))
     try:
         other.wait_for("DRIVE_CMD", 2000)
         drive = codecs()["DRIVE_CMD"]
-        other.bus.send(can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 5.0,
-                                                                                      "DRV_Counter": 1}),
-                                   is_extended_id=False))
+        other.bus.send(
+            can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 5.0, "DRV_Counter": 1}), is_extended_id=False)
+        )
         th.join(timeout=60)
         time.sleep(0.2)
     finally:
@@ -206,9 +214,18 @@ def test_overrun_stops_the_wall_clock_run(rig_dir, tuning, build):
     channel, log = "remsa-test-overrun", rig_dir / "overrun.blf"
     other = Listener("virtual", channel)
     try:
-        res = run_rig(tuning, P.nominal(), _scenario(duration_s=3.0), log_path=log, build_dir=build, channel=channel,
-                      clock="wall", twin_faults=TwinFaults(stall_at_s=0.5, stall_s=0.25),
-                      watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400), rt_options=RT)
+        res = run_rig(
+            tuning,
+            P.nominal(),
+            _scenario(duration_s=3.0),
+            log_path=log,
+            build_dir=build,
+            channel=channel,
+            clock="wall",
+            twin_faults=TwinFaults(stall_at_s=0.5, stall_s=0.25),
+            watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400),
+            rt_options=RT,
+        )
         time.sleep(0.2)
     finally:
         other.close()
@@ -238,8 +255,9 @@ def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
     tel = Telemetry()
     other = Listener("virtual", channel)
     try:
-        res = run_rig(tuning, P.nominal(), _scenario(duration_s=5.0), log_path=log, build_dir=build, channel=channel,
-                      telemetry=tel, stop_event=stop)
+        res = run_rig(
+            tuning, P.nominal(), _scenario(duration_s=5.0), log_path=log, build_dir=build, channel=channel, telemetry=tel, stop_event=stop
+        )
         time.sleep(0.2)
     finally:
         other.close()
@@ -247,10 +265,25 @@ def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
     _check_stop_on_bus(other, "operator_stop")
     _assert_logs_complete(res, log)
     ticks = [s["tick"] for s in tel.snaps]
-    assert ticks[:-1] == list(range(0, 1001, 100)) and tel.snaps[-1]["watchdog_state"] == \
-        "stopped: operator_stop; safe stop done, REmSA off"
-    fields = {"time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_limit_A", "p_a_bar",
-              "p_b_bar", "p_min_bar", "p_max_bar", "watchdog_state", "fit_ratio_pct", "missed_ticks"}
+    assert (
+        ticks[:-1] == list(range(0, 1001, 100)) and tel.snaps[-1]["watchdog_state"] == "stopped: operator_stop; safe stop done, REmSA off"
+    )
+    fields = {
+        "time_s",
+        "tick",
+        "theta_ref_deg",
+        "theta_meas_deg",
+        "i_cmd_A",
+        "i_in_A",
+        "i_limit_A",
+        "p_a_bar",
+        "p_b_bar",
+        "p_min_bar",
+        "p_max_bar",
+        "watchdog_state",
+        "fit_ratio_pct",
+        "missed_ticks",
+    }
     assert all(set(s) == fields for s in tel.snaps)
     mid = tel.snaps[5]
     assert mid["watchdog_state"] == "running" and mid["p_min_bar"] == 2.0 and mid["p_max_bar"] == 60.0
@@ -261,8 +294,7 @@ def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
 
 def _tmpfs(path: Path, size: str):
     path.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                       text=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip()})")
 
@@ -275,8 +307,9 @@ def test_full_disk_stops_the_run_and_keeps_every_log(tmp_path, tuning, build):
     channel, log = "remsa-test-disk", disk / "full.blf"
     other = Listener("virtual", channel)
     try:
-        th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=10.0), log_path=log,
-                                              build_dir=build, channel=channel))
+        th, done = _in_thread(
+            lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=10.0), log_path=log, build_dir=build, channel=channel)
+        )
         other.wait_for("DRIVE_CMD", 1000)
         with open(disk / "filler", "wb") as f:  # another program fills the disk
             try:
@@ -310,8 +343,20 @@ def test_too_little_disk_space_is_refused_before_arming(tmp_path, tuning_file, b
     _tmpfs(disk, "64k")
     try:
         listener = Listener("virtual", "remsa-test-small")
-        code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--channel",
-                                 "remsa-test-small", "--log", disk / "run.blf", "--build", build)
+        code, out, err = run_cli(
+            capsys,
+            "run",
+            "--tuning",
+            tuning_file,
+            "--interface",
+            "virtual",
+            "--channel",
+            "remsa-test-small",
+            "--log",
+            disk / "run.blf",
+            "--build",
+            build,
+        )
         time.sleep(0.1)
         listener.close()
         assert_one_line_error(code, err, str(disk), "MB")
@@ -329,16 +374,28 @@ def test_twin_killed_ends_in_a_sensor_timeout(rig_dir, tuning, build):
         other = Listener("remote", channel)
         try:
             drive = codecs()["DRIVE_CMD"]
-            probe = can.Message(arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}),
-                                is_extended_id=False)
+            probe = can.Message(
+                arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}), is_extended_id=False
+            )
             bound = time.monotonic() + 60
             while other.count("SENSOR") == 0 and time.monotonic() < bound and twin.poll() is None:
                 other.bus.send(probe)  # a twin at rest stays at rest
                 time.sleep(0.2)
             assert other.count("SENSOR") > 0, "the twin process never answered"
-            th, done = _in_thread(lambda: run_rig(tuning, P.nominal(), _scenario(duration_s=30.0), interface="remote",
-                                                  channel=channel, arm=True, with_twin=False, log_path=log,
-                                                  build_dir=build, clock="lockstep"))
+            th, done = _in_thread(
+                lambda: run_rig(
+                    tuning,
+                    P.nominal(),
+                    _scenario(duration_s=30.0),
+                    interface="remote",
+                    channel=channel,
+                    arm=True,
+                    with_twin=False,
+                    log_path=log,
+                    build_dir=build,
+                    clock="lockstep",
+                )
+            )
             other.wait_for("SENSOR", 2000, bound_s=90)
             twin.kill()
             th.join(timeout=90)
@@ -357,22 +414,48 @@ def test_bus_loss_is_one_line_and_its_own_exit_code(rig_dir, tuning_file, build)
     traceback, and its CSV, events.json and a BLF readable to its last frame."""
     log = rig_dir / "bus-lost.blf"
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-lost-{port}",
-                               "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, cwd=rig_dir)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-lost-{port}", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=rig_dir,
+    )
     twin = None
     try:
         _wait_listening(port, server)
         channel = f"127.0.0.1:{port}"
         twin = _twin_process(channel, rig_dir)
-        proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "run", "--tuning", str(tuning_file),
-                                 "--interface", "remote", "--channel", channel, "--no-twin", "--arm", "--clock",
-                                 "lockstep", "--duration", "60", "--log", str(log), "--build", str(build)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=rig_dir)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "remsa_tune.cli",
+                "run",
+                "--tuning",
+                str(tuning_file),
+                "--interface",
+                "remote",
+                "--channel",
+                channel,
+                "--no-twin",
+                "--arm",
+                "--clock",
+                "lockstep",
+                "--duration",
+                "60",
+                "--log",
+                str(log),
+                "--build",
+                str(build),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=rig_dir,
+        )
         try:
             bound = time.monotonic() + 60
-            while not (log.exists() and log.stat().st_size > 100_000) and proc.poll() is None \
-                    and time.monotonic() < bound:
+            while not (log.exists() and log.stat().st_size > 100_000) and proc.poll() is None and time.monotonic() < bound:
                 time.sleep(0.05)
             server.kill()  # the bus is gone
             out, err = proc.communicate(timeout=60)
@@ -393,10 +476,31 @@ def test_bus_loss_is_one_line_and_its_own_exit_code(rig_dir, tuning_file, build)
 
 # ---------------------------------------------------------------- signals to the CLI
 
+
 def _cli(tuning_file, build, log: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "run", "--tuning", str(tuning_file),
-                             "--interface", "virtual", "--duration", "30", "--log", str(log), "--build", str(build),
-                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=log.parent)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "remsa_tune.cli",
+            "run",
+            "--tuning",
+            str(tuning_file),
+            "--interface",
+            "virtual",
+            "--duration",
+            "30",
+            "--log",
+            str(log),
+            "--build",
+            str(build),
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=log.parent,
+    )
 
 
 def _signalled_run(tuning_file, build, log: Path, sigs, delay_s: float, clock: str, between_s: float = 0.0):
@@ -487,18 +591,28 @@ def test_fifty_interrupted_runs_end_safe(rig_dir, tuning_file, build):
 
 # ---------------------------------------------------------------- refused before anything is armed
 
-@pytest.mark.parametrize("option,value,needle", [
-    ("--angle-limit-deg", "1e9", "--angle-limit-deg"), ("--angle-limit-deg", "-1", "--angle-limit-deg"),
-    ("--angle-limit-deg", "nan", "--angle-limit-deg"), ("--pressure-max-bar", "1e9", "--pressure-max-bar"),
-    ("--pressure-min-bar", "-1e9", "--pressure-min-bar"), ("--pressure-min-bar", "20", "pre-charge"),
-    ("--pressure-max-bar", "inf", "--pressure-max-bar"), ("--rt-priority", "0", "--rt-priority"),
-    ("--overrun-ms", "1e9", "--overrun-ms"),
-    ("--cpu", "99", "--cpu")])
+
+@pytest.mark.parametrize(
+    "option,value,needle",
+    [
+        ("--angle-limit-deg", "1e9", "--angle-limit-deg"),
+        ("--angle-limit-deg", "-1", "--angle-limit-deg"),
+        ("--angle-limit-deg", "nan", "--angle-limit-deg"),
+        ("--pressure-max-bar", "1e9", "--pressure-max-bar"),
+        ("--pressure-min-bar", "-1e9", "--pressure-min-bar"),
+        ("--pressure-min-bar", "20", "pre-charge"),
+        ("--pressure-max-bar", "inf", "--pressure-max-bar"),
+        ("--rt-priority", "0", "--rt-priority"),
+        ("--overrun-ms", "1e9", "--overrun-ms"),
+        ("--cpu", "99", "--cpu"),
+    ],
+)
 def test_bad_limits_are_refused(tmp_path, tuning_file, build, capsys, option, value, needle):
     """Limits beyond the hard limits of the parameter file and the DBC, non-finite or of the wrong sign: exit 2,
     one line naming the option; nothing written."""
-    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--log",
-                             tmp_path / "x.blf", "--build", build, f"{option}={value}")
+    code, out, err = run_cli(
+        capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--log", tmp_path / "x.blf", "--build", build, f"{option}={value}"
+    )
     assert_one_line_error(code, err, needle)
     assert list(tmp_path.iterdir()) == []
 
@@ -526,25 +640,69 @@ def test_build_folder_that_is_not_a_build_is_refused_unless_force(tmp_path, tuni
     folder = tmp_path / "mine"
     folder.mkdir()
     (folder / "notes.txt").write_text("my notes")
-    code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--channel",
-                           "remsa-test-notabuild", "--duration", "0.1", "--log", tmp_path / "a.blf", "--build", folder)
+    code, _, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        tuning_file,
+        "--interface",
+        "virtual",
+        "--channel",
+        "remsa-test-notabuild",
+        "--duration",
+        "0.1",
+        "--log",
+        tmp_path / "a.blf",
+        "--build",
+        folder,
+    )
     assert_one_line_error(code, err, str(folder), "--force")
     assert [p.name for p in folder.iterdir()] == ["notes.txt"]
     copy = tmp_path / "copy"
     shutil.copytree(build, copy)
     with open(copy / "libremsa_rt.so", "ab") as f:
         f.write(b"\0")
-    code, _, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--channel",
-                           "remsa-test-notabuild", "--duration", "0.1", "--log", tmp_path / "b.blf", "--build", copy)
+    code, _, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        tuning_file,
+        "--interface",
+        "virtual",
+        "--channel",
+        "remsa-test-notabuild",
+        "--duration",
+        "0.1",
+        "--log",
+        tmp_path / "b.blf",
+        "--build",
+        copy,
+    )
     assert_one_line_error(code, err, "libremsa_rt.so")
-    code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--channel",
-                             "remsa-test-notabuild", "--duration", "0.1", "--log", tmp_path / "c.blf", "--build", copy,
-                             "--force", "--json")
+    code, out, err = run_cli(
+        capsys,
+        "run",
+        "--tuning",
+        tuning_file,
+        "--interface",
+        "virtual",
+        "--channel",
+        "remsa-test-notabuild",
+        "--duration",
+        "0.1",
+        "--log",
+        tmp_path / "c.blf",
+        "--build",
+        copy,
+        "--force",
+        "--json",
+    )
     assert code == 0, err
     assert json.loads(out)["reason"] == "completed"
 
 
 # ---------------------------------------------------------------- real time
+
 
 def test_refused_rt_scheduling_is_one_line_unless_required(tmp_path, tuning_file, build):
     """Without CAP_SYS_NICE, --rt-priority: one warning line and the run completes; with --require-rt: exit 2,
@@ -552,15 +710,32 @@ def test_refused_rt_scheduling_is_one_line_unless_required(tmp_path, tuning_file
     setpriv = shutil.which("setpriv")
     if setpriv is None or os.geteuid() != 0:
         pytest.skip("needs root and setpriv to drop CAP_SYS_NICE")
-    base = [setpriv, "--bounding-set=-sys_nice", "--inh-caps=-sys_nice", sys.executable, "-m", "remsa_tune.cli", "run",
-            "--tuning", str(tuning_file), "--interface", "virtual", "--duration", "0.25", "--build", str(build),
-            "--clock", "lockstep", "--rt-priority", "50"]
+    base = [
+        setpriv,
+        "--bounding-set=-sys_nice",
+        "--inh-caps=-sys_nice",
+        sys.executable,
+        "-m",
+        "remsa_tune.cli",
+        "run",
+        "--tuning",
+        str(tuning_file),
+        "--interface",
+        "virtual",
+        "--duration",
+        "0.25",
+        "--build",
+        str(build),
+        "--clock",
+        "lockstep",
+        "--rt-priority",
+        "50",
+    ]
     r = subprocess.run([*base, "--log", str(tmp_path / "a.blf")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stderr.count("\n") == 1 and "SCHED_FIFO 50" in r.stderr and "refused" in r.stderr, r.stderr
     assert _events(tmp_path / "a.blf")["realtime"]["refused"]
-    r = subprocess.run([*base, "--require-rt", "--log", str(tmp_path / "b.blf")], capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run([*base, "--require-rt", "--log", str(tmp_path / "b.blf")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--require-rt" in r.stderr, r.stderr
     assert not (tmp_path / "b.blf").exists()
 
@@ -572,13 +747,20 @@ def test_rt_options_are_granted_and_undone(rig_dir, tuning, build):
         pytest.skip("needs root for SCHED_FIFO")
     before = (os.sched_getscheduler(0), os.sched_getaffinity(0), gc.isenabled())
     cpu = max(os.sched_getaffinity(0))
-    res = run_rig(tuning, P.nominal(), _scenario(duration_s=0.5), log_path=rig_dir / "rt.blf", build_dir=build,
-                  channel="remsa-test-rt", clock="wall", rt_options=RtOptions(priority=10, cpu=cpu),
-                  watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400))
+    res = run_rig(
+        tuning,
+        P.nominal(),
+        _scenario(duration_s=0.5),
+        log_path=rig_dir / "rt.blf",
+        build_dir=build,
+        channel="remsa-test-rt",
+        clock="wall",
+        rt_options=RtOptions(priority=10, cpu=cpu),
+        watchdog=Watchdog(overrun_late_s=0.1, overrun_misses=400),
+    )
     assert (os.sched_getscheduler(0), os.sched_getaffinity(0), gc.isenabled()) == before
     assert res.reason == "completed", res.summary["detail"]
-    assert res.summary["realtime"] == {"granted": [f"CPU {cpu}", "SCHED_FIFO 10", "memory locked", "gc frozen"],
-                                       "refused": []}
+    assert res.summary["realtime"] == {"granted": [f"CPU {cpu}", "SCHED_FIFO 10", "memory locked", "gc frozen"], "refused": []}
     lat = res.summary["timing"]["latency"]
     assert sum(b["ticks"] for b in lat["histogram"]) == res.ticks == 2000
     assert lat["misses"] == sum(b["ticks"] for b in lat["histogram"] if b["up_to_us"] > 250)
@@ -608,9 +790,18 @@ def test_the_tick_allocates_no_tracked_object(tmp_path, tuning, build):
     try:
         loop = RigLoop(bus, rt, tuning.plant(params), sc, log_path=tmp_path / "unused.blf")
         sensor = codecs()["SENSOR"]
-        frames = [sensor.encode({"SNS_LeverAngle": 0.01 * (k % 7), "SNS_Force": k % 5, "SNS_Counter": k % 16,
-                                 "SNS_PressureSel": k % 2, ("SNS_PressureB" if k % 2 else "SNS_PressureA"): 18.0})
-                  for k in range(2000)]
+        frames = [
+            sensor.encode(
+                {
+                    "SNS_LeverAngle": 0.01 * (k % 7),
+                    "SNS_Force": k % 5,
+                    "SNS_Counter": k % 16,
+                    "SNS_PressureSel": k % 2,
+                    ("SNS_PressureB" if k % 2 else "SNS_PressureA"): 18.0,
+                }
+            )
+            for k in range(2000)
+        ]
         watch = Watch(loop.wd, True, loop.Ts, rt.limits)
         s = SensorReading(18.0)
         drive = loop._tx["DRIVE_CMD"]
@@ -637,15 +828,33 @@ def test_the_twin_process_says_it_serves_and_ends_cleanly_when_its_bus_is_lost(r
     """`remsa-tune twin` over python-can-remote: a line when it serves; the CAN server killed, it ends by
     itself with the bus-lost exit code and one stderr line, no traceback."""
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-twinlost-{port}",
-                               "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, cwd=rig_dir)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", f"remsa-twinlost-{port}", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=rig_dir,
+    )
     twin = None
     try:
         _wait_listening(port, server)
-        twin = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel",
-                                 f"127.0.0.1:{port}", "--max-seconds", "60"], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, cwd=rig_dir)
+        twin = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "remsa_tune.cli",
+                "twin",
+                "--interface",
+                "remote",
+                "--channel",
+                f"127.0.0.1:{port}",
+                "--max-seconds",
+                "60",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=rig_dir,
+        )
         first = twin.stderr.readline()
         assert "twin serving on remote 127.0.0.1:" in first, first
         server.kill()

@@ -70,8 +70,10 @@ def _data(path) -> pd.DataFrame:
 def _frames(blf) -> list[tuple[str, dict]]:
     db = database()
     with can.BLFReader(str(blf)) as r:
-        return [(db.get_message_by_frame_id(m.arbitration_id).name, db.decode_message(m.arbitration_id, m.data, decode_choices=False))
-                for m in r]
+        return [
+            (db.get_message_by_frame_id(m.arbitration_id).name, db.decode_message(m.arbitration_id, m.data, decode_choices=False))
+            for m in r
+        ]
 
 
 def _assert_equal_columns(a: pd.DataFrame, b: pd.DataFrame) -> None:
@@ -84,21 +86,31 @@ def _assert_equal_columns(a: pd.DataFrame, b: pd.DataFrame) -> None:
 
 # --------------------------------------------------------------- the frames' encoding, symbolically
 
+
 def test_frame_value_is_the_codecs_rounding_bit_for_bit():
     """frame_value (CasADi, compiled) equals the codec's encode-decode on random values, exact ties (round half to
     even) and values beyond the range (saturated), for every signal the sweep passes through a frame."""
-    signals = [("SENSOR", "SNS_LeverAngle"), ("SENSOR", "SNS_Force"), ("SENSOR", "SNS_PressureA"),
-               ("DRIVE_CMD", "DRV_Current"), ("REMSA_CMD", "REM_Damping")]
+    signals = [
+        ("SENSOR", "SNS_LeverAngle"),
+        ("SENSOR", "SNS_Force"),
+        ("SENSOR", "SNS_PressureA"),
+        ("DRIVE_CMD", "DRV_Current"),
+        ("REMSA_CMD", "REM_Damping"),
+    ]
     x, u = ca.SX.sym("x"), ca.SX.sym("u")
     fn = ca.Function("frame_values_test", [x, u], [x, ca.vertcat(*[frame_value(u, m, s) for m, s in signals])])
     rng = np.random.default_rng(7)
     for j, (msg, sig) in enumerate(signals):
         c = codecs()[msg]
         s = c.sigs[sig]
-        values = np.concatenate([rng.normal(0, 300 * s.scale, 3000),  # around zero
-                                 rng.uniform(-1.3, 1.3, 3000) * s.mask * s.scale,  # the range and beyond
-                                 (np.arange(-200, 200) + 0.5) * s.scale,  # exact ties
-                                 np.arange(-200, 200) * 0.5])
+        values = np.concatenate(
+            [
+                rng.normal(0, 300 * s.scale, 3000),  # around zero
+                rng.uniform(-1.3, 1.3, 3000) * s.mask * s.scale,  # the range and beyond
+                (np.arange(-200, 200) + 0.5) * s.scale,  # exact ties
+                np.arange(-200, 200) * 0.5,
+            ]
+        )
         _, Y, done = compiled_loop(fn).run([0.0], values)
         assert done == len(values)
         ref = np.array([c.decode(c.encode({sig: v}, with_checksum=False))[sig] for v in values])
@@ -124,12 +136,16 @@ def test_twin_node_noise_continues_the_seeds_stream_past_a_block():
 
 # --------------------------------------------------------------- the sweep over the bus equals the offline one
 
+
 def test_lockstep_sweep_on_virtual_equals_the_offline_sweep(offline, over_can):
     """Same seed, lockstep, in-process twin: every column of the recording equals the offline sweep exactly, and the
     sweep files hold the same data lines."""
     assert over_can.reason == "completed" and over_can.exit_code == 0, over_can.summary["detail"]
-    _assert_equal_columns(over_can.frame, twin.record_sweep(P.load_params(data_path("truth_hot.toml")), seed=SEED,
-                                                            duration_s=SPEC.duration_s, c_em=SPEC.c_em_N_s_m))
+    _assert_equal_columns(
+        over_can.frame,
+        twin.record_sweep(P.load_params(data_path("truth_hot.toml")), seed=SEED, duration_s=SPEC.duration_s, c_em=SPEC.c_em_N_s_m),
+    )
+
     def body(p):
         return [ln for ln in Path(p).read_text().splitlines() if not ln.startswith("#")]
 
@@ -153,8 +169,14 @@ def test_sweep_logs_are_the_recording(over_can):
     ev = json.loads(Path(over_can.files["events"]).read_text())
     assert ev["reason"] == "completed" and ev["safe_stop"]["ok"] is True
     assert ev["sweep"]["complete"] is True and ev["sweep"]["file"] == over_can.files["sweep"]
-    assert ev["sweep"]["spec"] == {"amplitude_deg": 0.5, "f0_hz": 1.0, "f1_hz": 30.0, "chirp": "log",
-                                   "duration_s": 5.0, "c_em_N_s_m": 500.0}
+    assert ev["sweep"]["spec"] == {
+        "amplitude_deg": 0.5,
+        "f0_hz": 1.0,
+        "f1_hz": 30.0,
+        "chirp": "log",
+        "duration_s": 5.0,
+        "c_em_N_s_m": 500.0,
+    }
 
 
 def test_sweep_over_can_identifies_like_the_offline_sweep(offline, over_can, folder):
@@ -174,18 +196,48 @@ def test_twin_process_over_remote_equals_the_offline_sweep(truth, folder):
     out = folder / "remote.csv"
     done = {}
     with _remote_server(folder) as channel:
-        th = threading.Thread(target=lambda: done.update(r=run_sweep(
-            P.nominal(), spec, out_path=out, interface="remote", channel=channel, arm=True, with_twin=False, seed=SEED,
-            watchdog=Watchdog(lockstep_timeout_s=60))), daemon=True)
+        th = threading.Thread(
+            target=lambda: done.update(
+                r=run_sweep(
+                    P.nominal(),
+                    spec,
+                    out_path=out,
+                    interface="remote",
+                    channel=channel,
+                    arm=True,
+                    with_twin=False,
+                    seed=SEED,
+                    watchdog=Watchdog(lockstep_timeout_s=60),
+                )
+            ),
+            daemon=True,
+        )
         th.start()
         proc = None
         try:
             bound = time.monotonic() + 60
             while not (folder / "remote.blf").exists() and th.is_alive() and time.monotonic() < bound:
                 time.sleep(0.05)  # the loop's bus is open; it repeats its start frames until the twin answers
-            proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel",
-                                     channel, "--seed", str(SEED), "--truth", str(data_path("truth_hot.toml")),
-                                     "--max-seconds", "90"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "remsa_tune.cli",
+                    "twin",
+                    "--interface",
+                    "remote",
+                    "--channel",
+                    channel,
+                    "--seed",
+                    str(SEED),
+                    "--truth",
+                    str(data_path("truth_hot.toml")),
+                    "--max-seconds",
+                    "90",
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
             th.join(timeout=120)
         finally:
             _stop(proc)
@@ -196,20 +248,19 @@ def test_twin_process_over_remote_equals_the_offline_sweep(truth, folder):
 
 # --------------------------------------------------------------- interrupted sweeps end safe
 
+
 def test_stopped_sweep_keeps_what_it_recorded_under_its_incomplete_name(truth, tmp_path):
     """A stop at tick 4000 (the caller's stop request): safe stop, exit 130; the recorded ticks are the offline
     sweep's first 4000 rows, written to <name>.incomplete.csv and flagged; no file under the final name."""
     spec = SweepSpec(duration_s=3.0, f0_hz=2.0)
-    res = run_sweep(P.nominal(), spec, out_path=tmp_path / "s.csv", twin_truth=truth, seed=SEED,
-                    interrupt_after_ticks=4000)
+    res = run_sweep(P.nominal(), spec, out_path=tmp_path / "s.csv", twin_truth=truth, seed=SEED, interrupt_after_ticks=4000)
     assert res.reason == "interrupted" and res.exit_code == EXIT_CODES["interrupted"]
     assert not (tmp_path / "s.csv").exists()
     path = Path(res.files["sweep"])
     assert path.name == "s.incomplete.csv"
     assert path.read_text().startswith("# INCOMPLETE sweep: stopped by interrupted after 4000 of 12000 ticks")
     full = twin.record_sweep(truth, seed=SEED, duration_s=3.0, f0_hz=2.0)
-    _assert_equal_columns(_data(path), pd.read_csv(io.StringIO(full.iloc[:4000].to_csv(index=False,
-                                                                                      float_format="%.9g"))))
+    _assert_equal_columns(_data(path), pd.read_csv(io.StringIO(full.iloc[:4000].to_csv(index=False, float_format="%.9g"))))
     ev = json.loads(Path(res.files["events"]).read_text())
     assert ev["sweep"]["complete"] is False and ev["safe_stop"]["ok"] is True and ev["ticks"] == 4000
 
@@ -218,8 +269,15 @@ def test_sweep_ending_on_a_watchdog_fault_is_flagged(truth, tmp_path):
     """The twin stops sending at 0.5 s: sensor_timeout, exit 3, the ramp; the 2000 ticks recorded are the offline
     sweep's first 2000 rows, kept under the incomplete name."""
     spec = SweepSpec(duration_s=2.0, f0_hz=2.5)
-    res = run_sweep(P.nominal(), spec, out_path=tmp_path / "f.csv", twin_truth=truth, seed=SEED,
-                    twin_faults=TwinFaults(drop_after_s=0.5), watchdog=Watchdog(lockstep_timeout_s=0.2))
+    res = run_sweep(
+        P.nominal(),
+        spec,
+        out_path=tmp_path / "f.csv",
+        twin_truth=truth,
+        seed=SEED,
+        twin_faults=TwinFaults(drop_after_s=0.5),
+        watchdog=Watchdog(lockstep_timeout_s=0.2),
+    )
     assert res.reason == "sensor_timeout" and res.exit_code == EXIT_CODES["sensor_timeout"]
     assert res.files["sweep"].endswith("f.incomplete.csv") and not (tmp_path / "f.csv").exists()
     full = twin.record_sweep(truth, seed=SEED, duration_s=2.0, f0_hz=2.5)
@@ -233,8 +291,7 @@ def test_operator_stop_before_the_first_tick_writes_no_sweep(truth, tmp_path):
     file at all (nothing was recorded)."""
     stop = threading.Event()
     stop.set()
-    res = run_sweep(P.nominal(), SweepSpec(duration_s=1.0, f0_hz=5.0), out_path=tmp_path / "o.csv", twin_truth=truth,
-                    stop_event=stop)
+    res = run_sweep(P.nominal(), SweepSpec(duration_s=1.0, f0_hz=5.0), out_path=tmp_path / "o.csv", twin_truth=truth, stop_event=stop)
     assert res.reason == "operator_stop" and res.exit_code == EXIT_CODES["operator_stop"]
     assert res.frame is None and res.files["sweep"] is None
     assert not (tmp_path / "o.csv").exists() and not (tmp_path / "o.incomplete.csv").exists()
@@ -249,8 +306,12 @@ def test_ctrl_c_of_the_sweep_command_is_a_safe_stop(tmp_path):
     """SIGINT to `remsa-tune sweep --interface virtual` (a subprocess) mid-sweep: exit 130, one stderr line, the ramp
     to 0 A and a STATUS fault on the bus (the BLF), the incomplete sweep file with every recorded tick."""
     out = tmp_path / "cc.csv"
-    proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "sweep", "--interface", "virtual", "--out",
-                             str(out), "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "remsa_tune.cli", "sweep", "--interface", "virtual", "--out", str(out), "--duration", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         bound = time.monotonic() + 60
         while not (tmp_path / "cc.blf").exists() and proc.poll() is None and time.monotonic() < bound:
@@ -275,18 +336,22 @@ def test_ctrl_c_of_the_sweep_command_is_a_safe_stop(tmp_path):
 
 # --------------------------------------------------------------- bad options
 
-@pytest.mark.parametrize("argv,needle", [
-    (["--amplitude-deg", "0"], "--amplitude-deg"),
-    (["--amplitude-deg", "9", "--interface", "virtual"], "lever-angle limit"),
-    (["--f0-hz", "30", "--f1-hz", "10", "--interface", "virtual"], "sweep band"),
-    (["--f1-hz", "5000"], "sweep band"),
-    (["--duration", "-1", "--interface", "virtual"], "--duration"),
-    (["--cem", "-5", "--interface", "virtual"], "--cem"),
-    (["--interface", "socketcan", "--channel", "vcan0"], "--arm"),
-    (["--interface", "virtual", "--overrun-ms", "500"], "--overrun-ms"),
-    (["--interface", "virtual", "--angle-limit-deg", "99"], "--angle-limit-deg"),
-    (["--interface", "virtual", "--out", "sweep.txt"], ".csv or .csv.gz"),
-])
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--amplitude-deg", "0"], "--amplitude-deg"),
+        (["--amplitude-deg", "9", "--interface", "virtual"], "lever-angle limit"),
+        (["--f0-hz", "30", "--f1-hz", "10", "--interface", "virtual"], "sweep band"),
+        (["--f1-hz", "5000"], "sweep band"),
+        (["--duration", "-1", "--interface", "virtual"], "--duration"),
+        (["--cem", "-5", "--interface", "virtual"], "--cem"),
+        (["--interface", "socketcan", "--channel", "vcan0"], "--arm"),
+        (["--interface", "virtual", "--overrun-ms", "500"], "--overrun-ms"),
+        (["--interface", "virtual", "--angle-limit-deg", "99"], "--angle-limit-deg"),
+        (["--interface", "virtual", "--out", "sweep.txt"], ".csv or .csv.gz"),
+    ],
+)
 def test_bad_sweep_options_are_one_line(tmp_path, capsys, monkeypatch, argv, needle):
     """Exit 2, one line naming the option; nothing written."""
     monkeypatch.chdir(tmp_path)
@@ -311,8 +376,7 @@ def test_existing_sweep_is_never_overwritten(tmp_path, capsys, monkeypatch):
 def test_sweep_command_json_and_load(tmp_path, capsys):
     """`sweep --interface virtual --json`: the summary names the complete sweep file, which loads as a sweep."""
     out = tmp_path / "j.csv.gz"
-    code, stdout, err = run_cli(capsys, "sweep", "--interface", "virtual", "--out", out, "--duration", "2.5",
-                                "--f0-hz", "2", "--json")
+    code, stdout, err = run_cli(capsys, "sweep", "--interface", "virtual", "--out", out, "--duration", "2.5", "--f0-hz", "2", "--json")
     assert code == 0, err
     rep = json.loads(stdout)
     assert rep["reason"] == "completed" and rep["sweep"]["complete"] is True and rep["files"]["sweep"] == str(out)

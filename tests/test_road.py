@@ -102,8 +102,7 @@ def test_paper_convention_amplitude_ratio(nominal, Ts):
 
 def test_same_seed_same_road_different_seed_different_road(nominal):
     """Road noise is reproducible by seed and changes with it."""
-    runs = [simulate(nominal, Scenario(road_convention="paper", duration_s=1.0, seed=s)).signals["z_road_m"]
-            for s in (1, 1, 2)]
+    runs = [simulate(nominal, Scenario(road_convention="paper", duration_s=1.0, seed=s)).signals["z_road_m"] for s in (1, 1, 2)]
     np.testing.assert_array_equal(runs[0], runs[1])
     assert np.max(np.abs(runs[0] - runs[2])) > 0.1 * np.max(np.abs(runs[0]))
     np.testing.assert_array_equal(road.white_noise(100, 3), road.white_noise(100, 3))

@@ -73,8 +73,11 @@ class RtStep:
         rt = RtStep(folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"])
         lib = rt.nf._lib
         const = lambda name, n: list((ctypes.c_double * n).in_dll(lib, name))  # noqa: E731
-        rt.load(theta if theta is not None else const("remsa_rt_theta", len(man["parameters"])),
-                coeffs if coeffs is not None else const("remsa_rt_coeffs", man["n_coeffs"]), const("remsa_rt_limits", len(LIMITS)))
+        rt.load(
+            theta if theta is not None else const("remsa_rt_theta", len(man["parameters"])),
+            coeffs if coeffs is not None else const("remsa_rt_coeffs", man["n_coeffs"]),
+            const("remsa_rt_limits", len(LIMITS)),
+        )
         rt.set_scenario(*const("remsa_rt_scenario", 3))
         rt.manifest = man
         return rt

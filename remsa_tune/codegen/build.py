@@ -51,16 +51,21 @@ def rt_tick(mode: str) -> ca.Function:
     co = ca.SX.sym("coeffs", m.n_coeffs)
     lim = ca.SX.sym("limits", len(LIMITS))
     xn, i_in, y = m.rt_step(x, meas[:2], w, scen, theta, co)
-    return ca.Function("rt_tick_" + mode, [x, meas, w, scen, theta, co, lim], [xn, i_in, y, limit_flags(meas, y[2], lim)],
-                       ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
-                       ["x_rt_next", "i_in", "y", "flags"])
+    return ca.Function(
+        "rt_tick_" + mode,
+        [x, meas, w, scen, theta, co, lim],
+        [xn, i_in, y, limit_flags(meas, y[2], lim)],
+        ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
+        ["x_rt_next", "i_in", "y", "flags"],
+    )
 
 
 def limit_flags(meas, i_cmd, lim):
     """The watchdog's limit checks (FLAGS) on the readings and the current command. A line pressure
     not received yet (NaN) is not checked: C99 fmax/fmin return the other one."""
-    return ca.vertcat(ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1],
-                      ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(i_cmd) > lim[3])
+    return ca.vertcat(
+        ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1], ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(i_cmd) > lim[3]
+    )
 
 
 @cache
@@ -80,10 +85,13 @@ def sweep_tick() -> ca.Function:
     lim = ca.SX.sym("limits", len(LIMITS))
     xn, out = control.controller_step(x, w, meas[0], co, st, p)
     y = ca.vertcat(w, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])  # RT_OUTPUTS
-    return ca.Function("sweep_tick", [x, meas, w, scen, theta, co, lim], [xn, out["i_in"], y,
-                                                                           limit_flags(meas, out["i_cmd"], lim)],
-                       ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
-                       ["x_rt_next", "i_in", "y", "flags"])
+    return ca.Function(
+        "sweep_tick",
+        [x, meas, w, scen, theta, co, lim],
+        [xn, out["i_in"], y, limit_flags(meas, out["i_cmd"], lim)],
+        ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
+        ["x_rt_next", "i_in", "y", "flags"],
+    )
 
 
 def _c_array(name: str, values) -> str:
@@ -91,7 +99,7 @@ def _c_array(name: str, values) -> str:
     return f"const double {name}[{len(values)}] = {{\n  {vals}\n}};\n"
 
 
-TEST_MAIN = r'''/* remsa-tune generated test program: runs the real-time step over a pseudo-random input
+TEST_MAIN = r"""/* remsa-tune generated test program: runs the real-time step over a pseudo-random input
  * sequence, prints a checksum of the outputs and the time per call. */
 #include <stdio.h>
 #include <stdlib.h>
@@ -128,7 +136,7 @@ int main(int argc, char** argv) {
   free(w);
   return 0;
 }
-'''
+"""
 
 
 @dataclass
@@ -146,8 +154,17 @@ def default_limits(params: Params) -> np.ndarray:
     return np.array(Limits().checked(params).vector())
 
 
-def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None,
-             force: bool = False, road_gain: float = 0.0, omega0: float = 0.0, deployment: dict | None = None) -> Build:
+def generate(
+    tuning: Tuning,
+    params: Params,
+    out_dir: str | Path,
+    c_em: float = 0.0,
+    limits=None,
+    force: bool = False,
+    road_gain: float = 0.0,
+    omega0: float = 0.0,
+    deployment: dict | None = None,
+) -> Build:
     """Write sources, compile the shared library and the test program, write manifest.json.
 
     ``deployment``: the deployment gate's figures (``remsa_tune.gate``) and whether it was
@@ -159,10 +176,14 @@ def generate(tuning: Tuning, params: Params, out_dir: str | Path, c_em: float = 
     theta = np.array(plant.vector())
     coeffs = design_coeffs(model, mode)
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
-    head = {"deployment_gate": deployment, "tuning_digest": tuning.digest(), "compensation": mode, "c_em_N_s_m": c_em,
-            "scheduled": tuning.scheduled}
-    return _build(out, rt_tick(mode), [m.design], theta, coeffs, lim, [c_em, road_gain, omega0], head,
-                  f"tuning {tuning.digest()}", "w")
+    head = {
+        "deployment_gate": deployment,
+        "tuning_digest": tuning.digest(),
+        "compensation": mode,
+        "c_em_N_s_m": c_em,
+        "scheduled": tuning.scheduled,
+    }
+    return _build(out, rt_tick(mode), [m.design], theta, coeffs, lim, [c_em, road_gain, omega0], head, f"tuning {tuning.digest()}", "w")
 
 
 def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None, force: bool = False) -> Build:
@@ -171,10 +192,10 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
     theta = np.array(params.vector())
     coeffs = design_coeffs(theta, "none")
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
-    head = {"tuning_digest": None, "compensation": "none", "c_em_N_s_m": c_em, "scheduled": False,
-            "params_source": params.source}
-    return _build(out, sweep_tick(), [], theta, coeffs, lim, [c_em, 0.0, 0.0], head, f"the sweep PID of {params.source}",
-                  "w = theta_ref [rad]")
+    head = {"tuning_digest": None, "compensation": "none", "c_em_N_s_m": c_em, "scheduled": False, "params_source": params.source}
+    return _build(
+        out, sweep_tick(), [], theta, coeffs, lim, [c_em, 0.0, 0.0], head, f"the sweep PID of {params.source}", "w = theta_ref [rad]"
+    )
 
 
 def _folder(out_dir, force: bool) -> Path:
@@ -193,22 +214,30 @@ def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head
     name = fn.name()
     nx = fn.size1_in(0)
     emit_c(name, [fn, *extra], out)
-    data_h = (f"/* remsa-tune: constants of {what} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
-              f"#define REMSA_RT_NX {nx}\n#define REMSA_RT_NCOEFFS {len(coeffs)}\n"
-              "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
-              "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n")
+    data_h = (
+        f"/* remsa-tune: constants of {what} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
+        f"#define REMSA_RT_NX {nx}\n#define REMSA_RT_NCOEFFS {len(coeffs)}\n"
+        "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
+        "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n"
+    )
     (out / "remsa_rt_data.h").write_text(data_h)
-    (out / "remsa_rt_data.c").write_text('#include "remsa_rt_data.h"\n' + _c_array("remsa_rt_theta", theta)
-                                         + _c_array("remsa_rt_coeffs", coeffs) + _c_array("remsa_rt_limits", lim)
-                                         + _c_array("remsa_rt_scenario", scenario))
+    (out / "remsa_rt_data.c").write_text(
+        '#include "remsa_rt_data.h"\n'
+        + _c_array("remsa_rt_theta", theta)
+        + _c_array("remsa_rt_coeffs", coeffs)
+        + _c_array("remsa_rt_limits", lim)
+        + _c_array("remsa_rt_scenario", scenario)
+    )
     (out / "remsa_rt_test.c").write_text(TEST_MAIN.replace("@NAME@", name))
     cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         raise UserError("codegen needs a C compiler (gcc); none found on PATH")
     lib = out / "libremsa_rt.so"
     exe = out / "remsa_rt_test"
-    for cmd in ([cc, *CFLAGS, "-shared", f"{name}.c", "remsa_rt_data.c", "-o", lib.name, "-lm"],
-                [cc, "-O2", "remsa_rt_test.c", f"{name}.c", "remsa_rt_data.c", "-o", exe.name, "-lm"]):
+    for cmd in (
+        [cc, *CFLAGS, "-shared", f"{name}.c", "remsa_rt_data.c", "-o", lib.name, "-lm"],
+        [cc, "-O2", "remsa_rt_test.c", f"{name}.c", "remsa_rt_data.c", "-o", exe.name, "-lm"],
+    ):
         r = subprocess.run(cmd, cwd=out, capture_output=True, text=True)
         if r.returncode != 0:
             raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
@@ -216,13 +245,26 @@ def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
         **head,
-        "function": name, "design_function": extra[0].name() if extra else None, "nx_rt": nx, "n_coeffs": len(coeffs),
-        "inputs": ["x_rt", "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]", w_doc, "scenario [c_em, road_gain, omega0]",
-                   "theta", "coeffs", "limits " + str(list(LIMITS))],
+        "function": name,
+        "design_function": extra[0].name() if extra else None,
+        "nx_rt": nx,
+        "n_coeffs": len(coeffs),
+        "inputs": [
+            "x_rt",
+            "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]",
+            w_doc,
+            "scenario [c_em, road_gain, omega0]",
+            "theta",
+            "coeffs",
+            "limits " + str(list(LIMITS)),
+        ],
         "outputs": ["x_rt_next", "i_in", "y " + str(list(RT_OUTPUTS)), "flags " + str(list(FLAGS))],
-        "parameters": dict(zip(Params.names(), np.asarray(theta).tolist())), "limits": dict(zip(LIMITS, lim.tolist())),
+        "parameters": dict(zip(Params.names(), np.asarray(theta).tolist())),
+        "limits": dict(zip(LIMITS, lim.tolist())),
         "casadi_version": ca.__version__,  # type: ignore[attr-defined]  # the stubs casadi ships omit it
-        "compiler": version, "cflags": CFLAGS, "platform": platform.platform(),
+        "compiler": version,
+        "cflags": CFLAGS,
+        "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
     write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)

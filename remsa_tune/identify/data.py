@@ -31,14 +31,23 @@ from .formats import RawTable, read_table
 
 REQUIRED = ("time_s", "theta_ref_deg", "theta_deg", "i_in_A")
 OPTIONAL = ("force_N", "p_a_bar", "p_b_bar")
-QUANTITY = {"time_s": "time", "theta_ref_deg": "angle", "theta_deg": "angle", "i_in_A": "current",
-            "force_N": "force", "p_a_bar": "pressure", "p_b_bar": "pressure"}
+QUANTITY = {
+    "time_s": "time",
+    "theta_ref_deg": "angle",
+    "theta_deg": "angle",
+    "i_in_A": "current",
+    "force_N": "force",
+    "p_a_bar": "pressure",
+    "p_b_bar": "pressure",
+}
 #: unit -> factor to the sweep column's unit (s, deg, A, N, bar)
-UNITS = {"time": {"s": 1.0, "ms": 1e-3, "us": 1e-6},
-         "angle": {"deg": 1.0, "°": 1.0, "rad": DEG_PER_RAD, "mrad": DEG_PER_RAD / 1000},
-         "current": {"A": 1.0, "mA": 1e-3, "kA": 1e3},
-         "force": {"N": 1.0, "kN": 1e3, "daN": 10.0},
-         "pressure": {"bar": 1.0, "mbar": 1e-3, "Pa": 1e-5, "kPa": 1e-2, "MPa": 10.0, "hPa": 1e-3, "psi": 0.0689475729}}
+UNITS = {
+    "time": {"s": 1.0, "ms": 1e-3, "us": 1e-6},
+    "angle": {"deg": 1.0, "°": 1.0, "rad": DEG_PER_RAD, "mrad": DEG_PER_RAD / 1000},
+    "current": {"A": 1.0, "mA": 1e-3, "kA": 1e3},
+    "force": {"N": 1.0, "kN": 1e3, "daN": 10.0},
+    "pressure": {"bar": 1.0, "mbar": 1e-3, "Pa": 1e-5, "kPa": 1e-2, "MPa": 10.0, "hPa": 1e-3, "psi": 0.0689475729},
+}
 #: the longest record a resample may produce (1000 s at 4 kHz, ~230 MB of columns)
 MAX_SAMPLES = 4_000_000
 
@@ -119,14 +128,23 @@ def _factor(path, std: str, col: str, unit_map: str | None, unit_file: str | Non
     if unit is None:
         return 1.0
     if unit not in UNITS[q]:
-        raise UserError(f"{path}: signal '{col}' is in '{unit}', not a unit of {q} ({', '.join(UNITS[q])}); "
-                        f"if that is wrong, give its unit with --map {std}={col}:UNIT")
+        raise UserError(
+            f"{path}: signal '{col}' is in '{unit}', not a unit of {q} ({', '.join(UNITS[q])}); "
+            f"if that is wrong, give its unit with --map {std}={col}:UNIT"
+        )
     return UNITS[q][unit]
 
 
-def load_sweep(path: str | Path, column_map: dict | None = None, *, Ts: float | None = None,
-               i_sat: float | None = None, band_hz: tuple[float, float] = (1.0, 30.0),
-               resample: bool = False, reference=None) -> Sweep:
+def load_sweep(
+    path: str | Path,
+    column_map: dict | None = None,
+    *,
+    Ts: float | None = None,
+    i_sat: float | None = None,
+    band_hz: tuple[float, float] = (1.0, 30.0),
+    resample: bool = False,
+    reference=None,
+) -> Sweep:
     """Load and validate a sweep of any supported format. ``Ts``: the model's sample time (the
     record must match it or be resampled); ``i_sat``: the drive limit for the saturation check;
     ``band_hz``: the band the record must cover; ``reference``: for CAN logs, where the
@@ -167,8 +185,10 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
         for std in list(cols):
             ts = table.timestamps.get(cmap[std][0])
             if ts is not None and not (len(ts) == len(base) and np.array_equal(ts, base)):
-                raise UserError(f"{path}: channel '{cmap[std][0]}' is sampled on another time base than "
-                                f"'{cmap['theta_deg'][0]}'; export the signals on one raster")
+                raise UserError(
+                    f"{path}: channel '{cmap[std][0]}' is sampled on another time base than "
+                    f"'{cmap['theta_deg'][0]}'; export the signals on one raster"
+                )
     lengths = {std: len(v) for std, v in cols.items()}
     if len(set(lengths.values())) > 1:
         raise UserError(f"{path}: signals of different lengths ({', '.join(f'{cmap[s][0]}: {n}' for s, n in lengths.items())})")
@@ -186,17 +206,18 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
         ms_hint = f" (it looks like milliseconds: --map time_s={cmap['time_s'][0]}:ms)"
     if uneven.size or abs(dt_med - target) > 1e-4 * target:  # a 1 % rate error would bias k_h by ~2 %
         if uneven.size:
-            why = (f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at "
-                   f"{where(uneven + 1)})")
+            why = f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at {where(uneven + 1)})"
         else:
             why = f"is sampled every {dt_med:.6g} s but the model runs at Ts = {target:.6g} s{ms_hint}"
         if not resample:
             raise UserError(f"{path}: time_s {why}; pass --resample to resample onto a uniform {target:.6g} s grid")
         n_new = int(np.floor((t[-1] - t[0]) / target)) + 1
         if n_new > MAX_SAMPLES or n_new > 20 * len(t):
-            raise UserError(f"{path}: resampling {len(t)} samples over {t[-1] - t[0]:.6g} s onto Ts = {target:g} s "
-                            f"would make {n_new} samples{ms_hint or ' (is the time column in another unit?)'}; "
-                            f"refused (at most {MAX_SAMPLES} samples and 20x the record)")
+            raise UserError(
+                f"{path}: resampling {len(t)} samples over {t[-1] - t[0]:.6g} s onto Ts = {target:g} s "
+                f"would make {n_new} samples{ms_hint or ' (is the time column in another unit?)'}; "
+                f"refused (at most {MAX_SAMPLES} samples and 20x the record)"
+            )
         t_new = t[0] + np.arange(n_new) * target
         for std, v in list(cols.items()):
             if std == "i_in_A":  # held over each sample: zero-order hold
@@ -209,31 +230,40 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
     duration = float(t[-1] - t[0] + dt_s)
     f_lo, f_hi = band_hz
     if duration < 5.0 / f_lo:
-        raise UserError(f"{path}: record of {duration:.3g} s is too short for the band {f_lo:g}-{f_hi:g} Hz "
-                        f"(need at least {5.0 / f_lo:.3g} s, 5 periods of the lowest frequency)")
+        raise UserError(
+            f"{path}: record of {duration:.3g} s is too short for the band {f_lo:g}-{f_hi:g} Hz "
+            f"(need at least {5.0 / f_lo:.3g} s, 5 periods of the lowest frequency)"
+        )
     if 1.0 / dt_s < 4.0 * f_hi:
-        raise UserError(f"{path}: sampled at {1 / dt_s:.4g} Hz, too slow for the band up to {f_hi:g} Hz "
-                        f"(need >= {4 * f_hi:g} Hz)")
+        raise UserError(f"{path}: sampled at {1 / dt_s:.4g} Hz, too slow for the band up to {f_hi:g} Hz (need >= {4 * f_hi:g} Hz)")
     for std in ("theta_ref_deg", "theta_deg"):
         amp = float(np.max(np.abs(cols[std] - np.mean(cols[std]))))
         if amp < 0.02:
-            raise UserError(f"{path}: {noun} '{cmap[std][0]}' peaks at {amp:.3g} deg, implausibly small "
-                            f"(radians written as degrees? 0.5 deg = 0.0087 rad; give the unit: --map {std}=NAME:rad)")
+            raise UserError(
+                f"{path}: {noun} '{cmap[std][0]}' peaks at {amp:.3g} deg, implausibly small "
+                f"(radians written as degrees? 0.5 deg = 0.0087 rad; give the unit: --map {std}=NAME:rad)"
+            )
         if amp > 45.0:
-            raise UserError(f"{path}: {noun} '{cmap[std][0]}' reaches {amp:.3g} deg, beyond any lever stroke "
-                            f"(wrong unit or scale? give it: --map {std}=NAME:UNIT)")
+            raise UserError(
+                f"{path}: {noun} '{cmap[std][0]}' reaches {amp:.3g} deg, beyond any lever stroke "
+                f"(wrong unit or scale? give it: --map {std}=NAME:UNIT)"
+            )
     i_in = cols["i_in_A"]
     for std in ("theta_ref_deg", "theta_deg", "i_in_A"):
         if np.ptp(cols[std]) == 0:
             raise UserError(f"{path}: {noun} '{cmap[std][0]}' is constant: the record carries no excitation to fit")
     if i_sat is not None:
         if float(np.max(np.abs(i_in))) > 10 * i_sat:
-            raise UserError(f"{path}: {noun} '{cmap['i_in_A'][0]}' reaches {np.max(np.abs(i_in)):.4g} A, implausible "
-                            f"for a drive limited to {i_sat:g} A (wrong unit? --map i_in_A=NAME:mA)")
+            raise UserError(
+                f"{path}: {noun} '{cmap['i_in_A'][0]}' reaches {np.max(np.abs(i_in)):.4g} A, implausible "
+                f"for a drive limited to {i_sat:g} A (wrong unit? --map i_in_A=NAME:mA)"
+            )
         sat = np.flatnonzero(np.abs(i_in) >= 0.995 * i_sat)
         if sat.size > 0.005 * len(i_in):
-            raise UserError(f"{path}: the motor sits at the ±{i_sat:g} A saturation in {100 * sat.size / len(i_in):.1f} % "
-                            f"of the samples (first at {where(sat, 3)}): not usable for a fit")
+            raise UserError(
+                f"{path}: the motor sits at the ±{i_sat:g} A saturation in {100 * sat.size / len(i_in):.1f} % "
+                f"of the samples (first at {where(sat, 3)}): not usable for a fit"
+            )
     extra = {std: cols[std] for std in OPTIONAL if std in cols}
     quant = dict(table.quantisation)
     for std, v in raw_cols.items():  # grids seen in the recorded values, in the sweep's units
@@ -242,8 +272,18 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
             step = quantisation_step(v)
             if step:
                 quant[std] = step * f
-    return Sweep(str(path), t, cols["theta_ref_deg"] / DEG_PER_RAD, cols["theta_deg"] / DEG_PER_RAD, i_in,
-                 extra, table.comments, table.meta, table.kind, quant)
+    return Sweep(
+        str(path),
+        t,
+        cols["theta_ref_deg"] / DEG_PER_RAD,
+        cols["theta_deg"] / DEG_PER_RAD,
+        i_in,
+        extra,
+        table.comments,
+        table.meta,
+        table.kind,
+        quant,
+    )
 
 
 def quantisation_step(v: np.ndarray, tol: float = 0.01) -> float:

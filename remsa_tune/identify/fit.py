@@ -54,8 +54,7 @@ log = logging.getLogger(__name__)
 DEFAULT_FREE = ("k_h", "c_h", "c_p", "F_c")
 FREEABLE_GROUPS = ("bench", "remsa")
 #: typical magnitudes used to scale parameters that may start at 0
-PARAM_FLOOR = {"F_c": 10.0, "c_p": 100.0, "c_theta": 0.01, "c_h": 1e9, "c_eq": 10.0, "m_eq": 0.1, "tau_drive": 1e-4,
-               "v_c": 1e-3}
+PARAM_FLOOR = {"F_c": 10.0, "c_p": 100.0, "c_theta": 0.01, "c_h": 1e9, "c_eq": 10.0, "m_eq": 0.1, "tau_drive": 1e-4, "v_c": 1e-3}
 #: initial-state scales of the bench states (``bench.STATES``) and the PID's [int(e) deg s, filter deg]
 BENCH_STATE_SCALE = {"x_p_m": 1e-3, "omega_m_rad_s": 1.0, "p_h_Pa": 1e5, "v_p_m_s": 1e-2, "i_m_A": 1.0}
 PID_STATE_SCALE = (1e-2, 1.0)
@@ -70,6 +69,8 @@ def state_scale(nx: int) -> np.ndarray:
     if len(sc) != nx:
         raise RuntimeError(f"bench-loop state has {nx} entries, the fit scales {len(sc)}: update STATE scales")
     return np.array(sc)
+
+
 Z95 = 1.959963984540054
 
 
@@ -141,8 +142,7 @@ def _check_free(free, bounds):
         if not lo < hi:
             raise UserError(f"--bound {n}={lo}:{hi}: need lower < upper")
         if lo < 0 or (lo == 0 and info[n]["check"] == "positive"):
-            raise UserError(f"--bound {n}={lo}:{hi}: {n} must stay {'> 0' if info[n]['check'] == 'positive' else '>= 0'} "
-                            f"{info[n]['unit']}")
+            raise UserError(f"--bound {n}={lo}:{hi}: {n} must stay {'> 0' if info[n]['check'] == 'positive' else '>= 0'} {info[n]['unit']}")
 
 
 @cache
@@ -171,8 +171,7 @@ def sensitivity_step(free: tuple) -> ca.Function:
     Sn = ca.mtimes(ca.jacobian(xn, x), S) + ca.horzcat(fth, pad)
     dy = ca.mtimes(ca.jacobian(yo, x), S) + ca.horzcat(hth, ca.SX.zeros(len(FIT_OUTPUTS), nx))
     name = "ident_sens_" + ("_".join(free) if free else "x0")
-    return ca.Function(name, [ca.vertcat(x, ca.vec(S)), r, cem, theta, co],
-                       [ca.vertcat(xn, ca.vec(Sn)), ca.vertcat(yo, ca.vec(dy))])
+    return ca.Function(name, [ca.vertcat(x, ca.vec(S)), r, cem, theta, co], [ca.vertcat(xn, ca.vec(Sn)), ca.vertcat(yo, ca.vec(dy))])
 
 
 class _Problem:
@@ -217,10 +216,10 @@ class _Problem:
         sw = self.sweeps[k]
         th = self.theta(z)
         co = design_coeffs(th, "none")
-        x0 = z[self.np + k * self.nx: self.np + (k + 1) * self.nx] * self.xscale
+        x0 = z[self.np + k * self.nx : self.np + (k + 1) * self.nx] * self.xscale
         nzl = self.np + self.nx
         S0 = np.zeros((self.nx, nzl))
-        S0[:, self.np:] = np.eye(self.nx)
+        S0[:, self.np :] = np.eye(self.nx)
         xa0 = np.concatenate([x0, S0.ravel(order="F")])
         _, Y, done = self.loop.run(xa0, sw.theta_ref_rad, [self.c_em[k]], th, co)
         if done < sw.n:
@@ -247,7 +246,7 @@ class _Problem:
                     J = np.zeros((sw.n, self.nz))
                     J[:, : self.np] = d[:, : self.np] * self.pscale / s
                     sl = slice(self.np + k * self.nx, self.np + (k + 1) * self.nx)
-                    J[:, sl] = d[:, self.np:] * self.xscale / s
+                    J[:, sl] = d[:, self.np :] * self.xscale / s
                     Js.append(J)
         r = np.concatenate(rs)
         return r, (np.vstack(Js) if with_jac else None), sims
@@ -314,14 +313,19 @@ def _whiteness(res: np.ndarray, max_lag: int = 50, reference: np.ndarray | None 
     bound = Z95 / math.sqrt(n)
     frac = float(np.mean(np.abs(rho) > bound))
     q = n * (n + 2) * float(np.sum(rho**2 / (n - np.arange(1, max_lag + 1))))
-    out = {"lags": max_lag, "max_abs_autocorr": float(np.max(np.abs(rho))), "bound_95": bound,
-           "fraction_outside": frac, "ljung_box_Q": q, "white": frac <= 0.1}
+    out = {
+        "lags": max_lag,
+        "max_abs_autocorr": float(np.max(np.abs(rho))),
+        "bound_95": bound,
+        "fraction_outside": frac,
+        "ljung_box_Q": q,
+        "white": frac <= 0.1,
+    }
     if reference is not None and len(reference) > 1:
         mu, sd = reference.mean(axis=0), reference.std(axis=0, ddof=1)
         tol = np.maximum(bound, 3 * sd)
         off = float(np.mean(np.abs(rho - mu) > tol))
-        out.update(noise_autocorr_max=float(np.max(np.abs(mu))), fraction_beyond_noise=off,
-                   consistent_with_noise=off <= 0.1)
+        out.update(noise_autocorr_max=float(np.max(np.abs(mu))), fraction_beyond_noise=off, consistent_with_noise=off <= 0.1)
     out["trusted"] = bool(out.get("consistent_with_noise", out["white"]))
     return out
 
@@ -331,8 +335,10 @@ def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
     A stated value that contradicts ``opts.c_em`` is refused (a fit at the wrong load moves c_p)."""
     stated = sw.c_em_N_s_m
     if stated is not None and opts.c_em is not None and abs(stated - opts.c_em) > 1e-6 * max(1.0, abs(stated)):
-        raise UserError(f"{sw.path}: recorded at c_em = {stated:g} N*s/m (its header), but c_em = {opts.c_em:g} "
-                        "was asked for; fitting at the wrong load biases c_p")
+        raise UserError(
+            f"{sw.path}: recorded at c_em = {stated:g} N*s/m (its header), but c_em = {opts.c_em:g} "
+            "was asked for; fitting at the wrong load biases c_p"
+        )
     return stated if stated is not None else (opts.c_em or 0.0)
 
 
@@ -358,16 +364,17 @@ def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
         _, _, sims = prob.residuals(z, with_jac=False)
         if min(fit_ratio_pct(s.theta_rad, sims[k][:, TH]) for k, s in enumerate(sweeps)) < FIT_HOPELESS_PCT:
             return prob, z, it1, history  # re-weighting will not rescue it; the plausibility check reports it
-        prob.sigma = [(max(np.std(sims[k][:, TH] - s.theta_rad), 1e-12),
-                       max(np.std(sims[k][:, CUR] - s.i_in_A), 1e-12) if o.use_current else np.inf)
-                      for k, s in enumerate(sweeps)]
+        prob.sigma = [
+            (max(np.std(sims[k][:, TH] - s.theta_rad), 1e-12), max(np.std(sims[k][:, CUR] - s.i_in_A), 1e-12) if o.use_current else np.inf)
+            for k, s in enumerate(sweeps)
+        ]
     else:  # same weights as the structure it extends, so that the criteria compare like with like
         z = prob.z0()
         for k, x0 in enumerate(start[1]):
-            z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] = np.asarray(x0) / prob.xscale
+            z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] = np.asarray(x0) / prob.xscale
         prob.sigma = start[2]
         it1 = 0
-    z, it2 = _lm(prob, z, o, "pass 2" if start is None else "+".join(free[len(opts.free):]) or "refit", history)
+    z, it2 = _lm(prob, z, o, "pass 2" if start is None else "+".join(free[len(opts.free) :]) or "refit", history)
     return prob, z, it1 + it2, history
 
 
@@ -391,12 +398,13 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     friction = "F_c" in base_free or params.bench.F_c > 0
     names = [n for n in names if friction or "v_c" not in STRUCTURES[n]] or ["base"]
     fits = {}
-    prob, z, iters, history = _fit_one(params, sweeps, opts, base_free + tuple(
-        f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free)
+    prob, z, iters, history = _fit_one(
+        params, sweeps, opts, base_free + tuple(f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free
+    )
     fits["base" if len(names) > 1 else names[0]] = (prob, z, iters, history)
     if len(names) > 1:
         vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
-        x0s = [z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(sweeps))]
+        x0s = [z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(sweeps))]
         for name in names[1:]:
             extra = tuple(f for f in STRUCTURES[name] if f not in base_free)
             start = {**vals, **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
@@ -406,23 +414,38 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         _, _, sims = pr.residuals(zz, with_jac=False)
         ic = _info_criteria(pr, sims)
         w = _whiteness(sims[0][:, TH] - sweeps[0].theta_rad)
-        rows.append({"structure": name, "free": list(pr.free), **ic, "white": w["white"],
-                     "fraction_outside": w["fraction_outside"],
-                     "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, TH]),
-                     "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist()))})
+        rows.append(
+            {
+                "structure": name,
+                "free": list(pr.free),
+                **ic,
+                "white": w["white"],
+                "fraction_outside": w["fraction_outside"],
+                "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, TH]),
+                "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist())),
+            }
+        )
     best = min(rows, key=lambda r: r["bic"])
     for r in rows:
         r["delta_bic"] = r["bic"] - best["bic"]
     prob, z, iters, history = fits[best["structure"]]
     res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
     w = res.whiteness
-    colour = ("consistent with the closed-loop sensor noise" if w.get("consistent_with_noise") else
-              "NOT consistent with the closed-loop sensor noise (model error)") if "consistent_with_noise" in w else \
-        ("white" if w["white"] else "NOT white")
+    colour = (
+        (
+            "consistent with the closed-loop sensor noise"
+            if w.get("consistent_with_noise")
+            else "NOT consistent with the closed-loop sensor noise (model error)"
+        )
+        if "consistent_with_noise" in w
+        else ("white" if w["white"] else "NOT white")
+    )
     if len(rows) > 1:
         runner = sorted(rows, key=lambda r: r["bic"])[1]
-        reason = (f"{best['structure']}: lowest BIC ({runner['delta_bic']:.4g} below {runner['structure']}, "
-                  f"AIC {runner['aic'] - best['aic']:.4g} below); residual {colour}")
+        reason = (
+            f"{best['structure']}: lowest BIC ({runner['delta_bic']:.4g} below {runner['structure']}, "
+            f"AIC {runner['aic'] - best['aic']:.4g} below); residual {colour}"
+        )
     else:
         reason = f"{best['structure']}: the structure asked for; residual {colour}"
     res.structure, res.selection, res.selection_reason = best["structure"], rows, reason
@@ -458,31 +481,58 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     ci_m = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, mstd)}
     fitted = prob.params.replace(**values) if values else prob.params
     fits = [fit_ratio_pct(s.theta_rad, sims[k][:, TH]) for k, s in enumerate(sweeps)]
-    x0 = [(z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale).tolist() for k in range(len(sweeps))]
-    rms = {"theta_deg": [float(np.std(sims[k][:, TH] - s.theta_rad) * 180 / math.pi) for k, s in enumerate(sweeps)],
-           "i_in_A": [float(np.std(sims[k][:, CUR] - s.i_in_A)) for k, s in enumerate(sweeps)]}
+    x0 = [(z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale).tolist() for k in range(len(sweeps))]
+    rms = {
+        "theta_deg": [float(np.std(sims[k][:, TH] - s.theta_rad) * 180 / math.pi) for k, s in enumerate(sweeps)],
+        "i_in_A": [float(np.std(sims[k][:, CUR] - s.i_in_A)) for k, s in enumerate(sweeps)],
+    }
     implausible = []
     for k, f in enumerate(fits):
         if f < FIT_MIN_PCT:
-            implausible.append(f"{sweeps[k].path}: fit {f:.1f} % of the lever angle, below {FIT_MIN_PCT:g} % "
-                               "(wrong sign or unit of a signal, or the wrong load c_em?)")
+            implausible.append(
+                f"{sweeps[k].path}: fit {f:.1f} % of the lever angle, below {FIT_MIN_PCT:g} % "
+                "(wrong sign or unit of a signal, or the wrong load c_em?)"
+            )
     zp = z[: prob.np]
     for j, n in enumerate(prob.free):
         p0 = params[n]
         if p0 > 0 and n not in EXTENSION_START and not 1 / START_FACTOR <= pvals[j] / p0 <= START_FACTOR:
-            why = (" (c_p absorbs the REmSA damping: was the sweep recorded at another c_em than "
-                   f"{', '.join(f'{c:g}' for c in prob.c_em)} N*s/m?)") if n == "c_p" else ""
+            why = (
+                (
+                    " (c_p absorbs the REmSA damping: was the sweep recorded at another c_em than "
+                    f"{', '.join(f'{c:g}' for c in prob.c_em)} N*s/m?)"
+                )
+                if n == "c_p"
+                else ""
+            )
             implausible.append(f"{n} = {pvals[j]:.4g} is {pvals[j] / p0:.3g}x its starting value {p0:.4g}{why}")
 
         lo, hi = prob.lo[j], prob.hi[j]
         tol = 1e-6 * max(abs(zp[j]), 1.0)
-        if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or \
-                (np.isfinite(hi) and hi - zp[j] <= tol):
-            implausible.append(f"{n} = {pvals[j]:.6g} sits at its bound [{lo * prob.pscale[j]:.4g}, "
-                               f"{hi * prob.pscale[j]:.4g}]: the data push it beyond what is allowed")
-    return FitResult(fitted, prob.free, values, ci, dict(zip(prob.free, pstd.tolist())), fits, iters,
-                     time.perf_counter() - t0, white, x0, rms, history, ci_m, dict(zip(prob.free, mstd.tolist())),
-                     implausible=implausible, c_em=list(prob.c_em), sims=sims)
+        if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or (np.isfinite(hi) and hi - zp[j] <= tol):
+            implausible.append(
+                f"{n} = {pvals[j]:.6g} sits at its bound [{lo * prob.pscale[j]:.4g}, "
+                f"{hi * prob.pscale[j]:.4g}]: the data push it beyond what is allowed"
+            )
+    return FitResult(
+        fitted,
+        prob.free,
+        values,
+        ci,
+        dict(zip(prob.free, pstd.tolist())),
+        fits,
+        iters,
+        time.perf_counter() - t0,
+        white,
+        x0,
+        rms,
+        history,
+        ci_m,
+        dict(zip(prob.free, mstd.tolist())),
+        implausible=implausible,
+        c_em=list(prob.c_em),
+        sims=sims,
+    )
 
 
 def _scores(prob: _Problem, J, r):
@@ -490,8 +540,10 @@ def _scores(prob: _Problem, J, r):
     n_ch = 2 if prob.opts.use_current else 1
     offset = 0
     for sw in prob.sweeps:
-        yield sw, sum(J[offset + c * sw.n: offset + (c + 1) * sw.n] * r[offset + c * sw.n: offset + (c + 1) * sw.n, None]
-                      for c in range(n_ch))
+        yield (
+            sw,
+            sum(J[offset + c * sw.n : offset + (c + 1) * sw.n] * r[offset + c * sw.n : offset + (c + 1) * sw.n, None] for c in range(n_ch)),
+        )
         offset += n_ch * sw.n
 
 
@@ -555,7 +607,7 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     for _ in range(opts.noise_replicates):
         parts = []
         for k, sw in enumerate(prob.sweeps):
-            x0 = z[prob.np + k * prob.nx: prob.np + (k + 1) * prob.nx] * prob.xscale
+            x0 = z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale
             n = rng.standard_normal(sw.n) * levels[k]
             q = sw.quantisation.get("i_in_A", 0.0)  # the drive command's resolution: what the plant gets is rounded
             qi = rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)
@@ -578,4 +630,3 @@ def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
     z, _ = _lm(prob, prob.z0(), opts, "validate", [])
     _, _, sims = prob.residuals(z, with_jac=False)
     return fit_ratio_pct(sweep.theta_rad, sims[0][:, TH])
-

@@ -70,6 +70,7 @@ def meta_from_lines(lines) -> dict[str, str]:
 
 # --- sniffing -----------------------------------------------------------------------------------
 
+
 def sniff(path: Path) -> str:
     """The format of ``path``: by magic bytes where they are distinctive, else by extension."""
     try:
@@ -92,12 +93,21 @@ def sniff(path: Path) -> str:
     if head[:8] == b"\x89HDF\r\n\x1a\n":
         return "mat73"
     name = path.name.lower()
-    for ext, kind in ((".parquet", "parquet"), (".pq", "parquet"), (".mf4", "mdf"), (".mdf", "mdf"),
-                      (".blf", "blf"), (".asc", "asc"), (".mat", "mat")):
+    for ext, kind in (
+        (".parquet", "parquet"),
+        (".pq", "parquet"),
+        (".mf4", "mdf"),
+        (".mdf", "mdf"),
+        (".blf", "blf"),
+        (".asc", "asc"),
+        (".mat", "mat"),
+    ):
         if name.endswith(ext):
             if kind in ("parquet", "mdf", "blf", "mat"):  # binary formats start with their magic
-                raise UserError(f"{path}: not a {kind.upper() if kind != 'mat' else 'MATLAB'} file "
-                                f"(its first bytes are not the format's signature; truncated or wrong extension?)")
+                raise UserError(
+                    f"{path}: not a {kind.upper() if kind != 'mat' else 'MATLAB'} file "
+                    f"(its first bytes are not the format's signature; truncated or wrong extension?)"
+                )
             return kind
     return "csv"
 
@@ -106,14 +116,12 @@ def read_table(path: Path, wanted: list[str], *, Ts: float | None = None, refere
     kind = sniff(path)
     if kind in ("blf", "asc"):
         return read_can_log(path, kind, Ts=Ts, reference=reference)
-    return {"csv": read_csv, "parquet": read_parquet, "mat": read_mat, "mat73": read_mat73,
-            "mdf": read_mdf}[kind](path, wanted)
+    return {"csv": read_csv, "parquet": read_parquet, "mat": read_mat, "mat73": read_mat73, "mdf": read_mdf}[kind](path, wanted)
 
 
 def _bad_file(path: Path, kind: str, exc: BaseException):
     first = (str(exc).strip().splitlines() or [""])[0][:160]
-    return UserError(f"{path}: not a readable {kind} file ({type(exc).__name__}{': ' + first if first else ''}; "
-                     "truncated or corrupt?)")
+    return UserError(f"{path}: not a readable {kind} file ({type(exc).__name__}{': ' + first if first else ''}; truncated or corrupt?)")
 
 
 def _dupes(path: Path, names, where: str) -> None:
@@ -125,6 +133,7 @@ def _dupes(path: Path, names, where: str) -> None:
 
 
 # --- CSV ------------------------------------------------------------------------------------------
+
 
 def _open_bytes(path: Path):
     with open(path, "rb") as fh:
@@ -149,16 +158,21 @@ def _scan_text(path: Path) -> tuple[list[str], str | None, int, bool]:
                 try:
                     chunk = fh.read(CHUNK)
                 except (EOFError, zlib.error, gzip.BadGzipFile, OSError) as exc:
-                    why = "ends before its end-of-stream marker (truncated)" if isinstance(exc, EOFError) else \
-                        f"is corrupt ({type(exc).__name__}: {exc})"
+                    why = (
+                        "ends before its end-of-stream marker (truncated)"
+                        if isinstance(exc, EOFError)
+                        else f"is corrupt ({type(exc).__name__}: {exc})"
+                    )
                     raise UserError(f"{path}: the gzip stream {why}; nothing was read from it") from None
                 if offset == 0 and chunk[:2] in (b"\xff\xfe", b"\xfe\xff"):
                     raise UserError(f"{path}: not a text (CSV) file in UTF-8: it is UTF-16 (save it as UTF-8)")
                 nul = chunk.find(b"\x00")
                 if nul >= 0:
                     ln = line_no + chunk[:nul].count(b"\n")
-                    raise UserError(f"{path}: not a text (CSV) file: NUL byte at byte {offset + nul} (line {ln}); "
-                                    "binary, or a file that was never completely written")
+                    raise UserError(
+                        f"{path}: not a text (CSV) file: NUL byte at byte {offset + nul} (line {ln}); "
+                        "binary, or a file that was never completely written"
+                    )
                 try:
                     text = dec.decode(chunk, final=not chunk)
                 except UnicodeDecodeError as exc:
@@ -166,8 +180,10 @@ def _scan_text(path: Path) -> tuple[list[str], str | None, int, bool]:
                     ln = line_no + chunk[:pos].count(b"\n")
                     col = pos - (chunk.rfind(b"\n", 0, pos) + 1) + 1 if b"\n" in chunk[:pos] else None
                     where = f"line {ln}, column {col}" if col is not None else f"line {ln}"
-                    raise UserError(f"{path}: not a text (CSV) file in UTF-8: byte 0x{chunk[pos]:02x} at byte "
-                                    f"{offset + pos} ({where}); latin-1 or another encoding? save it as UTF-8") from None
+                    raise UserError(
+                        f"{path}: not a text (CSV) file in UTF-8: byte 0x{chunk[pos]:02x} at byte "
+                        f"{offset + pos} ({where}); latin-1 or another encoding? save it as UTF-8"
+                    ) from None
                 if header is None:
                     pending += text
                     *done, pending = pending.split("\n")
@@ -205,9 +221,10 @@ def read_csv(path: Path, wanted: list[str]) -> RawTable:
     _dupes(path, names, f"column (header line {header_no})")
     use = [n for n in names if n in wanted]
     try:
-        with (gzip.open(path, "rt", encoding="utf-8-sig") if gz else open(path, encoding="utf-8-sig")) as fh:
-            df = pd.read_csv(fh, skiprows=header_no - 1, header=0, skip_blank_lines=False,
-                             float_precision="round_trip", low_memory=False)  # all columns: a ragged row is an error
+        with gzip.open(path, "rt", encoding="utf-8-sig") if gz else open(path, encoding="utf-8-sig") as fh:
+            df = pd.read_csv(
+                fh, skiprows=header_no - 1, header=0, skip_blank_lines=False, float_precision="round_trip", low_memory=False
+            )  # all columns: a ragged row is an error
             df.columns = [str(c).strip() for c in df.columns]
             df = df[[c for c in df.columns if c in use]]
     except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as exc:
@@ -222,6 +239,7 @@ def read_csv(path: Path, wanted: list[str]) -> RawTable:
 
 
 # --- Parquet ------------------------------------------------------------------------------------
+
 
 def read_parquet(path: Path, wanted: list[str]) -> RawTable:
     try:
@@ -254,6 +272,7 @@ def read_parquet(path: Path, wanted: list[str]) -> RawTable:
 
 
 # --- MATLAB ---------------------------------------------------------------------------------------
+
 
 def _mat_columns(path: Path, variables: dict, wanted) -> RawTable:
     structs = [v for v in variables.values() if isinstance(v, dict)]
@@ -305,6 +324,7 @@ def read_mat73(path: Path, wanted: list[str]) -> RawTable:
 
 # --- MDF4 -----------------------------------------------------------------------------------------
 
+
 def read_mdf(path: Path, wanted: list[str]) -> RawTable:
     import asammdf
 
@@ -336,11 +356,11 @@ def read_mdf(path: Path, wanted: list[str]) -> RawTable:
     if cols.get("time_s") is None and stamps:  # no time channel asked for: the channels' own master time
         first = next(iter(stamps))
         cols["time_s"], units["time_s"] = stamps[first], "s"
-    return RawTable("MDF", cols, units, meta_from_lines(re.sub(r"<[^>]+>", "\n", comment).splitlines()),
-                    timestamps=stamps)
+    return RawTable("MDF", cols, units, meta_from_lines(re.sub(r"<[^>]+>", "\n", comment).splitlines()), timestamps=stamps)
 
 
 # --- CAN logs ---------------------------------------------------------------------------------------
+
 
 def parse_reference(spec) -> dict:
     """``chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log`` or a table file with a ``theta_ref_deg`` column."""
@@ -353,8 +373,7 @@ def parse_reference(spec) -> dict:
             amp, f0, f1 = (float(v) for v in parts[:3])
             kind = parts[3] if len(parts) > 3 else "log"
         except (ValueError, IndexError):
-            raise UserError(f"--reference {s}: expected chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log, "
-                            "for example chirp:0.5:1:30:log") from None
+            raise UserError(f"--reference {s}: expected chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log, for example chirp:0.5:1:30:log") from None
         if kind not in ("lin", "log") or not (amp > 0 and 0 < f0 < f1):
             raise UserError(f"--reference {s}: need amplitude > 0, 0 < f0 < f1 and lin or log")
         return {"chirp": kind, "amplitude_deg": amp, "f0_hz": f0, "f1_hz": f1}
@@ -439,11 +458,12 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
                 d = sens.decode(data)
                 ctr = int(d["SNS_Counter"])
                 if last_ctr is not None and ctr != (last_ctr + 1) % 16:
-                    raise UserError(f"{path}: sensor counter jumps from {last_ctr} to {ctr} at sample {len(ang)}: "
-                                    "frames were lost, the record has a gap")
+                    raise UserError(
+                        f"{path}: sensor counter jumps from {last_ctr} to {ctr} at sample {len(ang)}: "
+                        "frames were lost, the record has a gap"
+                    )
                 if want_drive:
-                    raise UserError(f"{path}: no DRIVE_CMD frame between the sensor frames of samples "
-                                    f"{len(ang) - 1} and {len(ang)}")
+                    raise UserError(f"{path}: no DRIVE_CMD frame between the sensor frames of samples {len(ang) - 1} and {len(ang)}")
                 last_ctr = ctr
                 ang.append(d["SNS_LeverAngle"])
                 frc.append(d["SNS_Force"])
@@ -475,9 +495,11 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
         raise UserError(f"{path}: a CAN log needs the model's Ts to build its time base")
     ref = parse_reference(reference) if reference is not None else _sibling_reference(path)
     if ref is None:
-        raise UserError(f"{path}: the rig loop does not put the reference on CAN; give it with "
-                        "--reference chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log or --reference TABLE (theta_ref_deg column), "
-                        "or keep the run's signal table (<log stem>.csv) beside the log")
+        raise UserError(
+            f"{path}: the rig loop does not put the reference on CAN; give it with "
+            "--reference chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log or --reference TABLE (theta_ref_deg column), "
+            "or keep the run's signal table (<log stem>.csv) beside the log"
+        )
 
     def hold(v):
         a = np.array(v, dtype=float)
@@ -489,16 +511,24 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
         return a[idx]
 
     cols: dict[str, np.ndarray | None] = {
-        "time_s": np.arange(n) * Ts, "theta_ref_deg": np.asarray(_reference_deg(path, ref, n, Ts), dtype=float),
-        "theta_deg": np.array(ang), "i_in_A": np.array(cur, dtype=float), "force_N": np.array(frc, dtype=float)}
+        "time_s": np.arange(n) * Ts,
+        "theta_ref_deg": np.asarray(_reference_deg(path, ref, n, Ts), dtype=float),
+        "theta_deg": np.array(ang),
+        "i_in_A": np.array(cur, dtype=float),
+        "force_N": np.array(frc, dtype=float),
+    }
     for name, v in (("p_a_bar", pa), ("p_b_bar", pb)):
         h = hold(v)
         if h is not None:
             cols[name] = h
     meta = {"c_em_N_s_m": repr(c_em)} if c_em is not None else {}
     t = RawTable(kind.upper(), cols, meta=meta, time_from=f"{n} sensor frames at Ts = {Ts:g} s")
-    t.quantisation = {"theta_deg": sens.sigs["SNS_LeverAngle"].scale, "force_N": sens.sigs["SNS_Force"].scale,
-                      "p_a_bar": sens.sigs["SNS_PressureA"].scale, "p_b_bar": sens.sigs["SNS_PressureB"].scale}
+    t.quantisation = {
+        "theta_deg": sens.sigs["SNS_LeverAngle"].scale,
+        "force_N": sens.sigs["SNS_Force"].scale,
+        "p_a_bar": sens.sigs["SNS_PressureA"].scale,
+        "p_b_bar": sens.sigs["SNS_PressureB"].scale,
+    }
     return t
 
 
@@ -513,18 +543,34 @@ def write_can_log(df, path: str | Path, c_em: float = 0.0) -> Path:
     sens, drv, rem = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"]
     path = Path(path)
     with can.Logger(str(path)) as log:
-        log(can.Message(timestamp=0.0, arbitration_id=rem.frame_id, is_extended_id=False,
-                        data=rem.encode({"REM_Damping": c_em, "REM_Enable": 1, "REM_Counter": 0})))
+        log(
+            can.Message(
+                timestamp=0.0,
+                arbitration_id=rem.frame_id,
+                is_extended_id=False,
+                data=rem.encode({"REM_Damping": c_em, "REM_Enable": 1, "REM_Counter": 0}),
+            )
+        )
         th, fo = df["theta_deg"].to_numpy(), df["force_N"].to_numpy()
         pa, pb, cur = df["p_a_bar"].to_numpy(), df["p_b_bar"].to_numpy(), df["i_in_A"].to_numpy()
         t = df["time_s"].to_numpy()
         for k in range(len(df)):
             sel = k % 2
-            v = {"SNS_LeverAngle": th[k], "SNS_Force": fo[k], "SNS_Counter": k % 16, "SNS_PressureSel": sel,
-                 ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa)[k]}
-            log(can.Message(timestamp=float(t[k]), arbitration_id=sens.frame_id, is_extended_id=False, is_rx=True,
-                            data=sens.encode(v)))
-            log(can.Message(timestamp=float(t[k]) + 1e-5, arbitration_id=drv.frame_id, is_extended_id=False,
-                            is_rx=False, data=drv.encode({"DRV_Current": cur[k], "DRV_Counter": k % 4})))
+            v = {
+                "SNS_LeverAngle": th[k],
+                "SNS_Force": fo[k],
+                "SNS_Counter": k % 16,
+                "SNS_PressureSel": sel,
+                ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa)[k],
+            }
+            log(can.Message(timestamp=float(t[k]), arbitration_id=sens.frame_id, is_extended_id=False, is_rx=True, data=sens.encode(v)))
+            log(
+                can.Message(
+                    timestamp=float(t[k]) + 1e-5,
+                    arbitration_id=drv.frame_id,
+                    is_extended_id=False,
+                    is_rx=False,
+                    data=drv.encode({"DRV_Current": cur[k], "DRV_Counter": k % 4}),
+                )
+            )
     return path
-

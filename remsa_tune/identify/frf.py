@@ -48,8 +48,7 @@ def simulated_sweep(params: Params, sw: Sweep, c_em: float = 0.0) -> Sweep:
     m = hil_model("none")
     theta = np.array(params.vector())
     co = design_coeffs(theta, "none")
-    _, Y, _ = compiled_loop(m.bench_loop_step).run(np.zeros(m.bench_loop_step.size1_in(0)), sw.theta_ref_rad,
-                                                  [c_em], theta, co)
+    _, Y, _ = compiled_loop(m.bench_loop_step).run(np.zeros(m.bench_loop_step.size1_in(0)), sw.theta_ref_rad, [c_em], theta, co)
     out = BENCH_LOOP_OUTPUTS.index
     return Sweep(f"{sw.path} (model)", sw.time_s, sw.theta_ref_rad, Y[:, out("theta_l_rad")], Y[:, out("i_in_A")])
 

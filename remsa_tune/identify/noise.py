@@ -29,8 +29,12 @@ from .data import Sweep
 
 OUT = {n: i for i, n in enumerate(BENCH_LOOP_OUTPUTS)}
 #: sensor -> (SensorParams noise field, lsb field)
-FIELDS = {"theta_deg": ("angle_noise_deg", "angle_lsb_deg"), "force_N": ("force_noise_N", "force_lsb_N"),
-          "p_a_bar": ("pressure_noise_bar", "pressure_lsb_bar"), "p_b_bar": ("pressure_noise_bar", "pressure_lsb_bar")}
+FIELDS = {
+    "theta_deg": ("angle_noise_deg", "angle_lsb_deg"),
+    "force_N": ("force_noise_N", "force_lsb_N"),
+    "p_a_bar": ("pressure_noise_bar", "pressure_lsb_bar"),
+    "p_b_bar": ("pressure_noise_bar", "pressure_lsb_bar"),
+}
 
 
 @dataclass
@@ -44,8 +48,9 @@ def model_response(params: Params, sw: Sweep, x0, c_em: float) -> np.ndarray:
     """The fitted model's noise-free closed-loop outputs (``BENCH_LOOP_OUTPUTS``) on the recording."""
     m = hil_model("none")
     theta = np.array(params.vector())
-    _, Y, _ = compiled_loop(m.bench_loop_step).run(np.asarray(x0, dtype=float), sw.theta_ref_rad, [c_em], theta,
-                                                 design_coeffs(theta, "none"))
+    _, Y, _ = compiled_loop(m.bench_loop_step).run(
+        np.asarray(x0, dtype=float), sw.theta_ref_rad, [c_em], theta, design_coeffs(theta, "none")
+    )
     return Y
 
 
@@ -76,8 +81,12 @@ def estimate_sensor_noise(params: Params, sweeps: list[Sweep], x0s, c_ems, f_flo
     for sw, x0, c_em in zip(sweeps, x0s, c_ems):
         Y = model_response(params, sw, x0, c_em)
         fs = 1.0 / sw.dt_s
-        model = {"theta_deg": Y[:, OUT["theta_l_rad"]] * DEG_PER_RAD, "force_N": Y[:, OUT["F_p_N"]],
-                 "p_a_bar": Y[:, OUT["p_h_Pa"]] / 2e5, "p_b_bar": -Y[:, OUT["p_h_Pa"]] / 2e5}
+        model = {
+            "theta_deg": Y[:, OUT["theta_l_rad"]] * DEG_PER_RAD,
+            "force_N": Y[:, OUT["F_p_N"]],
+            "p_a_bar": Y[:, OUT["p_h_Pa"]] / 2e5,
+            "p_b_bar": -Y[:, OUT["p_h_Pa"]] / 2e5,
+        }
         rec = {"theta_deg": sw.theta_rad * DEG_PER_RAD, **sw.extra}
         for name, meas in rec.items():
             if name not in model:

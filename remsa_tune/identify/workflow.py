@@ -27,12 +27,12 @@ class ImplausibleIdentification(UserError):
 
     def __init__(self, reasons: list[str], out_dir: Path):
         self.reasons = reasons
-        super().__init__(f"{Path(out_dir) / 'identified.toml'} not written, the identification is plausibly wrong: "
-                         + "; ".join(reasons))
+        super().__init__(f"{Path(out_dir) / 'identified.toml'} not written, the identification is plausibly wrong: " + "; ".join(reasons))
 
 
-def record(truth: Params, out: str | Path, seed: int = 0, duration_s: float = 30.0, chirp: str = "log",
-           force: bool = False, c_em: float = 0.0) -> Path:
+def record(
+    truth: Params, out: str | Path, seed: int = 0, duration_s: float = 30.0, chirp: str = "log", force: bool = False, c_em: float = 0.0
+) -> Path:
     """Record the closed-loop sweep of section III-A on the twin into a sweep file. Its header
     states the conditions (``c_em_N_s_m``, oil temperature) as ``key = value`` lines."""
     out = Path(out)
@@ -40,17 +40,32 @@ def record(truth: Params, out: str | Path, seed: int = 0, duration_s: float = 30
     df = twin.record_sweep(truth, seed=seed, duration_s=duration_s, chirp=chirp, c_em=c_em)
     eff = twin.effective_params(truth)
     tw = twin.twin_settings(eff)
-    comments = [f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
-                (f"truth: {truth.source}; oil {tw.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
-                 f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"),
-                f"reference: 0.5 deg {chirp} chirp 1-30 Hz, {duration_s:g} s, Ts = {eff.controller.Ts:g} s, seed {seed}",
-                f"c_em_N_s_m = {c_em:g}", f"oil_temp_C = {tw.oil_temp_C:g}"]
+    comments = [
+        f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
+        (
+            f"truth: {truth.source}; oil {tw.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
+            f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"
+        ),
+        f"reference: 0.5 deg {chirp} chirp 1-30 Hz, {duration_s:g} s, Ts = {eff.controller.Ts:g} s, seed {seed}",
+        f"c_em_N_s_m = {c_em:g}",
+        f"oil_temp_C = {tw.oil_temp_C:g}",
+    ]
     return write_sweep(df, out, comments, force=True)
 
 
-def run_identify(params: Params, sweep_paths, out_dir: Path, *, validation_paths=(), opts: FitOptions | None = None,
-                 truth: Params | None = None, column_map=None, resample: bool = False, force: bool = False,
-                 reference=None) -> dict:
+def run_identify(
+    params: Params,
+    sweep_paths,
+    out_dir: Path,
+    *,
+    validation_paths=(),
+    opts: FitOptions | None = None,
+    truth: Params | None = None,
+    column_map=None,
+    resample: bool = False,
+    force: bool = False,
+    reference=None,
+) -> dict:
     """Load, fit, validate; estimate the sensor noise; write identified.toml (with its [sensors]
     table) and the FRF plot into out_dir. Returns the report.
 
@@ -58,8 +73,7 @@ def run_identify(params: Params, sweep_paths, out_dir: Path, *, validation_paths
     before identified.toml is written, unless ``force``; with ``force`` it is written and the
     reasons go into its [meta] and the report's ``warnings``."""
     opts = opts or FitOptions()
-    kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample,
-          "reference": reference}
+    kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]
     held = [load_sweep(p, **kw) for p in validation_paths]
     ident_path = claim(Path(out_dir) / "identified.toml", force)
@@ -76,25 +90,41 @@ def run_identify(params: Params, sweep_paths, out_dir: Path, *, validation_paths
     if truth is not None:
         eff = twin.effective_params(truth)
         models["model, truth"] = frf.simulated_frfs(eff, sweeps[0], c_em=c0)
-    plots.sweep_frf(meas, models, frf_path, title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), "
-                    f"c_em = {c0:g} N*s/m, structure {res.structure}")
+    plots.sweep_frf(
+        meas,
+        models,
+        frf_path,
+        title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), c_em = {c0:g} N*s/m, structure {res.structure}",
+    )
     warnings = list(res.implausible)
     if opts.c_em is None:
-        warnings += [f"{sw.path}: states no c_em_N_s_m in its header; fitted at c_em = 0 (c_p absorbs any REmSA "
-                     "damping: state it in the recording or as an option)" for sw in sweeps if sw.c_em_N_s_m is None]
+        warnings += [
+            f"{sw.path}: states no c_em_N_s_m in its header; fitted at c_em = 0 (c_p absorbs any REmSA "
+            "damping: state it in the recording or as an option)"
+            for sw in sweeps
+            if sw.c_em_N_s_m is None
+        ]
     if not res.trustworthy:
-        warnings.append("the angle residual is not consistent with the sensor noise: the model misses part of the "
-                        f"bench; the model-error intervals are widened x{res.whiteness['inflation']:.3g} and "
-                        "the noise intervals are NOT trustworthy")
+        warnings.append(
+            "the angle residual is not consistent with the sensor noise: the model misses part of the "
+            f"bench; the model-error intervals are widened x{res.whiteness['inflation']:.3g} and "
+            "the noise intervals are NOT trustworthy"
+        )
     if res.implausible and not force:
         raise ImplausibleIdentification(res.implausible, out_dir)
-    meta = {"source": "remsa-tune identify", "date": datetime.now().isoformat(timespec="seconds"),
-            "recordings": ", ".join(str(p) for p in sweep_paths),
-            "c_em_N_s_m": ", ".join(f"{c:g}" for c in res.c_em),
-            "fit_pct": ", ".join(f"{v:.2f}" for v in res.fit_pct), "structure": res.selection_reason,
-            "sensors": ("estimated from the recording (residual floor above "
-                        f"{next(iter(sn.measured.values()))['band_hz'][0]:g} Hz, quantisation from the values)"
-                        + (f"; defaults kept: {', '.join(sn.kept_default)}" if sn.kept_default else ""))}
+    meta = {
+        "source": "remsa-tune identify",
+        "date": datetime.now().isoformat(timespec="seconds"),
+        "recordings": ", ".join(str(p) for p in sweep_paths),
+        "c_em_N_s_m": ", ".join(f"{c:g}" for c in res.c_em),
+        "fit_pct": ", ".join(f"{v:.2f}" for v in res.fit_pct),
+        "structure": res.selection_reason,
+        "sensors": (
+            "estimated from the recording (residual floor above "
+            f"{next(iter(sn.measured.values()))['band_hz'][0]:g} Hz, quantisation from the values)"
+            + (f"; defaults kept: {', '.join(sn.kept_default)}" if sn.kept_default else "")
+        ),
+    }
     for n in res.free:
         lo, hi = res.ci95[n]
         mlo, mhi = res.ci95_model[n]
@@ -106,10 +136,21 @@ def run_identify(params: Params, sweep_paths, out_dir: Path, *, validation_paths
     f_ref, H_ref, _ = meas["theta_over_ref"]
     k = int(np.argmax(np.abs(H_ref)))
     report = {
-        "parameters": {n: {"value": res.values[n], "ci95": res.ci95[n], "std": res.std[n],
-                           "ci95_model": res.ci95_model[n], "std_model": res.std_model[n]} for n in res.free},
-        "structure": {"chosen": res.structure, "reason": res.selection_reason,
-                      "candidates": [{k2: v for k2, v in row.items()} for row in res.selection]},
+        "parameters": {
+            n: {
+                "value": res.values[n],
+                "ci95": res.ci95[n],
+                "std": res.std[n],
+                "ci95_model": res.ci95_model[n],
+                "std_model": res.std_model[n],
+            }
+            for n in res.free
+        },
+        "structure": {
+            "chosen": res.structure,
+            "reason": res.selection_reason,
+            "candidates": [{k2: v for k2, v in row.items()} for row in res.selection],
+        },
         "fit_pct": res.fit_pct[0] if len(res.fit_pct) == 1 else res.fit_pct,
         "validation_fit_pct": (val[0] if len(val) == 1 else val) if val else None,
         "c_em_N_s_m": res.c_em[0] if len(res.c_em) == 1 else res.c_em,

@@ -52,8 +52,7 @@ def bench_rhs(x, i_in, c_em, p, friction: bool = True, f_ext=0):
     dw = (-(p.c_theta + p.D_p**2 * p.c_h) * w_m - p.D_p * p_h + p.D_p * p.A_p * p.c_h * v_p + T_in) / p.J_theta
     dp = p.D_p * p.k_h * w_m - p.A_p * p.k_h * v_p
     f_fric = p.F_c * ca.tanh(v_p / p.v_c) if friction else 0
-    dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric + f_ext) \
-        / (p.m_p + m_eq)
+    dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric + f_ext) / (p.m_p + m_eq)
     return ca.vertcat(v_p, dw, dp, dv)
 
 
@@ -88,8 +87,7 @@ def linearise(p, c_em, friction: bool = False, input_: str = "current"):
     """
     x = ca.SX.sym("x", NX_MECH)
     u = ca.SX.sym("u")
-    f = bench_rhs(x, u, c_em, p, friction=friction) if input_ == "current" else \
-        bench_rhs(x, 0, c_em, p, friction=friction, f_ext=u)
+    f = bench_rhs(x, u, c_em, p, friction=friction) if input_ == "current" else bench_rhs(x, 0, c_em, p, friction=friction, f_ext=u)
     y = lever_angle(x, p)
     at_rest = (ca.vertcat(x, u), ca.DM.zeros(NX_MECH + 1))
     A = ca.substitute(ca.jacobian(f, x), *at_rest)

@@ -112,8 +112,7 @@ class Structure:
         return sum(self.blocks)
 
 
-STRUCTURES = {"none": Structure("none", 0, 0), "mf": Structure("mf", 4, 5, n_fric=2),
-              "inverse": Structure("inverse", 7, 0)}
+STRUCTURES = {"none": Structure("none", 0, 0), "mf": Structure("mf", 4, 5, n_fric=2), "inverse": Structure("inverse", 7, 0)}
 
 
 def structure(mode: str) -> Structure:
@@ -193,11 +192,11 @@ def unpack(coeffs, st: Structure):
     for n in st.blocks:
         mats = []
         for r, c in ((n, n), (n, 1), (1, n), (1, 1)):
-            mats.append(ca.reshape(coeffs[k:k + r * c], r, c))
+            mats.append(ca.reshape(coeffs[k : k + r * c], r, c))
             k += r * c
         out.append(tuple(mats))
     if st.n_fric:
-        out.append((ca.reshape(coeffs[k:k + st.n_ref], 1, st.n_ref), coeffs[k + st.n_ref], coeffs[k + st.n_ref + 1]))
+        out.append((ca.reshape(coeffs[k : k + st.n_ref], 1, st.n_ref), coeffs[k + st.n_ref], coeffs[k + st.n_ref + 1]))
     return out
 
 
@@ -215,13 +214,13 @@ def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p):
     blocks = unpack(coeffs, st)
     (Ar, Br, Cr, Dr), (Af, Bf, Cf, Df), (Ap, Bp, Cp, Dp) = blocks[:3]
     edges = np.cumsum((0,) + st.blocks)
-    xr, xf, xp = (xc[int(a):int(b)] for a, b in zip(edges[:3], edges[1:4]))
+    xr, xf, xp = (xc[int(a) : int(b)] for a, b in zip(edges[:3], edges[1:4]))
     theta_d = ca.mtimes(Cr, xr) + Dr * theta_ref if st.n_ref else Dr * theta_ref
     i_ff = ca.mtimes(Cf, xf) + Df * theta_ref if st.n_ff else Df * theta_ref
     parts_fric = []
     if st.n_fric:
         (Aq, Bq, Cq, Dq), (Cv, Dv, inv_vc) = blocks[3], blocks[4]
-        xq = xc[int(edges[3]):int(edges[4])]
+        xq = xc[int(edges[3]) : int(edges[4])]
         u_fr = ca.tanh((ca.mtimes(Cv, xr) + Dv * theta_ref) * inv_vc)  # tanh(v_d / v_c)
         i_ff = i_ff + ca.mtimes(Cq, xq) + Dq * u_fr
         parts_fric = [ca.mtimes(Aq, xq) + Bq * u_fr]
@@ -252,8 +251,7 @@ def gp_coefficients(num, den) -> dict:
     roots = roots[np.argsort(np.abs(roots))]
     real = [r.real for r in roots[1:] if abs(r.imag) < 1e-9 * max(1, abs(r))]
     cplx = [r for r in roots if r.imag > 1e-9 * max(1, abs(r))]
-    out: dict[str, float | list[list[float]]] = {"k1": float(k1), "z1_rad_s": float(z1),
-                                                 "integrator_root": float(roots[0].real)}
+    out: dict[str, float | list[list[float]]] = {"k1": float(k1), "z1_rad_s": float(z1), "integrator_root": float(roots[0].real)}
     if len(real) == 1 and len(cplx) == 1:
         r = cplx[0]
         out.update(p1_rad_s=float(-real[0]), a1_rad_s=float(-2 * r.real), a2_rad2_s2=float(abs(r) ** 2))

@@ -29,8 +29,22 @@ from .drive import drive_lag_step
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
 
-HIL_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A", "i_ff_A", "F_p_N",
-               "z_road_m", "z_s_m", "z_u_m", "x_p_m", "v_p_m_s", "p_h_Pa", "i_r_A")
+HIL_OUTPUTS = (
+    "theta_ref_rad",
+    "theta_d_rad",
+    "theta_l_rad",
+    "i_cmd_A",
+    "i_in_A",
+    "i_ff_A",
+    "F_p_N",
+    "z_road_m",
+    "z_s_m",
+    "z_u_m",
+    "x_p_m",
+    "v_p_m_s",
+    "p_h_Pa",
+    "i_r_A",
+)
 BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", "i_in_A", "F_p_N", "p_h_Pa")
 SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
 RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")  # rt_step's y
@@ -41,7 +55,7 @@ def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
     """Bench over one Ts with the command i_in held: the drive lag (``models.drive``, exact) and
     RK4 of eqs (1)-(3), (11) with the step's mean applied current held."""
     i_m_next, i_mean = drive_lag_step(xb[bench.IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
-    xm = rk4(lambda x: bench.bench_rhs(x, i_mean, c_em, p), xb[:bench.NX_MECH], p.Ts, n_sub)
+    xm = rk4(lambda x: bench.bench_rhs(x, i_mean, c_em, p), xb[: bench.NX_MECH], p.Ts, n_sub)
     return ca.vertcat(xm, i_m_next)
 
 
@@ -56,10 +70,12 @@ def bench_measurements(xb, c_em, p):
 
 def vehicle_step(xv, F_p, w, b, omega0, p):
     """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14)."""
+
     def rhs(x):
         z_r = x[quarter_car.NX]
         dz_r = road.road_rhs(z_r, w, b, omega0)
-        return ca.vertcat(quarter_car.quarter_car_rhs(x[:quarter_car.NX], F_p, z_r, dz_r, p), dz_r)
+        return ca.vertcat(quarter_car.quarter_car_rhs(x[: quarter_car.NX], F_p, z_r, dz_r, p), dz_r)
+
     return rk4(rhs, xv, p.Ts)
 
 
@@ -73,8 +89,7 @@ class HilModel:
         theta = theta_symbol()
         p = ParamView(theta)
         self.n_coeffs = control.n_coeffs(st)
-        self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)],
-                                  ["theta"], ["coeffs"])
+        self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)], ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
         self.nx_rt = quarter_car.NX + 1 + st.nx
         self.nx = bench.NX + self.nx_rt
@@ -85,37 +100,61 @@ class HilModel:
         w = ca.SX.sym("w")
         scen = ca.SX.sym("scenario", len(SCENARIO))
         c_em, b, omega0 = scen[0], scen[1], scen[2]
-        xv = xrt[:quarter_car.NX + 1]
-        xc = xrt[quarter_car.NX + 1:]
+        xv = xrt[: quarter_car.NX + 1]
+        xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
         xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p)
         xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
-        self.rt_step = ca.Function("rt_step_" + mode, [xrt, meas, w, scen, theta, coeffs],
-                                   [ca.vertcat(xv_next, xc_next), out["i_in"], rt_y],
-                                   ["x_rt", "meas", "w", "scenario", "theta", "coeffs"], ["x_rt_next", "i_in", "y"])
+        self.rt_step = ca.Function(
+            "rt_step_" + mode,
+            [xrt, meas, w, scen, theta, coeffs],
+            [ca.vertcat(xv_next, xc_next), out["i_in"], rt_y],
+            ["x_rt", "meas", "w", "scenario", "theta", "coeffs"],
+            ["x_rt_next", "i_in", "y"],
+        )
 
         # --- full HiL step: rt_step closed with the bench model ---
         # (hil_step_noisy adds sensor noise [angle rad, force N] to what the real-time side
         # measures; the linear covariance uses it to see the current that sensor noise costs)
         x = ca.SX.sym("x", self.nx)
         noise = ca.SX.sym("sensor_noise", 2)
-        xb = x[:bench.NX]
+        xb = x[: bench.NX]
         th_l, F_p = bench_measurements(xb, c_em, p)
-        xrt_next, i_in, y_rt = self.rt_step(x[bench.NX:], ca.vertcat(th_l, F_p) + noise, w, scen, theta, coeffs)
+        xrt_next, i_in, y_rt = self.rt_step(x[bench.NX :], ca.vertcat(th_l, F_p) + noise, w, scen, theta, coeffs)
         xb_next = bench_step(xb, i_in, c_em, p)
-        y = ca.vertcat(y_rt[0], y_rt[1], th_l, y_rt[2], y_rt[3], y_rt[4], F_p, x[bench.NX + quarter_car.NX],
-                       x[bench.NX], x[bench.NX + 2], xb[0], xb[3], xb[2], bench.remsa_current(xb, c_em, p))
-        self.hil_step_noisy = ca.Function("hil_step_noisy_" + mode, [x, w, noise, scen, theta, coeffs],
-                                          [ca.vertcat(xb_next, xrt_next), y],
-                                          ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"], ["x_next", "y"])
+        y = ca.vertcat(
+            y_rt[0],
+            y_rt[1],
+            th_l,
+            y_rt[2],
+            y_rt[3],
+            y_rt[4],
+            F_p,
+            x[bench.NX + quarter_car.NX],
+            x[bench.NX],
+            x[bench.NX + 2],
+            xb[0],
+            xb[3],
+            xb[2],
+            bench.remsa_current(xb, c_em, p),
+        )
+        self.hil_step_noisy = ca.Function(
+            "hil_step_noisy_" + mode,
+            [x, w, noise, scen, theta, coeffs],
+            [ca.vertcat(xb_next, xrt_next), y],
+            ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
+            ["x_next", "y"],
+        )
         u3 = ca.SX.sym("u", 3)  # [road sample, angle noise, force noise]: one per-step input for loops
         xu, yu = self.hil_step_noisy(x, u3[0], u3[1:], scen, theta, coeffs)
-        self.hil_step_u = ca.Function("hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu],
-                                      ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"])
+        self.hil_step_u = ca.Function(
+            "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
+        )
         xn0, y0 = self.hil_step_noisy(x, w, ca.DM.zeros(2), scen, theta, coeffs)
-        self.hil_step = ca.Function("hil_step_" + mode, [x, w, scen, theta, coeffs], [xn0, y0],
-                                    ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"])
+        self.hil_step = ca.Function(
+            "hil_step_" + mode, [x, w, scen, theta, coeffs], [xn0, y0], ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"]
+        )
 
         # --- position-controlled bench with an external reference (Fig 5, sweeps) ---
         # (bench_loop_step_noisy: u = [theta_ref, angle-sensor noise, drive-current disturbance]: the
@@ -124,18 +163,27 @@ class HilModel:
         xl = ca.SX.sym("x", bench.NX + st.nx)
         ul = ca.SX.sym("u", 3)
         cem = ca.SX.sym("c_em")
-        xb = xl[:bench.NX]
+        xb = xl[: bench.NX]
         th_l, F_p = bench_measurements(xb, cem, p)
-        xc_next, out = control.controller_step(xl[bench.NX:], ul[0], th_l + ul[1], coeffs, st, p)
+        xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p)
         xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
         yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[2])
-        self.bench_loop_step_noisy = ca.Function("bench_loop_step_noisy_" + mode, [xl, ul, cem, theta, coeffs],
-                                                 [ca.vertcat(xb_next, xc_next), yl],
-                                                 ["x", "u", "c_em", "theta", "coeffs"], ["x_next", "y"])
+        self.bench_loop_step_noisy = ca.Function(
+            "bench_loop_step_noisy_" + mode,
+            [xl, ul, cem, theta, coeffs],
+            [ca.vertcat(xb_next, xc_next), yl],
+            ["x", "u", "c_em", "theta", "coeffs"],
+            ["x_next", "y"],
+        )
         ref = ca.SX.sym("theta_ref")
         xn_l, y_l = self.bench_loop_step_noisy(xl, ca.vertcat(ref, 0, 0), cem, theta, coeffs)
-        self.bench_loop_step = ca.Function("bench_loop_step_" + mode, [xl, ref, cem, theta, coeffs], [xn_l, y_l],
-                                           ["x", "theta_ref", "c_em", "theta", "coeffs"], ["x_next", "y"])
+        self.bench_loop_step = ca.Function(
+            "bench_loop_step_" + mode,
+            [xl, ref, cem, theta, coeffs],
+            [xn_l, y_l],
+            ["x", "theta_ref", "c_em", "theta", "coeffs"],
+            ["x_next", "y"],
+        )
 
 
 @cache

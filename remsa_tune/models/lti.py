@@ -57,7 +57,7 @@ def ss2tf(A, B, C, D=0) -> tuple[list, list]:
 
 def trim(poly: Sequence, degree: int) -> list:
     """Keep the last ``degree + 1`` coefficients (drop known-zero leading terms)."""
-    return list(poly[len(poly) - degree - 1:])
+    return list(poly[len(poly) - degree - 1 :])
 
 
 def tf2ss(num: Sequence, den: Sequence, w_scale: float) -> StateSpace:

@@ -23,8 +23,7 @@ def quarter_car_rhs(x, F_p, z_road, dz_road, p):
     """
     z_s, dz_s, z_u, dz_u = x[0], x[1], x[2], x[3]
     ddz_s = (-p.c_s * (dz_s - dz_u) - p.k_s * (z_s - z_u) + F_p) / p.m_s
-    ddz_u = (-p.c_u * (dz_u - dz_road) - p.k_u * (z_u - z_road) - p.c_s * (dz_u - dz_s)
-             - p.k_s * (z_u - z_s) - F_p) / p.m_u
+    ddz_u = (-p.c_u * (dz_u - dz_road) - p.k_u * (z_u - z_road) - p.c_s * (dz_u - dz_s) - p.k_s * (z_u - z_s) - F_p) / p.m_u
     return ca.vertcat(dz_s, ddz_s, dz_u, ddz_u)
 
 

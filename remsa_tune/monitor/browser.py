@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import shutil
 
-_READY = ("return !!(window.Bokeh && Bokeh.documents.length && Bokeh.documents[0].get_model_by_name('figures'))")
+_READY = "return !!(window.Bokeh && Bokeh.documents.length && Bokeh.documents[0].get_model_by_name('figures'))"
 
 
 def chromium(window: str = "1280,1000"):
@@ -28,14 +28,14 @@ def open_page(drv, url: str, timeout_s: float = 30.0) -> None:
 
 def model_value(drv, name: str, attr: str = "text"):
     """A named model's attribute in the browser's copy of the document (None when absent)."""
-    return drv.execute_script("const m = Bokeh.documents[0].get_model_by_name(arguments[0]);"
-                              "return m ? m[arguments[1]] : null;", name, attr)
+    return drv.execute_script("const m = Bokeh.documents[0].get_model_by_name(arguments[0]);return m ? m[arguments[1]] : null;", name, attr)
 
 
 def rows_plotted(drv) -> int:
     """Rows in the browser's copy of the plots' data source."""
-    return drv.execute_script("const d = Bokeh.documents[0]; for (const m of d.all_models) {"
-                              "if (m.data && m.data.time_s) return m.data.time_s.length; } return 0;")
+    return drv.execute_script(
+        "const d = Bokeh.documents[0]; for (const m of d.all_models) {if (m.data && m.data.time_s) return m.data.time_s.length; } return 0;"
+    )
 
 
 def page_rate_hz(drv, seconds: float = 2.0, wait_s: float = 30.0) -> float:
@@ -55,8 +55,10 @@ def page_rate_hz(drv, seconds: float = 2.0, wait_s: float = 30.0) -> float:
 
 def press_stop(drv) -> None:
     """Click the Stop button as a user would (it lives in a shadow root)."""
-    drv.execute_script("const v = Bokeh.index && Object.values(Bokeh.index)[0];"
-                       "const find = (root) => { for (const el of root.querySelectorAll('*')) {"
-                       "  if (el.tagName === 'BUTTON' && el.textContent.includes('STOP')) return el;"
-                       "  if (el.shadowRoot) { const f = find(el.shadowRoot); if (f) return f; } } return null; };"
-                       "const b = find(document); if (!b) throw new Error('no Stop button'); b.click();")
+    drv.execute_script(
+        "const v = Bokeh.index && Object.values(Bokeh.index)[0];"
+        "const find = (root) => { for (const el of root.querySelectorAll('*')) {"
+        "  if (el.tagName === 'BUTTON' && el.textContent.includes('STOP')) return el;"
+        "  if (el.shadowRoot) { const f = find(el.shadowRoot); if (f) return f; } } return null; };"
+        "const b = find(document); if (!b) throw new Error('no Stop button'); b.click();"
+    )

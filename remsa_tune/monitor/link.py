@@ -18,8 +18,21 @@ import multiprocessing as mp
 import numpy as np
 
 #: the snapshot's numeric fields, in row order (SI units in the names, as the loop sends them)
-FIELDS = ("time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "i_limit_A", "p_a_bar",
-          "p_b_bar", "p_min_bar", "p_max_bar", "fit_ratio_pct", "missed_ticks")
+FIELDS = (
+    "time_s",
+    "tick",
+    "theta_ref_deg",
+    "theta_meas_deg",
+    "i_cmd_A",
+    "i_in_A",
+    "i_limit_A",
+    "p_a_bar",
+    "p_b_bar",
+    "p_min_bar",
+    "p_max_bar",
+    "fit_ratio_pct",
+    "missed_ticks",
+)
 STATE_BYTES = 96  # the watchdog state text, utf-8, truncated
 _WRITE, _READ, _STOP, _DROPPED, _HEADER = 0, 1, 2, 3, 8
 
@@ -44,8 +57,11 @@ class MonitorLink:
     def __init__(self, capacity: int = 4096, ctx=None):
         ctx = ctx or mp.get_context("spawn")
         self.capacity = int(capacity)
-        self._raw = (ctx.RawArray("q", _HEADER), ctx.RawArray("d", self.capacity * len(FIELDS)),
-                     ctx.RawArray("B", self.capacity * STATE_BYTES))
+        self._raw = (
+            ctx.RawArray("q", _HEADER),
+            ctx.RawArray("d", self.capacity * len(FIELDS)),
+            ctx.RawArray("B", self.capacity * STATE_BYTES),
+        )
         self._views()
 
     def _views(self) -> None:

@@ -31,8 +31,7 @@ class Monitor:
     GIL): the loop's process only writes snapshots into shared memory.
     """
 
-    def __init__(self, port: int = DEFAULT_PORT, title: str = "", live: bool = True, capacity: int = 4096,
-                 start_timeout_s: float = 60.0):
+    def __init__(self, port: int = DEFAULT_PORT, title: str = "", live: bool = True, capacity: int = 4096, start_timeout_s: float = 60.0):
         if not 0 <= int(port) <= 65535:
             raise UserError(f"--monitor {port}: a TCP port is 0..65535 (0: any free port)")
         self.port = int(port) or free_port()
@@ -46,8 +45,9 @@ class Monitor:
         from .server import serve
 
         here, there = self.ctx.Pipe(duplex=False)
-        proc = self.proc = self.ctx.Process(target=serve, args=(self.link, self.port, self.title, self.live, there),
-                                            name="remsa-monitor", daemon=True)
+        proc = self.proc = self.ctx.Process(
+            target=serve, args=(self.link, self.port, self.title, self.live, there), name="remsa-monitor", daemon=True
+        )
         proc.start()
         there.close()
         if not here.poll(self.start_timeout_s):

@@ -89,12 +89,22 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                     if table is not None:  # (and so ref, read from it)
                         missed += account(done, min(k + 1, len(table)))
                         done = min(k + 1, len(table))
-                    out.append({**base, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a,
-                                "p_b_bar": p_b, "i_in_A": i_in,
-                                "theta_ref_deg": float(row["theta_ref_deg"]) if row is not None else math.nan,
-                                "i_cmd_A": float(row["i_cmd_A"]) if row is not None else math.nan,
-                                "watchdog_state": "running (replay)", "fit_ratio_pct": fit.pct,
-                                "missed_ticks": missed})
+                    out.append(
+                        {
+                            **base,
+                            "time_s": k * Ts,
+                            "tick": k,
+                            "theta_meas_deg": theta,
+                            "p_a_bar": p_a,
+                            "p_b_bar": p_b,
+                            "i_in_A": i_in,
+                            "theta_ref_deg": float(row["theta_ref_deg"]) if row is not None else math.nan,
+                            "i_cmd_A": float(row["i_cmd_A"]) if row is not None else math.nan,
+                            "watchdog_state": "running (replay)",
+                            "fit_ratio_pct": fit.pct,
+                            "missed_ticks": missed,
+                        }
+                    )
             elif name == "STATUS":
                 d = status.decode(m.data)
                 st_state = _STATE_NAMES.get(d["ST_State"], str(d["ST_State"]))
@@ -107,15 +117,25 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     if table is not None:  # the outcome counts every recorded tick
         missed += account(done, len(table))
     final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
-    last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan,
-                                "missed_ticks": 0}
-    out.append({**last, "time_s": k * Ts, "tick": k, "theta_meas_deg": theta, "p_a_bar": p_a, "p_b_bar": p_b,
-                "i_in_A": i_in, "watchdog_state": final + " (replay)", "fit_ratio_pct": fit.pct, "missed_ticks": missed})
+    last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan, "missed_ticks": 0}
+    out.append(
+        {
+            **last,
+            "time_s": k * Ts,
+            "tick": k,
+            "theta_meas_deg": theta,
+            "p_a_bar": p_a,
+            "p_b_bar": p_b,
+            "i_in_A": i_in,
+            "watchdog_state": final + " (replay)",
+            "fit_ratio_pct": fit.pct,
+            "missed_ticks": missed,
+        }
+    )
     return out
 
 
-def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float = 1.0,
-           exit_at_end: bool = False) -> int:
+def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float = 1.0, exit_at_end: bool = False) -> int:
     """Serve the monitor page and play the log into it at ``speed`` x real time; returns the
     number of snapshots played. Ends on Stop, Ctrl-C or (exit_at_end) the end of the log."""
     if not (speed > 0 and math.isfinite(speed)):

@@ -28,8 +28,17 @@ from ..params import Params
 STATE_SCALE = (1e-3, 1.0, 1e6, 0.05, 10.0)
 
 
-def tracking_bound(plant: Params, c_em: float, *, tuning=None, seed: int = 0, start_s: float = 5.0,
-                   horizon_s: float = 2.0, road_convention: str = "paper", max_iter: int = 300) -> dict:
+def tracking_bound(
+    plant: Params,
+    c_em: float,
+    *,
+    tuning=None,
+    seed: int = 0,
+    start_s: float = 5.0,
+    horizon_s: float = 2.0,
+    road_convention: str = "paper",
+    max_iter: int = 300,
+) -> dict:
     """Best g [%] over ``horizon_s`` of the stroke demand of a run of ``plant`` (with ``tuning``).
 
     Returns the bound, the RMS current of the optimal sequence, and the tuning's own g over the
@@ -38,10 +47,11 @@ def tracking_bound(plant: Params, c_em: float, *, tuning=None, seed: int = 0, st
     from ..sim.simulate import Scenario, simulate
 
     Ts = plant.controller.Ts
-    run = simulate(plant, Scenario(c_em_N_s_m=c_em, road_convention=road_convention, seed=seed,
-                                   duration_s=start_s + horizon_s + 4 * Ts), tuning=tuning)
+    run = simulate(
+        plant, Scenario(c_em_N_s_m=c_em, road_convention=road_convention, seed=seed, duration_s=start_s + horizon_s + 4 * Ts), tuning=tuning
+    )
     k0, n = int(round(start_s / Ts)), int(round(horizon_s / Ts))
-    ref = run.signals["theta_ref_rad"][k0:k0 + n + 1]
+    ref = run.signals["theta_ref_rad"][k0 : k0 + n + 1]
     if len(ref) < n + 1:
         raise ArithmeticError("the run diverged before the bound's stretch")
     p = ParamView(ca.DM(plant.vector()))
@@ -59,20 +69,30 @@ def tracking_bound(plant: Params, c_em: float, *, tuning=None, seed: int = 0, st
     ubx = -lbx
     x0 = np.zeros((bench.NX, n + 1))
     x0[bench.IX["x_p_m"], :] = ref * plant.remsa.l_r / STATE_SCALE[0]
-    w0 = np.concatenate([x0.ravel(order="F"), run.signals["i_in_A"][k0:k0 + n]])
-    solver = ca.nlpsol("tracking_bound", "ipopt", {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": f, "g": g},
-                       {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter, "ipopt.sb": "yes",
-                        "ipopt.tol": 1e-8})
+    w0 = np.concatenate([x0.ravel(order="F"), run.signals["i_in_A"][k0 : k0 + n]])
+    solver = ca.nlpsol(
+        "tracking_bound",
+        "ipopt",
+        {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": f, "g": g},
+        {"ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter, "ipopt.sb": "yes", "ipopt.tol": 1e-8},
+    )
     logging.getLogger(__name__).info("tracking bound: %d steps at c_em = %g N*s/m", n, c_em)
     sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=0, ubg=0)
     w = np.array(sol["x"]).ravel()
-    Xo = w[:bench.NX * (n + 1)].reshape((bench.NX, n + 1), order="F")
-    Uo = w[bench.NX * (n + 1):]
+    Xo = w[: bench.NX * (n + 1)].reshape((bench.NX, n + 1), order="F")
+    Uo = w[bench.NX * (n + 1) :]
     th_opt = Xo[bench.IX["x_p_m"]] * STATE_SCALE[0] / plant.remsa.l_r
     stats = solver.stats()
-    return {"fit_ratio_pct": metrics.fit_ratio_pct(ref, th_opt), "rms_current_A": metrics.rms(Uo),
-            "peak_current_A": float(np.max(np.abs(Uo))), "horizon_s": horizon_s, "start_s": start_s,
-            "c_em_N_s_m": c_em, "seed": seed, "solver": stats.get("return_status", ""),
-            "converged": bool(stats.get("success", False)),
-            "tuning_fit_ratio_pct": metrics.fit_ratio_pct(ref, run.signals["theta_l_rad"][k0:k0 + n + 1]),
-            "tuning_rms_current_A": metrics.rms(run.signals["i_in_A"][k0:k0 + n])}
+    return {
+        "fit_ratio_pct": metrics.fit_ratio_pct(ref, th_opt),
+        "rms_current_A": metrics.rms(Uo),
+        "peak_current_A": float(np.max(np.abs(Uo))),
+        "horizon_s": horizon_s,
+        "start_s": start_s,
+        "c_em_N_s_m": c_em,
+        "seed": seed,
+        "solver": stats.get("return_status", ""),
+        "converged": bool(stats.get("success", False)),
+        "tuning_fit_ratio_pct": metrics.fit_ratio_pct(ref, run.signals["theta_l_rad"][k0 : k0 + n + 1]),
+        "tuning_rms_current_A": metrics.rms(run.signals["i_in_A"][k0 : k0 + n]),
+    }

@@ -118,8 +118,9 @@ def stats_from_matrices(A, B, C, D, noise_var, dA=None, dB=None, dC=None, dD=Non
     return out
 
 
-def expected_performance(plant: Params, model: Params, mode: str, c_em: float, road_gain: float,
-                         omega0: float, noise_scale: float, sensor_noise=(0.0, 0.0)) -> dict:
+def expected_performance(
+    plant: Params, model: Params, mode: str, c_em: float, road_gain: float, omega0: float, noise_scale: float, sensor_noise=(0.0, 0.0)
+) -> dict:
     """Numeric expected g and RMS current of one scenario (linear regime, any seed).
 
     ``sensor_noise``: standard deviations of the lever-angle [rad] and force [N] readings."""
@@ -130,13 +131,18 @@ def expected_performance(plant: Params, model: Params, mode: str, c_em: float, r
     if max(abs(np.linalg.eigvals(A))) >= 1:
         return {"fit_ratio_pct": float("nan"), "rms_current_A": float("inf"), "stable": False}
     s = stats_from_matrices(A, B, C, D, [noise_scale**2, sensor_noise[0] ** 2, sensor_noise[1] ** 2])
-    return {"fit_ratio_pct": float(s["g"]), "rms_current_A": float(s["rms_i"]),
-            "rms_stroke_deg": float(np.degrees(s["rms_ref"])), "rms_pressure_delta_bar": float(s["rms_p"] / 1e5),
-            "stable": True}
+    return {
+        "fit_ratio_pct": float(s["g"]),
+        "rms_current_A": float(s["rms_i"]),
+        "rms_stroke_deg": float(np.degrees(s["rms_ref"])),
+        "rms_pressure_delta_bar": float(s["rms_p"] / 1e5),
+        "stable": True,
+    }
 
 
-def noise_current_gain(plant: Params, model: Params, mode: str, c_em: float, road_gain: float = 0.0,
-                       omega0: float = 1.0) -> tuple[float, float]:
+def noise_current_gain(
+    plant: Params, model: Params, mode: str, c_em: float, road_gain: float = 0.0, omega0: float = 1.0
+) -> tuple[float, float]:
     """RMS current command per unit (std) of white sensor noise: [A/deg] on the lever-angle
     reading and [A/N] on the load-cell reading."""
     from ..analysis import linear_params
@@ -145,5 +151,7 @@ def noise_current_gain(plant: Params, model: Params, mode: str, c_em: float, roa
     A, B, C, D = (np.array(M) for M in linearised_hil(mode)([c_em, road_gain, omega0], linear_params(plant).vector(), co))
     if max(abs(np.linalg.eigvals(A))) >= 1:
         return float("inf"), float("inf")
-    return (float(stats_from_matrices(A, B, C, D, [0.0, np.radians(1.0) ** 2, 0.0])["rms_i"]),
-            float(stats_from_matrices(A, B, C, D, [0.0, 0.0, 1.0])["rms_i"]))
+    return (
+        float(stats_from_matrices(A, B, C, D, [0.0, np.radians(1.0) ** 2, 0.0])["rms_i"]),
+        float(stats_from_matrices(A, B, C, D, [0.0, 0.0, 1.0])["rms_i"]),
+    )

@@ -35,11 +35,18 @@ from ..reports.progress import progress_bar
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
 
-VARS = ("P", "I", "D", "N", "gd_p3_scale", "gd_p4_scale", "gd_pair_freq_scale", "gd_pair_damping_scale",
-        "gp_cem_kNs_m")
-BOUNDS = {"P": (0.05, 30.0), "I": (1e-3, 10.0), "D": (1e-4, 1.0), "N": (20.0, None), "gd_p3_scale": (0.1, 4.0),
-          "gd_p4_scale": (0.25, 8.0), "gd_pair_freq_scale": (0.1, 4.0), "gd_pair_damping_scale": (0.3, 3.0),
-          "gp_cem_kNs_m": (0.0, 3.0)}
+VARS = ("P", "I", "D", "N", "gd_p3_scale", "gd_p4_scale", "gd_pair_freq_scale", "gd_pair_damping_scale", "gp_cem_kNs_m")
+BOUNDS = {
+    "P": (0.05, 30.0),
+    "I": (1e-3, 10.0),
+    "D": (1e-4, 1.0),
+    "N": (20.0, None),
+    "gd_p3_scale": (0.1, 4.0),
+    "gd_p4_scale": (0.25, 8.0),
+    "gd_pair_freq_scale": (0.1, 4.0),
+    "gd_pair_damping_scale": (0.3, 3.0),
+    "gp_cem_kNs_m": (0.0, 3.0),
+}
 
 
 @dataclass
@@ -123,8 +130,9 @@ class _Problem:
         th_plant = ca.vertcat(*th)
         th_model = ca.vertcat(*th)
         th_model[names.index("gp_cem")] = th[names.index("gp_cem")]
-        b, omega0, scale = road.road_coefficients(opts.road_class, opts.speed_kmh, opts.road_convention,
-                                                  model.road.n0, model.road.n_min, model.controller.Ts)
+        b, omega0, scale = road.road_coefficients(
+            opts.road_class, opts.speed_kmh, opts.road_convention, model.road.n0, model.road.n_min, model.controller.Ts
+        )
         self.sensor_noise = sensor_noise(model, opts)
         self.noise_var = [scale**2, math.radians(self.sensor_noise[0]) ** 2, self.sensor_noise[1] ** 2]
         th_plant[names.index("gp_cem")] = 0  # the plant's own gp_cem is irrelevant
@@ -143,10 +151,17 @@ class _Problem:
     def v0(self, bandwidth: float = 1.0) -> np.ndarray:
         m = self.model
         lb = math.log(bandwidth)
-        x = {"P": math.log(m["P"]), "I": math.log(max(m["I"], 1e-3)), "D": math.log(max(m["D"], 1e-4)),
-             "N": math.log(m["N"]), "gd_p3_scale": lb, "gd_p4_scale": lb, "gd_pair_freq_scale": lb,
-             "gd_pair_damping_scale": 0.0,
-             "gp_cem_kNs_m": m["gp_cem"] / 1000}
+        x = {
+            "P": math.log(m["P"]),
+            "I": math.log(max(m["I"], 1e-3)),
+            "D": math.log(max(m["D"], 1e-4)),
+            "N": math.log(m["N"]),
+            "gd_p3_scale": lb,
+            "gd_p4_scale": lb,
+            "gd_pair_freq_scale": lb,
+            "gd_pair_damping_scale": 0.0,
+            "gp_cem_kNs_m": m["gp_cem"] / 1000,
+        }
         return np.array([x[n] for n in self.free])
 
     def bounds(self):
@@ -174,8 +189,11 @@ class _Problem:
     def at(self, v, cem, variant=(1.0, 1.0, 0.0)):
         variant = (*variant, 0.0)[:3]  # (k_h factor, c_h factor[, extra drive lag s])
         load = cem if self.opts.scheduled else None
-        cf = float(np.interp(load, *zip(*sorted(self.friction.items())))) if load is not None else \
-            float(np.mean(list(self.friction.values())))
+        cf = (
+            float(np.interp(load, *zip(*sorted(self.friction.items()))))
+            if load is not None
+            else float(np.mean(list(self.friction.values())))
+        )
         res = self.fn(v, cem, variant, cf)
         mats = [np.array(M) for M in res[:4]]
         jacs = []
@@ -238,8 +256,17 @@ def friction_damping(model: Params, opts: RobustOptions) -> dict:
         return {c: 0.0 for c in opts.cems}
     out = {}
     for c in opts.cems:
-        r = simulate(model, Scenario(c_em_N_s_m=c, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
-                                     road_convention=opts.road_convention, duration_s=20.0, seed=0))
+        r = simulate(
+            model,
+            Scenario(
+                c_em_N_s_m=c,
+                road_class=opts.road_class,
+                speed_kmh=opts.speed_kmh,
+                road_convention=opts.road_convention,
+                duration_s=20.0,
+                seed=0,
+            ),
+        )
         sv = float(np.sqrt(np.mean(r.signals["v_p_m_s"] ** 2)))
         out[c] = math.sqrt(2 / math.pi) * model.bench.F_c / max(sv, 1e-6)
     return out
@@ -256,10 +283,18 @@ def friction_current_var(model: Params, opts: RobustOptions) -> dict:
         return {c: 0.0 for c in opts.cems}
     out = {}
     for c in opts.cems:
-        sc = Scenario(c_em_N_s_m=c, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
-                      road_convention=opts.road_convention, duration_s=20.0, seed=0)
-        rms = [simulate(m, sc, tuning=Tuning.from_params(m, "mf", scheduled=opts.scheduled)).metrics["rms_current_A"]
-               for m in (model, model.replace(F_c=0.0))]
+        sc = Scenario(
+            c_em_N_s_m=c,
+            road_class=opts.road_class,
+            speed_kmh=opts.speed_kmh,
+            road_convention=opts.road_convention,
+            duration_s=20.0,
+            seed=0,
+        )
+        rms = [
+            simulate(m, sc, tuning=Tuning.from_params(m, "mf", scheduled=opts.scheduled)).metrics["rms_current_A"]
+            for m in (model, model.replace(F_c=0.0))
+        ]
         out[c] = max(rms[0] ** 2 - rms[1] ** 2, 0.0) if all(map(math.isfinite, rms)) else 0.0
     return out
 
@@ -268,8 +303,9 @@ def _baseline(prob: _Problem, model: Params):
     """The paper tuning (nominal PID/G_d, G_p at gp_cem, not scheduled) at c_em = 0 and each load."""
     from .covariance import expected_performance
 
-    b, omega0, scale = road.road_coefficients(prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention,
-                                              model.road.n0, model.road.n_min, model.controller.Ts)
+    b, omega0, scale = road.road_coefficients(
+        prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention, model.road.n0, model.road.n_min, model.controller.Ts
+    )
     sn = (math.radians(prob.sensor_noise[0]), prob.sensor_noise[1])
     return {c: expected_performance(model, model, "mf", c, b, omega0, scale, sn) for c in sorted({0.0, *prob.opts.cems})}
 
@@ -300,11 +336,11 @@ class RobustNLP:
         opts = prob.opts
         self.prob, self.opts, self.budget = prob, opts, rms_budget_A
         #: per load, what the linear part may use: the budget less the friction feed-forward's share
-        self.linear_budget = {c: math.sqrt(max(rms_budget_A**2 - (extra_var or {}).get(c, 0.0), (0.5 * rms_budget_A) ** 2))
-                              for c in opts.cems}
+        self.linear_budget = {
+            c: math.sqrt(max(rms_budget_A**2 - (extra_var or {}).get(c, 0.0), (0.5 * rms_budget_A) ** 2)) for c in opts.cems
+        }
         perf = [Case(c, (*v, 0.0), True) for c in opts.cems for v in opts.variants]
-        lag = [Case(c, (1.0, 1.0, opts.delay_margin_min_s), False) for c in opts.cems] \
-            if opts.delay_margin_min_s > 0 else []
+        lag = [Case(c, (1.0, 1.0, opts.delay_margin_min_s), False) for c in opts.cems] if opts.delay_margin_min_s > 0 else []
         self.cases = perf + lag
         self.nv = len(prob.free)
         self.n_t = 2 if opts.objective == "worst" else 0
@@ -316,7 +352,7 @@ class RobustNLP:
         key = np.asarray(x).tobytes()
         if key != self._key:
             self._key = key
-            self._stats = [self.prob.evaluate(x[:self.nv], c.c_em, variant=c.variant) for c in self.cases]
+            self._stats = [self.prob.evaluate(x[: self.nv], c.c_em, variant=c.variant) for c in self.cases]
         return self._stats
 
     def _perf(self, st):
@@ -339,12 +375,12 @@ class RobustNLP:
         if any(s is None for s in st):
             return g
         perf = self._perf(st)
-        g[:self.nv] = self.opts.current_weight * np.mean([s["drms_i"] for _, s in perf], axis=0) / self.budget
+        g[: self.nv] = self.opts.current_weight * np.mean([s["drms_i"] for _, s in perf], axis=0) / self.budget
         if self.n_t:
             g[self.nv], g[self.nv + 1] = 1.0, self.opts.variant_weight
         else:
             w = np.array([1.0 if c.nominal else self.opts.variant_weight for c, _ in perf])
-            g[:self.nv] += np.sum([-wk * s["dg"] for wk, (_, s) in zip(w, perf)], axis=0) / np.sum(w)
+            g[: self.nv] += np.sum([-wk * s["dg"] for wk, (_, s) in zip(w, perf)], axis=0) / np.sum(w)
         return g
 
     def rows(self, x):
@@ -352,19 +388,25 @@ class RobustNLP:
         st = self.stats(x)
         nv, o = self.nv, self.opts
         for k, (c, s) in enumerate(zip(self.cases, st)):
+
             def row(dv, extra=None):
                 r = np.zeros(len(x))
                 r[:nv] = dv
                 if extra is not None:
                     r[extra] = 1
                 return r
+
             if c.performance:
                 if self.n_t:
                     it = nv + (0 if c.nominal else 1)
                     yield k, "fit ratio", x[it] - (100 - s["g"]), row(s["dg"], it)
                 yield k, "RMS current", self.linear_budget[c.c_em] - s["rms_i"], row(-s["drms_i"])
-                yield k, "cavitation", 1 - o.peak_sigma * s["rms_p"] / 2 / self.p_budget, \
-                    row(-o.peak_sigma * s["drms_p"] / 2 / self.p_budget)
+                yield (
+                    k,
+                    "cavitation",
+                    1 - o.peak_sigma * s["rms_p"] / 2 / self.p_budget,
+                    row(-o.peak_sigma * s["drms_p"] / 2 / self.p_budget),
+                )
             for z, dz in zip(s["damping"], s["ddamping"]):
                 yield k, "pole damping", z - o.min_damping, row(dz)
 
@@ -427,44 +469,73 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
             st = nlp.stats(x)
             if all(s is not None for s in st):
                 gs = [s["g"] for c, s in zip(nlp.cases, st) if c.performance]
-                bar.set_postfix_str(f"g {min(gs):.2f}..{max(gs):.2f} %, max RMS "
-                                    f"{max(s['rms_i'] for s in st):.2f} A of {budget:.2f} A")
+                bar.set_postfix_str(f"g {min(gs):.2f}..{max(gs):.2f} %, max RMS {max(s['rms_i'] for s in st):.2f} A of {budget:.2f} A")
             bar.update(1)
-        res = minimize(nlp.objective, x0, jac=nlp.gradient, bounds=bounds, method="SLSQP", callback=report,
-                       constraints=[{"type": "ineq", "fun": nlp.constraints, "jac": nlp.jacobian}],
-                       options={"maxiter": opts.max_iter, "ftol": 1e-7})
+
+        res = minimize(
+            nlp.objective,
+            x0,
+            jac=nlp.gradient,
+            bounds=bounds,
+            method="SLSQP",
+            callback=report,
+            constraints=[{"type": "ineq", "fun": nlp.constraints, "jac": nlp.jacobian}],
+            options={"maxiter": opts.max_iter, "ftol": 1e-7},
+        )
         bar.close()
         iters += int(res.nit)
         viol = float(max(0.0, -np.min(nlp.constraints(res.x))))
         # the feasible result with the best objective; failing any, the least violating one
-        if best is None or (viol <= 1e-6 and (best_viol > 1e-6 or nlp.objective(res.x) < nlp.objective(best.x))) or \
-                (best_viol > 1e-6 and viol < best_viol):
+        if (
+            best is None
+            or (viol <= 1e-6 and (best_viol > 1e-6 or nlp.objective(res.x) < nlp.objective(best.x)))
+            or (best_viol > 1e-6 and viol < best_viol)
+        ):
             best, best_viol = res, viol
     if best is None:
-        raise InfeasibleError("every starting tuning is unstable at some load; cannot tune "
-                              f"(loads {', '.join(f'{c:g}' for c in opts.cems)} N*s/m)")
+        raise InfeasibleError(
+            f"every starting tuning is unstable at some load; cannot tune (loads {', '.join(f'{c:g}' for c in opts.cems)} N*s/m)"
+        )
     res = best
     v = res.x[:nv] if (nv := nlp.nv) else res.x
     final = [prob.evaluate(v, c.c_em, grad=False, variant=c.variant) for c in nlp.cases]
     bad = sorted({c.c_em for c, s in zip(nlp.cases, final) if s is None or min(s["damping"]) < opts.min_damping - 1e-6})
     if bad:
-        raise InfeasibleError("no stable tuning with pole damping >= "
-                              f"{opts.min_damping:g} (and {opts.delay_margin_min_s * 1e3:g} ms of extra drive lag) "
-                              f"found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m")
+        raise InfeasibleError(
+            "no stable tuning with pole damping >= "
+            f"{opts.min_damping:g} (and {opts.delay_margin_min_s * 1e3:g} ms of extra drive lag) "
+            f"found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m"
+        )
     if best_viol > 1e-3:
         case, kind, _ = nlp.worst_violation(res.x)
-        raise InfeasibleError(f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A) at c_em = {case.c_em:g} "
-                              f"N*s/m (plant variant k_h x{case.variant[0]:g}, c_h x{case.variant[1]:g})")
+        raise InfeasibleError(
+            f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A) at c_em = {case.c_em:g} "
+            f"N*s/m (plant variant k_h x{case.variant[0]:g}, c_h x{case.variant[1]:g})"
+        )
     tuning = _tuning_from(v, prob, model, opts)
-    info = {"seconds": time.perf_counter() - t0, "iterations": iters, "optimizer": str(res.message),
-            "sensor_noise": {"angle_std_deg": prob.sensor_noise[0], "force_std_N": prob.sensor_noise[1]},
-            "expected": [{"c_em_N_s_m": c.c_em, "k_h_factor": c.variant[0], "c_h_factor": c.variant[1],
-                          "extra_drive_lag_s": c.variant[2], "fit_ratio_pct": s["g"], "rms_current_A": s["rms_i"],
-                          "rms_pressure_delta_bar": s["rms_p"] / 1e5, "min_damping": float(min(s["damping"]))}
-                         for c, s in zip(nlp.cases, final)],
-            "baseline_expected": {f"{c:g}": b for c, b in base.items()}, "rms_budget_A": budget,
-            "linear_rms_budget_A": {f"{c:g}": v for c, v in nlp.linear_budget.items()},
-            "friction_current_rms_A": {f"{c:g}": math.sqrt(v) for c, v in fric_var.items()}}
+    info = {
+        "seconds": time.perf_counter() - t0,
+        "iterations": iters,
+        "optimizer": str(res.message),
+        "sensor_noise": {"angle_std_deg": prob.sensor_noise[0], "force_std_N": prob.sensor_noise[1]},
+        "expected": [
+            {
+                "c_em_N_s_m": c.c_em,
+                "k_h_factor": c.variant[0],
+                "c_h_factor": c.variant[1],
+                "extra_drive_lag_s": c.variant[2],
+                "fit_ratio_pct": s["g"],
+                "rms_current_A": s["rms_i"],
+                "rms_pressure_delta_bar": s["rms_p"] / 1e5,
+                "min_damping": float(min(s["damping"])),
+            }
+            for c, s in zip(nlp.cases, final)
+        ],
+        "baseline_expected": {f"{c:g}": b for c, b in base.items()},
+        "rms_budget_A": budget,
+        "linear_rms_budget_A": {f"{c:g}": v for c, v in nlp.linear_budget.items()},
+        "friction_current_rms_A": {f"{c:g}": math.sqrt(v) for c, v in fric_var.items()},
+    }
     return tuning, info
 
 

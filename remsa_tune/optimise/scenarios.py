@@ -20,8 +20,19 @@ from ..progress import bar, log
 from ..sim.simulate import Scenario, simulate
 from ..tuning import Tuning
 
-KEEP = ("fit_ratio_pct", "fit_ratio_gd_pct", "rms_current_A", "peak_current_A", "peak_current_demand_A",
-        "saturated_pct", "stable", "rms_road_mm", "rms_stroke_demand_mm", "peak_lever_angle_deg", "warnings")
+KEEP = (
+    "fit_ratio_pct",
+    "fit_ratio_gd_pct",
+    "rms_current_A",
+    "peak_current_A",
+    "peak_current_demand_A",
+    "saturated_pct",
+    "stable",
+    "rms_road_mm",
+    "rms_stroke_demand_mm",
+    "peak_lever_angle_deg",
+    "warnings",
+)
 
 
 @dataclass(frozen=True)
@@ -36,8 +47,13 @@ def evaluate_case(case: Case) -> dict:
     """One time-domain run; the figures that scenario maps report."""
     r = simulate(case.plant, case.scenario, tuning=case.tuning)
     out = {k: r.metrics[k] for k in KEEP}
-    out.update(label=case.label, c_em_N_s_m=case.scenario.c_em_N_s_m, seed=case.scenario.seed,
-               road_class=case.scenario.road_class, speed_kmh=case.scenario.speed_kmh)
+    out.update(
+        label=case.label,
+        c_em_N_s_m=case.scenario.c_em_N_s_m,
+        seed=case.scenario.seed,
+        road_class=case.scenario.road_class,
+        speed_kmh=case.scenario.speed_kmh,
+    )
     return out
 
 
@@ -90,10 +106,15 @@ def _client(scheduler: str | None, n_cases: int, worker_wait_s: float):
     except ImportError:
         raise UserError("scenario maps need dask.distributed (pip install 'dask[distributed]')") from None
     if scheduler in (None, "", "local"):
-        cluster = LocalCluster(n_workers=max(1, min(n_cases, os.cpu_count() or 1)), threads_per_worker=1,
-                               processes=True, host="127.0.0.1", dashboard_address=None,
-                               scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                               silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=max(1, min(n_cases, os.cpu_count() or 1)),
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+            silence_logs=logging.ERROR,
+        )
         return Client(cluster), cluster
     _probe_scheduler(scheduler, CONNECT_TIMEOUT_S)
     try:
@@ -107,13 +128,13 @@ def _client(scheduler: str | None, n_cases: int, worker_wait_s: float):
         except TimeoutError:
             with _quiet_distributed():
                 client.close()
-            raise UserError(f"scheduler {scheduler}: no worker joined within {worker_wait_s:g} s "
-                            "(start one with: dask worker <address>)", "scheduler") from None
+            raise UserError(
+                f"scheduler {scheduler}: no worker joined within {worker_wait_s:g} s (start one with: dask worker <address>)", "scheduler"
+            ) from None
     return client, None
 
 
-def run_cases(cases: list[Case], scheduler: str | None = None, progress: bool = True,
-              worker_wait_s: float = WORKER_WAIT_S) -> list[dict]:
+def run_cases(cases: list[Case], scheduler: str | None = None, progress: bool = True, worker_wait_s: float = WORKER_WAIT_S) -> list[dict]:
     """Evaluate every case through Dask; results in the order of ``cases``.
 
     ``scheduler``: None or "local" (a local cluster), "synchronous" (in-process), or the address

@@ -20,10 +20,16 @@ from .scenarios import Case, run_cases
 
 
 def _scenario(opts: RobustOptions, c_em: float, seed: int) -> Scenario:
-    return Scenario(c_em_N_s_m=c_em, road_class=opts.road_class, speed_kmh=opts.speed_kmh,
-                    road_convention=opts.road_convention, duration_s=20.0, seed=seed,
-                    sensor_noise_deg=None if opts.sensor_noise is None else opts.sensor_noise[0],
-                    sensor_noise_N=None if opts.sensor_noise is None else opts.sensor_noise[1])
+    return Scenario(
+        c_em_N_s_m=c_em,
+        road_class=opts.road_class,
+        speed_kmh=opts.speed_kmh,
+        road_convention=opts.road_convention,
+        duration_s=20.0,
+        seed=seed,
+        sensor_noise_deg=None if opts.sensor_noise is None else opts.sensor_noise[0],
+        sensor_noise_N=None if opts.sensor_noise is None else opts.sensor_noise[1],
+    )
 
 
 def _interval(model: Params, name: str):
@@ -36,16 +42,18 @@ def robustness_family(plant: Params, model: Params) -> list[tuple[str, Params]]:
     """Plant variants that identification cannot see, around ``plant`` (the truth, or the model):
     drive lag +0 / 0.25 / 0.5 ms, sensor noise x0.5 and x2, seal friction -/+50 %, and k_h and c_h
     at the ends of the model's identified 95 % intervals (when the model file carries them)."""
-    out = [(f"drive lag +{lag * 1e3:g} ms", plant.replace(tau_drive=plant.bench.tau_drive + lag))
-           for lag in (0.0, 2.5e-4, 5e-4)]
+    out = [(f"drive lag +{lag * 1e3:g} ms", plant.replace(tau_drive=plant.bench.tau_drive + lag)) for lag in (0.0, 2.5e-4, 5e-4)]
     out += [(f"sensor noise x{f:g}", dataclasses.replace(plant, sensors=plant.sensors.scaled(f))) for f in (0.5, 2.0)]
     if plant.bench.F_c > 0:
         out += [(f"friction x{f:g}", plant.replace(F_c=plant.bench.F_c * f)) for f in (0.5, 1.5)]
     for name in ("k_h", "c_h"):
         ci = _interval(model, name)
         if ci:
-            out += [(f"{name} at its interval's {end} ({v:.4g})", plant.replace(**{name: v}))
-                    for end, v in (("low end", ci[0]), ("high end", ci[1])) if v > 0]
+            out += [
+                (f"{name} at its interval's {end} ({v:.4g})", plant.replace(**{name: v}))
+                for end, v in (("low end", ci[0]), ("high end", ci[1]))
+                if v > 0
+            ]
     return out
 
 
@@ -61,16 +69,30 @@ def _table(results, label) -> dict:
         if r["label"] != label:
             continue
         out.setdefault(r["c_em_N_s_m"], []).append(r)
-    return {c: {"fit_ratio_pct_mean": float(np.mean([x["fit_ratio_pct"] for x in rs])),
-                "fit_ratio_pct_worst": float(np.min([x["fit_ratio_pct"] for x in rs])),
-                "rms_current_A_mean": float(np.mean([x["rms_current_A"] for x in rs])),
-                "saturated_pct_max": float(np.max([x["saturated_pct"] for x in rs])),
-                "seeds": [x["seed"] for x in rs]} for c, rs in sorted(out.items())}
+    return {
+        c: {
+            "fit_ratio_pct_mean": float(np.mean([x["fit_ratio_pct"] for x in rs])),
+            "fit_ratio_pct_worst": float(np.min([x["fit_ratio_pct"] for x in rs])),
+            "rms_current_A_mean": float(np.mean([x["rms_current_A"] for x in rs])),
+            "saturated_pct_max": float(np.max([x["saturated_pct"] for x in rs])),
+            "seeds": [x["seed"] for x in rs],
+        }
+        for c, rs in sorted(out.items())
+    }
 
 
-def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None = None, *, seeds: int = 5,
-               truth: Params | None = None, scheduler: str | None = None, report_dir: str | Path | None = None,
-               force: bool = False, bound: bool = True) -> dict:
+def run_robust(
+    model: Params,
+    out_path: str | Path,
+    opts: RobustOptions | None = None,
+    *,
+    seeds: int = 5,
+    truth: Params | None = None,
+    scheduler: str | None = None,
+    report_dir: str | Path | None = None,
+    force: bool = False,
+    bound: bool = True,
+) -> dict:
     """Optimise on ``model``; evaluate (Dask map) on the tuned loads/seeds, on held-out loads and
     seeds, and on ``truth`` if given; write tuning.json and the report. Returns the summary."""
     opts = opts or RobustOptions()
@@ -90,8 +112,7 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
         cases += [Case(truth, tuning, _scenario(opts, c, s), "optimised on truth") for c in sorted(tuned + held) for s in s_t]
         cases += [Case(truth, paper, _scenario(opts, c, s), "paper on truth") for c in tuned for s in s_t]
     family = robustness_family(truth if truth is not None else model, model)
-    cases += [Case(pl, tuning, _scenario(opts, c, s), f"robustness: {name}") for name, pl in family
-              for c in tuned for s in s_t[:2]]
+    cases += [Case(pl, tuning, _scenario(opts, c, s), f"robustness: {name}") for name, pl in family for c in tuned for s in s_t[:2]]
     results = run_cases(cases, scheduler=scheduler, progress=opts.progress)
     tables = {lab: _table(results, lab) for lab in dict.fromkeys(c.label for c in cases)}
     base_rms = tables["paper"][0.0]["rms_current_A_mean"] if 0.0 in tables["paper"] else float("nan")
@@ -108,33 +129,65 @@ def run_robust(model: Params, out_path: str | Path, opts: RobustOptions | None =
     from ..margins import margins_over_loads
 
     achieved["margins"] = [m.as_dict() for m in margins_over_loads(model, tuning, tuned)]
-    achieved["robustness"] = {lab[len("robustness: "):]: {
-        "fit_ratio_pct_worst": min(v["fit_ratio_pct_worst"] for v in t.values()),
-        "rms_current_A_max": max(v["rms_current_A_mean"] for v in t.values()),
-        "saturated_pct_max": max(v["saturated_pct_max"] for v in t.values())}
-        for lab, t in tables.items() if lab.startswith("robustness: ")}
+    achieved["robustness"] = {
+        lab[len("robustness: ") :]: {
+            "fit_ratio_pct_worst": min(v["fit_ratio_pct_worst"] for v in t.values()),
+            "rms_current_A_max": max(v["rms_current_A_mean"] for v in t.values()),
+            "saturated_pct_max": max(v["saturated_pct_max"] for v in t.values()),
+        }
+        for lab, t in tables.items()
+        if lab.startswith("robustness: ")
+    }
     achieved["sensor_noise"] = info["sensor_noise"]
     if bound:  # how far from the physical limit: the optimal-control bound over 1 s of the same demand
         from .bound import tracking_bound
 
         plant = truth if truth is not None else model
-        achieved["tracking_bound"] = [tracking_bound(plant, c, tuning=tuning, horizon_s=1.0, seed=0,
-                                                     road_convention=opts.road_convention)
-                                      for c in sorted({min(tuned), max(tuned)})]
+        achieved["tracking_bound"] = [
+            tracking_bound(plant, c, tuning=tuning, horizon_s=1.0, seed=0, road_convention=opts.road_convention)
+            for c in sorted({min(tuned), max(tuned)})
+        ]
     tuning = tuning.with_values(
-        scenarios={"c_em_N_s_m": tuned, "held_out_c_em_N_s_m": held, "seeds": s_t, "held_out_seeds": s_h,
-                   "road_class": opts.road_class, "speed_kmh": opts.speed_kmh, "road_convention": opts.road_convention,
-                   "duration_s": 20.0, "plant_variants_kh_ch": [list(v) for v in opts.variants]},
-        objective={"kind": opts.objective, "rms_ratio_max": opts.rms_ratio, "rms_budget_A": info["rms_budget_A"],
-                   "delay_margin_min_s": opts.delay_margin_min_s, "sensor_noise": info["sensor_noise"],
-                   "current_weight": opts.current_weight,
-                   "variant_weight": opts.variant_weight, "min_damping": opts.min_damping, "scheduled": opts.scheduled,
-                   "created": datetime.now().isoformat(timespec="seconds"), "model": model.source},
-        achieved=achieved, baseline={"tables": {k: {f"{c:g}": v for c, v in t.items()} for k, t in tables.items()}})
+        scenarios={
+            "c_em_N_s_m": tuned,
+            "held_out_c_em_N_s_m": held,
+            "seeds": s_t,
+            "held_out_seeds": s_h,
+            "road_class": opts.road_class,
+            "speed_kmh": opts.speed_kmh,
+            "road_convention": opts.road_convention,
+            "duration_s": 20.0,
+            "plant_variants_kh_ch": [list(v) for v in opts.variants],
+        },
+        objective={
+            "kind": opts.objective,
+            "rms_ratio_max": opts.rms_ratio,
+            "rms_budget_A": info["rms_budget_A"],
+            "delay_margin_min_s": opts.delay_margin_min_s,
+            "sensor_noise": info["sensor_noise"],
+            "current_weight": opts.current_weight,
+            "variant_weight": opts.variant_weight,
+            "min_damping": opts.min_damping,
+            "scheduled": opts.scheduled,
+            "created": datetime.now().isoformat(timespec="seconds"),
+            "model": model.source,
+        },
+        achieved=achieved,
+        baseline={"tables": {k: {f"{c:g}": v for c, v in t.items()} for k, t in tables.items()}},
+    )
     tuning.write(out_path, force=True)
     files = write_report(model, paper, tuning, tables, report_dir, opts, truth)
-    return {"tuning": out_path, "report": files, "achieved": achieved, "tables": tables, "optimiser": info,
-            "pid": tuning.pid, "gd": tuning.gd, "scheduled": tuning.scheduled, "gp_cem": tuning.gp_cem}
+    return {
+        "tuning": out_path,
+        "report": files,
+        "achieved": achieved,
+        "tables": tables,
+        "optimiser": info,
+        "pid": tuning.pid,
+        "gd": tuning.gd,
+        "scheduled": tuning.scheduled,
+        "gp_cem": tuning.gp_cem,
+    }
 
 
 def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -> dict:
@@ -143,69 +196,115 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
     files = {}
     for c in (min(opts.cems), max(opts.cems)):
         r = simulate(model, _scenario(opts, c, 0), tuning=tuning)
-        files[f"tracking_cem{c:g}"] = plots.tracking(r, folder / f"tracking_optimised_cem{c:g}.png",
-                                                     title=f"optimised tuning: g = {r.metrics['fit_ratio_pct']:.1f} %",
-                                                     plant=plots.plant_label(model))
+        files[f"tracking_cem{c:g}"] = plots.tracking(
+            r,
+            folder / f"tracking_optimised_cem{c:g}.png",
+            title=f"optimised tuning: g = {r.metrics['fit_ratio_pct']:.1f} %",
+            plant=plots.plant_label(model),
+        )
     freqs = analysis.default_freqs(model)
     frfs = {}
     for lab, tun in (("paper MF", paper), ("optimised MF", tuning)):
         for c in (min(opts.cems), max(opts.cems)):
             plant, mdl = tun.plant(model), tun.model_params(model, c)
             frfs[f"{lab}, c_em={c:g}"] = (freqs, analysis.bench_frf(plant, "mf", c, freqs, model=mdl))
-    files["bode"] = plots.bode(frfs, folder / "bode_fig5_tuning.png", title="Closed-loop bench θ_l/θ_l,ref (Fig 5), tunings",
-                               plant=plots.plant_label(model))
-    lines = ["# Robust tuning report", "", f"Model: `{model.source}`; scenario ISO-{opts.road_class} {opts.speed_kmh:g} km/h, "
-             f"{opts.road_convention} road convention, 20 s; figures are means (worst) over the seeds.", "",
-             "## Table 1 style: paper tuning beside the optimised tuning", "",
-             "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |",
-             "|---|---|---|---|---|"]
+    files["bode"] = plots.bode(
+        frfs, folder / "bode_fig5_tuning.png", title="Closed-loop bench θ_l/θ_l,ref (Fig 5), tunings", plant=plots.plant_label(model)
+    )
+    lines = [
+        "# Robust tuning report",
+        "",
+        f"Model: `{model.source}`; scenario ISO-{opts.road_class} {opts.speed_kmh:g} km/h, "
+        f"{opts.road_convention} road convention, 20 s; figures are means (worst) over the seeds.",
+        "",
+        "## Table 1 style: paper tuning beside the optimised tuning",
+        "",
+        "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |",
+        "|---|---|---|---|---|",
+    ]
     for c, v in tables["optimised"].items():
         p = tables["paper"].get(c, {})
-        lines.append(f"| {c / 1000:g} | {p.get('rms_current_A_mean', float('nan')):.2f} | "
-                     f"{p.get('fit_ratio_pct_mean', float('nan')):.1f} ({p.get('fit_ratio_pct_worst', float('nan')):.1f}) | "
-                     f"{v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
+        lines.append(
+            f"| {c / 1000:g} | {p.get('rms_current_A_mean', float('nan')):.2f} | "
+            f"{p.get('fit_ratio_pct_mean', float('nan')):.1f} ({p.get('fit_ratio_pct_worst', float('nan')):.1f}) | "
+            f"{v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |"
+        )
     lines += ["", "Held-out loads and seeds (not tuned on):", "", "| c_em [kN·s/m] | RMS current [A] | g [%] |", "|---|---|---|"]
     for c, v in tables["optimised held-out"].items():
         lines.append(f"| {c / 1000:g} | {v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
     if truth is not None:
-        lines += ["", f"On the true plant `{truth.source}`:", "", "| c_em [kN·s/m] | paper g [%] | optimised RMS [A] | optimised g [%] |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            f"On the true plant `{truth.source}`:",
+            "",
+            "| c_em [kN·s/m] | paper g [%] | optimised RMS [A] | optimised g [%] |",
+            "|---|---|---|---|",
+        ]
         for c, v in tables["optimised on truth"].items():
             p = tables.get("paper on truth", {}).get(c, {})
-            lines.append(f"| {c / 1000:g} | {p.get('fit_ratio_pct_mean', float('nan')):.1f} | {v['rms_current_A_mean']:.2f} | "
-                         f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
+            lines.append(
+                f"| {c / 1000:g} | {p.get('fit_ratio_pct_mean', float('nan')):.1f} | {v['rms_current_A_mean']:.2f} | "
+                f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |"
+            )
     ach = tuning.achieved
     sn = ach.get("sensor_noise", {})
-    lines += ["", "## Margins at the drive input (python-control, on the model; friction left out)", "",
-              f"Sensor noise assumed: angle {sn.get('angle_std_deg', float('nan')):.4g} deg, force "
-              f"{sn.get('force_std_N', float('nan')):.4g} N (std, quantisation included).", "",
-              "| c_em [kN·s/m] | gain margin [dB] | phase margin [deg] | delay margin [ms] | noise current [A/deg] | "
-              "noise current [A/N] |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Margins at the drive input (python-control, on the model; friction left out)",
+        "",
+        f"Sensor noise assumed: angle {sn.get('angle_std_deg', float('nan')):.4g} deg, force "
+        f"{sn.get('force_std_N', float('nan')):.4g} N (std, quantisation included).",
+        "",
+        "| c_em [kN·s/m] | gain margin [dB] | phase margin [deg] | delay margin [ms] | noise current [A/deg] | noise current [A/N] |",
+        "|---|---|---|---|---|---|",
+    ]
     for m in ach.get("margins", []):
+
         def f(v, scale=1.0, fmt=".2f"):
             return "∞" if v is None else format(v * scale, fmt)
-        lines.append(f"| {m['c_em_N_s_m'] / 1000:g} | {f(m['gain_margin_db'])} | {f(m['phase_margin_deg'])} | "
-                     f"{f(m['delay_margin_s'], 1e3)} | {f(m['noise_current_A_per_deg'], fmt='.1f')} | "
-                     f"{f(m['noise_current_A_per_N'], fmt='.3f')} |")
-    lines += ["", f"## Robustness: plant variants identification cannot see (on {'the truth' if truth is not None else 'the model'}, "
-              "tuned loads x 2 seeds)", "", "| variant | worst g [%] | max RMS current [A] | max saturated [%] |",
-              "|---|---|---|---|"]
+
+        lines.append(
+            f"| {m['c_em_N_s_m'] / 1000:g} | {f(m['gain_margin_db'])} | {f(m['phase_margin_deg'])} | "
+            f"{f(m['delay_margin_s'], 1e3)} | {f(m['noise_current_A_per_deg'], fmt='.1f')} | "
+            f"{f(m['noise_current_A_per_N'], fmt='.3f')} |"
+        )
+    lines += [
+        "",
+        f"## Robustness: plant variants identification cannot see (on {'the truth' if truth is not None else 'the model'}, "
+        "tuned loads x 2 seeds)",
+        "",
+        "| variant | worst g [%] | max RMS current [A] | max saturated [%] |",
+        "|---|---|---|---|",
+    ]
     for name, v in ach.get("robustness", {}).items():
         lines.append(f"| {name} | {v['fit_ratio_pct_worst']:.1f} | {v['rms_current_A_max']:.2f} | {v['saturated_pct_max']:.2f} |")
     if ach.get("tracking_bound"):
-        lines += ["", f"## Distance to the physical limit (on {'the truth' if truth is not None else 'the model'})", "",
-                  "The optimal-control bound: the best g any current sequence within ±i_sat reaches over the same 1 s "
-                  "of stroke demand, with full preview (`remsa_tune/optimise/bound.py`). A causal controller sees no "
-                  "preview: the gap is mostly the lag of G_d and of the loop, not the bench.", "",
-                  "| c_em [kN·s/m] | bound g [%] | bound RMS [A] | tuning g, same 1 s [%] | tuning RMS [A] | gap [points] |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"## Distance to the physical limit (on {'the truth' if truth is not None else 'the model'})",
+            "",
+            "The optimal-control bound: the best g any current sequence within ±i_sat reaches over the same 1 s "
+            "of stroke demand, with full preview (`remsa_tune/optimise/bound.py`). A causal controller sees no "
+            "preview: the gap is mostly the lag of G_d and of the loop, not the bench.",
+            "",
+            "| c_em [kN·s/m] | bound g [%] | bound RMS [A] | tuning g, same 1 s [%] | tuning RMS [A] | gap [points] |",
+            "|---|---|---|---|---|---|",
+        ]
         for b in ach["tracking_bound"]:
-            lines.append(f"| {b['c_em_N_s_m'] / 1000:g} | {b['fit_ratio_pct']:.2f} | {b['rms_current_A']:.2f} | "
-                         f"{b['tuning_fit_ratio_pct']:.2f} | {b['tuning_rms_current_A']:.2f} | "
-                         f"{b['fit_ratio_pct'] - b['tuning_fit_ratio_pct']:.2f} |")
-    lines += ["", "## The tuning", "", "- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
-              "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
-              f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
-              "", "Figures: " + ", ".join(f"`{Path(p).name}`" for p in files.values())]
+            lines.append(
+                f"| {b['c_em_N_s_m'] / 1000:g} | {b['fit_ratio_pct']:.2f} | {b['rms_current_A']:.2f} | "
+                f"{b['tuning_fit_ratio_pct']:.2f} | {b['tuning_rms_current_A']:.2f} | "
+                f"{b['fit_ratio_pct'] - b['tuning_fit_ratio_pct']:.2f} |"
+            )
+    lines += [
+        "",
+        "## The tuning",
+        "",
+        "- PID: " + ", ".join(f"{k} = {v:.4g}" for k, v in tuning.pid.items()),
+        "- G_d: " + ", ".join(f"{k} = {v:.5g}" for k, v in tuning.gd.items()),
+        f"- G_p: {'scheduled on the commanded c_em' if tuning.scheduled else f'built at c_em = {tuning.gp_cem:g} N·s/m'}",
+        "",
+        "Figures: " + ", ".join(f"`{Path(p).name}`" for p in files.values()),
+    ]
     files["report_md"] = write_text(folder / "report.md", "\n".join(lines) + "\n", force=True)  # run_robust checked force
     return files

@@ -97,8 +97,9 @@ def write_table(columns, path: Path, force: bool) -> Path:
     path = claim(path, force)
     if isinstance(columns, dict):  # float columns straight from their buffers (pa.array would import pandas)
         arrays = [np.ascontiguousarray(v, dtype=np.float64) for v in columns.values()]
-        table = pa.Table.from_arrays([pa.Array.from_buffers(pa.float64(), len(a), [None, pa.py_buffer(a)])
-                                      for a in arrays], names=list(columns))
+        table = pa.Table.from_arrays(
+            [pa.Array.from_buffers(pa.float64(), len(a), [None, pa.py_buffer(a)]) for a in arrays], names=list(columns)
+        )
     else:
         table = pa.Table.from_pandas(columns, preserve_index=False)
     with atomic_path(path) as tmp:

@@ -29,9 +29,11 @@ def plant_label(params) -> str:
 
 def scenario_caption(sc, plant: str | None = None) -> str:
     """'plant nominal, c_em = 0 N·s/m, ISO-B 70 km/h (paper road), sensor noise 0 deg / 0 N'."""
-    return (f"plant {plant or 'nominal'}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
-            f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), sensor noise {sc.sensor_noise_deg:g} deg / "
-            f"{sc.sensor_noise_N:g} N")
+    return (
+        f"plant {plant or 'nominal'}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
+        f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), sensor noise {sc.sensor_noise_deg:g} deg / "
+        f"{sc.sensor_noise_N:g} N"
+    )
 
 
 def _figure(**kw):
@@ -62,8 +64,9 @@ def unwrapped_phase_deg(H) -> np.ndarray:
     return ph
 
 
-def bode(frfs: dict, path: Path, title: str = "Closed-loop bench θ_l/θ_l,ref (Fig 5)", c_em: float | None = None,
-         plant: str | None = None) -> Path:
+def bode(
+    frfs: dict, path: Path, title: str = "Closed-loop bench θ_l/θ_l,ref (Fig 5)", c_em: float | None = None, plant: str | None = None
+) -> Path:
     """frfs: label -> (freqs_hz, complex H). Magnitude [dB] and unwrapped phase [deg] against frequency."""
     fig = _figure(figsize=(7, 6.4))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -96,8 +99,7 @@ def _outside_note(ps) -> str:
     if not up:
         return "every pole is inside these axes"
     re_, f = [u[0] for u in up], [u[1] for u in up]
-    return (f"not shown: {len(up)} pole(s) (pairs once), Re {min(re_):g} to {max(re_):g} 1/s, "
-            f"{min(f):g}-{max(f):g} Hz")
+    return f"not shown: {len(up)} pole(s) (pairs once), Re {min(re_):g} to {max(re_):g} 1/s, {min(f):g}-{max(f):g} Hz"
 
 
 def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | None = None) -> Path:
@@ -115,10 +117,14 @@ def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | N
         for mode, by_cem in poles_by_mode.items():
             for k, (cem, ps) in enumerate(sorted(by_cem.items())):
                 sel = [p for p in ps if not _outside([p], xl, yl)]
-                ax.scatter([p.s.real for p in sel], [p.s.imag / (2 * np.pi) for p in sel],
-                           marker=markers[k % len(markers)], color=COLORS.get(mode),
-                           facecolors="none" if k else COLORS.get(mode),
-                           label=f"{LABELS.get(mode, mode)}, c_em={cem:g} N·s/m")
+                ax.scatter(
+                    [p.s.real for p in sel],
+                    [p.s.imag / (2 * np.pi) for p in sel],
+                    marker=markers[k % len(markers)],
+                    color=COLORS.get(mode),
+                    facecolors="none" if k else COLORS.get(mode),
+                    label=f"{LABELS.get(mode, mode)}, c_em={cem:g} N·s/m",
+                )
         ax.axvline(0, color="k", lw=0.8)
         ax.set_xlim(*xl)
         ax.set_ylim(*yl)
@@ -127,8 +133,10 @@ def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | N
     cems = sorted({c for by_cem in poles_by_mode.values() for c in by_cem})
     axes[0].set_ylabel("imaginary part / 2π [Hz]")
     axes[0].set_title("s-plane up to 40 Hz", fontsize=9)
-    fig.suptitle(f"Poles of the HiL loop z_s/z_road (Fig 6): plant {plant or 'nominal'}, c_em = "
-                 f"{', '.join(f'{c:g}' for c in cems)} N·s/m; {LINEAR}", fontsize=10)
+    fig.suptitle(
+        f"Poles of the HiL loop z_s/z_road (Fig 6): plant {plant or 'nominal'}, c_em = {', '.join(f'{c:g}' for c in cems)} N·s/m; {LINEAR}",
+        fontsize=10,
+    )
     axes[0].legend(fontsize=7, loc="upper left")
     axes[1].axvspan(0, 5, color="#d62728", alpha=0.08)
     axes[1].set_ylabel("imaginary part / 2π [Hz]")
@@ -136,8 +144,7 @@ def poles(poles_by_mode: dict, path: Path, fmax_hz: float = 40.0, plant: str | N
     return _save(fig, path)
 
 
-def tracking(result, path: Path, window_s: tuple[float, float] | None = None, title: str | None = None,
-             plant: str | None = None) -> Path:
+def tracking(result, path: Path, window_s: tuple[float, float] | None = None, title: str | None = None, plant: str | None = None) -> Path:
     """Fig 8: lever angle reference and measurement [deg], the tracking error, and the input-motor
     current [A], over a stated window (default: the last 4 s)."""
     sc = result.scenario
@@ -162,11 +169,11 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     ax1.set_ylabel("lever angle [deg]")
     m = result.metrics
     head = title or f"{LABELS.get(sc.compensation, sc.compensation)}: g = {m['fit_ratio_pct']:.1f} %"
-    ax1.set_title(f"{head}\n{scenario_caption(sc, plant)}\nshown: {window_s[0]:.2f}–{window_s[1]:.2f} s of a "
-                  f"{sc.duration_s:g} s run", fontsize=9)
+    ax1.set_title(
+        f"{head}\n{scenario_caption(sc, plant)}\nshown: {window_s[0]:.2f}–{window_s[1]:.2f} s of a {sc.duration_s:g} s run", fontsize=9
+    )
     if diverged or not sel.any():
-        ax1.text(0.5, 0.5, "the run diverged: values beyond plotting range omitted", transform=ax1.transAxes,
-                 ha="center", color="#d62728")
+        ax1.text(0.5, 0.5, "the run diverged: values beyond plotting range omitted", transform=ax1.transAxes, ha="center", color="#d62728")
     ax1.legend(loc="upper right", fontsize=8)
     ax1.grid(True, alpha=0.3)
     ax2.plot(t[sel], (ref - meas)[sel], color="#6a3d9a", lw=0.8)
@@ -182,8 +189,15 @@ def tracking(result, path: Path, window_s: tuple[float, float] | None = None, ti
     return _save(fig, path)
 
 
-def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loop sweep (Fig 9)",
-              plant: str | None = None, c_em: float = 0.0, noise: str = "as recorded") -> Path:
+def sweep_frf(
+    measured: dict,
+    models: dict,
+    path: Path,
+    title: str = "Closed-loop sweep (Fig 9)",
+    plant: str | None = None,
+    c_em: float = 0.0,
+    noise: str = "as recorded",
+) -> Path:
     """measured: key -> (f, H, coherence); models: label -> {key: H(f of that key)}.
 
     Left column theta/theta_ref, right column theta/i_in; magnitude, unwrapped phase, coherence.
@@ -216,6 +230,9 @@ def sweep_frf(measured: dict, models: dict, path: Path, title: str = "Closed-loo
         axes[0, col].legend(fontsize=8)
         for ax in axes[:, col]:
             ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(f"{title}\nmeasured bench vs model ({plant or 'starting and identified parameters'}), c_em = "
-                 f"{c_em:g} N·s/m, no road (a sweep), sensor noise {noise}; grey: coherence < 0.5", fontsize=10)
+    fig.suptitle(
+        f"{title}\nmeasured bench vs model ({plant or 'starting and identified parameters'}), c_em = "
+        f"{c_em:g} N·s/m, no road (a sweep), sensor noise {noise}; grey: coherence < 0.5",
+        fontsize=10,
+    )
     return _save(fig, path)

@@ -91,8 +91,7 @@ class FrameCodec:
             if s.byte_order != "little_endian":
                 raise ValueError(f"{message.name}.{s.name}: only little-endian signals are supported")
             mux = s.multiplexer_ids[0] if s.multiplexer_ids else None
-            sigs.append(_Sig(s.name, s.start, (1 << s.length) - 1, s.is_signed, float(s.scale), float(s.offset),
-                             s.length, mux))
+            sigs.append(_Sig(s.name, s.start, (1 << s.length) - 1, s.is_signed, float(s.scale), float(s.offset), s.length, mux))
         self.sigs = {s.name: s for s in sigs}
         self._mux = next((s.name for s in message.signals if s.is_multiplexer), None)
         ck = [s for s in sigs if s.name.endswith("Checksum")]
@@ -153,8 +152,10 @@ class Packer:
 
     def __init__(self, codec: FrameCodec, names: tuple):
         sigs = [codec.sigs[n] for n in names]
-        self._sigs = tuple((s.start, s.mask, s.scale, s.offset, *((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1)
-                                                                   if s.signed else (0, s.mask))) for s in sigs)
+        self._sigs = tuple(
+            (s.start, s.mask, s.scale, s.offset, *((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.signed else (0, s.mask)))
+            for s in sigs
+        )
         self._n = len(sigs)
         ck = codec.checksum
         self._ck = None if ck is None else (ck.start, ck.length, ck.mask)
@@ -184,9 +185,20 @@ class Unpacker:
     that fails its checksum is not decoded (the object keeps the last good values)."""
 
     def __init__(self, codec: FrameCodec, fields: dict):
-        self._sigs = tuple((attr, s.start, s.mask, (1 << (s.length - 1)) if s.signed else 0, s.scale, s.offset,
-                            -1 if s.mux is None else s.mux, s.scale == 1 and s.offset == 0)
-                           for name, attr in fields.items() for s in (codec.sigs[name],))
+        self._sigs = tuple(
+            (
+                attr,
+                s.start,
+                s.mask,
+                (1 << (s.length - 1)) if s.signed else 0,
+                s.scale,
+                s.offset,
+                -1 if s.mux is None else s.mux,
+                s.scale == 1 and s.offset == 0,
+            )
+            for name, attr in fields.items()
+            for s in (codec.sigs[name],)
+        )
         m = codec.sigs[codec._mux] if codec._mux else None
         self._mux = None if m is None else (m.start, m.mask)
         ck = codec.checksum
@@ -269,8 +281,14 @@ def fd_frame_seconds(dlc: int, bitrate: float, data_bitrate: float, worst_case: 
     return (arb + tail) / bitrate + data / data_bitrate
 
 
-def bus_load(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, Ts: float = 2.5e-4,
-             schedule: dict | None = None, worst_case: bool = True) -> dict:
+def bus_load(
+    bitrate: float = 1e6,
+    fd: bool = False,
+    data_bitrate: float = 5e6,
+    Ts: float = 2.5e-4,
+    schedule: dict | None = None,
+    worst_case: bool = True,
+) -> dict:
     """Share of the bus the rig loop's frames take, for classic CAN or CAN FD."""
     if not (bitrate > 0 and math.isfinite(bitrate)):
         raise UserError(f"--bitrate {bitrate}: must be > 0 bit/s")
@@ -281,11 +299,15 @@ def bus_load(bitrate: float = 1e6, fd: bool = False, data_bitrate: float = 5e6, 
     total = 0.0
     for name, every in (schedule or SCHEDULE).items():
         m = db.get_message_by_name(name)
-        t = fd_frame_seconds(m.length, bitrate, data_bitrate, worst_case) if fd else \
-            classic_frame_bits(m.length, worst_case) / bitrate
+        t = fd_frame_seconds(m.length, bitrate, data_bitrate, worst_case) if fd else classic_frame_bits(m.length, worst_case) / bitrate
         share = t / (every * Ts)
         total += share
-        rows.append({"frame": name, "dlc": m.length, "rate_hz": 1 / (every * Ts), "frame_us": t * 1e6,
-                     "load_pct": 100 * share})
-    return {"bitrate": bitrate, "fd": fd, "data_bitrate": data_bitrate if fd else None, "worst_case_stuffing": worst_case,
-            "frames": rows, "load_pct": 100 * total}
+        rows.append({"frame": name, "dlc": m.length, "rate_hz": 1 / (every * Ts), "frame_us": t * 1e6, "load_pct": 100 * share})
+    return {
+        "bitrate": bitrate,
+        "fd": fd,
+        "data_bitrate": data_bitrate if fd else None,
+        "worst_case_stuffing": worst_case,
+        "frames": rows,
+        "load_pct": 100 * total,
+    }

@@ -40,8 +40,22 @@ from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
 
-COLUMNS = ("time_s", "tick", "theta_ref_deg", "theta_d_deg", "theta_meas_deg", "force_N", "p_a_bar", "p_b_bar",
-           "i_cmd_A", "i_in_A", "sensor_counter", "work_us", "late_us", "latency_us")
+COLUMNS = (
+    "time_s",
+    "tick",
+    "theta_ref_deg",
+    "theta_d_deg",
+    "theta_meas_deg",
+    "force_N",
+    "p_a_bar",
+    "p_b_bar",
+    "i_cmd_A",
+    "i_in_A",
+    "sensor_counter",
+    "work_us",
+    "late_us",
+    "latency_us",
+)
 
 
 COL = index_map("Column", COLUMNS)
@@ -49,8 +63,13 @@ Y = index_map("Output", RT_OUTPUTS)
 FLAG = index_map("Flag", FLAGS)
 LIMIT = index_map("Limit", LIMITS)
 #: SENSOR signal -> SensorReading field
-SENSOR_FIELDS = {"SNS_LeverAngle": "angle_deg", "SNS_Force": "force_N", "SNS_PressureA": "p_a_bar",
-                 "SNS_PressureB": "p_b_bar", "SNS_Counter": "counter"}
+SENSOR_FIELDS = {
+    "SNS_LeverAngle": "angle_deg",
+    "SNS_Force": "force_N",
+    "SNS_PressureA": "p_a_bar",
+    "SNS_PressureB": "p_b_bar",
+    "SNS_Counter": "counter",
+}
 FRESH, BAD_CHECKSUM, NO_FRAME = 0, 1, 2  # what a tick received
 TELEMETRY_EVERY = 100  # ticks between telemetry snapshots (40 Hz)
 
@@ -102,16 +121,19 @@ class Watch:
         """The compiled step's limit flags: lever angle, line pressures, current command."""
         lim = self.limits
         if flags[FLAG.angle_limit]:
-            raise Fault("angle_limit", f"lever angle {s.angle_deg:.3f} deg beyond "
-                                       f"{math.degrees(lim[LIMIT.angle_max_rad]):.3f} deg at tick {k}")
+            raise Fault(
+                "angle_limit", f"lever angle {s.angle_deg:.3f} deg beyond {math.degrees(lim[LIMIT.angle_max_rad]):.3f} deg at tick {k}"
+            )
         if flags[FLAG.pressure_high] or flags[FLAG.pressure_low]:
-            raise Fault("pressure_limit", f"line pressure {s.p_a_bar:.2f}/{s.p_b_bar:.2f} bar outside "
-                                          f"{lim[LIMIT.pressure_min_Pa] / 1e5:g}..{lim[LIMIT.pressure_max_Pa] / 1e5:g} "
-                                          f"bar at tick {k}")
+            raise Fault(
+                "pressure_limit",
+                f"line pressure {s.p_a_bar:.2f}/{s.p_b_bar:.2f} bar outside "
+                f"{lim[LIMIT.pressure_min_Pa] / 1e5:g}..{lim[LIMIT.pressure_max_Pa] / 1e5:g} "
+                f"bar at tick {k}",
+            )
         self.over_i = self.over_i + 1 if flags[FLAG.current_limit] else 0
         if self.over_i >= self.wd.current_ticks:
-            raise Fault("current_limit", f"current command beyond {lim[LIMIT.current_fault_A]:g} A for {self.over_i} "
-                                         f"ticks at tick {k}")
+            raise Fault("current_limit", f"current command beyond {lim[LIMIT.current_fault_A]:g} A for {self.over_i} ticks at tick {k}")
 
     def timing(self, k: int, late_s: float, latency_s: float) -> None:
         """Wall clock: a tick that starts too late, or too many commands in a row after their deadline."""
@@ -123,15 +145,16 @@ class Watch:
         else:
             self.misses_in_row = 0
         if late_s > self.wd.overrun_late_s or self.misses_in_row >= self.wd.overrun_misses:
-            raise Fault("overrun", f"tick {k} started {late_s * 1e3:.2f} ms late, {self.misses_in_row} deadline "
-                                   f"misses in a row")
+            raise Fault("overrun", f"tick {k} started {late_s * 1e3:.2f} ms late, {self.misses_in_row} deadline misses in a row")
 
     def state_text(self) -> str:
         """The watchdog's state for the live monitor: "running", with the counts that are on their way to a stop."""
         wd = self.wd
-        warn = [f"current over limit {self.over_i}/{wd.current_ticks} ticks" if self.over_i else "",
-                f"checksum failures {self.bad}/{wd.checksum_failures}" if self.bad else "",
-                f"sensor counter frozen {self.stale}/{wd.stale_ticks}" if self.stale else ""]
+        warn = [
+            f"current over limit {self.over_i}/{wd.current_ticks} ticks" if self.over_i else "",
+            f"checksum failures {self.bad}/{wd.checksum_failures}" if self.bad else "",
+            f"sensor counter frozen {self.stale}/{wd.stale_ticks}" if self.stale else "",
+        ]
         warn = [w for w in warn if w]
         return "running" + (": " + "; ".join(warn) if warn else "")
 
@@ -152,7 +175,7 @@ class _RunningFit:
         self.fit, self.rows = RunningFit(), 0
 
     def update(self, rec: np.ndarray, rows: int) -> float:
-        new = rec[self.rows: rows]
+        new = rec[self.rows : rows]
         self.fit.update(new[:, COL.theta_ref_deg], new[:, COL.theta_meas_deg])
         self.rows = rows
         return self.fit.pct
@@ -193,12 +216,28 @@ class RigLoop:
     sweep passes its reference, see rig.sweep).
     """
 
-    def __init__(self, bus: can.BusABC, rt, params: Params, scenario: Scenario, *, clock: str = "lockstep",
-                 log_path: str | Path = "run.blf", table_path: str | Path | None = None,
-                 watchdog: Watchdog | None = None, force: bool = False, interrupt_after_ticks: int | None = None,
-                 peer=None, gd_model: Params | None = None, rt_options: RtOptions | None = None,
-                 telemetry=None, stop_event=None, stop_request: StopRequest | None = None, external=None,
-                 events_extra: dict | None = None):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        rt,
+        params: Params,
+        scenario: Scenario,
+        *,
+        clock: str = "lockstep",
+        log_path: str | Path = "run.blf",
+        table_path: str | Path | None = None,
+        watchdog: Watchdog | None = None,
+        force: bool = False,
+        interrupt_after_ticks: int | None = None,
+        peer=None,
+        gd_model: Params | None = None,
+        rt_options: RtOptions | None = None,
+        telemetry=None,
+        stop_event=None,
+        stop_request: StopRequest | None = None,
+        external=None,
+        events_extra: dict | None = None,
+    ):
         from ..reports.output import claim
 
         if clock not in ("lockstep", "wall"):
@@ -210,8 +249,9 @@ class RigLoop:
         self.rt_options = (rt_options or RtOptions()).checked()
         self.telemetry, self.stop_event = telemetry, stop_event
         self.n = int(round(scenario.duration_s / self.Ts))
-        b, om, scale = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
-                                              params.road.n0, params.road.n_min, self.Ts)
+        b, om, scale = road.road_coefficients(
+            scenario.road_class, scenario.speed_kmh, scenario.road_convention, params.road.n0, params.road.n_min, self.Ts
+        )
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
@@ -220,8 +260,7 @@ class RigLoop:
         if len(self.noise) < self.n:
             raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
-        default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv"
-                                                                      else ".csv"))
+        default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv" else ".csv"))
         self.table_path = claim(table_path or default_table, force)
         self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
@@ -237,11 +276,12 @@ class RigLoop:
         self._own_ids = frozenset(c[name].frame_id for name in OWN_FRAMES)
         self._unpack = c["SENSOR"].unpacker(SENSOR_FIELDS)
         self._tx = {}
-        for name, signals in (("DRIVE_CMD", ("DRV_Counter", "DRV_Current")),
-                              ("STATUS", ("ST_Counter", "ST_State", "ST_Fault")),
-                              ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable"))):
-            msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False,
-                              is_rx=False)
+        for name, signals in (
+            ("DRIVE_CMD", ("DRV_Counter", "DRV_Current")),
+            ("STATUS", ("ST_Counter", "ST_State", "ST_Fault")),
+            ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable")),
+        ):
+            msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False, is_rx=False)
             counter = database().get_message_by_name(name).get_signal_by_name(signals[0])
             modulo = counter.dbc.attributes["CounterModulo"].value
             assert isinstance(modulo, int), f"{name}.{signals[0]}: CounterModulo is not an integer"
@@ -306,8 +346,11 @@ class RigLoop:
             elif fid == self._estop_id:
                 raise Fault("estop", f"emergency-stop frame received at tick {k}")
             elif fid in self._own_ids:
-                raise Fault("foreign_controller", f"a {database().get_message_by_frame_id(fid).name} frame from "
-                                                  f"another node at tick {k}: a second controller is on the bus")
+                raise Fault(
+                    "foreign_controller",
+                    f"a {database().get_message_by_frame_id(fid).name} frame from "
+                    f"another node at tick {k}: a second controller is on the bus",
+                )
             m = self._recv(0.0 if newest is not None else max(0.0, end - time.perf_counter()))
         return newest
 
@@ -375,8 +418,7 @@ class RigLoop:
                     frame = self._receive(k, wait_s, log)
                 t0 = perf()
                 self.peer_s = 0.0
-                watch.sensor(k, NO_FRAME if frame is None else FRESH if self._unpack(frame.data, s) else BAD_CHECKSUM,
-                             s.counter)
+                watch.sensor(k, NO_FRAME if frame is None else FRESH if self._unpack(frame.data, s) else BAD_CHECKSUM, s.counter)
                 i_in = self.tick(k, s)
                 watch.flags(k, rt.flags, s)
                 if k % self._heartbeat_ticks == 0:
@@ -439,8 +481,7 @@ class RigLoop:
         attempt(self._remsa, False)
         attempt(self._status, "safe" if reason == "completed" else "fault", fault)
         self._drain(log)
-        out = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0,
-               "failed_sends": len(failed)}
+        out = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0, "failed_sends": len(failed)}
         if failed:
             out["error"] = failed[0]
         return out
@@ -453,8 +494,12 @@ class RigLoop:
             with realtime(self.rt_options) as rt_report:  # refused with require: UserError, nothing armed yet
                 rows, frames_per_row = self.n + 1, 2 + 2 / self._heartbeat_ticks
                 tail, total = reserve_sizes(rows, len(COLUMNS), frames_per_row)
-                reserve = Reserve(self.log_path.with_name(f".{self.log_path.name}.reserve"), tail, total,
-                                  lambda: stop.request("disk_full", f"{self.log_path.parent}: the disk is full"))
+                reserve = Reserve(
+                    self.log_path.with_name(f".{self.log_path.name}.reserve"),
+                    tail,
+                    total,
+                    lambda: stop.request("disk_full", f"{self.log_path.parent}: the disk is full"),
+                )
                 try:
                     log = Recorder(self.log_path, reserve)
                 except OSError as exc:
@@ -467,15 +512,22 @@ class RigLoop:
             log_error = log.close()
             reserve.discard()
             summary = self._summary(reason, detail, k, elapsed, watch)
-            summary.update(safe_stop=safe, realtime=rt_report.as_dict(), later_stop_requests=list(stop.later),
-                           log={"timestamps_raised": log.clamped, "error": log_error})
+            summary.update(
+                safe_stop=safe,
+                realtime=rt_report.as_dict(),
+                later_stop_requests=list(stop.later),
+                log={"timestamps_raised": log.clamped, "error": log_error},
+            )
             code = EXIT_CODES.get(reason, EXIT_CODES["error"])
             if not safe["ok"] and code == 0:
                 code = EXIT_CODES["safe_stop_failed"]  # never report success
             summary["exit_code"] = code
             if self.telemetry is not None:  # the outcome, once
-                outcome = "safe: completed" if reason == "completed" and safe["ok"] else \
-                    f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
+                outcome = (
+                    "safe: completed"
+                    if reason == "completed" and safe["ok"]
+                    else f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
+                )
                 self._publish(k, outcome, watch)
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
@@ -488,14 +540,22 @@ class RigLoop:
         """One telemetry snapshot (named SI fields, see the class docstring); a failing publish ends the telemetry."""
         r = self.rec[max(self.row - 1, 0)]
         lim = self.rt.limits
-        snap = {"time_s": k * self.Ts, "tick": k, "theta_ref_deg": float(r[COL.theta_ref_deg]),
-                "theta_meas_deg": float(r[COL.theta_meas_deg]), "i_cmd_A": float(r[COL.i_cmd_A]),
-                "i_in_A": float(r[COL.i_in_A]), "i_limit_A": float(lim[LIMIT.current_fault_A]),
-                "p_a_bar": float(r[COL.p_a_bar]), "p_b_bar": float(r[COL.p_b_bar]),
-                "p_min_bar": lim[LIMIT.pressure_min_Pa] / 1e5, "p_max_bar": lim[LIMIT.pressure_max_Pa] / 1e5,
-                "watchdog_state": state,
-                "fit_ratio_pct": self._fit.update(self.rec, self.row),
-                "missed_ticks": int(watch.missed)}
+        snap = {
+            "time_s": k * self.Ts,
+            "tick": k,
+            "theta_ref_deg": float(r[COL.theta_ref_deg]),
+            "theta_meas_deg": float(r[COL.theta_meas_deg]),
+            "i_cmd_A": float(r[COL.i_cmd_A]),
+            "i_in_A": float(r[COL.i_in_A]),
+            "i_limit_A": float(lim[LIMIT.current_fault_A]),
+            "p_a_bar": float(r[COL.p_a_bar]),
+            "p_b_bar": float(r[COL.p_b_bar]),
+            "p_min_bar": lim[LIMIT.pressure_min_Pa] / 1e5,
+            "p_max_bar": lim[LIMIT.pressure_max_Pa] / 1e5,
+            "watchdog_state": state,
+            "fit_ratio_pct": self._fit.update(self.rec, self.row),
+            "missed_ticks": int(watch.missed),
+        }
         try:
             self.telemetry.publish(snap)
         except Exception:  # noqa: BLE001 - the monitor is a view; the run goes on without it
@@ -503,26 +563,43 @@ class RigLoop:
 
     def _summary(self, reason: str, detail: str, ticks: int, elapsed: float, watch: Watch) -> dict:
         r = self.rec[: self.row]
-        out: dict[str, Any] = {"reason": reason, "detail": detail, "ticks": ticks, "duration_s": ticks * self.Ts, "elapsed_s": elapsed,
-               "clock": self.clock, "scenario": asdict(self.sc)}
+        out: dict[str, Any] = {
+            "reason": reason,
+            "detail": detail,
+            "ticks": ticks,
+            "duration_s": ticks * self.Ts,
+            "elapsed_s": elapsed,
+            "clock": self.clock,
+            "scenario": asdict(self.sc),
+        }
         if self.row > 10:
             gd_ref = r[:, COL.theta_d_deg]
             if self.sc.compensation == "inverse" and self.gd_model is not None:  # theta_d is pre-distorted there
                 from ..sim.simulate import gd_filtered_reference
 
                 gd_ref = np.degrees(gd_filtered_reference(self.gd_model, np.radians(r[:, COL.theta_ref_deg])))
-            out.update(fit_ratio_pct=metrics.fit_ratio_pct(r[:, COL.theta_ref_deg], r[:, COL.theta_meas_deg]),
-                       fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
-                       rms_current_A=metrics.rms(r[:, COL.i_in_A]),
-                       peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))))
+            out.update(
+                fit_ratio_pct=metrics.fit_ratio_pct(r[:, COL.theta_ref_deg], r[:, COL.theta_meas_deg]),
+                fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
+                rms_current_A=metrics.rms(r[:, COL.i_in_A]),
+                peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))),
+            )
             w = r[:, COL.work_us]
-            out["timing"] = {"work_us_median": float(np.median(w)), "work_us_p99": float(np.percentile(w, 99)),
-                             "work_us_max": float(np.max(w)), "rt_factor": ticks * self.Ts / elapsed if elapsed else None}
+            out["timing"] = {
+                "work_us_median": float(np.median(w)),
+                "work_us_p99": float(np.percentile(w, 99)),
+                "work_us_max": float(np.max(w)),
+                "rt_factor": ticks * self.Ts / elapsed if elapsed else None,
+            }
             if not self.lockstep:
                 lat = latency_report(r[:, COL.latency_us], self.Ts * 1e6)
-                out["timing"].update(tick_us_mean=elapsed / max(ticks, 1) * 1e6, deadline_misses=lat["misses"],
-                                     late_start_us_p99=float(np.percentile(r[:, COL.late_us], 99)),
-                                     latency_us_p99=lat["p99_us"], latency=lat)
+                out["timing"].update(
+                    tick_us_mean=elapsed / max(ticks, 1) * 1e6,
+                    deadline_misses=lat["misses"],
+                    late_start_us_p99=float(np.percentile(r[:, COL.late_us], 99)),
+                    latency_us_p99=lat["p99_us"],
+                    latency=lat,
+                )
         out["last_ticks"] = [dict(zip(COLUMNS, map(float, row))) for row in r[-10:]]
         return out
 

@@ -38,8 +38,10 @@ class Reserve:
         self.released = False
         free = shutil.disk_usage(path.parent).free
         if free < need_total:
-            raise UserError(f"{path.parent}: {free / 1e6:.1f} MB free, the logs of this run need up to "
-                            f"{need_total / 1e6:.1f} MB; free some space or log elsewhere (--log)")
+            raise UserError(
+                f"{path.parent}: {free / 1e6:.1f} MB free, the logs of this run need up to "
+                f"{need_total / 1e6:.1f} MB; free some space or log elsewhere (--log)"
+            )
         path.unlink(missing_ok=True)  # a reserve left by a killed run holds nothing
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         try:
@@ -169,8 +171,7 @@ def write_outputs(table_path: Path, events_path: Path, df, summary: dict) -> lis
         else:
             df.to_csv(p, index=False, float_format="%.9g")
 
-    for path, write in ((table_path, table),
-                        (events_path, lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))):
+    for path, write in ((table_path, table), (events_path, lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))):
         try:
             write_atomically(path, write)
         except (OSError, ValueError, ImportError) as exc:

@@ -153,6 +153,7 @@ class Pacer:
 
 # --- latency statistics ----------------------------------------------------------------------
 
+
 def worst_stretches(latency_us: np.ndarray, budget_us: float, top: int = 5) -> list[dict]:
     """The worst runs of consecutive ticks over budget (by their summed latency): start tick, length,
     worst and summed latency."""
@@ -173,14 +174,22 @@ def latency_report(latency_us, budget_us: float) -> dict:
         return {"ticks": 0}
     counts, _ = np.histogram(lat, bins=np.array((-math.inf, *HISTOGRAM_US)))
     misses = int(np.sum(lat > budget_us))
-    return {"ticks": int(lat.size), "budget_us": budget_us, "p50_us": float(np.percentile(lat, 50)),
-            "p99_us": float(np.percentile(lat, 99)), "p999_us": float(np.percentile(lat, 99.9)),
-            "max_us": float(lat.max()), "misses": misses, "miss_pct": 100.0 * misses / lat.size,
-            "histogram": [{"up_to_us": e, "ticks": int(c)} for e, c in zip(HISTOGRAM_US, counts)],
-            "worst_stretches": worst_stretches(lat, budget_us)}
+    return {
+        "ticks": int(lat.size),
+        "budget_us": budget_us,
+        "p50_us": float(np.percentile(lat, 50)),
+        "p99_us": float(np.percentile(lat, 99)),
+        "p999_us": float(np.percentile(lat, 99.9)),
+        "max_us": float(lat.max()),
+        "misses": misses,
+        "miss_pct": 100.0 * misses / lat.size,
+        "histogram": [{"up_to_us": e, "ticks": int(c)} for e, c in zip(HISTOGRAM_US, counts)],
+        "worst_stretches": worst_stretches(lat, budget_us),
+    }
 
 
 # --- rtcheck ---------------------------------------------------------------------------------
+
 
 def wakeup_latencies(seconds: float, Ts: float, spin_s: float) -> np.ndarray:
     """cyclictest-like: wake at every tick deadline for ``seconds``; the lateness of each wake-up [us]."""
@@ -194,8 +203,7 @@ def wakeup_latencies(seconds: float, Ts: float, spin_s: float) -> np.ndarray:
     return out * 1e6
 
 
-def rt_check(seconds: float = 3.0, Ts: float = 2.5e-4, opts: RtOptions | None = None,
-             work_budget_us: float = 100.0) -> dict:
+def rt_check(seconds: float = 3.0, Ts: float = 2.5e-4, opts: RtOptions | None = None, work_budget_us: float = 100.0) -> dict:
     """This machine's wake-up latency at 1/Ts, three ways: the ordinary scheduler with a plain
     sleep, the real-time options with a plain sleep, and with the loop's spin-wait tail. 4 kHz is
     realistic when, with the spin tail, wake-up latency + ``work_budget_us`` stays within one
@@ -206,17 +214,27 @@ def rt_check(seconds: float = 3.0, Ts: float = 2.5e-4, opts: RtOptions | None = 
     budget = Ts * 1e6 - work_budget_us
     modes = {}
     plain = RtOptions(freeze_gc=False, spin_s=0.0)
-    for name, o in (("ordinary", plain), ("realtime", RtOptions(opts.priority, opts.cpu, opts.lock_memory, True, 0.0)),
-                    ("realtime_spin", opts)):
+    for name, o in (
+        ("ordinary", plain),
+        ("realtime", RtOptions(opts.priority, opts.cpu, opts.lock_memory, True, 0.0)),
+        ("realtime_spin", opts),
+    ):
         with realtime(o) as rep:
             lat = wakeup_latencies(seconds, Ts, o.spin_s)
         modes[name] = {"options": rep.as_dict(), "spin_us": o.spin_s * 1e6, **latency_report(lat, budget)}
     best = modes["realtime_spin"]
     ok = best["miss_pct"] <= 0.1 and not best["options"]["refused"]
-    return {"rate_hz": 1 / Ts, "seconds": seconds, "work_budget_us": work_budget_us, "modes": modes,
-            "realistic": ok,
-            "verdict": (f"4 kHz is {'realistic' if ok else 'NOT realistic'} here: with "
-                        f"{', '.join(best['options']['granted']) or 'no real-time settings'} and a "
-                        f"{best['spin_us']:.0f} us spin tail, wake-up p99 {best['p99_us']:.0f} us, max "
-                        f"{best['max_us']:.0f} us; {best['miss_pct']:.3f} % of ticks leave less than "
-                        f"{work_budget_us:.0f} us for the work (target <= 0.1 %)")}
+    return {
+        "rate_hz": 1 / Ts,
+        "seconds": seconds,
+        "work_budget_us": work_budget_us,
+        "modes": modes,
+        "realistic": ok,
+        "verdict": (
+            f"4 kHz is {'realistic' if ok else 'NOT realistic'} here: with "
+            f"{', '.join(best['options']['granted']) or 'no real-time settings'} and a "
+            f"{best['spin_us']:.0f} us spin tail, wake-up p99 {best['p99_us']:.0f} us, max "
+            f"{best['max_us']:.0f} us; {best['miss_pct']:.3f} % of ticks leave less than "
+            f"{work_budget_us:.0f} us for the work (target <= 0.1 %)"
+        ),
+    }

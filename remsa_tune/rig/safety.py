@@ -21,11 +21,21 @@ from ..params import Params, TwinParams
 from .can_io import database
 
 #: exit code of each way a run ends (the README's table); the watchdog's faults share 3
-WATCHDOG_FAULTS = ("sensor_timeout", "stale_counter", "checksum", "angle_limit", "pressure_limit", "current_limit",
-                   "estop")
-EXIT_CODES = {"completed": 0, **{f: 3 for f in WATCHDOG_FAULTS}, "error": 4, "safe_stop_failed": 5, "bus_lost": 6,
-              "disk_full": 7, "foreign_controller": 8, "overrun": 9, "operator_stop": 10,
-              "hangup": 128 + signal.SIGHUP, "interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}
+WATCHDOG_FAULTS = ("sensor_timeout", "stale_counter", "checksum", "angle_limit", "pressure_limit", "current_limit", "estop")
+EXIT_CODES = {
+    "completed": 0,
+    **{f: 3 for f in WATCHDOG_FAULTS},
+    "error": 4,
+    "safe_stop_failed": 5,
+    "bus_lost": 6,
+    "disk_full": 7,
+    "foreign_controller": 8,
+    "overrun": 9,
+    "operator_stop": 10,
+    "hangup": 128 + signal.SIGHUP,
+    "interrupted": 128 + signal.SIGINT,
+    "terminated": 128 + signal.SIGTERM,
+}
 #: the signals the loop turns into a safe stop, and the stop reason of each
 SIGNAL_REASONS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hangup"}
 
@@ -80,15 +90,18 @@ def stop_on_signals(stop: StopRequest):
 
 # --- watchdog settings and limits ------------------------------------------------------------
 
-def _number(where: str, value, lo: float, hi: float, unit: str, why: str, integer: bool = False,
-            open_lo: bool = True, open_hi: bool = False) -> None:
+
+def _number(
+    where: str, value, lo: float, hi: float, unit: str, why: str, integer: bool = False, open_lo: bool = True, open_hi: bool = False
+) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
     ok = ok and (not integer or float(value).is_integer())
     if not ok:
         kind = "a whole number" if integer else "a number"
-        raise UserError(f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}"
-                        f"{')' if open_hi else ']'} {unit} ({why})")
+        raise UserError(
+            f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'} {unit} ({why})"
+        )
 
 
 @dataclass(frozen=True)
@@ -106,14 +119,16 @@ class Watchdog:
 
     def checked(self, Ts: float) -> Watchdog:
         """This watchdog if every setting is within its hard bounds, else a UserError naming it."""
-        bounds = {"sensor_timeout_ticks": (1, 40, "ticks", "at most 10 ms without a reading", True),
-                  "lockstep_timeout_s": (0, 600, "s", "a wait, not a hold", False),
-                  "stale_ticks": (1, 16, "frames", "the counter's period", True),
-                  "checksum_failures": (1, 16, "frames", "at most 4 ms on bad readings", True),
-                  "current_ticks": (1, 400, "ticks", "at most 0.1 s beyond the current limit", True),
-                  "ramp_s": (Ts, 1.0, "s", "at least one tick, at most 1 s", False),
-                  "overrun_late_s": (Ts, 0.1, "s", "a tick later than 0.1 s is a lost loop", False),
-                  "overrun_misses": (1, 400, "ticks", "at most 0.1 s of late commands", True)}
+        bounds = {
+            "sensor_timeout_ticks": (1, 40, "ticks", "at most 10 ms without a reading", True),
+            "lockstep_timeout_s": (0, 600, "s", "a wait, not a hold", False),
+            "stale_ticks": (1, 16, "frames", "the counter's period", True),
+            "checksum_failures": (1, 16, "frames", "at most 4 ms on bad readings", True),
+            "current_ticks": (1, 400, "ticks", "at most 0.1 s beyond the current limit", True),
+            "ramp_s": (Ts, 1.0, "s", "at least one tick, at most 1 s", False),
+            "overrun_late_s": (Ts, 0.1, "s", "a tick later than 0.1 s is a lost loop", False),
+            "overrun_misses": (1, 400, "ticks", "at most 0.1 s of late commands", True),
+        }
         for f in fields(self):
             lo, hi, unit, why, integer = bounds[f.name]
             _number(f"watchdog {f.name}", getattr(self, f.name), lo, hi, unit, why, integer, open_lo=not integer)
@@ -121,8 +136,12 @@ class Watchdog:
 
 
 #: the names the CLI gives the limits (its error lines name the option, the library the field)
-LIMIT_OPTIONS = {"angle_max_deg": "--angle-limit-deg", "pressure_max_bar": "--pressure-max-bar",
-                 "pressure_min_bar": "--pressure-min-bar", "current_fault_A": "current_fault_A"}
+LIMIT_OPTIONS = {
+    "angle_max_deg": "--angle-limit-deg",
+    "pressure_max_bar": "--pressure-max-bar",
+    "pressure_min_bar": "--pressure-min-bar",
+    "current_fault_A": "current_fault_A",
+}
 
 
 def _signal_max(name: str) -> float:
@@ -144,23 +163,34 @@ class Limits:
     def hard_bounds(self, params: Params) -> dict:
         """name -> (low, high, unit, why): what the parameter file and the DBC allow."""
         p0 = (params.twin or TwinParams()).precharge_bar
-        return {"angle_max_deg": (0.0, _signal_max("SNS_LeverAngle"), "deg", "the SENSOR frame's lever-angle range"),
-                "pressure_max_bar": (p0, _signal_max("SNS_PressureA"), "bar",
-                                     f"above the {p0:g} bar pre-charge, below the SENSOR frame's range"),
-                "pressure_min_bar": (0.0, p0, "bar", f"above 0, below the {p0:g} bar pre-charge"),
-                "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat")}
+        return {
+            "angle_max_deg": (0.0, _signal_max("SNS_LeverAngle"), "deg", "the SENSOR frame's lever-angle range"),
+            "pressure_max_bar": (
+                p0,
+                _signal_max("SNS_PressureA"),
+                "bar",
+                f"above the {p0:g} bar pre-charge, below the SENSOR frame's range",
+            ),
+            "pressure_min_bar": (0.0, p0, "bar", f"above 0, below the {p0:g} bar pre-charge"),
+            "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat"),
+        }
 
     def checked(self, params: Params, names: dict | None = None) -> Limits:
         """These limits if finite and within the hard bounds, else a UserError naming the field
         (or its ``names`` label, e.g. the CLI option)."""
         names = names or {}
-        lim = self if self.current_fault_A is not None else Limits(self.angle_max_deg, self.pressure_max_bar,
-                                                                   self.pressure_min_bar, 3 * params.bench.i_sat)
+        lim = (
+            self
+            if self.current_fault_A is not None
+            else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, 3 * params.bench.i_sat)
+        )
         for name, (lo, hi, unit, why) in lim.hard_bounds(params).items():
             _number(names.get(name, name), getattr(lim, name), lo, hi, unit, why, open_hi=name != "current_fault_A")
         if not lim.pressure_min_bar < lim.pressure_max_bar:
-            raise UserError(f"{names.get('pressure_min_bar', 'pressure_min_bar')} {lim.pressure_min_bar:g}: must be "
-                            f"below {names.get('pressure_max_bar', 'pressure_max_bar')} {lim.pressure_max_bar:g}")
+            raise UserError(
+                f"{names.get('pressure_min_bar', 'pressure_min_bar')} {lim.pressure_min_bar:g}: must be "
+                f"below {names.get('pressure_max_bar', 'pressure_max_bar')} {lim.pressure_max_bar:g}"
+            )
         return lim
 
     def vector(self) -> list[float]:
@@ -168,6 +198,10 @@ class Limits:
         from ..codegen.build import LIMITS
 
         assert self.current_fault_A is not None, "vector() of checked() limits (current_fault_A resolved)"
-        si = {"angle_max_rad": math.radians(self.angle_max_deg), "pressure_max_Pa": self.pressure_max_bar * 1e5,
-              "pressure_min_Pa": self.pressure_min_bar * 1e5, "current_fault_A": self.current_fault_A}
+        si = {
+            "angle_max_rad": math.radians(self.angle_max_deg),
+            "pressure_max_Pa": self.pressure_max_bar * 1e5,
+            "pressure_min_Pa": self.pressure_min_bar * 1e5,
+            "current_fault_A": self.current_fault_A,
+        }
         return [si[n] for n in LIMITS]

@@ -62,8 +62,10 @@ class SweepSpec:
         """This sweep if usable (and inside the lever-angle limit), else a UserError naming the setting."""
         twin.check_sweep(Ts, self.amplitude_deg, self.f0_hz, self.f1_hz, self.chirp, self.duration_s, self.c_em_N_s_m)
         if limits is not None and not self.amplitude_deg < limits.angle_max_deg:
-            raise UserError(f"--amplitude-deg {self.amplitude_deg:g}: must be below the watchdog's lever-angle limit "
-                            f"{limits.angle_max_deg:g} deg (--angle-limit-deg)")
+            raise UserError(
+                f"--amplitude-deg {self.amplitude_deg:g}: must be below the watchdog's lever-angle limit "
+                f"{limits.angle_max_deg:g} deg (--angle-limit-deg)"
+            )
         return self
 
     def reference_rad(self, Ts: float):
@@ -71,8 +73,10 @@ class SweepSpec:
         return twin.sweep_reference_rad(Ts, self.amplitude_deg, self.f0_hz, self.f1_hz, self.chirp, self.duration_s)
 
     def line(self) -> str:
-        return (f"{self.amplitude_deg:g} deg {self.chirp} chirp {self.f0_hz:g}-{self.f1_hz:g} Hz, {self.duration_s:g} s, "
-                f"c_em = {self.c_em_N_s_m:g} N*s/m")
+        return (
+            f"{self.amplitude_deg:g} deg {self.chirp} chirp {self.f0_hz:g}-{self.f1_hz:g} Hz, {self.duration_s:g} s, "
+            f"c_em = {self.c_em_N_s_m:g} N*s/m"
+        )
 
 
 @dataclass
@@ -98,8 +102,13 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
         raise UserError(f"--out {out}: a sweep file is .csv or .csv.gz")
     stem = name[: -len(ext)]
     log = Path(log_path) if log_path else out.with_name(stem + ".blf")
-    return {"sweep": out, "incomplete": out.with_name(f"{stem}.incomplete{ext}"), "blf": log,
-            "table": log.with_name(log.stem + ".signals.csv"), "events": log.with_suffix(".events.json")}
+    return {
+        "sweep": out,
+        "incomplete": out.with_name(f"{stem}.incomplete{ext}"),
+        "blf": log,
+        "table": log.with_name(log.stem + ".signals.csv"),
+        "events": log.with_suffix(".events.json"),
+    }
 
 
 def prepare_sweep_step(params: Params, spec: SweepSpec, limits: Limits) -> RtStep:
@@ -112,13 +121,29 @@ def prepare_sweep_step(params: Params, spec: SweepSpec, limits: Limits) -> RtSte
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interface: str | None = "virtual",
-              channel: str | None = None, bitrate: int | None = None, clock: str | None = "lockstep", arm: bool = False,
-              twin_truth: Params | None = None, with_twin: bool = True, seed: int = 0, force: bool = False,
-              log_path: str | Path | None = None, watchdog: Watchdog | None = None, limits: Limits | None = None,
-              rt_options: RtOptions | None = None, interrupt_after_ticks: int | None = None,
-              twin_faults: TwinFaults | None = None, stop_event=None,
-              stop_request: StopRequest | None = None) -> SweepResult:
+def run_sweep(
+    params: Params,
+    spec: SweepSpec,
+    *,
+    out_path: str | Path,
+    interface: str | None = "virtual",
+    channel: str | None = None,
+    bitrate: int | None = None,
+    clock: str | None = "lockstep",
+    arm: bool = False,
+    twin_truth: Params | None = None,
+    with_twin: bool = True,
+    seed: int = 0,
+    force: bool = False,
+    log_path: str | Path | None = None,
+    watchdog: Watchdog | None = None,
+    limits: Limits | None = None,
+    rt_options: RtOptions | None = None,
+    interrupt_after_ticks: int | None = None,
+    twin_faults: TwinFaults | None = None,
+    stop_event=None,
+    stop_request: StopRequest | None = None,
+) -> SweepResult:
     """Record the closed-loop sweep over CAN with the rig loop; write the sweep file, the BLF and
     the events.
 
@@ -147,9 +172,23 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     ref = spec.reference_rad(Ts)
 
     def make_loop(bus, peer):
-        loop = RigLoop(bus, rt, params, sc, clock=clock, log_path=paths["blf"], table_path=paths["table"],
-                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks, peer=peer,
-                       rt_options=rt_options, stop_event=stop_event, stop_request=stop_request, external=ref)
+        loop = RigLoop(
+            bus,
+            rt,
+            params,
+            sc,
+            clock=clock,
+            log_path=paths["blf"],
+            table_path=paths["table"],
+            watchdog=watchdog,
+            force=force,
+            interrupt_after_ticks=interrupt_after_ticks,
+            peer=peer,
+            rt_options=rt_options,
+            stop_event=stop_event,
+            stop_request=stop_request,
+            external=ref,
+        )
         # a line pressure not received yet is NaN, not a made-up pre-charge (the sweep file takes it
         # from the first frame that carries it; the limit check skips it: codegen.build.limit_flags)
         loop.reading.p_a_bar = loop.reading.p_b_bar = math.nan
@@ -164,20 +203,31 @@ def run_sweep(params: Params, spec: SweepSpec, *, out_path: str | Path, interfac
     files = {"sweep": None, "blf": str(paths["blf"]), "events": str(paths["events"]), "table": str(paths["table"])}
     code = res.exit_code
     if len(rec):
-        frame = twin.sweep_frame(rec[:, COL.time_s], rec[:, COL.theta_ref_deg], rec[:, COL.theta_meas_deg],
-                                 drive_frame_current(rec[:, COL.i_in_A]), rec[:, COL.force_N], rec[:, COL.p_a_bar],
-                                 rec[:, COL.p_b_bar])
+        frame = twin.sweep_frame(
+            rec[:, COL.time_s],
+            rec[:, COL.theta_ref_deg],
+            rec[:, COL.theta_meas_deg],
+            drive_frame_current(rec[:, COL.i_in_A]),
+            rec[:, COL.force_N],
+            rec[:, COL.p_a_bar],
+            rec[:, COL.p_b_bar],
+        )
     complete = res.reason == "completed" and code == 0 and len(rec) == loop.n
     sweep = {"spec": asdict(spec), "seed": seed, "complete": complete, "file": None, "error": None}
     if frame is not None:
         path = paths["sweep"] if complete else paths["incomplete"]
         plant = (twin_truth or params).source if interface == "virtual" and with_twin else "none (the rig)"
-        head = [] if complete else [(f"INCOMPLETE sweep: stopped by {res.reason} after {len(rec)} of {loop.n} ticks "
-                                     f"({summary.get('detail') or res.reason})")]
-        comments = head + [f"remsa-tune sweep over CAN ({interface}, {clock} clock), {datetime.now().isoformat(timespec='seconds')}",
-                           f"controller: PID of {params.source}, no compensation; twin: {plant}",
-                           f"reference: {spec.line()}, Ts = {Ts:g} s, seed {seed}",
-                           f"CAN log: {paths['blf'].name}; events: {paths['events'].name}"]
+        head = (
+            []
+            if complete
+            else [(f"INCOMPLETE sweep: stopped by {res.reason} after {len(rec)} of {loop.n} ticks ({summary.get('detail') or res.reason})")]
+        )
+        comments = head + [
+            f"remsa-tune sweep over CAN ({interface}, {clock} clock), {datetime.now().isoformat(timespec='seconds')}",
+            f"controller: PID of {params.source}, no compensation; twin: {plant}",
+            f"reference: {spec.line()}, Ts = {Ts:g} s, seed {seed}",
+            f"CAN log: {paths['blf'].name}; events: {paths['events'].name}",
+        ]
         try:
             from ..identify.data import write_sweep
 
@@ -205,12 +255,24 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
     eff = twin.effective_params(truth)
     assert eff.twin is not None  # effective_params sets the twin settings it used
     spec = spec.checked(eff.controller.Ts)
-    df = twin.record_sweep(truth, seed=seed, duration_s=spec.duration_s, chirp=spec.chirp,
-                           amplitude_deg=spec.amplitude_deg, f0_hz=spec.f0_hz, f1_hz=spec.f1_hz, c_em=spec.c_em_N_s_m)
-    comments = [f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
-                (f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
-                 f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"),
-                f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}"]
+    df = twin.record_sweep(
+        truth,
+        seed=seed,
+        duration_s=spec.duration_s,
+        chirp=spec.chirp,
+        amplitude_deg=spec.amplitude_deg,
+        f0_hz=spec.f0_hz,
+        f1_hz=spec.f1_hz,
+        c_em=spec.c_em_N_s_m,
+    )
+    comments = [
+        f"remsa-tune sweep recorded on the digital twin, {datetime.now().isoformat(timespec='seconds')}",
+        (
+            f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
+            f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"
+        ),
+        f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}",
+    ]
     return write_sweep(df, out, comments, force=True)
 
 
@@ -218,4 +280,3 @@ def drive_frame_current(i_A):
     """The current as the DRIVE_CMD frame carries it (the codec's rounding and range), per sample."""
     c = codecs()["DRIVE_CMD"]
     return [c.decode(c.encode({"DRV_Current": float(v), "DRV_Counter": 0}))["DRV_Current"] for v in i_A]
-

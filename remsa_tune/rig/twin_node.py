@@ -42,8 +42,15 @@ class TwinFaults:
 
 
 class TwinNode:
-    def __init__(self, bus: can.BusABC, truth: Params, seed: int = 0, clock: str = "lockstep",
-                 faults: TwinFaults | None = None, max_steps: int = 10_000_000):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        truth: Params,
+        seed: int = 0,
+        clock: str = "lockstep",
+        faults: TwinFaults | None = None,
+        max_steps: int = 10_000_000,
+    ):
         self.bus, self.clock, self.faults = bus, clock, faults or TwinFaults()
         self.error: str | None = None  # why serving ended early
         self.bus_lost = False
@@ -105,8 +112,13 @@ class TwinNode:
         if f.freeze_counter_after_s is not None and t >= f.freeze_counter_after_s:
             counter = int(f.freeze_counter_after_s / self.Ts) % 16
         sel = twin_model.pressure_in_frame(self.k)
-        vals = {"SNS_LeverAngle": th * DEG_PER_RAD, "SNS_Force": F, "SNS_Counter": counter, "SNS_PressureSel": sel,
-                ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa) / 1e5}
+        vals = {
+            "SNS_LeverAngle": th * DEG_PER_RAD,
+            "SNS_Force": F,
+            "SNS_Counter": counter,
+            "SNS_PressureSel": sel,
+            ("SNS_PressureB" if sel else "SNS_PressureA"): (pb if sel else pa) / 1e5,
+        }
         c = self.codec["SENSOR"]
         data = bytearray(c.encode(vals))
         if f.corrupt_checksum_after_s is not None and t >= f.corrupt_checksum_after_s:

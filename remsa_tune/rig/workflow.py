@@ -40,8 +40,10 @@ def load_verified_tuning(path: str | Path) -> Tuning:
     as_written = {k: raw.get(k) for k in tuning.as_dict(with_figures=False)}
     own = hashlib.sha256(json.dumps(as_written, sort_keys=True).encode()).hexdigest()[:16]
     if recorded not in (own, tuning.digest()):
-        raise UserError(f"{path}: digest {recorded} does not match the contents ({own}): the file was "
-                        "changed after it was written; re-run remsa-tune optimise")
+        raise UserError(
+            f"{path}: digest {recorded} does not match the contents ({own}): the file was "
+            "changed after it was written; re-run remsa-tune optimise"
+        )
     return tuning
 
 
@@ -52,21 +54,30 @@ def build_problem(folder: Path, tuning: Tuning) -> str | None:
         return problem
     assert man is not None  # build_defect gives a manifest or a problem
     if man.get("tuning_digest") != tuning.digest() or man.get("compensation") != tuning.compensation:
-        return (f"a build of tuning {man.get('tuning_digest')} ({man.get('compensation')}), not of this tuning "
-                f"{tuning.digest()} ({tuning.compensation})")
+        return (
+            f"a build of tuning {man.get('tuning_digest')} ({man.get('compensation')}), not of this tuning "
+            f"{tuning.digest()} ({tuning.compensation})"
+        )
     return None
 
 
-def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: str | Path | None = None,
-                 limits: Limits | None = None, force: bool = False) -> RtStep:
+def prepare_step(
+    tuning: Tuning,
+    params: Params,
+    scenario: Scenario,
+    build_dir: str | Path | None = None,
+    limits: Limits | None = None,
+    force: bool = False,
+) -> RtStep:
     """The compiled real-time step for this tuning and scenario, with theta, coeffs (G_p at the
     scenario's c_em when scheduled) and the checked limits. ``build_dir``: an intact build of this
     tuning is used as it is; an empty or missing folder gets a new build; anything else is refused
     unless ``force`` (then it is rebuilt). Without ``build_dir``: a temporary build."""
     lim = (limits or Limits()).checked(params)
     Ts = params.controller.Ts
-    b, om, _ = road.road_coefficients(scenario.road_class, scenario.speed_kmh, scenario.road_convention,
-                                      params.road.n0, params.road.n_min, Ts)
+    b, om, _ = road.road_coefficients(
+        scenario.road_class, scenario.speed_kmh, scenario.road_convention, params.road.n0, params.road.n_min, Ts
+    )
     folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))  # removed by run_rig
     if folder.exists() and not folder.is_dir():
         raise UserError(f"--build {folder}: exists and is not a folder")
@@ -78,8 +89,7 @@ def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: 
     else:
         rebuild = True
     if rebuild:
-        generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=lim.vector(), force=True, road_gain=b,
-                 omega0=om)
+        generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=lim.vector(), force=True, road_gain=b, omega0=om)
     plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
     coeffs = design_coeffs(model, tuning.compensation)
     rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
@@ -87,14 +97,34 @@ def prepare_step(tuning: Tuning, params: Params, scenario: Scenario, build_dir: 
     return rt
 
 
-def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: str | None = "virtual",
-            channel: str | None = None, bitrate: int | None = None, clock: str | None = None,
-            log_path: str | Path = "run.blf", table_path: str | Path | None = None, arm: bool = False,
-            twin_truth: Params | None = None, with_twin: bool = True, twin_faults: TwinFaults | None = None,
-            watchdog: Watchdog | None = None, limits: Limits | None = None, build_dir=None, force: bool = False,
-            force_build: bool = False, interrupt_after_ticks: int | None = None, twin_seed: int = 0,
-            rt_options: RtOptions | None = None, telemetry=None, stop_event=None, stop_request=None,
-            events_extra: dict | None = None) -> RunResult:
+def run_rig(
+    tuning: Tuning,
+    params: Params,
+    scenario: Scenario,
+    *,
+    interface: str | None = "virtual",
+    channel: str | None = None,
+    bitrate: int | None = None,
+    clock: str | None = None,
+    log_path: str | Path = "run.blf",
+    table_path: str | Path | None = None,
+    arm: bool = False,
+    twin_truth: Params | None = None,
+    with_twin: bool = True,
+    twin_faults: TwinFaults | None = None,
+    watchdog: Watchdog | None = None,
+    limits: Limits | None = None,
+    build_dir=None,
+    force: bool = False,
+    force_build: bool = False,
+    interrupt_after_ticks: int | None = None,
+    twin_seed: int = 0,
+    rt_options: RtOptions | None = None,
+    telemetry=None,
+    stop_event=None,
+    stop_request=None,
+    events_extra: dict | None = None,
+) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
 
     ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry``,
@@ -113,14 +143,27 @@ def run_rig(tuning: Tuning, params: Params, scenario: Scenario, *, interface: st
         shutil.rmtree(Path(rt.nf.library_path).parent, ignore_errors=True)
 
     def make_loop(bus, peer):
-        return RigLoop(bus, rt, tuning.plant(params), scenario, clock=clock, log_path=log_path, table_path=table_path,
-                       watchdog=watchdog, force=force, interrupt_after_ticks=interrupt_after_ticks, peer=peer,
-                       gd_model=tuning.model_params(params, scenario.c_em_N_s_m), rt_options=rt_options,
-                       telemetry=telemetry, stop_event=stop_event, stop_request=stop_request,
-                       events_extra=events_extra)
+        return RigLoop(
+            bus,
+            rt,
+            tuning.plant(params),
+            scenario,
+            clock=clock,
+            log_path=log_path,
+            table_path=table_path,
+            watchdog=watchdog,
+            force=force,
+            interrupt_after_ticks=interrupt_after_ticks,
+            peer=peer,
+            gd_model=tuning.model_params(params, scenario.c_em_N_s_m),
+            rt_options=rt_options,
+            telemetry=telemetry,
+            stop_event=stop_event,
+            stop_request=stop_request,
+            events_extra=events_extra,
+        )
 
-    return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed,
-                      twin_faults).run()
+    return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults).run()
 
 
 class BusSession:
@@ -163,8 +206,15 @@ class TwinBusLost(InfeasibleError):
     exit_code = 6
 
 
-def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int | None = None, clock: str = "lockstep",
-               seed: int = 0, max_seconds: float | None = None) -> int:
+def serve_twin(
+    truth: Params,
+    interface: str,
+    channel: str | None,
+    bitrate: int | None = None,
+    clock: str = "lockstep",
+    seed: int = 0,
+    max_seconds: float | None = None,
+) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import logging
     import time
@@ -173,8 +223,9 @@ def serve_twin(truth: Params, interface: str, channel: str | None, bitrate: int 
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
     node.start()
-    logging.getLogger(__name__).info("twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface,
-                                     channel or "", clock, truth.source)
+    logging.getLogger(__name__).info(
+        "twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface, channel or "", clock, truth.source
+    )
     thread = node.thread
     assert thread is not None  # start() made and started it
     t0 = time.time()

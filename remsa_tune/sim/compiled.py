@@ -121,8 +121,7 @@ def compile_loop(fn: ca.Function) -> CompiledLoop:
         lib = cache_dir() / f"{fn.name()}_{key}.so"
         if not lib.exists():
             out = Path(tmp) / lib.name
-            res = subprocess.run([*cmd, "-I", tmp, str(srcs[0]), str(srcs[2]), "-o", str(out), "-lm"],
-                                 capture_output=True, text=True)
+            res = subprocess.run([*cmd, "-I", tmp, str(srcs[0]), str(srcs[2]), "-o", str(out), "-lm"], capture_output=True, text=True)
             if res.returncode != 0:
                 warnings.warn(f"C compilation failed ({res.stderr.strip()[:300]}); using the CasADi VM", RuntimeWarning, stacklevel=1)
                 return CompiledLoop(fn, None)
@@ -175,8 +174,12 @@ class NativeFunction:
         loop = compiled_loop(fn)
         if loop.lib_path is None:
             raise RuntimeError("no C compiler: cannot bind a native function")
-        return NativeFunction(loop.lib_path, fn.name(), [fn.size1_in(i) * fn.size2_in(i) for i in range(fn.n_in())],
-                              [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())])
+        return NativeFunction(
+            loop.lib_path,
+            fn.name(),
+            [fn.size1_in(i) * fn.size2_in(i) for i in range(fn.n_in())],
+            [fn.size1_out(i) * fn.size2_out(i) for i in range(fn.n_out())],
+        )
 
     def call(self) -> None:
         if self._fn(*self._args):

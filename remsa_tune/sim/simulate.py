@@ -35,8 +35,10 @@ class Scenario:
     def sensor_noise(self, plant: Params) -> tuple[float, float]:
         """(angle [deg], force [N]) noise std of this scenario on ``plant``."""
         sn = plant.sensors
-        return (sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
-                sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N)
+        return (
+            sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
+            sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N,
+        )
 
     def validate(self) -> Scenario:
         """This scenario if every field is usable; else one UserError naming the field."""
@@ -45,12 +47,20 @@ class Scenario:
         if not isinstance(self.road_class, str) or self.road_class.strip().upper() not in road.ISO8608_GD_N0:
             raise UserError(f"road_class {self.road_class!r}: unknown ISO 8608 class (use one of A-H)", "road_class")
         if self.road_convention not in road.CONVENTIONS:
-            raise UserError(f"road_convention {self.road_convention!r}: unknown (use one of "
-                            f"{', '.join(road.CONVENTIONS)})", "road_convention")
+            raise UserError(
+                f"road_convention {self.road_convention!r}: unknown (use one of {', '.join(road.CONVENTIONS)})", "road_convention"
+            )
         _bounded("speed_kmh", self.speed_kmh, 0.0, MAX_SPEED_KMH, "km/h", low_open=True)
         _bounded("c_em_N_s_m", self.c_em_N_s_m, 0.0, MAX_CEM_N_S_M, "N*s/m")
-        _bounded("duration_s", self.duration_s, 0.0, MAX_DURATION_S, "s", low_open=True,
-                 why=" (one run holds every sample in memory; split longer tests)")
+        _bounded(
+            "duration_s",
+            self.duration_s,
+            0.0,
+            MAX_DURATION_S,
+            "s",
+            low_open=True,
+            why=" (one run holds every sample in memory; split longer tests)",
+        )
         if self.sensor_noise_deg is not None:  # None: the plant's [sensors]
             _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
         if self.sensor_noise_N is not None:
@@ -138,8 +148,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     loop = compiled_loop(model.hil_step_u)
     theta = np.array(params.vector())
     coeffs = design_coeffs(design_model, sc.compensation)
-    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention,
-                                              params.road.n0, params.road.n_min, Ts)
+    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention, params.road.n0, params.road.n_min, Ts)
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
@@ -153,8 +162,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         u[:, 2] = sn[:, 1] * noise_N
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
-    sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" \
-        else sig["theta_d_rad"]
+    sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" else sig["theta_d_rad"]
     poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
     unstable = analysis.unstable_poles(poles)
     finite = done == n and bool(np.all(np.isfinite(Y)))
@@ -168,7 +176,8 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "rms_stroke_demand_mm": metrics.rms(sig["z_s_m"] - sig["z_u_m"]) * 1e3,
         "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
         "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
-        if done else float("nan"),
+        if done
+        else float("nan"),
         "stable": bool(finite and not unstable),
         "linear_stable": not unstable,
         "unstable_poles": [p.as_dict() for p in unstable],
