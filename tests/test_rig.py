@@ -799,3 +799,25 @@ def test_loop_started_before_the_twin_process_completes(rig_dir, tuning, build):
     assert res.reason == "completed", res.summary["detail"]
     assert res.ticks == 4000 and res.summary["fit_ratio_pct"] > 90.0
     assert sum(n == "SENSOR" for n, _ in _frames(log)) >= res.ticks
+
+
+def test_generated_c_compiles_without_warnings_from_our_own_code(build, tmp_path):
+    """-Wall -Wextra -Werror on our own C (the constants, the test program, the simulation loop driver);
+    CasADi's generated step only with its unused work-array parameters allowed."""
+    import shutil
+
+    from remsa_tune.models.hil import hil_model
+    from remsa_tune.sim.compiled import generate_sources
+
+    cc = shutil.which("gcc") or shutil.which("cc")
+    strict = [cc, "-Wall", "-Wextra", "-Werror", "-O2", "-fPIC", "-c", "-o", os.devnull]
+    for name in ("remsa_rt_data.c", "remsa_rt_test.c"):
+        r = subprocess.run([*strict, str(build / name)], capture_output=True, text=True, cwd=build)
+        assert r.returncode == 0, (name, r.stderr)
+    step = next(p for p in build.glob("rt_tick_*.c"))
+    r = subprocess.run([*strict, "-Wno-unused-parameter", str(step)], capture_output=True, text=True, cwd=build)
+    assert r.returncode == 0, r.stderr
+    src = generate_sources(hil_model("mf").hil_step_u, tmp_path)
+    driver = next(p for p in src if p.name.endswith("_loop.c"))
+    r = subprocess.run([*strict, str(driver)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
