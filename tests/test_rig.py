@@ -199,17 +199,41 @@ def test_codegen_manifest_records_the_build(build, tuning):
         assert hashlib.sha256((build / name).read_bytes()).hexdigest() == digest, name
 
 
-def test_codegen_test_program_prints_a_finite_nonzero_checksum(build):
-    """The generated test program runs and prints `steps N checksum X ns_per_step Y` with X finite and nonzero."""
-    r = subprocess.run([str(build / "remsa_rt_test"), "200000"], capture_output=True, text=True, timeout=60)
+def test_codegen_test_program_checksum_equals_the_casadi_step(build):
+    """The generated test program prints `steps N checksum X ns_per_step Y`; X (the sum of the applied
+    current over its pseudo-random input sequence) equals the same sequence through the CasADi model
+    of the real-time step, with the build's own constants, to 1e-9."""
+    from remsa_tune.codegen.build import rt_tick
+
+    n = 3000
+    r = subprocess.run([str(build / "remsa_rt_test"), str(n)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     m = SUMMARY.match(r.stdout.strip())
     assert m, r.stdout
     steps, checksum, ns = int(m.group(1)), float(m.group(2)), float(m.group(3))
-    assert steps == 200000
-    assert math.isfinite(ns) and ns > 0  # present and parseable; no assertion on its size
-    assert math.isfinite(checksum)
-    assert checksum != 0.0, "the test program's step never moves: the build's road gain is 0 (see report)"
+    assert steps == n and math.isfinite(ns) and ns > 0  # present and parseable; no assertion on its size
+    text = (build / "remsa_rt_data.c").read_text()
+    const = {
+        name: [float(v) for v in body.split(",") if v.strip()]
+        for name, body in re.findall(r"const double (\w+)\[\d+\] = \{(.*?)\};", text, re.S)
+    }
+    man = json.loads((build / "manifest.json").read_text())
+    fn = rt_tick(man["compensation"])
+    mask = (1 << 64) - 1
+    s, x, y0, total = 88172645463325252, np.zeros(fn.size1_in(0)), 0.0, 0.0
+    for k in range(n):  # the test program's input sequence (xorshift64), step by step
+        s ^= (s << 13) & mask
+        s ^= s >> 7
+        s ^= (s << 17) & mask
+        wn = (s % 2000001) / 1000000.0 - 1.0
+        meas = [0.5 * y0 * (k > 0), 0.0, 18e5, 18e5]
+        xn, i_in, y, _ = fn(
+            x, meas, wn, const["remsa_rt_scenario"], const["remsa_rt_theta"], const["remsa_rt_coeffs"], const["remsa_rt_limits"]
+        )
+        x, y0 = np.array(xn).ravel(), float(y[0])
+        total += float(i_in)
+    assert total != 0.0, "the step never moves: the build's road gain is 0"
+    assert checksum == pytest.approx(total, rel=1e-9, abs=1e-9)
 
 
 def test_codegen_refuses_a_non_empty_folder_without_force(build, tuning_file, capsys):
