@@ -50,7 +50,7 @@ class BenchSpec:
     channel: str = ""
     bitrate: int = 0  # 0: the interface's default
     arm: bool = False  # required by any interface but virtual/offline
-    clock: str = "lockstep"
+    clock: str = "auto"  # "auto": the wall clock on a real interface, lockstep on virtual; or "wall"/"lockstep"
     truth: str = ""  # the twin's truth file (virtual/offline); default: the built-in hot-oil twin
     params: str = ""  # the starting parameter file; default: the built-in nominal
 
@@ -64,6 +64,12 @@ class SweepSpec:
     duration_s: float = 30.0
     c_em_N_s_m: float = 0.0
     repeats: int = 1
+
+    def rig_spec(self):
+        """The sweep itself (``rig.sweep.SweepSpec``), without the campaign's repeats."""
+        from .rig.sweep import SweepSpec as RigSweepSpec
+
+        return RigSweepSpec(**{f.name: getattr(self, f.name) for f in fields(RigSweepSpec)})
 
 
 @dataclass(frozen=True)
@@ -147,8 +153,8 @@ def _coerce(cls, table: Any, where: str):
 
 def _check(spec: CampaignSpec) -> CampaignSpec:
     w = spec.source
-    if spec.bench.clock not in ("lockstep", "wall"):
-        raise UserError(f"{w}: bench.clock '{spec.bench.clock}' unknown (lockstep or wall)")
+    if spec.bench.clock not in ("auto", "lockstep", "wall"):
+        raise UserError(f"{w}: bench.clock '{spec.bench.clock}' unknown (auto, lockstep or wall)")
     for k, s in enumerate(spec.sweeps):
         if not (0 < s.f0_hz < s.f1_hz and s.amplitude_deg > 0 and s.duration_s > 0 and s.repeats >= 1):
             raise UserError(f"{w}: sweeps[{k}]: need 0 < f0_hz < f1_hz, amplitude_deg > 0, duration_s > 0, repeats >= 1")
@@ -301,47 +307,22 @@ class Campaign:
         sw, seed = SweepSpec(**{k: v for k, v in st.inputs["sweep"].items()}), st.inputs["seed"]
         path = d / "sweep.csv"
         truth = spec.truth()
+        from .rig.sweep import record_on_twin, run_sweep
+
+        rig_spec = sw.rig_spec()
         if spec.bench.interface in INTERFACES_OFFLINE:
-            from .identify.data import write_sweep
-            from .twin import record_sweep
-
             assert truth is not None  # an offline bench is always a twin with a truth model
-            df = record_sweep(
-                truth,
-                seed=seed,
-                duration_s=sw.duration_s,
-                chirp=sw.chirp,
-                amplitude_deg=sw.amplitude_deg,
-                f0_hz=sw.f0_hz,
-                f1_hz=sw.f1_hz,
-                c_em=sw.c_em_N_s_m,
-            )
-            write_sweep(
-                df,
-                path,
-                [f"remsa-tune campaign {spec.source}: offline twin sweep, seed {seed}", f"c_em_N_s_m = {sw.c_em_N_s_m:g}"],
-                force=True,
-            )
+            record_on_twin(truth, rig_spec, path, seed=seed, force=True)
             return {"sweep": str(path), "sha256": _file_digest(path), "seed": seed, "c_em_N_s_m": sw.c_em_N_s_m}
-        from .rig.sweep import SweepSpec as RigSweepSpec
-        from .rig.sweep import run_sweep
-
         b = spec.bench
         res = run_sweep(
             spec.start_params(),
-            RigSweepSpec(
-                amplitude_deg=sw.amplitude_deg,
-                f0_hz=sw.f0_hz,
-                f1_hz=sw.f1_hz,
-                chirp=sw.chirp,
-                duration_s=sw.duration_s,
-                c_em_N_s_m=sw.c_em_N_s_m,
-            ),
+            rig_spec,
             out_path=path,
             interface=b.interface,
             channel=b.channel or None,
             bitrate=b.bitrate or None,
-            clock=b.clock,
+            clock=None if b.clock == "auto" else b.clock,
             arm=b.arm,
             twin_truth=truth,
             seed=seed,
@@ -452,7 +433,7 @@ class Campaign:
                 interface=b.interface,
                 channel=b.channel or None,
                 bitrate=b.bitrate or None,
-                clock=b.clock,
+                clock=None if b.clock == "auto" else b.clock,
                 log_path=d / "run.blf",
                 arm=b.arm,
                 twin_truth=self.spec.truth(),
