@@ -15,7 +15,7 @@ stop, a fault or a kill, the next call resumes at the first stage that is not do
 
 ``plan`` (``--dry-run``) computes what would run, with the predicted current and feasibility
 of every run on the bench (from the one model: the sweep on the starting parameters, each
-verification run with the tuning, or the paper tuning while there is none yet), before anything
+verification run with the tuning, or the starting parameters' PID and G_d with G_p scheduled while there is none yet), before anything
 moves.
 """
 
@@ -516,7 +516,9 @@ class Campaign:
                     predicted_peak_current_A=m["peak_current_A"],
                     predicted_fit_ratio_pct=m["fit_ratio_pct"],
                     feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
-                    note="with the campaign's tuning" if tune_rec else "with the paper tuning (no tuning yet)",
+                    note="with the campaign's tuning"
+                    if tune_rec
+                    else "with the starting parameters' PID and G_d, G_p scheduled (no tuning yet)",
                 )
             rows.append(row)
         return rows
