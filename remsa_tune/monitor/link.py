@@ -17,22 +17,10 @@ import multiprocessing as mp
 
 import numpy as np
 
+from ..rig.loop import TELEMETRY_FIELDS
+
 #: the snapshot's numeric fields, in row order (SI units in the names, as the loop sends them)
-FIELDS = (
-    "time_s",
-    "tick",
-    "theta_ref_deg",
-    "theta_meas_deg",
-    "i_cmd_A",
-    "i_in_A",
-    "i_limit_A",
-    "p_a_bar",
-    "p_b_bar",
-    "p_min_bar",
-    "p_max_bar",
-    "fit_ratio_pct",
-    "missed_ticks",
-)
+FIELDS = tuple(f for f in TELEMETRY_FIELDS if f != "watchdog_state")
 STATE_BYTES = 96  # the watchdog state text, utf-8, truncated
 _WRITE, _READ, _STOP, _DROPPED, _HEADER = 0, 1, 2, 3, 8
 

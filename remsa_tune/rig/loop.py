@@ -72,6 +72,23 @@ SENSOR_FIELDS = {
 }
 FRESH, BAD_CHECKSUM, NO_FRAME = 0, 1, 2  # what a tick received
 TELEMETRY_EVERY = 100  # ticks between telemetry snapshots (40 Hz)
+#: the telemetry snapshot's fields (SI units in the names; see RigLoop)
+TELEMETRY_FIELDS = (
+    "time_s",
+    "tick",
+    "theta_ref_deg",
+    "theta_meas_deg",
+    "i_cmd_A",
+    "i_in_A",
+    "i_limit_A",
+    "p_a_bar",
+    "p_b_bar",
+    "p_min_bar",
+    "p_max_bar",
+    "watchdog_state",
+    "fit_ratio_pct",
+    "missed_ticks",
+)
 
 
 class SensorReading:
