@@ -19,32 +19,23 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{cmd}{message} (see {self.prog} --help)")
 
 
+def _overrides(g, base: str, example: str) -> None:
+    """--override FILE and --set NAME=VALUE, laid over ``base`` (the --params or the --truth file)."""
+    g.add_argument("--override", metavar="FILE", action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)")
+    g.add_argument(
+        "--set", metavar="NAME=VALUE", action="append", default=[], dest="sets", help=f"override one parameter, e.g. --set {example}"
+    )
+
+
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
     g.add_argument("--params", metavar="FILE", help="complete parameter file (default: built-in nominal, data/nominal.toml)")
-    g.add_argument("--override", metavar="FILE", action="append", default=[], help="partial parameter file laid over --params (repeatable)")
-    g.add_argument(
-        "--set",
-        metavar="NAME=VALUE",
-        action="append",
-        default=[],
-        dest="sets",
-        help="override one parameter, e.g. --set k_h=2e13 (repeatable; SI units)",
-    )
+    _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
 def _truth_overrides(p: argparse.ArgumentParser) -> None:
     """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
-    g = p.add_argument_group("truth parameters")
-    g.add_argument("--override", metavar="FILE", action="append", default=[], help="partial parameter file laid over --truth (repeatable)")
-    g.add_argument(
-        "--set",
-        metavar="NAME=VALUE",
-        action="append",
-        default=[],
-        dest="sets",
-        help="override one truth parameter, e.g. --set twin.oil_temp_C=70 (repeatable)",
-    )
+    _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
 
 
 def _out_args(p: argparse.ArgumentParser) -> None:
