@@ -251,3 +251,53 @@ def test_demo_writes_all_figures(capsys, tmp_path):
     names = {p.name for p in tmp_path.iterdir()}
     assert {"bode_fig5.png", "poles_fig6.png", "tracking_fig8_cem0.png", "history_cem0.csv"} <= names
     assert np.all([_is_png(tmp_path / n) for n in names if n.endswith(".png")])
+    summary = (tmp_path / "summary.md").read_text(encoding="utf-8")
+    tables = _markdown_tables(summary)
+    heads = [t[0][0] for t in tables]
+    assert heads[:2] == ["compensation", "c_em [N·s/m]"] and "parameter" in heads, heads
+    assert len(tables) == 5, heads  # poles, paper-road runs, identification, tuning, verification
+    assert all(len(row) == len(t[0]) for t in tables for row in t), tables
+
+
+def _markdown_tables(md: str) -> list[list[list[str]]]:
+    """The pipe tables of a Markdown text: for each, its rows of stripped cells (separator row dropped)."""
+    tables: list[list[list[str]]] = []
+    prev_pipe = False
+    for line in md.splitlines():
+        pipe = line.startswith("|")
+        if pipe:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not prev_pipe:
+                tables.append([])
+            if not all(set(c) <= set(":-") and c for c in cells):
+                tables[-1].append(cells)
+            else:
+                tables[-1].append(["<sep>" + "".join("r" if c.endswith(":") else "l" for c in cells)])
+        prev_pipe = pipe
+    return tables
+
+
+def test_demo_console_prints_aligned_tables_and_summary_has_them_in_markdown(capsys):
+    """The demo's console: a step heading, lines, progress lines and tables; summary.md has each
+    step as a heading, progress as a list and every table as a Markdown pipe table."""
+    from remsa_tune.demo import _Console
+
+    con = _Console()
+    con.step(1, 2, "simulation")
+    con("paper Fig 8: g = 95.5 %")
+    con.table(["c_em [N·s/m]", "g [%]", "verdict"], [["0", "95.7", "ok"], ["1500", "82.0", "below target"]], align="rrl")
+    con.step(2, 2, "campaign")
+    con.log("sweep-1 done")
+    con.log("identify done")
+    con.table(["parameter", "error [%]"], [["k_h", "+0.12"]])
+    out = capsys.readouterr().out.splitlines()
+    table = [ln for ln in out if "95.7" in ln or "82.0" in ln]
+    assert len(table) == 2 and table[0].index("0") == table[1].index("1500") + 3  # right-aligned numbers
+    assert table[0].rstrip().endswith("ok") and "[1/2] simulation" in out
+
+    md = con.markdown()
+    assert md.startswith("# remsa-tune demo\n") and "## 1/2. simulation" in md and "## 2/2. campaign" in md
+    assert "- sweep-1 done\n- identify done\n\n|" in md  # a list, then a blank line before the table
+    t1, t2 = _markdown_tables(md)
+    assert t1 == [["c_em [N·s/m]", "g [%]", "verdict"], ["<sep>rrl"], ["0", "95.7", "ok"], ["1500", "82.0", "below target"]]
+    assert t2 == [["parameter", "error [%]"], ["<sep>lr"], ["k_h", "+0.12"]]
