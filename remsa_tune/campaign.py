@@ -117,8 +117,16 @@ class CampaignSpec:
         return load_params(self._path(self.bench.truth) if self.bench.truth else data_path("truth_hot.toml"))
 
     def _path(self, name: str) -> Path:
+        """A file named in the campaign: absolute, or beside the campaign file; a bare name found
+        there is that file, and one that is not is a built-in data file (``truth_hot.toml``, ...),
+        so that a copy of the built-in campaign runs as it stands."""
         p = Path(name)
-        return p if p.is_absolute() else self.folder / p
+        if p.is_absolute() or (self.folder / p).exists() or p.name != name:
+            return p if p.is_absolute() else self.folder / p
+        try:
+            return data_path(name)
+        except UserError:
+            return self.folder / p
 
 
 # ------------------------------------------------------------------------------ the file
