@@ -133,15 +133,18 @@ def _rig_settings(args, params):
     import math
 
     from .rig.rt import RtOptions
-    from .rig.safety import LIMIT_OPTIONS, Limits, Watchdog
+    from .rig.safety import Limits, Watchdog
 
     def given(name, default):
         v = getattr(args, name)
         return default if v is None else v
 
-    limits = Limits(given("angle_limit_deg", 8.0), given("pressure_max_bar", 60.0), given("pressure_min_bar", 2.0)).checked(
-        params, LIMIT_OPTIONS
-    )
+    d = Limits()
+    limits = Limits(
+        given("angle_limit_deg", d.angle_max_deg),
+        given("pressure_max_bar", d.pressure_max_bar),
+        given("pressure_min_bar", d.pressure_min_bar),
+    ).checked(params)
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
     Ts = params.controller.Ts
     overrun_ms = given("overrun_ms", 20.0)
@@ -1266,19 +1269,48 @@ FLAGS = {
     "sensor_noise_deg": "--sensor-noise",
     "sensor_noise_N": "--sensor-noise",
     "scheduler": "--scheduler",
+    "column_map": "--map",
+    "resample": "--resample",
+    "free": "--free",
+    "bounds": "--bound",
+    "sets": "--set",
+    "reference": "--reference",
+    "port": "--monitor",
+    "speed": "--speed",
+    "bitrate": "--bitrate",
+    "data_bitrate": "--data-bitrate",
+    "clock": "--clock",
+    "interface": "--interface",
+    "channel": "--channel",
+    "arm": "--arm",
+    "log_path": "--log",
+    "out_path": "--out",
+    "build_dir": "--build",
+    "priority": "--rt-priority",
+    "cpu": "--cpu",
+    "require": "--require-rt",
+    "seconds": "--seconds",
+    "angle_max_deg": "--angle-limit-deg",
+    "pressure_max_bar": "--pressure-max-bar",
+    "pressure_min_bar": "--pressure-min-bar",
+    "amplitude_deg": "--amplitude-deg",
+    "chirp": "--chirp",
+    "f0_hz": "--f0-hz",
+    "f1_hz": "--f1-hz",
 }
 
 
-def cli_message(exc: UserError) -> str:
-    """The library's message with the fields it names said as this CLI's options."""
+def cli_message(exc: UserError | InfeasibleError) -> str:
+    """The library's message with the fields it names said as this CLI's options:
+    ``field = True`` is the bare flag, ``field = value`` and ``field value`` the flag and the value."""
     msg = str(exc)
     for f in getattr(exc, "fields", ()):
         if f in FLAGS:
 
             def as_option(m: re.Match[str], f: str = f) -> str:
-                return FLAGS[f] + (" " if m.group(1) else "")
+                return FLAGS[f] + ("" if m.group(1) in (None, " = True") else " ")
 
-            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", as_option, msg)
+            msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = True(?!\w)| = )?", as_option, msg)
     return msg
 
 
@@ -1320,7 +1352,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"remsa-tune: error: {cli_message(exc)}", file=sys.stderr)
         return exc.exit_code
     except InfeasibleError as exc:
-        print(f"remsa-tune: {exc}", file=sys.stderr)
+        print(f"remsa-tune: {cli_message(exc)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("remsa-tune: interrupted", file=sys.stderr)

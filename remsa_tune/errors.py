@@ -19,6 +19,12 @@ class UserError(Exception):
 
 
 class InfeasibleError(Exception):
-    """A well-formed request that has no acceptable answer (for example no stable tuning). Exit 1."""
+    """A well-formed request that has no acceptable answer (for example no stable tuning). Exit 1.
+
+    ``fields`` as for :class:`UserError` (a refusal may say which field overrides it)."""
 
     exit_code = 1
+
+    def __init__(self, message: str, *fields: str) -> None:
+        super().__init__(message)
+        self.fields = fields

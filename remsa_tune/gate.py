@@ -131,4 +131,4 @@ def require(report: GateReport) -> None:
         return
     fails = report.failures
     more = f" (and {len(fails) - 1} more)" if len(fails) > 1 else ""
-    raise GateRefused(f"deployment refused: {fails[0].line()}{more}; --force deploys it anyway and records that")
+    raise GateRefused(f"deployment refused: {fails[0].line()}{more}; force = True deploys it anyway and records that", "force")

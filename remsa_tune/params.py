@@ -291,20 +291,20 @@ def param_info() -> dict[str, dict[str, str]]:
 def _check_value(group: str, name: str, value: Any, where: str) -> float:
     meta = {f.name: f.metadata for f in _fields(group)}[name]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}")
+        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}", where)
     try:
         v = float(value)
     except OverflowError:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}") from None
+        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}", where) from None
     if not math.isfinite(v):
-        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}")
+        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}", where)
     if meta["check"] == POSITIVE and v <= 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}")
+        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}", where)
     if meta["check"] == NONNEG and v < 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}")
+        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}", where)
     lo, hi = PLAUSIBLE[name]
     if not lo <= v <= hi:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}")
+        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}", where)
     return v
 
 
@@ -380,10 +380,10 @@ def _lookup(name: str, where: str) -> tuple[str, str]:
         g, n = name.split(".", 1)
         if (g in GROUPS or g in OPTIONAL_GROUPS or g in DEFAULTED_GROUPS) and n in [f.name for f in _fields(g)]:
             return g, n
-        raise UserError(f"{where}: unknown parameter '{name}'")
+        raise UserError(f"{where}: unknown parameter '{name}'", where)
     hits = [(g, f.name) for g, cls in GROUPS.items() for f in dataclasses.fields(cls) if f.name == name]
     if not hits:
-        raise UserError(f"{where}: unknown parameter '{name}'")
+        raise UserError(f"{where}: unknown parameter '{name}'", where)
     return hits[0]
 
 
@@ -409,16 +409,16 @@ def apply_override_file(params: Params, path: str | Path) -> Params:
 
 
 def parse_set(items: Iterable[str]) -> dict[str, float]:
-    """Parse ``--set name=value`` items into a dict of floats (validated later)."""
+    """Parse ``name=value`` items into a dict of floats (validated later)."""
     out: dict[str, float] = {}
     for item in items:
         if "=" not in item:
-            raise UserError(f"--set {item}: expected name=value, for example --set k_h=2e13")
+            raise UserError(f"sets {item}: expected name=value, for example k_h=2e13", "sets")
         name, raw = item.split("=", 1)
         try:
             out[name.strip()] = float(raw)
         except ValueError:
-            raise UserError(f"--set {item}: '{raw}' is not a number") from None
+            raise UserError(f"sets {item}: '{raw}' is not a number", "sets") from None
     return out
 
 
@@ -429,7 +429,7 @@ def resolve(params_file: str | Path | None = None, override_files: Iterable[str 
         p = apply_override_file(p, f)
     s = parse_set(sets)
     if s:
-        p = apply_overrides(p, s, "--set")
+        p = apply_overrides(p, s, "sets")
     return p
 
 

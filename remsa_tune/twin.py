@@ -181,7 +181,7 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
         k = np.log(f1_hz / f0_hz) / T
         phase = 2 * np.pi * f0_hz * (np.exp(k * t) - 1) / k
     else:
-        raise UserError(f"--chirp {kind}: unknown (use lin or log)")
+        raise UserError(f"chirp {kind}: unknown (use lin or log)", "chirp")
     return amplitude_deg * np.sin(phase)
 
 
@@ -189,15 +189,15 @@ def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chi
     """A UserError naming the first sweep setting that is not usable."""
     finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (amplitude_deg, f0_hz, f1_hz, duration_s, c_em))
     if not (finite and duration_s > 0 and round(duration_s / Ts) >= 2):
-        raise UserError(f"--duration {duration_s}: must be > 0 s (at least 2 samples of {Ts:g} s)")
+        raise UserError(f"duration_s {duration_s}: must be > 0 s (at least 2 samples of {Ts:g} s)", "duration_s")
     if not (finite and 0 < amplitude_deg <= 10):
-        raise UserError(f"--amplitude-deg {amplitude_deg}: must be in (0, 10] deg")
+        raise UserError(f"amplitude_deg {amplitude_deg}: must be in (0, 10] deg", "amplitude_deg")
     if not (finite and 0 < f0_hz < f1_hz <= 0.25 / Ts):
         raise UserError(f"sweep band {f0_hz}-{f1_hz} Hz: need 0 < f0 < f1 <= {0.25 / Ts:g} Hz (4 samples a period)")
     if chirp not in ("lin", "log"):
-        raise UserError(f"--chirp {chirp}: unknown (use lin or log)")
+        raise UserError(f"chirp {chirp}: unknown (use lin or log)", "chirp")
     if not (finite and c_em >= 0):
-        raise UserError(f"--cem {c_em}: REmSA damping must be >= 0 N*s/m")
+        raise UserError(f"c_em_N_s_m {c_em}: REmSA damping must be >= 0 N*s/m", "c_em_N_s_m")
 
 
 def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float) -> np.ndarray:

@@ -128,7 +128,7 @@ def test_can_log_reference_from_a_chirp_spec(files, sweep_df, tmp_path):
     """Without the signal table, the reference is rebuilt from the chirp it was (twin.chirp_reference_deg)."""
     blf = tmp_path / "alone.blf"
     formats.write_can_log(sweep_df, blf, c_em=C_EM)
-    with pytest.raises(Exception, match="does not put the reference on CAN"):
+    with pytest.raises(Exception, match="does not put theta_ref on CAN; give it with reference chirp:"):
         data.load_sweep(blf, Ts=TS, i_sat=70)
     sw = data.load_sweep(blf, Ts=TS, i_sat=70, reference="chirp:0.5:1:30:log")
     assert np.allclose(np.degrees(sw.theta_ref_rad), sweep_df["theta_ref_deg"], atol=1e-9)

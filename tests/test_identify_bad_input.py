@@ -299,7 +299,7 @@ CASES = {
     "mf4 non-uniform time": (lambda t, d: _mdf(t, _drop_row(d)), [], 2, ["s.mf4", "not uniformly sampled", "sample 500"]),
     # --- CAN logs
     "blf truncated": (lambda t, d: _truncate(_can(t, d)), [], 2, ["run.blf"]),
-    "blf no reference": (lambda t, d: _can(t, d, ref=False), [], 2, ["run.blf", "does not put the reference on CAN", "--reference chirp:"]),
+    "blf no reference": (lambda t, d: _can(t, d, ref=False), [], 2, ["run.blf", "does not put theta_ref on CAN", "--reference chirp:"]),
     "blf bad reference spec": (
         lambda t, d: _can(t, d, ref=False),
         ["--reference", "chirp:0.5:1"],

@@ -124,6 +124,61 @@ def test_field_mapping_leaves_other_words_alone():
     assert cli_message(e) == "/data/seed_runs/out.csv: exists; set --force to overwrite it"
 
 
+def test_field_mapping_turns_keyword_settings_into_flags():
+    """``field = True`` is the bare flag, ``field = value`` the flag and its value (InfeasibleError too)."""
+    from remsa_tune.errors import InfeasibleError
+
+    e = UserError("build_dir b: stale; pass force = True to rebuild it", "build_dir", "force")
+    assert cli_message(e) == "--build b: stale; pass --force to rebuild it"
+    assert cli_message(UserError("no bus: pass interface = virtual", "interface")) == "no bus: pass --interface virtual"
+    assert cli_message(InfeasibleError("refused; force = True deploys it", "force")) == "refused; --force deploys it"
+
+
+#: strings in the library that are command lines of other programs, not messages to our user
+NOT_OURS = {
+    "monitor/browser.py": "Chromium's own options",
+    "codegen/build.py": "gcc --version",
+    "campaign.py": "the report's 'reproduce' command line",
+}
+
+
+def test_library_messages_name_fields_not_command_line_options():
+    """No string of the library outside cli.py names a --option (docstrings aside): its errors
+    name fields, and the CLI says them as its flags (cli.FLAGS)."""
+    import ast
+
+    pat = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
+    found = []
+    for f in sorted((ROOT / "remsa_tune").rglob("*.py")):
+        rel = f.relative_to(ROOT / "remsa_tune").as_posix()
+        if rel == "cli.py" or rel in NOT_OURS:
+            continue
+        tree = ast.parse(f.read_text(encoding="utf-8"))
+        docs = {
+            id(n.body[0].value)
+            for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef)) and n.body and isinstance(n.body[0], ast.Expr)
+        }
+        found += [
+            f"{rel}:{n.lineno}: {n.value[:60]!r}"
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs and pat.search(n.value)
+        ]
+    assert found == [], "library strings naming command-line options"
+
+
+def test_every_field_an_error_names_has_a_flag_or_is_a_file():
+    """The fields the library passes to its errors are all in cli.FLAGS (or are a file's name)."""
+    import ast
+
+    missing = set()
+    for f in sorted((ROOT / "remsa_tune").rglob("*.py")):
+        for n in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(n, ast.Call) and getattr(n.func, "id", "") in ("UserError", "InfeasibleError", "GateRefused"):
+                missing |= {a.value for a in n.args[1:] if isinstance(a, ast.Constant) and a.value not in FLAGS}
+    assert missing == set()
+
+
 # ------------------------------------------------------------------ warnings
 
 

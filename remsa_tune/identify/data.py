@@ -99,18 +99,20 @@ def parse_map(items) -> dict[str, tuple[str, str | None]]:
             if not part.strip():
                 continue
             if "=" not in part:
-                raise UserError(f"--map {part}: expected standard=column[:unit], for example --map theta_deg=LeverAngle:rad")
+                raise UserError(f"column_map {part}: expected standard=column[:unit], for example theta_deg=LeverAngle:rad", "column_map")
             std, col = (s.strip() for s in part.split("=", 1))
             if std not in REQUIRED + OPTIONAL:
-                raise UserError(f"--map {part}: '{std}' is not a sweep column (use one of {', '.join(REQUIRED + OPTIONAL)})")
+                raise UserError(
+                    f"column_map {part}: '{std}' is not a sweep column (use one of {', '.join(REQUIRED + OPTIONAL)})", "column_map"
+                )
             unit = None
             if ":" in col:
                 col, unit = (s.strip() for s in col.rsplit(":", 1))
                 q = QUANTITY[std]
                 if unit not in UNITS[q]:
-                    raise UserError(f"--map {part}: '{unit}' is not a unit of {q} (use one of {', '.join(UNITS[q])})")
+                    raise UserError(f"column_map {part}: '{unit}' is not a unit of {q} (use one of {', '.join(UNITS[q])})", "column_map")
             if not col:
-                raise UserError(f"--map {part}: empty column name")
+                raise UserError(f"column_map {part}: empty column name", "column_map")
             out[std] = (col, unit)
     return out
 
@@ -130,7 +132,8 @@ def _factor(path, std: str, col: str, unit_map: str | None, unit_file: str | Non
     if unit not in UNITS[q]:
         raise UserError(
             f"{path}: signal '{col}' is in '{unit}', not a unit of {q} ({', '.join(UNITS[q])}); "
-            f"if that is wrong, give its unit with --map {std}={col}:UNIT"
+            f"if that is wrong, give its unit with column_map {std}={col}:UNIT",
+            "column_map",
         )
     return UNITS[q][unit]
 
@@ -153,7 +156,7 @@ def load_sweep(
     cmap = _norm_map(column_map)
     table = read_table(path, [c for c, _ in cmap.values()], Ts=Ts, reference=reference)
     if table.kind in ("BLF", "ASC") and column_map:
-        raise UserError(f"{path}: a CAN log is decoded through the rig's DBC; --map does not apply to it")
+        raise UserError(f"{path}: a CAN log is decoded through the rig's DBC; column_map does not apply to it", "column_map")
     return _validate(path, table, cmap, Ts=Ts, i_sat=i_sat, band_hz=band_hz, resample=resample)
 
 
@@ -164,9 +167,9 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
     for std in REQUIRED:
         col = cmap[std][0]
         if col not in table.columns:
-            hint = f" (mapped from --map {std}={col})" if col != std else f"; map it with --map {std}=NAME[:UNIT]"
+            hint = f" (mapped from column_map {std}={col})" if col != std else f"; map it with column_map {std}=NAME[:UNIT]"
             shown = ", ".join(names[:20]) + (f" (and {len(names) - 20} more)" if len(names) > 20 else "")
-            raise UserError(f"{path}: missing {noun} '{col}'{hint}; the file has: {shown or 'nothing'}")
+            raise UserError(f"{path}: missing {noun} '{col}'{hint}; the file has: {shown or 'nothing'}", "column_map")
     cols, raw_cols = {}, {}
     for std in REQUIRED + OPTIONAL:
         col, unit = cmap[std]
@@ -203,20 +206,21 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
     target = Ts if Ts is not None else dt_med
     ms_hint = ""
     if 900 * target < dt_med < 1100 * target and cmap["time_s"][1] is None:
-        ms_hint = f" (it looks like milliseconds: --map time_s={cmap['time_s'][0]}:ms)"
+        ms_hint = f" (it looks like milliseconds: column_map time_s={cmap['time_s'][0]}:ms)"
     if uneven.size or abs(dt_med - target) > 1e-4 * target:  # a 1 % rate error would bias k_h by ~2 %
         if uneven.size:
             why = f"is not uniformly sampled (step {dt[uneven[0]]:.6g} s instead of {dt_med:.6g} s at {where(uneven + 1)})"
         else:
             why = f"is sampled every {dt_med:.6g} s but the model runs at Ts = {target:.6g} s{ms_hint}"
         if not resample:
-            raise UserError(f"{path}: time_s {why}; pass --resample to resample onto a uniform {target:.6g} s grid")
+            raise UserError(f"{path}: time_s {why}; resample = True puts it onto a uniform {target:.6g} s grid", "resample", "column_map")
         n_new = int(np.floor((t[-1] - t[0]) / target)) + 1
         if n_new > MAX_SAMPLES or n_new > 20 * len(t):
             raise UserError(
                 f"{path}: resampling {len(t)} samples over {t[-1] - t[0]:.6g} s onto Ts = {target:g} s "
                 f"would make {n_new} samples{ms_hint or ' (is the time column in another unit?)'}; "
-                f"refused (at most {MAX_SAMPLES} samples and 20x the record)"
+                f"refused (at most {MAX_SAMPLES} samples and 20x the record)",
+                "column_map",
             )
         t_new = t[0] + np.arange(n_new) * target
         for std, v in list(cols.items()):
@@ -241,12 +245,14 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
         if amp < 0.02:
             raise UserError(
                 f"{path}: {noun} '{cmap[std][0]}' peaks at {amp:.3g} deg, implausibly small "
-                f"(radians written as degrees? 0.5 deg = 0.0087 rad; give the unit: --map {std}=NAME:rad)"
+                f"(radians written as degrees? 0.5 deg = 0.0087 rad; give the unit: column_map {std}=NAME:rad)",
+                "column_map",
             )
         if amp > 45.0:
             raise UserError(
                 f"{path}: {noun} '{cmap[std][0]}' reaches {amp:.3g} deg, beyond any lever stroke "
-                f"(wrong unit or scale? give it: --map {std}=NAME:UNIT)"
+                f"(wrong unit or scale? give it: column_map {std}=NAME:UNIT)",
+                "column_map",
             )
     i_in = cols["i_in_A"]
     for std in ("theta_ref_deg", "theta_deg", "i_in_A"):
@@ -256,7 +262,8 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
         if float(np.max(np.abs(i_in))) > 10 * i_sat:
             raise UserError(
                 f"{path}: {noun} '{cmap['i_in_A'][0]}' reaches {np.max(np.abs(i_in)):.4g} A, implausible "
-                f"for a drive limited to {i_sat:g} A (wrong unit? --map i_in_A=NAME:mA)"
+                f"for a drive limited to {i_sat:g} A (wrong unit? column_map i_in_A=NAME:mA)",
+                "column_map",
             )
         sat = np.flatnonzero(np.abs(i_in) >= 0.995 * i_sat)
         if sat.size > 0.005 * len(i_in):

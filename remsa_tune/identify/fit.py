@@ -133,16 +133,18 @@ def _check_free(free, bounds):
     info = param_info()
     for n in free:
         if n not in info:
-            raise UserError(f"--free {n}: unknown parameter")
+            raise UserError(f"free {n}: unknown parameter", "free")
         if info[n]["group"] not in FREEABLE_GROUPS:
-            raise UserError(f"--free {n}: only bench and REmSA parameters ({', '.join(FREEABLE_GROUPS)}) can be identified")
+            raise UserError(f"free {n}: only bench and REmSA parameters ({', '.join(FREEABLE_GROUPS)}) can be identified", "free")
     for n, (lo, hi) in bounds.items():
         if n not in info:
-            raise UserError(f"--bound {n}: unknown parameter")
+            raise UserError(f"bounds {n}: unknown parameter", "bounds")
         if not lo < hi:
-            raise UserError(f"--bound {n}={lo}:{hi}: need lower < upper")
+            raise UserError(f"bounds {n}={lo}:{hi}: need lower < upper", "bounds")
         if lo < 0 or (lo == 0 and info[n]["check"] == "positive"):
-            raise UserError(f"--bound {n}={lo}:{hi}: {n} must stay {'> 0' if info[n]['check'] == 'positive' else '>= 0'} {info[n]['unit']}")
+            raise UserError(
+                f"bounds {n}={lo}:{hi}: {n} must stay {'> 0' if info[n]['check'] == 'positive' else '>= 0'} {info[n]['unit']}", "bounds"
+            )
 
 
 @cache
@@ -255,7 +257,7 @@ class _Problem:
 def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: list) -> tuple[np.ndarray, int]:
     r, J, _ = prob.residuals(z)
     if r is None:
-        raise UserError("the model diverged at the starting parameters; start closer (--set NAME=VALUE)")
+        raise UserError("the model diverged at the starting parameters; start closer (sets NAME=VALUE)", "sets")
     cost = 0.5 * float(r @ r)
     lam = 1e-3
     it = 0

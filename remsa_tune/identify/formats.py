@@ -373,9 +373,11 @@ def parse_reference(spec) -> dict:
             amp, f0, f1 = (float(v) for v in parts[:3])
             kind = parts[3] if len(parts) > 3 else "log"
         except (ValueError, IndexError):
-            raise UserError(f"--reference {s}: expected chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log, for example chirp:0.5:1:30:log") from None
+            raise UserError(
+                f"reference {s}: expected chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log, for example chirp:0.5:1:30:log", "reference"
+            ) from None
         if kind not in ("lin", "log") or not (amp > 0 and 0 < f0 < f1):
-            raise UserError(f"--reference {s}: need amplitude > 0, 0 < f0 < f1 and lin or log")
+            raise UserError(f"reference {s}: need amplitude > 0, 0 < f0 < f1 and lin or log", "reference")
         return {"chirp": kind, "amplitude_deg": amp, "f0_hz": f0, "f1_hz": f1}
     return {"table": s}
 
@@ -496,9 +498,10 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     ref = parse_reference(reference) if reference is not None else _sibling_reference(path)
     if ref is None:
         raise UserError(
-            f"{path}: the rig loop does not put the reference on CAN; give it with "
-            "--reference chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log or --reference TABLE (theta_ref_deg column), "
-            "or keep the run's signal table (<log stem>.csv) beside the log"
+            f"{path}: the rig loop does not put theta_ref on CAN; give it with "
+            "reference chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log or reference TABLE (theta_ref_deg column), "
+            "or keep the run's signal table (<log stem>.csv) beside the log",
+            "reference",
         )
 
     def hold(v):

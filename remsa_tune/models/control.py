@@ -119,7 +119,7 @@ def structure(mode: str) -> Structure:
     if mode not in STRUCTURES:
         from ..errors import UserError
 
-        raise UserError(f"--compensation {mode}: unknown (use one of {', '.join(MODES)})")
+        raise UserError(f"compensation {mode}: unknown (use one of {', '.join(MODES)})", "compensation")
     return STRUCTURES[mode]
 
 

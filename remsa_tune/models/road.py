@@ -35,20 +35,20 @@ def roughness_coefficient(road_class: str, n0: float) -> float:
     """G_r = G_d(n0) n0^2 [m] for an ISO 8608 class A..H."""
     key = road_class.strip().upper()
     if key not in ISO8608_GD_N0:
-        raise UserError(f"--road-class {road_class}: unknown ISO 8608 class (use one of A-H)")
+        raise UserError(f"road_class {road_class}: unknown ISO 8608 class (use one of A-H)", "road_class")
     return ISO8608_GD_N0[key] * n0**2
 
 
 def speed_m_s(speed_kmh: float) -> float:
     if not (isinstance(speed_kmh, (int, float)) and math.isfinite(speed_kmh) and speed_kmh > 0):
-        raise UserError(f"--speed-kmh {speed_kmh}: speed must be a positive number of km/h")
+        raise UserError(f"speed_kmh {speed_kmh}: must be a positive number of km/h", "speed_kmh")
     return speed_kmh / 3.6
 
 
 def road_coefficients(road_class: str, speed_kmh: float, convention: str, n0: float, n_min: float, Ts: float):
     """(b, omega_0, noise_scale): the filter gain, pole [rad/s] and the factor on randn samples."""
     if convention not in CONVENTIONS:
-        raise UserError(f"--road-convention {convention}: unknown (use one of {', '.join(CONVENTIONS)})")
+        raise UserError(f"road_convention {convention}: unknown (use one of {', '.join(CONVENTIONS)})", "road_convention")
     v = speed_m_s(speed_kmh)
     G_r = roughness_coefficient(road_class, n0)
     omega0 = 2 * math.pi * n_min * v

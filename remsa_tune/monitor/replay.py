@@ -139,7 +139,7 @@ def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float 
     """Serve the monitor page and play the log into it at ``speed`` x real time; returns the
     number of snapshots played. Ends on Stop, Ctrl-C or (exit_at_end) the end of the log."""
     if not (speed > 0 and math.isfinite(speed)):
-        raise UserError(f"--speed {speed}: must be > 0")
+        raise UserError(f"speed {speed}: must be > 0", "speed")
     snaps = blf_snapshots(log_path, params)
     mon = Monitor(port, title=f"{log_path} (replay)", live=False).start()
     import sys

@@ -291,9 +291,9 @@ def bus_load(
 ) -> dict:
     """Share of the bus the rig loop's frames take, for classic CAN or CAN FD."""
     if not (bitrate > 0 and math.isfinite(bitrate)):
-        raise UserError(f"--bitrate {bitrate}: must be > 0 bit/s")
+        raise UserError(f"bitrate {bitrate}: must be > 0 bit/s", "bitrate")
     if fd and not data_bitrate >= bitrate:
-        raise UserError(f"--data-bitrate {data_bitrate}: must be >= the nominal bit rate")
+        raise UserError(f"data_bitrate {data_bitrate}: must be >= the nominal bit rate", "data_bitrate")
     db = database()
     rows = []
     total = 0.0

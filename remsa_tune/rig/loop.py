@@ -258,7 +258,7 @@ class RigLoop:
         from ..reports.output import claim
 
         if clock not in ("lockstep", "wall"):
-            raise UserError(f"--clock {clock}: must be wall or lockstep")
+            raise UserError(f"clock {clock}: must be wall or lockstep", "clock")
         self.bus, self.rt, self.params, self.sc = bus, rt, params, scenario
         self.clock, self.lockstep = clock, clock == "lockstep"
         self.Ts = params.controller.Ts
@@ -628,7 +628,9 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None, ar
     try:
         return can.Bus(**resolved)
     except Exception as exc:  # noqa: BLE001 - interfaces raise all sorts; each is one line for the user
-        raise UserError(f"--interface {iface} --channel {resolved.get('channel')}: cannot open the bus ({exc})") from None
+        raise UserError(
+            f"interface {iface} channel {resolved.get('channel')}: cannot open the bus ({exc})", "interface", "channel"
+        ) from None
 
 
 def bus_config(interface, channel, bitrate, arm) -> dict:
@@ -643,9 +645,9 @@ def bus_config(interface, channel, bitrate, arm) -> dict:
     resolved = can.util.load_config(config=cfg)
     iface = resolved.get("interface")
     if iface is None:
-        raise UserError("no CAN interface: pass --interface (virtual for the digital twin) or configure python-can")
+        raise UserError("no CAN bus configured: pass interface = virtual for the digital twin, or configure python-can", "interface")
     if iface != "virtual" and not arm:
-        raise UserError(f"--interface {iface}: refusing to command current on a real bus without --arm")
+        raise UserError(f"interface {iface}: refusing to command current on a real bus without arm = True", "interface", "arm")
     return resolved
 
 

@@ -40,7 +40,8 @@ class Reserve:
         if free < need_total:
             raise UserError(
                 f"{path.parent}: {free / 1e6:.1f} MB free, the logs of this run need up to "
-                f"{need_total / 1e6:.1f} MB; free some space or log elsewhere (--log)"
+                f"{need_total / 1e6:.1f} MB; free some space or log elsewhere (log_path)",
+                "log_path",
             )
         path.unlink(missing_ok=True)  # a reserve left by a killed run holds nothing
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)

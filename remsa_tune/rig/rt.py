@@ -43,11 +43,11 @@ class RtOptions:
         if self.priority is not None:
             lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
             if isinstance(self.priority, bool) or not isinstance(self.priority, int) or not lo <= self.priority <= hi:
-                raise UserError(f"--rt-priority {self.priority}: must be a whole number in {lo}..{hi} (SCHED_FIFO)")
+                raise UserError(f"priority {self.priority}: must be a whole number in {lo}..{hi} (SCHED_FIFO)", "priority")
         if self.cpu is not None:
             cpus = sorted(os.sched_getaffinity(0))
             if self.cpu not in cpus:
-                raise UserError(f"--cpu {self.cpu}: not one of this process's CPUs ({', '.join(map(str, cpus))})")
+                raise UserError(f"cpu {self.cpu}: not one of this process's CPUs ({', '.join(map(str, cpus))})", "cpu")
         if not (isinstance(self.spin_s, (int, float)) and 0 <= self.spin_s <= 2.5e-4):
             raise UserError(f"spin_s {self.spin_s!r}: must be in 0..250 us (one tick)")
         return self
@@ -104,7 +104,7 @@ def realtime(opts: RtOptions):
         if rep.refused:
             line = "real-time setup refused: " + "; ".join(rep.refused)
             if opts.require:
-                raise UserError(f"{line} (--require-rt)")
+                raise UserError(f"{line} (require = True)", "require")
             log.warning("remsa-tune: warning: %s; running without it", line)
         if opts.freeze_gc:
             gc.collect()
@@ -209,7 +209,7 @@ def rt_check(seconds: float = 3.0, Ts: float = 2.5e-4, opts: RtOptions | None = 
     realistic when, with the spin tail, wake-up latency + ``work_budget_us`` stays within one
     tick on at least 99.9 % of the ticks."""
     if not (isinstance(seconds, (int, float)) and 0 < seconds <= 60):
-        raise UserError(f"--seconds {seconds}: must be in (0, 60]")
+        raise UserError(f"seconds {seconds}: must be in (0, 60]", "seconds")
     opts = (opts or RtOptions(priority=50)).checked()
     budget = Ts * 1e6 - work_budget_us
     modes = {}

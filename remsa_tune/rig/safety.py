@@ -100,7 +100,8 @@ def _number(
     if not ok:
         kind = "a whole number" if integer else "a number"
         raise UserError(
-            f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'} {unit} ({why})"
+            f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'} {unit} ({why})",
+            where.rsplit(" ", 1)[-1],
         )
 
 
@@ -135,15 +136,6 @@ class Watchdog:
         return self
 
 
-#: the names the CLI gives the limits (its error lines name the option, the library the field)
-LIMIT_OPTIONS = {
-    "angle_max_deg": "--angle-limit-deg",
-    "pressure_max_bar": "--pressure-max-bar",
-    "pressure_min_bar": "--pressure-min-bar",
-    "current_fault_A": "current_fault_A",
-}
-
-
 def _signal_max(name: str) -> float:
     msg = database().get_message_by_name("SENSOR")
     maximum = msg.get_signal_by_name(name).maximum
@@ -175,21 +167,20 @@ class Limits:
             "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat"),
         }
 
-    def checked(self, params: Params, names: dict | None = None) -> Limits:
-        """These limits if finite and within the hard bounds, else a UserError naming the field
-        (or its ``names`` label, e.g. the CLI option)."""
-        names = names or {}
+    def checked(self, params: Params) -> Limits:
+        """These limits if finite and within the hard bounds, else a UserError naming the field."""
         lim = (
             self
             if self.current_fault_A is not None
             else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, 3 * params.bench.i_sat)
         )
         for name, (lo, hi, unit, why) in lim.hard_bounds(params).items():
-            _number(names.get(name, name), getattr(lim, name), lo, hi, unit, why, open_hi=name != "current_fault_A")
+            _number(name, getattr(lim, name), lo, hi, unit, why, open_hi=name != "current_fault_A")
         if not lim.pressure_min_bar < lim.pressure_max_bar:
             raise UserError(
-                f"{names.get('pressure_min_bar', 'pressure_min_bar')} {lim.pressure_min_bar:g}: must be "
-                f"below {names.get('pressure_max_bar', 'pressure_max_bar')} {lim.pressure_max_bar:g}"
+                f"pressure_min_bar {lim.pressure_min_bar:g}: must be below pressure_max_bar {lim.pressure_max_bar:g}",
+                "pressure_min_bar",
+                "pressure_max_bar",
             )
         return lim
 

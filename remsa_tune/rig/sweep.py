@@ -63,8 +63,10 @@ class SweepSpec:
         twin.check_sweep(Ts, self.amplitude_deg, self.f0_hz, self.f1_hz, self.chirp, self.duration_s, self.c_em_N_s_m)
         if limits is not None and not self.amplitude_deg < limits.angle_max_deg:
             raise UserError(
-                f"--amplitude-deg {self.amplitude_deg:g}: must be below the watchdog's lever-angle limit "
-                f"{limits.angle_max_deg:g} deg (--angle-limit-deg)"
+                f"amplitude_deg {self.amplitude_deg:g}: must be below the watchdog's lever-angle limit "
+                f"{limits.angle_max_deg:g} deg (angle_max_deg)",
+                "amplitude_deg",
+                "angle_max_deg",
             )
         return self
 
@@ -99,7 +101,7 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
     name = out.name
     ext = next((e for e in (".csv.gz", ".csv") if name.endswith(e)), None)
     if ext is None:
-        raise UserError(f"--out {out}: a sweep file is .csv or .csv.gz")
+        raise UserError(f"out_path {out}: a sweep file is .csv or .csv.gz", "out_path")
     stem = name[: -len(ext)]
     log = Path(log_path) if log_path else out.with_name(stem + ".blf")
     return {
@@ -164,7 +166,7 @@ def run_sweep(
     (rt_options or RtOptions()).checked()
     paths = sweep_paths(out_path, log_path)
     if len({p.resolve() for p in paths.values()}) < len(paths):
-        raise UserError(f"--log {log_path}: the CAN log must not be the sweep file or one of its companions")
+        raise UserError(f"log_path {log_path}: the CAN log must not be the sweep file or one of its companions", "log_path")
     for key in ("sweep", "incomplete", "blf", "table", "events"):  # refused before anything is compiled or sent
         claim(paths[key], force)
     rt = prepare_sweep_step(params, spec, lim)

@@ -80,11 +80,13 @@ def prepare_step(
     )
     folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))  # removed by run_rig
     if folder.exists() and not folder.is_dir():
-        raise UserError(f"--build {folder}: exists and is not a folder")
+        raise UserError(f"build_dir {folder}: exists and is not a folder", "build_dir")
     if folder.exists() and any(folder.iterdir()):
         problem = build_problem(folder, tuning)
         if problem is not None and not force:
-            raise UserError(f"--build {folder}: {problem}; pass --force to rebuild it, or choose another folder")
+            raise UserError(
+                f"build_dir {folder}: {problem}; pass force = True to rebuild it, or choose another folder", "build_dir", "force"
+            )
         rebuild = problem is not None
     else:
         rebuild = True
