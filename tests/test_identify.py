@@ -108,7 +108,7 @@ def test_non_uniform_sampling_refused_then_resampled(tmp_path, good_df):
     """A dropped sample is refused (with the --resample hint); with resample it is put back on Ts."""
     df = good_df.drop(index=500).reset_index(drop=True)
     path = _bad(tmp_path, df)
-    with pytest.raises(UserError, match=r"not uniformly sampled.*--resample"):
+    with pytest.raises(UserError, match=r"not uniformly sampled.*resample = True"):
         data.load_sweep(path, Ts=TS, i_sat=70)
     sw = data.load_sweep(path, Ts=TS, i_sat=70, resample=True)
     assert np.allclose(np.diff(sw.time_s), TS)
@@ -164,7 +164,7 @@ def test_column_map(tmp_path, good_df):
         data.parse_map(["angle=LeverAngle"])
     with pytest.raises(UserError, match="expected standard=column"):
         data.parse_map(["theta_deg"])
-    with pytest.raises(UserError, match=r"missing column 'Lever' \(mapped from --map theta_deg=Lever\)"):
+    with pytest.raises(UserError, match=r"missing column 'Lever' \(mapped from column_map theta_deg=Lever\)"):
         data.load_sweep(path, {"theta_deg": "Lever"}, Ts=TS, i_sat=70)
 
 

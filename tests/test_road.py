@@ -117,7 +117,7 @@ def test_road_class_is_case_insensitive():
 @pytest.mark.parametrize("cls", ["Z", "", "AB", "I"])
 def test_unknown_road_class_is_a_user_error(cls):
     """Classes outside A..H are refused, naming the option (Scenario: the field, which the CLI maps)."""
-    with pytest.raises(UserError, match="--road-class"):
+    with pytest.raises(UserError, match="road_class"):
         road.roughness_coefficient(cls, N0)
     with pytest.raises(UserError, match="road_class") as exc:
         Scenario(road_class=cls).validate()
@@ -126,7 +126,7 @@ def test_unknown_road_class_is_a_user_error(cls):
 
 def test_unknown_convention_is_a_user_error():
     """A road convention other than iso8608/paper is refused by the road model and by Scenario."""
-    with pytest.raises(UserError, match="--road-convention.*iso8608, paper"):
+    with pytest.raises(UserError, match="road_convention.*iso8608, paper"):
         road.road_coefficients("B", SPEED_KMH, "matlab", N0, 0.01, 2.5e-4)
     with pytest.raises(UserError, match="road_convention"):
         Scenario(road_convention="matlab").validate()
@@ -135,5 +135,5 @@ def test_unknown_convention_is_a_user_error():
 @pytest.mark.parametrize("speed", [0.0, -5.0, float("nan"), float("inf")])
 def test_non_positive_speed_is_a_user_error(speed):
     """Speeds that are not positive finite km/h are refused."""
-    with pytest.raises(UserError, match="--speed-kmh"):
+    with pytest.raises(UserError, match="speed_kmh"):
         road.speed_m_s(speed)
