@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from .models import control
-from .models.hil import design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
+from .models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
 from .params import Params
 
 
@@ -40,7 +40,7 @@ def _bench_loop_jacobians(mode: str) -> ca.Function:
     th = ca.SX.sym("th", len(Params.names()))
     co = ca.SX.sym("co", m.n_coeffs)
     xn, y = m.bench_loop_step(x, r, cem, th, co)
-    yl = y[2]  # theta_l
+    yl = y[BENCH_LOOP_OUTPUTS.index("theta_l_rad")]
     at0 = (ca.vertcat(x, r), ca.DM.zeros(nx + 1))
     mats = [ca.substitute(ca.jacobian(e, v), *at0) for e, v in ((xn, x), (xn, r), (yl, x), (yl, r))]
     return ca.Function("bench_loop_ABCD_" + mode, [cem, th, co], mats)

@@ -30,11 +30,17 @@ from .models import bench, control
 from .models.control import DEG_PER_RAD
 from .models.hil import bench_measurements, bench_step, design_coeffs
 from .models.symbols import ParamView, theta_symbol
+from .names import index_map
 from .params import Params, TwinParams
 from .sim.compiled import compiled_loop
 
-SENSORS = ("theta_meas_rad", "F_meas_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_true_rad")
+#: plant_step's per-step input u and its output, the rig's readings, by name
+PLANT_INPUTS = ("i_cmd_A", "noise_angle", "noise_force", "noise_p_a", "noise_p_b")
+PLANT_SENSORS = ("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_l_rad")
 TWIN_VECTOR = ("angle_noise_rad", "angle_lsb_rad", "force_noise_N", "force_lsb_N", "pressure_noise_Pa", "pressure_lsb_Pa", "precharge_Pa")
+U = index_map("PlantInput", PLANT_INPUTS)
+S = index_map("PlantSensor", PLANT_SENSORS)
+TV = index_map("TwinVector", TWIN_VECTOR)
 SUBSTEPS = 4
 BAR = 1e5
 
@@ -75,32 +81,34 @@ def _quantise(x, lsb):
     return ca.if_else(lsb > 0, safe * ca.floor(x / safe + 0.5), x)
 
 
-def sensors(xb, c_em, noise, tv, p):
-    """Sensor readings of the rig at bench state xb: noisy, quantised angle, force, pressures."""
+def sensors(xb, c_em, u, tv, p):
+    """Sensor readings of the rig at bench state xb with the noise samples of u (PLANT_INPUTS):
+    noisy, quantised angle, force, pressures."""
     th_l, F_p = bench_measurements(xb, c_em, p)
-    th_m = _quantise(th_l + tv[0] * noise[0], tv[1])
-    F_m = _quantise(F_p + tv[2] * noise[1], tv[3])
-    p_a = _quantise(tv[6] + xb[2] / 2 + tv[4] * noise[2], tv[5])
-    p_b = _quantise(tv[6] - xb[2] / 2 + tv[4] * noise[3], tv[5])
+    p_h = xb[bench.IX["p_h_Pa"]]
+    th_m = _quantise(th_l + tv[TV.angle_noise_rad] * u[U.noise_angle], tv[TV.angle_lsb_rad])
+    F_m = _quantise(F_p + tv[TV.force_noise_N] * u[U.noise_force], tv[TV.force_lsb_N])
+    p_a = _quantise(tv[TV.precharge_Pa] + p_h / 2 + tv[TV.pressure_noise_Pa] * u[U.noise_p_a], tv[TV.pressure_lsb_Pa])
+    p_b = _quantise(tv[TV.precharge_Pa] - p_h / 2 + tv[TV.pressure_noise_Pa] * u[U.noise_p_b], tv[TV.pressure_lsb_Pa])
     return th_m, F_m, p_a, p_b, th_l
 
 
 @cache
 def plant_step() -> ca.Function:
-    """(x_b, [i_cmd, 4 noise samples], c_em, theta, twin) -> (x_b_next, sensors): the rig as seen from CAN."""
+    """(x_b, u = PLANT_INPUTS, c_em, theta, twin) -> (x_b_next, PLANT_SENSORS): the rig as seen from CAN."""
     theta = theta_symbol()
     p = ParamView(theta)
     xb = ca.SX.sym("x_b", bench.NX)
-    u = ca.SX.sym("u", 5)
+    u = ca.SX.sym("u", len(PLANT_INPUTS))
     cem = ca.SX.sym("c_em")
     tv = ca.SX.sym("twin", len(TWIN_VECTOR))
-    th_m, F_m, p_a, p_b, th_l = sensors(xb, cem, u[1:], tv, p)
-    i_in = bench.saturate_current(u[0], p)
-    xn = bench_step(xb, i_in, cem, p, n_sub=SUBSTEPS)
+    readings = dict(zip(("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "theta_l_rad"), sensors(xb, cem, u, tv, p)))
+    readings["i_in_A"] = bench.saturate_current(u[U.i_cmd_A], p)
+    xn = bench_step(xb, readings["i_in_A"], cem, p, n_sub=SUBSTEPS)
     return ca.Function(
         "twin_plant_step",
         [xb, u, cem, theta, tv],
-        [xn, ca.vertcat(th_m, F_m, p_a, p_b, i_in, th_l)],
+        [xn, ca.vertcat(*(readings[n] for n in PLANT_SENSORS))],
         ["x_b", "u", "c_em", "theta", "twin"],
         ["x_b_next", "sensors"],
     )
@@ -119,10 +127,10 @@ def sensor_frame(sens):
     from .rig.can_io import frame_value
 
     return (
-        frame_value(sens[0] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"),
-        frame_value(sens[1], "SENSOR", "SNS_Force"),
-        frame_value(sens[2] / BAR, "SENSOR", "SNS_PressureA"),
-        frame_value(sens[3] / BAR, "SENSOR", "SNS_PressureB"),
+        frame_value(sens[S.theta_m_rad] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"),
+        frame_value(sens[S.force_N], "SENSOR", "SNS_Force"),
+        frame_value(sens[S.p_a_Pa] / BAR, "SENSOR", "SNS_PressureA"),
+        frame_value(sens[S.p_b_Pa] / BAR, "SENSOR", "SNS_PressureB"),
     )
 
 
@@ -157,12 +165,13 @@ def sweep_step() -> ca.Function:
     tv = ca.SX.sym("twin", len(TWIN_VECTOR))
     xb = x[: bench.NX]
     plant = plant_step()
-    _, sens = plant(xb, ca.vertcat(0, u[1:]), cem, theta, tv)  # the readings of x_k do not depend on the current
+    theta_ref, noise = u[0], u[1:]  # the sweep's u: theta_ref, then PLANT_INPUTS' noise samples
+    _, sens = plant(xb, ca.vertcat(0, noise), cem, theta, tv)  # the readings of x_k do not depend on the current
     angle_deg, force_N, p_a_bar, p_b_bar = sensor_frame(sens)
-    xc_next, out = control.controller_step(x[bench.NX :], u[0], angle_deg / DEG_PER_RAD, co, st, p)
+    xc_next, out = control.controller_step(x[bench.NX :], theta_ref, angle_deg / DEG_PER_RAD, co, st, p)
     i_drive = frame_value(out["i_in"], "DRIVE_CMD", "DRV_Current")
-    xn, _ = plant(xb, ca.vertcat(i_drive, u[1:]), cem, theta, tv)
-    y = ca.vertcat(u[0], angle_deg, force_N, p_a_bar, p_b_bar, i_drive, sens[5])
+    xn, _ = plant(xb, ca.vertcat(i_drive, noise), cem, theta, tv)
+    y = ca.vertcat(theta_ref, angle_deg, force_N, p_a_bar, p_b_bar, i_drive, sens[S.theta_l_rad])  # SWEEP_OUTPUTS
     return ca.Function(
         "twin_sweep_step",
         [x, u, cem, theta, co, tv],

@@ -217,6 +217,9 @@ def test_codegen_test_program_checksum_equals_the_casadi_step(build):
         name: [float(v) for v in body.split(",") if v.strip()]
         for name, body in re.findall(r"const double (\w+)\[\d+\] = \{(.*?)\};", text, re.S)
     }
+    header = (build / "remsa_rt_data.h").read_text()
+    P0_PA = float(re.search(r"#define REMSA_RT_PRECHARGE_PA (\S+)", header).group(1))
+    assert P0_PA == P.TwinParams().precharge_bar * 1e5  # the nominal parameters have no [twin]: its default
     man = json.loads((build / "manifest.json").read_text())
     fn = rt_tick(man["compensation"])
     mask = (1 << 64) - 1
@@ -226,7 +229,7 @@ def test_codegen_test_program_checksum_equals_the_casadi_step(build):
         s ^= s >> 7
         s ^= (s << 17) & mask
         wn = (s % 2000001) / 1000000.0 - 1.0
-        meas = [0.5 * y0 * (k > 0), 0.0, 18e5, 18e5]
+        meas = [0.5 * y0 * (k > 0), 0.0, P0_PA, P0_PA]  # the test program's readings: lines at the pre-charge
         xn, i_in, y, _ = fn(
             x, meas, wn, const["remsa_rt_scenario"], const["remsa_rt_theta"], const["remsa_rt_coeffs"], const["remsa_rt_limits"]
         )

@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from ..models.hil import RT_OUTPUTS
 from ..sim.compiled import NativeFunction
-from .build import LIMITS
+from .build import FLAGS, LIMITS, RT_MEASUREMENTS, M
 
 MANIFEST_KEYS = ("function", "nx_rt", "n_coeffs", "parameters", "files")
 
@@ -58,7 +59,9 @@ class RtStep:
     manifest: dict  # set by from_build
 
     def __init__(self, library: str | Path, function: str, nx: int, n_theta: int, n_coeffs: int):
-        self.nf = NativeFunction(library, function, [nx, 4, 1, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, 5, 4])
+        self.nf = NativeFunction(
+            library, function, [nx, len(RT_MEASUREMENTS), 1, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, len(RT_OUTPUTS), len(FLAGS)]
+        )
         self.x, self.meas, self.w, self.scen, self.theta, self.coeffs, self.limits = self.nf.inputs
         self.xn, self.i_in, self.y, self.flags = self.nf.outputs
         self.nx = nx
@@ -94,10 +97,7 @@ class RtStep:
     def step(self, theta_rad: float, force_N: float, p_a_Pa: float, p_b_Pa: float, w: float) -> float:
         """One tick; returns the applied current [A]. Outputs stay in self.y, flags in self.flags."""
         m = self.meas
-        m[0] = theta_rad
-        m[1] = force_N
-        m[2] = p_a_Pa
-        m[3] = p_b_Pa
+        m[M.theta_l_rad], m[M.F_p_N], m[M.p_a_Pa], m[M.p_b_Pa] = theta_rad, force_N, p_a_Pa, p_b_Pa
         self.w[0] = w
         if self._call(*self._args):
             raise RuntimeError("the real-time step returned an error")

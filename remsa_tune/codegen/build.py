@@ -25,9 +25,10 @@ import numpy as np
 
 from ..errors import UserError
 from ..models import control
-from ..models.hil import design_coeffs, hil_model
+from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
-from ..params import Params
+from ..names import index_map
+from ..params import Params, TwinParams
 from ..reports.output import write_text
 from ..sim.compiled import emit_c
 from ..tuning import Tuning
@@ -35,7 +36,10 @@ from ..tuning import Tuning
 CFLAGS = ["-O2", "-fPIC"]
 LIMITS = ("angle_max_rad", "pressure_max_Pa", "pressure_min_Pa", "current_fault_A")
 FLAGS = ("angle_limit", "pressure_high", "pressure_low", "current_limit")
-RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")
+#: the compiled step's meas input: what the real-time side samples, then the two line pressures
+RT_MEASUREMENTS = (*MEASUREMENTS, "p_a_Pa", "p_b_Pa")
+M = index_map("Measurement", RT_MEASUREMENTS)
+L = index_map("Limit", LIMITS)
 
 
 @cache
@@ -45,16 +49,16 @@ def rt_tick(mode: str) -> ca.Function:
     m = hil_model(mode)
     theta = theta_symbol()
     x = ca.SX.sym("x_rt", m.nx_rt)
-    meas = ca.SX.sym("meas", 4)
+    meas = ca.SX.sym("meas", len(RT_MEASUREMENTS))
     w = ca.SX.sym("w")
     scen = ca.SX.sym("scenario", 3)
     co = ca.SX.sym("coeffs", m.n_coeffs)
     lim = ca.SX.sym("limits", len(LIMITS))
-    xn, i_in, y = m.rt_step(x, meas[:2], w, scen, theta, co)
+    xn, i_in, y = m.rt_step(x, meas[: len(MEASUREMENTS)], w, scen, theta, co)
     return ca.Function(
         "rt_tick_" + mode,
         [x, meas, w, scen, theta, co, lim],
-        [xn, i_in, y, limit_flags(meas, y[2], lim)],
+        [xn, i_in, y, limit_flags(meas, y[RT_OUTPUTS.index("i_cmd_A")], lim)],
         ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
         ["x_rt_next", "i_in", "y", "flags"],
     )
@@ -63,9 +67,14 @@ def rt_tick(mode: str) -> ca.Function:
 def limit_flags(meas, i_cmd, lim):
     """The watchdog's limit checks (FLAGS) on the readings and the current command. A line pressure
     not received yet (NaN) is not checked: C99 fmax/fmin return the other one."""
-    return ca.vertcat(
-        ca.fabs(meas[0]) > lim[0], ca.fmax(meas[2], meas[3]) > lim[1], ca.fmin(meas[2], meas[3]) < lim[2], ca.fabs(i_cmd) > lim[3]
-    )
+    p_a, p_b = meas[M.p_a_Pa], meas[M.p_b_Pa]
+    flags = {
+        "angle_limit": ca.fabs(meas[M.theta_l_rad]) > lim[L.angle_max_rad],
+        "pressure_high": ca.fmax(p_a, p_b) > lim[L.pressure_max_Pa],
+        "pressure_low": ca.fmin(p_a, p_b) < lim[L.pressure_min_Pa],
+        "current_limit": ca.fabs(i_cmd) > lim[L.current_fault_A],
+    }
+    return ca.vertcat(*(flags[f] for f in FLAGS))
 
 
 @cache
@@ -78,13 +87,14 @@ def sweep_tick() -> ca.Function:
     theta = theta_symbol()
     p = ParamView(theta)
     x = ca.SX.sym("x_rt", st.nx)
-    meas = ca.SX.sym("meas", 4)
+    meas = ca.SX.sym("meas", len(RT_MEASUREMENTS))
     w = ca.SX.sym("w")
     scen = ca.SX.sym("scenario", 3)
     co = ca.SX.sym("coeffs", control.n_coeffs(st))
     lim = ca.SX.sym("limits", len(LIMITS))
-    xn, out = control.controller_step(x, w, meas[0], co, st, p)
-    y = ca.vertcat(w, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])  # RT_OUTPUTS
+    xn, out = control.controller_step(x, w, meas[M.theta_l_rad], co, st, p)
+    ys = {"theta_ref_rad": w, "theta_d_rad": out["theta_d"], "i_cmd_A": out["i_cmd"], "i_in_A": out["i_in"], "i_ff_A": out["i_ff"]}
+    y = ca.vertcat(*(ys[n] for n in RT_OUTPUTS))
     return ca.Function(
         "sweep_tick",
         [x, meas, w, scen, theta, co, lim],
@@ -92,6 +102,11 @@ def sweep_tick() -> ca.Function:
         ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
         ["x_rt_next", "i_in", "y", "flags"],
     )
+
+
+def _c_indices(kind: str, names) -> str:
+    """C macros naming the positions of a vector: REMSA_RT_N<kind> and REMSA_RT_<kind>_<NAME>."""
+    return f"#define REMSA_RT_N{kind} {len(names)}\n" + "".join(f"#define REMSA_RT_{kind}_{n.upper()} {i}\n" for i, n in enumerate(names))
 
 
 def _c_array(name: str, values) -> str:
@@ -113,7 +128,8 @@ int main(int argc, char** argv) {
   @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
   const casadi_real* arg[16]; casadi_real* res[16];
   casadi_int iw[64]; casadi_real* w = (casadi_real*)malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
-  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[4] = {0, 0, 18e5, 18e5}, wn = 0, i_in = 0, y[5] = {0}, flags[4];
+  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[REMSA_RT_NMEAS] = {0}, wn = 0, i_in = 0, y[REMSA_RT_NY] = {0}, flags[REMSA_RT_NFLAG];
+  meas[REMSA_RT_MEAS_P_A_PA] = meas[REMSA_RT_MEAS_P_B_PA] = REMSA_RT_PRECHARGE_PA;
   if (sz_arg > 16 || sz_res > 16 || sz_iw > 64) { fprintf(stderr, "work sizes exceed the test's buffers\n"); return 1; }
   unsigned long long s = 88172645463325252ULL;
   double sum = 0;
@@ -122,7 +138,7 @@ int main(int argc, char** argv) {
   for (long k = 0; k < n; ++k) {
     s ^= s << 13; s ^= s >> 7; s ^= s << 17;
     wn = ((double)(s % 2000001) / 1000000.0 - 1.0);
-    meas[0] = 0.5 * y[0] * (k > 0); meas[1] = 0.0;
+    meas[REMSA_RT_MEAS_THETA_L_RAD] = 0.5 * y[REMSA_RT_Y_THETA_REF_RAD] * (k > 0); meas[REMSA_RT_MEAS_F_P_N] = 0.0;
     arg[0] = x; arg[1] = meas; arg[2] = &wn; arg[3] = remsa_rt_scenario; arg[4] = remsa_rt_theta;
     arg[5] = remsa_rt_coeffs; arg[6] = remsa_rt_limits;
     res[0] = xn; res[1] = &i_in; res[2] = y; res[3] = flags;
@@ -145,6 +161,10 @@ class Build:
     library: Path
     test_program: Path
     manifest: dict
+
+
+def _precharge_Pa(params: Params) -> float:
+    return (params.twin or TwinParams()).precharge_bar * 1e5
 
 
 def default_limits(params: Params) -> np.ndarray:
@@ -183,7 +203,19 @@ def generate(
         "c_em_N_s_m": c_em,
         "scheduled": tuning.scheduled,
     }
-    return _build(out, rt_tick(mode), [m.design], theta, coeffs, lim, [c_em, road_gain, omega0], head, f"tuning {tuning.digest()}", "w")
+    return _build(
+        out,
+        rt_tick(mode),
+        [m.design],
+        theta,
+        coeffs,
+        lim,
+        [c_em, road_gain, omega0],
+        head,
+        f"tuning {tuning.digest()}",
+        "w",
+        _precharge_Pa(params),
+    )
 
 
 def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limits=None, force: bool = False) -> Build:
@@ -194,7 +226,17 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
     head = {"tuning_digest": None, "compensation": "none", "c_em_N_s_m": c_em, "scheduled": False, "params_source": params.source}
     return _build(
-        out, sweep_tick(), [], theta, coeffs, lim, [c_em, 0.0, 0.0], head, f"the sweep PID of {params.source}", "w = theta_ref [rad]"
+        out,
+        sweep_tick(),
+        [],
+        theta,
+        coeffs,
+        lim,
+        [c_em, 0.0, 0.0],
+        head,
+        f"the sweep PID of {params.source}",
+        "w = theta_ref [rad]",
+        _precharge_Pa(params),
     )
 
 
@@ -209,7 +251,9 @@ def _folder(out_dir, force: bool) -> Path:
     return out
 
 
-def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str) -> Build:
+def _build(
+    out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str, precharge_Pa: float
+) -> Build:
     """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
     nx = fn.size1_in(0)
@@ -217,6 +261,10 @@ def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head
     data_h = (
         f"/* remsa-tune: constants of {what} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
         f"#define REMSA_RT_NX {nx}\n#define REMSA_RT_NCOEFFS {len(coeffs)}\n"
+        + _c_indices("MEAS", RT_MEASUREMENTS)
+        + _c_indices("Y", RT_OUTPUTS)
+        + _c_indices("FLAG", FLAGS)
+        + f"#define REMSA_RT_PRECHARGE_PA {precharge_Pa!r} /* the lines' static pre-charge [Pa] */\n"
         "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
         "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n"
     )

@@ -49,6 +49,7 @@ BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", 
 SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
 RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")  # rt_step's y
 MEASUREMENTS = ("theta_l_rad", "F_p_N")  # what the real-time side samples (rt_step's meas)
+HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N")  # hil_step_u's per-step input u
 
 
 def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
@@ -146,7 +147,7 @@ class HilModel:
             ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
             ["x_next", "y"],
         )
-        u3 = ca.SX.sym("u", 3)  # [road sample, angle noise, force noise]: one per-step input for loops
+        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, then the sensor noise
         xu, yu = self.hil_step_noisy(x, u3[0], u3[1:], scen, theta, coeffs)
         self.hil_step_u = ca.Function(
             "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
@@ -167,7 +168,7 @@ class HilModel:
         th_l, F_p = bench_measurements(xb, cem, p)
         xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p)
         xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
-        yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[2])
+        yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[bench.IX["p_h_Pa"]])
         self.bench_loop_step_noisy = ca.Function(
             "bench_loop_step_noisy_" + mode,
             [xl, ul, cem, theta, coeffs],

@@ -4,7 +4,7 @@ the live monitor's page.
 The bus carries what the rig saw (lever angle, line pressures, the applied current, the STATUS
 state and fault); the reference θ_ref, the PID command and the loop's timing are not on the bus
 and come from the run's signal table beside the log (``run.csv`` / ``run.parquet``) when it is
-there. The watchdog limits are those of the parameter file (``codegen.build.default_limits``).
+there. The watchdog limits are those of the parameter file (``rig.safety.Limits``).
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ import can
 import numpy as np
 import pandas as pd
 
-from ..codegen.build import default_limits
 from ..errors import UserError
 from ..metrics import RunningFit
 from ..params import Params
 from ..rig.can_io import FAULTS, STATES, codecs
 from ..rig.loop import TELEMETRY_EVERY as EVERY_TICKS
+from ..rig.safety import Limits
 from .process import Monitor
 
 _STATE_NAMES = {v: k for k, v in STATES.items()}
@@ -43,7 +43,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     if not log.is_file():
         raise UserError(f"{log}: no such CAN log")
     Ts = params.controller.Ts
-    lim = default_limits(params)
+    lim = Limits().checked(params)
     table = _table(log)
     ev_path = log.with_suffix(".events.json")
     wall = ev_path.exists() and json.loads(ev_path.read_text()).get("clock") == "wall"
@@ -52,7 +52,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     sens, drive, status = c["SENSOR"], c["DRIVE_CMD"], c["STATUS"]
     ref = table["theta_ref_deg"].to_numpy() if table is not None else None
     fit, missed, done = RunningFit(), 0, 0
-    base = {"i_limit_A": float(lim[3]), "p_min_bar": lim[2] / 1e5, "p_max_bar": lim[1] / 1e5}
+    base = {"i_limit_A": lim.current_fault_A, "p_min_bar": lim.pressure_min_bar, "p_max_bar": lim.pressure_max_bar}
     out: list[dict] = []
 
     def account(a: int, b: int) -> int:

@@ -144,11 +144,11 @@ def make_document(doc, history: History, title: str, live: bool) -> None:
             rollover=HISTORY,
         )
         last = rows[-1]
-        lim = (last["i_limit_A"], last["p_min_bar"], last["p_max_bar"])
+        lim = {k: last[k] for k in ("i_limit_A", "p_min_bar", "p_max_bar")}
         if lim != seen.get("lim"):  # the limits in the titles (once: they do not change during a run)
             seen["lim"] = lim
-            f2.title.text = f"Input-motor current; watchdog limit ±{lim[0]:g} A"
-            f3.title.text = f"Line pressures; cavitation limit {lim[1]:g} bar, over-pressure limit {lim[2]:g} bar"
+            f2.title.text = f"Input-motor current; watchdog limit ±{lim['i_limit_A']:g} A"
+            f3.title.text = f"Line pressures; cavitation limit {lim['p_min_bar']:g} bar, over-pressure limit {lim['p_max_bar']:g} bar"
         st = last["watchdog_state"]
         colour = (
             "#c8f0c8"

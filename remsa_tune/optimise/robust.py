@@ -21,6 +21,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -30,7 +31,8 @@ from ..analysis import linear_params
 from ..errors import InfeasibleError
 from ..models import road
 from ..models.hil import hil_model
-from ..params import Params
+from ..names import index_map
+from ..params import Params, TwinParams
 from ..reports.progress import progress_bar
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
@@ -88,7 +90,7 @@ class RobustOptions:
     friction_linearisation: bool = False
     #: line pressures stay within pre-charge -/+ p_h/2: keep PEAK_SIGMA x RMS(p_h)/2 below
     #: pre-charge - minimum (cavitation margin; the rig loop's watchdog trips at the minimum)
-    precharge_bar: float = 18.0
+    precharge_bar: float = TwinParams().precharge_bar
     pressure_min_bar: float = 2.0
     peak_sigma: float = 4.3
     max_iter: int = 80
@@ -105,6 +107,18 @@ def gd_poles(model: Params, s3, s4, sw, sz):
     return model["p3"] * s3, model["p4"] * s4, 2 * z0 * sz * w, w**2
 
 
+class Variant(NamedTuple):
+    """A plant the design must hold on: the model's k_h and c_h scaled, plus extra drive lag."""
+
+    k_h_factor: float = 1.0
+    c_h_factor: float = 1.0
+    extra_drive_lag_s: float = 0.0
+
+
+VI = index_map("VariantIndex", Variant._fields)
+NOMINAL_PLANT = Variant()
+
+
 class _Problem:
     """v -> (A, B, C, D) and their derivatives at each load, through design and hil_step."""
 
@@ -116,7 +130,7 @@ class _Problem:
         base = np.array(linear_params(model).vector())
         v = ca.SX.sym("v", len(self.free))
         cem = ca.SX.sym("cem")
-        var = ca.SX.sym("variant", 3)  # plant k_h and c_h factors, extra drive lag [s]
+        var = ca.SX.sym("variant", len(Variant._fields))
         cf = ca.SX.sym("c_friction")  # statistical linearisation of the seal friction [N*s/m]
         val = {n: v[i] for i, n in enumerate(self.free)}
         th = [ca.SX(x) for x in base]
@@ -136,9 +150,9 @@ class _Problem:
         self.sensor_noise = sensor_noise(model, opts)
         self.noise_var = [scale**2, math.radians(self.sensor_noise[0]) ** 2, self.sensor_noise[1] ** 2]
         th_plant[names.index("gp_cem")] = 0  # the plant's own gp_cem is irrelevant
-        th_plant[names.index("k_h")] = base[names.index("k_h")] * var[0]
-        th_plant[names.index("c_h")] = base[names.index("c_h")] * var[1]
-        th_plant[names.index("tau_drive")] = base[names.index("tau_drive")] + var[2]
+        th_plant[names.index("k_h")] = base[names.index("k_h")] * var[VI.k_h_factor]
+        th_plant[names.index("c_h")] = base[names.index("c_h")] * var[VI.c_h_factor]
+        th_plant[names.index("tau_drive")] = base[names.index("tau_drive")] + var[VI.extra_drive_lag_s]
         co = hil_model(self.mode).design(th_model)
         A, B, C, D = linearised_hil(self.mode)(ca.vertcat(cem, b, omega0), th_plant, co)
         mats = [A, B, C, D]
@@ -186,8 +200,8 @@ class _Problem:
         m = self.model
         return {"p3": m["p3"], "p4": m["p4"], "pair": m["a4"] ** 0.5}[GD_POLE_OF[var]]
 
-    def at(self, v, cem, variant=(1.0, 1.0, 0.0)):
-        variant = (*variant, 0.0)[:3]  # (k_h factor, c_h factor[, extra drive lag s])
+    def at(self, v, cem, variant=NOMINAL_PLANT):
+        variant = Variant(*variant)  # (k_h factor, c_h factor[, extra drive lag s])
         load = cem if self.opts.scheduled else None
         cf = (
             float(np.interp(load, *zip(*sorted(self.friction.items()))))
@@ -202,7 +216,7 @@ class _Problem:
             jacs.append(np.stack([J[:, j].reshape(c, r).T for j in range(J.shape[1])]))
         return mats, jacs
 
-    def evaluate(self, v, cem, grad=True, variant=(1.0, 1.0, 0.0)):
+    def evaluate(self, v, cem, grad=True, variant=NOMINAL_PLANT):
         (A, B, C, D), (dA, dB, dC, dD) = self.at(v, cem, variant)
         z = np.linalg.eigvals(A)
         if np.max(np.abs(z)) >= 1:
@@ -315,12 +329,12 @@ class Case:
     """One linear case of the design: a load, a plant variant, and what it enters."""
 
     c_em: float
-    variant: tuple  # (k_h factor, c_h factor, extra drive lag [s])
+    variant: Variant
     performance: bool  # enters the objective and the current/pressure limits (else: stability only)
 
     @property
     def nominal(self) -> bool:
-        return tuple(self.variant) == (1.0, 1.0, 0.0)
+        return self.variant == NOMINAL_PLANT
 
 
 class RobustNLP:
@@ -339,8 +353,8 @@ class RobustNLP:
         self.linear_budget = {
             c: math.sqrt(max(rms_budget_A**2 - (extra_var or {}).get(c, 0.0), (0.5 * rms_budget_A) ** 2)) for c in opts.cems
         }
-        perf = [Case(c, (*v, 0.0), True) for c in opts.cems for v in opts.variants]
-        lag = [Case(c, (1.0, 1.0, opts.delay_margin_min_s), False) for c in opts.cems] if opts.delay_margin_min_s > 0 else []
+        perf = [Case(c, Variant(*v), True) for c in opts.cems for v in opts.variants]
+        lag = [Case(c, Variant(extra_drive_lag_s=opts.delay_margin_min_s), False) for c in opts.cems] if opts.delay_margin_min_s > 0 else []
         self.cases = perf + lag
         self.nv = len(prob.free)
         self.n_t = 2 if opts.objective == "worst" else 0
@@ -510,7 +524,7 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
         case, kind, _ = nlp.worst_violation(res.x)
         raise InfeasibleError(
             f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A) at c_em = {case.c_em:g} "
-            f"N*s/m (plant variant k_h x{case.variant[0]:g}, c_h x{case.variant[1]:g})"
+            f"N*s/m (plant variant k_h x{case.variant.k_h_factor:g}, c_h x{case.variant.c_h_factor:g})"
         )
     tuning = _tuning_from(v, prob, model, opts)
     info = {
@@ -521,9 +535,7 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
         "expected": [
             {
                 "c_em_N_s_m": c.c_em,
-                "k_h_factor": c.variant[0],
-                "c_h_factor": c.variant[1],
-                "extra_drive_lag_s": c.variant[2],
+                **c.variant._asdict(),
                 "fit_ratio_pct": s["g"],
                 "rms_current_A": s["rms_i"],
                 "rms_pressure_delta_bar": s["rms_p"] / 1e5,

@@ -27,13 +27,14 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
-from ..codegen.build import FLAGS, LIMITS, RT_OUTPUTS
+from ..codegen.build import FLAGS, LIMITS
 from ..errors import UserError
 from ..metrics import RunningFit
 from ..models import road
 from ..models.control import DEG_PER_RAD
+from ..models.hil import RT_OUTPUTS
 from ..names import index_map
-from ..params import Params
+from ..params import Params, TwinParams
 from ..sim.simulate import Scenario
 from .can_io import FAULTS, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
@@ -286,7 +287,7 @@ class RigLoop:
         self.stop = stop_request or StopRequest()
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
         self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
-        self.precharge_bar = params.twin.precharge_bar if params.twin else 18.0
+        self.precharge_bar = (params.twin or TwinParams()).precharge_bar
         # frames: codecs, preallocated messages, counters (modulo from the DBC)
         c = codecs()
         self._sensor_id, self._estop_id = c["SENSOR"].frame_id, c["ESTOP"].frame_id

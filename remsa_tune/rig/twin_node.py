@@ -19,17 +19,12 @@ import numpy as np
 
 from .. import twin as twin_model
 from ..models.control import DEG_PER_RAD
-from ..names import index_map
 from ..params import Params
 from ..sim.compiled import NativeFunction
 from .can_io import codecs
 
-#: twin.plant_step's input u and output sensors, by name (twin.plant_step's docstring and sensors())
-PLANT_INPUTS = ("i_cmd_A", "noise_angle", "noise_force", "noise_p_a", "noise_p_b")
-PLANT_SENSORS = ("theta_m_rad", "force_N", "p_a_Pa", "p_b_Pa", "i_in_A", "theta_l_rad")
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
-U = index_map("PlantInput", PLANT_INPUTS)
-S = index_map("PlantSensor", PLANT_SENSORS)
+U, S = twin_model.U, twin_model.S  # twin.plant_step's input u and output sensors, by name
 
 
 @dataclass

@@ -11,9 +11,12 @@ from .. import analysis, metrics
 from ..errors import UserError
 from ..models import road
 from ..models.control import DEG_PER_RAD
-from ..models.hil import HIL_OUTPUTS, design_coeffs, hil_model
+from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
+from ..names import index_map
 from ..params import Params
 from .compiled import compiled_loop
+
+UI = index_map("HilInput", HIL_INPUTS)
 
 
 @dataclass(frozen=True)
@@ -152,14 +155,14 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
-    u = np.zeros((n, 3))
-    u[:, 0] = road.white_noise(n, sc.seed) * scale
+    u = np.zeros((n, len(HIL_INPUTS)))
+    u[:, UI.road_white_noise] = road.white_noise(n, sc.seed) * scale
     noise_deg, noise_N = sc.sensor_noise(params)
     sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
     if noise_deg or noise_N:  # an independent stream: the road does not change
-        sn = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2))
-        u[:, 1] = sn[:, 0] * noise_deg / DEG_PER_RAD
-        u[:, 2] = sn[:, 1] * noise_N
+        angle_draw, force_draw = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2)).T
+        u[:, UI.angle_noise_rad] = angle_draw * noise_deg / DEG_PER_RAD
+        u[:, UI.force_noise_N] = force_draw * noise_N
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" else sig["theta_d_rad"]
