@@ -179,6 +179,13 @@ def test_sweep_logs_are_the_recording(over_can):
     }
 
 
+def test_both_sweep_forms_state_their_c_em_in_the_header(offline, over_can):
+    """The offline and the CAN sweep file carry ``# c_em_N_s_m = ...``: identify fits at the load recorded."""
+    for path in (offline, over_can.files["sweep"]):
+        assert "# c_em_N_s_m = 500\n" in Path(path).read_text()
+        assert load_sweep(path, Ts=2.5e-4, i_sat=70.0, band_hz=(1.0, 30.0)).c_em_N_s_m == SPEC.c_em_N_s_m
+
+
 def test_sweep_over_can_identifies_like_the_offline_sweep(offline, over_can, folder):
     """run_identify on the sweep recorded over CAN gives the offline sweep's parameters (to 1e-9)."""
     opts = FitOptions(progress=False)
@@ -350,6 +357,7 @@ def test_ctrl_c_of_the_sweep_command_is_a_safe_stop(tmp_path):
         (["--interface", "virtual", "--overrun-ms", "500"], "--overrun-ms"),
         (["--interface", "virtual", "--angle-limit-deg", "99"], "--angle-limit-deg"),
         (["--interface", "virtual", "--out", "sweep.txt"], ".csv or .csv.gz"),
+        (["--interface", "virtual", "--override", "nowhere.toml"], "nowhere.toml"),  # laid over --truth over CAN too
     ],
 )
 def test_bad_sweep_options_are_one_line(tmp_path, capsys, monkeypatch, argv, needle):

@@ -78,6 +78,10 @@ class SweepSpec:
             f"c_em = {self.c_em_N_s_m:g} N*s/m"
         )
 
+    def meta_line(self) -> str:
+        """The recording's condition as ``key = value`` header metadata (identify.data reads it)."""
+        return f"c_em_N_s_m = {self.c_em_N_s_m:.17g}"
+
 
 @dataclass
 class SweepResult:
@@ -226,6 +230,7 @@ def run_sweep(
             f"remsa-tune sweep over CAN ({interface}, {clock} clock), {datetime.now().isoformat(timespec='seconds')}",
             f"controller: PID of {params.source}, no compensation; twin: {plant}",
             f"reference: {spec.line()}, Ts = {Ts:g} s, seed {seed}",
+            spec.meta_line(),
             f"CAN log: {paths['blf'].name}; events: {paths['events'].name}",
         ]
         try:
@@ -272,6 +277,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
             f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"
         ),
         f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}",
+        spec.meta_line(),
     ]
     return write_sweep(df, out, comments, force=True)
 
