@@ -690,7 +690,7 @@ def _sweep_over_can(args, stop) -> int:
         bitrate=args.bitrate,
         clock=args.clock,
         arm=bool(args.arm),
-        twin_truth=_truth(args.truth, args.sets),
+        twin_truth=_truth(args.truth, args.sets, args.override),
         with_twin=not args.no_twin,
         seed=args.seed,
         force=args.force,
