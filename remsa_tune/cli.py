@@ -941,6 +941,8 @@ def cmd_capability(args) -> int:
         scheduler=args.scheduler,
         progress=not args.quiet,
     )
+    sn = params.sensors  # what both the linear expectation and the time-domain runs assume
+    noise = {"angle_std_deg": sn.angle_std_deg, "force_std_N": sn.force_std_N}
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(
@@ -948,7 +950,7 @@ def cmd_capability(args) -> int:
             claim(out / f"capability_cem{c:g}.png", args.force),
             c,
             f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
-            f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise",
+            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.2g} deg / {sn.force_std_N:.2g} N",
         )
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
@@ -959,7 +961,7 @@ def cmd_capability(args) -> int:
             ]
         )
     if args.json:
-        print(to_json({"scenarios": rows, "files": files}))
+        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files}))
         return 0
     print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
     for r in rows:

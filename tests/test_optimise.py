@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.errors import UserError
 from remsa_tune.models.road import road_coefficients
@@ -490,6 +491,8 @@ def _capability(capsys, out, *extra):
     )
     assert code == 0, err
     res = json.loads(stdout)
+    sn = P.nominal().sensors  # the noise both the linear view and the runs assume, stated in the JSON
+    assert res["sensor_noise"] == {"angle_std_deg": sn.angle_std_deg, "force_std_N": sn.force_std_N}
     return {(r["road_class"], r["speed_kmh"]): r for r in res["scenarios"]}, res["files"]
 
 
