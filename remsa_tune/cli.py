@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help="campaign folder (default remsa-out/campaign-<file name>/; a second "
+        help="campaign folder (default remsa-out/campaign-<file stem>/; a second "
         "call with the same folder resumes and repeats no finished stage)",
     )
     p.add_argument(
@@ -293,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %% or parameters at their bounds)",
+        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
     )
     _param_args(p)
 
@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
-    p.add_argument("--json", action="store_true", help="print {name: {value, unit, group}} as JSON instead of TOML")
+    p.add_argument("--json", action="store_true", help='print {"source", "parameters": {name: {value, unit, group}}} as JSON')
     _param_args(p)
     return ap
 
