@@ -1113,6 +1113,7 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
     from .reports.output import to_json
     from .rig.safety import EXIT_CODES
 
+    _warn(s.get("warnings", []))
     if args.json:
         _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": files, "exit_code": exit_code, **extra}))
     else:

@@ -672,7 +672,21 @@ def test_configured_virtual_interface_starts_the_twin(rig_dir, tuning_file, buil
     log = rig_dir / "configured.blf"
     code, out, err = run_cli(capsys, "run", "--tuning", tuning_file, "--duration", "0.25", "--log", log, "--build", build, "--json")
     assert code == 0, err
-    assert json.loads(out)["reason"] == "completed"
+    rep = json.loads(out)
+    assert rep["reason"] == "completed" and rep["warnings"] == [] and rep["saturated_pct"] == 0.0
+
+
+def test_run_that_saturates_the_drive_warns_in_json_and_on_stderr(tmp_path, tuning_file, capsys):
+    """A rig run with the drive at its limit more than 1 % of the time (i_sat lowered to 12 A, --force past the
+    gate): a 'warnings' entry in run --json and a 'remsa-tune: warning:' line on stderr, as simulate gives."""
+    argv = ["run", "--tuning", tuning_file, "--interface", "virtual", "--channel", "remsa-test-saturation", "--duration", "1"]
+    argv += ["--set", "bench.i_sat=12", "--force", "--log", tmp_path / "sat.blf", "--build", tmp_path / "build", "--json"]
+    code, out, err = run_cli(capsys, *argv)
+    assert code == 0, err
+    rep = json.loads(out)
+    assert rep["reason"] == "completed" and rep["saturated_pct"] > 1.0
+    assert any("saturates at 12 A" in w for w in rep["warnings"])
+    assert "remsa-tune: warning: the drive saturates at 12 A" in err
 
 
 # ---------------------------------------------------------------- 9. multi-process over python-can-remote

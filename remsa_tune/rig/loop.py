@@ -588,6 +588,7 @@ class RigLoop:
             "elapsed_s": elapsed,
             "clock": self.clock,
             "scenario": asdict(self.sc),
+            "warnings": [],
         }
         if self.row > 10:
             gd_ref = r[:, COL.theta_d_deg]
@@ -600,7 +601,10 @@ class RigLoop:
                 fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
                 rms_current_A=metrics.rms(r[:, COL.i_in_A]),
                 peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))),
+                saturated_pct=metrics.saturated_pct(r[:, COL.i_cmd_A], self.params.bench.i_sat),
+                peak_lever_angle_deg=float(np.max(np.abs(r[:, [COL.theta_ref_deg, COL.theta_meas_deg]]))),
             )
+            out["warnings"] = metrics.result_warnings(out, i_sat_A=self.params.bench.i_sat)
             w = r[:, COL.work_us]
             out["timing"] = {
                 "work_us_median": float(np.median(w)),
