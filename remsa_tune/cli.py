@@ -378,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
     )
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _out_args(p)
     _param_args(p)
 
@@ -387,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="build", help="build folder (default build/)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
     _param_args(p)
 
     p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
@@ -396,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
     p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
     p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
     p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
@@ -410,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
     p.add_argument(
         "--monitor",
         nargs="?",
@@ -448,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=50, metavar="N", help="SCHED_FIFO priority (default 50)")
     p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
     p.add_argument("--work-us", type=float, default=100.0, help="time the loop's work needs per tick (default 100 us)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the latencies of every mode and the verdict as JSON")
 
     p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
     p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
