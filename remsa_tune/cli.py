@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out",
         metavar="DIR",
-        help="campaign folder (default remsa-out/campaign-<file name>/; a second "
+        help="campaign folder (default remsa-out/campaign-<file stem>/; a second "
         "call with the same folder resumes and repeats no finished stage)",
     )
     p.add_argument(
@@ -296,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %% or parameters at their bounds)",
+        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
     )
     _param_args(p)
 
@@ -381,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
     )
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _out_args(p)
     _param_args(p)
 
@@ -390,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="build", help="build folder (default build/)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
     _param_args(p)
 
     p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
@@ -399,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
     p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
     p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
     p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
@@ -413,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
     p.add_argument(
         "--monitor",
         nargs="?",
@@ -451,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=50, metavar="N", help="SCHED_FIFO priority (default 50)")
     p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
     p.add_argument("--work-us", type=float, default=100.0, help="time the loop's work needs per tick (default 100 us)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the latencies of every mode and the verdict as JSON")
 
     p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
     p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
@@ -461,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("params", help="print the resolved parameters (validates files and --set)")
-    p.add_argument("--json", action="store_true", help="print {name: {value, unit, group}} as JSON instead of TOML")
+    p.add_argument("--json", action="store_true", help='print {"source", "parameters": {name: {value, unit, group}}} as JSON')
     _param_args(p)
     return ap
 
@@ -693,7 +693,7 @@ def _sweep_over_can(args, stop) -> int:
         bitrate=args.bitrate,
         clock=args.clock,
         arm=bool(args.arm),
-        twin_truth=_truth(args.truth, args.sets),
+        twin_truth=_truth(args.truth, args.sets, args.override),
         with_twin=not args.no_twin,
         seed=args.seed,
         force=args.force,
@@ -944,6 +944,8 @@ def cmd_capability(args) -> int:
         scheduler=args.scheduler,
         progress=not args.quiet,
     )
+    sn = params.sensors  # what both the linear expectation and the time-domain runs assume
+    noise = {"angle_std_deg": sn.angle_std_deg, "force_std_N": sn.force_std_N}
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(
@@ -951,7 +953,7 @@ def cmd_capability(args) -> int:
             claim(out / f"capability_cem{c:g}.png", args.force),
             c,
             f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
-            f", c_em = {c:g} N·s/m, {args.road_convention} road, no sensor noise",
+            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.2g} deg / {sn.force_std_N:.2g} N",
         )
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
@@ -962,7 +964,7 @@ def cmd_capability(args) -> int:
             ]
         )
     if args.json:
-        print(to_json({"scenarios": rows, "files": files}))
+        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files}))
         return 0
     print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
     for r in rows:
@@ -1114,6 +1116,7 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
     from .reports.output import to_json
     from .rig.safety import EXIT_CODES
 
+    _warn(s.get("warnings", []))
     if args.json:
         _say(to_json({**{k: v for k, v in s.items() if k != "last_ticks"}, "files": files, "exit_code": exit_code, **extra}))
     else:
