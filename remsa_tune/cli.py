@@ -684,6 +684,7 @@ def _sweep_over_can(args, stop) -> int:
 
     params = resolve(args.params, [], [])
     limits, rt_opts, watchdog = _rig_settings(args, params)
+    twin_truth = _truth(args.truth, args.sets, args.override)
     res = run_sweep(
         params,
         _sweep_spec(args),
@@ -693,7 +694,7 @@ def _sweep_over_can(args, stop) -> int:
         bitrate=args.bitrate,
         clock=args.clock,
         arm=bool(args.arm),
-        twin_truth=_truth(args.truth, args.sets, args.override),
+        twin_truth=twin_truth,
         with_twin=not args.no_twin,
         seed=args.seed,
         force=args.force,
@@ -703,8 +704,13 @@ def _sweep_over_can(args, stop) -> int:
         rt_options=rt_opts,
         stop_request=stop,
     )
+    from .rig.loop import bus_config
+    from .rig.workflow import sensor_noise_report
+
     sw = res.summary["sweep"]
-    code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"sweep": sw}, what="sweep")
+    iface = bus_config(args.interface, args.channel, args.bitrate, bool(args.arm))["interface"]
+    noise = sensor_noise_report(params, twin_truth, iface, not args.no_twin)
+    code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"sweep": sw, "sensor_noise": noise}, what="sweep")
     if not args.json and not sw["complete"] and sw["file"]:
         _say(f"  the sweep did not complete: what it recorded is in {sw['file']} (not under {args.out})")
     return code or res.exit_code
@@ -1056,7 +1062,7 @@ def cmd_run(args) -> int:
 def _run(args, stop) -> int:
     from .reports.output import run_dir
     from .rig.loop import bus_config
-    from .rig.workflow import load_verified_tuning, run_rig
+    from .rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
     from .sim.simulate import Scenario
 
     params = _params(args)
@@ -1071,10 +1077,11 @@ def _run(args, stop) -> int:
         seed=args.seed,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
-    bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
+    cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
+    extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
     mon = None
     if args.monitor is not None:  # the live monitor, in its own process
         from .monitor.process import Monitor
@@ -1102,12 +1109,12 @@ def _run(args, stop) -> int:
             stop_request=stop,
             telemetry=mon.link if mon else None,
             stop_event=mon.link.stop_event if mon else None,
-            events_extra={"deployment_gate": deployment},
+            events_extra=extra,
         )
     finally:
         if mon is not None:
             mon.close()
-    return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"deployment_gate": deployment})
+    return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, extra)
 
 
 def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: dict, what: str = "rig loop") -> int:
@@ -1143,6 +1150,14 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
             if ss["ok"]
             else f"  SAFE STOP INCOMPLETE: {ss['failed_sends']} frames could not be sent ({ss.get('error')})"
         )
+        if "sensor_noise" in extra:
+            sn = extra["sensor_noise"]
+            used = sn["twin"] or sn["assumed"]
+            lines.append(
+                f"  sensor noise ({sn['applied_by']}){'' if sn['twin'] else '; the predictions assumed'}: "
+                f"angle {used['angle_noise_deg']:g} deg std (step {used['angle_lsb_deg']:g} deg), "
+                f"force {used['force_noise_N']:g} N std (step {used['force_lsb_N']:g} N)"
+            )
         lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]

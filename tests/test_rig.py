@@ -692,6 +692,24 @@ def test_run_that_saturates_the_drive_warns_in_json_and_on_stderr(tmp_path, tuni
     assert "remsa-tune: warning: the drive saturates at 12 A" in err
 
 
+def test_run_json_reports_the_sensor_noise_the_twin_applied_and_the_one_assumed(tmp_path, tuning_file, build, capsys):
+    """run --json: `sensor_noise.twin` is the in-process twin's [sensors] (from --truth), `assumed` the
+    parameter file's (what the gate predicted with); events.json records the same."""
+    from remsa_tune.resources import data_path
+
+    truth = tmp_path / "noisy_truth.toml"
+    truth.write_text(data_path("truth_hot.toml").read_text().replace("angle_noise_deg = 0.002", "angle_noise_deg = 0.004"))
+    argv = ["run", "--tuning", tuning_file, "--interface", "virtual", "--channel", "remsa-test-noise", "--duration", "0.5"]
+    argv += ["--truth", truth, "--set", "sensors.force_noise_N=1.5", "--log", tmp_path / "n.blf", "--build", build, "--json"]
+    code, out, err = run_cli(capsys, *argv)
+    assert code == 0, err
+    sn = json.loads(out)["sensor_noise"]
+    assert sn["applied_by"] == "the in-process twin"
+    assert sn["twin"]["angle_noise_deg"] == 0.004 and sn["twin"]["force_noise_N"] == 2.0
+    assert sn["assumed"]["angle_noise_deg"] == 0.002 and sn["assumed"]["force_noise_N"] == 1.5
+    assert json.loads((tmp_path / "n.events.json").read_text())["sensor_noise"] == sn
+
+
 # ---------------------------------------------------------------- 9. multi-process over python-can-remote
 
 
@@ -797,6 +815,8 @@ def test_twin_and_loop_as_separate_processes(rig_dir, tuning_file, build, capsys
             res = json.loads(out)
             assert code == 0 and res["reason"] == "completed", (res["reason"], res["detail"])
             assert res["ticks"] == 4000 and res["fit_ratio_pct"] > 90.0
+            sn = res["sensor_noise"]  # the other process's sensors are not known to the loop: it says so
+            assert sn["twin"] is None and "not known to the loop" in sn["applied_by"] and sn["assumed"]["force_noise_N"] == 2.0
         finally:
             if monitor is not None:
                 monitor.shutdown()

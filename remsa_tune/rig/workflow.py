@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import tempfile
@@ -166,6 +167,18 @@ def run_rig(
         )
 
     return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults).run()
+
+
+def sensor_noise_report(params: Params, twin_truth: Params | None, interface: str, with_twin: bool) -> dict:
+    """The sensor noise of a run over CAN: who adds it to the readings (the in-process twin, from
+    its truth's ``[sensors]``, or the bench's own sensors, which the loop cannot know), and the
+    parameter file's ``[sensors]`` that the predictions (deployment gate, tuning) assumed."""
+    twin = interface == "virtual" and with_twin
+    return {
+        "applied_by": "the in-process twin" if twin else "the bench's own sensors (or a separate twin's): not known to the loop",
+        "twin": dataclasses.asdict((twin_truth or params).sensors) if twin else None,
+        "assumed": dataclasses.asdict(params.sensors),
+    }
 
 
 class BusSession:
