@@ -33,7 +33,7 @@ from ..models import road
 from ..models.hil import hil_model
 from ..names import index_map
 from ..params import Params, TwinParams
-from ..reports.progress import progress_bar
+from ..progress import bar as progress_bar
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
 
