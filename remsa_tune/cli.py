@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import re
 import sys
 
@@ -1375,6 +1376,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("remsa-tune: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (`| head`): stop quietly, as a shell tool does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush cannot fail again
+        return 141  # 128 + SIGPIPE
     except OSError as exc:  # a file the library did not expect to fail (full disk, read-only, gone)
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
         print(f"remsa-tune: error: {where}{exc.strerror or exc}", file=sys.stderr)

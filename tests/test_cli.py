@@ -301,3 +301,16 @@ def test_demo_console_prints_aligned_tables_and_summary_has_them_in_markdown(cap
     t1, t2 = _markdown_tables(md)
     assert t1 == [["c_em [N·s/m]", "g [%]", "verdict"], ["<sep>rrl"], ["0", "95.7", "ok"], ["1500", "82.0", "below target"]]
     assert t2 == [["parameter", "error [%]"], ["<sep>lr"], ["k_h", "+0.12"]]
+
+
+def test_a_closed_stdout_ends_quietly_like_a_shell_tool():
+    """`remsa-tune params --json | head -0`: the reader is gone before the output; no traceback, no
+    error line, exit 141 (128 + SIGPIPE), as shell tools end."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", "params", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()  # before the command has written anything (its start-up takes longer)
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141 and err == "", err
