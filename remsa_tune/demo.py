@@ -13,6 +13,7 @@ console shows goes to ``summary.md`` there.
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from datetime import datetime
 from pathlib import Path
@@ -51,17 +52,18 @@ class _Console:
         return time.perf_counter()
 
     def log(self, text: str) -> None:
-        """A progress line of a long stage (a list item in the summary)."""
+        """A progress line of a long stage (a list item in the summary, once the item is done)."""
         print("    " + text, flush=True)
-        self.blocks.append(("log", text.strip()))
+        if not text.rstrip().endswith("..."):
+            self.blocks.append(("log", " ".join(text.split())))
 
     def table(self, head: list[str], rows: list[list[str]], align: str = "") -> None:
         """A table of formatted cells: aligned text on the console, a Markdown table in the summary.
 
-        ``align`` has one letter per column, ``l`` or ``r``; by default the first column is left-
-        and the others right-aligned (numbers).
+        ``align`` has one letter per column, ``l`` or ``r``; by default every column is
+        right-aligned (numbers).
         """
-        align = align or "l" + "r" * (len(head) - 1)
+        align = align or "r" * len(head)
         colalign = tuple({"l": "left", "r": "right"}[a] for a in align)
         kw = dict(headers=head, colalign=colalign, disable_numparse=True)
         text = tabulate(rows, tablefmt="simple", **kw)
@@ -82,7 +84,7 @@ class _Console:
                     out.append("")
                 out += [body, ""]
             prev = kind
-        return "\n".join(out).rstrip() + "\n"
+        return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).strip() + "\n"
 
 
 say = _Console()
@@ -181,6 +183,7 @@ def _campaign_tables(recs: dict) -> None:
             [k, f"{v['value']:.4g}", f"{rep['truth'][k]:.4g}", f"{rep['error_pct'][k]:+.2f}", f"[{v['ci95'][0]:.5g}, {v['ci95'][1]:.5g}]"]
             for k, v in rep["parameters"].items()
         ],
+        align="lrrrr",
     )
     val = rep.get("validation_fit_pct")
     say(f"fit {rep['fit_pct']:.2f} %" + (f", held-out validation fit {val:.2f} %" if isinstance(val, float) else ""))

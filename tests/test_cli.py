@@ -289,7 +289,8 @@ def test_demo_console_prints_aligned_tables_and_summary_has_them_in_markdown(cap
     con.step(2, 2, "campaign")
     con.log("sweep-1 done")
     con.log("identify done")
-    con.table(["parameter", "error [%]"], [["k_h", "+0.12"]])
+    con.log("report           running ...")  # a transient line: on the console only
+    con.table(["parameter", "error [%]"], [["k_h", "+0.12"]], align="lr")
     out = capsys.readouterr().out.splitlines()
     table = [ln for ln in out if "95.7" in ln or "82.0" in ln]
     assert len(table) == 2 and table[0].index("0") == table[1].index("1500") + 3  # right-aligned numbers
@@ -298,6 +299,7 @@ def test_demo_console_prints_aligned_tables_and_summary_has_them_in_markdown(cap
     md = con.markdown()
     assert md.startswith("# remsa-tune demo\n") and "## 1/2. simulation" in md and "## 2/2. campaign" in md
     assert "- sweep-1 done\n- identify done\n\n|" in md  # a list, then a blank line before the table
+    assert "running" not in md and "\n\n\n" not in md
     t1, t2 = _markdown_tables(md)
     assert t1 == [["c_em [N·s/m]", "g [%]", "verdict"], ["<sep>rrl"], ["0", "95.7", "ok"], ["1500", "82.0", "below target"]]
     assert t2 == [["parameter", "error [%]"], ["<sep>lr"], ["k_h", "+0.12"]]
