@@ -18,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .metrics import PEAK_SIGMA
 from .models import road
 from .optimise.covariance import expected_performance
 from .optimise.scenarios import Case, run_cases
 from .params import Params
 from .sim.simulate import Scenario
 from .tuning import Tuning, controller_setup
-
-PEAK_SIGMA = 4.3
 
 
 def capability_map(
@@ -42,13 +41,12 @@ def capability_map(
     progress: bool = True,
 ) -> list[dict]:
     mode = tuning.compensation if tuning else "mf"
-    Ts = params.controller.Ts
     rows, cases = [], []
     for c_em in cems:
         plant, model = controller_setup(params, mode, c_em, tuning)
         for cls in classes:
             for v in speeds_kmh:
-                b, om, scale = road.road_coefficients(cls, v, convention, params.road.n0, params.road.n_min, Ts)
+                b, om, scale = road.coefficients(params, cls, v, convention)
                 lin = expected_performance(
                     plant, model, mode, c_em, b, om, scale, (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
                 )

@@ -1000,14 +1000,16 @@ def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
 
 def cmd_codegen(args) -> int:
     from .codegen.build import generate
-    from .models.road import road_coefficients
+    from .models.road import coefficients as road_coefficients
     from .reports.output import to_json
+    from .sim.simulate import Scenario
     from .tuning import load_tuning
 
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}
-    road = (sc.get("road_class", "B"), sc.get("speed_kmh", 70.0), sc.get("road_convention", "paper"))
-    gain, omega0, _ = road_coefficients(*road, params.road.n0, params.road.n_min, params.controller.Ts)
+    d = Scenario()
+    road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
+    gain, omega0, _ = road_coefficients(params, *road)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
     deployment = _deployment_gate(tuning, params, loads, road, args.force)
     b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)

@@ -99,7 +99,7 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
     top = max(gd_poles_rad_s(tuning.gd)) / (math.pi / Ts)
     rep.checks.append(Check("fastest G_d pole / Nyquist", None, top, lim.max_gd_pole_nyquist, top <= lim.max_gd_pole_nyquist))
     budget = float((tuning.objective or {}).get("rms_budget_A") or lim.rms_budget_A) * (1 + lim.rms_tolerance)
-    b, om, scale = road_model.road_coefficients(road[0], road[1], road[2], plant.road.n0, plant.road.n_min, Ts)
+    b, om, scale = road_model.coefficients(plant, *road)
     noise = (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
     for c in c_ems:
         pl, md = controller_setup(plant, tuning.compensation, c, tuning)

@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 
+#: the peak of a Gaussian signal as a multiple of its RMS: the largest of ~80,000 samples (20 s at 4 kHz)
+PEAK_SIGMA = 4.3
+
 
 def fit_ratio_pct(reference, measured) -> float:
     """Eq (17): g = (1 - ||ref - meas|| / ||ref - mean(ref)||) * 100 [%] (MATLAB ``compare`` fit)."""

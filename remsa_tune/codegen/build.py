@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import platform
-import shutil
 import subprocess
 from dataclasses import dataclass
 from functools import cache
@@ -30,7 +28,7 @@ from ..models.symbols import ParamView, theta_symbol
 from ..names import index_map
 from ..params import Params, TwinParams
 from ..reports.output import write_text
-from ..sim.compiled import emit_c
+from ..sim.compiled import compiler, emit_c
 from ..tuning import Tuning
 
 CFLAGS = ["-O2", "-fPIC"]
@@ -277,7 +275,7 @@ def _build(
         + _c_array("remsa_rt_scenario", scenario)
     )
     (out / "remsa_rt_test.c").write_text(TEST_MAIN.replace("@NAME@", name))
-    cc = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    cc = compiler()
     if cc is None:
         raise UserError("codegen needs a C compiler (gcc); none found on PATH")
     lib = out / "libremsa_rt.so"

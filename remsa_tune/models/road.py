@@ -16,10 +16,14 @@ G_r = G_d(n0) n0^2 with n0 = 0.1 cycles/m (class B: 6.4e-7, the paper's value).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from ..errors import UserError
+
+if TYPE_CHECKING:
+    from ..params import Params
 
 #: ISO 8608 geometric-mean displacement PSD G_d(n0) per class [m^3], n0 = 0.1 cycles/m.
 ISO8608_GD_N0 = {c: 16e-6 * 4**i for i, c in enumerate("ABCDEFGH")}
@@ -55,6 +59,19 @@ def road_coefficients(road_class: str, speed_kmh: float, convention: str, n0: fl
     if convention == "iso8608":
         return 2 * math.pi * math.sqrt(G_r * v), omega0, 1.0 / math.sqrt(2 * Ts)
     return 2 * math.pi * math.sqrt(G_r) * v, omega0, 1.0
+
+
+class RoadCoefficients(NamedTuple):
+    """The road filter of a scenario: gain b, pole omega_0 [rad/s], factor on randn samples."""
+
+    gain: float
+    omega0_rad_s: float
+    noise_scale: float
+
+
+def coefficients(params: Params, road_class: str, speed_kmh: float, convention: str) -> RoadCoefficients:
+    """:func:`road_coefficients` with the parameter file's road (n0, n_min) and sample time."""
+    return RoadCoefficients(*road_coefficients(road_class, speed_kmh, convention, params.road.n0, params.road.n_min, params.controller.Ts))
 
 
 def amplitude_ratio_paper_to_iso(speed_kmh: float, Ts: float) -> float:

@@ -29,6 +29,7 @@ from scipy.optimize import minimize
 
 from ..analysis import linear_params
 from ..errors import InfeasibleError
+from ..metrics import PEAK_SIGMA
 from ..models import road
 from ..models.hil import hil_model
 from ..names import index_map
@@ -92,7 +93,7 @@ class RobustOptions:
     #: pre-charge - minimum (cavitation margin; the rig loop's watchdog trips at the minimum)
     precharge_bar: float = TwinParams().precharge_bar
     pressure_min_bar: float = 2.0
-    peak_sigma: float = 4.3
+    peak_sigma: float = PEAK_SIGMA
     max_iter: int = 80
     progress: bool = True
     extra: dict = field(default_factory=dict)
@@ -144,9 +145,7 @@ class _Problem:
         th_plant = ca.vertcat(*th)
         th_model = ca.vertcat(*th)
         th_model[names.index("gp_cem")] = th[names.index("gp_cem")]
-        b, omega0, scale = road.road_coefficients(
-            opts.road_class, opts.speed_kmh, opts.road_convention, model.road.n0, model.road.n_min, model.controller.Ts
-        )
+        b, omega0, scale = road.coefficients(model, opts.road_class, opts.speed_kmh, opts.road_convention)
         self.sensor_noise = sensor_noise(model, opts)
         self.noise_var = [scale**2, math.radians(self.sensor_noise[0]) ** 2, self.sensor_noise[1] ** 2]
         th_plant[names.index("gp_cem")] = 0  # the plant's own gp_cem is irrelevant
@@ -317,9 +316,7 @@ def _baseline(prob: _Problem, model: Params):
     """The paper tuning (nominal PID/G_d, G_p at gp_cem, not scheduled) at c_em = 0 and each load."""
     from .covariance import expected_performance
 
-    b, omega0, scale = road.road_coefficients(
-        prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention, model.road.n0, model.road.n_min, model.controller.Ts
-    )
+    b, omega0, scale = road.coefficients(model, prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention)
     sn = (math.radians(prob.sensor_noise[0]), prob.sensor_noise[1])
     return {c: expected_performance(model, model, "mf", c, b, omega0, scale, sn) for c in sorted({0.0, *prob.opts.cems})}
 

@@ -267,9 +267,7 @@ class RigLoop:
         self.rt_options = (rt_options or RtOptions()).checked()
         self.telemetry, self.stop_event = telemetry, stop_event
         self.n = int(round(scenario.duration_s / self.Ts))
-        b, om, scale = road.road_coefficients(
-            scenario.road_class, scenario.speed_kmh, scenario.road_convention, params.road.n0, params.road.n_min, self.Ts
-        )
+        b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``

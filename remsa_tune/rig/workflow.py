@@ -75,10 +75,7 @@ def prepare_step(
     tuning is used as it is; an empty or missing folder gets a new build; anything else is refused
     unless ``force`` (then it is rebuilt). Without ``build_dir``: a temporary build."""
     lim = (limits or Limits()).checked(params)
-    Ts = params.controller.Ts
-    b, om, _ = road.road_coefficients(
-        scenario.road_class, scenario.speed_kmh, scenario.road_convention, params.road.n0, params.road.n_min, Ts
-    )
+    b, om, _ = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
     folder = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="remsa-rt-"))  # removed by run_rig
     if folder.exists() and not folder.is_dir():
         raise UserError(f"build_dir {folder}: exists and is not a folder", "build_dir")

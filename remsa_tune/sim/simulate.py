@@ -151,7 +151,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     loop = compiled_loop(model.hil_step_u)
     theta = np.array(params.vector())
     coeffs = design_coeffs(design_model, sc.compensation)
-    b, omega0, scale = road.road_coefficients(sc.road_class, sc.speed_kmh, sc.road_convention, params.road.n0, params.road.n_min, Ts)
+    b, omega0, scale = road.coefficients(params, sc.road_class, sc.speed_kmh, sc.road_convention)
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
