@@ -13,7 +13,7 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from .models import control
+from .models import control, road
 from .models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
 from .params import Params
 
@@ -84,7 +84,7 @@ def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, m
     The road filter contributes its own real pole at -omega_0 (speed dependent); the others do
     not depend on the road.
     """
-    omega0 = 2 * np.pi * params.road.n_min * speed_kmh / 3.6
+    omega0 = road.filter_pole_rad_s(speed_kmh, params.road.n_min)
     params = linear_params(params)
     co = design_coeffs(linear_params(model) if model is not None else params, mode)  # friction ff: see margins
     A = np.array(_hil_jacobian(mode)([c_em, 0.0, omega0], params.vector(), co))

@@ -49,13 +49,18 @@ def speed_m_s(speed_kmh: float) -> float:
     return speed_kmh / 3.6
 
 
+def filter_pole_rad_s(speed_kmh: float, n_min: float) -> float:
+    """The road filter's pole omega_0 = 2 pi n_min v [rad/s] (the lowest spatial frequency at speed v)."""
+    return 2 * math.pi * n_min * speed_m_s(speed_kmh)
+
+
 def road_coefficients(road_class: str, speed_kmh: float, convention: str, n0: float, n_min: float, Ts: float):
     """(b, omega_0, noise_scale): the filter gain, pole [rad/s] and the factor on randn samples."""
     if convention not in CONVENTIONS:
         raise UserError(f"road_convention {convention}: unknown (use one of {', '.join(CONVENTIONS)})", "road_convention")
     v = speed_m_s(speed_kmh)
     G_r = roughness_coefficient(road_class, n0)
-    omega0 = 2 * math.pi * n_min * v
+    omega0 = filter_pole_rad_s(speed_kmh, n_min)
     if convention == "iso8608":
         return 2 * math.pi * math.sqrt(G_r * v), omega0, 1.0 / math.sqrt(2 * Ts)
     return 2 * math.pi * math.sqrt(G_r) * v, omega0, 1.0
