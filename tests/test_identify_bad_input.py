@@ -351,6 +351,23 @@ def test_identify_bad_input(case, tmp_path, good, capsys):
     assert not (out / "identified.toml").exists()
 
 
+def test_a_corrupt_mf4_is_one_line_in_a_real_process(tmp_path, good):
+    """asammdf's half-built MDF4 of a truncated file fails again in its __del__; in a real process
+    (where no test harness catches it) stderr still has the one error line and no traceback."""
+    import subprocess
+    import sys
+
+    path = _truncate(_mdf(tmp_path, good), 0.3)
+    r = subprocess.run(
+        [sys.executable, "-m", "remsa_tune.cli", "identify", str(path), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and r.stderr.startswith("remsa-tune: error: "), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+
+
 def test_bom_and_comments_are_read(tmp_path, good):
     """A UTF-8 BOM before the comment lines, and conditions in the comments, load cleanly."""
     p = tmp_path / "bom.csv"

@@ -24,8 +24,10 @@ from __future__ import annotations
 
 import codecs
 import csv
+import gc
 import gzip
 import re
+import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -325,13 +327,32 @@ def read_mat73(path: Path, wanted: list[str]) -> RawTable:
 # --- MDF4 -----------------------------------------------------------------------------------------
 
 
-def read_mdf(path: Path, wanted: list[str]) -> RawTable:
+def _open_mdf(path: Path):
+    """asammdf.MDF(path), or the UserError of a file it cannot read. A half-built MDF4 object of a
+    corrupt file fails again in its ``__del__`` (asammdf 8: "Exception ignored in MDF4.__del__"
+    with a traceback on stderr); that second, expected failure is kept off the user's screen."""
     import asammdf
 
+    default = sys.unraisablehook
+
+    def hook(u):
+        if getattr(u.object, "__qualname__", "") != "MDF4.__del__":
+            default(u)
+
+    sys.unraisablehook = hook
     try:
-        mdf = asammdf.MDF(str(path))
-    except Exception as exc:  # noqa: BLE001 - asammdf raises many types for a corrupt file
-        raise _bad_file(path, "MDF", exc) from None
+        try:
+            return asammdf.MDF(str(path))
+        except Exception as exc:  # noqa: BLE001 - asammdf raises many types for a corrupt file
+            bad = _bad_file(path, "MDF", exc)
+        gc.collect()  # the half-built object goes now, while the hook is in place
+    finally:
+        sys.unraisablehook = default
+    raise bad
+
+
+def read_mdf(path: Path, wanted: list[str]) -> RawTable:
+    mdf = _open_mdf(path)
     try:
         names = [n for n in mdf.channels_db if not n.startswith("$")]
         multi = [n for n in names if n in wanted and len(mdf.channels_db[n]) > 1]
