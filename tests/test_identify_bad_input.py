@@ -162,6 +162,12 @@ def _flip(tmp, df):
     return _csv(tmp, d, "flipped.csv")
 
 
+def _not_a_bench_sweep(tmp, df):
+    """Every column the same slow sine: a valid table whose best fit is no bench."""
+    s = np.sin(df["time_s"].to_numpy())
+    return _csv(tmp, df.assign(theta_ref_deg=s, theta_deg=s, i_in_A=s))
+
+
 def _cem1500_unstated(tmp, df):
     from remsa_tune.resources import data_path
 
@@ -272,6 +278,7 @@ CASES = {
     ),
     # --- MDF4
     "mf4 truncated": (lambda t, d: _truncate(_mdf(t, d), 0.3), [], 2, ["s.mf4", "MDF"]),
+    "not a bench sweep": (_not_a_bench_sweep, [], 2, ["the fitted parameters:", "implausible", "does not look like a closed-loop sweep"]),
     "mf4 wrong names": (
         lambda t, d: _mdf(t, d.rename(columns={"theta_deg": "LeverAngle"})),
         [],

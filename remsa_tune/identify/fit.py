@@ -356,10 +356,23 @@ def _info_criteria(prob: _Problem, sims) -> dict:
     return {"m2loglik": m2ll, "n": n_tot, "k": kpar, "aic": m2ll + 2 * kpar, "bic": m2ll + kpar * math.log(n_tot)}
 
 
+def _fitted(params: Params, values: dict) -> Params:
+    """params with the fitted values; a fit outside the range a bench can have says what to check."""
+    try:
+        return params.replace("the fitted parameters", **values) if values else params
+    except UserError as exc:
+        raise UserError(
+            f"{exc}; the recording does not look like a closed-loop sweep of this bench: check its columns, units "
+            "(column_map) and c_em, or start closer (sets NAME=VALUE)",
+            "column_map",
+            "sets",
+        ) from None
+
+
 def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
     """LM fit of one structure; ``start`` = (values, x0 list, sigma) warm-starts from another fit."""
     o = FitOptions(**{**opts.__dict__, "free": free})
-    prob = _Problem(params if start is None else params.replace(**start[0]), sweeps, o)
+    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o)
     history: list = []
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
@@ -481,7 +494,7 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     values = dict(zip(prob.free, pvals.tolist()))
     ci = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, pstd)}
     ci_m = {f: [v - Z95 * s, v + Z95 * s] for f, v, s in zip(prob.free, pvals, mstd)}
-    fitted = prob.params.replace(**values) if values else prob.params
+    fitted = _fitted(prob.params, values)
     fits = [fit_ratio_pct(s.theta_rad, sims[k][:, TH]) for k, s in enumerate(sweeps)]
     x0 = [(z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale).tolist() for k in range(len(sweeps))]
     rms = {
