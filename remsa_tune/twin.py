@@ -57,7 +57,7 @@ def effective_params(params: Params) -> Params:
     c_h = params.bench.c_h * math.exp(-tw.c_h_per_K * dT)
     if k_h <= 0:
         raise UserError(f"{params.source}: twin.oil_temp_C = {tw.oil_temp_C} gives a non-physical k_h = {k_h:.3g}")
-    eff = params.replace(k_h=k_h, c_h=c_h)
+    eff = params.replace(f"{params.source}: the twin at twin.oil_temp_C = {tw.oil_temp_C:g}", k_h=k_h, c_h=c_h)
     return dataclasses.replace(eff, twin=tw)
 
 
