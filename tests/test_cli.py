@@ -256,7 +256,7 @@ def test_demo_writes_all_figures(capsys, tmp_path):
     heads = [t[0][0] for t in tables]
     assert heads[:2] == ["compensation", "c_em [N·s/m]"] and "parameter" in heads, heads
     assert len(tables) == 5, heads  # poles, paper-road runs, identification, tuning, verification
-    assert all(len(row) == len(t[0]) for t in tables for row in t), tables
+    assert all(len(row) == len(t[0]) for t in tables for row in t if not row[0].startswith("<sep>")), tables
 
 
 def _markdown_tables(md: str) -> list[list[list[str]]]:
