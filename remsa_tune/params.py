@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
+from .inputs import regular_file
 from .resources import data_path
 
 POSITIVE = "positive"
@@ -310,9 +311,7 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise UserError(f"{path}: parameter file not found") from None
+        text = regular_file(path, "parameter file").read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read parameter file ({exc})") from None
     try:

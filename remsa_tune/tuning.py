@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .inputs import regular_file
 from .params import GROUPS, Params
 from .reports.output import to_json, write_text
 
@@ -132,13 +133,27 @@ def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
     return float(v)
 
 
+def _check_scenarios(sc: dict, path: Path) -> None:
+    """The loads and the road a tuning was made for (codegen's deployment gate runs them) are
+    usable scenarios; else one UserError naming the file and the key."""
+    from .sim.simulate import Scenario
+
+    loads = sc.get("c_em_N_s_m", [])
+    if not isinstance(loads, list):
+        raise UserError(f"{path}: scenarios.c_em_N_s_m must be a list of loads in N*s/m, got {loads!r}")
+    road = {k: sc[k] for k in ("road_class", "speed_kmh", "road_convention") if k in sc}
+    try:
+        for c in loads or [0.0]:
+            Scenario(c_em_N_s_m=c, **road).validate()
+    except UserError as exc:
+        raise UserError(f"{path}: scenarios.{exc}") from None
+
+
 def load_tuning(path: str | Path) -> Tuning:
     """Read tuning.json; any defect is one UserError naming the key and the file."""
     path = Path(path)
     try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"{path}: tuning file not found") from None
+        d = json.loads(regular_file(path, "tuning file").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: not a readable JSON tuning file ({exc})") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
@@ -153,6 +168,7 @@ def load_tuning(path: str | Path) -> Tuning:
     for sect in ("scenarios", "objective", "achieved", "baseline"):
         if not isinstance(d.get(sect, {}), dict):
             raise UserError(f"{path}: '{sect}' must be a table")
+    _check_scenarios(d.get("scenarios", {}), path)
     from .params import _check_value, param_info
 
     info = param_info()

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from ..inputs import regular_file
 
 CHUNK = 1 << 20
 META_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_.]*)\s*=\s*(.+?)\s*$")
@@ -74,12 +75,8 @@ def meta_from_lines(lines) -> dict[str, str]:
 def sniff(path: Path) -> str:
     """The format of ``path``: by magic bytes where they are distinctive, else by extension."""
     try:
-        with open(path, "rb") as fh:
+        with open(regular_file(path, "sweep file", max_bytes=None), "rb") as fh:
             head = fh.read(1024)
-    except FileNotFoundError:
-        raise UserError(f"{path}: sweep file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: is a folder, not a sweep file") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot read ({exc.strerror})") from None
     if head[:4] == b"PAR1":

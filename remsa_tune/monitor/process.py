@@ -33,7 +33,7 @@ class Monitor:
 
     def __init__(self, port: int = DEFAULT_PORT, title: str = "", live: bool = True, capacity: int = 4096, start_timeout_s: float = 60.0):
         if not 0 <= int(port) <= 65535:
-            raise UserError(f"--monitor {port}: a TCP port is 0..65535 (0: any free port)")
+            raise UserError(f"monitor_port {port}: a TCP port is 0..65535 (0: any free port)", "monitor_port")
         self.port = int(port) or free_port()
         self.title, self.live, self.start_timeout_s = title, live, start_timeout_s
         self.ctx = mp.get_context("spawn")
@@ -52,14 +52,14 @@ class Monitor:
         there.close()
         if not here.poll(self.start_timeout_s):
             self.close(0)
-            raise UserError(f"--monitor {self.port}: the monitor did not start within {self.start_timeout_s:g} s")
+            raise UserError(f"monitor_port {self.port}: the monitor did not start within {self.start_timeout_s:g} s", "monitor_port")
         try:
             kind, text = here.recv()
         except EOFError:
             kind, text = "error", f"the monitor process exited with code {proc.exitcode}"
         if kind != "ok":
             self.close(0)
-            raise UserError(f"--monitor {self.port}: cannot serve on 127.0.0.1:{self.port} ({text})")
+            raise UserError(f"monitor_port {self.port}: cannot serve on 127.0.0.1:{self.port} ({text})", "monitor_port")
         self.url = text
         log.info("live monitor on %s", self.url)
         return self

@@ -20,33 +20,61 @@ import pandas as pd
 
 from ..codegen.build import default_limits
 from ..errors import UserError
+from ..inputs import regular_file
 from ..metrics import RunningFit
 from ..params import Params
 from ..rig.can_io import FAULTS, STATES, codecs
 from ..rig.loop import TELEMETRY_EVERY as EVERY_TICKS
 from .process import Monitor
 
+#: replay speeds, x real time (slower than 1/100 is a still picture; faster than 1e4 is as fast as it goes)
+MIN_SPEED, MAX_SPEED = 0.01, 1e4
+
 _STATE_NAMES = {v: k for k, v in STATES.items()}
 _FAULT_NAMES = {v: k for k, v in FAULTS.items()}
 
 
+#: the signal-table columns the replay reads (the rig loop writes them, rig.recorder)
+TABLE_COLUMNS = ("theta_ref_deg", "theta_meas_deg", "i_cmd_A")
+
+
 def _table(log: Path) -> pd.DataFrame | None:
+    """The run's signal table beside the log, or None; a damaged one is one UserError naming it."""
     for p in (log.with_suffix(".csv"), log.with_name(log.stem + ".signals.csv"), log.with_suffix(".parquet")):
         if p.exists() and p != log:
-            return pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+            regular_file(p, "signal table", max_bytes=None)
+            try:
+                t = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+            except Exception as exc:  # noqa: BLE001 - pandas and pyarrow raise many kinds: one line
+                first = (str(exc).strip().splitlines() or [""])[0][:160]
+                raise UserError(f"{p}: the signal table beside the log is not readable ({type(exc).__name__}: {first})") from None
+            missing = [c for c in TABLE_COLUMNS if c not in t.columns]
+            if missing:
+                raise UserError(f"{p}: the signal table beside the log has no column '{missing[0]}' (not a remsa-tune run table?)")
+            return t
     return None
+
+
+def _clock(ev_path: Path) -> str | None:
+    """The clock the run's events file records (None without one); a damaged file is one UserError."""
+    if not ev_path.exists():
+        return None
+    try:
+        ev = json.loads(regular_file(ev_path, "events file").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UserError(f"{ev_path}: the events file beside the log is not readable JSON ({exc})") from None
+    if not isinstance(ev, dict):
+        raise UserError(f"{ev_path}: the events file beside the log is not a JSON object")
+    return ev.get("clock")
 
 
 def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     """The snapshots the live loop would have published (every 100th tick, plus the outcome)."""
-    log = Path(log_path)
-    if not log.is_file():
-        raise UserError(f"{log}: no such CAN log")
+    log = regular_file(log_path, "CAN log", max_bytes=None)
     Ts = params.controller.Ts
     lim = default_limits(params)
     table = _table(log)
-    ev_path = log.with_suffix(".events.json")
-    wall = ev_path.exists() and json.loads(ev_path.read_text()).get("clock") == "wall"
+    wall = _clock(log.with_suffix(".events.json")) == "wall"
     c = codecs()
     ids = {c[n].frame_id: n for n in ("SENSOR", "DRIVE_CMD", "STATUS")}
     sens, drive, status = c["SENSOR"], c["DRIVE_CMD"], c["STATUS"]
@@ -60,6 +88,8 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
         assert table is not None and ref is not None  # called only when there is a signal table
         fit.update(ref[a:b], table["theta_meas_deg"].to_numpy()[a:b])
         if not wall:
+            return 0
+        if "work_us" not in table.columns or "late_us" not in table.columns:
             return 0
         w = table["work_us"].to_numpy()[a:b] + np.clip(table["late_us"].to_numpy()[a:b], 0, None)
         return int(np.count_nonzero(w > Ts * 1e6))
@@ -138,10 +168,11 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
 def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float = 1.0, exit_at_end: bool = False) -> int:
     """Serve the monitor page and play the log into it at ``speed`` x real time; returns the
     number of snapshots played. Ends on Stop, Ctrl-C or (exit_at_end) the end of the log."""
-    if not (speed > 0 and math.isfinite(speed)):
-        raise UserError(f"--speed {speed}: must be > 0")
+    if not (MIN_SPEED <= speed <= MAX_SPEED):
+        raise UserError(f"speed {speed:g}: must be {MIN_SPEED:g} to {MAX_SPEED:g} x real time", "speed")
+    mon = Monitor(port, title=f"{log_path} (replay)", live=False)  # a bad port is refused before the log is read
     snaps = blf_snapshots(log_path, params)
-    mon = Monitor(port, title=f"{log_path} (replay)", live=False).start()
+    mon.start()
     import sys
 
     print(f"monitor replay: {mon.url}", file=sys.stderr, flush=True)
