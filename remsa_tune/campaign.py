@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InfeasibleError, UserError
+from .inputs import regular_file
 from .params import Params, load_params, nominal
 from .resources import data_path
 
@@ -134,37 +135,82 @@ def _coerce(cls, table: Any, where: str):
         default = getattr(cls(), k)
         if isinstance(default, bool):
             ok = isinstance(v, bool)
-        elif isinstance(default, (int, float)):
+        elif isinstance(default, int):
+            ok = isinstance(v, int) and not isinstance(v, bool)
+        elif isinstance(default, float):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
             v = type(default)(v) if ok else v
         elif isinstance(default, tuple):
+            kind = type(default[0]) if default else object
             ok = isinstance(v, list) and all(
-                isinstance(x, type(default[0]) if default else object) or (isinstance(x, (int, float)) and not isinstance(x, bool))
-                for x in v
+                not isinstance(x, bool) and (isinstance(x, (int, float)) if kind is float else isinstance(x, kind)) for x in v
             )
             v = tuple(float(x) if default and isinstance(default[0], float) else x for x in v) if ok else v
         else:
             ok = isinstance(v, str)
         if not ok:
-            raise UserError(f"{where}: '{k}' = {v!r} is not a valid {type(default).__name__}")
+            raise UserError(f"{where}: '{k}' = {v!r} is not a valid {'list' if isinstance(default, tuple) else type(default).__name__}")
         out[k] = v
     return cls(**out)
 
 
+#: at most this many sweeps, tuning seeds or verification runs in one campaign
+MAX_RUNS = 100
+
+
 def _check(spec: CampaignSpec) -> CampaignSpec:
-    w = spec.source
-    if spec.bench.clock not in ("auto", "lockstep", "wall"):
-        raise UserError(f"{w}: bench.clock '{spec.bench.clock}' unknown (auto, lockstep or wall)")
+    """Every value usable before anything moves: one UserError naming the file and the key."""
+    import can
+
+    from .identify.fit import FREEABLE_GROUPS
+    from .params import param_info
+    from .sim.simulate import MAX_CEM_N_S_M, MAX_DURATION_S, Scenario
+
+    w, b = spec.source, spec.bench
+    if b.clock not in ("auto", "lockstep", "wall"):
+        raise UserError(f"{w}: bench.clock '{b.clock}' unknown (auto, lockstep or wall)")
+    if b.interface not in (*INTERFACES_OFFLINE, *sorted(can.interfaces.VALID_INTERFACES)):
+        raise UserError(f"{w}: bench.interface '{b.interface}' unknown (offline, or a python-can interface: virtual, socketcan, ...)")
+    if b.bitrate < 0:
+        raise UserError(f"{w}: bench.bitrate = {b.bitrate} must be >= 0 bit/s (0: the interface's default)")
     for k, s in enumerate(spec.sweeps):
-        if not (0 < s.f0_hz < s.f1_hz and s.amplitude_deg > 0 and s.duration_s > 0 and s.repeats >= 1):
-            raise UserError(f"{w}: sweeps[{k}]: need 0 < f0_hz < f1_hz, amplitude_deg > 0, duration_s > 0, repeats >= 1")
+        if not (0 < s.f0_hz < s.f1_hz and s.amplitude_deg > 0 and 0 < s.duration_s <= MAX_DURATION_S and 1 <= s.repeats <= MAX_RUNS):
+            raise UserError(
+                f"{w}: sweeps[{k}]: need 0 < f0_hz < f1_hz, amplitude_deg > 0, 0 < duration_s <= {MAX_DURATION_S:g} s "
+                f"and 1 <= repeats <= {MAX_RUNS}"
+            )
+        if not 0 <= s.c_em_N_s_m <= MAX_CEM_N_S_M:
+            raise UserError(f"{w}: sweeps[{k}].c_em_N_s_m = {s.c_em_N_s_m:g} must be 0 to {MAX_CEM_N_S_M:g} N*s/m")
         if s.chirp not in ("lin", "log"):
             raise UserError(f"{w}: sweeps[{k}].chirp '{s.chirp}' unknown (lin or log)")
     for name, cems in (("tune.cems", spec.tune.cems), ("verify.cems", spec.verify.cems)):
-        if not cems or any(c < 0 for c in cems):
-            raise UserError(f"{w}: {name} must list loads >= 0 N*s/m")
-    if spec.tune.seeds < 1 or not spec.verify.seeds or spec.verify.duration_s <= 0:
-        raise UserError(f"{w}: tune.seeds >= 1, verify.seeds not empty and verify.duration_s > 0 are required")
+        if not cems or any(not 0 <= c <= MAX_CEM_N_S_M for c in cems):
+            raise UserError(f"{w}: {name} must list loads >= 0 and <= {MAX_CEM_N_S_M:g} N*s/m")
+    t = spec.tune
+    if not (1 <= t.seeds <= MAX_RUNS and 0 <= t.delay_margin_ms <= 1e3 and 0 < t.rms_max_A <= 1e4):
+        raise UserError(f"{w}: [tune] needs 1 <= seeds <= {MAX_RUNS}, 0 <= delay_margin_ms <= 1000 and 0 < rms_max_A <= 1e4")
+    if not spec.verify.seeds or len(spec.verify.seeds) > MAX_RUNS or spec.verify.duration_s <= 0:
+        raise UserError(f"{w}: verify.seeds must list 1 to {MAX_RUNS} seeds and verify.duration_s must be > 0")
+    v = spec.verify
+    try:
+        for c in v.cems:
+            for s in v.seeds:
+                Scenario(
+                    c_em_N_s_m=c,
+                    road_class=v.road_class,
+                    speed_kmh=v.speed_kmh,
+                    road_convention=v.road_convention,
+                    duration_s=v.duration_s,
+                    seed=s,
+                ).validate()
+    except UserError as exc:
+        raise UserError(f"{w}: verify.{exc}") from None
+    info = param_info()
+    if not spec.identify.free:
+        raise UserError(f"{w}: identify.free must name at least one parameter")
+    for n in spec.identify.free:
+        if n not in info or info[n]["group"] not in FREEABLE_GROUPS:
+            raise UserError(f"{w}: identify.free '{n}': not a bench or REmSA parameter ({', '.join(FREEABLE_GROUPS)} can be identified)")
     return spec
 
 
@@ -172,9 +218,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
     """Read campaign.toml; any defect is one UserError naming the file and the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"{path}: campaign file not found") from None
+        data = tomllib.loads(regular_file(path, "campaign file").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise UserError(f"{path}: not a readable TOML campaign file ({exc})") from None
     known = {"bench", "sweeps", "identify", "tune", "verify"}
@@ -220,7 +264,8 @@ class Campaign:
     def __init__(self, spec: CampaignSpec, folder: str | Path, scheduler: str | None = None):
         from . import __version__
 
-        self.spec, self.folder, self.scheduler = spec, Path(folder), scheduler
+        # absolute: the stage records name their files, and a resume may run from another directory
+        self.spec, self.folder, self.scheduler = spec, Path(folder).absolute(), scheduler
         self.stages: list[Stage] = []
         base = {
             "version": __version__,
@@ -271,9 +316,34 @@ class Campaign:
             return None
         try:
             rec = json.loads(f.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             return None
-        return rec if rec.get("key") == st.key else None
+        if not isinstance(rec, dict) or rec.get("key") != st.key or not isinstance(rec.get("outputs"), dict):
+            return None  # not a finished record of this stage: it runs again
+        damage = self._damage(rec["outputs"])
+        if damage:
+            raise UserError(
+                f"{self.stage_dir(st)}: stage {st.name} finished, but {damage}; delete that stage folder to redo it (and what follows)"
+            )
+        return rec
+
+    #: the output keys of a stage record that name a file or folder inside the campaign folder
+    PATH_KEYS = ("sweep", "identified", "tuning", "build", "manifest")
+
+    def _damage(self, outputs: dict) -> str | None:
+        """What is wrong with a finished stage's files (missing, outside the folder, edited), or None."""
+        for k in self.PATH_KEYS:
+            if k not in outputs:
+                continue
+            p = Path(str(outputs[k])).absolute()  # (records of a relative folder: relative to where it ran)
+            if not p.is_relative_to(self.folder):
+                return f"its {k} {p} is outside {self.folder} (was the folder moved or copied?)"
+            if not p.exists():
+                return f"its {k} {p} is missing"
+        sha = outputs.get("sha256")
+        if "sweep" in outputs and sha and _file_digest(Path(outputs["sweep"])) != sha:
+            return f"its recording {outputs['sweep']} was changed after it was recorded (sha256 differs)"
+        return None
 
     # --- running --------------------------------------------------------------------------
     def run(self, progress: Callable[[str], None] = print) -> dict:
