@@ -11,7 +11,6 @@ state and fault codes of STATUS (its value tables).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cache
 
@@ -281,6 +280,11 @@ def fd_frame_seconds(dlc: int, bitrate: float, data_bitrate: float, worst_case: 
     return (arb + tail) / bitrate + data / data_bitrate
 
 
+#: the nominal (arbitration) bit rate of CAN and CAN FD is at most 1 Mbit/s; a CAN FD data phase
+#: runs up to 8 Mbit/s on today's transceivers (20 Mbit/s allowed here, for CAN SIC/XL parts)
+MAX_BITRATE, MAX_DATA_BITRATE = 1e6, 20e6
+
+
 def bus_load(
     bitrate: float = 1e6,
     fd: bool = False,
@@ -290,10 +294,13 @@ def bus_load(
     worst_case: bool = True,
 ) -> dict:
     """Share of the bus the rig loop's frames take, for classic CAN or CAN FD."""
-    if not (bitrate > 0 and math.isfinite(bitrate)):
-        raise UserError(f"--bitrate {bitrate}: must be > 0 bit/s")
-    if fd and not data_bitrate >= bitrate:
-        raise UserError(f"--data-bitrate {data_bitrate}: must be >= the nominal bit rate")
+    if not (0 < bitrate <= MAX_BITRATE):
+        raise UserError(f"bitrate {bitrate:g}: must be > 0 and at most {MAX_BITRATE:g} bit/s (ISO 11898-1)", "bitrate")
+    if fd and not bitrate <= data_bitrate <= MAX_DATA_BITRATE:
+        raise UserError(
+            f"data_bitrate {data_bitrate:g}: must be at least the nominal bit rate and at most {MAX_DATA_BITRATE:g} bit/s",
+            "data_bitrate",
+        )
     db = database()
     rows = []
     total = 0.0

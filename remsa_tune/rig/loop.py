@@ -35,7 +35,7 @@ from ..models.control import DEG_PER_RAD
 from ..names import index_map
 from ..params import Params
 from ..sim.simulate import Scenario
-from .can_io import FAULTS, OWN_FRAMES, STATES, codecs, cycle_ticks, database
+from .can_io import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
@@ -638,9 +638,17 @@ def bus_config(interface, channel, bitrate, arm) -> dict:
         cfg["interface"] = interface
     if channel:
         cfg["channel"] = channel
+    if bitrate is not None and not 0 <= bitrate <= MAX_BITRATE:
+        raise UserError(f"bitrate {bitrate}: must be 0 (the interface's default) to {MAX_BITRATE:g} bit/s", "bitrate")
     if bitrate:
         cfg["bitrate"] = bitrate
-    resolved = can.util.load_config(config=cfg)
+    try:
+        resolved = can.util.load_config(config=cfg)
+    except can.CanInterfaceNotImplementedError:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise UserError(f"interface {interface!r}: python-can knows no such bus (it knows {known})", "interface") from None
+    except (can.CanError, ValueError) as exc:  # a broken python-can configuration
+        raise UserError(f"python-can configuration: {exc}") from None
     iface = resolved.get("interface")
     if iface is None:
         raise UserError("no CAN interface: pass --interface (virtual for the digital twin) or configure python-can")

@@ -104,6 +104,22 @@ def retry_on_full_disk(reserve: Reserve, write, *args):
         return write(*args)
 
 
+#: CAN log extensions python-can writes (BLF through :class:`ReservedFile`); compressed logs are not written live
+LOG_SUFFIXES = (".blf", ".asc", ".csv", ".log", ".mf4", ".trc", ".txt")
+
+
+def check_log_path(path: str | Path) -> Path:
+    """``path`` if the rig loop can write a CAN log there (by its extension); else one UserError."""
+    p = Path(path)
+    if p.suffix.lower() not in LOG_SUFFIXES:
+        raise UserError(
+            f"log_path {p}: a CAN log is {', '.join(LOG_SUFFIXES)} by its extension"
+            + (" (compress it after the run)" if p.suffix.lower() in (".gz", ".bz2", ".xz", ".zip") else ""),
+            "log_path",
+        )
+    return p
+
+
 class Recorder:
     """The CAN log: BLF (python-can's BLFWriter on a :class:`ReservedFile`) or, by extension,
     python-can's ASC/CSV/log writers. Calling it logs one frame; it never raises: a write error

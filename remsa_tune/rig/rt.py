@@ -208,8 +208,10 @@ def rt_check(seconds: float = 3.0, Ts: float = 2.5e-4, opts: RtOptions | None = 
     sleep, the real-time options with a plain sleep, and with the loop's spin-wait tail. 4 kHz is
     realistic when, with the spin tail, wake-up latency + ``work_budget_us`` stays within one
     tick on at least 99.9 % of the ticks."""
-    if not (isinstance(seconds, (int, float)) and 0 < seconds <= 60):
-        raise UserError(f"--seconds {seconds}: must be in (0, 60]")
+    if not (isinstance(seconds, (int, float)) and 0.1 <= seconds <= 60):
+        raise UserError(f"seconds {seconds:g}: must be 0.1 to 60 s (at least 400 ticks per mode)", "seconds")
+    if not (isinstance(work_budget_us, (int, float)) and 0 <= work_budget_us < Ts * 1e6):
+        raise UserError(f"work_budget_us {work_budget_us:g}: must be 0 up to one tick ({Ts * 1e6:g} us)", "work_budget_us")
     opts = (opts or RtOptions(priority=50)).checked()
     budget = Ts * 1e6 - work_budget_us
     modes = {}

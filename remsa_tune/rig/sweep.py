@@ -39,7 +39,7 @@ from ..reports.output import claim
 from ..sim.simulate import Scenario
 from .can_io import codecs
 from .loop import COL, RigLoop, bus_config
-from .recorder import write_atomically
+from .recorder import check_log_path, write_atomically
 from .rt import RtOptions
 from .safety import EXIT_CODES, Limits, StopRequest, Watchdog
 from .twin_node import TwinFaults
@@ -99,7 +99,7 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
     name = out.name
     ext = next((e for e in (".csv.gz", ".csv") if name.endswith(e)), None)
     if ext is None:
-        raise UserError(f"--out {out}: a sweep file is .csv or .csv.gz")
+        raise UserError(f"out_path {out}: a sweep file is .csv or .csv.gz", "out_path")
     stem = name[: -len(ext)]
     log = Path(log_path) if log_path else out.with_name(stem + ".blf")
     return {
@@ -163,6 +163,7 @@ def run_sweep(
     (watchdog or Watchdog()).checked(Ts)
     (rt_options or RtOptions()).checked()
     paths = sweep_paths(out_path, log_path)
+    check_log_path(paths["blf"])
     if len({p.resolve() for p in paths.values()}) < len(paths):
         raise UserError(f"--log {log_path}: the CAN log must not be the sweep file or one of its companions")
     for key in ("sweep", "incomplete", "blf", "table", "events"):  # refused before anything is compiled or sent
@@ -251,7 +252,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
     """The offline form: the sweep on the twin without a bus (twin.record_sweep), into a sweep file."""
     from ..identify.data import write_sweep
 
-    out = claim(out_path, force)  # refuse before spending time on the run
+    out = claim(sweep_paths(out_path)["sweep"], force)  # refuse before spending time on the run
     eff = twin.effective_params(truth)
     assert eff.twin is not None  # effective_params sets the twin settings it used
     spec = spec.checked(eff.controller.Ts)

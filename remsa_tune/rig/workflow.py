@@ -16,6 +16,7 @@ from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
 from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
+from .recorder import check_log_path
 from .rt import RtOptions
 from .safety import Limits, Watchdog
 from .twin_node import TwinFaults, TwinNode
@@ -131,6 +132,7 @@ def run_rig(
     ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
+    check_log_path(log_path)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
     clock = clock or ("lockstep" if interface == "virtual" else "wall")
@@ -217,8 +219,11 @@ def serve_twin(
 ) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import logging
+    import math
     import time
 
+    if max_seconds is not None and not (isinstance(max_seconds, (int, float)) and 0 < max_seconds and math.isfinite(max_seconds)):
+        raise UserError(f"max_seconds {max_seconds}: must be a finite time > 0 s (without it the twin serves until stopped)", "max_seconds")
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
