@@ -19,9 +19,18 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{cmd}{message} (see {self.prog} --help)")
 
 
+def _path(text: str) -> str:
+    """A file or folder option: an empty string (an unset shell variable) is refused, never read as '.'."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path (an unset variable?)")
+    return text
+
+
 def _overrides(g, base: str, example: str) -> None:
     """--override FILE and --set NAME=VALUE, laid over ``base`` (the --params or the --truth file)."""
-    g.add_argument("--override", metavar="FILE", action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)")
+    g.add_argument(
+        "--override", metavar="FILE", type=_path, action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)"
+    )
     g.add_argument(
         "--set", metavar="NAME=VALUE", action="append", default=[], dest="sets", help=f"override one parameter, e.g. --set {example}"
     )
@@ -29,7 +38,7 @@ def _overrides(g, base: str, example: str) -> None:
 
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
-    g.add_argument("--params", metavar="FILE", help="complete parameter file (default: built-in nominal, data/nominal.toml)")
+    g.add_argument("--params", metavar="FILE", type=_path, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
@@ -39,7 +48,7 @@ def _truth_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def _out_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/<command>-<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
 
@@ -105,7 +114,9 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
         default=d(False),
         help="on the virtual interface, do not start the in-process twin (another process serves it)",
     )
-    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default)
+    p.add_argument(
+        "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default
+    )
     p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
     p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
     p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
@@ -165,16 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="the whole chain on built-in defaults: analysis, simulation, sweep, identify, robust tuning, codegen, rig loop on the twin",
     )
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-demo/<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-demo/<time>/)")
     _param_args(p)
 
     p = sub.add_parser(
         "campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, codegen, verification runs, HTML report"
     )
-    p.add_argument("file", metavar="campaign.toml", help="the campaign file (see the README)")
+    p.add_argument("file", metavar="campaign.toml", type=_path, help="the campaign file (see the README)")
     p.add_argument(
         "--out",
         metavar="DIR",
+        type=_path,
         help="campaign folder (default remsa-out/campaign-<file name>/; a second "
         "call with the same folder resumes and repeats no finished stage)",
     )
@@ -193,13 +205,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N*s/m",
         help="REmSA damping values (default 0 500 1000 1500)",
     )
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     _out_args(p)
     _param_args(p)
 
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     p.add_argument(
         "--sensor-noise",
         type=float,
@@ -221,10 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--truth",
         metavar="FILE",
+        type=_path,
         help="truth parameter file with an optional [twin] table: the offline "
         "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)",
     )
-    p.add_argument("--out", metavar="FILE", required=True, help="sweep file to write (.csv or .csv.gz)")
+    p.add_argument("--out", metavar="FILE", type=_path, required=True, help="sweep file to write (.csv or .csv.gz)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
@@ -239,7 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
         defaults=False,
         title="over CAN (any of these runs the sweep through the rig loop, as run does)",
     )
-    g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)")
+    g.add_argument(
+        "--params", metavar="FILE", type=_path, help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)"
+    )
     p.add_argument("--json", action="store_true", help="print the result (over CAN: the loop's summary) as JSON")
     _truth_overrides(p)
 
@@ -248,10 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
         "sweeps",
         nargs="+",
         metavar="SWEEP",
+        type=_path,
         help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
         "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly",
     )
-    p.add_argument("--validate", metavar="SWEEP", action="append", default=[], help="held-out recording(s) for the validation fit")
+    p.add_argument(
+        "--validate", metavar="SWEEP", type=_path, action="append", default=[], help="held-out recording(s) for the validation fit"
+    )
     p.add_argument(
         "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
     )
@@ -285,9 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
     p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
-    p.add_argument("--truth", metavar="FILE", help="truth file of a twin recording: report the errors against it")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="truth file of a twin recording: report the errors against it")
     p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/identify-<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/identify-<time>/)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument(
         "--force",
@@ -299,8 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
     p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, as the paper does)")
-    p.add_argument("--out", metavar="FILE", default="tuning.json", help="tuning file to write (default tuning.json)")
-    p.add_argument("--report", metavar="DIR", help="report folder (default: <out>_report/ beside the tuning)")
+    p.add_argument("--out", metavar="FILE", type=_path, default="tuning.json", help="tuning file to write (default tuning.json)")
+    p.add_argument("--report", metavar="DIR", type=_path, help="report folder (default: <out>_report/ beside the tuning)")
     p.add_argument(
         "--cem",
         type=float,
@@ -326,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="do not require robustness to oil-temperature drift (k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)",
     )
-    p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="also evaluate the tuning on this plant (e.g. a twin's truth)")
     p.add_argument(
         "--sensor-noise",
         type=float,
@@ -364,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json (default: the parameter file's own controller)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json (default: the parameter file's own controller)")
     p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
     p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
@@ -383,8 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
-    p.add_argument("tuning", metavar="TUNING", help="tuning.json from optimise")
-    p.add_argument("--out", metavar="DIR", default="build", help="build folder (default build/)")
+    p.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json from optimise")
+    p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
     p.add_argument("--json", action="store_true")
@@ -399,14 +417,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
-    p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, required=True, help="tuning.json from optimise (its digest is verified)")
     _rig_args(
         p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv when the log itself is .csv)"
     )
-    p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="plant of the in-process twin (default: the parameter file)")
     p.add_argument(
         "--build",
         metavar="DIR",
+        type=_path,
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
@@ -432,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
     p.add_argument("--channel", metavar="NAME", help="e.g. 127.0.0.1:54701 for python-can-remote")
     p.add_argument("--bitrate", type=int)
-    p.add_argument("--truth", metavar="FILE", help="truth parameter file (default: the nominal file)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="truth parameter file (default: the nominal file)")
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
@@ -451,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
-    p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
+    p.add_argument("log", metavar="LOG", type=_path, help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
     p.add_argument("--port", type=int, default=5006, help="serve on http://127.0.0.1:PORT/ (default 5006; 0: free)")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
     p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until Stop or Ctrl-C)")
@@ -850,8 +869,10 @@ def cmd_optimise(args) -> int:
     params = _params(args)
     cems = tuple(args.cem) if args.robust else (0.0,)
     _check("--cem", cems, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
-    if args.seeds < 1:
-        raise UserError(f"--seeds {args.seeds}: need at least 1")
+    if not 1 <= args.seeds <= 100:
+        raise UserError(f"--seeds {args.seeds}: need 1 to 100 road seeds")
+    if args.sensor_noise:  # the bounds of a scenario's sensor noise (Scenario.validate)
+        _limits().Scenario(sensor_noise_deg=args.sensor_noise[0], sensor_noise_N=args.sensor_noise[1]).validate()
     _check("--rms-ratio", args.rms_ratio, 0.0, 1e3, low_open=True)
     _check("--min-damping", args.min_damping, 0.0, 0.99)
     _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
@@ -992,6 +1013,7 @@ def cmd_codegen(args) -> int:
     from .reports.output import to_json
     from .tuning import load_tuning
 
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}
     road = (sc.get("road_class", "B"), sc.get("speed_kmh", 70.0), sc.get("road_convention", "paper"))
@@ -1266,17 +1288,33 @@ FLAGS = {
     "sensor_noise_deg": "--sensor-noise",
     "sensor_noise_N": "--sensor-noise",
     "scheduler": "--scheduler",
+    "monitor_port": "--monitor",
+    "interface": "--interface",
+    "log_path": "--log",
+    "out_path": "--out",
+    "max_seconds": "--max-seconds",
+    "amplitude_deg": "--amplitude-deg",
+    "chirp": "--chirp",
+    "speed": "--speed",
+    "bitrate": "--bitrate",
+    "data_bitrate": "--data-bitrate",
+    "seconds": "--seconds",
+    "work_budget_us": "--work-us",
 }
 
+#: where a command spells a field differently from FLAGS
+COMMAND_FLAGS = {"monitor": {"monitor_port": "--port"}}
 
-def cli_message(exc: UserError) -> str:
-    """The library's message with the fields it names said as this CLI's options."""
+
+def cli_message(exc: UserError, command: str | None = None) -> str:
+    """The library's message with the fields it names said as this CLI's options (of ``command``)."""
+    flags = {**FLAGS, **COMMAND_FLAGS.get(command or "", {})}
     msg = str(exc)
     for f in getattr(exc, "fields", ()):
-        if f in FLAGS:
+        if f in flags:
 
             def as_option(m: re.Match[str], f: str = f) -> str:
-                return FLAGS[f] + (" " if m.group(1) else "")
+                return flags[f] + (" " if m.group(1) else "")
 
             msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = )?", as_option, msg)
     return msg
@@ -1317,7 +1355,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:
-        print(f"remsa-tune: error: {cli_message(exc)}", file=sys.stderr)
+        print(f"remsa-tune: error: {cli_message(exc, args.command)}", file=sys.stderr)
         return exc.exit_code
     except InfeasibleError as exc:
         print(f"remsa-tune: {exc}", file=sys.stderr)
