@@ -83,6 +83,35 @@ TUNING_DEFECTS = {
     "missing_gd": (lambda d: d.pop("gd"), ["missing table 'gd'"]),
     "not_json": ("{not json", ["not a readable JSON tuning file"]),
     "json_list": ("[1, 2]", ["not a remsa-tune tuning file"]),
+    # valid JSON, wrong shape: the loads and road codegen's deployment gate runs
+    "scenario_load_text": (lambda d: d.update(scenarios={"c_em_N_s_m": ["a"]}), ["scenarios.c_em_N_s_m = 'a'", "must be a number"]),
+    "scenario_loads_text": (lambda d: d.update(scenarios={"c_em_N_s_m": "abc"}), ["scenarios.c_em_N_s_m must be a list"]),
+    "scenario_load_huge": (lambda d: d.update(scenarios={"c_em_N_s_m": [1e308]}), ["scenarios.c_em_N_s_m = 1e+308", "1e+06"]),
+    "scenario_speed_text": (lambda d: d.update(scenarios={"speed_kmh": "fast"}), ["scenarios.speed_kmh = 'fast'"]),
+    "scenario_road_class": (lambda d: d.update(scenarios={"road_class": "Z"}), ["scenarios.road_class 'Z'"]),
+}
+
+#: campaign-file defects: name -> (file text, needles); each is refused when the file is read, before anything moves
+CAMPAIGN_DEFECTS = {
+    "repeats_float": ("[[sweeps]]\nrepeats = 1.5\n", ["sweeps[0]: 'repeats' = 1.5 is not a valid int"]),
+    "repeats_huge": ("[[sweeps]]\nrepeats = 100000000\n", ["1 <= repeats <= 100"]),
+    "sweep_duration_huge": ("[[sweeps]]\nduration_s = 1e308\n", ["sweeps[0]", "duration_s <= 3600 s"]),
+    "sweep_load_huge": ("[[sweeps]]\nc_em_N_s_m = 1e308\n", ["sweeps[0].c_em_N_s_m = 1e+308"]),
+    "tune_load_huge": ("[tune]\ncems = [1e308]\n", ["tune.cems must list loads", "1e+06"]),
+    "tune_seeds_float": ("[tune]\nseeds = 2.7\n", ["[tune]: 'seeds' = 2.7 is not a valid int"]),
+    "tune_seeds_huge": ("[tune]\nseeds = 1000000000\n", ["[tune] needs 1 <= seeds <= 100"]),
+    "tune_delay_negative": ("[tune]\ndelay_margin_ms = -1.0\n", ["0 <= delay_margin_ms"]),
+    "tune_rms_zero": ("[tune]\nrms_max_A = 0.0\n", ["0 < rms_max_A"]),
+    "verify_seed_float": ("[verify]\nseeds = [1.5]\n", ["[verify]: 'seeds' = [1.5] is not a valid list"]),
+    "verify_road_class": ("[verify]\nroad_class = 'Z'\n", ["verify.road_class 'Z'"]),
+    "verify_speed_zero": ("[verify]\nspeed_kmh = 0.0\n", ["verify.speed_kmh = 0.0"]),
+    "identify_free_unknown": ("[identify]\nfree = ['k_hh']\n", ["identify.free 'k_hh'", "not a bench or REmSA parameter"]),
+    "identify_free_empty": ("[identify]\nfree = []\n", ["identify.free must name at least one"]),
+    "identify_free_numbers": ("[identify]\nfree = [1, 2]\n", ["'free' = [1, 2] is not a valid list"]),
+    "identify_free_vehicle": ("[identify]\nfree = ['m_s']\n", ["identify.free 'm_s'"]),
+    "interface_unknown": ("[bench]\ninterface = 'frobcan'\n", ["bench.interface 'frobcan' unknown"]),
+    "interface_empty": ("[bench]\ninterface = ''\n", ["bench.interface '' unknown"]),
+    "bitrate_negative": ("[bench]\nbitrate = -1\n", ["bench.bitrate = -1"]),
 }
 
 
@@ -116,11 +145,46 @@ def _tuning_file(d: Path, name: str) -> Path:
     return f
 
 
+def _campaign_file(d: Path, name: str) -> Path:
+    f = d / f"campaign_{name}.toml"
+    f.write_text(CAMPAIGN_DEFECTS[name][0], encoding="utf-8")
+    return f
+
+
+#: files beside a CAN log that monitor reads: name -> (files written into {d}/mon/, needles)
+MONITOR_DEFECTS = {
+    "table_latin1": ({"run.csv": b"theta_ref_deg,theta_meas_deg\n1,\xe9\n"}, ["run.csv", "signal table", "not readable"]),
+    "table_columns": ({"run.csv": b"a,b\n1,2\n"}, ["run.csv", "no column 'theta_ref_deg'"]),
+    "table_binary": ({"run.csv": bytes(range(256)) * 8}, ["run.csv", "signal table"]),
+    "events_not_json": ({"run.events.json": b"{"}, ["run.events.json", "not readable JSON"]),
+    "events_list": ({"run.events.json": b"[]"}, ["run.events.json", "not a JSON object"]),
+    "events_fifo": ({"run.events.json": None}, ["run.events.json", "not a regular file"]),
+    "table_fifo": ({"run.csv": None}, ["run.csv", "not a regular file"]),
+}
+
+
+def _monitor_log(d: Path, name: str) -> Path:
+    """A CAN log (its content is not reached) with one damaged companion file (None: a FIFO)."""
+    m = d / f"mon_{name}"
+    m.mkdir()
+    (m / "run.blf").write_bytes(b"")
+    for f, content in MONITOR_DEFECTS[name][0].items():
+        if content is None:
+            os.mkfifo(m / f)
+        else:
+            (m / f).write_bytes(content)
+    return m / "run.blf"
+
+
 def _expand(arg: str, d: Path) -> str:
     if arg.startswith("{p:"):
         return str(_param_file(d, arg[3:-1]))
     if arg.startswith("{t:"):
         return str(_tuning_file(d, arg[3:-1]))
+    if arg.startswith("{c:"):
+        return str(_campaign_file(d, arg[3:-1]))
+    if arg.startswith("{m:"):
+        return str(_monitor_log(d, arg[3:-1]))
     return arg.replace("{d}", str(d))
 
 
@@ -155,7 +219,7 @@ for name in ("overflow_k_h", "missing_key", "not_toml", "latin1_byte", "negative
     case(f"sweep-truth-{name}", ("sweep", "--truth", f"{{p:{name}}}", "--out", "{d}/s.csv"), f"params_{name}.toml", *needles)
     case(f"twin-truth-{name}", ("twin", "--interface", "virtual", "--truth", f"{{p:{name}}}"), f"params_{name}.toml", *needles)
 case("params-missing-file", ("params", "--params", "{d}/nope.toml"), "nope.toml", "not found")
-case("params-folder-as-file", ("params", "--params", "{d}"), "cannot read parameter file")
+case("params-folder-as-file", ("params", "--params", "{d}"), "is a folder, not a parameter file")
 case("override-missing-file", ("params", "--override", "{d}/nope.toml"), "nope.toml", "not found")
 
 # --set, on several commands
@@ -294,6 +358,82 @@ for cmd, argv, needles in (
         *needles,
     )
 
+# extreme values of the bus, real-time, codegen, twin, sweep and monitor options
+for argv, needles in {
+    ("busload", "--bitrate", "1e308"): ["--bitrate 1e+308", "at most 1e+06 bit/s"],
+    ("busload", "--bitrate", "2e6"): ["--bitrate 2e+06"],
+    ("busload", "--fd", "--data-bitrate", "inf"): ["--data-bitrate inf"],
+    ("busload", "--fd", "--data-bitrate", "1e308"): ["--data-bitrate 1e+308", "2e+07"],
+    ("rtcheck", "--seconds", "1e-9"): ["--seconds 1e-09", "0.1 to 60 s"],
+    ("rtcheck", "--work-us", "nan"): ["--work-us nan"],
+    ("rtcheck", "--work-us", "-1"): ["--work-us -1", "one tick (250 us)"],
+    ("rtcheck", "--work-us", "1e9"): ["--work-us 1e+09"],
+    ("codegen", "{d}/tuning_good.json", "--cem", "nan"): ["--cem nan"],
+    ("codegen", "{d}/tuning_good.json", "--cem", "inf"): ["--cem inf"],
+    ("codegen", "{d}/tuning_good.json", "--cem", "1e308"): ["--cem 1e+308", "1e+06"],
+    ("twin", "--interface", "virtual", "--max-seconds", "nan"): ["--max-seconds nan", "> 0 s"],
+    ("twin", "--interface", "virtual", "--max-seconds", "-1"): ["--max-seconds -1"],
+    ("twin", "--interface", "virtual", "--max-seconds", "0"): ["--max-seconds 0"],
+    ("twin", "--interface", "virtual", "--max-seconds", "inf"): ["--max-seconds inf"],
+    ("twin", "--interface", "frobcan"): ["--interface 'frobcan'", "python-can knows no such bus"],
+    ("sweep", "--cem", "1e308", "--out", "{d}/s.csv"): ["--cem 1e+308", "1e+06"],
+    ("sweep", "--amplitude-deg", "0", "--out", "{d}/s.csv"): ["--amplitude-deg 0"],
+    ("sweep", "--out", "{d}/s.txt"): ["--out", "s.txt", ".csv or .csv.gz"],
+    ("sweep", "--interface", "virtual", "--bitrate", "-1", "--out", "{d}/s.csv"): ["--bitrate -1"],
+    ("sweep", "--interface", "frobcan", "--out", "{d}/s.csv"): ["--interface 'frobcan'"],
+    ("sweep", "--interface", "virtual", "--log", "{d}/out/r.blf.gz", "--out", "{d}/s.csv"): ["--log", "r.blf.gz", "compress it after"],
+    ("sweep", "--interface", "virtual", "--log", "{d}/out/r.parquet", "--out", "{d}/s.csv"): ["--log", "r.parquet", "by its extension"],
+    ("sweep", "--interface", "virtual", "--log", "{d}/out/run", "--out", "{d}/s.csv"): ["--log", "run: a CAN log is"],
+    ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", "--log", "{d}/out/r.parquet"): ["--log", "r.parquet"],
+    ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", "--bitrate", "-1", "--log", "{d}/out/r.blf"): ["--bitrate -1"],
+    ("optimise", "--robust", "--seeds", "1000000000"): ["--seeds 1000000000", "1 to 100"],
+    ("optimise", "--robust", "--sensor-noise", "nan", "0"): ["--sensor-noise nan"],
+    ("optimise", "--robust", "--sensor-noise", "0", "-1"): ["--sensor-noise -1"],
+    ("monitor", "{d}/none.blf", "--speed", "1e-300"): ["--speed 1e-300", "0.01 to 10000"],
+    ("monitor", "{d}/none.blf", "--speed", "nan"): ["--speed nan"],
+    ("monitor", "{d}/tuning_good.json", "--port", "70000", "--exit-at-end"): ["--port 70000", "0..65535"],
+}.items():
+    case("-".join(a.replace("{d}/", "").replace("/", "_") for a in argv), argv, *needles)
+
+# files that are not regular files: a FIFO blocks its reader forever, /dev/zero never ends
+for kind in ("fifo", "zero"):
+    what = "not a regular file"
+    for cmd in (
+        ("params", "--params"),
+        ("params", "--override"),
+        ("simulate", "--tuning"),
+        ("codegen",),
+        ("identify",),
+        ("campaign",),
+        ("monitor",),
+        ("twin", "--interface", "virtual", "--truth"),
+        ("sweep", "--out", "{d}/s.csv", "--truth"),
+    ):
+        case(f"{cmd[0]}-{cmd[-1].lstrip('-')}-{kind}", (*cmd, f"{{d}}/{kind}"), kind, what)
+
+# an empty path (an unset shell variable) is refused, never read as the current folder
+for cmd in (
+    ("simulate", "--out"),
+    ("codegen", "{d}/tuning_good.json", "--out"),
+    ("params", "--params"),
+    ("params", "--override"),
+    ("analyse", "--tuning"),
+    ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", "--log"),
+    ("sweep", "--out"),
+    ("identify",),
+    ("codegen",),
+    ("campaign",),
+    ("monitor",),
+    ("optimise", "--out"),
+):
+    case(f"{cmd[0]}-{cmd[-1].lstrip('-') if cmd[-1].startswith('-') else 'file'}-empty-path", (*cmd, ""), "an empty path")
+
+# campaign files, refused when read (before anything moves), and the run logs monitor replays
+for name, (_, needles) in CAMPAIGN_DEFECTS.items():
+    case(f"campaign-{name}", ("campaign", f"{{c:{name}}}", "--out", "{d}/out"), f"campaign_{name}.toml", *needles)
+for name, (_, needles) in MONITOR_DEFECTS.items():
+    case(f"monitor-{name}", ("monitor", f"{{m:{name}}}", "--port", "0", "--exit-at-end"), *needles)
+
 # outputs that cannot be written
 case("simulate-out-is-a-file", (*SIM, "--out", "{d}/tuning_good.json"), "tuning_good.json", "not a folder")
 case("analyse-out-is-a-file", ("analyse", "--out", "{d}/tuning_good.json"), "not a folder")
@@ -305,6 +445,8 @@ case("optimise-out-is-a-folder", ("optimise", "--robust", "--out", "{d}"), "is a
 @pytest.fixture
 def folder(tmp_path):
     Tuning.from_params(P.nominal()).write(tmp_path / "tuning_good.json")
+    os.mkfifo(tmp_path / "fifo")  # a reader that opens it blocks until a writer comes
+    (tmp_path / "zero").symlink_to("/dev/zero")  # endless
     return tmp_path
 
 

@@ -49,7 +49,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ('[[sweeps]]\nchirp = "sine"\n', "sweeps[0].chirp 'sine' unknown"),
         ("[[sweeps]]\nf0_hz = 30.0\nf1_hz = 1.0\n", "need 0 < f0_hz < f1_hz"),
         ("[tune]\ncems = [-1.0]\n", "tune.cems must list loads >= 0"),
-        ("[verify]\nseeds = []\n", "verify.seeds not empty"),
+        ("[verify]\nseeds = []\n", "verify.seeds must list 1 to 100 seeds"),
         ('[bench]\nclock = "fast"\n', "bench.clock 'fast' unknown"),
         ("not toml = = 1\n", "not a readable TOML campaign file"),
     ],
@@ -111,3 +111,54 @@ def test_a_killed_campaign_resumes_without_redoing_finished_stages(tmp_path, cap
     # a third call finds everything done
     assert main(["campaign", str(f), "--out", str(out)]) == 0
     assert capsys.readouterr().err.count("done before, reused") == 7
+
+
+def _finished_sweep(tmp_path: Path):
+    """A campaign folder whose sweep-1 stage has finished (its record and recording written by hand)."""
+    from remsa_tune.campaign import _file_digest
+
+    camp = Campaign(load_campaign(_write(tmp_path, FAST)), tmp_path / "c")
+    st = camp.stage("sweep-1")
+    d = camp.stage_dir(st)
+    d.mkdir(parents=True)
+    sweep = d / "sweep.csv"
+    sweep.write_text("time_s,theta_ref_deg\n0,0\n", encoding="utf-8")
+    rec = {"name": st.name, "key": st.key, "outputs": {"sweep": str(sweep), "sha256": _file_digest(sweep)}}
+    (d / "stage.json").write_text(json.dumps(rec), encoding="utf-8")
+    return camp, d, sweep
+
+
+@pytest.mark.parametrize(
+    "damage, needle",
+    [
+        (lambda d, s: s.write_text("time_s,theta_ref_deg\n0,1\n", encoding="utf-8"), "was changed after it was recorded"),
+        (lambda d, s: s.unlink(), "is missing"),
+        (
+            lambda d, s: (d / "stage.json").write_text(
+                json.dumps({**json.loads((d / "stage.json").read_text()), "outputs": {"sweep": "/elsewhere/sweep.csv"}})
+            ),
+            "outside",
+        ),
+    ],
+    ids=["recording-edited", "recording-deleted", "record-points-elsewhere"],
+)
+def test_resuming_over_a_damaged_finished_stage_is_refused(tmp_path, capsys, damage, needle):
+    """A finished stage whose files were edited, deleted or are not in the folder: one line naming the
+    stage folder, exit 2; nothing reruns over it (a recording is never silently replaced or reused)."""
+    camp, d, sweep = _finished_sweep(tmp_path)
+    assert camp.record(camp.stage("sweep-1")) is not None  # intact: done
+    damage(d, sweep)
+    assert main(["campaign", camp.spec.source, "--out", str(camp.folder), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(d) in err[0] and "stage sweep-1 finished" in err[0] and needle in err[0], err
+
+
+@pytest.mark.parametrize(
+    "text", ["[]", '{"key": 1}', "{", '{"key": "KEY", "outputs": "x"}'], ids=["list", "wrong-key", "not-json", "outputs-text"]
+)
+def test_a_stage_record_that_is_not_one_is_not_done(tmp_path, text):
+    """A stage.json that is not a finished record of this stage (a list, another key, half JSON): the stage is
+    not done and runs again, without a traceback."""
+    camp, d, _ = _finished_sweep(tmp_path)
+    (d / "stage.json").write_text(text.replace("KEY", camp.stage("sweep-1").key), encoding="utf-8")
+    assert camp.record(camp.stage("sweep-1")) is None

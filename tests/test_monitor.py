@@ -212,7 +212,7 @@ def test_monitor_port_in_use_is_refused_before_the_loop_runs(rig_dir, tuning_fil
 
 def test_replay_of_a_missing_log_is_a_one_line_error(rig_dir, capsys):
     code, _, err = run_cli(capsys, "monitor", rig_dir / "nope.blf", "--port", "0", "--exit-at-end")
-    assert_one_line_error(code, err, "nope.blf", "no such CAN log")
+    assert_one_line_error(code, err, "nope.blf", "CAN log not found")
 
 
 # ---------------------------------------------------------------- a live run in Chromium
