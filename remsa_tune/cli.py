@@ -1163,10 +1163,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
         _say(*lines)
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
-        _say(
-            f"remsa-tune: {what} stopped: {reason}: {s['detail'] or 'completed'}" + (f"; {'; '.join(problems)}" if problems else ""),
-            err=True,
-        )
+        head = f"{what} completed, but" if reason == "completed" else f"{what} stopped: {reason}: {s['detail'] or 'completed'};"
+        _say(f"remsa-tune: {head} {'; '.join(problems)}".rstrip(" ;"), err=True)
     return exit_code or (EXIT_CODES["disk_full"] if problems else 0)
 
 

@@ -539,6 +539,16 @@ def test_full_disk_gives_one_line_and_no_truncated_file(capsys, small_disk):
     assert list(small_disk.iterdir()) == []
 
 
+def test_sweep_onto_a_full_disk_leaves_nothing_behind(capsys, small_disk):
+    """sweep (the offline twin) onto a disk that fills up: one line naming the file and the full disk,
+    exit 2, and neither the sweep nor its temporary file left on the disk."""
+    code, _out, err = run_cli(capsys, "sweep", "--duration", "1", "--out", small_disk / "s.csv")
+    assert code == 2 and "Traceback" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and "no space left" in lines[0] and str(small_disk / "s.csv") in lines[0], err
+    assert list(small_disk.iterdir()) == []
+
+
 def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_disk):
     """write_params onto a full disk raises one UserError; no partial file remains."""
     from remsa_tune.errors import UserError

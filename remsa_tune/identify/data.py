@@ -26,7 +26,7 @@ import pandas as pd
 
 from ..errors import UserError
 from ..models.control import DEG_PER_RAD
-from ..reports.output import claim
+from ..reports.output import atomic_path, claim
 from .formats import RawTable, read_table
 
 REQUIRED = ("time_s", "theta_ref_deg", "theta_deg", "i_in_A")
@@ -311,7 +311,6 @@ def write_sweep(df: pd.DataFrame, path: str | Path, comments=(), force: bool = F
     data = (head + body).encode("utf-8")
     if path.name.endswith(".gz"):
         data = gzip.compress(data, mtime=0)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:  # a full disk leaves neither a truncated sweep nor its temporary file
+        tmp.write_bytes(data)
     return path

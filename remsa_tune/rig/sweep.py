@@ -234,8 +234,9 @@ def run_sweep(
 
             files["sweep"] = str(write_sweep(frame, path, comments, force=True))
             sweep["file"] = files["sweep"]
-        except OSError as exc:
-            sweep["error"] = f"{path}: {exc.strerror or exc}"
+        except UserError as exc:  # write_sweep's one line: a full disk, a read-only folder
+            sweep["error"] = str(exc)
+            summary.setdefault("write_errors", []).append(str(exc))
             code = code or EXIT_CODES["disk_full"]
     summary["sweep"] = sweep
     try:  # the events file says what became of the sweep (atomically: it never holds half a file)
