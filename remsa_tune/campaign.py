@@ -361,11 +361,16 @@ class Campaign:
             d = self.stage_dir(st)
             d.mkdir(parents=True, exist_ok=True)
             progress(f"  {st.name:<16} running ...")
-            outputs = st.action(d, {n: done[n] for n in st.after})
-            rec = {"name": st.name, "key": st.key, "inputs": st.inputs, "after": list(st.after), "outputs": outputs}
-            tmp = d / "stage.json.tmp"
-            tmp.write_text(to_json(rec) + "\n", encoding="utf-8")
-            os.replace(tmp, d / "stage.json")  # the stage is done only once this rename happened
+            try:
+                outputs = st.action(d, {n: done[n] for n in st.after})
+                rec = {"name": st.name, "key": st.key, "inputs": st.inputs, "after": list(st.after), "outputs": outputs}
+                tmp = d / "stage.json.tmp"
+                tmp.write_text(to_json(rec) + "\n", encoding="utf-8")
+                os.replace(tmp, d / "stage.json")  # the stage is done only once this rename happened
+            except OSError as exc:  # a full disk, a read-only folder: the stage is not done; the next call redoes it
+                from .reports.output import _os_error
+
+                raise _os_error(d, exc, f"campaign stage {st.name} cannot write") from None
             done[st.name] = json.loads((d / "stage.json").read_text(encoding="utf-8"))
             progress(f"  {st.name:<16} done")
         return done

@@ -549,6 +549,16 @@ def test_sweep_onto_a_full_disk_leaves_nothing_behind(capsys, small_disk):
     assert list(small_disk.iterdir()) == []
 
 
+def test_codegen_onto_a_full_disk_names_the_build_folder(capsys, folder, small_disk):
+    """codegen onto a disk that fills up: one line naming the build folder and the full disk, exit 2,
+    and no manifest (the build is marked incomplete)."""
+    code, _out, err = run_cli(capsys, "codegen", folder / "tuning_good.json", "--out", small_disk / "build")
+    assert code == 2 and "Traceback" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and f"{small_disk / 'build'}: cannot write the codegen build (no space left" in lines[0], err
+    assert not (small_disk / "build" / "manifest.json").exists()
+
+
 def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_disk):
     """write_params onto a full disk raises one UserError; no partial file remains."""
     from remsa_tune.errors import UserError

@@ -209,7 +209,18 @@ def _folder(out_dir, force: bool) -> Path:
     return out
 
 
-def _build(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str) -> Build:
+def _build(out: Path, *args) -> Build:
+    """:func:`_emit` into ``out``; a file that cannot be written (full disk, read-only) is one UserError
+    naming the build folder (without its manifest, written last, the folder is an incomplete build)."""
+    from ..reports.output import _os_error
+
+    try:
+        return _emit(out, *args)
+    except OSError as exc:
+        raise _os_error(out, exc, "cannot write the codegen build") from None
+
+
+def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str) -> Build:
     """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
     nx = fn.size1_in(0)
