@@ -20,9 +20,18 @@ class _Parser(argparse.ArgumentParser):
         raise UserError(f"{cmd}{message} (see {self.prog} --help)")
 
 
+def _path(text: str) -> str:
+    """A file or folder option: an empty string (an unset shell variable) is refused, never read as '.'."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path (an unset variable?)")
+    return text
+
+
 def _overrides(g, base: str, example: str) -> None:
     """--override FILE and --set NAME=VALUE, laid over ``base`` (the --params or the --truth file)."""
-    g.add_argument("--override", metavar="FILE", action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)")
+    g.add_argument(
+        "--override", metavar="FILE", type=_path, action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)"
+    )
     g.add_argument(
         "--set", metavar="NAME=VALUE", action="append", default=[], dest="sets", help=f"override one parameter, e.g. --set {example}"
     )
@@ -30,7 +39,7 @@ def _overrides(g, base: str, example: str) -> None:
 
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
-    g.add_argument("--params", metavar="FILE", help="complete parameter file (default: built-in nominal, data/nominal.toml)")
+    g.add_argument("--params", metavar="FILE", type=_path, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
@@ -40,7 +49,7 @@ def _truth_overrides(p: argparse.ArgumentParser) -> None:
 
 
 def _out_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/<command>-<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
 
@@ -106,7 +115,9 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
         default=d(False),
         help="on the virtual interface, do not start the in-process twin (another process serves it)",
     )
-    p.add_argument("--log", metavar="PATH", help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default)
+    p.add_argument(
+        "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default
+    )
     p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
     p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
     p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
@@ -169,16 +180,17 @@ def build_parser() -> argparse.ArgumentParser:
         "demo",
         help="the whole chain on built-in defaults: analysis, simulation, sweep, identify, robust tuning, codegen, rig loop on the twin",
     )
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-demo/<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-demo/<time>/)")
     _param_args(p)
 
     p = sub.add_parser(
         "campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, codegen, verification runs, HTML report"
     )
-    p.add_argument("file", metavar="campaign.toml", help="the campaign file (see the README)")
+    p.add_argument("file", metavar="campaign.toml", type=_path, help="the campaign file (see the README)")
     p.add_argument(
         "--out",
         metavar="DIR",
+        type=_path,
         help="campaign folder (default remsa-out/campaign-<file stem>/; a second "
         "call with the same folder resumes and repeats no finished stage)",
     )
@@ -197,13 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N*s/m",
         help="REmSA damping values (default 0 500 1000 1500)",
     )
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     _out_args(p)
     _param_args(p)
 
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     p.add_argument(
         "--sensor-noise",
         type=float,
@@ -225,10 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--truth",
         metavar="FILE",
+        type=_path,
         help="truth parameter file with an optional [twin] table: the offline "
         "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)",
     )
-    p.add_argument("--out", metavar="FILE", required=True, help="sweep file to write (.csv or .csv.gz)")
+    p.add_argument("--out", metavar="FILE", type=_path, required=True, help="sweep file to write (.csv or .csv.gz)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
@@ -243,7 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
         defaults=False,
         title="over CAN (any of these runs the sweep through the rig loop, as run does)",
     )
-    g.add_argument("--params", metavar="FILE", help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)")
+    g.add_argument(
+        "--params", metavar="FILE", type=_path, help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)"
+    )
     p.add_argument("--json", action="store_true", help="print the result (over CAN: the loop's summary) as JSON")
     _truth_overrides(p)
 
@@ -252,10 +267,13 @@ def build_parser() -> argparse.ArgumentParser:
         "sweeps",
         nargs="+",
         metavar="SWEEP",
+        type=_path,
         help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
         "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly",
     )
-    p.add_argument("--validate", metavar="SWEEP", action="append", default=[], help="held-out recording(s) for the validation fit")
+    p.add_argument(
+        "--validate", metavar="SWEEP", type=_path, action="append", default=[], help="held-out recording(s) for the validation fit"
+    )
     p.add_argument(
         "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
     )
@@ -289,9 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
     p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
-    p.add_argument("--truth", metavar="FILE", help="truth file of a twin recording: report the errors against it")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="truth file of a twin recording: report the errors against it")
     p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: a new remsa-out/identify-<time>/)")
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/identify-<time>/)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument(
         "--force",
@@ -303,8 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
     p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, as the paper does)")
-    p.add_argument("--out", metavar="FILE", default="tuning.json", help="tuning file to write (default tuning.json)")
-    p.add_argument("--report", metavar="DIR", help="report folder (default: <out>_report/ beside the tuning)")
+    p.add_argument("--out", metavar="FILE", type=_path, default="tuning.json", help="tuning file to write (default tuning.json)")
+    p.add_argument("--report", metavar="DIR", type=_path, help="report folder (default: <out>_report/ beside the tuning)")
     p.add_argument(
         "--cem",
         type=float,
@@ -330,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="do not require robustness to oil-temperature drift (k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)",
     )
-    p.add_argument("--truth", metavar="FILE", help="also evaluate the tuning on this plant (e.g. a twin's truth)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="also evaluate the tuning on this plant (e.g. a twin's truth)")
     p.add_argument(
         "--sensor-noise",
         type=float,
@@ -368,7 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
-    p.add_argument("--tuning", metavar="FILE", help="tuning.json (default: the parameter file's own controller)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json (default: the parameter file's own controller)")
     p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
     p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
@@ -387,8 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     _param_args(p)
 
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
-    p.add_argument("tuning", metavar="TUNING", help="tuning.json from optimise")
-    p.add_argument("--out", metavar="DIR", default="build", help="build folder (default build/)")
+    p.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json from optimise")
+    p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
@@ -403,14 +421,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
-    p.add_argument("--tuning", metavar="FILE", required=True, help="tuning.json from optimise (its digest is verified)")
+    p.add_argument("--tuning", metavar="FILE", type=_path, required=True, help="tuning.json from optimise (its digest is verified)")
     _rig_args(
         p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv when the log itself is .csv)"
     )
-    p.add_argument("--truth", metavar="FILE", help="plant of the in-process twin (default: the parameter file)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="plant of the in-process twin (default: the parameter file)")
     p.add_argument(
         "--build",
         metavar="DIR",
+        type=_path,
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
@@ -436,7 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
     p.add_argument("--channel", metavar="NAME", help="e.g. 127.0.0.1:54701 for python-can-remote")
     p.add_argument("--bitrate", type=int)
-    p.add_argument("--truth", metavar="FILE", help="truth parameter file (default: the nominal file)")
+    p.add_argument("--truth", metavar="FILE", type=_path, help="truth parameter file (default: the nominal file)")
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
@@ -455,7 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the latencies of every mode and the verdict as JSON")
 
     p = sub.add_parser("monitor", help="replay a finished run's CAN log (BLF) in the live monitor page")
-    p.add_argument("log", metavar="LOG", help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
+    p.add_argument("log", metavar="LOG", type=_path, help="the run's CAN log (run.blf); its signal table beside it adds theta_ref")
     p.add_argument("--port", type=int, default=5006, help="serve on http://127.0.0.1:PORT/ (default 5006; 0: free)")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
     p.add_argument("--exit-at-end", action="store_true", help="exit when the replay ends (default: serve until Stop or Ctrl-C)")
@@ -860,8 +879,10 @@ def cmd_optimise(args) -> int:
     params = _params(args)
     cems = tuple(args.cem) if args.robust else (0.0,)
     _check("--cem", cems, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
-    if args.seeds < 1:
-        raise UserError(f"--seeds {args.seeds}: need at least 1")
+    if not 1 <= args.seeds <= 100:
+        raise UserError(f"--seeds {args.seeds}: need 1 to 100 road seeds")
+    if args.sensor_noise:  # the bounds of a scenario's sensor noise (Scenario.validate)
+        _limits().Scenario(sensor_noise_deg=args.sensor_noise[0], sensor_noise_N=args.sensor_noise[1]).validate()
     _check("--rms-ratio", args.rms_ratio, 0.0, 1e3, low_open=True)
     _check("--min-damping", args.min_damping, 0.0, 0.99)
     _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
@@ -1005,6 +1026,7 @@ def cmd_codegen(args) -> int:
     from .sim.simulate import Scenario
     from .tuning import load_tuning
 
+    _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     tuning, params = load_tuning(args.tuning), _params(args)
     sc = tuning.scenarios or {}
     d = Scenario()
@@ -1165,10 +1187,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
         _say(*lines)
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
-        _say(
-            f"remsa-tune: {what} stopped: {reason}: {s['detail'] or 'completed'}" + (f"; {'; '.join(problems)}" if problems else ""),
-            err=True,
-        )
+        head = f"{what} completed, but" if reason == "completed" else f"{what} stopped: {reason}: {s['detail'] or 'completed'};"
+        _say(f"remsa-tune: {head} {'; '.join(problems)}".rstrip(" ;"), err=True)
     return exit_code or (EXIT_CODES["disk_full"] if problems else 0)
 
 
@@ -1296,7 +1316,6 @@ FLAGS = {
     "bounds": "--bound",
     "sets": "--set",
     "reference": "--reference",
-    "port": "--monitor",
     "speed": "--speed",
     "bitrate": "--bitrate",
     "data_bitrate": "--data-bitrate",
@@ -1318,18 +1337,25 @@ FLAGS = {
     "chirp": "--chirp",
     "f0_hz": "--f0-hz",
     "f1_hz": "--f1-hz",
+    "monitor_port": "--monitor",
+    "max_seconds": "--max-seconds",
+    "work_budget_us": "--work-us",
 }
 
+#: where a command spells a field differently from FLAGS
+COMMAND_FLAGS = {"monitor": {"monitor_port": "--port"}}
 
-def cli_message(exc: UserError | InfeasibleError) -> str:
-    """The library's message with the fields it names said as this CLI's options:
+
+def cli_message(exc: UserError | InfeasibleError, command: str | None = None) -> str:
+    """The library's message with the fields it names said as this CLI's options (of ``command``):
     ``field = True`` is the bare flag, ``field = value`` and ``field value`` the flag and the value."""
+    flags = {**FLAGS, **COMMAND_FLAGS.get(command or "", {})}
     msg = str(exc)
     for f in getattr(exc, "fields", ()):
-        if f in FLAGS:
+        if f in flags:
 
             def as_option(m: re.Match[str], f: str = f) -> str:
-                return FLAGS[f] + ("" if m.group(1) in (None, " = True") else " ")
+                return flags[f] + ("" if m.group(1) in (None, " = True") else " ")
 
             msg = re.sub(rf"(?<![\w-]){re.escape(f)}(?!\w)( = True(?!\w)| = )?", as_option, msg)
     return msg
@@ -1370,10 +1396,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:
-        print(f"remsa-tune: error: {cli_message(exc)}", file=sys.stderr)
+        print(f"remsa-tune: error: {cli_message(exc, args.command)}", file=sys.stderr)
         return exc.exit_code
     except InfeasibleError as exc:
-        print(f"remsa-tune: {cli_message(exc)}", file=sys.stderr)
+        print(f"remsa-tune: {cli_message(exc, args.command)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("remsa-tune: interrupted", file=sys.stderr)

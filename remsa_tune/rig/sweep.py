@@ -39,7 +39,7 @@ from ..reports.output import claim
 from ..sim.simulate import Scenario
 from .can_io import codecs
 from .loop import COL, RigLoop, bus_config
-from .recorder import write_atomically
+from .recorder import check_log_path, write_atomically
 from .rt import RtOptions
 from .safety import EXIT_CODES, Limits, StopRequest, Watchdog
 from .twin_node import TwinFaults
@@ -169,6 +169,7 @@ def run_sweep(
     (watchdog or Watchdog()).checked(Ts)
     (rt_options or RtOptions()).checked()
     paths = sweep_paths(out_path, log_path)
+    check_log_path(paths["blf"])
     if len({p.resolve() for p in paths.values()}) < len(paths):
         raise UserError(f"log_path {log_path}: the CAN log must not be the sweep file or one of its companions", "log_path")
     for key in ("sweep", "incomplete", "blf", "table", "events"):  # refused before anything is compiled or sent
@@ -240,8 +241,9 @@ def run_sweep(
 
             files["sweep"] = str(write_sweep(frame, path, comments, force=True))
             sweep["file"] = files["sweep"]
-        except OSError as exc:
-            sweep["error"] = f"{path}: {exc.strerror or exc}"
+        except UserError as exc:  # write_sweep's one line: a full disk, a read-only folder
+            sweep["error"] = str(exc)
+            summary.setdefault("write_errors", []).append(str(exc))
             code = code or EXIT_CODES["disk_full"]
     summary["sweep"] = sweep
     try:  # the events file says what became of the sweep (atomically: it never holds half a file)
@@ -258,7 +260,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
     """The offline form: the sweep on the twin without a bus (twin.record_sweep), into a sweep file."""
     from ..identify.data import write_sweep
 
-    out = claim(out_path, force)  # refuse before spending time on the run
+    out = claim(sweep_paths(out_path)["sweep"], force)  # refuse before spending time on the run
     eff = twin.effective_params(truth)
     assert eff.twin is not None  # effective_params sets the twin settings it used
     spec = spec.checked(eff.controller.Ts)
