@@ -1023,11 +1023,11 @@ def cmd_codegen(args) -> int:
     from .codegen.build import generate
     from .models.road import coefficients as road_coefficients
     from .reports.output import to_json
+    from .rig.workflow import load_verified_tuning
     from .sim.simulate import Scenario
-    from .tuning import load_tuning
 
     _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
-    tuning, params = load_tuning(args.tuning), _params(args)
+    tuning, params = load_verified_tuning(args.tuning), _params(args)  # code for a target: only what optimise wrote
     sc = tuning.scenarios or {}
     d = Scenario()
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))

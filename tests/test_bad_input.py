@@ -258,7 +258,7 @@ SCENARIO_DEFECTS = {
     ("--cem", "nan"): ["--cem nan"],
     ("--cem", "inf"): ["--cem inf"],
     ("--cem", "1e9"): ["--cem", "1e+06"],
-    ("--speed-kmh", "0"): ["--speed-kmh", "> 0"],
+    ("--speed-kmh", "0"): ["--speed-kmh", ">= 1"],
     ("--speed-kmh", "-5"): ["--speed-kmh"],
     ("--speed-kmh", "nan"): ["--speed-kmh"],
     ("--speed-kmh", "1e4"): ["--speed-kmh", "400"],
@@ -440,11 +440,20 @@ case("analyse-out-is-a-file", ("analyse", "--out", "{d}/tuning_good.json"), "not
 case("capability-out-is-a-file", ("capability", "--classes", "A", "--speeds", "10", "--out", "{d}/tuning_good.json"), "not a folder")
 case("simulate-out-dev-full", (*SIM, "--out", "/dev/full"), "/dev/full", "not a folder")
 case("optimise-out-is-a-folder", ("optimise", "--robust", "--out", "{d}"), "is a folder")
+# code for a target is generated only from what optimise wrote (as run verifies): an edited gain is refused
+case(
+    "codegen-edited-tuning", ("codegen", "{d}/tuning_edited.json", "--out", "{d}/out"), "tuning_edited.json", "does not match the contents"
+)
+case("codegen-tuning-without-digest", ("codegen", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "tuning_nodigest.json", "no digest")
+case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")
 
 
 @pytest.fixture
 def folder(tmp_path):
     Tuning.from_params(P.nominal()).write(tmp_path / "tuning_good.json")
+    t = json.loads((tmp_path / "tuning_good.json").read_text(encoding="utf-8"))
+    (tmp_path / "tuning_edited.json").write_text(json.dumps({**t, "pid": {**t["pid"], "P": 30.0}}), encoding="utf-8")
+    (tmp_path / "tuning_nodigest.json").write_text(json.dumps({k: v for k, v in t.items() if k != "digest"}), encoding="utf-8")
     os.mkfifo(tmp_path / "fifo")  # a reader that opens it blocks until a writer comes
     (tmp_path / "zero").symlink_to("/dev/zero")  # endless
     return tmp_path

@@ -53,7 +53,7 @@ class Scenario:
             raise UserError(
                 f"road_convention {self.road_convention!r}: unknown (use one of {', '.join(road.CONVENTIONS)})", "road_convention"
             )
-        _bounded("speed_kmh", self.speed_kmh, 0.0, MAX_SPEED_KMH, "km/h", low_open=True)
+        _bounded("speed_kmh", self.speed_kmh, MIN_SPEED_KMH, MAX_SPEED_KMH, "km/h")
         _bounded("c_em_N_s_m", self.c_em_N_s_m, 0.0, MAX_CEM_N_S_M, "N*s/m")
         _bounded(
             "duration_s",
@@ -77,6 +77,7 @@ class Scenario:
 #: does not fit one in-memory run; speeds and loads beyond these are no road and no damper.
 MAX_DURATION_S = 3600.0
 MAX_SPEED_KMH = 400.0
+MIN_SPEED_KMH = 1.0  # below walking pace the road filter's pole and gain vanish: no road to follow
 MAX_CEM_N_S_M = 1e6
 
 
