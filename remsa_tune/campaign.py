@@ -376,9 +376,9 @@ class Campaign:
                 tmp.write_text(to_json(rec) + "\n", encoding="utf-8")
                 os.replace(tmp, d / "stage.json")  # the stage is done only once this rename happened
             except OSError as exc:  # a full disk, a read-only folder: the stage is not done; the next call redoes it
-                from .reports.output import _os_error
+                from .reports.output import os_error
 
-                raise _os_error(d, exc, f"campaign stage {st.name} cannot write") from None
+                raise os_error(d, exc, f"campaign stage {st.name} cannot write") from None
             done[st.name] = json.loads((d / "stage.json").read_text(encoding="utf-8"))
             progress(f"  {st.name:<16} done")
         return done

@@ -252,12 +252,12 @@ def _folder(out_dir, force: bool) -> Path:
 def _build(out: Path, *args) -> Build:
     """:func:`_emit` into ``out``; a file that cannot be written (full disk, read-only) is one UserError
     naming the build folder (without its manifest, written last, the folder is an incomplete build)."""
-    from ..reports.output import _os_error
+    from ..reports.output import os_error
 
     try:
         return _emit(out, *args)
     except OSError as exc:
-        raise _os_error(out, exc, "cannot write the codegen build") from None
+        raise os_error(out, exc, "cannot write the codegen build") from None
 
 
 def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str, precharge_Pa: float) -> Build:

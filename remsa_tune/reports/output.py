@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import UserError
 
 
-def _os_error(path: Path, exc: OSError, what: str = "cannot write") -> UserError:
+def os_error(path: Path, exc: OSError, what: str = "cannot write") -> UserError:
     reason = exc.strerror or str(exc)
     if exc.errno == errno.ENOSPC:
         reason = "no space left on the device"
@@ -45,7 +45,7 @@ def run_dir(out: str | Path | None, command: str) -> Path:
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _os_error(d, exc, "cannot create the output folder") from None
+        raise os_error(d, exc, "cannot create the output folder") from None
     if not os.access(d, os.W_OK):
         raise UserError(f"{d}: output folder is not writable")
     return d
@@ -61,7 +61,7 @@ def claim(path: str | Path, force: bool) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _os_error(path.parent, exc, "cannot create the folder") from None
+        raise os_error(path.parent, exc, "cannot create the folder") from None
     return path
 
 
@@ -75,7 +75,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         os.replace(tmp, path)
     except OSError as exc:
-        raise _os_error(path, exc) from None
+        raise os_error(path, exc) from None
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink()
