@@ -39,6 +39,7 @@ from .errors import InfeasibleError, UserError
 from .inputs import regular_file
 from .params import Params, load_params, nominal
 from .resources import data_path
+from .rig.sweep import SweepSpec as RigSweepSpec
 
 log = logging.getLogger(__name__)
 
@@ -57,19 +58,13 @@ class BenchSpec:
 
 
 @dataclass(frozen=True)
-class SweepSpec:
-    amplitude_deg: float = 0.5
-    f0_hz: float = 1.0
-    f1_hz: float = 30.0
-    chirp: str = "log"
-    duration_s: float = 30.0
-    c_em_N_s_m: float = 0.0
+class SweepSpec(RigSweepSpec):
+    """One [[sweeps]] table: the rig's sweep (``rig.sweep.SweepSpec``), recorded ``repeats`` times."""
+
     repeats: int = 1
 
-    def rig_spec(self):
-        """The sweep itself (``rig.sweep.SweepSpec``), without the campaign's repeats."""
-        from .rig.sweep import SweepSpec as RigSweepSpec
-
+    def rig_spec(self) -> RigSweepSpec:
+        """The sweep itself, without the campaign's repeats."""
         return RigSweepSpec(**{f.name: getattr(self, f.name) for f in fields(RigSweepSpec)})
 
 

@@ -48,6 +48,17 @@ def _truth_overrides(p: argparse.ArgumentParser) -> None:
     _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
 
 
+def _sensor_noise_arg(p: argparse.ArgumentParser, which: str) -> None:
+    p.add_argument(
+        "--sensor-noise",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("DEG", "N"),
+        help=f"std of the lever-angle [deg] and force [N] readings {which}; 0 0 for ideal sensors)",
+    )
+
+
 def _out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
@@ -216,15 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
-    p.add_argument(
-        "--sensor-noise",
-        type=float,
-        nargs=2,
-        default=None,
-        metavar=("DEG", "N"),
-        help="std of the lever-angle [deg] and force [N] readings of the real-time side (default: the "
-        "parameter file's [sensors] table, noise and quantisation; 0 0 for ideal sensors)",
-    )
+    _sensor_noise_arg(p, "of the real-time side (default: the parameter file's [sensors] table, noise and quantisation")
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
@@ -349,15 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="do not require robustness to oil-temperature drift (k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)",
     )
     p.add_argument("--truth", metavar="FILE", type=_path, help="also evaluate the tuning on this plant (e.g. a twin's truth)")
-    p.add_argument(
-        "--sensor-noise",
-        type=float,
-        nargs=2,
-        default=None,
-        metavar=("DEG", "N"),
-        help="std of the lever-angle [deg] and force [N] readings the tuning must live with (default: "
-        "the parameter file's [sensors] table; 0 0 for ideal sensors)",
-    )
+    _sensor_noise_arg(p, "the tuning must live with (default: the parameter file's [sensors] table")
     p.add_argument(
         "--delay-margin-ms",
         type=float,

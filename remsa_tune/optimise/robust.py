@@ -257,29 +257,29 @@ def sensor_noise(model: Params, opts: RobustOptions) -> tuple[float, float]:
     return model.sensors.angle_std_deg, model.sensors.force_std_N
 
 
+def _load_scenario(opts: RobustOptions, c_em: float):
+    """The time-domain run at one load that friction_damping and friction_current_var measure on:
+    the tuning's road, 20 s, seed 0."""
+    from ..sim.simulate import Scenario
+
+    return Scenario(
+        c_em_N_s_m=c_em, road_class=opts.road_class, speed_kmh=opts.speed_kmh, road_convention=opts.road_convention, duration_s=20.0, seed=0
+    )
+
+
 def friction_damping(model: Params, opts: RobustOptions) -> dict:
     """c_em -> equivalent viscous damping of the model's seal friction, sqrt(2/pi) F_c / sigma_v.
 
     Statistical linearisation for a Gaussian piston speed of RMS sigma_v, taken from a run of
     the scenario with the model's own tuning at each load. Zero when the model has no F_c.
     """
-    from ..sim.simulate import Scenario, simulate
+    from ..sim.simulate import simulate
 
     if model.bench.F_c <= 0 or not opts.friction_linearisation:
         return {c: 0.0 for c in opts.cems}
     out = {}
     for c in opts.cems:
-        r = simulate(
-            model,
-            Scenario(
-                c_em_N_s_m=c,
-                road_class=opts.road_class,
-                speed_kmh=opts.speed_kmh,
-                road_convention=opts.road_convention,
-                duration_s=20.0,
-                seed=0,
-            ),
-        )
+        r = simulate(model, _load_scenario(opts, c))
         sv = float(np.sqrt(np.mean(r.signals["v_p_m_s"] ** 2)))
         out[c] = math.sqrt(2 / math.pi) * model.bench.F_c / max(sv, 1e-6)
     return out
@@ -289,21 +289,14 @@ def friction_current_var(model: Params, opts: RobustOptions) -> dict:
     """c_em -> the variance [A^2] that the seal friction and its feed-forward add to the drive
     current, which the linear covariance cannot see: two time-domain runs of the model's own
     tuning per load, with and without the friction (feed-forward and plant alike)."""
-    from ..sim.simulate import Scenario, simulate
+    from ..sim.simulate import simulate
     from ..tuning import Tuning
 
     if model.bench.F_c <= 0:
         return {c: 0.0 for c in opts.cems}
     out = {}
     for c in opts.cems:
-        sc = Scenario(
-            c_em_N_s_m=c,
-            road_class=opts.road_class,
-            speed_kmh=opts.speed_kmh,
-            road_convention=opts.road_convention,
-            duration_s=20.0,
-            seed=0,
-        )
+        sc = _load_scenario(opts, c)
         rms = [
             simulate(m, sc, tuning=Tuning.from_params(m, "mf", scheduled=opts.scheduled)).metrics["rms_current_A"]
             for m in (model, model.replace(F_c=0.0))
