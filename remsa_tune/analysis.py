@@ -15,7 +15,7 @@ import numpy as np
 
 from .models import control, road
 from .models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
-from .params import Params
+from .params import PAPER_LOADS_N_S_M, Params
 
 
 @cache
@@ -138,7 +138,7 @@ def gp_report(params: Params) -> dict:
     return control.gp_coefficients([float(c) for c in num], [float(c) for c in den])
 
 
-def analyse(params: Params, cems=(0.0, 500.0, 1000.0, 1500.0), modes=control.MODES, freqs_hz=None, tuning=None) -> dict:
+def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=control.MODES, freqs_hz=None, tuning=None) -> dict:
     """Poles and FRF peak for every compensation mode and c_em; JSON-ready.
 
     With a tuning, its controller runs every mode and its model designs the compensation.

@@ -10,6 +10,7 @@ import sys
 
 from . import __version__
 from .errors import InfeasibleError, UserError
+from .params import PAPER_LOADS_N_S_M
 
 
 class _Parser(argparse.ArgumentParser):
@@ -216,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         type=float,
         nargs="+",
-        default=[0.0, 500.0, 1000.0, 1500.0],
+        default=list(PAPER_LOADS_N_S_M),
         metavar="N*s/m",
         help="REmSA damping values (default 0 500 1000 1500)",
     )
@@ -330,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         type=float,
         nargs="+",
-        default=[0.0, 500.0, 1000.0, 1500.0],
+        default=list(PAPER_LOADS_N_S_M),
         metavar="N*s/m",
         help="loads to tune on with --robust (default 0 500 1000 1500)",
     )

@@ -22,7 +22,7 @@ from typing import Any
 from tabulate import tabulate
 
 from . import analysis
-from .params import Params, load_params
+from .params import PAPER_LOADS_N_S_M, Params, load_params
 from .reports import plots
 from .reports.output import run_dir, write_table, write_text
 from .sim.simulate import Scenario, simulate
@@ -97,7 +97,7 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
     n = 4
     result: dict = {"folder": out}
     t0 = say.step(1, n, "linear analysis: closed-loop bench FRF (Fig 5) and HiL poles (Fig 6)")
-    cems = (0.0, 500.0, 1000.0, 1500.0)
+    cems = PAPER_LOADS_N_S_M
     freqs = analysis.default_freqs(params)
     frfs = {m: (freqs, analysis.bench_frf(params, m, 0.0, freqs)) for m in ("none", "inverse", "mf")}
     plots.bode(frfs, out / "bode_fig5.png")
@@ -118,7 +118,7 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
 
     t0 = say.step(2, n, "HiL simulation, model following, ISO-B 70 km/h, paper road convention, 20 s (Fig 8)")
     rows = []
-    for c in (0.0, 500.0, 1000.0, 1500.0):
+    for c in cems:
         r = simulate(params, Scenario(c_em_N_s_m=c, road_convention="paper"))
         rows.append((c, r.metrics))
         if c in (0.0, 1500.0):

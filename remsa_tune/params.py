@@ -28,6 +28,10 @@ from .errors import UserError
 from .inputs import regular_file
 from .resources import data_path
 
+#: the REmSA loads of the paper's figures and tables (Fig 6, Fig 8, Table 1) [N*s/m]: the range
+#: 0-1.5 kN*s/m a tuning must hold on, and the default load grid of analyse, optimise and campaigns
+PAPER_LOADS_N_S_M = (0.0, 500.0, 1000.0, 1500.0)
+
 POSITIVE = "positive"
 NONNEG = "non-negative"
 

@@ -33,7 +33,7 @@ from ..metrics import PEAK_SIGMA
 from ..models import road
 from ..models.hil import hil_model
 from ..names import index_map
-from ..params import Params, TwinParams
+from ..params import PAPER_LOADS_N_S_M, Params, TwinParams
 from ..progress import bar as progress_bar
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
@@ -54,7 +54,7 @@ BOUNDS = {
 
 @dataclass
 class RobustOptions:
-    cems: tuple = (0.0, 500.0, 1000.0, 1500.0)
+    cems: tuple = PAPER_LOADS_N_S_M
     scheduled: bool = True
     objective: str = "worst"  # or "mean"
     rms_ratio: float = 1.3
