@@ -33,13 +33,16 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .errors import InfeasibleError, UserError
 from .inputs import regular_file
-from .params import Params, load_params, nominal
+from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
+
+if TYPE_CHECKING:
+    from .sim.simulate import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +79,7 @@ class IdentifySpec:
 
 @dataclass(frozen=True)
 class TuneSpec:
-    cems: tuple = (0.0, 500.0, 1000.0, 1500.0)
+    cems: tuple = PAPER_LOADS_N_S_M
     seeds: int = 3
     delay_margin_ms: float = 1.0
     rms_max_A: float = 12.0
@@ -85,7 +88,7 @@ class TuneSpec:
 
 @dataclass(frozen=True)
 class VerifySpec:
-    cems: tuple = (0.0, 500.0, 1000.0, 1500.0)
+    cems: tuple = PAPER_LOADS_N_S_M
     seeds: tuple = (0,)
     road_class: str = "B"
     speed_kmh: float = 70.0
@@ -479,22 +482,14 @@ class Campaign:
 
     def _verify(self, d: Path, up: dict) -> dict:
         from .rig.workflow import run_rig
-        from .sim.simulate import Scenario, simulate
+        from .sim.simulate import simulate
         from .tuning import load_tuning
 
         st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
-        v, b = self.spec.verify, self.spec.bench
+        b = self.spec.bench
         tuning = load_tuning(up["tune"]["outputs"]["tuning"])
         ident = load_params(up["identify"]["outputs"]["identified"])
-        sc = Scenario(
-            c_em_N_s_m=st.inputs["c_em"],
-            compensation=tuning.compensation,
-            road_class=v.road_class,
-            speed_kmh=v.speed_kmh,
-            road_convention=v.road_convention,
-            duration_s=v.duration_s,
-            seed=st.inputs["seed"],
-        )
+        sc = self._verify_scenario(st, tuning.compensation)
         predicted = simulate(ident, sc, tuning=tuning).metrics
         if b.interface in INTERFACES_OFFLINE:
             from .twin import effective_params
@@ -531,6 +526,21 @@ class Campaign:
             "measured": {k: measured.get(k) for k in keep},
         }
 
+    def _verify_scenario(self, st: Stage, compensation: str = "mf") -> Scenario:
+        """The scenario of a verify stage, which its run and the plan's prediction share."""
+        from .sim.simulate import Scenario
+
+        v = self.spec.verify
+        return Scenario(
+            c_em_N_s_m=st.inputs["c_em"],
+            compensation=compensation,
+            road_class=v.road_class,
+            speed_kmh=v.speed_kmh,
+            road_convention=v.road_convention,
+            duration_s=v.duration_s,
+            seed=st.inputs["seed"],
+        )
+
     def _report(self, d: Path, up: dict) -> dict:
         path = d / "report.html"
         tmp = d / "report.html.tmp"
@@ -545,7 +555,7 @@ class Campaign:
     # --- the plan ------------------------------------------------------------------------
     def plan(self) -> list[dict]:
         """Every stage with its state and, for what moves the bench, the predicted current and feasibility."""
-        from .sim.simulate import Scenario, simulate
+        from .sim.simulate import simulate
         from .tuning import Tuning, load_tuning
         from .twin import record_sweep
 
@@ -579,16 +589,7 @@ class Campaign:
                     note="sweep on the starting parameters",
                 )
             elif st.name.startswith("verify-"):
-                v = self.spec.verify
-                sc = Scenario(
-                    c_em_N_s_m=st.inputs["c_em"],
-                    road_class=v.road_class,
-                    speed_kmh=v.speed_kmh,
-                    road_convention=v.road_convention,
-                    duration_s=v.duration_s,
-                    seed=st.inputs["seed"],
-                )
-                m = simulate(plant, sc, tuning=tuning).metrics
+                m = simulate(plant, self._verify_scenario(st), tuning=tuning).metrics
                 row.update(
                     predicted_rms_current_A=m["rms_current_A"],
                     predicted_peak_current_A=m["peak_current_A"],

@@ -95,6 +95,20 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
         return int(np.count_nonzero(w > Ts * 1e6))
 
     k, theta, p_a, p_b, i_in, pending = -1, math.nan, math.nan, math.nan, 0.0, False
+
+    def bus_readings() -> dict:
+        """The snapshot's fields read off the bus so far, and the running fit (at this tick k)."""
+        return {
+            "time_s": k * Ts,
+            "tick": k,
+            "theta_meas_deg": theta,
+            "p_a_bar": p_a,
+            "p_b_bar": p_b,
+            "i_in_A": i_in,
+            "fit_ratio_pct": fit.pct,
+            "missed_ticks": missed,
+        }
+
     st_state, st_fault = "idle", "none"
     try:
         reader = can.BLFReader(str(log))
@@ -122,17 +136,10 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                     out.append(
                         {
                             **base,
-                            "time_s": k * Ts,
-                            "tick": k,
-                            "theta_meas_deg": theta,
-                            "p_a_bar": p_a,
-                            "p_b_bar": p_b,
-                            "i_in_A": i_in,
+                            **bus_readings(),
                             "theta_ref_deg": float(row["theta_ref_deg"]) if row is not None else math.nan,
                             "i_cmd_A": float(row["i_cmd_A"]) if row is not None else math.nan,
                             "watchdog_state": "running (replay)",
-                            "fit_ratio_pct": fit.pct,
-                            "missed_ticks": missed,
                         }
                     )
             elif name == "STATUS":
@@ -148,20 +155,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
         missed += account(done, len(table))
     final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
     last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan, "missed_ticks": 0}
-    out.append(
-        {
-            **last,
-            "time_s": k * Ts,
-            "tick": k,
-            "theta_meas_deg": theta,
-            "p_a_bar": p_a,
-            "p_b_bar": p_b,
-            "i_in_A": i_in,
-            "watchdog_state": final + " (replay)",
-            "fit_ratio_pct": fit.pct,
-            "missed_ticks": missed,
-        }
-    )
+    out.append({**last, **bus_readings(), "watchdog_state": final + " (replay)"})
     return out
 
 
