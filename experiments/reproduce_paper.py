@@ -127,7 +127,7 @@ def md_table(headers, rows) -> str:
 def reproduce_fig5(params: Params, out: Path) -> dict:
     """Bench FRF for every compensation mode at c_em = 0: plot, and peak and bandwidth per mode."""
     freqs = np.logspace(-1, np.log10(0.45 / params.controller.Ts), 3000)
-    frfs = {mode: (freqs, analysis.bench_frf(params, mode, 0.0, freqs)) for mode in control.MODES}
+    frfs = {mode: (freqs, analysis.bench_frf(params, mode, 0.0, freqs)) for mode in control.modes()}
     plots.bode(frfs, out / "fig5_bench_frf.png")
     return {mode: {**analysis.frf_peak(f, H), "bandwidth_hz": bandwidth_hz(f, H)} for mode, (f, H) in frfs.items()}
 

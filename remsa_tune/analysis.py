@@ -138,7 +138,7 @@ def gp_report(params: Params) -> dict:
     return control.gp_coefficients([float(c) for c in num], [float(c) for c in den])
 
 
-def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=control.MODES, freqs_hz=None, tuning=None) -> dict:
+def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=None, freqs_hz=None, tuning=None) -> dict:
     """Poles and FRF peak for every compensation mode and c_em; JSON-ready.
 
     With a tuning, its controller runs every mode and its model designs the compensation.
@@ -147,7 +147,7 @@ def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=control.MODES, freqs_h
 
     freqs = default_freqs(params) if freqs_hz is None else np.asarray(freqs_hz)
     rows = []
-    for mode in modes:
+    for mode in modes or control.modes():
         for cem in cems:
             plant, model = controller_setup(params, mode, cem, tuning)
             poles = hil_poles(plant, mode, cem, model=model)

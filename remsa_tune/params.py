@@ -107,6 +107,15 @@ class CompensationParams:
     a3: float = _p("rad/s", "G_d complex pair, s^1 coefficient (eq 16)")
     a4: float = _p("rad^2/s^2", "G_d complex pair, s^0 coefficient (eq 16)")
     gp_cem: float = _p("N*s/m", "REmSA damping c_em at which G_p is derived from the model", NONNEG)
+    gp_scheduled: float = field(
+        default=0.0,
+        metadata={
+            "unit": "1",
+            "check": NONNEG,
+            "doc": "1: the MF step derives G_p at the c_em it receives each tick (one build, every load); "
+            "0: at gp_cem (the paper's fixed G_p; optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -208,6 +217,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "a3": (1e-3, 1e8),
     "a4": (1e-6, 1e16),
     "gp_cem": (0.0, 1e6),
+    "gp_scheduled": (0.0, 1.0),
     "n0": (1e-3, 10.0),
     "n_min": (1e-5, 10.0),
     "oil_temp_C": (-60.0, 250.0),

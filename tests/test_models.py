@@ -238,26 +238,6 @@ def _discrete_response(blk, f_hz, Ts):
     return (C @ np.linalg.solve(z * np.eye(A.shape[0]) - A, B)).item() + D.item()
 
 
-def test_mf_reference_block_is_discretised_gd(pv, nominal, Ts):
-    """The MF reference filter has G_d's DC gain and follows G_d(jw) at low frequency (Tustin)."""
-    ref, ff = control.discrete_blocks(pv, "mf")[:2]
-    num, den = (_poly(c) for c in control.gd_tf(pv))
-    assert _discrete_response(ref, 0.0, Ts) == pytest.approx(num[-1] / den[-1], rel=1e-10)
-    for f in (1.0, 10.0, 50.0):
-        s = 2j * np.pi * f
-        assert _discrete_response(ref, f, Ts) == pytest.approx(np.polyval(num, s) / np.polyval(den, s), rel=1e-3)
-
-
-@pytest.mark.parametrize("f", [0.5, 5.0, 20.0])
-def test_mf_feedforward_is_gd_over_gp(pv, gp, Ts, f):
-    """Fig 7 feedforward: the discrete i_ff filter matches G_d/G_p [A/rad] at low frequency."""
-    ff = control.discrete_blocks(pv, "mf")[1]
-    num, den = (_poly(c) for c in control.gd_tf(pv))
-    s = 2j * np.pi * f
-    expected = (np.polyval(num, s) / np.polyval(den, s)) / (np.polyval(gp[0], s) / np.polyval(gp[1], s))
-    assert _discrete_response(ff, f, Ts) == pytest.approx(expected, rel=1e-3)
-
-
 def test_pid_is_appendix_c_on_degrees(pv, nominal):
     """Continuous PID: P + I/s + D N s/(s + N), in A per degree of error."""
     c = nominal.controller

@@ -31,10 +31,9 @@ import casadi as ca
 import numpy as np
 
 from . import bench
-from .lti import forward_euler, poly_add, poly_mul, ss2tf, tf2ss, trim, tustin
+from .lti import forward_euler, poly_mul, ss2tf, tf2ss, trim, tustin
 
 DEG_PER_RAD = 180.0 / math.pi
-MODES = ("none", "inverse", "mf")
 GP_RELATIVE_DEGREE = 3  # theta_l/i_in: 4 states (x_p, omega_m, p_h, v_p), one zero (k_h/c_h)
 GF_RELATIVE_DEGREE = 2  # theta_l/f_ext: the force acts on the piston speed
 # Friction feed-forward settings, chosen by time-domain runs on the twin (hot oil, 40 N, 0.2 ms lag,
@@ -87,158 +86,126 @@ def friction_ff_tf(p) -> tuple[list, list]:
     return [p.F_c * wf * c for c in f_num], poly_mul(gp_num, [1, wf])
 
 
+class Layout:
+    """Named matrices packed into one coefficient vector (column-major per matrix), in order."""
+
+    def __init__(self, *fields: tuple[str, int, int]):
+        self.fields = tuple(fields)
+        self.size = sum(r * c for _, r, c in fields)
+
+    def pack(self, mats: dict) -> ca.SX:
+        for name, r, c in self.fields:
+            if ca.SX(mats[name]).shape != (r, c):
+                raise ValueError(f"coefficient {name}: shape {ca.SX(mats[name]).shape}, expected {(r, c)}")
+        return ca.vertcat(*[ca.vec(ca.SX(mats[name])) for name, _, _ in self.fields])
+
+    def unpack(self, coeffs) -> dict:
+        out, k = {}, 0
+        for name, r, c in self.fields:
+            out[name] = ca.reshape(coeffs[k : k + r * c], r, c)
+            k += r * c
+        return out
+
+
+def block_fields(prefix: str, n: int) -> tuple[tuple[str, int, int], ...]:
+    """The (A, B, C, D) fields of an n-state discrete SISO block, named prefix + A/B/C/D."""
+    return ((prefix + "A", n, n), (prefix + "B", n, 1), (prefix + "C", 1, n), (prefix + "D", 1, 1))
+
+
+def block_values(prefix: str, blk) -> dict:
+    return dict(zip((prefix + k for k in "ABCD"), blk))
+
+
+def block_step(co: dict, prefix: str, x, u):
+    """(y, x_next) of the discrete block ``prefix`` of ``co`` at state x and input u."""
+    A, B, C, D = (co[prefix + k] for k in "ABCD")
+    if A.shape[0] == 0:
+        return D * u, x
+    return ca.mtimes(C, x) + D * u, ca.mtimes(A, x) + B * u
+
+
 @dataclass(frozen=True)
 class Structure:
-    """Sizes of the discrete controller blocks for one compensation mode."""
+    """State and coefficient sizes of one compensation mode's controller: the mode's own states
+    (reference filter, feed-forward, ...) first, then the PID's two."""
 
     mode: str
-    n_ref: int  # reference filter theta_ref -> theta_d
-    n_ff: int  # feedforward filter theta_ref -> i_ff
+    n_mode: int  # states of the mode's own blocks
+    layout: Layout  # the mode's own coefficients (the PID's follow them)
     n_pid: int = 2
-    n_fric: int = 0  # friction feed-forward filter tanh(v_d/v_c) -> i_fr (MF)
-
-    @property
-    def blocks(self) -> tuple[int, ...]:
-        """State sizes of the (A, B, C, D) blocks, in coefficient and state order."""
-        return (self.n_ref, self.n_ff, self.n_pid) + ((self.n_fric,) if self.n_fric else ())
-
-    @property
-    def n_extra(self) -> int:
-        """Coefficients after the blocks: G_d's speed output (C_v, D_v) and 1/v_c (friction)."""
-        return self.n_ref + 2 if self.n_fric else 0
 
     @property
     def nx(self) -> int:
-        return sum(self.blocks)
+        return self.n_mode + self.n_pid
 
 
-STRUCTURES = {"none": Structure("none", 0, 0), "mf": Structure("mf", 4, 5, n_fric=2), "inverse": Structure("inverse", 7, 0)}
+PID_LAYOUT = Layout(*block_fields("pid", 2))
+
+
+def modes() -> dict:
+    """The registry of compensation modes (``models.modes``): name -> :class:`Compensation`."""
+    from .modes import REGISTRY
+
+    return REGISTRY
+
+
+def compensation(mode: str):
+    reg = modes()
+    if mode not in reg:
+        from ..errors import UserError
+
+        raise UserError(f"compensation {mode}: unknown (use one of {', '.join(reg)})", "compensation")
+    return reg[mode]
 
 
 def structure(mode: str) -> Structure:
-    if mode not in STRUCTURES:
-        from ..errors import UserError
-
-        raise UserError(f"compensation {mode}: unknown (use one of {', '.join(MODES)})", "compensation")
-    return STRUCTURES[mode]
-
-
-def continuous_blocks(p, mode: str):
-    """Continuous (num, den) of the reference and feedforward filters for a compensation mode."""
-    gd_num, gd_den = gd_tf(p)
-    if mode == "none":
-        return ([1], [1]), ([0], [1])
-    gp_num, gp_den = gp_tf(p)
-    if mode == "mf":
-        # Fig 7: theta_d = G_d theta_ref; i_ff = G_p^-1 G_d theta_ref
-        return (gd_num, gd_den), (poly_mul(gd_num, gp_den), poly_mul(gd_den, gp_num))
-    # inverse: theta_d = G_d / G_cl theta_ref, G_cl = C G_p,deg / (1 + C G_p,deg)
-    Ac, Bc, Cc, Dc = pid_continuous(p)
-    c_num, c_den = ss2tf(Ac, Bc, Cc, Dc)
-    loop_num = poly_mul(c_num, [DEG_PER_RAD * c for c in gp_num])
-    loop_den = poly_mul(c_den, gp_den)
-    num = poly_mul(gd_num, poly_add(loop_den, loop_num))
-    den = poly_mul(gd_den, loop_num)
-    return (num, den), ([0], [1])
-
-
-def discrete_blocks(p, mode: str):
-    """Discrete (Ad, Bd, Cd, Dd) of [reference filter, feedforward filter, PID(, friction ff)] at Ts."""
-    (rn, rd), (fn, fd) = continuous_blocks(p, mode)
-    w = 2 / p.Ts
-    ref = tustin(*tf2ss(rn, rd, w), p.Ts)
-    ff = tustin(*tf2ss(fn, fd, w), p.Ts)
-    Ap, Bp, Cp, Dp = pid_continuous(p)
-    Apd, Bpd = forward_euler(Ap, Bp, p.Ts)
-    blocks = [ref, ff, (Apd, Bpd, Cp, ca.SX(Dp))]
-    if structure(mode).n_fric:
-        blocks.append(tustin(*tf2ss(*friction_ff_tf(p), w), p.Ts))
-    return blocks
-
-
-def speed_output(p, mode: str):
-    """(C_v, D_v): desired piston speed v_d [m/s] = C_v x_ref + D_v theta_ref, exact on G_d's state.
-
-    d(theta_d)/dt = C A x + C B u (C B = 0: relative degree 4); Tustin maps the continuous
-    output (C A, 0) onto the same discrete state as theta_d, by the output equations of
-    :func:`~remsa_tune.models.lti.tustin`. Times l_r: lever angle to piston stroke (eq 11).
-    """
-    (rn, rd), _ = continuous_blocks(p, mode)
-    A, B, C, _ = tf2ss(rn, rd, 2 / p.Ts)
-    CA = ca.mtimes(C, A)
-    _, _, Cv, Dv = tustin(A, B, CA + FRICTION_FF_PREVIEW_S * ca.mtimes(CA, A), ca.SX(0), p.Ts)
-    return p.l_r * Cv, p.l_r * Dv
-
-
-def design_vector(p, mode: str) -> ca.SX:
-    """The controller coefficient vector of a compensation mode, designed from the model ``p``."""
-    extra = []
-    if structure(mode).n_fric:
-        Cv, Dv = speed_output(p, mode)
-        lo, hi = FRICTION_FF_VC_FACTOR
-        factor = lo + (hi - lo) * ca.fmin(p.gp_cem / FRICTION_FF_VC_CEM, 1)
-        extra = [Cv, Dv, 1 / (p.v_c * factor)]
-    return pack(discrete_blocks(p, mode), extra)
-
-
-def pack(blocks, extra=()) -> ca.SX:
-    """Flatten discrete blocks (and extra coefficients) into one vector (column-major per matrix)."""
-    return ca.vertcat(*[ca.vec(ca.SX(M)) for blk in blocks for M in blk], *[ca.vec(ca.SX(M)) for M in extra])
-
-
-def unpack(coeffs, st: Structure):
-    """Inverse of :func:`pack`: the (A, B, C, D) blocks, then (C_v, D_v, 1/v_c) when there is friction ff."""
-    out, k = [], 0
-    for n in st.blocks:
-        mats = []
-        for r, c in ((n, n), (n, 1), (1, n), (1, 1)):
-            mats.append(ca.reshape(coeffs[k : k + r * c], r, c))
-            k += r * c
-        out.append(tuple(mats))
-    if st.n_fric:
-        out.append((ca.reshape(coeffs[k : k + st.n_ref], 1, st.n_ref), coeffs[k + st.n_ref], coeffs[k + st.n_ref + 1]))
-    return out
+    return compensation(mode).structure
 
 
 def n_coeffs(st: Structure) -> int:
-    return sum(n * n + 2 * n + 1 for n in st.blocks) + st.n_extra
+    return st.layout.size + PID_LAYOUT.size
 
 
-def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p):
+def pid_block(p):
+    """The PID of Appendix C discretised by forward Euler: (Ad, Bd, C, D), e in degrees."""
+    Ap, Bp, Cp, Dp = pid_continuous(p)
+    Apd, Bpd = forward_euler(Ap, Bp, p.Ts)
+    return Apd, Bpd, Cp, ca.SX(Dp)
+
+
+def design_vector(p, mode: str) -> ca.SX:
+    """The controller coefficient vector of a compensation mode, designed from the model ``p``:
+    the mode's own coefficients, then the PID's."""
+    comp = compensation(mode)
+    return ca.vertcat(comp.structure.layout.pack(comp.design(p)), PID_LAYOUT.pack(block_values("pid", pid_block(p))))
+
+
+def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p, c_em=0.0):
     """One Ts step of the compensated position controller (Fig 4 / Fig 7).
 
-    theta_ref, theta_meas in rad. Returns (xc_next, dict of outputs); i_in is the current the
-    drive applies after the eq (13) saturation, with back-calculation anti-windup (gain K_aw)
-    on the PID integrator.
+    theta_ref, theta_meas in rad; ``c_em`` [N*s/m] is the REmSA damping commanded this tick (a
+    self-scheduling mode designs its compensation from it). Returns (xc_next, dict of outputs);
+    i_in is the current the drive applies after the eq (13) saturation, with back-calculation
+    anti-windup (gain K_aw) on the PID integrator.
     """
-    blocks = unpack(coeffs, st)
-    (Ar, Br, Cr, Dr), (Af, Bf, Cf, Df), (Ap, Bp, Cp, Dp) = blocks[:3]
-    edges = np.cumsum((0,) + st.blocks)
-    xr, xf, xp = (xc[int(a) : int(b)] for a, b in zip(edges[:3], edges[1:4]))
-    theta_d = ca.mtimes(Cr, xr) + Dr * theta_ref if st.n_ref else Dr * theta_ref
-    i_ff = ca.mtimes(Cf, xf) + Df * theta_ref if st.n_ff else Df * theta_ref
-    parts_fric = []
-    if st.n_fric:
-        (Aq, Bq, Cq, Dq), (Cv, Dv, inv_vc) = blocks[3], blocks[4]
-        xq = xc[int(edges[3]) : int(edges[4])]
-        u_fr = ca.tanh((ca.mtimes(Cv, xr) + Dv * theta_ref) * inv_vc)  # tanh(v_d / v_c)
-        i_ff = i_ff + ca.mtimes(Cq, xq) + Dq * u_fr
-        parts_fric = [ca.mtimes(Aq, xq) + Bq * u_fr]
+    comp = compensation(st.mode)
+    n = st.layout.size
+    co = st.layout.unpack(coeffs[:n])
+    pid = PID_LAYOUT.unpack(coeffs[n : n + PID_LAYOUT.size])
+    xm, xp = xc[: st.n_mode], xc[st.n_mode : st.nx]
+    theta_d, i_ff, xm_next = comp.reference_and_feedforward(xm, theta_ref, c_em, co, p)
     e_deg = (theta_d - theta_meas) * DEG_PER_RAD
-    i_pid = ca.mtimes(Cp, xp) + Dp * e_deg
+    i_pid, xp_next = block_step(pid, "pid", xp, e_deg)
     i_cmd = i_pid + i_ff
     i_in = bench.saturate_current(i_cmd, p)
     aw = ca.if_else(p.I > 0, p.Ts * p.K_aw * (i_in - i_cmd) / ca.fmax(p.I, 1e-300), 0)
-    xp_next = ca.mtimes(Ap, xp) + Bp * e_deg + ca.vertcat(aw, 0)
-    parts = []
-    if st.n_ref:
-        parts.append(ca.mtimes(Ar, xr) + Br * theta_ref)
-    if st.n_ff:
-        parts.append(ca.mtimes(Af, xf) + Bf * theta_ref)
-    parts.append(xp_next)
-    parts += parts_fric
     out = {"theta_d": theta_d, "i_ff": i_ff, "i_pid": i_pid, "i_cmd": i_cmd, "i_in": i_in, "e_deg": e_deg}
-    return ca.vertcat(*parts), out
+    return ca.vertcat(xm_next, xp_next + ca.vertcat(aw, 0)), out
+
+
+def tustin_tf(num, den, Ts):
+    """Tustin discretisation of a proper SISO transfer function (frequency-scaled realisation)."""
+    return tustin(*tf2ss(num, den, 2 / Ts), Ts)
 
 
 def gp_coefficients(num, den) -> dict:

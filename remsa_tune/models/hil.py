@@ -104,7 +104,7 @@ class HilModel:
         xv = xrt[: quarter_car.NX + 1]
         xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p)
+        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
         xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
@@ -166,7 +166,7 @@ class HilModel:
         cem = ca.SX.sym("c_em")
         xb = xl[: bench.NX]
         th_l, F_p = bench_measurements(xb, cem, p)
-        xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p)
+        xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p, cem)
         xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
         yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[bench.IX["p_h_Pa"]])
         self.bench_loop_step_noisy = ca.Function(

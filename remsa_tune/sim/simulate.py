@@ -120,13 +120,13 @@ class SimResult:
 
 def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: the design model
     """theta_ref through the discretised G_d of the MF design (the target of MF and inverse)."""
+    import casadi as ca
     from scipy.signal import dlsim
 
-    from ..models.control import unpack
+    from ..models.control import gd_tf, tustin_tf
+    from ..models.symbols import ParamView
 
-    mf = hil_model("mf")
-    ref_block = unpack(mf.design(params.vector()), mf.structure)[0]
-    A, B, C, D = [np.array(M) for M in ref_block]
+    A, B, C, D = [np.array(ca.evalf(ca.SX(M))) for M in tustin_tf(*gd_tf(ParamView(ca.DM(params.vector()))), params.controller.Ts)]
     if len(theta_ref) == 0:
         return np.asarray(theta_ref)
     _, y, _ = dlsim((A, B, C, D, params.controller.Ts), np.asarray(theta_ref))
