@@ -1,16 +1,18 @@
-"""Deployable tuning: identify -> optimise -> evaluate on a truth the model does not have.
+"""Deployable tuning: identify -> optimise -> ONE build -> verify it, as deployed, on plants that are not the model.
 
-The truth is the twin with hot oil (60 degC), 40 N seal friction, a 0.2 ms drive lag and the
+The truths are the twin with hot oil (60 degC), 40 N seal friction, a 0.2 ms drive lag and the
 sensors of a real rig (angle noise 0.002 deg std, 0.001 deg quantisation, force noise 2 N,
-pressures 0.05 bar). The chain is the user's: a closed-loop sweep recorded on that twin,
-identified from scratch (30 % off), robust tuning on the identified model with its sensor
-noise, then a time-domain check of the tuning on the truth over c_em 0-1500 N*s/m and seeds,
-beside the paper tuning on the same plant, with the margins (python-control) of the deployed
-loop and the optimal-control tracking bound of the truth.
+pressures 0.05 bar), and, where the truth file data/truth_variant.toml is there, the same with
+structural variants the model does not have. The chain is the user's: a closed-loop sweep recorded
+on the twin, identified from scratch (30 % off), robust tuning on the identified model with its
+sensor noise, ONE codegen build of that tuning (the self-scheduling step), and that build driven
+tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) at c_em 0, 750 and
+1500 N*s/m, under c_em switching 0 <-> 1500 at 10 Hz, and under a skyhook-like continuous c_em.
+Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
-    python experiments/bench_deployable.py [--seeds 3] [--no-bound]
+    python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound]
 
-Prints the figures (medians over seeds where stated) and writes nothing but a temporary folder.
+Prints the tables (worst over seeds where stated) and writes nothing but a temporary folder.
 """
 
 from __future__ import annotations
@@ -22,16 +24,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tabulate import tabulate
 
 from remsa_tune import params as P
 from remsa_tune import twin
+from remsa_tune.cem_profile import CemProfile
+from remsa_tune.codegen.build import generate
 from remsa_tune.identify.fit import FitOptions
-from remsa_tune.identify.workflow import record, run_identify
+from remsa_tune.identify.workflow import ImplausibleIdentification, record, run_identify
 from remsa_tune.margins import margins_over_loads
 from remsa_tune.optimise.robust import RobustOptions, optimise
 from remsa_tune.resources import data_path
-from remsa_tune.sim.simulate import Scenario, simulate
+from remsa_tune.sim.simulate import Scenario
 from remsa_tune.tuning import Tuning
+from remsa_tune.verify import drive_build
 
 LOADS = (0.0, 500.0, 1000.0, 1500.0)
 
@@ -41,102 +47,105 @@ def bench_truth() -> P.Params:
     return dataclasses.replace(t, sensors=dataclasses.replace(t.sensors, angle_lsb_deg=0.001))
 
 
-def evaluate(plant, tuning, seeds, noise=None):
-    rows = {}
-    for c in LOADS:
-        ms = [
-            simulate(
-                plant,
-                Scenario(
-                    c_em_N_s_m=c,
-                    road_convention="paper",
-                    seed=s,
-                    sensor_noise_deg=None if noise is None else noise[0],
-                    sensor_noise_N=None if noise is None else noise[1],
-                ),
-                tuning=tuning,
-            ).metrics
-            for s in seeds
-        ]
-        rows[c] = (
+PROFILES = {
+    "c_em 0": CemProfile.constant(0.0),
+    "c_em 750": CemProfile.constant(750.0),
+    "c_em 1500": CemProfile.constant(1500.0),
+    "0 <-> 1500 at 10 Hz": CemProfile("square", 0.0, 1500.0, 0.1),
+    "skyhook-like 0-1500": CemProfile("skyhook", 0.0, 1500.0, 0.5),
+}
+
+
+def verify_one_build(folder, truth, seeds, duration_s, per_load=None):
+    """Rows: profile -> worst g, mean g, max RMS, max commanded peak, max applied peak, max time at the limit
+    [, the per-load build's worst g]. ``per_load``: c_em -> folder of the build designed at that load."""
+    rows = []
+    for name, prof in PROFILES.items():
+        ms = [drive_build(folder, truth, Scenario(cem_profile=prof, duration_s=duration_s, seed=s)) for s in seeds]
+        row = [
+            name,
             min(m["fit_ratio_pct"] for m in ms),
             float(np.mean([m["fit_ratio_pct"] for m in ms])),
-            float(np.mean([m["rms_current_A"] for m in ms])),
+            max(m["rms_current_A"] for m in ms),
+            max(m["peak_command_A"] for m in ms),
+            max(m["peak_current_A"] for m in ms),
             max(m["saturated_pct"] for m in ms),
-        )
+        ]
+        if per_load is not None:
+            f = per_load.get(prof.low_N_s_m) if prof.kind == "constant" else None
+            if f is None:
+                row += ["—", "—"]
+            else:
+                g = min(drive_build(f, truth, Scenario(cem_profile=prof, duration_s=duration_s, seed=s))["fit_ratio_pct"] for s in seeds)
+                row += [g, row[1] - g]
+        rows.append(row)
     return rows
 
 
-def show(title, rows):
-    print(f"\n{title}\n  c_em [N*s/m]   worst g [%]   mean g [%]   RMS current [A]   saturated max [%]")
-    for c, (w, m, r, s) in rows.items():
-        print(f"  {c:10.0f}   {w:11.2f}   {m:10.2f}   {r:15.2f}   {s:17.2f}")
+HEAD = ["c_em profile", "worst g [%]", "mean g [%]", "RMS max [A]", "cmd peak [A]", "applied peak [A]", "at limit [%]"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=20.0, help="seconds per run (default 20)")
     ap.add_argument("--no-bound", action="store_true", help="skip the optimal-control bound")
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
-    eff = twin.effective_params(truth)
+    truths = {"hot oil, 40 N, 0.2 ms lag, rig sensors": truth}
+    variant = Path(str(data_path("truth_hot.toml"))).with_name("truth_variant.toml")
+    if variant.exists():
+        truths[f"structural variant ({variant.name})"] = P.load_params(variant)
+    else:
+        print(f"(no {variant.name}: the structural-variant plant is not in this checkout)")
     nominal = P.nominal()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         sweep = record(truth, Path(tmp) / "sweep.csv", seed=7, duration_s=30.0)
         start = nominal.replace(k_h=nominal.bench.k_h * 0.7, c_h=nominal.bench.c_h * 1.3, c_p=800.0, F_c=28.0)
-        rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth)
+        try:
+            rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth)
+        except ImplausibleIdentification as exc:  # reported, then accepted explicitly: the figures below say how right it was
+            print(f"identify refused its fit ({exc}); accepted explicitly for this benchmark")
+            rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth, force=True)
         ident = P.load_params(rep["files"]["identified"])
-        t_id = time.perf_counter() - t0
-    print(
-        f"identified in {t_id:.1f} s: "
-        + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" for n, v in rep["parameters"].items())
-    )
-    print(
-        f"identified sensors: angle std {ident.sensors.angle_std_deg:.5f} deg, force std {ident.sensors.force_std_N:.3f} N; "
-        f"truth: {truth.sensors.angle_std_deg:.5f} deg, {truth.sensors.force_std_N:.3f} N"
-    )
-    t0 = time.perf_counter()
-    tuning, info = optimise(ident, RobustOptions(progress=False))
-    print(
-        f"optimised in {time.perf_counter() - t0:.1f} s; budget {info['rms_budget_A']:.2f} A; PID "
-        + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
-    )
-    paper = Tuning.from_params(nominal)
-    show("paper tuning on the truth (hot oil, 40 N friction, 0.2 ms lag, rig sensors)", base := evaluate(eff, paper, seeds))
-    show("tuning from the identified model, on the truth", tuned := evaluate(eff, tuning, seeds))
-    worst = min(v[0] for v in tuned.values())
-    ratio = max(v[2] for v in tuned.values()) / max(v[2] for v in base.values())
-    print(
-        f"\nworst g {worst:.2f} % (target >= 95); max RMS {max(v[2] for v in tuned.values()):.2f} A, "
-        f"{ratio:.2f} x the paper tuning's (targets <= 12 A, <= 1.3 x)"
-    )
+        print(
+            f"identified in {time.perf_counter() - t0:.1f} s: "
+            + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" for n, v in rep["parameters"].items())
+        )
+        t0 = time.perf_counter()
+        tuning, info = optimise(ident, RobustOptions(progress=False))
+        print(
+            f"optimised in {time.perf_counter() - t0:.1f} s; budget {info['rms_budget_A']:.2f} A; PID "
+            + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
+        )
+        one = generate(tuning, tuning.params_for(), Path(tmp) / "one", force=True).folder
+        per_load = {
+            c: generate(tuning.with_values(scheduled=False, gp_cem=c), ident, Path(tmp) / f"load{c:g}", force=True).folder
+            for c in (0.0, 750.0, 1500.0)
+        }
+        paper = generate(Tuning.from_params(nominal, "mf", scheduled=True), nominal, Path(tmp) / "paper", force=True).folder
+        print(f"\none build of tuning {tuning.digest()} ({one}), carrying the identified model; {len(seeds)} seeds x {args.duration:g} s")
+        for name, tr in truths.items():
+            rows = verify_one_build(one, tr, seeds, args.duration, per_load)
+            print(f"\nthe one build on the twin: {name}")
+            print(tabulate(rows, HEAD + ["per-load build worst g [%]", "one - per-load [points]"], floatfmt=".2f"))
+            base = verify_one_build(paper, tr, seeds, args.duration)
+            print(f"\nthe paper tuning's one build (nominal model, G_p scheduled) on the same twin: {name}")
+            print(tabulate(base, HEAD, floatfmt=".2f"))
+            worst = min(r[1] for r in rows)
+            print(
+                f"\nverdict ({name}): worst g {worst:.2f} % (target >= 95), max RMS {max(r[3] for r in rows):.2f} A (<= 10), "
+                f"commanded peak {max(r[4] for r in rows):.1f} A (<= 45), at the limit {max(r[6] for r in rows):.3f} % (0)"
+            )
     print("\nmargins of the deployed loop on the truth (python-control, friction left out):")
+    eff = twin.effective_params(truth)
     for m in margins_over_loads(eff, tuning, LOADS):
         print(
             f"  c_em {m.c_em_N_s_m:6.0f}: gain {m.gain_margin_db:6.2f} dB, phase {m.phase_margin_deg:7.2f} deg, delay "
             f"{m.delay_margin_s * 1e3:6.2f} ms, noise {m.noise_current_A_per_deg:7.1f} A/deg, {m.noise_current_A_per_N:.3f} A/N"
         )
-    print("\nfriction compensation compared (the same identified model, on the truth):")
-    no_ff = tuning.with_values(model={**tuning.model, "F_c": 0.0})
-    t_sl, _ = optimise(ident, RobustOptions(progress=False, friction_linearisation=True))
-    t_sl = t_sl.with_values(model={**t_sl.model, "F_c": 0.0})  # its friction only as linearised damping
-    for name, tn in (
-        ("friction feed-forward (default)", tuning),
-        ("the same tuning, feed-forward off", no_ff),
-        ("statistical linearisation, no feed-forward", t_sl),
-    ):
-        rows = evaluate(eff, tn, seeds)
-        print(
-            f"  {name:<45} worst g {min(v[0] for v in rows.values()):6.2f} %, mean g "
-            f"{np.mean([v[1] for v in rows.values()]):6.2f} %, max RMS {max(v[2] for v in rows.values()):5.2f} A"
-        )
-    # no regression: ideal sensors, no friction, nominal model
-    ideal = nominal
-    t_ideal, _ = optimise(ideal, RobustOptions(progress=False, sensor_noise=(0.0, 0.0)))
-    show("ideal sensors, no friction: nominal tuning on the nominal model", rows := evaluate(ideal, t_ideal, seeds, (0.0, 0.0)))
-    print(f"worst g {min(v[0] for v in rows.values()):.2f} % (target: no regression below 97 %)")
     if not args.no_bound:
         from remsa_tune.optimise.bound import tracking_bound
 

@@ -44,6 +44,31 @@ def _param_args(p: argparse.ArgumentParser) -> None:
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
+def _tuned_param_args(p: argparse.ArgumentParser) -> None:
+    """--params and --plant-differs on a command that takes a tuning, which carries its own model."""
+    g = p.add_argument_group("parameters")
+    g.add_argument(
+        "--params",
+        metavar="FILE",
+        type=_path,
+        help="complete parameter file (default: the model the tuning carries; without a tuning, the built-in nominal)",
+    )
+    _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
+    g.add_argument(
+        "--plant-differs",
+        action="store_true",
+        help="the plant is not the model the tuning was made on: use --params as the plant (refused otherwise)",
+    )
+
+
+def _cem_profile_arg(g) -> None:
+    g.add_argument(
+        "--cem-profile",
+        metavar="SPEC",
+        help="c_em over the run instead of --cem: square:LOW:HIGH:PERIOD_S, skyhook:LOW:HIGH:PERIOD_S, or a CSV of time_s,c_em_N_s_m",
+    )
+
+
 def _truth_overrides(p: argparse.ArgumentParser) -> None:
     """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
     _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
@@ -229,10 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     _sensor_noise_arg(p, "of the real-time side (default: the parameter file's [sensors] table, noise and quantisation")
+    _cem_profile_arg(p)
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
-    _param_args(p)
+    _tuned_param_args(p)
 
     p = sub.add_parser(
         "sweep",
@@ -403,10 +429,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
     p.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json from optimise")
     p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
-    p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
+    p.add_argument(
+        "--cem",
+        type=float,
+        default=0.0,
+        metavar="N*s/m",
+        help="the c_em input's default in the constants (a scheduled MF step takes c_em every tick; default 0)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
-    _param_args(p)
+    _tuned_param_args(p)
 
     p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
     p.add_argument("--bitrate", type=float, default=1e6, help="nominal bit rate [bit/s] (default 1e6)")
@@ -439,13 +471,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
     )
     g = p.add_argument_group("scenario")
-    g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
+    g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)")
+    _cem_profile_arg(g)
     g.add_argument("--road-class", default="B", metavar="A-H")
     g.add_argument("--speed-kmh", type=float, default=70.0)
     g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
     g.add_argument("--duration", type=float, default=20.0, metavar="S")
     g.add_argument("--seed", type=int, default=0)
-    _param_args(p)
+    _tuned_param_args(p)
 
     p = sub.add_parser("twin", help="serve the digital twin on a CAN bus as its own process")
     p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
@@ -522,6 +555,21 @@ def _params(args):
     from .params import resolve
 
     return resolve(args.params, args.override, args.sets)
+
+
+def _tuned_params(args, tuning):
+    """The parameters of a command with a tuning: the model it carries, or --params where the user
+    states that the plant differs (tuning.Tuning.params_for); without a tuning, _params."""
+    if tuning is None:
+        return _params(args)
+    given = _params(args) if (args.params or args.override or args.sets) else None
+    return tuning.params_for(given, args.plant_differs)
+
+
+def _cem_profile(args):
+    from .cem_profile import CemProfile
+
+    return CemProfile.parse(args.cem_profile) if getattr(args, "cem_profile", None) else None
 
 
 def cmd_params(args) -> int:
@@ -608,9 +656,11 @@ def cmd_simulate(args) -> int:
     from .reports.output import claim, run_dir, to_json, write_table
     from .sim.simulate import Scenario, simulate
 
-    params = _params(args)
+    tuning = _tuning(args.tuning)
+    params = _tuned_params(args, tuning)
     sc = Scenario(
         c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
         compensation=args.compensation,
         road_class=args.road_class,
         speed_kmh=args.speed_kmh,
@@ -620,7 +670,6 @@ def cmd_simulate(args) -> int:
         sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
         sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
     ).validate()
-    tuning = _tuning(args.tuning)
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
     out = run_dir(args.out, "simulate")
@@ -1023,7 +1072,8 @@ def cmd_codegen(args) -> int:
     from .sim.simulate import Scenario
 
     _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
-    tuning, params = load_verified_tuning(args.tuning), _params(args)  # code for a target: only what optimise wrote
+    tuning = load_verified_tuning(args.tuning)  # code for a target: only what optimise wrote
+    params = _tuned_params(args, tuning)
     sc = tuning.scenarios or {}
     d = Scenario()
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
@@ -1035,6 +1085,9 @@ def cmd_codegen(args) -> int:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
     print(f"generated {b.manifest['function']} ({b.manifest['nx_rt']} states) for tuning {b.manifest['tuning_digest']}")
+    carried = "the model the tuning carries" if b.manifest["model"]["carried_by_tuning"] else "a plant that differs from the tuning's model"
+    sched = "G_p scheduled on the c_em of each tick" if b.manifest["scheduled"] else f"G_p built at c_em = {tuning.gp_cem:g} N·s/m"
+    print(f"  model: {b.manifest['model']['source']} ({carried}); {sched}")
     for f in b.manifest["files"]:
         print(f"  {b.folder / f}")
     print(f"  {b.folder / 'manifest.json'}")
@@ -1086,10 +1139,11 @@ def _run(args, stop) -> int:
     from .rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
     from .sim.simulate import Scenario
 
-    params = _params(args)
     tuning = load_verified_tuning(args.tuning)
+    params = _tuned_params(args, tuning)
     sc = Scenario(
         c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
         compensation=tuning.compensation,
         road_class=args.road_class,
         speed_kmh=args.speed_kmh,
@@ -1299,6 +1353,9 @@ FLAGS = {
     "duration_s": "--duration",
     "seed": "--seed",
     "c_em_N_s_m": "--cem",
+    "cem_profile": "--cem-profile",
+    "plant_differs": "--plant-differs",
+    "params": "--params",
     "speed_kmh": "--speed-kmh",
     "road_class": "--road-class",
     "road_convention": "--road-convention",

@@ -11,7 +11,8 @@ own) at each load and returns every figure with its limit; ``require`` raises
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
   else ``rms_budget_A``; plus 5 % for the run's road seed): a 20 s run of the one nonlinear model (``simulate``: seal friction
   and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
-  same run's share of time at the drive limit <= 0.1 %;
+  same run's share of time at the drive limit <= 0.01 %, and its commanded peak current <= 60 % of
+  i_sat (the drive's limit is a protection, never part of the design);
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
 """
@@ -35,7 +36,10 @@ class GateLimits:
     rms_budget_A: float = 12.0  # used when the tuning carries no budget of its own
     max_n_ts: float = 0.5
     max_gd_pole_nyquist: float = 0.8
-    max_saturated_pct: float = 0.1  # share of the predicted run with the command beyond +-i_sat
+    max_saturated_pct: float = 0.01  # share of the predicted run with the command beyond +-i_sat
+    #: the commanded current's peak stays within this fraction of i_sat: a design that needs the
+    #: drive's own limit to work is a bug (0.6: 42 A of a 70 A drive)
+    peak_command_fraction: float = 0.6
     #: allowance on the RMS budget for the predicting run's road seed (one 20 s run varies by a few %)
     rms_tolerance: float = 0.05
 
@@ -122,6 +126,10 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
         sat = run["saturated_pct"] if math.isfinite(run["saturated_pct"]) else 100.0
         rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct, sat <= lim.max_saturated_pct))
+        peak = run.get("peak_command_A", run.get("peak_current_demand_A", math.inf))
+        peak = peak if math.isfinite(peak) else math.inf
+        peak_max = lim.peak_command_fraction * plant.bench.i_sat
+        rep.checks.append(Check("predicted commanded peak current [A]", c, peak, peak_max, peak <= peak_max))
     return rep
 
 

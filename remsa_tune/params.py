@@ -372,6 +372,18 @@ def _build(tables: Mapping[str, Mapping[str, float]], meta: Mapping[str, str], s
     return Params(**groups, **opt, **dflt, meta=dict(meta), source=source)
 
 
+def params_from_tables(data: Mapping[str, Any], where: str, source: str) -> Params:
+    """A complete parameter set from nested tables (a parsed parameter file, or the model a tuning
+    carries), checked exactly as a file is."""
+    tables, meta = _parse_tables(data, where, partial=False)
+    return _build(tables, meta, source)
+
+
+def params_tables(params: Params) -> dict[str, Any]:
+    """``params`` as the nested tables of its file (the inverse of :func:`params_from_tables`)."""
+    return tomllib.loads(dumps_params(params))
+
+
 def load_params(path: str | Path) -> Params:
     """Load a complete parameter file. Any defect raises UserError naming the key and the file."""
     path = Path(path)

@@ -22,10 +22,11 @@ import numpy as np
 
 from .errors import UserError
 from .inputs import regular_file
-from .params import GROUPS, Params
+from .params import GROUPS, Params, params_from_tables, params_tables
 from .reports.output import to_json, write_text
 
-FORMAT = "remsa-tune tuning 1"
+FORMAT = "remsa-tune tuning 2"
+FORMATS = ("remsa-tune tuning 1", FORMAT)  # 1: carries only G_p's bench and remsa parameters, not the whole model
 PID_KEYS = ("P", "I", "D", "N", "K_aw")
 GD_KEYS = ("k2", "p3", "p4", "a3", "a4")
 MODEL_GROUPS = ("bench", "remsa")
@@ -47,6 +48,10 @@ class Tuning:
     objective: dict = field(default_factory=dict)
     achieved: dict = field(default_factory=dict)
     baseline: dict = field(default_factory=dict)
+    #: the whole parameter set the tuning was made on, as the nested tables of its file: the model
+    #: the controller carries (codegen, run, simulate and the gate use it unless told the plant
+    #: differs). Empty for a format-1 tuning, which carried only ``model``.
+    carried: dict = field(default_factory=dict)
 
     @staticmethod
     def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> Tuning:
@@ -61,7 +66,43 @@ class Tuning:
             scheduled,
             model,
             params.source,
+            carried=params_tables(params),
         )
+
+    def carried_params(self) -> Params | None:
+        """The model this tuning carries (its whole parameter set), or None for a format-1 tuning."""
+        if not self.carried:
+            return None
+        return params_from_tables(self.carried, f"the model carried by tuning {self.digest()}", self.model_source)
+
+    def params_for(self, given: Params | None = None, plant_differs: bool = False) -> Params:
+        """The parameters a command uses with this tuning: the model it carries, unless ``given``.
+
+        A ``given`` set that is not the carried model is refused unless ``plant_differs`` (the user
+        states that the plant is not the model the tuning was made on); a format-1 tuning carries no
+        whole model and needs ``given``."""
+        carried = self.carried_params()
+        if carried is None:
+            if given is None:
+                raise UserError(
+                    f"tuning {self.digest()} does not carry its model (a format-1 tuning); pass params, or re-run optimise", "params"
+                )
+            return given
+        if given is None:
+            return carried
+        if not plant_differs:
+            diff = differing_params(carried, given)
+            if diff:
+                k = diff[0]
+                raise UserError(
+                    f"params {given.source}: not the model tuning {self.digest()} was made on ({carried.source}): "
+                    f"{k} = {given[k]:.6g} there, {carried[k]:.6g} in the tuning"
+                    + (f" (and {len(diff) - 1} more)" if len(diff) > 1 else "")
+                    + "; leave params out to use the tuning's model, or set plant_differs = True",
+                    "params",
+                    "plant_differs",
+                )
+        return given
 
     def with_values(self, **kw) -> Tuning:
         return dataclasses.replace(self, **kw)
@@ -69,17 +110,30 @@ class Tuning:
     # --- the two parameter sets -----------------------------------------------------------
     def plant(self, plant: Params) -> Params:
         """The plant with this tuning's controller settings (the real-time target's own)."""
-        return plant.replace(f"{plant.source} with the tuning's pid, gd and gp.c_em_N_s_m", **self.pid, **self.gd, gp_cem=self.gp_cem)
+        return plant.replace(
+            f"{plant.source} with the tuning's pid, gd and gp.c_em_N_s_m",
+            **self.pid,
+            **self.gd,
+            gp_cem=self.gp_cem,
+            gp_scheduled=1.0 if self.scheduled and self.compensation == "mf" else 0.0,
+        )
 
-    def model_params(self, plant: Params, c_em: float) -> Params:
-        """The model the compensation is designed from, at the test's commanded c_em."""
-        gp_cem = c_em if self.scheduled else self.gp_cem
-        m = self.plant(plant).replace(f"the tuning's gp.params at c_em = {c_em:g} N*s/m", **self.model, gp_cem=gp_cem)
+    def model_params(self, plant: Params, at_load: float | None = None) -> Params:
+        """The model the compensation is designed from: one design for every load. A scheduled MF
+        tuning follows the c_em of each tick inside the step (``gp_scheduled``); any other is built
+        at gp_cem. The statistical friction linearisation, where the tuning has one, is one value:
+        the mean over its loads (a step cannot carry a load table of it).
+
+        ``at_load``: the load of a LINEAR analysis (poles, margins, covariance), which linearises
+        at rest. A scheduled step's damping filter then sits at its steady state at that load,
+        which is the design at that load (equivalent to 1e-9, ``tests/test_modes.py``)."""
+        sched = self.scheduled and self.compensation == "mf"
+        gp_cem = at_load if (sched and at_load is not None) else self.gp_cem
+        m = self.plant(plant).replace("the tuning's gp.params", **self.model, gp_cem=gp_cem)
         if self.friction_damping:
-            loads = sorted(float(k) for k in self.friction_damping)
-            vals = [self.friction_damping[k] for k in sorted(self.friction_damping, key=float)]
             m = m.replace(
-                "the tuning's gp.friction_damping_N_s_m added to bench.c_p", c_p=m.bench.c_p + float(np.interp(gp_cem, loads, vals))
+                "the tuning's gp.friction_damping_N_s_m added to bench.c_p",
+                c_p=m.bench.c_p + float(np.mean(list(self.friction_damping.values()))),
             )
         return m
 
@@ -88,8 +142,8 @@ class Tuning:
 
     # --- file -------------------------------------------------------------------------------
     def as_dict(self, with_figures: bool = True) -> dict:
-        d = {
-            "format": FORMAT,
+        d: dict = {
+            "format": FORMAT if self.carried else FORMATS[0],
             "compensation": self.compensation,
             "pid": self.pid,
             "gd": self.gd,
@@ -101,6 +155,8 @@ class Tuning:
                 "friction_damping_N_s_m": self.friction_damping,
             },
         }
+        if self.carried:  # the whole model; gp.params is its bench and remsa part, for a reader of G_p
+            d["model"] = {"source": self.model_source, "params": self.carried}
         if with_figures:
             d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
         return d
@@ -111,7 +167,14 @@ class Tuning:
         return write_text(path, to_json(d) + "\n", force)
 
 
-TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "scenarios", "objective", "achieved", "baseline", "digest")
+TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "model", "scenarios", "objective", "achieved", "baseline", "digest")
+
+
+def differing_params(a: Params, b: Params, rtol: float = 1e-9) -> list[str]:
+    """Names of the parameters in which two sets differ (beyond rounding)."""
+    return [k for k, x, y in zip(a.names(), a.vector(), b.vector()) if abs(x - y) > rtol * max(abs(x), abs(y), 1e-300)]
+
+
 GP_KEYS = ("c_em_N_s_m", "scheduled", "source", "params", "friction_damping_N_s_m")
 
 
@@ -156,7 +219,7 @@ def load_tuning(path: str | Path) -> Tuning:
         d = json.loads(regular_file(path, "tuning file").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: not a readable JSON tuning file ({exc})") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
+    if not isinstance(d, dict) or d.get("format") not in FORMATS:
         raise UserError(f"{path}: not a remsa-tune tuning file (format must be '{FORMAT}')")
     for sect in ("pid", "gd", "gp"):
         if not isinstance(d.get(sect), dict):
@@ -191,8 +254,22 @@ def load_tuning(path: str | Path) -> Tuning:
         for f in fields
     }  # optional keys take their default
     comp = d.get("compensation", "mf")
-    if comp not in ("mf", "inverse", "none"):
-        raise UserError(f"{path}: compensation '{comp}' unknown")
+    from .models.control import modes
+
+    if comp not in modes():
+        raise UserError(f"{path}: compensation '{comp}' unknown (known: {', '.join(modes())})")
+    carried = {}
+    if d["format"] == FORMAT:
+        mdl = d.get("model")
+        if not isinstance(mdl, dict) or not isinstance(mdl.get("params"), dict):
+            raise UserError(f"{path}: missing table 'model.params' (the model the tuning carries)")
+        _known(mdl, ("source", "params"), str(path), "model.")
+        carried_p = params_from_tables(mdl["params"], f"{path}: model.params", str(mdl.get("source", "")))
+        cd = carried_p.as_dict()
+        for k, v in model.items():
+            if abs(cd[k] - v) > 1e-9 * max(abs(v), 1e-300):
+                raise UserError(f"{path}: gp.params.{k} = {v!r} is not model.params' {cd[k]!r} (the file was edited)")
+        carried = params_tables(carried_p)
     fd = gp.get("friction_damping_N_s_m", {}) or {}
     if not isinstance(fd, dict):
         raise UserError(f"{path}: gp.friction_damping_N_s_m must be a table of c_em -> N*s/m")
@@ -219,11 +296,14 @@ def load_tuning(path: str | Path) -> Tuning:
         d.get("objective", {}),
         d.get("achieved", {}),
         d.get("baseline", {}),
+        carried,
     )
 
 
 def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | None = None):
-    """(plant Params, model Params) for a test at c_em: the one place tuning meets plant."""
-    if tuning is None:
-        return params, params
-    return tuning.plant(params), tuning.model_params(params, c_em)
+    """(plant Params, model Params) for a LINEAR analysis at c_em: the one place tuning meets plant
+    (a time-domain run uses the deployed design, ``Tuning.model_params(plant)``)."""
+    if tuning is None:  # a parameter file's own controller: scheduled if it says so
+        sched = mode == "mf" and params.compensation.gp_scheduled > 0
+        return params, (params.replace(f"{params.source} linearised at c_em = {c_em:g} N*s/m", gp_cem=c_em) if sched else params)
+    return tuning.plant(params), tuning.model_params(params, at_load=c_em)

@@ -30,7 +30,8 @@ def _plants():
 
 
 def _linear_mode(params: P.Params, mode: str):
-    """The mode's block theta_ref -> (theta_d, i_ff) as numeric matrices, and its state transition, with c_em symbolic."""
+    """The mode's block theta_ref -> (theta_d, i_ff) as numeric matrices with c_em symbolic, linearised at rest
+    with the damping filter at its steady state for that c_em (mf), and the state transition."""
     comp = control.compensation(mode)
     st = comp.structure
     p = ParamView(ca.DM(params.vector()))
@@ -38,8 +39,12 @@ def _linear_mode(params: P.Params, mode: str):
     x, r, c = ca.SX.sym("x", st.n_mode), ca.SX.sym("r"), ca.SX.sym("c")
     theta_d, i_ff, xn = comp.reference_and_feedforward(x, r, c, co, p)
     y = ca.vertcat(theta_d, i_ff)
-    at_rest = (ca.vertcat(x, r), ca.DM.zeros(st.n_mode + 1))
-    jacs = [ca.substitute(J, *at_rest) for J in (ca.jacobian(xn, x), ca.jacobian(xn, r), ca.jacobian(y, x), ca.jacobian(y, r))]
+    rest = ca.DM.zeros(st.n_mode)
+    point = ca.vertcat(rest[:-1], co["sched"] * (c - co["c0"])) if mode == "mf" else rest  # mf: its last state is the filter
+    jacs = [
+        ca.substitute(ca.substitute(J, r, 0), x, point)
+        for J in (ca.jacobian(xn, x), ca.jacobian(xn, r), ca.jacobian(y, x), ca.jacobian(y, r))
+    ]
     return ca.Function("lin", [c], jacs), xn, x, c
 
 
@@ -65,8 +70,7 @@ def test_gp_denominator_is_affine_in_c_em(plant):
     num = ca.vertcat(*control.gp_tf(p, c)[0])
     for load in LOADS:  # the same numerator at every load (symbolically it still holds c, which cancels)
         np.testing.assert_allclose(_num(ca.substitute(num, c, load)), _num(ca.substitute(num, c, 0.0)), rtol=1e-12)
-    d = mf.gp_denominator(p, c)
-    assert float(ca.evalf(ca.substitute(ca.jacobian(ca.jacobian(d, c), c).T @ ca.DM.ones(4), c, 700.0))) == pytest.approx(0, abs=1e-9)
+    d = ca.vertcat(*control.gp_tf(p, c)[1])
     d0, slope = _num(ca.substitute(d, c, 0.0)), _num(ca.substitute(ca.jacobian(d, c), c, 0.0))
     for load in LOADS:
         np.testing.assert_allclose(_num(ca.substitute(d, c, load)), d0 + slope * load, rtol=1e-12, atol=1e-9 * np.abs(d0).max())
@@ -85,12 +89,17 @@ def test_friction_feedforward_does_not_depend_on_c_em(plant):
 
 @pytest.mark.parametrize("plant", list(_plants()))
 def test_scheduled_mf_is_gd_over_gp_at_every_load(plant):
-    """One scheduled design: theta_d/theta_ref = G_d and i_ff/theta_ref = G_d/G_p(c_em) [A/rad] at every load,
-    including loads between the grid points (F_c = 0 here: the friction path is nonlinear)."""
+    """One scheduled design, built at c_em = 0: theta_d/theta_ref = G_d and i_ff/theta_ref = G_d/G_p(c_em)
+    [A/rad] at every load, including loads between the grid points: the damping the step predicts and cancels
+    as a piston force is exactly the per-load design (F_c = 0 here: the friction path is nonlinear)."""
     params = _plants()[plant].replace("test", gp_scheduled=1.0, gp_cem=0.0, F_c=0.0)
     fn, *_ = _linear_mode(params, "mf")
     p = ParamView(ca.DM(params.vector()))
     Ts = params.controller.Ts
+
+    def per_load(load):
+        return _linear_mode(params.replace("per load", gp_scheduled=0.0, gp_cem=load), "mf")[0](load)
+
     gd_num, gd_den = (_num(ca.vertcat(*c)).ravel() for c in control.gd_tf(p))
     for load in LOADS:
         gp_num, gp_den = (_num(ca.vertcat(*c)).ravel() for c in control.gp_tf(p, load))
@@ -100,8 +109,9 @@ def test_scheduled_mf_is_gd_over_gp_at_every_load(plant):
             gd = np.polyval(gd_num, s) / np.polyval(gd_den, s)
             gp = np.polyval(gp_num, s) / np.polyval(gp_den, s)
             theta_d, i_ff = _response(mats, f, Ts)
-            assert theta_d == pytest.approx(gd, rel=1e-3)
+            assert theta_d == pytest.approx(gd, rel=1e-3)  # Tustin's warping at 20 Hz: 1e-3
             assert i_ff == pytest.approx(gd / gp, rel=1e-3)
+            np.testing.assert_allclose(i_ff, _response(per_load(load), f, Ts)[1], rtol=1e-6)  # the per-load design, to rounding
 
 
 def test_unscheduled_mf_holds_gp_at_gp_cem():
@@ -114,12 +124,12 @@ def test_unscheduled_mf_holds_gp_at_gp_cem():
 
 
 def test_the_scheduled_filters_do_not_depend_on_c_em():
-    """Why the scheduled step is stable whatever c_em does: x_next is a cascade of fixed, stable filters
-    (G_d's state, 1/(k1 (s + z1)), H_F), and c_em only sets the gains between them. The transition matrix is
-    block lower triangular at every load, with the same stable diagonal blocks."""
+    """Why the scheduled step is stable whatever c_em does: its filters (G_d, G_d/G_p(c0), H_F and the damping
+    filter) keep their poles at every load; c_em only sets the gains of the force it feeds to H_F. The
+    transition matrix is block lower triangular at every load, with the same stable diagonal blocks."""
     params = P.nominal().replace("test", gp_scheduled=1.0, F_c=40.0)
     fn, *_ = _linear_mode(params, "mf")
-    edges = np.cumsum([0, mf.N_REF, 1, mf.N_FRIC])
+    edges = np.cumsum([0, mf.N_REF, mf.N_FF, mf.N_FORCE, 1])
     A0 = np.array(fn(0.0)[0], dtype=float)
     assert max(abs(np.linalg.eigvals(A0))) < 1
     for load in LOADS[1:]:
@@ -127,7 +137,7 @@ def test_the_scheduled_filters_do_not_depend_on_c_em():
         for a, b in zip(edges[:-1], edges[1:]):
             np.testing.assert_array_equal(A[a:b, a:b], A0[a:b, a:b])  # the filters themselves: the same
             assert not A[a:b, b:].any()  # nothing feeds back from a later block
-    assert not np.allclose(np.array(fn(1500.0)[0]), A0)  # c_em does set the gains between them
+    assert not np.allclose(np.array(fn(1500.0)[0]), A0)  # c_em does set the force path's gains
 
 
 def test_scheduled_step_equals_the_per_load_design_in_closed_loop():
@@ -139,8 +149,12 @@ def test_scheduled_step_equals_the_per_load_design_in_closed_loop():
         sc = Scenario(c_em_N_s_m=load, duration_s=1.0, sensor_noise_deg=0.0, sensor_noise_N=0.0)
         a = simulate(sched, sc)
         b = simulate(P.nominal().replace("per load", gp_cem=load), sc)
-        np.testing.assert_allclose(a.signals["i_cmd_A"], b.signals["i_cmd_A"], rtol=1e-7, atol=1e-9)
-        assert a.metrics["fit_ratio_pct"] == pytest.approx(b.metrics["fit_ratio_pct"], abs=1e-6)
+        # the one build starts its damping filter at c_em = 0: 2 ms of start-up, then the same loop
+        late = a.time_s > 0.5
+        np.testing.assert_allclose(
+            a.signals["i_cmd_A"][late], b.signals["i_cmd_A"][late], rtol=0, atol=0.01 * np.abs(b.signals["i_cmd_A"]).max()
+        )
+        assert a.metrics["fit_ratio_pct"] == pytest.approx(b.metrics["fit_ratio_pct"], abs=0.05)
 
 
 def test_mode_sizes_come_from_the_registry():

@@ -244,7 +244,10 @@ def test_tuning_write_refuses_an_existing_file(tuning_path, tmp_path):
 BAD_TUNINGS = {
     "missing table": (lambda d: d.pop("gd"), "'gd'"),
     "missing gp.params": (lambda d: d["gp"].pop("params"), "gp.params"),
-    "wrong format": (lambda d: d.__setitem__("format", "remsa-tune tuning 2"), "format"),
+    "wrong format": (lambda d: d.__setitem__("format", "remsa-tune tuning 3"), "format"),
+    "missing model.params": (lambda d: d["model"].pop("params"), "model.params"),
+    "model edited": (lambda d: d["model"]["params"]["bench"].__setitem__("k_h", 2e13), "gp.params.k_h"),
+    "bad model value": (lambda d: d["model"]["params"]["bench"].__setitem__("k_h", -1.0), "bench.k_h"),
     "non-number": (lambda d: d["pid"].__setitem__("P", "3"), "'P'"),
     "null": (lambda d: d["gd"].__setitem__("k2", None), "'k2'"),
     "negative N": (lambda d: d["pid"].__setitem__("N", -5), "controller.N"),

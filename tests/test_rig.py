@@ -263,7 +263,7 @@ def test_compiled_step_equals_the_casadi_function(build, tuning):
     params = P.nominal()
     c_em = 1000.0
     theta = np.array(tuning.plant(params).vector())
-    coeffs = np.array(hil_model("mf").design(tuning.model_params(params, c_em).vector())).ravel()
+    coeffs = np.array(hil_model("mf").design(tuning.model_params(params).vector())).ravel()
     b, om, scale = road.road_coefficients("B", 70.0, "paper", params.road.n0, params.road.n_min, params.controller.Ts)
     rt = RtStep.from_build(build, theta=theta, coeffs=coeffs)
     rt.set_scenario(c_em, b, om)
@@ -300,7 +300,7 @@ def test_compiled_step_equals_the_casadi_function(build, tuning):
 def test_from_build_loads_the_builds_own_constants(build, tuning):
     """RtStep.from_build without theta/coeffs holds the build's compensation coefficients (not zeros)."""
     params = P.nominal()
-    expected = np.array(hil_model("mf").design(tuning.model_params(params, 0.0).vector())).ravel()
+    expected = np.array(hil_model("mf").design(tuning.model_params(params).vector())).ravel()
     rt = RtStep.from_build(build)
     assert np.allclose(rt.theta[:], tuning.plant(params).vector())
     assert np.allclose(rt.coeffs[:], expected, rtol=1e-12, atol=0), "from_build leaves coeffs at 0"

@@ -29,7 +29,7 @@ from ..names import index_map
 from ..params import Params, TwinParams
 from ..reports.output import write_text
 from ..sim.compiled import compiler, emit_c
-from ..tuning import Tuning
+from ..tuning import Tuning, differing_params
 
 CFLAGS = ["-O2", "-fPIC"]
 LIMITS = ("angle_max_rad", "pressure_max_Pa", "pressure_min_Pa", "current_fault_A")
@@ -190,8 +190,8 @@ def generate(
     out = _folder(out_dir, force)
     mode = tuning.compensation
     m = hil_model(mode)
-    plant, model = tuning.plant(params), tuning.model_params(params, c_em)
-    theta = np.array(plant.vector())
+    model = tuning.model_params(params)  # the model the step carries: design_<mode>(theta) gives its coefficients
+    theta = np.array(model.vector())
     coeffs = design_coeffs(model, mode)
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
     head = {
@@ -199,7 +199,11 @@ def generate(
         "tuning_digest": tuning.digest(),
         "compensation": mode,
         "c_em_N_s_m": c_em,
-        "scheduled": tuning.scheduled,
+        "scheduled": tuning.scheduled and mode == "mf",
+        "model": {
+            "source": params.source,
+            "carried_by_tuning": tuning.carried_params() is not None and not differing_params(tuning.carried_params(), params),
+        },
     }
     return _build(
         out,
@@ -236,6 +240,12 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
         "w = theta_ref [rad]",
         _precharge_Pa(params),
     )
+
+
+def _carries_its_model(tuning: Tuning, params: Params) -> bool:
+    """Whether the build's parameters are the model the tuning carries (False: the user said the plant differs)."""
+    carried = tuning.carried_params()
+    return carried is not None and not differing_params(carried, params)
 
 
 def _folder(out_dir, force: bool) -> Path:

@@ -72,18 +72,27 @@ def gp_tf(p, c_em=None):
     return trim(num, bench.NX_MECH - GP_RELATIVE_DEGREE), den
 
 
-def friction_ff_tf(p) -> tuple[list, list]:
-    """H_F(s) F_c: the current [A] per unit of tanh(v_d/v_c) that cancels the seal friction.
+def force_ff_tf(p) -> tuple[list, list]:
+    """H_F(s): the current [A] per newton of a force that resists the piston's motion, which makes
+    the bench move as if that force were not there.
 
-    H_F = G_thF / G_p (both from the linearised bench at gp_cem, the same denominator cancels),
-    times the low-pass w_f/(s + w_f) that makes it proper.
+    H_F = G_thF / G_p (both from the linearised bench at gp_cem; they share the denominator, so
+    H_F does not depend on c_em), times the low-pass w_f/(s + w_f) that makes it proper. The MF
+    step drives it with the seal friction the model predicts along the desired motion, and with
+    the REmSA damping beyond the load G_p was built at (``models.modes.mf``).
     """
     A, B, C = bench.linearise(p, p.gp_cem, friction=False, input_="force")
     f_num, _ = ss2tf(A, B, C)
     f_num = trim(f_num, bench.NX_MECH - GF_RELATIVE_DEGREE)
     gp_num, _ = gp_tf(p)
     wf = FRICTION_FF_BANDWIDTH
-    return [p.F_c * wf * c for c in f_num], poly_mul(gp_num, [1, wf])
+    return [wf * c for c in f_num], poly_mul(gp_num, [1, wf])
+
+
+def friction_ff_tf(p) -> tuple[list, list]:
+    """H_F(s) F_c: the current [A] per unit of tanh(v_d/v_c) that cancels the seal friction."""
+    num, den = force_ff_tf(p)
+    return [p.F_c * c for c in num], den
 
 
 class Layout:

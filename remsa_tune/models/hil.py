@@ -49,7 +49,9 @@ BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", 
 SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
 RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")  # rt_step's y
 MEASUREMENTS = ("theta_l_rad", "F_p_N")  # what the real-time side samples (rt_step's meas)
-HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N")  # hil_step_u's per-step input u
+#: hil_step_u's per-step input u: the road sample, the sensor noise, and the REmSA damping of the tick
+#: (a c_em profile: the plant's damping and what the self-scheduling step receives alike)
+HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N", "c_em_N_s_m")
 
 
 def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
@@ -147,8 +149,8 @@ class HilModel:
             ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
             ["x_next", "y"],
         )
-        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, then the sensor noise
-        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:], scen, theta, coeffs)
+        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, the sensor noise, c_em
+        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
         self.hil_step_u = ca.Function(
             "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
         )

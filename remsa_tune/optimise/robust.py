@@ -201,12 +201,7 @@ class _Problem:
 
     def at(self, v, cem, variant=NOMINAL_PLANT):
         variant = Variant(*variant)  # (k_h factor, c_h factor[, extra drive lag s])
-        load = cem if self.opts.scheduled else None
-        cf = (
-            float(np.interp(load, *zip(*sorted(self.friction.items()))))
-            if load is not None
-            else float(np.mean(list(self.friction.values())))
-        )
+        cf = float(np.mean(list(self.friction.values())))  # one value: the one build's step carries no load table of it
         res = self.fn(v, cem, variant, cf)
         mats = [np.array(M) for M in res[:4]]
         jacs = []
@@ -550,8 +545,6 @@ def _tuning_from(v, prob: _Problem, model: Params, opts: RobustOptions) -> Tunin
     gp_cem = 0.0 if opts.scheduled else 1000 * val["gp_cem_kNs_m"]
     if model.bench.F_c <= 0:
         fd = {}
-    elif opts.scheduled:
-        fd = {str(float(c)): float(v) for c, v in prob.friction.items()}
-    else:  # one G_p: one equivalent damping (the loads' mean), as the optimiser used it
+    else:  # one build: one equivalent damping (the loads' mean), as the optimiser used it
         fd = {"0.0": float(np.mean(list(prob.friction.values())))}
     return base.with_values(pid=pid, gd=gd, gp_cem=gp_cem, friction_damping=fd)

@@ -269,6 +269,10 @@ class RigLoop:
         self.n = int(round(scenario.duration_s / self.Ts))
         b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
+        # the REmSA damping of every tick: sent in REMSA_CMD (when it changes, and every 10 ms) and
+        # fed to the self-scheduling step in the same tick
+        self.cem = array("d", scenario.cem_samples(self.n, self.Ts))
+        self.cem_now = self.cem[0] if self.n else scenario.c_em_N_s_m
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
         # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
@@ -339,7 +343,7 @@ class RigLoop:
         self._send("STATUS", log, STATES[state], FAULTS[fault])
 
     def _remsa(self, enable: bool, log) -> None:
-        self._send("REMSA_CMD", log, self.sc.c_em_N_s_m if enable else 0.0, int(enable))
+        self._send("REMSA_CMD", log, self.cem_now if enable else 0.0, int(enable))
 
     def _recv(self, timeout: float):
         try:
@@ -435,9 +439,11 @@ class RigLoop:
                 t0 = perf()
                 self.peer_s = 0.0
                 watch.sensor(k, NO_FRAME if frame is None else FRESH if self._unpack(frame.data, s) else BAD_CHECKSUM, s.counter)
+                changed = self.cem[k] != self.cem_now
+                self.cem_now = rt.scen[0] = self.cem[k]
                 i_in = self.tick(k, s)
                 watch.flags(k, rt.flags, s)
-                if k % self._heartbeat_ticks == 0:
+                if changed or k % self._heartbeat_ticks == 0:
                     self._status("running", "none", log)
                     self._remsa(True, log)
                 self._drive(i_in, log)

@@ -12,7 +12,6 @@ from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
 from ..errors import InfeasibleError, UserError
 from ..models import road
-from ..models.hil import design_coeffs
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
@@ -71,8 +70,8 @@ def prepare_step(
     limits: Limits | None = None,
     force: bool = False,
 ) -> RtStep:
-    """The compiled real-time step for this tuning and scenario, with theta, coeffs (G_p at the
-    scenario's c_em when scheduled) and the checked limits. ``build_dir``: an intact build of this
+    """The compiled real-time step for this tuning, exactly as built (the step schedules G_p on
+    the c_em it receives each tick; nothing is redesigned for the scenario), with the checked limits. ``build_dir``: an intact build of this
     tuning is used as it is; an empty or missing folder gets a new build; anything else is refused
     unless ``force`` (then it is rebuilt). Without ``build_dir``: a temporary build."""
     lim = (limits or Limits()).checked(params)
@@ -91,9 +90,7 @@ def prepare_step(
         rebuild = True
     if rebuild:
         generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=lim.vector(), force=True, road_gain=b, omega0=om)
-    plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
-    coeffs = design_coeffs(model, tuning.compensation)
-    rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
+    rt = RtStep.from_build(folder)  # the build as deployed: its own theta and coefficients, one for every load
     rt.load(None, None, lim.vector())
     return rt
 
@@ -157,7 +154,7 @@ def run_rig(
             force=force,
             interrupt_after_ticks=interrupt_after_ticks,
             peer=peer,
-            gd_model=tuning.model_params(params, scenario.c_em_N_s_m),
+            gd_model=tuning.model_params(params),
             rt_options=rt_options,
             telemetry=telemetry,
             stop_event=stop_event,

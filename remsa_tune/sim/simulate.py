@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from .. import analysis, metrics
+from ..cem_profile import CemProfile
 from ..errors import UserError
 from ..models import road
 from ..models.control import DEG_PER_RAD
@@ -34,6 +35,12 @@ class Scenario:
     #: None: the plant's [sensors] table, noise and quantisation (params.SensorParams)
     sensor_noise_deg: float | None = None
     sensor_noise_N: float | None = None
+    #: c_em over the run (a square wave, a skyhook-like law, a file); None: c_em_N_s_m throughout
+    cem_profile: CemProfile | None = None
+
+    def cem_samples(self, n: int, Ts: float) -> np.ndarray:
+        """The REmSA damping [N*s/m] of every tick."""
+        return (self.cem_profile or CemProfile.constant(self.c_em_N_s_m)).samples(n, Ts)
 
     def sensor_noise(self, plant: Params) -> tuple[float, float]:
         """(angle [deg], force [N]) noise std of this scenario on ``plant``."""
@@ -45,8 +52,10 @@ class Scenario:
 
     def validate(self) -> Scenario:
         """This scenario if every field is usable; else one UserError naming the field."""
-        if self.compensation not in ("mf", "inverse", "none"):
-            raise UserError(f"compensation {self.compensation!r}: unknown (use one of mf, inverse, none)", "compensation")
+        from ..models.control import modes
+
+        if self.compensation not in modes():
+            raise UserError(f"compensation {self.compensation!r}: unknown (use one of {', '.join(modes())})", "compensation")
         if not isinstance(self.road_class, str) or self.road_class.strip().upper() not in road.ISO8608_GD_N0:
             raise UserError(f"road_class {self.road_class!r}: unknown ISO 8608 class (use one of A-H)", "road_class")
         if self.road_convention not in road.CONVENTIONS:
@@ -64,6 +73,8 @@ class Scenario:
             low_open=True,
             why=" (one run holds every sample in memory; split longer tests)",
         )
+        if self.cem_profile is not None:
+            self.cem_profile.validate()
         if self.sensor_noise_deg is not None:  # None: the plant's [sensors]
             _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
         if self.sensor_noise_N is not None:
@@ -145,7 +156,9 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     if tuning is not None:
         scenario = replace(scenario, compensation=tuning.compensation)
     sc = scenario.validate()
-    plant, design_model = controller_setup(params, sc.compensation, sc.c_em_N_s_m, tuning)
+    # the deployed design: one for every load (a linear analysis of it at a load: controller_setup)
+    plant, design_model = (tuning.plant(params), tuning.model_params(params)) if tuning is not None else (params, params)
+    linear_model = controller_setup(params, sc.compensation, sc.c_em_N_s_m, tuning)[1]
     params = plant
     Ts = params.controller.Ts
     model = hil_model(sc.compensation)
@@ -158,6 +171,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
     u = np.zeros((n, len(HIL_INPUTS)))
     u[:, UI.road_white_noise] = road.white_noise(n, sc.seed) * scale
+    u[:, UI.c_em_N_s_m] = sc.cem_samples(n, Ts)
     noise_deg, noise_N = sc.sensor_noise(params)
     sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
     if noise_deg or noise_N:  # an independent stream: the road does not change
@@ -167,7 +181,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" else sig["theta_d_rad"]
-    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
+    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=linear_model)
     unstable = analysis.unstable_poles(poles)
     finite = done == n and bool(np.all(np.isfinite(Y)))
     m = {

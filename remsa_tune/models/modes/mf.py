@@ -1,32 +1,26 @@
 """Mode "mf": model-following compensation (Fig 7), self-scheduling on the commanded c_em.
 
-theta_d = G_d theta_ref (eq 16) and i_ff = G_p^-1 G_d theta_ref, with G_p (eq 15) the transfer
-function theta_l/i_in of the linearised bench at the REmSA damping c_em. The step does not carry
-a filter designed at one load. It carries the pieces of G_p^-1 G_d that do not depend on c_em, and
-it forms the rest from the c_em it receives in each tick:
+theta_d = G_d theta_ref (eq 16), and the feed-forward makes the bench follow theta_d. The design
+load c0 = ``gp_cem`` gives i_ff0 = G_p(c0)^-1 G_d theta_ref, with G_p (eq 15) the transfer function
+theta_l/i_in of the linearised bench. What differs from the bench at c0 enters the bench as forces
+on the piston (eq 3). The step predicts those forces along the desired motion and cancels them
+through H_F = G_thF / G_p, the current per newton of piston force (``control.force_ff_tf``):
 
-* G_p = k1 (s + z1) / D(s; c_em). Its numerator does not depend on c_em, and D(s) = s^4 + d3 s^3
-  + d2 s^2 + d1 s + d0 is affine in it. c_em enters one entry of the linearised bench's A matrix
-  (the piston's damping), and a characteristic polynomial is affine in each entry of A. The design
-  therefore stores D's coefficients at c0 and their slope, and the step evaluates D at the tick's
-  c_em. ``tests/test_modes.py`` checks the affinity against the linearised bench at every load.
-* D(s) G_d theta_ref = sum_k d_k s^k theta_d. The derivatives s^k theta_d (k = 0..4, G_d has
-  relative degree 4) are exact outputs on G_d's Tustin state, by the output equations of
-  :func:`~remsa_tune.models.lti.tustin`. The tick's d_k combine them as memoryless gains.
-* 1 / (k1 (s + z1)) is one fixed first-order filter after that sum.
+* the REmSA's damping beyond c0: (c_em - c0) v_d, where c_em is the damping the step receives
+  in each tick, followed through a 2 ms filter (DAMPING_FILTER_S). The bench sees c_em as the
+  force -c_em v_p (eqs 3, 10), so this term is the physics of a changing load, not an
+  interpolation between designs. At a constant load it gives G_p(c_em)^-1 = G_p(c0)^-1 +
+  (G_thF / G_p) (c_em - c0) l_r s exactly: the speed is taken 1/w_f ahead, v_d + a_d / w_f, which
+  undoes H_F's low-pass w_f / (s + w_f). When c_em switches, the term follows the force the bench
+  really feels; a design that changed its filters with the load would not. ``tests/test_modes.py`` checks the
+  per-load equivalence, and checks that the filters keep their poles whatever c_em does.
+* the model's Coulomb seal friction (not in the paper): F_c tanh(v_d,T / (k v_c)), with
+  v_d,T = l_r (d/dt + T_p d^2/dt^2) theta_d (T_p a short preview: pressure takes time to build)
+  and k scheduled on the tick's c_em (FRICTION_FF_VC_FACTOR).
 
-At a constant c_em the step is exactly the Tustin discretisation of G_d D / (k1 (s + z1)), which
-is the design at that load. A c_em that changes every tick only changes gains between two fixed,
-stable filters, so the scheduled step stays stable whatever c_em does: there are no
-time-varying filter coefficients to interpolate. ``gp_scheduled = 0`` fixes c_em at ``gp_cem``,
-the paper's G_p built at one load.
-
-The friction feed-forward (not in the paper) is the current that cancels the model's Coulomb
-seal friction along the DESIRED motion: i_fr = H_F(s) [F_c tanh(v_d / (k v_c))]. Here
-v_d = l_r (s + T_p s^2) theta_d is read off the same derivative outputs (T_p a short preview),
-and H_F = G_thF / G_p is low-passed at FRICTION_FF_BANDWIDTH. H_F does not depend on c_em: both
-transfer functions share D(s). The smoothing k is scheduled on the tick's c_em
-(FRICTION_FF_VC_FACTOR).
+The speeds are read exactly off G_d's Tustin state: outputs C A and C A^2 on the same state, by the
+output equations of :func:`~remsa_tune.models.lti.tustin`. ``gp_scheduled = 0`` holds c_em at c0:
+the paper's G_p, built at one load.
 """
 
 from __future__ import annotations
@@ -34,45 +28,55 @@ from __future__ import annotations
 import casadi as ca
 
 from .. import control as C
-from ..lti import tf2ss, tustin
+from ..lti import poly_mul, tf2ss, tustin
 from .base import Compensation
 
 N_REF = 4  # G_d: eq (16) has four poles
-N_DER = 5  # theta_d and its derivatives up to the 4th
-N_FRIC = 2
+N_FF = N_REF + 1  # G_p^-1 G_d: G_d's poles and G_p's zero
+N_FORCE = 2  # H_F: G_p's zero and the low-pass
+#: time constant [s] of the first-order filter through which the step follows the c_em it receives.
+#: A damping step is a force step on the piston, and cancelling it at once takes a current spike
+#: (over 100 A at a 0 <-> 1500 N*s/m switch). Measured on the nominal model (paper tuning, 10 s,
+#: square waves at 10 Hz and 1 Hz): g 92.1 / 89.6 % with no filter, 94.4 / 92.6 % with one tick
+#: of delay, 96.1 / 94.7 % at 2 ms with a commanded peak of 29 A, and 95.2 / 94.6 % at 10 ms.
+#: At a constant load the filter changes nothing.
+DAMPING_FILTER_S = 0.002
 
 LAYOUT = C.Layout(
-    ("refA", N_REF, N_REF),
-    ("refB", N_REF, 1),
-    ("derC", N_DER, N_REF),
-    ("derD", N_DER, 1),
-    ("den0", N_DER - 1, 1),
-    ("den_slope", N_DER - 1, 1),
+    *C.block_fields("ref", N_REF),
+    *C.block_fields("ff", N_FF),
+    *C.block_fields("force", N_FORCE),
+    ("Cv", 1, N_REF),  # desired piston speed, led by H_F's low-pass time constant
+    ("Dv", 1, 1),
+    ("Cvp", 1, N_REF),  # desired piston speed with the friction's preview
+    ("Dvp", 1, 1),
     ("c0", 1, 1),
     ("sched", 1, 1),
-    *C.block_fields("inv", 1),
-    *C.block_fields("fric", N_FRIC),
+    ("c_alpha", 1, 1),
+    ("F_c", 1, 1),
     ("inv_vc", 1, 1),
 )
 
 
-def gd_derivative_outputs(p):
-    """G_d's Tustin (A, B) and the output maps (C_k, D_k) of s^k G_d, k = 0..4, on that state."""
+def feedforward_tf(p):
+    """(num, den) of i_ff0 / theta_ref = G_d / G_p(gp_cem) [A/rad] (Fig 7)."""
+    gd_num, gd_den = C.gd_tf(p)
+    gp_num, gp_den = C.gp_tf(p)
+    return poly_mul(gd_num, gp_den), poly_mul(gd_den, gp_num)
+
+
+def speed_output(p, preview_s: float = 0.0):
+    """(C_v, D_v): desired piston speed [m/s] l_r (d/dt + T_p d^2/dt^2) theta_d = C_v x_ref + D_v theta_ref,
+    exact on G_d's state.
+
+    d(theta_d)/dt = C A x + C B u (C B = 0: relative degree 4); Tustin maps the continuous
+    output (C A, 0) onto the same discrete state as theta_d, by the output equations of
+    :func:`~remsa_tune.models.lti.tustin`. Times l_r: lever angle to piston stroke (eq 11).
+    """
     A, B, Cc, _ = tf2ss(*C.gd_tf(p), 2 / p.Ts)
-    rows_C, rows_D, Ck, Dk = [], [], Cc, ca.SX(0)
-    Ad = Bd = None
-    for _ in range(N_DER):
-        Ad, Bd, Cd, Dd = tustin(A, B, Ck, Dk, p.Ts)
-        rows_C.append(Cd)
-        rows_D.append(Dd)
-        Ck, Dk = ca.mtimes(Ck, A), ca.mtimes(Ck, B)  # s (C_k x) = C_k A x + C_k B u (D_k = 0 below the relative degree)
-    return Ad, Bd, ca.vertcat(*rows_C), ca.vertcat(*rows_D)
-
-
-def gp_denominator(p, c_em):
-    """[d0, d1, d2, d3] of G_p's monic denominator at c_em (ascending powers of s)."""
-    _, den = C.gp_tf(p, c_em)
-    return ca.vertcat(*[den[C.bench.NX_MECH - k] / den[0] for k in range(C.bench.NX_MECH)])
+    CA = ca.mtimes(Cc, A)
+    _, _, Cv, Dv = tustin(A, B, CA + preview_s * ca.mtimes(CA, A), ca.SX(0), p.Ts)
+    return p.l_r * Cv, p.l_r * Dv
 
 
 def smoothing_factor(c_em):
@@ -82,41 +86,39 @@ def smoothing_factor(c_em):
 
 class ModelFollowing(Compensation):
     def design(self, p) -> dict:
-        refA, refB, derC, derD = gd_derivative_outputs(p)
-        c0 = p.gp_cem
-        cs = ca.SX.sym("c_em")
-        den_c = gp_denominator(p, cs)
-        gp_num, _ = C.gp_tf(p)
+        Cv, Dv = speed_output(p, 1 / C.FRICTION_FF_BANDWIDTH)  # H_F's low-pass w_f/(s + w_f) times (1 + s/w_f) is one
+        Cvp, Dvp = speed_output(p, C.FRICTION_FF_PREVIEW_S)
         return {
-            "refA": refA,
-            "refB": refB,
-            "derC": derC,
-            "derD": derD,
-            "den0": gp_denominator(p, c0),
-            "den_slope": ca.substitute(ca.jacobian(den_c, cs), cs, c0),
-            "c0": c0,
+            **C.block_values("ref", C.tustin_tf(*C.gd_tf(p), p.Ts)),
+            **C.block_values("ff", C.tustin_tf(*feedforward_tf(p), p.Ts)),
+            **C.block_values("force", C.tustin_tf(*C.force_ff_tf(p), p.Ts)),
+            "Cv": Cv,
+            "Dv": Dv,
+            "Cvp": Cvp,
+            "Dvp": Dvp,
+            "c0": p.gp_cem,
             "sched": p.gp_scheduled,
-            **C.block_values("inv", C.tustin_tf([1], gp_num, p.Ts)),
-            **C.block_values("fric", C.tustin_tf(*C.friction_ff_tf(p), p.Ts)),
+            "c_alpha": p.Ts / (DAMPING_FILTER_S + p.Ts),
+            "F_c": p.F_c,
             "inv_vc": 1 / p.v_c,
         }
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
-        x_ref, x_inv, x_fr = x[:N_REF], x[N_REF : N_REF + 1], x[N_REF + 1 :]
-        c = co["c0"] + co["sched"] * (c_em - co["c0"])  # the load G_p is derived at this tick
-        d = co["den0"] + co["den_slope"] * (c - co["c0"])
-        y = ca.mtimes(co["derC"], x_ref) + co["derD"] * theta_ref  # s^k theta_d, k = 0..4
-        u_ff = y[N_DER - 1] + ca.dot(d, y[: N_DER - 1])  # D(s) theta_d
-        i_lin, x_inv_next = C.block_step(co, "inv", x_inv, u_ff)
-        v_d = p.l_r * (y[1] + C.FRICTION_FF_PREVIEW_S * y[2])  # piston speed of the desired motion (eq 11)
-        i_fr, x_fr_next = C.block_step(co, "fric", x_fr, ca.tanh(v_d * co["inv_vc"] / smoothing_factor(c)))
-        x_ref_next = ca.mtimes(co["refA"], x_ref) + co["refB"] * theta_ref
-        return y[0], i_lin + i_fr, ca.vertcat(x_ref_next, x_inv_next, x_fr_next)
+        x_ref, x_ff, x_force, x_c = x[:N_REF], x[N_REF : N_REF + N_FF], x[N_REF + N_FF : N_REF + N_FF + N_FORCE], x[-1]
+        c = co["c0"] + x_c  # the REmSA damping the step compensates this tick: c_em through DAMPING_FILTER_S
+        x_c_next = x_c + co["c_alpha"] * (co["sched"] * (c_em - co["c0"]) - x_c)
+        theta_d, x_ref_next = C.block_step(co, "ref", x_ref, theta_ref)
+        i_ff0, x_ff_next = C.block_step(co, "ff", x_ff, theta_ref)
+        v_d = ca.mtimes(co["Cv"], x_ref) + co["Dv"] * theta_ref  # desired piston speed, 1/w_f ahead (eq 11)
+        v_dp = ca.mtimes(co["Cvp"], x_ref) + co["Dvp"] * theta_ref
+        force = (c - co["c0"]) * v_d + co["F_c"] * ca.tanh(v_dp * co["inv_vc"] / smoothing_factor(c))  # resisting the motion [N]
+        i_force, x_force_next = C.block_step(co, "force", x_force, force)
+        return theta_d, i_ff0 + i_force, ca.vertcat(x_ref_next, x_ff_next, x_force_next, x_c_next)
 
 
 MODE = ModelFollowing(
     "mf",
-    C.Structure("mf", N_REF + 1 + N_FRIC, LAYOUT),
-    "model following: G_d reference, G_p^-1 G_d feed-forward scheduled on c_em, friction feed-forward",
+    C.Structure("mf", N_REF + N_FF + N_FORCE + 1, LAYOUT),
+    "model following: G_d reference, G_p^-1 G_d feed-forward, the REmSA damping and seal friction cancelled as piston forces",
     scheduled=True,
 )
