@@ -128,6 +128,11 @@ class TwinParams:
     The file's k_h and c_h hold at ``ref_temp_C``; at ``oil_temp_C`` the twin uses
     k_h (1 + k_h_per_K dT) and c_h exp(-c_h_per_K dT) (hot oil: stiffer, less damped circuit,
     as the paper observes in section III-A).
+
+    The keys after ``precharge_bar`` switch on structural variants of the twin's plant that the
+    model does not have (each 0 = off; docs/twin-variants.md); ``twin.effective_params`` checks
+    them against the rest of the file (breakaway >= F_c, a whole tick, a current loop the twin can
+    integrate).
     """
 
     oil_temp_C: float = _t(40.0, "degC", "oil temperature during the test", "any")
@@ -135,6 +140,14 @@ class TwinParams:
     k_h_per_K: float = _t(0.008, "1/K", "relative change of k_h per kelvin", "any")
     c_h_per_K: float = _t(0.03, "1/K", "viscosity exponent of c_h per kelvin", "any")
     precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
+    # structural variants: plant features the model does not have (0 = off; docs/twin-variants.md)
+    breakaway_force_N: float = _t(0.0, "N", "static (breakaway) seal friction, >= [bench] F_c: Stribeck friction with stiction (0 = off)")
+    stribeck_velocity_m_s: float = _t(0.001, "m/s", "Stribeck velocity: the friction falls from breakaway to F_c over it")
+    sensor_latency_ticks: float = _t(0.0, "ticks", "sensor latency: the readings are this many controller ticks old (0 or 1)")
+    current_loop_hz: float = _t(0.0, "Hz", "drive current loop as second order of this natural frequency, replacing tau_drive (0 = off)")
+    current_loop_damping: float = _t(0.7, "1", "damping ratio of the second-order current loop")
+    backlash_deg: float = _t(0.0, "deg", "play between the lever and its angle sensor: a dead zone of this width (0 = off)")
+    leakage_L_min_bar: float = _t(0.0, "L/(min*bar)", "internal leakage across the pump, per bar of p_h (0 = off)")
 
 
 @dataclass(frozen=True)
@@ -221,6 +234,13 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "pressure_noise_bar": (0.0, 100.0),
     "pressure_lsb_bar": (0.0, 100.0),
     "precharge_bar": (0.0, 1e3),
+    "breakaway_force_N": (0.0, 1e5),
+    "stribeck_velocity_m_s": (1e-6, 1.0),
+    "sensor_latency_ticks": (0.0, 1.0),
+    "current_loop_hz": (0.0, 1e5),
+    "current_loop_damping": (0.01, 10.0),
+    "backlash_deg": (0.0, 1.0),
+    "leakage_L_min_bar": (0.0, 10.0),
 }
 
 

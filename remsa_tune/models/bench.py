@@ -61,13 +61,15 @@ def lever_angle(x, p):
     return x[0] / p.l_r
 
 
-def load_cell_force(x, i_in, c_em, p):
+def load_cell_force(x, i_in, c_em, p, friction: bool = True, f_ext=0):
     """Eq (10): force the REmSA exchanges with the piston, measured by the load cell [N].
 
     F_p = -(c_em + c_eq) v_p - m_eq dv_p/dt. This is the F_p fed to the quarter car (eqs 4-5).
+    ``friction`` and ``f_ext`` are bench_rhs's (dv_p/dt of eq 3 with them; the twin's own
+    friction laws enter as f_ext).
     """
     m_eq, c_load = remsa_force_on_piston_coeffs(c_em, p)
-    dv = bench_rhs(x, i_in, c_em, p)[3]
+    dv = bench_rhs(x, i_in, c_em, p, friction=friction, f_ext=f_ext)[3]
     return -c_load * x[3] - m_eq * dv
 
 

@@ -51,7 +51,7 @@ class TwinNode:
         self.bus_lost = False
         eff = twin_model.effective_params(truth)
         self.Ts = eff.controller.Ts
-        self.nf = NativeFunction.of(twin_model.plant_step())
+        self.nf = NativeFunction.of(twin_model.plant_step(twin_model.variants(eff)))  # the truth's structural variants
         self.x, self.u, self.cem, self.theta, self.tv = self.nf.inputs
         self.xn, self.sens = self.nf.outputs
         for i, v in enumerate(eff.vector()):
