@@ -516,7 +516,7 @@ class Campaign:
             if res.exit_code != 0:
                 raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
             measured, reason, files = res.summary, res.reason, {k: str(p) for k, p in res.files.items()}
-        keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "saturated_pct")
+        keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "peak_command_A", "saturated_pct")
         return {
             "c_em_N_s_m": sc.c_em_N_s_m,
             "seed": sc.seed,
@@ -593,6 +593,7 @@ class Campaign:
                 row.update(
                     predicted_rms_current_A=m["rms_current_A"],
                     predicted_peak_current_A=m["peak_current_A"],
+                    predicted_peak_command_A=m["peak_command_A"],
                     predicted_fit_ratio_pct=m["fit_ratio_pct"],
                     feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
                     note="with the campaign's tuning"
@@ -616,6 +617,11 @@ def _table(head, rows) -> str:
     h = "".join(f"<th>{html.escape(str(x))}</th>" for x in head)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in r) + "</tr>" for r in rows)
     return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+
+
+#: the report's table of verification runs
+VERIFY_COLUMNS = ["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]", "measured RMS [A]"]
+VERIFY_COLUMNS += ["predicted commanded peak [A]", "measured commanded peak [A]", "end"]
 
 
 def _f(v, fmt=".2f") -> str:
@@ -676,6 +682,8 @@ def render_report(c: Campaign, recs: dict) -> str:
                     _f(o["measured"]["fit_ratio_pct"]),
                     _f(o["predicted"]["rms_current_A"]),
                     _f(o["measured"]["rms_current_A"]),
+                    _f(o["predicted"].get("peak_command_A"), ".1f"),
+                    _f(o["measured"].get("peak_command_A"), ".1f"),
                     o["reason"],
                 ]
             )
@@ -704,7 +712,7 @@ def render_report(c: Campaign, recs: dict) -> str:
         _table(["c_em [kN·s/m]", "gain margin [dB]", "phase margin [deg]", "delay margin [ms]", "noise [A/deg]"], mar),
         *[_img(p) for p in sorted(tuning_report.glob("tracking_*.png"))],
         "<h2>3. Verification runs on the bench (measured beside the model's prediction)</h2>",
-        _table(["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]", "measured RMS [A]", "end"], ver),
+        _table(VERIFY_COLUMNS, ver),
         "<h2>4. Provenance</h2>",
         _table(["sweep", "file", "sha256"], sweeps),
         f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "

@@ -79,11 +79,13 @@ def capability_map(
     results = run_cases(cases, scheduler=scheduler, progress=progress)
     i_sat = params.bench.i_sat
     for row, r in zip(rows, results):
+        r = {"peak_command_A": r.get("peak_current_demand_A"), **r}  # the commanded peak (optimise.scenarios.KEEP: its old name)
         feasible = bool(r["stable"] and r["saturated_pct"] <= max_saturated_pct)
         row.update(
             fit_ratio_pct=r["fit_ratio_pct"] if feasible else None,
             rms_current_A=r["rms_current_A"],
-            peak_current_demand_A=r["peak_current_demand_A"],
+            peak_current_A=r["peak_current_A"],
+            peak_command_A=r["peak_command_A"],
             saturated_pct=r["saturated_pct"],
             peak_lever_angle_deg=r["peak_lever_angle_deg"],
             feasible=feasible,
@@ -92,7 +94,7 @@ def capability_map(
         )
         if not feasible:
             why = (
-                (f"needs {r['peak_current_demand_A']:.0f} A peaks (limit {i_sat:g} A), saturated {r['saturated_pct']:.1f} % of the time")
+                (f"needs {r['peak_command_A']:.0f} A peaks (limit {i_sat:g} A), saturated {r['saturated_pct']:.1f} % of the time")
                 if r["stable"]
                 else "the HiL loop is unstable"
             )
@@ -116,11 +118,7 @@ def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
     im = ax.imshow(G, cmap="RdYlGn", vmin=80, vmax=100, aspect="auto")
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
-        txt = (
-            f"{r['fit_ratio_pct']:.1f} %\n{r['rms_current_A']:.1f} A"
-            if r["feasible"]
-            else f"SATURATES\n{r['peak_current_demand_A']:.0f} A pk"
-        )
+        txt = f"{r['fit_ratio_pct']:.1f} %\n{r['rms_current_A']:.1f} A" if r["feasible"] else f"SATURATES\n{r['peak_command_A']:.0f} A pk"
         ax.text(j, i, txt, ha="center", va="center", fontsize=7, color="k" if r["feasible"] else "#b00000")
     ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
     ax.set_yticks(range(len(classes)), [f"ISO-{c}" for c in classes])

@@ -642,7 +642,7 @@ def cmd_simulate(args) -> int:
     print(f"  fit ratio g vs G_d-filtered reference    : {m['fit_ratio_gd_pct']:.2f} %")
     print(
         f"  input-motor current RMS / peak           : {m['rms_current_A']:.2f} A / {m['peak_current_A']:.1f} A"
-        f"  (demand peak {m['peak_current_demand_A']:.1f} A, limit {params.bench.i_sat:g} A)"
+        f"  (commanded peak {m['peak_command_A']:.1f} A, limit {params.bench.i_sat:g} A)"
     )
     print(f"  time saturated                           : {m['saturated_pct']:.2f} %")
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
@@ -990,13 +990,13 @@ def cmd_capability(args) -> int:
     if args.json:
         print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files}))
         return 0
-    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
+    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak command [A]':>16} {'saturated':>10}  verdict")
     for r in rows:
         g = f"{r['fit_ratio_pct']:.1f}" if r["feasible"] else "—"
         verdict = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
         print(
             f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
-            f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}"
+            f"{r['peak_command_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}"
         )
     for v in files.values():
         print(f"wrote {v}")
@@ -1154,7 +1154,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
         if "fit_ratio_pct" in s:
             t = s["timing"]
             g = f"g = {s['fit_ratio_pct']:.2f} %, " if what == "rig loop" else ""  # a sweep's g says nothing
-            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, peak {s['peak_current_A']:.1f} A")
+            peaks = f"peak {s['peak_current_A']:.1f} A (commanded {s['peak_command_A']:.1f} A)"
+            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, {peaks}")
             lat = t.get("latency")
             lines.append(
                 f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "

@@ -145,7 +145,7 @@ def run_demo(params: Params, out: str | Path | None = None, bench_interface: str
     m = r.metrics
     plots.tracking(r, out / "tracking_iso8608_cem0.png")
     say(
-        f"RMS road {m['rms_road_mm']:.1f} mm: needs a current peak of {m['peak_current_demand_A']:.0f} A, "
+        f"RMS road {m['rms_road_mm']:.1f} mm: needs a current peak of {m['peak_command_A']:.0f} A, "
         f"saturated {m['saturated_pct']:.0f} % of the time at ±{params.bench.i_sat:g} A -> g = "
         f"{m['fit_ratio_pct']:.1f} % is not meaningful: this bench cannot run this scenario  "
         f"[{time.perf_counter() - t0:.1f} s]"

@@ -1,4 +1,4 @@
-"""Performance figures: fit ratio (eq 17), RMS and saturation statistics."""
+"""Performance figures: fit ratio (eq 17), RMS, peak current and saturation statistics."""
 
 from __future__ import annotations
 
@@ -31,6 +31,27 @@ def saturated_pct(i_cmd, i_sat: float) -> float:
     """Share of samples [%] where the commanded current exceeds the drive limit."""
     i_cmd = np.asarray(i_cmd, dtype=float)
     return float(np.mean(np.abs(i_cmd) > i_sat) * 100.0) if i_cmd.size else float("nan")
+
+
+def current_figures(i_in, i_cmd, i_sat: float) -> dict[str, float]:
+    """The drive current's figures of a run, as every report names them in JSON:
+
+    * ``rms_current_A``: RMS of the applied current i_in (after the drive's limit, eq 13);
+    * ``peak_current_A``: largest |i_in|, the applied peak (at most i_sat);
+    * ``peak_command_A``: largest |i_cmd|, the commanded peak (before the limit: what the
+      controller asks for, which the limit hides from the applied one);
+    * ``saturated_pct``: share of samples with |i_cmd| beyond i_sat (:func:`saturated_pct`).
+
+    NaN for an empty run.
+    """
+    i_in = np.asarray(i_in, dtype=float)
+    i_cmd = np.asarray(i_cmd, dtype=float)
+    return {
+        "rms_current_A": rms(i_in),
+        "peak_current_A": float(np.max(np.abs(i_in))) if i_in.size else float("nan"),
+        "peak_command_A": float(np.max(np.abs(i_cmd))) if i_cmd.size else float("nan"),
+        "saturated_pct": saturated_pct(i_cmd, i_sat),
+    }
 
 
 #: share of time [%] the drive may sit at its current limit before a result is flagged

@@ -598,9 +598,7 @@ class RigLoop:
             out.update(
                 fit_ratio_pct=metrics.fit_ratio_pct(r[:, COL.theta_ref_deg], r[:, COL.theta_meas_deg]),
                 fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
-                rms_current_A=metrics.rms(r[:, COL.i_in_A]),
-                peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))),
-                saturated_pct=metrics.saturated_pct(r[:, COL.i_cmd_A], self.params.bench.i_sat),
+                **metrics.current_figures(r[:, COL.i_in_A], r[:, COL.i_cmd_A], self.params.bench.i_sat),
                 peak_lever_angle_deg=float(np.max(np.abs(r[:, [COL.theta_ref_deg, COL.theta_meas_deg]]))),
             )
             out["warnings"] = metrics.result_warnings(out, i_sat_A=self.params.bench.i_sat)

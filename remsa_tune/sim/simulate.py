@@ -170,13 +170,12 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
     unstable = analysis.unstable_poles(poles)
     finite = done == n and bool(np.all(np.isfinite(Y)))
+    currents = metrics.current_figures(sig["i_in_A"], sig["i_cmd_A"], params.bench.i_sat)
     m = {
         "fit_ratio_pct": metrics.fit_ratio_pct(sig["theta_ref_rad"], sig["theta_l_rad"]) if done else float("nan"),
         "fit_ratio_gd_pct": metrics.fit_ratio_pct(sig["theta_gd_rad"], sig["theta_l_rad"]) if done else float("nan"),
-        "rms_current_A": metrics.rms(sig["i_in_A"]),
-        "peak_current_A": float(np.max(np.abs(sig["i_in_A"]))) if done else float("nan"),
-        "peak_current_demand_A": float(np.max(np.abs(sig["i_cmd_A"]))) if done else float("nan"),
-        "saturated_pct": metrics.saturated_pct(sig["i_cmd_A"], params.bench.i_sat),
+        **currents,
+        "peak_current_demand_A": currents["peak_command_A"],  # the commanded peak's former name (optimise.scenarios reads it)
         "rms_stroke_demand_mm": metrics.rms(sig["z_s_m"] - sig["z_u_m"]) * 1e3,
         "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
         "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
