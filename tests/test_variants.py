@@ -10,6 +10,7 @@ node honours them, and a variant that does not fit the file is one line.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -320,6 +321,8 @@ def test_can_twin_node_honours_the_variants_bit_for_bit(tmp_path):
     for c in off.columns:
         assert np.array_equal(res.frame[c].to_numpy(), off[c].to_numpy()), c
     assert not np.array_equal(off["theta_deg"].to_numpy(), plain["theta_deg"].to_numpy())
+    header = [ln for ln in Path(res.files["sweep"]).read_text().splitlines() if ln.startswith("#")]
+    assert any("structural variants: stribeck, latency, current_loop, backlash, leakage" in ln for ln in header)
 
 
 # ------------------------------------------------------------------------------------ bad variants

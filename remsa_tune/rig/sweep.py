@@ -224,6 +224,8 @@ def run_sweep(
     if frame is not None:
         path = paths["sweep"] if complete else paths["incomplete"]
         plant = (twin_truth or params).source if interface == "virtual" and with_twin else "none (the rig)"
+        if interface == "virtual" and with_twin:
+            plant += f" (structural variants: {', '.join(twin.variants(twin_truth or params)) or 'none'})"
         head = (
             []
             if complete
@@ -280,6 +282,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
             f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
             f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"
         ),
+        f"twin structural variants (docs/twin-variants.md): {', '.join(twin.variants(eff)) or 'none'}",
         f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}",
         spec.meta_line(),
     ]
