@@ -429,7 +429,9 @@ class Campaign:
         c_em = up[self.stage("identify").after[0]]["outputs"].get("c_em_N_s_m", 0.0)
         truth = self.spec.truth()
         opts = FitOptions(free=tuple(self.spec.identify.free), c_em=c_em, progress=False)
-        rep = run_identify(self.spec.start_params(), est, d, validation_paths=held, opts=opts, truth=truth, force=True)
+        rep = run_identify(
+            self.spec.start_params(), est, d, validation_paths=held, opts=opts, truth=truth, force=True, accept_implausible=True
+        )
         return {
             "identified": str(rep["files"]["identified"]),
             "frf_png": str(rep["files"]["frf_png"]),
@@ -472,7 +474,7 @@ class Campaign:
         v = self.spec.verify
         rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
         gate.require(rep)  # a campaign deploys only what the gate accepts
-        b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "forced": False})
+        b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "overridden": False, "overridden_by": None})
         return {
             "build": str(b.folder),
             "manifest": str(Path(b.folder) / "manifest.json"),

@@ -318,8 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--force",
         action="store_true",
-        help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
+        help="overwrite existing outputs",
+    )
+    p.add_argument(
+        "--accept-implausible",
+        action="store_true",
+        help="write identified.toml even when the fit is plausibly wrong "
+        "(below 90 %%, parameters at their bounds or over 2x from their start); recorded in its [meta]",
     )
     _param_args(p)
 
@@ -405,6 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
+    p.add_argument("--override-gate", action="store_true", help="generate code for a tuning the deployment gate refuses (recorded)")
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
     _param_args(p)
 
@@ -413,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
     p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
-    p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
+    p.add_argument("--accept-overload", action="store_true", help="accept a configuration above 80 %% (exit 0)")
     p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
@@ -429,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
+    p.add_argument("--override-gate", action="store_true", help="arm a tuning the deployment gate refuses (recorded in events.json)")
     p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
     p.add_argument(
         "--monitor",
@@ -795,9 +802,10 @@ def cmd_identify(args) -> int:
             resample=args.resample,
             force=args.force,
             reference=args.reference,
+            accept_implausible=args.accept_implausible,
         )
     except ImplausibleIdentification as exc:
-        exc.args = (f"{exc}; --force writes it anyway",)
+        exc.args = (f"{exc}; --accept-implausible writes it anyway",)
         raise
     for w in rep["warnings"]:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
@@ -1003,16 +1011,17 @@ def cmd_capability(args) -> int:
     return 0
 
 
-def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
-    """The deployment gate (remsa_tune.gate) before code generation or arming; --force overrides it."""
+def _deployment_gate(tuning, params, loads, road, override: bool) -> dict:
+    """The deployment gate (remsa_tune.gate) before code generation or arming; --override-gate (and only
+    it: --force only overwrites) overrides it. The record names the option that overrode it."""
     from . import gate
 
     rep = gate.check(tuning, params, loads, road=road)
-    if not rep.ok and not force:
+    if not rep.ok and not override:
         gate.require(rep)
     if not rep.ok:
-        print(f"remsa-tune: warning: deployment gate overridden by --force: {rep.failures[0].line()}", file=sys.stderr)
-    return {**rep.as_dict(), "forced": not rep.ok}
+        print(f"remsa-tune: warning: deployment gate overridden by --override-gate: {rep.failures[0].line()}", file=sys.stderr)
+    return {**rep.as_dict(), "overridden": not rep.ok, "overridden_by": "override_gate" if not rep.ok else None}
 
 
 def cmd_codegen(args) -> int:
@@ -1029,7 +1038,7 @@ def cmd_codegen(args) -> int:
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
     gain, omega0, _ = road_coefficients(params, *road)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
-    deployment = _deployment_gate(tuning, params, loads, road, args.force)
+    deployment = _deployment_gate(tuning, params, loads, road, args.override_gate)
     b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
@@ -1048,7 +1057,7 @@ def cmd_busload(args) -> int:
     r = bus_load(args.bitrate, args.fd, args.data_bitrate, worst_case=not args.typical)
     over = r["load_pct"] > 80.0
     if args.json:
-        print(to_json({**r, "accepted": not over or args.force}))
+        print(to_json({**r, "accepted": not over or args.accept_overload}))
     else:
         kind = (
             f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
@@ -1057,8 +1066,11 @@ def cmd_busload(args) -> int:
         for f in r["frames"]:
             print(f"  {f['frame']:<10} {f['dlc']} B at {f['rate_hz']:>6g} Hz: {f['frame_us']:6.1f} us/frame, {f['load_pct']:5.1f} %")
         print(f"  bus load {r['load_pct']:.1f} %")
-    if over and not args.force:
-        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force", file=sys.stderr)
+    if over and not args.accept_overload:
+        print(
+            f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --accept-overload",
+            file=sys.stderr,
+        )
         return 2
     return 0
 
@@ -1099,7 +1111,7 @@ def _run(args, stop) -> int:
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
-    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.override_gate)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
     extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
@@ -1296,6 +1308,8 @@ COMMANDS = {
 #: library field names (errors.UserError.fields) -> this command line's options
 FLAGS = {
     "force": "--force",
+    "override_gate": "--override-gate",
+    "accept_implausible": "--accept-implausible",
     "duration_s": "--duration",
     "seed": "--seed",
     "c_em_N_s_m": "--cem",

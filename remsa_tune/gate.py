@@ -3,7 +3,8 @@
 ``check`` evaluates a tuning on a plant (a parameter file: nominal, identified, or the bench's
 own) at each load and returns every figure with its limit; ``require`` raises
 :class:`GateRefused` (exit code 1, one line naming the load and the figure) when one fails.
-``codegen`` and ``run`` call ``require`` unless forced, and record the override. The figures:
+``codegen`` and ``run`` call ``require`` unless the gate is overridden (``override_gate``), and record the
+override. The figures:
 
 * the linearised HiL loop is stable at the load (poles of the one model, ``analysis``);
 * the delay margin at the drive input >= ``delay_margin_min_s`` (``margins``, python-control);
@@ -131,4 +132,6 @@ def require(report: GateReport) -> None:
         return
     fails = report.failures
     more = f" (and {len(fails) - 1} more)" if len(fails) > 1 else ""
-    raise GateRefused(f"deployment refused: {fails[0].line()}{more}; force = True deploys it anyway and records that", "force")
+    raise GateRefused(
+        f"deployment refused: {fails[0].line()}{more}; override_gate = True deploys it anyway and records that", "override_gate"
+    )

@@ -100,15 +100,18 @@ def test_gate_refuses_the_noisy_tuning(tmp_path, capsys):
         gate.require(rep)
 
 
-def test_codegen_refuses_the_noisy_tuning_and_force_records_it(tmp_path, capsys):
+def test_codegen_refuses_the_noisy_tuning_and_override_gate_records_it(tmp_path, capsys):
     tf = _noisy_tuning(tmp_path)
     assert main(["codegen", str(tf), "--out", str(tmp_path / "b")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "deployment refused" in err[0] and "Traceback" not in err[0]
     assert not (tmp_path / "b").exists()
-    assert main(["codegen", str(tf), "--out", str(tmp_path / "b"), "--force"]) == 0
+    assert "--override-gate" in err[0]
+    assert main(["codegen", str(tf), "--out", str(tmp_path / "b"), "--force"]) == 1  # --force only overwrites
+    capsys.readouterr()
+    assert main(["codegen", str(tf), "--out", str(tmp_path / "b"), "--override-gate"]) == 0
     man = json.loads((tmp_path / "b" / "manifest.json").read_text())
-    assert man["deployment_gate"]["forced"] is True
+    assert man["deployment_gate"]["overridden"] is True and man["deployment_gate"]["overridden_by"] == "override_gate"
     assert man["deployment_gate"]["ok"] is False
 
 
@@ -119,7 +122,7 @@ def test_gate_passes_the_paper_tuning():
     assert len(dm) == 2 and all(c.value > 1e-3 for c in dm)
 
 
-def test_run_refuses_the_noisy_tuning_and_force_records_it_in_the_events(tmp_path, capsys):
+def test_run_refuses_the_noisy_tuning_and_override_gate_records_it_in_the_events(tmp_path, capsys):
     tf = _noisy_tuning(tmp_path)
     log = tmp_path / "run" / "run.blf"
     args = ["run", "--tuning", str(tf), "--interface", "virtual", "--duration", "0.1", "--log", str(log)]
@@ -127,8 +130,11 @@ def test_run_refuses_the_noisy_tuning_and_force_records_it_in_the_events(tmp_pat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "deployment refused" in err[0]
     assert not log.parent.exists()  # refused before anything was armed or written
-    main([*args, "--force"])
+    assert main([*args, "--force"]) == 1  # --force only overwrites
+    capsys.readouterr()
+    main([*args, "--override-gate"])
     err = capsys.readouterr().err
-    assert "deployment gate overridden by --force" in err
+    assert "deployment gate overridden by --override-gate" in err
     ev = json.loads(log.with_suffix(".events.json").read_text())
-    assert ev["deployment_gate"]["forced"] is True and ev["deployment_gate"]["ok"] is False
+    assert ev["deployment_gate"]["overridden"] is True and ev["deployment_gate"]["ok"] is False
+    assert ev["deployment_gate"]["overridden_by"] == "override_gate"

@@ -334,7 +334,7 @@ CASES = {
         _flip,
         [],
         1,
-        ["identified.toml not written", "plausibly wrong", "fit", "below 90 %", "--force writes it anyway"],
+        ["identified.toml not written", "plausibly wrong", "fit", "below 90 %", "--accept-implausible writes it anyway"],
     ),
     "c_em 1500 fitted as 0": (_cem1500_unstated, [], 1, ["identified.toml not written", "c_p =", "its starting value", "another c_em"]),
 }
@@ -395,16 +395,22 @@ def test_refusals_stay_small_in_memory(tmp_path, good):
         assert peak < 64e6, (path.name, peak)
 
 
-def test_plausibly_wrong_fit_is_written_with_force(tmp_path, good, capsys):
-    """--force writes identified.toml anyway, with the reasons in its [meta] and the JSON warnings."""
+def test_plausibly_wrong_fit_is_written_with_accept_implausible(tmp_path, good, capsys):
+    """--accept-implausible (not --force, which only overwrites) writes identified.toml anyway, with the
+    reasons in its [meta] and the JSON warnings."""
     import json
 
     path = _flip(tmp_path, good)
     rc = main(["identify", str(path), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base", "--force", "--json"])
+    assert rc == 1  # --force overwrites, it does not accept a wrong fit
+    assert not (tmp_path / "o" / "identified.toml").exists()
+    capsys.readouterr()
+    rc = main(["identify", str(path), "--out", str(tmp_path / "a"), "--quiet", "--structure", "base", "--accept-implausible", "--json"])
     cap = capsys.readouterr()
     assert rc == 0
     rep = json.loads(cap.out)
     assert any("below 90 %" in w for w in rep["warnings"])
     assert "remsa-tune: warning:" in cap.err
-    ident = P.load_params(tmp_path / "o" / "identified.toml")
+    ident = P.load_params(tmp_path / "a" / "identified.toml")
     assert "below 90 %" in ident.meta["warnings"]
+    assert "accept_implausible" in ident.meta["accept_implausible"]

@@ -423,11 +423,12 @@ def test_busload_classic_1mbit_is_under_80_percent(capsys):
     assert r["load_pct"] == pytest.approx(sum(f["load_pct"] for f in r["frames"]))
 
 
-def test_busload_500kbit_is_refused_unless_forced(capsys):
-    """busload at 500 kbit/s: above 80 % -> exit 2 with one stderr line; with --force exit 0."""
+def test_busload_500kbit_is_refused_unless_accepted(capsys):
+    """busload at 500 kbit/s: above 80 % -> exit 2 with one stderr line; with --accept-overload exit 0
+    (--force means overwrite only, and busload writes nothing)."""
     code, out, err = run_cli(capsys, "busload", "--bitrate", "500000")
-    assert_one_line_error(code, err, "80 %", "--force")
-    code, out, err = run_cli(capsys, "busload", "--bitrate", "500000", "--force", "--json")
+    assert_one_line_error(code, err, "80 %", "--accept-overload")
+    code, out, err = run_cli(capsys, "busload", "--bitrate", "500000", "--accept-overload", "--json")
     assert code == 0 and err == ""
     r = json.loads(out)
     assert r["load_pct"] > 80.0 and r["accepted"] is True
@@ -680,10 +681,10 @@ def test_configured_virtual_interface_starts_the_twin(rig_dir, tuning_file, buil
 
 
 def test_run_that_saturates_the_drive_warns_in_json_and_on_stderr(tmp_path, tuning_file, capsys):
-    """A rig run with the drive at its limit more than 1 % of the time (i_sat lowered to 12 A, --force past the
+    """A rig run with the drive at its limit more than 1 % of the time (i_sat lowered to 12 A, --override-gate past the
     gate): a 'warnings' entry in run --json and a 'remsa-tune: warning:' line on stderr, as simulate gives."""
     argv = ["run", "--tuning", tuning_file, "--interface", "virtual", "--channel", "remsa-test-saturation", "--duration", "1"]
-    argv += ["--set", "bench.i_sat=12", "--force", "--log", tmp_path / "sat.blf", "--build", tmp_path / "build", "--json"]
+    argv += ["--set", "bench.i_sat=12", "--override-gate", "--log", tmp_path / "sat.blf", "--build", tmp_path / "build", "--json"]
     code, out, err = run_cli(capsys, *argv)
     assert code == 0, err
     rep = json.loads(out)

@@ -21,7 +21,7 @@ from .noise import estimate_sensor_noise
 
 class ImplausibleIdentification(UserError):
     """The fit is plausibly wrong (below the fit threshold, or parameters at their bounds):
-    identified.toml is not written unless forced. Exit 1: well-formed input, unusable answer."""
+    identified.toml is not written unless accepted (``accept_implausible``). Exit 1: well-formed input, unusable answer."""
 
     exit_code = 1
 
@@ -65,13 +65,14 @@ def run_identify(
     resample: bool = False,
     force: bool = False,
     reference=None,
+    accept_implausible: bool = False,
 ) -> dict:
     """Load, fit, validate; estimate the sensor noise; write identified.toml (with its [sensors]
     table) and the FRF plot into out_dir. Returns the report.
 
     A plausibly wrong result (``FitResult.implausible``) raises :class:`ImplausibleIdentification`
-    before identified.toml is written, unless ``force``; with ``force`` it is written and the
-    reasons go into its [meta] and the report's ``warnings``."""
+    before identified.toml is written, unless ``accept_implausible``; then it is written and the
+    reasons go into its [meta] and the report's ``warnings``. ``force`` only allows overwriting."""
     opts = opts or FitOptions()
     kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]
@@ -110,7 +111,7 @@ def run_identify(
             f"bench; the model-error intervals are widened x{res.whiteness['inflation']:.3g} and "
             "the noise intervals are NOT trustworthy"
         )
-    if res.implausible and not force:
+    if res.implausible and not accept_implausible:
         raise ImplausibleIdentification(res.implausible, out_dir)
     meta = {
         "source": "remsa-tune identify",
@@ -132,6 +133,8 @@ def run_identify(
         meta[f"ci95_model_{n}"] = f"[{mlo:.6g}, {mhi:.6g}]"
     if warnings:
         meta["warnings"] = "; ".join(warnings)
+    if res.implausible:
+        meta["accept_implausible"] = "written although plausibly wrong (accept_implausible)"
     write_params(ident, ident_path, meta=meta, force=True)
     f_ref, H_ref, _ = meas["theta_over_ref"]
     k = int(np.argmax(np.abs(H_ref)))
