@@ -411,6 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
     p.add_argument("--override-gate", action="store_true", help="generate code for a tuning the deployment gate refuses (recorded)")
+    p.add_argument(
+        "--fmu",
+        action="store_true",
+        help="also an FMI 2.0 co-simulation FMU of the same step (<out>/remsa_rt_tick_<mode>.fmu, sources inside)",
+    )
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
     _param_args(p)
 
@@ -1039,7 +1044,9 @@ def cmd_codegen(args) -> int:
     gain, omega0, _ = road_coefficients(params, *road)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
     deployment = _deployment_gate(tuning, params, loads, road, args.override_gate)
-    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)
+    b = generate(
+        tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment, fmu=args.fmu
+    )
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
@@ -1047,6 +1054,8 @@ def cmd_codegen(args) -> int:
     for f in b.manifest["files"]:
         print(f"  {b.folder / f}")
     print(f"  {b.folder / 'manifest.json'}")
+    if b.manifest.get("fmu"):
+        print(f"FMI 2.0 co-simulation FMU: {b.folder / b.manifest['fmu']['file']}")
     return 0
 
 
@@ -1309,6 +1318,7 @@ COMMANDS = {
 FLAGS = {
     "force": "--force",
     "override_gate": "--override-gate",
+    "fmu": "--fmu",
     "accept_implausible": "--accept-implausible",
     "duration_s": "--duration",
     "seed": "--seed",

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..models import control
-from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
+from ..models.hil import MEASUREMENTS, RT_OUTPUTS, SCENARIO, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
 from ..names import index_map
 from ..params import Params, TwinParams
@@ -182,11 +182,13 @@ def generate(
     road_gain: float = 0.0,
     omega0: float = 0.0,
     deployment: dict | None = None,
+    fmu: bool = False,
 ) -> Build:
     """Write sources, compile the shared library and the test program, write manifest.json.
 
     ``deployment``: the deployment gate's figures (``remsa_tune.gate``) and whether it was
-    overridden, recorded in the manifest."""
+    overridden, recorded in the manifest. ``fmu``: also an FMI 2.0 co-simulation FMU of the same
+    step (``codegen.fmu``), listed in the manifest."""
     out = _folder(out_dir, force)
     mode = tuning.compensation
     m = hil_model(mode)
@@ -213,6 +215,8 @@ def generate(
         f"tuning {tuning.digest()}",
         "w",
         _precharge_Pa(params),
+        params.controller.Ts,
+        fmu,
     )
 
 
@@ -235,6 +239,7 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
         f"the sweep PID of {params.source}",
         "w = theta_ref [rad]",
         _precharge_Pa(params),
+        params.controller.Ts,
     )
 
 
@@ -260,7 +265,21 @@ def _build(out: Path, *args) -> Build:
         raise os_error(out, exc, "cannot write the codegen build") from None
 
 
-def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str, precharge_Pa: float) -> Build:
+def _emit(
+    out: Path,
+    fn: ca.Function,
+    extra,
+    theta,
+    coeffs,
+    lim,
+    scenario,
+    head: dict,
+    what: str,
+    w_doc: str,
+    precharge_Pa: float,
+    Ts_s: float,
+    fmu: bool = False,
+) -> Build:
     """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
     nx = fn.size1_in(0)
@@ -271,6 +290,10 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         + _c_indices("MEAS", RT_MEASUREMENTS)
         + _c_indices("Y", RT_OUTPUTS)
         + _c_indices("FLAG", FLAGS)
+        + _c_indices("LIMIT", LIMITS)
+        + _c_indices("SCEN", SCENARIO)
+        + f"#define REMSA_RT_NTHETA {len(theta)}\n"
+        + f"#define REMSA_RT_TS_S {float(Ts_s)!r} /* the tick: one call per sample time [s] */\n"
         + f"#define REMSA_RT_PRECHARGE_PA {precharge_Pa!r} /* the lines' static pre-charge [Pa] */\n"
         "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
         "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n"
@@ -297,6 +320,10 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         if r.returncode != 0:
             raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    if fmu:
+        from .fmu import package
+
+        head = {**head, "fmu": package(out, name, cc, head.get("tuning_digest") or "", Ts_s, precharge_Pa, scenario, lim, w_doc)}
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
         **head,
