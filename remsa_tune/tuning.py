@@ -47,6 +47,8 @@ class Tuning:
     objective: dict = field(default_factory=dict)
     achieved: dict = field(default_factory=dict)
     baseline: dict = field(default_factory=dict)
+    #: hand trims applied since optimise (``remsa_tune.trim``): what changed, who, when; not in the digest
+    history: list = field(default_factory=list)
 
     @staticmethod
     def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> Tuning:
@@ -103,6 +105,8 @@ class Tuning:
         }
         if with_figures:
             d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
+            if self.history:
+                d["history"] = self.history
         return d
 
     def write(self, path: str | Path, force: bool = False) -> Path:
@@ -111,7 +115,7 @@ class Tuning:
         return write_text(path, to_json(d) + "\n", force)
 
 
-TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "scenarios", "objective", "achieved", "baseline", "digest")
+TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "scenarios", "objective", "achieved", "baseline", "history", "digest")
 GP_KEYS = ("c_em_N_s_m", "scheduled", "source", "params", "friction_damping_N_s_m")
 
 
@@ -169,6 +173,9 @@ def load_tuning(path: str | Path) -> Tuning:
         if not isinstance(d.get(sect, {}), dict):
             raise UserError(f"{path}: '{sect}' must be a table")
     _check_scenarios(d.get("scenarios", {}), path)
+    history = d.get("history", [])
+    if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+        raise UserError(f"{path}: 'history' must be a list of tables (the trims applied to the tuning)")
     from .params import _check_value, param_info
 
     info = param_info()
@@ -219,6 +226,7 @@ def load_tuning(path: str | Path) -> Tuning:
         d.get("objective", {}),
         d.get("achieved", {}),
         d.get("baseline", {}),
+        history,
     )
 
 
