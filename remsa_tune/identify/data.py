@@ -155,7 +155,7 @@ def load_sweep(
     path = Path(path)
     cmap = _norm_map(column_map)
     table = read_table(path, [c for c, _ in cmap.values()], Ts=Ts, reference=reference)
-    if table.kind in ("BLF", "ASC") and column_map:
+    if table.kind in ("BLF", "ASC", "MF4") and column_map:
         raise UserError(f"{path}: a CAN log is decoded through the rig's DBC; column_map does not apply to it", "column_map")
     return _validate(path, table, cmap, Ts=Ts, i_sat=i_sat, band_hz=band_hz, resample=resample)
 

@@ -113,6 +113,8 @@ def sniff(path: Path) -> str:
 
 def read_table(path: Path, wanted: list[str], *, Ts: float | None = None, reference=None) -> RawTable:
     kind = sniff(path)
+    if kind == "mdf" and _mdf_can_log(path):  # the rig loop's MDF4 log: its CAN frames, read as a BLF's
+        return read_can_log(path, "mf4", Ts=Ts, reference=reference)
     if kind in ("blf", "asc"):
         return read_can_log(path, kind, Ts=Ts, reference=reference)
     return {"csv": read_csv, "parquet": read_parquet, "mat": read_mat, "mat73": read_mat73, "mdf": read_mdf}[kind](path, wanted)
@@ -380,6 +382,27 @@ def read_mdf(path: Path, wanted: list[str]) -> RawTable:
 # --- CAN logs ---------------------------------------------------------------------------------------
 
 
+def _mdf_can_log(path: Path) -> bool:
+    """An MDF4 file with ASAM bus-logging CAN frames (``CAN_DataFrame``), as the rig loop's ``--log x.mf4``."""
+    import asammdf
+
+    try:
+        with asammdf.MDF(str(path)) as mdf:
+            return "CAN_DataFrame.DataBytes" in mdf.channels_db
+    except Exception:  # noqa: BLE001 - not readable as MDF: read_mdf says why
+        return False
+
+
+def _mdf_reference(path: Path):
+    """The reference a rig-loop MDF4 log carries among its decoded signals (``theta_ref_deg``), else None."""
+    import asammdf
+
+    with asammdf.MDF(str(path)) as mdf:
+        if "theta_ref_deg" not in mdf.channels_db:
+            return None
+        return {"values_deg": np.asarray(mdf.get("theta_ref_deg").samples, dtype=float), "source": str(path)}
+
+
 def parse_reference(spec) -> dict:
     """``chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log`` or a table file with a ``theta_ref_deg`` column."""
     if isinstance(spec, dict):
@@ -420,6 +443,11 @@ def _sibling_reference(path: Path):
 
 
 def _reference_deg(path: Path, ref: dict, n: int, Ts: float) -> np.ndarray:
+    if "values_deg" in ref:  # carried by the log itself (MDF4)
+        r = ref["values_deg"]
+        if len(r) != n:
+            raise UserError(f"{path}: its theta_ref_deg has {len(r)} samples, its CAN frames {n} sensor frames")
+        return r
     if "table" in ref:
         tp = Path(ref["table"])
         tab = read_table(tp, ["theta_ref_deg"])
@@ -453,7 +481,12 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     cd = dbc_codecs()
     sens, drv, rem, status = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"], cd["STATUS"]
     ended = {RIG_STATES[s] for s in ("stopping", "safe", "fault")}
-    reader_cls = can.BLFReader if kind == "blf" else can.ASCReader
+    if kind == "mf4":
+        from ..rig.mdf_log import mf4_support
+
+        reader_cls = mf4_support().MF4Reader
+    else:
+        reader_cls = can.BLFReader if kind == "blf" else can.ASCReader
     ang: list[float] = []
     frc: list[float] = []
     pa: list[float] = []
@@ -513,7 +546,7 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     n = len(ang)
     if Ts is None:
         raise UserError(f"{path}: a CAN log needs the model's Ts to build its time base")
-    ref = parse_reference(reference) if reference is not None else _sibling_reference(path)
+    ref = parse_reference(reference) if reference is not None else (kind == "mf4" and _mdf_reference(path)) or _sibling_reference(path)
     if ref is None:
         raise UserError(
             f"{path}: the rig loop does not put theta_ref on CAN; give it with "

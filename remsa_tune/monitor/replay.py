@@ -111,7 +111,12 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
 
     st_state, st_fault = "idle", "none"
     try:
-        reader = can.BLFReader(str(log))
+        if log.suffix.lower() == ".mf4":  # run --log run.mf4: its CAN frames
+            from ..rig.mdf_log import mf4_support
+
+            reader = mf4_support().MF4Reader(str(log))
+        else:
+            reader = can.BLFReader(str(log))
         for m in reader:
             name = ids.get(m.arbitration_id)
             if name == "SENSOR":

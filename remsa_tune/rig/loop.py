@@ -516,6 +516,10 @@ class RigLoop:
                     total,
                     lambda: stop.request("disk_full", f"{self.log_path.parent}: the disk is full"),
                 )
+                if self.log_path.suffix.lower() == ".mf4":
+                    from .mdf_log import mf4_support
+
+                    mf4_support()
                 try:
                     log = Recorder(self.log_path, reserve)
                 except OSError as exc:
@@ -547,7 +551,13 @@ class RigLoop:
                 self._publish(k, outcome, watch)
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
-            summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
+            mdf_errors = []
+            if self.log_path.suffix.lower() == ".mf4" and log_error is None:  # MDF4: the decoded signals beside the frames
+                from .mdf_log import add_signals
+
+                mdf_errors = add_signals(self.log_path, df, {"reason": reason, "ticks": k, "Ts_s": self.Ts})
+                summary["log"]["mdf_signals"] = mdf_errors[0] if mdf_errors else "added"
+            summary["write_errors"] = mdf_errors + write_outputs(self.table_path, self.events_path, df, summary)
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
         return RunResult(reason, code, k, summary, files)
 
