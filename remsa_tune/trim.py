@@ -39,13 +39,13 @@ def parse_changes(items) -> dict[str, float]:
     for item in items:
         name, eq, raw = str(item).partition("=")
         if not eq or not name.strip():
-            raise UserError(f"changes {item}: expected NAME=VALUE, for example pid.P=3.2", "changes")
+            raise UserError(f"trim {item}: expected NAME=VALUE, for example pid.P=3.2")
         try:
             out[name.strip()] = float(raw)
         except ValueError:
-            raise UserError(f"changes {item}: '{raw}' is not a number", "changes") from None
+            raise UserError(f"trim {item}: '{raw}' is not a number") from None
     if not out:
-        raise UserError("changes: nothing to change (give NAME=VALUE, for example pid.P=3.2)", "changes")
+        raise UserError("trim: nothing to change (give NAME=VALUE, for example pid.P=3.2)")
     return out
 
 
@@ -61,14 +61,14 @@ def apply(tuning: Tuning, changes: dict[str, float]) -> tuple[Tuning, dict]:
     diff = {}
     for name, v in changes.items():
         if name not in known:
-            raise UserError(f"changes: unknown name '{name}' (known: pid.*, gd.*, gp.c_em_N_s_m, gp.params.*)", "changes")
+            raise UserError(f"trim: unknown name '{name}' (known: pid.*, gd.*, gp.c_em_N_s_m, gp.params.*)")
         key = name.rsplit(".", 1)[1]
         if name == "gp.c_em_N_s_m":
             if not (math.isfinite(v) and 0.0 <= v <= MAX_CEM_N_S_M):
-                raise UserError(f"changes: gp.c_em_N_s_m = {v!r} must be 0 to {MAX_CEM_N_S_M:g} N*s/m", "changes")
+                raise UserError(f"trim: gp.c_em_N_s_m = {v!r} must be 0 to {MAX_CEM_N_S_M:g} N*s/m")
             old, gp_cem = gp_cem, v
         else:
-            _check_value(info[key]["group"], key, v, f"changes {name}")
+            _check_value(info[key]["group"], key, v, f"trim {name}")
             table = pid if name.startswith("pid.") else gd if name.startswith("gd.") else model
             old, table[key] = table[key], v
         diff[name] = {"from": old, "to": v}

@@ -135,7 +135,7 @@ def model_description(model_id: str, guid: str, digest: str, Ts_s: float, source
         '<?xml version="1.0" encoding="UTF-8"?>\n'
         f'<fmiModelDescription fmiVersion="2.0" modelName="{model_id}" guid="{guid}"\n'
         f"  description={quoteattr(f'remsa-tune real-time step of tuning {digest}: one tick per {Ts_s:g} s')}\n"
-        '  generationTool="remsa-tune codegen --fmu" variableNamingConvention="structured" numberOfEventIndicators="0">\n'
+        '  generationTool="remsa-tune codegen" variableNamingConvention="structured" numberOfEventIndicators="0">\n'
         f'  <CoSimulation modelIdentifier="{model_id}" canHandleVariableCommunicationStepSize="false"\n'
         '    canGetAndSetFMUstate="false" canSerializeFMUstate="false" providesDirectionalDerivative="false"\n'
         '    canInterpolateInputs="false" canBeInstantiatedOnlyOncePerProcess="false" canNotUseMemoryManagementFunctions="false">\n'
