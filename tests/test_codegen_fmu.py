@@ -18,7 +18,7 @@ from remsa_tune.tuning import Tuning
 
 from conftest import assert_one_line_error, run_cli
 
-PRECHARGE_PA = 18e5
+PRECHARGE_PA = (P.nominal().twin or P.TwinParams()).precharge_bar * 1e5  # the lines' static pressure
 
 
 @pytest.fixture(scope="module")
