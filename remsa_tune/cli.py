@@ -344,8 +344,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--force",
         action="store_true",
-        help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
+        help="overwrite existing outputs",
+    )
+    p.add_argument(
+        "--accept-implausible",
+        action="store_true",
+        help="write identified.toml even when the fit is plausibly wrong "
+        "(below 90 %%, parameters at their bounds or over 2x from their start); recorded in its [meta]",
     )
     _param_args(p)
 
@@ -437,15 +442,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="the c_em input's default in the constants (a scheduled MF step takes c_em every tick; default 0)",
     )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
+    p.add_argument("--override-gate", action="store_true", help="generate code for a tuning the deployment gate refuses (recorded)")
+    p.add_argument(
+        "--fmu",
+        action="store_true",
+        help="also an FMI 2.0 co-simulation FMU of the same step (<out>/remsa_rt_tick_<mode>.fmu, sources inside)",
+    )
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
     _tuned_param_args(p)
+
+    p = sub.add_parser("tuning", help="hand trimming of a tuning, re-checked by the deployment gate")
+    tsub = p.add_subparsers(dest="tuning_command", metavar="ACTION", required=True)
+    q = tsub.add_parser("set", help="apply named changes (pid.P=3.2 gd.p4=600), re-run the gate and the robustness checks, write")
+    q.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json (its digest is verified)")
+    q.add_argument("changes", nargs="+", metavar="NAME=VALUE", help="pid.*, gd.*, gp.c_em_N_s_m or gp.params.* in SI units")
+    q.add_argument("--out", metavar="FILE", type=_path, required=True, help="the trimmed tuning to write")
+    q.add_argument("--force", action="store_true", help="allow overwriting --out")
+    q.add_argument("--json", action="store_true", help="print the changes, the gate's figures and the before/after figures as JSON")
+    _param_args(q)
 
     p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
     p.add_argument("--bitrate", type=float, default=1e6, help="nominal bit rate [bit/s] (default 1e6)")
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
     p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
-    p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
+    p.add_argument("--accept-overload", action="store_true", help="accept a configuration above 80 %% (exit 0)")
     p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
@@ -461,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
+    p.add_argument("--override-gate", action="store_true", help="arm a tuning the deployment gate refuses (recorded in events.json)")
     p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
     p.add_argument(
         "--monitor",
@@ -844,9 +866,10 @@ def cmd_identify(args) -> int:
             resample=args.resample,
             force=args.force,
             reference=args.reference,
+            accept_implausible=args.accept_implausible,
         )
     except ImplausibleIdentification as exc:
-        exc.args = (f"{exc}; --force writes it anyway",)
+        exc.args = (f"{exc}; --accept-implausible writes it anyway",)
         raise
     for w in rep["warnings"]:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
@@ -1052,16 +1075,17 @@ def cmd_capability(args) -> int:
     return 0
 
 
-def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
-    """The deployment gate (remsa_tune.gate) before code generation or arming; --force overrides it."""
+def _deployment_gate(tuning, params, loads, road, override: bool) -> dict:
+    """The deployment gate (remsa_tune.gate) before code generation or arming; --override-gate (and only
+    it: --force only overwrites) overrides it. The record names the option that overrode it."""
     from . import gate
 
     rep = gate.check(tuning, params, loads, road=road)
-    if not rep.ok and not force:
+    if not rep.ok and not override:
         gate.require(rep)
     if not rep.ok:
-        print(f"remsa-tune: warning: deployment gate overridden by --force: {rep.failures[0].line()}", file=sys.stderr)
-    return {**rep.as_dict(), "forced": not rep.ok}
+        print(f"remsa-tune: warning: deployment gate overridden by --override-gate: {rep.failures[0].line()}", file=sys.stderr)
+    return {**rep.as_dict(), "overridden": not rep.ok, "overridden_by": "override_gate" if not rep.ok else None}
 
 
 def cmd_codegen(args) -> int:
@@ -1079,8 +1103,10 @@ def cmd_codegen(args) -> int:
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
     gain, omega0, _ = road_coefficients(params, *road)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
-    deployment = _deployment_gate(tuning, params, loads, road, args.force)
-    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)
+    deployment = _deployment_gate(tuning, params, loads, road, args.override_gate)
+    b = generate(
+        tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment, fmu=args.fmu
+    )
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
@@ -1091,6 +1117,30 @@ def cmd_codegen(args) -> int:
     for f in b.manifest["files"]:
         print(f"  {b.folder / f}")
     print(f"  {b.folder / 'manifest.json'}")
+    if b.manifest.get("fmu"):
+        print(f"FMI 2.0 co-simulation FMU: {b.folder / b.manifest['fmu']['file']}")
+    return 0
+
+
+def cmd_tuning(args) -> int:
+    """`tuning set`: the library's trim (remsa_tune.trim) and a table of the change at every load."""
+    from .reports.output import to_json
+    from .rig.workflow import load_verified_tuning
+    from .trim import parse_changes, trim
+
+    original, params = load_verified_tuning(args.tuning), _params(args)
+    rep = trim(original, parse_changes(args.changes), params, args.out, force=args.force)
+    if args.json:
+        print(to_json(rep))
+        return 0
+    changed = ", ".join(f"{k} {v['from']:g} -> {v['to']:g}" for k, v in rep["changed"].items())
+    print(f"trimmed tuning {rep['from_digest']} -> {rep['digest']}: {changed}; gate passed")
+    print("c_em [N*s/m]   g [%] (change)    RMS [A] (change)   peak [A] (change)")
+    for c, a in rep["after"].items():
+        b = rep["before"][c]
+        cols = [(a[k], a[k] - b[k]) for k in ("fit_ratio_pct", "rms_current_A", "peak_current_A")]
+        print(f"{c:>12} " + "  ".join(f"{v:8.2f} ({d:+7.2f})" for v, d in cols))
+    print(f"wrote {rep['tuning']}")
     return 0
 
 
@@ -1101,7 +1151,7 @@ def cmd_busload(args) -> int:
     r = bus_load(args.bitrate, args.fd, args.data_bitrate, worst_case=not args.typical)
     over = r["load_pct"] > 80.0
     if args.json:
-        print(to_json({**r, "accepted": not over or args.force}))
+        print(to_json({**r, "accepted": not over or args.accept_overload}))
     else:
         kind = (
             f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
@@ -1110,8 +1160,11 @@ def cmd_busload(args) -> int:
         for f in r["frames"]:
             print(f"  {f['frame']:<10} {f['dlc']} B at {f['rate_hz']:>6g} Hz: {f['frame_us']:6.1f} us/frame, {f['load_pct']:5.1f} %")
         print(f"  bus load {r['load_pct']:.1f} %")
-    if over and not args.force:
-        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force", file=sys.stderr)
+    if over and not args.accept_overload:
+        print(
+            f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --accept-overload",
+            file=sys.stderr,
+        )
         return 2
     return 0
 
@@ -1153,7 +1206,7 @@ def _run(args, stop) -> int:
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
-    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.override_gate)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
     extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
@@ -1340,6 +1393,7 @@ COMMANDS = {
     "optimize": cmd_optimise,
     "capability": cmd_capability,
     "codegen": cmd_codegen,
+    "tuning": cmd_tuning,
     "busload": cmd_busload,
     "run": cmd_run,
     "twin": cmd_twin,
@@ -1351,6 +1405,9 @@ COMMANDS = {
 #: library field names (errors.UserError.fields) -> this command line's options
 FLAGS = {
     "force": "--force",
+    "override_gate": "--override-gate",
+    "fmu": "--fmu",
+    "accept_implausible": "--accept-implausible",
     "duration_s": "--duration",
     "seed": "--seed",
     "c_em_N_s_m": "--cem",

@@ -52,6 +52,8 @@ class Tuning:
     #: the controller carries (codegen, run, simulate and the gate use it unless told the plant
     #: differs). Empty for a format-1 tuning, which carried only ``model``.
     carried: dict = field(default_factory=dict)
+    #: hand trims applied since optimise (``remsa_tune.trim``): what changed, who, when; not in the digest
+    history: list = field(default_factory=list)
 
     @staticmethod
     def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> Tuning:
@@ -159,6 +161,8 @@ class Tuning:
             d["model"] = {"source": self.model_source, "params": self.carried}
         if with_figures:
             d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
+            if self.history:
+                d["history"] = self.history
         return d
 
     def write(self, path: str | Path, force: bool = False) -> Path:
@@ -167,7 +171,7 @@ class Tuning:
         return write_text(path, to_json(d) + "\n", force)
 
 
-TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "model", "scenarios", "objective", "achieved", "baseline", "digest")
+TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "model", "scenarios", "objective", "achieved", "baseline", "history", "digest")
 
 
 def differing_params(a: Params, b: Params, rtol: float = 1e-9) -> list[str]:
@@ -232,6 +236,9 @@ def load_tuning(path: str | Path) -> Tuning:
         if not isinstance(d.get(sect, {}), dict):
             raise UserError(f"{path}: '{sect}' must be a table")
     _check_scenarios(d.get("scenarios", {}), path)
+    history = d.get("history", [])
+    if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+        raise UserError(f"{path}: 'history' must be a list of tables (the trims applied to the tuning)")
     from .params import _check_value, param_info
 
     info = param_info()
@@ -297,6 +304,7 @@ def load_tuning(path: str | Path) -> Tuning:
         d.get("achieved", {}),
         d.get("baseline", {}),
         carried,
+        history,
     )
 
 
