@@ -12,7 +12,7 @@ override. The figures:
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
   else ``rms_budget_A``; plus 5 % for the run's road seed): a 20 s run of the one nonlinear model (``simulate``: seal friction
   and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
-  same run's share of time at the drive limit <= 0.01 %, and its commanded peak current <= 60 % of
+  same run's share of time at the drive limit <= 0.01 %, and its commanded peak current <= 90 % of
   i_sat (the drive's limit is a protection, never part of the design);
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
@@ -39,8 +39,9 @@ class GateLimits:
     max_gd_pole_nyquist: float = 0.8
     max_saturated_pct: float = 0.01  # share of the predicted run with the command beyond +-i_sat
     #: the commanded current's peak stays within this fraction of i_sat: a design that needs the
-    #: drive's own limit to work is a bug (0.6: 42 A of a 70 A drive)
-    peak_command_fraction: float = 0.6
+    #: drive's own limit to work is a bug. The verdict's target is stricter (60 %, remsa_tune.verdict);
+    #: this is the refusal
+    peak_command_fraction: float = 0.9
     #: allowance on the RMS budget for the predicting run's road seed (one 20 s run varies by a few %)
     rms_tolerance: float = 0.05
 

@@ -3,7 +3,8 @@
 ``drive_build`` loads a codegen build folder exactly as deployed (its own theta, coefficients and
 limits: ``codegen.binding.RtStep``) and drives it tick by tick against the digital twin's plant
 (``twin.plant_step``: the bench with its truth file's seal friction, oil temperature, drive lag,
-noisy and quantised sensors, and any structural variant the truth file selects). Nothing is
+noisy and quantised sensors, and the structural variants the truth file selects: Stribeck
+friction with stiction, sensor latency, a second-order current loop, backlash, leakage). Nothing is
 redesigned for the load: the c_em of every tick goes to the plant and to the step alike, as the
 rig sends it in REMSA_CMD. The loop is plain Python around two compiled functions, so it is
 independent of the simulation engine that the tuning was optimised on.
@@ -45,11 +46,11 @@ def drive_build(folder: str | Path, truth: Params, scenario: Scenario, road_para
     cem = sc.cem_samples(n, Ts).tolist()
     w = w.tolist()
     rt.set_scenario(float(cem[0]), b, om)
-    nf = NativeFunction.of(twin.plant_step())  # (x_b, u, c_em, theta, twin) -> (x_b_next, sensors)
+    nf = NativeFunction.of(twin.plant_step(twin.variants(plant)))  # (x_b, u, c_em, theta, twin) -> (x_b_next, sensors)
     xb, u, c_in, th_in, tv_in = nf.inputs
     xn, sens = nf.outputs
     th_in[:] = list(plant.vector())
-    tv_in[:] = list(twin.twin_vector(truth))
+    tv_in[:] = list(twin.twin_vector(plant))
     nx = len(xb)
     noise = np.random.default_rng([sc.seed, 2]).standard_normal((n, len(twin.PLANT_INPUTS) - 1)).tolist()
     out = {k: np.empty(n) for k in ("theta_ref_rad", "theta_l_rad", "i_cmd_A", "i_in_A")}

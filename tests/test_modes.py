@@ -40,7 +40,10 @@ def _linear_mode(params: P.Params, mode: str):
     theta_d, i_ff, xn = comp.reference_and_feedforward(x, r, c, co, p)
     y = ca.vertcat(theta_d, i_ff)
     rest = ca.DM.zeros(st.n_mode)
-    point = ca.vertcat(rest[:-1], co["sched"] * (c - co["c0"])) if mode == "mf" else rest  # mf: its last state is the filter
+    if mode == "mf":  # the damping filter at its steady state for c
+        point = ca.vertcat(rest[: mf.N_REF + mf.N_FF], co["sched"] * (c - co["c0"]), rest[mf.N_REF + mf.N_FF + 1 :])
+    else:
+        point = rest
     jacs = [
         ca.substitute(ca.substitute(J, r, 0), x, point)
         for J in (ca.jacobian(xn, x), ca.jacobian(xn, r), ca.jacobian(y, x), ca.jacobian(y, r))
@@ -129,7 +132,7 @@ def test_the_scheduled_filters_do_not_depend_on_c_em():
     transition matrix is block lower triangular at every load, with the same stable diagonal blocks."""
     params = P.nominal().replace("test", gp_scheduled=1.0, F_c=40.0)
     fn, *_ = _linear_mode(params, "mf")
-    edges = np.cumsum([0, mf.N_REF, mf.N_FF, mf.N_FORCE, 1])
+    edges = np.cumsum([0, mf.N_REF, mf.N_FF, 1, 1, mf.N_FORCE])
     A0 = np.array(fn(0.0)[0], dtype=float)
     assert max(abs(np.linalg.eigvals(A0))) < 1
     for load in LOADS[1:]:

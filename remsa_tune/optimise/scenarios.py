@@ -26,6 +26,7 @@ KEEP = (
     "rms_current_A",
     "peak_current_A",
     "peak_current_demand_A",
+    "peak_command_A",
     "saturated_pct",
     "stable",
     "rms_road_mm",

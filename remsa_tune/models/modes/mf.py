@@ -16,7 +16,8 @@ through H_F = G_thF / G_p, the current per newton of piston force (``control.for
   per-load equivalence, and checks that the filters keep their poles whatever c_em does.
 * the model's Coulomb seal friction (not in the paper): F_c tanh(v_d,T / (k v_c)), with
   v_d,T = l_r (d/dt + T_p d^2/dt^2) theta_d (T_p a short preview: pressure takes time to build)
-  and k scheduled on the tick's c_em (FRICTION_FF_VC_FACTOR).
+  and k scheduled on the tick's c_em (FRICTION_FF_VC_FACTOR), slew-limited to
+  FRICTION_SLEW_N_PER_S so that a velocity reversal is no current spike.
 
 The speeds are read exactly off G_d's Tustin state: outputs C A and C A^2 on the same state, by the
 output equations of :func:`~remsa_tune.models.lti.tustin`. ``gp_scheduled = 0`` holds c_em at c0:
@@ -41,6 +42,14 @@ N_FORCE = 2  # H_F: G_p's zero and the low-pass
 #: of delay, 96.1 / 94.7 % at 2 ms with a commanded peak of 29 A, and 95.2 / 94.6 % at 10 ms.
 #: At a constant load the filter changes nothing.
 DAMPING_FILTER_S = 0.002
+#: the predicted seal-friction force changes by at most this much per second [N/s]. At a velocity
+#: reversal F_c tanh(v / k v_c) flips sign within a millisecond, and H_F turns that edge into a
+#: current spike. Measured on the twin (hot oil, 40 N, 0.2 ms lag, rig sensors; the paper's PID;
+#: 10 s at c_em 0 / 1500 N*s/m): without a limit g 94.96 / 95.22 % at a commanded peak of 62.8 /
+#: 75.3 A; at 8000 N/s 94.59 / 94.75 % at 45.2 / 46.7 A. Lowering H_F's bandwidth to 50 Hz or
+#: smoothing the tanh twice as much instead costs more tracking for the same peak (93.1-94.5 %
+#: at 46-63 A), so the friction estimate is slew-limited.
+FRICTION_SLEW_N_PER_S = 8000.0
 
 LAYOUT = C.Layout(
     *C.block_fields("ref", N_REF),
@@ -53,6 +62,7 @@ LAYOUT = C.Layout(
     ("c0", 1, 1),
     ("sched", 1, 1),
     ("c_alpha", 1, 1),
+    ("slew", 1, 1),
     ("F_c", 1, 1),
     ("inv_vc", 1, 1),
 )
@@ -99,26 +109,31 @@ class ModelFollowing(Compensation):
             "c0": p.gp_cem,
             "sched": p.gp_scheduled,
             "c_alpha": p.Ts / (DAMPING_FILTER_S + p.Ts),
+            "slew": FRICTION_SLEW_N_PER_S * p.Ts,
             "F_c": p.F_c,
             "inv_vc": 1 / p.v_c,
         }
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
-        x_ref, x_ff, x_force, x_c = x[:N_REF], x[N_REF : N_REF + N_FF], x[N_REF + N_FF : N_REF + N_FF + N_FORCE], x[-1]
+        # states: G_d, G_d/G_p(c0), the damping filter, the friction estimate, H_F (a cascade: each block
+        # is driven by the ones before it only)
+        x_ref, x_ff, x_c, x_fr, x_force = x[:N_REF], x[N_REF : N_REF + N_FF], x[N_REF + N_FF], x[N_REF + N_FF + 1], x[N_REF + N_FF + 2 :]
         c = co["c0"] + x_c  # the REmSA damping the step compensates this tick: c_em through DAMPING_FILTER_S
         x_c_next = x_c + co["c_alpha"] * (co["sched"] * (c_em - co["c0"]) - x_c)
         theta_d, x_ref_next = C.block_step(co, "ref", x_ref, theta_ref)
         i_ff0, x_ff_next = C.block_step(co, "ff", x_ff, theta_ref)
         v_d = ca.mtimes(co["Cv"], x_ref) + co["Dv"] * theta_ref  # desired piston speed, 1/w_f ahead (eq 11)
         v_dp = ca.mtimes(co["Cvp"], x_ref) + co["Dvp"] * theta_ref
-        force = (c - co["c0"]) * v_d + co["F_c"] * ca.tanh(v_dp * co["inv_vc"] / smoothing_factor(c))  # resisting the motion [N]
+        f_target = co["F_c"] * ca.tanh(v_dp * co["inv_vc"] / smoothing_factor(c))
+        x_fr_next = x_fr + ca.fmin(ca.fmax(f_target - x_fr, -co["slew"]), co["slew"])  # the friction estimate, slew-limited
+        force = (c - co["c0"]) * v_d + x_fr_next  # resisting the motion [N]
         i_force, x_force_next = C.block_step(co, "force", x_force, force)
-        return theta_d, i_ff0 + i_force, ca.vertcat(x_ref_next, x_ff_next, x_force_next, x_c_next)
+        return theta_d, i_ff0 + i_force, ca.vertcat(x_ref_next, x_ff_next, x_c_next, x_fr_next, x_force_next)
 
 
 MODE = ModelFollowing(
     "mf",
-    C.Structure("mf", N_REF + N_FF + N_FORCE + 1, LAYOUT),
+    C.Structure("mf", N_REF + N_FF + N_FORCE + 2, LAYOUT),
     "model following: G_d reference, G_p^-1 G_d feed-forward, the REmSA damping and seal friction cancelled as piston forces",
     scheduled=True,
 )
