@@ -200,10 +200,7 @@ def generate(
         "compensation": mode,
         "c_em_N_s_m": c_em,
         "scheduled": tuning.scheduled and mode == "mf",
-        "model": {
-            "source": params.source,
-            "carried_by_tuning": tuning.carried_params() is not None and not differing_params(tuning.carried_params(), params),
-        },
+        "model": {"source": params.source, "carried_by_tuning": _carries_its_model(tuning, params)},
     }
     return _build(
         out,
@@ -245,7 +242,7 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
 def _carries_its_model(tuning: Tuning, params: Params) -> bool:
     """Whether the build's parameters are the model the tuning carries (False: the user said the plant differs)."""
     carried = tuning.carried_params()
-    return carried is not None and not differing_params(carried, params)
+    return False if carried is None else not differing_params(carried, params)
 
 
 def _folder(out_dir, force: bool) -> Path:

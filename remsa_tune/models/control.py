@@ -212,8 +212,9 @@ def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p, c_em=0.
     return ca.vertcat(xm_next, xp_next + ca.vertcat(aw, 0)), out
 
 
-def tustin_tf(num, den, Ts):
-    """Tustin discretisation of a proper SISO transfer function (frequency-scaled realisation)."""
+def tustin_tf(tf: tuple, Ts):
+    """Tustin discretisation of a proper SISO transfer function (num, den), frequency-scaled realisation."""
+    num, den = tf
     return tustin(*tf2ss(num, den, 2 / Ts), Ts)
 
 

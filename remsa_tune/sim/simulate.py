@@ -137,7 +137,7 @@ def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: t
     from ..models.control import gd_tf, tustin_tf
     from ..models.symbols import ParamView
 
-    A, B, C, D = [np.array(ca.evalf(ca.SX(M))) for M in tustin_tf(*gd_tf(ParamView(ca.DM(params.vector()))), params.controller.Ts)]
+    A, B, C, D = [np.array(ca.evalf(ca.SX(M))) for M in tustin_tf(gd_tf(ParamView(ca.DM(params.vector()))), params.controller.Ts)]
     if len(theta_ref) == 0:
         return np.asarray(theta_ref)
     _, y, _ = dlsim((A, B, C, D, params.controller.Ts), np.asarray(theta_ref))

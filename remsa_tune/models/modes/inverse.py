@@ -40,7 +40,7 @@ def reference_tf(p):
 
 class Inverse(Compensation):
     def design(self, p) -> dict:
-        return block_values("ref", tustin_tf(*reference_tf(p), p.Ts))
+        return block_values("ref", tustin_tf(reference_tf(p), p.Ts))
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         theta_d, x_next = block_step(co, "ref", x, theta_ref)

@@ -73,7 +73,8 @@ def speed_output(p, preview_s: float = 0.0):
     output (C A, 0) onto the same discrete state as theta_d, by the output equations of
     :func:`~remsa_tune.models.lti.tustin`. Times l_r: lever angle to piston stroke (eq 11).
     """
-    A, B, Cc, _ = tf2ss(*C.gd_tf(p), 2 / p.Ts)
+    num, den = C.gd_tf(p)
+    A, B, Cc, _ = tf2ss(num, den, 2 / p.Ts)
     CA = ca.mtimes(Cc, A)
     _, _, Cv, Dv = tustin(A, B, CA + preview_s * ca.mtimes(CA, A), ca.SX(0), p.Ts)
     return p.l_r * Cv, p.l_r * Dv
@@ -89,9 +90,9 @@ class ModelFollowing(Compensation):
         Cv, Dv = speed_output(p, 1 / C.FRICTION_FF_BANDWIDTH)  # H_F's low-pass w_f/(s + w_f) times (1 + s/w_f) is one
         Cvp, Dvp = speed_output(p, C.FRICTION_FF_PREVIEW_S)
         return {
-            **C.block_values("ref", C.tustin_tf(*C.gd_tf(p), p.Ts)),
-            **C.block_values("ff", C.tustin_tf(*feedforward_tf(p), p.Ts)),
-            **C.block_values("force", C.tustin_tf(*C.force_ff_tf(p), p.Ts)),
+            **C.block_values("ref", C.tustin_tf(C.gd_tf(p), p.Ts)),
+            **C.block_values("ff", C.tustin_tf(feedforward_tf(p), p.Ts)),
+            **C.block_values("force", C.tustin_tf(C.force_ff_tf(p), p.Ts)),
             "Cv": Cv,
             "Dv": Dv,
             "Cvp": Cvp,
