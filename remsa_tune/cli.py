@@ -579,12 +579,16 @@ def _params(args):
     return resolve(args.params, args.override, args.sets)
 
 
-def _tuned_params(args, tuning):
+def _given_params(args):
+    """--params/--override/--set as given (checked before the tuning is read), or None."""
+    return _params(args) if (args.params or args.override or args.sets) else None
+
+
+def _tuned_params(args, tuning, given):
     """The parameters of a command with a tuning: the model it carries, or --params where the user
     states that the plant differs (tuning.Tuning.params_for); without a tuning, _params."""
     if tuning is None:
-        return _params(args)
-    given = _params(args) if (args.params or args.override or args.sets) else None
+        return given if given is not None else _params(args)
     return tuning.params_for(given, args.plant_differs)
 
 
@@ -678,8 +682,9 @@ def cmd_simulate(args) -> int:
     from .reports.output import claim, run_dir, to_json, write_table
     from .sim.simulate import Scenario, simulate
 
+    given = _given_params(args)
     tuning = _tuning(args.tuning)
-    params = _tuned_params(args, tuning)
+    params = _tuned_params(args, tuning, given)
     sc = Scenario(
         c_em_N_s_m=args.cem,
         cem_profile=_cem_profile(args),
@@ -1096,8 +1101,9 @@ def cmd_codegen(args) -> int:
     from .sim.simulate import Scenario
 
     _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
+    given = _given_params(args)
     tuning = load_verified_tuning(args.tuning)  # code for a target: only what optimise wrote
-    params = _tuned_params(args, tuning)
+    params = _tuned_params(args, tuning, given)
     sc = tuning.scenarios or {}
     d = Scenario()
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
@@ -1192,8 +1198,9 @@ def _run(args, stop) -> int:
     from .rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
     from .sim.simulate import Scenario
 
+    given = _given_params(args)
     tuning = load_verified_tuning(args.tuning)
-    params = _tuned_params(args, tuning)
+    params = _tuned_params(args, tuning, given)
     sc = Scenario(
         c_em_N_s_m=args.cem,
         cem_profile=_cem_profile(args),

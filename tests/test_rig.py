@@ -681,10 +681,21 @@ def test_configured_virtual_interface_starts_the_twin(rig_dir, tuning_file, buil
 
 
 def test_run_that_saturates_the_drive_warns_in_json_and_on_stderr(tmp_path, tuning_file, capsys):
-    """A rig run with the drive at its limit more than 1 % of the time (i_sat lowered to 12 A, --override-gate past the
-    gate): a 'warnings' entry in run --json and a 'remsa-tune: warning:' line on stderr, as simulate gives."""
+    """A rig run with the drive at its limit more than 1 % of the time (i_sat lowered to 12 A: a plant that differs
+    from the tuning's model, --override-gate past the gate): a 'warnings' entry in run --json and a
+    'remsa-tune: warning:' line on stderr, as simulate gives."""
     argv = ["run", "--tuning", tuning_file, "--interface", "virtual", "--channel", "remsa-test-saturation", "--duration", "1"]
-    argv += ["--set", "bench.i_sat=12", "--override-gate", "--log", tmp_path / "sat.blf", "--build", tmp_path / "build", "--json"]
+    argv += [
+        "--set",
+        "bench.i_sat=12",
+        "--plant-differs",
+        "--override-gate",
+        "--log",
+        tmp_path / "sat.blf",
+        "--build",
+        tmp_path / "build",
+        "--json",
+    ]
     code, out, err = run_cli(capsys, *argv)
     assert code == 0, err
     rep = json.loads(out)
