@@ -100,6 +100,29 @@ def capability_map(
     return rows
 
 
+def scenario_label(r: dict) -> str:
+    """'ISO-B 70 km/h, c_em = 0 N·s/m': one capability row."""
+    return f"ISO-{r['road_class']} {r['speed_kmh']:g} km/h, c_em = {r['c_em_N_s_m']:g} N·s/m"
+
+
+def map_verdict(rows: list[dict], targets, margins: dict | None = None) -> dict:
+    """The verdict (``verdict.evaluate``) of every scenario of the map: its time-domain g (None when
+    infeasible), RMS current, commanded peak and time at the limit, and the delay margin of the
+    tuning at its load (``margins``: c_em -> delay margin [s], from ``margins.margins_over_loads``)."""
+    from .verdict import evaluate
+
+    loads = [
+        {
+            **{k: r.get(k) for k in ("fit_ratio_pct", "rms_current_A", "peak_command_A", "peak_current_demand_A", "saturated_pct")},
+            "delay_margin_s": (margins or {}).get(r["c_em_N_s_m"]),
+            "c_em_N_s_m": r["c_em_N_s_m"],
+            "label": scenario_label(r),
+        }
+        for r in rows
+    ]
+    return evaluate(loads, targets)
+
+
 def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
     from .reports.plots import _figure, _save
 

@@ -60,6 +60,40 @@ def _sensor_noise_arg(p: argparse.ArgumentParser, which: str) -> None:
     )
 
 
+def _target_args(p: argparse.ArgumentParser, rms: str = "12 A", delay: str = "1 ms") -> None:
+    """The verdict's targets (remsa_tune.verdict.Targets); None: the command's default."""
+    g = p.add_argument_group("verdict targets (pass/fail per load and overall)")
+    g.add_argument("--target-g", type=float, metavar="PCT", help="least fit ratio g (default 95 %%)")
+    g.add_argument("--target-rms", type=float, metavar="A", help=f"largest RMS current (default {rms})")
+    g.add_argument("--target-peak", type=float, metavar="A", help="largest commanded peak current (default 60 %% of i_sat: 42 A)")
+    g.add_argument("--target-saturated-pct", type=float, metavar="PCT", help="largest time at the drive limit (default 0.01 %%)")
+    g.add_argument("--target-delay-ms", type=float, metavar="MS", help=f"least delay margin at the drive input (default {delay})")
+
+
+def _targets(args, params, **defaults):
+    """The verdict's targets from the --target-* options over ``defaults`` (Targets fields)."""
+    from .verdict import Targets
+
+    given = {
+        "fit_ratio_min_pct": args.target_g,
+        "rms_current_max_A": args.target_rms,
+        "peak_command_max_A": args.target_peak,
+        "saturated_max_pct": args.target_saturated_pct,
+        "delay_margin_min_ms": args.target_delay_ms,
+    }
+    return Targets(**{**defaults, **{k: v for k, v in given.items() if v is not None}}).resolved(params.bench.i_sat)
+
+
+def _say_verdict(v: dict, what: str = "load") -> None:
+    """The verdict's line on stdout; each missed target on stderr as a warning."""
+    from .verdict import failures, summary_line
+
+    _say(summary_line(v, what))
+    miss = failures(v)
+    if miss:
+        _warn([f"{len(miss)} target{'s' if len(miss) > 1 else ''} missed (first: {miss[0]}); the verdict above lists them"])
+
+
 def _out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
@@ -379,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _target_args(p, rms="--rms-max", delay="--delay-margin-ms")
     _param_args(p)
 
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
@@ -398,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _out_args(p)
+    _target_args(p)
     _param_args(p)
 
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
@@ -445,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
     g.add_argument("--duration", type=float, default=20.0, metavar="S")
     g.add_argument("--seed", type=int, default=0)
+    _target_args(p)
     _param_args(p)
 
     p = sub.add_parser("twin", help="serve the digital twin on a CAN bus as its own process")
@@ -899,6 +936,7 @@ def cmd_optimise(args) -> int:
         delay_margin_min_s=args.delay_margin_ms * 1e-3,
         rms_max_A=args.rms_max,
     )
+    targets = _targets(args, params, rms_current_max_A=args.rms_max, delay_margin_min_ms=args.delay_margin_ms)
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params
@@ -914,10 +952,11 @@ def cmd_optimise(args) -> int:
         bound=not args.no_bound,
         report_dir=args.report,
         force=args.force,
+        targets=targets,
     )
     if args.json:
         print(to_json(rep))
-        return 0
+        return 0  # the verdict is in the JSON; refusing a tuning is the deployment gate's job
     a = rep["achieved"]
     gp = "scheduled on the commanded c_em" if rep["scheduled"] else f"built at c_em = {rep['gp_cem']:g} N·s/m"
     print(f"tuned in {rep['optimiser']['seconds']:.1f} s ({rep['optimiser']['iterations']} iterations); G_p {gp}")
@@ -937,6 +976,7 @@ def cmd_optimise(args) -> int:
     )
     if "worst_fit_ratio_pct_on_truth" in a:
         print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
+    _say_verdict(rep["verdict"])
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
     return 0
 
@@ -955,6 +995,7 @@ def cmd_capability(args) -> int:
     _check("--max-saturated-pct", args.max_saturated_pct, 0.0, 100.0, "%")
     from .reports.plots import plant_label
 
+    targets = _targets(args, params)
     plot_label = plant_label(params)
     out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
     rows = capability_map(
@@ -987,17 +1028,23 @@ def cmd_capability(args) -> int:
                 "bench's stroke (each row's 'warnings' says which)"
             ]
         )
+    from .capability import map_verdict
+    from .margins import margins_over_loads
+
+    dm = {m.c_em_N_s_m: m.delay_margin_s for m in margins_over_loads(params, tuning, args.cem)}
+    verdict = map_verdict(rows, targets, dm)
     if args.json:
-        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files}))
+        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files, "verdict": verdict}))
         return 0
-    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
-    for r in rows:
+    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  feasible  targets")
+    for r, v in zip(rows, verdict["per_load"]):
         g = f"{r['fit_ratio_pct']:.1f}" if r["feasible"] else "—"
-        verdict = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
+        feas = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
         print(
             f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
-            f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}"
+            f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {'PASS' if v['pass'] else 'FAIL'}  {feas}"
         )
+    _say_verdict(verdict, "scenario")
     for v in files.values():
         print(f"wrote {v}")
     return 0
@@ -1098,6 +1145,7 @@ def _run(args, stop) -> int:
         seed=args.seed,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
+    targets = _targets(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
@@ -1135,6 +1183,12 @@ def _run(args, stop) -> int:
     finally:
         if mon is not None:
             mon.close()
+    if "fit_ratio_pct" in res.summary:  # the run's figures against the targets
+        from .margins import margins_over_loads
+        from .verdict import evaluate
+
+        dm = margins_over_loads(params, tuning, [sc.c_em_N_s_m])[0].delay_margin_s
+        extra = {**extra, "verdict": evaluate([{**res.summary, "c_em_N_s_m": sc.c_em_N_s_m, "delay_margin_s": dm}], targets)}
     return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, extra)
 
 
@@ -1181,6 +1235,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
             )
         lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
+        if "verdict" in extra:
+            _say_verdict(extra["verdict"])
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
         head = f"{what} completed, but" if reason == "completed" else f"{what} stopped: {reason}: {s['detail'] or 'completed'};"
@@ -1336,6 +1392,11 @@ FLAGS = {
     "monitor_port": "--monitor",
     "max_seconds": "--max-seconds",
     "work_budget_us": "--work-us",
+    "target_fit_ratio_min_pct": "--target-g",
+    "target_rms_current_max_A": "--target-rms",
+    "target_peak_command_max_A": "--target-peak",
+    "target_saturated_max_pct": "--target-saturated-pct",
+    "target_delay_margin_min_ms": "--target-delay-ms",
 }
 
 #: where a command spells a field differently from FLAGS

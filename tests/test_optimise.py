@@ -620,3 +620,42 @@ def test_malformed_scheduler_address_is_one_line_exit_2(tmp_path):
     )
     assert r.returncode == 2, r.stderr
     assert "--scheduler" in _assert_one_line_stderr(r.stderr, "remsa-tune: error:")
+
+
+# ---------------------------------------------------------------- the verdict
+
+
+def test_optimise_json_has_a_verdict_per_tuned_and_held_out_load(robust_run):
+    """`optimise --robust --json` carries `verdict` (targets, per load, overall) with exit 0 either way;
+    each load's g check is that load's worst seed, and the overall pass is every load's."""
+    code, rep, _, _ = robust_run
+    v = rep["verdict"]
+    assert code == 0 and set(v) >= {"targets", "per_load", "pass"}
+    assert v["targets"]["rms_current_max_A"] == 12.0 and v["targets"]["delay_margin_min_ms"] == 1.0
+    assert v["targets"]["fit_ratio_min_pct"] == 95.0 and v["targets"]["peak_command_max_A"] == pytest.approx(42.0)
+    assert [r["c_em_N_s_m"] for r in v["per_load"]] == [*TUNED_LOADS, *HELD_OUT_LOADS]
+    for r in v["per_load"]:
+        lab = "optimised" if r["c_em_N_s_m"] in TUNED_LOADS else "optimised held-out"
+        table = {float(c): t for c, t in rep["tables"][lab].items()}[r["c_em_N_s_m"]]
+        g = next(c for c in r["checks"] if c["key"] == "fit_ratio_pct")
+        assert g["value"] == table["fit_ratio_pct_worst"] and g["pass"] == (g["value"] >= 95.0)
+        assert r["pass"] == all(c["pass"] is not False for c in r["checks"])
+    assert v["pass"] == all(r["pass"] for r in v["per_load"])
+    assert {r["label"] for r in v["robustness"]} == set(rep["achieved"]["robustness"])
+
+
+def test_a_stricter_target_fails_the_same_tuning(robust_run):
+    from remsa_tune.optimise.workflow import tuning_verdict
+    from remsa_tune.verdict import Targets
+
+    _, rep, _, _ = robust_run
+    tables = {lab: {float(c): v for c, v in t.items()} for lab, t in rep["tables"].items()}
+    v = tuning_verdict(tables, rep["achieved"]["margins"], Targets(fit_ratio_min_pct=99.9).resolved(70.0))
+    assert v["pass"] is False and not any(r["pass"] for r in v["per_load"])
+
+
+def test_report_opens_with_the_verdict(robust_run):
+    _, rep, _, _ = robust_run
+    md = open(rep["report"]["report_md"], encoding="utf-8").read()
+    assert md.index("## Verdict") < md.index("## Table 1 style")
+    assert ("**PASS**" if rep["verdict"]["pass"] else "**FAIL**") in md

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from datetime import datetime
 from pathlib import Path
@@ -15,6 +16,7 @@ from ..reports import plots
 from ..reports.output import claim, write_text
 from ..sim.simulate import Scenario, simulate
 from ..tuning import Tuning
+from ..verdict import Targets, evaluate, failures, summary_line, table_rows
 from .robust import RobustOptions, optimise
 from .scenarios import Case, run_cases
 
@@ -74,11 +76,66 @@ def _table(results, label) -> dict:
             "fit_ratio_pct_mean": float(np.mean([x["fit_ratio_pct"] for x in rs])),
             "fit_ratio_pct_worst": float(np.min([x["fit_ratio_pct"] for x in rs])),
             "rms_current_A_mean": float(np.mean([x["rms_current_A"] for x in rs])),
+            "rms_current_A_max": float(np.max([x["rms_current_A"] for x in rs])),
+            "peak_command_A_max": _max_of(rs, "peak_command_A", "peak_current_demand_A"),
             "saturated_pct_max": float(np.max([x["saturated_pct"] for x in rs])),
             "seeds": [x["seed"] for x in rs],
         }
         for c, rs in sorted(out.items())
     }
+
+
+def _max_of(rows, *keys):
+    """The largest of the first of ``keys`` each row carries (None when no row carries any)."""
+    vals = [next((x[k] for k in keys if x.get(k) is not None), None) for x in rows]
+    vals = [float(v) for v in vals if v is not None]
+    return max(vals) if vals else None
+
+
+def default_targets(opts: RobustOptions) -> Targets:
+    """The verdict's targets for a robust tuning: the defaults, with the RMS budget and the delay
+    margin the optimiser was given (``rms_max_A``, ``delay_margin_min_s``)."""
+    return Targets(rms_current_max_A=opts.rms_max_A, delay_margin_min_ms=opts.delay_margin_min_s * 1e3)
+
+
+def tuning_verdict(tables: dict, margins: list[dict], targets: Targets, robustness: dict | None = None) -> dict:
+    """The verdict (``verdict.evaluate``) of a robust tuning: each tuned load on its worst seed
+    (worst g, largest RMS, commanded peak and time at the limit, the delay margin there), each
+    held-out load likewise; the plant variants identification cannot see are judged on g, RMS
+    and time at the limit in ``robustness`` (reported, not part of ``pass``)."""
+    # Margins.as_dict writes an infinite margin (no gain crossover) as None
+    dm = {m["c_em_N_s_m"]: (math.inf if m.get("delay_margin_s") is None else m["delay_margin_s"]) for m in margins}
+
+    def row(c, v, label=None):
+        return {
+            "c_em_N_s_m": c,
+            "label": label,
+            "fit_ratio_pct": v["fit_ratio_pct_worst"],
+            "rms_current_A": v.get("rms_current_A_max", v.get("rms_current_A_mean")),
+            "peak_command_A": v.get("peak_command_A_max"),
+            "saturated_pct": v.get("saturated_pct_max"),
+            "delay_margin_s": dm.get(c),
+        }
+
+    loads = [row(c, v) for c, v in tables["optimised"].items()]
+    loads += [row(c, v, f"{c:g} N·s/m (held out)") for c, v in tables.get("optimised held-out", {}).items()]
+    out = evaluate(loads, targets)
+    if robustness:
+        rob = evaluate(
+            [
+                {
+                    "label": name,
+                    "fit_ratio_pct": v["fit_ratio_pct_worst"],
+                    "rms_current_A": v["rms_current_A_max"],
+                    "saturated_pct": v["saturated_pct_max"],
+                }
+                for name, v in robustness.items()
+            ],
+            targets,
+        )
+        out["robustness"] = rob["per_load"]
+        out["robustness_pass"] = rob["pass"]
+    return out
 
 
 def run_robust(
@@ -92,6 +149,7 @@ def run_robust(
     report_dir: str | Path | None = None,
     force: bool = False,
     bound: bool = True,
+    targets: Targets | None = None,
 ) -> dict:
     """Optimise on ``model``; evaluate (Dask map) on the tuned loads/seeds, on held-out loads and
     seeds, and on ``truth`` if given; write tuning.json and the report. Returns the summary."""
@@ -139,6 +197,8 @@ def run_robust(
         if lab.startswith("robustness: ")
     }
     achieved["sensor_noise"] = info["sensor_noise"]
+    targets = (targets or default_targets(opts)).resolved(model.bench.i_sat)
+    verdict = tuning_verdict(tables, achieved["margins"], targets, achieved["robustness"])
     if bound:  # how far from the physical limit: the optimal-control bound over 1 s of the same demand
         from .bound import tracking_bound
 
@@ -176,8 +236,9 @@ def run_robust(
         baseline={"tables": {k: {f"{c:g}": v for c, v in t.items()} for k, t in tables.items()}},
     )
     tuning.write(out_path, force=True)
-    files = write_report(model, paper, tuning, tables, report_dir, opts, truth)
+    files = write_report(model, paper, tuning, tables, report_dir, opts, truth, verdict)
     return {
+        "verdict": verdict,
         "tuning": out_path,
         "report": files,
         "achieved": achieved,
@@ -190,7 +251,24 @@ def run_robust(
     }
 
 
-def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -> dict:
+def verdict_markdown(verdict: dict) -> list[str]:
+    """The verdict as the report's first section (markdown lines)."""
+    head, rows = table_rows(verdict)
+    lines = ["## Verdict", "", f"**{'PASS' if verdict['pass'] else 'FAIL'}** — {summary_line(verdict)}", ""]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    lines += ["", "Each load on its worst seed; — : not measured there (the delay margin is computed on the tuned loads only)."]
+    if "robustness" in verdict:
+        miss = failures({"per_load": verdict["robustness"]})
+        lines += [
+            "",
+            "Plant variants identification cannot see (not part of the verdict): "
+            + ("every one meets the g, RMS and saturation targets." if not miss else "; ".join(miss) + "."),
+        ]
+    return lines + [""]
+
+
+def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, verdict: dict | None = None) -> dict:
     """Table 1-style comparison, tracking plots (Fig 8 / Fig 13) and the Bode plot (Fig 5)."""
     folder = Path(folder)
     files = {}
@@ -217,6 +295,7 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None) -
         f"Model: `{model.source}`; scenario ISO-{opts.road_class} {opts.speed_kmh:g} km/h, "
         f"{opts.road_convention} road convention, 20 s; figures are means (worst) over the seeds.",
         "",
+        *(verdict_markdown(verdict) if verdict else []),
         "## Table 1 style: paper tuning beside the optimised tuning",
         "",
         "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |",
