@@ -164,3 +164,28 @@ def test_capability_console_says_the_verdict_and_a_stricter_target_changes_it(ca
 def test_bad_target_option_is_one_line_exit_2(capsys, tmp_path, option, value, needle):
     code, _, err = _cap(capsys, tmp_path, option, value)
     assert_one_line_error(code, err, needle)
+
+
+def test_run_gives_a_verdict_in_json_and_on_the_console(capsys, tmp_path):
+    """run on the twin: `verdict` in --json, its one load the run's c_em with the run's own g, RMS and
+    time at the limit and the tuning's delay margin there; with i_sat lowered to 12 A (past the gate)
+    the drive saturates, the peak target becomes 7.2 A and the console says FAIL, exit 0."""
+    from remsa_tune import params as P
+    from remsa_tune.tuning import Tuning
+
+    tf = Tuning.from_params(P.nominal(), "mf", scheduled=True).write(tmp_path / "tuning.json")
+    argv = ["run", "--tuning", tf, "--interface", "virtual", "--channel", "remsa-test-verdict", "--duration", "1"]
+    code, out, err = run_cli(capsys, *argv, "--log", tmp_path / "a.blf", "--build", tmp_path / "build", "--json")
+    assert code == 0, err
+    rep = json.loads(out)
+    (load,) = rep["verdict"]["per_load"]
+    checks = {c["key"]: c for c in load["checks"]}
+    assert load["c_em_N_s_m"] == 0.0 and checks["fit_ratio_pct"]["value"] == rep["fit_ratio_pct"]
+    assert checks["rms_current_A"]["value"] == rep["rms_current_A"] and checks["delay_margin_s"]["value"] > 1.0
+    assert rep["verdict"]["pass"] == all(c["pass"] is not False for c in checks.values())
+    code, out, err = run_cli(
+        capsys, *argv, "--set", "bench.i_sat=12", "--force", "--log", tmp_path / "b.blf", "--build", tmp_path / "build2"
+    )
+    assert code == 0, err
+    assert "verdict: FAIL (0 of 1 load meet every measured target)" in out and "time at the drive limit" in out
+    assert "target" in err and "missed" in err
