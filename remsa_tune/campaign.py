@@ -21,14 +21,11 @@ moves.
 
 from __future__ import annotations
 
-import base64
 import hashlib
-import html
 import json
 import logging
 import math
 import os
-import platform
 import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
@@ -40,6 +37,7 @@ from .inputs import regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
+from .verdict import Targets
 
 if TYPE_CHECKING:
     from .sim.simulate import Scenario
@@ -58,6 +56,7 @@ class BenchSpec:
     clock: str = "auto"  # "auto": the wall clock on a real interface, lockstep on virtual; or "wall"/"lockstep"
     truth: str = ""  # the twin's truth file (virtual/offline); default: the built-in hot-oil twin
     params: str = ""  # the starting parameter file; default: the built-in nominal
+    id: str = ""  # the bench's name or serial number, printed in the report (part of no stage key)
 
 
 @dataclass(frozen=True)
@@ -103,6 +102,8 @@ class CampaignSpec:
     identify: IdentifySpec = field(default_factory=IdentifySpec)
     tune: TuneSpec = field(default_factory=TuneSpec)
     verify: VerifySpec = field(default_factory=VerifySpec)
+    #: the report's verdict: [targets] (remsa_tune.verdict.Targets fields)
+    targets: Targets = field(default_factory=Targets)
     source: str = "<defaults>"
     folder: Path = Path(".")  # relative file names in the campaign file are read from here
 
@@ -220,6 +221,12 @@ def _check(spec: CampaignSpec) -> CampaignSpec:
     return spec
 
 
+def _targets(table: Any, where: str) -> Targets:
+    if not isinstance(table, dict):
+        raise UserError(f"{where}: must be a table")
+    return Targets.from_table(table, where)
+
+
 def load_campaign(path: str | Path) -> CampaignSpec:
     """Read campaign.toml; any defect is one UserError naming the file and the key."""
     path = Path(path)
@@ -227,7 +234,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         data = tomllib.loads(regular_file(path, "campaign file").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise UserError(f"{path}: not a readable TOML campaign file ({exc})") from None
-    known = {"bench", "sweeps", "identify", "tune", "verify"}
+    known = {"bench", "sweeps", "identify", "tune", "verify", "targets"}
     for k in data:
         if k not in known:
             raise UserError(f"{path}: unknown table '{k}' (known: {', '.join(sorted(known))})")
@@ -240,6 +247,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         identify=_coerce(IdentifySpec, data.get("identify", {}), f"{path}: [identify]"),
         tune=_coerce(TuneSpec, data.get("tune", {}), f"{path}: [tune]"),
         verify=_coerce(VerifySpec, data.get("verify", {}), f"{path}: [verify]"),
+        targets=_targets(data.get("targets", {}), f"{path}: [targets]"),
         source=str(path),
         folder=path.resolve().parent,
     )
@@ -277,7 +285,7 @@ class Campaign:
             "version": __version__,
             "start": self._params_digest(spec.start_params()),
             "truth": self._params_digest(spec.truth()),
-            "bench": asdict(spec.bench),
+            "bench": {k: v for k, v in asdict(spec.bench).items() if k != "id"},  # naming the bench redoes nothing
         }
         sweeps: list[str] = []
         for k, s in enumerate(spec.sweeps):
@@ -298,7 +306,12 @@ class Campaign:
                         name, {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s}, ("identify", "tune", "codegen"), self._verify
                     )
                 )
-        self._add(Stage("report", {**base}, tuple(st.name for st in self.stages), self._report))
+        for c in spec.verify.cems:  # the paper's tuning on the same bench and roads: the report's baseline
+            for s in spec.verify.seeds:
+                inputs = {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s, "tuning": "paper"}
+                self._add(Stage(f"baseline-{c:g}-{s}", inputs, ("identify",), self._baseline))
+        report_inputs = {**base, "targets": spec.targets.as_dict(), "bench_id": spec.bench.id}
+        self._add(Stage("report", report_inputs, tuple(st.name for st in self.stages), self._report))
 
     @staticmethod
     def _params_digest(p: Params | None):
@@ -481,50 +494,80 @@ class Campaign:
         }
 
     def _verify(self, d: Path, up: dict) -> dict:
-        from .rig.workflow import run_rig
         from .sim.simulate import simulate
         from .tuning import load_tuning
 
         st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
-        b = self.spec.bench
         tuning = load_tuning(up["tune"]["outputs"]["tuning"])
         ident = load_params(up["identify"]["outputs"]["identified"])
         sc = self._verify_scenario(st, tuning.compensation)
         predicted = simulate(ident, sc, tuning=tuning).metrics
-        if b.interface in INTERFACES_OFFLINE:
-            from .twin import effective_params
-
-            truth = self.spec.truth()
-            assert truth is not None  # an offline bench is always a twin with a truth model
-            measured = simulate(effective_params(truth), sc, tuning=tuning).metrics
-            reason, files = "completed (offline twin)", {}
-        else:
-            res = run_rig(
-                tuning,
-                ident,
-                sc,
-                interface=b.interface,
-                channel=b.channel or None,
-                bitrate=b.bitrate or None,
-                clock=None if b.clock == "auto" else b.clock,
-                log_path=d / "run.blf",
-                arm=b.arm,
-                twin_truth=self.spec.truth(),
-                build_dir=up["codegen"]["outputs"]["build"],
-                force=True,
-            )
-            if res.exit_code != 0:
-                raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
-            measured, reason, files = res.summary, res.reason, {k: str(p) for k, p in res.files.items()}
-        keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "saturated_pct")
+        measured, reason, files, code = self._bench_run(d, tuning, ident, sc, up["codegen"]["outputs"]["build"])
+        if code != 0:
+            raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{reason}' (exit {code}); logs in {d}")
         return {
             "c_em_N_s_m": sc.c_em_N_s_m,
             "seed": sc.seed,
             "reason": reason,
             "files": files,
-            "predicted": {k: predicted.get(k) for k in keep},
-            "measured": {k: measured.get(k) for k in keep},
+            "predicted": {k: predicted.get(k) for k in self.KEEP},
+            "measured": {k: measured.get(k) for k in self.KEEP},
         }
+
+    #: the figures a verify or baseline stage keeps of its run (a key the run lacks is kept as None)
+    KEEP = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "peak_command_A", "peak_current_demand_A", "saturated_pct")
+
+    def _bench_run(self, d: Path, tuning, ident: Params, sc: Scenario, build: str | None):
+        """One run of ``tuning`` on the campaign's bench (over CAN, or simulated on an offline twin):
+        (figures, end reason, files, exit code)."""
+        from .rig.workflow import run_rig
+        from .sim.simulate import simulate
+
+        b = self.spec.bench
+        if b.interface in INTERFACES_OFFLINE:
+            from .twin import effective_params
+
+            truth = self.spec.truth()
+            assert truth is not None  # an offline bench is always a twin with a truth model
+            return simulate(effective_params(truth), sc, tuning=tuning).metrics, "completed (offline twin)", {}, 0
+        res = run_rig(
+            tuning,
+            ident,
+            sc,
+            interface=b.interface,
+            channel=b.channel or None,
+            bitrate=b.bitrate or None,
+            clock=None if b.clock == "auto" else b.clock,
+            log_path=d / "run.blf",
+            arm=b.arm,
+            twin_truth=self.spec.truth(),
+            build_dir=build,
+            force=True,
+        )
+        return res.summary, res.reason, {k: str(p) for k, p in res.files.items()}, res.exit_code
+
+    def _baseline(self, d: Path, up: dict) -> dict:
+        """The paper's tuning (the identified model's own PID and G_d, G_p built at c_em = 0:
+        ``Tuning.from_params``) on the bench, on a verification run's scenario: the baseline the
+        report sets the optimised tuning beside. It runs only where the deployment gate accepts it
+        (else the record says why); a run that ends in a fault is recorded with its reason and
+        exit code, not a campaign failure (the baseline is evidence, not a deliverable)."""
+        from . import gate
+        from .sim.simulate import simulate
+        from .tuning import Tuning
+
+        st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
+        ident = load_params(up["identify"]["outputs"]["identified"])
+        paper = Tuning.from_params(ident, "mf", scheduled=False)
+        sc = self._verify_scenario(st, paper.compensation)
+        v = self.spec.verify
+        rep = gate.check(paper, ident, [sc.c_em_N_s_m], road=(v.road_class, v.speed_kmh, v.road_convention))
+        out = {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "tuning": "paper", "gate": rep.as_dict()}
+        out["predicted"] = {k: simulate(ident, sc, tuning=paper).metrics.get(k) for k in self.KEEP}
+        if not rep.ok:
+            return {**out, "reason": f"not run: the deployment gate refused it ({rep.failures[0].line()})", "exit_code": None, "files": {}}
+        measured, reason, files, code = self._bench_run(d, paper, ident, sc, None)
+        return {**out, "reason": reason, "exit_code": code, "files": files, "measured": {k: measured.get(k) for k in self.KEEP}}
 
     def _verify_scenario(self, st: Stage, compensation: str = "mf") -> Scenario:
         """The scenario of a verify stage, which its run and the plan's prediction share."""
@@ -588,14 +631,18 @@ class Campaign:
                     feasible=peak < 0.9 * i_sat,
                     note="sweep on the starting parameters",
                 )
-            elif st.name.startswith("verify-"):
-                m = simulate(plant, self._verify_scenario(st), tuning=tuning).metrics
+            elif st.name.startswith(("verify-", "baseline-")):
+                paper = st.name.startswith("baseline-")
+                tun = Tuning.from_params(plant, "mf", scheduled=False) if paper else tuning
+                m = simulate(plant, self._verify_scenario(st), tuning=tun).metrics
                 row.update(
                     predicted_rms_current_A=m["rms_current_A"],
                     predicted_peak_current_A=m["peak_current_A"],
                     predicted_fit_ratio_pct=m["fit_ratio_pct"],
                     feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
-                    note="with the campaign's tuning"
+                    note="the paper's tuning (baseline; run only if the gate accepts it)"
+                    if paper
+                    else "with the campaign's tuning"
                     if tune_rec
                     else "with the starting parameters' PID and G_d, G_p scheduled (no tuning yet)",
                 )
@@ -604,119 +651,8 @@ class Campaign:
 
 
 # ------------------------------------------------------------------------------ the report
-def _img(path: str | Path) -> str:
-    p = Path(path)
-    if not p.exists():
-        return "<p><em>(figure missing)</em></p>"
-    data = base64.b64encode(p.read_bytes()).decode()
-    return f'<img alt="{html.escape(p.name)}" src="data:image/png;base64,{data}">'
-
-
-def _table(head, rows) -> str:
-    h = "".join(f"<th>{html.escape(str(x))}</th>" for x in head)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
-
-
-def _f(v, fmt=".2f") -> str:
-    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
-
-
 def render_report(c: Campaign, recs: dict) -> str:
-    """One self-contained HTML page: figures embedded, no network."""
-    import casadi
-    import numpy
+    """One self-contained HTML page: figures embedded, no network (``reports.campaign_report``)."""
+    from .reports.campaign_report import render
 
-    from . import __version__
-
-    casadi_version = casadi.__version__  # type: ignore[attr-defined]  # the stubs casadi ships omit it
-    ident = recs["identify"]["outputs"]
-    rep = ident["report"]
-    par_rows = [
-        [n, f"{v['value']:.6g}", f"[{v['ci95'][0]:.6g}, {v['ci95'][1]:.6g}]", _f((rep.get("error_pct") or {}).get(n), "+.2f")]
-        for n, v in rep["parameters"].items()
-    ]
-    tune = recs["tune"]["outputs"]
-    tabs = tune["tables"]
-    t1 = []
-    for cem, v in tabs["optimised"].items():
-        p = tabs["paper"].get(cem, {})
-        t1.append(
-            [
-                f"{float(cem) / 1000:g}",
-                _f(p.get("rms_current_A_mean")),
-                _f(p.get("fit_ratio_pct_mean"), ".1f"),
-                _f(v["rms_current_A_mean"]),
-                f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f})",
-            ]
-        )
-    rob = [
-        [k, _f(v["fit_ratio_pct_worst"], ".1f"), _f(v["rms_current_A_max"]), _f(v["saturated_pct_max"])]
-        for k, v in tune["achieved"].get("robustness", {}).items()
-    ]
-    mar = [
-        [
-            f"{m['c_em_N_s_m'] / 1000:g}",
-            _f(m["gain_margin_db"]),
-            _f(m["phase_margin_deg"]),
-            _f(None if m["delay_margin_s"] is None else m["delay_margin_s"] * 1e3),
-            _f(m["noise_current_A_per_deg"], ".1f"),
-        ]
-        for m in tune["achieved"].get("margins", [])
-    ]
-    ver = []
-    for name, r in recs.items():
-        if name.startswith("verify-"):
-            o = r["outputs"]
-            ver.append(
-                [
-                    f"{o['c_em_N_s_m'] / 1000:g}",
-                    o["seed"],
-                    _f(o["predicted"]["fit_ratio_pct"]),
-                    _f(o["measured"]["fit_ratio_pct"]),
-                    _f(o["predicted"]["rms_current_A"]),
-                    _f(o["measured"]["rms_current_A"]),
-                    o["reason"],
-                ]
-            )
-    sweeps = [[n, r["outputs"]["sweep"], r["outputs"]["sha256"]] for n, r in recs.items() if n.startswith("sweep-")]
-    cg = recs["codegen"]["outputs"]
-    tuning_report = Path(tune["report_md"]).parent
-    css = (
-        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;"
-        "margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
-        "img{max-width:100%}code{background:#f4f4f4;padding:1px 4px}"
-    )
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>remsa-tune campaign</title><style>{css}</style></head><body>",
-        "<h1>remsa-tune campaign report</h1>",
-        f"<p>Campaign file <code>{html.escape(c.spec.source)}</code>, bench interface "
-        f"<code>{html.escape(c.spec.bench.interface)}</code>, folder <code>{html.escape(str(c.folder))}</code>.</p>",
-        "<h2>1. Identification</h2>",
-        _table(["parameter", "value (SI)", "95 % interval", "error vs truth [%]"], par_rows),
-        f"<p>fit {_f(rep['fit_pct'] if isinstance(rep['fit_pct'], float) else None)} %, validation "
-        f"{_f(rep['validation_fit_pct'] if isinstance(rep.get('validation_fit_pct'), float) else None)} %; "
-        f"residual whiteness: {'white' if rep['whiteness'].get('white') else 'NOT white'}.</p>",
-        _img(ident["frf_png"]),
-        "<h2>2. Tuning (Table 1 style; robustness; margins)</h2>",
-        _table(["c_em [kN·s/m]", "paper RMS [A]", "paper g [%]", "optimised RMS [A]", "optimised g mean (worst) [%]"], t1),
-        _table(["plant variant", "worst g [%]", "max RMS [A]", "max saturated [%]"], rob),
-        _table(["c_em [kN·s/m]", "gain margin [dB]", "phase margin [deg]", "delay margin [ms]", "noise [A/deg]"], mar),
-        *[_img(p) for p in sorted(tuning_report.glob("tracking_*.png"))],
-        "<h2>3. Verification runs on the bench (measured beside the model's prediction)</h2>",
-        _table(["c_em [kN·s/m]", "seed", "predicted g [%]", "measured g [%]", "predicted RMS [A]", "measured RMS [A]", "end"], ver),
-        "<h2>4. Provenance</h2>",
-        _table(["sweep", "file", "sha256"], sweeps),
-        f"<p>Tuning digest <code>{html.escape(str(cg.get('tuning_digest')))}</code>; build "
-        f"<code>{html.escape(cg['build'])}</code>; deployment gate "
-        f"{'passed' if cg['gate']['ok'] else 'FAILED'}.</p>",
-        f"<p>remsa-tune {__version__}, CasADi {casadi_version}, numpy {numpy.__version__}, Python "
-        f"{platform.python_version()} on {html.escape(platform.platform())}.</p>",
-        "<p>Reproduce: <code>remsa-tune campaign "
-        + html.escape(c.spec.source)
-        + " --out "
-        + html.escape(str(c.folder))
-        + "</code> (finished stages are reused; delete a stage's folder to redo it).</p>",
-        "</body></html>",
-    ]
-    return "\n".join(parts)
+    return render(c, recs)

@@ -123,33 +123,62 @@ def map_verdict(rows: list[dict], targets, margins: dict | None = None) -> dict:
     return evaluate(loads, targets)
 
 
-def plot_map(rows: list[dict], path: Path, c_em: float, title: str) -> Path:
-    from .reports.plots import _figure, _save
+def plot_map(rows: list[dict], path: Path, c_em: float, title: str, verdict: dict | None = None) -> Path:
+    """The map at one load: each feasible cell coloured by its time-domain g on viridis (perceptually
+    uniform, colour-blind safe), over the range the cells span, and labelled with g and the RMS
+    current; infeasible cells hatched grey with their commanded peak. With ``verdict`` (``map_verdict``),
+    a cell that misses a target has a heavy orange frame."""
+    import textwrap
+
+    from matplotlib.patches import Rectangle
+
+    from .reports.plots import LEGEND, OKABE_ITO, TITLE, _figure, _save
 
     sel = [r for r in rows if r["c_em_N_s_m"] == c_em]
     classes = list(dict.fromkeys(r["road_class"] for r in sel))
     speeds = list(dict.fromkeys(r["speed_kmh"] for r in sel))
     G = np.full((len(classes), len(speeds)), np.nan)
-    fig = _figure(figsize=(1.3 * len(speeds) + 2, 0.8 * len(classes) + 1.8))
+    fig = _figure(figsize=(1.35 * len(speeds) + 2.6, 0.85 * len(classes) + 2.2))
     ax = fig.subplots()
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
         if r["feasible"]:
             G[i, j] = r["fit_ratio_pct"]
-    im = ax.imshow(G, cmap="RdYlGn", vmin=80, vmax=100, aspect="auto")
+    vals = G[np.isfinite(G)]
+    # the scale spans the cells' own range (at least 0.1 point of g): the colour shows their differences
+    lo, hi = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 100.0)
+    if hi - lo < 0.1:
+        mid = 0.5 * (lo + hi)
+        lo, hi = mid - 0.05, mid + 0.05
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"].copy()
+    cmap.set_bad("#d9d9d9")  # infeasible: grey, hatched below
+    im = ax.imshow(np.ma.masked_invalid(G), cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
+    fails = {}
+    if verdict is not None:
+        fails = {r["label"]: not r["pass"] for r in verdict["per_load"]}
     for r in sel:
         i, j = classes.index(r["road_class"]), speeds.index(r["speed_kmh"])
-        txt = (
-            f"{r['fit_ratio_pct']:.1f} %\n{r['rms_current_A']:.1f} A"
-            if r["feasible"]
-            else f"SATURATES\n{r['peak_current_demand_A']:.0f} A pk"
-        )
-        ax.text(j, i, txt, ha="center", va="center", fontsize=7, color="k" if r["feasible"] else "#b00000")
+        if r["feasible"]:
+            g = r["fit_ratio_pct"]
+            txt = f"g {g:.1f} %\n{r['rms_current_A']:.1f} A RMS"
+            colour = "k" if (g - lo) / (hi - lo) > 0.55 else "w"
+        else:
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="///", edgecolor="#7f7f7f", lw=0))
+            txt = f"SATURATES\n{r['peak_current_demand_A']:.0f} A peak"
+            colour = "#7a2800"
+        ax.text(j, i, txt, ha="center", va="center", fontsize=LEGEND - 1, color=colour, fontweight="bold" if not r["feasible"] else None)
+        if fails.get(scenario_label(r)):
+            ax.add_patch(Rectangle((j - 0.46, i - 0.46), 0.92, 0.92, fill=False, edgecolor=OKABE_ITO["orange"], lw=2.5))
     ax.set_xticks(range(len(speeds)), [f"{s:g}" for s in speeds])
     ax.set_yticks(range(len(classes)), [f"ISO-{c}" for c in classes])
-    ax.set_xlabel("speed [km/h]")
-    import textwrap
-
-    ax.set_title(textwrap.fill(title, width=max(30, int(fig.get_figwidth() * 10))), fontsize=9)
-    fig.colorbar(im, ax=ax, label="fit ratio g [%] (feasible only)")
+    ax.set_xlabel("vehicle speed [km/h]", fontsize=LEGEND)
+    ax.set_ylabel("road class (ISO 8608)", fontsize=LEGEND)
+    note = "grey hatched: infeasible (the drive saturates); A RMS: RMS of the applied current"
+    if verdict is not None:
+        note += "; orange frame: misses a verdict target"
+    head = "Capability: time-domain fit ratio g and RMS current per road and speed"
+    ax.set_title(head + "\n" + textwrap.fill(title + "; " + note, width=max(40, int(fig.get_figwidth() * 12))), fontsize=TITLE - 1)
+    fig.colorbar(im, ax=ax, label="fit ratio g [%] (time domain, feasible cells)")
     return _save(fig, path)

@@ -664,7 +664,9 @@ def cmd_simulate(args) -> int:
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
     files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
     if args.plot:
-        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params))
+        files["tracking_png"] = plots.tracking(
+            res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params), i_sat_A=params.bench.i_sat
+        )
     summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
     _warn(res.metrics["warnings"])
     if args.json:
@@ -876,15 +878,14 @@ def cmd_identify(args) -> int:
         + " %"
         + (f", validation {val:.2f} %" if isinstance(val, float) else "")
     )
+    from .identify.fit import residual_colour
+
     w = rep["whiteness"]
     print(
         f"  residual autocorrelation: max {w['max_abs_autocorr']:.3f} over {w['lags']} lags (white-noise bound "
         f"{w['bound_95']:.4f}, the sensor noise through the loop alone {w.get('noise_autocorr_max', float('nan')):.4f}): "
-        + (
-            "consistent with the sensor noise"
-            if rep["intervals_trustworthy"]
-            else "NOT consistent with the sensor noise: the noise intervals are NOT trustworthy, use the model-error ones"
-        )
+        + residual_colour(w)
+        + ("" if rep["intervals_trustworthy"] else ": the noise intervals are NOT trustworthy, use the model-error ones")
     )
     sn = rep["sensors"]
     print(
@@ -1011,6 +1012,11 @@ def cmd_capability(args) -> int:
     )
     sn = params.sensors  # what both the linear expectation and the time-domain runs assume
     noise = {"angle_std_deg": sn.angle_std_deg, "force_std_N": sn.force_std_N}
+    from .capability import map_verdict
+    from .margins import margins_over_loads
+
+    dm = {m.c_em_N_s_m: m.delay_margin_s for m in margins_over_loads(params, tuning, args.cem)}
+    verdict = map_verdict(rows, targets, dm)
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(
@@ -1018,7 +1024,8 @@ def cmd_capability(args) -> int:
             claim(out / f"capability_cem{c:g}.png", args.force),
             c,
             f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
-            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.2g} deg / {sn.force_std_N:.2g} N",
+            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.4f} deg / {sn.force_std_N:.2f} N",
+            verdict,
         )
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
@@ -1028,11 +1035,6 @@ def cmd_capability(args) -> int:
                 "bench's stroke (each row's 'warnings' says which)"
             ]
         )
-    from .capability import map_verdict
-    from .margins import margins_over_loads
-
-    dm = {m.c_em_N_s_m: m.delay_margin_s for m in margins_over_loads(params, tuning, args.cem)}
-    verdict = map_verdict(rows, targets, dm)
     if args.json:
         print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files, "verdict": verdict}))
         return 0

@@ -66,7 +66,7 @@ def test_stage_keys_follow_their_inputs(tmp_path):
     a = Campaign(load_campaign(_write(tmp_path, FAST)), tmp_path / "c")
     b = Campaign(load_campaign(_write(tmp_path, FAST.replace("duration_s = 2.0", "duration_s = 3.0"))), tmp_path / "c")
     keys_a, keys_b = ({s.name: s.key for s in c.stages} for c in (a, b))
-    assert [s.name for s in a.stages] == ["sweep-1", "sweep-2", "identify", "tune", "codegen", "verify-0-0", "report"]
+    assert [s.name for s in a.stages] == ["sweep-1", "sweep-2", "identify", "tune", "codegen", "verify-0-0", "baseline-0-0", "report"]
     assert all(keys_a[n] == keys_b[n] for n in ("sweep-1", "sweep-2", "identify", "tune", "codegen"))
     assert keys_a["verify-0-0"] != keys_b["verify-0-0"] and keys_a["report"] != keys_b["report"]
 
@@ -110,7 +110,7 @@ def test_a_killed_campaign_resumes_without_redoing_finished_stages(tmp_path, cap
     assert "Verification runs" in report and "data:image/png;base64," in report and "http" not in report.split("<body>")[1]
     # a third call finds everything done
     assert main(["campaign", str(f), "--out", str(out)]) == 0
-    assert capsys.readouterr().err.count("done before, reused") == 7
+    assert capsys.readouterr().err.count("done before, reused") == 8
 
 
 def _finished_sweep(tmp_path: Path):

@@ -332,6 +332,21 @@ def _whiteness(res: np.ndarray, max_lag: int = 50, reference: np.ndarray | None 
     return out
 
 
+def residual_colour(w: dict) -> str:
+    """What the whiteness check (``_whiteness``) says of the angle residual, in words: the one
+    verdict identify's summary, its console line and the campaign report all print. With the
+    closed-loop noise reference, the residual is judged against the colour that sensor noise alone
+    leaves (``consistent_with_noise``); without it, against white noise (``white``). ``trusted``
+    is the same test as a flag."""
+    if "consistent_with_noise" in w:
+        return (
+            "consistent with the closed-loop sensor noise"
+            if w["consistent_with_noise"]
+            else "NOT consistent with the closed-loop sensor noise (model error)"
+        )
+    return "white" if w["white"] else "NOT white"
+
+
 def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
     """The REmSA damping of a recording: its header's ``c_em_N_s_m``, else ``opts.c_em``, else 0.
     A stated value that contradicts ``opts.c_em`` is refused (a fit at the wrong load moves c_p)."""
@@ -445,16 +460,7 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         r["delta_bic"] = r["bic"] - best["bic"]
     prob, z, iters, history = fits[best["structure"]]
     res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
-    w = res.whiteness
-    colour = (
-        (
-            "consistent with the closed-loop sensor noise"
-            if w.get("consistent_with_noise")
-            else "NOT consistent with the closed-loop sensor noise (model error)"
-        )
-        if "consistent_with_noise" in w
-        else ("white" if w["white"] else "NOT white")
-    )
+    colour = residual_colour(res.whiteness)
     if len(rows) > 1:
         runner = sorted(rows, key=lambda r: r["bic"])[1]
         reason = (

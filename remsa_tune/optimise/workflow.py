@@ -279,6 +279,8 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, v
             folder / f"tracking_optimised_cem{c:g}.png",
             title=f"optimised tuning: g = {r.metrics['fit_ratio_pct']:.1f} %",
             plant=plots.plant_label(model),
+            i_sat_A=model.bench.i_sat,
+            peak_target_A=verdict["targets"]["peak_command_max_A"] if verdict else None,
         )
     freqs = analysis.default_freqs(model)
     frfs = {}
