@@ -159,3 +159,19 @@ def margins_over_loads(plant: Params, tuning, c_ems) -> list[Margins]:
         pl, md = controller_setup(plant, mode, c, tuning)
         out.append(margins(pl, md, mode, c))
     return out
+
+
+def phase_margin_note(m: dict) -> str:
+    """Beside a negative phase margin (``Margins.as_dict``), what it means; '' for any other."""
+    pm = m.get("phase_margin_deg")
+    if pm is None or pm >= 0:
+        return ""
+    stable = "stable" if m.get("closed_loop_stable") else "UNSTABLE"
+    return (
+        f"At c_em = {m['c_em_N_s_m']:g} N·s/m the phase margin is {pm:.2f}°: at the gain crossover python-control "
+        "reports, the phase of the loop at the drive input lies that far beyond −180°. That alone does not make the "
+        f"loop unstable: the closed loop's own poles say it is {stable}. A loop that crosses 0 dB more than once, "
+        "or that has unstable open-loop poles (Nyquist then asks for encirclements of −1), can be stable with a "
+        "negative margin at one crossover. The delay margin (the phase counted modulo 360° over the crossover "
+        "frequency: the extra lag the loop takes before it goes unstable) is the figure the verdict uses."
+    )

@@ -52,6 +52,9 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("[verify]\nseeds = []\n", "verify.seeds must list 1 to 100 seeds"),
         ('[bench]\nclock = "fast"\n', "bench.clock 'fast' unknown"),
         ("not toml = = 1\n", "not a readable TOML campaign file"),
+        ("[targets]\ng = 95\n", "[targets]: unknown key 'g'"),
+        ("[targets]\nfit_ratio_min_pct = 120\n", "[targets]: fit_ratio_min_pct = 120.0: must be a number from"),
+        ('[targets]\nrms_current_max_A = "low"\n', "[targets]: 'rms_current_max_A' = 'low' is not a number"),
     ],
 )
 def test_bad_campaign_files_are_one_line_exit_2(tmp_path, capsys, text, needle):
@@ -108,9 +111,35 @@ def test_a_killed_campaign_resumes_without_redoing_finished_stages(tmp_path, cap
         assert (out / "stages" / name / "stage.json").stat().st_mtime_ns == finished[name]  # not redone
     report = (out / "report.html").read_text(encoding="utf-8")
     assert "Verification runs" in report and "data:image/png;base64," in report and "http" not in report.split("<body>")[1]
+    _assert_report_opens_with_the_verdict(report, out)
     # a third call finds everything done
     assert main(["campaign", str(f), "--out", str(out)]) == 0
     assert capsys.readouterr().err.count("done before, reused") == 8
+
+
+def _assert_report_opens_with_the_verdict(report: str, out: Path) -> None:
+    """The summary box (deployable or not, why, what changed) comes first, then the verdict; the paper
+    tuning's measured g stands beside the optimised one; the runs are said to be on the twin; units,
+    a date and the bench ID; no nan anywhere."""
+    import re
+
+    from remsa_tune.campaign import Campaign, load_campaign
+    from remsa_tune.reports.campaign_report import campaign_verdict
+
+    body = report.split("<body>")[1]
+    first = body.index("<div class='box ")
+    assert first < body.index("<h2>1. Verdict") < body.index("<h2>2. Verification runs on the twin")
+    assert re.search(r"<h2>(NOT )?DEPLOYABLE</h2>", body) and "What changed against the paper's tuning" in body
+    assert "on the digital twin" in body and "on the bench" not in body
+    assert "nan" not in body.lower().replace("nanmax", "") and "value (SI)" not in body
+    assert re.search(r"\d{4}-\d{2}-\d{2} \d{2}:\d{2} UTC; bench ID", body)
+    assert "<th>unit</th>" in body and "paper g [%]" in body and "optimised g [%]" in body
+    camp = Campaign(load_campaign(out.parent / "campaign.toml"), out)
+    recs = {st.name: camp.record(st) for st in camp.stages}
+    v = campaign_verdict(recs, camp.spec.targets.resolved(70.0))
+    assert ("<h2>DEPLOYABLE</h2>" in body) == (v["pass"] and recs["codegen"]["outputs"]["gate"]["ok"])
+    base = recs["baseline-0-0"]["outputs"]
+    assert f"{base['measured']['fit_ratio_pct']:.1f}" in body  # the paper tuning measured on the same bench
 
 
 def _finished_sweep(tmp_path: Path):

@@ -321,12 +321,18 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, v
             "| c_em [kN·s/m] | paper g [%] | optimised RMS [A] | optimised g [%] |",
             "|---|---|---|---|",
         ]
+        held_note = False
         for c, v in tables["optimised on truth"].items():
-            p = tables.get("paper on truth", {}).get(c, {})
+            p = tables.get("paper on truth", {}).get(c)
+            if p is None:
+                held_note = True
+            paper_g = f"{p['fit_ratio_pct_mean']:.1f}" if p else "—¹"
             lines.append(
-                f"| {c / 1000:g} | {p.get('fit_ratio_pct_mean', float('nan')):.1f} | {v['rms_current_A_mean']:.2f} | "
+                f"| {c / 1000:g}{'' if p else ' (held out)'} | {paper_g} | {v['rms_current_A_mean']:.2f} | "
                 f"{v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |"
             )
+        if held_note:
+            lines += ["", "¹ The paper's tuning is run on the tuned loads only; held-out loads test the optimised tuning between them."]
     ach = tuning.achieved
     sn = ach.get("sensor_noise", {})
     lines += [
@@ -349,6 +355,9 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, v
             f"{f(m['delay_margin_s'], 1e3)} | {f(m['noise_current_A_per_deg'], fmt='.1f')} | "
             f"{f(m['noise_current_A_per_N'], fmt='.3f')} |"
         )
+    from ..margins import phase_margin_note
+
+    lines += [f"\n{n}" for n in (phase_margin_note(m) for m in ach.get("margins", [])) if n]
     lines += [
         "",
         f"## Robustness: plant variants identification cannot see (on {'the truth' if truth is not None else 'the model'}, "

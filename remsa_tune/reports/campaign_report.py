@@ -16,6 +16,7 @@ import platform
 from datetime import UTC, datetime
 from pathlib import Path
 
+from ..margins import phase_margin_note
 from ..verdict import Targets, evaluate, failures, summary_line, table_rows
 
 CSS = (
@@ -131,20 +132,6 @@ def _changes(ident, tuning) -> list[list[str]]:
 def _verdict_html(v: dict, what: str) -> str:
     head, rows = table_rows(v)
     return f"<p><strong>{html.escape(summary_line(v, what))}</strong></p>" + table(head, rows)
-
-
-def _pm_note(m: dict) -> str:
-    pm = m.get("phase_margin_deg")
-    if pm is None or pm >= 0:
-        return ""
-    stable = "stable" if m.get("closed_loop_stable") else "UNSTABLE"
-    return (
-        f"At c_em = {m['c_em_N_s_m']:g} N·s/m the phase margin is {pm:.2f}°: at the gain crossover python-control "
-        "reports, the phase of the loop at the drive input lies that far beyond −180°. That alone does not make the "
-        f"loop unstable: the closed loop's own poles say it is <strong>{stable}</strong> (the loop crosses 0 dB more "
-        "than once, and with phase counted modulo 360° the nearest −180° crossing is ahead of it). The delay margin, "
-        "the extra lag the loop takes before it goes unstable, is the figure the verdict uses."
-    )
 
 
 def render(c, recs: dict) -> str:
@@ -320,7 +307,7 @@ def render(c, recs: dict) -> str:
         ]
         for m in margins
     ]
-    pm_notes = [n for n in (_pm_note(m) for m in margins) if n]
+    pm_notes = [html.escape(n) for n in (phase_margin_note(m) for m in margins) if n]
     tuning_report = Path(tune["report_md"]).parent
     sweeps = [[n, r["outputs"]["sweep"], r["outputs"]["sha256"]] for n, r in recs.items() if n.startswith("sweep-")]
 
