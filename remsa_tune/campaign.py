@@ -562,7 +562,7 @@ class Campaign:
         sc = self._verify_scenario(st, paper.compensation)
         v = self.spec.verify
         rep = gate.check(paper, ident, [sc.c_em_N_s_m], road=(v.road_class, v.speed_kmh, v.road_convention))
-        out = {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "tuning": "paper", "gate": rep.as_dict()}
+        out = {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "tuned_by": "paper", "gate": rep.as_dict()}
         out["predicted"] = {k: simulate(ident, sc, tuning=paper).metrics.get(k) for k in self.KEEP}
         if not rep.ok:
             return {**out, "reason": f"not run: the deployment gate refused it ({rep.failures[0].line()})", "exit_code": None, "files": {}}

@@ -131,7 +131,8 @@ def _assert_report_opens_with_the_verdict(report: str, out: Path) -> None:
     assert first < body.index("<h2>1. Verdict") < body.index("<h2>2. Verification runs on the twin")
     assert re.search(r"<h2>(NOT )?DEPLOYABLE</h2>", body) and "What changed against the paper's tuning" in body
     assert "on the digital twin" in body and "on the bench" not in body
-    assert "nan" not in body.lower().replace("nanmax", "") and "value (SI)" not in body
+    text = re.sub(r'src="data:[^"]*"', "", body)  # the page without its embedded figures
+    assert not re.search(r"\bnan\b", text, re.IGNORECASE) and "value (SI)" not in text
     assert re.search(r"\d{4}-\d{2}-\d{2} \d{2}:\d{2} UTC; bench ID", body)
     assert "<th>unit</th>" in body and "paper g [%]" in body and "optimised g [%]" in body
     camp = Campaign(load_campaign(out.parent / "campaign.toml"), out)
