@@ -152,8 +152,7 @@ def plot_map(rows: list[dict], path: Path, c_em: float, title: str, verdict: dic
         lo, hi = mid - 0.05, mid + 0.05
     import matplotlib
 
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("#d9d9d9")  # infeasible: grey, hatched below
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="#d9d9d9")  # infeasible: grey, hatched below
     im = ax.imshow(np.ma.masked_invalid(G), cmap=cmap, vmin=lo, vmax=hi, aspect="auto")
     fails = {}
     if verdict is not None:

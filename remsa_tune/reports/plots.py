@@ -94,8 +94,11 @@ def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=PNG_DPI, format="png")
-    with atomic_path(svg_path(path)) as tmp:
-        fig.savefig(tmp, format="svg", metadata={"Date": None})  # no date: the same figure gives the same file
+    import matplotlib
+
+    # text stays text (editable, searchable in the SVG); no date: the same figure gives the same file
+    with atomic_path(svg_path(path)) as tmp, matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "remsa-tune"}):
+        fig.savefig(tmp, format="svg", metadata={"Date": None})
     return path
 
 
