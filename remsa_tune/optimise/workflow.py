@@ -287,7 +287,7 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, v
     for lab, tun in (("paper MF", paper), ("optimised MF", tuning)):
         for c in (min(opts.cems), max(opts.cems)):
             plant, mdl = tun.plant(model), tun.model_params(model, c)
-            frfs[f"{lab}, c_em={c:g}"] = (freqs, analysis.bench_frf(plant, "mf", c, freqs, model=mdl))
+            frfs[f"{lab}, c_em = {c:g} N·s/m"] = (freqs, analysis.bench_frf(plant, "mf", c, freqs, model=mdl))
     files["bode"] = plots.bode(
         frfs, folder / "bode_fig5_tuning.png", title="Closed-loop bench θ_l/θ_l,ref (Fig 5), tunings", plant=plots.plant_label(model)
     )
