@@ -337,6 +337,8 @@ def _three_panels(t, ref, meas, i_cmd, i_in, path, head, caption, i_sat_A, peak_
         ax4 = axes[3]
         tw, lo, hi = envelope(*whole)
         ax4.fill_between(tw, lo, hi, color=OKABE_ITO["sky"], lw=0, label="commanded, min/max per bin (whole run)")
+        ax4.plot(tw, hi, color=OKABE_ITO["blue"], lw=0.5)  # the edges: a single-bin peak stays visible
+        ax4.plot(tw, lo, color=OKABE_ITO["blue"], lw=0.5)
         _limit_lines(ax4, i_sat_A, f"±i_sat = {i_sat_A:.0f} A" if i_sat_A else "", LIMIT)
         _limit_lines(ax4, peak_target_A, f"±peak target {peak_target_A:.0f} A" if peak_target_A else "", BUDGET)
         if i_sat_A:
