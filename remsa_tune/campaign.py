@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .errors import InfeasibleError, UserError
-from .inputs import regular_file
+from .inputs import parse_toml, regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
@@ -224,7 +224,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
     """Read campaign.toml; any defect is one UserError naming the file and the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(regular_file(path, "campaign file").read_text(encoding="utf-8"))
+        data = parse_toml(regular_file(path, "campaign file").read_text(encoding="utf-8"), str(path))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise UserError(f"{path}: not a readable TOML campaign file ({exc})") from None
     known = {"bench", "sweeps", "identify", "tune", "verify"}

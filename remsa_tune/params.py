@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
-from .inputs import regular_file
+from .inputs import bounded, parse_toml, regular_file
 from .resources import data_path
 
 #: the REmSA loads of the paper's figures and tables (Fig 6, Fig 8, Table 1) [N*s/m]: the range
@@ -295,22 +295,19 @@ def param_info() -> dict[str, dict[str, str]]:
 
 def _check_value(group: str, name: str, value: Any, where: str) -> float:
     meta = {f.name: f.metadata for f in _fields(group)}[name]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}", where)
-    try:
-        v = float(value)
-    except OverflowError:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}", where) from None
-    if not math.isfinite(v):
-        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}", where)
-    if meta["check"] == POSITIVE and v <= 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}", where)
-    if meta["check"] == NONNEG and v < 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}", where)
+    u = meta["unit"]
+    key = f"{where}: {group}.{name}"
+    basic = {
+        "type": f"{key} must be a number in {u}, got {{value!r}}",
+        "overflow": f"{key} = {{value!r}} is too large to be a number in {u}",
+        "finite": f"{key} must be finite, got {{value!r}}",
+    }
+    if meta["check"] in (POSITIVE, NONNEG):
+        rel = ">" if meta["check"] == POSITIVE else ">="
+        sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
+        bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
-    if not lo <= v <= hi:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}", where)
-    return v
+    return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -319,7 +316,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read parameter file ({exc})") from None
     try:
-        return tomllib.loads(text)
+        return parse_toml(text, str(path))
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
 

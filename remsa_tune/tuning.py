@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .inputs import regular_file
+from .inputs import parse_json, regular_file
 from .params import GROUPS, Params
 from .reports.output import to_json, write_text
 
@@ -153,7 +153,7 @@ def load_tuning(path: str | Path) -> Tuning:
     """Read tuning.json; any defect is one UserError naming the key and the file."""
     path = Path(path)
     try:
-        d = json.loads(regular_file(path, "tuning file").read_text(encoding="utf-8"))
+        d = parse_json(regular_file(path, "tuning file").read_text(encoding="utf-8"), str(path))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: not a readable JSON tuning file ({exc})") from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
