@@ -10,6 +10,7 @@ import sys
 
 from . import __version__
 from .errors import InfeasibleError, UserError
+from .inputs import bounded
 from .params import PAPER_LOADS_N_S_M
 
 
@@ -154,7 +155,6 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
 
 def _rig_settings(args, params):
     """(Limits, RtOptions, Watchdog) of the rig options, checked (UserError naming the option)."""
-    import math
 
     from .rig.rt import RtOptions
     from .rig.safety import Limits, Watchdog
@@ -172,8 +172,7 @@ def _rig_settings(args, params):
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
     Ts = params.controller.Ts
     overrun_ms = given("overrun_ms", 20.0)
-    if not (math.isfinite(overrun_ms) and Ts * 1e3 <= overrun_ms <= 100):
-        raise UserError(f"--overrun-ms {overrun_ms:g}: must be in {Ts * 1e3:g}..100 ms")
+    bounded("overrun_ms", overrun_ms, Ts * 1e3, 100.0, "ms", fields=(), say="--overrun-ms {value:g}: must be in {lo:g}..{hi:g} ms")
     watchdog = Watchdog(overrun_late_s=overrun_ms / 1e3, overrun_misses=max(1, round(overrun_ms / 1e3 / Ts)))
     return limits, rt_opts, watchdog
 
@@ -490,11 +489,10 @@ def _warn(warnings) -> None:
 
 def _check(option: str, values, lo: float, hi: float, unit: str = "", low_open: bool = False) -> None:
     """Each value of an option is a finite number within [lo, hi] (or (lo, hi]); else one UserError."""
-    import math
-
+    rel = ">" if low_open else ">="
     for v in values if isinstance(values, (list, tuple)) else [values]:
-        if not (math.isfinite(v) and (v > lo if low_open else v >= lo) and v <= hi):
-            raise UserError(f"{option} {v:g}: must be {'>' if low_open else '>='} {lo:g} and <= {hi:g}{' ' + unit if unit else ''}")
+        say = f"{{label}} {{value:g}}: must be {rel} {{lo:g}} and <= {{hi:g}}{' ' + unit if unit else ''}"
+        bounded(option, v, lo, hi, unit, low_open=low_open, fields=(), say=say)
 
 
 def _limits():
@@ -756,7 +754,6 @@ def _sig(lo: float, hi: float, v: float) -> int:
 
 def cmd_identify(args) -> int:
     import logging
-    import math
 
     from .identify.data import parse_map
     from .identify.fit import DEFAULT_FREE, FitOptions
@@ -774,8 +771,8 @@ def cmd_identify(args) -> int:
     for n in bounds:
         if n not in free:
             raise UserError(f"--bound {n}: not a free parameter; free it with --free {n}")
-    if args.cem is not None and not (math.isfinite(args.cem) and args.cem >= 0):
-        raise UserError(f"--cem {args.cem}: must be a damping >= 0 N*s/m")
+    if args.cem is not None:
+        bounded("cem", args.cem, 0.0, fields=(), say="--cem {value}: must be a damping >= 0 N*s/m")
     opts = FitOptions(
         free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet, c_em=args.cem, structure=args.structure
     )

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import stat
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from .errors import UserError
 
@@ -57,7 +56,7 @@ VIOLATIONS = ("type", "overflow", "finite", "low", "high", "integer")
 def violation(value: Any, lo: float = -math.inf, hi: float = math.inf, *, low_open=False, high_open=False, integer=False) -> str | None:
     """Which rule of :data:`VIOLATIONS` ``value`` breaks (the first), or None if it is a number
     within the interval (``low_open``/``high_open``: that end excluded)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         return "type"
     try:
         v = float(value)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .inputs import parse_json, regular_file
+from .inputs import bounded, parse_json, regular_file
 from .params import GROUPS, Params
 from .reports.output import to_json, write_text
 
@@ -125,12 +125,14 @@ def _known(d: dict, known, where: str, prefix: str) -> None:
 def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
     if key not in d:
         raise UserError(f"{where}: missing key '{key}'")
-    v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise UserError(f"{where}: '{key}' must be a finite number, got {v!r}")
-    if positive and v <= 0:
-        raise UserError(f"{where}: '{key}' = {v!r} must be > 0")
-    return float(v)
+    return bounded(
+        key,
+        d[key],
+        0.0 if positive else -math.inf,
+        low_open=True,
+        fields=(),
+        say={"*": f"{where}: '{key}' must be a finite number, got {{value!r}}", "low": f"{where}: '{key}' = {{value!r}} must be > 0"},
+    )
 
 
 def _check_scenarios(sc: dict, path: Path) -> None:

@@ -196,19 +196,20 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
 
 def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float, c_em: float) -> None:
     """A UserError naming the first sweep setting that is not usable (its field)."""
+    from .inputs import bounded, violation
     from .sim.simulate import MAX_CEM_N_S_M, MAX_DURATION_S
 
-    finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (amplitude_deg, f0_hz, f1_hz, duration_s, c_em))
-    if not (finite and 0 < duration_s <= MAX_DURATION_S and round(duration_s / Ts) >= 2):
-        raise UserError(f"duration_s {duration_s}: must be > 0 and <= {MAX_DURATION_S:g} s (at least 2 samples of {Ts:g} s)", "duration_s")
-    if not (finite and 0 < amplitude_deg <= 10):
-        raise UserError(f"amplitude_deg {amplitude_deg}: must be in (0, 10] deg", "amplitude_deg")
-    if not (finite and 0 < f0_hz < f1_hz <= 0.25 / Ts):
-        raise UserError(f"sweep band {f0_hz}-{f1_hz} Hz: need 0 < f0 < f1 <= {0.25 / Ts:g} Hz (4 samples a period)")
+    two = f"must be > 0 and <= {MAX_DURATION_S:g} s (at least 2 samples of {Ts:g} s)"
+    bounded("duration_s", duration_s, 0.0, MAX_DURATION_S, "s", low_open=True, say="{label} {value}: " + two)
+    if round(duration_s / Ts) < 2:
+        raise UserError(f"duration_s {duration_s}: {two}", "duration_s")
+    bounded("amplitude_deg", amplitude_deg, 0.0, 10.0, "deg", low_open=True, say="{label} {value}: must be in {range}")
+    band = f"sweep band {f0_hz}-{f1_hz} Hz: need 0 < f0 < f1 <= {0.25 / Ts:g} Hz (4 samples a period)"
+    if violation(f0_hz, 0.0, low_open=True) or violation(f1_hz, f0_hz, 0.25 / Ts, low_open=True):
+        raise UserError(band)
     if chirp not in ("lin", "log"):
         raise UserError(f"chirp {chirp}: unknown (use lin or log)", "chirp")
-    if not (finite and 0 <= c_em <= MAX_CEM_N_S_M):
-        raise UserError(f"c_em_N_s_m {c_em}: REmSA damping must be >= 0 and <= {MAX_CEM_N_S_M:g} N*s/m", "c_em_N_s_m")
+    bounded("c_em_N_s_m", c_em, 0.0, MAX_CEM_N_S_M, say="{label} {value}: REmSA damping must be >= 0 and <= {hi:g} N*s/m")
 
 
 def sweep_reference_rad(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float) -> np.ndarray:

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, fields
 
 from ..errors import UserError
+from ..inputs import bounded
 from ..metrics import LEVER_ANGLE_LIMIT_DEG
 from ..params import Params, TwinParams
 from .can_io import database
@@ -94,15 +95,7 @@ def stop_on_signals(stop: StopRequest):
 def _number(
     where: str, value, lo: float, hi: float, unit: str, why: str, integer: bool = False, open_lo: bool = True, open_hi: bool = False
 ) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
-    ok = ok and (not integer or float(value).is_integer())
-    if not ok:
-        kind = "a whole number" if integer else "a number"
-        raise UserError(
-            f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'} {unit} ({why})",
-            where.rsplit(" ", 1)[-1],
-        )
+    bounded(where.rsplit(" ", 1)[-1], value, lo, hi, unit, low_open=open_lo, high_open=open_hi, integer=integer, why=why, label=where)
 
 
 @dataclass(frozen=True)
@@ -132,7 +125,8 @@ class Watchdog:
         }
         for f in fields(self):
             lo, hi, unit, why, integer = bounds[f.name]
-            _number(f"watchdog {f.name}", getattr(self, f.name), lo, hi, unit, why, integer, open_lo=not integer)
+            # inclusive bounds ("at least one tick" holds at one tick), except a wait, which must be > 0
+            _number(f"watchdog {f.name}", getattr(self, f.name), lo, hi, unit, why, integer, open_lo=f.name == "lockstep_timeout_s")
         return self
 
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from .. import analysis, metrics
 from ..errors import UserError
+from ..inputs import bounded
 from ..models import road
 from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
@@ -82,11 +82,9 @@ MAX_CEM_N_S_M = 1e6
 
 
 def _bounded(name: str, v, lo: float, hi: float, unit: str, low_open: bool = False, why: str = "") -> None:
-    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and math.isfinite(v)
-    ok = ok and (v > lo if low_open else v >= lo) and v <= hi
-    if not ok:
-        rel = ">" if low_open else ">="
-        raise UserError(f"{name} = {v!r}: must be a number {rel} {lo:g} and <= {hi:g} {unit}{why}", name)
+    rel = ">" if low_open else ">="
+    say = f"{{label}} = {{value!r}}: must be a number {rel} {{lo:g}} and <= {{hi:g}} {{unit}}{why}"
+    bounded(name, v, lo, hi, unit, low_open=low_open, say=say)
 
 
 @dataclass
