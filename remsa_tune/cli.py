@@ -1079,6 +1079,7 @@ def cmd_run(args) -> int:
 
 def _run(args, stop) -> int:
     from .reports.output import run_dir
+    from .rig.can_io import check_loop_on_bus
     from .rig.loop import bus_config
     from .rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
     from .sim.simulate import Scenario
@@ -1096,6 +1097,7 @@ def _run(args, stop) -> int:
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
+    check_loop_on_bus(params.controller.Ts, sc.c_em_N_s_m, cfg)
     deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself

@@ -169,6 +169,33 @@ class SensorParams:
         return {**dataclasses.asdict(self), "angle_std_deg": self.angle_std_deg, "force_std_N": self.force_std_N}
 
 
+def drive_cmd_range_A() -> float:
+    """The largest current magnitude the DRIVE_CMD frame carries (data/remsa_rig.dbc:
+    DRV_Current's range, the smaller of its two ends): no drive rating can be above it."""
+    from .rig.can_io import database
+
+    sig = database().get_message_by_name("DRIVE_CMD").get_signal_by_name("DRV_Current")
+    assert sig.minimum is not None and sig.maximum is not None, "the DBC gives DRIVE_CMD.DRV_Current no range"
+    return float(min(-sig.minimum, sig.maximum))
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """The input-motor drive on the bench (optional [drive] table): what the hardware can carry.
+
+    ``i_rated`` is the drive's current rating, stated once, here (data/nominal.toml says 70 A). It
+    is at most what DRIVE_CMD carries (the DBC's range); a file without it gets that range. On the
+    bus (run, sweep, campaign, codegen) i_sat must not exceed it, and the watchdog's current limit
+    is bounded by it (``rig.safety.Limits``). Simulation alone may raise i_sat beyond it (an ideal,
+    unlimited drive for linear studies).
+    """
+
+    i_rated: float = field(
+        default_factory=drive_cmd_range_A,
+        metadata={"unit": "A", "check": POSITIVE, "doc": "the drive's current rating (at most the DBC's DRIVE_CMD range)"},
+    )
+
+
 #: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
 #: paper's value), they exist to refuse typing errors and overflow, not to second-guess a bench.
 PLAUSIBLE: dict[str, tuple[float, float]] = {
@@ -221,6 +248,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "pressure_noise_bar": (0.0, 100.0),
     "pressure_lsb_bar": (0.0, 100.0),
     "precharge_bar": (0.0, 1e3),
+    "i_rated": (1e-2, 1e4),  # and at most the DBC's DRIVE_CMD range (checked when read)
 }
 
 
@@ -236,7 +264,7 @@ GROUPS: dict[str, type] = {
 
 OPTIONAL_GROUPS: dict[str, type] = {"twin": TwinParams}
 #: tables that may be left out of a file and then take their defaults (always present in Params)
-DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams}
+DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams, "drive": DriveParams}
 #: keys that moved to another table: a file that still has them is told where they are now
 MOVED = {f"twin.{f.name}": "sensors" for f in dataclasses.fields(SensorParams)}
 
@@ -261,6 +289,7 @@ class Params:
     road: RoadParams
     twin: TwinParams | None = None
     sensors: SensorParams = field(default_factory=SensorParams)
+    drive: DriveParams = field(default_factory=DriveParams)
     meta: Mapping[str, str] = field(default_factory=dict)
     source: str = "<built-in>"
 
@@ -307,7 +336,11 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
         sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
         bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
-    return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
+    v = bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
+    if name == "i_rated":  # what the hardware carries: the DBC's frame
+        frame = f"{key} = {{value!r}} A is above what the DRIVE_CMD frame carries (±{{hi:g}} A, data/remsa_rig.dbc)"
+        bounded(where, v, hi=drive_cmd_range_A(), say=frame)
+    return v
 
 
 def _read_toml(path: Path) -> dict[str, Any]:

@@ -145,7 +145,7 @@ def test_loop_publishes_every_100th_tick_with_the_named_si_fields(rig_dir, tunin
         row = df.iloc[s["tick"]]
         assert s["time_s"] == pytest.approx(row["time_s"]) and s["p_a_bar"] == pytest.approx(row["p_a_bar"])
         assert s["theta_meas_deg"] == pytest.approx(row["theta_meas_deg"]) and s["i_in_A"] == pytest.approx(row["i_in_A"])
-    assert body[5]["i_limit_A"] == pytest.approx(3 * P.nominal().bench.i_sat)
+    assert body[5]["i_limit_A"] == pytest.approx(P.nominal().drive.i_rated)
     assert (body[5]["p_min_bar"], body[5]["p_max_bar"]) == pytest.approx((2.0, 60.0))
     assert {s["watchdog_state"] for s in body} == {"running"} and final["watchdog_state"] == "safe: completed"
     assert final["fit_ratio_pct"] == pytest.approx(res.summary["fit_ratio_pct"], abs=1e-9)  # all ticks: eq 17

@@ -287,7 +287,7 @@ def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
     assert all(set(s) == fields for s in tel.snaps)
     mid = tel.snaps[5]
     assert mid["watchdog_state"] == "running" and mid["p_min_bar"] == 2.0 and mid["p_max_bar"] == 60.0
-    assert mid["i_limit_A"] == 3 * P.nominal().bench.i_sat and isinstance(mid["missed_ticks"], int)  # the watchdog's
+    assert mid["i_limit_A"] == P.nominal().drive.i_rated and isinstance(mid["missed_ticks"], int)  # the watchdog's
     df = pd.read_csv(log.with_suffix(".csv"))
     assert mid["theta_meas_deg"] == pytest.approx(df["theta_meas_deg"].iloc[500])
 

@@ -318,3 +318,60 @@ def bus_load(
         "frames": rows,
         "load_pct": 100 * total,
     }
+
+
+#: the bus load above which the rig loop does not start (run, sweep, campaign; ``busload`` refuses it too)
+MAX_BUS_LOAD_PCT = 80.0
+
+
+def check_loop_on_bus(Ts: float, c_em: float, cfg: dict | None = None) -> dict:
+    """What the rig loop would put on the bus, checked against the DBC before anything moves; the
+    :func:`bus_load` of the loop's schedule at ``Ts`` if it is usable, else one UserError naming
+    the field:
+
+    * ``c_em`` within REMSA_CMD's REM_Damping range (the frame saturates beyond it, so the REmSA
+      would get another damping than the run records);
+    * the bus load of the loop at ``Ts`` on the bus of ``cfg`` (a resolved python-can
+      configuration; no bit rate: 1 Mbit/s, classic CAN's best) at most MAX_BUS_LOAD_PCT;
+    * ``Ts`` not shorter than the DBC's cycle time of the frames sent every tick (SENSOR and
+      DRIVE_CMD): the nodes are specified for that rate, not faster.
+    """
+    from ..inputs import bounded
+
+    db = database()
+    rem = db.get_message_by_name("REMSA_CMD").get_signal_by_name("REM_Damping")
+    assert rem.minimum is not None and rem.maximum is not None, "the DBC gives REMSA_CMD.REM_Damping no range"
+    bounded(
+        "c_em_N_s_m",
+        c_em,
+        float(rem.minimum),
+        float(rem.maximum),
+        "N*s/m",
+        say="c_em_N_s_m = {value:g}: outside the REMSA_CMD frame's range {range} (data/remsa_rig.dbc); "
+        "the REmSA would get another damping than the run records",
+    )
+    cfg = cfg or {}
+    bitrate = float(cfg.get("bitrate") or MAX_BITRATE)
+    fd = bool(cfg.get("fd"))
+    data_bitrate = float(cfg.get("data_bitrate") or max(bitrate, 5e6))
+    every_tick = ("SENSOR", "DRIVE_CMD")
+    schedule = {n: (1 if n in every_tick else cycle_ticks(n, Ts)) for n in SCHEDULE}
+    load = bus_load(bitrate, fd, data_bitrate, Ts=Ts, schedule=schedule)
+    if load["load_pct"] > MAX_BUS_LOAD_PCT:
+        kind = f"CAN FD {bitrate / 1e6:g}/{data_bitrate / 1e6:g} Mbit/s" if fd else f"classic CAN {bitrate / 1e6:g} Mbit/s"
+        raise UserError(
+            f"controller.Ts = {Ts:g} s: the loop's bus load would be {load['load_pct']:.1f} % of {kind}, above "
+            f"{MAX_BUS_LOAD_PCT:g} % (see remsa-tune busload)",
+            "Ts",
+        )
+    for name in every_tick:
+        dbc = db.get_message_by_name(name).dbc
+        assert dbc is not None
+        us = float(dbc.attributes["CycleTime_us"].value)
+        if Ts < us * 1e-6 * (1 - 1e-9):
+            raise UserError(
+                f"controller.Ts = {Ts:g} s: the loop would send {name} frames every {Ts * 1e6:g} us, faster than the "
+                f"DBC's cycle time of {us:g} us (data/remsa_rig.dbc)",
+                "Ts",
+            )
+    return load

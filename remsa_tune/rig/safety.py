@@ -144,7 +144,7 @@ class Limits:
     angle_max_deg: float = LEVER_ANGLE_LIMIT_DEG  # |lever angle|
     pressure_max_bar: float = 60.0  # over-pressure, either line
     pressure_min_bar: float = 2.0  # cavitation, either line
-    current_fault_A: float | None = None  # |current command| for current_ticks; None: 3 x i_sat
+    current_fault_A: float | None = None  # |current command| for current_ticks; None: the drive's rating
 
     def hard_bounds(self, params: Params) -> dict:
         """name -> (low, high, unit, why): what the parameter file and the DBC allow."""
@@ -158,16 +158,20 @@ class Limits:
                 f"above the {p0:g} bar pre-charge, below the SENSOR frame's range",
             ),
             "pressure_min_bar": (0.0, p0, "bar", f"above 0, below the {p0:g} bar pre-charge"),
-            "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat"),
+            "current_fault_A": (0.0, params.drive.i_rated, "A", "at most the drive's rating, drive.i_rated"),
         }
 
     def checked(self, params: Params) -> Limits:
-        """These limits if finite and within the hard bounds, else a UserError naming the field."""
-        lim = (
-            self
-            if self.current_fault_A is not None
-            else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, 3 * params.bench.i_sat)
-        )
+        """These limits if finite and within the hard bounds, else a UserError naming the field; and
+        the parameter file's drive limit i_sat within the drive's rating (what goes on the bus)."""
+        rated = params.drive.i_rated
+        if params.bench.i_sat > rated:
+            raise UserError(
+                f"bench.i_sat = {params.bench.i_sat:g} A is above the drive's rating drive.i_rated = {rated:g} A: "
+                "the bench cannot be commanded beyond it",
+                "i_sat",
+            )
+        lim = self if self.current_fault_A is not None else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, rated)
         for name, (lo, hi, unit, why) in lim.hard_bounds(params).items():
             _number(name, getattr(lim, name), lo, hi, unit, why, open_hi=name != "current_fault_A")
         if not lim.pressure_min_bar < lim.pressure_max_bar:

@@ -37,7 +37,7 @@ from ..errors import UserError
 from ..params import Params
 from ..reports.output import claim
 from ..sim.simulate import Scenario
-from .can_io import codecs
+from .can_io import check_loop_on_bus, codecs
 from .loop import COL, RigLoop, bus_config
 from .recorder import check_log_path, write_atomically
 from .rt import RtOptions
@@ -163,6 +163,7 @@ def run_sweep(
     lim = (limits or Limits()).checked(params)
     spec = spec.checked(Ts, lim)
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no arm) before compiling anything
+    check_loop_on_bus(Ts, spec.c_em_N_s_m, cfg)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
     clock = clock or ("lockstep" if interface == "virtual" else "wall")

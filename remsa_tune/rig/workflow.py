@@ -16,6 +16,7 @@ from ..models.hil import design_coeffs
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
+from .can_io import check_loop_on_bus
 from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
 from .recorder import check_log_path
 from .rt import RtOptions
@@ -132,6 +133,7 @@ def run_rig(
     ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
+    check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
