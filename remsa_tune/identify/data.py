@@ -86,9 +86,22 @@ class Sweep:
         if v is None:
             return None
         try:
-            return float(v)
+            c = float(v)
         except ValueError:
             raise UserError(f"{self.path}: c_em_N_s_m = {v!r} in its header is not a number") from None
+        from ..inputs import bounded
+        from ..sim.simulate import MAX_CEM_N_S_M
+
+        # checked as identify --cem is: a damping >= 0, and no larger than any other load
+        return bounded(
+            "c_em_N_s_m",
+            c,
+            0.0,
+            MAX_CEM_N_S_M,
+            "N*s/m",
+            fields=(),
+            say=f"{self.path}: c_em_N_s_m = {v} in its header: must be a damping >= 0 and <= {{hi:g}} N*s/m",
+        )
 
 
 def parse_map(items) -> dict[str, tuple[str, str | None]]:
