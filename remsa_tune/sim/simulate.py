@@ -81,6 +81,40 @@ MIN_SPEED_KMH = 1.0  # below walking pace the road filter's pole and gain vanish
 MAX_CEM_N_S_M = 1e6
 
 
+#: doubles held per simulated step at the peak of a run and its report: the inputs and outputs of
+#: the compiled loop, the road and sensor-noise draws, the G_d reference, and as much again for
+#: the copies the metrics, the signal table and its file make
+DOUBLES_PER_STEP = 2 * (len(HIL_INPUTS) + len(HIL_OUTPUTS) + 4)
+#: the share of the machine's available memory one run may plan to use
+MEMORY_SHARE = 0.8
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the machine can give now (psutil, which dask.distributed installs), or None if unknown."""
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except Exception:  # noqa: BLE001 - no estimate is no refusal
+        return None
+
+
+def check_memory(n_steps: int, doubles_per_step: int, what: str, field: str = "duration_s") -> int:
+    """The bytes a run of ``n_steps`` would hold (``doubles_per_step`` each); one UserError naming
+    the estimate and ``field`` if that exceeds MEMORY_SHARE of the machine's available memory.
+    Called before anything of that size is allocated (a MemoryError, or the kernel's OOM killer,
+    otherwise ends the command after minutes)."""
+    need = int(n_steps) * int(doubles_per_step) * 8
+    avail = available_memory_bytes()
+    if avail is not None and need > MEMORY_SHARE * avail:
+        raise UserError(
+            f"{what}: {n_steps:,} steps would need about {need / 2**30:.3g} GiB of memory, more than "
+            f"{MEMORY_SHARE:.0%} of the {avail / 2**30:.3g} GiB this machine has available; shorten duration_s or lengthen Ts",
+            field,
+        )
+    return need
+
+
 def _bounded(name: str, v, lo: float, hi: float, unit: str, low_open: bool = False, why: str = "") -> None:
     rel = ">" if low_open else ">="
     say = f"{{label}} = {{value!r}}: must be a number {rel} {{lo:g}} and <= {{hi:g}} {{unit}}{why}"
@@ -154,6 +188,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
+    check_memory(n, DOUBLES_PER_STEP, f"duration_s = {sc.duration_s:g} s at Ts = {Ts:g} s")
     u = np.zeros((n, len(HIL_INPUTS)))
     u[:, UI.road_white_noise] = road.white_noise(n, sc.seed) * scale
     noise_deg, noise_N = sc.sensor_noise(params)
