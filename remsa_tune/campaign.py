@@ -553,9 +553,21 @@ class Campaign:
         return {"report": str(final)}
 
     # --- the plan ------------------------------------------------------------------------
+    #: a verification run is predicted from its scenario's first PLAN_PREDICT_S (its own seed):
+    #: a dry run estimates in seconds, it does not simulate the hours the runs take
+    PLAN_PREDICT_S = 2.0
+
+    def _plan_prediction(self, plant: Params, st: Stage, tuning) -> dict:
+        """The metrics a verify stage's run is predicted to reach (see PLAN_PREDICT_S)."""
+        from dataclasses import replace
+
+        from .sim.simulate import simulate
+
+        sc = self._verify_scenario(st)
+        return simulate(plant, replace(sc, duration_s=min(sc.duration_s, self.PLAN_PREDICT_S)), tuning=tuning).metrics
+
     def plan(self) -> list[dict]:
         """Every stage with its state and, for what moves the bench, the predicted current and feasibility."""
-        from .sim.simulate import simulate
         from .tuning import Tuning, load_tuning
         from .twin import record_sweep
 
@@ -589,7 +601,7 @@ class Campaign:
                     note="sweep on the starting parameters",
                 )
             elif st.name.startswith("verify-"):
-                m = simulate(plant, self._verify_scenario(st), tuning=tuning).metrics
+                m = self._plan_prediction(plant, st, tuning)
                 row.update(
                     predicted_rms_current_A=m["rms_current_A"],
                     predicted_peak_current_A=m["peak_current_A"],
