@@ -137,14 +137,12 @@ _TOO_LARGE = f"an integer of more than {MAX_INT_DIGITS} digits is too large for 
 _TOO_DEEP = f"nested deeper than {MAX_NESTING} levels of tables or lists (no remsa-tune file is)"
 
 
-class _TooManyDigits(Exception):
-    pass
+class _TooManyDigits:
+    """Stands for an integer too long to convert, so that the tree walk names its key."""
 
 
-def _json_int(s: str) -> int:
-    if len(s.lstrip("-")) > MAX_INT_DIGITS:
-        raise _TooManyDigits(len(s.lstrip("-")))
-    return int(s)
+def _json_int(s: str) -> int | _TooManyDigits:
+    return _TooManyDigits() if len(s.lstrip("-")) > MAX_INT_DIGITS else int(s)
 
 
 def _check_tree(data: Any, where: str) -> Any:
@@ -159,7 +157,8 @@ def _check_tree(data: Any, where: str) -> Any:
         elif isinstance(obj, list):
             children = [(v, f"{key}[{i}]") for i, v in enumerate(obj)]
         else:
-            if isinstance(obj, int) and not isinstance(obj, bool) and abs(obj) >= 10**MAX_INT_DIGITS:
+            huge = isinstance(obj, int) and not isinstance(obj, bool) and abs(obj) >= 10**MAX_INT_DIGITS
+            if huge or isinstance(obj, _TooManyDigits):
                 raise UserError(f"{where}: {key or 'a value'}: {_TOO_LARGE}")
             continue
         if depth >= MAX_NESTING:
@@ -187,8 +186,6 @@ def parse_json(text: str, where: str) -> Any:
     those; a syntax error stays a ``json.JSONDecodeError`` for the caller to word."""
     try:
         data = json.loads(text, parse_int=_json_int)
-    except _TooManyDigits:
-        raise UserError(f"{where}: {_TOO_LARGE}") from None
     except RecursionError:
         raise UserError(f"{where}: {_TOO_DEEP}") from None
     return _check_tree(data, where)

@@ -339,7 +339,7 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
     v = bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
     if name == "i_rated":  # what the hardware carries: the DBC's frame
         frame = f"{key} = {{value!r}} A is above what the DRIVE_CMD frame carries (±{{hi:g}} A, data/remsa_rig.dbc)"
-        bounded(where, v, hi=drive_cmd_range_A(), say=frame)
+        bounded(where, value, hi=drive_cmd_range_A(), say=frame)
     return v
 
 

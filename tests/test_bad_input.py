@@ -64,6 +64,11 @@ PARAM_DEFECTS = {
     "not_toml": ("[bench\nk_h = = 3\n", ["not valid TOML"]),
     "latin1_byte": (b"[bench]\nk_h = 1.695e13 # \xe9\n", ["cannot read parameter file"]),
     "empty_file": ("", ["missing key"]),
+    # limits on what a file may hold (docs/limits.md): nesting depth and integer size
+    "deep_nesting": ("[bench]\nk_h = " + "[" * 5000 + "]" * 5000 + "\n", ["nested deeper than 32 levels"]),
+    "deep_dotted_key": (".".join(["bench"] * 5000) + " = 1\n", ["nested deeper than 32 levels"]),
+    "int_5001_digits": ("[bench]\nk_h = " + "1" * 5001 + "\n", ["integer of more than 30 digits"]),
+    "drive_beyond_dbc": (_set("drive", "i_rated", 100.0), ["drive.i_rated = 100.0 A", "DRIVE_CMD", "81.88 A"]),
 }
 
 TUNING_DEFECTS = {
@@ -83,6 +88,8 @@ TUNING_DEFECTS = {
     "missing_gd": (lambda d: d.pop("gd"), ["missing table 'gd'"]),
     "not_json": ("{not json", ["not a readable JSON tuning file"]),
     "json_list": ("[1, 2]", ["not a remsa-tune tuning file"]),
+    "deep_json": ("[" * 100000 + "]" * 100000, ["nested deeper than 32 levels"]),
+    "int_5001_digits": (None, ["pid.P", "integer of more than 30 digits"]),  # text: see _tuning_file
     # valid JSON, wrong shape: the loads and road codegen's deployment gate runs
     "scenario_load_text": (lambda d: d.update(scenarios={"c_em_N_s_m": ["a"]}), ["scenarios.c_em_N_s_m = 'a'", "must be a number"]),
     "scenario_loads_text": (lambda d: d.update(scenarios={"c_em_N_s_m": "abc"}), ["scenarios.c_em_N_s_m must be a list"]),
@@ -112,6 +119,8 @@ CAMPAIGN_DEFECTS = {
     "interface_unknown": ("[bench]\ninterface = 'frobcan'\n", ["bench.interface 'frobcan' unknown"]),
     "interface_empty": ("[bench]\ninterface = ''\n", ["bench.interface '' unknown"]),
     "bitrate_negative": ("[bench]\nbitrate = -1\n", ["bench.bitrate = -1"]),
+    "deep_nesting": ("[verify]\nseeds = " + "[" * 5000 + "]" * 5000 + "\n", ["nested deeper than 32 levels"]),
+    "int_5001_digits": ("[verify]\nseeds = [" + "1" * 5001 + "]\n", ["integer of more than 30 digits"]),
 }
 
 
@@ -135,6 +144,8 @@ def _tuning_file(d: Path, name: str) -> Path:
     f = d / f"tuning_{name}.json"
     if isinstance(defect, str):
         f.write_text(defect, encoding="utf-8")
+    elif defect is None:  # json cannot write an integer of 5001 digits: splice it into the text
+        f.write_text(_good_tuning_text(d).replace('"P": 3.0', '"P": ' + "1" * 5001, 1), encoding="utf-8")
     else:
         good = d / "tuning_good.json"
         if not good.exists():
@@ -143,6 +154,15 @@ def _tuning_file(d: Path, name: str) -> Path:
         defect(t)
         f.write_text(json.dumps(t), encoding="utf-8")
     return f
+
+
+def _good_tuning_text(d: Path) -> str:
+    good = d / "tuning_good.json"
+    if not good.exists():
+        Tuning.from_params(P.nominal()).write(good)
+    text = good.read_text(encoding="utf-8")
+    assert '"P": 3.0' in text
+    return text
 
 
 def _campaign_file(d: Path, name: str) -> Path:
@@ -446,6 +466,25 @@ case(
 )
 case("codegen-tuning-without-digest", ("codegen", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "tuning_nodigest.json", "no digest")
 case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")
+
+# settings beyond what the hardware and the frames carry (issue 20; docs/limits.md)
+RUN = ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", "--log", "{d}/out/run.blf")
+case("run-i_sat-beyond-rating", (*RUN, "--set", "i_sat=1000", "--force"), "bench.i_sat = 1000 A", "drive.i_rated = 70 A")
+case("run-rating-below-i_sat", (*RUN, "--set", "drive.i_rated=50"), "bench.i_sat = 70 A", "drive.i_rated = 50 A")
+case("run-rating-beyond-dbc", (*RUN, "--set", "drive.i_rated=1000", "--force"), "drive.i_rated = 1000.0 A", "DRIVE_CMD")
+case("codegen-i_sat-beyond-rating", ("codegen", "{d}/tuning_good.json", "--set", "i_sat=1000", "--out", "{d}/out"), "bench.i_sat")
+case("run-cem-beyond-remsa-cmd", (*RUN, "--cem", "10000"), "--cem 10000", "REMSA_CMD", "[0, 6553.5] N*s/m")
+case("sweep-cem-beyond-remsa-cmd", ("sweep", "--interface", "virtual", "--cem", "7000", "--out", "{d}/s.csv"), "--cem 7000", "REMSA_CMD")
+case("run-Ts-1e-4-bus-load", (*RUN, "--set", "Ts=1e-4"), "controller.Ts = 0.0001 s", "bus load would be 191.7 %", "above 80 %")
+case("run-bitrate-500k-bus-load", (*RUN, "--bitrate", "500000"), "155.4 % of classic CAN 0.5 Mbit/s")
+case("simulate-memory-3600s", ("simulate", "--set", "Ts=1e-7", "--duration", "3600", "--out", "{d}/out"), "--duration 3600", "GiB")
+case("params-override-deep", ("params", "--override", "{p:deep_nesting}"), "params_deep_nesting.toml", "nested deeper")
+case("params-override-5001-digits", ("params", "--override", "{p:int_5001_digits}"), "params_int_5001_digits.toml", "30 digits")
+case("campaign-dry-run-deep", ("campaign", "{c:deep_nesting}", "--dry-run"), "campaign_deep_nesting.toml", "nested deeper")
+for _name in ("deep_json", "int_5001_digits"):
+    case(f"run-tuning-{_name}", (*RUN[:1], "--interface", "virtual", "--tuning", f"{{t:{_name}}}", *RUN[-2:]), f"tuning_{_name}.json")
+case("sweep-amplitude-nan", ("sweep", "--amplitude-deg", "nan", "--out", "{d}/s.csv"), "--amplitude-deg nan", "(0, 10] deg")
+case("run-overrun-below-one-tick", (*RUN, "--overrun-ms", "0.2"), "--overrun-ms 0.2", "0.25..100 ms")
 
 
 @pytest.fixture
