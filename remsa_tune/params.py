@@ -183,10 +183,12 @@ def drive_cmd_range_A() -> float:
 class DriveParams:
     """The input-motor drive on the bench (optional [drive] table): what the hardware can carry.
 
-    ``i_rated`` is the drive's current rating, stated once, here (data/nominal.toml says 70 A). It
-    is at most what DRIVE_CMD carries (the DBC's range); a file without it gets that range. On the
-    bus (run, sweep, campaign, codegen) i_sat must not exceed it, and the watchdog's current limit
-    is bounded by it (``rig.safety.Limits``). Simulation alone may raise i_sat beyond it (an ideal,
+    ``i_rated`` is the drive's current rating, stated once, here (data/nominal.toml says 70 A); a
+    file without it gets what DRIVE_CMD carries (the DBC's range). On the bus (run, sweep,
+    campaign, codegen: ``rig.safety.Limits``) it must be within that range, i_sat must not exceed
+    it, and the watchdog's current limit is bounded by it. (Checked there, not when a file is
+    read: reading the DBC imports cantools and python-can, seconds that a parameter file need not
+    cost.) Simulation alone may raise i_sat beyond it (an ideal,
     unlimited drive for linear studies).
     """
 
@@ -248,7 +250,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "pressure_noise_bar": (0.0, 100.0),
     "pressure_lsb_bar": (0.0, 100.0),
     "precharge_bar": (0.0, 1e3),
-    "i_rated": (1e-2, 1e4),  # and at most the DBC's DRIVE_CMD range (checked when read)
+    "i_rated": (1e-2, 1e4),  # and at most the DBC's DRIVE_CMD range (checked on the bus: rig.safety.Limits)
 }
 
 
@@ -336,11 +338,7 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
         sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
         bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
-    v = bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
-    if name == "i_rated":  # what the hardware carries: the DBC's frame
-        frame = f"{key} = {{value!r}} A is above what the DRIVE_CMD frame carries (±{{hi:g}} A, data/remsa_rig.dbc)"
-        bounded(where, value, hi=drive_cmd_range_A(), say=frame)
-    return v
+    return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:

@@ -68,7 +68,6 @@ PARAM_DEFECTS = {
     "deep_nesting": ("[bench]\nk_h = " + "[" * 5000 + "]" * 5000 + "\n", ["nested deeper than 32 levels"]),
     "deep_dotted_key": (".".join(["bench"] * 5000) + " = 1\n", ["nested deeper than 32 levels"]),
     "int_5001_digits": ("[bench]\nk_h = " + "1" * 5001 + "\n", ["integer of more than 30 digits"]),
-    "drive_beyond_dbc": (_set("drive", "i_rated", 100.0), ["drive.i_rated = 100.0 A", "DRIVE_CMD", "81.88 A"]),
 }
 
 TUNING_DEFECTS = {

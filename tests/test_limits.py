@@ -147,8 +147,8 @@ def test_the_watchdog_current_limit_is_bounded_by_the_rating_not_by_i_sat():
         with pytest.raises(UserError, match=r"bench.i_sat = 1000 A is above the drive's rating") as exc:
             Limits().checked(raised)  # run, sweep, codegen and the campaign all check their limits so
         assert exc.value.fields == ("i_sat",)
-    with pytest.raises(UserError, match=r"drive.i_rated = 1000 A is above what the DRIVE_CMD frame carries"):
-        nom.replace(**{"drive.i_rated": 1000})
+    with pytest.raises(UserError, match=r"drive.i_rated = 100.0 A is above what the DRIVE_CMD frame carries \(±81.88 A"):
+        Limits().checked(nom.replace(**{"drive.i_rated": 100}))
 
 
 def test_simulation_alone_may_still_lift_i_sat():

@@ -164,7 +164,11 @@ class Limits:
     def checked(self, params: Params) -> Limits:
         """These limits if finite and within the hard bounds, else a UserError naming the field; and
         the parameter file's drive limit i_sat within the drive's rating (what goes on the bus)."""
+        from ..params import drive_cmd_range_A
+
         rated = params.drive.i_rated
+        frame = "drive.i_rated = {value!r} A is above what the DRIVE_CMD frame carries (±{hi:g} A, data/remsa_rig.dbc)"
+        bounded("i_rated", rated, hi=drive_cmd_range_A(), say=frame)
         if params.bench.i_sat > rated:
             raise UserError(
                 f"bench.i_sat = {params.bench.i_sat:g} A is above the drive's rating drive.i_rated = {rated:g} A: "
