@@ -67,9 +67,11 @@ def test_every_former_bound_checker_goes_through_bounded():
     import inspect
 
     from remsa_tune import cli, tuning, twin
-    from remsa_tune.rig import safety
+    from remsa_tune.identify.data import Sweep
+    from remsa_tune.rig import safety, workflow
 
-    for fn in (S._bounded, cli._check, safety._number, twin.check_sweep, tuning._num, P._check_value):
+    checkers = (S._bounded, cli._check, safety._number, twin.check_sweep, tuning._num, P._check_value, workflow.serve_twin)
+    for fn in (*checkers, Sweep.c_em_N_s_m.fget):
         src = inspect.getsource(fn)
         assert "bounded(" in src and "isfinite" not in src, fn.__qualname__
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
 from ..errors import InfeasibleError, UserError
+from ..inputs import bounded
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
@@ -233,11 +234,11 @@ def serve_twin(
 ) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import logging
-    import math
     import time
 
-    if max_seconds is not None and not (isinstance(max_seconds, (int, float)) and 0 < max_seconds and math.isfinite(max_seconds)):
-        raise UserError(f"max_seconds {max_seconds}: must be a finite time > 0 s (without it the twin serves until stopped)", "max_seconds")
+    if max_seconds is not None:
+        why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
+        bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
