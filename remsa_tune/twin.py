@@ -266,6 +266,10 @@ def record_sweep(
     eff = effective_params(truth)
     Ts = eff.controller.Ts
     check_sweep(Ts, amplitude_deg, f0_hz, f1_hz, chirp, duration_s, c_em)
+    from .sim.simulate import check_memory
+
+    # the reference, noise and stacked input (10), the outputs and the recording's 7 columns, twice (copies)
+    check_memory(round(duration_s / Ts), 2 * (10 + len(SWEEP_OUTPUTS) + 7), f"duration_s = {duration_s:g} s at Ts = {Ts:g} s")
     ref = sweep_reference_rad(Ts, amplitude_deg, f0_hz, f1_hz, chirp, duration_s)
     n = len(ref)
     noise = sweep_noise(seed, n)

@@ -476,6 +476,7 @@ case("run-cem-beyond-remsa-cmd", (*RUN, "--cem", "10000"), "--cem 10000", "REMSA
 case("sweep-cem-beyond-remsa-cmd", ("sweep", "--interface", "virtual", "--cem", "7000", "--out", "{d}/s.csv"), "--cem 7000", "REMSA_CMD")
 case("run-Ts-1e-4-bus-load", (*RUN, "--set", "Ts=1e-4"), "controller.Ts = 0.0001 s", "bus load would be 191.7 %", "above 80 %")
 case("run-bitrate-500k-bus-load", (*RUN, "--bitrate", "500000"), "155.4 % of classic CAN 0.5 Mbit/s")
+case("sweep-memory-3600s", ("sweep", "--set", "Ts=1e-7", "--duration", "3600", "--out", "{d}/s.csv"), "--duration 3600", "GiB")
 case("simulate-memory-3600s", ("simulate", "--set", "Ts=1e-7", "--duration", "3600", "--out", "{d}/out"), "--duration 3600", "GiB")
 case("params-override-deep", ("params", "--override", "{p:deep_nesting}"), "params_deep_nesting.toml", "nested deeper")
 case("params-override-5001-digits", ("params", "--override", "{p:int_5001_digits}"), "params_int_5001_digits.toml", "30 digits")
