@@ -148,7 +148,7 @@ def test_the_watchdog_current_limit_is_bounded_by_the_rating_not_by_i_sat():
     for raised in (nom.replace(i_sat=1000.0), nom.replace(i_sat=1000.0, **{"drive.i_rated": 81.88})):
         with pytest.raises(UserError, match=r"bench.i_sat = 1000 A is above the drive's rating") as exc:
             Limits().checked(raised)  # run, sweep, codegen and the campaign all check their limits so
-        assert exc.value.fields == ("i_sat",)
+        assert exc.value.fields == ()  # a parameter: from a file or --set, no one flag
     with pytest.raises(UserError, match=r"drive.i_rated = 100.0 A is above what the DRIVE_CMD frame carries \(±81.88 A"):
         Limits().checked(nom.replace(**{"drive.i_rated": 100}))
 

@@ -362,7 +362,6 @@ def check_loop_on_bus(Ts: float, c_em: float, cfg: dict | None = None) -> dict:
         raise UserError(
             f"controller.Ts = {Ts:g} s: the loop's bus load would be {load['load_pct']:.1f} % of {kind}, above "
             f"{MAX_BUS_LOAD_PCT:g} % (see remsa-tune busload)",
-            "Ts",
         )
     for name in every_tick:
         dbc = db.get_message_by_name(name).dbc
@@ -372,6 +371,5 @@ def check_loop_on_bus(Ts: float, c_em: float, cfg: dict | None = None) -> dict:
             raise UserError(
                 f"controller.Ts = {Ts:g} s: the loop would send {name} frames every {Ts * 1e6:g} us, faster than the "
                 f"DBC's cycle time of {us:g} us (data/remsa_rig.dbc)",
-                "Ts",
             )
     return load

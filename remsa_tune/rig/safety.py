@@ -168,12 +168,11 @@ class Limits:
 
         rated = params.drive.i_rated
         frame = "drive.i_rated = {value!r} A is above what the DRIVE_CMD frame carries (±{hi:g} A, data/remsa_rig.dbc)"
-        bounded("i_rated", rated, hi=drive_cmd_range_A(), say=frame)
+        bounded("i_rated", rated, hi=drive_cmd_range_A(), say=frame, fields=())
         if params.bench.i_sat > rated:
             raise UserError(
                 f"bench.i_sat = {params.bench.i_sat:g} A is above the drive's rating drive.i_rated = {rated:g} A: "
                 "the bench cannot be commanded beyond it",
-                "i_sat",
             )
         lim = self if self.current_fault_A is not None else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, rated)
         for name, (lo, hi, unit, why) in lim.hard_bounds(params).items():
