@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .errors import InfeasibleError, UserError
-from .inputs import regular_file
+from .inputs import parse_toml, regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
@@ -231,7 +231,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
     """Read campaign.toml; any defect is one UserError naming the file and the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(regular_file(path, "campaign file").read_text(encoding="utf-8"))
+        data = parse_toml(regular_file(path, "campaign file").read_text(encoding="utf-8"), str(path))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise UserError(f"{path}: not a readable TOML campaign file ({exc})") from None
     known = {"bench", "sweeps", "identify", "tune", "verify", "targets"}
@@ -598,9 +598,21 @@ class Campaign:
         return {"report": str(final)}
 
     # --- the plan ------------------------------------------------------------------------
+    #: a verification run is predicted from its scenario's first PLAN_PREDICT_S (its own seed):
+    #: a dry run estimates in seconds, it does not simulate the hours the runs take
+    PLAN_PREDICT_S = 2.0
+
+    def _plan_prediction(self, plant: Params, st: Stage, tuning) -> dict:
+        """The metrics a verify stage's run is predicted to reach (see PLAN_PREDICT_S)."""
+        from dataclasses import replace
+
+        from .sim.simulate import simulate
+
+        sc = self._verify_scenario(st)
+        return simulate(plant, replace(sc, duration_s=min(sc.duration_s, self.PLAN_PREDICT_S)), tuning=tuning).metrics
+
     def plan(self) -> list[dict]:
         """Every stage with its state and, for what moves the bench, the predicted current and feasibility."""
-        from .sim.simulate import simulate
         from .tuning import Tuning, load_tuning
         from .twin import record_sweep
 
@@ -636,7 +648,7 @@ class Campaign:
             elif st.name.startswith(("verify-", "baseline-")):
                 paper = st.name.startswith("baseline-")
                 tun = Tuning.from_params(plant, "mf", scheduled=False) if paper else tuning
-                m = simulate(plant, self._verify_scenario(st), tuning=tun).metrics
+                m = self._plan_prediction(plant, st, tun)
                 row.update(
                     predicted_rms_current_A=m["rms_current_A"],
                     predicted_peak_current_A=m["peak_current_A"],

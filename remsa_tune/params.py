@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
-from .inputs import regular_file
+from .inputs import bounded, parse_toml, regular_file
 from .resources import data_path
 
 #: the REmSA loads of the paper's figures and tables (Fig 6, Fig 8, Table 1) [N*s/m]: the range
@@ -191,6 +191,35 @@ class SensorParams:
         return {**dataclasses.asdict(self), "angle_std_deg": self.angle_std_deg, "force_std_N": self.force_std_N}
 
 
+def drive_cmd_range_A() -> float:
+    """The largest current magnitude the DRIVE_CMD frame carries (data/remsa_rig.dbc:
+    DRV_Current's range, the smaller of its two ends): no drive rating can be above it."""
+    from .rig.can_io import database
+
+    sig = database().get_message_by_name("DRIVE_CMD").get_signal_by_name("DRV_Current")
+    assert sig.minimum is not None and sig.maximum is not None, "the DBC gives DRIVE_CMD.DRV_Current no range"
+    return float(min(-sig.minimum, sig.maximum))
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """The input-motor drive on the bench (optional [drive] table): what the hardware can carry.
+
+    ``i_rated`` is the drive's current rating, stated once, here (data/nominal.toml says 70 A); a
+    file without it gets what DRIVE_CMD carries (the DBC's range). On the bus (run, sweep,
+    campaign, codegen: ``rig.safety.Limits``) it must be within that range, i_sat must not exceed
+    it, and the watchdog's current limit is bounded by it. (Checked there, not when a file is
+    read: reading the DBC imports cantools and python-can, seconds that a parameter file need not
+    cost.) Simulation alone may raise i_sat beyond it (an ideal,
+    unlimited drive for linear studies).
+    """
+
+    i_rated: float = field(
+        default_factory=drive_cmd_range_A,
+        metadata={"unit": "A", "check": POSITIVE, "doc": "the drive's current rating (at most the DBC's DRIVE_CMD range)"},
+    )
+
+
 #: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
 #: paper's value), they exist to refuse typing errors and overflow, not to second-guess a bench.
 PLAUSIBLE: dict[str, tuple[float, float]] = {
@@ -251,6 +280,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "current_loop_damping": (0.01, 10.0),
     "backlash_deg": (0.0, 1.0),
     "leakage_L_min_bar": (0.0, 10.0),
+    "i_rated": (1e-2, 1e4),  # and at most the DBC's DRIVE_CMD range (checked on the bus: rig.safety.Limits)
 }
 
 
@@ -266,7 +296,7 @@ GROUPS: dict[str, type] = {
 
 OPTIONAL_GROUPS: dict[str, type] = {"twin": TwinParams}
 #: tables that may be left out of a file and then take their defaults (always present in Params)
-DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams}
+DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams, "drive": DriveParams}
 #: keys that moved to another table: a file that still has them is told where they are now
 MOVED = {f"twin.{f.name}": "sensors" for f in dataclasses.fields(SensorParams)}
 
@@ -291,6 +321,7 @@ class Params:
     road: RoadParams
     twin: TwinParams | None = None
     sensors: SensorParams = field(default_factory=SensorParams)
+    drive: DriveParams = field(default_factory=DriveParams)
     meta: Mapping[str, str] = field(default_factory=dict)
     source: str = "<built-in>"
 
@@ -325,22 +356,19 @@ def param_info() -> dict[str, dict[str, str]]:
 
 def _check_value(group: str, name: str, value: Any, where: str) -> float:
     meta = {f.name: f.metadata for f in _fields(group)}[name]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}", where)
-    try:
-        v = float(value)
-    except OverflowError:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}", where) from None
-    if not math.isfinite(v):
-        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}", where)
-    if meta["check"] == POSITIVE and v <= 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}", where)
-    if meta["check"] == NONNEG and v < 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}", where)
+    u = meta["unit"]
+    key = f"{where}: {group}.{name}"
+    basic = {
+        "type": f"{key} must be a number in {u}, got {{value!r}}",
+        "overflow": f"{key} = {{value!r}} is too large to be a number in {u}",
+        "finite": f"{key} must be finite, got {{value!r}}",
+    }
+    if meta["check"] in (POSITIVE, NONNEG):
+        rel = ">" if meta["check"] == POSITIVE else ">="
+        sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
+        bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
-    if not lo <= v <= hi:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}", where)
-    return v
+    return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -349,7 +377,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read parameter file ({exc})") from None
     try:
-        return tomllib.loads(text)
+        return parse_toml(text, str(path))
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
 

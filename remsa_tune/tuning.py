@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .inputs import regular_file
+from .inputs import bounded, parse_json, regular_file
 from .params import GROUPS, Params, params_from_tables, params_tables
 from .reports.output import to_json, write_text
 
@@ -192,12 +192,14 @@ def _known(d: dict, known, where: str, prefix: str) -> None:
 def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
     if key not in d:
         raise UserError(f"{where}: missing key '{key}'")
-    v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise UserError(f"{where}: '{key}' must be a finite number, got {v!r}")
-    if positive and v <= 0:
-        raise UserError(f"{where}: '{key}' = {v!r} must be > 0")
-    return float(v)
+    return bounded(
+        key,
+        d[key],
+        0.0 if positive else -math.inf,
+        low_open=True,
+        fields=(),
+        say={"*": f"{where}: '{key}' must be a finite number, got {{value!r}}", "low": f"{where}: '{key}' = {{value!r}} must be > 0"},
+    )
 
 
 def _check_scenarios(sc: dict, path: Path) -> None:
@@ -220,7 +222,7 @@ def load_tuning(path: str | Path) -> Tuning:
     """Read tuning.json; any defect is one UserError naming the key and the file."""
     path = Path(path)
     try:
-        d = json.loads(regular_file(path, "tuning file").read_text(encoding="utf-8"))
+        d = parse_json(regular_file(path, "tuning file").read_text(encoding="utf-8"), str(path))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path}: not a readable JSON tuning file ({exc})") from None
     if not isinstance(d, dict) or d.get("format") not in FORMATS:

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, fields
 
 from ..errors import UserError
+from ..inputs import bounded
 from ..metrics import LEVER_ANGLE_LIMIT_DEG
 from ..params import Params, TwinParams
 from .can_io import database
@@ -94,15 +95,7 @@ def stop_on_signals(stop: StopRequest):
 def _number(
     where: str, value, lo: float, hi: float, unit: str, why: str, integer: bool = False, open_lo: bool = True, open_hi: bool = False
 ) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > lo if open_lo else value >= lo) and (value < hi if open_hi else value <= hi)
-    ok = ok and (not integer or float(value).is_integer())
-    if not ok:
-        kind = "a whole number" if integer else "a number"
-        raise UserError(
-            f"{where} {value!r}: must be {kind} in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'} {unit} ({why})",
-            where.rsplit(" ", 1)[-1],
-        )
+    bounded(where.rsplit(" ", 1)[-1], value, lo, hi, unit, low_open=open_lo, high_open=open_hi, integer=integer, why=why, label=where)
 
 
 @dataclass(frozen=True)
@@ -132,7 +125,8 @@ class Watchdog:
         }
         for f in fields(self):
             lo, hi, unit, why, integer = bounds[f.name]
-            _number(f"watchdog {f.name}", getattr(self, f.name), lo, hi, unit, why, integer, open_lo=not integer)
+            # inclusive bounds ("at least one tick" holds at one tick), except a wait, which must be > 0
+            _number(f"watchdog {f.name}", getattr(self, f.name), lo, hi, unit, why, integer, open_lo=f.name == "lockstep_timeout_s")
         return self
 
 
@@ -150,7 +144,7 @@ class Limits:
     angle_max_deg: float = LEVER_ANGLE_LIMIT_DEG  # |lever angle|
     pressure_max_bar: float = 60.0  # over-pressure, either line
     pressure_min_bar: float = 2.0  # cavitation, either line
-    current_fault_A: float | None = None  # |current command| for current_ticks; None: 3 x i_sat
+    current_fault_A: float | None = None  # |current command| for current_ticks; None: the drive's rating
 
     def hard_bounds(self, params: Params) -> dict:
         """name -> (low, high, unit, why): what the parameter file and the DBC allow."""
@@ -164,16 +158,23 @@ class Limits:
                 f"above the {p0:g} bar pre-charge, below the SENSOR frame's range",
             ),
             "pressure_min_bar": (0.0, p0, "bar", f"above 0, below the {p0:g} bar pre-charge"),
-            "current_fault_A": (0.0, 3 * params.bench.i_sat, "A", "at most 3 x i_sat"),
+            "current_fault_A": (0.0, params.drive.i_rated, "A", "at most the drive's rating, drive.i_rated"),
         }
 
     def checked(self, params: Params) -> Limits:
-        """These limits if finite and within the hard bounds, else a UserError naming the field."""
-        lim = (
-            self
-            if self.current_fault_A is not None
-            else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, 3 * params.bench.i_sat)
-        )
+        """These limits if finite and within the hard bounds, else a UserError naming the field; and
+        the parameter file's drive limit i_sat within the drive's rating (what goes on the bus)."""
+        from ..params import drive_cmd_range_A
+
+        rated = params.drive.i_rated
+        frame = "drive.i_rated = {value!r} A is above what the DRIVE_CMD frame carries (±{hi:g} A, data/remsa_rig.dbc)"
+        bounded("i_rated", rated, hi=drive_cmd_range_A(), say=frame, fields=())
+        if params.bench.i_sat > rated:
+            raise UserError(
+                f"bench.i_sat = {params.bench.i_sat:g} A is above the drive's rating drive.i_rated = {rated:g} A: "
+                "the bench cannot be commanded beyond it",
+            )
+        lim = self if self.current_fault_A is not None else Limits(self.angle_max_deg, self.pressure_max_bar, self.pressure_min_bar, rated)
         for name, (lo, hi, unit, why) in lim.hard_bounds(params).items():
             _number(name, getattr(lim, name), lo, hi, unit, why, open_hi=name != "current_fault_A")
         if not lim.pressure_min_bar < lim.pressure_max_bar:

@@ -11,10 +11,12 @@ from pathlib import Path
 from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
 from ..errors import InfeasibleError, UserError
+from ..inputs import bounded
 from ..models import road
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
+from .can_io import check_loop_on_bus
 from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
 from .recorder import check_log_path
 from .rt import RtOptions
@@ -129,6 +131,7 @@ def run_rig(
     ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
+    check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
@@ -228,11 +231,11 @@ def serve_twin(
 ) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import logging
-    import math
     import time
 
-    if max_seconds is not None and not (isinstance(max_seconds, (int, float)) and 0 < max_seconds and math.isfinite(max_seconds)):
-        raise UserError(f"max_seconds {max_seconds}: must be a finite time > 0 s (without it the twin serves until stopped)", "max_seconds")
+    if max_seconds is not None:
+        why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
+        bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
