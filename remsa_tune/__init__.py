@@ -9,7 +9,7 @@ The public API, for a notebook or a script (the CLI is a thin layer over it)::
     r.metrics["fit_ratio_pct"], r.frame()
 
 Parameters: :class:`Params`, :func:`nominal`, :func:`load_params`, :func:`write_params`.
-Scenario and simulation: :class:`Scenario`, :func:`simulate`, :class:`SimResult`, :func:`result_warnings`.
+Scenario and simulation: :class:`Road`, :class:`Scenario`, :func:`simulate`, :class:`SimResult`, :func:`result_warnings`.
 Linear analysis: :func:`hil_poles`, :func:`bench_frf`, :func:`analyse`.
 Identification: :func:`load_sweep`, :func:`fit_sweeps` (``identify.fit.identify``), :class:`FitOptions`,
 :class:`FitResult`, :func:`run_identify` (files in, ``identified.toml`` and figures out).
@@ -34,7 +34,8 @@ _EXPORTS: dict[str, str | tuple[str, str]] = {
     "nominal": "params",
     "load_params": "params",
     "write_params": "params",
-    "Scenario": "sim.simulate",
+    "Scenario": "scenario",
+    "Road": "scenario",
     "simulate": "sim.simulate",
     "SimResult": "sim.simulate",
     "result_warnings": "metrics",
@@ -65,6 +66,7 @@ __all__ = [  # the keys of _EXPORTS (a test checks), spelt out for static tools
     "InfeasibleError",
     "Params",
     "RobustOptions",
+    "Road",
     "Scenario",
     "SimResult",
     "Tuning",

@@ -16,6 +16,7 @@ import numpy as np
 from .models import control, road
 from .models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
 from .params import PAPER_LOADS_N_S_M, Params
+from .scenario import DEFAULT_ROAD
 
 
 @cache
@@ -77,7 +78,7 @@ class Pole:
         return {"freq_hz": self.freq_hz, "real_per_s": self.real_per_s, "imag_rad_s": float(self.s.imag), "damping_ratio": self.damping}
 
 
-def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, model: Params | None = None) -> list[Pole]:
+def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = DEFAULT_ROAD.speed_kmh, model: Params | None = None) -> list[Pole]:
     """All poles of the linearised HiL loop (Fig 4/7 with quarter car) at REmSA damping c_em.
 
     ``params`` is the plant; the compensation is designed from ``model`` (default: the plant).

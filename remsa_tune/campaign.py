@@ -40,6 +40,7 @@ from .inputs import regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
+from .scenario import DEFAULT_ROAD, Road
 
 if TYPE_CHECKING:
     from .sim.simulate import Scenario
@@ -90,9 +91,9 @@ class TuneSpec:
 class VerifySpec:
     cems: tuple = PAPER_LOADS_N_S_M
     seeds: tuple = (0,)
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"
+    road_class: str = DEFAULT_ROAD.road_class
+    speed_kmh: float = DEFAULT_ROAD.speed_kmh
+    road_convention: str = DEFAULT_ROAD.road_convention
     duration_s: float = 20.0
 
 
@@ -470,7 +471,7 @@ class Campaign:
         tuning = load_tuning(up["tune"]["outputs"]["tuning"])
         ident = load_params(up["identify"]["outputs"]["identified"])
         v = self.spec.verify
-        rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
+        rep = gate.check(tuning, ident, list(v.cems), road=Road(v.road_class, v.speed_kmh, v.road_convention))
         gate.require(rep)  # a campaign deploys only what the gate accepts
         b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "forced": False})
         return {

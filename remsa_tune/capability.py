@@ -23,7 +23,7 @@ from .models import road
 from .optimise.covariance import expected_performance
 from .optimise.scenarios import Case, run_cases
 from .params import Params
-from .sim.simulate import Scenario
+from .scenario import DEFAULT_ROAD, Scenario
 from .tuning import Tuning, controller_setup
 
 
@@ -33,7 +33,7 @@ def capability_map(
     classes=("A", "B", "C", "D"),
     speeds_kmh=(30.0, 50.0, 70.0, 90.0, 110.0, 130.0),
     cems=(0.0,),
-    convention: str = "iso8608",
+    convention: str = DEFAULT_ROAD.road_convention,
     duration_s: float = 20.0,
     seed: int = 0,
     max_saturated_pct: float = 0.1,

@@ -11,6 +11,10 @@ import sys
 from . import __version__
 from .errors import InfeasibleError, UserError
 from .params import PAPER_LOADS_N_S_M
+from .scenario import CONVENTIONS, Scenario
+
+#: the library's scenario defaults: every road and scenario option below defaults to these
+SCENARIO = Scenario()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,21 +70,21 @@ def _out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
 
 
-def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None:
+def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_em_N_s_m) -> None:
     g = p.add_argument_group("scenario")
-    g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default 0)")
-    g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
-    g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
-    g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
+    g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default %(default)g)")
+    g.add_argument("--compensation", default=SCENARIO.compensation, choices=("mf", "inverse", "none"), help="default %(default)s")
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
     g.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
-        "(a correctly scaled ISO 8608 road, which saturates this bench's drive)",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="road amplitude: paper (eq 14 as printed: the paper's operating point) or iso8608 "
+        "(a correctly scaled ISO 8608 road, which saturates this bench's drive); default %(default)s",
     )
-    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20, at most 3600)")
-    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0; 0 to 2**63-1)")
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S", help="duration [s] (default %(default)g, max 3600)")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed, help="road noise seed (default %(default)s; 0 to 2**63-1)")
 
 
 #: the rig options of run and sweep (a sweep with any of them runs over CAN)
@@ -368,13 +372,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="Dask scheduler for the scenario map (default: a local cluster; 'synchronous' runs in-process)",
     )
-    p.add_argument("--road-class", default="B", metavar="A-H")
-    p.add_argument("--speed-kmh", type=float, default=70.0)
+    p.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
+    p.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
     p.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="road amplitude (default paper: the paper's operating point)",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="road amplitude (default %(default)s: the paper's operating point)",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -388,9 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
     p.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="default paper (the paper's operating point); iso8608: correctly scaled roads",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="default %(default)s (the paper's operating point); iso8608: correctly scaled roads",
     )
     p.add_argument(
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
@@ -439,12 +443,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
     )
     g = p.add_argument_group("scenario")
-    g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
-    g.add_argument("--road-class", default="B", metavar="A-H")
-    g.add_argument("--speed-kmh", type=float, default=70.0)
-    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
-    g.add_argument("--duration", type=float, default=20.0, metavar="S")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m")
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
+    g.add_argument("--road-convention", default=SCENARIO.road_convention, choices=CONVENTIONS, help="default %(default)s")
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed)
     _param_args(p)
 
     p = sub.add_parser("twin", help="serve the digital twin on a CAN bus as its own process")
@@ -498,10 +502,10 @@ def _check(option: str, values, lo: float, hi: float, unit: str = "", low_open: 
 
 
 def _limits():
-    """The scenario bounds (``sim.simulate.MAX_*``), imported when a command checks its options."""
-    from .sim import simulate
+    """The scenario bounds (``scenario.MAX_*``)."""
+    from . import scenario
 
-    return simulate
+    return scenario
 
 
 def _tuning(path):

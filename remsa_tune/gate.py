@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 
 from .errors import InfeasibleError
 from .params import Params
+from .scenario import DEFAULT_ROAD, Road
 
 
 class GateRefused(InfeasibleError):
@@ -82,7 +83,7 @@ def gd_poles_rad_s(gd: dict) -> list[float]:
     return [abs(gd["p3"]), abs(gd["p4"]), math.sqrt(abs(gd["a4"]))]
 
 
-def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: GateLimits | None = None) -> GateReport:
+def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: GateLimits | None = None) -> GateReport:
     """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
     from . import analysis
     from .margins import margins

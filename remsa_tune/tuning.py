@@ -24,6 +24,7 @@ from .errors import UserError
 from .inputs import regular_file
 from .params import GROUPS, Params
 from .reports.output import to_json, write_text
+from .scenario import Scenario
 
 FORMAT = "remsa-tune tuning 1"
 PID_KEYS = ("P", "I", "D", "N", "K_aw")
@@ -136,8 +137,6 @@ def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
 def _check_scenarios(sc: dict, path: Path) -> None:
     """The loads and the road a tuning was made for (codegen's deployment gate runs them) are
     usable scenarios; else one UserError naming the file and the key."""
-    from .sim.simulate import Scenario
-
     loads = sc.get("c_em_N_s_m", [])
     if not isinstance(loads, list):
         raise UserError(f"{path}: scenarios.c_em_N_s_m must be a list of loads in N*s/m, got {loads!r}")

@@ -196,7 +196,7 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
 
 def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float, c_em: float) -> None:
     """A UserError naming the first sweep setting that is not usable (its field)."""
-    from .sim.simulate import MAX_CEM_N_S_M, MAX_DURATION_S
+    from .scenario import MAX_CEM_N_S_M, MAX_DURATION_S
 
     finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (amplitude_deg, f0_hz, f1_hz, duration_s, c_em))
     if not (finite and 0 < duration_s <= MAX_DURATION_S and round(duration_s / Ts) >= 2):

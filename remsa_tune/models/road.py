@@ -21,13 +21,10 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from ..errors import UserError
+from ..scenario import CONVENTIONS, ISO8608_GD_N0  # noqa: F401 (the road's value data live with the Road type)
 
 if TYPE_CHECKING:
     from ..params import Params
-
-#: ISO 8608 geometric-mean displacement PSD G_d(n0) per class [m^3], n0 = 0.1 cycles/m.
-ISO8608_GD_N0 = {c: 16e-6 * 4**i for i, c in enumerate("ABCDEFGH")}
-CONVENTIONS = ("iso8608", "paper")
 
 
 def road_rhs(z_road, w, b, omega0):

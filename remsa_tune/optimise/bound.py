@@ -23,6 +23,7 @@ from ..models import bench
 from ..models.hil import bench_step
 from ..models.symbols import ParamView
 from ..params import Params
+from ..scenario import DEFAULT_ROAD
 
 #: state scales for the NLP: x_p [m], omega_m [rad/s], p_h [Pa], v_p [m/s], i_m [A]
 STATE_SCALE = (1e-3, 1.0, 1e6, 0.05, 10.0)
@@ -36,7 +37,7 @@ def tracking_bound(
     seed: int = 0,
     start_s: float = 5.0,
     horizon_s: float = 2.0,
-    road_convention: str = "paper",
+    road_convention: str = DEFAULT_ROAD.road_convention,
     max_iter: int = 300,
 ) -> dict:
     """Best g [%] over ``horizon_s`` of the stroke demand of a run of ``plant`` (with ``tuning``).

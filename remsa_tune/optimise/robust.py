@@ -35,6 +35,7 @@ from ..models.hil import hil_model
 from ..names import index_map
 from ..params import PAPER_LOADS_N_S_M, Params, TwinParams
 from ..progress import bar as progress_bar
+from ..scenario import DEFAULT_ROAD
 from ..tuning import Tuning
 from .covariance import linearised_hil, stats_from_matrices
 
@@ -66,9 +67,9 @@ class RobustOptions:
     pid_floor: float = 1.0
     variant_weight: float = 0.3  # weight of the plant variants' worst case beside the nominal's
     min_damping: float = 0.01
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"
+    road_class: str = DEFAULT_ROAD.road_class
+    speed_kmh: float = DEFAULT_ROAD.speed_kmh
+    road_convention: str = DEFAULT_ROAD.road_convention
     #: plant variants the tuning must hold on, as (k_h factor, c_h factor) of the model's values:
     #: the oil-temperature drift of section III-A (hot oil: stiffer, less damped) both ways
     variants: tuple = ((1.0, 1.0), (1.1, 0.7), (0.9, 1.3))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -14,79 +13,11 @@ from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
 from ..names import index_map
 from ..params import Params
+from ..scenario import MAX_CEM_N_S_M, MAX_DURATION_S, MAX_SPEED_KMH, MIN_SPEED_KMH, Road, Scenario  # noqa: F401 (re-exported)
+from ..tuning import controller_setup
 from .compiled import compiled_loop
 
 UI = index_map("HilInput", HIL_INPUTS)
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """One HiL test: REmSA load, compensation, road and duration (SI units, speed in km/h)."""
-
-    c_em_N_s_m: float = 0.0
-    compensation: str = "mf"
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"  # the paper's operating point; see DEFAULT in the README
-    duration_s: float = 20.0
-    seed: int = 0
-    #: std of the lever-angle [deg] and load-cell [N] readings the real-time side gets (white);
-    #: None: the plant's [sensors] table, noise and quantisation (params.SensorParams)
-    sensor_noise_deg: float | None = None
-    sensor_noise_N: float | None = None
-
-    def sensor_noise(self, plant: Params) -> tuple[float, float]:
-        """(angle [deg], force [N]) noise std of this scenario on ``plant``."""
-        sn = plant.sensors
-        return (
-            sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
-            sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N,
-        )
-
-    def validate(self) -> Scenario:
-        """This scenario if every field is usable; else one UserError naming the field."""
-        if self.compensation not in ("mf", "inverse", "none"):
-            raise UserError(f"compensation {self.compensation!r}: unknown (use one of mf, inverse, none)", "compensation")
-        if not isinstance(self.road_class, str) or self.road_class.strip().upper() not in road.ISO8608_GD_N0:
-            raise UserError(f"road_class {self.road_class!r}: unknown ISO 8608 class (use one of A-H)", "road_class")
-        if self.road_convention not in road.CONVENTIONS:
-            raise UserError(
-                f"road_convention {self.road_convention!r}: unknown (use one of {', '.join(road.CONVENTIONS)})", "road_convention"
-            )
-        _bounded("speed_kmh", self.speed_kmh, MIN_SPEED_KMH, MAX_SPEED_KMH, "km/h")
-        _bounded("c_em_N_s_m", self.c_em_N_s_m, 0.0, MAX_CEM_N_S_M, "N*s/m")
-        _bounded(
-            "duration_s",
-            self.duration_s,
-            0.0,
-            MAX_DURATION_S,
-            "s",
-            low_open=True,
-            why=" (one run holds every sample in memory; split longer tests)",
-        )
-        if self.sensor_noise_deg is not None:  # None: the plant's [sensors]
-            _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
-        if self.sensor_noise_N is not None:
-            _bounded("sensor_noise_N", self.sensor_noise_N, 0.0, 1e5, "N")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
-            raise UserError(f"seed {self.seed!r}: must be an integer from 0 to 2**63-1", "seed")
-        return self
-
-
-#: bounds of a scenario: a test longer than an hour at 4 kHz (14.4 M samples, ~2 GB of history)
-#: does not fit one in-memory run; speeds and loads beyond these are no road and no damper.
-MAX_DURATION_S = 3600.0
-MAX_SPEED_KMH = 400.0
-MIN_SPEED_KMH = 1.0  # below walking pace the road filter's pole and gain vanish: no road to follow
-MAX_CEM_N_S_M = 1e6
-
-
-def _bounded(name: str, v, lo: float, hi: float, unit: str, low_open: bool = False, why: str = "") -> None:
-    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and math.isfinite(v)
-    ok = ok and (v > lo if low_open else v >= lo) and v <= hi
-    if not ok:
-        rel = ">" if low_open else ">="
-        raise UserError(f"{name} = {v!r}: must be a number {rel} {lo:g} and <= {hi:g} {unit}{why}", name)
 
 
 @dataclass
@@ -140,8 +71,6 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     compensation come from ``params`` too; with one (:class:`remsa_tune.tuning.Tuning`), the
     controller is the tuning's and G_p comes from the tuning's model.
     """
-    from ..tuning import controller_setup
-
     if tuning is not None:
         scenario = replace(scenario, compensation=tuning.compensation)
     sc = scenario.validate()
