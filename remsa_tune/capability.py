@@ -2,7 +2,7 @@
 
 For each ISO 8608 class and speed (and REmSA load), two views of the same loop:
 
-* the linear covariance (``optimise.covariance``): the expected g and RMS current if the
+* the linear covariance (``covariance``): the expected g and RMS current if the
   drive had no limit, and the peak that implies (4.3 sigma: the largest of ~80,000 samples);
 * a time-domain run with the +-i_sat limit (a Dask map over the grid): g, RMS and peak current,
   and the share of time saturated.
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .covariance import expected_performance
 from .metrics import PEAK_SIGMA
 from .models import road
-from .optimise.covariance import expected_performance
 from .optimise.scenarios import Case, run_cases
 from .params import Params
 from .scenario import DEFAULT_ROAD, Scenario

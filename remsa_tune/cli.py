@@ -1046,8 +1046,8 @@ def cmd_codegen(args) -> int:
 
 
 def cmd_busload(args) -> int:
+    from .can_frames import bus_load
     from .reports.output import to_json
-    from .rig.can_io import bus_load
 
     r = bus_load(args.bitrate, args.fd, args.data_bitrate, worst_case=not args.typical)
     over = r["load_pct"] > 80.0

@@ -86,9 +86,9 @@ def gd_poles_rad_s(gd: dict) -> list[float]:
 def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: GateLimits | None = None) -> GateReport:
     """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
     from . import analysis
+    from .covariance import expected_performance
     from .margins import margins
     from .models import road as road_model
-    from .optimise.covariance import expected_performance
     from .sim.simulate import Scenario, simulate
     from .tuning import controller_setup
 

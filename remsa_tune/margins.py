@@ -126,7 +126,7 @@ def margins(plant: Params, model: Params, mode: str, c_em: float, b: float = 0.0
     """Margins and noise-to-current gain at one load c_em (plant: the bench; model: the design)."""
     import control as ct
 
-    from .optimise.covariance import noise_current_gain
+    from .covariance import noise_current_gain
 
     L = loop_transfer(plant, model, mode, c_em, b, omega0)
     F = frequency_response(L)

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from .limits import LEVER_ANGLE_LIMIT_DEG
+
 #: the peak of a Gaussian signal as a multiple of its RMS: the largest of ~80,000 samples (20 s at 4 kHz)
 PEAK_SIGMA = 4.3
 
@@ -35,8 +37,6 @@ def saturated_pct(i_cmd, i_sat: float) -> float:
 
 #: share of time [%] the drive may sit at its current limit before a result is flagged
 SATURATION_WARN_PCT = 1.0
-#: the bench's lever-angle travel [deg]: the rig loop's watchdog stops the test beyond it
-LEVER_ANGLE_LIMIT_DEG = 8.0
 
 
 def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: float = LEVER_ANGLE_LIMIT_DEG) -> list[str]:

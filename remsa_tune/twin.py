@@ -123,8 +123,8 @@ def pressure_in_frame(k):
 def sensor_frame(sens):
     """What the SENSOR frame carries of the readings ``sens`` (plant_step's output): lever angle
     [deg], force [N], line pressures A and B [bar], each at its frame resolution and range
-    (``rig.can_io.frame_value``: the codec's rounding, symbolically)."""
-    from .rig.can_io import frame_value
+    (``can_frames.frame_value``: the codec's rounding, symbolically)."""
+    from .can_frames import frame_value
 
     return (
         frame_value(sens[S.theta_m_rad] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"),
@@ -149,11 +149,11 @@ def sweep_step() -> ca.Function:
     DRIVE_CMD frame's current (0.04 A), whatever the sensors' own resolution ([sensors]). The twin
     node on the bus is :func:`plant_step` and the rig loop's sweep tick is
     ``codegen.build.sweep_tick`` (the same ``control.controller_step``); this offline step is the
-    same two functions with the frames' encoding (``rig.can_io.frame_value``) between them instead
+    same two functions with the frames' encoding (``can_frames.frame_value``) between them instead
     of a bus. With the twin node's noise stream (the seed's standard-normal draws, in step order)
     a lockstep sweep over CAN reproduces this recording sample for sample, bit for bit.
     """
-    from .rig.can_io import frame_value
+    from .can_frames import frame_value
 
     st = control.structure("none")
     theta = theta_symbol()
@@ -225,7 +225,7 @@ def sweep_noise(seed: int, n: int) -> np.ndarray:
 
 def remsa_damping_in_frame(c_em: float) -> float:
     """c_em as the REMSA_CMD frame carries it (0.1 N*s/m): the damping the twin's REmSA applies."""
-    from .rig.can_io import codecs
+    from .can_frames import codecs
 
     c = codecs()["REMSA_CMD"]
     return c.decode(c.encode({"REM_Damping": c_em, "REM_Enable": 1, "REM_Counter": 0}))["REM_Damping"]

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
+from ..limits import FLAGS, LIMITS
 from ..models.hil import RT_OUTPUTS
 from ..sim.compiled import NativeFunction
-from .build import FLAGS, LIMITS, RT_MEASUREMENTS, M
+from .build import RT_MEASUREMENTS, M
 
 MANIFEST_KEYS = ("function", "nx_rt", "n_coeffs", "parameters", "files")
 

@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
+from ..limits import FLAG_LIMIT, FLAGS, LIMITS, Limits
 from ..models import control
 from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
@@ -32,12 +33,9 @@ from ..sim.compiled import compiler, emit_c
 from ..tuning import Tuning
 
 CFLAGS = ["-O2", "-fPIC"]
-LIMITS = ("angle_max_rad", "pressure_max_Pa", "pressure_min_Pa", "current_fault_A")
-FLAGS = ("angle_limit", "pressure_high", "pressure_low", "current_limit")
 #: the compiled step's meas input: what the real-time side samples, then the two line pressures
 RT_MEASUREMENTS = (*MEASUREMENTS, "p_a_Pa", "p_b_Pa")
 M = index_map("Measurement", RT_MEASUREMENTS)
-L = index_map("Limit", LIMITS)
 
 
 @cache
@@ -67,12 +65,12 @@ def limit_flags(meas, i_cmd, lim):
     not received yet (NaN) is not checked: C99 fmax/fmin return the other one."""
     p_a, p_b = meas[M.p_a_Pa], meas[M.p_b_Pa]
     flags = {
-        "angle_limit": ca.fabs(meas[M.theta_l_rad]) > lim[L.angle_max_rad],
-        "pressure_high": ca.fmax(p_a, p_b) > lim[L.pressure_max_Pa],
-        "pressure_low": ca.fmin(p_a, p_b) < lim[L.pressure_min_Pa],
-        "current_limit": ca.fabs(i_cmd) > lim[L.current_fault_A],
+        "angle_limit": lambda limit: ca.fabs(meas[M.theta_l_rad]) > limit,
+        "pressure_high": lambda limit: ca.fmax(p_a, p_b) > limit,
+        "pressure_low": lambda limit: ca.fmin(p_a, p_b) < limit,
+        "current_limit": lambda limit: ca.fabs(i_cmd) > limit,
     }
-    return ca.vertcat(*(flags[f] for f in FLAGS))
+    return ca.vertcat(*(flags[f](lim[LIMITS.index(FLAG_LIMIT[f])]) for f in FLAGS))
 
 
 @cache
@@ -166,9 +164,7 @@ def _precharge_Pa(params: Params) -> float:
 
 
 def default_limits(params: Params) -> np.ndarray:
-    """The watchdog's default limits (``rig.safety.Limits``) as the compiled step's ``limits`` input."""
-    from ..rig.safety import Limits
-
+    """The watchdog's default limits (:class:`remsa_tune.limits.Limits`) as the compiled step's ``limits`` input."""
     return np.array(Limits().checked(params).vector())
 
 

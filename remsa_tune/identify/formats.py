@@ -447,8 +447,8 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     """
     import can
 
-    from ..rig.can_io import STATES as RIG_STATES
-    from ..rig.can_io import codecs as dbc_codecs
+    from ..can_frames import STATES as RIG_STATES
+    from ..can_frames import codecs as dbc_codecs
 
     cd = dbc_codecs()
     sens, drv, rem, status = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"], cd["STATUS"]
@@ -558,7 +558,7 @@ def write_can_log(df, path: str | Path, c_em: float = 0.0) -> Path:
     extension), encoded through the DBC. Values outside a signal's grid are rounded to it."""
     import can
 
-    from ..rig.can_io import codecs as dbc_codecs
+    from ..can_frames import codecs as dbc_codecs
 
     cd = dbc_codecs()
     sens, drv, rem = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"]

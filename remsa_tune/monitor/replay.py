@@ -18,11 +18,11 @@ import can
 import numpy as np
 import pandas as pd
 
+from ..can_frames import FAULTS, STATES, codecs
 from ..errors import UserError
 from ..inputs import regular_file
 from ..metrics import RunningFit
 from ..params import Params
-from ..rig.can_io import FAULTS, STATES, codecs
 from ..rig.loop import TELEMETRY_EVERY as EVERY_TICKS
 from ..rig.safety import Limits
 from .process import Monitor

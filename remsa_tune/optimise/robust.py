@@ -28,6 +28,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from ..analysis import linear_params
+from ..covariance import linearised_hil, stats_from_matrices
 from ..errors import InfeasibleError
 from ..metrics import PEAK_SIGMA
 from ..models import road
@@ -37,7 +38,6 @@ from ..params import PAPER_LOADS_N_S_M, Params, TwinParams
 from ..progress import bar as progress_bar
 from ..scenario import DEFAULT_ROAD
 from ..tuning import Tuning
-from .covariance import linearised_hil, stats_from_matrices
 
 VARS = ("P", "I", "D", "N", "gd_p3_scale", "gd_p4_scale", "gd_pair_freq_scale", "gd_pair_damping_scale", "gp_cem_kNs_m")
 BOUNDS = {
@@ -308,7 +308,7 @@ def friction_current_var(model: Params, opts: RobustOptions) -> dict:
 
 def _baseline(prob: _Problem, model: Params):
     """The paper tuning (nominal PID/G_d, G_p at gp_cem, not scheduled) at c_em = 0 and each load."""
-    from .covariance import expected_performance
+    from ..covariance import expected_performance
 
     b, omega0, scale = road.coefficients(model, prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention)
     sn = (math.radians(prob.sensor_noise[0]), prob.sensor_noise[1])

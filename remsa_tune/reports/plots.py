@@ -19,10 +19,10 @@ LINEAR = "linear model: no road, no sensor noise"
 
 def plant_label(params) -> str:
     """'nominal' for the built-in parameters, else the parameter file's name (identified.toml, truth_hot.toml)."""
-    from ..params import nominal_path
+    from ..resources import data_path  # params.nominal_path(); reports sits below params (params writes with reports.output)
 
     src = str(getattr(params, "source", "") or "")
-    if src in ("", "<built-in>") or Path(src.split(" + ")[0]) == nominal_path():
+    if src in ("", "<built-in>") or Path(src.split(" + ")[0]) == data_path("nominal.toml"):
         return "nominal" + (" + overrides" if " + " in src else "")
     return Path(src.split(" + ")[0]).name + (" + overrides" if " + " in src else "")
 

@@ -27,8 +27,9 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
-from ..codegen.build import FLAGS, LIMITS
+from ..can_frames import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from ..errors import UserError
+from ..limits import FLAGS, LIMITS
 from ..metrics import RunningFit
 from ..models import road
 from ..models.control import DEG_PER_RAD
@@ -36,7 +37,6 @@ from ..models.hil import RT_OUTPUTS
 from ..names import index_map
 from ..params import Params, TwinParams
 from ..sim.simulate import Scenario
-from .can_io import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals

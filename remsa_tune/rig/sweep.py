@@ -31,13 +31,13 @@ from pathlib import Path
 import pandas as pd
 
 from .. import twin
+from ..can_frames import codecs
 from ..codegen.binding import RtStep
 from ..codegen.build import generate_sweep
 from ..errors import UserError
 from ..params import Params
 from ..reports.output import claim
 from ..sim.simulate import Scenario
-from .can_io import codecs
 from .loop import COL, RigLoop, bus_config
 from .recorder import check_log_path, write_atomically
 from .rt import RtOptions

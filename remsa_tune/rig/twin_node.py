@@ -18,10 +18,10 @@ import can
 import numpy as np
 
 from .. import twin as twin_model
+from ..can_frames import codecs
 from ..models.control import DEG_PER_RAD
 from ..params import Params
 from ..sim.compiled import NativeFunction
-from .can_io import codecs
 
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
 U, S = twin_model.U, twin_model.S  # twin.plant_step's input u and output sensors, by name
