@@ -11,7 +11,6 @@ the model parameters) is emitted too, for a target that schedules G_p on c_em it
 from __future__ import annotations
 
 import hashlib
-import json
 import platform
 import subprocess
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
 from ..names import index_map
 from ..params import Params, TwinParams
-from ..reports.output import write_text
+from ..reports.output import to_json, write_text
 from ..sim.compiled import compiler, emit_c
 from ..tuning import Tuning
 
@@ -318,5 +317,5 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
-    write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)
+    write_text(out / "manifest.json", to_json(manifest) + "\n", force=True)
     return Build(out, lib, exe, manifest)

@@ -137,6 +137,16 @@ def _clean(o):
     return o
 
 
-def to_json(obj) -> str:
-    """JSON with NaN/inf as null and numpy scalars as plain numbers."""
-    return json.dumps(_clean(obj), indent=2)
+def _number_or_null(o):
+    """A value JSON has no type for (an array, a Decimal): its float, or null if not finite."""
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    v = float(o)
+    return v if math.isfinite(v) else None
+
+
+def to_json(obj, indent: int | None = 2) -> str:
+    """Strict JSON, the one way remsa-tune writes JSON: NaN and +-inf as explicit nulls, numpy
+    scalars and arrays as plain numbers and lists, paths as strings, anything else by its float.
+    ``allow_nan=False``: no ``NaN`` or ``Infinity`` token can reach a file (they are not JSON)."""
+    return json.dumps(_clean(obj), indent=indent, allow_nan=False, default=_number_or_null)

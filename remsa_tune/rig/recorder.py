@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import errno
 import io
-import json
 import os
 import shutil
 from pathlib import Path
@@ -22,6 +21,7 @@ import can
 from can.io.generic import MessageWriter
 
 from ..errors import UserError
+from ..reports.output import to_json
 
 #: upper bounds for the reserve: bytes per CSV row per column, per BLF frame, fixed overheads
 CSV_BYTES_PER_VALUE = 17
@@ -188,7 +188,7 @@ def write_outputs(table_path: Path, events_path: Path, df, summary: dict) -> lis
         else:
             df.to_csv(p, index=False, float_format="%.9g")
 
-    for path, write in ((table_path, table), (events_path, lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))):
+    for path, write in ((table_path, table), (events_path, lambda p: p.write_text(to_json(summary) + "\n"))):
         try:
             write_atomically(path, write)
         except (OSError, ValueError, ImportError) as exc:

@@ -36,7 +36,7 @@ from ..codegen.binding import RtStep
 from ..codegen.build import generate_sweep
 from ..errors import UserError
 from ..params import Params
-from ..reports.output import claim
+from ..reports.output import claim, to_json
 from ..sim.simulate import Scenario
 from .loop import COL, RigLoop, bus_config
 from .recorder import check_log_path, write_atomically
@@ -247,9 +247,7 @@ def run_sweep(
             code = code or EXIT_CODES["disk_full"]
     summary["sweep"] = sweep
     try:  # the events file says what became of the sweep (atomically: it never holds half a file)
-        import json
-
-        write_atomically(paths["events"], lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))
+        write_atomically(paths["events"], lambda p: p.write_text(to_json(summary) + "\n"))
     except OSError as exc:
         summary.setdefault("write_errors", []).append(f"{paths['events']}: {exc}")
         code = code or EXIT_CODES["disk_full"]
