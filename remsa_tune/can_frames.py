@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import NamedTuple
 
 import cantools
 
@@ -145,9 +146,9 @@ class FrameCodec:
 
 
 class Packer:
-    """The per-tick encoder of one message: writes up to three named signals (the first, by the
-    loop's convention, its counter) and the checksum into a frame's preallocated ``bytearray``.
-    No dict, no new frame; values saturate at the signal's range as in ``FrameCodec.encode``."""
+    """The per-tick encoder of one message: writes named signals (by the loop's convention the
+    first is its counter) and the checksum into a frame's preallocated ``bytearray``. No dict, no
+    new frame; values saturate at the signal's range as in ``FrameCodec.encode``."""
 
     def __init__(self, codec: FrameCodec, names: tuple):
         sigs = [codec.sigs[n] for n in names]
@@ -166,16 +167,44 @@ class Packer:
         q = lo if q < lo else min(q, hi)
         return (q & mask) << start
 
-    def __call__(self, data: bytearray, v0: float, v1: float = 0.0, v2: float = 0.0) -> None:
-        raw = self._field(0, v0)
-        if self._n > 1:
-            raw |= self._field(1, v1)
-        if self._n > 2:
-            raw |= self._field(2, v2)
+    def __call__(self, data: bytearray, *values: float) -> None:
+        """Pack ``values`` in the order of the names (missing ones are 0; extra ones are ignored)."""
+        raw = 0
+        given = len(values)
+        for j in range(self._n):
+            raw |= self._field(j, values[j] if j < given else 0.0)
         if self._ck is not None:
             start, width, mask = self._ck
             raw |= frame_checksum(raw, self.length, self.frame_id, start, width) << start
         data[:] = raw.to_bytes(self.length, "little")
+
+
+class TxFrame(NamedTuple):
+    """A frame a node sends, as the DBC defines it: its counter, the signals it carries after the
+    counter (the DBC's order; the checksum is computed) and the counter's modulo."""
+
+    name: str
+    counter: str
+    values: tuple
+    modulo: int
+
+
+def transmit_table(sender: str = "RT") -> dict[str, TxFrame]:
+    """name -> :class:`TxFrame` of every message ``sender`` transmits (the rig loop: RT), read from the DBC."""
+    out = {}
+    for m in database().messages:
+        if sender not in m.senders:
+            continue
+        counters = [s for s in m.signals if s.dbc is not None and "CounterModulo" in s.dbc.attributes]
+        if len(counters) != 1:
+            raise ValueError(f"{m.name}: the DBC gives {len(counters)} counter signals (CounterModulo), the loop needs one")
+        counter = counters[0]
+        modulo = counter.dbc.attributes["CounterModulo"].value
+        if not isinstance(modulo, int):
+            raise ValueError(f"{m.name}.{counter.name}: CounterModulo is not an integer")
+        values = tuple(s.name for s in m.signals if s is not counter and not s.name.endswith("Checksum"))
+        out[m.name] = TxFrame(m.name, counter.name, values, modulo)
+    return out
 
 
 class Unpacker:

@@ -401,12 +401,12 @@ def parse_reference(spec) -> dict:
 
 
 def _sibling_reference(path: Path):
-    stem = path.name[: -len(path.suffix)] if path.suffix else path.name
-    for suffix in (".csv", ".parquet", ".signals.csv", ".signals.parquet"):  # the rig loop's table: <stem>.csv
-        p = path.with_name(stem + suffix)
-        if p.exists():
-            return {"table": str(p)}
-    ev = path.with_name(stem + ".events.json")
+    from ..can_log import run_files, signal_table_beside
+
+    table = signal_table_beside(path)  # the rig loop's table: <stem>.csv
+    if table is not None:
+        return {"table": str(table)}
+    ev = run_files(path).events
     if ev.exists():
         import json
 
@@ -445,15 +445,12 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     Time is the sample count at Ts (lockstep logs carry no wall time); a lost frame (a gap in
     the sensor counter) or a frame failing its checksum is refused with its sample.
     """
-    import can
-
     from ..can_frames import STATES as RIG_STATES
     from ..can_frames import codecs as dbc_codecs
+    from ..can_log import CanLog
 
-    cd = dbc_codecs()
-    sens, drv, rem, status = cd["SENSOR"], cd["DRIVE_CMD"], cd["REMSA_CMD"], cd["STATUS"]
+    sens = dbc_codecs()["SENSOR"]
     ended = {RIG_STATES[s] for s in ("stopping", "safe", "fault")}
-    reader_cls = can.BLFReader if kind == "blf" else can.ASCReader
     ang: list[float] = []
     frc: list[float] = []
     pa: list[float] = []
@@ -463,19 +460,11 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
     c_em = None
     want_drive = False
     last_ctr = None
-    n_ck = 0
     try:
-        reader = reader_cls(str(path))
-        for msg in reader:
-            aid = msg.arbitration_id
-            if aid == sens.frame_id:
-                data = bytes(msg.data)
-                if len(data) != sens.length:
-                    raise UserError(f"{path}: SENSOR frame of {len(data)} bytes at sample {len(ang)} (DBC: {sens.length})")
-                if not sens.checksum_ok(data):
-                    n_ck += 1
-                    raise UserError(f"{path}: SENSOR frame at sample {len(ang)} fails its checksum")
-                d = sens.decode(data)
+        for frame in CanLog(path, kind):  # refuses a SENSOR frame failing its checksum, naming its sample
+            name = frame.name
+            if name == "SENSOR":
+                d = frame.signals
                 ctr = int(d["SNS_Counter"])
                 if last_ctr is not None and ctr != (last_ctr + 1) % 16:
                     raise UserError(
@@ -492,13 +481,13 @@ def read_can_log(path: Path, kind: str, *, Ts: float | None, reference=None) -> 
                 pa.append(d["SNS_PressureA"] if s == 0 else np.nan)
                 pb.append(d["SNS_PressureB"] if s == 1 else np.nan)
                 want_drive = True
-            elif aid == drv.frame_id and want_drive:
-                cur.append(drv.decode(bytes(msg.data))["DRV_Current"])
+            elif name == "DRIVE_CMD" and want_drive:
+                cur.append(frame.signals["DRV_Current"])
                 want_drive = False
-            elif aid == status.frame_id and ang and int(status.decode(bytes(msg.data))["ST_State"]) in ended:
+            elif name == "STATUS" and ang and int(frame.signals["ST_State"]) in ended:
                 break  # the safe stop: later sensor frames answer the ramp, not the run
-            elif aid == rem.frame_id and c_em is None:
-                d = rem.decode(bytes(msg.data))
+            elif name == "REMSA_CMD" and c_em is None:
+                d = frame.signals
                 if d["REM_Enable"]:
                     c_em = float(d["REM_Damping"])
     except UserError:

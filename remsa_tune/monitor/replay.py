@@ -14,11 +14,11 @@ import math
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 import pandas as pd
 
-from ..can_frames import FAULTS, STATES, codecs
+from ..can_frames import FAULTS, STATES
+from ..can_log import CanLog, run_files, signal_table_beside
 from ..errors import UserError
 from ..inputs import regular_file
 from ..metrics import RunningFit
@@ -40,19 +40,19 @@ TABLE_COLUMNS = ("theta_ref_deg", "theta_meas_deg", "i_cmd_A")
 
 def _table(log: Path) -> pd.DataFrame | None:
     """The run's signal table beside the log, or None; a damaged one is one UserError naming it."""
-    for p in (log.with_suffix(".csv"), log.with_name(log.stem + ".signals.csv"), log.with_suffix(".parquet")):
-        if p.exists() and p != log:
-            regular_file(p, "signal table", max_bytes=None)
-            try:
-                t = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-            except Exception as exc:  # noqa: BLE001 - pandas and pyarrow raise many kinds: one line
-                first = (str(exc).strip().splitlines() or [""])[0][:160]
-                raise UserError(f"{p}: the signal table beside the log is not readable ({type(exc).__name__}: {first})") from None
-            missing = [c for c in TABLE_COLUMNS if c not in t.columns]
-            if missing:
-                raise UserError(f"{p}: the signal table beside the log has no column '{missing[0]}' (not a remsa-tune run table?)")
-            return t
-    return None
+    p = signal_table_beside(log)
+    if p is None:
+        return None
+    regular_file(p, "signal table", max_bytes=None)
+    try:
+        t = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+    except Exception as exc:  # noqa: BLE001 - pandas and pyarrow raise many kinds: one line
+        first = (str(exc).strip().splitlines() or [""])[0][:160]
+        raise UserError(f"{p}: the signal table beside the log is not readable ({type(exc).__name__}: {first})") from None
+    missing = [c for c in TABLE_COLUMNS if c not in t.columns]
+    if missing:
+        raise UserError(f"{p}: the signal table beside the log has no column '{missing[0]}' (not a remsa-tune run table?)")
+    return t
 
 
 def _clock(ev_path: Path) -> str | None:
@@ -74,10 +74,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     Ts = params.controller.Ts
     lim = Limits().checked(params)
     table = _table(log)
-    wall = _clock(log.with_suffix(".events.json")) == "wall"
-    c = codecs()
-    ids = {c[n].frame_id: n for n in ("SENSOR", "DRIVE_CMD", "STATUS")}
-    sens, drive, status = c["SENSOR"], c["DRIVE_CMD"], c["STATUS"]
+    wall = _clock(run_files(log).events) == "wall"
     ref = table["theta_ref_deg"].to_numpy() if table is not None else None
     fit, missed, done = RunningFit(), 0, 0
     base = {"i_limit_A": lim.current_fault_A, "p_min_bar": lim.pressure_min_bar, "p_max_bar": lim.pressure_max_bar}
@@ -111,13 +108,11 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
 
     st_state, st_fault = "idle", "none"
     try:
-        reader = can.BLFReader(str(log))
-        for m in reader:
-            name = ids.get(m.arbitration_id)
+        frames = CanLog(log, "blf", skip_bad_checksums=True)  # skipped and counted: the outcome says how many
+        for f in frames:
+            name = f.name
             if name == "SENSOR":
-                if not sens.checksum_ok(m.data):
-                    continue
-                d = sens.decode(m.data)
+                d = f.signals
                 k += 1
                 theta = d["SNS_LeverAngle"]
                 if d["SNS_PressureSel"]:
@@ -126,7 +121,7 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                     p_a = d["SNS_PressureA"]
                 pending = k % EVERY_TICKS == 0
             elif name == "DRIVE_CMD":
-                i_in = drive.decode(m.data)["DRV_Current"]
+                i_in = f.signals["DRV_Current"]
                 if pending and st_state == "running":
                     pending = False
                     row = table.iloc[k] if table is not None and k < len(table) else None
@@ -143,10 +138,9 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
                         }
                     )
             elif name == "STATUS":
-                d = status.decode(m.data)
+                d = f.signals
                 st_state = _STATE_NAMES.get(d["ST_State"], str(d["ST_State"]))
                 st_fault = _FAULT_NAMES.get(d["ST_Fault"], str(d["ST_Fault"]))
-        reader.stop()
     except Exception as exc:  # noqa: BLE001 - a damaged log: one line
         raise UserError(f"{log}: cannot read the CAN log ({type(exc).__name__}: {exc})") from None
     if k < 0:
@@ -154,6 +148,8 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     if table is not None:  # the outcome counts every recorded tick
         missed += account(done, len(table))
     final = "safe: completed" if st_state == "safe" else f"stopped: {st_fault}; last STATUS {st_state}"
+    if frames.skipped_checksums:
+        final += f"; {frames.skipped_checksums} SENSOR frames failing their checksum skipped"
     last = out[-1] if out else {**base, "theta_ref_deg": math.nan, "i_cmd_A": math.nan, "fit_ratio_pct": math.nan, "missed_ticks": 0}
     out.append({**last, **bus_readings(), "watchdog_state": final + " (replay)"})
     return out

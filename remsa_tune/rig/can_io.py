@@ -11,6 +11,7 @@ from ..can_frames import (  # noqa: F401
     STATES,
     FrameCodec,
     Packer,
+    TxFrame,
     Unpacker,
     bus_load,
     classic_frame_bits,
@@ -20,4 +21,5 @@ from ..can_frames import (  # noqa: F401
     fd_frame_seconds,
     frame_checksum,
     frame_value,
+    transmit_table,
 )

@@ -27,7 +27,8 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
-from ..can_frames import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
+from ..can_frames import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database, transmit_table
+from ..can_log import run_files
 from ..errors import UserError
 from ..limits import FLAGS, LIMITS
 from ..metrics import RunningFit
@@ -276,9 +277,9 @@ class RigLoop:
         if len(self.noise) < self.n:
             raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
-        default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv" else ".csv"))
-        self.table_path = claim(table_path or default_table, force)
-        self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
+        files = run_files(self.log_path, table_path)
+        self.table_path = claim(files.table, force)
+        self.events_path = claim(files.events, force)
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
         self.interrupt_after_ticks = interrupt_after_ticks
@@ -292,16 +293,9 @@ class RigLoop:
         self._own_ids = frozenset(c[name].frame_id for name in OWN_FRAMES)
         self._unpack = c["SENSOR"].unpacker(SENSOR_FIELDS)
         self._tx = {}
-        for name, signals in (
-            ("DRIVE_CMD", ("DRV_Counter", "DRV_Current")),
-            ("STATUS", ("ST_Counter", "ST_State", "ST_Fault")),
-            ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable")),
-        ):
+        for name, tx in transmit_table("RT").items():  # the frames the DBC has RT send, their signals in its order
             msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False, is_rx=False)
-            counter = database().get_message_by_name(name).get_signal_by_name(signals[0])
-            modulo = counter.dbc.attributes["CounterModulo"].value
-            assert isinstance(modulo, int), f"{name}.{signals[0]}: CounterModulo is not an integer"
-            self._tx[name] = _TxFrame(msg, c[name].packer(signals), modulo)
+            self._tx[name] = _TxFrame(msg, c[name].packer((tx.counter, *tx.values)), tx.modulo)
         self._heartbeat_ticks = cycle_ticks("STATUS", self.Ts)
         # the record: one row per tick, written through a flat memoryview (no allocation per tick)
         self.rec = np.full((self.n + 1, len(COLUMNS)), np.nan)

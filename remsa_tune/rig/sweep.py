@@ -32,6 +32,7 @@ import pandas as pd
 
 from .. import twin
 from ..can_frames import codecs
+from ..can_log import run_files
 from ..codegen.binding import RtStep
 from ..codegen.build import generate_sweep
 from ..errors import UserError
@@ -112,8 +113,8 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
         "sweep": out,
         "incomplete": out.with_name(f"{stem}.incomplete{ext}"),
         "blf": log,
-        "table": log.with_name(log.stem + ".signals.csv"),
-        "events": log.with_suffix(".events.json"),
+        "table": log.with_name(log.stem + ".signals.csv"),  # (<stem>.csv is the sweep itself)
+        "events": run_files(log).events,
     }
 
 
