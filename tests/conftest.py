@@ -89,3 +89,32 @@ def assert_one_line_error(code: int, err: str, *needles: str) -> str:
 def rms(x) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x**2)))
+
+
+# --- the fast tier ---------------------------------------------------------------------------
+# `python3 -m pytest` (CI, "-m 'not slow'" from pyproject.toml) runs everything but the slow checks.
+# `python3 -m pytest -m "not slow and not heavy"` is the fast tier for an edit-test loop: it leaves
+# out the checks marked `heavy` here, the integration ones that each take seconds to minutes on 2
+# cores: the rig loop over CAN and its processes, campaigns, the live monitor in Chromium, the
+# README's commands, identification of damaged inputs, the bench formats end to end, and the tests
+# that share a whole robust-tuning run. A file given by name runs in full unless -m says otherwise.
+HEAVY_FILES = frozenset(
+    {
+        "test_rig.py",
+        "test_rig_safety.py",
+        "test_rig_sweep.py",
+        "test_campaign.py",
+        "test_monitor.py",
+        "test_readme.py",
+        "test_identify_bad_input.py",
+        "test_formats.py",
+    }
+)
+#: module fixtures that run a whole workflow (optimise --robust): every test using one is heavy
+HEAVY_FIXTURES = frozenset({"robust_run", "infeasible_run", "no_zero_load_run"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in HEAVY_FILES or HEAVY_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.heavy)
