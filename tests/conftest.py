@@ -112,9 +112,12 @@ HEAVY_FILES = frozenset(
 )
 #: module fixtures that run a whole workflow (optimise --robust): every test using one is heavy
 HEAVY_FIXTURES = frozenset({"robust_run", "infeasible_run", "no_zero_load_run"})
+#: single tests of the other files that take a minute or more (by name)
+HEAVY_TESTS = frozenset({"test_joint_fit_of_two_recordings"})
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.path.name in HEAVY_FILES or HEAVY_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+        heavy_fixture = HEAVY_FIXTURES.intersection(getattr(item, "fixturenames", ()))
+        if item.path.name in HEAVY_FILES or heavy_fixture or getattr(item, "originalname", item.name) in HEAVY_TESTS:
             item.add_marker(pytest.mark.heavy)
