@@ -37,6 +37,7 @@ from .inputs import parse_toml, regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
 from .rig.sweep import SweepSpec as RigSweepSpec
+from .scenario import DEFAULT_ROAD, Road
 from .verdict import Targets
 
 if TYPE_CHECKING:
@@ -89,9 +90,9 @@ class TuneSpec:
 class VerifySpec:
     cems: tuple = PAPER_LOADS_N_S_M
     seeds: tuple = (0,)
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"
+    road_class: str = DEFAULT_ROAD.road_class
+    speed_kmh: float = DEFAULT_ROAD.speed_kmh
+    road_convention: str = DEFAULT_ROAD.road_convention
     duration_s: float = 20.0
 
 
@@ -485,7 +486,7 @@ class Campaign:
         tuning = load_tuning(up["tune"]["outputs"]["tuning"])
         ident = load_params(up["identify"]["outputs"]["identified"])
         v = self.spec.verify
-        rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
+        rep = gate.check(tuning, ident, list(v.cems), road=Road(v.road_class, v.speed_kmh, v.road_convention))
         gate.require(rep)  # a campaign deploys only what the gate accepts
         b = generate(tuning, ident, d / "build", force=True, deployment={**rep.as_dict(), "overridden": False, "overridden_by": None})
         return {
@@ -563,7 +564,7 @@ class Campaign:
         paper = Tuning.from_params(ident, "mf", scheduled=False)
         sc = self._verify_scenario(st, paper.compensation)
         v = self.spec.verify
-        rep = gate.check(paper, ident, [sc.c_em_N_s_m], road=(v.road_class, v.speed_kmh, v.road_convention))
+        rep = gate.check(paper, ident, [sc.c_em_N_s_m], road=Road(v.road_class, v.speed_kmh, v.road_convention))
         out = {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "tuned_by": "paper", "gate": rep.as_dict()}
         out["predicted"] = {k: simulate(ident, sc, tuning=paper).metrics.get(k) for k in self.KEEP}
         if not rep.ok:
@@ -668,6 +669,6 @@ class Campaign:
 # ------------------------------------------------------------------------------ the report
 def render_report(c: Campaign, recs: dict) -> str:
     """One self-contained HTML page: figures embedded, no network (``reports.campaign_report``)."""
-    from .reports.campaign_report import render
+    from .campaign_report import render
 
     return render(c, recs)

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 from .errors import InfeasibleError
 from .params import Params
+from .scenario import DEFAULT_ROAD, Road
 
 
 class GateRefused(InfeasibleError):
@@ -88,12 +89,12 @@ def gd_poles_rad_s(gd: dict) -> list[float]:
     return [abs(gd["p3"]), abs(gd["p4"]), math.sqrt(abs(gd["a4"]))]
 
 
-def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: GateLimits | None = None) -> GateReport:
+def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: GateLimits | None = None) -> GateReport:
     """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
     from . import analysis
+    from .covariance import expected_performance
     from .margins import margins
     from .models import road as road_model
-    from .optimise.covariance import expected_performance
     from .sim.simulate import Scenario, simulate
     from .tuning import controller_setup
 

@@ -194,7 +194,7 @@ class SensorParams:
 def drive_cmd_range_A() -> float:
     """The largest current magnitude the DRIVE_CMD frame carries (data/remsa_rig.dbc:
     DRV_Current's range, the smaller of its two ends): no drive rating can be above it."""
-    from .rig.can_io import database
+    from .can_frames import database
 
     sig = database().get_message_by_name("DRIVE_CMD").get_signal_by_name("DRV_Current")
     assert sig.minimum is not None and sig.maximum is not None, "the DBC gives DRIVE_CMD.DRV_Current no range"

@@ -24,6 +24,7 @@ from .errors import UserError
 from .inputs import bounded, parse_json, regular_file
 from .params import GROUPS, Params, params_from_tables, params_tables
 from .reports.output import to_json, write_text
+from .scenario import Scenario
 
 FORMAT = "remsa-tune tuning 2"
 FORMATS = ("remsa-tune tuning 1", FORMAT)  # 1: carries only G_p's bench and remsa parameters, not the whole model
@@ -205,8 +206,6 @@ def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
 def _check_scenarios(sc: dict, path: Path) -> None:
     """The loads and the road a tuning was made for (codegen's deployment gate runs them) are
     usable scenarios; else one UserError naming the file and the key."""
-    from .sim.simulate import Scenario
-
     loads = sc.get("c_em_N_s_m", [])
     if not isinstance(loads, list):
         raise UserError(f"{path}: scenarios.c_em_N_s_m must be a list of loads in N*s/m, got {loads!r}")
@@ -263,10 +262,8 @@ def load_tuning(path: str | Path) -> Tuning:
         for f in fields
     }  # optional keys take their default
     comp = d.get("compensation", "mf")
-    from .models.control import modes
-
-    if comp not in modes():
-        raise UserError(f"{path}: compensation '{comp}' unknown (known: {', '.join(modes())})")
+    if not isinstance(comp, str) or not comp.isidentifier():  # which names are modes: the registry's (models.modes)
+        raise UserError(f"{path}: compensation {comp!r} is not the name of a compensation mode")
     carried = {}
     if d["format"] == FORMAT:
         mdl = d.get("model")

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import UserError
-from .models import bench, control
+from .models import bench, modes
 from .models.control import DEG_PER_RAD
 from .models.drive import drive_lag_step
 from .models.hil import bench_measurements, bench_step, design_coeffs
@@ -310,8 +310,8 @@ def pressure_in_frame(k):
 def sensor_frame(sens):
     """What the SENSOR frame carries of the readings ``sens`` (plant_step's output): lever angle
     [deg], force [N], line pressures A and B [bar], each at its frame resolution and range
-    (``rig.can_io.frame_value``: the codec's rounding, symbolically)."""
-    from .rig.can_io import frame_value
+    (``can_frames.frame_value``: the codec's rounding, symbolically)."""
+    from .can_frames import frame_value
 
     return (
         frame_value(sens[S.theta_m_rad] * DEG_PER_RAD, "SENSOR", "SNS_LeverAngle"),
@@ -336,13 +336,13 @@ def sweep_step(variants: tuple[str, ...] = ()) -> ca.Function:
     DRIVE_CMD frame's current (0.04 A), whatever the sensors' own resolution ([sensors]). The twin
     node on the bus is :func:`plant_step` and the rig loop's sweep tick is
     ``codegen.build.sweep_tick`` (the same ``control.controller_step``); this offline step is the
-    same two functions with the frames' encoding (``rig.can_io.frame_value``) between them instead
+    same two functions with the frames' encoding (``can_frames.frame_value``) between them instead
     of a bus. With the twin node's noise stream (the seed's standard-normal draws, in step order)
     a lockstep sweep over CAN reproduces this recording sample for sample, bit for bit.
     """
-    from .rig.can_io import frame_value
+    from .can_frames import frame_value
 
-    st = control.structure("none")
+    st = modes.structure("none")
     theta = theta_symbol()
     p = ParamView(theta)
     variants = tuple(v for v in VARIANTS if v in variants)
@@ -350,14 +350,14 @@ def sweep_step(variants: tuple[str, ...] = ()) -> ca.Function:
     x = ca.SX.sym("x", nxp + st.nx)
     u = ca.SX.sym("u", 5)
     cem = ca.SX.sym("c_em")
-    co = ca.SX.sym("coeffs", control.n_coeffs(st))
+    co = ca.SX.sym("coeffs", modes.n_coeffs(st))
     tv = ca.SX.sym("twin", len(TWIN_VECTOR))
     xb = x[:nxp]
     plant = plant_step(variants)
     theta_ref, noise = u[0], u[1:]  # the sweep's u: theta_ref, then PLANT_INPUTS' noise samples
     _, sens = plant(xb, ca.vertcat(0, noise), cem, theta, tv)  # the readings of x_k do not depend on the current
     angle_deg, force_N, p_a_bar, p_b_bar = sensor_frame(sens)
-    xc_next, out = control.controller_step(x[nxp:], theta_ref, angle_deg / DEG_PER_RAD, co, st, p)
+    xc_next, out = modes.controller_step(x[nxp:], theta_ref, angle_deg / DEG_PER_RAD, co, st, p)
     i_drive = frame_value(out["i_in"], "DRIVE_CMD", "DRV_Current")
     xn, _ = plant(xb, ca.vertcat(i_drive, noise), cem, theta, tv)
     y = ca.vertcat(theta_ref, angle_deg, force_N, p_a_bar, p_b_bar, i_drive, sens[S.theta_l_rad])  # SWEEP_OUTPUTS
@@ -386,7 +386,7 @@ def chirp_reference_deg(t, amplitude_deg: float, f0_hz: float, f1_hz: float, kin
 def check_sweep(Ts: float, amplitude_deg: float, f0_hz: float, f1_hz: float, chirp: str, duration_s: float, c_em: float) -> None:
     """A UserError naming the first sweep setting that is not usable (its field)."""
     from .inputs import bounded, violation
-    from .sim.simulate import MAX_CEM_N_S_M, MAX_DURATION_S
+    from .scenario import MAX_CEM_N_S_M, MAX_DURATION_S
 
     two = f"must be > 0 and <= {MAX_DURATION_S:g} s (at least 2 samples of {Ts:g} s)"
     bounded("duration_s", duration_s, 0.0, MAX_DURATION_S, "s", low_open=True, say="{label} {value}: " + two)
@@ -415,7 +415,7 @@ def sweep_noise(seed: int, n: int) -> np.ndarray:
 
 def remsa_damping_in_frame(c_em: float) -> float:
     """c_em as the REMSA_CMD frame carries it (0.1 N*s/m): the damping the twin's REmSA applies."""
-    from .rig.can_io import codecs
+    from .can_frames import codecs
 
     c = codecs()["REMSA_CMD"]
     return c.decode(c.encode({"REM_Damping": c_em, "REM_Enable": 1, "REM_Counter": 0}))["REM_Damping"]

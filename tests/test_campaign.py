@@ -124,7 +124,7 @@ def _assert_report_opens_with_the_verdict(report: str, out: Path) -> None:
     import re
 
     from remsa_tune.campaign import Campaign, load_campaign
-    from remsa_tune.reports.campaign_report import campaign_verdict
+    from remsa_tune.campaign_report import campaign_verdict
 
     body = report.split("<body>")[1]
     first = body.index("<div class='box ")

@@ -11,7 +11,7 @@ import pytest
 from scipy import signal
 
 from remsa_tune.errors import UserError
-from remsa_tune.models import bench, control, lti
+from remsa_tune.models import bench, control, lti, modes
 from remsa_tune.models import quarter_car as qc
 from remsa_tune.models.symbols import ParamView
 
@@ -251,7 +251,7 @@ def test_pid_is_appendix_c_on_degrees(pv, nominal):
 def test_unknown_compensation_is_a_user_error():
     """structure('pid2') raises UserError listing the valid modes."""
     with pytest.raises(UserError, match="none, inverse, mf"):
-        control.structure("pid2")
+        modes.structure("pid2")
 
 
 def test_paramview_rejects_wrong_length():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from remsa_tune import params as P
-from remsa_tune.models import control
+from remsa_tune.models import control, modes
 from remsa_tune.models.hil import design_coeffs, hil_model
 from remsa_tune.models.modes import REGISTRY, mf
 from remsa_tune.models.symbols import ParamView
@@ -32,7 +32,7 @@ def _plants():
 def _linear_mode(params: P.Params, mode: str):
     """The mode's block theta_ref -> (theta_d, i_ff) as numeric matrices with c_em symbolic, linearised at rest
     with the damping filter at its steady state for that c_em (mf), and the state transition."""
-    comp = control.compensation(mode)
+    comp = modes.compensation(mode)
     st = comp.structure
     p = ParamView(ca.DM(params.vector()))
     co = st.layout.unpack(ca.DM(design_coeffs(params, mode))[: st.layout.size])
@@ -62,7 +62,7 @@ def test_registry_holds_every_mode_once():
     assert list(REGISTRY) == ["none", "inverse", "mf"]
     assert all(m.name == k and m.structure.mode == k for k, m in REGISTRY.items())
     with pytest.raises(Exception, match="none, inverse, mf"):
-        control.structure("preview2")
+        modes.structure("preview2")
 
 
 @pytest.mark.parametrize("plant", list(_plants()))
@@ -163,5 +163,5 @@ def test_scheduled_step_equals_the_per_load_design_in_closed_loop():
 def test_mode_sizes_come_from_the_registry():
     for name, comp in REGISTRY.items():
         m = hil_model(name)
-        assert m.n_coeffs == control.n_coeffs(comp.structure)
+        assert m.n_coeffs == modes.n_coeffs(comp.structure)
         assert len(design_coeffs(P.nominal(), name)) == m.n_coeffs

@@ -27,8 +27,9 @@ from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 from ..errors import UserError
-from ..models.hil import RT_OUTPUTS
-from .build import CFLAGS, FLAGS, LIMITS, RT_MEASUREMENTS, SCENARIO
+from ..limits import FLAGS, LIMITS
+from ..models.hil import RT_OUTPUTS, SCENARIO
+from .abi import CFLAGS, RT_MEASUREMENTS
 
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 #: unit of a signal from its name's suffix, and the unit's SI base exponents for UnitDefinitions

@@ -151,65 +151,11 @@ class Structure:
 PID_LAYOUT = Layout(*block_fields("pid", 2))
 
 
-def modes() -> dict:
-    """The registry of compensation modes (``models.modes``): name -> :class:`Compensation`."""
-    from .modes import REGISTRY
-
-    return REGISTRY
-
-
-def compensation(mode: str):
-    reg = modes()
-    if mode not in reg:
-        from ..errors import UserError
-
-        raise UserError(f"compensation {mode}: unknown (use one of {', '.join(reg)})", "compensation")
-    return reg[mode]
-
-
-def structure(mode: str) -> Structure:
-    return compensation(mode).structure
-
-
-def n_coeffs(st: Structure) -> int:
-    return st.layout.size + PID_LAYOUT.size
-
-
 def pid_block(p):
     """The PID of Appendix C discretised by forward Euler: (Ad, Bd, C, D), e in degrees."""
     Ap, Bp, Cp, Dp = pid_continuous(p)
     Apd, Bpd = forward_euler(Ap, Bp, p.Ts)
     return Apd, Bpd, Cp, ca.SX(Dp)
-
-
-def design_vector(p, mode: str) -> ca.SX:
-    """The controller coefficient vector of a compensation mode, designed from the model ``p``:
-    the mode's own coefficients, then the PID's."""
-    comp = compensation(mode)
-    return ca.vertcat(comp.structure.layout.pack(comp.design(p)), PID_LAYOUT.pack(block_values("pid", pid_block(p))))
-
-
-def controller_step(xc, theta_ref, theta_meas, coeffs, st: Structure, p, c_em=0.0):
-    """One Ts step of the compensated position controller (Fig 4 / Fig 7).
-
-    theta_ref, theta_meas in rad; ``c_em`` [N*s/m] is the REmSA damping commanded this tick (a
-    self-scheduling mode designs its compensation from it). Returns (xc_next, dict of outputs);
-    i_in is the current the drive applies after the eq (13) saturation, with back-calculation
-    anti-windup (gain K_aw) on the PID integrator.
-    """
-    comp = compensation(st.mode)
-    n = st.layout.size
-    co = st.layout.unpack(coeffs[:n])
-    pid = PID_LAYOUT.unpack(coeffs[n : n + PID_LAYOUT.size])
-    xm, xp = xc[: st.n_mode], xc[st.n_mode : st.nx]
-    theta_d, i_ff, xm_next = comp.reference_and_feedforward(xm, theta_ref, c_em, co, p)
-    e_deg = (theta_d - theta_meas) * DEG_PER_RAD
-    i_pid, xp_next = block_step(pid, "pid", xp, e_deg)
-    i_cmd = i_pid + i_ff
-    i_in = bench.saturate_current(i_cmd, p)
-    aw = ca.if_else(p.I > 0, p.Ts * p.K_aw * (i_in - i_cmd) / ca.fmax(p.I, 1e-300), 0)
-    out = {"theta_d": theta_d, "i_ff": i_ff, "i_pid": i_pid, "i_cmd": i_cmd, "i_in": i_in, "e_deg": e_deg}
-    return ca.vertcat(xm_next, xp_next + ca.vertcat(aw, 0)), out
 
 
 def tustin_tf(tf: tuple, Ts):

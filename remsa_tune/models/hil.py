@@ -24,7 +24,7 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from . import bench, control, quarter_car, road
+from . import bench, modes, quarter_car, road
 from .drive import drive_lag_step
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
@@ -86,13 +86,13 @@ class HilModel:
     """Symbolic functions of the HiL loop for one compensation mode ("none", "inverse", "mf")."""
 
     def __init__(self, mode: str = "mf"):
-        self.structure = control.structure(mode)
+        self.structure = modes.structure(mode)
         self.mode = mode
         st = self.structure
         theta = theta_symbol()
         p = ParamView(theta)
-        self.n_coeffs = control.n_coeffs(st)
-        self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)], ["theta"], ["coeffs"])
+        self.n_coeffs = modes.n_coeffs(st)
+        self.design = ca.Function("design_" + mode, [theta], [modes.design_vector(p, mode)], ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
         self.nx_rt = quarter_car.NX + 1 + st.nx
         self.nx = bench.NX + self.nx_rt
@@ -106,7 +106,7 @@ class HilModel:
         xv = xrt[: quarter_car.NX + 1]
         xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
+        xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
         xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
@@ -168,7 +168,7 @@ class HilModel:
         cem = ca.SX.sym("c_em")
         xb = xl[: bench.NX]
         th_l, F_p = bench_measurements(xb, cem, p)
-        xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p, cem)
+        xc_next, out = modes.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p, cem)
         xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
         yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[bench.IX["p_h_Pa"]])
         self.bench_loop_step_noisy = ca.Function(

@@ -15,25 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..can_log import mf4_support  # noqa: F401 (re-exported: the rig loop calls it before writing an .mf4)
+
 #: unit of a signal from its name's suffix (the project's names carry their units)
 UNITS = (("_deg", "deg"), ("_N", "N"), ("_bar", "bar"), ("_A", "A"), ("_us", "us"), ("_s", "s"), ("_N_s_m", "N*s/m"))
 SIGNALS_COMMENT = "remsa-tune rig loop: decoded physical signals, one row per tick"
-
-
-def mf4_support():
-    """python-can's MF4 module, usable. asammdf imports python-can while it is itself being imported:
-    when asammdf is imported first, ``can.io.mf4`` finds a half-made asammdf and disables its MF4
-    reader and writer for the process. Re-running that module's code once asammdf is complete
-    fills in its globals (the classes python-can has already handed out read them from there)."""
-    import importlib
-
-    import can.io.mf4 as mf4
-
-    if getattr(mf4, "asammdf", None) is None:
-        import asammdf  # noqa: F401 - complete now
-
-        importlib.reload(mf4)
-    return mf4
 
 
 def unit(name: str) -> str:

@@ -31,13 +31,14 @@ from pathlib import Path
 import pandas as pd
 
 from .. import twin
+from ..can_frames import check_loop_on_bus, codecs
+from ..can_log import run_files
 from ..codegen.binding import RtStep
 from ..codegen.build import generate_sweep
 from ..errors import UserError
 from ..params import Params
-from ..reports.output import claim
+from ..reports.output import claim, to_json
 from ..sim.simulate import Scenario
-from .can_io import check_loop_on_bus, codecs
 from .loop import COL, RigLoop, bus_config
 from .recorder import check_log_path, write_atomically
 from .rt import RtOptions
@@ -112,8 +113,8 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
         "sweep": out,
         "incomplete": out.with_name(f"{stem}.incomplete{ext}"),
         "blf": log,
-        "table": log.with_name(log.stem + ".signals.csv"),
-        "events": log.with_suffix(".events.json"),
+        "table": log.with_name(log.stem + ".signals.csv"),  # (<stem>.csv is the sweep itself)
+        "events": run_files(log).events,
     }
 
 
@@ -250,9 +251,7 @@ def run_sweep(
             code = code or EXIT_CODES["disk_full"]
     summary["sweep"] = sweep
     try:  # the events file says what became of the sweep (atomically: it never holds half a file)
-        import json
-
-        write_atomically(paths["events"], lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))
+        write_atomically(paths["events"], lambda p: p.write_text(to_json(summary) + "\n"))
     except OSError as exc:
         summary.setdefault("write_errors", []).append(f"{paths['events']}: {exc}")
         code = code or EXIT_CODES["disk_full"]

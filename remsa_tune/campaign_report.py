@@ -16,8 +16,8 @@ import platform
 from datetime import UTC, datetime
 from pathlib import Path
 
-from ..margins import phase_margin_note
-from ..verdict import Targets, evaluate, failures, summary_line, table_rows
+from .margins import phase_margin_note
+from .verdict import Targets, evaluate, failures, summary_line, table_rows
 
 CSS = (
     "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222;line-height:1.4}table{border-collapse:collapse;"
@@ -91,9 +91,9 @@ def campaign_verdict(recs: dict, targets: Targets, prefix: str = "verify-") -> d
     if prefix == "verify-":
         dm = _margins_by_load(recs["tune"]["outputs"])
     else:  # the paper's tuning's own margins, on the identified model
-        from ..margins import margins_over_loads
-        from ..params import load_params
-        from ..tuning import Tuning
+        from .margins import margins_over_loads
+        from .params import load_params
+        from .tuning import Tuning
 
         ident = load_params(recs["identify"]["outputs"]["identified"])
         cems = sorted({o["c_em_N_s_m"] for _, o in _runs(recs, prefix)})
@@ -115,7 +115,7 @@ def campaign_verdict(recs: dict, targets: Targets, prefix: str = "verify-") -> d
 
 def _changes(ident, tuning) -> list[list[str]]:
     """What the optimised tuning changed against the paper's: each PID and G_d value, and G_p."""
-    from ..tuning import Tuning
+    from .tuning import Tuning
 
     paper = Tuning.from_params(ident, "mf", scheduled=False)
     rows = []
@@ -139,11 +139,11 @@ def render(c, recs: dict) -> str:
     import casadi
     import numpy
 
-    from .. import __version__
-    from ..identify.fit import residual_colour
-    from ..params import load_params, param_info
-    from ..tuning import load_tuning
-    from . import plots
+    from . import __version__
+    from .identify.fit import residual_colour
+    from .params import load_params, param_info
+    from .reports import plots
+    from .tuning import load_tuning
 
     spec = c.spec
     casadi_version = casadi.__version__  # type: ignore[attr-defined]  # the stubs casadi ships omit it
