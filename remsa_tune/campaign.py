@@ -668,7 +668,7 @@ class Campaign:
 
 # ------------------------------------------------------------------------------ the report
 def render_report(c: Campaign, recs: dict) -> str:
-    """One self-contained HTML page: figures embedded, no network (``reports.campaign_report``)."""
+    """One self-contained HTML page: figures embedded, no network (``campaign_report``)."""
     from .campaign_report import render
 
     return render(c, recs)

@@ -139,7 +139,7 @@ NOT_OURS = {
     "monitor/browser.py": "Chromium's own options",
     "codegen/build.py": "gcc --version",
     "campaign.py": "the report's 'reproduce' command line",
-    "reports/campaign_report.py": "the report's 'reproduce' command line (moved here from campaign.py)",
+    "campaign_report.py": "the report's 'reproduce' command line (moved here from campaign.py)",
 }
 
 
