@@ -94,7 +94,7 @@ def main() -> None:
     seeds = list(range(args.seeds))
     truth = bench_truth()
     truths = {"hot oil, 40 N, 0.2 ms lag, rig sensors": truth}
-    variant = Path(str(data_path("truth_hot.toml"))).with_name("truth_variant.toml")
+    variant = Path(__file__).resolve().parents[1] / "data" / "truth_variant.toml"
     if variant.exists():
         truths[f"structural variant ({variant.name})"] = P.load_params(variant)
     else:
