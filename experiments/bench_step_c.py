@@ -1,0 +1,110 @@
+"""Time per tick of the generated real-time step in C: the self-scheduling MF build beside a build
+with G_p fixed at one load (the baseline), measured in the same process.
+
+A small C harness (written here, compiled with the build's own sources) calls ``rt_tick_<mode>``
+``--ticks`` times with a c_em that switches 0 <-> 1500 N*s/m every 200 ticks, times every call with
+CLOCK_MONOTONIC and prints the median, the 99th and 99.99th percentiles and the worst call.
+
+    python3 experiments/bench_step_c.py [--ticks 1000000] [--repeats 3]
+
+Prints one row per build and repeat, then the medians over the repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import tempfile
+from pathlib import Path
+
+from remsa_tune import params as P
+from remsa_tune.codegen.build import generate
+from remsa_tune.sim.compiled import compiler
+from remsa_tune.tuning import Tuning
+
+HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "@NAME@.h"
+#include "remsa_rt_data.h"
+
+static int cmp(const void* a, const void* b) { double d = *(const double*)a - *(const double*)b; return (d > 0) - (d < 0); }
+
+int main(int argc, char** argv) {
+  long n = argc > 1 ? atol(argv[1]) : 1000000;
+  casadi_int sz_arg, sz_res, sz_iw, sz_w;
+  @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+  const casadi_real* arg[16]; casadi_real* res[16]; casadi_int iw[64];
+  casadi_real* w = (casadi_real*)malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
+  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[REMSA_RT_NMEAS] = {0}, wn = 0, i_in = 0, y[REMSA_RT_NY] = {0};
+  double flags[REMSA_RT_NFLAG], scen[3] = {0, remsa_rt_scenario[1], remsa_rt_scenario[2]};
+  double* dt = (double*)malloc(sizeof(double) * (size_t)n);
+  meas[REMSA_RT_MEAS_P_A_PA] = meas[REMSA_RT_MEAS_P_B_PA] = REMSA_RT_PRECHARGE_PA;
+  unsigned long long s = 88172645463325252ULL;
+  double sum = 0;
+  for (long k = 0; k < n; ++k) {
+    s ^= s << 13; s ^= s >> 7; s ^= s << 17;
+    wn = ((double)(s % 2000001) / 1000000.0 - 1.0);
+    scen[0] = (k / 200) % 2 ? 1500.0 : 0.0;
+    meas[REMSA_RT_MEAS_THETA_L_RAD] = 0.5 * y[REMSA_RT_Y_THETA_REF_RAD];
+    arg[0] = x; arg[1] = meas; arg[2] = &wn; arg[3] = scen; arg[4] = remsa_rt_theta; arg[5] = remsa_rt_coeffs; arg[6] = remsa_rt_limits;
+    res[0] = xn; res[1] = &i_in; res[2] = y; res[3] = flags;
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    if (@NAME@(arg, res, iw, w, 0)) return 1;
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    dt[k] = (t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec);
+    for (int i = 0; i < REMSA_RT_NX; ++i) x[i] = xn[i];
+    sum += i_in;
+  }
+  qsort(dt, (size_t)n, sizeof(double), cmp);
+  printf("%.1f %.1f %.1f %.1f %.17g\n", dt[n / 2], dt[(long)(0.99 * (double)n)], dt[(long)(0.9999 * (double)n)], dt[n - 1], sum);
+  return 0;
+}
+"""
+
+
+def build_and_time(tuning: Tuning, params: P.Params, folder: Path, ticks: int, repeats: int) -> list[tuple[float, float, float, float]]:
+    b = generate(tuning, params, folder, force=True)
+    name = b.manifest["function"]
+    (folder / "bench.c").write_text(HARNESS.replace("@NAME@", name))
+    cc = compiler()
+    assert cc is not None, "needs gcc"
+    exe = folder / "bench"
+    subprocess.run([cc, "-O2", "bench.c", f"{name}.c", "remsa_rt_data.c", "-o", exe.name, "-lm"], cwd=folder, check=True)
+    out = []
+    for _ in range(repeats):
+        med, p99, p9999, worst, _ = subprocess.run([str(exe), str(ticks)], capture_output=True, text=True, check=True).stdout.split()
+        out.append((float(med) / 1e3, float(p99) / 1e3, float(p9999) / 1e3, float(worst) / 1e3))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=1_000_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    params = P.nominal().replace("bench", F_c=40.0)
+    builds = {
+        "MF, G_p fixed at c_em = 0 (baseline)": Tuning.from_params(params, "mf", scheduled=False),
+        "MF, self-scheduling (deployed)": Tuning.from_params(params, "mf", scheduled=True),
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = {k: build_and_time(t, params, Path(tmp) / str(i), args.ticks, args.repeats) for i, (k, t) in enumerate(builds.items())}
+    print(f"time per tick in C, {args.ticks} ticks per repeat, c_em switching 0 <-> 1500 N*s/m every 200 ticks [us]")
+    print(f"  {'build':<40} {'median':>8} {'p99':>8} {'worst':>8}")
+    for k, runs in rows.items():
+        for med, p99, worst in runs:
+            print(f"  {k:<40} {med:8.3f} {p99:8.3f} {worst:8.1f}")
+    print("medians over the repeats:")
+    for k, runs in rows.items():
+        print(
+            f"  {k:<40} {statistics.median(r[0] for r in runs):8.3f} {statistics.median(r[1] for r in runs):8.3f} "
+            f"{statistics.median(r[2] for r in runs):8.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
