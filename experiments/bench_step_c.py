@@ -94,16 +94,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         rows = {k: build_and_time(t, params, Path(tmp) / str(i), args.ticks, args.repeats) for i, (k, t) in enumerate(builds.items())}
     print(f"time per tick in C, {args.ticks} ticks per repeat, c_em switching 0 <-> 1500 N*s/m every 200 ticks [us]")
-    print(f"  {'build':<40} {'median':>8} {'p99':>8} {'worst':>8}")
+    print(f"  {'build':<40} {'median':>8} {'p99':>8} {'p99.99':>8} {'worst':>10}")
     for k, runs in rows.items():
-        for med, p99, worst in runs:
-            print(f"  {k:<40} {med:8.3f} {p99:8.3f} {worst:8.1f}")
+        for med, p99, p9999, worst in runs:
+            print(f"  {k:<40} {med:8.3f} {p99:8.3f} {p9999:8.3f} {worst:10.1f}")
     print("medians over the repeats:")
     for k, runs in rows.items():
-        print(
-            f"  {k:<40} {statistics.median(r[0] for r in runs):8.3f} {statistics.median(r[1] for r in runs):8.3f} "
-            f"{statistics.median(r[2] for r in runs):8.1f}"
-        )
+        cols = [statistics.median(r[i] for r in runs) for i in range(4)]
+        print(f"  {k:<40} {cols[0]:8.3f} {cols[1]:8.3f} {cols[2]:8.3f} {cols[3]:10.1f}")
+    print("(the worst call includes the machine preempting the process; the step itself has no loop and no branch)")
 
 
 if __name__ == "__main__":
