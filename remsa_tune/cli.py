@@ -318,8 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--force",
         action="store_true",
-        help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
+        help="overwrite existing outputs",
+    )
+    p.add_argument(
+        "--accept-implausible",
+        action="store_true",
+        help="write identified.toml even when the evidence says the fit is plausibly wrong (below 90 %%, a parameter "
+        "at its bound, a poor validation fit, parameters the data do not separate, a current scale that contradicts K_in)",
     )
     _param_args(p)
 
@@ -754,6 +759,14 @@ def _sig(lo: float, hi: float, v: float) -> int:
     return max(4, min(12, math.ceil(math.log10(abs(v) / half)) + 2))
 
 
+def _cem_said(rep: dict) -> str:
+    """identify's c_em per recording, and where it came from."""
+    cs, srcs = rep["c_em_N_s_m"], rep["c_em_source"]
+    cs, srcs = (cs, srcs) if isinstance(cs, list) else ([cs], [srcs])
+    said = {"header": "stated in the recording", "option": "--cem", "load cell": "estimated from the load-cell force", "default": "default"}
+    return ", ".join(f"{c:.5g} N*s/m ({said[s]})" for c, s in zip(cs, srcs))
+
+
 def cmd_identify(args) -> int:
     import logging
     import math
@@ -795,20 +808,20 @@ def cmd_identify(args) -> int:
             resample=args.resample,
             force=args.force,
             reference=args.reference,
+            accept_implausible=args.accept_implausible,
         )
     except ImplausibleIdentification as exc:
-        exc.args = (f"{exc}; --force writes it anyway",)
+        exc.args = (f"{exc}; --accept-implausible writes it anyway",)
         raise
     for w in rep["warnings"]:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
+    for note in rep["notes"]:
+        print(f"remsa-tune: {note}", file=sys.stderr)
     if args.json:
         print(to_json(rep))
         return 0
     info = __import__("remsa_tune.params", fromlist=["param_info"]).param_info()
-    print(
-        f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations), "
-        f"c_em = {rep['c_em_N_s_m']} N*s/m"
-    )
+    print(f"identified from {', '.join(args.sweeps)} in {rep['seconds']:.2f} s ({rep['iterations']} iterations), c_em = {_cem_said(rep)}")
     print(f"  structure {rep['structure']['reason']}")
     rows = []
     for n, v in rep["parameters"].items():
@@ -1336,6 +1349,7 @@ FLAGS = {
     "monitor_port": "--monitor",
     "max_seconds": "--max-seconds",
     "work_budget_us": "--work-us",
+    "validation": "--validate",
 }
 
 #: where a command spells a field differently from FLAGS

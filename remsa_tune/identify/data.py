@@ -18,6 +18,7 @@ that says what is wrong and where (file, signal, line or sample).
 from __future__ import annotations
 
 import gzip
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,9 +87,12 @@ class Sweep:
         if v is None:
             return None
         try:
-            return float(v)
+            c = float(v)
         except ValueError:
             raise UserError(f"{self.path}: c_em_N_s_m = {v!r} in its header is not a number") from None
+        if not (math.isfinite(c) and c >= 0):
+            raise UserError(f"{self.path}: c_em_N_s_m = {v!r} in its header: must be a damping >= 0 N*s/m")
+        return c
 
 
 def parse_map(items) -> dict[str, tuple[str, str | None]]:
@@ -291,6 +295,68 @@ def _validate(path: Path, table: RawTable, cmap, *, Ts, i_sat, band_hz, resample
         table.kind,
         quant,
     )
+
+
+#: samples in a block the overlap check compares, and the length of the key that finds it
+OVERLAP_BLOCK = 400
+OVERLAP_KEY = 8
+
+
+def _rounded(sw: Sweep) -> np.ndarray:
+    """(angle, current) on a grid fine enough to keep every recorded digit a CSV holds, coarse
+    enough that another format's copy of the same samples lands on the same values."""
+    cols = []
+    for v in (sw.theta_rad, sw.i_in_A):
+        step = max(float(np.std(v)), 1e-300) * 1e-6
+        cols.append(np.round(v / step).astype(np.int64))
+    return np.column_stack(cols)
+
+
+def shared_samples(a: Sweep, b: Sweep) -> tuple[int, int, int] | None:
+    """(first sample in a, first sample in b, samples shared) when ``a`` and ``b`` hold the same
+    samples over at least ``OVERLAP_BLOCK`` steps (the same recording, a crop of it, another
+    format of it), else None. Compares the lever angle and the drive current, whatever the time
+    stamps say; a block that does not move (rest, a constant) never counts."""
+    ra, rb = _rounded(a), _rounded(b)
+    if len(ra) < OVERLAP_BLOCK or len(rb) < OVERLAP_BLOCK:
+        return None
+    keys_b = np.lib.stride_tricks.sliding_window_view(rb, (OVERLAP_KEY, 2)).reshape(-1, OVERLAP_KEY * 2)
+    index = {row.tobytes(): k for k, row in enumerate(keys_b)}
+    for i in range(0, len(ra) - OVERLAP_BLOCK + 1, OVERLAP_BLOCK // 2):
+        block = ra[i : i + OVERLAP_BLOCK]
+        if np.ptp(block[:, 0]) == 0 or np.ptp(block[:, 1]) == 0:
+            continue
+        j = index.get(block[:OVERLAP_KEY].tobytes())
+        if j is None or j + OVERLAP_BLOCK > len(rb):
+            continue
+        near = np.abs(rb[j : j + OVERLAP_BLOCK] - block) <= 1
+        if near.mean() > 0.99:
+            n = min(len(ra) - i, len(rb) - j)
+            return i, j, int(np.sum(np.all(np.abs(ra[i : i + n] - rb[j : j + n]) <= 1, axis=1)))
+    return None
+
+
+def check_distinct(estimation: list[Sweep], validation: list[Sweep]) -> None:
+    """Refuse a recording given twice, or two that share samples (the same data twice makes the
+    intervals shrink without new evidence), and a validation recording that shares samples with
+    one the fit uses (a validation fit must be on data the fit has not seen)."""
+    every = [("sweeps", s) for s in estimation] + [("validation", s) for s in validation]
+    for x in range(len(every)):
+        for y in range(x + 1, len(every)):
+            (ka, a), (kb, b) = every[x], every[y]
+            if ka == kb == "validation":
+                continue
+            hit = shared_samples(a, b)
+            if hit is None:
+                continue
+            i, j, n = hit
+            what = (
+                "a validation recording must hold data the fit does not use"
+                if "validation" in (ka, kb)
+                else "the same data given twice shrinks the intervals without new evidence"
+            )
+            same = "is the same recording as" if n >= 0.99 * max(a.n, b.n) else f"shares {n} samples ({n * a.dt_s:.3g} s) with"
+            raise UserError(f"{b.path} {same} {a.path} (from sample {j} and {i}): {what}", *(("validation",) if kb == "validation" else ()))
 
 
 def quantisation_step(v: np.ndarray, tol: float = 0.01) -> float:

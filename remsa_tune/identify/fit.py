@@ -31,9 +31,11 @@ block-summed scores.) A whiteness check of the angle residual is reported alongs
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -80,8 +82,16 @@ STRUCTURES = {"base": (), "lag": ("tau_drive",), "vc": ("v_c",), "lag+vc": ("tau
 EXTENSION_START = {"tau_drive": 1e-4}
 #: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force
 FIT_MIN_PCT = 90.0
-#: plausibility: a parameter further than this factor from its starting value is refused without force
-START_FACTOR = 2.0
+#: evidence: two free parameters correlated beyond this (noise covariance) are not separated by the data
+CORRELATION_MAX = 0.999
+#: evidence: a held-out recording fitted this many points below the estimation fit is refused
+VALIDATION_DROP_PCT = 5.0
+#: the load-cell estimate of c_em contradicts a stated c_em beyond max(Z95 * this * its std, the floors)
+CEM_TOL_SIGMA = 3.0
+CEM_TOL_ABS = 25.0  # N*s/m
+CEM_TOL_REL = 0.05
+#: the diagnostic fit with K_in free: a current scale beyond this factor (and outside its interval) contradicts K_in
+K_IN_FACTOR = 1.2
 WHITENESS_LAGS = 50
 FIT_HOPELESS_PCT = 50.0  # below this after pass 1, pass 2 is skipped
 
@@ -123,6 +133,10 @@ class FitResult:
     implausible: list = field(default_factory=list)  # reasons the result is plausibly wrong
     c_em: list = field(default_factory=list)  # per recording [N*s/m]
     sims: list = field(default_factory=list, repr=False)  # fitted model's (theta, i_in) per recording
+    correlations: dict = field(default_factory=dict)  # "a/b" -> correlation of the two estimates (noise covariance)
+    c_em_source: list = field(default_factory=list)  # per recording: "header", "option", "load cell" or "default"
+    c_em_estimate: list = field(default_factory=list)  # per recording: {value, std, offset_N} from the force, or None
+    current_scale: dict = field(default_factory=dict)  # the diagnostic fit with K_in free
 
     @property
     def trustworthy(self) -> bool:
@@ -179,7 +193,7 @@ def sensitivity_step(free: tuple) -> ca.Function:
 class _Problem:
     """Residuals and Jacobian of one or several recordings for a set of free parameters."""
 
-    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions):
+    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions, c_em=None):
         self.params, self.sweeps, self.opts = params, sweeps, opts
         self.free = tuple(opts.free)
         self.fn = sensitivity_step(self.free)
@@ -191,7 +205,7 @@ class _Problem:
         p0 = np.array([params[f] for f in self.free])
         self.pscale = np.array([max(abs(v), PARAM_FLOOR.get(f, 0.0), 1e-12) for f, v in zip(self.free, p0)])
         self.xscale = state_scale(self.nx)
-        self.c_em = [recording_c_em(sw, opts) for sw in sweeps]
+        self.c_em = list(c_em) if c_em is not None else [recording_c_em(sw, opts) for sw in sweeps]
         info = param_info()
         lo, hi = [], []
         for f in self.free:
@@ -332,16 +346,80 @@ def _whiteness(res: np.ndarray, max_lag: int = 50, reference: np.ndarray | None 
     return out
 
 
-def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
-    """The REmSA damping of a recording: its header's ``c_em_N_s_m``, else ``opts.c_em``, else 0.
-    A stated value that contradicts ``opts.c_em`` is refused (a fit at the wrong load moves c_p)."""
+def stated_c_em(sw: Sweep, opts: FitOptions) -> tuple[float | None, str]:
+    """The REmSA damping a recording is said to have been made at, and who says so: its header's
+    ``c_em_N_s_m`` ("header"), else ``opts.c_em`` ("option"), else (None, "load cell"): the load
+    cell will tell. A header that contradicts ``opts.c_em`` is refused."""
     stated = sw.c_em_N_s_m
     if stated is not None and opts.c_em is not None and abs(stated - opts.c_em) > 1e-6 * max(1.0, abs(stated)):
         raise UserError(
             f"{sw.path}: recorded at c_em = {stated:g} N*s/m (its header), but c_em = {opts.c_em:g} "
             "was asked for; fitting at the wrong load biases c_p"
         )
-    return stated if stated is not None else (opts.c_em or 0.0)
+    if stated is not None:
+        return stated, "header"
+    if opts.c_em is not None:
+        return opts.c_em, "option"
+    return None, "load cell"
+
+
+def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
+    """The stated c_em of a recording (``stated_c_em``), 0 when none is stated."""
+    return stated_c_em(sw, opts)[0] or 0.0
+
+
+def check_c_em(sw: Sweep, stated: float, source: str, est: CemEstimate) -> None:
+    """Refuse a stated c_em the recorded force contradicts (one line, both values)."""
+    tol = max(CEM_TOL_SIGMA * Z95 * est.std, CEM_TOL_ABS, CEM_TOL_REL * abs(stated))
+    if abs(est.value - stated) > tol:
+        said = f"c_em = {stated:g} N*s/m (its header)" if source == "header" else f"c_em_N_s_m {stated:g} N*s/m"
+        raise UserError(
+            f"{sw.path}: {said} contradicts the load-cell force, which gives c_em = {est.value:.5g} "
+            f"+- {Z95 * est.std:.2g} N*s/m (eq 10); state the c_em the sweep was recorded at",
+            *(("c_em_N_s_m",) if source == "option" else ()),
+        )
+
+
+@dataclass
+class CemEstimate:
+    """c_em of one recording from its load-cell force (eq 10, ``bench.load_cell_force``)."""
+
+    value: float  # [N*s/m]
+    std: float  # [N*s/m], Newey-West over the force residual's correlation
+    offset_N: float  # the load cell's zero offset, fitted beside it
+
+
+def estimate_c_em(params: Params, sw: Sweep, x0, c_em: float, bandwidth_s: float = 0.05) -> CemEstimate | None:
+    """c_em from the recorded force, by the model's own load-cell equation (eq 10).
+
+    In the bench dynamics (eq 3) c_em only appears beside c_p (their sum damps the piston), so
+    the angle and the current fix c_p + c_em, and the load cell, F_p = -(c_em + c_eq) v_p -
+    m_eq dv_p (``bench.load_cell_force``, the loop's ``F_p_N`` output), splits it. The fitted
+    model is run twice on the recording, at (c_p, c_em) and at (c_p + d, c_em - d): the same
+    motion, and a force that differs by exactly d * dF_p/dc_em. The recorded force minus the
+    model's is regressed on that sensitivity (with a zero offset), which moves ``c_em`` to the
+    value the force says. None when the recording has no force channel."""
+    F = sw.extra.get("force_N")
+    if F is None:
+        return None
+    from .noise import model_response
+
+    d = 100.0
+    Y0 = model_response(params, sw, x0, c_em)
+    Y1 = model_response(params.replace("the load-cell sensitivity", c_p=params.bench.c_p + d), sw, x0, c_em - d)
+    g = (Y0[:, OUT["F_p_N"]] - Y1[:, OUT["F_p_N"]]) / d  # dF_p/dc_em along the fitted motion
+    r = F - Y0[:, OUT["F_p_N"]]
+    A = np.column_stack([g, np.ones_like(g)])
+    coef, *_ = np.linalg.lstsq(A, r, rcond=None)
+    e = r - A @ coef
+    # long-run variance of the score (Bartlett weights up to bandwidth_s), through (A'A)^-1
+    q = (A * e[:, None]) @ np.linalg.inv(A.T @ A)[0]
+    L = max(1, round(bandwidth_s / sw.dt_s))
+    nfft = 1 << math.ceil(math.log2(2 * len(q)))
+    c = np.fft.irfft(np.abs(np.fft.rfft(q, nfft)) ** 2, nfft)
+    lags = np.arange(1, L + 1)
+    var = c[0] + 2 * float((1 - lags / (L + 1)) @ c[lags])
+    return CemEstimate(c_em + float(coef[0]), math.sqrt(max(var, 0.0)), float(coef[1]))
 
 
 def _info_criteria(prob: _Problem, sims) -> dict:
@@ -369,10 +447,10 @@ def _fitted(params: Params, values: dict) -> Params:
         ) from None
 
 
-def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
+def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None, c_em=None):
     """LM fit of one structure; ``start`` = (values, x0 list, sigma) warm-starts from another fit."""
     o = FitOptions(**{**opts.__dict__, "free": free})
-    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o)
+    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o, c_em)
     history: list = []
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
@@ -393,13 +471,52 @@ def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
     return prob, z, it1 + it2, history
 
 
+def _start_of(prob: _Problem, z) -> tuple[dict, list, list]:
+    """(values, initial states, channel weights) of a fit: the warm start of another one."""
+    vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
+    x0s = [z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(prob.sweeps))]
+    return vals, x0s, prob.sigma
+
+
+def _prepare(free: tuple) -> None:
+    """Build and compile a structure's sensitivity step in this thread (CasADi's symbolic layer
+    is not for threads; the compiled loop is, and releases the GIL while it runs)."""
+    compiled_loop(sensitivity_step(tuple(free)))
+
+
+def _current_scale(params: Params, sweeps, opts: FitOptions, base, c_em) -> dict:
+    """The diagnostic fit with the motor constant K_in free, warm-started from the base fit.
+
+    In closed loop the PID commands whatever current the angle needs, so a current channel read
+    with the wrong scale (a unit, a shunt, a gain) leaves the angle fit intact and pulls the other
+    parameters instead; freeing K_in lets the current's scale move, and a K_in far from the
+    parameter file's says the current does not read what K_in predicts."""
+    vals, x0s, sigma = base
+    prob, z, _, _ = _fit_one(params, sweeps, opts, (*opts.free, "K_in"), ({**vals, "K_in": params.bench.K_in}, x0s, sigma), c_em)
+    r, J, _ = prob.residuals(z)
+    j = prob.free.index("K_in")
+    k_hat = float(z[j] * prob.pscale[j])
+    dof = max(len(r) - prob.nz, 1)
+    s2 = float(r @ r) / dof
+    std = float(math.sqrt(max(np.linalg.pinv(J.T @ J)[j, j] * s2, 0.0)) * prob.pscale[j])
+    k0 = params.bench.K_in
+    scale = k0 / k_hat if k_hat > 0 else math.inf
+    contradicts = bool(max(scale, 1 / scale) > K_IN_FACTOR and abs(k_hat - k0) > Z95 * std)
+    return {"K_in_stated": k0, "K_in_fitted": k_hat, "K_in_std": std, "current_scale": scale, "contradicts_K_in": contradicts}
+
+
 def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None) -> FitResult:
     """Fit the free parameters (and each recording's initial state) to the sweeps.
 
     ``opts.structure = "auto"`` fits the base structure and its extensions (``STRUCTURES``: a
     free drive lag tau_drive, a free friction smoothing speed v_c, both), warm-started from the
     base fit with the same channel weights, and keeps the one with the lowest BIC; the residual
-    whiteness of each is reported beside it.
+    whiteness of each is reported beside it. The extensions, and the diagnostic fit with K_in
+    free (``_current_scale``), run in parallel threads (the compiled loops release the GIL).
+
+    c_em: each recording's stated value (header, else ``opts.c_em``) is checked against its
+    load-cell force (``estimate_c_em``) and refused if the force contradicts it; a recording that
+    states none is fitted at the force's estimate.
     """
     opts = opts or FitOptions()
     _check_free(opts.free, opts.bounds)
@@ -408,22 +525,32 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     if opts.structure != "auto" and opts.structure not in STRUCTURES:
         raise UserError(f"structure {opts.structure!r}: unknown (use auto or one of {', '.join(STRUCTURES)})")
     t0 = time.perf_counter()
+    stated = [stated_c_em(sw, opts) for sw in sweeps]
+    c_em = [v if v is not None else 0.0 for v, _ in stated]  # an unstated c_em: fitted at 0, then moved to the force's
     base_free = tuple(opts.free)
     names = [opts.structure] if opts.structure != "auto" else list(STRUCTURES)
     friction = "F_c" in base_free or params.bench.F_c > 0
     names = [n for n in names if friction or "v_c" not in STRUCTURES[n]] or ["base"]
+    first = base_free + tuple(f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free
+    _prepare(first)
     fits = {}
-    prob, z, iters, history = _fit_one(
-        params, sweeps, opts, base_free + tuple(f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free
-    )
+    prob, z, iters, history = _fit_one(params, sweeps, opts, first, c_em=c_em)
     fits["base" if len(names) > 1 else names[0]] = (prob, z, iters, history)
-    if len(names) > 1:
-        vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
-        x0s = [z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(sweeps))]
+    base = _start_of(prob, z)
+    diagnose = opts.use_current and "K_in" not in base_free
+    jobs = {}
+    with ThreadPoolExecutor(max_workers=2) as pool:
         for name in names[1:]:
             extra = tuple(f for f in STRUCTURES[name] if f not in base_free)
-            start = {**vals, **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
-            fits[name] = _fit_one(params, sweeps, opts, base_free + extra, (start, x0s, prob.sigma))
+            _prepare(base_free + extra)
+            start = {**base[0], **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
+            jobs[name] = pool.submit(_fit_one, params, sweeps, opts, base_free + extra, (start, base[1], base[2]), c_em)
+        if diagnose:
+            _prepare((*base_free, "K_in"))
+            scale_job = pool.submit(_current_scale, params, sweeps, opts, base, c_em)
+        for name, job in jobs.items():
+            fits[name] = job.result()
+        current_scale = scale_job.result() if diagnose else {}
     rows = []
     for name, (pr, zz, _, _) in fits.items():
         _, _, sims = pr.residuals(zz, with_jac=False)
@@ -444,7 +571,16 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     for r in rows:
         r["delta_bic"] = r["bic"] - best["bic"]
     prob, z, iters, history = fits[best["structure"]]
+    prob, z, iters, estimates, sources = _settle_c_em(params, sweeps, opts, prob, z, iters, history, stated)
     res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
+    res.c_em_source, res.c_em_estimate = sources, [dataclasses.asdict(e) if e else None for e in estimates]
+    res.current_scale = current_scale
+    if current_scale.get("contradicts_K_in"):
+        res.implausible.append(
+            f"the drive current reads x{current_scale['current_scale']:.3g} what K_in = {current_scale['K_in_stated']:g} N*m/A "
+            f"predicts (a fit with K_in free gives {current_scale['K_in_fitted']:.4g} +- {Z95 * current_scale['K_in_std']:.2g}): "
+            "a current channel in the wrong unit or scale, or a wrong K_in"
+        )
     w = res.whiteness
     colour = (
         (
@@ -467,6 +603,39 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     return res
 
 
+def _settle_c_em(params, sweeps, opts, prob: _Problem, z, iters, history, stated):
+    """Check each stated c_em against the load cell, and move each unstated one to the force's
+    estimate: with one recording and c_p free, by moving c_em and c_p by the same amount (the
+    motion depends on their sum only, eq 3), else by a warm-started refit."""
+    estimates = [
+        estimate_c_em(_fitted(prob.params, dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))), sw, x0, c)
+        for sw, x0, c in zip(sweeps, _start_of(prob, z)[1], prob.c_em)
+    ]
+    sources = []
+    for sw, (value, source), est in zip(sweeps, stated, estimates):
+        if value is not None and est is not None:
+            check_c_em(sw, value, source, est)
+        sources.append(source if value is not None else ("load cell" if est is not None else "default"))
+    moved = [k for k, (value, _) in enumerate(stated) if value is None and estimates[k] is not None]
+    if not moved:
+        return prob, z, iters, estimates, sources
+    new_c = list(prob.c_em)
+    for k in moved:
+        new_c[k] = estimates[k].value
+    var = sum(estimates[k].std ** 2 for k in moved) / len(sweeps) ** 2
+    if len(sweeps) == 1 and "c_p" in prob.free:
+        j = prob.free.index("c_p")
+        z = z.copy()
+        z[j] -= (new_c[0] - prob.c_em[0]) / prob.pscale[j]
+        prob.c_em = new_c
+    else:
+        vals, x0s, sigma = _start_of(prob, z)
+        prob, z, it, _ = _fit_one(params, sweeps, opts, prob.free, (vals, x0s, sigma), new_c)
+        iters += it
+    prob.extra_var = {"c_p": var} if "c_p" in prob.free else {}
+    return prob, z, iters, estimates, sources
+
+
 def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
     """Intervals (noise and model error), fit figures and plausibility of one fitted structure."""
     r, J, sims = prob.residuals(z)
@@ -481,12 +650,14 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
         cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
+    extra = np.array([getattr(prob, "extra_var", {}).get(f, 0.0) for f in prob.free])  # the load cell's c_em, moved into c_p
+    pstd = np.sqrt(pstd**2 + extra)
     res_th = sims[0][:, TH] - sweeps[0].theta_rad
     white = _whiteness(res_th, WHITENESS_LAGS, rho_noise)
     # model error: the HAC sandwich (never below the noise interval); a residual that fails the
     # whiteness test carries structure the model misses: widen by the variance-inflation factor
     # of its autocorrelation (Bartlett, over the model-error bandwidth)
-    mstd = np.maximum(np.sqrt(np.maximum(np.diag(cov_hac), 0)) * prob.pscale, pstd)
+    mstd = np.maximum(np.sqrt(np.maximum(np.diag(cov_hac), 0) * prob.pscale**2 + extra), pstd)
     white["inflation"] = 1.0
     if not white["trusted"]:
         white["inflation"] = _variance_inflation(res_th, round(opts.model_error_s / sweeps[0].dt_s))
@@ -510,24 +681,20 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
             )
     zp = z[: prob.np]
     for j, n in enumerate(prob.free):
-        p0 = params[n]
-        if p0 > 0 and n not in EXTENSION_START and not 1 / START_FACTOR <= pvals[j] / p0 <= START_FACTOR:
-            why = (
-                (
-                    " (c_p absorbs the REmSA damping: was the sweep recorded at another c_em than "
-                    f"{', '.join(f'{c:g}' for c in prob.c_em)} N*s/m?)"
-                )
-                if n == "c_p"
-                else ""
-            )
-            implausible.append(f"{n} = {pvals[j]:.4g} is {pvals[j] / p0:.3g}x its starting value {p0:.4g}{why}")
-
         lo, hi = prob.lo[j], prob.hi[j]
         tol = 1e-6 * max(abs(zp[j]), 1.0)
-        if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or (np.isfinite(hi) and hi - zp[j] <= tol):
+        # 0 is a value a non-negative parameter may have (no friction, no lag): at 0 is not pushed beyond
+        if (np.isfinite(lo) and zp[j] - lo <= tol and lo != 0) or (np.isfinite(hi) and hi - zp[j] <= tol):
             implausible.append(
                 f"{n} = {pvals[j]:.6g} sits at its bound [{lo * prob.pscale[j]:.4g}, "
                 f"{hi * prob.pscale[j]:.4g}]: the data push it beyond what is allowed"
+            )
+    corr = _correlations(cov[: prob.np, : prob.np], prob.free)
+    for (a, b), rho in corr.items():
+        if abs(rho) > CORRELATION_MAX:
+            implausible.append(
+                f"{a} and {b} are correlated at {rho:+.5f}: the recording does not separate them "
+                f"(fix one of them, or record a richer sweep)"
             )
     return FitResult(
         fitted,
@@ -547,7 +714,18 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
         implausible=implausible,
         c_em=list(prob.c_em),
         sims=sims,
+        correlations={f"{a}/{b}": rho for (a, b), rho in corr.items()},
     )
+
+
+def _correlations(cov: np.ndarray, free) -> dict:
+    sd = np.sqrt(np.maximum(np.diag(cov), 0))
+    out = {}
+    for i in range(len(free)):
+        for j in range(i + 1, len(free)):
+            if sd[i] > 0 and sd[j] > 0:
+                out[(free[i], free[j])] = float(cov[i, j] / (sd[i] * sd[j]))
+    return out
 
 
 def _scores(prob: _Problem, J, r):
@@ -638,10 +816,28 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     return D.T @ D / len(D), np.array(rhos)
 
 
-def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
-    """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording."""
+def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> dict:
+    """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording.
+
+    Its c_em: the one stated (header, else ``c_em``), checked against its load-cell force; or,
+    when none is stated, the force's estimate (one more pass at it). Returns {fit_pct, c_em,
+    c_em_source}."""
     opts = FitOptions(free=(), progress=False, c_em=c_em)
-    prob = _Problem(params, [sweep], opts)
-    z, _ = _lm(prob, prob.z0(), opts, "validate", [])
+    value, source = stated_c_em(sweep, opts)
+    c = value if value is not None else 0.0
+
+    def fit_x0(c):
+        prob = _Problem(params, [sweep], opts, [c])
+        z, _ = _lm(prob, prob.z0(), opts, "validate", [])
+        return prob, z, estimate_c_em(params, sweep, _start_of(prob, z)[1][0], c)
+
+    prob, z, est = fit_x0(c)
+    if est is None:
+        source = source if value is not None else "default"
+    elif value is not None:
+        check_c_em(sweep, value, source, est)
+    else:  # fitted at 0 first: the motion is close enough for the force to tell; then at the estimate
+        c = est.value
+        prob, z, _ = fit_x0(c)
     _, _, sims = prob.residuals(z, with_jac=False)
-    return fit_ratio_pct(sweep.theta_rad, sims[0][:, TH])
+    return {"fit_pct": fit_ratio_pct(sweep.theta_rad, sims[0][:, TH]), "c_em": c, "c_em_source": source}

@@ -14,14 +14,16 @@ from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
 from . import frf
-from .data import load_sweep, write_sweep
-from .fit import FitOptions, identify, recording_c_em, validate
+from .data import check_distinct, load_sweep, write_sweep
+from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate
 from .noise import estimate_sensor_noise
 
 
 class ImplausibleIdentification(UserError):
-    """The fit is plausibly wrong (below the fit threshold, or parameters at their bounds):
-    identified.toml is not written unless forced. Exit 1: well-formed input, unusable answer."""
+    """The evidence says the fit is plausibly wrong (below the fit threshold, a parameter pushed
+    to a bound, a poor validation fit, two parameters the data do not separate, a current scale
+    that contradicts K_in): identified.toml is not written unless the user accepts it
+    (``accept_implausible``). Exit 1: well-formed input, unusable answer."""
 
     exit_code = 1
 
@@ -65,21 +67,37 @@ def run_identify(
     resample: bool = False,
     force: bool = False,
     reference=None,
+    accept_implausible: bool = False,
 ) -> dict:
     """Load, fit, validate; estimate the sensor noise; write identified.toml (with its [sensors]
     table) and the FRF plot into out_dir. Returns the report.
 
-    A plausibly wrong result (``FitResult.implausible``) raises :class:`ImplausibleIdentification`
-    before identified.toml is written, unless ``force``; with ``force`` it is written and the
-    reasons go into its [meta] and the report's ``warnings``."""
+    ``force`` overwrites existing outputs. A plausibly wrong result (``FitResult.implausible``,
+    or a validation fit that fails) raises :class:`ImplausibleIdentification` before
+    identified.toml is written, unless ``accept_implausible``; then it is written and the reasons
+    go into its [meta] and the report's ``warnings``. Recordings that share samples, with each
+    other or with a validation recording, are refused."""
     opts = opts or FitOptions()
     kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]
     held = [load_sweep(p, **kw) for p in validation_paths]
+    check_distinct(sweeps, held)
     ident_path = claim(Path(out_dir) / "identified.toml", force)
     frf_path = claim(Path(out_dir) / "frf_fig9.png", force)
     res = identify(params, sweeps, opts)
-    val = [validate(res.params, h, recording_c_em(h, opts)) for h in held]
+    vrep = [validate(res.params, h, opts.c_em) for h in held]
+    val = [v["fit_pct"] for v in vrep]
+    for h, v in zip(held, vrep):
+        if v["fit_pct"] < FIT_MIN_PCT:
+            res.implausible.append(
+                f"{h.path}: validation fit {v['fit_pct']:.1f} % of the lever angle on held-out data "
+                f"(the fit itself {min(res.fit_pct):.1f} %): the model does not carry over"
+            )
+        elif v["fit_pct"] < min(res.fit_pct) - VALIDATION_DROP_PCT:
+            res.implausible.append(
+                f"{h.path}: validation fit {v['fit_pct']:.1f} % of the lever angle, {min(res.fit_pct) - v['fit_pct']:.1f} "
+                f"points below the fit itself: the model does not carry over to held-out data"
+            )
     sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
     ident = dataclasses.replace(res.params, sensors=sn.sensors)
     meas = frf.sweep_frfs(sweeps[0])
@@ -97,26 +115,31 @@ def run_identify(
         title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), c_em = {c0:g} N*s/m, structure {res.structure}",
     )
     warnings = list(res.implausible)
-    if opts.c_em is None:
-        warnings += [
-            f"{sw.path}: states no c_em_N_s_m in its header; fitted at c_em = 0 (c_p absorbs any REmSA "
-            "damping: state it in the recording or as an option)"
-            for sw in sweeps
-            if sw.c_em_N_s_m is None
-        ]
+    warnings += [
+        f"{sw.path}: states no c_em_N_s_m and has no force channel; fitted at c_em = 0 (c_p absorbs any REmSA "
+        "damping: state it in the recording or as an option)"
+        for sw, src in zip(sweeps, res.c_em_source)
+        if src == "default"
+    ]
+    notes = [
+        f"{sw.path}: states no c_em; c_em = {c:.5g} +- {Z95 * e['std']:.2g} N*s/m estimated from the load-cell force (eq 10)"
+        for sw, src, c, e in zip(sweeps, res.c_em_source, res.c_em, res.c_em_estimate)
+        if src == "load cell"
+    ]
     if not res.trustworthy:
         warnings.append(
             "the angle residual is not consistent with the sensor noise: the model misses part of the "
             f"bench; the model-error intervals are widened x{res.whiteness['inflation']:.3g} and "
             "the noise intervals are NOT trustworthy"
         )
-    if res.implausible and not force:
+    if res.implausible and not accept_implausible:
         raise ImplausibleIdentification(res.implausible, out_dir)
     meta = {
         "source": "remsa-tune identify",
         "date": datetime.now().isoformat(timespec="seconds"),
         "recordings": ", ".join(str(p) for p in sweep_paths),
-        "c_em_N_s_m": ", ".join(f"{c:g}" for c in res.c_em),
+        "c_em_N_s_m": ", ".join(f"{c:.6g}" for c in res.c_em),
+        "c_em_source": ", ".join(res.c_em_source),
         "fit_pct": ", ".join(f"{v:.2f}" for v in res.fit_pct),
         "structure": res.selection_reason,
         "sensors": (
@@ -154,6 +177,13 @@ def run_identify(
         "fit_pct": res.fit_pct[0] if len(res.fit_pct) == 1 else res.fit_pct,
         "validation_fit_pct": (val[0] if len(val) == 1 else val) if val else None,
         "c_em_N_s_m": res.c_em[0] if len(res.c_em) == 1 else res.c_em,
+        "c_em_source": res.c_em_source[0] if len(res.c_em_source) == 1 else res.c_em_source,
+        "c_em_load_cell": res.c_em_estimate[0] if len(res.c_em_estimate) == 1 else res.c_em_estimate,
+        "notes": notes,
+        "correlations": res.correlations,
+        "current_scale": res.current_scale,
+        "validation": vrep,
+        "accepted_implausible": bool(res.implausible),
         "sensors": {**dataclasses.asdict(sn.sensors), "measured": sn.measured, "defaults_kept": sn.kept_default},
         "gp": analysis.gp_report(res.params),
         "whiteness": res.whiteness,
