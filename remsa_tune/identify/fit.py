@@ -193,8 +193,9 @@ def sensitivity_step(free: tuple) -> ca.Function:
 class _Problem:
     """Residuals and Jacobian of one or several recordings for a set of free parameters."""
 
-    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions, c_em=None):
+    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions, c_em=None, current_gain: bool = False):
         self.params, self.sweeps, self.opts = params, sweeps, opts
+        self.gain = current_gain and opts.use_current  # one more unknown, last in z: the current channel's scale
         self.free = tuple(opts.free)
         self.fn = sensitivity_step(self.free)
         self.loop = compiled_loop(self.fn)
@@ -213,14 +214,15 @@ class _Problem:
             floor = 0.0 if info[f]["check"] == "non-negative" else 1e-6 * max(abs(params[f]), PARAM_FLOOR.get(f, 1.0))
             lo.append(b[0] if b else floor)
             hi.append(b[1] if b else np.inf)
-        self.lo = np.concatenate([np.array(lo) / self.pscale, -np.inf * np.ones(self.nx * len(sweeps))])
-        self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps))])
-        self.nz = self.np + self.nx * len(sweeps)
+        g = [1e-3] * self.gain, [1e3] * self.gain
+        self.lo = np.concatenate([np.array(lo) / self.pscale, -np.inf * np.ones(self.nx * len(sweeps)), g[0]])
+        self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps)), g[1]])
+        self.nz = self.np + self.nx * len(sweeps) + self.gain
         self.sigma = [(np.std(s.theta_rad), np.std(s.i_in_A) if opts.use_current else np.inf) for s in sweeps]
 
     def z0(self) -> np.ndarray:
         p0 = np.array([self.params[f] for f in self.free]) / self.pscale
-        return np.concatenate([p0, np.zeros(self.nx * len(self.sweeps))])
+        return np.concatenate([p0, np.zeros(self.nx * len(self.sweeps)), [1.0] * self.gain])
 
     def theta(self, z) -> np.ndarray:
         th = np.array(self.params.vector())
@@ -253,16 +255,19 @@ class _Problem:
                 return None, None, None
             sims.append(y)
             s_th, s_i = self.sigma[k]
-            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th)]
+            gain = z[-1] if self.gain else 1.0
+            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th, None)]
             if self.opts.use_current:
-                chans.append((y[:, CUR] - sw.i_in_A, dy[:, CUR, :], s_i))
-            for res, d, s in chans:
+                chans.append((gain * y[:, CUR] - sw.i_in_A, gain * dy[:, CUR, :], s_i, y[:, CUR]))
+            for res, d, s, dgain in chans:
                 rs.append(res / s)
                 if with_jac:
                     J = np.zeros((sw.n, self.nz))
                     J[:, : self.np] = d[:, : self.np] * self.pscale / s
                     sl = slice(self.np + k * self.nx, self.np + (k + 1) * self.nx)
                     J[:, sl] = d[:, self.np :] * self.xscale / s
+                    if self.gain and dgain is not None:
+                        J[:, -1] = dgain / s
                     Js.append(J)
         r = np.concatenate(rs)
         return r, (np.vstack(Js) if with_jac else None), sims
@@ -447,10 +452,10 @@ def _fitted(params: Params, values: dict) -> Params:
         ) from None
 
 
-def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None, c_em=None):
+def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None, c_em=None, current_gain: bool = False):
     """LM fit of one structure; ``start`` = (values, x0 list, sigma) warm-starts from another fit."""
     o = FitOptions(**{**opts.__dict__, "free": free})
-    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o, c_em)
+    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o, c_em, current_gain)
     history: list = []
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
@@ -485,24 +490,36 @@ def _prepare(free: tuple) -> None:
 
 
 def _current_scale(params: Params, sweeps, opts: FitOptions, base, c_em) -> dict:
-    """The diagnostic fit with the motor constant K_in free, warm-started from the base fit.
+    """The diagnostic fit with the motor constant free, warm-started from the base fit: K_in free
+    and a free scale on the recorded current (what one recorded ampere is in the model's amperes).
 
-    In closed loop the PID commands whatever current the angle needs, so a current channel read
-    with the wrong scale (a unit, a shunt, a gain) leaves the angle fit intact and pulls the other
-    parameters instead; freeing K_in lets the current's scale move, and a K_in far from the
-    parameter file's says the current does not read what K_in predicts."""
+    In closed loop the PID commands the current the angle needs, so the model's current is fixed
+    by the angle and K_in: a current channel read with the wrong scale (a unit, a shunt, a gain)
+    cannot be matched, leaves the angle fit intact and pulls the other parameters instead. The
+    diagnostic fit says how far the recorded current's scale, or the K_in the dynamics need, is
+    from the parameter file's K_in (``K_IN_FACTOR``, outside its 95 % interval)."""
     vals, x0s, sigma = base
-    prob, z, _, _ = _fit_one(params, sweeps, opts, (*opts.free, "K_in"), ({**vals, "K_in": params.bench.K_in}, x0s, sigma), c_em)
+    prob, z, _, _ = _fit_one(params, sweeps, opts, (*opts.free, "K_in"), ({**vals, "K_in": params.bench.K_in}, x0s, sigma), c_em, True)
     r, J, _ = prob.residuals(z)
+    cov = np.linalg.pinv(J.T @ J) * float(r @ r) / max(len(r) - prob.nz, 1)
     j = prob.free.index("K_in")
-    k_hat = float(z[j] * prob.pscale[j])
-    dof = max(len(r) - prob.nz, 1)
-    s2 = float(r @ r) / dof
-    std = float(math.sqrt(max(np.linalg.pinv(J.T @ J)[j, j] * s2, 0.0)) * prob.pscale[j])
+    k_hat, k_std = float(z[j] * prob.pscale[j]), float(math.sqrt(max(cov[j, j], 0.0)) * prob.pscale[j])
+    g_hat, g_std = float(z[-1]), float(math.sqrt(max(cov[-1, -1], 0.0)))
     k0 = params.bench.K_in
-    scale = k0 / k_hat if k_hat > 0 else math.inf
-    contradicts = bool(max(scale, 1 / scale) > K_IN_FACTOR and abs(k_hat - k0) > Z95 * std)
-    return {"K_in_stated": k0, "K_in_fitted": k_hat, "K_in_std": std, "current_scale": scale, "contradicts_K_in": contradicts}
+    # the torque per recorded ampere: K_in_fit / gain (a current read x3 carries a third of K_in per ampere)
+    per_amp = k_hat / g_hat
+    off_k = max(k_hat / k0, k0 / k_hat) > K_IN_FACTOR and abs(k_hat - k0) > Z95 * k_std
+    off_g = max(g_hat, 1 / g_hat) > K_IN_FACTOR and abs(g_hat - 1) > Z95 * g_std
+    return {
+        "K_in_stated": k0,
+        "K_in_fitted": k_hat,
+        "K_in_std": k_std,
+        "current_scale": g_hat,
+        "current_scale_std": g_std,
+        "K_in_per_recorded_A": per_amp,
+        "diagnostic_values": dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist())),
+        "contradicts_K_in": bool(off_k or off_g),
+    }
 
 
 def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None) -> FitResult:
@@ -577,9 +594,10 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     res.current_scale = current_scale
     if current_scale.get("contradicts_K_in"):
         res.implausible.append(
-            f"the drive current reads x{current_scale['current_scale']:.3g} what K_in = {current_scale['K_in_stated']:g} N*m/A "
-            f"predicts (a fit with K_in free gives {current_scale['K_in_fitted']:.4g} +- {Z95 * current_scale['K_in_std']:.2g}): "
-            "a current channel in the wrong unit or scale, or a wrong K_in"
+            f"the recorded current contradicts K_in = {current_scale['K_in_stated']:g} N*m/A: a fit with the motor constant "
+            f"free reads the current x{current_scale['current_scale']:.3g} the model's, K_in = {current_scale['K_in_fitted']:.4g} "
+            f"({current_scale['K_in_per_recorded_A']:.4g} N*m per recorded A): a current channel in the wrong unit or "
+            "scale, or a wrong K_in"
         )
     w = res.whiteness
     colour = (
