@@ -168,11 +168,15 @@ def _not_a_bench_sweep(tmp, df):
     return _csv(tmp, df.assign(theta_ref_deg=s, theta_deg=s, i_in_A=s))
 
 
-def _cem1500_unstated(tmp, df):
+def _cem1500(tmp, head, name="cem1500.csv"):
     from remsa_tune.resources import data_path
 
     d = twin.record_sweep(P.load_params(data_path("truth_hot.toml")), seed=4, duration_s=6.0, c_em=1500)
-    return _csv(tmp, d, "cem1500.csv", head="")
+    return _csv(tmp, d, name, head=head)
+
+
+def _current_x3(tmp, df):
+    return _csv(tmp, df.assign(i_in_A=3 * df["i_in_A"]), "x3.csv")
 
 
 # case id -> (build(tmp, good) -> path, extra argv, expected exit code, phrases in the message)
@@ -334,9 +338,35 @@ CASES = {
         _flip,
         [],
         1,
-        ["identified.toml not written", "plausibly wrong", "fit", "below 90 %", "--force writes it anyway"],
+        ["identified.toml not written", "plausibly wrong", "fit", "below 90 %", "--accept-implausible writes it anyway"],
     ),
-    "c_em 1500 fitted as 0": (_cem1500_unstated, [], 1, ["identified.toml not written", "c_p =", "its starting value", "another c_em"]),
+    "current sign flipped, --force": (_flip, ["--force"], 1, ["identified.toml not written", "below 90 %"]),
+    "current channel x3": (
+        _current_x3,
+        [],
+        1,
+        ["identified.toml not written", "contradicts K_in = 3 N*m/A", "reads the current x3", "--accept-implausible"],
+    ),
+    # --- a stated c_em the load cell contradicts (exit 2, both values)
+    "header c_em 0, recorded at 1500": (
+        lambda t, d: _cem1500(t, "# c_em_N_s_m = 0\n"),
+        [],
+        2,
+        ["cem1500.csv", "c_em = 0 N*s/m (its header) contradicts the load-cell force", "gives c_em = 1.5e+03", "N*s/m"],
+    ),
+    "--cem 0, recorded at 1500": (
+        lambda t, d: _cem1500(t, "", "cem1500b.csv"),
+        ["--cem", "0"],
+        2,
+        ["cem1500b.csv", "--cem 0 N*s/m contradicts the load-cell force", "gives c_em = 1.5e+03"],
+    ),
+    "header c_em negative": (lambda t, d: _csv(t, d, head="# c_em_N_s_m = -5\n"), [], 2, ["s.csv", "c_em_N_s_m = '-5'", ">= 0"]),
+    "parquet metadata c_em negative": (
+        lambda t, d: _parquet(t, d, table=pa.Table.from_pandas(d, preserve_index=False).replace_schema_metadata({"c_em_N_s_m": "-5"})),
+        [],
+        2,
+        ["s.parquet", "c_em_N_s_m = '-5'", "must be a damping >= 0"],
+    ),
 }
 
 
@@ -395,12 +425,12 @@ def test_refusals_stay_small_in_memory(tmp_path, good):
         assert peak < 64e6, (path.name, peak)
 
 
-def test_plausibly_wrong_fit_is_written_with_force(tmp_path, good, capsys):
-    """--force writes identified.toml anyway, with the reasons in its [meta] and the JSON warnings."""
+def test_plausibly_wrong_fit_is_written_when_accepted(tmp_path, good, capsys):
+    """--accept-implausible writes identified.toml anyway, with the reasons in its [meta] and the JSON warnings."""
     import json
 
     path = _flip(tmp_path, good)
-    rc = main(["identify", str(path), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base", "--force", "--json"])
+    rc = main(["identify", str(path), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base", "--accept-implausible", "--json"])
     cap = capsys.readouterr()
     assert rc == 0
     rep = json.loads(cap.out)

@@ -625,6 +625,10 @@ def _settle_c_em(params, sweeps, opts, prob: _Problem, z, iters, history, stated
     """Check each stated c_em against the load cell, and move each unstated one to the force's
     estimate: with one recording and c_p free, by moving c_em and c_p by the same amount (the
     motion depends on their sum only, eq 3), else by a warm-started refit."""
+    _, _, sims = prob.residuals(z, with_jac=False)
+    if any(fit_ratio_pct(sw.theta_rad, sims[k][:, TH]) < FIT_MIN_PCT for k, sw in enumerate(sweeps)):
+        # a fit that failed moves nothing the load cell could check: the fit's refusal says why
+        return prob, z, iters, [None] * len(sweeps), [src if v is not None else "default" for v, src in stated]
     estimates = [
         estimate_c_em(_fitted(prob.params, dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))), sw, x0, c)
         for sw, x0, c in zip(sweeps, _start_of(prob, z)[1], prob.c_em)
