@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -89,7 +90,8 @@ def test_unstated_c_em_is_said_on_the_console_and_in_json(rec500, tmp_path, caps
     assert ident.meta["c_em_source"] == "load cell"
     assert main(["identify", str(rec500), "--out", str(tmp_path / "b"), "--quiet", "--structure", "base"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert "(estimated from the load-cell force)" in first and "c_em = 5" in first
+    said = re.search(r"c_em = ([0-9.]+) N\*s/m \(estimated from the load-cell force\)", first)
+    assert said and abs(float(said.group(1)) - 500) < 10, first
 
 
 # a representative subset of the matrix: short recordings, the extremes of v_c, F_c and c_em,
@@ -134,7 +136,7 @@ def test_twin_recording_matrix(tmp_path):
 @pytest.fixture(scope="module")
 def two(tmp_path_factory, truth):
     d = tmp_path_factory.mktemp("two")
-    a = data.write_sweep(twin.record_sweep(truth, seed=12, duration_s=6.0), d / "a.csv", ["c_em_N_s_m = 0"])
+    a = data.write_sweep(twin.record_sweep(truth, seed=12, duration_s=8.0), d / "a.csv", ["c_em_N_s_m = 0"])
     b = data.write_sweep(twin.record_sweep(truth, seed=13, duration_s=6.0), d / "b.csv", ["c_em_N_s_m = 0"])
     return a, b
 
@@ -148,7 +150,7 @@ def test_same_recording_twice_is_refused(two, tmp_path, capsys):
 
 
 def test_a_cropped_copy_in_another_format_is_refused(two, tmp_path, capsys):
-    """Overlapping data: the last 4 s of a recording, re-timed from 0 and saved as Parquet."""
+    """Overlapping data: the last 6 s of a recording, re-timed from 0 and saved as Parquet."""
     a, _ = two
     df = pd.read_csv(a, comment="#").iloc[8000:].reset_index(drop=True)
     df["time_s"] = np.arange(len(df)) * TS

@@ -642,8 +642,8 @@ def _settle_c_em(params, sweeps, opts, prob: _Problem, z, iters, history, stated
     if not moved:
         return prob, z, iters, estimates, sources
     new_c = list(prob.c_em)
-    for k in moved:
-        new_c[k] = estimates[k].value
+    for k in moved:  # (a damping is never below 0: an estimate a noise's width below it is 0)
+        new_c[k] = max(estimates[k].value, 0.0)
     var = sum(estimates[k].std ** 2 for k in moved) / len(sweeps) ** 2
     if len(sweeps) == 1 and "c_p" in prob.free:
         j = prob.free.index("c_p")
@@ -818,22 +818,33 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     co = design_coeffs(th, "none")
     rng = np.random.default_rng(20241213)
     levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, TH])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
-    deltas, rhos = [], []
-    for _ in range(opts.noise_replicates):
-        parts = []
-        for k, sw in enumerate(prob.sweeps):
-            x0 = z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale
-            n = rng.standard_normal(sw.n) * levels[k]
+
+    def draw():  # in the main thread, in order: the same replicates however they are run
+        out = []
+        for sw in prob.sweeps:
+            n = rng.standard_normal(sw.n) * levels[len(out)]
             q = sw.quantisation.get("i_in_A", 0.0)  # the drive command's resolution: what the plant gets is rounded
-            qi = rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)
+            out.append((n, rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)))
+        return out
+
+    def replicate(noise):
+        parts = []
+        for k, (sw, (n, qi)) in enumerate(zip(prob.sweeps, noise)):
+            x0 = z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale
             _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n, qi]), [prob.c_em[k]], th, co)
             s_th, s_i = prob.sigma[k]
             parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, TH]) + n) / s_th)
             if opts.use_current:
                 parts.append((Y[:, OUT["i_in_A"]] + qi - sims[k][:, CUR]) / s_i)
-        rhos.append(_autocorr(parts[0], WHITENESS_LAGS))
-        r = np.concatenate(parts)
-        deltas.append(-Hinv @ (J.T @ r))
+        return -Hinv @ (J.T @ np.concatenate(parts)), _autocorr(parts[0], WHITENESS_LAGS)
+
+    deltas, rhos = [], []
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the compiled loop releases the GIL: both cores
+        for _ in range(0, opts.noise_replicates, 2):
+            batch = [draw() for _ in range(min(2, opts.noise_replicates - len(deltas)))]
+            for d, rho in pool.map(replicate, batch):
+                deltas.append(d)
+                rhos.append(rho)
     D = np.array(deltas)
     return D.T @ D / len(D), np.array(rhos)
 
