@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
@@ -13,10 +15,8 @@ from ..errors import UserError
 from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
-from . import frf
 from .data import check_distinct, load_sweep, write_sweep
 from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate
-from .noise import estimate_sensor_noise
 
 
 class ImplausibleIdentification(UserError):
@@ -55,6 +55,29 @@ def record(
     return write_sweep(df, out, comments, force=True)
 
 
+def _warm_imports() -> None:
+    """Import the figure's and the spectra's libraries (about 2 s) while the fit runs in C."""
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import scipy.signal  # noqa: F401
+    except BaseException:  # the main thread imports them again and reports any failure
+        pass
+
+
+def _frf_figure(params: Params, res, sw, truth, path: Path, name: str) -> dict:
+    """The measured FRFs beside the model's (start, identified, truth), drawn to ``path``."""
+    from . import frf
+
+    meas = frf.sweep_frfs(sw)
+    c0 = res.c_em[0]
+    pairs = (("model, starting parameters", params), ("model, identified", res.params))
+    models = {label: frf.simulated_frfs(p, sw, c_em=c0) for label, p in pairs}
+    if truth is not None:
+        models["model, truth"] = frf.simulated_frfs(twin.effective_params(truth), sw, c_em=c0)
+    plots.sweep_frf(meas, models, path, title=f"Closed-loop sweep {name} (Fig 9), c_em = {c0:.5g} N*s/m, structure {res.structure}")
+    return meas
+
+
 def run_identify(
     params: Params,
     sweep_paths,
@@ -78,6 +101,7 @@ def run_identify(
     go into its [meta] and the report's ``warnings``. Recordings that share samples, with each
     other or with a validation recording, are refused."""
     opts = opts or FitOptions()
+    threading.Thread(target=_warm_imports, daemon=True).start()
     kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]
     held = [load_sweep(p, **kw) for p in validation_paths]
@@ -85,7 +109,14 @@ def run_identify(
     ident_path = claim(Path(out_dir) / "identified.toml", force)
     frf_path = claim(Path(out_dir) / "frf_fig9.png", force)
     res = identify(params, sweeps, opts)
-    vrep = [validate(res.params, h, opts.c_em) for h in held]
+    from .noise import estimate_sensor_noise
+
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the figure is drawn beside the validation and the noise estimate
+        figure = pool.submit(_frf_figure, params, res, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name)
+        vrep = [validate(res.params, h, opts.c_em) for h in held]
+        sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
+        meas = figure.result()
+    ident = dataclasses.replace(res.params, sensors=sn.sensors)
     val = [v["fit_pct"] for v in vrep]
     for h, v in zip(held, vrep):
         if v["fit_pct"] < FIT_MIN_PCT:
@@ -98,22 +129,6 @@ def run_identify(
                 f"{h.path}: validation fit {v['fit_pct']:.1f} % of the lever angle, {min(res.fit_pct) - v['fit_pct']:.1f} "
                 f"points below the fit itself: the model does not carry over to held-out data"
             )
-    sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
-    ident = dataclasses.replace(res.params, sensors=sn.sensors)
-    meas = frf.sweep_frfs(sweeps[0])
-    models = {}
-    c0 = res.c_em[0]
-    for label, p in (("model, starting parameters", params), ("model, identified", res.params)):
-        models[label] = frf.simulated_frfs(p, sweeps[0], c_em=c0)
-    if truth is not None:
-        eff = twin.effective_params(truth)
-        models["model, truth"] = frf.simulated_frfs(eff, sweeps[0], c_em=c0)
-    plots.sweep_frf(
-        meas,
-        models,
-        frf_path,
-        title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), c_em = {c0:g} N*s/m, structure {res.structure}",
-    )
     warnings = list(res.implausible)
     warnings += [
         f"{sw.path}: states no c_em_N_s_m and has no force channel; fitted at c_em = 0 (c_p absorbs any REmSA "
