@@ -849,8 +849,13 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     return D.T @ D / len(D), np.array(rhos)
 
 
-def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> dict:
-    """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording.
+def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
+    """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording."""
+    return validate_recording(params, sweep, c_em)["fit_pct"]
+
+
+def validate_recording(params: Params, sweep: Sweep, c_em: float | None = None) -> dict:
+    """The validation fit of a held-out recording (``validate``), with the c_em it was run at.
 
     Its c_em: the one stated (header, else ``c_em``), checked against its load-cell force; or,
     when none is stated, the force's estimate (one more pass at it). Returns {fit_pct, c_em,

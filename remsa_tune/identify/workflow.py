@@ -16,7 +16,7 @@ from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
 from .data import check_distinct, load_sweep, write_sweep
-from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate
+from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate_recording
 
 
 class ImplausibleIdentification(UserError):
@@ -113,7 +113,7 @@ def run_identify(
 
     with ThreadPoolExecutor(max_workers=1) as pool:  # the figure is drawn beside the validation and the noise estimate
         figure = pool.submit(_frf_figure, params, res, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name)
-        vrep = [validate(res.params, h, opts.c_em) for h in held]
+        vrep = [validate_recording(res.params, h, opts.c_em) for h in held]
         sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
         meas = figure.result()
     ident = dataclasses.replace(res.params, sensors=sn.sensors)
