@@ -196,6 +196,7 @@ class _Problem:
     def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions, c_em=None, current_gain: bool = False):
         self.params, self.sweeps, self.opts = params, sweeps, opts
         self.gain = current_gain and opts.use_current  # one more unknown, last in z: the current channel's scale
+        self.extra_var: dict[str, float] = {}  # variance added to a parameter's intervals (the load cell's c_em in c_p)
         self.free = tuple(opts.free)
         self.fn = sensitivity_step(self.free)
         self.loop = compiled_loop(self.fn)
@@ -638,13 +639,13 @@ def _settle_c_em(params, sweeps, opts, prob: _Problem, z, iters, history, stated
         if value is not None and est is not None:
             check_c_em(sw, value, source, est)
         sources.append(source if value is not None else ("load cell" if est is not None else "default"))
-    moved = [k for k, (value, _) in enumerate(stated) if value is None and estimates[k] is not None]
+    moved = {k: e for k, ((value, _), e) in enumerate(zip(stated, estimates)) if value is None and e is not None}
     if not moved:
         return prob, z, iters, estimates, sources
     new_c = list(prob.c_em)
-    for k in moved:  # (a damping is never below 0: an estimate a noise's width below it is 0)
-        new_c[k] = max(estimates[k].value, 0.0)
-    var = sum(estimates[k].std ** 2 for k in moved) / len(sweeps) ** 2
+    for k, e in moved.items():  # (a damping is never below 0: an estimate a noise's width below it is 0)
+        new_c[k] = max(e.value, 0.0)
+    var = sum(e.std**2 for e in moved.values()) / len(sweeps) ** 2
     if len(sweeps) == 1 and "c_p" in prob.free:
         j = prob.free.index("c_p")
         z = z.copy()
@@ -672,7 +673,7 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
         cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
-    extra = np.array([getattr(prob, "extra_var", {}).get(f, 0.0) for f in prob.free])  # the load cell's c_em, moved into c_p
+    extra = np.array([prob.extra_var.get(f, 0.0) for f in prob.free])  # the load cell's c_em, moved into c_p
     pstd = np.sqrt(pstd**2 + extra)
     res_th = sims[0][:, TH] - sweeps[0].theta_rad
     white = _whiteness(res_th, WHITENESS_LAGS, rho_noise)
@@ -838,7 +839,8 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
                 parts.append((Y[:, OUT["i_in_A"]] + qi - sims[k][:, CUR]) / s_i)
         return -Hinv @ (J.T @ np.concatenate(parts)), _autocorr(parts[0], WHITENESS_LAGS)
 
-    deltas, rhos = [], []
+    deltas: list[np.ndarray] = []
+    rhos: list[np.ndarray] = []
     with ThreadPoolExecutor(max_workers=2) as pool:  # the compiled loop releases the GIL: both cores
         for _ in range(0, opts.noise_replicates, 2):
             batch = [draw() for _ in range(min(2, opts.noise_replicates - len(deltas)))]
