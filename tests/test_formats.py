@@ -161,11 +161,11 @@ def test_units_through_the_map_and_the_file(files, sweep_df, tmp_path):
 
 
 def test_identify_cli_reads_a_blf(files, tmp_path, capsys):
-    """The identify command on the BLF: exit 0, c_em from the log's REmSA frame; its console
+    """The identify command on the BLF: exit 0, c_em from the log's REmSA frame (said as stated); its console
     table is aligned and prints each interval to enough digits that its ends differ."""
     code = main(["identify", str(files["blf"]), "--out", str(tmp_path / "o"), "--quiet", "--structure", "base"])
     out = capsys.readouterr().out.splitlines()
-    assert code == 0 and f"c_em = {C_EM} N*s/m" in out[0]
+    assert code == 0 and f"c_em = {C_EM:g} N*s/m (stated in the recording)" in out[0]
     k = next(i for i, line in enumerate(out) if line.lstrip().startswith("parameter"))
     table = out[k : k + 5]
     assert [r.split()[0] for r in table[1:]] == ["k_h", "c_h", "c_p", "F_c"]
