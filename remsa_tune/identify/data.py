@@ -302,14 +302,15 @@ OVERLAP_BLOCK = 400
 OVERLAP_KEY = 8
 
 
+#: the grid the overlap check rounds to: coarser than any recorded digit a CSV keeps (9 significant
+#: digits of a lever angle in degrees, a current in A), the same for every recording and crop of it
+OVERLAP_GRID = (1e-9, 1e-6)  # rad, A
+
+
 def _rounded(sw: Sweep) -> np.ndarray:
-    """(angle, current) on a grid fine enough to keep every recorded digit a CSV holds, coarse
-    enough that another format's copy of the same samples lands on the same values."""
-    cols = []
-    for v in (sw.theta_rad, sw.i_in_A):
-        step = max(float(np.std(v)), 1e-300) * 1e-6
-        cols.append(np.round(v / step).astype(np.int64))
-    return np.column_stack(cols)
+    """(angle, current) on ``OVERLAP_GRID``: another format's copy of the same samples lands on
+    the same values."""
+    return np.column_stack([np.round(v / g).astype(np.int64) for v, g in zip((sw.theta_rad, sw.i_in_A), OVERLAP_GRID)])
 
 
 def shared_samples(a: Sweep, b: Sweep) -> tuple[int, int, int] | None:
