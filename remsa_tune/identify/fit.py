@@ -31,9 +31,11 @@ block-summed scores.) A whiteness check of the angle residual is reported alongs
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import cache
 
@@ -80,8 +82,16 @@ STRUCTURES = {"base": (), "lag": ("tau_drive",), "vc": ("v_c",), "lag+vc": ("tau
 EXTENSION_START = {"tau_drive": 1e-4}
 #: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force
 FIT_MIN_PCT = 90.0
-#: plausibility: a parameter further than this factor from its starting value is refused without force
-START_FACTOR = 2.0
+#: evidence: two free parameters correlated beyond this (noise covariance) are not separated by the data
+CORRELATION_MAX = 0.999
+#: evidence: a held-out recording fitted this many points below the estimation fit is refused
+VALIDATION_DROP_PCT = 5.0
+#: the load-cell estimate of c_em contradicts a stated c_em beyond max(Z95 * this * its std, the floors)
+CEM_TOL_SIGMA = 3.0
+CEM_TOL_ABS = 25.0  # N*s/m
+CEM_TOL_REL = 0.05
+#: the diagnostic fit with K_in free: a current scale beyond this factor (and outside its interval) contradicts K_in
+K_IN_FACTOR = 1.2
 WHITENESS_LAGS = 50
 FIT_HOPELESS_PCT = 50.0  # below this after pass 1, pass 2 is skipped
 
@@ -123,6 +133,10 @@ class FitResult:
     implausible: list = field(default_factory=list)  # reasons the result is plausibly wrong
     c_em: list = field(default_factory=list)  # per recording [N*s/m]
     sims: list = field(default_factory=list, repr=False)  # fitted model's (theta, i_in) per recording
+    correlations: dict = field(default_factory=dict)  # "a/b" -> correlation of the two estimates (noise covariance)
+    c_em_source: list = field(default_factory=list)  # per recording: "header", "option", "load cell" or "default"
+    c_em_estimate: list = field(default_factory=list)  # per recording: {value, std, offset_N} from the force, or None
+    current_scale: dict = field(default_factory=dict)  # the diagnostic fit with K_in free
 
     @property
     def trustworthy(self) -> bool:
@@ -179,8 +193,10 @@ def sensitivity_step(free: tuple) -> ca.Function:
 class _Problem:
     """Residuals and Jacobian of one or several recordings for a set of free parameters."""
 
-    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions):
+    def __init__(self, params: Params, sweeps: list[Sweep], opts: FitOptions, c_em=None, current_gain: bool = False):
         self.params, self.sweeps, self.opts = params, sweeps, opts
+        self.gain = current_gain and opts.use_current  # one more unknown, last in z: the current channel's scale
+        self.extra_var: dict[str, float] = {}  # variance added to a parameter's intervals (the load cell's c_em in c_p)
         self.free = tuple(opts.free)
         self.fn = sensitivity_step(self.free)
         self.loop = compiled_loop(self.fn)
@@ -191,7 +207,7 @@ class _Problem:
         p0 = np.array([params[f] for f in self.free])
         self.pscale = np.array([max(abs(v), PARAM_FLOOR.get(f, 0.0), 1e-12) for f, v in zip(self.free, p0)])
         self.xscale = state_scale(self.nx)
-        self.c_em = [recording_c_em(sw, opts) for sw in sweeps]
+        self.c_em = list(c_em) if c_em is not None else [recording_c_em(sw, opts) for sw in sweeps]
         info = param_info()
         lo, hi = [], []
         for f in self.free:
@@ -199,14 +215,15 @@ class _Problem:
             floor = 0.0 if info[f]["check"] == "non-negative" else 1e-6 * max(abs(params[f]), PARAM_FLOOR.get(f, 1.0))
             lo.append(b[0] if b else floor)
             hi.append(b[1] if b else np.inf)
-        self.lo = np.concatenate([np.array(lo) / self.pscale, -np.inf * np.ones(self.nx * len(sweeps))])
-        self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps))])
-        self.nz = self.np + self.nx * len(sweeps)
+        g = [1e-3] * self.gain, [1e3] * self.gain
+        self.lo = np.concatenate([np.array(lo) / self.pscale, -np.inf * np.ones(self.nx * len(sweeps)), g[0]])
+        self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps)), g[1]])
+        self.nz = self.np + self.nx * len(sweeps) + self.gain
         self.sigma = [(np.std(s.theta_rad), np.std(s.i_in_A) if opts.use_current else np.inf) for s in sweeps]
 
     def z0(self) -> np.ndarray:
         p0 = np.array([self.params[f] for f in self.free]) / self.pscale
-        return np.concatenate([p0, np.zeros(self.nx * len(self.sweeps))])
+        return np.concatenate([p0, np.zeros(self.nx * len(self.sweeps)), [1.0] * self.gain])
 
     def theta(self, z) -> np.ndarray:
         th = np.array(self.params.vector())
@@ -239,16 +256,19 @@ class _Problem:
                 return None, None, None
             sims.append(y)
             s_th, s_i = self.sigma[k]
-            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th)]
+            gain = z[-1] if self.gain else 1.0
+            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th, None)]
             if self.opts.use_current:
-                chans.append((y[:, CUR] - sw.i_in_A, dy[:, CUR, :], s_i))
-            for res, d, s in chans:
+                chans.append((gain * y[:, CUR] - sw.i_in_A, gain * dy[:, CUR, :], s_i, y[:, CUR]))
+            for res, d, s, dgain in chans:
                 rs.append(res / s)
                 if with_jac:
                     J = np.zeros((sw.n, self.nz))
                     J[:, : self.np] = d[:, : self.np] * self.pscale / s
                     sl = slice(self.np + k * self.nx, self.np + (k + 1) * self.nx)
                     J[:, sl] = d[:, self.np :] * self.xscale / s
+                    if self.gain and dgain is not None:
+                        J[:, -1] = dgain / s
                     Js.append(J)
         r = np.concatenate(rs)
         return r, (np.vstack(Js) if with_jac else None), sims
@@ -347,16 +367,80 @@ def residual_colour(w: dict) -> str:
     return "white" if w["white"] else "NOT white"
 
 
-def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
-    """The REmSA damping of a recording: its header's ``c_em_N_s_m``, else ``opts.c_em``, else 0.
-    A stated value that contradicts ``opts.c_em`` is refused (a fit at the wrong load moves c_p)."""
+def stated_c_em(sw: Sweep, opts: FitOptions) -> tuple[float | None, str]:
+    """The REmSA damping a recording is said to have been made at, and who says so: its header's
+    ``c_em_N_s_m`` ("header"), else ``opts.c_em`` ("option"), else (None, "load cell"): the load
+    cell will tell. A header that contradicts ``opts.c_em`` is refused."""
     stated = sw.c_em_N_s_m
     if stated is not None and opts.c_em is not None and abs(stated - opts.c_em) > 1e-6 * max(1.0, abs(stated)):
         raise UserError(
             f"{sw.path}: recorded at c_em = {stated:g} N*s/m (its header), but c_em = {opts.c_em:g} "
             "was asked for; fitting at the wrong load biases c_p"
         )
-    return stated if stated is not None else (opts.c_em or 0.0)
+    if stated is not None:
+        return stated, "header"
+    if opts.c_em is not None:
+        return opts.c_em, "option"
+    return None, "load cell"
+
+
+def recording_c_em(sw: Sweep, opts: FitOptions) -> float:
+    """The stated c_em of a recording (``stated_c_em``), 0 when none is stated."""
+    return stated_c_em(sw, opts)[0] or 0.0
+
+
+def check_c_em(sw: Sweep, stated: float, source: str, est: CemEstimate) -> None:
+    """Refuse a stated c_em the recorded force contradicts (one line, both values)."""
+    tol = max(CEM_TOL_SIGMA * Z95 * est.std, CEM_TOL_ABS, CEM_TOL_REL * abs(stated))
+    if abs(est.value - stated) > tol:
+        said = f"c_em = {stated:g} N*s/m (its header)" if source == "header" else f"c_em_N_s_m {stated:g} N*s/m"
+        raise UserError(
+            f"{sw.path}: {said} contradicts the load-cell force, which gives c_em = {est.value:.5g} "
+            f"+- {Z95 * est.std:.2g} N*s/m (eq 10); state the c_em the sweep was recorded at",
+            *(("c_em_N_s_m",) if source == "option" else ()),
+        )
+
+
+@dataclass
+class CemEstimate:
+    """c_em of one recording from its load-cell force (eq 10, ``bench.load_cell_force``)."""
+
+    value: float  # [N*s/m]
+    std: float  # [N*s/m], Newey-West over the force residual's correlation
+    offset_N: float  # the load cell's zero offset, fitted beside it
+
+
+def estimate_c_em(params: Params, sw: Sweep, x0, c_em: float, bandwidth_s: float = 0.05) -> CemEstimate | None:
+    """c_em from the recorded force, by the model's own load-cell equation (eq 10).
+
+    In the bench dynamics (eq 3) c_em only appears beside c_p (their sum damps the piston), so
+    the angle and the current fix c_p + c_em, and the load cell, F_p = -(c_em + c_eq) v_p -
+    m_eq dv_p (``bench.load_cell_force``, the loop's ``F_p_N`` output), splits it. The fitted
+    model is run twice on the recording, at (c_p, c_em) and at (c_p + d, c_em - d): the same
+    motion, and a force that differs by exactly d * dF_p/dc_em. The recorded force minus the
+    model's is regressed on that sensitivity (with a zero offset), which moves ``c_em`` to the
+    value the force says. None when the recording has no force channel."""
+    F = sw.extra.get("force_N")
+    if F is None:
+        return None
+    from .noise import model_response
+
+    d = 100.0
+    Y0 = model_response(params, sw, x0, c_em)
+    Y1 = model_response(params.replace("the load-cell sensitivity", c_p=params.bench.c_p + d), sw, x0, c_em - d)
+    g = (Y0[:, OUT["F_p_N"]] - Y1[:, OUT["F_p_N"]]) / d  # dF_p/dc_em along the fitted motion
+    r = F - Y0[:, OUT["F_p_N"]]
+    A = np.column_stack([g, np.ones_like(g)])
+    coef, *_ = np.linalg.lstsq(A, r, rcond=None)
+    e = r - A @ coef
+    # long-run variance of the score (Bartlett weights up to bandwidth_s), through (A'A)^-1
+    q = (A * e[:, None]) @ np.linalg.inv(A.T @ A)[0]
+    L = max(1, round(bandwidth_s / sw.dt_s))
+    nfft = 1 << math.ceil(math.log2(2 * len(q)))
+    c = np.fft.irfft(np.abs(np.fft.rfft(q, nfft)) ** 2, nfft)
+    lags = np.arange(1, L + 1)
+    var = c[0] + 2 * float((1 - lags / (L + 1)) @ c[lags])
+    return CemEstimate(c_em + float(coef[0]), math.sqrt(max(var, 0.0)), float(coef[1]))
 
 
 def _info_criteria(prob: _Problem, sims) -> dict:
@@ -384,10 +468,10 @@ def _fitted(params: Params, values: dict) -> Params:
         ) from None
 
 
-def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
+def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None, c_em=None, current_gain: bool = False):
     """LM fit of one structure; ``start`` = (values, x0 list, sigma) warm-starts from another fit."""
     o = FitOptions(**{**opts.__dict__, "free": free})
-    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o)
+    prob = _Problem(params if start is None else _fitted(params, start[0]), sweeps, o, c_em, current_gain)
     history: list = []
     if start is None:
         z, it1 = _lm(prob, prob.z0(), o, "pass 1", history)
@@ -408,13 +492,64 @@ def _fit_one(params: Params, sweeps, opts: FitOptions, free: tuple, start=None):
     return prob, z, it1 + it2, history
 
 
+def _start_of(prob: _Problem, z) -> tuple[dict, list, list]:
+    """(values, initial states, channel weights) of a fit: the warm start of another one."""
+    vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
+    x0s = [z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(prob.sweeps))]
+    return vals, x0s, prob.sigma
+
+
+def _prepare(free: tuple) -> None:
+    """Build and compile a structure's sensitivity step in this thread (CasADi's symbolic layer
+    is not for threads; the compiled loop is, and releases the GIL while it runs)."""
+    compiled_loop(sensitivity_step(tuple(free)))
+
+
+def _current_scale(params: Params, sweeps, opts: FitOptions, base, c_em) -> dict:
+    """The diagnostic fit with the motor constant free, warm-started from the base fit: K_in free
+    and a free scale on the recorded current (what one recorded ampere is in the model's amperes).
+
+    In closed loop the PID commands the current the angle needs, so the model's current is fixed
+    by the angle and K_in: a current channel read with the wrong scale (a unit, a shunt, a gain)
+    cannot be matched, leaves the angle fit intact and pulls the other parameters instead. The
+    diagnostic fit says how far the recorded current's scale, or the K_in the dynamics need, is
+    from the parameter file's K_in (``K_IN_FACTOR``, outside its 95 % interval)."""
+    vals, x0s, sigma = base
+    prob, z, _, _ = _fit_one(params, sweeps, opts, (*opts.free, "K_in"), ({**vals, "K_in": params.bench.K_in}, x0s, sigma), c_em, True)
+    r, J, _ = prob.residuals(z)
+    cov = np.linalg.pinv(J.T @ J) * float(r @ r) / max(len(r) - prob.nz, 1)
+    j = prob.free.index("K_in")
+    k_hat, k_std = float(z[j] * prob.pscale[j]), float(math.sqrt(max(cov[j, j], 0.0)) * prob.pscale[j])
+    g_hat, g_std = float(z[-1]), float(math.sqrt(max(cov[-1, -1], 0.0)))
+    k0 = params.bench.K_in
+    # the torque per recorded ampere: K_in_fit / gain (a current read x3 carries a third of K_in per ampere)
+    per_amp = k_hat / g_hat
+    off_k = max(k_hat / k0, k0 / k_hat) > K_IN_FACTOR and abs(k_hat - k0) > Z95 * k_std
+    off_g = max(g_hat, 1 / g_hat) > K_IN_FACTOR and abs(g_hat - 1) > Z95 * g_std
+    return {
+        "K_in_stated": k0,
+        "K_in_fitted": k_hat,
+        "K_in_std": k_std,
+        "current_scale": g_hat,
+        "current_scale_std": g_std,
+        "K_in_per_recorded_A": per_amp,
+        "diagnostic_values": dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist())),
+        "contradicts_K_in": bool(off_k or off_g),
+    }
+
+
 def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None) -> FitResult:
     """Fit the free parameters (and each recording's initial state) to the sweeps.
 
     ``opts.structure = "auto"`` fits the base structure and its extensions (``STRUCTURES``: a
     free drive lag tau_drive, a free friction smoothing speed v_c, both), warm-started from the
     base fit with the same channel weights, and keeps the one with the lowest BIC; the residual
-    whiteness of each is reported beside it.
+    whiteness of each is reported beside it. The extensions, and the diagnostic fit with K_in
+    free (``_current_scale``), run in parallel threads (the compiled loops release the GIL).
+
+    c_em: each recording's stated value (header, else ``opts.c_em``) is checked against its
+    load-cell force (``estimate_c_em``) and refused if the force contradicts it; a recording that
+    states none is fitted at the force's estimate.
     """
     opts = opts or FitOptions()
     _check_free(opts.free, opts.bounds)
@@ -423,22 +558,32 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     if opts.structure != "auto" and opts.structure not in STRUCTURES:
         raise UserError(f"structure {opts.structure!r}: unknown (use auto or one of {', '.join(STRUCTURES)})")
     t0 = time.perf_counter()
+    stated = [stated_c_em(sw, opts) for sw in sweeps]
+    c_em = [v if v is not None else 0.0 for v, _ in stated]  # an unstated c_em: fitted at 0, then moved to the force's
     base_free = tuple(opts.free)
     names = [opts.structure] if opts.structure != "auto" else list(STRUCTURES)
     friction = "F_c" in base_free or params.bench.F_c > 0
     names = [n for n in names if friction or "v_c" not in STRUCTURES[n]] or ["base"]
+    first = base_free + tuple(f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free
+    _prepare(first)
     fits = {}
-    prob, z, iters, history = _fit_one(
-        params, sweeps, opts, base_free + tuple(f for f in STRUCTURES[names[0]] if f not in base_free) if len(names) == 1 else base_free
-    )
+    prob, z, iters, history = _fit_one(params, sweeps, opts, first, c_em=c_em)
     fits["base" if len(names) > 1 else names[0]] = (prob, z, iters, history)
-    if len(names) > 1:
-        vals = dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))
-        x0s = [z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale for k in range(len(sweeps))]
+    base = _start_of(prob, z)
+    diagnose = opts.use_current and "K_in" not in base_free
+    jobs = {}
+    with ThreadPoolExecutor(max_workers=2) as pool:
         for name in names[1:]:
             extra = tuple(f for f in STRUCTURES[name] if f not in base_free)
-            start = {**vals, **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
-            fits[name] = _fit_one(params, sweeps, opts, base_free + extra, (start, x0s, prob.sigma))
+            _prepare(base_free + extra)
+            start = {**base[0], **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
+            jobs[name] = pool.submit(_fit_one, params, sweeps, opts, base_free + extra, (start, base[1], base[2]), c_em)
+        if diagnose:
+            _prepare((*base_free, "K_in"))
+            scale_job = pool.submit(_current_scale, params, sweeps, opts, base, c_em)
+        for name, job in jobs.items():
+            fits[name] = job.result()
+        current_scale = scale_job.result() if diagnose else {}
     rows = []
     for name, (pr, zz, _, _) in fits.items():
         _, _, sims = pr.residuals(zz, with_jac=False)
@@ -459,7 +604,17 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     for r in rows:
         r["delta_bic"] = r["bic"] - best["bic"]
     prob, z, iters, history = fits[best["structure"]]
+    prob, z, iters, estimates, sources = _settle_c_em(params, sweeps, opts, prob, z, iters, history, stated)
     res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
+    res.c_em_source, res.c_em_estimate = sources, [dataclasses.asdict(e) if e else None for e in estimates]
+    res.current_scale = current_scale
+    if current_scale.get("contradicts_K_in"):
+        res.implausible.append(
+            f"the recorded current contradicts K_in = {current_scale['K_in_stated']:g} N*m/A: a fit with the motor constant "
+            f"free reads the current x{current_scale['current_scale']:.3g} the model's, K_in = {current_scale['K_in_fitted']:.4g} "
+            f"({current_scale['K_in_per_recorded_A']:.4g} N*m per recorded A): a current channel in the wrong unit or "
+            "scale, or a wrong K_in"
+        )
     colour = residual_colour(res.whiteness)
     if len(rows) > 1:
         runner = sorted(rows, key=lambda r: r["bic"])[1]
@@ -471,6 +626,43 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         reason = f"{best['structure']}: the structure asked for; residual {colour}"
     res.structure, res.selection, res.selection_reason = best["structure"], rows, reason
     return res
+
+
+def _settle_c_em(params, sweeps, opts, prob: _Problem, z, iters, history, stated):
+    """Check each stated c_em against the load cell, and move each unstated one to the force's
+    estimate: with one recording and c_p free, by moving c_em and c_p by the same amount (the
+    motion depends on their sum only, eq 3), else by a warm-started refit."""
+    _, _, sims = prob.residuals(z, with_jac=False)
+    if any(fit_ratio_pct(sw.theta_rad, sims[k][:, TH]) < FIT_MIN_PCT for k, sw in enumerate(sweeps)):
+        # a fit that failed moves nothing the load cell could check: the fit's refusal says why
+        return prob, z, iters, [None] * len(sweeps), [src if v is not None else "default" for v, src in stated]
+    estimates = [
+        estimate_c_em(_fitted(prob.params, dict(zip(prob.free, (z[: prob.np] * prob.pscale).tolist()))), sw, x0, c)
+        for sw, x0, c in zip(sweeps, _start_of(prob, z)[1], prob.c_em)
+    ]
+    sources = []
+    for sw, (value, source), est in zip(sweeps, stated, estimates):
+        if value is not None and est is not None:
+            check_c_em(sw, value, source, est)
+        sources.append(source if value is not None else ("load cell" if est is not None else "default"))
+    moved = {k: e for k, ((value, _), e) in enumerate(zip(stated, estimates)) if value is None and e is not None}
+    if not moved:
+        return prob, z, iters, estimates, sources
+    new_c = list(prob.c_em)
+    for k, e in moved.items():  # (a damping is never below 0: an estimate a noise's width below it is 0)
+        new_c[k] = max(e.value, 0.0)
+    var = sum(e.std**2 for e in moved.values()) / len(sweeps) ** 2
+    if len(sweeps) == 1 and "c_p" in prob.free:
+        j = prob.free.index("c_p")
+        z = z.copy()
+        z[j] -= (new_c[0] - prob.c_em[0]) / prob.pscale[j]
+        prob.c_em = new_c
+    else:
+        vals, x0s, sigma = _start_of(prob, z)
+        prob, z, it, _ = _fit_one(params, sweeps, opts, prob.free, (vals, x0s, sigma), new_c)
+        iters += it
+    prob.extra_var = {"c_p": var} if "c_p" in prob.free else {}
+    return prob, z, iters, estimates, sources
 
 
 def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
@@ -487,12 +679,14 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
         cov = Hinv @ _block_scores(prob, J, r, opts.hac_block_s) @ Hinv
     pvals = z[: prob.np] * prob.pscale
     pstd = np.sqrt(np.maximum(np.diag(cov)[: prob.np], 0)) * prob.pscale
+    extra = np.array([prob.extra_var.get(f, 0.0) for f in prob.free])  # the load cell's c_em, moved into c_p
+    pstd = np.sqrt(pstd**2 + extra)
     res_th = sims[0][:, TH] - sweeps[0].theta_rad
     white = _whiteness(res_th, WHITENESS_LAGS, rho_noise)
     # model error: the HAC sandwich (never below the noise interval); a residual that fails the
     # whiteness test carries structure the model misses: widen by the variance-inflation factor
     # of its autocorrelation (Bartlett, over the model-error bandwidth)
-    mstd = np.maximum(np.sqrt(np.maximum(np.diag(cov_hac), 0)) * prob.pscale, pstd)
+    mstd = np.maximum(np.sqrt(np.maximum(np.diag(cov_hac), 0) * prob.pscale**2 + extra), pstd)
     white["inflation"] = 1.0
     if not white["trusted"]:
         white["inflation"] = _variance_inflation(res_th, round(opts.model_error_s / sweeps[0].dt_s))
@@ -516,24 +710,20 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
             )
     zp = z[: prob.np]
     for j, n in enumerate(prob.free):
-        p0 = params[n]
-        if p0 > 0 and n not in EXTENSION_START and not 1 / START_FACTOR <= pvals[j] / p0 <= START_FACTOR:
-            why = (
-                (
-                    " (c_p absorbs the REmSA damping: was the sweep recorded at another c_em than "
-                    f"{', '.join(f'{c:g}' for c in prob.c_em)} N*s/m?)"
-                )
-                if n == "c_p"
-                else ""
-            )
-            implausible.append(f"{n} = {pvals[j]:.4g} is {pvals[j] / p0:.3g}x its starting value {p0:.4g}{why}")
-
         lo, hi = prob.lo[j], prob.hi[j]
         tol = 1e-6 * max(abs(zp[j]), 1.0)
-        if (np.isfinite(lo) and zp[j] - lo <= tol and not (n in EXTENSION_START and lo == 0)) or (np.isfinite(hi) and hi - zp[j] <= tol):
+        # 0 is a value a non-negative parameter may have (no friction, no lag): at 0 is not pushed beyond
+        if (np.isfinite(lo) and zp[j] - lo <= tol and lo != 0) or (np.isfinite(hi) and hi - zp[j] <= tol):
             implausible.append(
                 f"{n} = {pvals[j]:.6g} sits at its bound [{lo * prob.pscale[j]:.4g}, "
                 f"{hi * prob.pscale[j]:.4g}]: the data push it beyond what is allowed"
+            )
+    corr = _correlations(cov[: prob.np, : prob.np], prob.free)
+    for (a, b), rho in corr.items():
+        if abs(rho) > CORRELATION_MAX:
+            implausible.append(
+                f"{a} and {b} are correlated at {rho:+.5f}: the recording does not separate them "
+                f"(fix one of them, or record a richer sweep)"
             )
     return FitResult(
         fitted,
@@ -553,7 +743,18 @@ def _finish(params, sweeps, opts, prob, z, iters, history, t0) -> FitResult:
         implausible=implausible,
         c_em=list(prob.c_em),
         sims=sims,
+        correlations={f"{a}/{b}": rho for (a, b), rho in corr.items()},
     )
+
+
+def _correlations(cov: np.ndarray, free) -> dict:
+    sd = np.sqrt(np.maximum(np.diag(cov), 0))
+    out = {}
+    for i in range(len(free)):
+        for j in range(i + 1, len(free)):
+            if sd[i] > 0 and sd[j] > 0:
+                out[(free[i], free[j])] = float(cov[i, j] / (sd[i] * sd[j]))
+    return out
 
 
 def _scores(prob: _Problem, J, r):
@@ -624,30 +825,65 @@ def _closed_loop_noise_covariance(prob: _Problem, z, J, Hinv, sims, opts: FitOpt
     co = design_coeffs(th, "none")
     rng = np.random.default_rng(20241213)
     levels = [float(np.std(np.diff(s.theta_rad - sims[k][:, TH])) / math.sqrt(2)) for k, s in enumerate(prob.sweeps)]
-    deltas, rhos = [], []
-    for _ in range(opts.noise_replicates):
-        parts = []
-        for k, sw in enumerate(prob.sweeps):
-            x0 = z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale
-            n = rng.standard_normal(sw.n) * levels[k]
+
+    def draw():  # in the main thread, in order: the same replicates however they are run
+        out = []
+        for sw in prob.sweeps:
+            n = rng.standard_normal(sw.n) * levels[len(out)]
             q = sw.quantisation.get("i_in_A", 0.0)  # the drive command's resolution: what the plant gets is rounded
-            qi = rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)
+            out.append((n, rng.uniform(-q / 2, q / 2, sw.n) if q else np.zeros(sw.n)))
+        return out
+
+    def replicate(noise):
+        parts = []
+        for k, (sw, (n, qi)) in enumerate(zip(prob.sweeps, noise)):
+            x0 = z[prob.np + k * prob.nx : prob.np + (k + 1) * prob.nx] * prob.xscale
             _, Y, _ = loop.run(x0, np.column_stack([sw.theta_ref_rad, n, qi]), [prob.c_em[k]], th, co)
             s_th, s_i = prob.sigma[k]
             parts.append(((Y[:, OUT["theta_l_rad"]] - sims[k][:, TH]) + n) / s_th)
             if opts.use_current:
                 parts.append((Y[:, OUT["i_in_A"]] + qi - sims[k][:, CUR]) / s_i)
-        rhos.append(_autocorr(parts[0], WHITENESS_LAGS))
-        r = np.concatenate(parts)
-        deltas.append(-Hinv @ (J.T @ r))
+        return -Hinv @ (J.T @ np.concatenate(parts)), _autocorr(parts[0], WHITENESS_LAGS)
+
+    deltas: list[np.ndarray] = []
+    rhos: list[np.ndarray] = []
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the compiled loop releases the GIL: both cores
+        for _ in range(0, opts.noise_replicates, 2):
+            batch = [draw() for _ in range(min(2, opts.noise_replicates - len(deltas)))]
+            for d, rho in pool.map(replicate, batch):
+                deltas.append(d)
+                rhos.append(rho)
     D = np.array(deltas)
     return D.T @ D / len(D), np.array(rhos)
 
 
 def validate(params: Params, sweep: Sweep, c_em: float | None = None) -> float:
     """Fit % of the model (parameters fixed, initial state estimated) on a held-out recording."""
+    return validate_recording(params, sweep, c_em)["fit_pct"]
+
+
+def validate_recording(params: Params, sweep: Sweep, c_em: float | None = None) -> dict:
+    """The validation fit of a held-out recording (``validate``), with the c_em it was run at.
+
+    Its c_em: the one stated (header, else ``c_em``), checked against its load-cell force; or,
+    when none is stated, the force's estimate (one more pass at it). Returns {fit_pct, c_em,
+    c_em_source}."""
     opts = FitOptions(free=(), progress=False, c_em=c_em)
-    prob = _Problem(params, [sweep], opts)
-    z, _ = _lm(prob, prob.z0(), opts, "validate", [])
+    value, source = stated_c_em(sweep, opts)
+    c = value if value is not None else 0.0
+
+    def fit_x0(c):
+        prob = _Problem(params, [sweep], opts, [c])
+        z, _ = _lm(prob, prob.z0(), opts, "validate", [])
+        return prob, z, estimate_c_em(params, sweep, _start_of(prob, z)[1][0], c)
+
+    prob, z, est = fit_x0(c)
+    if est is None:
+        source = source if value is not None else "default"
+    elif value is not None:
+        check_c_em(sweep, value, source, est)
+    else:  # fitted at 0 first: the motion is close enough for the force to tell; then at the estimate
+        c = est.value
+        prob, z, _ = fit_x0(c)
     _, _, sims = prob.residuals(z, with_jac=False)
-    return fit_ratio_pct(sweep.theta_rad, sims[0][:, TH])
+    return {"fit_pct": fit_ratio_pct(sweep.theta_rad, sims[0][:, TH]), "c_em": c, "c_em_source": source}

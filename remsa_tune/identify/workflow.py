@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
@@ -13,15 +15,15 @@ from ..errors import UserError
 from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
-from . import frf
-from .data import load_sweep, write_sweep
-from .fit import FitOptions, identify, recording_c_em, validate
-from .noise import estimate_sensor_noise
+from .data import check_distinct, load_sweep, write_sweep
+from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate_recording
 
 
 class ImplausibleIdentification(UserError):
-    """The fit is plausibly wrong (below the fit threshold, or parameters at their bounds):
-    identified.toml is not written unless accepted (``accept_implausible``). Exit 1: well-formed input, unusable answer."""
+    """The evidence says the fit is plausibly wrong (below the fit threshold, a parameter pushed
+    to a bound, a poor validation fit, two parameters the data do not separate, a current scale
+    that contradicts K_in): identified.toml is not written unless the user accepts it
+    (``accept_implausible``). Exit 1: well-formed input, unusable answer."""
 
     exit_code = 1
 
@@ -53,6 +55,29 @@ def record(
     return write_sweep(df, out, comments, force=True)
 
 
+def _warm_imports() -> None:
+    """Import the figure's and the spectra's libraries (about 2 s) while the fit runs in C."""
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import scipy.signal  # noqa: F401
+    except BaseException:  # the main thread imports them again and reports any failure
+        pass
+
+
+def _frf_figure(params: Params, res, sw, truth, path: Path, name: str) -> dict:
+    """The measured FRFs beside the model's (start, identified, truth), drawn to ``path``."""
+    from . import frf
+
+    meas = frf.sweep_frfs(sw)
+    c0 = res.c_em[0]
+    pairs = (("model, starting parameters", params), ("model, identified", res.params))
+    models = {label: frf.simulated_frfs(p, sw, c_em=c0) for label, p in pairs}
+    if truth is not None:
+        models["model, truth"] = frf.simulated_frfs(twin.effective_params(truth), sw, c_em=c0)
+    plots.sweep_frf(meas, models, path, title=f"Closed-loop sweep {name} (Fig 9), c_em = {c0:.5g} N*s/m, structure {res.structure}")
+    return meas
+
+
 def run_identify(
     params: Params,
     sweep_paths,
@@ -70,41 +95,52 @@ def run_identify(
     """Load, fit, validate; estimate the sensor noise; write identified.toml (with its [sensors]
     table) and the FRF plot into out_dir. Returns the report.
 
-    A plausibly wrong result (``FitResult.implausible``) raises :class:`ImplausibleIdentification`
-    before identified.toml is written, unless ``accept_implausible``; then it is written and the
-    reasons go into its [meta] and the report's ``warnings``. ``force`` only allows overwriting."""
+    ``force`` overwrites existing outputs. A plausibly wrong result (``FitResult.implausible``,
+    or a validation fit that fails) raises :class:`ImplausibleIdentification` before
+    identified.toml is written, unless ``accept_implausible``; then it is written and the reasons
+    go into its [meta] and the report's ``warnings``. Recordings that share samples, with each
+    other or with a validation recording, are refused."""
     opts = opts or FitOptions()
+    threading.Thread(target=_warm_imports, daemon=True).start()
     kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]
     held = [load_sweep(p, **kw) for p in validation_paths]
+    check_distinct(sweeps, held)
     ident_path = claim(Path(out_dir) / "identified.toml", force)
     frf_path = claim(Path(out_dir) / "frf_fig9.png", force)
     res = identify(params, sweeps, opts)
-    val = [validate(res.params, h, recording_c_em(h, opts)) for h in held]
-    sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
+    from .noise import estimate_sensor_noise
+
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the figure is drawn beside the validation and the noise estimate
+        figure = pool.submit(_frf_figure, params, res, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name)
+        vrep = [validate_recording(res.params, h, opts.c_em) for h in held]
+        sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
+        meas = figure.result()
     ident = dataclasses.replace(res.params, sensors=sn.sensors)
-    meas = frf.sweep_frfs(sweeps[0])
-    models = {}
-    c0 = res.c_em[0]
-    for label, p in (("model, starting parameters", params), ("model, identified", res.params)):
-        models[label] = frf.simulated_frfs(p, sweeps[0], c_em=c0)
-    if truth is not None:
-        eff = twin.effective_params(truth)
-        models["model, truth"] = frf.simulated_frfs(eff, sweeps[0], c_em=c0)
-    plots.sweep_frf(
-        meas,
-        models,
-        frf_path,
-        title=f"Closed-loop sweep {Path(sweep_paths[0]).name} (Fig 9), c_em = {c0:g} N*s/m, structure {res.structure}",
-    )
+    val = [v["fit_pct"] for v in vrep]
+    for h, v in zip(held, vrep):
+        if v["fit_pct"] < FIT_MIN_PCT:
+            res.implausible.append(
+                f"{h.path}: validation fit {v['fit_pct']:.1f} % of the lever angle on held-out data "
+                f"(the fit itself {min(res.fit_pct):.1f} %): the model does not carry over"
+            )
+        elif v["fit_pct"] < min(res.fit_pct) - VALIDATION_DROP_PCT:
+            res.implausible.append(
+                f"{h.path}: validation fit {v['fit_pct']:.1f} % of the lever angle, {min(res.fit_pct) - v['fit_pct']:.1f} "
+                f"points below the fit itself: the model does not carry over to held-out data"
+            )
     warnings = list(res.implausible)
-    if opts.c_em is None:
-        warnings += [
-            f"{sw.path}: states no c_em_N_s_m in its header; fitted at c_em = 0 (c_p absorbs any REmSA "
-            "damping: state it in the recording or as an option)"
-            for sw in sweeps
-            if sw.c_em_N_s_m is None
-        ]
+    warnings += [
+        f"{sw.path}: states no c_em_N_s_m and has no force channel; fitted at c_em = 0 (c_p absorbs any REmSA "
+        "damping: state it in the recording or as an option)"
+        for sw, src in zip(sweeps, res.c_em_source)
+        if src == "default"
+    ]
+    notes = [
+        f"{sw.path}: states no c_em; c_em = {c:.5g} +- {Z95 * e['std']:.2g} N*s/m estimated from the load-cell force (eq 10)"
+        for sw, src, c, e in zip(sweeps, res.c_em_source, res.c_em, res.c_em_estimate)
+        if src == "load cell"
+    ]
     if not res.trustworthy:
         warnings.append(
             "the angle residual is not consistent with the sensor noise: the model misses part of the "
@@ -117,7 +153,8 @@ def run_identify(
         "source": "remsa-tune identify",
         "date": datetime.now().isoformat(timespec="seconds"),
         "recordings": ", ".join(str(p) for p in sweep_paths),
-        "c_em_N_s_m": ", ".join(f"{c:g}" for c in res.c_em),
+        "c_em_N_s_m": ", ".join(f"{c:.6g}" for c in res.c_em),
+        "c_em_source": ", ".join(res.c_em_source),
         "fit_pct": ", ".join(f"{v:.2f}" for v in res.fit_pct),
         "structure": res.selection_reason,
         "sensors": (
@@ -157,6 +194,13 @@ def run_identify(
         "fit_pct": res.fit_pct[0] if len(res.fit_pct) == 1 else res.fit_pct,
         "validation_fit_pct": (val[0] if len(val) == 1 else val) if val else None,
         "c_em_N_s_m": res.c_em[0] if len(res.c_em) == 1 else res.c_em,
+        "c_em_source": res.c_em_source[0] if len(res.c_em_source) == 1 else res.c_em_source,
+        "c_em_load_cell": res.c_em_estimate[0] if len(res.c_em_estimate) == 1 else res.c_em_estimate,
+        "notes": notes,
+        "correlations": res.correlations,
+        "current_scale": res.current_scale,
+        "validation": vrep,
+        "accepted_implausible": bool(res.implausible),
         "sensors": {**dataclasses.asdict(sn.sensors), "measured": sn.measured, "defaults_kept": sn.kept_default},
         "gp": analysis.gp_report(res.params),
         "whiteness": res.whiteness,
