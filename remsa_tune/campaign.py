@@ -39,6 +39,7 @@ from .errors import InfeasibleError, UserError
 from .inputs import regular_file
 from .params import PAPER_LOADS_N_S_M, Params, load_params, nominal
 from .resources import data_path
+from .rig.safety import EXIT_CODES, StopRequest
 from .rig.sweep import SweepSpec as RigSweepSpec
 
 if TYPE_CHECKING:
@@ -247,6 +248,19 @@ def load_campaign(path: str | Path) -> CampaignSpec:
 
 
 # ------------------------------------------------------------------------------ stages
+class CampaignStopped(InfeasibleError):
+    """A signal (or another stop request) ended the campaign: no further stage starts; the exit code is the
+    signal's (130, 143, 129); finished stages are kept, the next call resumes."""
+
+    def __init__(self, stop: StopRequest, stage: str, what: str = ""):
+        super().__init__(
+            f"campaign stopped ({stop.reason}: {stop.detail}) at stage {stage}"
+            + (f": {what}" if what else "")
+            + "; finished stages are kept, run the campaign again to resume"
+        )
+        self.exit_code = EXIT_CODES.get(stop.reason or "", EXIT_CODES["error"])
+
+
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -267,9 +281,11 @@ class Stage:
 class Campaign:
     """The stages of a campaign in order, their keys, and where they live in ``folder``."""
 
-    def __init__(self, spec: CampaignSpec, folder: str | Path, scheduler: str | None = None):
+    def __init__(self, spec: CampaignSpec, folder: str | Path, scheduler: str | None = None, stop: StopRequest | None = None):
         from . import __version__
 
+        #: a stop request shared with the caller's signal handlers: the bench runs end on it, and no stage starts after it
+        self.stop = stop
         # absolute: the stage records name their files, and a resume may run from another directory
         self.spec, self.folder, self.scheduler = spec, Path(folder).absolute(), scheduler
         self.stages: list[Stage] = []
@@ -326,7 +342,9 @@ class Campaign:
             return None
         if not isinstance(rec, dict) or rec.get("key") != st.key or not isinstance(rec.get("outputs"), dict):
             return None  # not a finished record of this stage: it runs again
-        damage = self._damage(rec["outputs"])
+        if st.name == "report" and not Path(str(rec["outputs"].get("report", ""))).exists():
+            return None  # a deleted report is made again (it holds nothing that is not in the stages)
+        damage = self._damage(rec["outputs"], rec.get("sha256_files"))
         if damage:
             raise UserError(
                 f"{self.stage_dir(st)}: stage {st.name} finished, but {damage}; delete that stage folder to redo it (and what follows)"
@@ -336,7 +354,51 @@ class Campaign:
     #: the output keys of a stage record that name a file or folder inside the campaign folder
     PATH_KEYS = ("sweep", "identified", "tuning", "build", "manifest")
 
-    def _damage(self, outputs: dict) -> str | None:
+    def _files(self, outputs) -> dict[str, str]:
+        """relative path -> SHA-256 of every file a stage's outputs name under ``stages/`` (a folder: each
+        file in it): what a later call reuses, checked before it is reused."""
+        root = self.folder / "stages"
+        found: dict[str, str] = {}
+
+        def walk(v) -> None:
+            if isinstance(v, dict):
+                for x in v.values():
+                    walk(x)
+            elif isinstance(v, list):
+                for x in v:
+                    walk(x)
+            elif isinstance(v, str) and v.startswith(str(root) + os.sep):
+                p = Path(v)
+                for f in sorted(p.rglob("*")) if p.is_dir() else [p]:
+                    if f.is_file() and not f.is_symlink():
+                        found[str(f.relative_to(self.folder))] = hashlib.sha256(f.read_bytes()).hexdigest()
+
+        walk(outputs)
+        return found
+
+    def _upstream(self, st: Stage, done: dict) -> dict:
+        """A digest of each upstream record's outputs and files: a stage whose inputs changed is redone."""
+        return {n: _digest({"outputs": done[n]["outputs"], "files": done[n].get("sha256_files")}) for n in st.after}
+
+    def _set_aside(self, d: Path) -> Path | None:
+        """Move a stage folder that is to be redone (an interrupted attempt, a damaged record, changed inputs)
+        to ``superseded/<name>-<key>.<n>``, a new name: its recordings are kept, never overwritten."""
+        if not d.exists() or not any(d.iterdir()):
+            return None
+        aside = self.folder / "superseded"
+        aside.mkdir(exist_ok=True)
+        n = 1
+        while True:
+            dest = aside / f"{d.name}.{n}"
+            try:
+                dest.mkdir()  # exclusive: this name is ours
+                break
+            except FileExistsError:
+                n += 1
+        os.rename(d, dest)  # onto the empty folder just made (POSIX rename replaces an empty folder)
+        return dest
+
+    def _damage(self, outputs: dict, files: dict | None = None) -> str | None:
         """What is wrong with a finished stage's files (missing, outside the folder, edited), or None."""
         for k in self.PATH_KEYS:
             if k not in outputs:
@@ -349,6 +411,12 @@ class Campaign:
         sha = outputs.get("sha256")
         if "sweep" in outputs and sha and _file_digest(Path(outputs["sweep"])) != sha:
             return f"its recording {outputs['sweep']} was changed after it was recorded (sha256 differs)"
+        for rel, digest in (files or {}).items():
+            f = self.folder / rel
+            if not f.is_file() or f.is_symlink():
+                return f"its file {f} is missing"
+            if hashlib.sha256(f.read_bytes()).hexdigest() != digest:
+                return f"its file {f} was changed after it was recorded (sha256 differs)"
         return None
 
     # --- running --------------------------------------------------------------------------
@@ -357,19 +425,29 @@ class Campaign:
         from .reports.output import to_json
 
         self.folder.mkdir(parents=True, exist_ok=True)
-        done = {}
+        done: dict = {}
         for st in self.stages:
+            if self.stop is not None and self.stop.reason is not None:  # no further stage (no bench motion) after a stop
+                raise CampaignStopped(self.stop, st.name)
             rec = self.record(st)
+            upstream = self._upstream(st, done)
+            if rec is not None and rec.get("upstream", {}) != upstream:
+                progress(f"  {st.name:<16} its inputs changed since it finished: redone")
+                rec = None
             if rec is not None:
                 progress(f"  {st.name:<16} done before, reused ({self.stage_dir(st).name})")
                 done[st.name] = rec
                 continue
             d = self.stage_dir(st)
+            aside = self._set_aside(d)
+            if aside is not None:
+                progress(f"  {st.name:<16} the earlier attempt is kept in {aside}")
             d.mkdir(parents=True, exist_ok=True)
             progress(f"  {st.name:<16} running ...")
             try:
                 outputs = st.action(d, {n: done[n] for n in st.after})
                 rec = {"name": st.name, "key": st.key, "inputs": st.inputs, "after": list(st.after), "outputs": outputs}
+                rec["upstream"], rec["sha256_files"] = upstream, self._files(outputs)
                 tmp = d / "stage.json.tmp"
                 tmp.write_text(to_json(rec) + "\n", encoding="utf-8")
                 os.replace(tmp, d / "stage.json")  # the stage is done only once this rename happened
@@ -380,6 +458,12 @@ class Campaign:
             done[st.name] = json.loads((d / "stage.json").read_text(encoding="utf-8"))
             progress(f"  {st.name:<16} done")
         return done
+
+    def _bench_run_failed(self, d: Path, what: str, reason: str, code: int) -> InfeasibleError:
+        """A sweep or run that did not complete: the campaign stops (a stop by signal keeps its exit code)."""
+        if self.stop is not None and self.stop.reason is not None:
+            return CampaignStopped(self.stop, d.name, f"the {what} ended with '{reason}'; logs in {d}")
+        return InfeasibleError(f"campaign stage {d.name}: the {what} ended with '{reason}' (exit {code}); logs in {d}")
 
     # --- the stages ------------------------------------------------------------------------
     def _sweep(self, d: Path, up: dict) -> dict:
@@ -407,10 +491,10 @@ class Campaign:
             arm=b.arm,
             twin_truth=truth,
             seed=seed,
-            force=True,
+            stop_request=self.stop,
         )
         if res.exit_code != 0:
-            raise InfeasibleError(f"campaign stage {d.name}: the sweep ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
+            raise self._bench_run_failed(d, "sweep", res.reason, res.exit_code)
         return {
             "sweep": str(res.files.get("sweep", path)),
             "sha256": _file_digest(Path(res.files.get("sweep", path))),
@@ -465,9 +549,9 @@ class Campaign:
     def _codegen(self, d: Path, up: dict) -> dict:
         from . import gate
         from .codegen.build import generate
-        from .tuning import load_tuning
+        from .rig.workflow import load_verified_tuning
 
-        tuning = load_tuning(up["tune"]["outputs"]["tuning"])
+        tuning = load_verified_tuning(up["tune"]["outputs"]["tuning"])  # the digest is the gate, as for run --tuning
         ident = load_params(up["identify"]["outputs"]["identified"])
         v = self.spec.verify
         rep = gate.check(tuning, ident, list(v.cems), road=(v.road_class, v.speed_kmh, v.road_convention))
@@ -481,13 +565,12 @@ class Campaign:
         }
 
     def _verify(self, d: Path, up: dict) -> dict:
-        from .rig.workflow import run_rig
+        from .rig.workflow import load_verified_tuning, run_rig
         from .sim.simulate import simulate
-        from .tuning import load_tuning
 
         st = next(s for s in self.stages if s.name == d.name.rsplit("-", 1)[0])
         b = self.spec.bench
-        tuning = load_tuning(up["tune"]["outputs"]["tuning"])
+        tuning = load_verified_tuning(up["tune"]["outputs"]["tuning"])  # the digest is the gate, as for run --tuning
         ident = load_params(up["identify"]["outputs"]["identified"])
         sc = self._verify_scenario(st, tuning.compensation)
         predicted = simulate(ident, sc, tuning=tuning).metrics
@@ -511,10 +594,10 @@ class Campaign:
                 arm=b.arm,
                 twin_truth=self.spec.truth(),
                 build_dir=up["codegen"]["outputs"]["build"],
-                force=True,
+                stop_request=self.stop,
             )
             if res.exit_code != 0:
-                raise InfeasibleError(f"campaign stage {d.name}: the run ended with '{res.reason}' (exit {res.exit_code}); logs in {d}")
+                raise self._bench_run_failed(d, "run", res.reason, res.exit_code)
             measured, reason, files = res.summary, res.reason, {k: str(p) for k, p in res.files.items()}
         keep = ("fit_ratio_pct", "rms_current_A", "peak_current_A", "saturated_pct")
         return {

@@ -21,6 +21,9 @@ import numpy as np
 
 from ..errors import UserError
 
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 
 def os_error(path: Path, exc: OSError, what: str = "cannot write") -> UserError:
     reason = exc.strerror or str(exc)
@@ -54,6 +57,8 @@ def run_dir(out: str | Path | None, command: str) -> Path:
 def claim(path: str | Path, force: bool) -> Path:
     """A path that may be written: refuses an existing file unless ``force``."""
     path = Path(path)
+    if path.is_symlink():
+        raise UserError(f"{path}: is a symbolic link; remsa-tune never writes through one (name the file itself)")
     if path.is_dir():
         raise UserError(f"{path}: is a folder, not a file")
     if path.exists() and not force:
@@ -65,26 +70,84 @@ def claim(path: str | Path, force: bool) -> Path:
     return path
 
 
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (same extension); rename it to ``path`` when the
-    block completes, remove it if the block fails. OSError becomes one UserError."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
+def hold(path: str | Path, force: bool) -> tuple[int, bool]:
+    """Claim ``path`` for one writer for as long as the returned descriptor is open: created
+    exclusively (O_EXCL: of two runs started together exactly one gets it) unless ``force`` (then
+    an existing file is taken over), never through a symbolic link (O_NOFOLLOW), and locked
+    (flock), so that a second writer is refused while this one holds it, even with ``force``.
+    Returns (descriptor, whether this call created the file)."""
+    import fcntl
+
+    path = claim(path, force)
     try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+        created = True
+    except FileExistsError:
+        if not force:
+            raise UserError(f"{path}: exists; set force to overwrite it, or choose another output folder", "force") from None
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_NOFOLLOW)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise UserError(f"{path}: is a symbolic link; remsa-tune never writes through one (name the file itself)") from None
+            raise os_error(path, exc) from None
+        created = False
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise UserError(f"{path}: is a symbolic link; remsa-tune never writes through one (name the file itself)") from None
+        raise os_error(path, exc) from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise UserError(f"{path}: in use by another run of remsa-tune; choose another output") from None
+    return fd, created
+
+
+def _unique_tmp(path: Path) -> Path:
+    """A new, empty temporary file beside ``path`` (same extension), created exclusively: its name is this writer's alone."""
+    import tempfile
+
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.partial-", suffix=path.suffix)
+    try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # the mode a plain open() would give (mkstemp makes it private)
+    finally:
+        os.close(fd)
+    return Path(name)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path, exclusive: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same extension, a name of its own); rename it to
+    ``path`` when the block completes, remove it if the block fails. ``exclusive``: the file appears
+    only if ``path`` does not exist by then (a hard link, which never replaces), so a writer that
+    started later and finished first is never overwritten. OSError becomes one UserError."""
+    path = Path(path)
+    tmp: Path | None = None
+    try:
+        tmp = _unique_tmp(path)
         yield tmp
-        os.replace(tmp, path)
+        if path.is_symlink():
+            raise UserError(f"{path}: is a symbolic link; remsa-tune never writes through one (name the file itself)")
+        if exclusive:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise UserError(f"{path}: was created by another writer meanwhile; nothing was overwritten", "force") from None
+        else:
+            os.replace(tmp, path)
     except OSError as exc:
         raise os_error(path, exc) from None
     finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
 
 
 def write_text(path: str | Path, text: str, force: bool = False) -> Path:
     """Write a text file atomically (refusing an existing file unless ``force``)."""
     path = claim(path, force)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, exclusive=not force) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return path
 
@@ -102,7 +165,7 @@ def write_table(columns, path: Path, force: bool) -> Path:
         )
     else:
         table = pa.Table.from_pandas(columns, preserve_index=False)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, exclusive=not force) as tmp:
         if path.suffix == ".parquet":
             import pyarrow.parquet as pq
 

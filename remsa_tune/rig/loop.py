@@ -16,6 +16,7 @@ with the fault code, every log finished; one reason and a distinct exit code (sa
 from __future__ import annotations
 
 import math
+import os
 import time
 from array import array
 from dataclasses import asdict, dataclass, field
@@ -37,7 +38,7 @@ from ..names import index_map
 from ..params import Params, TwinParams
 from ..sim.simulate import Scenario
 from .can_io import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
-from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
+from .recorder import Recorder, Reserve, reserve_sizes, write_events, write_table
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
 
@@ -281,6 +282,8 @@ class RigLoop:
         self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
+        self._held: list = []  # (path, descriptor, created): the outputs held for this run (see _hold_outputs)
+        self._force = force
         self.interrupt_after_ticks = interrupt_after_ticks
         self.stop = stop_request or StopRequest()
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
@@ -312,6 +315,32 @@ class RigLoop:
         self.peer_s = 0.0
         self.t_sent = 0.0
         self._fit = _RunningFit()
+        self._hold_outputs()  # last: nothing after it can fail
+
+    # --- the output files ---------------------------------------------------------------------
+    def _hold_outputs(self) -> None:
+        """Claim the three outputs for this run (reports.output.hold): created exclusively, never through a
+        symbolic link, locked: of two runs given the same log, exactly one runs; the other is refused."""
+        from ..reports.output import hold
+
+        try:
+            for p in (self.log_path, self.table_path, self.events_path):
+                fd, created = hold(p, self._force)
+                self._held.append((p, fd, created))
+        except BaseException:
+            self._release(discard=True)
+            raise
+
+    def _release(self, discard: bool = False) -> None:
+        """Let the outputs go; ``discard``: nothing was recorded, so the empty files this run created go too."""
+        for p, fd, created in self._held:
+            try:
+                if discard and created and os.fstat(fd).st_size == 0 and os.path.samestat(os.fstat(fd), os.stat(p)):
+                    p.unlink()
+            except OSError:
+                pass
+            os.close(fd)
+        self._held = []
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, log, v0: float, v1: float = 0.0) -> None:
@@ -504,6 +533,13 @@ class RigLoop:
 
     def run(self) -> RunResult:
         """Run the scenario; whatever happens, end in the safe state and write every file."""
+        try:
+            return self._run()
+        except BaseException:
+            self._release(discard=True)  # refused before anything was recorded: the empty files this run made go
+            raise
+
+    def _run(self) -> RunResult:
         stop = self.stop
         t_start = time.perf_counter()
         with stop_on_signals(stop):
@@ -547,7 +583,24 @@ class RigLoop:
                 self._publish(k, outcome, watch)
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
-            summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
+            errors = write_table(self.table_path, df)
+            # a stop that arrives after the last tick (the ramp, the files) still counts: it is recorded and it
+            # sets the exit code; the events file is written again if one arrives while it is written
+            while True:
+                seen = (stop.reason, len(stop.later))
+                if reason == "completed" and stop.reason is not None:
+                    reason, code = stop.reason, EXIT_CODES.get(stop.reason, EXIT_CODES["error"])
+                    summary.update(
+                        reason=reason,
+                        detail=f"{stop.detail} after the last tick (the run itself completed; its files are complete)",
+                        exit_code=code,
+                        completed=True,
+                    )
+                summary["later_stop_requests"] = list(stop.later)
+                summary["write_errors"] = errors + write_events(self.events_path, summary)
+                if (stop.reason, len(stop.later)) == seen:
+                    break
+            self._release()
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
         return RunResult(reason, code, k, summary, files)
 

@@ -167,8 +167,11 @@ class Recorder:
 
 
 def write_atomically(path: Path, write) -> None:
-    """``write(tmp_path)``, then rename over ``path``: a reader never sees a half-written file."""
-    tmp = path.with_name(f".{path.name}.tmp")
+    """``write(tmp_path)``, then rename over ``path``: a reader never sees a half-written file. The
+    temporary name is new (created exclusively), so two writers never share it."""
+    from ..reports.output import _unique_tmp
+
+    tmp = _unique_tmp(path)
     try:
         write(tmp)
         with open(tmp, "rb") as f:
@@ -178,9 +181,8 @@ def write_atomically(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def write_outputs(table_path: Path, events_path: Path, df, summary: dict) -> list[str]:
-    """The signal table (CSV or Parquet) and the events file; returns the errors (empty: both written)."""
-    errors = []
+def write_table(table_path: Path, df) -> list[str]:
+    """The signal table (CSV or Parquet); returns the errors (empty: written)."""
 
     def table(p):
         if table_path.suffix == ".parquet":
@@ -188,12 +190,25 @@ def write_outputs(table_path: Path, events_path: Path, df, summary: dict) -> lis
         else:
             df.to_csv(p, index=False, float_format="%.9g")
 
-    for path, write in ((table_path, table), (events_path, lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))):
-        try:
-            write_atomically(path, write)
-        except (OSError, ValueError, ImportError) as exc:
-            errors.append(f"{path}: {type(exc).__name__}: {exc}")
-    return errors
+    try:
+        write_atomically(table_path, table)
+    except (OSError, ValueError, ImportError) as exc:
+        return [f"{table_path}: {type(exc).__name__}: {exc}"]
+    return []
+
+
+def write_events(events_path: Path, summary: dict) -> list[str]:
+    """The events file; returns the errors (empty: written)."""
+    try:
+        write_atomically(events_path, lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))
+    except (OSError, ValueError) as exc:
+        return [f"{events_path}: {type(exc).__name__}: {exc}"]
+    return []
+
+
+def write_outputs(table_path: Path, events_path: Path, df, summary: dict) -> list[str]:
+    """The signal table (CSV or Parquet) and the events file; returns the errors (empty: both written)."""
+    return write_table(table_path, df) + write_events(events_path, summary)
 
 
 def reserve_sizes(rows: int, columns: int, frames_per_row: float) -> tuple[int, int]:
