@@ -378,7 +378,8 @@ class Campaign:
 
     def _upstream(self, st: Stage, done: dict) -> dict:
         """A digest of each upstream record's outputs and files: a stage whose inputs changed is redone."""
-        return {n: _digest({"outputs": done[n]["outputs"], "files": done[n].get("sha256_files")}) for n in st.after}
+        rel = {n: json.dumps({"outputs": done[n]["outputs"], "files": done[n].get("sha256_files")}, sort_keys=True) for n in st.after}
+        return {n: _digest(t.replace(str(self.folder), "<campaign>")) for n, t in rel.items()}
 
     def _set_aside(self, d: Path) -> Path | None:
         """Move a stage folder that is to be redone (an interrupted attempt, a damaged record, changed inputs)
@@ -421,7 +422,38 @@ class Campaign:
 
     # --- running --------------------------------------------------------------------------
     def run(self, progress: Callable[[str], None] = print) -> dict:
-        """Run every stage not done yet, in order. Returns {stage: record}."""
+        """Run every stage not done yet, in order. Returns {stage: record}.
+
+        SIGINT, SIGTERM and SIGHUP (main thread) are stop requests: a bench run ends in its safe stop,
+        a computing stage ends at once, and no stage starts after it (:class:`CampaignStopped`, the
+        signal's exit code)."""
+        import signal
+        import threading
+
+        from .rig.safety import SIGNAL_REASONS
+
+        if self.stop is None:
+            self.stop = StopRequest()
+        if threading.current_thread() is not threading.main_thread():
+            return self._run(progress)
+        stop = self.stop
+
+        def handler(signum, _frame):
+            stop.request(SIGNAL_REASONS[signum], signal.Signals(signum).name)
+            if not self._moving:  # a computing stage stops at once; a bench run stops through its safe stop
+                raise CampaignStopped(stop, self._current)
+
+        previous = {s: signal.signal(s, handler) for s in SIGNAL_REASONS}
+        try:
+            return self._run(progress)
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    _moving = False  # a stage that moves the bench is running
+    _current = "start"
+
+    def _run(self, progress: Callable[[str], None]) -> dict:
         from .reports.output import to_json
 
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -444,8 +476,12 @@ class Campaign:
                 progress(f"  {st.name:<16} the earlier attempt is kept in {aside}")
             d.mkdir(parents=True, exist_ok=True)
             progress(f"  {st.name:<16} running ...")
+            self._current, self._moving = st.name, st.name.startswith(("sweep-", "verify-"))
             try:
-                outputs = st.action(d, {n: done[n] for n in st.after})
+                try:
+                    outputs = st.action(d, {n: done[n] for n in st.after})
+                finally:
+                    self._moving = False
                 rec = {"name": st.name, "key": st.key, "inputs": st.inputs, "after": list(st.after), "outputs": outputs}
                 rec["upstream"], rec["sha256_files"] = upstream, self._files(outputs)
                 tmp = d / "stage.json.tmp"
