@@ -36,6 +36,12 @@ EXIT_CODES = {
     "interrupted": 128 + signal.SIGINT,
     "terminated": 128 + signal.SIGTERM,
 }
+#: the node-side command time-out (docs/real-bench.md): a drive whose DRIVE_CMD frames stop for this long
+#: sets its current to 0 by itself and sends its own STATUS (state fault, fault bus_lost). The digital
+#: twin node implements it (rig.twin_node); a real drive must. It equals the longest a tick may be late
+#: before the loop stops itself (the hard bound of Watchdog.overrun_late_s, 0.1 s), so a loop within its
+#: own limits never trips it, and a dead loop leaves a current on for at most this long.
+DRIVE_CMD_TIMEOUT_MS = 100.0
 #: the signals the loop turns into a safe stop, and the stop reason of each
 SIGNAL_REASONS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hangup"}
 
@@ -127,7 +133,7 @@ class Watchdog:
             "checksum_failures": (1, 16, "frames", "at most 4 ms on bad readings", True),
             "current_ticks": (1, 400, "ticks", "at most 0.1 s beyond the current limit", True),
             "ramp_s": (Ts, 1.0, "s", "at least one tick, at most 1 s", False),
-            "overrun_late_s": (Ts, 0.1, "s", "a tick later than 0.1 s is a lost loop", False),
+            "overrun_late_s": (Ts, DRIVE_CMD_TIMEOUT_MS * 1e-3, "s", "a tick later than 0.1 s is a lost loop", False),
             "overrun_misses": (1, 400, "ticks", "at most 0.1 s of late commands", True),
         }
         for f in fields(self):

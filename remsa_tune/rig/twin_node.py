@@ -6,6 +6,11 @@ steps the plant once per drive command (tests, twins slower than real time); ``w
 4 kHz on its own clock with the latest command. Fault injection (for the watchdog's tests):
 stop sending, freeze the counter, or corrupt the checksum after a given time, or (in-process)
 hold the loop's thread once.
+
+Node-side protection (served in its own thread: ``run``/``start``): when DRIVE_CMD frames stop for
+``drive_timeout_s`` (``safety.DRIVE_CMD_TIMEOUT_MS``) while a current other than 0 is applied, the
+node sets its current to 0 by itself and sends its own STATUS (state fault, fault bus_lost), as
+docs/real-bench.md requires of the real drive: a killed loop or a lost gateway leaves no current on.
 """
 
 from __future__ import annotations
@@ -21,7 +26,8 @@ from .. import twin as twin_model
 from ..models.control import DEG_PER_RAD
 from ..params import Params
 from ..sim.compiled import NativeFunction
-from .can_io import codecs
+from .can_io import FAULTS, STATES, codecs
+from .safety import DRIVE_CMD_TIMEOUT_MS
 
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
 U, S = twin_model.U, twin_model.S  # twin.plant_step's input u and output sensors, by name
@@ -45,6 +51,7 @@ class TwinNode:
         clock: str = "lockstep",
         faults: TwinFaults | None = None,
         max_steps: int = 10_000_000,
+        drive_timeout_s: float = DRIVE_CMD_TIMEOUT_MS * 1e-3,
     ):
         self.bus, self.clock, self.faults = bus, clock, faults or TwinFaults()
         self.error: str | None = None  # why serving ended early
@@ -73,6 +80,10 @@ class TwinNode:
         self.thread: threading.Thread | None = None
         self.max_steps = max_steps
         self.drive_checksum_errors = 0
+        self.drive_timeout_s = drive_timeout_s
+        self.last_cmd_t = 0.0  # perf_counter of the last DRIVE_CMD
+        self.timeouts: list[dict] = []  # each command time-out: the current dropped, after how long
+        self.on_timeout = None  # called with each time-out's record (serve_twin logs it)
 
     # --- the plant ------------------------------------------------------------------------
     def _inputs(self, current: float) -> None:
@@ -136,6 +147,7 @@ class TwinNode:
             c = self.codec["DRIVE_CMD"]
             if c.checksum_ok(msg.data):
                 self.current = c.decode(msg.data)["DRV_Current"]
+                self.last_cmd_t = time.perf_counter()
             else:
                 self.drive_checksum_errors += 1  # a real drive ignores a corrupt command
             return True
@@ -147,6 +159,25 @@ class TwinNode:
         elif fid == self.codec["ESTOP"].frame_id:
             self.estopped = True
         return False
+
+    def _check_command_timeout(self) -> None:
+        """The node's own protection: no DRIVE_CMD for drive_timeout_s with a current applied -> 0 A, own STATUS."""
+        if self.current == 0.0 or self.last_cmd_t == 0.0:
+            return
+        silent = time.perf_counter() - self.last_cmd_t
+        if silent < self.drive_timeout_s:
+            return
+        rec = {"current_A": self.current, "silent_ms": silent * 1e3, "step": self.k}
+        self.current = 0.0
+        self.timeouts.append(rec)
+        c = self.codec["STATUS"]
+        data = c.encode({"ST_State": STATES["fault"], "ST_Fault": FAULTS["bus_lost"], "ST_Counter": len(self.timeouts) % 256})
+        try:
+            self.bus.send(can.Message(arbitration_id=c.frame_id, data=data, is_extended_id=False))
+        except can.CanError:
+            pass
+        if self.on_timeout is not None:
+            self.on_timeout(rec)
 
     # --- running ----------------------------------------------------------------------------
     def run(self) -> None:
@@ -164,8 +195,12 @@ class TwinNode:
         next_t = time.perf_counter()
         while not self.stop_event.is_set() and self.k < self.max_steps:
             if self.clock == "lockstep":
-                msg = self.bus.recv(timeout=0.2)
+                wait = 0.2
+                if self.current != 0.0:  # wake up in time for the command time-out
+                    wait = max(0.0, min(wait, self.last_cmd_t + self.drive_timeout_s - time.perf_counter()))
+                msg = self.bus.recv(timeout=wait)
                 if msg is None:
+                    self._check_command_timeout()
                     continue
                 if self._handle(msg):
                     self._step(self.current)
@@ -184,6 +219,7 @@ class TwinNode:
                     if dt <= 0:
                         break
                     time.sleep(dt - 3e-4 if dt > 4e-4 else 0)  # sleep(0) yields the GIL
+                self._check_command_timeout()
                 self._step(self.current)
                 self._send_sensor()
 

@@ -239,6 +239,9 @@ def serve_twin(
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
+    node.on_timeout = lambda r: logging.getLogger(__name__).warning(
+        "twin: no DRIVE_CMD for %.1f ms: current %.2f A set to 0 A by the node, STATUS fault sent", r["silent_ms"], r["current_A"]
+    )
     node.start()
     logging.getLogger(__name__).info(
         "twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface, channel or "", clock, truth.source
