@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from . import _early  # first: a Ctrl-C during the imports is kept, not a traceback  # isort: skip
+
 import argparse
 import logging
 import os
@@ -1383,6 +1385,9 @@ def _setup_logging(quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if _early.interrupted():  # Ctrl-C while the program was importing
+        print("remsa-tune: interrupted", file=sys.stderr)
+        return 130
     try:
         args = build_parser().parse_args(argv)
     except UserError as exc:

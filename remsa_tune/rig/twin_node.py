@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
@@ -83,7 +84,7 @@ class TwinNode:
         self.drive_timeout_s = drive_timeout_s
         self.last_cmd_t = 0.0  # perf_counter of the last DRIVE_CMD
         self.timeouts: list[dict] = []  # each command time-out: the current dropped, after how long
-        self.on_timeout = None  # called with each time-out's record (serve_twin logs it)
+        self.on_timeout: Callable[[dict], None] | None = None  # called with each time-out's record (serve_twin logs it)
 
     # --- the plant ------------------------------------------------------------------------
     def _inputs(self, current: float) -> None:
