@@ -109,7 +109,14 @@ def test_write_text_is_exclusive_and_refuses_links(tmp_path):
     assert f.read_text() == "one" and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
-@pytest.mark.parametrize("sig,reason", [(signal.SIGTERM, "terminated"), (signal.SIGINT, "interrupted"), (signal.SIGHUP, "hangup")])
+@pytest.mark.parametrize(
+    "sig,reason",
+    [
+        (signal.SIGTERM, "terminated"),
+        pytest.param(signal.SIGINT, "interrupted", marks=pytest.mark.slow),  # the same path; ~1 min each here
+        pytest.param(signal.SIGHUP, "hangup", marks=pytest.mark.slow),
+    ],
+)
 def test_a_signal_while_the_files_are_written_is_kept(rig_dir, tuning_file, build, sig, reason):
     """U2: the signal is sent once the run's last frame is on disk (its STATUS safe logged; the files are being
     written): the files are complete, events.json records the stop, and the exit code is the signal's."""
@@ -118,7 +125,7 @@ def test_a_signal_while_the_files_are_written_is_kept(rig_dir, tuning_file, buil
     try:
         bound = time.monotonic() + 120  # a bound, not a timing assertion
         # the events file is held empty until the run ends; the temporary signal table appears as it is written
-        while proc.poll() is None and time.monotonic() < bound and not list(rig_dir.glob(f".final-{reason}.csv.partial-*")):
+        while proc.poll() is None and time.monotonic() < bound and not list(rig_dir.glob(f".final-{reason}.partial-*.csv")):
             time.sleep(0.0005)
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=120)
@@ -133,12 +140,25 @@ def test_a_signal_while_the_files_are_written_is_kept(rig_dir, tuning_file, buil
     assert len(pd.read_csv(log.with_suffix(".csv"))) == ev["ticks"] and "Traceback" not in err
 
 
+def _in_package_code(pid: int) -> bool:
+    """The process has loaded numpy's compiled core: `remsa_tune.cli` is importing (its first import, the
+    early Ctrl-C handler, is done by then)."""
+    try:
+        return "numpy" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
 def test_ctrl_c_right_after_start_is_one_line(tmp_path, tuning_file, build):
-    """U2: Ctrl-C soon after `run` starts (the imports, the build check): one line, exit 130, no traceback.
-    (Before the interpreter has started, ~50 ms on this loaded machine, no code of the package runs yet.)"""
-    for delay in (0.3, 0.6, 1.0):
+    """U2: Ctrl-C during the imports, and soon after (argument checks, the build check): one line, exit 130,
+    no traceback. (The interpreter's own start-up, before the package's first line runs, is not covered: it
+    takes ~50 ms on an idle machine and up to seconds on this loaded one, so the signal waits for numpy.)"""
+    for delay in (0.0, 0.05, 0.3):
         log = tmp_path / f"early-{delay}.blf"
         proc = _run(tuning_file, build, log)
+        bound = time.monotonic() + 60
+        while not _in_package_code(proc.pid) and proc.poll() is None and time.monotonic() < bound:
+            time.sleep(0.001)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
