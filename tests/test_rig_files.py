@@ -166,3 +166,57 @@ def test_ctrl_c_right_after_start_is_one_line(tmp_path, tuning_file, build):
         assert proc.returncode in (EXIT_CODES["interrupted"], 0), err
         if proc.returncode == EXIT_CODES["interrupted"]:
             assert len(err.strip().splitlines()) == 1 and "interrupted" in err, err
+
+
+# ---------------------------------------------------------------- --force touches only what the tool made (D5)
+
+
+def _run_force(capsys, tuning_file, folder: Path, log: Path):
+    return run_cli(
+        capsys, "run", "--tuning", tuning_file, "--interface", "virtual", "--duration", "0.1", "--log", log, "--build", folder, "--force"
+    )
+
+
+def test_run_force_never_rebuilds_a_folder_the_tool_did_not_make(tmp_path, tuning_file, build, capsys):
+    """D5: `run --force --build F`: F holding only a user's files, a user's manifest.json, or a build with a
+    user's file added: refused in one line, every file untouched, nothing run."""
+    import shutil
+
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "rt_tick_mf.c").write_text("/* my own */")
+    code, _, err = _run_force(capsys, tuning_file, notes, tmp_path / "a.blf")
+    assert_one_line_error(code, err, str(notes), "did not make it", "even with force")
+    assert (notes / "rt_tick_mf.c").read_text() == "/* my own */" and not (tmp_path / "a.blf").exists()
+
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / "manifest.json").write_text('{"mine": true}')
+    code, _, err = _run_force(capsys, tuning_file, users, tmp_path / "b.blf")
+    assert_one_line_error(code, err, str(users), "did not make it")
+    assert (users / "manifest.json").read_text() == '{"mine": true}'
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(build, mixed)
+    with open(mixed / "libremsa_rt.so", "ab") as f:
+        f.write(b"\0")  # a damaged build: --force would rebuild it ...
+    (mixed / "calibration.csv").write_text("a,b\n")  # ... but not over a user's file
+    code, _, err = _run_force(capsys, tuning_file, mixed, tmp_path / "c.blf")
+    assert_one_line_error(code, err, "calibration.csv", "does not list")
+    assert (mixed / "calibration.csv").read_text() == "a,b\n"
+
+
+def test_codegen_force_keeps_a_users_file_not_in_the_previous_manifest(tmp_path, tuning_file, build, capsys):
+    """D5: `codegen --force` over an earlier build plus a user's file: refused, the file kept; over the earlier
+    build alone: rebuilt."""
+    import shutil
+
+    out = tmp_path / "b"
+    shutil.copytree(build, out)
+    (out / "my_patch.c").write_text("int mine;")
+    code, _, err = run_cli(capsys, "codegen", tuning_file, "--out", out, "--force")
+    assert_one_line_error(code, err, "my_patch.c", "even with force")
+    assert (out / "my_patch.c").read_text() == "int mine;"
+    (out / "my_patch.c").unlink()
+    code, _, err = run_cli(capsys, "codegen", tuning_file, "--out", out, "--force")
+    assert code == 0, err

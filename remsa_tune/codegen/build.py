@@ -27,7 +27,7 @@ from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
 from ..names import index_map
 from ..params import Params, TwinParams
-from ..reports.output import write_text
+from ..reports.output import foreign_files, write_text
 from ..sim.compiled import compiler, emit_c
 from ..tuning import Tuning
 
@@ -244,6 +244,9 @@ def _folder(out_dir, force: bool) -> Path:
         raise UserError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not force:
         raise UserError(f"{out}: exists and is not empty; set force to overwrite it", "force")
+    problem = foreign_files(out) if out.is_dir() else None
+    if problem:  # force replaces only a build this tool made, never a user's files
+        raise UserError(f"{out}: {problem}; not overwritten, even with force (choose another folder)")
     out.mkdir(parents=True, exist_ok=True)
     (out / "manifest.json").unlink(missing_ok=True)  # written last: a build without it is incomplete
     return out

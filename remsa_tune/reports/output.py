@@ -32,6 +32,26 @@ def os_error(path: Path, exc: OSError, what: str = "cannot write") -> UserError:
     return UserError(f"{path}: {what} ({reason})")
 
 
+def foreign_files(folder: str | Path, manifest: str = "manifest.json") -> str | None:
+    """Why ``folder`` is not wholly a folder remsa-tune made (None: it is, or it is empty): it has no
+    manifest of ours (``manifest``, with a ``files`` table), or it holds entries the manifest does not list
+    (a user's files). What ``force`` may replace is only what the tool itself wrote."""
+    folder = Path(folder)
+    entries = sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
+    if not entries:
+        return None
+    try:
+        man = json.loads((folder / manifest).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        man = None
+    if not isinstance(man, dict) or not isinstance(man.get("files"), dict):
+        return f"it has no {manifest} of remsa-tune, so remsa-tune did not make it"
+    foreign = [n for n in entries if n != manifest and (n not in man["files"] or (folder / n).is_symlink() or not (folder / n).is_file())]
+    if foreign:
+        return f"it holds files its {manifest} does not list ({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''})"
+    return None
+
+
 def run_dir(out: str | Path | None, command: str) -> Path:
     """``out`` if given, else a fresh ``remsa-out/<command>-<timestamp>`` folder."""
     if out is not None:

@@ -14,6 +14,7 @@ from ..errors import InfeasibleError, UserError
 from ..models import road
 from ..models.hil import design_coeffs
 from ..params import Params
+from ..reports.output import foreign_files
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
 from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
@@ -86,6 +87,9 @@ def prepare_step(
             raise UserError(
                 f"build_dir {folder}: {problem}; pass force = True to rebuild it, or choose another folder", "build_dir", "force"
             )
+        foreign = foreign_files(folder) if problem is not None else None
+        if foreign is not None:  # force rebuilds only a build this tool made
+            raise UserError(f"build_dir {folder}: {problem}, and {foreign}; not rebuilt, even with force", "build_dir")
         rebuild = problem is not None
     else:
         rebuild = True
