@@ -19,7 +19,7 @@ from test_rig import _free_port, _remote_server, _stop, _wait_listening, build, 
 from test_rig_safety import Listener
 
 from remsa_tune.rig.can_io import FAULTS, STATES, codecs
-from remsa_tune.rig.safety import DRIVE_CMD_TIMEOUT_MS
+from remsa_tune.rig.safety import LOCKSTEP_DRIVE_CMD_TIMEOUT_MS
 
 LOOP = """
 import sys
@@ -86,7 +86,9 @@ def _loop(tuning_file, build, channel: str, log: Path, ramp_s: float) -> subproc
 def _check(listener: Listener, twin_err: Path, twin) -> tuple[float, float]:
     current, ms = _node_status_after_last_command(listener)
     assert current != 0.0  # the kill left a current commanded: only the node's own time-out removes it
-    assert ms >= DRIVE_CMD_TIMEOUT_MS * 0.9  # the node did not drop it while commands flowed (timestamp resolution)
+    # the twin process runs lockstep (as the loop): its time-out is the lockstep one; it did not trip while
+    # commands flowed (0.9: the listener's timestamps are taken on its side of the websocket)
+    assert ms >= LOCKSTEP_DRIVE_CMD_TIMEOUT_MS * 0.9
     _stop(twin)
     line = [ln for ln in twin_err.read_text().splitlines() if "set to 0 A by the node" in ln]
     assert len(line) == 1, twin_err.read_text()

@@ -42,6 +42,9 @@ EXIT_CODES = {
 #: before the loop stops itself (the hard bound of Watchdog.overrun_late_s, 0.1 s), so a loop within its
 #: own limits never trips it, and a dead loop leaves a current on for at most this long.
 DRIVE_CMD_TIMEOUT_MS = 100.0
+#: the same time-out for a lockstep twin (tests, twins slower than real time): there time is the commands'
+#: own, and the loop itself waits this long for a frame (Watchdog.lockstep_timeout_s, its default)
+LOCKSTEP_DRIVE_CMD_TIMEOUT_MS = 1000.0
 #: the signals the loop turns into a safe stop, and the stop reason of each
 SIGNAL_REASONS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hangup"}
 
@@ -116,7 +119,7 @@ class Watchdog:
     """When the loop stops on its own. Timeouts of the wall clock are counted in ticks."""
 
     sensor_timeout_ticks: int = 4  # wall clock: consecutive ticks without a fresh SENSOR frame
-    lockstep_timeout_s: float = 1.0  # lockstep, and the first frame of any run: wait for a SENSOR frame
+    lockstep_timeout_s: float = LOCKSTEP_DRIVE_CMD_TIMEOUT_MS * 1e-3  # lockstep, and the first frame of any run: wait for a SENSOR frame
     stale_ticks: int = 4  # consecutive frames with the same counter
     checksum_failures: int = 3  # consecutive SENSOR frames failing their checksum
     current_ticks: int = 40  # consecutive ticks with the current command beyond the limit

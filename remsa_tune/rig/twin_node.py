@@ -8,7 +8,8 @@ stop sending, freeze the counter, or corrupt the checksum after a given time, or
 hold the loop's thread once.
 
 Node-side protection (served in its own thread: ``run``/``start``): when DRIVE_CMD frames stop for
-``drive_timeout_s`` (``safety.DRIVE_CMD_TIMEOUT_MS``) while a current other than 0 is applied, the
+``drive_timeout_s`` (``safety.DRIVE_CMD_TIMEOUT_MS`` on the wall clock; in lockstep, where time is the
+commands' own, ``safety.LOCKSTEP_DRIVE_CMD_TIMEOUT_MS``, the loop's own wait) while a current other than 0 is applied, the
 node sets its current to 0 by itself and sends its own STATUS (state fault, fault bus_lost), as
 docs/real-bench.md requires of the real drive: a killed loop or a lost gateway leaves no current on.
 """
@@ -28,7 +29,7 @@ from ..models.control import DEG_PER_RAD
 from ..params import Params
 from ..sim.compiled import NativeFunction
 from .can_io import FAULTS, STATES, codecs
-from .safety import DRIVE_CMD_TIMEOUT_MS
+from .safety import DRIVE_CMD_TIMEOUT_MS, LOCKSTEP_DRIVE_CMD_TIMEOUT_MS
 
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
 U, S = twin_model.U, twin_model.S  # twin.plant_step's input u and output sensors, by name
@@ -52,7 +53,7 @@ class TwinNode:
         clock: str = "lockstep",
         faults: TwinFaults | None = None,
         max_steps: int = 10_000_000,
-        drive_timeout_s: float = DRIVE_CMD_TIMEOUT_MS * 1e-3,
+        drive_timeout_s: float | None = None,
     ):
         self.bus, self.clock, self.faults = bus, clock, faults or TwinFaults()
         self.error: str | None = None  # why serving ended early
@@ -81,7 +82,9 @@ class TwinNode:
         self.thread: threading.Thread | None = None
         self.max_steps = max_steps
         self.drive_checksum_errors = 0
-        self.drive_timeout_s = drive_timeout_s
+        # the node's command time-out: DRIVE_CMD_TIMEOUT_MS on its own clock, the lockstep loop's wait in lockstep
+        default_ms = LOCKSTEP_DRIVE_CMD_TIMEOUT_MS if clock == "lockstep" else DRIVE_CMD_TIMEOUT_MS
+        self.drive_timeout_s = default_ms * 1e-3 if drive_timeout_s is None else drive_timeout_s
         self.last_cmd_t = 0.0  # perf_counter of the last DRIVE_CMD
         self.timeouts: list[dict] = []  # each command time-out: the current dropped, after how long
         self.on_timeout: Callable[[dict], None] | None = None  # called with each time-out's record (serve_twin logs it)
