@@ -157,3 +157,43 @@ def test_sigkill_of_the_bus_server_the_node_drops_its_current(rig_dir, tuning_fi
             _stop(gateway)
             _stop(twin)
             listener.close()
+
+
+def test_the_wall_clock_node_drops_its_current_after_its_time_out():
+    """The twin node on its own clock (as a real drive): DRIVE_CMD at 5 A, then silence: after
+    DRIVE_CMD_TIMEOUT_MS its applied current is 0 and its own STATUS (fault, bus_lost) is on the bus, seen by
+    a listener; while the commands flowed it never tripped. In-process, python-can's virtual bus."""
+    from remsa_tune import params as P
+    from remsa_tune.rig.safety import DRIVE_CMD_TIMEOUT_MS
+    from remsa_tune.rig.twin_node import TwinNode
+
+    channel = "remsa-node-timeout-wall"
+    node = TwinNode(can.Bus(interface="virtual", channel=channel), P.nominal(), clock="wall")
+    assert node.drive_timeout_s == DRIVE_CMD_TIMEOUT_MS * 1e-3
+    listener = Listener("virtual", channel)
+    ctrl = can.Bus(interface="virtual", channel=channel)
+    drive = codecs()["DRIVE_CMD"]
+    node.start()
+    try:
+        for k in range(200):  # 5 A every 1 ms for 0.2 s (well inside the time-out each time)
+            ctrl.send(
+                can.Message(
+                    arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 5.0, "DRV_Counter": k % 4}), is_extended_id=False
+                )
+            )
+            time.sleep(0.001)
+        assert node.timeouts == [] and node.current == 5.0
+        bound = time.monotonic() + 30  # a bound, not a timing assertion
+        while not node.timeouts and time.monotonic() < bound:
+            time.sleep(0.01)
+        listener.wait_for("STATUS", 1, bound_s=30)
+    finally:
+        node.stop()
+        ctrl.shutdown()
+        node.bus.shutdown()
+        listener.close()
+    (rec,) = node.timeouts
+    assert node.current == 0.0 and rec["current_A"] == 5.0 and rec["silent_ms"] >= DRIVE_CMD_TIMEOUT_MS
+    (name, status) = [(n, d) for n, d in listener.decoded() if n == "STATUS"][0]
+    assert status["ST_State"] == STATES["fault"] and status["ST_Fault"] == FAULTS["bus_lost"]
+    print(f"\nwall-clock node: 0 A after {rec['silent_ms']:.1f} ms without DRIVE_CMD (time-out {DRIVE_CMD_TIMEOUT_MS:g} ms)")
