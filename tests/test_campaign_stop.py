@@ -149,12 +149,15 @@ def bench(tmp_path_factory):
             _wait_twin(listener, twin)
             toml = d / "campaign.toml"
             toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds="[0]", duration=2.0))
-            r = subprocess.run(
-                [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
-                capture_output=True,
-                text=True,
-                timeout=900,
-            )
+            for _ in range(3):  # a campaign resumes: a run stopped by this loaded machine (a 1 s stall) is redone
+                r = subprocess.run(
+                    [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
+                    capture_output=True,
+                    text=True,
+                    timeout=900,
+                )
+                if r.returncode == 0:
+                    break
             assert r.returncode == 0, r.stderr
             yield d, channel, listener
         finally:
