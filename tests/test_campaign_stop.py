@@ -144,20 +144,17 @@ def bench(tmp_path_factory):
     d = tmp_path_factory.mktemp("campaign-stress")
     with _remote_server(d) as channel:
         listener = Listener("remote", channel)
-        twin = _twin(channel, d, d / "twin.err")
+        twin = _twin(channel, d, d / "twin.err", max_seconds=7200)  # serves the whole module
         try:
             _wait_twin(listener, twin)
             toml = d / "campaign.toml"
             toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds="[0]", duration=2.0))
-            for _ in range(3):  # a campaign resumes: a run stopped by this loaded machine (a 1 s stall) is redone
-                r = subprocess.run(
-                    [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
-                    capture_output=True,
-                    text=True,
-                    timeout=900,
-                )
-                if r.returncode == 0:
-                    break
+            r = subprocess.run(
+                [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
+                capture_output=True,
+                text=True,
+                timeout=900,
+            )
             assert r.returncode == 0, r.stderr
             yield d, channel, listener
         finally:

@@ -35,9 +35,9 @@ print(res.reason)
 """
 
 
-def _twin(channel: str, cwd: Path, err: Path) -> subprocess.Popen:
+def _twin(channel: str, cwd: Path, err: Path, max_seconds: float = 120) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel", channel, "--max-seconds", "120"],
+        [sys.executable, "-m", "remsa_tune.cli", "twin", "--interface", "remote", "--channel", channel, "--max-seconds", str(max_seconds)],
         stdout=subprocess.DEVNULL,
         stderr=err.open("w"),
         cwd=cwd,
