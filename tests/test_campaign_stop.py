@@ -162,6 +162,15 @@ def bench(tmp_path_factory):
             listener.close()
 
 
+def _quiet(listener: Listener, quiet_s: float = 0.5, bound_s: float = 30.0) -> None:
+    """Wait until the listener has seen no new frame for quiet_s (bounded)."""
+    bound = time.monotonic() + bound_s
+    n = -1
+    while time.monotonic() < bound and len(listener.frames) != n:
+        n = len(listener.frames)
+        time.sleep(quiet_s)
+
+
 def _stress(bench, n: int, seed: int) -> list[str]:
     d, channel, listener = bench
     rng = random.Random(seed)
@@ -192,7 +201,7 @@ def _stress(bench, n: int, seed: int) -> list[str]:
             sent_at = len(listener.frames)
             proc.send_signal(sig)
             _, err = proc.communicate(timeout=300)
-            time.sleep(0.3)  # the last frames reach the listener
+            _quiet(listener)  # the last frames (in flight through the server) reach the listener
             if finished_first:
                 assert proc.returncode == 0, err
             else:
