@@ -210,7 +210,7 @@ def _stress(bench, n: int, seed: int) -> list[str]:
                 _no_motion_after_stop(list(listener.frames), sent_at)
             _logs_complete(d / "c")
         except AssertionError as exc:
-            failures.append(f"campaign {j} ({reason} after {delay:.2f} s, exit {proc.returncode}): {str(exc)[-600:]}")
+            failures.append(f"campaign {j} ({reason} after {delay:.2f} s, exit {proc.returncode}): {str(exc)[:200]} ... {err[-800:]}")
     return failures
 
 
