@@ -14,6 +14,7 @@ from ..errors import InfeasibleError, UserError
 from ..inputs import bounded
 from ..models import road
 from ..params import Params
+from ..reports.output import foreign_files
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
 from .can_io import check_loop_on_bus
@@ -87,6 +88,9 @@ def prepare_step(
             raise UserError(
                 f"build_dir {folder}: {problem}; pass force = True to rebuild it, or choose another folder", "build_dir", "force"
             )
+        foreign = foreign_files(folder) if problem is not None else None
+        if foreign is not None:  # force rebuilds only a build this tool made
+            raise UserError(f"build_dir {folder}: {problem}, and {foreign}; not rebuilt, even with force", "build_dir")
         rebuild = problem is not None
     else:
         rebuild = True
@@ -239,6 +243,9 @@ def serve_twin(
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)
+    node.on_timeout = lambda r: logging.getLogger(__name__).warning(
+        "twin: no DRIVE_CMD for %.1f ms: current %.2f A set to 0 A by the node, STATUS fault sent", r["silent_ms"], r["current_A"]
+    )
     node.start()
     logging.getLogger(__name__).info(
         "twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface, channel or "", clock, truth.source
