@@ -31,7 +31,7 @@ from remsa_tune import twin
 from remsa_tune.cem_profile import CemProfile
 from remsa_tune.codegen.build import generate
 from remsa_tune.identify.fit import FitOptions
-from remsa_tune.identify.workflow import ImplausibleIdentification, record, run_identify
+from remsa_tune.identify.workflow import record, run_identify
 from remsa_tune.margins import margins_over_loads
 from remsa_tune.optimise.robust import RobustOptions, optimise
 from remsa_tune.resources import data_path
@@ -104,11 +104,7 @@ def main() -> None:
         t0 = time.perf_counter()
         sweep = record(truth, Path(tmp) / "sweep.csv", seed=7, duration_s=30.0)
         start = nominal.replace(k_h=nominal.bench.k_h * 0.7, c_h=nominal.bench.c_h * 1.3, c_p=800.0, F_c=28.0)
-        try:
-            rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth)
-        except ImplausibleIdentification as exc:  # reported, then accepted explicitly: the figures below say how right it was
-            print(f"identify refused its fit ({exc}); accepted explicitly for this benchmark")
-            rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth, force=True)
+        rep = run_identify(start, [sweep], Path(tmp), opts=FitOptions(progress=False), truth=truth)
         ident = P.load_params(rep["files"]["identified"])
         print(
             f"identified in {time.perf_counter() - t0:.1f} s: "
