@@ -31,23 +31,35 @@ class Monitor:
     GIL): the loop's process only writes snapshots into shared memory.
     """
 
-    def __init__(self, port: int = DEFAULT_PORT, title: str = "", live: bool = True, capacity: int = 4096, start_timeout_s: float = 60.0):
+    def __init__(
+        self,
+        port: int = DEFAULT_PORT,
+        title: str = "",
+        live: bool = True,
+        capacity: int = 1024,
+        start_timeout_s: float = 60.0,
+        history=None,
+        speed: float = 1.0,
+    ):
         if not 0 <= int(port) <= 65535:
             raise UserError(f"monitor_port {port}: a TCP port is 0..65535 (0: any free port)", "monitor_port")
         self.port = int(port) or free_port()
         self.title, self.live, self.start_timeout_s = title, live, start_timeout_s
+        self.history, self.speed = history, speed  # a replay: the whole run, played by each tab
         self.ctx = mp.get_context("spawn")
         self.link = MonitorLink(capacity, self.ctx)
         self.proc: mp.process.BaseProcess | None = None
         self.url: str | None = None
 
     def start(self) -> Self:
-        from .server import serve
+        from .server import serve, serve_replay
 
         here, there = self.ctx.Pipe(duplex=False)
-        proc = self.proc = self.ctx.Process(
-            target=serve, args=(self.link, self.port, self.title, self.live, there), name="remsa-monitor", daemon=True
-        )
+        if self.history is not None:
+            target, args = serve_replay, (self.history, self.link, self.port, self.title, self.speed, there)
+        else:
+            target, args = serve, (self.link, self.port, self.title, self.live, there)
+        proc = self.proc = self.ctx.Process(target=target, args=args, name="remsa-monitor", daemon=True)
         proc.start()
         there.close()
         if not here.poll(self.start_timeout_s):

@@ -23,8 +23,10 @@ from ..inputs import regular_file
 from ..metrics import RunningFit
 from ..params import Params
 from ..rig.can_io import FAULTS, STATES, codecs
+from ..rig.loop import COL, COLUMNS
 from ..rig.loop import TELEMETRY_EVERY as EVERY_TICKS
 from ..rig.safety import Limits
+from .bins import History
 from .process import Monitor
 
 #: replay speeds, x real time (slower than 1/100 is a still picture; faster than 1e4 is as fast as it goes)
@@ -159,34 +161,173 @@ def blf_snapshots(log_path: str | Path, params: Params) -> list[dict]:
     return out
 
 
+def _events(log: Path) -> dict:
+    p = log.with_suffix(".events.json")
+    if not p.exists():
+        return {}
+    try:
+        ev = json.loads(regular_file(p, "events file").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise UserError(f"{p}: the events file beside the log is not readable JSON ({exc})") from None
+    return ev if isinstance(ev, dict) else {}
+
+
+def _bus_rows(log: Path) -> tuple[np.ndarray, int | None]:
+    """One row per good SENSOR frame of the log, in rig.loop.COLUMNS (the reading, and the current
+    of the DRIVE_CMD that answered it); and the index of the first SENSOR frame after the loop's
+    first STATUS "stopping" (None: no stop in the log)."""
+    c = codecs()
+    sens, drive, status = c["SENSOR"], c["DRIVE_CMD"], c["STATUS"]
+    rows: list[list[float]] = []
+    theta = force = p_a = p_b = i_in = math.nan
+    stop_at = None
+    try:
+        reader = can.BLFReader(str(log))
+        for m in reader:
+            fid = m.arbitration_id
+            if fid == sens.frame_id:
+                if not sens.checksum_ok(m.data):
+                    continue
+                d = sens.decode(m.data)
+                theta, force = d["SNS_LeverAngle"], d["SNS_Force"]
+                if d["SNS_PressureSel"]:
+                    p_b = d["SNS_PressureB"]
+                else:
+                    p_a = d["SNS_PressureA"]
+                r = [math.nan] * len(COLUMNS)
+                r[COL.theta_meas_deg], r[COL.force_N], r[COL.p_a_bar], r[COL.p_b_bar], r[COL.i_in_A] = theta, force, p_a, p_b, i_in
+                rows.append(r)
+            elif fid == drive.frame_id:
+                i_in = drive.decode(m.data)["DRV_Current"]
+                if rows:
+                    rows[-1][COL.i_in_A] = i_in
+            elif fid == status.frame_id and stop_at is None:
+                if _STATE_NAMES.get(status.decode(m.data)["ST_State"]) == "stopping":
+                    stop_at = len(rows)
+        reader.stop()
+    except Exception as exc:  # noqa: BLE001 - a damaged log: one line
+        raise UserError(f"{log}: cannot read the CAN log ({type(exc).__name__}: {exc})") from None
+    if not rows:
+        raise UserError(f"{log}: no SENSOR frame in the log (is it a remsa-tune run log?)")
+    return np.array(rows, dtype=float), stop_at
+
+
+def run_history(log_path: str | Path, params: Params) -> History:
+    """The whole logged run as the live monitor saw it: the same snapshots (every 100th tick, the
+    stop, the safe stop's ramp and settling, the outcome) with the same record rows, so the replay
+    draws the same envelopes and counts the same misses. The run's ticks come from the signal
+    table beside the log (the loop's own record), the safe stop's from the CAN log; without a
+    table, everything comes from the CAN log (no reference, no PID command, no timing)."""
+    log = regular_file(log_path, "CAN log", max_bytes=None)
+    Ts = params.controller.Ts
+    lim = Limits().checked(params)
+    table, ev = _table(log), _events(log)
+    bus, stop_at = _bus_rows(log)
+    ctx = dict(ev.get("run_context") or {})
+    sc = ev.get("scenario") or {}
+    ctx.setdefault("scenario", sc)
+    ctx.setdefault("clock", ev.get("clock"))
+    ctx.setdefault("Ts_s", Ts)
+    ctx.setdefault("ticks_total", int(round(float(sc.get("duration_s", 0.0)) / Ts)) if sc else 0)
+    ctx.setdefault("i_sat_A", params.bench.i_sat)
+    ctx.setdefault("angle_limit_deg", lim.angle_max_deg)
+    ctx.setdefault("pressure_min_bar", lim.pressure_min_bar)
+    ctx.setdefault("pressure_max_bar", lim.pressure_max_bar)
+    ctx.setdefault("ramp_ticks", (ev.get("safe_stop") or {}).get("ramp_ticks", 200))
+    ctx["log"] = str(log)
+    hist = History(ctx)
+    if table is not None and set(COLUMNS) <= set(table.columns):
+        run = table[list(COLUMNS)].to_numpy(dtype=float)
+    else:
+        run = bus[: stop_at if stop_at is not None else len(bus)].copy()
+        run[:, COL.time_s] = np.arange(len(run)) * Ts
+        run[:, COL.tick] = np.arange(len(run))
+    n = len(run)
+    if ctx.get("clock") == "wall" and stop_at is not None:
+        stop_rows = bus[stop_at:]
+    else:  # lockstep: the loop's tick k read the log's SENSOR frame k
+        stop_rows = bus[n:]
+    stop_rows = stop_rows.copy()
+    stop_rows[:, COL.time_s] = (n + np.arange(len(stop_rows))) * Ts
+    stop_rows[:, COL.tick] = n + np.arange(len(stop_rows))
+    base = {"i_limit_A": lim.current_fault_A, "p_min_bar": lim.pressure_min_bar, "p_max_bar": lim.pressure_max_bar}
+    fit = RunningFit()
+
+    def snap(rows: np.ndarray, k: int, state: str, **extra) -> dict:
+        r = rows[-1] if len(rows) else (run[-1] if n else bus[-1])
+        out = {
+            **base,
+            "time_s": k * Ts,
+            "tick": k,
+            **{
+                f: float(r[getattr(COL, f)])
+                for f in ("theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A", "p_a_bar", "p_b_bar", "force_N")
+            },
+            "watchdog_state": state,
+            "fit_ratio_pct": fit.pct,
+            "rows": rows,
+        }
+        out.update(extra)
+        return out
+
+    has_ref = np.isfinite(run[:, COL.theta_ref_deg]).all() if n else False
+    last = 0
+    for b in range(1, n + 1, EVERY_TICKS):  # the loop's snapshots: ticks 0, 100, ..., each with the rows since the last
+        if has_ref:
+            fit.update(run[last:b, COL.theta_ref_deg], run[last:b, COL.theta_meas_deg])
+        hist.add(snap(run[last:b], b - 1, "running (replay)"))
+        last = b
+    reason = ev.get("reason") or "unknown"
+    detail = ev.get("detail") or ""
+    code = ev.get("exit_code", math.nan)
+    if has_ref:
+        fit.update(run[last:, COL.theta_ref_deg], run[last:, COL.theta_meas_deg])
+    stop_info = {"phase": "stopping", "reason": reason, "detail": detail, "exit_code": code}
+    hist.add(snap(run[last:], n, f"stopping: {reason} (replay)", **stop_info))
+    for a in range(0, len(stop_rows) - len(stop_rows) % EVERY_TICKS, EVERY_TICKS):
+        hist.add(snap(stop_rows[a : a + EVERY_TICKS], n + a + EVERY_TICKS - 1, f"stopping: {reason} (replay)", **stop_info))
+    safe = ev.get("safe_stop") or {}
+    ok = safe.get("ok", True)
+    outcome = (
+        "safe: completed"
+        if reason == "completed" and ok
+        else f"stopped: {reason}; " + ("safe stop done, REmSA off" if ok else "SAFE STOP FAILED")
+    )
+    rest = len(stop_rows) % EVERY_TICKS
+    done = snap(
+        stop_rows[len(stop_rows) - rest :],
+        n,
+        outcome + " (replay)",
+        phase="done",
+        reason=reason,
+        detail=detail,
+        exit_code=code,
+        safe_stop=safe,
+    )
+    if not ev:
+        done["watchdog_state"] = f"log ends; last STATUS {'stopping' if stop_at is not None else 'running'} (replay; no events file)"
+    hist.add(done)
+    return hist
+
+
 def replay(log_path: str | Path, params: Params, port: int = 5006, speed: float = 1.0, exit_at_end: bool = False) -> int:
-    """Serve the monitor page and play the log into it at ``speed`` x real time; returns the
-    number of snapshots played. Ends on Stop, Ctrl-C or (exit_at_end) the end of the log."""
+    """Serve the replay page of a logged run: each tab plays it from its start when it connects
+    (pause, seek, speed, whole-run overview, CSV export of the window). Returns the snapshots the
+    furthest tab has played. Ends on Stop, Ctrl-C or (exit_at_end) when a tab has played to the end."""
     if not (MIN_SPEED <= speed <= MAX_SPEED):
         raise UserError(f"speed {speed:g}: must be {MIN_SPEED:g} to {MAX_SPEED:g} x real time", "speed")
-    mon = Monitor(port, title=f"{log_path} (replay)", live=False)  # a bad port is refused before the log is read
-    snaps = blf_snapshots(log_path, params)
-    mon.start()
+    Monitor(port, live=False)  # a bad port is refused before the log is read
+    hist = run_history(log_path, params)
+    mon = Monitor(port, title=f"{log_path} (replay)", live=False, history=hist, speed=speed).start()
     import sys
 
-    print(f"monitor replay: {mon.url}", file=sys.stderr, flush=True)
-    played = 0
+    print(f"monitor replay: {mon.url} (plays when a browser connects)", file=sys.stderr, flush=True)
     try:
-        t0, s0 = time.monotonic(), snaps[0]["time_s"]
-        for snap in snaps:
-            if mon.link.stop_event.is_set():
-                break
-            wait = t0 + (snap["time_s"] - s0) / speed - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            while mon.link.pending >= mon.link.capacity and not mon.link.stop_event.is_set():
-                time.sleep(0.01)  # a replay may wait for the page; the live loop never does
-            mon.link.publish(snap)
-            played += 1
-        while not exit_at_end and not mon.link.stop_event.is_set():
+        while not mon.link.stop_event.is_set() and not (exit_at_end and mon.link.ended):
             time.sleep(0.05)
     except KeyboardInterrupt:
         pass
     finally:
-        mon.close()
+        played = mon.link.played
+        mon.close(0)
     return played

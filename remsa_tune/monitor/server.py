@@ -1,198 +1,585 @@
 """The monitor page: a Bokeh server (its BokehJS served by itself, no network) on 127.0.0.1.
 
-One reader on the server's event loop drains the :class:`~.link.MonitorLink` every 25 ms into
-a 5 s history; every browser tab is its own Bokeh session that streams the new rows into its
-plots 12.5 times a second. The Stop button sets the link's stop flag, which the rig loop checks
-between ticks (the same safe stop as Ctrl-C).
+Live: one reader on the server's event loop drains the :class:`~.link.MonitorLink` every 25 ms
+into a :class:`~.bins.History` (each 25 ms bin's min/max envelope, the figures so far); every
+browser tab is its own Bokeh session that streams the new bins into its plots 12.5 times a
+second. The Stop button sets the link's stop flag, which the rig loop checks between ticks (the
+same safe stop as Ctrl-C).
+
+Replay: the History is the whole logged run, filled before the page is served; each tab has its
+own cursor (play, pause, seek, speed), a whole-run overview whose range selects the detail
+plots, hover cursors with values, and an export of the shown window as CSV (each plot's toolbar
+saves it as PNG). Playing starts when the tab connects.
 """
 
 from __future__ import annotations
 
-import collections
+import html
 import math
 import os
 import signal
+import sys
+import time
+from pathlib import Path
 from typing import Any
 
-WINDOW_S = 5.0
-WIDTH_PX = 1200  # fixed sizes: a text update does not re-lay out the page
+from .bins import BIN_COLUMNS, History, banner, stop_kind
+
+WINDOW_S = 10.0  # the time window the plots follow
+ROLLOVER_BINS = 480  # bins a live tab keeps (12 s at 40 bins/s; the window shows 10 s)
 PAGE_PERIOD_MS = 80  # each tab updates at 12.5 Hz: >= 10 Hz with the event loop's jitter
 DRAIN_PERIOD_MS = 25  # the loop publishes at 40 Hz
-HISTORY = 240  # rows kept and plotted: 6 s at 40 Hz (the page shows the last 5 s)
-_COLS = (
-    "time_s",
-    "theta_ref_deg",
-    "theta_meas_deg",
-    "i_cmd_A",
-    "i_in_A",
-    "i_lim_pos_A",
-    "i_lim_neg_A",
-    "p_a_bar",
-    "p_b_bar",
-    "p_min_bar",
-    "p_max_bar",
-)
+PLOT_HEIGHT = 230
+#: Okabe-Ito colours (colour-blind safe); every pair that shares a plot also differs in dash
+C = {
+    "blue": "#0072B2",
+    "red": "#D55E00",
+    "green": "#009E73",
+    "orange": "#E69F00",
+    "sky": "#56B4E9",
+    "purple": "#CC79A7",
+    "grey": "#555555",
+}
+BADGE = {"running": "#c8f0c8", "stopping": "#ffe08a", "completed": "#c8f0c8", "operator": "#ffd27f", "fault": "#e03131"}
+ACK_TIMEOUT_S = 2.0  # an update the browser has not acknowledged by then is taken as lost
+_ACK_JS = "requestAnimationFrame(() => setTimeout(() => { ack.tags = [performance.now()]; }, 0));"
+_HIDE_NOTICES = """
+const hide = () => { for (const el of document.body.children) {
+  if (el.shadowRoot && el.shadowRoot.querySelector('.entries')) el.style.display = 'none'; } };
+hide(); if (!window.__remsa_hide) window.__remsa_hide = setInterval(hide, 250);
+"""
+_EXPORT_JS = """
+const d = src.data, t0 = xr.start, t1 = xr.end, cols = Object.keys(d).filter(c => !c.startsWith('_'));
+const lines = [cols.join(',')]; let n = 0;
+for (let i = 0; i < d.t.length; i++) { if (d.t[i] < t0 || d.t[i] > t1) continue; n++;
+  lines.push(cols.map(c => { const v = d[c][i]; return (v === null || Number.isNaN(v)) ? '' : v; }).join(',')); }
+const text = lines.join('\\n') + '\\n', name = `remsa-window-${t0.toFixed(3)}-${t1.toFixed(3)}s.csv`;
+window.remsa_export = {name: name, rows: n, text: text, t0: t0, t1: t1};
+const a = document.createElement('a'); a.href = URL.createObjectURL(new Blob([text], {type: 'text/csv'}));
+a.download = name; document.body.appendChild(a); a.click(); a.remove();
+"""
+_CSS = """
+.rt {font-family: system-ui, sans-serif; font-variant-numeric: tabular-nums;}
+.chips {display:flex; flex-wrap:wrap; gap:4px 14px; font-size:10.5pt; align-items:center}
+.chips b {font-weight:600} .chip {white-space:nowrap}
+.bar {display:inline-block; width:90px; height:9px; border:1px solid #888; vertical-align:middle; margin-left:4px}
+.bar > i {display:block; height:100%; background:#0072B2}
+.ro {display:flex; flex-wrap:wrap; gap:2px 22px; font-size:9.5pt; color:#333}
+.ro div {white-space:nowrap; min-width:120px} .ro .v {font-size:12.5pt; font-weight:600; color:#000}
+.sum table {border-collapse:collapse; font-size:11pt} .sum td {padding:2px 10px 2px 0; vertical-align:top}
+"""
 
 
-class History:
-    """The rows drained so far (last HISTORY), numbered, shared by every session."""
-
-    def __init__(self, link) -> None:
-        self.link = link
-        self.rows: collections.deque = collections.deque(maxlen=HISTORY)
-        self.seq = 0
-        self.latest: dict | None = None
-
-    def drain(self) -> None:
-        for snap in self.link.drain():
-            self.seq += 1
-            snap["seq"] = self.seq
-            self.rows.append(snap)
-            self.latest = snap
-
-    def since(self, seq: int) -> list[dict]:
-        return [r for r in self.rows if r["seq"] > seq]
+def _fmt(v, spec: str, unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return format(v, spec) + (f" {unit}" if unit else "")
 
 
-def _fmt(v: float, spec: str) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+def rt_warning(context: dict, loop_pid: int | None) -> str:
+    """The warning when a browser shares the machine with a wall-clock loop without real-time priority."""
+    if context.get("clock") != "wall" or loop_pid is None:
+        return ""
+    try:
+        policy = os.sched_getscheduler(loop_pid)
+    except (OSError, AttributeError):
+        return ""
+    if policy in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+        return ""
+    return (
+        "⚠ This browser shares the machine with the 4 kHz rig loop, which runs WITHOUT real-time priority: "
+        "loading and redrawing this page can delay ticks until the overrun watchdog stops the run. "
+        "Give the loop real-time priority (--rt-priority N) or close this tab while it runs."
+    )
 
 
-def make_document(doc, history: History, title: str, live: bool) -> None:
-    from bokeh.layouts import column, row
-    from bokeh.models import ColumnDataSource, DataRange1d
-    from bokeh.models.annotations import Title  # bokeh.models re-exports it, but not to the type checker
-    from bokeh.models.widgets import Button, Div  # (same)
+def _phase_state(snap: dict, context: dict) -> tuple[str, str, str, str]:
+    """(STATUS, ESTOP, REmSA, kind) as the rig loop sends them at this snapshot."""
+    phase, reason = snap.get("phase", "running"), snap.get("reason") or ""
+    estop = "RECEIVED" if reason == "estop" else "clear"
+    if phase == "running":
+        return "running", estop, "on", "running"
+    kind = stop_kind(reason)
+    if phase == "stopping":
+        ramp = context.get("ramp_ticks", 200)
+        in_ramp = snap.get("stop_tick") is None or snap["tick"] - snap["stop_tick"] <= ramp
+        return ("stopping", estop, "on") + ("stopping",) if in_ramp else ("safe" if kind == "completed" else "fault", estop, "off", kind)
+    return ("safe" if kind == "completed" else "fault"), estop, "off", kind
+
+
+def context_html(snap: dict, context: dict, live: bool, dropped: int) -> str:
+    sc = context.get("scenario") or {}
+    status, estop, remsa, _ = _phase_state(snap, context)
+    total = context.get("ticks_total") or 0
+    Ts = context.get("Ts_s", 2.5e-4)
+    done = min(1.0, (snap.get("tick", 0) + 1) / total) if total and snap.get("phase") == "running" else (1.0 if total else 0)
+    if snap.get("phase") != "running" and total:
+        done = min(1.0, (snap.get("stop_tick") or snap.get("tick", 0)) / total)
+    over = snap.get("phase") == "done"
+    if live:
+        rec = "■ saved" if over else "<span style='color:#D55E00'>● REC</span>"
+        rec += f" {html.escape(Path(context.get('log', '')).name)}"
+    else:
+        rec = f"▶ REPLAY of {html.escape(Path(context.get('log', '')).name)}"
+    chips = [
+        f"scenario <b>road {sc.get('road_class', '?')}, {_fmt(sc.get('speed_kmh'), 'g')} km/h, {sc.get('road_convention', '?')}, "
+        f"{_fmt(sc.get('duration_s'), 'g')} s, seed {sc.get('seed', '?')}</b>",
+        f"tuning <b>{html.escape(str(context.get('tuning_digest', '–')))}</b> ({context.get('compensation', '?')})",
+        f"c_em <b>{_fmt(sc.get('c_em_N_s_m'), 'g')} N·s/m</b>",
+        f"progress <b>{_fmt(math.floor(2 * snap.get('time_s', 0.0)) / 2, '.1f')} / {_fmt(total * Ts, '.1f')} s</b>"
+        f"<span class='bar'><i style='width:{100 * done:.0f}%'></i></span> {100 * done:.0f} %",
+        f"STATUS <b>{status}</b>",
+        f"ESTOP <b style='color:{'#c00' if estop != 'clear' else 'inherit'}'>{estop}</b>",
+        f"REmSA <b>{remsa}</b>",
+        f"<b>{rec}</b>",
+        f"missed ticks <b>{_fmt(snap.get('missed_pct'), '.2f')} %</b> ({snap.get('missed', 0)})"
+        + ("" if context.get("clock") == "wall" else " (lockstep: no deadlines)"),
+        f"clock <b>{context.get('clock', '?')}</b>" + (f" · monitor drops {dropped}" if dropped else ""),
+    ]
+    return "<div class='rt chips'>" + "".join(f"<span class='chip'>{c}</span>" for c in chips) + "</div>"
+
+
+def figures_html(snap: dict, t_cursor: float | None = None) -> str:
+    """The numeric readouts (the 'figures' Div; the tests read its tick)."""
+    t = snap.get("time_s") if t_cursor is None else t_cursor
+    err = snap.get("theta_meas_deg", math.nan) - snap.get("theta_ref_deg", math.nan)
+    cells = [
+        ("time", f"{_fmt(t, '.2f', 's')} · tick <b>{int(snap.get('tick', 0))}</b>"),
+        ("θ measured / θ_ref", f"{_fmt(snap.get('theta_meas_deg'), '+.3f')} / {_fmt(snap.get('theta_ref_deg'), '+.3f')} deg"),
+        ("tracking error now / RMS", f"{_fmt(err, '+.3f')} / {_fmt(snap.get('rms_error_deg'), '.3f')} deg"),
+        ("running fit g (eq 17)", f"{_fmt(snap.get('fit_ratio_pct'), '.2f', '%')}"),
+        ("i_in now / PID i_cmd", f"{_fmt(snap.get('i_in_A'), '+.1f')} / {_fmt(snap.get('i_cmd_A'), '+.1f')} A"),
+        ("i_in RMS / peak |i_in|", f"{_fmt(snap.get('rms_current_A'), '.2f')} / {_fmt(snap.get('peak_current_A'), '.2f')} A"),
+        ("PID beyond ±i_sat", f"{_fmt(snap.get('saturated_pct'), '.2f', '%')}"),
+        (
+            "force now / peak |F|",
+            f"{_fmt(snap.get('force_N') if 'force_N' in snap else math.nan, '+.0f')} / {_fmt(snap.get('peak_force_N'), '.0f')} N",
+        ),
+        ("p_A / p_B", f"{_fmt(snap.get('p_a_bar'), '.2f')} / {_fmt(snap.get('p_b_bar'), '.2f')} bar"),
+    ]
+    return "<div class='rt ro'>" + "".join(f"<div>{k}<br><span class='v'>{v}</span></div>" for k, v in cells) + "</div>"
+
+
+def summary_html(snap: dict, context: dict, dropped: int) -> str:
+    """The end-of-run summary (replaces Bokeh's lost-connection notice: the monitor ends with the run)."""
+    kind, text = banner(snap, context.get("Ts_s", 2.5e-4))
+    ss = snap.get("safe_stop") or {}
+    rest = ss.get("at_rest") or {}
+    if rest:
+        at_rest = (
+            f"plant at rest {_fmt(rest.get('after_s'), '.2f', 's')} after the ramp began, "
+            f"lever at {_fmt(rest.get('lever_angle_deg'), '+.2f', 'deg')}"
+            if rest.get("reached")
+            else f"NOT at rest when the log closed ({rest.get('why')}), lever {_fmt(rest.get('lever_speed_deg_s'), '.1f', 'deg/s')}"
+        ) + f" — {html.escape(rest.get('criterion', ''))}"
+    else:
+        at_rest = "–"
+    ramp = (
+        f"current ramped from {_fmt(ss.get('ramp_from_A'), '+.2f', 'A')} to 0 over {ss.get('ramp_ticks', '–')} ticks, REmSA off"
+        if ss.get("ok", True)
+        else f"SAFE STOP INCOMPLETE: {ss.get('failed_sends')} frames not sent"
+    )
+    log = Path(context.get("log", "run.blf"))
+    rows = [
+        ("outcome", text),
+        (
+            "run",
+            f"{_fmt((snap.get('stop_tick') or snap.get('tick', 0)) * context.get('Ts_s', 2.5e-4), '.2f', 's')} "
+            f"({snap.get('stop_tick') or snap.get('tick')} ticks); g = {_fmt(snap.get('fit_ratio_pct'), '.2f', '%')}",
+        ),
+        (
+            "current",
+            f"RMS {_fmt(snap.get('rms_current_A'), '.2f', 'A')}, peak |i_in| {_fmt(snap.get('peak_current_A'), '.2f', 'A')} at "
+            f"t = {_fmt(snap.get('peak_current_t_s'), '.3f', 's')}; PID beyond ±{_fmt(context.get('i_sat_A'), 'g', 'A')} "
+            f"{_fmt(snap.get('saturated_pct'), '.2f', '%')} of the ticks",
+        ),
+        ("tracking", f"RMS error {_fmt(snap.get('rms_error_deg'), '.3f', 'deg')}, peak {_fmt(snap.get('peak_error_deg'), '.3f', 'deg')}"),
+        ("timing", f"missed ticks {snap.get('missed', 0)} ({_fmt(snap.get('missed_pct'), '.2f', '%')}); monitor drops {dropped}"),
+        ("safe stop", f"{ramp}; {at_rest}"),
+        ("files", html.escape(f"{log}, {log.with_suffix('.csv').name}, {log.with_suffix('.events.json').name}")),
+    ]
+    body = "".join(f"<tr><td><b>{k}</b></td><td>{v}</td></tr>" for k, v in rows)
+    colour = {"completed": "#2b8a3e", "operator": "#e67700", "fault": "#c92a2a"}[kind]
+    return (
+        f"<div class='rt sum' style='border:3px solid {colour};border-radius:6px;padding:6px 12px;background:#fff'>"
+        f"<div style='font-size:13pt;font-weight:700;margin-bottom:4px'>End of run — the monitor closes with the run; "
+        f"this page keeps its last view</div><table>{body}</table></div>"
+    )
+
+
+def banner_style(kind: str) -> dict:
+    if kind == "fault":
+        return {"background": "#c92a2a", "color": "white", "font-size": "15pt", "padding": "8px 14px", "border-radius": "6px"}
+    if kind == "operator":
+        return {
+            "background": "#ffd8a8",
+            "color": "#5c2b00",
+            "font-size": "14pt",
+            "padding": "8px 14px",
+            "border-radius": "6px",
+            "border": "2px solid #e67700",
+        }
+    return {
+        "background": "#d3f9d8",
+        "color": "#1b4332",
+        "font-size": "14pt",
+        "padding": "8px 14px",
+        "border-radius": "6px",
+        "border": "2px solid #2b8a3e",
+    }
+
+
+def make_document(
+    doc, history: History, title: str, live: bool, link=None, player: dict | None = None, loop_pid: int | None = None
+) -> None:
+    from bokeh.layouts import column, gridplot, row
+    from bokeh.models import (
+        Button,
+        ColumnDataSource,
+        CrosshairTool,
+        CustomJS,
+        DataRange1d,
+        Div,
+        HoverTool,
+        InlineStyleSheet,
+        Range1d,
+        RangeTool,
+        Select,
+        Slider,
+        Span,
+    )
     from bokeh.plotting import figure
 
-    src = ColumnDataSource({c: [] for c in _COLS})
-    xr = DataRange1d(follow="end", follow_interval=WINDOW_S, range_padding=0)
+    ctx = history.context
+    src = ColumnDataSource({c: [] for c in BIN_COLUMNS})
+    xr = DataRange1d(follow="end", follow_interval=WINDOW_S, range_padding=0) if live else DataRange1d(range_padding=0)
+    cross = Span(dimension="height", line_dash="dotted", line_color="#444")
+    cursor_spans: list[Span] = []
 
-    def fig(title_text: str, y_label: str):
+    def fig(title_text: str, y_label: str, tips: list[tuple[str, str]], y_range=None):
         f = figure(
             title=title_text,
-            height=230,
-            width=WIDTH_PX,
+            height=PLOT_HEIGHT,
+            sizing_mode="stretch_width",
             x_range=xr,
+            y_range=y_range or DataRange1d(range_padding=0.08),
             x_axis_label="time [s]",
             y_axis_label=y_label,
-            tools="xpan,xwheel_zoom,reset,save",
+            tools="xpan,xwheel_zoom,box_zoom,reset,save",
             toolbar_location="right",
         )
-        assert isinstance(f.title, Title)  # figure(title=text) makes a Title
-        f.title.text_font_size = "13pt"
+        f.title.text_font_size = "11pt"
+        f.min_border_left = 56
+        f.toolbar.logo = None
+        if not live:  # cursors with values (each costs a redraw per mouse move: the replay only)
+            f.add_tools(CrosshairTool(overlay=cross))
+            probe = f.line("t", tips[0][1].split("{")[0].strip("@"), source=src, alpha=0)
+            f.add_tools(HoverTool(renderers=[probe], mode="vline", tooltips=[("t", "@t{0.000} s"), *tips]))
+            sp = Span(location=0, dimension="height", line_color="black", line_width=1.5)
+            f.add_layout(sp)
+            cursor_spans.append(sp)
         return f
 
-    f1 = fig("Lever angle: reference θ_ref and measured θ", "angle [deg]")
-    f1.line("time_s", "theta_ref_deg", source=src, color="#1f77b4", line_width=2, legend_label="θ_ref (reference)")
-    f1.line("time_s", "theta_meas_deg", source=src, color="#d62728", line_width=2, line_dash="dashed", legend_label="θ (measured)")
-    f2 = fig("Input-motor current with the watchdog limit", "current [A]")
-    f2.line("time_s", "i_cmd_A", source=src, color="#7f7f7f", line_width=1.5, legend_label="PID command")
-    f2.line("time_s", "i_in_A", source=src, color="#2ca02c", line_width=2, legend_label="applied i_in")
-    for col in ("i_lim_pos_A", "i_lim_neg_A"):
-        f2.line("time_s", col, source=src, color="black", line_width=2, line_dash="dotted", legend_label="limit ±i_limit")
-    f3 = fig("Line pressures with the cavitation and over-pressure limits", "pressure [bar]")
-    f3.line("time_s", "p_a_bar", source=src, color="#9467bd", line_width=2, legend_label="p_A")
-    f3.line("time_s", "p_b_bar", source=src, color="#ff7f0e", line_width=2, legend_label="p_B")
-    f3.line("time_s", "p_max_bar", source=src, color="red", line_width=2, line_dash="dotted", legend_label="over-pressure limit")
-    f3.line("time_s", "p_min_bar", source=src, color="blue", line_width=2, line_dash="dotted", legend_label="cavitation limit")
-    for f in (f1, f2, f3):
+    def band(f, p: str, colour: str, label: str, outline: str | None = None):
+        """The bin's min..max as a filled band; ``outline``: a dash for the band's edges instead of a fill."""
+        if outline is None:
+            f.varea("t", f"{p}_lo", f"{p}_hi", source=src, fill_color=colour, fill_alpha=0.45, legend_label=label)
+        for e in ("lo", "hi"):  # the edges: a thin band still shows
+            f.line("t", f"{p}_{e}", source=src, color=colour, line_width=1.3, line_dash=outline or "solid", legend_label=label)
+
+    def limit(f, value: float, colour: str, dash: str = "dotted", width: float = 2.0) -> None:
+        if math.isfinite(value):
+            f.add_layout(Span(location=value, dimension="width", line_color=colour, line_dash=dash, line_width=width))
+
+    def key(f, colour: str, dash: str, label: str) -> None:
+        """A legend entry for limit lines (Spans have none): an empty line glyph of their style."""
+        f.line([], [], color=colour, line_dash=dash, line_width=2, legend_label=label)
+
+    def minmax(p: str, unit: str) -> str:
+        return f"@{p}_lo{{0.000}} .. @{p}_hi{{0.000}} {unit}"
+
+    lim_ang = float(ctx.get("angle_limit_deg", 8.0))
+    f_ang = fig(
+        f"Lever angle (25 ms min..max), limit ±{lim_ang:g}°",
+        "angle [deg]",
+        [("θ", minmax("th", "deg")), ("θ_ref", minmax("ref", "deg"))],
+        Range1d(-1.12 * lim_ang, 1.12 * lim_ang),
+    )
+    band(f_ang, "th", C["red"], "θ measured")
+    band(f_ang, "ref", C["blue"], "θ_ref (reference)", outline="dashed")
+    for v in (lim_ang, -lim_ang):
+        limit(f_ang, v, "black")
+    key(f_ang, "black", "dotted", f"±{lim_ang:g}° watchdog limit")
+    f_err = fig("Tracking error θ − θ_ref", "error [deg]", [("θ − θ_ref", minmax("err", "deg"))])
+    band(f_err, "err", C["purple"], "θ − θ_ref")
+    limit(f_err, 0.0, C["grey"], "solid", 1.0)
+    i_sat, i_pk = float(ctx.get("i_sat_A", math.nan)), float(ctx.get("peak_budget_A", math.nan))
+    i_top = 1.15 * max(v for v in (i_sat, i_pk, 1.0) if math.isfinite(v))
+    f_cur = fig(
+        f"Input-motor current (25 ms min..max), ±i_sat {i_sat:g} A",
+        "current [A]",
+        [("i_in", minmax("iin", "A")), ("PID i_cmd", minmax("icmd", "A"))],
+        Range1d(-i_top, i_top),
+    )
+    band(f_cur, "iin", C["green"], "applied i_in")
+    band(f_cur, "icmd", C["orange"], "PID command i_cmd", outline="dashed")
+    for v in (i_sat, -i_sat):
+        limit(f_cur, v, C["red"], "dashed")
+    for v in (i_pk, -i_pk):
+        limit(f_cur, v, C["grey"], "dotdash")
+    key(f_cur, C["red"], "dashed", f"±i_sat {i_sat:g} A")
+    key(f_cur, C["grey"], "dotdash", f"peak budget ±{i_pk:.0f} A")
+    f_frc = fig("Load-cell force F", "force [N]", [("F", minmax("f", "N"))])
+    band(f_frc, "f", C["sky"], "load-cell force F")
+    limit(f_frc, 0.0, C["grey"], "solid", 1.0)
+    p_lo, p_hi = float(ctx.get("pressure_min_bar", math.nan)), float(ctx.get("pressure_max_bar", math.nan))
+    f_prs = fig(
+        f"Line pressures; limits {p_lo:g} / {p_hi:g} bar (lines when in view)",
+        "pressure [bar]",
+        [("p_A", minmax("pa", "bar")), ("p_B", minmax("pb", "bar"))],
+    )
+    band(f_prs, "pa", C["blue"], "p_A")
+    band(f_prs, "pb", C["orange"], "p_B", outline="dashed")
+    limit(f_prs, p_hi, C["red"])
+    limit(f_prs, p_lo, C["sky"])
+    plots = (f_ang, f_cur, f_err, f_frc, f_prs)
+    for f in plots:
         f.legend.location = "top_left"
         f.legend.orientation = "horizontal"
-        f.legend.background_fill_alpha = 0.6
+        f.legend.background_fill_alpha = 0.75
+        f.legend.label_text_font_size = "9pt"
+        f.legend.click_policy = "hide"
+        f.legend.spacing = 4
+        f.legend.padding = 2
+        f.legend.margin = 4
+        f.legend.glyph_width = 26
 
-    head = Div(text=f"<h2 style='margin:4px 0'>remsa-tune live monitor — {title}</h2>", width=WIDTH_PX, height=40)
+    sheet = [InlineStyleSheet(css=_CSS)]  # each Div renders in its own shadow root
+    topstyle = {
+        "position": "sticky",
+        "top": "0",
+        "z-index": "50",
+        "background": "white",
+        "border-bottom": "1px solid #ccc",
+        "padding": "2px 0",
+    }
+    head = Div(
+        text=f"<div class='rt' style='font-size:13pt;font-weight:700'>remsa-tune {'live monitor' if live else 'replay'}</div>"
+        "<div class='rt' style='font-size:9pt;color:#555;max-width:260px;overflow:hidden;text-overflow:ellipsis'>"
+        f"{html.escape(title)}</div>"
+        "",
+        width=240,
+        name="title",
+        stylesheets=sheet,
+    )
     state = Div(
         text="waiting for the rig loop…",
         name="watchdog_state",
-        width=WIDTH_PX - 280,
+        sizing_mode="stretch_width",
+        min_width=200,
         height=44,
-        styles={"font-size": "16pt", "padding": "6px 12px", "border-radius": "6px", "background": "#ddd"},
+        styles={"font-size": "13pt", "padding": "4px 10px", "border-radius": "6px", "background": "#ddd", "overflow": "hidden"},
     )
-    figures = Div(text="", name="figures", width=WIDTH_PX, height=36, styles={"font-size": "14pt", "padding": "6px 12px"})
     stop = Button(
-        label="STOP (safe stop, as Ctrl-C)" if live else "STOP (end the replay)", button_type="danger", name="stop", width=260, height=48
+        label="■ STOP (safe stop)" if live else "■ STOP (end the replay)", button_type="danger", name="stop", width=190, height=44
     )
-    seen: dict[str, Any] = {"seq": 0}
+    ban = Div(text="", name="banner", visible=False, sizing_mode="stretch_width")
+    context_div = Div(text="", name="context", sizing_mode="stretch_width", height=44, stylesheets=sheet)
+    figures = Div(text="", name="figures", sizing_mode="stretch_width", height=46, styles={"padding": "2px 4px"}, stylesheets=sheet)
+    warn = Div(
+        text="",
+        name="rt_warning",
+        visible=False,
+        sizing_mode="stretch_width",
+        styles={"background": "#fff3bf", "border": "2px solid #f08c00", "padding": "6px", "font-size": "11pt"},
+    )
+    summary = Div(text="", name="summary", visible=False, sizing_mode="stretch_width", stylesheets=sheet)
+    summary.js_on_change("visible", CustomJS(code=_HIDE_NOTICES))
+    seen: dict[str, Any] = {"seq": 0, "bins": 0, "text": {}, "acked": True, "sent": 0.0}
+    # flow control: the browser acknowledges each update once it has drawn it (the next animation
+    # frame); the server sends the next only then, so a slow browser gets fewer, current updates
+    # instead of a growing backlog (the stalls of seconds a push at a fixed rate gives)
+    ack = Div(text="", name="ack", visible=False)
+    figures.js_on_change("text", CustomJS(args={"ack": ack}, code=_ACK_JS))
+
+    def on_ack(_attr, _old, _new) -> None:
+        seen["acked"] = True
+
+    ack.on_change("tags", on_ack)
 
     def on_stop() -> None:
-        history.link.stop_event.set()
+        if link is not None:
+            link.stop_event.set()
         stop.label = "Stop requested…"
         stop.disabled = True
 
     stop.on_click(on_stop)
 
-    def update() -> None:
-        rows = history.since(seen["seq"])
-        if not rows:
-            return
-        seen["seq"] = rows[-1]["seq"]
-        src.stream(
-            {
-                "time_s": [r["time_s"] for r in rows],
-                "theta_ref_deg": [r["theta_ref_deg"] for r in rows],
-                "theta_meas_deg": [r["theta_meas_deg"] for r in rows],
-                "i_cmd_A": [r["i_cmd_A"] for r in rows],
-                "i_in_A": [r["i_in_A"] for r in rows],
-                "i_lim_pos_A": [r["i_limit_A"] for r in rows],
-                "i_lim_neg_A": [-r["i_limit_A"] for r in rows],
-                "p_a_bar": [r["p_a_bar"] for r in rows],
-                "p_b_bar": [r["p_b_bar"] for r in rows],
-                "p_min_bar": [r["p_min_bar"] for r in rows],
-                "p_max_bar": [r["p_max_bar"] for r in rows],
-            },
-            rollover=HISTORY,
+    def set_text(div, text: str, styles: dict | None = None) -> None:
+        if seen["text"].get(div.name) != text:  # re-render only on a change: each costs the browser a re-layout
+            seen["text"][div.name] = text
+            div.text = text
+            if styles is not None:
+                div.styles = styles
+
+    def render(snap: dict, t_cursor: float | None = None) -> None:
+        st = snap.get("watchdog_state", "")
+        status, _, _, kind = _phase_state(snap, ctx)
+        colour = BADGE["running"] if kind == "running" and st == "running" else "#ffe08a" if kind == "running" else BADGE.get(kind, "#ddd")
+        set_text(
+            state,
+            f"watchdog: <b>{html.escape(st)}</b>",
+            {**state.styles, "background": colour, "color": "white" if kind == "fault" else "black"},  # type: ignore[dict-item]
         )
-        last = rows[-1]
-        lim = {k: last[k] for k in ("i_limit_A", "p_min_bar", "p_max_bar")}
-        if lim != seen.get("lim"):  # the limits in the titles (once: they do not change during a run)
-            seen["lim"] = lim
-            f2.title.text = f"Input-motor current; watchdog limit ±{lim['i_limit_A']:g} A"
-            f3.title.text = f"Line pressures; cavitation limit {lim['p_min_bar']:g} bar, over-pressure limit {lim['p_max_bar']:g} bar"
-        st = last["watchdog_state"]
-        colour = (
-            "#c8f0c8"
-            if st.startswith("safe") or st == "running"
-            else "#ffe08a"
-            if st.startswith("running")
-            else "#bcd7f5"
-            if "safe stop done" in st
-            else "#f5b5b5"
+        set_text(context_div, context_html(snap, ctx, live, link.dropped if link is not None else 0))
+        figures.text = figures_html(snap, t_cursor)
+        if snap.get("phase", "running") != "running":
+            kind, text = banner(snap, ctx.get("Ts_s", 2.5e-4))
+            ss = (snap.get("safe_stop") or {}).get("at_rest")
+            if snap.get("phase") == "stopping":
+                text += " &nbsp;·&nbsp; safe stop under way, recording until the plant is at rest"
+            elif ss:
+                rest = "at rest after " + _fmt(ss.get("after_s"), ".2f", "s") if ss.get("reached") else f"not at rest: {ss.get('why')}"
+                text += f" &nbsp;·&nbsp; plant {rest}"
+            set_text(ban, text, banner_style(kind))
+            ban.visible = True
+        elif not live:
+            ban.visible = False
+        if snap.get("phase") == "done":
+            set_text(summary, summary_html(snap, ctx, link.dropped if link is not None else 0))
+            summary.visible = True
+            stop.disabled = live or stop.disabled
+        elif not live:
+            summary.visible = False
+
+    if live:
+        w = rt_warning(ctx, loop_pid)
+        if w:
+            warn.text, warn.visible = w, True
+            print(f"remsa-tune: warning: {w[2:]}", file=sys.stderr, flush=True)
+
+        def update() -> None:
+            now = time.monotonic()
+            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S:
+                return  # the browser has not drawn the last update: no backlog, it gets the newest next
+            n = history.n_bins
+            snap = history.latest
+            if n == seen["bins"] and (snap is None or snap["seq"] == seen["seq"]):
+                return
+            seen["acked"], seen["sent"] = False, now
+            if n > seen["bins"]:
+                a = max(seen["bins"], n - ROLLOVER_BINS)
+                src.stream(history.bins_slice(a, n), rollover=ROLLOVER_BINS)
+                seen["bins"] = n
+            if snap is not None and snap["seq"] != seen["seq"]:
+                seen["seq"] = snap["seq"]
+                render(snap)
+
+        doc.add_periodic_callback(update, PAGE_PERIOD_MS)
+        controls: list = []
+        overview = None
+    else:
+        src.data = history.bins_slice(0, history.n_bins)
+        t_end = max(history.bins["t"][-1] if history.n_bins else 0.0, history.latest["t_view"] if history.latest else 0.0)
+        t_start = history.bins["t0"][0] if history.n_bins else 0.0
+        cur = {"t": t_start, "playing": True, "last": time.monotonic(), "speed": float((player or {}).get("speed", 1.0))}
+        play = Button(label="❚❚ Pause", name="play", width=90, height=44)
+        speed = Select(
+            value=f"{cur['speed']:g}", options=["0.1", "0.25", "0.5", "1", "2", "5", "10", "100"], name="speed", width=70, title="speed ×"
         )
-        text = f"watchdog: <b>{st}</b>"
-        if text != state.text:  # restyle only on a change: each change costs the browser a re-layout
-            state.text = text
-            assert isinstance(state.styles, dict)  # given as a dict above
-            state.styles = {**state.styles, "background": colour}
-        figures.text = (
-            f"t = <b>{_fmt(last['time_s'], '.2f')} s</b> &nbsp; tick <b>{int(last['tick'])}</b> &nbsp; "
-            f"running g = <b>{_fmt(last['fit_ratio_pct'], '.2f')} %</b> &nbsp; "
-            f"missed ticks <b>{int(last['missed_ticks']) if not math.isnan(last['missed_ticks']) else 0}</b>"
-            f" &nbsp; monitor drops {history.link.dropped}"
+        seek = Slider(
+            start=t_start,
+            end=max(t_end, t_start + 1e-3),
+            value=t_start,
+            step=0.025,
+            title="seek [s]",
+            name="seek",
+            sizing_mode="stretch_width",
+            min_width=160,
         )
-        if live and not st.startswith("running"):
-            stop.disabled = True  # the run is over
+        export = Button(label="⤓ CSV of window", name="export", width=130, height=44)
+        export.js_on_click(CustomJS(args={"src": src, "xr": xr}, code=_EXPORT_JS))
+        controls = [play, speed, seek, export]
+        overview = figure(
+            title="Whole run (drag the box to choose the window; its range is what the plots show)",
+            height=130,
+            sizing_mode="stretch_width",
+            x_axis_label="time [s]",
+            y_axis_label="i_in [A]",
+            tools="",
+            toolbar_location=None,
+        )
+        overview.varea("t", "iin_lo", "iin_hi", source=src, fill_color=C["green"], fill_alpha=0.6)
+        for v in (i_sat, -i_sat):
+            limit(overview, v, C["red"], "dashed", 1.0)
+        ov_cursor = Span(location=t_start, dimension="height", line_color="black", line_width=1.5)
+        overview.add_layout(ov_cursor)
+        cursor_spans.append(ov_cursor)
+        rt = RangeTool(x_range=xr)
+        overview.add_tools(rt)
+        overview.title.text_font_size = "10pt"
+        xr.start, xr.end = t_start, min(t_end, t_start + WINDOW_S)
+        if player is not None:
+            player["sessions"] = player.get("sessions", 0) + 1
 
-    doc.add_periodic_callback(update, PAGE_PERIOD_MS)
-    doc.title = f"remsa-tune monitor — {title}"
-    doc.add_root(column(head, row(state, stop), figures, f1, f2, f3))
+        def toggle() -> None:
+            if cur["t"] >= t_end:  # at the end, Play starts again
+                cur["t"] = t_start
+            cur["playing"] = not cur["playing"]
+            cur["last"] = time.monotonic()
+            play.label = "❚❚ Pause" if cur["playing"] else "▶ Play"
+
+        play.on_click(toggle)
+        speed.on_change("value", lambda _a, _o, new: cur.update(speed=float(new)))
+
+        def on_seek(_attr, _old, new) -> None:
+            cur["t"] = min(max(float(new), t_start), t_end)
+            cur["last"] = time.monotonic()
+            xr.start, xr.end = cur["t"] - WINDOW_S / 2, cur["t"] + WINDOW_S / 2
+            show(moved=True)
+
+        seek.on_change("value_throttled", on_seek)
+
+        def show(moved: bool = False) -> None:
+            t = cur["t"]
+            for sp in cursor_spans:
+                sp.location = t
+            seek.value = t
+            snap = history.at_time(t)
+            if snap is not None:
+                render(snap, t)
+            if player is not None:
+                player["played"] = max(player.get("played", 0), snap["seq"] if snap else 0)
+                if t >= t_end:
+                    player["ended"] = True
+
+        def update() -> None:
+            now = time.monotonic()
+            if cur["playing"]:
+                cur["t"] = min(t_end, cur["t"] + (now - cur["last"]) * cur["speed"])
+                if cur["t"] - WINDOW_S > xr.start or cur["t"] > xr.end:
+                    xr.start, xr.end = max(t_start, cur["t"] - WINDOW_S * 0.8), max(t_start, cur["t"] - WINDOW_S * 0.8) + WINDOW_S
+                if cur["t"] >= t_end:
+                    cur["playing"] = False
+                    play.label = "▶ Play"
+            cur["last"] = now
+            show()
+
+        doc.add_periodic_callback(update, PAGE_PERIOD_MS)
+
+    top = row(head, state, *controls, stop, sizing_mode="stretch_width", styles=topstyle)
+    grid = gridplot([[f_ang, f_cur], [f_err, f_frc], [f_prs, None]], sizing_mode="stretch_width", toolbar_location=None, merge_tools=False)
+    body = [top, ban, context_div, warn, summary, figures, ack]
+    if overview is not None:
+        body.append(overview)
+    doc.title = f"remsa-tune {'monitor' if live else 'replay'} — {title}"
+    doc.add_root(column(*body, grid, sizing_mode="stretch_width", styles={"padding": "0 6px"}))
 
 
-def serve(link, port: int, title: str, live: bool, conn) -> None:
-    """The monitor process's main: serve until terminated; report ("ok", url) or ("error", text) on conn."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C belongs to the rig loop, which stops us
-    os.environ["BOKEH_RESOURCES"] = "server"  # BokehJS from this server's /static, never a CDN
-    import logging
-
-    logging.getLogger("bokeh").setLevel(logging.ERROR)  # a tab closing mid-send is not news
-    logging.getLogger("tornado.access").setLevel(logging.WARNING)
-    from bokeh.application import Application
-    from bokeh.application.handlers.function import FunctionHandler
+def _start_server(app, port: int, conn):
     from bokeh.server.server import Server
-    from tornado.ioloop import IOLoop, PeriodicCallback
+    from tornado.ioloop import IOLoop
 
-    history = History(link)
-    app = Application(FunctionHandler(lambda doc: make_document(doc, history, title, live)))
     loop = IOLoop()
     origins = [f"127.0.0.1:{port}", f"localhost:{port}"]
     try:
@@ -200,15 +587,71 @@ def serve(link, port: int, title: str, live: bool, conn) -> None:
         server.start()
     except Exception as exc:  # noqa: BLE001 - reported to the parent as one line
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
+        return None
+    return loop
+
+
+def _quiet() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C belongs to the rig loop, which stops us
+    os.environ["BOKEH_RESOURCES"] = "server"  # BokehJS from this server's /static, never a CDN
+    import logging
+
+    logging.getLogger("bokeh").setLevel(logging.ERROR)  # a tab closing mid-send is not news
+    logging.getLogger("tornado.access").setLevel(logging.WARNING)
+
+
+def serve(link, port: int, title: str, live: bool, conn) -> None:
+    """The monitor process's main: serve until terminated; report ("ok", url) or ("error", text) on conn."""
+    _quiet()
+    from bokeh.application import Application
+    from bokeh.application.handlers.function import FunctionHandler
+    from tornado.ioloop import PeriodicCallback
+
+    history = History()
     parent = os.getppid()
+    app = Application(FunctionHandler(lambda doc: make_document(doc, history, title, live, link=link, loop_pid=parent)))
+    loop = _start_server(app, port, conn)
+    if loop is None:
+        return
+    seen_ctx = {"seq": 0}
 
     def tick() -> None:
-        history.drain()
+        seq = link.context_seq  # the loop described its run
+        if seq != seen_ctx["seq"]:
+            seen_ctx["seq"] = seq
+            history.set_context(link.context() or {})
+        for snap in link.drain():
+            history.add(snap)
         if os.getppid() != parent:  # the run died without closing us
             loop.stop()
 
     PeriodicCallback(tick, DRAIN_PERIOD_MS).start()
+    conn.send(("ok", f"http://127.0.0.1:{port}/"))
+    conn.close()
+    loop.start()
+
+
+def serve_replay(history: History, link, port: int, title: str, speed: float, conn) -> None:
+    """The replay's server: the whole run is in ``history``; each tab plays it from its start when
+    it connects. ``link``: its Stop flag ends the replay; its header counts what was played."""
+    _quiet()
+    from bokeh.application import Application
+    from bokeh.application.handlers.function import FunctionHandler
+    from tornado.ioloop import PeriodicCallback
+
+    player: dict = {"speed": speed}
+    parent = os.getppid()
+    app = Application(FunctionHandler(lambda doc: make_document(doc, history, title, False, link=link, player=player)))
+    loop = _start_server(app, port, conn)
+    if loop is None:
+        return
+
+    def tick() -> None:
+        link.report_played(player.get("played", 0), bool(player.get("ended")))
+        if os.getppid() != parent:
+            loop.stop()
+
+    PeriodicCallback(tick, 50).start()
     conn.send(("ok", f"http://127.0.0.1:{port}/"))
     conn.close()
     loop.start()

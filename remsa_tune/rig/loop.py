@@ -73,6 +73,9 @@ SENSOR_FIELDS = {
 }
 FRESH, BAD_CHECKSUM, NO_FRAME = 0, 1, 2  # what a tick received
 TELEMETRY_EVERY = 100  # ticks between telemetry snapshots (40 Hz)
+#: after the safe state, the loop records the rig's frames until the plant is at rest: the lever's
+#: speed (over REST_WINDOW_S) below REST_SPEED_DEG_S for REST_HOLD_S, or REST_TIMEOUT_S at most
+REST_SPEED_DEG_S, REST_WINDOW_S, REST_HOLD_S, REST_TIMEOUT_S = 1.0, 0.02, 0.1, 2.0
 #: the telemetry snapshot's fields (SI units in the names; see RigLoop)
 TELEMETRY_FIELDS = (
     "time_s",
@@ -222,6 +225,13 @@ class RigLoop:
     ``missed_ticks`` (int, deadline misses so far). A publish that raises ends the telemetry,
     not the run.
 
+    A telemetry object that also has ``publish_rows(snapshot, rows, extra)`` (the live monitor's
+    link) gets every snapshot through it instead, with ``rows``: the record's rows since the last
+    snapshot (a view of the ``COLUMNS`` array: the monitor draws each 25 ms bin's min/max from it,
+    outside the loop), and ``extra``: {} while running; at the stop (before the ramp) and during
+    the safe stop's ramp and settling, snapshots with ``{"phase": "stopping", "reason", "detail",
+    "exit_code"}``; with the outcome, also the safe stop's record (``safe_stop``).
+
     ``stop_event``: None, or a ``threading.Event``-like object; when ``is_set()``, the loop makes
     the same safe stop as Ctrl-C, with reason ``operator_stop`` and exit code 10.
 
@@ -248,6 +258,7 @@ class RigLoop:
         force: bool = False,
         interrupt_after_ticks: int | None = None,
         peer=None,
+        peer_idle=None,
         gd_model: Params | None = None,
         rt_options: RtOptions | None = None,
         telemetry=None,
@@ -266,6 +277,8 @@ class RigLoop:
         self.wd = (watchdog or Watchdog()).checked(self.Ts)
         self.rt_options = (rt_options or RtOptions()).checked()
         self.telemetry, self.stop_event = telemetry, stop_event
+        self._publish_rows = getattr(telemetry, "publish_rows", None)
+        self._pub_row = 0  # record rows handed to publish_rows so far
         self.n = int(round(scenario.duration_s / self.Ts))
         b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
@@ -284,6 +297,7 @@ class RigLoop:
         self.interrupt_after_ticks = interrupt_after_ticks
         self.stop = stop_request or StopRequest()
         self.peer = peer  # called after each frame sent (an in-process twin answering in this thread)
+        self.peer_idle = peer_idle  # steps an in-process twin without a command (settling after the safe stop)
         self.gd_model = gd_model  # inverse compensation: its G_d target comes from the MF design of this model
         self.precharge_bar = (params.twin or TwinParams()).precharge_bar
         # frames: codecs, preallocated messages, counters (modulo from the DBC)
@@ -312,6 +326,11 @@ class RigLoop:
         self.peer_s = 0.0
         self.t_sent = 0.0
         self._fit = _RunningFit()
+        # the safe stop's ramp and settling, recorded like the ticks (not in the signal table: its
+        # rows are the run's ticks; the CAN log has every frame, the events file the outcome)
+        n_stop = max(1, int(round(self.wd.ramp_s / self.Ts))) + int(round(REST_TIMEOUT_S / self.Ts)) + 2
+        self.stop_rec = np.full((n_stop, len(COLUMNS)), np.nan)
+        self.stop_rows = 0
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, log, v0: float, v1: float = 0.0) -> None:
@@ -467,7 +486,7 @@ class RigLoop:
         except Exception:  # noqa: BLE001
             pass
 
-    def _safe_stop(self, last_i: float, reason: str, log) -> dict:
+    def _safe_stop(self, last_i: float, reason: str, log, extra: dict | None = None) -> dict:
         """Ramp the current command to 0 over ramp_s, REmSA off, STATUS safe (completed) or fault with the
         fault code; STATUS stopping every 10 ms meanwhile. Never raises and never waits for the bus: a
         send that fails is counted and the next one is still tried."""
@@ -483,24 +502,100 @@ class RigLoop:
 
         pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
         pacer.start()
+        k0 = self.row  # the stop's rows are numbered on from the run's ticks
         for j in range(n_ramp):
             pacer.wait(j)
-            self._drain(log)  # what the rig sent meanwhile goes first in the log
+            fresh = self._sense(log)  # what the rig sent meanwhile goes first in the log
             if j % self._heartbeat_ticks == 0:
                 attempt(self._status, "stopping", fault)
                 attempt(self._remsa, True)
-            attempt(self._drive, last_i * (1 - (j + 1) / n_ramp))
+            i_j = last_i * (1 - (j + 1) / n_ramp)
+            attempt(self._drive, i_j)
+            self._stop_row(k0, fresh, i_j, extra)
         pacer.wait(n_ramp)
         self._drain(log)
         attempt(self._drive, 0.0)
         self._drain(log)
         attempt(self._remsa, False)
         attempt(self._status, "safe" if reason == "completed" else "fault", fault)
-        self._drain(log)
         out = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0, "failed_sends": len(failed)}
+        out["at_rest"] = self._settle(log, pacer, n_ramp, k0, extra)
+        self._drain(log)
         if failed:
             out["error"] = failed[0]
         return out
+
+    def _sense(self, log) -> bool:
+        """Log the frames waiting (never waits; errors ignored: the bus may be gone); decode the
+        newest good SENSOR frame into the reading. True when one came."""
+        fresh = False
+        try:
+            m = self.bus.recv(timeout=0)
+            while m is not None:
+                log(m)
+                if m.arbitration_id == self._sensor_id and self._unpack(m.data, self.reading):
+                    fresh = True
+                m = self.bus.recv(timeout=0)
+        except Exception:  # noqa: BLE001
+            pass
+        return fresh
+
+    def _stop_row(self, k0: int, fresh: bool, i_in: float, extra: dict | None) -> None:
+        """One row of the safe stop's record (the reading, the current sent), published every 100 rows."""
+        j = self.stop_rows
+        if j >= len(self.stop_rec):
+            return
+        s, r = self.reading, self.stop_rec[j]
+        r[COL.time_s], r[COL.tick] = (k0 + j) * self.Ts, k0 + j
+        r[COL.theta_meas_deg], r[COL.force_N], r[COL.p_a_bar], r[COL.p_b_bar] = s.angle_deg, s.force_N, s.p_a_bar, s.p_b_bar
+        r[COL.i_in_A], r[COL.sensor_counter] = i_in, s.counter if fresh else np.nan
+        self.stop_rows = j + 1
+        if extra is not None and self.stop_rows % TELEMETRY_EVERY == 0:
+            a = self.stop_rows - TELEMETRY_EVERY
+            self._publish(k0 + j, extra["state"], extra["watch"], self.stop_rec[a : self.stop_rows], extra["extra"])
+
+    def _settle(self, log, pacer: Pacer, j0: int, k0: int, extra: dict | None) -> dict:
+        """In the safe state, keep recording the rig's frames until the plant is at rest: the lever's
+        speed over REST_WINDOW_S below REST_SPEED_DEG_S for REST_HOLD_S, at most REST_TIMEOUT_S
+        (or until no sensor frame came for REST_HOLD_S). Never raises."""
+        win, hold = max(1, int(round(REST_WINDOW_S / self.Ts))), int(round(REST_HOLD_S / self.Ts))
+        n_max = int(round(REST_TIMEOUT_S / self.Ts))
+        quiet, speed, last_frame, why = 0, math.nan, time.perf_counter(), "timeout"
+        for j in range(n_max):
+            pacer.wait(j0 + 1 + j)
+            if self.peer_idle is not None:
+                try:
+                    self.peer_idle()
+                except Exception:  # noqa: BLE001 - the twin is a view of the plant; its error ends the settling
+                    why = "the twin stopped"
+                    break
+            fresh = self._sense(log)
+            if not fresh and self.lockstep and self.peer_idle is None:
+                time.sleep(min(self.Ts, 1e-3))  # a separate twin or the bench: wait for its frames
+            now = time.perf_counter()
+            if fresh:
+                last_frame = now
+            elif now - last_frame > REST_HOLD_S:
+                why = "no sensor frames"
+                break
+            self._stop_row(k0, fresh, 0.0, extra)
+            r = self.stop_rows - 1
+            if r >= win:
+                th = self.stop_rec[:, COL.theta_meas_deg]
+                speed = abs(th[r] - th[r - win]) / (win * self.Ts)
+                quiet = quiet + 1 if speed < REST_SPEED_DEG_S else 0
+                if quiet >= hold:
+                    why = "at rest"
+                    break
+        return {
+            "reached": why == "at rest",
+            "why": why,
+            "after_s": self.stop_rows * self.Ts,
+            "lever_speed_deg_s": None if math.isnan(speed) else float(speed),
+            "lever_angle_deg": float(self.reading.angle_deg),
+            "criterion": f"lever speed < {REST_SPEED_DEG_S:g} deg/s for {REST_HOLD_S * 1e3:g} ms (at most {REST_TIMEOUT_S:g} s)",
+            "recorded_ticks": self.stop_rows,
+        }
 
     def run(self) -> RunResult:
         """Run the scenario; whatever happens, end in the safe state and write every file."""
@@ -523,7 +618,17 @@ class RigLoop:
                     raise UserError(f"{self.log_path}: cannot write the CAN log ({exc.strerror})") from None
                 watch = Watch(self.wd, self.lockstep, self.Ts, self.rt.limits)
                 reason, detail, last_i, k = self._ticks(log, watch)
-                safe = self._safe_stop(last_i, reason, log)
+                stopping = None
+                if self._publish_rows is not None:  # the monitor shows the stop at once, not after the settling
+                    info = {
+                        "phase": "stopping",
+                        "reason": reason,
+                        "detail": detail,
+                        "exit_code": EXIT_CODES.get(reason, EXIT_CODES["error"]),
+                    }
+                    stopping = {"state": f"stopping: {reason}", "watch": watch, "extra": info}
+                    self._publish(k, stopping["state"], watch, extra=info)
+                safe = self._safe_stop(last_i, reason, log, stopping)
             elapsed = time.perf_counter() - t_start
             log_error = log.close()
             reserve.discard()
@@ -544,7 +649,9 @@ class RigLoop:
                     if reason == "completed" and safe["ok"]
                     else f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
                 )
-                self._publish(k, outcome, watch)
+                info = {"phase": "done", "reason": reason, "detail": detail, "exit_code": code, "safe_stop": safe}
+                a = self.stop_rows - self.stop_rows % TELEMETRY_EVERY
+                self._publish(k, outcome, watch, self.stop_rec[a : self.stop_rows], info)
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
@@ -552,9 +659,15 @@ class RigLoop:
         return RunResult(reason, code, k, summary, files)
 
     # --- reporting ----------------------------------------------------------------------------
-    def _publish(self, k: int, state: str, watch: Watch) -> None:
-        """One telemetry snapshot (named SI fields, see the class docstring); a failing publish ends the telemetry."""
-        r = self.rec[max(self.row - 1, 0)]
+    def _publish(self, k: int, state: str, watch: Watch, rows=None, extra: dict | None = None) -> None:
+        """One telemetry snapshot (named SI fields, see the class docstring); a failing publish ends the telemetry.
+        ``rows`` (default: the ticks since the last snapshot) and ``extra`` go to ``publish_rows`` only."""
+        if self.telemetry is None:
+            return
+        if rows is None:
+            rows = self.rec[self._pub_row : self.row]
+            self._pub_row = self.row
+        r = rows[-1] if len(rows) else self.rec[max(self.row - 1, 0)]
         lim = self.rt.limits
         snap = {
             "time_s": k * self.Ts,
@@ -573,7 +686,10 @@ class RigLoop:
             "missed_ticks": int(watch.missed),
         }
         try:
-            self.telemetry.publish(snap)
+            if self._publish_rows is not None:
+                self._publish_rows(snap, rows, extra or {})
+            elif extra is None or extra.get("phase") == "done":  # a plain sink: the ticks and the outcome
+                self.telemetry.publish(snap)
         except Exception:  # noqa: BLE001 - the monitor is a view; the run goes on without it
             self.telemetry = None
 

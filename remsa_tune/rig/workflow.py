@@ -165,7 +165,41 @@ def run_rig(
             events_extra=events_extra,
         )
 
-    return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults).run()
+    session = BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults)
+    context = monitor_context(tuning, params, scenario, session.loop, interface, limits)
+    session.loop.events_extra.setdefault("run_context", context)  # the replay shows what the live monitor showed
+    if callable(getattr(telemetry, "describe", None)):  # the live monitor shows what runs, and its limits
+        telemetry.describe(context)
+    return session.run()
+
+
+def monitor_context(
+    tuning: Tuning, params: Params, scenario: Scenario, loop: RigLoop, interface: str | None, limits: Limits | None
+) -> dict:
+    """What the live monitor's context strip and limit lines need, as JSON-able values."""
+    from ..gate import GateLimits
+    from ..metrics import PEAK_SIGMA
+
+    lim = (limits or Limits()).checked(params)
+    rms_budget = float((tuning.objective or {}).get("rms_budget_A") or GateLimits().rms_budget_A)
+    return {
+        "scenario": dataclasses.asdict(scenario),
+        "tuning_digest": tuning.digest(),
+        "compensation": tuning.compensation,
+        "clock": loop.clock,
+        "interface": interface,
+        "log": str(loop.log_path),
+        "ticks_total": loop.n,
+        "Ts_s": loop.Ts,
+        "ramp_ticks": max(1, int(round(loop.wd.ramp_s / loop.Ts))),
+        "i_sat_A": params.bench.i_sat,
+        "rms_budget_A": rms_budget,
+        "peak_budget_A": PEAK_SIGMA * rms_budget,
+        "angle_limit_deg": lim.angle_max_deg,
+        "pressure_min_bar": lim.pressure_min_bar,
+        "pressure_max_bar": lim.pressure_max_bar,
+        "rt_priority": loop.rt_options.priority,
+    }
 
 
 def sensor_noise_report(params: Params, twin_truth: Params | None, interface: str, with_twin: bool) -> dict:
@@ -178,6 +212,17 @@ def sensor_noise_report(params: Params, twin_truth: Params | None, interface: st
         "twin": dataclasses.asdict((twin_truth or params).sensors) if twin else None,
         "assumed": dataclasses.asdict(params.sensors),
     }
+
+
+def _twin_idle(node: TwinNode):
+    """One step of the in-process twin on its last command, and its SENSOR frame: the loop records
+    the plant coming to rest after the safe stop, when it sends no more commands."""
+
+    def step() -> None:
+        node._step(node.current)
+        node._send_sensor()
+
+    return step
 
 
 class BusSession:
@@ -198,6 +243,8 @@ class BusSession:
                 # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
                 self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
             self.loop = make_loop(self.bus, self.node.service if self.node is not None else None)
+            if self.node is not None and getattr(self.loop, "peer_idle", 0) is None:
+                self.loop.peer_idle = _twin_idle(self.node)  # it settles after the safe stop without commands
         except BaseException:
             self.close()
             raise
