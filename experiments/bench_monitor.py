@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from remsa_tune import params as P
-from remsa_tune.monitor.browser import chromium, open_page, page_rate_hz
+from remsa_tune.monitor.browser import chromium, open_page, page_rate_hz, quit_browser
 from remsa_tune.monitor.process import Monitor
 from remsa_tune.rig.workflow import run_rig
 from remsa_tune.sim.simulate import Scenario
@@ -76,7 +76,7 @@ def browser_process(url: str, seconds: float, nice: int) -> None:
         print(f"{page_rate_hz(drv, seconds):.2f}", flush=True)
         sys.stdin.read()
     finally:
-        drv.quit()
+        quit_browser(drv)
 
 
 def open_browser(url: str, seconds: float, nice: int = 0) -> subprocess.Popen:

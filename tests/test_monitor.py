@@ -173,7 +173,8 @@ def test_a_dead_monitor_never_holds_the_loop(rig_dir, tuning, build):
     finally:
         mon.close(0)
     assert res.reason == "completed" and res.exit_code == 0
-    assert mon.link.pending == 16 and mon.link.dropped == 40 + 1 - 16  # 40 ticks' snapshots and the outcome
+    # 40 ticks' snapshots, the stop, the safe stop's ramp and settling, the outcome: all beyond 16 dropped
+    assert mon.link.pending == 16 and mon.link.dropped >= 40 + 1 + 1 - 16
 
 
 # ---------------------------------------------------------------- bad input
@@ -263,7 +264,7 @@ def _until(cond, bound_s: float = 30.0, what: str = ""):
 @contextlib.contextmanager
 def _cli_and_chromium(args: list[str], err_path: Path):
     """A `remsa-tune` subprocess (stderr to a file) and a headless Chromium; both ended on exit."""
-    from remsa_tune.monitor.browser import chromium
+    from remsa_tune.monitor.browser import chromium, quit_browser
 
     with open(err_path, "w") as err_f:
         proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", *args], stdout=subprocess.PIPE, stderr=err_f, text=True)
@@ -273,7 +274,7 @@ def _cli_and_chromium(args: list[str], err_path: Path):
         yield proc, drv
     finally:
         if drv is not None:
-            drv.quit()
+            quit_browser(drv)
         if proc.poll() is None:
             proc.kill()
             proc.wait()

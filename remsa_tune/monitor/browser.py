@@ -9,13 +9,94 @@ _READY = "return !!(window.Bokeh && Bokeh.documents.length && Bokeh.documents[0]
 
 
 def chromium(window: str = "1280,1000"):
+    """A headless Chromium with a fresh profile that talks to nobody but the page (no sync, no
+    component updates, no background networking); ``quit_browser(drv)`` ends it and removes the profile."""
+    import tempfile
+
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
+    profile = tempfile.mkdtemp(prefix="remsa-chromium-")
     opts = webdriver.ChromeOptions()
-    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", f"--window-size={window}"):
+    for a in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        f"--window-size={window}",
+    ):
         opts.add_argument(a)
-    return webdriver.Chrome(service=Service(shutil.which("chromedriver") or "/usr/bin/chromedriver"), options=opts)
+    drv = webdriver.Chrome(service=Service(shutil.which("chromedriver") or "/usr/bin/chromedriver"), options=opts)
+    drv.remsa_profile = profile
+    return drv
+
+
+def quit_browser(drv) -> None:
+    """End the browser and remove its profile."""
+    try:
+        drv.quit()
+    finally:
+        shutil.rmtree(getattr(drv, "remsa_profile", ""), ignore_errors=True) if getattr(drv, "remsa_profile", "") else None
+
+
+_FIND = """const find = (root, text) => { for (const el of root.querySelectorAll('*')) {
+  if (el.tagName === 'BUTTON' && el.textContent.includes(text)) return el;
+  if (el.shadowRoot) { const f = find(el.shadowRoot, text); if (f) return f; } } return null; };"""
+
+
+def button_box(drv, text: str = "STOP") -> dict | None:
+    """Where the button labelled ``text`` is on the screen, and the viewport: {left, top, right,
+    bottom, vw, vh, scroll_w} (None when there is no such button)."""
+    return drv.execute_script(
+        _FIND + "const b = find(document, arguments[0]); if (!b) return null; const r = b.getBoundingClientRect();"
+        "return {left: r.left, top: r.top, right: r.right, bottom: r.bottom, vw: window.innerWidth, vh: window.innerHeight,"
+        " scroll_w: document.documentElement.scrollWidth};",
+        text,
+    )
+
+
+def click(drv, text: str) -> None:
+    drv.execute_script(
+        _FIND + "const b = find(document, arguments[0]); if (!b) throw new Error('no button ' + arguments[0]); b.click();", text
+    )
+
+
+def source_column(drv, column: str) -> list:
+    """A column of the first data source in the browser's document that has it."""
+    return drv.execute_script(
+        "for (const m of Bokeh.documents[0].all_models) { if (m.data && m.data[arguments[0]]) return Array.from(m.data[arguments[0]]); }"
+        " return null;",
+        column,
+    )
+
+
+def set_model(drv, name: str, attr: str, value) -> None:
+    """Set a named model's attribute as the user's widget would (it syncs to the server)."""
+    drv.execute_script("Bokeh.documents[0].get_model_by_name(arguments[0])[arguments[1]] = arguments[2];", name, attr, value)
+
+
+def watch_banner(drv, word: str = "FAULT") -> None:
+    """Record (window.remsa_banner_ms, epoch ms) when the banner first shows ``word``; polled every 5 ms."""
+    drv.execute_script(
+        "window.remsa_banner_ms = null; const w = arguments[0];"
+        "const poll = () => { const m = Bokeh.documents[0].get_model_by_name('banner');"
+        " if (m && m.visible && m.text.includes(w)) { window.remsa_banner_ms = Date.now(); window.remsa_banner_text = m.text; return; }"
+        " setTimeout(poll, 5); }; poll();",
+        word,
+    )
+
+
+def notices_hidden(drv) -> bool:
+    """Bokeh's own notices (its "connection lost" box) are hidden, or there are none."""
+    return drv.execute_script(
+        "for (const el of document.body.children) { if (el.shadowRoot && el.shadowRoot.querySelector('.entries')"
+        " && el.style.display !== 'none' && el.shadowRoot.querySelector('.entries').children.length) return false; } return true;"
+    )
 
 
 def open_page(drv, url: str, timeout_s: float = 30.0) -> None:
@@ -55,10 +136,4 @@ def page_rate_hz(drv, seconds: float = 2.0, wait_s: float = 30.0) -> float:
 
 def press_stop(drv) -> None:
     """Click the Stop button as a user would (it lives in a shadow root)."""
-    drv.execute_script(
-        "const v = Bokeh.index && Object.values(Bokeh.index)[0];"
-        "const find = (root) => { for (const el of root.querySelectorAll('*')) {"
-        "  if (el.tagName === 'BUTTON' && el.textContent.includes('STOP')) return el;"
-        "  if (el.shadowRoot) { const f = find(el.shadowRoot); if (f) return f; } } return null; };"
-        "const b = find(document); if (!b) throw new Error('no Stop button'); b.click();"
-    )
+    click(drv, "STOP")

@@ -65,7 +65,7 @@ _CSS = """
 .bar {display:inline-block; width:90px; height:9px; border:1px solid #888; vertical-align:middle; margin-left:4px}
 .bar > i {display:block; height:100%; background:#0072B2}
 .ro {display:flex; flex-wrap:wrap; gap:2px 22px; font-size:9.5pt; color:#333}
-.ro div {white-space:nowrap; min-width:120px} .ro .v {font-size:12.5pt; font-weight:600; color:#000}
+.ro div {white-space:nowrap; min-width:118px} .ro .v {font-size:12.5pt; font-weight:600; color:#000}
 .sum table {border-collapse:collapse; font-size:11pt} .sum td {padding:2px 10px 2px 0; vertical-align:top}
 """
 
@@ -185,7 +185,7 @@ def summary_html(snap: dict, context: dict, dropped: int) -> str:
         (
             "run",
             f"{_fmt((snap.get('stop_tick') or snap.get('tick', 0)) * context.get('Ts_s', 2.5e-4), '.2f', 's')} "
-            f"({snap.get('stop_tick') or snap.get('tick')} ticks); g = {_fmt(snap.get('fit_ratio_pct'), '.2f', '%')}",
+            f"({int(snap.get('stop_tick') or snap.get('tick') or 0)} ticks); g = {_fmt(snap.get('fit_ratio_pct'), '.2f', '%')}",
         ),
         (
             "current",
@@ -385,7 +385,7 @@ def make_document(
     )
     ban = Div(text="", name="banner", visible=False, sizing_mode="stretch_width")
     context_div = Div(text="", name="context", sizing_mode="stretch_width", height=44, stylesheets=sheet)
-    figures = Div(text="", name="figures", sizing_mode="stretch_width", height=46, styles={"padding": "2px 4px"}, stylesheets=sheet)
+    figures = Div(text="", name="figures", sizing_mode="stretch_width", height=88, styles={"padding": "2px 4px"}, stylesheets=sheet)
     warn = Div(
         text="",
         name="rt_warning",
@@ -395,7 +395,7 @@ def make_document(
     )
     summary = Div(text="", name="summary", visible=False, sizing_mode="stretch_width", stylesheets=sheet)
     summary.js_on_change("visible", CustomJS(code=_HIDE_NOTICES))
-    seen: dict[str, Any] = {"seq": 0, "bins": 0, "text": {}, "acked": True, "sent": 0.0}
+    seen: dict[str, Any] = {"seq": 0, "bins": 0, "text": {}, "acked": True, "sent": 0.0, "connected": False, "next_stream": 0.0}
     # flow control: the browser acknowledges each update once it has drawn it (the next animation
     # frame); the server sends the next only then, so a slow browser gets fewer, current updates
     # instead of a growing backlog (the stalls of seconds a push at a fixed rate gives)
@@ -404,6 +404,8 @@ def make_document(
 
     def on_ack(_attr, _old, _new) -> None:
         seen["acked"] = True
+        if seen.get("streamed"):  # the plots take the browser this long: at most a third of its time on them
+            seen["next_stream"] = time.monotonic() + 2 * (time.monotonic() - seen["sent"])
 
     ack.on_change("tags", on_ack)
 
@@ -433,6 +435,9 @@ def make_document(
         )
         set_text(context_div, context_html(snap, ctx, live, link.dropped if link is not None else 0))
         figures.text = figures_html(snap, t_cursor)
+        if snap.get("phase", "running") != "running" and live and not seen.get("freed"):
+            seen["freed"] = True  # after the stop the lever may travel beyond the limit: show where it goes
+            f_ang.y_range = DataRange1d(range_padding=0.08)
         if snap.get("phase", "running") != "running":
             kind, text = banner(snap, ctx.get("Ts_s", 2.5e-4))
             ss = (snap.get("safe_stop") or {}).get("at_rest")
@@ -466,11 +471,11 @@ def make_document(
             snap = history.latest
             if n == seen["bins"] and (snap is None or snap["seq"] == seen["seq"]):
                 return
-            seen["acked"], seen["sent"] = False, now
-            if n > seen["bins"]:
+            seen["acked"], seen["sent"], seen["streamed"] = False, now, False
+            if n > seen["bins"] and now >= seen["next_stream"]:
                 a = max(seen["bins"], n - ROLLOVER_BINS)
                 src.stream(history.bins_slice(a, n), rollover=ROLLOVER_BINS)
-                seen["bins"] = n
+                seen["bins"], seen["streamed"] = n, True
             if snap is not None and snap["seq"] != seen["seq"]:
                 seen["seq"] = snap["seq"]
                 render(snap)
@@ -521,6 +526,7 @@ def make_document(
         xr.start, xr.end = t_start, min(t_end, t_start + WINDOW_S)
         if player is not None:
             player["sessions"] = player.get("sessions", 0) + 1
+        seen["acked"] = False
 
         def toggle() -> None:
             if cur["t"] >= t_end:  # at the end, Play starts again
@@ -555,6 +561,18 @@ def make_document(
 
         def update() -> None:
             now = time.monotonic()
+            if not seen["connected"]:  # the cursor starts when the browser has drawn the page
+                cur["last"] = now
+                if seen["acked"]:
+                    seen["connected"] = True
+                else:
+                    seen["polls"] = seen.get("polls", 0) + 1  # a change each time: the browser acks the first it gets
+                    first = figures_html(history.snaps[0], t_start) if history.snaps else ""
+                    figures.text = f"{first}<!-- waiting for the browser {seen['polls']} -->"
+                    return
+            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S:
+                return  # flow control, as live (the cursor's time still advances)
+            seen["acked"], seen["sent"] = False, now
             if cur["playing"]:
                 cur["t"] = min(t_end, cur["t"] + (now - cur["last"]) * cur["speed"])
                 if cur["t"] - WINDOW_S > xr.start or cur["t"] > xr.end:
