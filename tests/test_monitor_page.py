@@ -212,7 +212,7 @@ def replay_page(live_page, rig_dir, shots):
     obs: dict = {}
     with open(err_path, "w") as err_f:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "remsa_tune.cli", "monitor", str(live_page["log"]), "--port", str(port), "--speed", "1"],
+            [sys.executable, "-m", "remsa_tune.cli", "monitor", str(live_page["log"]), "--port", str(port), "--speed", "0.5"],
             stdout=subprocess.PIPE,
             stderr=err_f,
             text=True,
@@ -220,12 +220,14 @@ def replay_page(live_page, rig_dir, shots):
     drv = None
     try:
         url = _wait_line(err_path, r"monitor replay: (http://127\.0\.0\.1:\d+/)", proc).group(1)
+        t_served = time.monotonic()
         time.sleep(3.0)  # the replay must not start playing before a browser connects
         drv = B.chromium(WINDOW)
         t0 = time.monotonic()
         B.open_page(drv, url)
         obs["load_s"] = time.monotonic() - t0
         obs["first_tick"] = _tick(drv)
+        obs["served_s"] = time.monotonic() - t_served
         B.watch_banner(drv, "FAULT")
         _until(lambda: _tick(drv) > 0, 60, "the replay playing")
         obs["rate_hz"] = B.page_rate_hz(drv, 2.0)
@@ -242,7 +244,8 @@ def replay_page(live_page, rig_dir, shots):
         _until(lambda: "1.0" in (B.model_value(drv, "figures") or "")[:200] and not B.model_value(drv, "banner", "visible"), 30, "the seek")
         obs["seek_text"] = B.model_value(drv, "figures")
         obs["seek_range"] = drv.execute_script(
-            "const f = Bokeh.documents[0].all_models.find(m => m.x_range && m.title && m.title.text && m.title.text.startsWith('Lever'));"
+            "const f = Array.from(Bokeh.documents[0].all_models)"
+            ".find(m => m.x_range && m.title && m.title.text && m.title.text.startsWith('Lever'));"
             "return [f.x_range.start, f.x_range.end];"
         )
         obs["summary_after_seek"] = B.model_value(drv, "summary", "visible")
@@ -264,7 +267,8 @@ def replay_page(live_page, rig_dir, shots):
 
 
 def test_replay_waits_for_the_browser(replay_page):
-    assert 0 <= replay_page["first_tick"] * 2.5e-4 < 1.0  # it had been serving 3 s before the page opened
+    # a replay that had started with the server would be served_s / 2 into the run (speed 0.5; > 1.5 s)
+    assert 0 <= replay_page["first_tick"] * 2.5e-4 < replay_page["served_s"] / 4, replay_page
 
 
 def test_replay_envelope_banner_and_counts_are_the_live_runs(replay_page, live_page):
@@ -322,7 +326,7 @@ def test_wall_clock_misses_and_figures_are_the_same_live_and_in_replay(rig_dir, 
     rep = run_history(log, P.nominal())
     a, b = live.latest, rep.latest
     for key in ("missed", "peak_current_A", "rms_current_A", "saturated_pct", "ticks_seen"):
-        assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
+        assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-12), key  # (the table's CSV has 9 digits)
     assert a["missed"] == res.summary["timing"]["deadline_misses"]
     n = res.ticks // 100  # the run's bins (the safe stop's come from the CAN log in the replay)
-    np.testing.assert_allclose(live.bins["iin_hi"][:n], rep.bins["iin_hi"][:n], atol=1e-9)
+    np.testing.assert_allclose(live.bins["iin_hi"][:n], rep.bins["iin_hi"][:n], rtol=1e-6)

@@ -81,12 +81,12 @@ def set_model(drv, name: str, attr: str, value) -> None:
 
 
 def watch_banner(drv, word: str = "FAULT") -> None:
-    """Record (window.remsa_banner_ms, epoch ms) when the banner first shows ``word``; polled every 5 ms."""
+    """Record (window.remsa_banner_ms, epoch ms) when the banner first shows ``word``; polled every 20 ms."""
     drv.execute_script(
         "window.remsa_banner_ms = null; const w = arguments[0];"
         "const poll = () => { const m = Bokeh.documents[0].get_model_by_name('banner');"
         " if (m && m.visible && m.text.includes(w)) { window.remsa_banner_ms = Date.now(); window.remsa_banner_text = m.text; return; }"
-        " setTimeout(poll, 5); }; poll();",
+        " setTimeout(poll, 20); }; poll();",
         word,
     )
 

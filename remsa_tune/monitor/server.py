@@ -287,9 +287,13 @@ def make_document(
         for e in ("lo", "hi"):  # the edges: a thin band still shows
             f.line("t", f"{p}_{e}", source=src, color=colour, line_width=1.3, line_dash=outline or "solid", legend_label=label)
 
-    def limit(f, value: float, colour: str, dash: str = "dotted", width: float = 2.0) -> None:
-        if math.isfinite(value):
-            f.add_layout(Span(location=value, dimension="width", line_color=colour, line_dash=dash, line_width=width))
+    spans: dict[str, list] = {}
+
+    def limit(f, name: str, colour: str, dash: str = "dotted", width: float = 2.0) -> None:
+        """A limit line, placed (and shown) by ``apply_limits`` once the run's context is known."""
+        sp = Span(location=0.0, dimension="width", line_color=colour, line_dash=dash, line_width=width, visible=False)
+        f.add_layout(sp)
+        spans.setdefault(name, []).append(sp)
 
     def key(f, colour: str, dash: str, label: str) -> None:
         """A legend entry for limit lines (Spans have none): an empty line glyph of their style."""
@@ -298,50 +302,70 @@ def make_document(
     def minmax(p: str, unit: str) -> str:
         return f"@{p}_lo{{0.000}} .. @{p}_hi{{0.000}} {unit}"
 
-    lim_ang = float(ctx.get("angle_limit_deg", 8.0))
     f_ang = fig(
-        f"Lever angle (25 ms min..max), limit ±{lim_ang:g}°",
-        "angle [deg]",
-        [("θ", minmax("th", "deg")), ("θ_ref", minmax("ref", "deg"))],
-        Range1d(-1.12 * lim_ang, 1.12 * lim_ang),
+        "Lever angle (25 ms min..max)", "angle [deg]", [("θ", minmax("th", "deg")), ("θ_ref", minmax("ref", "deg"))], Range1d(-9, 9)
     )
     band(f_ang, "th", C["red"], "θ measured")
     band(f_ang, "ref", C["blue"], "θ_ref (reference)", outline="dashed")
-    for v in (lim_ang, -lim_ang):
-        limit(f_ang, v, "black")
-    key(f_ang, "black", "dotted", f"±{lim_ang:g}° watchdog limit")
+    limit(f_ang, "ang+", "black")
+    limit(f_ang, "ang-", "black")
+    key(f_ang, "black", "dotted", "watchdog angle limit")
     f_err = fig("Tracking error θ − θ_ref", "error [deg]", [("θ − θ_ref", minmax("err", "deg"))])
     band(f_err, "err", C["purple"], "θ − θ_ref")
-    limit(f_err, 0.0, C["grey"], "solid", 1.0)
-    i_sat, i_pk = float(ctx.get("i_sat_A", math.nan)), float(ctx.get("peak_budget_A", math.nan))
-    i_top = 1.15 * max(v for v in (i_sat, i_pk, 1.0) if math.isfinite(v))
+    f_err.add_layout(Span(location=0.0, dimension="width", line_color=C["grey"], line_width=1))
     f_cur = fig(
-        f"Input-motor current (25 ms min..max), ±i_sat {i_sat:g} A",
+        "Input-motor current (25 ms min..max)",
         "current [A]",
         [("i_in", minmax("iin", "A")), ("PID i_cmd", minmax("icmd", "A"))],
-        Range1d(-i_top, i_top),
+        Range1d(-80, 80),
     )
     band(f_cur, "iin", C["green"], "applied i_in")
     band(f_cur, "icmd", C["orange"], "PID command i_cmd", outline="dashed")
-    for v in (i_sat, -i_sat):
-        limit(f_cur, v, C["red"], "dashed")
-    for v in (i_pk, -i_pk):
-        limit(f_cur, v, C["grey"], "dotdash")
-    key(f_cur, C["red"], "dashed", f"±i_sat {i_sat:g} A")
-    key(f_cur, C["grey"], "dotdash", f"peak budget ±{i_pk:.0f} A")
+    for n in ("isat+", "isat-"):
+        limit(f_cur, n, C["red"], "dashed")
+    for n in ("ipk+", "ipk-"):
+        limit(f_cur, n, C["grey"], "dotdash")
+    key(f_cur, C["red"], "dashed", "±i_sat")
+    key(f_cur, C["grey"], "dotdash", "peak budget")
     f_frc = fig("Load-cell force F", "force [N]", [("F", minmax("f", "N"))])
     band(f_frc, "f", C["sky"], "load-cell force F")
-    limit(f_frc, 0.0, C["grey"], "solid", 1.0)
-    p_lo, p_hi = float(ctx.get("pressure_min_bar", math.nan)), float(ctx.get("pressure_max_bar", math.nan))
-    f_prs = fig(
-        f"Line pressures; limits {p_lo:g} / {p_hi:g} bar (lines when in view)",
-        "pressure [bar]",
-        [("p_A", minmax("pa", "bar")), ("p_B", minmax("pb", "bar"))],
-    )
+    f_frc.add_layout(Span(location=0.0, dimension="width", line_color=C["grey"], line_width=1))
+    f_prs = fig("Line pressures", "pressure [bar]", [("p_A", minmax("pa", "bar")), ("p_B", minmax("pb", "bar"))])
     band(f_prs, "pa", C["blue"], "p_A")
     band(f_prs, "pb", C["orange"], "p_B", outline="dashed")
-    limit(f_prs, p_hi, C["red"])
-    limit(f_prs, p_lo, C["sky"])
+    limit(f_prs, "pmax", C["red"])
+    limit(f_prs, "pmin", C["sky"])
+    applied: dict[str, Any] = {"ctx": None}
+
+    def apply_limits(c: dict) -> None:
+        """The run's limits into the titles, lines and ranges (the page may open before the run describes itself)."""
+        if applied["ctx"] is c or not c:
+            return
+        applied["ctx"] = c
+        ang = float(c.get("angle_limit_deg", 8.0))
+        i_sat, i_pk = float(c.get("i_sat_A", math.nan)), float(c.get("peak_budget_A", math.nan))
+        p_lo, p_hi = float(c.get("pressure_min_bar", math.nan)), float(c.get("pressure_max_bar", math.nan))
+        for name, v in (
+            ("ang+", ang),
+            ("ang-", -ang),
+            ("isat+", i_sat),
+            ("isat-", -i_sat),
+            ("ipk+", i_pk),
+            ("ipk-", -i_pk),
+            ("pmax", p_hi),
+            ("pmin", p_lo),
+        ):
+            for sp in spans.get(name, []):
+                sp.location, sp.visible = (v, True) if math.isfinite(v) else (0.0, False)
+        f_ang.title.text = f"Lever angle (25 ms min..max); watchdog limit ±{ang:g}°"
+        if isinstance(f_ang.y_range, Range1d):
+            f_ang.y_range.start, f_ang.y_range.end = -1.12 * ang, 1.12 * ang
+        top = 1.15 * max(v for v in (i_sat, i_pk, 1.0) if math.isfinite(v))
+        f_cur.y_range.start, f_cur.y_range.end = -top, top
+        f_cur.title.text = f"Input-motor current (25 ms min..max); ±i_sat {i_sat:g} A, peak budget ±{i_pk:.0f} A"
+        f_prs.title.text = f"Line pressures; limits {p_lo:g} / {p_hi:g} bar (lines when in view)"
+
+    apply_limits(ctx)
     plots = (f_ang, f_cur, f_err, f_frc, f_prs)
     for f in plots:
         f.legend.location = "top_left"
@@ -425,6 +449,8 @@ def make_document(
                 div.styles = styles
 
     def render(snap: dict, t_cursor: float | None = None) -> None:
+        ctx = history.context
+        apply_limits(ctx)
         st = snap.get("watchdog_state", "")
         status, _, _, kind = _phase_state(snap, ctx)
         colour = BADGE["running"] if kind == "running" and st == "running" else "#ffe08a" if kind == "running" else BADGE.get(kind, "#ddd")
@@ -458,17 +484,30 @@ def make_document(
             summary.visible = False
 
     if live:
-        w = rt_warning(ctx, loop_pid)
-        if w:
-            warn.text, warn.visible = w, True
-            print(f"remsa-tune: warning: {w[2:]}", file=sys.stderr, flush=True)
+
+        def check_rt() -> None:
+            """The real-time warning, once the run has described itself (the page may open first)."""
+            if seen.get("rt_ctx") is history.context:
+                return
+            seen["rt_ctx"] = history.context
+            w = rt_warning(history.context, loop_pid)
+            if w and not warn.visible:
+                warn.text, warn.visible = w, True
+                print(f"remsa-tune: warning: {w[2:]}", file=sys.stderr, flush=True)
+
+        check_rt()
 
         def update() -> None:
             now = time.monotonic()
-            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S:
-                return  # the browser has not drawn the last update: no backlog, it gets the newest next
+            check_rt()
             n = history.n_bins
             snap = history.latest
+            urgent = snap is not None and snap.get("phase", "running") != seen.get("phase", "running")
+            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S and not urgent:
+                return  # the browser has not drawn the last update: no backlog, it gets the newest next
+            if urgent:  # a stop: the banner goes out at once, ahead of any plot
+                seen["phase"] = snap.get("phase")
+                seen["next_stream"] = max(seen["next_stream"], now + 0.3)
             if n == seen["bins"] and (snap is None or snap["seq"] == seen["seq"]):
                 return
             seen["acked"], seen["sent"], seen["streamed"] = False, now, False
@@ -515,8 +554,9 @@ def make_document(
             toolbar_location=None,
         )
         overview.varea("t", "iin_lo", "iin_hi", source=src, fill_color=C["green"], fill_alpha=0.6)
-        for v in (i_sat, -i_sat):
-            limit(overview, v, C["red"], "dashed", 1.0)
+        limit(overview, "isat+", C["red"], "dashed", 1.0)
+        limit(overview, "isat-", C["red"], "dashed", 1.0)
+        apply_limits(dict(ctx))
         ov_cursor = Span(location=t_start, dimension="height", line_color="black", line_width=1.5)
         overview.add_layout(ov_cursor)
         cursor_spans.append(ov_cursor)
@@ -585,9 +625,11 @@ def make_document(
 
         doc.add_periodic_callback(update, PAGE_PERIOD_MS)
 
-    top = row(head, state, *controls, stop, sizing_mode="stretch_width", styles=topstyle)
+    top = row(head, state, stop, sizing_mode="stretch_width", styles=topstyle)
     grid = gridplot([[f_ang, f_cur], [f_err, f_frc], [f_prs, None]], sizing_mode="stretch_width", toolbar_location=None, merge_tools=False)
     body = [top, ban, context_div, warn, summary, figures, ack]
+    if controls:  # the replay's transport: below the bar, so Stop keeps its place at 1024 px
+        body.insert(1, row(*controls, sizing_mode="stretch_width"))
     if overview is not None:
         body.append(overview)
     doc.title = f"remsa-tune {'monitor' if live else 'replay'} — {title}"
