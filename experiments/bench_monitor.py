@@ -31,15 +31,15 @@ from remsa_tune.tuning import Tuning
 
 def hook_cost_us(n: int = 2000) -> tuple[float, float]:
     """The loop-side cost of one telemetry call (every 100th tick): RigLoop._publish (the running
-    fit over 100 new rows, the snapshot, published into the shared-memory queue), median us; and
-    the Stop flag's is_set()."""
+    fit over 100 new rows, the snapshot and a copy of its 100 record rows into the shared-memory
+    queue; the envelopes are computed in the monitor's process), median us; and the Stop flag's is_set()."""
     from types import SimpleNamespace
 
     from remsa_tune.monitor.link import MonitorLink
     from remsa_tune.rig.loop import COLUMNS, TELEMETRY_EVERY, RigLoop, _RunningFit
 
     rec = np.random.default_rng(0).standard_normal((n * TELEMETRY_EVERY + 1, len(COLUMNS)))
-    link = MonitorLink(capacity=4096)
+    link = MonitorLink(capacity=1024)
     loop = SimpleNamespace(
         rec=rec,
         row=0,
@@ -48,6 +48,8 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
         params=P.nominal(),
         _fit=_RunningFit(),
         telemetry=link,
+        _publish_rows=link.publish_rows,  # the monitor's link: the snapshot and its 100 record rows
+        _pub_row=0,
     )
     watch = SimpleNamespace(missed=0)
     t_tick, t_flag = [], []
@@ -60,7 +62,7 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
         t2 = time.perf_counter_ns()
         t_tick.append((t1 - t0) / 1e3)
         t_flag.append((t2 - t1) / 1e3)
-        if link.pending > 1000:
+        if link.pending > 500:
             link.drain()
     return statistics.median(t_tick), statistics.median(t_flag)
 
@@ -95,29 +97,25 @@ def page_rate_without_loop(seconds: float = 4.0) -> float:
     import threading
 
     mon = Monitor(0, title="bench, synthetic feed").start()
+    mon.link.describe({"clock": "lockstep", "i_sat_A": 70.0, "peak_budget_A": 51.6, "angle_limit_deg": 8.0, "Ts_s": 2.5e-4})
     done = threading.Event()
 
     def feed() -> None:
+        """40 snapshots a second, each with its 100 record rows (the page draws their envelopes)."""
+        from remsa_tune.rig.loop import COL, COLUMNS
+
         k = 0
         while not done.is_set():
-            mon.link.publish(
-                {
-                    "time_s": k / 40,
-                    "tick": 100 * k,
-                    "theta_ref_deg": np.sin(k / 10),
-                    "theta_meas_deg": np.sin(k / 10 - 0.1),
-                    "i_cmd_A": 1.0,
-                    "i_in_A": 1.0,
-                    "i_limit_A": 210.0,
-                    "p_a_bar": 18.0,
-                    "p_b_bar": 19.0,
-                    "p_min_bar": 2.0,
-                    "p_max_bar": 60.0,
-                    "watchdog_state": "running",
-                    "fit_ratio_pct": 90.0,
-                    "missed_ticks": 0,
-                }
-            )
+            t = (k * 100 + np.arange(100)) * 2.5e-4
+            rows = np.zeros((100, len(COLUMNS)))
+            rows[:, COL.time_s], rows[:, COL.tick] = t, k * 100 + np.arange(100)
+            rows[:, COL.theta_ref_deg], rows[:, COL.theta_meas_deg] = np.sin(t), np.sin(t - 0.05)
+            rows[:, COL.i_in_A], rows[:, COL.i_cmd_A] = 30 * np.sin(37 * t), 33 * np.sin(37 * t)
+            rows[:, COL.force_N], rows[:, COL.p_a_bar], rows[:, COL.p_b_bar] = 100 * np.sin(3 * t), 18 + np.sin(50 * t), 19 + np.sin(50 * t)
+            snap = {c: float(rows[-1, getattr(COL, c)]) for c in ("time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A")}
+            snap.update(p_a_bar=18.0, p_b_bar=19.0, i_limit_A=210.0, p_min_bar=2.0, p_max_bar=60.0, watchdog_state="running")
+            snap.update(fit_ratio_pct=90.0, missed_ticks=0)
+            mon.link.publish_rows(snap, rows, {})
             k += 1
             time.sleep(0.025)
 

@@ -32,7 +32,7 @@ def chromium(window: str = "1280,1000"):
     ):
         opts.add_argument(a)
     drv = webdriver.Chrome(service=Service(shutil.which("chromedriver") or "/usr/bin/chromedriver"), options=opts)
-    drv.remsa_profile = profile
+    drv.__dict__["remsa_profile"] = profile
     return drv
 
 

@@ -6,7 +6,7 @@ import logging
 import multiprocessing as mp
 import socket
 import time
-from typing import Self
+from typing import Any, Self
 
 from ..errors import UserError
 from .link import MonitorLink
@@ -55,6 +55,8 @@ class Monitor:
         from .server import serve, serve_replay
 
         here, there = self.ctx.Pipe(duplex=False)
+        target: Any
+        args: tuple
         if self.history is not None:
             target, args = serve_replay, (self.history, self.link, self.port, self.title, self.speed, there)
         else:

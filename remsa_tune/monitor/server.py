@@ -30,6 +30,7 @@ ROLLOVER_BINS = 480  # bins a live tab keeps (12 s at 40 bins/s; the window show
 PAGE_PERIOD_MS = 80  # each tab updates at 12.5 Hz: >= 10 Hz with the event loop's jitter
 DRAIN_PERIOD_MS = 25  # the loop publishes at 40 Hz
 PLOT_HEIGHT = 230
+SPEEDS: list = ["0.1", "0.25", "0.5", "1", "2", "5", "10", "100"]  # the replay's speed menu, x real time
 #: Okabe-Ito colours (colour-blind safe); every pair that shares a plot also differs in dash
 C = {
     "blue": "#0072B2",
@@ -233,21 +234,9 @@ def make_document(
     doc, history: History, title: str, live: bool, link=None, player: dict | None = None, loop_pid: int | None = None
 ) -> None:
     from bokeh.layouts import column, gridplot, row
-    from bokeh.models import (
-        Button,
-        ColumnDataSource,
-        CrosshairTool,
-        CustomJS,
-        DataRange1d,
-        Div,
-        HoverTool,
-        InlineStyleSheet,
-        Range1d,
-        RangeTool,
-        Select,
-        Slider,
-        Span,
-    )
+    from bokeh.models import ColumnDataSource, CrosshairTool, CustomJS, DataRange1d, HoverTool, InlineStyleSheet, Range1d, RangeTool
+    from bokeh.models.annotations import Span, Title  # bokeh.models re-exports them, but not to the type checker
+    from bokeh.models.widgets import Button, Div, Select, Slider  # (same)
     from bokeh.plotting import figure
 
     ctx = history.context
@@ -268,6 +257,7 @@ def make_document(
             tools="xpan,xwheel_zoom,box_zoom,reset,save",
             toolbar_location="right",
         )
+        assert isinstance(f.title, Title)  # figure(title=text) makes a Title
         f.title.text_font_size = "11pt"
         f.min_border_left = 56
         f.toolbar.logo = None
@@ -303,7 +293,10 @@ def make_document(
         return f"@{p}_lo{{0.000}} .. @{p}_hi{{0.000}} {unit}"
 
     f_ang = fig(
-        "Lever angle (25 ms min..max)", "angle [deg]", [("θ", minmax("th", "deg")), ("θ_ref", minmax("ref", "deg"))], Range1d(-9, 9)
+        "Lever angle (25 ms min..max)",
+        "angle [deg]",
+        [("θ", minmax("th", "deg")), ("θ_ref", minmax("ref", "deg"))],
+        Range1d(start=-9, end=9),
     )
     band(f_ang, "th", C["red"], "θ measured")
     band(f_ang, "ref", C["blue"], "θ_ref (reference)", outline="dashed")
@@ -317,7 +310,7 @@ def make_document(
         "Input-motor current (25 ms min..max)",
         "current [A]",
         [("i_in", minmax("iin", "A")), ("PID i_cmd", minmax("icmd", "A"))],
-        Range1d(-80, 80),
+        Range1d(start=-80, end=80),
     )
     band(f_cur, "iin", C["green"], "applied i_in")
     band(f_cur, "icmd", C["orange"], "PID command i_cmd", outline="dashed")
@@ -362,7 +355,7 @@ def make_document(
             f_ang.y_range.start, f_ang.y_range.end = -1.12 * ang, 1.12 * ang
         top = 1.15 * max(v for v in (i_sat, i_pk, 1.0) if math.isfinite(v))
         f_cur.y_range.start, f_cur.y_range.end = -top, top
-        f_cur.title.text = f"Input-motor current (25 ms min..max); ±i_sat {i_sat:g} A, peak budget ±{i_pk:.0f} A"
+        f_cur.title.text = f"Current (25 ms min..max); ±i_sat {i_sat:g} A, peak budget ±{i_pk:.0f} A"
         f_prs.title.text = f"Line pressures; limits {p_lo:g} / {p_hi:g} bar (lines when in view)"
 
     apply_limits(ctx)
@@ -371,14 +364,14 @@ def make_document(
         f.legend.location = "top_left"
         f.legend.orientation = "horizontal"
         f.legend.background_fill_alpha = 0.75
-        f.legend.label_text_font_size = "9pt"
+        f.legend.label_text_font_size = "8.5pt"
         f.legend.click_policy = "hide"
         f.legend.spacing = 4
         f.legend.padding = 2
         f.legend.margin = 4
         f.legend.glyph_width = 26
 
-    sheet = [InlineStyleSheet(css=_CSS)]  # each Div renders in its own shadow root
+    sheet: list = [InlineStyleSheet(css=_CSS)]  # each Div renders in its own shadow root
     topstyle = {
         "position": "sticky",
         "top": "0",
@@ -408,7 +401,7 @@ def make_document(
         label="■ STOP (safe stop)" if live else "■ STOP (end the replay)", button_type="danger", name="stop", width=190, height=44
     )
     ban = Div(text="", name="banner", visible=False, sizing_mode="stretch_width")
-    context_div = Div(text="", name="context", sizing_mode="stretch_width", height=44, stylesheets=sheet)
+    context_div = Div(text="", name="context", sizing_mode="stretch_width", height=62, stylesheets=sheet)
     figures = Div(text="", name="figures", sizing_mode="stretch_width", height=88, styles={"padding": "2px 4px"}, stylesheets=sheet)
     warn = Div(
         text="",
@@ -453,7 +446,8 @@ def make_document(
         apply_limits(ctx)
         st = snap.get("watchdog_state", "")
         status, _, _, kind = _phase_state(snap, ctx)
-        colour = BADGE["running"] if kind == "running" and st == "running" else "#ffe08a" if kind == "running" else BADGE.get(kind, "#ddd")
+        warned = kind == "running" and ":" in st  # the watchdog counts something on its way to a stop
+        colour = "#ffe08a" if warned else BADGE.get(kind, "#ddd")
         set_text(
             state,
             f"watchdog: <b>{html.escape(st)}</b>",
@@ -506,7 +500,7 @@ def make_document(
             if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S and not urgent:
                 return  # the browser has not drawn the last update: no backlog, it gets the newest next
             if urgent:  # a stop: the banner goes out at once, ahead of any plot
-                seen["phase"] = snap.get("phase")
+                seen["phase"] = snap["phase"] if snap is not None else None
                 seen["next_stream"] = max(seen["next_stream"], now + 0.3)
             if n == seen["bins"] and (snap is None or snap["seq"] == seen["seq"]):
                 return
@@ -528,9 +522,7 @@ def make_document(
         t_start = history.bins["t0"][0] if history.n_bins else 0.0
         cur = {"t": t_start, "playing": True, "last": time.monotonic(), "speed": float((player or {}).get("speed", 1.0))}
         play = Button(label="❚❚ Pause", name="play", width=90, height=44)
-        speed = Select(
-            value=f"{cur['speed']:g}", options=["0.1", "0.25", "0.5", "1", "2", "5", "10", "100"], name="speed", width=70, title="speed ×"
-        )
+        speed = Select(value=f"{cur['speed']:g}", options=SPEEDS, name="speed", width=70, title="speed ×")
         seek = Slider(
             start=t_start,
             end=max(t_end, t_start + 1e-3),
@@ -562,6 +554,7 @@ def make_document(
         cursor_spans.append(ov_cursor)
         rt = RangeTool(x_range=xr)
         overview.add_tools(rt)
+        assert isinstance(overview.title, Title)
         overview.title.text_font_size = "10pt"
         xr.start, xr.end = t_start, min(t_end, t_start + WINDOW_S)
         if player is not None:
@@ -615,7 +608,7 @@ def make_document(
             seen["acked"], seen["sent"] = False, now
             if cur["playing"]:
                 cur["t"] = min(t_end, cur["t"] + (now - cur["last"]) * cur["speed"])
-                if cur["t"] - WINDOW_S > xr.start or cur["t"] > xr.end:
+                if cur["t"] - WINDOW_S > xr.start or cur["t"] > xr.end:  # type: ignore[operator]
                     xr.start, xr.end = max(t_start, cur["t"] - WINDOW_S * 0.8), max(t_start, cur["t"] - WINDOW_S * 0.8) + WINDOW_S
                 if cur["t"] >= t_end:
                     cur["playing"] = False

@@ -518,7 +518,8 @@ class RigLoop:
         self._drain(log)
         attempt(self._remsa, False)
         attempt(self._status, "safe" if reason == "completed" else "fault", fault)
-        out = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0, "failed_sends": len(failed)}
+        out: dict[str, Any] = {"ok": not failed, "ramp_from_A": last_i, "ramp_ticks": n_ramp, "final_current_A": 0.0}
+        out["failed_sends"] = len(failed)
         out["at_rest"] = self._settle(log, pacer, n_ramp, k0, extra)
         self._drain(log)
         if failed:
@@ -618,7 +619,7 @@ class RigLoop:
                     raise UserError(f"{self.log_path}: cannot write the CAN log ({exc.strerror})") from None
                 watch = Watch(self.wd, self.lockstep, self.Ts, self.rt.limits)
                 reason, detail, last_i, k = self._ticks(log, watch)
-                stopping = None
+                stopping: dict[str, Any] | None = None
                 if self._publish_rows is not None:  # the monitor shows the stop at once, not after the settling
                     info = {
                         "phase": "stopping",
