@@ -365,7 +365,10 @@ def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
     assert len(err) == 1 and "operator_stop" in err[0] and "Traceback" not in live["stderr"]
     frames = _frames(live["log"])  # the BLF decodes to its last frame with python-can and the DBC
     _assert_safe_tail(frames, "operator_stop")
-    assert frames[-1][0] == "STATUS" and frames[-1][1]["ST_Fault"] == FAULTS["operator_stop"]
+    last_status = [d for n, d in frames if n == "STATUS"][-1]  # then the lever's frames until it is at rest
+    assert last_status["ST_Fault"] == FAULTS["operator_stop"] and {n for n, _ in frames[frames.index(("STATUS", last_status)) + 1 :]} <= {
+        "SENSOR"
+    }
     ev = json.loads(live["log"].with_suffix(".events.json").read_text())
     assert ev["reason"] == "operator_stop" and ev["safe_stop"]["ok"]
     df = pd.read_csv(live["log"].with_suffix(".csv"))

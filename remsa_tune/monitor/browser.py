@@ -113,9 +113,10 @@ def model_value(drv, name: str, attr: str = "text"):
 
 
 def rows_plotted(drv) -> int:
-    """Rows in the browser's copy of the plots' data source."""
+    """Bins (rows) in the browser's copy of the plots' data source."""
     return drv.execute_script(
-        "const d = Bokeh.documents[0]; for (const m of d.all_models) {if (m.data && m.data.time_s) return m.data.time_s.length; } return 0;"
+        "const d = Bokeh.documents[0];"
+        " for (const m of d.all_models) {if (m.data && m.data.t && m.data.iin_hi) return m.data.t.length; } return 0;"
     )
 
 

@@ -169,7 +169,9 @@ def _events(log: Path) -> dict:
         ev = json.loads(regular_file(p, "events file").read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise UserError(f"{p}: the events file beside the log is not readable JSON ({exc})") from None
-    return ev if isinstance(ev, dict) else {}
+    if not isinstance(ev, dict):
+        raise UserError(f"{p}: the events file beside the log is not a JSON object")
+    return ev
 
 
 def _bus_rows(log: Path) -> tuple[np.ndarray, int | None]:
