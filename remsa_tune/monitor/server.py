@@ -90,7 +90,7 @@ def rt_warning(context: dict, loop_pid: int | None) -> str:
     return (
         "⚠ This browser shares the machine with the 4 kHz rig loop, which runs WITHOUT real-time priority: "
         "loading and redrawing this page can delay ticks until the overrun watchdog stops the run. "
-        "Give the loop real-time priority (--rt-priority N) or close this tab while it runs."
+        "Give the loop real-time priority (its rt-priority option) or close this tab while it runs."
     )
 
 
