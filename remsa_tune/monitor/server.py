@@ -581,9 +581,12 @@ def make_document(
 
         def show(moved: bool = False) -> None:
             t = cur["t"]
-            for sp in cursor_spans:
-                sp.location = t
-            seek.value = t
+            now = time.monotonic()
+            if moved or now >= seen["next_stream"]:  # the cursors redraw every plot: at most a third of the browser's time
+                for sp in cursor_spans:
+                    sp.location = t
+                seek.value = t
+                seen["streamed"] = True
             snap = history.at_time(t)
             if snap is not None:
                 render(snap, t)
@@ -605,7 +608,7 @@ def make_document(
                     return
             if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S:
                 return  # flow control, as live (the cursor's time still advances)
-            seen["acked"], seen["sent"] = False, now
+            seen["acked"], seen["sent"], seen["streamed"] = False, now, False
             if cur["playing"]:
                 cur["t"] = min(t_end, cur["t"] + (now - cur["last"]) * cur["speed"])
                 if cur["t"] - WINDOW_S > xr.start or cur["t"] > xr.end:  # type: ignore[operator]
