@@ -161,7 +161,7 @@ def figures_html(snap: dict, t_cursor: float | None = None) -> str:
     return "<div class='rt ro'>" + "".join(f"<div>{k}<br><span class='v'>{v}</span></div>" for k, v in cells) + "</div>"
 
 
-def summary_html(snap: dict, context: dict, dropped: int) -> str:
+def summary_html(snap: dict, context: dict, dropped: int, live: bool = True) -> str:
     """The end-of-run summary (replaces Bokeh's lost-connection notice: the monitor ends with the run)."""
     kind, text = banner(snap, context.get("Ts_s", 2.5e-4))
     ss = snap.get("safe_stop") or {}
@@ -203,8 +203,9 @@ def summary_html(snap: dict, context: dict, dropped: int) -> str:
     colour = {"completed": "#2b8a3e", "operator": "#e67700", "fault": "#c92a2a"}[kind]
     return (
         f"<div class='rt sum' style='border:3px solid {colour};border-radius:6px;padding:6px 12px;background:#fff'>"
-        f"<div style='font-size:13pt;font-weight:700;margin-bottom:4px'>End of run — the monitor closes with the run; "
-        f"this page keeps its last view</div><table>{body}</table></div>"
+        "<div style='font-size:13pt;font-weight:700;margin-bottom:4px'>"
+        + ("End of run — the monitor closes with the run; this page keeps its last view" if live else "End of the logged run (replay)")
+        + f"</div><table>{body}</table></div>"
     )
 
 
@@ -395,7 +396,14 @@ def make_document(
         sizing_mode="stretch_width",
         min_width=200,
         height=44,
-        styles={"font-size": "13pt", "padding": "4px 10px", "border-radius": "6px", "background": "#ddd", "overflow": "hidden"},
+        styles={
+            "font-size": "11.5pt",
+            "line-height": "1.15",
+            "padding": "3px 10px",
+            "border-radius": "6px",
+            "background": "#ddd",
+            "overflow": "hidden",
+        },
     )
     stop = Button(
         label="■ STOP (safe stop)" if live else "■ STOP (end the replay)", button_type="danger", name="stop", width=190, height=44
@@ -471,7 +479,7 @@ def make_document(
         elif not live:
             ban.visible = False
         if snap.get("phase") == "done":
-            set_text(summary, summary_html(snap, ctx, link.dropped if link is not None else 0))
+            set_text(summary, summary_html(snap, ctx, link.dropped if link is not None else 0, live))
             summary.visible = True
             stop.disabled = live or stop.disabled
         elif not live:
