@@ -14,8 +14,10 @@ import casadi as ca
 import numpy as np
 
 from .models import control, road
+from .models import modes as mode_registry
 from .models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model  # noqa: F401 (design_coeffs: part of this module's API)
 from .params import PAPER_LOADS_N_S_M, Params
+from .scenario import DEFAULT_ROAD
 
 
 @cache
@@ -77,7 +79,7 @@ class Pole:
         return {"freq_hz": self.freq_hz, "real_per_s": self.real_per_s, "imag_rad_s": float(self.s.imag), "damping_ratio": self.damping}
 
 
-def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = 70.0, model: Params | None = None) -> list[Pole]:
+def hil_poles(params: Params, mode: str, c_em: float, speed_kmh: float = DEFAULT_ROAD.speed_kmh, model: Params | None = None) -> list[Pole]:
     """All poles of the linearised HiL loop (Fig 4/7 with quarter car) at REmSA damping c_em.
 
     ``params`` is the plant; the compensation is designed from ``model`` (default: the plant).
@@ -138,7 +140,7 @@ def gp_report(params: Params) -> dict:
     return control.gp_coefficients([float(c) for c in num], [float(c) for c in den])
 
 
-def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=control.MODES, freqs_hz=None, tuning=None) -> dict:
+def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=None, freqs_hz=None, tuning=None) -> dict:
     """Poles and FRF peak for every compensation mode and c_em; JSON-ready.
 
     With a tuning, its controller runs every mode and its model designs the compensation.
@@ -147,7 +149,7 @@ def analyse(params: Params, cems=PAPER_LOADS_N_S_M, modes=control.MODES, freqs_h
 
     freqs = default_freqs(params) if freqs_hz is None else np.asarray(freqs_hz)
     rows = []
-    for mode in modes:
+    for mode in modes or mode_registry.modes():
         for cem in cems:
             plant, model = controller_setup(params, mode, cem, tuning)
             poles = hil_poles(plant, mode, cem, model=model)

@@ -10,7 +10,12 @@ import sys
 
 from . import __version__
 from .errors import InfeasibleError, UserError
+from .inputs import bounded
 from .params import PAPER_LOADS_N_S_M
+from .scenario import CONVENTIONS, Scenario
+
+#: the library's scenario defaults: every road and scenario option below defaults to these
+SCENARIO = Scenario()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -44,6 +49,31 @@ def _param_args(p: argparse.ArgumentParser) -> None:
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
+def _tuned_param_args(p: argparse.ArgumentParser) -> None:
+    """--params and --plant-differs on a command that takes a tuning, which carries its own model."""
+    g = p.add_argument_group("parameters")
+    g.add_argument(
+        "--params",
+        metavar="FILE",
+        type=_path,
+        help="complete parameter file (default: the model the tuning carries; without a tuning, the built-in nominal)",
+    )
+    _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
+    g.add_argument(
+        "--plant-differs",
+        action="store_true",
+        help="the plant is not the model the tuning was made on: use --params as the plant (refused otherwise)",
+    )
+
+
+def _cem_profile_arg(g) -> None:
+    g.add_argument(
+        "--cem-profile",
+        metavar="SPEC",
+        help="c_em over the run instead of --cem: square:LOW:HIGH:PERIOD_S, skyhook:LOW:HIGH:PERIOD_S, or a CSV of time_s,c_em_N_s_m",
+    )
+
+
 def _truth_overrides(p: argparse.ArgumentParser) -> None:
     """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
     _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
@@ -60,27 +90,61 @@ def _sensor_noise_arg(p: argparse.ArgumentParser, which: str) -> None:
     )
 
 
+def _target_args(p: argparse.ArgumentParser, rms: str = "12 A", delay: str = "1 ms") -> None:
+    """The verdict's targets (remsa_tune.verdict.Targets); None: the command's default."""
+    g = p.add_argument_group("verdict targets (pass/fail per load and overall)")
+    g.add_argument("--target-g", type=float, metavar="PCT", help="least fit ratio g (default 95 %%)")
+    g.add_argument("--target-rms", type=float, metavar="A", help=f"largest RMS current (default {rms})")
+    g.add_argument("--target-peak", type=float, metavar="A", help="largest commanded peak current (default 60 %% of i_sat: 42 A)")
+    g.add_argument("--target-saturated-pct", type=float, metavar="PCT", help="largest time at the drive limit (default 0.01 %%)")
+    g.add_argument("--target-delay-ms", type=float, metavar="MS", help=f"least delay margin at the drive input (default {delay})")
+
+
+def _targets(args, params, **defaults):
+    """The verdict's targets from the --target-* options over ``defaults`` (Targets fields)."""
+    from .verdict import Targets
+
+    given = {
+        "fit_ratio_min_pct": args.target_g,
+        "rms_current_max_A": args.target_rms,
+        "peak_command_max_A": args.target_peak,
+        "saturated_max_pct": args.target_saturated_pct,
+        "delay_margin_min_ms": args.target_delay_ms,
+    }
+    return Targets(**{**defaults, **{k: v for k, v in given.items() if v is not None}}).resolved(params.bench.i_sat)
+
+
+def _say_verdict(v: dict, what: str = "load") -> None:
+    """The verdict's line on stdout; each missed target on stderr as a warning."""
+    from .verdict import failures, summary_line
+
+    _say(summary_line(v, what))
+    miss = failures(v)
+    if miss:
+        _warn([f"{len(miss)} target{'s' if len(miss) > 1 else ''} missed (first: {miss[0]}); the verdict above lists them"])
+
+
 def _out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
     p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
     p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
 
 
-def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None:
+def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_em_N_s_m) -> None:
     g = p.add_argument_group("scenario")
-    g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default 0)")
-    g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
-    g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
-    g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
+    g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default %(default)g)")
+    g.add_argument("--compensation", default=SCENARIO.compensation, choices=("mf", "inverse", "none"), help="default %(default)s")
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
     g.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="road amplitude: paper (eq 14 as printed: the paper's operating point, default) or iso8608 "
-        "(a correctly scaled ISO 8608 road, which saturates this bench's drive)",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="road amplitude: paper (eq 14 as printed: the paper's operating point) or iso8608 "
+        "(a correctly scaled ISO 8608 road, which saturates this bench's drive); default %(default)s",
     )
-    g.add_argument("--duration", type=float, default=20.0, metavar="S", help="duration [s] (default 20, at most 3600)")
-    g.add_argument("--seed", type=int, default=0, help="road noise seed (default 0; 0 to 2**63-1)")
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S", help="duration [s] (default %(default)g, max 3600)")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed, help="road noise seed (default %(default)s; 0 to 2**63-1)")
 
 
 #: the rig options of run and sweep (a sweep with any of them runs over CAN)
@@ -154,7 +218,6 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
 
 def _rig_settings(args, params):
     """(Limits, RtOptions, Watchdog) of the rig options, checked (UserError naming the option)."""
-    import math
 
     from .rig.rt import RtOptions
     from .rig.safety import Limits, Watchdog
@@ -172,8 +235,7 @@ def _rig_settings(args, params):
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
     Ts = params.controller.Ts
     overrun_ms = given("overrun_ms", 20.0)
-    if not (math.isfinite(overrun_ms) and Ts * 1e3 <= overrun_ms <= 100):
-        raise UserError(f"--overrun-ms {overrun_ms:g}: must be in {Ts * 1e3:g}..100 ms")
+    bounded("overrun_ms", overrun_ms, Ts * 1e3, 100.0, "ms", fields=(), say="--overrun-ms {value:g}: must be in {lo:g}..{hi:g} ms")
     watchdog = Watchdog(overrun_late_s=overrun_ms / 1e3, overrun_misses=max(1, round(overrun_ms / 1e3 / Ts)))
     return limits, rt_opts, watchdog
 
@@ -229,10 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
     _sensor_noise_arg(p, "of the real-time side (default: the parameter file's [sensors] table, noise and quantisation")
+    _cem_profile_arg(p)
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
     _out_args(p)
-    _param_args(p)
+    _tuned_param_args(p)
 
     p = sub.add_parser(
         "sweep",
@@ -318,8 +381,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--force",
         action="store_true",
-        help="overwrite existing outputs, and write identified.toml even "
-        "when the fit is plausibly wrong (below 90 %%, parameters at their bounds or over 2x from their start)",
+        help="overwrite existing outputs",
+    )
+    p.add_argument(
+        "--accept-implausible",
+        action="store_true",
+        help="write identified.toml even when the fit is plausibly wrong "
+        "(below 90 %%, parameters at their bounds or over 2x from their start); recorded in its [meta]",
     )
     _param_args(p)
 
@@ -368,17 +436,18 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="Dask scheduler for the scenario map (default: a local cluster; 'synchronous' runs in-process)",
     )
-    p.add_argument("--road-class", default="B", metavar="A-H")
-    p.add_argument("--speed-kmh", type=float, default=70.0)
+    p.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
+    p.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
     p.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="road amplitude (default paper: the paper's operating point)",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="road amplitude (default %(default)s: the paper's operating point)",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    _target_args(p, rms="--rms-max", delay="--delay-margin-ms")
     _param_args(p)
 
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
@@ -388,9 +457,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
     p.add_argument(
         "--road-convention",
-        default="paper",
-        choices=("iso8608", "paper"),
-        help="default paper (the paper's operating point); iso8608: correctly scaled roads",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="default %(default)s (the paper's operating point); iso8608: correctly scaled roads",
     )
     p.add_argument(
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
@@ -398,22 +467,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _out_args(p)
+    _target_args(p)
     _param_args(p)
 
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
     p.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json from optimise")
     p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
-    p.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping the constants are built for")
+    p.add_argument(
+        "--cem",
+        type=float,
+        default=0.0,
+        metavar="N*s/m",
+        help="the c_em input's default in the constants (a scheduled MF step takes c_em every tick; default 0)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty build folder")
+    p.add_argument("--override-gate", action="store_true", help="generate code for a tuning the deployment gate refuses (recorded)")
+    p.add_argument(
+        "--fmu",
+        action="store_true",
+        help="also an FMI 2.0 co-simulation FMU of the same step (<out>/remsa_rt_tick_<mode>.fmu, sources inside)",
+    )
     p.add_argument("--json", action="store_true", help="print the build (folder, library, test program, manifest) as JSON")
-    _param_args(p)
+    _tuned_param_args(p)
+
+    p = sub.add_parser("tuning", help="hand trimming of a tuning, re-checked by the deployment gate")
+    tsub = p.add_subparsers(dest="tuning_command", metavar="ACTION", required=True)
+    q = tsub.add_parser("set", help="apply named changes (pid.P=3.2 gd.p4=600), re-run the gate and the robustness checks, write")
+    q.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json (its digest is verified)")
+    q.add_argument("changes", nargs="+", metavar="NAME=VALUE", help="pid.*, gd.*, gp.c_em_N_s_m or gp.params.* in SI units")
+    q.add_argument("--out", metavar="FILE", type=_path, required=True, help="the trimmed tuning to write")
+    q.add_argument("--force", action="store_true", help="allow overwriting --out")
+    q.add_argument("--json", action="store_true", help="print the changes, the gate's figures and the before/after figures as JSON")
+    _param_args(q)
 
     p = sub.add_parser("busload", help="CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD")
     p.add_argument("--bitrate", type=float, default=1e6, help="nominal bit rate [bit/s] (default 1e6)")
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
     p.add_argument("--data-bitrate", type=float, default=5e6, help="CAN FD data bit rate [bit/s] (default 5e6)")
     p.add_argument("--typical", action="store_true", help="without worst-case bit stuffing")
-    p.add_argument("--force", action="store_true", help="accept a configuration above 80 %% (exit 0)")
+    p.add_argument("--accept-overload", action="store_true", help="accept a configuration above 80 %% (exit 0)")
     p.add_argument("--json", action="store_true", help="print the frames, the load and whether it is accepted as JSON")
 
     p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
@@ -429,6 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
     )
     p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
+    p.add_argument("--override-gate", action="store_true", help="arm a tuning the deployment gate refuses (recorded in events.json)")
     p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
     p.add_argument(
         "--monitor",
@@ -439,13 +532,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
     )
     g = p.add_argument_group("scenario")
-    g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m")
-    g.add_argument("--road-class", default="B", metavar="A-H")
-    g.add_argument("--speed-kmh", type=float, default=70.0)
-    g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
-    g.add_argument("--duration", type=float, default=20.0, metavar="S")
-    g.add_argument("--seed", type=int, default=0)
-    _param_args(p)
+    g.add_argument(
+        "--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)"
+    )
+    _cem_profile_arg(g)
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
+    g.add_argument("--road-convention", default=SCENARIO.road_convention, choices=CONVENTIONS, help="default %(default)s")
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed)
+    _target_args(p)
+    _tuned_param_args(p)
 
     p = sub.add_parser("twin", help="serve the digital twin on a CAN bus as its own process")
     p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
@@ -490,18 +587,17 @@ def _warn(warnings) -> None:
 
 def _check(option: str, values, lo: float, hi: float, unit: str = "", low_open: bool = False) -> None:
     """Each value of an option is a finite number within [lo, hi] (or (lo, hi]); else one UserError."""
-    import math
-
+    rel = ">" if low_open else ">="
     for v in values if isinstance(values, (list, tuple)) else [values]:
-        if not (math.isfinite(v) and (v > lo if low_open else v >= lo) and v <= hi):
-            raise UserError(f"{option} {v:g}: must be {'>' if low_open else '>='} {lo:g} and <= {hi:g}{' ' + unit if unit else ''}")
+        say = f"{{label}} {{value:g}}: must be {rel} {{lo:g}} and <= {{hi:g}}{' ' + unit if unit else ''}"
+        bounded(option, v, lo, hi, unit, low_open=low_open, fields=(), say=say)
 
 
 def _limits():
-    """The scenario bounds (``sim.simulate.MAX_*``), imported when a command checks its options."""
-    from .sim import simulate
+    """The scenario bounds (``scenario.MAX_*``)."""
+    from . import scenario
 
-    return simulate
+    return scenario
 
 
 def _tuning(path):
@@ -522,6 +618,25 @@ def _params(args):
     from .params import resolve
 
     return resolve(args.params, args.override, args.sets)
+
+
+def _given_params(args):
+    """--params/--override/--set as given (checked before the tuning is read), or None."""
+    return _params(args) if (args.params or args.override or args.sets) else None
+
+
+def _tuned_params(args, tuning, given):
+    """The parameters of a command with a tuning: the model it carries, or --params where the user
+    states that the plant differs (tuning.Tuning.params_for); without a tuning, _params."""
+    if tuning is None:
+        return given if given is not None else _params(args)
+    return tuning.params_for(given, args.plant_differs)
+
+
+def _cem_profile(args):
+    from .cem_profile import CemProfile
+
+    return CemProfile.parse(args.cem_profile) if getattr(args, "cem_profile", None) else None
 
 
 def cmd_params(args) -> int:
@@ -608,9 +723,12 @@ def cmd_simulate(args) -> int:
     from .reports.output import claim, run_dir, to_json, write_table
     from .sim.simulate import Scenario, simulate
 
-    params = _params(args)
+    given = _given_params(args)
+    tuning = _tuning(args.tuning)
+    params = _tuned_params(args, tuning, given)
     sc = Scenario(
         c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
         compensation=args.compensation,
         road_class=args.road_class,
         speed_kmh=args.speed_kmh,
@@ -620,14 +738,15 @@ def cmd_simulate(args) -> int:
         sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
         sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
     ).validate()
-    tuning = _tuning(args.tuning)
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
     out = run_dir(args.out, "simulate")
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
     files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
     if args.plot:
-        files["tracking_png"] = plots.tracking(res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params))
+        files["tracking_png"] = plots.tracking(
+            res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params), i_sat_A=params.bench.i_sat
+        )
     summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
     _warn(res.metrics["warnings"])
     if args.json:
@@ -642,7 +761,7 @@ def cmd_simulate(args) -> int:
     print(f"  fit ratio g vs G_d-filtered reference    : {m['fit_ratio_gd_pct']:.2f} %")
     print(
         f"  input-motor current RMS / peak           : {m['rms_current_A']:.2f} A / {m['peak_current_A']:.1f} A"
-        f"  (demand peak {m['peak_current_demand_A']:.1f} A, limit {params.bench.i_sat:g} A)"
+        f"  (commanded peak {m['peak_command_A']:.1f} A, limit {params.bench.i_sat:g} A)"
     )
     print(f"  time saturated                           : {m['saturated_pct']:.2f} %")
     print(f"  RMS road / stroke demand                 : {m['rms_road_mm']:.2f} mm / {m['rms_stroke_demand_mm']:.2f} mm")
@@ -756,7 +875,6 @@ def _sig(lo: float, hi: float, v: float) -> int:
 
 def cmd_identify(args) -> int:
     import logging
-    import math
 
     from .identify.data import parse_map
     from .identify.fit import DEFAULT_FREE, FitOptions
@@ -774,8 +892,8 @@ def cmd_identify(args) -> int:
     for n in bounds:
         if n not in free:
             raise UserError(f"--bound {n}: not a free parameter; free it with --free {n}")
-    if args.cem is not None and not (math.isfinite(args.cem) and args.cem >= 0):
-        raise UserError(f"--cem {args.cem}: must be a damping >= 0 N*s/m")
+    if args.cem is not None:
+        bounded("cem", args.cem, 0.0, fields=(), say="--cem {value}: must be a damping >= 0 N*s/m")
     opts = FitOptions(
         free=tuple(free), bounds=bounds, use_current=not args.no_current, progress=not args.quiet, c_em=args.cem, structure=args.structure
     )
@@ -795,9 +913,10 @@ def cmd_identify(args) -> int:
             resample=args.resample,
             force=args.force,
             reference=args.reference,
+            accept_implausible=args.accept_implausible,
         )
     except ImplausibleIdentification as exc:
-        exc.args = (f"{exc}; --force writes it anyway",)
+        exc.args = (f"{exc}; --accept-implausible writes it anyway",)
         raise
     for w in rep["warnings"]:
         print(f"remsa-tune: warning: {w}", file=sys.stderr)
@@ -839,15 +958,14 @@ def cmd_identify(args) -> int:
         + " %"
         + (f", validation {val:.2f} %" if isinstance(val, float) else "")
     )
+    from .identify.fit import residual_colour
+
     w = rep["whiteness"]
     print(
         f"  residual autocorrelation: max {w['max_abs_autocorr']:.3f} over {w['lags']} lags (white-noise bound "
         f"{w['bound_95']:.4f}, the sensor noise through the loop alone {w.get('noise_autocorr_max', float('nan')):.4f}): "
-        + (
-            "consistent with the sensor noise"
-            if rep["intervals_trustworthy"]
-            else "NOT consistent with the sensor noise: the noise intervals are NOT trustworthy, use the model-error ones"
-        )
+        + residual_colour(w)
+        + ("" if rep["intervals_trustworthy"] else ": the noise intervals are NOT trustworthy, use the model-error ones")
     )
     sn = rep["sensors"]
     print(
@@ -899,6 +1017,7 @@ def cmd_optimise(args) -> int:
         delay_margin_min_s=args.delay_margin_ms * 1e-3,
         rms_max_A=args.rms_max,
     )
+    targets = _targets(args, params, rms_current_max_A=args.rms_max, delay_margin_min_ms=args.delay_margin_ms)
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params
@@ -914,10 +1033,11 @@ def cmd_optimise(args) -> int:
         bound=not args.no_bound,
         report_dir=args.report,
         force=args.force,
+        targets=targets,
     )
     if args.json:
         print(to_json(rep))
-        return 0
+        return 0  # the verdict is in the JSON; refusing a tuning is the deployment gate's job
     a = rep["achieved"]
     gp = "scheduled on the commanded c_em" if rep["scheduled"] else f"built at c_em = {rep['gp_cem']:g} N·s/m"
     print(f"tuned in {rep['optimiser']['seconds']:.1f} s ({rep['optimiser']['iterations']} iterations); G_p {gp}")
@@ -937,6 +1057,7 @@ def cmd_optimise(args) -> int:
     )
     if "worst_fit_ratio_pct_on_truth" in a:
         print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
+    _say_verdict(rep["verdict"])
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
     return 0
 
@@ -955,6 +1076,7 @@ def cmd_capability(args) -> int:
     _check("--max-saturated-pct", args.max_saturated_pct, 0.0, 100.0, "%")
     from .reports.plots import plant_label
 
+    targets = _targets(args, params)
     plot_label = plant_label(params)
     out = run_dir(args.out, "capability")  # refuse an unusable folder before the map
     rows = capability_map(
@@ -970,6 +1092,11 @@ def cmd_capability(args) -> int:
     )
     sn = params.sensors  # what both the linear expectation and the time-domain runs assume
     noise = {"angle_std_deg": sn.angle_std_deg, "force_std_N": sn.force_std_N}
+    from .capability import map_verdict
+    from .margins import margins_over_loads
+
+    dm = {m.c_em_N_s_m: m.delay_margin_s for m in margins_over_loads(params, tuning, args.cem)}
+    verdict = map_verdict(rows, targets, dm)
     files = {}
     for c in args.cem:
         files[f"map_cem{c:g}"] = plot_map(
@@ -977,7 +1104,8 @@ def cmd_capability(args) -> int:
             claim(out / f"capability_cem{c:g}.png", args.force),
             c,
             f"plant {plot_label}, {'tuning ' + args.tuning if args.tuning else 'its own controller'}"
-            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.2g} deg / {sn.force_std_N:.2g} N",
+            f", c_em = {c:g} N·s/m, {args.road_convention} road, sensor noise {sn.angle_std_deg:.4f} deg / {sn.force_std_N:.2f} N",
+            verdict,
         )
     flagged = [r for r in rows if r["warnings"]]
     if flagged:
@@ -988,31 +1116,33 @@ def cmd_capability(args) -> int:
             ]
         )
     if args.json:
-        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files}))
+        print(to_json({"scenarios": rows, "sensor_noise": noise, "files": files, "verdict": verdict}))
         return 0
-    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak demand [A]':>16} {'saturated':>10}  verdict")
-    for r in rows:
+    print(f"{'road':<6} {'km/h':>5} {'c_em':>6}  {'g [%]':>7} {'RMS [A]':>8} {'peak command [A]':>16} {'saturated':>10}  feasible  targets")
+    for r, v in zip(rows, verdict["per_load"]):
         g = f"{r['fit_ratio_pct']:.1f}" if r["feasible"] else "—"
-        verdict = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
+        feas = "ok" if r["feasible"] else f"INFEASIBLE: {r['reason']}"
         print(
             f"ISO-{r['road_class']:<2} {r['speed_kmh']:>5g} {r['c_em_N_s_m']:>6g}  {g:>7} {r['rms_current_A']:>8.1f} "
-            f"{r['peak_current_demand_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {verdict}"
+            f"{r['peak_command_A']:>16.0f} {r['saturated_pct']:>9.1f}%  {'PASS' if v['pass'] else 'FAIL'}  {feas}"
         )
+    _say_verdict(verdict, "scenario")
     for v in files.values():
         print(f"wrote {v}")
     return 0
 
 
-def _deployment_gate(tuning, params, loads, road, force: bool) -> dict:
-    """The deployment gate (remsa_tune.gate) before code generation or arming; --force overrides it."""
+def _deployment_gate(tuning, params, loads, road, override: bool) -> dict:
+    """The deployment gate (remsa_tune.gate) before code generation or arming; --override-gate (and only
+    it: --force only overwrites) overrides it. The record names the option that overrode it."""
     from . import gate
 
     rep = gate.check(tuning, params, loads, road=road)
-    if not rep.ok and not force:
+    if not rep.ok and not override:
         gate.require(rep)
     if not rep.ok:
-        print(f"remsa-tune: warning: deployment gate overridden by --force: {rep.failures[0].line()}", file=sys.stderr)
-    return {**rep.as_dict(), "forced": not rep.ok}
+        print(f"remsa-tune: warning: deployment gate overridden by --override-gate: {rep.failures[0].line()}", file=sys.stderr)
+    return {**rep.as_dict(), "overridden": not rep.ok, "overridden_by": "override_gate" if not rep.ok else None}
 
 
 def cmd_codegen(args) -> int:
@@ -1023,32 +1153,63 @@ def cmd_codegen(args) -> int:
     from .sim.simulate import Scenario
 
     _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
-    tuning, params = load_verified_tuning(args.tuning), _params(args)  # code for a target: only what optimise wrote
+    given = _given_params(args)
+    tuning = load_verified_tuning(args.tuning)  # code for a target: only what optimise wrote
+    params = _tuned_params(args, tuning, given)
     sc = tuning.scenarios or {}
     d = Scenario()
     road = (sc.get("road_class", d.road_class), sc.get("speed_kmh", d.speed_kmh), sc.get("road_convention", d.road_convention))
     gain, omega0, _ = road_coefficients(params, *road)
     loads = sorted({float(args.cem), *(float(c) for c in sc.get("c_em_N_s_m", []))})
-    deployment = _deployment_gate(tuning, params, loads, road, args.force)
-    b = generate(tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment)
+    deployment = _deployment_gate(tuning, params, loads, road, args.override_gate)
+    b = generate(
+        tuning, params, args.out, c_em=args.cem, force=args.force, road_gain=gain, omega0=omega0, deployment=deployment, fmu=args.fmu
+    )
     if args.json:
         print(to_json({"folder": b.folder, "library": b.library, "test_program": b.test_program, "manifest": b.manifest}))
         return 0
     print(f"generated {b.manifest['function']} ({b.manifest['nx_rt']} states) for tuning {b.manifest['tuning_digest']}")
+    carried = "the model the tuning carries" if b.manifest["model"]["carried_by_tuning"] else "a plant that differs from the tuning's model"
+    sched = "G_p scheduled on the c_em of each tick" if b.manifest["scheduled"] else f"G_p built at c_em = {tuning.gp_cem:g} N·s/m"
+    print(f"  model: {b.manifest['model']['source']} ({carried}); {sched}")
     for f in b.manifest["files"]:
         print(f"  {b.folder / f}")
     print(f"  {b.folder / 'manifest.json'}")
+    if b.manifest.get("fmu"):
+        print(f"FMI 2.0 co-simulation FMU: {b.folder / b.manifest['fmu']['file']}")
+    return 0
+
+
+def cmd_tuning(args) -> int:
+    """`tuning set`: the library's trim (remsa_tune.trim) and a table of the change at every load."""
+    from .reports.output import to_json
+    from .rig.workflow import load_verified_tuning
+    from .trim import parse_changes, trim
+
+    original, params = load_verified_tuning(args.tuning), _params(args)
+    rep = trim(original, parse_changes(args.changes), params, args.out, force=args.force)
+    if args.json:
+        print(to_json(rep))
+        return 0
+    changed = ", ".join(f"{k} {v['from']:g} -> {v['to']:g}" for k, v in rep["changed"].items())
+    print(f"trimmed tuning {rep['from_digest']} -> {rep['digest']}: {changed}; gate passed")
+    print("c_em [N*s/m]   g [%] (change)    RMS [A] (change)   peak [A] (change)")
+    for c, a in rep["after"].items():
+        b = rep["before"][c]
+        cols = [(a[k], a[k] - b[k]) for k in ("fit_ratio_pct", "rms_current_A", "peak_current_A")]
+        print(f"{c:>12} " + "  ".join(f"{v:8.2f} ({d:+7.2f})" for v, d in cols))
+    print(f"wrote {rep['tuning']}")
     return 0
 
 
 def cmd_busload(args) -> int:
+    from .can_frames import bus_load
     from .reports.output import to_json
-    from .rig.can_io import bus_load
 
     r = bus_load(args.bitrate, args.fd, args.data_bitrate, worst_case=not args.typical)
     over = r["load_pct"] > 80.0
     if args.json:
-        print(to_json({**r, "accepted": not over or args.force}))
+        print(to_json({**r, "accepted": not over or args.accept_overload}))
     else:
         kind = (
             f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd else f"classic CAN {args.bitrate / 1e6:g} Mbit/s"
@@ -1057,8 +1218,11 @@ def cmd_busload(args) -> int:
         for f in r["frames"]:
             print(f"  {f['frame']:<10} {f['dlc']} B at {f['rate_hz']:>6g} Hz: {f['frame_us']:6.1f} us/frame, {f['load_pct']:5.1f} %")
         print(f"  bus load {r['load_pct']:.1f} %")
-    if over and not args.force:
-        print(f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --force", file=sys.stderr)
+    if over and not args.accept_overload:
+        print(
+            f"remsa-tune: error: bus load {r['load_pct']:.1f} % is above 80 %; use a faster bus (--fd) or pass --accept-overload",
+            file=sys.stderr,
+        )
         return 2
     return 0
 
@@ -1082,14 +1246,17 @@ def cmd_run(args) -> int:
 
 def _run(args, stop) -> int:
     from .reports.output import run_dir
+    from .rig.can_io import check_loop_on_bus
     from .rig.loop import bus_config
     from .rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
     from .sim.simulate import Scenario
 
-    params = _params(args)
+    given = _given_params(args)
     tuning = load_verified_tuning(args.tuning)
+    params = _tuned_params(args, tuning, given)
     sc = Scenario(
         c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
         compensation=tuning.compensation,
         road_class=args.road_class,
         speed_kmh=args.speed_kmh,
@@ -1098,8 +1265,10 @@ def _run(args, stop) -> int:
         seed=args.seed,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
+    targets = _targets(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
-    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.force)
+    check_loop_on_bus(params.controller.Ts, sc.c_em_N_s_m, cfg)
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.override_gate)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
     extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
@@ -1135,6 +1304,12 @@ def _run(args, stop) -> int:
     finally:
         if mon is not None:
             mon.close()
+    if "fit_ratio_pct" in res.summary:  # the run's figures against the targets
+        from .margins import margins_over_loads
+        from .verdict import evaluate
+
+        dm = margins_over_loads(params, tuning, [sc.c_em_N_s_m])[0].delay_margin_s
+        extra = {**extra, "verdict": evaluate([{**res.summary, "c_em_N_s_m": sc.c_em_N_s_m, "delay_margin_s": dm}], targets)}
     return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, extra)
 
 
@@ -1154,7 +1329,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
         if "fit_ratio_pct" in s:
             t = s["timing"]
             g = f"g = {s['fit_ratio_pct']:.2f} %, " if what == "rig loop" else ""  # a sweep's g says nothing
-            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, peak {s['peak_current_A']:.1f} A")
+            peaks = f"peak {s['peak_current_A']:.1f} A (commanded {s['peak_command_A']:.1f} A)"
+            lines.append(f"  {s['duration_s']:.2f} s: {g}RMS current {s['rms_current_A']:.2f} A, {peaks}")
             lat = t.get("latency")
             lines.append(
                 f"  per-tick work: median {t['work_us_median']:.1f} us, p99 {t['work_us_p99']:.1f} us, max "
@@ -1181,6 +1357,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
             )
         lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
+        if "verdict" in extra:
+            _say_verdict(extra["verdict"])
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
         head = f"{what} completed, but" if reason == "completed" else f"{what} stopped: {reason}: {s['detail'] or 'completed'};"
@@ -1285,6 +1463,7 @@ COMMANDS = {
     "optimize": cmd_optimise,
     "capability": cmd_capability,
     "codegen": cmd_codegen,
+    "tuning": cmd_tuning,
     "busload": cmd_busload,
     "run": cmd_run,
     "twin": cmd_twin,
@@ -1296,9 +1475,15 @@ COMMANDS = {
 #: library field names (errors.UserError.fields) -> this command line's options
 FLAGS = {
     "force": "--force",
+    "override_gate": "--override-gate",
+    "fmu": "--fmu",
+    "accept_implausible": "--accept-implausible",
     "duration_s": "--duration",
     "seed": "--seed",
     "c_em_N_s_m": "--cem",
+    "cem_profile": "--cem-profile",
+    "plant_differs": "--plant-differs",
+    "params": "--params",
     "speed_kmh": "--speed-kmh",
     "road_class": "--road-class",
     "road_convention": "--road-convention",
@@ -1336,6 +1521,11 @@ FLAGS = {
     "monitor_port": "--monitor",
     "max_seconds": "--max-seconds",
     "work_budget_us": "--work-us",
+    "target_fit_ratio_min_pct": "--target-g",
+    "target_rms_current_max_A": "--target-rms",
+    "target_peak_command_max_A": "--target-peak",
+    "target_saturated_max_pct": "--target-saturated-pct",
+    "target_delay_margin_min_ms": "--target-delay-ms",
 }
 
 #: where a command spells a field differently from FLAGS

@@ -3,7 +3,8 @@
 ``check`` evaluates a tuning on a plant (a parameter file: nominal, identified, or the bench's
 own) at each load and returns every figure with its limit; ``require`` raises
 :class:`GateRefused` (exit code 1, one line naming the load and the figure) when one fails.
-``codegen`` and ``run`` call ``require`` unless forced, and record the override. The figures:
+``codegen`` and ``run`` call ``require`` unless the gate is overridden (``override_gate``), and record the
+override. The figures:
 
 * the linearised HiL loop is stable at the load (poles of the one model, ``analysis``);
 * the delay margin at the drive input >= ``delay_margin_min_s`` (``margins``, python-control);
@@ -11,7 +12,8 @@ own) at each load and returns every figure with its limit; ``require`` raises
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
   else ``rms_budget_A``; plus 5 % for the run's road seed): a 20 s run of the one nonlinear model (``simulate``: seal friction
   and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
-  same run's share of time at the drive limit <= 0.1 %;
+  same run's share of time at the drive limit <= 0.01 %, and its commanded peak current <= 90 % of
+  i_sat (the drive's limit is a protection, never part of the design);
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
 """
@@ -23,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 from .errors import InfeasibleError
 from .params import Params
+from .scenario import DEFAULT_ROAD, Road
 
 
 class GateRefused(InfeasibleError):
@@ -35,7 +38,11 @@ class GateLimits:
     rms_budget_A: float = 12.0  # used when the tuning carries no budget of its own
     max_n_ts: float = 0.5
     max_gd_pole_nyquist: float = 0.8
-    max_saturated_pct: float = 0.1  # share of the predicted run with the command beyond +-i_sat
+    max_saturated_pct: float = 0.01  # share of the predicted run with the command beyond +-i_sat
+    #: the commanded current's peak stays within this fraction of i_sat: a design that needs the
+    #: drive's own limit to work is a bug. The verdict's target is stricter (60 %, remsa_tune.verdict);
+    #: this is the refusal
+    peak_command_fraction: float = 0.9
     #: allowance on the RMS budget for the predicting run's road seed (one 20 s run varies by a few %)
     rms_tolerance: float = 0.05
 
@@ -82,12 +89,12 @@ def gd_poles_rad_s(gd: dict) -> list[float]:
     return [abs(gd["p3"]), abs(gd["p4"]), math.sqrt(abs(gd["a4"]))]
 
 
-def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: GateLimits | None = None) -> GateReport:
+def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: GateLimits | None = None) -> GateReport:
     """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
     from . import analysis
+    from .covariance import expected_performance
     from .margins import margins
     from .models import road as road_model
-    from .optimise.covariance import expected_performance
     from .sim.simulate import Scenario, simulate
     from .tuning import controller_setup
 
@@ -122,6 +129,10 @@ def check(tuning, plant: Params, c_ems, *, road=("B", 70.0, "paper"), limits: Ga
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
         sat = run["saturated_pct"] if math.isfinite(run["saturated_pct"]) else 100.0
         rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct, sat <= lim.max_saturated_pct))
+        peak = run.get("peak_command_A", run.get("peak_current_demand_A", math.inf))
+        peak = peak if math.isfinite(peak) else math.inf
+        peak_max = lim.peak_command_fraction * plant.bench.i_sat
+        rep.checks.append(Check("predicted commanded peak current [A]", c, peak, peak_max, peak <= peak_max))
     return rep
 
 
@@ -131,4 +142,6 @@ def require(report: GateReport) -> None:
         return
     fails = report.failures
     more = f" (and {len(fails) - 1} more)" if len(fails) > 1 else ""
-    raise GateRefused(f"deployment refused: {fails[0].line()}{more}; force = True deploys it anyway and records that", "force")
+    raise GateRefused(
+        f"deployment refused: {fails[0].line()}{more}; override_gate = True deploys it anyway and records that", "override_gate"
+    )

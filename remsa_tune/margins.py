@@ -126,7 +126,7 @@ def margins(plant: Params, model: Params, mode: str, c_em: float, b: float = 0.0
     """Margins and noise-to-current gain at one load c_em (plant: the bench; model: the design)."""
     import control as ct
 
-    from .optimise.covariance import noise_current_gain
+    from .covariance import noise_current_gain
 
     L = loop_transfer(plant, model, mode, c_em, b, omega0)
     F = frequency_response(L)
@@ -159,3 +159,19 @@ def margins_over_loads(plant: Params, tuning, c_ems) -> list[Margins]:
         pl, md = controller_setup(plant, mode, c, tuning)
         out.append(margins(pl, md, mode, c))
     return out
+
+
+def phase_margin_note(m: dict) -> str:
+    """Beside a negative phase margin (``Margins.as_dict``), what it means; '' for any other."""
+    pm = m.get("phase_margin_deg")
+    if pm is None or pm >= 0:
+        return ""
+    stable = "stable" if m.get("closed_loop_stable") else "UNSTABLE"
+    return (
+        f"At c_em = {m['c_em_N_s_m']:g} N·s/m the phase margin is {pm:.2f}°: at the gain crossover python-control "
+        "reports, the phase of the loop at the drive input lies that far beyond −180°. That alone does not make the "
+        f"loop unstable: the closed loop's own poles say it is {stable}. A loop that crosses 0 dB more than once, "
+        "or that has unstable open-loop poles (Nyquist then asks for encirclements of −1), can be stable with a "
+        "negative margin at one crossover. The delay margin (the phase counted modulo 360° over the crossover "
+        "frequency: the extra lag the loop takes before it goes unstable) is the figure the verdict uses."
+    )

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
-from .inputs import regular_file
+from .inputs import bounded, parse_toml, regular_file
 from .resources import data_path
 
 #: the REmSA loads of the paper's figures and tables (Fig 6, Fig 8, Table 1) [N*s/m]: the range
@@ -107,6 +107,15 @@ class CompensationParams:
     a3: float = _p("rad/s", "G_d complex pair, s^1 coefficient (eq 16)")
     a4: float = _p("rad^2/s^2", "G_d complex pair, s^0 coefficient (eq 16)")
     gp_cem: float = _p("N*s/m", "REmSA damping c_em at which G_p is derived from the model", NONNEG)
+    gp_scheduled: float = field(
+        default=0.0,
+        metadata={
+            "unit": "1",
+            "check": NONNEG,
+            "doc": "1: the MF step derives G_p at the c_em it receives each tick (one build, every load); "
+            "0: at gp_cem (the paper's fixed G_p; optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -128,6 +137,11 @@ class TwinParams:
     The file's k_h and c_h hold at ``ref_temp_C``; at ``oil_temp_C`` the twin uses
     k_h (1 + k_h_per_K dT) and c_h exp(-c_h_per_K dT) (hot oil: stiffer, less damped circuit,
     as the paper observes in section III-A).
+
+    The keys after ``precharge_bar`` switch on structural variants of the twin's plant that the
+    model does not have (each 0 = off; docs/twin-variants.md); ``twin.effective_params`` checks
+    them against the rest of the file (breakaway >= F_c, a whole tick, a current loop the twin can
+    integrate).
     """
 
     oil_temp_C: float = _t(40.0, "degC", "oil temperature during the test", "any")
@@ -135,6 +149,14 @@ class TwinParams:
     k_h_per_K: float = _t(0.008, "1/K", "relative change of k_h per kelvin", "any")
     c_h_per_K: float = _t(0.03, "1/K", "viscosity exponent of c_h per kelvin", "any")
     precharge_bar: float = _t(18.0, "bar", "static pre-charge pressure of both lines")
+    # structural variants: plant features the model does not have (0 = off; docs/twin-variants.md)
+    breakaway_force_N: float = _t(0.0, "N", "static (breakaway) seal friction, >= [bench] F_c: Stribeck friction with stiction (0 = off)")
+    stribeck_velocity_m_s: float = _t(0.001, "m/s", "Stribeck velocity: the friction falls from breakaway to F_c over it")
+    sensor_latency_ticks: float = _t(0.0, "ticks", "sensor latency: the readings are this many controller ticks old (0 or 1)")
+    current_loop_hz: float = _t(0.0, "Hz", "drive current loop as second order of this natural frequency, replacing tau_drive (0 = off)")
+    current_loop_damping: float = _t(0.7, "1", "damping ratio of the second-order current loop")
+    backlash_deg: float = _t(0.0, "deg", "play between the lever and its angle sensor: a dead zone of this width (0 = off)")
+    leakage_L_min_bar: float = _t(0.0, "L/(min*bar)", "internal leakage across the pump, per bar of p_h (0 = off)")
 
 
 @dataclass(frozen=True)
@@ -167,6 +189,35 @@ class SensorParams:
 
     def as_dict(self) -> dict[str, float]:
         return {**dataclasses.asdict(self), "angle_std_deg": self.angle_std_deg, "force_std_N": self.force_std_N}
+
+
+def drive_cmd_range_A() -> float:
+    """The largest current magnitude the DRIVE_CMD frame carries (data/remsa_rig.dbc:
+    DRV_Current's range, the smaller of its two ends): no drive rating can be above it."""
+    from .can_frames import database
+
+    sig = database().get_message_by_name("DRIVE_CMD").get_signal_by_name("DRV_Current")
+    assert sig.minimum is not None and sig.maximum is not None, "the DBC gives DRIVE_CMD.DRV_Current no range"
+    return float(min(-sig.minimum, sig.maximum))
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """The input-motor drive on the bench (optional [drive] table): what the hardware can carry.
+
+    ``i_rated`` is the drive's current rating, stated once, here (data/nominal.toml says 70 A); a
+    file without it gets what DRIVE_CMD carries (the DBC's range). On the bus (run, sweep,
+    campaign, codegen: ``rig.safety.Limits``) it must be within that range, i_sat must not exceed
+    it, and the watchdog's current limit is bounded by it. (Checked there, not when a file is
+    read: reading the DBC imports cantools and python-can, seconds that a parameter file need not
+    cost.) Simulation alone may raise i_sat beyond it (an ideal,
+    unlimited drive for linear studies).
+    """
+
+    i_rated: float = field(
+        default_factory=drive_cmd_range_A,
+        metadata={"unit": "A", "check": POSITIVE, "doc": "the drive's current rating (at most the DBC's DRIVE_CMD range)"},
+    )
 
 
 #: plausible magnitudes per key [SI, as the schema]: generous (about 1e-3 to 1e3 times the
@@ -208,6 +259,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "a3": (1e-3, 1e8),
     "a4": (1e-6, 1e16),
     "gp_cem": (0.0, 1e6),
+    "gp_scheduled": (0.0, 1.0),
     "n0": (1e-3, 10.0),
     "n_min": (1e-5, 10.0),
     "oil_temp_C": (-60.0, 250.0),
@@ -221,6 +273,14 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "pressure_noise_bar": (0.0, 100.0),
     "pressure_lsb_bar": (0.0, 100.0),
     "precharge_bar": (0.0, 1e3),
+    "breakaway_force_N": (0.0, 1e5),
+    "stribeck_velocity_m_s": (1e-6, 1.0),
+    "sensor_latency_ticks": (0.0, 1.0),
+    "current_loop_hz": (0.0, 1e5),
+    "current_loop_damping": (0.01, 10.0),
+    "backlash_deg": (0.0, 1.0),
+    "leakage_L_min_bar": (0.0, 10.0),
+    "i_rated": (1e-2, 1e4),  # and at most the DBC's DRIVE_CMD range (checked on the bus: rig.safety.Limits)
 }
 
 
@@ -236,7 +296,7 @@ GROUPS: dict[str, type] = {
 
 OPTIONAL_GROUPS: dict[str, type] = {"twin": TwinParams}
 #: tables that may be left out of a file and then take their defaults (always present in Params)
-DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams}
+DEFAULTED_GROUPS: dict[str, type] = {"sensors": SensorParams, "drive": DriveParams}
 #: keys that moved to another table: a file that still has them is told where they are now
 MOVED = {f"twin.{f.name}": "sensors" for f in dataclasses.fields(SensorParams)}
 
@@ -261,6 +321,7 @@ class Params:
     road: RoadParams
     twin: TwinParams | None = None
     sensors: SensorParams = field(default_factory=SensorParams)
+    drive: DriveParams = field(default_factory=DriveParams)
     meta: Mapping[str, str] = field(default_factory=dict)
     source: str = "<built-in>"
 
@@ -295,22 +356,19 @@ def param_info() -> dict[str, dict[str, str]]:
 
 def _check_value(group: str, name: str, value: Any, where: str) -> float:
     meta = {f.name: f.metadata for f in _fields(group)}[name]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise UserError(f"{where}: {group}.{name} must be a number in {meta['unit']}, got {value!r}", where)
-    try:
-        v = float(value)
-    except OverflowError:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is too large to be a number in {meta['unit']}", where) from None
-    if not math.isfinite(v):
-        raise UserError(f"{where}: {group}.{name} must be finite, got {value!r}", where)
-    if meta["check"] == POSITIVE and v <= 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be > 0 {meta['unit']}", where)
-    if meta["check"] == NONNEG and v < 0:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is not physical: it must be >= 0 {meta['unit']}", where)
+    u = meta["unit"]
+    key = f"{where}: {group}.{name}"
+    basic = {
+        "type": f"{key} must be a number in {u}, got {{value!r}}",
+        "overflow": f"{key} = {{value!r}} is too large to be a number in {u}",
+        "finite": f"{key} must be finite, got {{value!r}}",
+    }
+    if meta["check"] in (POSITIVE, NONNEG):
+        rel = ">" if meta["check"] == POSITIVE else ">="
+        sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
+        bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
-    if not lo <= v <= hi:
-        raise UserError(f"{where}: {group}.{name} = {value!r} is implausible: expected {lo:g} to {hi:g} {meta['unit']}", where)
-    return v
+    return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -319,7 +377,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"{path}: cannot read parameter file ({exc})") from None
     try:
-        return tomllib.loads(text)
+        return parse_toml(text, str(path))
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: not valid TOML ({exc})") from None
 
@@ -360,6 +418,18 @@ def _build(tables: Mapping[str, Mapping[str, float]], meta: Mapping[str, str], s
     opt = {g: cls(**tables[g]) for g, cls in OPTIONAL_GROUPS.items() if tables.get(g) is not None}
     dflt = {g: cls(**tables.get(g, {})) for g, cls in DEFAULTED_GROUPS.items()}
     return Params(**groups, **opt, **dflt, meta=dict(meta), source=source)
+
+
+def params_from_tables(data: Mapping[str, Any], where: str, source: str) -> Params:
+    """A complete parameter set from nested tables (a parsed parameter file, or the model a tuning
+    carries), checked exactly as a file is."""
+    tables, meta = _parse_tables(data, where, partial=False)
+    return _build(tables, meta, source)
+
+
+def params_tables(params: Params) -> dict[str, Any]:
+    """``params`` as the nested tables of its file (the inverse of :func:`params_from_tables`)."""
+    return tomllib.loads(dumps_params(params))
 
 
 def load_params(path: str | Path) -> Params:

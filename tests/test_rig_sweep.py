@@ -397,17 +397,17 @@ def test_compiled_sweep_tick_is_the_pid_of_controller_step(tmp_path):
     theta_ref as its input, over a random sequence (states carried); its C test program runs."""
     from remsa_tune.codegen.binding import RtStep
     from remsa_tune.codegen.build import generate_sweep
-    from remsa_tune.models import control
+    from remsa_tune.models import modes
     from remsa_tune.models.hil import design_coeffs
     from remsa_tune.models.symbols import ParamView
 
     params = P.nominal()
     b = generate_sweep(params, tmp_path / "build")
     rt = RtStep.from_build(tmp_path / "build")
-    st = control.structure("none")
+    st = modes.structure("none")
     theta = np.array(params.vector())
     xc, ref, meas = ca.SX.sym("xc", st.nx), ca.SX.sym("ref"), ca.SX.sym("meas")
-    xn, out = control.controller_step(xc, ref, meas, design_coeffs(params, "none"), st, ParamView(ca.DM(theta)))
+    xn, out = modes.controller_step(xc, ref, meas, design_coeffs(params, "none"), st, ParamView(ca.DM(theta)))
     pid = ca.Function("pid", [xc, ref, meas], [xn, out["i_in"]])
     rng = np.random.default_rng(3)
     x = np.zeros(st.nx)

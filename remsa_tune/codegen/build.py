@@ -11,7 +11,6 @@ the model parameters) is emitted too, for a target that schedules G_p on c_em it
 from __future__ import annotations
 
 import hashlib
-import json
 import platform
 import subprocess
 from dataclasses import dataclass
@@ -22,22 +21,15 @@ import casadi as ca
 import numpy as np
 
 from ..errors import UserError
-from ..models import control
-from ..models.hil import MEASUREMENTS, RT_OUTPUTS, design_coeffs, hil_model
+from ..limits import FLAG_LIMIT, FLAGS, LIMITS, Limits
+from ..models import modes
+from ..models.hil import MEASUREMENTS, RT_OUTPUTS, SCENARIO, design_coeffs, hil_model
 from ..models.symbols import ParamView, theta_symbol
-from ..names import index_map
 from ..params import Params, TwinParams
-from ..reports.output import write_text
+from ..reports.output import to_json, write_text
 from ..sim.compiled import compiler, emit_c
-from ..tuning import Tuning
-
-CFLAGS = ["-O2", "-fPIC"]
-LIMITS = ("angle_max_rad", "pressure_max_Pa", "pressure_min_Pa", "current_fault_A")
-FLAGS = ("angle_limit", "pressure_high", "pressure_low", "current_limit")
-#: the compiled step's meas input: what the real-time side samples, then the two line pressures
-RT_MEASUREMENTS = (*MEASUREMENTS, "p_a_Pa", "p_b_Pa")
-M = index_map("Measurement", RT_MEASUREMENTS)
-L = index_map("Limit", LIMITS)
+from ..tuning import Tuning, differing_params
+from .abi import CFLAGS, RT_MEASUREMENTS, M  # noqa: F401 (re-exported)
 
 
 @cache
@@ -67,12 +59,12 @@ def limit_flags(meas, i_cmd, lim):
     not received yet (NaN) is not checked: C99 fmax/fmin return the other one."""
     p_a, p_b = meas[M.p_a_Pa], meas[M.p_b_Pa]
     flags = {
-        "angle_limit": ca.fabs(meas[M.theta_l_rad]) > lim[L.angle_max_rad],
-        "pressure_high": ca.fmax(p_a, p_b) > lim[L.pressure_max_Pa],
-        "pressure_low": ca.fmin(p_a, p_b) < lim[L.pressure_min_Pa],
-        "current_limit": ca.fabs(i_cmd) > lim[L.current_fault_A],
+        "angle_limit": lambda limit: ca.fabs(meas[M.theta_l_rad]) > limit,
+        "pressure_high": lambda limit: ca.fmax(p_a, p_b) > limit,
+        "pressure_low": lambda limit: ca.fmin(p_a, p_b) < limit,
+        "current_limit": lambda limit: ca.fabs(i_cmd) > limit,
     }
-    return ca.vertcat(*(flags[f] for f in FLAGS))
+    return ca.vertcat(*(flags[f](lim[LIMITS.index(FLAG_LIMIT[f])]) for f in FLAGS))
 
 
 @cache
@@ -81,16 +73,16 @@ def sweep_tick() -> ca.Function:
     ``control.controller_step`` in mode "none" (no compensation), with the reference theta_ref
     [rad] as its scalar input ``w``, and the watchdog's limit checks. The same signature as
     :func:`rt_tick` (``scenario`` unused), so the rig loop and a target's harness call either."""
-    st = control.structure("none")
+    st = modes.structure("none")
     theta = theta_symbol()
     p = ParamView(theta)
     x = ca.SX.sym("x_rt", st.nx)
     meas = ca.SX.sym("meas", len(RT_MEASUREMENTS))
     w = ca.SX.sym("w")
     scen = ca.SX.sym("scenario", 3)
-    co = ca.SX.sym("coeffs", control.n_coeffs(st))
+    co = ca.SX.sym("coeffs", modes.n_coeffs(st))
     lim = ca.SX.sym("limits", len(LIMITS))
-    xn, out = control.controller_step(x, w, meas[M.theta_l_rad], co, st, p)
+    xn, out = modes.controller_step(x, w, meas[M.theta_l_rad], co, st, p)
     ys = {"theta_ref_rad": w, "theta_d_rad": out["theta_d"], "i_cmd_A": out["i_cmd"], "i_in_A": out["i_in"], "i_ff_A": out["i_ff"]}
     y = ca.vertcat(*(ys[n] for n in RT_OUTPUTS))
     return ca.Function(
@@ -166,9 +158,7 @@ def _precharge_Pa(params: Params) -> float:
 
 
 def default_limits(params: Params) -> np.ndarray:
-    """The watchdog's default limits (``rig.safety.Limits``) as the compiled step's ``limits`` input."""
-    from ..rig.safety import Limits
-
+    """The watchdog's default limits (:class:`remsa_tune.limits.Limits`) as the compiled step's ``limits`` input."""
     return np.array(Limits().checked(params).vector())
 
 
@@ -182,16 +172,18 @@ def generate(
     road_gain: float = 0.0,
     omega0: float = 0.0,
     deployment: dict | None = None,
+    fmu: bool = False,
 ) -> Build:
     """Write sources, compile the shared library and the test program, write manifest.json.
 
     ``deployment``: the deployment gate's figures (``remsa_tune.gate``) and whether it was
-    overridden, recorded in the manifest."""
+    overridden, recorded in the manifest. ``fmu``: also an FMI 2.0 co-simulation FMU of the same
+    step (``codegen.fmu``), listed in the manifest."""
     out = _folder(out_dir, force)
     mode = tuning.compensation
     m = hil_model(mode)
-    plant, model = tuning.plant(params), tuning.model_params(params, c_em)
-    theta = np.array(plant.vector())
+    model = tuning.model_params(params)  # the model the step carries: design_<mode>(theta) gives its coefficients
+    theta = np.array(model.vector())
     coeffs = design_coeffs(model, mode)
     lim = default_limits(params) if limits is None else np.asarray(limits, dtype=float)
     head = {
@@ -199,7 +191,8 @@ def generate(
         "tuning_digest": tuning.digest(),
         "compensation": mode,
         "c_em_N_s_m": c_em,
-        "scheduled": tuning.scheduled,
+        "scheduled": tuning.scheduled and mode == "mf",
+        "model": {"source": params.source, "carried_by_tuning": _carries_its_model(tuning, params)},
     }
     return _build(
         out,
@@ -213,6 +206,8 @@ def generate(
         f"tuning {tuning.digest()}",
         "w",
         _precharge_Pa(params),
+        params.controller.Ts,
+        fmu,
     )
 
 
@@ -235,7 +230,14 @@ def generate_sweep(params: Params, out_dir: str | Path, c_em: float = 0.0, limit
         f"the sweep PID of {params.source}",
         "w = theta_ref [rad]",
         _precharge_Pa(params),
+        params.controller.Ts,
     )
+
+
+def _carries_its_model(tuning: Tuning, params: Params) -> bool:
+    """Whether the build's parameters are the model the tuning carries (False: the user said the plant differs)."""
+    carried = tuning.carried_params()
+    return False if carried is None else not differing_params(carried, params)
 
 
 def _folder(out_dir, force: bool) -> Path:
@@ -260,7 +262,21 @@ def _build(out: Path, *args) -> Build:
         raise os_error(out, exc, "cannot write the codegen build") from None
 
 
-def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head: dict, what: str, w_doc: str, precharge_Pa: float) -> Build:
+def _emit(
+    out: Path,
+    fn: ca.Function,
+    extra,
+    theta,
+    coeffs,
+    lim,
+    scenario,
+    head: dict,
+    what: str,
+    w_doc: str,
+    precharge_Pa: float,
+    Ts_s: float,
+    fmu: bool = False,
+) -> Build:
     """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
     nx = fn.size1_in(0)
@@ -271,6 +287,10 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         + _c_indices("MEAS", RT_MEASUREMENTS)
         + _c_indices("Y", RT_OUTPUTS)
         + _c_indices("FLAG", FLAGS)
+        + _c_indices("LIMIT", LIMITS)
+        + _c_indices("SCEN", SCENARIO)
+        + f"#define REMSA_RT_NTHETA {len(theta)}\n"
+        + f"#define REMSA_RT_TS_S {float(Ts_s)!r} /* the tick: one call per sample time [s] */\n"
         + f"#define REMSA_RT_PRECHARGE_PA {precharge_Pa!r} /* the lines' static pre-charge [Pa] */\n"
         "extern const double remsa_rt_theta[];\nextern const double remsa_rt_coeffs[];\n"
         "extern const double remsa_rt_limits[];\nextern const double remsa_rt_scenario[];\n#endif\n"
@@ -297,6 +317,10 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         if r.returncode != 0:
             raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    if fmu:
+        from .fmu import package
+
+        head = {**head, "fmu": package(out, name, cc, head.get("tuning_digest") or "", Ts_s, precharge_Pa, scenario, lim, w_doc)}
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
         **head,
@@ -322,5 +346,5 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         "platform": platform.platform(),
         "files": {f: hashlib.sha256((out / f).read_bytes()).hexdigest() for f in files},
     }
-    write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n", force=True)
+    write_text(out / "manifest.json", to_json(manifest) + "\n", force=True)
     return Build(out, lib, exe, manifest)

@@ -24,7 +24,7 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from . import bench, control, quarter_car, road
+from . import bench, modes, quarter_car, road
 from .drive import drive_lag_step
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
@@ -49,7 +49,9 @@ BENCH_LOOP_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "theta_l_rad", "i_cmd_A", 
 SCENARIO = ("c_em_N_s_m", "road_gain", "omega0_rad_s")
 RT_OUTPUTS = ("theta_ref_rad", "theta_d_rad", "i_cmd_A", "i_in_A", "i_ff_A")  # rt_step's y
 MEASUREMENTS = ("theta_l_rad", "F_p_N")  # what the real-time side samples (rt_step's meas)
-HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N")  # hil_step_u's per-step input u
+#: hil_step_u's per-step input u: the road sample, the sensor noise, and the REmSA damping of the tick
+#: (a c_em profile: the plant's damping and what the self-scheduling step receives alike)
+HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N", "c_em_N_s_m")
 
 
 def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
@@ -84,13 +86,13 @@ class HilModel:
     """Symbolic functions of the HiL loop for one compensation mode ("none", "inverse", "mf")."""
 
     def __init__(self, mode: str = "mf"):
-        self.structure = control.structure(mode)
+        self.structure = modes.structure(mode)
         self.mode = mode
         st = self.structure
         theta = theta_symbol()
         p = ParamView(theta)
-        self.n_coeffs = control.n_coeffs(st)
-        self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)], ["theta"], ["coeffs"])
+        self.n_coeffs = modes.n_coeffs(st)
+        self.design = ca.Function("design_" + mode, [theta], [modes.design_vector(p, mode)], ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
         self.nx_rt = quarter_car.NX + 1 + st.nx
         self.nx = bench.NX + self.nx_rt
@@ -104,7 +106,7 @@ class HilModel:
         xv = xrt[: quarter_car.NX + 1]
         xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p)
+        xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
         xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
@@ -147,8 +149,8 @@ class HilModel:
             ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
             ["x_next", "y"],
         )
-        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, then the sensor noise
-        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:], scen, theta, coeffs)
+        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, the sensor noise, c_em
+        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
         self.hil_step_u = ca.Function(
             "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
         )
@@ -166,7 +168,7 @@ class HilModel:
         cem = ca.SX.sym("c_em")
         xb = xl[: bench.NX]
         th_l, F_p = bench_measurements(xb, cem, p)
-        xc_next, out = control.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p)
+        xc_next, out = modes.controller_step(xl[bench.NX :], ul[0], th_l + ul[1], coeffs, st, p, cem)
         xb_next = bench_step(xb, out["i_in"] + ul[2], cem, p)
         yl = ca.vertcat(ul[0], out["theta_d"], th_l, out["i_cmd"], out["i_in"], F_p, xb[bench.IX["p_h_Pa"]])
         self.bench_loop_step_noisy = ca.Function(

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from ..analysis import linear_params
+from ..covariance import linearised_hil, stats_from_matrices
 from ..errors import InfeasibleError
 from ..metrics import PEAK_SIGMA
 from ..models import road
@@ -35,8 +36,8 @@ from ..models.hil import hil_model
 from ..names import index_map
 from ..params import PAPER_LOADS_N_S_M, Params, TwinParams
 from ..progress import bar as progress_bar
+from ..scenario import DEFAULT_ROAD
 from ..tuning import Tuning
-from .covariance import linearised_hil, stats_from_matrices
 
 VARS = ("P", "I", "D", "N", "gd_p3_scale", "gd_p4_scale", "gd_pair_freq_scale", "gd_pair_damping_scale", "gp_cem_kNs_m")
 BOUNDS = {
@@ -66,9 +67,9 @@ class RobustOptions:
     pid_floor: float = 1.0
     variant_weight: float = 0.3  # weight of the plant variants' worst case beside the nominal's
     min_damping: float = 0.01
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"
+    road_class: str = DEFAULT_ROAD.road_class
+    speed_kmh: float = DEFAULT_ROAD.speed_kmh
+    road_convention: str = DEFAULT_ROAD.road_convention
     #: plant variants the tuning must hold on, as (k_h factor, c_h factor) of the model's values:
     #: the oil-temperature drift of section III-A (hot oil: stiffer, less damped) both ways
     variants: tuple = ((1.0, 1.0), (1.1, 0.7), (0.9, 1.3))
@@ -201,12 +202,7 @@ class _Problem:
 
     def at(self, v, cem, variant=NOMINAL_PLANT):
         variant = Variant(*variant)  # (k_h factor, c_h factor[, extra drive lag s])
-        load = cem if self.opts.scheduled else None
-        cf = (
-            float(np.interp(load, *zip(*sorted(self.friction.items()))))
-            if load is not None
-            else float(np.mean(list(self.friction.values())))
-        )
+        cf = float(np.mean(list(self.friction.values())))  # one value: the one build's step carries no load table of it
         res = self.fn(v, cem, variant, cf)
         mats = [np.array(M) for M in res[:4]]
         jacs = []
@@ -307,7 +303,7 @@ def friction_current_var(model: Params, opts: RobustOptions) -> dict:
 
 def _baseline(prob: _Problem, model: Params):
     """The paper tuning (nominal PID/G_d, G_p at gp_cem, not scheduled) at c_em = 0 and each load."""
-    from .covariance import expected_performance
+    from ..covariance import expected_performance
 
     b, omega0, scale = road.coefficients(model, prob.opts.road_class, prob.opts.speed_kmh, prob.opts.road_convention)
     sn = (math.radians(prob.sensor_noise[0]), prob.sensor_noise[1])
@@ -550,8 +546,6 @@ def _tuning_from(v, prob: _Problem, model: Params, opts: RobustOptions) -> Tunin
     gp_cem = 0.0 if opts.scheduled else 1000 * val["gp_cem_kNs_m"]
     if model.bench.F_c <= 0:
         fd = {}
-    elif opts.scheduled:
-        fd = {str(float(c)): float(v) for c, v in prob.friction.items()}
-    else:  # one G_p: one equivalent damping (the loads' mean), as the optimiser used it
+    else:  # one build: one equivalent damping (the loads' mean), as the optimiser used it
         fd = {"0.0": float(np.mean(list(prob.friction.values())))}
     return base.with_values(pid=pid, gd=gd, gp_cem=gp_cem, friction_damping=fd)

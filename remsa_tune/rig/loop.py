@@ -27,8 +27,10 @@ import numpy as np
 import pandas as pd
 
 from .. import metrics
-from ..codegen.build import FLAGS, LIMITS
+from ..can_frames import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database, transmit_table
+from ..can_log import run_files
 from ..errors import UserError
+from ..limits import FLAGS, LIMITS
 from ..metrics import RunningFit
 from ..models import road
 from ..models.control import DEG_PER_RAD
@@ -36,7 +38,6 @@ from ..models.hil import RT_OUTPUTS
 from ..names import index_map
 from ..params import Params, TwinParams
 from ..sim.simulate import Scenario
-from .can_io import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
@@ -282,6 +283,10 @@ class RigLoop:
         self.n = int(round(scenario.duration_s / self.Ts))
         b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
+        # the REmSA damping of every tick: sent in REMSA_CMD (when it changes, and every 10 ms) and
+        # fed to the self-scheduling step in the same tick
+        self.cem = array("d", scenario.cem_samples(self.n, self.Ts))
+        self.cem_now = self.cem[0] if self.n else scenario.c_em_N_s_m
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
         # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
@@ -289,9 +294,9 @@ class RigLoop:
         if len(self.noise) < self.n:
             raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
-        default_table = self.log_path.with_name(self.log_path.stem + (".signals.csv" if self.log_path.suffix == ".csv" else ".csv"))
-        self.table_path = claim(table_path or default_table, force)
-        self.events_path = claim(self.log_path.with_suffix(".events.json"), force)
+        files = run_files(self.log_path, table_path)
+        self.table_path = claim(files.table, force)
+        self.events_path = claim(files.events, force)
         if len({self.log_path.resolve(), self.table_path.resolve(), self.events_path.resolve()}) < 3:
             raise UserError(f"{self.log_path}: the CAN log, the signal table and the events file must be different files")
         self.interrupt_after_ticks = interrupt_after_ticks
@@ -306,16 +311,9 @@ class RigLoop:
         self._own_ids = frozenset(c[name].frame_id for name in OWN_FRAMES)
         self._unpack = c["SENSOR"].unpacker(SENSOR_FIELDS)
         self._tx = {}
-        for name, signals in (
-            ("DRIVE_CMD", ("DRV_Counter", "DRV_Current")),
-            ("STATUS", ("ST_Counter", "ST_State", "ST_Fault")),
-            ("REMSA_CMD", ("REM_Counter", "REM_Damping", "REM_Enable")),
-        ):
+        for name, tx in transmit_table("RT").items():  # the frames the DBC has RT send, their signals in its order
             msg = can.Message(arbitration_id=c[name].frame_id, data=bytes(c[name].length), is_extended_id=False, is_rx=False)
-            counter = database().get_message_by_name(name).get_signal_by_name(signals[0])
-            modulo = counter.dbc.attributes["CounterModulo"].value
-            assert isinstance(modulo, int), f"{name}.{signals[0]}: CounterModulo is not an integer"
-            self._tx[name] = _TxFrame(msg, c[name].packer(signals), modulo)
+            self._tx[name] = _TxFrame(msg, c[name].packer((tx.counter, *tx.values)), tx.modulo)
         self._heartbeat_ticks = cycle_ticks("STATUS", self.Ts)
         # the record: one row per tick, written through a flat memoryview (no allocation per tick)
         self.rec = np.full((self.n + 1, len(COLUMNS)), np.nan)
@@ -358,7 +356,7 @@ class RigLoop:
         self._send("STATUS", log, STATES[state], FAULTS[fault])
 
     def _remsa(self, enable: bool, log) -> None:
-        self._send("REMSA_CMD", log, self.sc.c_em_N_s_m if enable else 0.0, int(enable))
+        self._send("REMSA_CMD", log, self.cem_now if enable else 0.0, int(enable))
 
     def _recv(self, timeout: float):
         try:
@@ -454,9 +452,11 @@ class RigLoop:
                 t0 = perf()
                 self.peer_s = 0.0
                 watch.sensor(k, NO_FRAME if frame is None else FRESH if self._unpack(frame.data, s) else BAD_CHECKSUM, s.counter)
+                changed = self.cem[k] != self.cem_now
+                self.cem_now = rt.scen[0] = self.cem[k]
                 i_in = self.tick(k, s)
                 watch.flags(k, rt.flags, s)
-                if k % self._heartbeat_ticks == 0:
+                if changed or k % self._heartbeat_ticks == 0:
                     self._status("running", "none", log)
                     self._remsa(True, log)
                 self._drive(i_in, log)
@@ -612,6 +612,10 @@ class RigLoop:
                     total,
                     lambda: stop.request("disk_full", f"{self.log_path.parent}: the disk is full"),
                 )
+                if self.log_path.suffix.lower() == ".mf4":
+                    from .mdf_log import mf4_support
+
+                    mf4_support()
                 try:
                     log = Recorder(self.log_path, reserve)
                 except OSError as exc:
@@ -655,7 +659,13 @@ class RigLoop:
                 self._publish(k, outcome, watch, self.stop_rec[a : self.stop_rows], info)
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
-            summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
+            mdf_errors = []
+            if self.log_path.suffix.lower() == ".mf4" and log_error is None:  # MDF4: the decoded signals beside the frames
+                from .mdf_log import add_signals
+
+                mdf_errors = add_signals(self.log_path, df, {"reason": reason, "ticks": k, "Ts_s": self.Ts})
+                summary["log"]["mdf_signals"] = mdf_errors[0] if mdf_errors else "added"
+            summary["write_errors"] = mdf_errors + write_outputs(self.table_path, self.events_path, df, summary)
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}
         return RunResult(reason, code, k, summary, files)
 
@@ -715,9 +725,7 @@ class RigLoop:
             out.update(
                 fit_ratio_pct=metrics.fit_ratio_pct(r[:, COL.theta_ref_deg], r[:, COL.theta_meas_deg]),
                 fit_ratio_gd_pct=metrics.fit_ratio_pct(gd_ref, r[:, COL.theta_meas_deg]),
-                rms_current_A=metrics.rms(r[:, COL.i_in_A]),
-                peak_current_A=float(np.max(np.abs(r[:, COL.i_in_A]))),
-                saturated_pct=metrics.saturated_pct(r[:, COL.i_cmd_A], self.params.bench.i_sat),
+                **metrics.current_figures(r[:, COL.i_in_A], r[:, COL.i_cmd_A], self.params.bench.i_sat),
                 peak_lever_angle_deg=float(np.max(np.abs(r[:, [COL.theta_ref_deg, COL.theta_meas_deg]]))),
             )
             out["warnings"] = metrics.result_warnings(out, i_sat_A=self.params.bench.i_sat)

@@ -31,13 +31,14 @@ from pathlib import Path
 import pandas as pd
 
 from .. import twin
+from ..can_frames import check_loop_on_bus, codecs
+from ..can_log import run_files
 from ..codegen.binding import RtStep
 from ..codegen.build import generate_sweep
 from ..errors import UserError
 from ..params import Params
-from ..reports.output import claim
+from ..reports.output import claim, to_json
 from ..sim.simulate import Scenario
-from .can_io import codecs
 from .loop import COL, RigLoop, bus_config
 from .recorder import check_log_path, write_atomically
 from .rt import RtOptions
@@ -112,8 +113,8 @@ def sweep_paths(out_path: str | Path, log_path: str | Path | None = None) -> dic
         "sweep": out,
         "incomplete": out.with_name(f"{stem}.incomplete{ext}"),
         "blf": log,
-        "table": log.with_name(log.stem + ".signals.csv"),
-        "events": log.with_suffix(".events.json"),
+        "table": log.with_name(log.stem + ".signals.csv"),  # (<stem>.csv is the sweep itself)
+        "events": run_files(log).events,
     }
 
 
@@ -163,6 +164,7 @@ def run_sweep(
     lim = (limits or Limits()).checked(params)
     spec = spec.checked(Ts, lim)
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no arm) before compiling anything
+    check_loop_on_bus(Ts, spec.c_em_N_s_m, cfg)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
     clock = clock or ("lockstep" if interface == "virtual" else "wall")
@@ -224,6 +226,8 @@ def run_sweep(
     if frame is not None:
         path = paths["sweep"] if complete else paths["incomplete"]
         plant = (twin_truth or params).source if interface == "virtual" and with_twin else "none (the rig)"
+        if interface == "virtual" and with_twin:
+            plant += f" (structural variants: {', '.join(twin.variants(twin_truth or params)) or 'none'})"
         head = (
             []
             if complete
@@ -247,9 +251,7 @@ def run_sweep(
             code = code or EXIT_CODES["disk_full"]
     summary["sweep"] = sweep
     try:  # the events file says what became of the sweep (atomically: it never holds half a file)
-        import json
-
-        write_atomically(paths["events"], lambda p: p.write_text(json.dumps(summary, indent=2, default=float) + "\n"))
+        write_atomically(paths["events"], lambda p: p.write_text(to_json(summary) + "\n"))
     except OSError as exc:
         summary.setdefault("write_errors", []).append(f"{paths['events']}: {exc}")
         code = code or EXIT_CODES["disk_full"]
@@ -280,6 +282,7 @@ def record_on_twin(truth: Params, spec: SweepSpec, out_path: str | Path, seed: i
             f"truth: {truth.source}; oil {eff.twin.oil_temp_C:g} degC -> k_h = {eff.bench.k_h:.6g} N/m^5, "
             f"c_h = {eff.bench.c_h:.6g} N*s/m^5, c_p = {eff.bench.c_p:.6g} N*s/m, F_c = {eff.bench.F_c:.6g} N"
         ),
+        f"twin structural variants (docs/twin-variants.md): {', '.join(twin.variants(eff)) or 'none'}",
         f"reference: {spec.line()}, Ts = {eff.controller.Ts:g} s, seed {seed}",
         spec.meta_line(),
     ]

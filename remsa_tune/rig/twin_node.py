@@ -18,10 +18,10 @@ import can
 import numpy as np
 
 from .. import twin as twin_model
+from ..can_frames import codecs
 from ..models.control import DEG_PER_RAD
 from ..params import Params
 from ..sim.compiled import NativeFunction
-from .can_io import codecs
 
 NOISE_BLOCK = 65536  # steps of sensor noise drawn at once
 U, S = twin_model.U, twin_model.S  # twin.plant_step's input u and output sensors, by name
@@ -51,7 +51,7 @@ class TwinNode:
         self.bus_lost = False
         eff = twin_model.effective_params(truth)
         self.Ts = eff.controller.Ts
-        self.nf = NativeFunction.of(twin_model.plant_step())
+        self.nf = NativeFunction.of(twin_model.plant_step(twin_model.variants(eff)))  # the truth's structural variants
         self.x, self.u, self.cem, self.theta, self.tv = self.nf.inputs
         self.xn, self.sens = self.nf.outputs
         for i, v in enumerate(eff.vector()):

@@ -11,11 +11,12 @@ from pathlib import Path
 from ..codegen.binding import RtStep, build_defect
 from ..codegen.build import generate
 from ..errors import InfeasibleError, UserError
+from ..inputs import bounded
 from ..models import road
-from ..models.hil import design_coeffs
 from ..params import Params
 from ..sim.simulate import Scenario
 from ..tuning import Tuning, load_tuning
+from .can_io import check_loop_on_bus
 from .loop import RigLoop, RunResult, bus_config, open_bus, shutdown_quietly
 from .recorder import check_log_path
 from .rt import RtOptions
@@ -71,8 +72,8 @@ def prepare_step(
     limits: Limits | None = None,
     force: bool = False,
 ) -> RtStep:
-    """The compiled real-time step for this tuning and scenario, with theta, coeffs (G_p at the
-    scenario's c_em when scheduled) and the checked limits. ``build_dir``: an intact build of this
+    """The compiled real-time step for this tuning, exactly as built (the step schedules G_p on
+    the c_em it receives each tick; nothing is redesigned for the scenario), with the checked limits. ``build_dir``: an intact build of this
     tuning is used as it is; an empty or missing folder gets a new build; anything else is refused
     unless ``force`` (then it is rebuilt). Without ``build_dir``: a temporary build."""
     lim = (limits or Limits()).checked(params)
@@ -91,9 +92,7 @@ def prepare_step(
         rebuild = True
     if rebuild:
         generate(tuning, params, folder, c_em=scenario.c_em_N_s_m, limits=lim.vector(), force=True, road_gain=b, omega0=om)
-    plant, model = tuning.plant(params), tuning.model_params(params, scenario.c_em_N_s_m)
-    coeffs = design_coeffs(model, tuning.compensation)
-    rt = RtStep.from_build(folder, theta=plant.vector(), coeffs=coeffs)
+    rt = RtStep.from_build(folder)  # the build as deployed: its own theta and coefficients, one for every load
     rt.load(None, None, lim.vector())
     return rt
 
@@ -132,6 +131,7 @@ def run_rig(
     ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
     scenario = scenario.validate()
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
+    check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
@@ -157,7 +157,7 @@ def run_rig(
             force=force,
             interrupt_after_ticks=interrupt_after_ticks,
             peer=peer,
-            gd_model=tuning.model_params(params, scenario.c_em_N_s_m),
+            gd_model=tuning.model_params(params),
             rt_options=rt_options,
             telemetry=telemetry,
             stop_event=stop_event,
@@ -278,11 +278,11 @@ def serve_twin(
 ) -> int:
     """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
     import logging
-    import math
     import time
 
-    if max_seconds is not None and not (isinstance(max_seconds, (int, float)) and 0 < max_seconds and math.isfinite(max_seconds)):
-        raise UserError(f"max_seconds {max_seconds}: must be a finite time > 0 s (without it the twin serves until stopped)", "max_seconds")
+    if max_seconds is not None:
+        why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
+        bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     bus = open_bus(interface, channel, bitrate, True)
     node = TwinNode(bus, truth, seed=seed, clock=clock)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -14,79 +13,45 @@ from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
 from ..names import index_map
 from ..params import Params
+from ..scenario import MAX_CEM_N_S_M, MAX_DURATION_S, MAX_SPEED_KMH, MIN_SPEED_KMH, Road, Scenario  # noqa: F401 (re-exported)
+from ..tuning import controller_setup
 from .compiled import compiled_loop
 
 UI = index_map("HilInput", HIL_INPUTS)
 
 
-@dataclass(frozen=True)
-class Scenario:
-    """One HiL test: REmSA load, compensation, road and duration (SI units, speed in km/h)."""
+#: doubles held per simulated step at the peak of a run and its report: the inputs and outputs of
+#: the compiled loop, the road and sensor-noise draws, the G_d reference, and as much again for
+#: the copies the metrics, the signal table and its file make
+DOUBLES_PER_STEP = 2 * (len(HIL_INPUTS) + len(HIL_OUTPUTS) + 4)
+#: the share of the machine's available memory one run may plan to use
+MEMORY_SHARE = 0.8
 
-    c_em_N_s_m: float = 0.0
-    compensation: str = "mf"
-    road_class: str = "B"
-    speed_kmh: float = 70.0
-    road_convention: str = "paper"  # the paper's operating point; see DEFAULT in the README
-    duration_s: float = 20.0
-    seed: int = 0
-    #: std of the lever-angle [deg] and load-cell [N] readings the real-time side gets (white);
-    #: None: the plant's [sensors] table, noise and quantisation (params.SensorParams)
-    sensor_noise_deg: float | None = None
-    sensor_noise_N: float | None = None
 
-    def sensor_noise(self, plant: Params) -> tuple[float, float]:
-        """(angle [deg], force [N]) noise std of this scenario on ``plant``."""
-        sn = plant.sensors
-        return (
-            sn.angle_std_deg if self.sensor_noise_deg is None else self.sensor_noise_deg,
-            sn.force_std_N if self.sensor_noise_N is None else self.sensor_noise_N,
+def available_memory_bytes() -> int | None:
+    """Memory the machine can give now (psutil, which dask.distributed installs), or None if unknown."""
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except Exception:  # noqa: BLE001 - no estimate is no refusal
+        return None
+
+
+def check_memory(n_steps: int, doubles_per_step: int, what: str, field: str = "duration_s") -> int:
+    """The bytes a run of ``n_steps`` would hold (``doubles_per_step`` each); one UserError naming
+    the estimate and ``field`` if that exceeds MEMORY_SHARE of the machine's available memory.
+    Called before anything of that size is allocated (a MemoryError, or the kernel's OOM killer,
+    otherwise ends the command after minutes)."""
+    need = int(n_steps) * int(doubles_per_step) * 8
+    avail = available_memory_bytes()
+    if avail is not None and need > MEMORY_SHARE * avail:
+        raise UserError(
+            f"{what}: {n_steps:,} steps would need about {need / 2**30:.3g} GiB of memory, more than "
+            f"{MEMORY_SHARE:.0%} of the {avail / 2**30:.3g} GiB this machine has available; shorten duration_s or lengthen Ts",
+            field,
         )
-
-    def validate(self) -> Scenario:
-        """This scenario if every field is usable; else one UserError naming the field."""
-        if self.compensation not in ("mf", "inverse", "none"):
-            raise UserError(f"compensation {self.compensation!r}: unknown (use one of mf, inverse, none)", "compensation")
-        if not isinstance(self.road_class, str) or self.road_class.strip().upper() not in road.ISO8608_GD_N0:
-            raise UserError(f"road_class {self.road_class!r}: unknown ISO 8608 class (use one of A-H)", "road_class")
-        if self.road_convention not in road.CONVENTIONS:
-            raise UserError(
-                f"road_convention {self.road_convention!r}: unknown (use one of {', '.join(road.CONVENTIONS)})", "road_convention"
-            )
-        _bounded("speed_kmh", self.speed_kmh, MIN_SPEED_KMH, MAX_SPEED_KMH, "km/h")
-        _bounded("c_em_N_s_m", self.c_em_N_s_m, 0.0, MAX_CEM_N_S_M, "N*s/m")
-        _bounded(
-            "duration_s",
-            self.duration_s,
-            0.0,
-            MAX_DURATION_S,
-            "s",
-            low_open=True,
-            why=" (one run holds every sample in memory; split longer tests)",
-        )
-        if self.sensor_noise_deg is not None:  # None: the plant's [sensors]
-            _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
-        if self.sensor_noise_N is not None:
-            _bounded("sensor_noise_N", self.sensor_noise_N, 0.0, 1e5, "N")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
-            raise UserError(f"seed {self.seed!r}: must be an integer from 0 to 2**63-1", "seed")
-        return self
-
-
-#: bounds of a scenario: a test longer than an hour at 4 kHz (14.4 M samples, ~2 GB of history)
-#: does not fit one in-memory run; speeds and loads beyond these are no road and no damper.
-MAX_DURATION_S = 3600.0
-MAX_SPEED_KMH = 400.0
-MIN_SPEED_KMH = 1.0  # below walking pace the road filter's pole and gain vanish: no road to follow
-MAX_CEM_N_S_M = 1e6
-
-
-def _bounded(name: str, v, lo: float, hi: float, unit: str, low_open: bool = False, why: str = "") -> None:
-    ok = not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and math.isfinite(v)
-    ok = ok and (v > lo if low_open else v >= lo) and v <= hi
-    if not ok:
-        rel = ">" if low_open else ">="
-        raise UserError(f"{name} = {v!r}: must be a number {rel} {lo:g} and <= {hi:g} {unit}{why}", name)
+    return need
 
 
 @dataclass
@@ -120,13 +85,13 @@ class SimResult:
 
 def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: the design model
     """theta_ref through the discretised G_d of the MF design (the target of MF and inverse)."""
+    import casadi as ca
     from scipy.signal import dlsim
 
-    from ..models.control import unpack
+    from ..models.control import gd_tf, tustin_tf
+    from ..models.symbols import ParamView
 
-    mf = hil_model("mf")
-    ref_block = unpack(mf.design(params.vector()), mf.structure)[0]
-    A, B, C, D = [np.array(M) for M in ref_block]
+    A, B, C, D = [np.array(ca.evalf(ca.SX(M))) for M in tustin_tf(gd_tf(ParamView(ca.DM(params.vector()))), params.controller.Ts)]
     if len(theta_ref) == 0:
         return np.asarray(theta_ref)
     _, y, _ = dlsim((A, B, C, D, params.controller.Ts), np.asarray(theta_ref))
@@ -140,12 +105,12 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     compensation come from ``params`` too; with one (:class:`remsa_tune.tuning.Tuning`), the
     controller is the tuning's and G_p comes from the tuning's model.
     """
-    from ..tuning import controller_setup
-
     if tuning is not None:
         scenario = replace(scenario, compensation=tuning.compensation)
     sc = scenario.validate()
-    plant, design_model = controller_setup(params, sc.compensation, sc.c_em_N_s_m, tuning)
+    # the deployed design: one for every load (a linear analysis of it at a load: controller_setup)
+    plant, design_model = (tuning.plant(params), tuning.model_params(params)) if tuning is not None else (params, params)
+    linear_model = controller_setup(params, sc.compensation, sc.c_em_N_s_m, tuning)[1]
     params = plant
     Ts = params.controller.Ts
     model = hil_model(sc.compensation)
@@ -156,8 +121,10 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
+    check_memory(n, DOUBLES_PER_STEP, f"duration_s = {sc.duration_s:g} s at Ts = {Ts:g} s")
     u = np.zeros((n, len(HIL_INPUTS)))
     u[:, UI.road_white_noise] = road.white_noise(n, sc.seed) * scale
+    u[:, UI.c_em_N_s_m] = sc.cem_samples(n, Ts)
     noise_deg, noise_N = sc.sensor_noise(params)
     sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
     if noise_deg or noise_N:  # an independent stream: the road does not change
@@ -167,16 +134,15 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)
     sig = {name: Y[:done, i] for i, name in enumerate(HIL_OUTPUTS)}  # contiguous columns (signal-major)
     sig["theta_gd_rad"] = gd_filtered_reference(design_model, sig["theta_ref_rad"]) if sc.compensation == "inverse" else sig["theta_d_rad"]
-    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=design_model)
+    poles = analysis.hil_poles(params, sc.compensation, sc.c_em_N_s_m, sc.speed_kmh, model=linear_model)
     unstable = analysis.unstable_poles(poles)
     finite = done == n and bool(np.all(np.isfinite(Y)))
+    currents = metrics.current_figures(sig["i_in_A"], sig["i_cmd_A"], params.bench.i_sat)
     m = {
         "fit_ratio_pct": metrics.fit_ratio_pct(sig["theta_ref_rad"], sig["theta_l_rad"]) if done else float("nan"),
         "fit_ratio_gd_pct": metrics.fit_ratio_pct(sig["theta_gd_rad"], sig["theta_l_rad"]) if done else float("nan"),
-        "rms_current_A": metrics.rms(sig["i_in_A"]),
-        "peak_current_A": float(np.max(np.abs(sig["i_in_A"]))) if done else float("nan"),
-        "peak_current_demand_A": float(np.max(np.abs(sig["i_cmd_A"]))) if done else float("nan"),
-        "saturated_pct": metrics.saturated_pct(sig["i_cmd_A"], params.bench.i_sat),
+        **currents,
+        "peak_current_demand_A": currents["peak_command_A"],  # the commanded peak's former name (optimise.scenarios reads it)
         "rms_stroke_demand_mm": metrics.rms(sig["z_s_m"] - sig["z_u_m"]) * 1e3,
         "rms_road_mm": metrics.rms(sig["z_road_m"]) * 1e3,
         "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
