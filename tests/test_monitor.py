@@ -361,7 +361,11 @@ def test_a_second_tab_sees_the_same_run_and_does_not_disturb_it(live):
 
 def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
     assert live["code"] == 10, live["stderr"]
-    err = [ln for ln in live["stderr"].splitlines() if ln.startswith("remsa-tune:") and "live monitor on" not in ln]
+    err = [
+        ln
+        for ln in live["stderr"].splitlines()
+        if ln.startswith("remsa-tune:") and "live monitor on" not in ln and not ln.startswith("remsa-tune: warning:")  # (the verdict's)
+    ]
     assert len(err) == 1 and "operator_stop" in err[0] and "Traceback" not in live["stderr"]
     frames = _frames(live["log"])  # the BLF decodes to its last frame with python-can and the DBC
     _assert_safe_tail(frames, "operator_stop")
