@@ -173,7 +173,8 @@ def test_a_dead_monitor_never_holds_the_loop(rig_dir, tuning, build):
     finally:
         mon.close(0)
     assert res.reason == "completed" and res.exit_code == 0
-    assert mon.link.pending == 16 and mon.link.dropped == 40 + 1 - 16  # 40 ticks' snapshots and the outcome
+    # 40 ticks' snapshots, the stop, the safe stop's ramp and settling, the outcome: all beyond 16 dropped
+    assert mon.link.pending == 16 and mon.link.dropped >= 40 + 1 + 1 - 16
 
 
 # ---------------------------------------------------------------- bad input
@@ -263,7 +264,7 @@ def _until(cond, bound_s: float = 30.0, what: str = ""):
 @contextlib.contextmanager
 def _cli_and_chromium(args: list[str], err_path: Path):
     """A `remsa-tune` subprocess (stderr to a file) and a headless Chromium; both ended on exit."""
-    from remsa_tune.monitor.browser import chromium
+    from remsa_tune.monitor.browser import chromium, quit_browser
 
     with open(err_path, "w") as err_f:
         proc = subprocess.Popen([sys.executable, "-m", "remsa_tune.cli", *args], stdout=subprocess.PIPE, stderr=err_f, text=True)
@@ -273,7 +274,7 @@ def _cli_and_chromium(args: list[str], err_path: Path):
         yield proc, drv
     finally:
         if drv is not None:
-            drv.quit()
+            quit_browser(drv)
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -360,11 +361,18 @@ def test_a_second_tab_sees_the_same_run_and_does_not_disturb_it(live):
 
 def test_stop_button_is_a_safe_stop_with_its_own_fault_code(live):
     assert live["code"] == 10, live["stderr"]
-    err = [ln for ln in live["stderr"].splitlines() if ln.startswith("remsa-tune:") and "live monitor on" not in ln]
+    err = [
+        ln
+        for ln in live["stderr"].splitlines()
+        if ln.startswith("remsa-tune:") and "live monitor on" not in ln and not ln.startswith("remsa-tune: warning:")  # (the verdict's)
+    ]
     assert len(err) == 1 and "operator_stop" in err[0] and "Traceback" not in live["stderr"]
     frames = _frames(live["log"])  # the BLF decodes to its last frame with python-can and the DBC
     _assert_safe_tail(frames, "operator_stop")
-    assert frames[-1][0] == "STATUS" and frames[-1][1]["ST_Fault"] == FAULTS["operator_stop"]
+    last_status = [d for n, d in frames if n == "STATUS"][-1]  # then the lever's frames until it is at rest
+    assert last_status["ST_Fault"] == FAULTS["operator_stop"] and {n for n, _ in frames[frames.index(("STATUS", last_status)) + 1 :]} <= {
+        "SENSOR"
+    }
     ev = json.loads(live["log"].with_suffix(".events.json").read_text())
     assert ev["reason"] == "operator_stop" and ev["safe_stop"]["ok"]
     df = pd.read_csv(live["log"].with_suffix(".csv"))
