@@ -1366,7 +1366,7 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
             )
         lines += [f"wrote {v}" for v in files.values() if v]
         _say(*lines)
-        if "verdict" in extra:
+        if "verdict" in extra and not exit_code:  # a stopped run's figures are of part of a run: its stop says why
             _say_verdict(extra["verdict"])
     problems = [e for e in [s["log"]["error"], *s["write_errors"]] if e]
     if exit_code or problems:
