@@ -38,6 +38,7 @@ from ..models.hil import RT_OUTPUTS
 from ..names import index_map
 from ..params import Params, TwinParams
 from ..sim.simulate import Scenario
+from .drive_link import NativeDrive
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
 from .rt import Pacer, RtOptions, latency_report, realtime
 from .safety import EXIT_CODES, Fault, StopRequest, Watchdog, stop_on_signals
@@ -256,6 +257,7 @@ class RigLoop:
         stop_request: StopRequest | None = None,
         external=None,
         events_extra: dict | None = None,
+        drive=None,
     ):
         from ..reports.output import claim
 
@@ -310,6 +312,8 @@ class RigLoop:
         self.peer_s = 0.0
         self.t_sent = 0.0
         self._fit = _RunningFit()
+        # how the current reaches the drive (rig.drive_link): the native DRIVE_CMD, or ``drive(put)`` (CANopen)
+        self.drive = NativeDrive(self) if drive is None else drive(self._put)
 
     # --- frames -----------------------------------------------------------------------------
     def _send(self, name: str, log, v0: float, v1: float = 0.0) -> None:
@@ -318,11 +322,15 @@ class RigLoop:
         tx.counter = (tx.counter + 1) % tx.modulo
         msg = tx.msg
         tx.pack(msg.data, tx.counter, v0, v1)
+        self._put(msg, log, name)
+
+    def _put(self, msg: can.Message, log, name: str = "") -> None:
+        """Send one frame, log it, serve the in-process peer (a send that fails: Fault bus_lost)."""
         msg.timestamp = time.time()
         try:
             self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001 - any failure of the interface is a lost bus
-            raise Fault("bus_lost", f"sending {name}: {type(exc).__name__}: {exc}") from None
+            raise Fault("bus_lost", f"sending {name or hex(msg.arbitration_id)}: {type(exc).__name__}: {exc}") from None
         self.t_sent = time.perf_counter()
         log(msg)
         if self.peer is not None:
@@ -331,7 +339,7 @@ class RigLoop:
             self.peer_s += time.perf_counter() - t
 
     def _drive(self, current_A: float, log) -> None:
-        self._send("DRIVE_CMD", log, current_A)
+        self.drive.send_current(current_A, log)
 
     def _status(self, state: str, fault: str, log) -> None:
         self._send("STATUS", log, STATES[state], FAULTS[fault])
@@ -359,6 +367,8 @@ class RigLoop:
                     return m
             elif fid == self._estop_id:
                 raise Fault("estop", f"emergency-stop frame received at tick {k}")
+            elif self.drive.on_frame(m):
+                pass
             elif fid in self._own_ids:
                 raise Fault(
                     "foreign_controller",
@@ -371,6 +381,7 @@ class RigLoop:
     def _first_sensor(self, log) -> can.Message | None:
         """Start the test (STATUS running, REmSA on) and wait for the rig's first sensor frame;
         the start frames are repeated every 0.2 s (a twin may join late)."""
+        self.drive.start(log, lambda wait_s: self._receive(0, wait_s, log))
         end = time.perf_counter() + self.wd.lockstep_timeout_s
         while True:
             if self.stop.reason is not None:
@@ -493,6 +504,7 @@ class RigLoop:
         pacer.wait(n_ramp)
         self._drain(log)
         attempt(self._drive, 0.0)
+        attempt(self.drive.stop, reason)
         self._drain(log)
         attempt(self._remsa, False)
         attempt(self._status, "safe" if reason == "completed" else "fault", fault)

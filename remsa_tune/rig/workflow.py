@@ -124,12 +124,16 @@ def run_rig(
     stop_event=None,
     stop_request=None,
     events_extra: dict | None = None,
+    transport: str = "native",
+    eds: str | Path | None = None,
 ) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
 
     ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry``,
-    ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
+    ``stop_event`` and ``stop_request``: see :class:`RigLoop`. ``transport``: ``native`` (the DBC's
+    DRIVE_CMD) or ``canopen`` (a CiA 402 drive described by ``eds``; rig.drive_link)."""
     scenario = scenario.validate()
+    drive = drive_link_factory(transport, eds)  # a bad EDS is refused before compiling anything
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
@@ -163,9 +167,31 @@ def run_rig(
             stop_event=stop_event,
             stop_request=stop_request,
             events_extra=events_extra,
+            drive=drive,
         )
 
-    return BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults).run()
+    return BusSession(
+        make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults, transport=transport, eds=eds
+    ).run()
+
+
+TRANSPORTS = ("native", "canopen")
+
+
+def drive_link_factory(transport: str, eds: str | Path | None):
+    """None (the loop's native DRIVE_CMD), or ``make(put)`` of a CANopen drive link on ``eds`` (checked now)."""
+    if transport not in TRANSPORTS:
+        raise UserError(f"transport {transport}: must be one of {', '.join(TRANSPORTS)}", "transport")
+    if transport == "native":
+        if eds is not None:
+            raise UserError("eds: only the canopen transport reads an EDS file", "eds", "transport")
+        return None
+    if eds is None:
+        raise UserError("transport canopen: needs the drive's EDS file", "eds")
+    from .drive_link import CanopenDrive
+
+    CanopenDrive(lambda msg, log: None, eds)  # parse and check it once, before anything is compiled
+    return lambda put: CanopenDrive(put, eds)
 
 
 def sensor_noise_report(params: Params, twin_truth: Params | None, interface: str, with_twin: bool) -> dict:
@@ -185,7 +211,9 @@ class BusSession:
     ``with_twin``) and the loop built on it by ``make_loop(bus, peer)`` (``.loop``); ``run()`` runs
     it and closes the bus and the twin whatever happens."""
 
-    def __init__(self, make_loop, interface, channel, bitrate, arm, twin_truth, with_twin, twin_seed, twin_faults):
+    def __init__(
+        self, make_loop, interface, channel, bitrate, arm, twin_truth, with_twin, twin_seed, twin_faults, transport="native", eds=None
+    ):
         if interface == "virtual" and not channel:
             channel = DEFAULT_CHANNEL
         self.bus = open_bus(interface, channel, bitrate, arm)
@@ -196,7 +224,12 @@ class BusSession:
                 # the in-process twin answers each frame in the loop's own thread (TwinNode.service): a
                 # Python thread cannot free-run a plant at 4 kHz beside the loop, so with --clock wall
                 # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
-                self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
+                if transport == "canopen":  # the twin's drive as a CiA 402 node on the same EDS
+                    from .canopen_node import CanopenTwinNode
+
+                    self.node = CanopenTwinNode(twin_bus, twin_truth, eds, seed=twin_seed, faults=twin_faults)
+                else:
+                    self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
             self.loop = make_loop(self.bus, self.node.service if self.node is not None else None)
         except BaseException:
             self.close()
@@ -204,6 +237,7 @@ class BusSession:
 
     def close(self) -> None:
         if self.node is not None:
+            self.node.stop()
             shutdown_quietly(self.node.bus)
         shutdown_quietly(self.bus)
 
