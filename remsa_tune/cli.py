@@ -166,6 +166,17 @@ RIG_OPTIONS = (
 )
 
 
+def _transport_args(p) -> None:
+    """How the drive is commanded: the native DRIVE_CMD frame or a CiA 402 drive over CANopen (docs/canopen.md)."""
+    p.add_argument(
+        "--transport",
+        default="native",
+        choices=("native", "canopen"),
+        help="the drive's protocol: native (DRIVE_CMD, data/remsa_rig.dbc; default) or canopen (CiA 402, SYNC-driven PDOs)",
+    )
+    p.add_argument("--eds", metavar="FILE", type=_path, help="the drive's EDS file (its PDO mapping), with --transport canopen")
+
+
 def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool = True, title: str | None = None):
     """The bus, watchdog-limit and real-time options of the rig loop (run, sweep), in a group
     ``title`` (returned) if given. ``defaults`` False: every option defaults to None (so that a
@@ -531,6 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
     )
+    _transport_args(p)
     g = p.add_argument_group("scenario")
     g.add_argument(
         "--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)"
@@ -553,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help='print {"steps": ...} as JSON on stdout when it stops')
+    _transport_args(p)
     _truth_overrides(p)
 
     p = sub.add_parser(
@@ -1300,6 +1313,8 @@ def _run(args, stop) -> int:
             telemetry=mon.link if mon else None,
             stop_event=mon.link.stop_event if mon else None,
             events_extra=extra,
+            transport=args.transport,
+            eds=args.eds,
         )
     finally:
         if mon is not None:
@@ -1341,6 +1356,12 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
                     else ""
                 )
             )
+        drv = s.get("drive", {})
+        if drv.get("transport") == "canopen":
+            lines.append(
+                f"  drive: CANopen node {drv['node_id']} ({drv['eds']}, {drv['target']}); CiA 402 states "
+                + " -> ".join(s.lower() for s in drv["states_402"])
+            )
         ss = s["safe_stop"]
         lines.append(
             f"  safe stop: current ramped from {ss['ramp_from_A']:.2f} A to 0, REmSA off"
@@ -1371,7 +1392,9 @@ def cmd_twin(args) -> int:
 
     _check("--seed", args.seed, 0, 2**63 - 1)
     truth = _truth(args.truth, args.sets, args.override, default="nominal.toml")
-    k = serve_twin(truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds)
+    k = serve_twin(
+        truth, args.interface, args.channel, args.bitrate, args.clock, args.seed, args.max_seconds, transport=args.transport, eds=args.eds
+    )
     print(__import__("remsa_tune.reports.output", fromlist=["to_json"]).to_json({"steps": k}) if args.json else f"twin served {k} steps")
     return 0
 
@@ -1520,6 +1543,8 @@ FLAGS = {
     "f1_hz": "--f1-hz",
     "monitor_port": "--monitor",
     "max_seconds": "--max-seconds",
+    "transport": "--transport",
+    "eds": "--eds",
     "work_budget_us": "--work-us",
     "target_fit_ratio_min_pct": "--target-g",
     "target_rms_current_max_A": "--target-rms",

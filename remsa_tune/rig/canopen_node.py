@@ -94,7 +94,7 @@ class CanopenTwinNode(TwinNode):
         self.tpdo_sync = [m for m in dl.pdo_maps(self.local.tpdo) if m.enabled and m.trans_type is not None and m.trans_type <= 240]
         self.tpdo_event = [m for m in dl.pdo_maps(self.local.tpdo) if m.enabled and m.trans_type is not None and m.trans_type >= 254]
         if self.rpdo is None:
-            raise UserError(f"eds {eds}: no enabled RPDO", "eds")
+            raise UserError(f"EDS file {eds}: no enabled RPDO")
         self._rx = {v.index: v for v in self.rpdo.map}
         self._rx_pending: bytes | None = None  # the RPDO received since the last SYNC
         self.rpdo_id = self.rpdo.cob_id
@@ -108,6 +108,7 @@ class CanopenTwinNode(TwinNode):
         self.states_seen = [self.state]
         self.local.nmt.state = "PRE-OPERATIONAL"  # boot: the producer heartbeat starts (0x1017)
         self.current = 0.0
+        self._synced = False  # a SYNC came: the next SENSOR frame follows the synchronous TPDOs
 
     # --- CANopen -----------------------------------------------------------------------------
     @property
@@ -200,6 +201,7 @@ class CanopenTwinNode(TwinNode):
             if self.state == "QUICK STOP ACTIVE":  # the quick-stop ramp is the loop's: done at once (0x605A 2)
                 self._set_state("SWITCH ON DISABLED")
             self.current = self.target_A if self._flowing() else 0.0
+            self._synced = True
             return True
         if fid == self.rpdo_id:
             if self.nmt_state == "OPERATIONAL":
@@ -222,7 +224,8 @@ class CanopenTwinNode(TwinNode):
         return super()._handle(msg)
 
     def _send_sensor(self) -> None:
-        if self.nmt_state == "OPERATIONAL":  # the synchronous TPDOs first, then the bench's SENSOR frame
+        if self._synced:  # after a SYNC: the synchronous TPDOs first, then the bench's SENSOR frame
+            self._synced = False
             self._fill_tpdos()
             for m in self.tpdo_sync:
                 self._transmit(m)

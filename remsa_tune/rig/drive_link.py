@@ -73,11 +73,11 @@ def load_eds(eds: str | Path, node_id: int):
 
     path = Path(eds)
     if not path.is_file():
-        raise UserError(f"eds {path}: no such file", "eds")
+        raise UserError(f"EDS file {path}: no such file")
     try:
         return canopen.import_od(str(path), node_id)
     except Exception as exc:  # noqa: BLE001 - the parser raises all sorts on a broken file
-        raise UserError(f"eds {path}: not a readable EDS file ({type(exc).__name__}: {exc})", "eds") from None
+        raise UserError(f"EDS file {path}: not a readable EDS file ({type(exc).__name__}: {exc})") from None
 
 
 def pdo_maps(pdo) -> list[Any]:
@@ -161,9 +161,8 @@ class CanopenDrive:
         self.timeout_s = heartbeat_timeout_s(od)
         if self.timeout_s is not None and self.timeout_s <= 2 * heartbeat_s:
             raise UserError(
-                f"eds {self.eds}: the drive's heartbeat time-out {self.timeout_s * 1e3:g} ms (0x1016) must exceed twice "
+                f"EDS file {self.eds}: the drive's heartbeat time-out {self.timeout_s * 1e3:g} ms (0x1016) must exceed twice "
                 f"the master's heartbeat period {heartbeat_s * 1e3:g} ms",
-                "eds",
             )
         # the RPDO carrying the current (or torque) target, and the controlword and mode beside it
         self.rpdo: Any = None
@@ -181,15 +180,14 @@ class CanopenDrive:
                 break
         if self.rpdo is None or self.controlword is None:
             raise UserError(
-                f"eds {self.eds}: no enabled RPDO maps the controlword 0x6040 with the target current 0x2071 or target torque 0x6071",
-                "eds",
+                f"EDS file {self.eds}: no enabled RPDO maps the controlword 0x6040 with the target current 0x2071 or target torque 0x6071",
             )
         if self.rpdo.trans_type is None or self.rpdo.trans_type > 240:
-            raise UserError(f"eds {self.eds}: the target's RPDO 0x{self.rpdo.cob_id:X} is not synchronous (0x1400 sub 2)", "eds")
+            raise UserError(f"EDS file {self.eds}: the target's RPDO 0x{self.rpdo.cob_id:X} is not synchronous (0x1400 sub 2)")
         self.torque = self.target.index == TARGET_TORQUE
         self.rated_A = self._default(0x6075, 1e-3)  # mA -> A
         if self.torque and not self.rated_A:
-            raise UserError(f"eds {self.eds}: a torque target needs the motor rated current 0x6075", "eds")
+            raise UserError(f"EDS file {self.eds}: a torque target needs the motor rated current 0x6075")
         self.statusword: int | None = None
         self.current_actual_A: float | None = None
         self.emcy: list[tuple[int, float]] = []
@@ -200,7 +198,7 @@ class CanopenDrive:
                 m.add_callback(self._on_tpdo)
                 self._tpdo_ids.add(m.cob_id)
         if not self._tpdo_ids:
-            raise UserError(f"eds {self.eds}: no enabled TPDO maps the statusword 0x6041", "eds")
+            raise UserError(f"EDS file {self.eds}: no enabled TPDO maps the statusword 0x6041")
         self._heartbeat = can.Message(arbitration_id=0x700 + MASTER_NODE_ID, data=bytes([HEARTBEAT_OPERATIONAL]), is_extended_id=False)
         self._t_heartbeat = -1e9
         self._cw = CW_DISABLE_VOLTAGE
@@ -273,6 +271,8 @@ class CanopenDrive:
             if state == "OPERATION ENABLED":
                 self.enabled = True
                 return
+            if state is None:  # no answer yet (a drive that boots late): NMT start again
+                self.network.send_message(0x000, bytes([NMT_START, self.node_id]))
             cw = TOWARDS_ENABLED.get(state, CW_DISABLE_VOLTAGE) if state is not None else CW_DISABLE_VOLTAGE
             if cw == CW_FAULT_RESET and prev == CW_FAULT_RESET:
                 cw = CW_DISABLE_VOLTAGE  # the reset acts on a rising edge of bit 7

@@ -561,6 +561,7 @@ class RigLoop:
                     else f"stopped: {reason}; " + ("safe stop done, REmSA off" if safe["ok"] else "SAFE STOP FAILED")
                 )
                 self._publish(k, outcome, watch)
+            summary["drive"] = self.drive.report()
             summary.update(self.events_extra)
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             mdf_errors = []

@@ -184,10 +184,10 @@ def drive_link_factory(transport: str, eds: str | Path | None):
         raise UserError(f"transport {transport}: must be one of {', '.join(TRANSPORTS)}", "transport")
     if transport == "native":
         if eds is not None:
-            raise UserError("eds: only the canopen transport reads an EDS file", "eds", "transport")
+            raise UserError("eds: only transport canopen reads an EDS file", "eds", "transport")
         return None
     if eds is None:
-        raise UserError("transport canopen: needs the drive's EDS file", "eds")
+        raise UserError("transport canopen: needs eds, the drive's EDS file", "transport", "eds")
     from .drive_link import CanopenDrive
 
     CanopenDrive(lambda msg, log: None, eds)  # parse and check it once, before anything is compiled
@@ -262,8 +262,11 @@ def serve_twin(
     clock: str = "lockstep",
     seed: int = 0,
     max_seconds: float | None = None,
+    transport: str = "native",
+    eds: str | Path | None = None,
 ) -> int:
-    """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
+    """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1); ``transport`` canopen:
+    its drive is a CiA 402 node of ``eds`` (rig.canopen_node; lockstep on SYNC)."""
     import logging
     import time
 
@@ -271,8 +274,17 @@ def serve_twin(
         why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
         bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
+    drive_link_factory(transport, eds)  # the same checks as the loop's
+    if transport == "canopen" and clock != "lockstep":
+        raise UserError("transport canopen: the twin's CiA 402 drive steps on SYNC (clock lockstep only)", "clock", "transport")
     bus = open_bus(interface, channel, bitrate, True)
-    node = TwinNode(bus, truth, seed=seed, clock=clock)
+    if transport == "canopen":
+        from .canopen_node import CanopenTwinNode
+
+        assert eds is not None  # drive_link_factory refused a canopen transport without one
+        node: TwinNode = CanopenTwinNode(bus, truth, eds, seed=seed)
+    else:
+        node = TwinNode(bus, truth, seed=seed, clock=clock)
     node.start()
     logging.getLogger(__name__).info(
         "twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface, channel or "", clock, truth.source
