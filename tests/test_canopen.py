@@ -197,7 +197,7 @@ def test_lost_master_in_process_reacts_as_0x6007_says():
     twin_bus, master_bus, listener = (can.Bus(interface="virtual", channel=ch) for _ in range(3))
     try:
         twin = CanopenTwinNode(twin_bus, P.nominal(), EDS)
-        assert twin.timeout_s == pytest.approx(0.1) and twin.abort_option == 1
+        assert twin.timeout_s == pytest.approx(0.2) and twin.abort_option == 1
 
         def put(msg, _log):
             master_bus.send(msg)
@@ -261,7 +261,7 @@ class _TimedListener:
 def test_sigkill_of_the_loop_the_twin_drive_stops_its_current_within_its_timeout(build, tuning_file, rig_dir):
     """The loop (`remsa-tune run --transport canopen`) and the twin (`remsa-tune twin --transport canopen`) as
     their own processes on python-can-remote (127.0.0.1); the loop is SIGKILLed while the drive carries
-    current. A listener sees the drive react by itself: no master heartbeat for 0x1016's 100 ms, then its
+    current. A listener sees the drive react by itself: no master heartbeat for 0x1016's 200 ms, then its
     event TPDO with FAULT and current 0 and an EMCY 0x8130, and no current after it."""
     with _remote_server(rig_dir) as channel:
         lis = _TimedListener(channel)
@@ -301,7 +301,7 @@ def test_sigkill_of_the_loop_the_twin_drive_stops_its_current_within_its_timeout
             t_hb = max(t for t, m in frames if m.arbitration_id == MASTER_HB)
             t_react, ev = next((t, m) for t, m in frames if reacted(m))
             timeout_s = dl.heartbeat_timeout_s(dl.load_eds(EDS, NODE))
-            assert timeout_s == pytest.approx(0.1)
+            assert timeout_s == pytest.approx(0.2)
             delay = t_react - t_hb
             print(f"drive reaction {delay * 1e3:.0f} ms after the master's last heartbeat (time-out {timeout_s * 1e3:.0f} ms)")
             # no earlier than the time-out (less the remote bus's jitter), and within it plus the node's 5 ms check

@@ -106,7 +106,13 @@ class CanopenTwinNode(TwinNode):
         self.t_master: float | None = None  # when the master's last heartbeat came (monotonic)
         self.lost_master_at: float | None = None
         self.states_seen = [self.state]
-        self.local.nmt.state = "PRE-OPERATIONAL"  # boot: the producer heartbeat starts (0x1017)
+        # boot: to pre-operational. canopen's NmtSlave would produce the heartbeat (0x1017) with the bus's
+        # send_periodic, which python-can-remote lacks: the node sends it itself (heartbeat())
+        canopen.nmt.NmtBase.send_command(self.local.nmt, 0x80)
+        self.heartbeat_s = int(dl.od_default(od, 0x1017)) * 1e-3 if 0x1017 in od else 0.0
+        self._t_heartbeat = -1e9
+        self._nmt_code = {name: code for code, name in canopen.nmt.NMT_STATES.items()}
+        self._send_bootup()
         self.current = 0.0
         self._synced = False  # a SYNC came: the next SENSOR frame follows the synchronous TPDOs
 
@@ -180,11 +186,29 @@ class CanopenTwinNode(TwinNode):
         else:
             self._set_state("SWITCH ON DISABLED")
 
+    def _send_bootup(self) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=0x700 + self.node_id, data=b"\x00", is_extended_id=False))
+        except can.CanError:
+            pass
+
+    def heartbeat(self, now: float) -> None:
+        """The producer heartbeat (0x1017): the NMT state every period."""
+        if self.heartbeat_s and now - self._t_heartbeat >= self.heartbeat_s:
+            self._t_heartbeat = now
+            try:
+                self.bus.send(
+                    can.Message(arbitration_id=0x700 + self.node_id, data=bytes([self._nmt_code[self.nmt_state]]), is_extended_id=False)
+                )
+            except can.CanError:
+                pass
+
     def watch_master(self, now: float | None = None) -> bool:
-        """Check the consumer heartbeat; True when it timed out now."""
+        """Send the heartbeat when due, check the consumer heartbeat; True when it timed out now."""
+        now = time.monotonic() if now is None else now
+        self.heartbeat(now)
         if self.timeout_s is None or self.t_master is None:
             return False
-        now = time.monotonic() if now is None else now
         if now - self.t_master > self.timeout_s:
             self._lost_master()
             return True
@@ -248,7 +272,3 @@ class CanopenTwinNode(TwinNode):
             elif self.enabled_now:
                 self.enabled_now = False
                 self._send_sensor()
-
-    def stop(self) -> None:
-        super().stop()
-        self.local.nmt.stop_heartbeat()
