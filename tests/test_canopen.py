@@ -225,6 +225,44 @@ def test_lost_master_in_process_reacts_as_0x6007_says():
             b.shutdown()
 
 
+def test_a_torque_target_carries_the_current_in_per_mille_of_the_rated_current(tmp_path):
+    """An EDS whose RPDO maps the target torque 0x6071 instead of 0x2071: the master sends mode 10 (cyclic
+    synchronous torque) and per mille of 0x6075, the drive applies it (to its 70 mA resolution)."""
+    eds = tmp_path / "torque.eds"
+    eds.write_text(EDS.read_text().replace("DefaultValue=0x20710020", "DefaultValue=0x60710010"))
+    ch = "remsa-canopen-torque"
+    twin_bus, master_bus = (can.Bus(interface="virtual", channel=ch) for _ in range(2))
+    try:
+        twin = CanopenTwinNode(twin_bus, P.nominal(), eds)
+
+        def put(msg, _log):
+            master_bus.send(msg)
+            twin.service()
+
+        drive = dl.CanopenDrive(put, eds)
+        assert drive.torque and drive.report()["target"] == "torque 0x6071"
+        drive.start(None, lambda t: [drive.on_frame(m) for m in _drain(master_bus)])
+        drive.send_current(5.0, None)
+        rated = int(dl.od_default(dl.load_eds(eds, NODE), 0x6075)) * 1e-3
+        assert twin.mode == dl.MODE_CST and twin.current == pytest.approx(round(5.0 / rated * 1e3) * rated / 1e3)
+        assert abs(twin.current - 5.0) <= rated / 2e3
+    finally:
+        twin.stop()
+        for b in (twin_bus, master_bus):
+            b.shutdown()
+
+
+def test_an_eds_for_another_cycle_period_is_refused(capsys, tmp_path, tuning_file):
+    eds = tmp_path / "slow.eds"
+    old = "ParameterName=Communication cycle period\nObjectType=0x7\nDataType=0x0007\nAccessType=rw\nDefaultValue=250\n"
+    assert old in EDS.read_text()
+    eds.write_text(EDS.read_text().replace(old, old.replace("=250", "=1000")))
+    assert "DefaultValue=1000" in eds.read_text()
+    argv = ("--interface", "virtual", "--transport", "canopen", "--eds", str(eds))
+    code, _, err = run_cli(capsys, "run", "--tuning", str(tuning_file), *argv)
+    assert_one_line_error(code, err, "0x1006 = 1000 us", "250 us")
+
+
 class _TimedListener:
     """A second node on the remote bus: every frame with the monotonic time it arrived (its own thread)."""
 

@@ -142,11 +142,12 @@ class CanopenDrive:
     """A CiA 402 drive on ``node_id`` over CANopen, its PDOs read from ``eds`` (see the module docstring).
 
     ``put(msg, log)``: the loop's send of one frame. ``heartbeat_s``: the master's heartbeat period
-    (wall clock; the drive's time-out in 0x1016 must be longer)."""
+    (wall clock; the drive's time-out in 0x1016 must be longer). ``cycle_s``: the loop's tick, which the
+    drive's communication cycle period (0x1006) must equal when it gives one."""
 
     name = "canopen"
 
-    def __init__(self, put, eds: str | Path, node_id: int = 1, heartbeat_s: float = 0.02):
+    def __init__(self, put, eds: str | Path, node_id: int = 1, heartbeat_s: float = 0.02, cycle_s: float | None = None):
         import canopen
 
         self.eds, self.node_id, self.heartbeat_s = Path(eds), node_id, heartbeat_s
@@ -159,6 +160,11 @@ class CanopenDrive:
         self.node.rpdo.read(from_od=True)
         self.node.tpdo.read(from_od=True)
         self.timeout_s = heartbeat_timeout_s(od)
+        period_us = self._default(0x1006, 1.0)
+        if cycle_s is not None and period_us and abs(period_us - cycle_s * 1e6) > 0.5:
+            raise UserError(
+                f"EDS file {self.eds}: communication cycle period 0x1006 = {period_us:g} us, but the loop ticks every {cycle_s * 1e6:g} us"
+            )
         if self.timeout_s is not None and self.timeout_s <= 2 * heartbeat_s:
             raise UserError(
                 f"EDS file {self.eds}: the drive's heartbeat time-out {self.timeout_s * 1e3:g} ms (0x1016) must exceed twice "

@@ -133,7 +133,7 @@ def run_rig(
     ``stop_event`` and ``stop_request``: see :class:`RigLoop`. ``transport``: ``native`` (the DBC's
     DRIVE_CMD) or ``canopen`` (a CiA 402 drive described by ``eds``; rig.drive_link)."""
     scenario = scenario.validate()
-    drive = drive_link_factory(transport, eds)  # a bad EDS is refused before compiling anything
+    drive = drive_link_factory(transport, eds, params.controller.Ts)  # a bad EDS is refused before compiling anything
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
@@ -178,7 +178,7 @@ def run_rig(
 TRANSPORTS = ("native", "canopen")
 
 
-def drive_link_factory(transport: str, eds: str | Path | None):
+def drive_link_factory(transport: str, eds: str | Path | None, cycle_s: float | None = None):
     """None (the loop's native DRIVE_CMD), or ``make(put)`` of a CANopen drive link on ``eds`` (checked now)."""
     if transport not in TRANSPORTS:
         raise UserError(f"transport {transport}: must be one of {', '.join(TRANSPORTS)}", "transport")
@@ -190,8 +190,8 @@ def drive_link_factory(transport: str, eds: str | Path | None):
         raise UserError("transport canopen: needs eds, the drive's EDS file", "transport", "eds")
     from .drive_link import CanopenDrive
 
-    CanopenDrive(lambda msg, log: None, eds)  # parse and check it once, before anything is compiled
-    return lambda put: CanopenDrive(put, eds)
+    CanopenDrive(lambda msg, log: None, eds, cycle_s=cycle_s)  # parse and check it once, before anything is compiled
+    return lambda put: CanopenDrive(put, eds, cycle_s=cycle_s)
 
 
 def sensor_noise_report(params: Params, twin_truth: Params | None, interface: str, with_twin: bool) -> dict:
