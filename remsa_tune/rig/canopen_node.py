@@ -256,7 +256,11 @@ class CanopenTwinNode(TwinNode):
         super()._send_sensor()
 
     def service(self) -> None:
-        self.watch_master()
+        """In the loop's thread (rig.twin_node.TwinNode.service): the heartbeat when due. The consumer heartbeat
+        is not checked here: a node served by the master's own thread cannot outlive it, and a stall of that
+        thread under load is not a lost master. The check runs where the node has its own thread (_serve), and
+        watch_master(now) can be called with any clock."""
+        self.heartbeat(time.monotonic())
         super().service()
 
     def _serve(self) -> None:
