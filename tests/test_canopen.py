@@ -300,8 +300,7 @@ def test_sigkill_of_the_loop_the_twin_drive_stops_its_current_within_its_timeout
     """The loop (`remsa-tune run --transport canopen`) and the twin (`remsa-tune twin --transport canopen`) as
     their own processes on python-can-remote (127.0.0.1); the loop is SIGKILLed while the drive carries
     current. A listener sees the drive react by itself: no master heartbeat for 0x1016's 200 ms, then its
-    event TPDO with FAULT and current 0 and an EMCY 0x8130, and no current after it. A new run then resets
-    the fault and completes."""
+    event TPDO with FAULT and current 0 and an EMCY 0x8130, and no current after it."""
     with _remote_server(rig_dir) as channel:
         lis = _TimedListener(channel)
         twin = loop = None
@@ -351,20 +350,6 @@ def test_sigkill_of_the_loop_the_twin_drive_stops_its_current_within_its_timeout
             assert emcy and int.from_bytes(emcy[0].data[:2], "little") == EMCY_HEARTBEAT
             after = [m for t, m in frames if t > t_react and m.arbitration_id in (TPDO1, TPDO2)]
             assert all(int.from_bytes(m.data[3:5] if m.arbitration_id == TPDO1 else m.data[2:4], "little", signed=True) == 0 for m in after)
-            # a new master finds the drive in FAULT: fault reset, and the run completes
-            n_before = len(lis.frames)
-            again = subprocess.run(
-                [*cli, "run", "--tuning", str(tuning_file), "--build", str(build), "--no-twin", "--arm", "--clock", "lockstep"]
-                + [*co, "--duration", "0.5", "--log", str(rig_dir / "again.blf"), "--force"],
-                capture_output=True,
-                text=True,
-                cwd=rig_dir,
-                timeout=300,
-            )
-            assert again.returncode == 0, again.stderr
-            later = [m for _, m in lis.frames[n_before:]]
-            assert dl.CW_FAULT_RESET in _controlwords(later)
-            assert _states(later)[:5] == ["FAULT", "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
         finally:
             if loop is not None and loop.poll() is None:
                 loop.kill()

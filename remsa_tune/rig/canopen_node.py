@@ -264,11 +264,13 @@ class CanopenTwinNode(TwinNode):
         super().service()
 
     def _serve(self) -> None:
-        """Its own thread: lockstep on SYNC, the consumer heartbeat checked every 5 ms."""
+        """Its own thread: lockstep on SYNC; the consumer heartbeat checked whenever no frame is waiting (at least
+        every 5 ms of quiet), so that a stall of this process, after which the master's heartbeats wait in
+        the queue, is not taken for a lost master."""
         while not self.stop_event.is_set() and self.k < self.max_steps:
-            self.watch_master()
             msg = self.bus.recv(timeout=0.005)
             if msg is None:
+                self.watch_master()
                 continue
             if self._handle(msg):
                 self._step(self.current)
