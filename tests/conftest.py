@@ -103,6 +103,7 @@ HEAVY_FILES = frozenset(
         "test_rig.py",
         "test_rig_safety.py",
         "test_rig_sweep.py",
+        "test_canopen.py",
         "test_campaign.py",
         "test_monitor.py",
         "test_readme.py",
