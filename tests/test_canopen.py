@@ -378,3 +378,8 @@ def test_an_eds_without_the_target_is_refused(capsys, tmp_path, tuning_file):
         capsys, "run", "--tuning", str(tuning_file), "--interface", "virtual", "--transport", "canopen", "--eds", str(broken)
     )
     assert_one_line_error(code, err, f"EDS file {broken}", "0x2071")
+
+
+def test_the_canopen_twin_refuses_a_wall_clock(capsys):
+    code, _, err = run_cli(capsys, "twin", "--interface", "virtual", "--transport", "canopen", "--eds", str(EDS), "--clock", "wall")
+    assert_one_line_error(code, err, "--transport canopen", "--clock lockstep")
