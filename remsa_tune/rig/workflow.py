@@ -128,12 +128,16 @@ def run_rig(
     stop_event=None,
     stop_request=None,
     events_extra: dict | None = None,
+    transport: str = "native",
+    eds: str | Path | None = None,
 ) -> RunResult:
     """Run the rig loop; on the virtual interface an in-process twin answers (unless with_twin=False).
 
     ``clock`` None: wall on a real interface, lockstep on ``virtual``. ``telemetry``,
-    ``stop_event`` and ``stop_request``: see :class:`RigLoop`."""
+    ``stop_event`` and ``stop_request``: see :class:`RigLoop`. ``transport``: ``native`` (the DBC's
+    DRIVE_CMD) or ``canopen`` (a CiA 402 drive described by ``eds``; rig.drive_link)."""
     scenario = scenario.validate()
+    drive = drive_link_factory(transport, eds, params.controller.Ts)  # a bad EDS is refused before compiling anything
     cfg = bus_config(interface, channel, bitrate, arm)  # refuse (no --arm) before compiling anything
     check_loop_on_bus(params.controller.Ts, scenario.c_em_N_s_m, cfg)
     check_log_path(log_path)
@@ -167,9 +171,12 @@ def run_rig(
             stop_event=stop_event,
             stop_request=stop_request,
             events_extra=events_extra,
+            drive=drive,
         )
 
-    session = BusSession(make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults)
+    session = BusSession(
+        make_loop, interface, channel, bitrate, arm, twin_truth or params, with_twin, twin_seed, twin_faults, transport=transport, eds=eds
+    )
     context = monitor_context(tuning, params, scenario, session.loop, interface, limits)
     session.loop.events_extra.setdefault("run_context", context)  # the replay shows what the live monitor showed
     if callable(getattr(telemetry, "describe", None)):  # the live monitor shows what runs, and its limits
@@ -206,6 +213,25 @@ def monitor_context(
     }
 
 
+TRANSPORTS = ("native", "canopen")
+
+
+def drive_link_factory(transport: str, eds: str | Path | None, cycle_s: float | None = None):
+    """None (the loop's native DRIVE_CMD), or ``make(put)`` of a CANopen drive link on ``eds`` (checked now)."""
+    if transport not in TRANSPORTS:
+        raise UserError(f"transport {transport}: must be one of {', '.join(TRANSPORTS)}", "transport")
+    if transport == "native":
+        if eds is not None:
+            raise UserError("eds: only transport canopen reads an EDS file", "eds", "transport")
+        return None
+    if eds is None:
+        raise UserError("transport canopen: needs eds, the drive's EDS file", "transport", "eds")
+    from .drive_link import CanopenDrive
+
+    CanopenDrive(lambda msg, log: None, eds, cycle_s=cycle_s)  # parse and check it once, before anything is compiled
+    return lambda put: CanopenDrive(put, eds, cycle_s=cycle_s)
+
+
 def sensor_noise_report(params: Params, twin_truth: Params | None, interface: str, with_twin: bool) -> dict:
     """The sensor noise of a run over CAN: who adds it to the readings (the in-process twin, from
     its truth's ``[sensors]``, or the bench's own sensors, which the loop cannot know), and the
@@ -234,7 +260,9 @@ class BusSession:
     ``with_twin``) and the loop built on it by ``make_loop(bus, peer)`` (``.loop``); ``run()`` runs
     it and closes the bus and the twin whatever happens."""
 
-    def __init__(self, make_loop, interface, channel, bitrate, arm, twin_truth, with_twin, twin_seed, twin_faults):
+    def __init__(
+        self, make_loop, interface, channel, bitrate, arm, twin_truth, with_twin, twin_seed, twin_faults, transport="native", eds=None
+    ):
         if interface == "virtual" and not channel:
             channel = DEFAULT_CHANNEL
         self.bus = open_bus(interface, channel, bitrate, arm)
@@ -245,7 +273,12 @@ class BusSession:
                 # the in-process twin answers each frame in the loop's own thread (TwinNode.service): a
                 # Python thread cannot free-run a plant at 4 kHz beside the loop, so with --clock wall
                 # the loop's 4 kHz schedule sets the pace and the twin steps once per drive command
-                self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
+                if transport == "canopen":  # the twin's drive as a CiA 402 node on the same EDS
+                    from .canopen_node import CanopenTwinNode
+
+                    self.node = CanopenTwinNode(twin_bus, twin_truth, eds, seed=twin_seed, faults=twin_faults)
+                else:
+                    self.node = TwinNode(twin_bus, twin_truth, seed=twin_seed, clock="lockstep", faults=twin_faults)
             self.loop = make_loop(self.bus, self.node.service if self.node is not None else None)
             if self.node is not None and getattr(self.loop, "peer_idle", 0) is None:
                 self.loop.peer_idle = _twin_idle(self.node)  # it settles after the safe stop without commands
@@ -255,6 +288,7 @@ class BusSession:
 
     def close(self) -> None:
         if self.node is not None:
+            self.node.stop()
             shutdown_quietly(self.node.bus)
         shutdown_quietly(self.bus)
 
@@ -279,8 +313,11 @@ def serve_twin(
     clock: str = "lockstep",
     seed: int = 0,
     max_seconds: float | None = None,
+    transport: str = "native",
+    eds: str | Path | None = None,
 ) -> int:
-    """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1)."""
+    """Run the twin as its own process on a bus (e.g. python-can-remote on 127.0.0.1); ``transport`` canopen:
+    its drive is a CiA 402 node of ``eds`` (rig.canopen_node; lockstep on SYNC)."""
     import logging
     import time
 
@@ -288,11 +325,20 @@ def serve_twin(
         why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
         bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
+    drive_link_factory(transport, eds)  # the same checks as the loop's
+    if transport == "canopen" and clock != "lockstep":
+        raise UserError("transport canopen: the twin's CiA 402 drive steps on SYNC (clock lockstep only)", "clock", "transport")
     bus = open_bus(interface, channel, bitrate, True)
-    node = TwinNode(bus, truth, seed=seed, clock=clock)
-    node.on_timeout = lambda r: logging.getLogger(__name__).warning(
-        "twin: no DRIVE_CMD for %.1f ms: current %.2f A set to 0 A by the node, STATUS fault sent", r["silent_ms"], r["current_A"]
-    )
+    if transport == "canopen":
+        from .canopen_node import CanopenTwinNode
+
+        assert eds is not None  # drive_link_factory refused a canopen transport without one
+        node: TwinNode = CanopenTwinNode(bus, truth, eds, seed=seed)
+    else:
+        node = TwinNode(bus, truth, seed=seed, clock=clock)
+        node.on_timeout = lambda r: logging.getLogger(__name__).warning(
+            "twin: no DRIVE_CMD for %.1f ms: current %.2f A set to 0 A by the node, STATUS fault sent", r["silent_ms"], r["current_A"]
+        )
     node.start()
     logging.getLogger(__name__).info(
         "twin serving on %s %s (%s clock, truth %s); Ctrl-C stops it", interface, channel or "", clock, truth.source
