@@ -116,6 +116,14 @@ class CompensationParams:
             "0: at gp_cem (the paper's fixed G_p; optional key)",
         },
     )
+    preview_lead_s: float = field(
+        default=0.001,
+        metadata={
+            "unit": "s",
+            "check": NONNEG,
+            "doc": "mode preview: how far ahead the predicted stroke reference feeds MF (optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -218,6 +226,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "a4": (1e-6, 1e16),
     "gp_cem": (0.0, 1e6),
     "gp_scheduled": (0.0, 1.0),
+    "preview_lead_s": (0.0, 0.1),
     "n0": (1e-3, 10.0),
     "n_min": (1e-5, 10.0),
     "oil_temp_C": (-60.0, 250.0),

@@ -115,7 +115,7 @@ class Tuning:
             **self.pid,
             **self.gd,
             gp_cem=self.gp_cem,
-            gp_scheduled=1.0 if self.scheduled and self.compensation == "mf" else 0.0,
+            gp_scheduled=1.0 if self.scheduled and _scheduled_mode(self.compensation) else 0.0,
         )
 
     def model_params(self, plant: Params, at_load: float | None = None) -> Params:
@@ -127,7 +127,7 @@ class Tuning:
         ``at_load``: the load of a LINEAR analysis (poles, margins, covariance), which linearises
         at rest. A scheduled step's damping filter then sits at its steady state at that load,
         which is the design at that load (equivalent to 1e-9, ``tests/test_modes.py``)."""
-        sched = self.scheduled and self.compensation == "mf"
+        sched = self.scheduled and _scheduled_mode(self.compensation)
         gp_cem = at_load if (sched and at_load is not None) else self.gp_cem
         m = self.plant(plant).replace("the tuning's gp.params", **self.model, gp_cem=gp_cem)
         if self.friction_damping:
@@ -300,10 +300,17 @@ def load_tuning(path: str | Path) -> Tuning:
     )
 
 
+def _scheduled_mode(mode: str) -> bool:
+    """Whether the compensation mode designs itself from the c_em of each tick (``Compensation.scheduled``)."""
+    from .models.control import compensation
+
+    return compensation(mode).scheduled
+
+
 def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | None = None):
     """(plant Params, model Params) for a LINEAR analysis at c_em: the one place tuning meets plant
     (a time-domain run uses the deployed design, ``Tuning.model_params(plant)``)."""
     if tuning is None:  # a parameter file's own controller: scheduled if it says so
-        sched = mode == "mf" and params.compensation.gp_scheduled > 0
+        sched = _scheduled_mode(mode) and params.compensation.gp_scheduled > 0
         return params, (params.replace(f"{params.source} linearised at c_em = {c_em:g} N*s/m", gp_cem=c_em) if sched else params)
     return tuning.plant(params), tuning.model_params(params, at_load=c_em)

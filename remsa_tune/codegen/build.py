@@ -199,7 +199,7 @@ def generate(
         "tuning_digest": tuning.digest(),
         "compensation": mode,
         "c_em_N_s_m": c_em,
-        "scheduled": tuning.scheduled and mode == "mf",
+        "scheduled": tuning.scheduled and control.compensation(mode).scheduled,
         "model": {
             "source": params.source,
             "carried_by_tuning": tuning.carried_params() is not None and not differing_params(tuning.carried_params(), params),

@@ -82,8 +82,30 @@ def vehicle_step(xv, F_p, w, b, omega0, p):
     return rk4(rhs, xv, p.Ts)
 
 
+def preview_size(n_preview: int) -> int:
+    """The size of the step's road input: 1 (w_k), or H + 2 ([w_k .. w_{k+H}, preview valid])."""
+    return n_preview + 2 if n_preview else 1
+
+
+def preview_inputs(n_preview: int) -> tuple[str, ...]:
+    """The names of the preview's per-step inputs after HIL_INPUTS: the samples ahead and the flag."""
+    return (*(f"road_white_noise_ahead_{j}" for j in range(1, n_preview + 1)), "preview_valid") if n_preview else ()
+
+
+def preview_references(xv, F_p, w, b, omega0, p, n_preview: int):
+    """[theta_ref at k, k+1, .., k+H+1, valid]: the stroke reference (eq 12) predicted by the quarter car
+    and road (:func:`vehicle_step`, the step's own) from the state ``xv`` with the road samples ahead
+    w = [w_k .. w_{k+H}, valid] and the measured F_p held."""
+    refs = [quarter_car.stroke_reference(xv, p)]
+    x = xv
+    for j in range(n_preview + 1):
+        x = vehicle_step(x, F_p, w[j], b, omega0, p)
+        refs.append(quarter_car.stroke_reference(x, p))
+    return ca.vertcat(*refs, w[n_preview + 1])
+
+
 class HilModel:
-    """Symbolic functions of the HiL loop for one compensation mode ("none", "inverse", "mf")."""
+    """Symbolic functions of the HiL loop for one compensation mode (``models.modes.REGISTRY``)."""
 
     def __init__(self, mode: str = "mf"):
         self.structure = control.structure(mode)
@@ -96,24 +118,32 @@ class HilModel:
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
         self.nx_rt = quarter_car.NX + 1 + st.nx
         self.nx = bench.NX + self.nx_rt
+        #: road samples ahead the step takes (the mode's n_preview); its road input is then the
+        #: vector road_preview = [w_k .. w_{k+H}, preview valid] (n_road = H + 2), else the scalar w
+        self.n_preview = control.compensation(mode).n_preview
+        self.n_road = preview_size(self.n_preview)
+        self.road_input = "road_preview" if self.n_preview else "w"
+        #: hil_step_u's u: HIL_INPUTS, then the samples ahead and the flag (preview modes only)
+        self.hil_inputs = HIL_INPUTS + preview_inputs(self.n_preview)
 
         # --- real-time step (quarter car + road + compensation + PID) ---
         xrt = ca.SX.sym("x_rt", self.nx_rt)
         meas = ca.SX.sym("meas", 2)  # theta_l [rad], F_p [N]
-        w = ca.SX.sym("w")
+        w = ca.SX.sym(self.road_input, self.n_road)
         scen = ca.SX.sym("scenario", len(SCENARIO))
         c_em, b, omega0 = scen[0], scen[1], scen[2]
         xv = xrt[: quarter_car.NX + 1]
         xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
-        xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
+        refs = preview_references(xv, meas[1], w, b, omega0, p, self.n_preview) if self.n_preview else theta_ref
+        xc_next, out = control.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
+        xv_next = vehicle_step(xv, meas[1], w[0], b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
             "rt_step_" + mode,
             [xrt, meas, w, scen, theta, coeffs],
             [ca.vertcat(xv_next, xc_next), out["i_in"], rt_y],
-            ["x_rt", "meas", "w", "scenario", "theta", "coeffs"],
+            ["x_rt", "meas", self.road_input, "scenario", "theta", "coeffs"],
             ["x_rt_next", "i_in", "y"],
         )
 
@@ -146,17 +176,22 @@ class HilModel:
             "hil_step_noisy_" + mode,
             [x, w, noise, scen, theta, coeffs],
             [ca.vertcat(xb_next, xrt_next), y],
-            ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
+            ["x", self.road_input, "sensor_noise", "scenario", "theta", "coeffs"],
             ["x_next", "y"],
         )
-        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, the sensor noise, c_em
-        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
+        u3 = ca.SX.sym("u", len(self.hil_inputs))  # HIL_INPUTS: the road sample, the sensor noise, c_em; then the preview
+        w_u = ca.vertcat(u3[0], u3[len(HIL_INPUTS) :]) if self.n_preview else u3[0]
+        xu, yu = self.hil_step_noisy(x, w_u, u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
         self.hil_step_u = ca.Function(
             "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
         )
         xn0, y0 = self.hil_step_noisy(x, w, ca.DM.zeros(2), scen, theta, coeffs)
         self.hil_step = ca.Function(
-            "hil_step_" + mode, [x, w, scen, theta, coeffs], [xn0, y0], ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"]
+            "hil_step_" + mode,
+            [x, w, scen, theta, coeffs],
+            [xn0, y0],
+            ["x", self.road_input, "scenario", "theta", "coeffs"],
+            ["x_next", "y"],
         )
 
         # --- position-controlled bench with an external reference (Fig 5, sweeps) ---

@@ -15,6 +15,7 @@ from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
 from ..names import index_map
 from ..params import Params
+from ..road_file import road_sequence
 from .compiled import compiled_loop
 
 UI = index_map("HilInput", HIL_INPUTS)
@@ -37,6 +38,8 @@ class Scenario:
     sensor_noise_N: float | None = None
     #: c_em over the run (a square wave, a skyhook-like law, a file); None: c_em_N_s_m throughout
     cem_profile: CemProfile | None = None
+    #: a road profile file (``road_file``: z_road over time or distance); None: the seeded ISO 8608 road
+    road_file: str | None = None
 
     def cem_samples(self, n: int, Ts: float) -> np.ndarray:
         """The REmSA damping [N*s/m] of every tick."""
@@ -165,12 +168,15 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     loop = compiled_loop(model.hil_step_u)
     theta = np.array(params.vector())
     coeffs = design_coeffs(design_model, sc.compensation)
-    b, omega0, scale = road.coefficients(params, sc.road_class, sc.speed_kmh, sc.road_convention)
     n = int(round(sc.duration_s / Ts))
     if n < 2:
         raise UserError(f"duration_s = {sc.duration_s:g}: shorter than two samples of Ts = {Ts:g} s", "duration_s")
-    u = np.zeros((n, len(HIL_INPUTS)))
-    u[:, UI.road_white_noise] = road.white_noise(n, sc.seed) * scale
+    W, b, omega0, known = road_sequence(sc, params, n, model.n_preview)
+    u = np.zeros((n, len(model.hil_inputs)))
+    if model.n_preview:  # [w_k, the samples ahead, valid]: HIL_INPUTS first, then the preview
+        u[:, UI.road_white_noise], u[:, len(HIL_INPUTS) :] = W[:, 0], W[:, 1:]
+    else:
+        u[:, UI.road_white_noise] = W
     u[:, UI.c_em_N_s_m] = sc.cem_samples(n, Ts)
     noise_deg, noise_N = sc.sensor_noise(params)
     sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
@@ -200,6 +206,8 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "linear_stable": not unstable,
         "unstable_poles": [p.as_dict() for p in unstable],
         "completed_steps": int(done),
+        "road_samples_known": int(known),
+        "preview_lost_at_s": (float(np.argmin(W[:, -1]) * Ts) if model.n_preview and W[-1, -1] == 0 else None),
         "sensor_noise": {"angle_std_deg": noise_deg, "force_std_N": noise_N},
     }
     m["warnings"] = metrics.result_warnings(m, i_sat_A=params.bench.i_sat)

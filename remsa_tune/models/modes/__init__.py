@@ -7,9 +7,9 @@ modes from this registry.
 
 from __future__ import annotations
 
-from . import inverse, mf, none
+from . import inverse, mf, none, preview
 from .base import Compensation
 
-REGISTRY: dict[str, Compensation] = {m.name: m for m in (none.MODE, inverse.MODE, mf.MODE)}
+REGISTRY: dict[str, Compensation] = {m.name: m for m in (none.MODE, inverse.MODE, mf.MODE, preview.MODE)}
 
 __all__ = ["REGISTRY", "Compensation"]

@@ -17,13 +17,17 @@ class Compensation:
     (theta_d [rad], i_ff [A], x_next) from its states x, the stroke reference theta_ref [rad], the
     REmSA damping c_em [N*s/m] commanded this tick, and its unpacked coefficients ``co``.
     ``scheduled``: whether the mode can design itself from the c_em of each tick (one build for
-    every load); ``description``: one line for help texts and reports.
+    every load); ``description``: one line for help texts and reports. ``n_preview``: how many
+    road samples ahead the step takes (0: causal; H > 0: the step's road input is the vector
+    [w_k .. w_{k+H}, preview valid] and the mode's theta_ref is the vector of predicted references
+    [theta_ref at k .. k+H+1, preview valid], see ``models.hil``).
     """
 
     name: str
     structure: Structure
     description: str
     scheduled: bool = False
+    n_preview: int = 0
 
     def design(self, p) -> dict:
         raise NotImplementedError
