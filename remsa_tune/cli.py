@@ -69,6 +69,15 @@ def _cem_profile_arg(g) -> None:
     )
 
 
+def _road_file_arg(g) -> None:
+    g.add_argument(
+        "--road",
+        metavar="FILE",
+        help="a road profile instead of the ISO 8608 generator: CSV, Parquet or .mat with time_s,z_road_m "
+        "or distance_m,z_road_m (driven at --speed-kmh)",
+    )
+
+
 def _truth_overrides(p: argparse.ArgumentParser) -> None:
     """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
     _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
@@ -94,7 +103,8 @@ def _out_args(p: argparse.ArgumentParser) -> None:
 def _scenario_args(p: argparse.ArgumentParser, cem_default: float = 0.0) -> None:
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default 0)")
-    g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none"), help="default mf")
+    g.add_argument("--compensation", default="mf", choices=("mf", "inverse", "none", "preview"), help="default mf")
+    _road_file_arg(g)
     g.add_argument("--road-class", default="B", metavar="A-H", help="ISO 8608 class (default B)")
     g.add_argument("--speed-kmh", type=float, default=70.0, help="vehicle speed [km/h] (default 70)")
     g.add_argument(
@@ -473,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=0.0, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)")
     _cem_profile_arg(g)
+    _road_file_arg(g)
     g.add_argument("--road-class", default="B", metavar="A-H")
     g.add_argument("--speed-kmh", type=float, default=70.0)
     g.add_argument("--road-convention", default="paper", choices=("iso8608", "paper"), help="default paper")
@@ -667,6 +678,7 @@ def cmd_simulate(args) -> int:
         road_convention=args.road_convention,
         duration_s=args.duration,
         seed=args.seed,
+        road_file=args.road,
         sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
         sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
     ).validate()
@@ -1150,6 +1162,7 @@ def _run(args, stop) -> int:
         road_convention=args.road_convention,
         duration_s=args.duration,
         seed=args.seed,
+        road_file=args.road,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
@@ -1354,6 +1367,7 @@ FLAGS = {
     "seed": "--seed",
     "c_em_N_s_m": "--cem",
     "cem_profile": "--cem-profile",
+    "road_file": "--road",
     "plant_differs": "--plant-differs",
     "params": "--params",
     "speed_kmh": "--speed-kmh",

@@ -18,11 +18,11 @@ import numpy as np
 
 from . import metrics, twin
 from .codegen.binding import RtStep
-from .models import road
 from .models.control import DEG_PER_RAD
 from .models.hil import RT_OUTPUTS
 from .names import index_map
 from .params import Params
+from .road_file import road_sequence
 from .sim.compiled import NativeFunction
 from .sim.simulate import Scenario
 
@@ -40,8 +40,7 @@ def drive_build(folder: str | Path, truth: Params, scenario: Scenario, road_para
     plant = twin.effective_params(truth)
     Ts = plant.controller.Ts
     n = int(round(sc.duration_s / Ts))
-    b, om, scale = road.coefficients(road_params or plant, sc.road_class, sc.speed_kmh, sc.road_convention)
-    w = road.white_noise(n, sc.seed) * scale
+    w, b, om, _ = road_sequence(sc, road_params or plant, n, rt.n_preview)  # rows [w_k .. w_{k+H}, valid] for a preview step
     cem = sc.cem_samples(n, Ts).tolist()
     w = w.tolist()
     rt.set_scenario(float(cem[0]), b, om)

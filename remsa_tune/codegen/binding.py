@@ -58,9 +58,13 @@ class RtStep:
 
     manifest: dict  # set by from_build
 
-    def __init__(self, library: str | Path, function: str, nx: int, n_theta: int, n_coeffs: int):
+    def __init__(self, library: str | Path, function: str, nx: int, n_theta: int, n_coeffs: int, n_preview: int = 0):
+        #: road samples ahead the step takes (the manifest's n_preview): ``step``'s w is then the
+        #: row [w_k .. w_{k+H}, preview valid]
+        self.n_preview = n_preview
+        n_road = n_preview + 2 if n_preview else 1
         self.nf = NativeFunction(
-            library, function, [nx, len(RT_MEASUREMENTS), 1, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, len(RT_OUTPUTS), len(FLAGS)]
+            library, function, [nx, len(RT_MEASUREMENTS), n_road, 3, n_theta, n_coeffs, len(LIMITS)], [nx, 1, len(RT_OUTPUTS), len(FLAGS)]
         )
         self.x, self.meas, self.w, self.scen, self.theta, self.coeffs, self.limits = self.nf.inputs
         self.xn, self.i_in, self.y, self.flags = self.nf.outputs
@@ -73,7 +77,9 @@ class RtStep:
     def from_build(folder: str | Path, theta=None, coeffs=None) -> RtStep:
         folder = Path(folder)
         man = check_build(folder)
-        rt = RtStep(folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"])
+        rt = RtStep(
+            folder / "libremsa_rt.so", man["function"], man["nx_rt"], len(man["parameters"]), man["n_coeffs"], int(man.get("n_preview", 0))
+        )
         lib = rt.nf._lib
         const = lambda name, n: list((ctypes.c_double * n).in_dll(lib, name))  # noqa: E731
         rt.load(
@@ -94,11 +100,15 @@ class RtStep:
     def set_scenario(self, c_em: float, road_gain: float, omega0: float) -> None:
         self.scen[0], self.scen[1], self.scen[2] = c_em, road_gain, omega0
 
-    def step(self, theta_rad: float, force_N: float, p_a_Pa: float, p_b_Pa: float, w: float) -> float:
-        """One tick; returns the applied current [A]. Outputs stay in self.y, flags in self.flags."""
+    def step(self, theta_rad: float, force_N: float, p_a_Pa: float, p_b_Pa: float, w) -> float:
+        """One tick; returns the applied current [A]. Outputs stay in self.y, flags in self.flags.
+        ``w``: the road sample, or for a preview step the row [w_k .. w_{k+H}, preview valid]."""
         m = self.meas
         m[M.theta_l_rad], m[M.F_p_N], m[M.p_a_Pa], m[M.p_b_Pa] = theta_rad, force_N, p_a_Pa, p_b_Pa
-        self.w[0] = w
+        if self.n_preview:
+            self.w[:] = w
+        else:
+            self.w[0] = w
         if self._call(*self._args):
             raise RuntimeError("the real-time step returned an error")
         ctypes.memmove(self.x, self.xn, self._nbytes)

@@ -48,7 +48,7 @@ def rt_tick(mode: str) -> ca.Function:
     theta = theta_symbol()
     x = ca.SX.sym("x_rt", m.nx_rt)
     meas = ca.SX.sym("meas", len(RT_MEASUREMENTS))
-    w = ca.SX.sym("w")
+    w = ca.SX.sym(m.road_input, m.n_road)  # w_k, or a preview mode's [w_k .. w_{k+H}, valid]
     scen = ca.SX.sym("scenario", 3)
     co = ca.SX.sym("coeffs", m.n_coeffs)
     lim = ca.SX.sym("limits", len(LIMITS))
@@ -57,7 +57,7 @@ def rt_tick(mode: str) -> ca.Function:
         "rt_tick_" + mode,
         [x, meas, w, scen, theta, co, lim],
         [xn, i_in, y, limit_flags(meas, y[RT_OUTPUTS.index("i_cmd_A")], lim)],
-        ["x_rt", "meas", "w", "scenario", "theta", "coeffs", "limits"],
+        ["x_rt", "meas", m.road_input, "scenario", "theta", "coeffs", "limits"],
         ["x_rt_next", "i_in", "y", "flags"],
     )
 
@@ -120,33 +120,54 @@ TEST_MAIN = r"""/* remsa-tune generated test program: runs the real-time step ov
 #include "@NAME@.h"
 #include "remsa_rt_data.h"
 
+static int cmp_double(const void* a, const void* b) {
+  double d = *(const double*)a - *(const double*)b;
+  return (d > 0) - (d < 0);
+}
+
 int main(int argc, char** argv) {
   long n = argc > 1 ? atol(argv[1]) : 1000000;
   casadi_int sz_arg, sz_res, sz_iw, sz_w;
   @NAME@_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
   const casadi_real* arg[16]; casadi_real* res[16];
   casadi_int iw[64]; casadi_real* w = (casadi_real*)malloc(sizeof(casadi_real) * (size_t)(sz_w + 1));
-  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[REMSA_RT_NMEAS] = {0}, wn = 0, i_in = 0, y[REMSA_RT_NY] = {0}, flags[REMSA_RT_NFLAG];
+  double x[REMSA_RT_NX] = {0}, xn[REMSA_RT_NX], meas[REMSA_RT_NMEAS] = {0}, wn[REMSA_RT_NROAD] = {0};
+  double i_in = 0, y[REMSA_RT_NY] = {0}, flags[REMSA_RT_NFLAG];
   meas[REMSA_RT_MEAS_P_A_PA] = meas[REMSA_RT_MEAS_P_B_PA] = REMSA_RT_PRECHARGE_PA;
   if (sz_arg > 16 || sz_res > 16 || sz_iw > 64) { fprintf(stderr, "work sizes exceed the test's buffers\n"); return 1; }
   unsigned long long s = 88172645463325252ULL;
-  double sum = 0;
-  struct timespec t0, t1;
+  double sum = 0, worst = 0;
+  int per_call = argc > 2; /* a second argument: time every call, print the median and the worst */
+  double* t_call = per_call ? (double*)malloc(sizeof(double) * (size_t)n) : 0;
+  struct timespec t0, t1, c0, c1;
   clock_gettime(CLOCK_MONOTONIC, &t0);
   for (long k = 0; k < n; ++k) {
     s ^= s << 13; s ^= s >> 7; s ^= s << 17;
-    wn = ((double)(s % 2000001) / 1000000.0 - 1.0);
+    for (int j = REMSA_RT_NROAD - 1; j > 0; --j) wn[j] = wn[j - 1]; /* the samples ahead shift by one */
+    wn[0] = ((double)(s % 2000001) / 1000000.0 - 1.0);
+    if (REMSA_RT_NPREVIEW > 0) wn[REMSA_RT_NROAD - 1] = 1.0; /* preview valid */
     meas[REMSA_RT_MEAS_THETA_L_RAD] = 0.5 * y[REMSA_RT_Y_THETA_REF_RAD] * (k > 0); meas[REMSA_RT_MEAS_F_P_N] = 0.0;
-    arg[0] = x; arg[1] = meas; arg[2] = &wn; arg[3] = remsa_rt_scenario; arg[4] = remsa_rt_theta;
+    arg[0] = x; arg[1] = meas; arg[2] = wn; arg[3] = remsa_rt_scenario; arg[4] = remsa_rt_theta;
     arg[5] = remsa_rt_coeffs; arg[6] = remsa_rt_limits;
     res[0] = xn; res[1] = &i_in; res[2] = y; res[3] = flags;
+    if (per_call) clock_gettime(CLOCK_MONOTONIC, &c0);
     if (@NAME@(arg, res, iw, w, 0)) { fprintf(stderr, "step failed\n"); return 1; }
+    if (per_call) {
+      clock_gettime(CLOCK_MONOTONIC, &c1);
+      t_call[k] = (c1.tv_sec - c0.tv_sec) * 1e9 + (c1.tv_nsec - c0.tv_nsec);
+      if (t_call[k] > worst) worst = t_call[k];
+    }
     for (int i = 0; i < REMSA_RT_NX; ++i) x[i] = xn[i];
     sum += i_in;
   }
   clock_gettime(CLOCK_MONOTONIC, &t1);
   double ns = ((t1.tv_sec - t0.tv_sec) * 1e9 + (t1.tv_nsec - t0.tv_nsec)) / (double)n;
   printf("steps %ld checksum %.17g ns_per_step %.1f\n", n, sum, ns);
+  if (per_call) {
+    qsort(t_call, (size_t)n, sizeof(double), cmp_double);
+    printf("median_ns %.1f worst_ns %.1f\n", t_call[n / 2], worst);
+    free(t_call);
+  }
   free(w);
   return 0;
 }
@@ -215,7 +236,7 @@ def generate(
         [c_em, road_gain, omega0],
         head,
         f"tuning {tuning.digest()}",
-        "w",
+        "w" if not m.n_preview else f"road_preview [w_k .. w_(k+{m.n_preview}), preview valid]",
         _precharge_Pa(params),
     )
 
@@ -274,10 +295,14 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
     """Emit fn (and extra functions) with the constants, compile library and test program, write the manifest."""
     name = fn.name()
     nx = fn.size1_in(0)
+    n_road = fn.size1_in(2)  # w_k, or [w_k .. w_{k+H}, valid]
+    n_preview = n_road - 2 if n_road > 1 else 0
     emit_c(name, [fn, *extra], out)
     data_h = (
         f"/* remsa-tune: constants of {what} */\n#ifndef REMSA_RT_DATA_H\n#define REMSA_RT_DATA_H\n"
         f"#define REMSA_RT_NX {nx}\n#define REMSA_RT_NCOEFFS {len(coeffs)}\n"
+        f"#define REMSA_RT_NPREVIEW {n_preview} /* road samples ahead the step takes */\n"
+        f"#define REMSA_RT_NROAD {n_road} /* the road input: w_k, or [w_k .. w_(k+NPREVIEW), preview valid] */\n"
         + _c_indices("MEAS", RT_MEASUREMENTS)
         + _c_indices("Y", RT_OUTPUTS)
         + _c_indices("FLAG", FLAGS)
@@ -314,6 +339,7 @@ def _emit(out: Path, fn: ca.Function, extra, theta, coeffs, lim, scenario, head:
         "design_function": extra[0].name() if extra else None,
         "nx_rt": nx,
         "n_coeffs": len(coeffs),
+        "n_preview": n_preview,
         "inputs": [
             "x_rt",
             "meas [theta_l rad, F_p N, p_a Pa, p_b Pa]",

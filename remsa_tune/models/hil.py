@@ -72,12 +72,14 @@ def bench_measurements(xb, c_em, p):
 
 
 def vehicle_step(xv, F_p, w, b, omega0, p):
-    """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14)."""
+    """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14).
+    ``F_p`` may be a function (x_q, z_road, dz_road) -> F_p of the stage state instead (a prediction)."""
 
     def rhs(x):
         z_r = x[quarter_car.NX]
         dz_r = road.road_rhs(z_r, w, b, omega0)
-        return ca.vertcat(quarter_car.quarter_car_rhs(x[: quarter_car.NX], F_p, z_r, dz_r, p), dz_r)
+        f = F_p(x[: quarter_car.NX], z_r, dz_r) if callable(F_p) else F_p
+        return ca.vertcat(quarter_car.quarter_car_rhs(x[: quarter_car.NX], f, z_r, dz_r, p), dz_r)
 
     return rk4(rhs, xv, p.Ts)
 
@@ -92,14 +94,32 @@ def preview_inputs(n_preview: int) -> tuple[str, ...]:
     return (*(f"road_white_noise_ahead_{j}" for j in range(1, n_preview + 1)), "preview_valid") if n_preview else ()
 
 
-def preview_references(xv, F_p, w, b, omega0, p, n_preview: int):
+def followed_force(c_em, p):
+    """(x_q, z_road, dz_road) -> the load-cell force F_p (eq 10) if the bench followed the stroke
+    reference exactly: v_p = dz_s - dz_u (eqs 11, 12), its rate from the quarter car (eqs 4-5) with
+    that same force (the REmSA inertia's algebraic loop, solved: the car is linear in F_p)."""
+    m_eq, c_load = bench.remsa_force_on_piston_coeffs(c_em, p)
+
+    def force(xq, z_r, dz_r):
+        a0 = quarter_car.quarter_car_rhs(xq, 0, z_r, dz_r, p)
+        a1 = quarter_car.quarter_car_rhs(xq, 1, z_r, dz_r, p)
+        rel0, per_N = a0[1] - a0[3], (a1[1] - a1[3]) - (a0[1] - a0[3])  # relative acceleration, and per newton
+        return (-c_load * (xq[1] - xq[3]) - m_eq * rel0) / (1 + m_eq * per_N)
+
+    return force
+
+
+def preview_references(xv, F_p, w, b, omega0, p, n_preview: int, force="measured", c_em=0):
     """[theta_ref at k, k+1, .., k+H+1, valid]: the stroke reference (eq 12) predicted by the quarter car
     and road (:func:`vehicle_step`, the step's own) from the state ``xv`` with the road samples ahead
-    w = [w_k .. w_{k+H}, valid] and the measured F_p held."""
+    w = [w_k .. w_{k+H}, valid], with the measured F_p held (``force="measured"``) or the force of a
+    bench that follows (``"model"``, :func:`followed_force`: the prediction then does not feed the
+    bench's own response back through the load cell)."""
     refs = [quarter_car.stroke_reference(xv, p)]
     x = xv
+    f = F_p if force == "measured" else followed_force(c_em, p)
     for j in range(n_preview + 1):
-        x = vehicle_step(x, F_p, w[j], b, omega0, p)
+        x = vehicle_step(x, f, w[j], b, omega0, p)
         refs.append(quarter_car.stroke_reference(x, p))
     return ca.vertcat(*refs, w[n_preview + 1])
 
@@ -135,7 +155,8 @@ class HilModel:
         xv = xrt[: quarter_car.NX + 1]
         xc = xrt[quarter_car.NX + 1 :]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        refs = preview_references(xv, meas[1], w, b, omega0, p, self.n_preview) if self.n_preview else theta_ref
+        comp = control.compensation(mode)
+        refs = preview_references(xv, meas[1], w, b, omega0, p, self.n_preview, comp.preview_force, c_em) if self.n_preview else theta_ref
         xc_next, out = control.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
         xv_next = vehicle_step(xv, meas[1], w[0], b, omega0, p)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])

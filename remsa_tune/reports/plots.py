@@ -12,8 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-LABELS = {"none": "no compensation", "inverse": "inverse compensation", "mf": "model following"}
-COLORS = {"none": "#e6a700", "inverse": "#1f77b4", "mf": "#d62728"}
+LABELS = {
+    "none": "no compensation",
+    "inverse": "inverse compensation",
+    "mf": "model following",
+    "preview": "model following with road preview",
+}
+COLORS = {"none": "#e6a700", "inverse": "#1f77b4", "mf": "#d62728", "preview": "#2ca02c"}
 LINEAR = "linear model: no road, no sensor noise"
 
 

@@ -30,11 +30,11 @@ from .. import metrics
 from ..codegen.build import FLAGS, LIMITS
 from ..errors import UserError
 from ..metrics import RunningFit
-from ..models import road
 from ..models.control import DEG_PER_RAD
 from ..models.hil import RT_OUTPUTS
 from ..names import index_map
 from ..params import Params, TwinParams
+from ..road_file import road_sequence
 from ..sim.simulate import Scenario
 from .can_io import FAULTS, MAX_BITRATE, OWN_FRAMES, STATES, codecs, cycle_ticks, database
 from .recorder import Recorder, Reserve, reserve_sizes, write_outputs
@@ -267,7 +267,12 @@ class RigLoop:
         self.rt_options = (rt_options or RtOptions()).checked()
         self.telemetry, self.stop_event = telemetry, stop_event
         self.n = int(round(scenario.duration_s / self.Ts))
-        b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
+        # the step's road input of every tick (the seeded road or a road file; a preview step's rows
+        # [w_k .. w_{k+H}, valid] hold the samples ahead of the tick, zeros and valid 0 past the known road)
+        self.n_preview = getattr(rt, "n_preview", 0)
+        road_w, b, om, known = road_sequence(scenario, params, self.n, self.n_preview)
+        #: the first tick whose preview is not valid (a road file that ends: the step is causal from then on)
+        self.preview_lost_tick = int(np.argmin(road_w[:, -1])) if self.n_preview and self.n and road_w[-1, -1] == 0 else None
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
         # the REmSA damping of every tick: sent in REMSA_CMD (when it changes, and every 10 ms) and
         # fed to the self-scheduling step in the same tick
@@ -276,7 +281,10 @@ class RigLoop:
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
         # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
-        self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale if external is None else external)
+        if self.n_preview and external is None:
+            self.noise = road_w.tolist()  # one row per tick
+        else:
+            self.noise = array("d", road_w if external is None else external)
         if len(self.noise) < self.n:
             raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
@@ -552,6 +560,15 @@ class RigLoop:
                 )
                 self._publish(k, outcome, watch)
             summary.update(self.events_extra)
+            if self.n_preview:  # a lost preview is an event: from that tick on the step is causal (MF)
+                lost = self.preview_lost_tick is not None and k > self.preview_lost_tick
+                summary["preview"] = {
+                    "n_preview": self.n_preview,
+                    "lost": lost,
+                    "lost_at_tick": self.preview_lost_tick if lost else None,
+                    "lost_at_s": self.preview_lost_tick * self.Ts if lost and self.preview_lost_tick is not None else None,
+                    "fallback": "causal compensation for the rest of the run" if lost else None,
+                }
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             summary["write_errors"] = write_outputs(self.table_path, self.events_path, df, summary)
         files = {"can_log": str(self.log_path), "table": str(self.table_path), "events": str(self.events_path)}

@@ -28,6 +28,9 @@ class Compensation:
     description: str
     scheduled: bool = False
     n_preview: int = 0
+    #: the force the preview's prediction applies to the quarter car: "measured" (F_p held) or
+    #: "model" (the force of a bench that follows, ``hil.followed_force``)
+    preview_force: str = "measured"
 
     def design(self, p) -> dict:
         raise NotImplementedError

@@ -13,10 +13,13 @@ the loop's lag: the bench then follows theta_ref itself, not G_d theta_ref.
 The lead is interpolated linearly between ticks (weights ``lead_w`` on the H+2 predictions), so it
 is a continuous tuning parameter (``gd.preview_lead_s``) bounded by the horizon. With a lead of 0,
 or with the valid flag at 0 (a road file that ended, a gap), the step is causal MF exactly: the
-fallback never holds the last command.
+fallback never holds the last command. The step fades the preview out over FADE_S once the flag
+drops (and in over FADE_S at the start), the reference moving from the one ahead to the current one.
 """
 
 from __future__ import annotations
+
+import os
 
 import casadi as ca
 
@@ -28,27 +31,42 @@ from .base import Compensation
 #: (``preview_lead_s``) can use up to N_PREVIEW + 1 ticks of it.
 N_PREVIEW = 16
 N_REFS = N_PREVIEW + 2  # theta_ref at k .. k+H+1
+#: the time [s] over which the step fades the preview in (at the start) and out (when it is lost):
+#: G_p^-1 G_d passes a step of its input through at once (its Tustin form has a direct term), so
+#: switching from the reference ahead to the current one in one tick is a current spike (70 A, at the
+#: drive's limit, for a 2 ms lead at the end of a road file), and so is a linear fade (35 A: G_p^-1
+#: G_d carries the bench's hydraulic mode in its numerator and rings on a kink of its input); a
+#: smootherstep fade (C2) over FADE_S is not.
+FADE_S = 0.05
+#: the force in the prediction: "model" (the REmSA force of a bench that follows, see
+#: ``hil.followed_force``) or "measured" (the load cell's F_p held over the horizon)
+PREVIEW_FORCE = os.environ.get("REMSA_PREVIEW_FORCE", "model")
 
 
 class Preview(Compensation):
     def design(self, p) -> dict:
         lead = ca.fmin(ca.fmax(p.preview_lead_s / p.Ts, 0), N_REFS - 1)  # [ticks]
         w = ca.horzcat(*(ca.fmax(0, 1 - ca.fabs(j - lead)) for j in range(N_REFS)))
-        return {**mf.MODE.design(p), "lead_w": w}
+        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S}
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
+        x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
         if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF
-            th = theta_ref
+            th, a_next = theta_ref, a
         else:  # [theta_ref at k .. k+H+1, valid]
             refs, valid = theta_ref[:N_REFS], theta_ref[N_REFS]
-            th = valid * ca.mtimes(co["lead_w"], refs) + (1 - valid) * refs[0]
-        return mf.MODE.reference_and_feedforward(x, th, c_em, co, p)
+            s = a**3 * (10 - 15 * a + 6 * a**2)  # smootherstep: the fade's first two derivatives start and end at 0
+            th = s * ca.mtimes(co["lead_w"], refs) + (1 - s) * refs[0]
+            a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
+        theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
+        return theta_d, i_ff, ca.vertcat(x_next, a_next)
 
 
 MODE = Preview(
     "preview",
-    C.Structure("preview", mf.MODE.structure.n_mode, C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS))),
+    C.Structure("preview", mf.MODE.structure.n_mode + 1, C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1))),
     "MF fed with the stroke reference predicted preview_lead_s ahead from the road samples ahead (falls back to MF)",
     scheduled=True,
     n_preview=N_PREVIEW,
+    preview_force=PREVIEW_FORCE,
 )

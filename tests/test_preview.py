@@ -1,0 +1,175 @@
+"""Mode "preview" (issue 16): MF fed with the stroke reference predicted from the road samples
+ahead; road profiles from files; the fallback to causal MF when the preview is lost."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from remsa_tune import params as P
+from remsa_tune.cli import main
+from remsa_tune.codegen.binding import RtStep
+from remsa_tune.codegen.build import generate, rt_tick
+from remsa_tune.models.hil import hil_model
+from remsa_tune.models.modes import REGISTRY
+from remsa_tune.rig.workflow import run_rig
+from remsa_tune.road_file import load_profile, road_sequence
+from remsa_tune.sim.simulate import Scenario, simulate
+from remsa_tune.tuning import Tuning
+
+from conftest import assert_one_line_error
+
+H = REGISTRY["preview"].n_preview
+A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
+QUIET = dict(sensor_noise_deg=0.0, sensor_noise_N=0.0)
+
+
+def _params(lead_s: float) -> P.Params:
+    return P.nominal().replace("preview test", preview_lead_s=lead_s)
+
+
+def _tuning(mode: str, lead_s: float = 0.002) -> Tuning:
+    return Tuning.from_params(_params(lead_s), mode, scheduled=True)
+
+
+def _bump(path, duration_s: float = 1.0, height_m: float = 0.004):
+    t = np.arange(0, duration_s + 5e-4, 1e-3)
+    z = np.where((t > 0.2) & (t < 0.5), height_m / 2 * (1 - np.cos(2 * np.pi * (t - 0.2) / 0.3)), 0.0)
+    pd.DataFrame({"time_s": t, "z_road_m": z}).to_csv(path, index=False)
+    return path
+
+
+def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
+    """rt_step of mode preview equals MF's to rounding on random states and inputs, whatever the
+    samples ahead, when the preview is not valid, and when the lead is 0 with it valid."""
+    pv, mf = hil_model("preview"), hil_model("mf")
+    assert pv.n_road == H + 2 and mf.n_road == 1 and pv.rt_step.name_in(2) == "road_preview"
+    rng = np.random.default_rng(3)
+    for lead, valid in ((0.002, 0.0), (0.0, 1.0)):
+        p = _params(lead)
+        theta = np.array(p.vector())
+        co_pv, co_mf = np.array(pv.design(theta)).ravel(), np.array(mf.design(theta)).ravel()
+        for _ in range(20):
+            x = rng.standard_normal(mf.nx_rt) * 1e-3
+            fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead
+            x_pv = np.insert(x, A_AT, fade)
+            meas = [rng.uniform(-0.01, 0.01), rng.uniform(-500, 500)]
+            w = rng.standard_normal(H + 2)
+            w[-1] = valid
+            scen = [rng.uniform(0, 1500), 0.1, 0.5]
+            a = [np.array(v).ravel() for v in pv.rt_step(x_pv, meas, w, scen, theta, co_pv)]
+            b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
+            a[0] = np.delete(a[0], A_AT)
+            for u, v in zip(a, b):
+                np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
+
+
+def test_the_lead_improves_tracking_over_mf_on_the_model():
+    """On the design model (paper tuning, c_em 0 and 1500, 1 s), a 2 ms lead tracks theta_ref closer than MF."""
+    for c_em in (0.0, 1500.0):
+        sc = Scenario(c_em_N_s_m=c_em, duration_s=1.0, **QUIET)
+        g_mf = simulate(_params(0.002), sc, tuning=_tuning("mf")).metrics["fit_ratio_pct"]
+        g_pv = simulate(_params(0.002), sc, tuning=_tuning("preview")).metrics["fit_ratio_pct"]
+        assert g_pv > g_mf + 2, (c_em, g_mf, g_pv)
+
+
+@pytest.mark.parametrize("kind", ["time", "distance"])
+def test_a_road_file_is_what_the_quarter_car_sees(tmp_path, kind):
+    """With road_gain 1 and omega0 0 the step integrates w_k = (z_{k+1} - z_k)/Ts exactly: the
+    simulated z_road equals the file's profile resampled at the tick, to rounding."""
+    rng = np.random.default_rng(1)
+    x = np.linspace(0, 10, 401)
+    z = np.cumsum(rng.standard_normal(401)) * 1e-4
+    z -= z[0]
+    if kind == "time":
+        df, speed = pd.DataFrame({"time_s": x / 10, "z_road_m": z}), 70.0
+    else:
+        df, speed = pd.DataFrame({"distance_m": x, "z_road_m": z}), 36.0
+    path = tmp_path / "road.csv"
+    df.to_csv(path, index=False)
+    t, zf = load_profile(path, speed)
+    r = simulate(P.nominal(), Scenario(duration_s=0.9, speed_kmh=speed, road_file=str(path), compensation="mf", **QUIET))
+    expect = np.interp(r.time_s, t, zf)
+    assert np.max(np.abs(r.signals["z_road_m"] - expect)) < 1e-12 * max(1, np.max(np.abs(zf)))
+    assert np.std(expect) > 1e-4  # a road that moves
+
+
+def test_road_sequence_rows_are_the_samples_ahead_and_the_flag(tmp_path):
+    path = _bump(tmp_path / "b.csv", duration_s=0.05)  # 200 ticks of road
+    sc = Scenario(road_file=str(path), duration_s=0.1)
+    W, b, om, known = road_sequence(sc, P.nominal(), 400, H)
+    w, *_ = road_sequence(sc, P.nominal(), 400, 0)
+    assert (b, om, known) == (1.0, 0.0, 200) and W.shape == (400, H + 2)
+    for j in range(H + 1):
+        np.testing.assert_array_equal(W[: 400 - j, j], w[j:])
+    np.testing.assert_array_equal(W[:, -1], (np.arange(400) + H < 200).astype(float))
+    assert np.isfinite(W).all() and not W[200:, :-1].any()
+
+
+def test_a_road_file_that_ends_falls_back_to_causal_and_stays_stable(tmp_path):
+    """A road file shorter than the run: from the tick its preview runs out the step fades to causal MF,
+    simulate reports when, and the run stays stable without a current spike."""
+    path = _bump(tmp_path / "short.csv", duration_s=0.6)
+    sc = Scenario(road_file=str(path), duration_s=1.2, **QUIET)
+    r = simulate(_params(0.002), sc, tuning=_tuning("preview"))
+    m = r.metrics
+    lost = round(0.6 / 2.5e-4) - H
+    assert m["stable"] and m["preview_lost_at_s"] == pytest.approx(lost * 2.5e-4)
+    # no spike at the fallback (G_p^-1 G_d rings on a kink of its input: the fade is smooth): past the
+    # loss the current stays within that of causal MF over the same stretch, plus 1 A
+    mf = simulate(_params(0.002), sc, tuning=_tuning("mf"))
+    assert np.max(np.abs(r.signals["i_in_A"][lost:])) < np.max(np.abs(mf.signals["i_in_A"][lost:])) + 1.0
+    assert np.all(np.isfinite(r.signals["theta_l_rad"]))
+
+
+@pytest.fixture(scope="module")
+def preview_build(tmp_path_factory):
+    out = tmp_path_factory.mktemp("preview") / "build"
+    return generate(_tuning("preview"), _params(0.002), out, force=True)
+
+
+def test_generated_preview_step_equals_the_casadi_step(preview_build):
+    """RtStep of a preview build over random inputs (preview valid and not) equals rt_tick('preview') to 1e-9."""
+    man = preview_build.manifest
+    assert man["n_preview"] == H
+    assert f"#define REMSA_RT_NPREVIEW {H}" in (preview_build.folder / "remsa_rt_data.h").read_text()
+    rt = RtStep.from_build(preview_build.folder)
+    assert rt.n_preview == H
+    rt.set_scenario(700.0, 0.1, 0.5)
+    fn = rt_tick("preview")
+    rng = np.random.default_rng(5)
+    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
+    for k in range(300):
+        x = list(rt.x[:])
+        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
+        w = list(rng.standard_normal(H + 2) * 0.3)
+        w[-1] = float(k % 3 != 0)
+        i = rt.step(*meas, w)
+        xn, i_ref, y, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
+        assert abs(float(i_ref) - i) <= 1e-9
+        np.testing.assert_allclose(np.array(xn).ravel(), rt.x[:], atol=1e-9, rtol=0)
+
+
+def test_rig_run_with_a_road_file_that_ends_logs_the_lost_preview(tmp_path, preview_build):
+    """The rig loop (lockstep on the twin, virtual bus) feeds the step the samples ahead; a road file
+    shorter than the run ends the preview: the events file says when, and the run completes."""
+    path = _bump(tmp_path / "short.csv", duration_s=0.3)
+    sc = Scenario(road_file=str(path), duration_s=0.6, compensation="preview", seed=0)
+    log = tmp_path / "run.blf"
+    res = run_rig(_tuning("preview"), _params(0.002), sc, log_path=log, build_dir=preview_build.folder, channel="remsa-test-preview")
+    ev = json.loads(log.with_suffix(".events.json").read_text())
+    assert res.reason == "completed", ev
+    lost = round(0.3 / 2.5e-4) - H
+    assert ev["preview"]["lost"] and ev["preview"]["lost_at_tick"] == lost
+    df = pd.read_csv(log.with_suffix(".csv"))
+    assert np.isfinite(df.to_numpy()).all()
+
+
+def test_a_road_file_without_its_columns_is_a_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,z\n0,0\n1,0\n")
+    code = main(["simulate", "--road", str(bad), "--duration", "0.1"])
+    assert_one_line_error(code, capsys.readouterr().err, "--road", "z_road_m")
