@@ -24,6 +24,7 @@ from conftest import assert_one_line_error
 
 H = REGISTRY["preview"].n_preview
 A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
+N_PREDICTOR = 5  # then the PID's, then the predictor's quarter car + road and its two damping filters
 QUIET = dict(sensor_noise_deg=0.0, sensor_noise_N=0.0)
 
 
@@ -55,14 +56,14 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
         for _ in range(20):
             x = rng.standard_normal(mf.nx_rt) * 1e-3
             fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead
-            x_pv = np.insert(x, A_AT, fade)
+            x_pv = np.r_[np.insert(x, A_AT, fade), rng.standard_normal(N_PREDICTOR) * 1e-3, rng.uniform(0, 1500, 2)]
             meas = [rng.uniform(-0.01, 0.01), rng.uniform(-500, 500)]
             w = rng.standard_normal(H + 2)
             w[-1] = valid
             scen = [rng.uniform(0, 1500), 0.1, 0.5]
             a = [np.array(v).ravel() for v in pv.rt_step(x_pv, meas, w, scen, theta, co_pv)]
             b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
-            a[0] = np.delete(a[0], A_AT)
+            a[0] = np.delete(a[0][: mf.nx_rt + 1], A_AT)  # less the fade and the predictor's states
             for u, v in zip(a, b):
                 np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
 

@@ -109,19 +109,45 @@ def followed_force(c_em, p):
     return force
 
 
-def preview_references(xv, F_p, w, b, omega0, p, n_preview: int, force="measured", c_em=0):
+def preview_references(xv, F_p, w, b, omega0, p, n_preview: int):
     """[theta_ref at k, k+1, .., k+H+1, valid]: the stroke reference (eq 12) predicted by the quarter car
     and road (:func:`vehicle_step`, the step's own) from the state ``xv`` with the road samples ahead
-    w = [w_k .. w_{k+H}, valid], with the measured F_p held (``force="measured"``) or the force of a
-    bench that follows (``"model"``, :func:`followed_force`: the prediction then does not feed the
-    bench's own response back through the load cell)."""
+    w = [w_k .. w_{k+H}, valid] and the force F_p (a value held, or a function of the state:
+    :func:`followed_force`)."""
     refs = [quarter_car.stroke_reference(xv, p)]
     x = xv
-    f = F_p if force == "measured" else followed_force(c_em, p)
     for j in range(n_preview + 1):
-        x = vehicle_step(x, f, w[j], b, omega0, p)
+        x = vehicle_step(x, F_p, w[j], b, omega0, p)
         refs.append(quarter_car.stroke_reference(x, p))
     return ca.vertcat(*refs, w[n_preview + 1])
+
+
+#: time constant [s] of each of the two filters through which a preview's predictor follows c_em
+PREVIEW_DAMPING_FILTER_S = 0.005
+
+
+def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp):
+    """The controller step of a preview mode: (xc_next, outputs, xq_next).
+
+    The references ahead come from ``xq``, a predictor's own quarter car and road that the step runs
+    beside the real-time one (:func:`vehicle_step`, driven by ``comp.preview_force``: "model", the
+    force of a bench that follows, or "measured", F_p). Its increments theta_ref,q(k+j) -
+    theta_ref,q(k) are added to the real-time theta_ref(k). With the model force the prediction is
+    a function of the road alone, so the bench's own response (the load cell's m_eq dv_p) does not
+    come back through it, amplified by the lead, into the current."""
+    # the predictor's damping: c_em through two first-order filters (PREVIEW_DAMPING_FILTER_S each).
+    # A switch of c_em taken at once would change the whole predicted increment in one tick, a jump
+    # of the reference that G_p^-1 G_d rings on (270 A commanded at 0 <-> 1500 N*s/m, 10 Hz)
+    nv = quarter_car.NX + 1
+    c1, c2 = xq[nv], xq[nv + 1]
+    alpha = p.Ts / (PREVIEW_DAMPING_FILTER_S + p.Ts)
+    c1_next, c2_next = c1 + alpha * (c_em - c1), c2 + alpha * (c1 - c2)
+    force = meas[1] if comp.preview_force == "measured" else followed_force(c2, p)
+    refs_q = preview_references(xq[:nv], force, w, b, omega0, p, comp.n_preview)
+    n_refs = comp.n_preview + 2
+    refs = ca.vertcat(quarter_car.stroke_reference(xv, p) + refs_q[:n_refs] - refs_q[0], refs_q[n_refs])
+    xc_next, out = control.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
+    return xc_next, out, ca.vertcat(vehicle_step(xq[:nv], force, w[0], b, omega0, p), c1_next, c2_next)
 
 
 class HilModel:
@@ -136,11 +162,14 @@ class HilModel:
         self.n_coeffs = control.n_coeffs(st)
         self.design = ca.Function("design_" + mode, [theta], [control.design_vector(p, mode)], ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
-        self.nx_rt = quarter_car.NX + 1 + st.nx
-        self.nx = bench.NX + self.nx_rt
         #: road samples ahead the step takes (the mode's n_preview); its road input is then the
         #: vector road_preview = [w_k .. w_{k+H}, preview valid] (n_road = H + 2), else the scalar w
         self.n_preview = control.compensation(mode).n_preview
+        nv = quarter_car.NX + 1
+        #: x_rt = [vehicle + road, the controller's states, (preview modes) the predictor's vehicle + road
+        #: and its two damping filter states]
+        self.nx_rt = nv + st.nx + (nv + 2 if self.n_preview else 0)
+        self.nx = bench.NX + self.nx_rt
         self.n_road = preview_size(self.n_preview)
         self.road_input = "road_preview" if self.n_preview else "w"
         #: hil_step_u's u: HIL_INPUTS, then the samples ahead and the flag (preview modes only)
@@ -152,13 +181,16 @@ class HilModel:
         w = ca.SX.sym(self.road_input, self.n_road)
         scen = ca.SX.sym("scenario", len(SCENARIO))
         c_em, b, omega0 = scen[0], scen[1], scen[2]
-        xv = xrt[: quarter_car.NX + 1]
-        xc = xrt[quarter_car.NX + 1 :]
+        xv = xrt[:nv]
+        xc = xrt[nv : nv + st.nx]
         theta_ref = quarter_car.stroke_reference(xv, p)
         comp = control.compensation(mode)
-        refs = preview_references(xv, meas[1], w, b, omega0, p, self.n_preview, comp.preview_force, c_em) if self.n_preview else theta_ref
-        xc_next, out = control.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
         xv_next = vehicle_step(xv, meas[1], w[0], b, omega0, p)
+        if self.n_preview:
+            xc_next, out, xq_next = preview_controller(xv, xc, xrt[nv + st.nx :], meas, w, b, omega0, c_em, coeffs, st, p, comp)
+            xc_next = ca.vertcat(xc_next, xq_next)
+        else:
+            xc_next, out = control.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
             "rt_step_" + mode,
