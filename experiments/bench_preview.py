@@ -5,7 +5,8 @@ The MF tuning: the robust optimiser (``optimise.robust``) on the truth's own par
 model: the identify step of bench_deployable is left out to keep this benchmark short), or
 ``--tuning FILE``. The preview tuning: the same PID and G_d, mode preview, with the lead
 (``preview_lead_s``) chosen by a scan on short runs (worst g over the loads, under RMS <= 10 A and
-commanded peak <= 45 A). Then both builds over c_em 0, 750, 1500 and the 0 <-> 1500 square at 10 Hz,
+commanded peak <= 45 A, or 10 % above MF's own figure where MF misses them).
+Then both builds over c_em 0, 750, 1500 and the 0 <-> 1500 square at 10 Hz,
 seeds x duration; the example road files (bump, pothole, ISO 8608 class B); the C step's time per
 tick (the build's own test program, every call timed: median and worst); and, with --bound, the
 optimal-control bound beside MF and preview on the same 2 s stretches (simulate on the truth model).
@@ -96,16 +97,20 @@ def main() -> None:
 
         if args.lead_ms is None:
             rows, best = [], None
+            rms_cap, peak_cap = RMS_MAX_A, PEAK_MAX_A
             for lead in LEADS_MS:
                 f = figures(preview_build(lead), truth, [0], args.scan_duration)
                 worst = min(v[0] for v in f.values())
                 rms, peak = max(v[1] for v in f.values()), max(v[2] for v in f.values())
-                ok = rms <= RMS_MAX_A and peak <= PEAK_MAX_A
+                if lead == 0:  # lead 0 is MF: where MF itself misses a target, allow 10 % above MF's figure
+                    rms_cap, peak_cap = max(RMS_MAX_A, 1.1 * rms), max(PEAK_MAX_A, 1.1 * peak)
+                ok = rms <= rms_cap and peak <= peak_cap
                 rows.append([lead, worst, rms, peak, "yes" if ok else "no"])
                 if ok and (best is None or worst > best[1]):
                     best = (lead, worst)
             print(f"\nlead scan (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles)")
-            print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", "within 10 A / 45 A"], floatfmt=".2f"))
+            caps = f"within {rms_cap:.1f} A / {peak_cap:.1f} A"
+            print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], floatfmt=".2f"))
             lead = best[0] if best else 0.0
         else:
             lead = args.lead_ms
