@@ -361,6 +361,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
     p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, as the paper does)")
+    p.add_argument(
+        "--compensation",
+        default="mf",
+        choices=("mf", "preview"),
+        help="mf (default), or preview: the MF tuning, then the preview's lead scanned on it (docs/preview.md)",
+    )
     p.add_argument("--out", metavar="FILE", type=_path, default="tuning.json", help="tuning file to write (default tuning.json)")
     p.add_argument("--report", metavar="DIR", type=_path, help="report folder (default: <out>_report/ beside the tuning)")
     p.add_argument(
@@ -976,6 +982,15 @@ def cmd_optimise(args) -> int:
         report_dir=args.report,
         force=args.force,
     )
+    if args.compensation == "preview":  # the lead on the MF tuning just written: the preview tuning replaces it
+        from .optimise.preview_lead import choose_lead
+        from .tuning import load_tuning
+
+        road = {"road_class": args.road_class, "speed_kmh": args.speed_kmh, "road_convention": args.road_convention}
+        mf = load_tuning(rep["tuning"])
+        pv, scan = choose_lead(mf.params_for(), mf, cems, seeds=tuple(range(min(args.seeds, 3))), rms_max_A=args.rms_max, **road)
+        pv.write(rep["tuning"], force=True)
+        rep["preview"] = {**scan, "scan": {f"{k * 1e3:g} ms": {f"{c:g}": v for c, v in per.items()} for k, per in scan["scan"].items()}}
     if args.json:
         print(to_json(rep))
         return 0
@@ -998,6 +1013,11 @@ def cmd_optimise(args) -> int:
     )
     if "worst_fit_ratio_pct_on_truth" in a:
         print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
+    if "preview" in rep:
+        pv = rep["preview"]
+        print(f"  preview: lead {pv['lead_s'] * 1e3:g} ms; worst g over seeds (simulate on the model), MF = lead 0:")
+        for lead, per in pv["scan"].items():
+            print(f"  {lead:>8}  " + "  ".join(f"c_em {c}: {v['fit_ratio_pct_worst']:.2f} %" for c, v in per.items()))
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
     return 0
 
