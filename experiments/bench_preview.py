@@ -44,7 +44,7 @@ PROFILES = {
     "0 <-> 1500 at 10 Hz": CemProfile("square", 0.0, 1500.0, 0.1),
 }
 LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
-ROADS = ("road_bump_20mm.csv", "road_pothole_20mm.csv", "road_iso8608_B.csv")
+ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0
 
 
@@ -137,9 +137,9 @@ def main() -> None:
         for road in ROADS:
             for c in (0.0, 1500.0):
                 path = str(data_path(road))
-                ms = [drive_build(f, truth, Scenario(c_em_N_s_m=c, duration_s=2.0, road_file=path)) for f in (mf_build, pv_build)]
+                ms = [drive_build(f, truth, Scenario(c_em_N_s_m=c, duration_s=3.0, road_file=path)) for f in (mf_build, pv_build)]
                 rows.append([road, c, *(v for m in ms for v in (m["fit_ratio_pct"], m["rms_current_A"], m["peak_command_A"]))])
-        print("\nroad files on the twin (2 s; the ISO 8608 profile is correctly scaled, ~10x the paper road's amplitude)")
+        print("\nroad files on the twin (3 s; the ISO 8608 profile is correctly scaled, ~10x the paper road's amplitude)")
         print(tabulate(rows, ["road", "c_em", "MF g", "MF RMS", "MF peak", "preview g", "preview RMS", "preview peak"], floatfmt=".2f"))
         tm, tp = step_time(mf_build), step_time(pv_build)
         print(
