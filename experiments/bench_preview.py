@@ -1,9 +1,9 @@
 """Mode preview against MF (issue 16): ONE build of each, driven tick by tick on the twin.
 
 The twin: hot oil, 40 N seal friction, 0.2 ms drive lag, rig sensors (bench_deployable.bench_truth).
-The MF tuning: the robust optimiser (``optimise.robust``) on the truth's own parameters (a known
-model: the identify step of bench_deployable is left out to keep this benchmark short), or
-``--tuning FILE``. The preview tuning: the same PID and G_d, mode preview, with the lead
+The MF tuning: the robust optimiser (``optimise.robust``) on the twin's effective parameters (the
+truth at its oil temperature: a known model, the identify step of bench_deployable is left out to
+keep this benchmark short), or ``--tuning FILE``. The preview tuning: the same PID and G_d, mode preview, with the lead
 (``preview_lead_s``) chosen by a scan on short runs (worst g over the loads, under RMS <= 10 A and
 commanded peak <= 45 A, or 10 % above MF's own figure where MF misses them).
 Then both builds over c_em 0, 750, 1500 and the 0 <-> 1500 square at 10 Hz,
@@ -81,8 +81,9 @@ def main() -> None:
         mf = load_tuning(args.tuning)
     else:
         from remsa_tune.optimise.robust import RobustOptions, optimise
+        from remsa_tune.twin import effective_params
 
-        mf, _ = optimise(truth, RobustOptions(progress=False))
+        mf, _ = optimise(effective_params(truth), RobustOptions(progress=False))
         print(f"MF optimised on the truth model in {time.perf_counter() - t0:.0f} s")
     print("MF PID " + ", ".join(f"{k} {v:.4g}" for k, v in mf.pid.items()) + "; G_d " + ", ".join(f"{k} {v:.4g}" for k, v in mf.gd.items()))
     base = mf.params_for()
