@@ -174,3 +174,19 @@ def test_a_road_file_without_its_columns_is_a_one_line_error(tmp_path, capsys):
     bad.write_text("t,z\n0,0\n1,0\n")
     code = main(["simulate", "--road", str(bad), "--duration", "0.1"])
     assert_one_line_error(code, capsys.readouterr().err, "--road", "z_road_m")
+
+
+def test_choose_lead_takes_the_best_lead_within_the_caps_and_carries_it():
+    """The lead scan of optimise --compensation preview: on the paper tuning a 1.5 ms lead beats lead 0
+    (MF) on the model; the preview tuning carries its lead, and a cap MF itself meets rules out a lead
+    that needs more current."""
+    from remsa_tune.optimise.preview_lead import choose_lead
+
+    mf = Tuning.from_params(P.nominal(), "mf", scheduled=True)
+    pv, info = choose_lead(P.nominal(), mf, (0.0,), duration_s=0.5, leads=(0.0, 0.0015), **QUIET)
+    assert pv.compensation == "preview" and info["lead_s"] == 0.0015
+    assert pv.params_for().compensation.preview_lead_s == 0.0015
+    g = {lead: per[0.0]["fit_ratio_pct_worst"] for lead, per in info["scan"].items()}
+    assert g[0.0015] > g[0.0]
+    tight, info = choose_lead(P.nominal(), mf, (0.0,), duration_s=0.5, leads=(0.0, 0.02), peak_max_A=1e-3, rms_max_A=1e-3, **QUIET)
+    assert info["lead_s"] == 0.0 or info["scan"][0.02][0.0]["peak_current_demand_A_max"] <= info["caps_A"]["peak"]
