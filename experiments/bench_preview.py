@@ -150,13 +150,16 @@ def main() -> None:
         if args.bound:
             from remsa_tune.optimise.bound import tracking_bound
 
+            from remsa_tune.twin import effective_params
+
             rows = []
-            truth_lead = truth.replace(f"lead {lead:g} ms", preview_lead_s=lead * 1e-3)  # the preview's lead rides on the plant
+            plant = effective_params(truth)  # the twin's plant at its oil temperature
+            truth_lead = plant.replace(f"lead {lead:g} ms", preview_lead_s=lead * 1e-3)  # the preview's lead rides on the plant
             for c in (0.0, 1500.0):
-                bm = tracking_bound(truth, c, tuning=mf)
+                bm = tracking_bound(plant, c, tuning=mf)
                 bp = tracking_bound(truth_lead, c, tuning=pv)
                 rows.append([c, bm["fit_ratio_pct"], bm["tuning_fit_ratio_pct"], bp["tuning_fit_ratio_pct"]])
-            print("\noptimal-control bound (2 s from 5 s, simulate on the truth model) beside the tunings' g on the same stretch")
+            print("\noptimal-control bound (2 s from 5 s, simulate on the twin's effective model) beside the tunings' g on the same stretch")
             print(tabulate(rows, ["c_em", "bound g [%]", "MF g [%]", "preview g [%]"], floatfmt=".2f"))
 
 
