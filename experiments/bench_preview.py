@@ -149,7 +149,6 @@ def main() -> None:
         )
         if args.bound:
             from remsa_tune.optimise.bound import tracking_bound
-
             from remsa_tune.twin import effective_params
 
             rows = []
@@ -159,7 +158,7 @@ def main() -> None:
                 bm = tracking_bound(plant, c, tuning=mf)
                 bp = tracking_bound(truth_lead, c, tuning=pv)
                 rows.append([c, bm["fit_ratio_pct"], bm["tuning_fit_ratio_pct"], bp["tuning_fit_ratio_pct"]])
-            print("\noptimal-control bound (2 s from 5 s, simulate on the twin's effective model) beside the tunings' g on the same stretch")
+            print("\noptimal-control bound (2 s from 5 s, simulate on the twin's effective model) beside the tunings' g there")
             print(tabulate(rows, ["c_em", "bound g [%]", "MF g [%]", "preview g [%]"], floatfmt=".2f"))
 
 
