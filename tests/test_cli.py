@@ -45,7 +45,7 @@ def test_analyse_json_has_the_documented_shape(analyse_run):
     assert code == 0 and err == ""
     res = json.loads(out)
     rows = res["hil"]
-    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in ("none", "inverse", "mf") for c in (0.0, 1500.0))
+    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in ("none", "inverse", "mf", "preview") for c in (0.0, 1500.0))
     for r in rows:
         assert set(r["frf_peak"]) >= {"freq_hz", "db"}
         assert isinstance(r["unstable_poles"], list)
@@ -57,6 +57,7 @@ def test_analyse_json_has_the_documented_shape(analyse_run):
     assert none0["unstable_poles"][0]["freq_hz"] == pytest.approx(12.6, abs=0.3)
     assert 3.5 <= none0["frf_peak"]["freq_hz"] <= 5.5
     assert by[("mf", 0.0)]["unstable_poles"] == [] and by[("mf", 1500.0)]["unstable_poles"] == []
+    assert by[("preview", 0.0)]["unstable_poles"] == [] and by[("preview", 1500.0)]["unstable_poles"] == []
     assert res["gp"]["z1_rad_s"] == pytest.approx(211.875, rel=1e-6)
 
 
@@ -133,6 +134,8 @@ def test_simulate_json_has_the_documented_keys(sim_run):
         "seed": 1,
         "sensor_noise_deg": pytest.approx(sn.angle_std_deg),
         "sensor_noise_N": pytest.approx(sn.force_std_N),
+        "cem_profile": None,
+        "road_file": None,
     }
     assert 80.0 < res["fit_ratio_pct"] <= 100.0
     assert 0 < res["rms_current_A"] <= res["peak_current_A"] <= 70.0
