@@ -45,7 +45,8 @@ def test_analyse_json_has_the_documented_shape(analyse_run):
     assert code == 0 and err == ""
     res = json.loads(out)
     rows = res["hil"]
-    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in ("none", "inverse", "mf", "preview") for c in (0.0, 1500.0))
+    modes = ("none", "inverse", "mf", "preview")
+    assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in modes for c in (0.0, 1500.0))
     for r in rows:
         assert set(r["frf_peak"]) >= {"freq_hz", "db"}
         assert isinstance(r["unstable_poles"], list)
