@@ -1,20 +1,22 @@
-"""Mode "preview": model-predictive reference shaping on top of MF (issue 16).
+"""Mode "preview": model-predictive reference shaping on top of MF (issue 16, docs/preview.md).
 
 In a HiL test the road is a test input, so the stroke demand of the next few milliseconds is
 known up to the REmSA's force. The step receives the road samples ahead, [w_k, ..., w_{k+H}]
 (H = ``N_PREVIEW`` ticks) and a "preview valid" flag, as its vector input ``road_preview``. The
-HiL step (``models.hil``) predicts the stroke reference theta_ref at k, k+1, ..., k+H+1 by
-integrating the SAME quarter car and road (``hil.vehicle_step``) from the current vehicle state with
-those samples, holding the measured load-cell force F_p; this mode then feeds MF (G_d, the
+HiL step (``models.hil.preview_controller``) runs a predictor beside the real-time quarter car: the
+SAME quarter car and road (``hil.vehicle_step``) driven by those samples and by the force of a
+bench that follows (``hil.followed_force``), and hands this mode the stroke references
+theta_ref(k) + [theta_q(k+j) - theta_q(k)], j = 0 .. H+1. This mode then feeds MF (G_d, the
 G_p^-1 G_d feed-forward, the damping and friction forces; ``modes.mf``, unchanged) with the
-predicted reference ``preview_lead_s`` ahead instead of the current one. The lead cancels G_d's and
-the loop's lag: the bench then follows theta_ref itself, not G_d theta_ref.
+reference ``preview_lead_s`` ahead instead of the current one. The lead cancels G_d's and the
+loop's lag: the bench then follows theta_ref itself, not G_d theta_ref.
 
-The lead is interpolated linearly between ticks (weights ``lead_w`` on the H+2 predictions), so it
-is a continuous tuning parameter (``gd.preview_lead_s``) bounded by the horizon. With a lead of 0,
-or with the valid flag at 0 (a road file that ended, a gap), the step is causal MF exactly: the
-fallback never holds the last command. The step fades the preview out over FADE_S once the flag
-drops (and in over FADE_S at the start), the reference moving from the one ahead to the current one.
+The lead is interpolated linearly between ticks (weights ``lead_w`` on the H+2 references), so it
+is a continuous tuning parameter (``[compensation] preview_lead_s``) bounded by the horizon. With a
+lead of 0, or with the valid flag at 0 (a road file that ended, a gap), the step is causal MF
+exactly: the fallback never holds the last command. The step fades the preview out over FADE_S
+once the flag drops (and in over FADE_S at the start), the reference moving from the one ahead to
+the current one.
 """
 
 from __future__ import annotations
