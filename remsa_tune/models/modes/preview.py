@@ -21,8 +21,6 @@ the current one.
 
 from __future__ import annotations
 
-import os
-
 import casadi as ca
 
 from .. import control as C
@@ -42,7 +40,7 @@ N_REFS = N_PREVIEW + 2  # theta_ref at k .. k+H+1
 FADE_S = 0.05
 #: the force in the prediction: "model" (the REmSA force of a bench that follows, see
 #: ``hil.followed_force``) or "measured" (the load cell's F_p held over the horizon)
-PREVIEW_FORCE = os.environ.get("REMSA_PREVIEW_FORCE", "model")
+PREVIEW_FORCE = "model"
 
 
 class Preview(Compensation):
