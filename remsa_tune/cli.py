@@ -45,6 +45,11 @@ def _overrides(g, base: str, example: str) -> None:
     )
 
 
+#: the compensation modes (models.modes' registry, which tests/test_modes.py holds this to; listed here so
+#: that the parser is built without importing the model)
+COMPENSATIONS = ("none", "inverse", "mf", "preview")
+
+
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
     g.add_argument("--params", metavar="FILE", type=_path, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
@@ -73,6 +78,15 @@ def _cem_profile_arg(g) -> None:
         "--cem-profile",
         metavar="SPEC",
         help="c_em over the run instead of --cem: square:LOW:HIGH:PERIOD_S, skyhook:LOW:HIGH:PERIOD_S, or a CSV of time_s,c_em_N_s_m",
+    )
+
+
+def _road_file_arg(g) -> None:
+    g.add_argument(
+        "--road",
+        metavar="FILE",
+        help="a road profile instead of the ISO 8608 generator: CSV, Parquet or .mat with time_s,z_road_m "
+        "or distance_m,z_road_m (driven at --speed-kmh)",
     )
 
 
@@ -135,7 +149,8 @@ def _out_args(p: argparse.ArgumentParser) -> None:
 def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_em_N_s_m) -> None:
     g = p.add_argument_group("scenario")
     g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default %(default)g)")
-    g.add_argument("--compensation", default=SCENARIO.compensation, choices=("mf", "inverse", "none"), help="default %(default)s")
+    g.add_argument("--compensation", default=SCENARIO.compensation, choices=COMPENSATIONS, help="default %(default)s")
+    _road_file_arg(g)
     g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
     g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
     g.add_argument(
@@ -406,6 +421,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="tune PID, G_d and G_p for tracking and current")
     p.add_argument("--robust", action="store_true", help="across the REmSA load range (default: at c_em = 0 only, as the paper does)")
+    p.add_argument(
+        "--compensation",
+        default="mf",
+        choices=("mf", "preview"),
+        help="mf (default), or preview: the MF tuning, then the preview's lead scanned on it (docs/preview.md)",
+    )
     p.add_argument("--out", metavar="FILE", type=_path, default="tuning.json", help="tuning file to write (default tuning.json)")
     p.add_argument("--report", metavar="DIR", type=_path, help="report folder (default: <out>_report/ beside the tuning)")
     p.add_argument(
@@ -550,6 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)"
     )
     _cem_profile_arg(g)
+    _road_file_arg(g)
     g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
     g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
     g.add_argument("--road-convention", default=SCENARIO.road_convention, choices=CONVENTIONS, help="default %(default)s")
@@ -750,6 +772,7 @@ def cmd_simulate(args) -> int:
         road_convention=args.road_convention,
         duration_s=args.duration,
         seed=args.seed,
+        road_file=args.road,
         sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
         sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
     ).validate()
@@ -1057,6 +1080,15 @@ def cmd_optimise(args) -> int:
         force=args.force,
         targets=targets,
     )
+    if args.compensation == "preview":  # the lead on the MF tuning just written: the preview tuning replaces it
+        from .optimise.preview_lead import choose_lead
+        from .tuning import load_tuning
+
+        road = {"road_class": args.road_class, "speed_kmh": args.speed_kmh, "road_convention": args.road_convention}
+        mf = load_tuning(rep["tuning"])
+        pv, scan = choose_lead(mf.params_for(), mf, cems, seeds=tuple(range(min(args.seeds, 3))), rms_max_A=args.rms_max, **road)
+        pv.write(rep["tuning"], force=True)
+        rep["preview"] = {**scan, "scan": {f"{k * 1e3:g} ms": {f"{c:g}": v for c, v in per.items()} for k, per in scan["scan"].items()}}
     if args.json:
         print(to_json(rep))
         return 0  # the verdict is in the JSON; refusing a tuning is the deployment gate's job
@@ -1079,6 +1111,11 @@ def cmd_optimise(args) -> int:
     )
     if "worst_fit_ratio_pct_on_truth" in a:
         print(f"  on the true plant: worst g {a['worst_fit_ratio_pct_on_truth']:.2f} %")
+    if "preview" in rep:
+        pv = rep["preview"]
+        print(f"  preview: lead {pv['lead_s'] * 1e3:g} ms; worst g over seeds (simulate on the model), MF = lead 0:")
+        for lead, per in pv["scan"].items():
+            print(f"  {lead:>8}  " + "  ".join(f"c_em {c}: {v['fit_ratio_pct_worst']:.2f} %" for c, v in per.items()))
     _say_verdict(rep["verdict"])
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
     return 0
@@ -1285,6 +1322,7 @@ def _run(args, stop) -> int:
         road_convention=args.road_convention,
         duration_s=args.duration,
         seed=args.seed,
+        road_file=args.road,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
     targets = _targets(args, params)
@@ -1514,6 +1552,7 @@ FLAGS = {
     "seed": "--seed",
     "c_em_N_s_m": "--cem",
     "cem_profile": "--cem-profile",
+    "road_file": "--road",
     "plant_differs": "--plant-differs",
     "params": "--params",
     "speed_kmh": "--speed-kmh",

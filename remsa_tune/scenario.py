@@ -58,6 +58,8 @@ class Scenario:
     sensor_noise_N: float | None = None
     #: c_em over the run (a square wave, a skyhook-like law, a file); None: c_em_N_s_m throughout
     cem_profile: CemProfile | None = None
+    #: a road profile file (``road_file``: z_road over time or distance); None: the seeded ISO 8608 road
+    road_file: str | None = None
 
     def cem_samples(self, n: int, Ts: float) -> np.ndarray:
         """The REmSA damping [N*s/m] of every tick."""

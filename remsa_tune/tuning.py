@@ -118,7 +118,7 @@ class Tuning:
             **self.pid,
             **self.gd,
             gp_cem=self.gp_cem,
-            gp_scheduled=1.0 if self.scheduled and self.compensation == "mf" else 0.0,
+            gp_scheduled=1.0 if self.scheduled else 0.0,  # a mode that cannot schedule (inverse) does not read it
         )
 
     def model_params(self, plant: Params, at_load: float | None = None) -> Params:
@@ -130,7 +130,7 @@ class Tuning:
         ``at_load``: the load of a LINEAR analysis (poles, margins, covariance), which linearises
         at rest. A scheduled step's damping filter then sits at its steady state at that load,
         which is the design at that load (equivalent to 1e-9, ``tests/test_modes.py``)."""
-        sched = self.scheduled and self.compensation == "mf"
+        sched = self.scheduled and self.compensation not in FIXED_LOAD_MODES
         gp_cem = at_load if (sched and at_load is not None) else self.gp_cem
         m = self.plant(plant).replace("the tuning's gp.params", **self.model, gp_cem=gp_cem)
         if self.friction_damping:
@@ -171,6 +171,11 @@ class Tuning:
         d["digest"] = self.digest()
         return write_text(path, to_json(d) + "\n", force)
 
+
+#: the modes built at one load whatever ``scheduled`` says (G_p sits inside their filters); every other
+#: mode follows the c_em of each tick when scheduled (``models.modes``: ``Compensation.scheduled``;
+#: tests/test_modes.py holds the two to each other)
+FIXED_LOAD_MODES = ("none", "inverse")
 
 TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "model", "scenarios", "objective", "achieved", "baseline", "history", "digest")
 
@@ -311,6 +316,6 @@ def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | No
     """(plant Params, model Params) for a LINEAR analysis at c_em: the one place tuning meets plant
     (a time-domain run uses the deployed design, ``Tuning.model_params(plant)``)."""
     if tuning is None:  # a parameter file's own controller: scheduled if it says so
-        sched = mode == "mf" and params.compensation.gp_scheduled > 0
+        sched = mode not in FIXED_LOAD_MODES and params.compensation.gp_scheduled > 0
         return params, (params.replace(f"{params.source} linearised at c_em = {c_em:g} N*s/m", gp_cem=c_em) if sched else params)
     return tuning.plant(params), tuning.model_params(params, at_load=c_em)

@@ -59,9 +59,9 @@ def _response(mats, f_hz, Ts) -> np.ndarray:
 
 def test_registry_holds_every_mode_once():
     """Every mode is one registry entry; the error for an unknown one lists them from the registry."""
-    assert list(REGISTRY) == ["none", "inverse", "mf"]
+    assert list(REGISTRY) == ["none", "inverse", "mf", "preview"]
     assert all(m.name == k and m.structure.mode == k for k, m in REGISTRY.items())
-    with pytest.raises(Exception, match="none, inverse, mf"):
+    with pytest.raises(Exception, match="none, inverse, mf, preview"):
         modes.structure("preview2")
 
 
@@ -165,3 +165,11 @@ def test_mode_sizes_come_from_the_registry():
         m = hil_model(name)
         assert m.n_coeffs == modes.n_coeffs(comp.structure)
         assert len(design_coeffs(P.nominal(), name)) == m.n_coeffs
+
+
+def test_the_lists_outside_the_model_name_the_registry():
+    """The CLI's --compensation choices and the tuning's fixed-load modes follow the registry."""
+    from remsa_tune import cli, tuning
+
+    assert set(cli.COMPENSATIONS) == set(REGISTRY)
+    assert {n for n, m in REGISTRY.items() if not m.scheduled} == set(tuning.FIXED_LOAD_MODES)

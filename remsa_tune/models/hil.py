@@ -72,18 +72,86 @@ def bench_measurements(xb, c_em, p):
 
 
 def vehicle_step(xv, F_p, w, b, omega0, p):
-    """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14)."""
+    """Quarter car + road over one Ts with F_p and the noise sample held: RK4 of eqs (4), (5), (14).
+    ``F_p`` may be a function (x_q, z_road, dz_road) -> F_p of the stage state instead (a prediction)."""
 
     def rhs(x):
         z_r = x[quarter_car.NX]
         dz_r = road.road_rhs(z_r, w, b, omega0)
-        return ca.vertcat(quarter_car.quarter_car_rhs(x[: quarter_car.NX], F_p, z_r, dz_r, p), dz_r)
+        f = F_p(x[: quarter_car.NX], z_r, dz_r) if callable(F_p) else F_p
+        return ca.vertcat(quarter_car.quarter_car_rhs(x[: quarter_car.NX], f, z_r, dz_r, p), dz_r)
 
     return rk4(rhs, xv, p.Ts)
 
 
+def preview_size(n_preview: int) -> int:
+    """The size of the step's road input: 1 (w_k), or H + 2 ([w_k .. w_{k+H}, preview valid])."""
+    return n_preview + 2 if n_preview else 1
+
+
+def preview_inputs(n_preview: int) -> tuple[str, ...]:
+    """The names of the preview's per-step inputs after HIL_INPUTS: the samples ahead and the flag."""
+    return (*(f"road_white_noise_ahead_{j}" for j in range(1, n_preview + 1)), "preview_valid") if n_preview else ()
+
+
+def followed_force(c_em, p):
+    """(x_q, z_road, dz_road) -> the load-cell force F_p (eq 10) if the bench followed the stroke
+    reference exactly: v_p = dz_s - dz_u (eqs 11, 12), its rate from the quarter car (eqs 4-5) with
+    that same force (the REmSA inertia's algebraic loop, solved: the car is linear in F_p)."""
+    m_eq, c_load = bench.remsa_force_on_piston_coeffs(c_em, p)
+
+    def force(xq, z_r, dz_r):
+        a0 = quarter_car.quarter_car_rhs(xq, 0, z_r, dz_r, p)
+        a1 = quarter_car.quarter_car_rhs(xq, 1, z_r, dz_r, p)
+        rel0, per_N = a0[1] - a0[3], (a1[1] - a1[3]) - (a0[1] - a0[3])  # relative acceleration, and per newton
+        return (-c_load * (xq[1] - xq[3]) - m_eq * rel0) / (1 + m_eq * per_N)
+
+    return force
+
+
+def preview_references(xv, F_p, w, b, omega0, p, n_preview: int):
+    """[theta_ref at k, k+1, .., k+H+1, valid]: the stroke reference (eq 12) predicted by the quarter car
+    and road (:func:`vehicle_step`, the step's own) from the state ``xv`` with the road samples ahead
+    w = [w_k .. w_{k+H}, valid] and the force F_p (a value held, or a function of the state:
+    :func:`followed_force`)."""
+    refs = [quarter_car.stroke_reference(xv, p)]
+    x = xv
+    for j in range(n_preview + 1):
+        x = vehicle_step(x, F_p, w[j], b, omega0, p)
+        refs.append(quarter_car.stroke_reference(x, p))
+    return ca.vertcat(*refs, w[n_preview + 1])
+
+
+#: time constant [s] of each of the two filters through which a preview's predictor follows c_em
+PREVIEW_DAMPING_FILTER_S = 0.005
+
+
+def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp):
+    """The controller step of a preview mode: (xc_next, outputs, xq_next).
+
+    The references ahead come from ``xq``, a predictor's own quarter car and road that the step runs
+    beside the real-time one (:func:`vehicle_step`, driven by ``comp.preview_force``: "model", the
+    force of a bench that follows, or "measured", F_p). Its increments theta_ref,q(k+j) -
+    theta_ref,q(k) are added to the real-time theta_ref(k). With the model force the prediction is
+    a function of the road alone, so the bench's own response (the load cell's m_eq dv_p) does not
+    come back through it, amplified by the lead, into the current."""
+    # the predictor's damping: c_em through two first-order filters (PREVIEW_DAMPING_FILTER_S each).
+    # A switch of c_em taken at once would change the whole predicted increment in one tick, a jump
+    # of the reference that G_p^-1 G_d rings on (270 A commanded at 0 <-> 1500 N*s/m, 10 Hz)
+    nv = quarter_car.NX + 1
+    c1, c2 = xq[nv], xq[nv + 1]
+    alpha = p.Ts / (PREVIEW_DAMPING_FILTER_S + p.Ts)
+    c1_next, c2_next = c1 + alpha * (c_em - c1), c2 + alpha * (c1 - c2)
+    force = meas[1] if comp.preview_force == "measured" else followed_force(c2, p)
+    refs_q = preview_references(xq[:nv], force, w, b, omega0, p, comp.n_preview)
+    n_refs = comp.n_preview + 2
+    refs = ca.vertcat(quarter_car.stroke_reference(xv, p) + refs_q[:n_refs] - refs_q[0], refs_q[n_refs])
+    xc_next, out = modes.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
+    return xc_next, out, ca.vertcat(vehicle_step(xq[:nv], force, w[0], b, omega0, p), c1_next, c2_next)
+
+
 class HilModel:
-    """Symbolic functions of the HiL loop for one compensation mode ("none", "inverse", "mf")."""
+    """Symbolic functions of the HiL loop for one compensation mode (``models.modes.REGISTRY``)."""
 
     def __init__(self, mode: str = "mf"):
         self.structure = modes.structure(mode)
@@ -94,26 +162,41 @@ class HilModel:
         self.n_coeffs = modes.n_coeffs(st)
         self.design = ca.Function("design_" + mode, [theta], [modes.design_vector(p, mode)], ["theta"], ["coeffs"])
         coeffs = ca.SX.sym("coeffs", self.n_coeffs)
-        self.nx_rt = quarter_car.NX + 1 + st.nx
+        #: road samples ahead the step takes (the mode's n_preview); its road input is then the
+        #: vector road_preview = [w_k .. w_{k+H}, preview valid] (n_road = H + 2), else the scalar w
+        self.n_preview = modes.compensation(mode).n_preview
+        nv = quarter_car.NX + 1
+        #: x_rt = [vehicle + road, the controller's states, (preview modes) the predictor's vehicle + road
+        #: and its two damping filter states]
+        self.nx_rt = nv + st.nx + (nv + 2 if self.n_preview else 0)
         self.nx = bench.NX + self.nx_rt
+        self.n_road = preview_size(self.n_preview)
+        self.road_input = "road_preview" if self.n_preview else "w"
+        #: hil_step_u's u: HIL_INPUTS, then the samples ahead and the flag (preview modes only)
+        self.hil_inputs = HIL_INPUTS + preview_inputs(self.n_preview)
 
         # --- real-time step (quarter car + road + compensation + PID) ---
         xrt = ca.SX.sym("x_rt", self.nx_rt)
         meas = ca.SX.sym("meas", 2)  # theta_l [rad], F_p [N]
-        w = ca.SX.sym("w")
+        w = ca.SX.sym(self.road_input, self.n_road)
         scen = ca.SX.sym("scenario", len(SCENARIO))
         c_em, b, omega0 = scen[0], scen[1], scen[2]
-        xv = xrt[: quarter_car.NX + 1]
-        xc = xrt[quarter_car.NX + 1 :]
+        xv = xrt[:nv]
+        xc = xrt[nv : nv + st.nx]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
-        xv_next = vehicle_step(xv, meas[1], w, b, omega0, p)
+        comp = modes.compensation(mode)
+        xv_next = vehicle_step(xv, meas[1], w[0], b, omega0, p)
+        if self.n_preview:
+            xc_next, out, xq_next = preview_controller(xv, xc, xrt[nv + st.nx :], meas, w, b, omega0, c_em, coeffs, st, p, comp)
+            xc_next = ca.vertcat(xc_next, xq_next)
+        else:
+            xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
             "rt_step_" + mode,
             [xrt, meas, w, scen, theta, coeffs],
             [ca.vertcat(xv_next, xc_next), out["i_in"], rt_y],
-            ["x_rt", "meas", "w", "scenario", "theta", "coeffs"],
+            ["x_rt", "meas", self.road_input, "scenario", "theta", "coeffs"],
             ["x_rt_next", "i_in", "y"],
         )
 
@@ -146,17 +229,22 @@ class HilModel:
             "hil_step_noisy_" + mode,
             [x, w, noise, scen, theta, coeffs],
             [ca.vertcat(xb_next, xrt_next), y],
-            ["x", "w", "sensor_noise", "scenario", "theta", "coeffs"],
+            ["x", self.road_input, "sensor_noise", "scenario", "theta", "coeffs"],
             ["x_next", "y"],
         )
-        u3 = ca.SX.sym("u", len(HIL_INPUTS))  # HIL_INPUTS: the road sample, the sensor noise, c_em
-        xu, yu = self.hil_step_noisy(x, u3[0], u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
+        u3 = ca.SX.sym("u", len(self.hil_inputs))  # HIL_INPUTS: the road sample, the sensor noise, c_em; then the preview
+        w_u = ca.vertcat(u3[0], u3[len(HIL_INPUTS) :]) if self.n_preview else u3[0]
+        xu, yu = self.hil_step_noisy(x, w_u, u3[1:3], ca.vertcat(u3[3], scen[1:]), theta, coeffs)
         self.hil_step_u = ca.Function(
             "hil_step_u_" + mode, [x, u3, scen, theta, coeffs], [xu, yu], ["x", "u", "scenario", "theta", "coeffs"], ["x_next", "y"]
         )
         xn0, y0 = self.hil_step_noisy(x, w, ca.DM.zeros(2), scen, theta, coeffs)
         self.hil_step = ca.Function(
-            "hil_step_" + mode, [x, w, scen, theta, coeffs], [xn0, y0], ["x", "w", "scenario", "theta", "coeffs"], ["x_next", "y"]
+            "hil_step_" + mode,
+            [x, w, scen, theta, coeffs],
+            [xn0, y0],
+            ["x", self.road_input, "scenario", "theta", "coeffs"],
+            ["x_next", "y"],
         )
 
         # --- position-controlled bench with an external reference (Fig 5, sweeps) ---

@@ -31,10 +31,15 @@ OKABE_ITO = {
 CYCLE = [OKABE_ITO[k] for k in ("blue", "vermillion", "green", "orange", "purple", "sky", "black")]
 LINESTYLES = ["-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 1))]
 MARKERS = "os^Dv<>P"
-LABELS = {"none": "no compensation", "inverse": "inverse compensation", "mf": "model following"}
-COLORS = {"none": OKABE_ITO["orange"], "inverse": OKABE_ITO["blue"], "mf": OKABE_ITO["vermillion"]}
-STYLES = {"none": ":", "inverse": "--", "mf": "-"}
-MODE_MARKERS = {"none": "^", "inverse": "s", "mf": "o"}
+LABELS = {
+    "none": "no compensation",
+    "inverse": "inverse compensation",
+    "mf": "model following",
+    "preview": "model following with road preview",
+}
+COLORS = {"none": OKABE_ITO["orange"], "inverse": OKABE_ITO["blue"], "mf": OKABE_ITO["vermillion"], "preview": OKABE_ITO["green"]}
+STYLES = {"none": ":", "inverse": "--", "mf": "-", "preview": "-."}
+MODE_MARKERS = {"none": "^", "inverse": "s", "mf": "o", "preview": "D"}
 FILLS = ("full", "none", "left", "bottom", "right", "top")  # one per c_em in the pole map
 LINEAR = "linear model: no road, no sensor noise"
 LEGEND = 9  # pt: legends and axis labels

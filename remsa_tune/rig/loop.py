@@ -33,11 +33,11 @@ from ..can_log import run_files
 from ..errors import UserError
 from ..limits import FLAGS, LIMITS
 from ..metrics import RunningFit
-from ..models import road
 from ..models.control import DEG_PER_RAD
 from ..models.hil import RT_OUTPUTS
 from ..names import index_map
 from ..params import Params, TwinParams
+from ..road_file import road_sequence
 from ..sim.simulate import Scenario
 from .drive_link import NativeDrive
 from .recorder import Recorder, Reserve, reserve_sizes, write_events, write_table
@@ -284,7 +284,12 @@ class RigLoop:
         self._publish_rows = getattr(telemetry, "publish_rows", None)
         self._pub_row = 0  # record rows handed to publish_rows so far
         self.n = int(round(scenario.duration_s / self.Ts))
-        b, om, scale = road.coefficients(params, scenario.road_class, scenario.speed_kmh, scenario.road_convention)
+        # the step's road input of every tick (the seeded road or a road file; a preview step's rows
+        # [w_k .. w_{k+H}, valid] hold the samples ahead of the tick, zeros and valid 0 past the known road)
+        self.n_preview = getattr(rt, "n_preview", 0)
+        road_w, b, om, known = road_sequence(scenario, params, self.n, self.n_preview)
+        #: the first tick whose preview is not valid (a road file that ends: the step is causal from then on)
+        self.preview_lost_tick = int(np.argmin(road_w[:, -1])) if self.n_preview and self.n and road_w[-1, -1] == 0 else None
         rt.set_scenario(scenario.c_em_N_s_m, b, om)
         # the REmSA damping of every tick: sent in REMSA_CMD (when it changes, and every 10 ms) and
         # fed to the self-scheduling step in the same tick
@@ -293,7 +298,10 @@ class RigLoop:
         self.events_extra = dict(events_extra or {})  # recorded in events.json (e.g. the deployment gate)
         # the step's scalar input w of every tick: the road's white noise (rt_tick), or ``external``
         # (a sweep: its reference theta_ref [rad], codegen.build.sweep_tick)
-        self.noise = array("d", road.white_noise(self.n, scenario.seed) * scale if external is None else external)
+        if self.n_preview and external is None:
+            self.noise = road_w.tolist()  # one row per tick
+        else:
+            self.noise = array("d", road_w if external is None else external)
         if len(self.noise) < self.n:
             raise UserError(f"external input of {len(self.noise)} ticks for a {self.n}-tick run")
         self.log_path = claim(log_path, force)
@@ -707,6 +715,15 @@ class RigLoop:
                 self._publish(k, outcome, watch, self.stop_rec[a : self.stop_rows], info)
             summary["drive"] = self.drive.report()
             summary.update(self.events_extra)
+            if self.n_preview:  # a lost preview is an event: from that tick on the step is causal (MF)
+                lost = self.preview_lost_tick is not None and k > self.preview_lost_tick
+                summary["preview"] = {
+                    "n_preview": self.n_preview,
+                    "lost": lost,
+                    "lost_at_tick": self.preview_lost_tick if lost else None,
+                    "lost_at_s": self.preview_lost_tick * self.Ts if lost and self.preview_lost_tick is not None else None,
+                    "fallback": "causal compensation for the rest of the run" if lost else None,
+                }
             df = pd.DataFrame(self.rec[: self.row], columns=COLUMNS)
             mdf_errors = []
             if self.log_path.suffix.lower() == ".mf4" and log_error is None:  # MDF4: the decoded signals beside the frames
