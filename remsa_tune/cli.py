@@ -640,9 +640,10 @@ def _limits():
 def _tuning(path):
     if not path:
         return None
+    from .rig.workflow import known_mode
     from .tuning import load_tuning
 
-    return load_tuning(path)
+    return known_mode(load_tuning(path), path)
 
 
 def _setup(params, mode, c_em, tuning):

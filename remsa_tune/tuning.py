@@ -132,7 +132,8 @@ class Tuning:
         which is the design at that load (equivalent to 1e-9, ``tests/test_modes.py``)."""
         sched = self.scheduled and self.compensation not in FIXED_LOAD_MODES
         gp_cem = at_load if (sched and at_load is not None) else self.gp_cem
-        m = self.plant(plant).replace("the tuning's gp.params", **self.model, gp_cem=gp_cem)
+        model = {k: v for k, v in self.model.items() if k not in PLANT_LIMITS}  # the drive's limit is the plant's
+        m = self.plant(plant).replace("the tuning's gp.params", **model, gp_cem=gp_cem)
         if self.friction_damping:
             m = m.replace(
                 "the tuning's gp.friction_damping_N_s_m added to bench.c_p",
@@ -172,6 +173,9 @@ class Tuning:
         return write_text(path, to_json(d) + "\n", force)
 
 
+#: bench keys that are the hardware's limits, not the model's: the step carries the plant's (the
+#: parameter file's drive limit, which the watchdog bounds by the drive's rating), not the tuning's
+PLANT_LIMITS = ("i_sat",)
 #: the modes built at one load whatever ``scheduled`` says (G_p sits inside their filters); every other
 #: mode follows the c_em of each tick when scheduled (``models.modes``: ``Compensation.scheduled``;
 #: tests/test_modes.py holds the two to each other)

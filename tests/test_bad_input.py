@@ -468,13 +468,23 @@ case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"
 
 # settings beyond what the hardware and the frames carry (issue 20; docs/limits.md)
 RUN = ("run", "--tuning", "{d}/tuning_good.json", "--interface", "virtual", "--log", "{d}/out/run.blf")
-case("run-i_sat-beyond-rating", (*RUN, "--set", "i_sat=1000", "--force"), "bench.i_sat = 1000 A", "drive.i_rated = 70 A")
+case("run-i_sat-beyond-rating", (*RUN, "--set", "i_sat=1000", "--plant-differs", "--force"), "bench.i_sat = 1000 A", "drive.i_rated = 70 A")
 case("run-rating-below-i_sat", (*RUN, "--set", "drive.i_rated=50"), "bench.i_sat = 70 A", "drive.i_rated = 50 A")
 case("run-rating-beyond-dbc", (*RUN, "--set", "drive.i_rated=1000", "--force"), "drive.i_rated = 1000.0 A", "DRIVE_CMD")
-case("codegen-i_sat-beyond-rating", ("codegen", "{d}/tuning_good.json", "--set", "i_sat=1000", "--out", "{d}/out"), "bench.i_sat")
+case(
+    "codegen-i_sat-beyond-rating",
+    ("codegen", "{d}/tuning_good.json", "--set", "i_sat=1000", "--plant-differs", "--out", "{d}/out"),
+    "bench.i_sat",
+)
 case("run-cem-beyond-remsa-cmd", (*RUN, "--cem", "10000"), "--cem 10000", "REMSA_CMD", "[0, 6553.5] N*s/m")
 case("sweep-cem-beyond-remsa-cmd", ("sweep", "--interface", "virtual", "--cem", "7000", "--out", "{d}/s.csv"), "--cem 7000", "REMSA_CMD")
-case("run-Ts-1e-4-bus-load", (*RUN, "--set", "Ts=1e-4"), "controller.Ts = 0.0001 s", "bus load would be 191.7 %", "above 80 %")
+case(
+    "run-Ts-1e-4-bus-load",
+    (*RUN, "--set", "Ts=1e-4", "--plant-differs"),
+    "controller.Ts = 0.0001 s",
+    "bus load would be 191.7 %",
+    "above 80 %",
+)
 case("run-bitrate-500k-bus-load", (*RUN, "--bitrate", "500000"), "155.4 % of classic CAN 0.5 Mbit/s")
 case("sweep-memory-3600s", ("sweep", "--set", "Ts=1e-7", "--duration", "3600", "--out", "{d}/s.csv"), "--duration 3600", "GiB")
 case("simulate-memory-3600s", ("simulate", "--set", "Ts=1e-7", "--duration", "3600", "--out", "{d}/out"), "--duration 3600", "GiB")

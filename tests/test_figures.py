@@ -73,7 +73,7 @@ def test_capability_map_hatches_infeasible_cells_and_labels_both_axes(tmp_path):
             "feasible": False,
             "fit_ratio_pct": None,
             "rms_current_A": 30.0,
-            "peak_current_demand_A": 115.0,
+            "peak_command_A": 115.0,
         },
     ]
     svg = _svg_text(plot_map(rows, tmp_path / "m.png", 0.0, "test map"))

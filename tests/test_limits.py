@@ -18,6 +18,7 @@ import pandas as pd
 import pytest
 
 from remsa_tune import params as P
+from remsa_tune import scenario
 from remsa_tune.errors import UserError
 from remsa_tune.inputs import MAX_NESTING, bounded, parse_json, parse_toml, violation
 from remsa_tune.rig.can_io import SCHEDULE, bus_load, check_loop_on_bus, cycle_ticks, database
@@ -70,7 +71,7 @@ def test_every_former_bound_checker_goes_through_bounded():
     from remsa_tune.identify.data import Sweep
     from remsa_tune.rig import safety, workflow
 
-    checkers = (S._bounded, cli._check, safety._number, twin.check_sweep, tuning._num, P._check_value, workflow.serve_twin)
+    checkers = (scenario._bounded, cli._check, safety._number, twin.check_sweep, tuning._num, P._check_value, workflow.serve_twin)
     for fn in (*checkers, Sweep.c_em_N_s_m.fget):
         src = inspect.getsource(fn)
         assert "bounded(" in src and "isfinite" not in src, fn.__qualname__

@@ -507,7 +507,7 @@ def test_capability_iso_b_70_is_infeasible_at_the_70_A_limit(capsys, tmp_path):
     b70 = rows[("B", 70.0)]
     assert b70["feasible"] is False and b70["fit_ratio_pct"] is None
     assert "70 A" in b70["reason"]
-    assert b70["peak_current_demand_A"] > 70.0 and b70["saturated_pct"] > 0.1
+    assert b70["peak_command_A"] > 70.0 and b70["saturated_pct"] > 0.1
     assert b70["expected_rms_current_A"] > 20.0  # the linear view agrees that it is far beyond the drive
     assert any("saturates" in w for w in b70["warnings"])
     a10 = rows[("A", 10.0)]
@@ -523,7 +523,7 @@ def test_capability_paper_road_b_70_is_feasible(capsys, tmp_path):
     b70 = rows[("B", 70.0)]
     assert b70["feasible"] is True and b70["saturated_pct"] == 0.0
     assert 90.0 < b70["fit_ratio_pct"] <= 100.0
-    assert b70["peak_current_demand_A"] < 70.0
+    assert b70["peak_command_A"] < 70.0
     assert all(r["feasible"] for r in rows.values()) and b70["warnings"] == []
     assert _is_png(files["map_cem0"])
 

@@ -58,7 +58,17 @@ def test_run_json_reports_the_commanded_peak_of_its_recording(tmp_path, capsys):
     peak is 12 A, the commanded one above it, and both are the recorded signals' largest |i_in| and |i_cmd|."""
     tuning = Tuning.from_params(P.nominal(), "mf", scheduled=True).write(tmp_path / "tuning.json")
     argv = ["run", "--tuning", tuning, "--interface", "virtual", "--channel", "remsa-test-peak", "--duration", "0.5"]
-    argv += ["--set", "bench.i_sat=12", "--force", "--log", tmp_path / "run.blf", "--build", tmp_path / "build", "--json"]
+    argv += [
+        "--set",
+        "bench.i_sat=12",
+        "--plant-differs",
+        "--override-gate",
+        "--log",
+        tmp_path / "run.blf",
+        "--build",
+        tmp_path / "build",
+        "--json",
+    ]
     code, out, err = run_cli(capsys, *argv)
     assert code == 0, err
     rep = json.loads(out)

@@ -733,7 +733,8 @@ def test_refused_rt_scheduling_is_one_line_unless_required(tmp_path, tuning_file
     ]
     r = subprocess.run([*base, "--log", str(tmp_path / "a.blf")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stderr.count("\n") == 1 and "SCHED_FIFO 50" in r.stderr and "refused" in r.stderr, r.stderr
+    lines = [x for x in r.stderr.splitlines() if "target" not in x]  # the verdict's warning, if a target is missed, aside
+    assert len(lines) == 1 and "SCHED_FIFO 50" in r.stderr and "refused" in r.stderr, r.stderr
     assert _events(tmp_path / "a.blf")["realtime"]["refused"]
     r = subprocess.run([*base, "--require-rt", "--log", str(tmp_path / "b.blf")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--require-rt" in r.stderr, r.stderr

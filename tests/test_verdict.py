@@ -184,7 +184,16 @@ def test_run_gives_a_verdict_in_json_and_on_the_console(capsys, tmp_path):
     assert checks["rms_current_A"]["value"] == rep["rms_current_A"] and checks["delay_margin_s"]["value"] > 1.0
     assert rep["verdict"]["pass"] == all(c["pass"] is not False for c in checks.values())
     code, out, err = run_cli(
-        capsys, *argv, "--set", "bench.i_sat=12", "--force", "--log", tmp_path / "b.blf", "--build", tmp_path / "build2"
+        capsys,
+        *argv,
+        "--set",
+        "bench.i_sat=12",
+        "--plant-differs",
+        "--override-gate",
+        "--log",
+        tmp_path / "b.blf",
+        "--build",
+        tmp_path / "build2",
     )
     assert code == 0, err
     assert "verdict: FAIL (0 of 1 load meet every measured target)" in out and "time at the drive limit" in out

@@ -27,13 +27,22 @@ from .twin_node import TwinFaults, TwinNode
 DEFAULT_CHANNEL = "remsa-rig"
 
 
+def known_mode(tuning: Tuning, path) -> Tuning:
+    """``tuning`` if its compensation is a mode of the registry, else one UserError naming the file."""
+    from ..models.modes import modes
+
+    if tuning.compensation not in modes():
+        raise UserError(f"{path}: compensation '{tuning.compensation}' unknown (known: {', '.join(modes())})")
+    return tuning
+
+
 def load_verified_tuning(path: str | Path) -> Tuning:
     """A tuning file whose recorded digest matches its contents (a missing or wrong digest: UserError).
 
     The digest is recomputed from the file's own tables as written (``Tuning.digest`` over them),
     so a file written by an older version, before a parameter with a default was added, still
     verifies."""
-    tuning = load_tuning(path)
+    tuning = known_mode(load_tuning(path), path)
     try:
         raw = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):  # load_tuning has read it already
