@@ -626,3 +626,14 @@ def test_experiment_scripts_run_as_the_docs_say(script):
     """The whole experiments/ run with the docs' arguments: exit 0, no traceback."""
     r = subprocess.run([sys.executable, script, *SCRIPTS[script].args], cwd=ROOT, capture_output=True, text=True, timeout=3600)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr[-3000:]
+
+
+def test_the_readme_links_every_docs_page_and_every_link_resolves():
+    """The README links every docs/*.md page (a new page must be added to its list), and every relative
+    link of the README and docs/ names a file that exists (anchors not checked)."""
+    links = set(re.findall(r"\]\((docs/[^)#\s]+\.md)", README.read_text(encoding="utf-8")))
+    pages = {p.relative_to(ROOT).as_posix() for p in PAGES[1:]}
+    assert pages - links == set(), "docs pages the README does not link"
+    for page in PAGES:
+        for target in re.findall(r"\]\(([^)#\s:]+)(?:#[^)]*)?\)", page.read_text(encoding="utf-8")):
+            assert (page.parent / target).exists(), f"{page.relative_to(ROOT)}: link to {target} names no file"
