@@ -406,7 +406,9 @@ def test_documented_long_command_runs(argv, workspace, tmp_path_factory, monkeyp
     """The docs' long runs, in one folder in order (the variant sweep, then identify on it): the exit code and
     the message the page reports."""
     folder = workspace[0] / "slow"
-    folder.mkdir(exist_ok=True)
+    if not folder.exists():
+        folder.mkdir()
+        (folder / "data").symlink_to(workspace[0] / "data")
     monkeypatch.chdir(folder)
     for before in SLOW:  # the runs this one reads
         if before == argv:
@@ -438,7 +440,9 @@ CHECKS = {
 
 # ---------------------------------------------------------------- the walkthrough's output
 
-TIME = re.compile(r"\d+(\.\d+)? s\b|\d{8}-\d{6}|[\d.]+ us\b")
+# masked in the comparison: times, the date-time of an output folder, a tuning digest (its model names the
+# identified file, whose [meta] dates it)
+TIME = re.compile(r"\d+(\.\d+)? s\b|\d{8}-\d{6}|[\d.]+ us\b|\b[0-9a-f]{16}\b")
 
 
 def walkthrough() -> list[tuple[list[str], list[str]]]:
