@@ -163,6 +163,7 @@ MDF = "tests/test_mdf_log.py::"
 TRIM = By("tests/test_trim.py::trimmed")
 TRIMMED_DEPLOYED = By("tests/test_trim.py::test_codegen_and_run_accept_the_trimmed_tuning")
 FMU = By("tests/test_codegen_fmu.py::fmu_build")
+CANOPEN = By("tests/test_canopen.py::test_sigkill_of_the_loop_the_twin_drive_stops_its_current_within_its_timeout")
 VARIANT_SWEEP = ("sweep", "--truth", "data/truth_variant.toml", "--out", "sv30.csv", "--duration", "30")
 
 Entry = Run | Slow | By | Walk | Ci | Tier | Script | NotHere
@@ -193,6 +194,34 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "remsa-tune twin": REMOTE,
     "remsa-tune rtcheck": Run(RTCHECK),
     "remsa-tune monitor run.blf": REPLAY,
+    # docs/canopen.md: the loop and the twin over CANopen, as separate processes on python-can-remote (127.0.0.1)
+    "remsa-tune run --tuning tuning.json --transport canopen --eds data/remsa_drive.eds --interface virtual": CANOPEN,
+    "remsa-tune run --transport canopen": CANOPEN,
+    "remsa-tune twin --transport canopen --eds data/remsa_drive.eds --interface remote --channel 127.0.0.1:54701": CANOPEN,
+    # docs/identify.md
+    "python experiments/identify_coverage.py [--duration 10] [--fc 0,40,80]": Script(("--duration", "10", "--fc", "0,40,80")),
+    "python experiments/identify_coverage.py --duration 6": Script(("--duration", "6")),
+    "remsa-tune identify sweep.csv --out A --force --quiet": Run(("identify", "sweep.csv", "--out", "A", "--force", "--quiet")),
+    # docs/monitor.md
+    "python experiments/bench_monitor.py --duration 10 --repeats 3": Script(("--duration", "10", "--repeats", "3")),
+    "remsa-tune monitor run.blf [--speed X] [--port P] [--exit-at-end]": (
+        REPLAY,
+        By("tests/test_monitor.py::test_replay_of_a_missing_log_is_a_one_line_error"),
+    ),
+    # docs/preview.md: a robust optimisation with the lead scan (minutes): the slow tier
+    "remsa-tune optimise --robust --compensation preview --out preview.json": Slow(
+        ("optimise", "--robust", "--compensation", "preview", "--out", "preview.json"), 0, "preview"
+    ),
+    "remsa-tune optimise --robust --compensation preview --seeds 1 --no-bound --out preview.json": Slow(
+        ("optimise", "--robust", "--compensation", "preview", "--seeds", "1", "--no-bound", "--out", "preview.json"), 0, "preview"
+    ),
+    "python3 experiments/bench_preview.py --tuning mf.json --seeds 3 --duration 20 --scan-duration 4 --bound": Script(
+        ("--tuning", "mf.json", "--seeds", "3", "--duration", "20", "--scan-duration", "4", "--bound")
+    ),
+    # docs/safety.md
+    "python -m can_remote -i remote -c <bench>": NotHere(
+        "python-can-remote's server on the bench's own CAN interface; the suite binds it to 127.0.0.1 only"
+    ),
     "remsa-tune params": Run(("params",)),
     # docs/commands.md: the synopses, and the examples of the prose
     "remsa-tune demo [--out DIR]": DEMO,
