@@ -137,7 +137,7 @@ def test_a_deleted_report_is_made_again(finished, tmp_path, capsys):
     code, err = _resume(capsys, toml, out)
     assert code == 0, err
     assert "Verification runs" in (out / "report.html").read_text(encoding="utf-8")
-    assert err.count("done before, reused") == 6 and "report           running" in err
+    assert err.count("done before, reused") == 7 and "report           running" in err  # every stage but the report
 
 
 def test_a_damaged_stage_record_keeps_the_recording_beside_the_new_one(finished, tmp_path, capsys):
@@ -164,11 +164,11 @@ def test_later_stages_are_redone_when_what_they_read_changed(finished, tmp_path,
     rec_f.write_text(json.dumps(rec), encoding="utf-8")
     code, err = _resume(capsys, toml, out)
     assert code == 0, err
-    for name in ("tune", "codegen", "verify-0-0", "report"):
+    for name in ("tune", "codegen", "verify-0-0", "baseline-0-0", "report"):  # the paper baseline reads identify too
         assert f"{name:<16} its inputs changed since it finished: redone" in err, err
     assert err.count("done before, reused") == 3  # sweep-1, sweep-2, identify
     kept = sorted(p.name.rsplit("-", 1)[0] for p in (out / "superseded").iterdir())
-    assert kept == ["codegen", "report", "tune", "verify-0-0"]
+    assert kept == ["baseline-0-0", "codegen", "report", "tune", "verify-0-0"]
 
 
 def test_a_plan_over_a_campaign_keys_stages_by_content(finished, tmp_path):
