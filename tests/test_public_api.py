@@ -295,3 +295,13 @@ def test_simulate_command_stays_lean(tmp_path):
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0 and r.stdout.strip() == "0 []", (r.stdout, r.stderr)
+
+
+def test_every_package_of_the_tree_is_installed():
+    """pyproject lists its packages by hand: a new subpackage left out installs without it (found in a clean clone)."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "remsa_tune").rglob("__init__.py")}
+    assert found - listed == set(), "packages missing from pyproject.toml [tool.setuptools] packages"
