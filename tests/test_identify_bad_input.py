@@ -360,12 +360,12 @@ CASES = {
         2,
         ["cem1500b.csv", "--cem 0 N*s/m contradicts the load-cell force", "gives c_em = 150"],
     ),
-    "header c_em negative": (lambda t, d: _csv(t, d, head="# c_em_N_s_m = -5\n"), [], 2, ["s.csv", "c_em_N_s_m = '-5'", ">= 0"]),
+    "header c_em negative": (lambda t, d: _csv(t, d, head="# c_em_N_s_m = -5\n"), [], 2, ["s.csv", "c_em_N_s_m = -5", ">= 0"]),
     "parquet metadata c_em negative": (
         lambda t, d: _parquet(t, d, table=pa.Table.from_pandas(d, preserve_index=False).replace_schema_metadata({"c_em_N_s_m": "-5"})),
         [],
         2,
-        ["s.parquet", "c_em_N_s_m = '-5'", "must be a damping >= 0"],
+        ["s.parquet", "c_em_N_s_m = -5", "must be a damping >= 0"],
     ),
 }
 
