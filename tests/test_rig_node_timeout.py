@@ -57,7 +57,8 @@ def _wait_twin(listener: Listener, twin) -> None:
 
 def _node_status_after_last_command(listener: Listener) -> tuple[float, float]:
     """(the last DRIVE_CMD's current, ms from it to the node's own STATUS fault) as the listener saw them;
-    the node's STATUS is the first STATUS after the last DRIVE_CMD."""
+    the node's STATUS is the first STATUS fault after the last DRIVE_CMD (a loop killed mid-ramp may
+    have sent its own STATUS stopping, or running, after its last command: those are the loop's, not the node's)."""
     bound = time.monotonic() + 30  # a bound, not a timing assertion
     st = codecs()["STATUS"]
     drive = codecs()["DRIVE_CMD"]
@@ -65,6 +66,7 @@ def _node_status_after_last_command(listener: Listener) -> tuple[float, float]:
         frames = list(listener.frames)
         last = max((j for j, m in enumerate(frames) if m.arbitration_id == drive.frame_id), default=-1)
         after = [m for m in frames[last + 1 :] if m.arbitration_id == st.frame_id]
+        after = [m for m in after if st.decode(m.data)["ST_State"] not in (STATES["running"], STATES["stopping"])]
         if last >= 0 and after:
             d = st.decode(after[0].data)
             assert d["ST_State"] == STATES["fault"] and d["ST_Fault"] == FAULTS["bus_lost"], d
