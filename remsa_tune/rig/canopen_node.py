@@ -272,9 +272,4 @@ class CanopenTwinNode(TwinNode):
             if msg is None:
                 self.watch_master()
                 continue
-            if self._handle(msg):
-                self._step(self.current)
-                self._send_sensor()
-            elif self.enabled_now:
-                self.enabled_now = False
-                self._send_sensor()
+            self._on_frame(msg)

@@ -206,12 +206,7 @@ class TwinNode:
                 if msg is None:
                     self._check_command_timeout()
                     continue
-                if self._handle(msg):
-                    self._step(self.current)
-                    self._send_sensor()
-                elif self.enabled_now:
-                    self.enabled_now = False
-                    self._send_sensor()  # a test starts: the loop waits for the frame of this state
+                self._on_frame(msg)
             else:
                 msg = self.bus.recv(timeout=0)
                 while msg is not None:
@@ -235,13 +230,18 @@ class TwinNode:
         """
         msg = self.bus.recv(timeout=0)
         while msg is not None:
-            if self._handle(msg):
-                self._step(self.current)
-                self._send_sensor()
-            elif self.enabled_now:
-                self.enabled_now = False
-                self._send_sensor()
+            self._on_frame(msg)
             msg = self.bus.recv(timeout=0)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        """Lockstep: a drive command steps the plant once and answers with the sensors of the new state;
+        a test that starts (REmSA enabled) is answered with the sensors of the state at rest."""
+        if self._handle(msg):
+            self._step(self.current)
+            self._send_sensor()
+        elif self.enabled_now:
+            self.enabled_now = False
+            self._send_sensor()  # a test starts: the loop waits for the frame of this state
 
     def start(self) -> TwinNode:
         self.thread = threading.Thread(target=self.run, name="remsa-twin", daemon=True)
