@@ -144,7 +144,7 @@ NOT_OURS = {
 
 
 def test_library_messages_name_fields_not_command_line_options():
-    """No string of the library outside cli.py names a --option (docstrings aside): its errors
+    """No string of the library outside the CLI (cli/) names a --option (docstrings aside): its errors
     name fields, and the CLI says them as its flags (cli.FLAGS)."""
     import ast
 
@@ -152,7 +152,7 @@ def test_library_messages_name_fields_not_command_line_options():
     found = []
     for f in sorted((ROOT / "remsa_tune").rglob("*.py")):
         rel = f.relative_to(ROOT / "remsa_tune").as_posix()
-        if rel == "cli.py" or rel in NOT_OURS:
+        if rel.startswith("cli/") or rel in NOT_OURS:
             continue
         tree = ast.parse(f.read_text(encoding="utf-8"))
         docs = {

@@ -1,0 +1,128 @@
+"""`remsa-tune run`: its options and what it does with them."""
+
+from __future__ import annotations
+
+from ...scenario import CONVENTIONS
+from ..common import _cem_profile, _deployment_gate, _given_params, _rig_report, _rig_settings, _targets, _truth, _tuned_params
+from ..options import SCENARIO, _cem_profile_arg, _path, _rig_args, _road_file_arg, _target_args, _transport_args, _tuned_param_args
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("run", help="the rig loop: compiled step over CAN against the rig or its digital twin")
+    p.add_argument("--tuning", metavar="FILE", type=_path, required=True, help="tuning.json from optimise (its digest is verified)")
+    _rig_args(
+        p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv when the log itself is .csv)"
+    )
+    p.add_argument("--truth", metavar="FILE", type=_path, help="plant of the in-process twin (default: the parameter file)")
+    p.add_argument(
+        "--build",
+        metavar="DIR",
+        type=_path,
+        help="use this codegen build of the tuning (default: generate one); a folder that is not one is refused unless --force",
+    )
+    p.add_argument("--force", action="store_true", help="allow overwriting existing log files and rebuilding --build")
+    p.add_argument("--override-gate", action="store_true", help="arm a tuning the deployment gate refuses (recorded in events.json)")
+    p.add_argument("--json", action="store_true", help="print the run's summary (figures, timing, safe stop, files, exit code) as JSON")
+    p.add_argument(
+        "--monitor",
+        nargs="?",
+        type=int,
+        const=5006,
+        metavar="PORT",
+        help="serve the live monitor page on http://127.0.0.1:PORT/ (default 5006; 0: a free port); its Stop button stops as Ctrl-C does",
+    )
+    _transport_args(p)
+    g = p.add_argument_group("scenario")
+    g.add_argument(
+        "--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)"
+    )
+    _cem_profile_arg(g)
+    _road_file_arg(g)
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
+    g.add_argument("--road-convention", default=SCENARIO.road_convention, choices=CONVENTIONS, help="default %(default)s")
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed)
+    _target_args(p)
+    _tuned_param_args(p)
+
+
+def cmd_run(args) -> int:
+    from ...rig.safety import StopRequest, stop_on_signals
+
+    stop = StopRequest()
+    with stop_on_signals(stop):  # from here on a signal is a stop request, never a traceback or a kill
+        code = _run(args, stop)
+    return code
+
+
+def _run(args, stop) -> int:
+    from ...reports.output import run_dir
+    from ...rig.can_io import check_loop_on_bus
+    from ...rig.loop import bus_config
+    from ...rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
+    from ...sim.simulate import Scenario
+
+    given = _given_params(args)
+    tuning = load_verified_tuning(args.tuning)
+    params = _tuned_params(args, tuning, given)
+    sc = Scenario(
+        c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
+        compensation=tuning.compensation,
+        road_class=args.road_class,
+        speed_kmh=args.speed_kmh,
+        road_convention=args.road_convention,
+        duration_s=args.duration,
+        seed=args.seed,
+        road_file=args.road,
+    ).validate()
+    limits, rt_opts, watchdog = _rig_settings(args, params)
+    targets = _targets(args, params)
+    cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
+    check_loop_on_bus(params.controller.Ts, sc.c_em_N_s_m, cfg)
+    deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.override_gate)
+    log = args.log or str(run_dir(None, "run") / "run.blf")
+    truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
+    extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
+    mon = None
+    if args.monitor is not None:  # the live monitor, in its own process
+        from ...monitor.process import Monitor
+
+        mon = Monitor(args.monitor, title=log).start()  # logs "live monitor on URL"
+    try:
+        res = run_rig(
+            tuning,
+            params,
+            sc,
+            interface=args.interface,
+            channel=args.channel,
+            bitrate=args.bitrate,
+            clock=args.clock,
+            log_path=log,
+            arm=args.arm,
+            twin_truth=truth,
+            with_twin=not args.no_twin,
+            limits=limits,
+            build_dir=args.build,
+            force=args.force,
+            force_build=args.force,
+            rt_options=rt_opts,
+            watchdog=watchdog,
+            stop_request=stop,
+            telemetry=mon.link if mon else None,
+            stop_event=mon.link.stop_event if mon else None,
+            events_extra=extra,
+            transport=args.transport,
+            eds=args.eds,
+        )
+    finally:
+        if mon is not None:
+            mon.close()
+    if "fit_ratio_pct" in res.summary:  # the run's figures against the targets
+        from ...margins import margins_over_loads
+        from ...verdict import evaluate
+
+        dm = margins_over_loads(params, tuning, [sc.c_em_N_s_m])[0].delay_margin_s
+        extra = {**extra, "verdict": evaluate([{**res.summary, "c_em_N_s_m": sc.c_em_N_s_m, "delay_margin_s": dm}], targets)}
+    return _rig_report(args, res.reason, res.exit_code, res.summary, res.files, extra)

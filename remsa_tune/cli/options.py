@@ -1,0 +1,211 @@
+"""The option groups several commands share (parameters, truth, scenario and road, targets, rig), and the parser."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..errors import UserError
+from ..scenario import CONVENTIONS, Scenario
+
+#: the library's scenario defaults: every road and scenario option below defaults to these
+SCENARIO = Scenario()
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a bad option as one line (what, where, and where to look), exit 2."""
+
+    def error(self, message):
+        cmd = self.prog.split(" ", 1)[1] + ": " if " " in self.prog else ""
+        raise UserError(f"{cmd}{message} (see {self.prog} --help)")
+
+
+def _path(text: str) -> str:
+    """A file or folder option: an empty string (an unset shell variable) is refused, never read as '.'."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path (an unset variable?)")
+    return text
+
+
+def _overrides(g, base: str, example: str) -> None:
+    """--override FILE and --set NAME=VALUE, laid over ``base`` (the --params or the --truth file)."""
+    g.add_argument(
+        "--override", metavar="FILE", type=_path, action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)"
+    )
+    g.add_argument(
+        "--set", metavar="NAME=VALUE", action="append", default=[], dest="sets", help=f"override one parameter, e.g. --set {example}"
+    )
+
+
+#: the compensation modes (models.modes' registry, which tests/test_modes.py holds this to; listed here so
+#: that the parser is built without importing the model)
+COMPENSATIONS = ("none", "inverse", "mf", "preview")
+
+
+def _param_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("parameters")
+    g.add_argument("--params", metavar="FILE", type=_path, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
+    _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
+
+
+def _tuned_param_args(p: argparse.ArgumentParser) -> None:
+    """--params and --plant-differs on a command that takes a tuning, which carries its own model."""
+    g = p.add_argument_group("parameters")
+    g.add_argument(
+        "--params",
+        metavar="FILE",
+        type=_path,
+        help="complete parameter file (default: the model the tuning carries; without a tuning, the built-in nominal)",
+    )
+    _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
+    g.add_argument(
+        "--plant-differs",
+        action="store_true",
+        help="the plant is not the model the tuning was made on: use --params as the plant (refused otherwise)",
+    )
+
+
+def _cem_profile_arg(g) -> None:
+    g.add_argument(
+        "--cem-profile",
+        metavar="SPEC",
+        help="c_em over the run instead of --cem: square:LOW:HIGH:PERIOD_S, skyhook:LOW:HIGH:PERIOD_S, or a CSV of time_s,c_em_N_s_m",
+    )
+
+
+def _road_file_arg(g) -> None:
+    g.add_argument(
+        "--road",
+        metavar="FILE",
+        help="a road profile instead of the ISO 8608 generator: CSV, Parquet or .mat with time_s,z_road_m "
+        "or distance_m,z_road_m (driven at --speed-kmh)",
+    )
+
+
+def _truth_overrides(p: argparse.ArgumentParser) -> None:
+    """--override/--set on a command whose parameters are a truth file (--truth), not --params."""
+    _overrides(p.add_argument_group("truth parameters"), "--truth", "twin.oil_temp_C=70 (repeatable)")
+
+
+def _sensor_noise_arg(p: argparse.ArgumentParser, which: str) -> None:
+    p.add_argument(
+        "--sensor-noise",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("DEG", "N"),
+        help=f"std of the lever-angle [deg] and force [N] readings {which}; 0 0 for ideal sensors)",
+    )
+
+
+def _target_args(p: argparse.ArgumentParser, rms: str = "12 A", delay: str = "1 ms") -> None:
+    """The verdict's targets (remsa_tune.verdict.Targets); None: the command's default."""
+    g = p.add_argument_group("verdict targets (pass/fail per load and overall)")
+    g.add_argument("--target-g", type=float, metavar="PCT", help="least fit ratio g (default 95 %%)")
+    g.add_argument("--target-rms", type=float, metavar="A", help=f"largest RMS current (default {rms})")
+    g.add_argument("--target-peak", type=float, metavar="A", help="largest commanded peak current (default 60 %% of i_sat: 42 A)")
+    g.add_argument("--target-saturated-pct", type=float, metavar="PCT", help="largest time at the drive limit (default 0.01 %%)")
+    g.add_argument("--target-delay-ms", type=float, metavar="MS", help=f"least delay margin at the drive input (default {delay})")
+
+
+def _out_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/<command>-<time>/)")
+    p.add_argument("--force", action="store_true", help="allow overwriting existing output files")
+    p.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+
+
+def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_em_N_s_m) -> None:
+    g = p.add_argument_group("scenario")
+    g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default %(default)g)")
+    g.add_argument("--compensation", default=SCENARIO.compensation, choices=COMPENSATIONS, help="default %(default)s")
+    _road_file_arg(g)
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
+    g.add_argument(
+        "--road-convention",
+        default=SCENARIO.road_convention,
+        choices=CONVENTIONS,
+        help="road amplitude: paper (eq 14 as printed: the paper's operating point) or iso8608 "
+        "(a correctly scaled ISO 8608 road, which saturates this bench's drive); default %(default)s",
+    )
+    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S", help="duration [s] (default %(default)g, max 3600)")
+    g.add_argument("--seed", type=int, default=SCENARIO.seed, help="road noise seed (default %(default)s; 0 to 2**63-1)")
+
+
+#: the rig options of run and sweep (a sweep with any of them runs over CAN)
+RIG_OPTIONS = (
+    "interface",
+    "channel",
+    "bitrate",
+    "clock",
+    "arm",
+    "no_twin",
+    "log",
+    "angle_limit_deg",
+    "pressure_max_bar",
+    "pressure_min_bar",
+    "overrun_ms",
+    "rt_priority",
+    "cpu",
+    "require_rt",
+)
+
+
+def _transport_args(p) -> None:
+    """How the drive is commanded: the native DRIVE_CMD frame or a CiA 402 drive over CANopen (docs/canopen.md)."""
+    p.add_argument(
+        "--transport",
+        default="native",
+        choices=("native", "canopen"),
+        help="the drive's protocol: native (DRIVE_CMD, data/remsa_rig.dbc; default) or canopen (CiA 402, SYNC-driven PDOs)",
+    )
+    p.add_argument("--eds", metavar="FILE", type=_path, help="the drive's EDS file (its PDO mapping), with --transport canopen")
+
+
+def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool = True, title: str | None = None):
+    """The bus, watchdog-limit and real-time options of the rig loop (run, sweep), in a group
+    ``title`` (returned) if given. ``defaults`` False: every option defaults to None (so that a
+    command can tell whether one was given)."""
+    d = (lambda v: v) if defaults else (lambda v: None)
+    p = parser.add_argument_group(title) if title else parser
+    p.add_argument(
+        "--interface",
+        metavar="NAME",
+        help="python-can interface (virtual: the twin answers in-process); default: python-can's configuration",
+    )
+    p.add_argument("--channel", metavar="NAME", help="python-can channel")
+    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
+    p.add_argument(
+        "--clock",
+        choices=("wall", "lockstep"),
+        help="wall: 4 kHz real time (default on a real interface); lockstep: one tick per sensor frame (default on virtual)",
+    )
+    p.add_argument("--arm", action="store_true", default=d(False), help="required to command current on a non-virtual interface")
+    p.add_argument(
+        "--no-twin",
+        action="store_true",
+        default=d(False),
+        help="on the virtual interface, do not start the in-process twin (another process serves it)",
+    )
+    p.add_argument(
+        "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default
+    )
+    p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
+    p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
+    p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
+    g = parser.add_argument_group("real time (wall clock)")
+    g.add_argument(
+        "--overrun-ms",
+        type=float,
+        default=d(20.0),
+        metavar="MS",
+        help="stop when a tick starts this late, or this long of commands in a row miss their deadline (default 20 ms, at most 100)",
+    )
+    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked memory")
+    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
+    g.add_argument(
+        "--require-rt",
+        action="store_true",
+        default=d(False),
+        help="refuse to run when real-time scheduling is refused (default: one warning line, then run)",
+    )
+    return p
