@@ -122,6 +122,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"remsa-tune: error: {exc}", file=sys.stderr)
         return 2
     _setup_logging(getattr(args, "quiet", False))
+    out = sys.modules.get("remsa_tune.reports.output")
+    made = len(out.MADE) if out else 0
+    code = 1
+    try:
+        code = _dispatch(args)
+        return code
+    finally:
+        out = sys.modules.get("remsa_tune.reports.output")  # imported by a command that makes a folder
+        if code and out is not None:  # a refused or failed command leaves no empty output folder
+            out.remove_empty_made(made)
+
+
+def _dispatch(args) -> int:
+    """The command, with the library's refusals and the interrupts as one line and an exit code."""
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import UserError
 from ..scenario import CONVENTIONS, Scenario
@@ -26,10 +27,29 @@ def _path(text: str) -> str:
     return text
 
 
+def _in_file(text: str) -> str:
+    """An input file option: as _path, and a bare name that is no file here but a built-in data file
+    (``truth_hot.toml``, ``nominal.toml``, ``road_bump_20mm.csv``, ...) is that file, as in a campaign file."""
+    text = _path(text)
+    if Path(text).name == text and not Path(text).exists():
+        from ..resources import data_path
+
+        try:
+            return str(data_path(text))
+        except UserError:  # not a built-in file either: the command says the file is not found
+            pass
+    return text
+
+
 def _overrides(g, base: str, example: str) -> None:
     """--override FILE and --set NAME=VALUE, laid over ``base`` (the --params or the --truth file)."""
     g.add_argument(
-        "--override", metavar="FILE", type=_path, action="append", default=[], help=f"partial parameter file laid over {base} (repeatable)"
+        "--override",
+        metavar="FILE",
+        type=_in_file,
+        action="append",
+        default=[],
+        help=f"partial parameter file laid over {base} (repeatable)",
     )
     g.add_argument(
         "--set", metavar="NAME=VALUE", action="append", default=[], dest="sets", help=f"override one parameter, e.g. --set {example}"
@@ -43,7 +63,7 @@ COMPENSATIONS = ("none", "inverse", "mf", "preview")
 
 def _param_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parameters")
-    g.add_argument("--params", metavar="FILE", type=_path, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
+    g.add_argument("--params", metavar="FILE", type=_in_file, help="complete parameter file (default: built-in nominal, data/nominal.toml)")
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
 
 
@@ -53,7 +73,7 @@ def _tuned_param_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--params",
         metavar="FILE",
-        type=_path,
+        type=_in_file,
         help="complete parameter file (default: the model the tuning carries; without a tuning, the built-in nominal)",
     )
     _overrides(g, "--params", "k_h=2e13 (repeatable; SI units)")
@@ -76,6 +96,7 @@ def _road_file_arg(g) -> None:
     g.add_argument(
         "--road",
         metavar="FILE",
+        type=_in_file,
         help="a road profile instead of the ISO 8608 generator: CSV, Parquet or .mat with time_s,z_road_m "
         "or distance_m,z_road_m (driven at --speed-kmh)",
     )
@@ -158,7 +179,7 @@ def _transport_args(p) -> None:
         choices=("native", "canopen"),
         help="the drive's protocol: native (DRIVE_CMD, data/remsa_rig.dbc; default) or canopen (CiA 402, SYNC-driven PDOs)",
     )
-    p.add_argument("--eds", metavar="FILE", type=_path, help="the drive's EDS file (its PDO mapping), with --transport canopen")
+    p.add_argument("--eds", metavar="FILE", type=_in_file, help="the drive's EDS file (its PDO mapping), with --transport canopen")
 
 
 def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool = True, title: str | None = None):

@@ -52,8 +52,23 @@ def foreign_files(folder: str | Path, manifest: str = "manifest.json") -> str | 
     return None
 
 
+#: the folders run_dir made in this process (with the parents it made for them): the command line
+#: removes those a refused command left empty (remove_empty_made)
+MADE: list[Path] = []
+
+
+def remove_empty_made(since: int = 0) -> None:
+    """Remove the folders of ``MADE[since:]`` that are still empty (deepest first); a folder that holds
+    anything, or that another process has filled meanwhile, stays."""
+    made, MADE[since:] = MADE[since:], []
+    for d in sorted(set(made), key=lambda p: len(p.absolute().parts), reverse=True):
+        with contextlib.suppress(OSError):
+            d.rmdir()  # only an empty folder: rmdir refuses any other
+
+
 def run_dir(out: str | Path | None, command: str) -> Path:
-    """``out`` if given, else a fresh ``remsa-out/<command>-<timestamp>`` folder."""
+    """``out`` if given, else a fresh ``remsa-out/<command>-<timestamp>`` folder (recorded in MADE
+    when this call makes it)."""
     if out is not None:
         d = Path(out)
     else:
@@ -65,10 +80,12 @@ def run_dir(out: str | Path | None, command: str) -> Path:
             k += 1
     if d.exists() and not d.is_dir():
         raise UserError(f"{d}: exists and is not a folder")
+    new = [a for a in (d, *d.parents) if not a.exists()]
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise os_error(d, exc, "cannot create the output folder") from None
+    MADE.extend(new)
     if not os.access(d, os.W_OK):
         raise UserError(f"{d}: output folder is not writable")
     return d

@@ -844,6 +844,10 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None, ar
         ) from None
 
 
+#: the refusal when no bus is given and python-can has none configured
+NO_BUS = "no CAN bus configured: pass interface = virtual for the digital twin, or configure python-can"
+
+
 def bus_config(interface, channel, bitrate, arm) -> dict:
     """The resolved python-can configuration; refuses a real interface without ``arm`` (opens nothing)."""
     cfg = {}
@@ -858,13 +862,15 @@ def bus_config(interface, channel, bitrate, arm) -> dict:
     try:
         resolved = can.util.load_config(config=cfg)
     except can.CanInterfaceNotImplementedError:
+        if not interface:  # none given and none in python-can's configuration
+            raise UserError(NO_BUS, "interface") from None
         known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
         raise UserError(f"interface {interface!r}: python-can knows no such bus (it knows {known})", "interface") from None
     except (can.CanError, ValueError) as exc:  # a broken python-can configuration
         raise UserError(f"python-can configuration: {exc}") from None
     iface = resolved.get("interface")
     if iface is None:
-        raise UserError("no CAN bus configured: pass interface = virtual for the digital twin, or configure python-can", "interface")
+        raise UserError(NO_BUS, "interface")
     if iface != "virtual" and not arm:
         raise UserError(f"interface {iface}: refusing to command current on a real bus without arm = True", "interface", "arm")
     return resolved

@@ -5,14 +5,14 @@ from __future__ import annotations
 import sys
 
 from ...errors import UserError
-from ..options import _path
+from ..options import _in_file, _path
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "campaign", help="a whole test campaign from one file, resumable: sweeps, identify, tune, codegen, verification runs, HTML report"
     )
-    p.add_argument("file", metavar="campaign.toml", type=_path, help="the campaign file (see the README)")
+    p.add_argument("file", metavar="campaign.toml", type=_in_file, help="the campaign file (see the README)")
     p.add_argument(
         "--out",
         metavar="DIR",

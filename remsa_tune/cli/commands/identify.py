@@ -7,7 +7,7 @@ import sys
 from ...errors import UserError
 from ...inputs import bounded
 from ..common import _params, _truth
-from ..options import _param_args, _path
+from ..options import _in_file, _param_args, _path
 
 
 def add_parser(sub) -> None:
@@ -16,12 +16,12 @@ def add_parser(sub) -> None:
         "sweeps",
         nargs="+",
         metavar="SWEEP",
-        type=_path,
+        type=_in_file,
         help="sweep recording(s): CSV (.csv, .csv.gz), Parquet, "
         "MATLAB .mat (v5, v7.3), MDF4 (.mf4) or the rig loop's BLF/ASC log; several are fitted jointly",
     )
     p.add_argument(
-        "--validate", metavar="SWEEP", type=_path, action="append", default=[], help="held-out recording(s) for the validation fit"
+        "--validate", metavar="SWEEP", type=_in_file, action="append", default=[], help="held-out recording(s) for the validation fit"
     )
     p.add_argument(
         "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
@@ -56,7 +56,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
     p.add_argument("--no-current", action="store_true", help="fit the lever angle only (not the drive current)")
-    p.add_argument("--truth", metavar="FILE", type=_path, help="truth file of a twin recording: report the errors against it")
+    p.add_argument("--truth", metavar="FILE", type=_in_file, help="truth file of a twin recording: report the errors against it")
     p.add_argument("--quiet", action="store_true", help="no iteration progress on stderr")
     p.add_argument("--out", metavar="DIR", type=_path, help="output folder (default: a new remsa-out/identify-<time>/)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -6,7 +6,7 @@ from ...errors import UserError
 from ...params import PAPER_LOADS_N_S_M
 from ...scenario import CONVENTIONS
 from ..common import _check, _limits, _params, _say_verdict, _targets, _truth
-from ..options import SCENARIO, _param_args, _path, _sensor_noise_arg, _target_args
+from ..options import SCENARIO, _in_file, _param_args, _path, _sensor_noise_arg, _target_args
 
 
 def add_parser(sub) -> None:
@@ -45,7 +45,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="do not require robustness to oil-temperature drift (k_h x1.1/c_h x0.7 and k_h x0.9/c_h x1.3)",
     )
-    p.add_argument("--truth", metavar="FILE", type=_path, help="also evaluate the tuning on this plant (e.g. a twin's truth)")
+    p.add_argument("--truth", metavar="FILE", type=_in_file, help="also evaluate the tuning on this plant (e.g. a twin's truth)")
     _sensor_noise_arg(p, "the tuning must live with (default: the parameter file's [sensors] table")
     p.add_argument(
         "--delay-margin-ms",

@@ -4,7 +4,17 @@ from __future__ import annotations
 
 from ...scenario import CONVENTIONS
 from ..common import _cem_profile, _deployment_gate, _given_params, _rig_report, _rig_settings, _targets, _truth, _tuned_params
-from ..options import SCENARIO, _cem_profile_arg, _path, _rig_args, _road_file_arg, _target_args, _transport_args, _tuned_param_args
+from ..options import (
+    SCENARIO,
+    _cem_profile_arg,
+    _in_file,
+    _path,
+    _rig_args,
+    _road_file_arg,
+    _target_args,
+    _transport_args,
+    _tuned_param_args,
+)
 
 
 def add_parser(sub) -> None:
@@ -13,7 +23,7 @@ def add_parser(sub) -> None:
     _rig_args(
         p, "remsa-out/run-<time>/run.blf; decoded signals go beside it (<stem>.csv, or <stem>.signals.csv when the log itself is .csv)"
     )
-    p.add_argument("--truth", metavar="FILE", type=_path, help="plant of the in-process twin (default: the parameter file)")
+    p.add_argument("--truth", metavar="FILE", type=_in_file, help="plant of the in-process twin (default: the parameter file)")
     p.add_argument(
         "--build",
         metavar="DIR",

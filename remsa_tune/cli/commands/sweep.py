@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..common import _check, _limits, _rig_report, _rig_settings, _say, _truth
-from ..options import RIG_OPTIONS, _path, _rig_args, _truth_overrides
+from ..options import RIG_OPTIONS, _in_file, _path, _rig_args, _truth_overrides
 
 
 def add_parser(sub) -> None:
@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--truth",
         metavar="FILE",
-        type=_path,
+        type=_in_file,
         help="truth parameter file with an optional [twin] table: the offline "
         "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)",
     )
@@ -34,7 +34,7 @@ def add_parser(sub) -> None:
         title="over CAN (any of these runs the sweep through the rig loop, as run does)",
     )
     g.add_argument(
-        "--params", metavar="FILE", type=_path, help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)"
+        "--params", metavar="FILE", type=_in_file, help="the rig's parameter file: its PID, Ts and i_sat (default: the built-in nominal)"
     )
     p.add_argument("--json", action="store_true", help="print the result (over CAN: the loop's summary) as JSON")
     _truth_overrides(p)

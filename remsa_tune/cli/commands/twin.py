@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..common import _check, _truth
-from ..options import _path, _transport_args, _truth_overrides
+from ..options import _in_file, _transport_args, _truth_overrides
 
 
 def add_parser(sub) -> None:
@@ -11,7 +11,7 @@ def add_parser(sub) -> None:
     p.add_argument("--interface", metavar="NAME", required=True, help="python-can interface, e.g. remote")
     p.add_argument("--channel", metavar="NAME", help="e.g. 127.0.0.1:54701 for python-can-remote")
     p.add_argument("--bitrate", type=int)
-    p.add_argument("--truth", metavar="FILE", type=_path, help="truth parameter file (default: the nominal file)")
+    p.add_argument("--truth", metavar="FILE", type=_in_file, help="truth parameter file (default: the nominal file)")
     p.add_argument("--clock", default="lockstep", choices=("wall", "lockstep"))
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     p.add_argument("--max-seconds", type=float, help="stop after this long (default: until Ctrl-C)")
