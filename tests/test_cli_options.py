@@ -4,7 +4,9 @@ files, no empty output folder after a refusal, the interface hint, --tuning, --s
 
 from __future__ import annotations
 
+import argparse
 import json
+from pathlib import Path
 
 import pytest
 
@@ -129,3 +131,214 @@ def test_run_without_an_interface_suggests_the_virtual_one(here, capsys):
     line = assert_one_line_error(code, err, "no CAN bus configured", "--interface virtual")
     assert "None" not in line
     assert not (here / "remsa-out").exists()
+
+
+# ------------------------------------------------------------------ --tuning everywhere a tuning is read
+
+
+def test_codegen_takes_the_tuning_as_tuning_or_as_its_positional(here, capsys):
+    """`codegen --tuning FILE`, as run, simulate, analyse and capability take it; the positional
+    TUNING the README shows is the same option."""
+    parser = build_parser()
+    for argv in (["codegen", "--tuning", "t.json"], ["codegen", "t.json"]):
+        args = parser.parse_args(argv)
+        assert "t.json" in (args.tuning, args.tuning_file), argv
+    code, out, err = run_cli(capsys, "codegen", "--tuning", "t.json", "--out", "b", "--json")
+    assert code == 0, err
+    assert json.loads(out)["manifest"]["tuning_digest"] == Tuning.from_params(P.nominal()).digest()
+
+
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (("codegen",), ["codegen", "required: TUNING", "--tuning"]),
+        (("codegen", "t.json", "--tuning", "other.json"), ["two tunings", "t.json", "--tuning other.json"]),
+    ],
+    ids=["none", "two"],
+)
+def test_codegen_needs_one_tuning(here, capsys, argv, needles):
+    code, _out, err = run_cli(capsys, *argv)
+    assert_one_line_error(code, err, *needles)
+    assert not (here / "build").exists()
+
+
+def test_every_command_that_reads_a_tuning_takes_tuning():
+    """--tuning on every command that reads a tuning file (`tuning set` edits the one it names)."""
+    parser = build_parser()
+    for cmd in ("analyse", "simulate", "capability", "codegen", "run"):
+        assert parser.parse_args([cmd, "--tuning", "x.json"]).tuning == "x.json", cmd
+
+
+# ------------------------------------------------------------------ --seed is the road's, --noise-seed the sensors'
+
+
+def test_the_noise_seed_is_noise_seed_everywhere():
+    """run and simulate: --seed is the road seed; sweep, twin and run: --noise-seed the sensor-noise
+    seed (sweep and twin, which drive no road, keep --seed as its older spelling)."""
+    parser = build_parser()
+    assert parser.parse_args(["run", "--tuning", "t.json", "--seed", "4", "--noise-seed", "5"]).seed == 4
+    assert parser.parse_args(["run", "--tuning", "t.json", "--noise-seed", "5"]).noise_seed == 5
+    assert parser.parse_args(["simulate", "--seed", "4"]).seed == 4
+    for argv in (["sweep", "--out", "s.csv"], ["twin", "--interface", "virtual"]):
+        assert parser.parse_args([*argv, "--noise-seed", "7"]).noise_seed == 7
+        assert parser.parse_args([*argv, "--seed", "7"]).seed == 7  # the older spelling
+
+
+def _data_lines(path: Path) -> list[str]:
+    return [ln for ln in path.read_text(encoding="utf-8").splitlines() if not ln.startswith("#")]
+
+
+def test_sweep_noise_seed_and_its_older_spelling_record_the_same_sweep(here, capsys):
+    """`sweep --noise-seed 3` records what `sweep --seed 3` did, and another seed other noise."""
+    for name, argv in (("a", ("--seed", "3")), ("b", ("--noise-seed", "3")), ("c", ("--noise-seed", "4"))):
+        code, _out, err = run_cli(capsys, "sweep", "--duration", "1", "--out", f"{name}.csv", *argv)
+        assert code == 0, err
+    a, b, c = (_data_lines(here / f"{n}.csv") for n in "abc")
+    assert a == b and a != c
+
+
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (("sweep", "--out", "s.csv", "--noise-seed", "3", "--seed", "4"), ["--noise-seed 3", "--seed 4", "two sensor-noise seeds"]),
+        (("sweep", "--out", "s.csv", "--noise-seed=-1"), ["--noise-seed -1", ">= 0"]),
+        (("twin", "--interface", "virtual", "--noise-seed=-1"), ["--noise-seed -1", ">= 0"]),
+        (("run", "--tuning", "t.json", "--interface", "virtual", "--noise-seed=-1"), ["--noise-seed -1", ">= 0"]),
+    ],
+    ids=["sweep-two", "sweep-negative", "twin-negative", "run-negative"],
+)
+def test_a_bad_noise_seed_is_one_line(here, capsys, argv, needles):
+    code, _out, err = run_cli(capsys, *argv)
+    assert_one_line_error(code, err, *needles)
+    assert not (here / "s.csv").exists() and not (here / "remsa-out").exists()
+
+
+# ------------------------------------------------------------------ the plant each simulating command names
+
+
+def test_simulate_and_sweep_name_the_plant_they_simulate(here, capsys):
+    """One line `plant: FILE (why)`: simulate the parameters (or the model its tuning carries), sweep
+    the built-in hot-oil twin unless --truth; the same in their JSON."""
+    code, out, err = run_cli(capsys, "simulate", "--duration", "0.5")
+    assert code == 0, err
+    assert f"plant: {data_path('nominal.toml')} (the built-in nominal parameters)" in out.splitlines()[1]
+    code, out, err = run_cli(capsys, "simulate", "--duration", "0.5", "--tuning", "t.json", "--json")
+    assert json.loads(out)["plant"] == {"file": str(data_path("nominal.toml")), "why": "the model the tuning carries"}
+    code, out, err = run_cli(capsys, "sweep", "--duration", "1", "--out", "s.csv")
+    assert code == 0, err
+    assert (
+        out.splitlines()[0]
+        == f"plant: {data_path('truth_hot.toml')} (sweep's default: the built-in hot-oil twin; --truth FILE for another)"
+    )
+    code, out, err = run_cli(capsys, "sweep", "--duration", "1", "--out", "s2.csv", "--truth", "truth_cold.toml", "--json")
+    assert code == 0 and json.loads(out)["plant"] == {"file": str(data_path("truth_cold.toml")), "why": "--truth"}
+
+
+def test_twin_names_the_plant_it_serves(here, capsys):
+    code, out, err = run_cli(capsys, "twin", "--interface", "virtual", "--channel", "plant-line", "--max-seconds", "0.2")
+    assert code == 0, err
+    assert out.splitlines()[0] == f"plant: {data_path('nominal.toml')} (the built-in nominal parameters)"
+
+
+def test_run_names_its_plant_and_takes_sensor_noise_and_noise_seed(here, capsys):
+    """run on the in-process twin: the plant line, --sensor-noise 0 0 (ideal sensors: the twin's noise
+    report says 0) and --noise-seed, in the text and in the JSON."""
+    base = ("run", "--tuning", "t.json", "--interface", "virtual", "--duration", "0.5")
+    code, out, err = run_cli(capsys, *base, "--sensor-noise", "0", "0", "--noise-seed", "2", "--log", "r/run.blf", "--json")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["plant"] == {"file": f"{data_path('nominal.toml')} with --sensor-noise 0 0", "why": "the model the tuning carries"}
+    assert s["sensor_noise"]["twin"]["angle_noise_deg"] == 0 and s["sensor_noise"]["twin"]["force_lsb_N"] == 0
+    code, out, err = run_cli(capsys, *base, "--truth", "truth_hot.toml", "--log", "r2/run.blf")
+    assert code == 0, err
+    assert f"  plant: {data_path('truth_hot.toml')} (--truth)" in out.splitlines()
+
+
+def test_run_refuses_sensor_noise_without_the_in_process_twin(here, capsys):
+    code, _out, err = run_cli(capsys, "run", "--tuning", "t.json", "--interface", "virtual", "--no-twin", "--sensor-noise", "0", "0")
+    assert_one_line_error(code, err, "--sensor-noise", "--no-twin", "the bench's own")
+    code, _out, err = run_cli(capsys, "run", "--tuning", "t.json", "--interface", "virtual", "--sensor-noise", "-1", "0")
+    assert_one_line_error(code, err, "--sensor-noise -1", ">= 0")
+
+
+# ------------------------------------------------------------------ help and defaults on every option
+
+
+def _options():
+    """(command, action) for every option of every command (aliases once), nested ones included."""
+
+    def walk(p, path):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sp in a.choices.items():
+                    if sp.prog.split()[-1] == name:  # not an alias
+                        yield from walk(sp, (*path, name))
+            elif a.dest not in ("help", "version"):
+                yield " ".join(path), a
+
+    return list(walk(build_parser(), ()))
+
+
+def test_every_option_has_help_and_shows_its_default():
+    """Every option and argument says what it is; one with a default value says that value in --help."""
+    no_help, no_default = [], []
+    for cmd, a in _options():
+        name = f"{cmd} {'/'.join(a.option_strings) or a.dest}"
+        if not a.help:
+            no_help.append(name)
+        elif a.default not in (None, False, [], argparse.SUPPRESS) and "default" not in a.help:
+            no_default.append(name)
+    assert len(_options()) > 200  # the walk found them
+    assert no_help == [] and no_default == []
+
+
+def test_the_parsers_defaults_are_the_librarys():
+    """Each option's default is the default of the library field it maps onto."""
+    import inspect
+
+    from remsa_tune.can_frames import bus_load
+    from remsa_tune.codegen.build import generate
+    from remsa_tune.monitor.replay import replay
+    from remsa_tune.optimise.robust import RobustOptions
+    from remsa_tune.rig.rt import rt_check
+    from remsa_tune.rig.safety import Limits, Watchdog
+    from remsa_tune.rig.sweep import SweepSpec
+    from remsa_tune.rig.workflow import serve_twin
+
+    def default(fn, name):
+        return inspect.signature(fn).parameters[name].default
+
+    parser = build_parser()
+    sw, spec = parser.parse_args(["sweep", "--out", "s.csv"]), SweepSpec()
+    assert (sw.amplitude_deg, sw.f0_hz, sw.f1_hz, sw.chirp, sw.duration, sw.cem) == (
+        spec.amplitude_deg,
+        spec.f0_hz,
+        spec.f1_hz,
+        spec.chirp,
+        spec.duration_s,
+        spec.c_em_N_s_m,
+    )
+    op, ro = parser.parse_args(["optimise"]), RobustOptions()
+    assert (tuple(op.cem), op.objective, op.rms_ratio, op.min_damping, op.delay_margin_ms * 1e-3, op.rms_max) == (
+        ro.cems,
+        ro.objective,
+        ro.rms_ratio,
+        ro.min_damping,
+        ro.delay_margin_min_s,
+        ro.rms_max_A,
+    )
+    run, lim = parser.parse_args(["run", "--tuning", "t.json"]), Limits()
+    assert (run.angle_limit_deg, run.pressure_max_bar, run.pressure_min_bar) == (
+        lim.angle_max_deg,
+        lim.pressure_max_bar,
+        lim.pressure_min_bar,
+    )
+    assert run.overrun_ms * 1e-3 == Watchdog().overrun_late_s
+    assert parser.parse_args(["codegen", "t.json"]).cem == default(generate, "c_em")
+    bl = parser.parse_args(["busload"])
+    assert (bl.bitrate, bl.data_bitrate) == (default(bus_load, "bitrate"), default(bus_load, "data_bitrate"))
+    rc = parser.parse_args(["rtcheck"])
+    assert (rc.seconds, rc.work_us) == (default(rt_check, "seconds"), default(rt_check, "work_budget_us"))
+    mo = parser.parse_args(["monitor", "run.blf"])
+    assert (mo.port, mo.speed) == (default(replay, "port"), default(replay, "speed"))
+    assert parser.parse_args(["twin", "--interface", "virtual"]).clock == default(serve_twin, "clock")

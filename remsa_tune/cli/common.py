@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from ..errors import UserError
 from ..inputs import bounded
 
 
@@ -34,6 +35,41 @@ def _limits():
     from .. import scenario
 
     return scenario
+
+
+def _noise_seed(args, old_spelling: bool = False) -> int:
+    """The sensor-noise seed of --noise-seed (or of --seed where ``old_spelling``: sweep, twin), checked; default 0."""
+    given = {"--noise-seed": args.noise_seed, "--seed": getattr(args, "seed", None) if old_spelling else None}
+    given = {k: v for k, v in given.items() if v is not None}
+    if len(set(given.values())) > 1:
+        raise UserError(f"--noise-seed {args.noise_seed} and --seed {args.seed}: two sensor-noise seeds; give --noise-seed alone")
+    for option, v in given.items():
+        _check(option, v, 0, 2**63 - 1)
+    return next(iter(given.values()), 0)
+
+
+def _plant(args, params, tuning=None, sweep: bool = False, extra: str = "") -> dict:
+    """The plant a command simulates (its file) and why it is that one, by the one default-plant rule
+    (docs/commands.md, "Which plant is simulated"): ``--truth`` when given; else the command's
+    parameters (``--params``, the model the tuning carries, or the built-in nominal); only a sweep,
+    which records a plant for identify to find, defaults to the built-in hot-oil twin (truth_hot.toml)."""
+    if getattr(args, "truth", None):
+        why = "--truth"
+    elif sweep:
+        why = "sweep's default: the built-in hot-oil twin; --truth FILE for another"
+    elif tuning is not None and not getattr(args, "plant_differs", False):
+        why = "the model the tuning carries"
+    elif getattr(args, "params", None) or getattr(args, "override", None):
+        why = "--params" if getattr(args, "params", None) else "the built-in nominal parameters with --override"
+    else:
+        why = "the built-in nominal parameters"
+    sets = getattr(args, "sets", None)
+    return {"file": params.source + (f" with --set {' '.join(sets)}" if sets else "") + extra, "why": why}
+
+
+def _plant_line(plant: dict) -> str:
+    """The line every command that simulates a plant prints: which file, and why that one."""
+    return f"plant: {plant['file']} ({plant['why']})"
 
 
 def _tuning(path):
@@ -125,7 +161,7 @@ def _rig_settings(args, params):
     ).checked(params)
     rt_opts = RtOptions(priority=args.rt_priority, cpu=args.cpu, require=bool(args.require_rt)).checked()
     Ts = params.controller.Ts
-    overrun_ms = given("overrun_ms", 20.0)
+    overrun_ms = given("overrun_ms", Watchdog().overrun_late_s * 1e3)
     bounded("overrun_ms", overrun_ms, Ts * 1e3, 100.0, "ms", fields=(), say="--overrun-ms {value:g}: must be in {lo:g}..{hi:g} ms")
     watchdog = Watchdog(overrun_late_s=overrun_ms / 1e3, overrun_misses=max(1, round(overrun_ms / 1e3 / Ts)))
     return limits, rt_opts, watchdog
@@ -157,6 +193,8 @@ def _rig_report(args, reason: str, exit_code: int, s: dict, files: dict, extra: 
         lines = [
             f"{what} ({s['clock']} clock, {args.interface or 'configured'} bus): {reason}" + (f" — {s['detail']}" if s["detail"] else "")
         ]
+        if "plant" in extra:
+            lines.append(f"  {_plant_line(extra['plant'])}")
         if "fit_ratio_pct" in s:
             t = s["timing"]
             g = f"g = {s['fit_ratio_pct']:.2f} %, " if what == "rig loop" else ""  # a sweep's g says nothing

@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 
 from ..errors import UserError
-from ..scenario import CONVENTIONS, Scenario
+from ..limits import Limits
+from ..scenario import CONVENTIONS, MAX_DURATION_S, Scenario
 
 #: the library's scenario defaults: every road and scenario option below defaults to these
 SCENARIO = Scenario()
@@ -118,6 +119,14 @@ def _sensor_noise_arg(p: argparse.ArgumentParser, which: str) -> None:
     )
 
 
+def _noise_seed_args(p, what: str, old_spelling: bool = False) -> None:
+    """--noise-seed, the seed of the sensor noise (``--seed`` is the road's); ``old_spelling``: also
+    ``--seed``, which sweep and twin (they drive no road) took for it before."""
+    p.add_argument("--noise-seed", type=int, metavar="N", help=f"seed of the sensor noise {what} (default 0; 0 to 2**63-1)")
+    if old_spelling:
+        p.add_argument("--seed", type=int, metavar="N", help="the older spelling of --noise-seed")
+
+
 def _target_args(p: argparse.ArgumentParser, rms: str = "12 A", delay: str = "1 ms") -> None:
     """The verdict's targets (remsa_tune.verdict.Targets); None: the command's default."""
     g = p.add_argument_group("verdict targets (pass/fail per load and overall)")
@@ -139,8 +148,11 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_e
     g.add_argument("--cem", type=float, default=cem_default, metavar="N*s/m", help="REmSA damping c_em (default %(default)g)")
     g.add_argument("--compensation", default=SCENARIO.compensation, choices=COMPENSATIONS, help="default %(default)s")
     _road_file_arg(g)
-    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
-    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
+    _road_args(g)
+    _duration_seed_args(g)
+
+
+def _road_convention_arg(g) -> None:
     g.add_argument(
         "--road-convention",
         default=SCENARIO.road_convention,
@@ -148,7 +160,24 @@ def _scenario_args(p: argparse.ArgumentParser, cem_default: float = SCENARIO.c_e
         help="road amplitude: paper (eq 14 as printed: the paper's operating point) or iso8608 "
         "(a correctly scaled ISO 8608 road, which saturates this bench's drive); default %(default)s",
     )
-    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S", help="duration [s] (default %(default)g, max 3600)")
+
+
+def _road_args(g) -> None:
+    """The generated road (scenario.Road): ISO 8608 class, speed, amplitude convention."""
+    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H", help="ISO 8608 class (default %(default)s)")
+    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh, help="vehicle speed [km/h] (default %(default)g)")
+    _road_convention_arg(g)
+
+
+def _duration_seed_args(g) -> None:
+    """A scenario's length and its road seed (the sensor noise has its own, --noise-seed)."""
+    g.add_argument(
+        "--duration",
+        type=float,
+        default=SCENARIO.duration_s,
+        metavar="S",
+        help=f"duration [s] (default %(default)g, max {MAX_DURATION_S:g})",
+    )
     g.add_argument("--seed", type=int, default=SCENARIO.seed, help="road noise seed (default %(default)s; 0 to 2**63-1)")
 
 
@@ -193,8 +222,8 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
         metavar="NAME",
         help="python-can interface (virtual: the twin answers in-process); default: python-can's configuration",
     )
-    p.add_argument("--channel", metavar="NAME", help="python-can channel")
-    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces")
+    p.add_argument("--channel", metavar="NAME", help="python-can channel (default: python-can's configuration)")
+    p.add_argument("--bitrate", type=int, help="bit rate for real interfaces (default: the interface's)")
     p.add_argument(
         "--clock",
         choices=("wall", "lockstep"),
@@ -210,19 +239,41 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
     p.add_argument(
         "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default
     )
-    p.add_argument("--angle-limit-deg", type=float, default=d(8.0), help="watchdog lever-angle limit (default 8 deg)")
-    p.add_argument("--pressure-max-bar", type=float, default=d(60.0), help="over-pressure limit (default 60 bar)")
-    p.add_argument("--pressure-min-bar", type=float, default=d(2.0), help="cavitation limit (default 2 bar)")
+    from ..rig.safety import Watchdog
+
+    lim = Limits()  # the watchdog's limits and its overrun bound: the library's defaults
+    late_ms = Watchdog().overrun_late_s * 1e3
+    p.add_argument(
+        "--angle-limit-deg",
+        type=float,
+        default=d(lim.angle_max_deg),
+        help=f"watchdog lever-angle limit (default {lim.angle_max_deg:g} deg)",
+    )
+    p.add_argument(
+        "--pressure-max-bar",
+        type=float,
+        default=d(lim.pressure_max_bar),
+        help=f"over-pressure limit (default {lim.pressure_max_bar:g} bar)",
+    )
+    p.add_argument(
+        "--pressure-min-bar", type=float, default=d(lim.pressure_min_bar), help=f"cavitation limit (default {lim.pressure_min_bar:g} bar)"
+    )
     g = parser.add_argument_group("real time (wall clock)")
     g.add_argument(
         "--overrun-ms",
         type=float,
-        default=d(20.0),
+        default=d(late_ms),
         metavar="MS",
-        help="stop when a tick starts this late, or this long of commands in a row miss their deadline (default 20 ms, at most 100)",
+        help="stop when a tick starts this late, or this long of commands in a row miss their deadline "
+        f"(default {late_ms:g} ms, at most 100)",
     )
-    g.add_argument("--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop, with locked memory")
-    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K")
+    g.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="SCHED_FIFO priority 1-99 for the loop, with locked memory (default: the ordinary scheduler)",
+    )
+    g.add_argument("--cpu", type=int, metavar="K", help="pin the loop to CPU K (default: not pinned)")
     g.add_argument(
         "--require-rt",
         action="store_true",

@@ -1,4 +1,7 @@
-"""`remsa-tune analyse`: its options and what it does with them."""
+"""`remsa-tune analyse`: bench FRF (Fig 5) and HiL poles (Fig 6).
+
+``add_parser`` declares its options, ``cmd_analyse`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +20,12 @@ def add_parser(sub) -> None:
         metavar="N*s/m",
         help="REmSA damping values (default 0 500 1000 1500)",
     )
-    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument(
+        "--tuning",
+        metavar="FILE",
+        type=_path,
+        help="tuning.json from optimise (its controller and G_p model; default: the parameter file's own controller)",
+    )
     _out_args(p)
     _param_args(p)
 

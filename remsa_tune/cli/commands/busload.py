@@ -1,4 +1,7 @@
-"""`remsa-tune busload`: its options and what it does with them."""
+"""`remsa-tune busload`: CAN bus load of the rig loop at 4 kHz, classic CAN or CAN FD.
+
+``add_parser`` declares its options, ``cmd_busload`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 

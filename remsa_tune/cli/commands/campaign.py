@@ -1,4 +1,8 @@
-"""`remsa-tune campaign`: its options and what it does with them."""
+"""`remsa-tune campaign`: a whole test campaign from one file, resumable: sweeps, identify, tune, codegen,
+verification runs, HTML report.
+
+``add_parser`` declares its options, ``cmd_campaign`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
@@ -23,7 +27,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--dry-run", action="store_true", help="print the plan with the predicted current and feasibility of every run; move nothing"
     )
-    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the tuning's scenario maps")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the tuning's scenario maps (default: a local cluster)")
     p.add_argument("--json", action="store_true", help="print the plan or the stage records as JSON")
 
 

@@ -1,24 +1,28 @@
-"""`remsa-tune capability`: its options and what it does with them."""
+"""`remsa-tune capability`: road class x speed: predicted g and current, and where the drive saturates.
+
+``add_parser`` declares its options, ``cmd_capability`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
-from ...scenario import CONVENTIONS
 from ..common import _check, _limits, _params, _say_verdict, _targets, _tuning, _warn
-from ..options import SCENARIO, _out_args, _param_args, _path, _target_args
+from ..options import _out_args, _param_args, _path, _road_convention_arg, _target_args
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
     p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json (default: the parameter file's own controller)")
-    p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes")
-    p.add_argument("--speeds", type=float, nargs="+", default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0], metavar="KM/H")
-    p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
+    p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes (default %(default)s)")
     p.add_argument(
-        "--road-convention",
-        default=SCENARIO.road_convention,
-        choices=CONVENTIONS,
-        help="default %(default)s (the paper's operating point); iso8608: correctly scaled roads",
+        "--speeds",
+        type=float,
+        nargs="+",
+        default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0],
+        metavar="KM/H",
+        help="vehicle speeds [km/h] (default %(default)s)",
     )
+    p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
+    _road_convention_arg(p)
     p.add_argument(
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
     )

@@ -1,14 +1,19 @@
-"""`remsa-tune codegen`: its options and what it does with them."""
+"""`remsa-tune codegen`: C code of the real-time step for a tuning: sources, header, library, test program.
+
+``add_parser`` declares its options, ``cmd_codegen`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
+from ...errors import UserError
 from ..common import _check, _deployment_gate, _given_params, _limits, _tuned_params
 from ..options import _path, _tuned_param_args
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("codegen", help="C code of the real-time step for a tuning: sources, header, library, test program")
-    p.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json from optimise")
+    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its digest is verified)")
+    p.add_argument("tuning_file", metavar="TUNING", nargs="?", type=_path, help="the same as --tuning (the older spelling)")
     p.add_argument("--out", metavar="DIR", type=_path, default="build", help="build folder (default build/)")
     p.add_argument(
         "--cem",
@@ -28,6 +33,16 @@ def add_parser(sub) -> None:
     _tuned_param_args(p)
 
 
+def _tuning_path(args) -> str:
+    """--tuning, or the positional TUNING (the older spelling); one of them, once."""
+    given = [t for t in (args.tuning, args.tuning_file) if t is not None]
+    if not given:
+        raise UserError("codegen: the following arguments are required: TUNING or --tuning FILE (see remsa-tune codegen --help)")
+    if len(set(given)) > 1:
+        raise UserError(f"codegen: two tunings, {given[1]} and --tuning {given[0]}; give one (see remsa-tune codegen --help)")
+    return given[0]
+
+
 def cmd_codegen(args) -> int:
     from ...codegen.build import generate
     from ...models.road import coefficients as road_coefficients
@@ -37,6 +52,7 @@ def cmd_codegen(args) -> int:
 
     _check("--cem", args.cem, 0.0, _limits().MAX_CEM_N_S_M, "N*s/m")
     given = _given_params(args)
+    args.tuning = _tuning_path(args)
     tuning = load_verified_tuning(args.tuning)  # code for a target: only what optimise wrote
     params = _tuned_params(args, tuning, given)
     sc = tuning.scenarios or {}

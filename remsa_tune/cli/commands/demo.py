@@ -1,4 +1,8 @@
-"""`remsa-tune demo`: its options and what it does with them."""
+"""`remsa-tune demo`: the whole chain on built-in defaults: analysis, simulation, sweep, identify, robust
+tuning, codegen, rig loop on the twin.
+
+``add_parser`` declares its options, ``cmd_demo`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 

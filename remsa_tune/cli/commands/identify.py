@@ -1,4 +1,7 @@
-"""`remsa-tune identify`: its options and what it does with them."""
+"""`remsa-tune identify`: fit k_h, c_h, c_p, F_c (or any bench parameter) to sweep recordings.
+
+``add_parser`` declares its options, ``cmd_identify`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""`remsa-tune monitor`: its options and what it does with them."""
+"""`remsa-tune monitor`: replay a finished run's CAN log (BLF) in the live monitor page.
+
+``add_parser`` declares its options, ``cmd_monitor`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 

@@ -1,12 +1,14 @@
-"""`remsa-tune optimise`: its options and what it does with them."""
+"""`remsa-tune optimise`: tune PID, G_d and G_p for tracking and current.
+
+``add_parser`` declares its options, ``cmd_optimise`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
 from ...errors import UserError
 from ...params import PAPER_LOADS_N_S_M
-from ...scenario import CONVENTIONS
 from ..common import _check, _limits, _params, _say_verdict, _targets, _truth
-from ..options import SCENARIO, _in_file, _param_args, _path, _sensor_noise_arg, _target_args
+from ..options import _in_file, _param_args, _path, _road_args, _sensor_noise_arg, _target_args
 
 
 def add_parser(sub) -> None:
@@ -61,14 +63,7 @@ def add_parser(sub) -> None:
         metavar="ADDRESS",
         help="Dask scheduler for the scenario map (default: a local cluster; 'synchronous' runs in-process)",
     )
-    p.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
-    p.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
-    p.add_argument(
-        "--road-convention",
-        default=SCENARIO.road_convention,
-        choices=CONVENTIONS,
-        help="road amplitude (default %(default)s: the paper's operating point)",
-    )
+    _road_args(p)
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

@@ -1,4 +1,7 @@
-"""`remsa-tune params`: its options and what it does with them."""
+"""`remsa-tune params`: print the resolved parameters (validates files and --set).
+
+``add_parser`` declares its options, ``cmd_params`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,8 @@
-"""`remsa-tune rtcheck`: its options and what it does with them."""
+"""`remsa-tune rtcheck`: this machine's scheduling latency at 4 kHz (cyclictest-like), with and without the
+real-time options: is 4 kHz realistic here?.
+
+``add_parser`` declares its options, ``cmd_rtcheck`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--seconds", type=float, default=3.0, help="measuring time per mode (default 3 s)")
     p.add_argument("--rt-priority", type=int, default=50, metavar="N", help="SCHED_FIFO priority (default 50)")
-    p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K")
+    p.add_argument("--cpu", type=int, metavar="K", help="pin to CPU K (default: not pinned)")
     p.add_argument("--work-us", type=float, default=100.0, help="time the loop's work needs per tick (default 100 us)")
     p.add_argument("--json", action="store_true", help="print the latencies of every mode and the verdict as JSON")
 

@@ -1,16 +1,35 @@
-"""`remsa-tune run`: its options and what it does with them."""
+"""`remsa-tune run`: the rig loop: compiled step over CAN against the rig or its digital twin.
+
+``add_parser`` declares its options, ``cmd_run`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
-from ...scenario import CONVENTIONS
-from ..common import _cem_profile, _deployment_gate, _given_params, _rig_report, _rig_settings, _targets, _truth, _tuned_params
+from ...errors import UserError
+from ...scenario import Scenario
+from ..common import (
+    _cem_profile,
+    _deployment_gate,
+    _given_params,
+    _noise_seed,
+    _plant,
+    _rig_report,
+    _rig_settings,
+    _targets,
+    _truth,
+    _tuned_params,
+)
 from ..options import (
     SCENARIO,
     _cem_profile_arg,
+    _duration_seed_args,
     _in_file,
+    _noise_seed_args,
     _path,
     _rig_args,
+    _road_args,
     _road_file_arg,
+    _sensor_noise_arg,
     _target_args,
     _transport_args,
     _tuned_param_args,
@@ -44,15 +63,18 @@ def add_parser(sub) -> None:
     _transport_args(p)
     g = p.add_argument_group("scenario")
     g.add_argument(
-        "--cem", type=float, default=SCENARIO.c_em_N_s_m, metavar="N*s/m", help="REmSA damping c_em, sent in REMSA_CMD (default 0)"
+        "--cem",
+        type=float,
+        default=SCENARIO.c_em_N_s_m,
+        metavar="N*s/m",
+        help="REmSA damping c_em, sent in REMSA_CMD (default %(default)g)",
     )
     _cem_profile_arg(g)
     _road_file_arg(g)
-    g.add_argument("--road-class", default=SCENARIO.road_class, metavar="A-H")
-    g.add_argument("--speed-kmh", type=float, default=SCENARIO.speed_kmh)
-    g.add_argument("--road-convention", default=SCENARIO.road_convention, choices=CONVENTIONS, help="default %(default)s")
-    g.add_argument("--duration", type=float, default=SCENARIO.duration_s, metavar="S")
-    g.add_argument("--seed", type=int, default=SCENARIO.seed)
+    _road_args(g)
+    _duration_seed_args(g)
+    _noise_seed_args(g, "the in-process twin adds to its readings")
+    _sensor_noise_arg(g, "the in-process twin adds, quantisation none (default: the plant's [sensors] table, noise and quantisation")
     _target_args(p)
     _tuned_param_args(p)
 
@@ -64,6 +86,25 @@ def cmd_run(args) -> int:
     with stop_on_signals(stop):  # from here on a signal is a stop request, never a traceback or a kill
         code = _run(args, stop)
     return code
+
+
+def _check_sensor_noise(noise, twin: bool, interface) -> None:
+    """--sensor-noise DEG N within a scenario's bounds, and only where the in-process twin has sensors to set."""
+    Scenario(sensor_noise_deg=noise[0], sensor_noise_N=noise[1]).validate()
+    if not twin:
+        raise UserError(
+            f"--sensor-noise sets the in-process twin's sensors; on the {interface} bus"
+            + (" with --no-twin" if interface == "virtual" else "")
+            + " the readings are the bench's own"
+        )
+
+
+def _twin_sensors(plant, noise):
+    """``plant`` with the sensors of --sensor-noise DEG N: that noise (std), no quantisation."""
+    import dataclasses
+
+    sensors = dataclasses.replace(plant.sensors, angle_noise_deg=noise[0], angle_lsb_deg=0.0, force_noise_N=noise[1], force_lsb_N=0.0)
+    return dataclasses.replace(plant, sensors=sensors)
 
 
 def _run(args, stop) -> int:
@@ -88,13 +129,22 @@ def _run(args, stop) -> int:
         road_file=args.road,
     ).validate()
     limits, rt_opts, watchdog = _rig_settings(args, params)
+    noise_seed = _noise_seed(args)
     targets = _targets(args, params)
     cfg = bus_config(args.interface, args.channel, args.bitrate, args.arm)  # refuse before writing anything
     check_loop_on_bus(params.controller.Ts, sc.c_em_N_s_m, cfg)
+    twin = cfg["interface"] == "virtual" and not args.no_twin  # the in-process twin simulates the plant
+    if args.sensor_noise is not None:
+        _check_sensor_noise(args.sensor_noise, twin, cfg["interface"])
     deployment = _deployment_gate(tuning, params, [sc.c_em_N_s_m], (sc.road_class, sc.speed_kmh, sc.road_convention), args.override_gate)
     log = args.log or str(run_dir(None, "run") / "run.blf")
     truth = _truth(args.truth) if args.truth else None  # the twin applies its oil temperature itself
+    if args.sensor_noise is not None:
+        truth = _twin_sensors(truth or params, args.sensor_noise)
     extra = {"deployment_gate": deployment, "sensor_noise": sensor_noise_report(params, truth, cfg["interface"], not args.no_twin)}
+    if twin:
+        noise = f" with --sensor-noise {args.sensor_noise[0]:g} {args.sensor_noise[1]:g}" if args.sensor_noise else ""
+        extra["plant"] = _plant(args, truth or params, tuning, extra=noise)
     mon = None
     if args.monitor is not None:  # the live monitor, in its own process
         from ...monitor.process import Monitor
@@ -125,6 +175,7 @@ def _run(args, stop) -> int:
             events_extra=extra,
             transport=args.transport,
             eds=args.eds,
+            twin_seed=noise_seed,
         )
     finally:
         if mon is not None:

@@ -1,15 +1,23 @@
-"""`remsa-tune simulate`: its options and what it does with them."""
+"""`remsa-tune simulate`: run the HiL loop on a road: fit ratio, current, tracking plot.
+
+``add_parser`` declares its options, ``cmd_simulate`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
-from ..common import _cem_profile, _given_params, _tuned_params, _tuning, _warn
+from ..common import _cem_profile, _given_params, _plant, _plant_line, _tuned_params, _tuning, _warn
 from ..options import _cem_profile_arg, _out_args, _path, _scenario_args, _sensor_noise_arg, _tuned_param_args
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("simulate", help="run the HiL loop on a road: fit ratio, current, tracking plot")
     _scenario_args(p)
-    p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json from optimise (its controller and G_p model)")
+    p.add_argument(
+        "--tuning",
+        metavar="FILE",
+        type=_path,
+        help="tuning.json from optimise (its controller and G_p model; default: the parameter file's own controller)",
+    )
     _sensor_noise_arg(p, "of the real-time side (default: the parameter file's [sensors] table, noise and quantisation")
     _cem_profile_arg(p)
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
@@ -48,7 +56,8 @@ def cmd_simulate(args) -> int:
         files["tracking_png"] = plots.tracking(
             res, claim(out / f"{stem}.png", args.force), plant=plots.plant_label(params), i_sat_A=params.bench.i_sat
         )
-    summary = {**res.summary(), "params": params.source, "tuning": args.tuning, "files": files}
+    plant = _plant(args, params, tuning)
+    summary = {**res.summary(), "params": params.source, "plant": plant, "tuning": args.tuning, "files": files}
     _warn(res.metrics["warnings"])
     if args.json:
         print(to_json(summary))
@@ -58,6 +67,7 @@ def cmd_simulate(args) -> int:
         f"HiL simulation: {plots.LABELS[sc.compensation]}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
         f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}"
     )
+    print(f"  {_plant_line(plant)}")
     print(f"  fit ratio g vs quarter-car stroke demand : {m['fit_ratio_pct']:.2f} %")
     print(f"  fit ratio g vs G_d-filtered reference    : {m['fit_ratio_gd_pct']:.2f} %")
     print(

@@ -1,9 +1,13 @@
-"""`remsa-tune sweep`: its options and what it does with them."""
+"""`remsa-tune sweep`: record the closed-loop sine sweep (section III-A): on the digital twin, or over CAN
+through the rig loop with any rig option.
+
+``add_parser`` declares its options, ``cmd_sweep`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
-from ..common import _check, _limits, _rig_report, _rig_settings, _say, _truth
-from ..options import RIG_OPTIONS, _in_file, _path, _rig_args, _truth_overrides
+from ..common import _check, _limits, _noise_seed, _plant, _plant_line, _rig_report, _rig_settings, _say, _truth
+from ..options import RIG_OPTIONS, _in_file, _noise_seed_args, _path, _rig_args, _truth_overrides
 
 
 def add_parser(sub) -> None:
@@ -19,7 +23,7 @@ def add_parser(sub) -> None:
         "twin, or the in-process twin on the virtual bus (default: built-in data/truth_hot.toml)",
     )
     p.add_argument("--out", metavar="FILE", type=_path, required=True, help="sweep file to write (.csv or .csv.gz)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default 0)")
+    _noise_seed_args(p, "of the twin's readings", old_spelling=True)
     p.add_argument("--duration", type=float, default=30.0, metavar="S", help="record length [s] (default 30)")
     p.add_argument("--chirp", default="log", choices=("lin", "log"), help="frequency law (default log)")
     p.add_argument("--amplitude-deg", type=float, default=0.5, metavar="DEG", help="reference amplitude (default 0.5)")
@@ -41,7 +45,7 @@ def add_parser(sub) -> None:
 
 
 def cmd_sweep(args) -> int:
-    _check("--seed", args.seed, 0, 2**63 - 1)
+    args.noise_seed = _noise_seed(args, old_spelling=True)
     _check("--duration", args.duration, 0.0, _limits().MAX_DURATION_S, "s", low_open=True)
     if any(getattr(args, name) not in (None, False) for name in (*RIG_OPTIONS, "params")):
         from ...rig.safety import StopRequest, stop_on_signals
@@ -51,12 +55,15 @@ def cmd_sweep(args) -> int:
             return _sweep_over_can(args, stop)
     from ...rig.sweep import record_on_twin
 
-    path = record_on_twin(_truth(args.truth, args.sets, args.override), _sweep_spec(args), args.out, seed=args.seed, force=args.force)
+    truth = _truth(args.truth, args.sets, args.override)
+    path = record_on_twin(truth, _sweep_spec(args), args.out, seed=args.noise_seed, force=args.force)
+    plant = _plant(args, truth, sweep=True)
     if args.json:
         from ...reports.output import to_json
 
-        print(to_json({"files": {"sweep": path}}))
+        print(to_json({"plant": plant, "files": {"sweep": path}}))
     else:
+        print(_plant_line(plant))
         print(f"wrote {path}")
     return 0
 
@@ -92,7 +99,7 @@ def _sweep_over_can(args, stop) -> int:
         arm=bool(args.arm),
         twin_truth=twin_truth,
         with_twin=not args.no_twin,
-        seed=args.seed,
+        seed=args.noise_seed,
         force=args.force,
         log_path=args.log,
         watchdog=watchdog,
@@ -106,7 +113,10 @@ def _sweep_over_can(args, stop) -> int:
     sw = res.summary["sweep"]
     iface = bus_config(args.interface, args.channel, args.bitrate, bool(args.arm))["interface"]
     noise = sensor_noise_report(params, twin_truth, iface, not args.no_twin)
-    code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, {"sweep": sw, "sensor_noise": noise}, what="sweep")
+    extra = {"sweep": sw, "sensor_noise": noise}
+    if iface == "virtual" and not args.no_twin:  # the in-process twin simulates the plant
+        extra["plant"] = _plant(args, twin_truth, sweep=True)
+    code = _rig_report(args, res.reason, res.exit_code, res.summary, res.files, extra, what="sweep")
     if not args.json and not sw["complete"] and sw["file"]:
         _say(f"  the sweep did not complete: what it recorded is in {sw['file']} (not under {args.out})")
     return code or res.exit_code

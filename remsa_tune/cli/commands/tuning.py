@@ -1,4 +1,7 @@
-"""`remsa-tune tuning`: its options and what it does with them."""
+"""`remsa-tune tuning`: hand trimming of a tuning, re-checked by the deployment gate.
+
+``add_parser`` declares its options, ``cmd_tuning`` maps them onto the library and prints the result.
+"""
 
 from __future__ import annotations
 
