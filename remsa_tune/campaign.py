@@ -444,12 +444,13 @@ class Campaign:
         import signal
         import threading
 
+        from . import _early
         from .rig.safety import SIGNAL_REASONS
 
         if self.stop is None:
             self.stop = StopRequest()
         if threading.current_thread() is not threading.main_thread():
-            return self._run(progress)
+            return self._finished(self._run(progress))
         stop = self.stop
 
         def handler(signum, _frame):
@@ -459,10 +460,19 @@ class Campaign:
 
         previous = {s: signal.signal(s, handler) for s in SIGNAL_REASONS}
         try:
-            return self._run(progress)
+            if _early.seen():  # a Ctrl-C this program survived (swallowed by a library before now): a stop
+                stop.request(SIGNAL_REASONS[signal.SIGINT], "SIGINT")
+            return self._finished(self._run(progress))
         finally:
             for s, h in previous.items():
                 signal.signal(s, h)
+
+    def _finished(self, done: dict) -> dict:
+        """Every stage is done; a stop requested meanwhile (in the last stage, or raised by the handler where
+        a library caught it) is never lost: the campaign ends with the signal's exit code."""
+        if self.stop is not None and self.stop.reason is not None:
+            raise CampaignStopped(self.stop, self._current, "after its last stage finished")
+        return done
 
     _moving = False  # a stage that moves the bench is running
     _current = "start"
@@ -490,7 +500,7 @@ class Campaign:
                 progress(f"  {st.name:<16} the earlier attempt is kept in {aside}")
             d.mkdir(parents=True, exist_ok=True)
             progress(f"  {st.name:<16} running ...")
-            self._current, self._moving = st.name, st.name.startswith(("sweep-", "verify-"))
+            self._current, self._moving = st.name, st.name.startswith(("sweep-", "verify-", "baseline-"))
             try:
                 try:
                     outputs = st.action(d, {n: done[n] for n in st.after})
@@ -690,6 +700,8 @@ class Campaign:
         if not rep.ok:
             return {**out, "reason": f"not run: the deployment gate refused it ({rep.failures[0].line()})", "exit_code": None, "files": {}}
         measured, reason, files, code = self._bench_run(d, paper, ident, sc, None)
+        if code != 0 and self.stop is not None and self.stop.reason is not None:
+            raise self._bench_run_failed(d, "baseline run", reason, code)  # stopped: not evidence, redone on resume
         return {**out, "reason": reason, "exit_code": code, "files": files, "measured": {k: measured.get(k) for k in self.KEEP}}
 
     def _verify_scenario(self, st: Stage, compensation: str = "mf") -> Scenario:

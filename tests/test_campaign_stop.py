@@ -134,6 +134,92 @@ def test_a_stop_while_the_first_run_writes_its_files_ends_the_campaign(tmp_path,
     assert _logs_complete(out) == 3 and (out / "report.html").exists()
 
 
+# ---------------------------------------------------------------- a stop at a precise moment, no bench
+
+OFFLINE = """
+[bench]
+interface = "offline"
+
+[[sweeps]]
+duration_s = 8.0
+repeats = 2
+
+[tune]
+cems = [0.0]
+seeds = 1
+bound = false
+
+[verify]
+cems = [0.0]
+duration_s = 2.0
+"""
+
+#: runs the CLI as the program, with SIGINT sent from inside at the first lookup of a sympy module: asammdf
+#: (which python-can imports) imports sympy in a bare ``try: ... except:``, which swallowed the interrupt
+SIGINT_AT_SYMPY = """
+import os, runpy, signal, sys
+
+class AtSympy:
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name.split(".")[0] == "sympy" and AtSympy in sys.meta_path:
+            sys.meta_path.remove(AtSympy)
+            print("SIGINT sent while importing", name, file=sys.stderr, flush=True)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, AtSympy)
+runpy.run_module("remsa_tune.cli", run_name="__main__", alter_sys=True)
+"""
+
+
+def test_a_ctrl_c_while_a_library_imports_is_not_swallowed(tmp_path):
+    """The defect of the stress test below (a SIGINT 1.02 s into a campaign, exit 0): a Ctrl-C while python-can's
+    asammdf imports sympy is answered with one line and exit 130, not lost (the campaign planned to the end)."""
+    toml = tmp_path / "campaign.toml"
+    toml.write_text(OFFLINE, encoding="utf-8")
+    hook = tmp_path / "at_sympy.py"
+    hook.write_text(SIGINT_AT_SYMPY, encoding="utf-8")
+    r = subprocess.run(
+        [sys.executable, str(hook), "campaign", str(toml), "--out", str(tmp_path / "c"), "--dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert "SIGINT sent while importing sympy" in r.stderr, r.stderr[-2000:]  # (asammdf imports sympy with python-can)
+    assert r.returncode == 130, r.stderr[-2000:]
+    assert r.stderr.strip().splitlines()[-1] == "remsa-tune: interrupted" and "Traceback" not in r.stderr
+    assert r.stdout == "" and not (tmp_path / "c").exists()  # nothing planned, nothing written
+
+
+@pytest.mark.parametrize("caught", [True, False], ids=["raised-and-caught-by-a-library", "requested-in-a-bench-stage"])
+def test_a_stop_in_the_last_stage_is_never_lost(tmp_path, caught):
+    """A stop during the campaign's last stage ends it with the signal's code. caught: a computing stage, where the
+    handler raises CampaignStopped inside a library's ``except Exception``; else a bench stage, where the handler
+    only requests the stop and the stage finishes (no stage check follows the last one)."""
+    from remsa_tune.campaign import Campaign, CampaignStopped, Stage, load_campaign
+
+    toml = tmp_path / "campaign.toml"
+    toml.write_text(OFFLINE, encoding="utf-8")
+    camp = Campaign(load_campaign(toml), tmp_path / "c")
+
+    def last(d: Path, up: dict) -> dict:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)  # the campaign's handler runs here, in the main thread
+            sum(range(1000))  # (at the next instructions at the latest)
+        except Exception:  # as a library that catches everything
+            pass
+        return {"ran": True}
+
+    camp.stages = []
+    camp._add(Stage("last" if caught else "verify-last", {"n": 1}, (), last))
+    with pytest.raises(CampaignStopped) as exc:
+        camp.run(progress=lambda line: None)
+    assert exc.value.exit_code == EXIT_CODES["terminated"] == 143
+    assert "campaign stopped (terminated: SIGTERM)" in str(exc.value)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the campaign's handlers are gone again
+
+
 # ---------------------------------------------------------------- the stress test over python-can-remote
 
 

@@ -86,6 +86,10 @@ def stop_on_signals(stop: StopRequest):
         stop.request(SIGNAL_REASONS[signum], signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, handler) for s in SIGNAL_REASONS}
+    from .. import _early
+
+    if _early.seen():  # a Ctrl-C this program survived (a library swallowed it): a stop before anything moves
+        stop.request(SIGNAL_REASONS[signal.SIGINT], "SIGINT")
     try:
         yield
     finally:
