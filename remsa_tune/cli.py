@@ -1656,6 +1656,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"remsa-tune: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C while the parser is built (it imports gettext, locale): one line too
+        print("remsa-tune: interrupted", file=sys.stderr)
+        return 130
     _setup_logging(getattr(args, "quiet", False))
     try:
         return COMMANDS[args.command](args)
