@@ -300,7 +300,7 @@ def _stress(bench, n: int, seed: int) -> list[str]:
     return failures
 
 
-@pytest.mark.slow  # 5 minutes of campaigns; and an open defect: campaign 4 of its seed (SIGINT 1.02 s in) ran to exit 0
+@pytest.mark.slow  # 5 minutes; its campaign 4 (SIGINT 1.02 s in) once ran to exit 0, fixed: see the sympy test above
 def test_signals_at_random_moments_of_a_campaign(bench):
     """Five campaigns of two verification runs each, a random signal at a random moment: every time the right
     exit code, complete logs, and no bench motion after the stop (seen by the listener)."""
