@@ -325,7 +325,7 @@ def bus_load(
     """Share of the bus the rig loop's frames take, for classic CAN or CAN FD."""
     if not (0 < bitrate <= MAX_BITRATE):
         raise UserError(f"bitrate {bitrate:g}: must be > 0 and at most {MAX_BITRATE:g} bit/s (ISO 11898-1)", "bitrate")
-    if fd and not bitrate <= data_bitrate <= MAX_DATA_BITRATE:
+    if not 0 < data_bitrate <= MAX_DATA_BITRATE or (fd and not bitrate <= data_bitrate):  # (nan too; checked without fd as well)
         raise UserError(
             f"data_bitrate {data_bitrate:g}: must be at least the nominal bit rate and at most {MAX_DATA_BITRATE:g} bit/s",
             "data_bitrate",

@@ -383,6 +383,9 @@ for argv, needles in {
     ("busload", "--bitrate", "2e6"): ["--bitrate 2e+06"],
     ("busload", "--fd", "--data-bitrate", "inf"): ["--data-bitrate inf"],
     ("busload", "--fd", "--data-bitrate", "1e308"): ["--data-bitrate 1e+308", "2e+07"],
+    # the hostile pass (experiments/hostile_pass.py): a data bit rate given without --fd was not read
+    ("busload", "--data-bitrate", "nan"): ["--data-bitrate nan"],
+    ("busload", "--data-bitrate", "-1"): ["--data-bitrate -1"],
     ("rtcheck", "--seconds", "1e-9"): ["--seconds 1e-09", "0.1 to 60 s"],
     ("rtcheck", "--work-us", "nan"): ["--work-us nan"],
     ("rtcheck", "--work-us", "-1"): ["--work-us -1", "one tick (250 us)"],
