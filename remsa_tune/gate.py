@@ -12,8 +12,10 @@ override. The figures:
   quantisation) on the scenario's road <= the budget (the tuning's own, stored by optimise,
   else ``rms_budget_A``; plus 5 % for the run's road seed): a 20 s run of the one nonlinear model (``simulate``: seal friction
   and its feed-forward, drive lag, saturation), beside the linear covariance's figure; the
-  same run's share of time at the drive limit <= 0.01 %, and its commanded peak current <= 90 % of
-  i_sat (the drive's limit is a protection, never part of the design);
+  same run's share of time at the drive limit <= the tuning's ``limits.saturated_max_pct`` (0.01 %
+  without one), and its commanded peak current <= the tuning's ``limits.peak_command_max_fraction``
+  of the plant's i_sat (the constraint ``optimise --robust`` tuned it under), or 60 % of i_sat for a
+  tuning that records none (the drive's limit is a protection, never part of the design);
 * the controller is sane in discrete time: the forward-Euler derivative filter has N*Ts <= 0.5,
   and every G_d pole lies below ``max_gd_pole_nyquist`` x the Nyquist frequency pi/Ts.
 """
@@ -26,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from .errors import InfeasibleError
 from .params import Params
 from .scenario import DEFAULT_ROAD, Road
+from .verdict import PEAK_SHARE_OF_ISAT
 
 
 class GateRefused(InfeasibleError):
@@ -39,10 +42,10 @@ class GateLimits:
     max_n_ts: float = 0.5
     max_gd_pole_nyquist: float = 0.8
     max_saturated_pct: float = 0.01  # share of the predicted run with the command beyond +-i_sat
-    #: the commanded current's peak stays within this fraction of i_sat: a design that needs the
-    #: drive's own limit to work is a bug. The verdict's target is stricter (60 %, remsa_tune.verdict);
-    #: this is the refusal
-    peak_command_fraction: float = 0.9
+    #: the commanded current's peak stays within this fraction of i_sat for a tuning that records no
+    #: constraint of its own (``Tuning.limits``): a design that needs the drive's own limit to work is
+    #: a bug. The verdict's target (remsa_tune.verdict.PEAK_SHARE_OF_ISAT), and optimise's default
+    peak_command_fraction: float = PEAK_SHARE_OF_ISAT
     #: allowance on the RMS budget for the predicting run's road seed (one 20 s run varies by a few %)
     rms_tolerance: float = 0.05
 
@@ -89,6 +92,15 @@ def gd_poles_rad_s(gd: dict) -> list[float]:
     return [abs(gd["p3"]), abs(gd["p4"]), math.sqrt(abs(gd["a4"]))]
 
 
+def peak_limits(tuning, plant: Params, limits: GateLimits | None = None) -> tuple[float, float]:
+    """(commanded peak [A], time at the limit [%]) the gate holds ``tuning``'s build to on ``plant``:
+    the constraint the tuning was made under (its ``limits``), else the defaults of ``limits``."""
+    lim = limits or GateLimits()
+    own = getattr(tuning, "limits", None) or {}
+    frac = float(own.get("peak_command_max_fraction", lim.peak_command_fraction))
+    return frac * plant.bench.i_sat, float(own.get("saturated_max_pct", lim.max_saturated_pct))
+
+
 def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: GateLimits | None = None) -> GateReport:
     """Every gate figure of ``tuning`` on ``plant`` at the loads ``c_ems``. Never raises on a figure."""
     from . import analysis
@@ -108,6 +120,7 @@ def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: Ga
     budget = float((tuning.objective or {}).get("rms_budget_A") or lim.rms_budget_A) * (1 + lim.rms_tolerance)
     b, om, scale = road_model.coefficients(plant, *road)
     noise = (math.radians(plant.sensors.angle_std_deg), plant.sensors.force_std_N)
+    peak_max, sat_max = peak_limits(tuning, plant, lim)
     for c in c_ems:
         pl, md = controller_setup(plant, tuning.compensation, c, tuning)
         unstable = analysis.unstable_poles(analysis.hil_poles(pl, tuning.compensation, c, road[1], model=md))
@@ -128,10 +141,9 @@ def check(tuning, plant: Params, c_ems, *, road: Road = DEFAULT_ROAD, limits: Ga
         rms = max(lin, run["rms_current_A"]) if math.isfinite(run["rms_current_A"]) else math.inf
         rep.checks.append(Check("predicted RMS current with sensor noise [A]", c, rms, budget, rms <= budget))
         sat = run["saturated_pct"] if math.isfinite(run["saturated_pct"]) else 100.0
-        rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, lim.max_saturated_pct, sat <= lim.max_saturated_pct))
+        rep.checks.append(Check("predicted time at the drive limit [%]", c, sat, sat_max, sat <= sat_max))
         peak = run.get("peak_command_A", run.get("peak_current_demand_A", math.inf))
         peak = peak if math.isfinite(peak) else math.inf
-        peak_max = lim.peak_command_fraction * plant.bench.i_sat
         rep.checks.append(Check("predicted commanded peak current [A]", c, peak, peak_max, peak <= peak_max))
     return rep
 

@@ -55,6 +55,10 @@ class Tuning:
     carried: dict = field(default_factory=dict)
     #: hand trims applied since optimise (``remsa_tune.trim``): what changed, who, when; not in the digest
     history: list = field(default_factory=list)
+    #: the limits the tuning was made under, which the deployment gate holds its build to (in the
+    #: digest): ``peak_command_max_fraction`` (of i_sat), ``peak_command_max_A`` (at the model's
+    #: i_sat, for the reader), ``saturated_max_pct``. Empty: a tuning made before they existed
+    limits: dict = field(default_factory=dict)
 
     @staticmethod
     def from_params(params: Params, compensation: str = "mf", scheduled: bool = False) -> Tuning:
@@ -161,6 +165,8 @@ class Tuning:
         }
         if self.carried:  # the whole model; gp.params is its bench and remsa part, for a reader of G_p
             d["model"] = {"source": self.model_source, "params": self.carried}
+        if self.limits:  # only when there are: a tuning made without them keeps its digest
+            d["limits"] = self.limits
         if with_figures:
             d.update(scenarios=self.scenarios, objective=self.objective, achieved=self.achieved, baseline=self.baseline)
             if self.history:
@@ -181,7 +187,10 @@ PLANT_LIMITS = ("i_sat",)
 #: tests/test_modes.py holds the two to each other)
 FIXED_LOAD_MODES = ("none", "inverse")
 
-TOP_KEYS = ("format", "compensation", "pid", "gd", "gp", "model", "scenarios", "objective", "achieved", "baseline", "history", "digest")
+TOP_KEYS = (
+    *("format", "compensation", "pid", "gd", "gp", "model", "limits"),
+    *("scenarios", "objective", "achieved", "baseline", "history", "digest"),
+)
 
 
 def differing_params(a: Params, b: Params, rtol: float = 1e-9) -> list[str]:
@@ -313,7 +322,30 @@ def load_tuning(path: str | Path) -> Tuning:
         d.get("baseline", {}),
         carried,
         history,
+        _limits(d.get("limits", {}), path),
     )
+
+
+#: a tuning's ``limits`` table: key -> (low, high, low end open)
+LIMIT_KEYS = {
+    "peak_command_max_fraction": (0.0, 1.0, True),
+    "peak_command_max_A": (0.0, 1e4, True),
+    "saturated_max_pct": (0.0, 100.0, False),
+}
+
+
+def _limits(table, path) -> dict:
+    """A tuning file's ``limits`` table, checked (unknown keys and values out of range refused)."""
+    from .inputs import bounded
+
+    if not isinstance(table, dict):
+        raise UserError(f"{path}: 'limits' must be a table")
+    _known(table, tuple(LIMIT_KEYS), str(path), "limits.")
+    out = {}
+    for k, v in table.items():
+        lo, hi, low_open = LIMIT_KEYS[k]
+        out[k] = bounded(f"{path}: limits.{k}", v, lo, hi, low_open=low_open, fields=())
+    return out
 
 
 def controller_setup(params: Params, mode: str, c_em: float, tuning: Tuning | None = None):

@@ -9,10 +9,17 @@ future work: the HiL model knows c_em at every step). G_d's DC gain is set to ex
 Objective: the worst case (or the mean) over the loads of 100 - g, plus a small weight on the
 RMS current, subject at every load to RMS current <= ratio x the paper tuning's RMS current at
 c_em = 0, to line pressures that keep a cavitation margin (4.3 sigma of p_h/2 within
-pre-charge - minimum), and to a damping ratio >= min_damping for every pole of the HiL loop. g and the RMS
+pre-charge - minimum), to a commanded peak current within ``peak_command_max_fraction`` of i_sat
+(statistically: PEAK_SIGMA x the RMS of i_cmd, the friction feed-forward's share included), and to
+a damping ratio >= min_damping for every pole of the HiL loop. g and the RMS
 current are the stationary expectations of the linear covariance (``covariance.py``), exact for
-the linear part of the same step function, so they hold for every road seed; the time-domain
-check over seeds and unseen loads follows in ``evaluate``.
+the linear part of the same step function, so they hold for every road seed. The friction
+feed-forward's reversals are not linear: after the solve, time-domain runs of the tuning on the
+model (each load, and c_em switching 0 <-> the top load at 10 Hz) measure the commanded peak and
+the time at the drive limit; where either is over its limit, the statistical peak budget is
+tightened by the measured excess and the problem re-solved from there (``peak_rounds`` times at
+most, then InfeasibleError). The time-domain check over seeds and unseen loads follows in
+``workflow``.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ from ..params import PAPER_LOADS_N_S_M, Params, TwinParams
 from ..progress import bar as progress_bar
 from ..scenario import DEFAULT_ROAD
 from ..tuning import Tuning
+from ..verdict import PEAK_SHARE_OF_ISAT
 
 VARS = ("P", "I", "D", "N", "gd_p3_scale", "gd_p4_scale", "gd_pair_freq_scale", "gd_pair_damping_scale", "gp_cem_kNs_m")
 BOUNDS = {
@@ -95,6 +103,14 @@ class RobustOptions:
     precharge_bar: float = TwinParams().precharge_bar
     pressure_min_bar: float = 2.0
     peak_sigma: float = PEAK_SIGMA
+    #: the commanded current's peak stays within this share of i_sat (0.6: 42 A at 70 A), in the NLP
+    #: as PEAK_SIGMA x RMS(i_cmd) and in the time-domain check after it (the tuning records it, and
+    #: the deployment gate holds the build to it)
+    peak_command_max_fraction: float = PEAK_SHARE_OF_ISAT
+    #: the largest share of the time-domain check's samples with the command beyond +-i_sat [%]
+    saturated_max_pct: float = 0.01
+    #: re-solves with a tightened statistical peak budget when the time-domain peak is over
+    peak_rounds: int = 3
     max_iter: int = 80
     progress: bool = True
     extra: dict = field(default_factory=dict)
@@ -329,12 +345,17 @@ class RobustNLP:
     x = [decision variables v (log-scaled, see VARS), epigraph variables t (objective "worst":
     t_nominal >= 100 - g over the nominal-plant cases, t_variant over the variant cases)].
     Constraints (>= 0), per performance case: the epigraph rows, RMS current <= budget, the
-    cavitation margin; per case (performance and delay-margin): pole damping >= min_damping.
+    cavitation margin, the statistical commanded peak PEAK_SIGMA x sqrt(RMS(i_cmd)^2 + the friction
+    feed-forward's variance) <= ``peak_budget_A``; per case (performance and delay-margin): pole
+    damping >= min_damping.
     """
 
-    def __init__(self, prob: _Problem, rms_budget_A: float, extra_var: dict | None = None):
+    def __init__(self, prob: _Problem, rms_budget_A: float, extra_var: dict | None = None, peak_budget_A: float = math.inf):
         opts = prob.opts
         self.prob, self.opts, self.budget = prob, opts, rms_budget_A
+        #: the statistical commanded-peak budget [A]; ``optimise`` tightens it after a time-domain check
+        self.peak_budget = peak_budget_A
+        self.extra_var = {c: (extra_var or {}).get(c, 0.0) for c in opts.cems}
         #: per load, what the linear part may use: the budget less the friction feed-forward's share
         self.linear_budget = {
             c: math.sqrt(max(rms_budget_A**2 - (extra_var or {}).get(c, 0.0), (0.5 * rms_budget_A) ** 2)) for c in opts.cems
@@ -401,6 +422,9 @@ class RobustNLP:
                     it = nv + (0 if c.nominal else 1)
                     yield k, "fit ratio", x[it] - (100 - s["g"]), row(s["dg"], it)
                 yield k, "RMS current", self.linear_budget[c.c_em] - s["rms_i"], row(-s["drms_i"])
+                peak = o.peak_sigma * math.sqrt(s["rms_i"] ** 2 + self.extra_var[c.c_em])
+                dpeak = o.peak_sigma**2 * s["rms_i"] * s["drms_i"] / max(peak, 1e-12)
+                yield k, "commanded peak current", 1 - peak / self.peak_budget, row(-dpeak / self.peak_budget)
                 yield (
                     k,
                     "cavitation",
@@ -412,7 +436,7 @@ class RobustNLP:
 
     @property
     def n_cons(self) -> int:
-        per_perf = (1 if self.n_t else 0) + 2 + 3
+        per_perf = (1 if self.n_t else 0) + 3 + 3
         return sum(per_perf if c.performance else 3 for c in self.cases)
 
     def constraints(self, x) -> np.ndarray:
@@ -424,6 +448,10 @@ class RobustNLP:
         if any(s is None for s in self.stats(x)):
             return np.zeros((self.n_cons, len(x)))
         return np.array([r for _, _, _, r in self.rows(x)])
+
+    def statistical_peak_A(self, s, c_em: float) -> float:
+        """PEAK_SIGMA x the RMS commanded current of one case's statistics, friction share included."""
+        return self.opts.peak_sigma * math.sqrt(s["rms_i"] ** 2 + self.extra_var.get(c_em, 0.0))
 
     def worst_violation(self, x):
         """(case, constraint kind, value) of the most violated constraint at x."""
@@ -442,10 +470,98 @@ class RobustNLP:
         return np.concatenate([v0, [t0 + 1.0] * self.n_t]), bounds + [(0.0, 100.0)] * self.n_t
 
 
+def _check_options(opts: RobustOptions) -> None:
+    """The peak and saturation limits in range (one UserError naming the field)."""
+    from ..inputs import bounded
+
+    bounded("peak_command_max_fraction", opts.peak_command_max_fraction, 0.0, 1.0, low_open=True)
+    bounded("saturated_max_pct", opts.saturated_max_pct, 0.0, 100.0, "%")
+    bounded("peak_rounds", opts.peak_rounds, 0, 20, integer=True)
+
+
+def _solve(nlp: RobustNLP, x0, bounds, label: str, budget: float):
+    """One SLSQP solve from x0: (result, worst constraint violation)."""
+    opts = nlp.opts
+    bar = progress_bar(opts.max_iter, label, opts.progress)
+
+    def report(x):
+        st = nlp.stats(x)
+        if all(s is not None for s in st):
+            gs = [s["g"] for c, s in zip(nlp.cases, st) if c.performance]
+            bar.set_postfix_str(f"g {min(gs):.2f}..{max(gs):.2f} %, max RMS {max(s['rms_i'] for s in st):.2f} A of {budget:.2f} A")
+        bar.update(1)
+
+    res = minimize(
+        nlp.objective,
+        x0,
+        jac=nlp.gradient,
+        bounds=bounds,
+        method="SLSQP",
+        callback=report,
+        constraints=[{"type": "ineq", "fun": nlp.constraints, "jac": nlp.jacobian}],
+        options={"maxiter": opts.max_iter, "ftol": 1e-7},
+    )
+    bar.close()
+    return res, float(max(0.0, -np.min(nlp.constraints(res.x))))
+
+
+def peak_check_scenarios(opts: RobustOptions, model: Params) -> dict:
+    """label -> the time-domain runs the commanded peak and the time at the limit are checked on:
+    each load of the tuning, and c_em switching 0 <-> the top load at 10 Hz (seed 0, 20 s, the
+    tuning's road and sensor noise)."""
+    from dataclasses import replace
+
+    from ..cem_profile import CemProfile
+    from ..sim.simulate import Scenario
+
+    base = Scenario(
+        road_class=opts.road_class,
+        speed_kmh=opts.speed_kmh,
+        road_convention=opts.road_convention,
+        duration_s=20.0,
+        seed=0,
+        sensor_noise_deg=None if opts.sensor_noise is None else float(opts.sensor_noise[0]),
+        sensor_noise_N=None if opts.sensor_noise is None else float(opts.sensor_noise[1]),
+    )
+    out = {f"{c:g}": replace(base, c_em_N_s_m=c) for c in opts.cems}
+    top = max(opts.cems)
+    if top > 0:
+        out[f"0 <-> {top:g} at 10 Hz"] = replace(base, cem_profile=CemProfile("square", 0.0, top, 0.1))
+    return out
+
+
+def time_domain_peaks(model: Params, tuning: Tuning, opts: RobustOptions) -> dict:
+    """label -> applied and commanded peak [A] and time at the limit [%] of ``tuning`` on ``model``
+    (``peak_check_scenarios``: the one build as deployed, friction feed-forward and drive limit in)."""
+    from ..sim.simulate import simulate
+
+    out = {}
+    for label, sc in peak_check_scenarios(opts, model).items():
+        m = simulate(model, sc, tuning=tuning).metrics
+        out[label] = {k: float(m[k]) for k in ("peak_current_A", "peak_command_A", "saturated_pct", "rms_current_A", "fit_ratio_pct")}
+    return out
+
+
+def _peak_excess(td: dict, peak_max_A: float, sat_max_pct: float):
+    """(label, figure, value, limit) of the worst time-domain miss, or None."""
+    worst = None
+    for label, m in td.items():
+        pk, sat = m["peak_command_A"], m["saturated_pct"]
+        if not (math.isfinite(pk) and pk <= peak_max_A):
+            r = (pk / peak_max_A if math.isfinite(pk) else math.inf, label, "commanded peak current [A]", pk, peak_max_A)
+            worst = max(worst or r, r)
+        if not (math.isfinite(sat) and sat <= sat_max_pct):
+            r = (math.inf, label, "time at the drive limit [%]", sat, sat_max_pct)
+            worst = max(worst or r, r)
+    return None if worst is None else worst[1:]
+
+
 def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, dict]:
     """Robust tuning on ``model`` (nominal or identified). Raises InfeasibleError naming the
-    load(s) where no stable tuning with the required damping was found."""
+    load(s) where no stable tuning with the required damping was found, or where no tuning keeps
+    the commanded peak and the time at the limit within theirs."""
     opts = opts or RobustOptions()
+    _check_options(opts)
     t0 = time.perf_counter()
     prob = _Problem(model, opts)
     base = _baseline(prob, model)
@@ -453,66 +569,72 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
     if not math.isfinite(rms_base):
         raise InfeasibleError("the starting (paper) tuning is unstable at c_em = 0 N*s/m; cannot set the current budget")
     budget = min(opts.rms_ratio * rms_base, opts.rms_max_A)
+    peak_max = opts.peak_command_max_fraction * model.bench.i_sat
     fric_var = friction_current_var(model, opts)
-    nlp = RobustNLP(prob, budget, fric_var)
+    nlp = RobustNLP(prob, budget, fric_var, peak_budget_A=peak_max)
     log = logging.getLogger(__name__)
-    best, best_viol, iters = None, math.inf, 0  # best_viol is read only once best is set
+    best, best_viol, best_bounds, iters = None, math.inf, None, 0  # best_viol is read only once best is set
     for k, bw in enumerate(opts.starts):
         start = nlp.start(bw)
         if start is None:
             continue
         x0, bounds = start
         log.info("start %d/%d: G_d bandwidth x%g", k + 1, len(opts.starts), bw)
-        bar = progress_bar(opts.max_iter, f"tuning, start {k + 1}/{len(opts.starts)}", opts.progress)
-
-        def report(x, bar=bar):
-            st = nlp.stats(x)
-            if all(s is not None for s in st):
-                gs = [s["g"] for c, s in zip(nlp.cases, st) if c.performance]
-                bar.set_postfix_str(f"g {min(gs):.2f}..{max(gs):.2f} %, max RMS {max(s['rms_i'] for s in st):.2f} A of {budget:.2f} A")
-            bar.update(1)
-
-        res = minimize(
-            nlp.objective,
-            x0,
-            jac=nlp.gradient,
-            bounds=bounds,
-            method="SLSQP",
-            callback=report,
-            constraints=[{"type": "ineq", "fun": nlp.constraints, "jac": nlp.jacobian}],
-            options={"maxiter": opts.max_iter, "ftol": 1e-7},
-        )
-        bar.close()
+        res, viol = _solve(nlp, x0, bounds, f"tuning, start {k + 1}/{len(opts.starts)}", budget)
         iters += int(res.nit)
-        viol = float(max(0.0, -np.min(nlp.constraints(res.x))))
         # the feasible result with the best objective; failing any, the least violating one
         if (
             best is None
             or (viol <= 1e-6 and (best_viol > 1e-6 or nlp.objective(res.x) < nlp.objective(best.x)))
             or (best_viol > 1e-6 and viol < best_viol)
         ):
-            best, best_viol = res, viol
+            best, best_viol, best_bounds = res, viol, bounds
     if best is None:
         raise InfeasibleError(
             f"every starting tuning is unstable at some load; cannot tune (loads {', '.join(f'{c:g}' for c in opts.cems)} N*s/m)"
         )
     res = best
-    v = res.x[:nv] if (nv := nlp.nv) else res.x
+    nv = nlp.nv
+    rounds: list[dict] = []
+    while True:
+        _feasible_or_raise(nlp, prob, res, best_viol, budget, opts)
+        v = res.x[:nv]
+        tuning = _tuning_from(v, prob, model, opts)
+        td = time_domain_peaks(model, tuning, opts)
+        miss = _peak_excess(td, peak_max, opts.saturated_max_pct)
+        rounds.append(
+            {
+                "statistical_peak_budget_A": nlp.peak_budget,
+                "peak_command_A_max": max(m["peak_command_A"] for m in td.values()),
+                "saturated_pct_max": max(m["saturated_pct"] for m in td.values()),
+            }
+        )
+        if miss is None:
+            break
+        label, what, value, limit = miss
+        if len(rounds) > opts.peak_rounds:
+            raise InfeasibleError(
+                f"no tuning keeps the {what} within {limit:.4g} in time domain: {value:.4g} at {label} "
+                f"after {opts.peak_rounds} tightened re-solves (statistical peak budget {nlp.peak_budget:.1f} A); "
+                f"raise peak_command_max_fraction, or lower the friction feed-forward's demand",
+                "peak_command_max_fraction",
+            )
+        # the statistical peak underestimates the reversals' nonlinear peak by value/limit: tighten by it
+        ratio = limit / value if what.startswith("commanded") and math.isfinite(value) and value > 0 else 0.9
+        nlp.peak_budget *= 0.98 * ratio
+        log.info("time-domain %s %.4g at %s > %.4g: peak budget -> %.1f A, re-solving", what, value, label, limit, nlp.peak_budget)
+        res, best_viol = _solve(nlp, res.x, best_bounds, f"tuning, peak round {len(rounds)}", budget)
+        iters += int(res.nit)
     final = [prob.evaluate(v, c.c_em, grad=False, variant=c.variant) for c in nlp.cases]
-    bad = sorted({c.c_em for c, s in zip(nlp.cases, final) if s is None or min(s["damping"]) < opts.min_damping - 1e-6})
-    if bad:
-        raise InfeasibleError(
-            "no stable tuning with pole damping >= "
-            f"{opts.min_damping:g} (and {opts.delay_margin_min_s * 1e3:g} ms of extra drive lag) "
-            f"found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m"
-        )
-    if best_viol > 1e-3:
-        case, kind, _ = nlp.worst_violation(res.x)
-        raise InfeasibleError(
-            f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A) at c_em = {case.c_em:g} "
-            f"N*s/m (plant variant k_h x{case.variant.k_h_factor:g}, c_h x{case.variant.c_h_factor:g})"
-        )
-    tuning = _tuning_from(v, prob, model, opts)
+    paper = Tuning.from_params(model, "mf", scheduled=False)
+    td_paper = time_domain_peaks(model, paper, opts)
+    tuning = tuning.with_values(
+        limits={
+            "peak_command_max_fraction": opts.peak_command_max_fraction,
+            "peak_command_max_A": peak_max,
+            "saturated_max_pct": opts.saturated_max_pct,
+        }
+    )
     info = {
         "seconds": time.perf_counter() - t0,
         "iterations": iters,
@@ -524,6 +646,7 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
                 **c.variant._asdict(),
                 "fit_ratio_pct": s["g"],
                 "rms_current_A": s["rms_i"],
+                "statistical_peak_command_A": nlp.statistical_peak_A(s, c.c_em),
                 "rms_pressure_delta_bar": s["rms_p"] / 1e5,
                 "min_damping": float(min(s["damping"])),
             }
@@ -533,8 +656,33 @@ def optimise(model: Params, opts: RobustOptions | None = None) -> tuple[Tuning, 
         "rms_budget_A": budget,
         "linear_rms_budget_A": {f"{c:g}": v for c, v in nlp.linear_budget.items()},
         "friction_current_rms_A": {f"{c:g}": math.sqrt(v) for c, v in fric_var.items()},
+        "peak_command_max_A": peak_max,
+        "saturated_max_pct": opts.saturated_max_pct,
+        "peak_rounds": rounds,
+        #: the time-domain check (seed 0, 20 s, on the model): each load and the 10 Hz switching, paper tuning beside
+        "peak_current": [{"case": label, **m, "paper": td_paper.get(label)} for label, m in td.items()],
     }
     return tuning, info
+
+
+def _feasible_or_raise(nlp: RobustNLP, prob: _Problem, res, viol: float, budget: float, opts: RobustOptions) -> None:
+    """InfeasibleError when the solve ``res`` left a load unstable or a constraint violated."""
+    v = res.x[: nlp.nv]
+    final = [prob.evaluate(v, c.c_em, grad=False, variant=c.variant) for c in nlp.cases]
+    bad = sorted({c.c_em for c, s in zip(nlp.cases, final) if s is None or min(s["damping"]) < opts.min_damping - 1e-6})
+    if bad:
+        raise InfeasibleError(
+            "no stable tuning with pole damping >= "
+            f"{opts.min_damping:g} (and {opts.delay_margin_min_s * 1e3:g} ms of extra drive lag) "
+            f"found at c_em = {', '.join(f'{c:g}' for c in bad)} N*s/m"
+        )
+    if viol > 1e-3:
+        case, kind, _ = nlp.worst_violation(res.x)
+        extra = f", commanded peak budget {nlp.peak_budget:.1f} A" if kind == "commanded peak current" else ""
+        raise InfeasibleError(
+            f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A{extra}) at c_em = {case.c_em:g} "
+            f"N*s/m (plant variant k_h x{case.variant.k_h_factor:g}, c_h x{case.variant.c_h_factor:g})"
+        )
 
 
 def _tuning_from(v, prob: _Problem, model: Params, opts: RobustOptions) -> Tuning:

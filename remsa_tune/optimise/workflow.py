@@ -78,6 +78,7 @@ def _table(results, label) -> dict:
             "rms_current_A_mean": float(np.mean([x["rms_current_A"] for x in rs])),
             "rms_current_A_max": float(np.max([x["rms_current_A"] for x in rs])),
             "peak_command_A_max": _max_of(rs, "peak_command_A", "peak_current_demand_A"),
+            "peak_current_A_max": _max_of(rs, "peak_current_A"),
             "saturated_pct_max": float(np.max([x["saturated_pct"] for x in rs])),
             "seeds": [x["seed"] for x in rs],
         }
@@ -92,10 +93,34 @@ def _max_of(rows, *keys):
     return max(vals) if vals else None
 
 
-def default_targets(opts: RobustOptions) -> Targets:
-    """The verdict's targets for a robust tuning: the defaults, with the RMS budget and the delay
-    margin the optimiser was given (``rms_max_A``, ``delay_margin_min_s``)."""
-    return Targets(rms_current_max_A=opts.rms_max_A, delay_margin_min_ms=opts.delay_margin_min_s * 1e3)
+def default_targets(opts: RobustOptions, i_sat_A: float | None = None) -> Targets:
+    """The verdict's targets for a robust tuning: the defaults, with the RMS budget, the delay
+    margin and (given ``i_sat_A``) the commanded peak the optimiser was given (``rms_max_A``,
+    ``delay_margin_min_s``, ``peak_command_max_fraction``)."""
+    peak = None if i_sat_A is None else opts.peak_command_max_fraction * i_sat_A
+    return Targets(rms_current_max_A=opts.rms_max_A, delay_margin_min_ms=opts.delay_margin_min_s * 1e3, peak_command_max_A=peak)
+
+
+def peak_table(tables: dict) -> list[dict]:
+    """Per tuned load: the applied (``peak_current_A``) and commanded (``peak_command_A``) peak
+    current of the optimised tuning, worst over the seeds, with the paper tuning's beside it."""
+    out = []
+    for c, v in tables.get("optimised", {}).items():
+        p = tables.get("paper", {}).get(c, {})
+        out.append(
+            {
+                "c_em_N_s_m": c,
+                "peak_current_A": v.get("peak_current_A_max"),
+                "peak_command_A": v.get("peak_command_A_max"),
+                "saturated_pct": v.get("saturated_pct_max"),
+                "paper": {
+                    "peak_current_A": p.get("peak_current_A_max"),
+                    "peak_command_A": p.get("peak_command_A_max"),
+                    "saturated_pct": p.get("saturated_pct_max"),
+                },
+            }
+        )
+    return out
 
 
 def tuning_verdict(tables: dict, margins: list[dict], targets: Targets, robustness: dict | None = None) -> dict:
@@ -181,6 +206,8 @@ def run_robust(
         "baseline_rms_current_A_cem0": base_rms,
         "max_rms_ratio_to_baseline_cem0": max(v["rms_current_A_mean"] for v in tables["optimised"].values()) / base_rms,
         "expected_linear": info["expected"],
+        "peak_current": peak_table(tables),
+        "peak_check": {k: info[k] for k in ("peak_command_max_A", "saturated_max_pct", "peak_rounds", "peak_current")},
     }
     if truth is not None:
         achieved["worst_fit_ratio_pct_on_truth"] = min(v["fit_ratio_pct_worst"] for v in tables["optimised on truth"].values())
@@ -197,7 +224,7 @@ def run_robust(
         if lab.startswith("robustness: ")
     }
     achieved["sensor_noise"] = info["sensor_noise"]
-    targets = (targets or default_targets(opts)).resolved(model.bench.i_sat)
+    targets = (targets or default_targets(opts, model.bench.i_sat)).resolved(model.bench.i_sat)
     verdict = tuning_verdict(tables, achieved["margins"], targets, achieved["robustness"])
     if bound:  # how far from the physical limit: the optimal-control bound over 1 s of the same demand
         from .bound import tracking_bound
@@ -223,6 +250,9 @@ def run_robust(
             "kind": opts.objective,
             "rms_ratio_max": opts.rms_ratio,
             "rms_budget_A": info["rms_budget_A"],
+            "peak_command_max_fraction": opts.peak_command_max_fraction,
+            "peak_command_max_A": info["peak_command_max_A"],
+            "saturated_max_pct": opts.saturated_max_pct,
             "delay_margin_min_s": opts.delay_margin_min_s,
             "sensor_noise": info["sensor_noise"],
             "current_weight": opts.current_weight,
@@ -243,6 +273,7 @@ def run_robust(
         "report": files,
         "achieved": achieved,
         "tables": tables,
+        "peak_current": achieved["peak_current"],
         "optimiser": info,
         "pid": tuning.pid,
         "gd": tuning.gd,
@@ -300,16 +331,30 @@ def write_report(model, paper, tuning, tables, folder: Path, opts, truth=None, v
         *(verdict_markdown(verdict) if verdict else []),
         "## Table 1 style: paper tuning beside the optimised tuning",
         "",
-        "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |",
-        "|---|---|---|---|---|",
+        "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | paper: peak applied / commanded [A] "
+        "| optimised: RMS current [A] | optimised: g [%] | optimised: peak applied / commanded [A] |",
+        "|---|---|---|---|---|---|---|",
     ]
+
+    def pk(v):
+        a, b = v.get("peak_current_A_max"), v.get("peak_command_A_max")
+        return "—" if a is None or b is None else f"{a:.1f} / {b:.1f}"
+
     for c, v in tables["optimised"].items():
         p = tables["paper"].get(c, {})
         lines.append(
             f"| {c / 1000:g} | {p.get('rms_current_A_mean', float('nan')):.2f} | "
-            f"{p.get('fit_ratio_pct_mean', float('nan')):.1f} ({p.get('fit_ratio_pct_worst', float('nan')):.1f}) | "
-            f"{v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |"
+            f"{p.get('fit_ratio_pct_mean', float('nan')):.1f} ({p.get('fit_ratio_pct_worst', float('nan')):.1f}) | {pk(p)} | "
+            f"{v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) | {pk(v)} |"
         )
+    lim = tuning.limits
+    if lim:
+        lines += [
+            "",
+            f"The tuning was made under a commanded peak of at most {100 * lim['peak_command_max_fraction']:g} % of i_sat "
+            f"({lim['peak_command_max_A']:.1f} A) and at most {lim['saturated_max_pct']:g} % of the time at the drive limit; "
+            "the deployment gate holds its build to the same.",
+        ]
     lines += ["", "Held-out loads and seeds (not tuned on):", "", "| c_em [kN·s/m] | RMS current [A] | g [%] |", "|---|---|---|"]
     for c, v in tables["optimised held-out"].items():
         lines.append(f"| {c / 1000:g} | {v['rms_current_A_mean']:.2f} | {v['fit_ratio_pct_mean']:.1f} ({v['fit_ratio_pct_worst']:.1f}) |")
