@@ -464,6 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="delay margin at the drive input every load must keep (default 1 ms)",
     )
     p.add_argument("--rms-max", type=float, default=12.0, metavar="A", help="absolute RMS current budget beside --rms-ratio (default 12 A)")
+    p.add_argument(
+        "--peak-max-pct", type=float, default=60.0, metavar="PCT", help="largest commanded peak current, %% of i_sat (default 60 %%: 42 A)"
+    )
     p.add_argument("--no-bound", action="store_true", help="skip the optimal-control tracking bound in the report (saves ~30 s)")
     p.add_argument(
         "--scheduler",
@@ -1048,6 +1051,7 @@ def cmd_optimise(args) -> int:
     _check("--speed-kmh", args.speed_kmh, 0.0, _limits().MAX_SPEED_KMH, "km/h", low_open=True)
     _check("--delay-margin-ms", args.delay_margin_ms, 0.0, 1e3, "ms")
     _check("--rms-max", args.rms_max, 0.0, 1e4, "A", low_open=True)
+    _check("--peak-max-pct", args.peak_max_pct, 0.0, 100.0, "%", low_open=True)
     opts = RobustOptions(
         cems=cems,
         scheduled=not args.no_schedule,
@@ -1062,8 +1066,10 @@ def cmd_optimise(args) -> int:
         sensor_noise=tuple(args.sensor_noise) if args.sensor_noise else None,
         delay_margin_min_s=args.delay_margin_ms * 1e-3,
         rms_max_A=args.rms_max,
+        peak_command_max_fraction=args.peak_max_pct / 100,
     )
-    targets = _targets(args, params, rms_current_max_A=args.rms_max, delay_margin_min_ms=args.delay_margin_ms)
+    peak_A = args.peak_max_pct / 100 * params.bench.i_sat
+    targets = _targets(args, params, rms_current_max_A=args.rms_max, delay_margin_min_ms=args.delay_margin_ms, peak_command_max_A=peak_A)
     truth = _truth(args.truth) if args.truth else None
     if truth is not None:
         from .twin import effective_params
