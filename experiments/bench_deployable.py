@@ -10,7 +10,11 @@ tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) a
 1500 N*s/m, under c_em switching 0 <-> 1500 at 10 Hz, and under a skyhook-like continuous c_em.
 Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
-    python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound]
+    python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound] [--peak-max-pct 60 [100 50 ...]]
+
+The tuning is made under each commanded-peak budget of ``--peak-max-pct`` (% of i_sat; default 60,
+optimise's default): the first gets the whole tables, each further one its one build's rows, and
+the closing table sets the budgets beside each other (worst g, RMS, commanded peak, time at the limit).
 
 Prints the tables (worst over seeds where stated) and writes nothing but a temporary folder.
 """
@@ -30,6 +34,7 @@ from remsa_tune import params as P
 from remsa_tune import twin
 from remsa_tune.cem_profile import CemProfile
 from remsa_tune.codegen.build import generate
+from remsa_tune.errors import InfeasibleError
 from remsa_tune.identify.fit import FitOptions
 from remsa_tune.identify.workflow import record, run_identify
 from remsa_tune.margins import margins_over_loads
@@ -90,6 +95,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per run (default 20)")
     ap.add_argument("--no-bound", action="store_true", help="skip the optimal-control bound")
+    ap.add_argument(
+        "--peak-max-pct", type=float, nargs="+", default=[60.0], help="commanded-peak budgets to tune under, %% of i_sat (default 60)"
+    )
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
@@ -110,31 +118,58 @@ def main() -> None:
             f"identified in {time.perf_counter() - t0:.1f} s: "
             + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" for n, v in rep["parameters"].items())
         )
-        t0 = time.perf_counter()
-        tuning, info = optimise(ident, RobustOptions(progress=False))
-        print(
-            f"optimised in {time.perf_counter() - t0:.1f} s; budget {info['rms_budget_A']:.2f} A; PID "
-            + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
-        )
-        one = generate(tuning, tuning.params_for(), Path(tmp) / "one", force=True).folder
-        per_load = {
-            c: generate(tuning.with_values(scheduled=False, gp_cem=c), ident, Path(tmp) / f"load{c:g}", force=True).folder
-            for c in (0.0, 750.0, 1500.0)
-        }
-        paper = generate(Tuning.from_params(nominal, "mf", scheduled=True), nominal, Path(tmp) / "paper", force=True).folder
-        print(f"\none build of tuning {tuning.digest()} ({one}), carrying the identified model; {len(seeds)} seeds x {args.duration:g} s")
-        for name, tr in truths.items():
-            rows = verify_one_build(one, tr, seeds, args.duration, per_load)
-            print(f"\nthe one build on the twin: {name}")
-            print(tabulate(rows, HEAD + ["per-load build worst g [%]", "one - per-load [points]"], floatfmt=".2f"))
-            base = verify_one_build(paper, tr, seeds, args.duration)
-            print(f"\nthe paper tuning's one build (nominal model, G_p scheduled) on the same twin: {name}")
-            print(tabulate(base, HEAD, floatfmt=".2f"))
-            worst = min(r[1] for r in rows)
+        trade: list[list] = []
+        first = None
+        for k, pct in enumerate(args.peak_max_pct):
+            t0 = time.perf_counter()
+            try:
+                tuning, info = optimise(ident, RobustOptions(progress=False, peak_command_max_fraction=pct / 100))
+            except InfeasibleError as exc:
+                print(f"\nunder a commanded peak of {pct:g} % of i_sat: {exc}")
+                trade.append([pct, "(no tuning)", None, None, None, None])
+                continue
+            first = first or tuning
             print(
-                f"\nverdict ({name}): worst g {worst:.2f} % (target >= 95), max RMS {max(r[3] for r in rows):.2f} A (<= 10), "
-                f"commanded peak {max(r[4] for r in rows):.1f} A (<= 45), at the limit {max(r[6] for r in rows):.3f} % (0)"
+                f"\noptimised under a commanded peak of {pct:g} % of i_sat ({info['peak_command_max_A']:.1f} A) in "
+                f"{time.perf_counter() - t0:.1f} s; RMS budget {info['rms_budget_A']:.2f} A; statistical peak budget "
+                f"{info['peak_rounds'][-1]['statistical_peak_budget_A']:.1f} A after {len(info['peak_rounds']) - 1} re-solve(s); PID "
+                + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
             )
+            one = generate(tuning, tuning.params_for(), Path(tmp) / f"one{k}", force=True).folder
+            full = tuning is first
+            per_load = (
+                {
+                    c: generate(tuning.with_values(scheduled=False, gp_cem=c), ident, Path(tmp) / f"load{c:g}", force=True).folder
+                    for c in (0.0, 750.0, 1500.0)
+                }
+                if full
+                else None
+            )
+            if full:
+                paper = generate(Tuning.from_params(nominal, "mf", scheduled=True), nominal, Path(tmp) / "paper", force=True).folder
+            print(f"one build of tuning {tuning.digest()} ({one}), carrying the identified model; {len(seeds)} seeds x {args.duration:g} s")
+            for name, tr in truths.items():
+                rows = verify_one_build(one, tr, seeds, args.duration, per_load)
+                print(f"\nthe one build ({pct:g} % peak budget) on the twin: {name}")
+                print(tabulate(rows, HEAD + (["per-load build worst g [%]", "one - per-load [points]"] if full else []), floatfmt=".2f"))
+                if full:
+                    base = verify_one_build(paper, tr, seeds, args.duration)
+                    print(f"\nthe paper tuning's one build (nominal model, G_p scheduled) on the same twin: {name}")
+                    print(tabulate(base, HEAD, floatfmt=".2f"))
+                worst = min(r[1] for r in rows)
+                summary = [pct, name, worst, max(r[3] for r in rows), max(r[4] for r in rows), max(r[6] for r in rows)]
+                trade.append(summary)
+                print(
+                    f"\nverdict ({name}, {pct:g} %): worst g {worst:.2f} % (target >= 95), max RMS {summary[3]:.2f} A (<= 10), "
+                    f"commanded peak {summary[4]:.1f} A (<= 45), at the limit {summary[5]:.3f} % (0)"
+                )
+        print("\nthe commanded-peak budget against what it costs (the one build, worst over the profiles and seeds):")
+        print(
+            tabulate(trade, ["peak budget [% i_sat]", "twin", "worst g [%]", "RMS max [A]", "cmd peak [A]", "at limit [%]"], floatfmt=".2f")
+        )
+        if first is None:
+            return
+        tuning = first
     print("\nmargins of the deployed loop on the truth (python-control, friction left out):")
     eff = twin.effective_params(truth)
     for m in margins_over_loads(eff, tuning, LOADS):

@@ -114,7 +114,7 @@ HEAVY_FILES = frozenset(
 #: module fixtures that run a whole workflow (optimise --robust): every test using one is heavy
 HEAVY_FIXTURES = frozenset({"robust_run", "infeasible_run", "no_zero_load_run"})
 #: single tests of the other files that take a minute or more (by name)
-HEAVY_TESTS = frozenset({"test_joint_fit_of_two_recordings"})
+HEAVY_TESTS = frozenset({"test_joint_fit_of_two_recordings", "test_the_optimised_tuning_keeps_its_commanded_peak_within_the_budget"})
 
 
 def pytest_collection_modifyitems(config, items):
