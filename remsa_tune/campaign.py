@@ -5,7 +5,14 @@ digital twin its truth file), the sweeps (amplitude, band, chirp, duration, repe
 identification, the tuning and the verification runs (loads, road, duration, seeds). ``run``
 executes the stages in order into one campaign folder:
 
-    sweep-<k>  ->  identify  ->  tune  ->  codegen  ->  verify-<c_em>-<seed>  ->  report.html
+    sweep-<k>  ->  identify  ->  tune  ->  codegen  ->  verify-<c_em>-<seed>, verify-<profile>-<seed>  ->  report.html
+
+The verification runs the ONE build (the codegen stage's) at every load of ``[verify] cems`` and
+under each c_em profile of ``[verify] profiles`` (default: c_em switching between the lowest and the
+highest load at 10 Hz, and a skyhook-like continuous c_em over the same range), each beside its
+prediction on the identified model. On a twin it runs on ``[verify] truth`` (default
+``truth_variant.toml``: the structural variants the model does not have), not on the truth the
+sweeps were recorded on.
 
 Every stage is keyed by a content hash of its inputs (its section of the file, the keys of the
 stages it reads, the parameter and truth files' contents, the package version). A stage's
@@ -95,6 +102,33 @@ class VerifySpec:
     speed_kmh: float = DEFAULT_ROAD.speed_kmh
     road_convention: str = DEFAULT_ROAD.road_convention
     duration_s: float = 20.0
+    #: c_em profiles the one build is verified under beside the constant loads: "square" (the lowest
+    #: <-> the highest of ``cems`` at 10 Hz), "skyhook" (skyhook-like over that range, period 0.5 s), or a
+    #: full ``CemProfile`` spec ("square:0:1500:0.1"); a kind over a single load is left out
+    profiles: tuple = ("square", "skyhook")
+    #: the twin the verification (and the paper baseline) runs on, for a virtual or offline bench:
+    #: a plant that is not the model; "" = the bench's truth (the sweeps')
+    truth: str = "truth_variant.toml"
+
+    def cem_profiles(self) -> dict:
+        """stage label -> CemProfile spec string of each profile (resolved against ``cems``)."""
+        lo, hi = min(self.cems), max(self.cems)
+        out: dict[str, str] = {}
+        for p in self.profiles:
+            if p in PROFILE_KINDS:
+                if hi <= lo:
+                    continue
+                spec = f"{p}:{lo:g}:{hi:g}:{PROFILE_KINDS[p]:g}"
+                kind = p
+            else:
+                spec, kind = p, str(p).split(":")[0]
+            label = kind if kind not in out else f"{kind}{len(out) + 1}"
+            out[label] = spec
+        return out
+
+
+#: the kinds a [verify] profile may name alone, with their period [s]
+PROFILE_KINDS = {"square": 0.1, "skyhook": 0.5}
 
 
 @dataclass(frozen=True)
@@ -117,6 +151,12 @@ class CampaignSpec:
         if self.bench.interface not in ("virtual", *INTERFACES_OFFLINE):
             return None
         return load_params(self._path(self.bench.truth) if self.bench.truth else data_path("truth_hot.toml"))
+
+    def verify_truth(self) -> Params | None:
+        """The twin the verification runs on (``[verify] truth``), or None on a real bench."""
+        if self.bench.interface not in ("virtual", *INTERFACES_OFFLINE):
+            return None
+        return load_params(self._path(self.verify.truth)) if self.verify.truth else self.truth()
 
     def _path(self, name: str) -> Path:
         """A file named in the campaign: absolute, or beside the campaign file; a bare name found
@@ -214,6 +254,17 @@ def _check(spec: CampaignSpec) -> CampaignSpec:
                 ).validate()
     except UserError as exc:
         raise UserError(f"{w}: verify.{exc}") from None
+    from .cem_profile import CemProfile
+
+    for p in v.profiles:
+        ok = isinstance(p, str) and (p in PROFILE_KINDS or p.split(":")[0] in PROFILE_KINDS)
+        try:
+            ok = ok and (p in PROFILE_KINDS or CemProfile.parse(p).kind in PROFILE_KINDS)
+        except UserError:
+            ok = False
+        if not ok:
+            raise UserError(f"{w}: verify.profiles {p!r}: name one of {', '.join(PROFILE_KINDS)} or give KIND:LOW:HIGH:PERIOD_S")
+    spec.verify_truth()  # a missing or bad truth file is refused before anything runs
     info = param_info()
     if not spec.identify.free:
         raise UserError(f"{w}: identify.free must name at least one parameter")
@@ -313,19 +364,21 @@ class Campaign:
         self._add(Stage("identify", {**base, "identify": asdict(spec.identify)}, tuple(sweeps), self._identify))
         self._add(Stage("tune", {**base, "tune": asdict(spec.tune)}, ("identify",), self._tune))
         self._add(Stage("codegen", {**base, "verify_cems": spec.verify.cems}, ("identify", "tune"), self._codegen))
+        vbase = {**base, "verify": asdict(spec.verify), "verify_truth": self._params_digest(spec.verify_truth())}
         verifies = []
         for c in spec.verify.cems:
             for s in spec.verify.seeds:
                 name = f"verify-{c:g}-{s}"
                 verifies.append(name)
-                self._add(
-                    Stage(
-                        name, {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s}, ("identify", "tune", "codegen"), self._verify
-                    )
-                )
+                self._add(Stage(name, {**vbase, "c_em": c, "seed": s}, ("identify", "tune", "codegen"), self._verify))
+        for label, prof in spec.verify.cem_profiles().items():  # the one build under a c_em that changes every tick
+            for s in spec.verify.seeds:
+                name = f"verify-{label}-{s}"
+                verifies.append(name)
+                self._add(Stage(name, {**vbase, "cem_profile": prof, "seed": s}, ("identify", "tune", "codegen"), self._verify))
         for c in spec.verify.cems:  # the paper's tuning on the same bench and roads: the report's baseline
             for s in spec.verify.seeds:
-                inputs = {**base, "verify": asdict(spec.verify), "c_em": c, "seed": s, "tuning": "paper"}
+                inputs = {**vbase, "c_em": c, "seed": s, "tuning": "paper"}
                 self._add(Stage(f"baseline-{c:g}-{s}", inputs, ("identify",), self._baseline))
         report_inputs = {**base, "targets": spec.targets.as_dict(), "bench_id": spec.bench.id}
         self._add(Stage("report", report_inputs, tuple(st.name for st in self.stages), self._report))
@@ -629,7 +682,8 @@ class Campaign:
         if code != 0:
             raise self._bench_run_failed(d, "run", reason, code)
         return {
-            "c_em_N_s_m": sc.c_em_N_s_m,
+            "c_em_N_s_m": None if sc.cem_profile else sc.c_em_N_s_m,
+            "cem_profile": sc.cem_profile.label() if sc.cem_profile else None,
             "seed": sc.seed,
             "reason": reason,
             "files": files,
@@ -648,10 +702,19 @@ class Campaign:
 
         b = self.spec.bench
         if b.interface in INTERFACES_OFFLINE:
-            from .twin import effective_params
+            from .twin import effective_params, variants
 
-            truth = self.spec.truth()
+            truth = self.spec.verify_truth()
             assert truth is not None  # an offline bench is always a twin with a truth model
+            if build is not None:  # the one build as deployed, tick by tick, on the twin's plant (its structural variants in)
+                from .verify import drive_build
+
+                return drive_build(build, truth, sc), "completed (offline twin, the build as deployed)", {}, 0
+            if variants(truth):  # a tuning without a build of its own: build it as deployed
+                from .codegen.build import generate
+
+                folder = generate(tuning, ident, d / "build", force=True).folder
+                return drive_build(folder, truth, sc), "completed (offline twin, the build as deployed)", {}, 0
             return simulate(effective_params(truth), sc, tuning=tuning).metrics, "completed (offline twin)", {}, 0
         res = run_rig(
             tuning,
@@ -663,7 +726,7 @@ class Campaign:
             clock=None if b.clock == "auto" else b.clock,
             log_path=d / "run.blf",
             arm=b.arm,
-            twin_truth=self.spec.truth(),
+            twin_truth=self.spec.verify_truth(),
             build_dir=build,
             stop_request=self.stop,
         )
@@ -672,8 +735,10 @@ class Campaign:
     def _baseline(self, d: Path, up: dict) -> dict:
         """The paper's tuning (the identified model's own PID and G_d, G_p built at c_em = 0:
         ``Tuning.from_params``) on the bench, on a verification run's scenario: the baseline the
-        report sets the optimised tuning beside. It runs only where the deployment gate accepts it
-        (else the record says why); a run that ends in a fault is recorded with its reason and
+        report sets the optimised tuning beside. On a real bench it runs only where the deployment
+        gate accepts it (else the record says why); on a twin it runs either way and the record says
+        the gate refused it (its friction feed-forward commands more than 60 % of i_sat on a 40 N
+        plant); a run that ends in a fault is recorded with its reason and
         exit code, not a campaign failure (the baseline is evidence, not a deliverable)."""
         from . import gate
         from .sim.simulate import simulate
@@ -687,18 +752,24 @@ class Campaign:
         rep = gate.check(paper, ident, [sc.c_em_N_s_m], road=Road(v.road_class, v.speed_kmh, v.road_convention))
         out = {"c_em_N_s_m": sc.c_em_N_s_m, "seed": sc.seed, "tuned_by": "paper", "gate": rep.as_dict()}
         out["predicted"] = {k: simulate(ident, sc, tuning=paper).metrics.get(k) for k in self.KEEP}
-        if not rep.ok:
-            return {**out, "reason": f"not run: the deployment gate refused it ({rep.failures[0].line()})", "exit_code": None, "files": {}}
+        refused = "" if rep.ok else f"the deployment gate refused it ({rep.failures[0].line()})"
+        if refused and self.spec.verify_truth() is None:  # a real bench: nothing the gate refuses moves it
+            return {**out, "reason": f"not run: {refused}", "exit_code": None, "files": {}}
         measured, reason, files, code = self._bench_run(d, paper, ident, sc, None)
+        if refused:  # on a twin nothing moves: the paper tuning is measured anyway, as evidence, and the refusal said
+            reason = f"{reason}; run on the twin although {refused}"
         return {**out, "reason": reason, "exit_code": code, "files": files, "measured": {k: measured.get(k) for k in self.KEEP}}
 
     def _verify_scenario(self, st: Stage, compensation: str = "mf") -> Scenario:
         """The scenario of a verify stage, which its run and the plan's prediction share."""
+        from .cem_profile import CemProfile
         from .sim.simulate import Scenario
 
         v = self.spec.verify
+        prof = st.inputs.get("cem_profile")
         return Scenario(
-            c_em_N_s_m=st.inputs["c_em"],
+            c_em_N_s_m=st.inputs.get("c_em", 0.0),
+            cem_profile=CemProfile.parse(prof) if prof else None,
             compensation=compensation,
             road_class=v.road_class,
             speed_kmh=v.speed_kmh,

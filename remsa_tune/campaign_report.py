@@ -51,10 +51,11 @@ def f(v, spec=".2f") -> str:
 def where_run(spec) -> str:
     """'the digital twin (truth_hot.toml, python-can virtual bus)' or 'the bench (socketcan can0)'."""
     b = spec.bench
+    truth = spec.verify.truth or b.truth or "truth_hot.toml"  # the verification's twin (the sweeps' is b.truth)
     if b.interface == "offline":
-        return f"the digital twin ({b.truth or 'truth_hot.toml'}), simulated without a bus"
+        return f"the digital twin ({truth}), simulated without a bus"
     if b.interface == "virtual":
-        return f"the digital twin ({b.truth or 'truth_hot.toml'}) on python-can's virtual bus"
+        return f"the digital twin ({truth}) on python-can's virtual bus"
     return f"the bench ({b.interface} {b.channel or ''})".replace(" )", ")")
 
 
@@ -74,6 +75,15 @@ def run_figures(o: dict) -> dict:
 
             m["peak_command_A"] = float(pd.read_csv(csv, usecols=["i_cmd_A"])["i_cmd_A"].abs().max())
     return m
+
+
+def _load(o: dict) -> str:
+    """A run's c_em: its constant load [N·s/m], or its c_em profile."""
+    return f"{o['c_em_N_s_m']:g}" if o.get("c_em_N_s_m") is not None else str(o.get("cem_profile") or "—")
+
+
+def _where(o: dict) -> str:
+    return f"c_em = {o['c_em_N_s_m']:g} N·s/m" if o.get("c_em_N_s_m") is not None else f"c_em {o.get('cem_profile')}"
 
 
 def _runs(recs: dict, prefix: str) -> list[tuple[str, dict]]:
@@ -96,7 +106,7 @@ def campaign_verdict(recs: dict, targets: Targets, prefix: str = "verify-") -> d
         from .tuning import Tuning
 
         ident = load_params(recs["identify"]["outputs"]["identified"])
-        cems = sorted({o["c_em_N_s_m"] for _, o in _runs(recs, prefix)})
+        cems = sorted({o["c_em_N_s_m"] for _, o in _runs(recs, prefix) if o.get("c_em_N_s_m") is not None})
         dm = {m.c_em_N_s_m: m.delay_margin_s for m in margins_over_loads(ident, Tuning.from_params(ident, "mf", scheduled=False), cems)}
     loads = []
     for _, o in _runs(recs, prefix):
@@ -106,7 +116,7 @@ def campaign_verdict(recs: dict, targets: Targets, prefix: str = "verify-") -> d
             {
                 **run_figures(o),
                 "c_em_N_s_m": o["c_em_N_s_m"],
-                "label": f"{o['c_em_N_s_m']:g} N·s/m, seed {o['seed']}",
+                "label": f"{_where(o)}, seed {o['seed']}",
                 "delay_margin_s": dm.get(o["c_em_N_s_m"]),
             }
         )
@@ -177,7 +187,7 @@ def render(c, recs: dict) -> str:
         b = base_by.get((o["c_em_N_s_m"], o["seed"]), {})
         bm = b.get("measured") or {}
         effect.append(
-            f"c_em = {o['c_em_N_s_m']:g} N·s/m: g {f(bm.get('fit_ratio_pct'), '.1f')} → {f(o['measured']['fit_ratio_pct'], '.1f')} %, "
+            f"{_where(o)}: g {f(bm.get('fit_ratio_pct'), '.1f')} → {f(o['measured']['fit_ratio_pct'], '.1f')} %, "
             f"RMS current {f(bm.get('rms_current_A'))} → {f(o['measured']['rms_current_A'])} A"
         )
     box = [
@@ -212,15 +222,17 @@ def render(c, recs: dict) -> str:
         pk = lambda d: d.get("peak_command_A", d.get("peak_current_demand_A"))  # noqa: E731
         ver_rows.append(
             [
-                f"{o['c_em_N_s_m']:g}",
+                _load(o),
                 o["seed"],
                 f(bm.get("fit_ratio_pct"), ".1f"),
                 f(m.get("fit_ratio_pct"), ".1f"),
                 f(o["predicted"].get("fit_ratio_pct"), ".1f"),
                 f(bm.get("rms_current_A")),
                 f(m.get("rms_current_A")),
+                f(o["predicted"].get("rms_current_A")),
                 f(bfig.get("peak_current_A"), ".1f") + " / " + f(pk(bfig), ".1f"),
                 f(m.get("peak_current_A"), ".1f") + " / " + f(pk(m), ".1f"),
+                f(o["predicted"].get("peak_current_A"), ".1f") + " / " + f(pk(o["predicted"]), ".1f"),
                 f(bm.get("saturated_pct"), ".3f"),
                 f(m.get("saturated_pct"), ".3f"),
                 o["reason"] + ("" if not b else f"; paper: {b.get('reason', '—')}"),
@@ -239,7 +251,7 @@ def render(c, recs: dict) -> str:
                 fig_dir / f"{name}.png",
                 i_sat_A=i_sat,
                 peak_target_A=targets.peak_command_max_A,
-                title=f"{label} tuning on {'the twin' if twin else 'the bench'}: c_em = {o['c_em_N_s_m']:g} N·s/m, "
+                title=f"{label} tuning on {'the twin' if twin else 'the bench'}: {_where(o)}, "
                 f"seed {o['seed']}, ISO-{spec.verify.road_class} {spec.verify.speed_kmh:g} km/h ({spec.verify.road_convention} road)",
             )
             run_figs.append(img(p))
@@ -328,15 +340,17 @@ def render(c, recs: dict) -> str:
         f"<h2>2. Verification runs on {'the twin' if twin else 'the bench'}: paper tuning beside the optimised tuning</h2>",
         table(
             [
-                "c_em [N·s/m]",
+                "c_em [N·s/m] or profile",
                 "seed",
                 "paper g [%]",
                 "optimised g [%]",
                 "predicted g [%]",
                 "paper RMS [A]",
                 "optimised RMS [A]",
+                "predicted RMS [A]",
                 "paper peak applied / commanded [A]",
                 "optimised peak applied / commanded [A]",
+                "predicted peak applied / commanded [A]",
                 "paper time at limit [%]",
                 "optimised time at limit [%]",
                 "end",

@@ -105,6 +105,7 @@ HEAVY_FILES = frozenset(
         "test_rig_sweep.py",
         "test_canopen.py",
         "test_campaign.py",
+        "test_campaign_profiles.py",
         "test_monitor.py",
         "test_readme.py",
         "test_identify_bad_input.py",

@@ -35,7 +35,12 @@ def identified() -> P.Params:
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory, identified):
     folder = tmp_path_factory.mktemp("one_build")
-    return Tuning.from_params(identified, "mf", scheduled=True).write(folder / "tuning.json"), folder
+    # the paper tuning's friction feed-forward commands about 46 A on this 40 N plant, over the gate's 60 %
+    # default for a tuning without limits of its own (tests/test_peak_constraint.py): this tuning states
+    # the budget it is held to, 90 % of i_sat, so that these tests exercise the model it carries
+    paper = Tuning.from_params(identified, "mf", scheduled=True)
+    stated = paper.with_values(limits={"peak_command_max_fraction": 0.9, "saturated_max_pct": 0.01})
+    return stated.write(folder / "tuning.json"), folder
 
 
 def test_tuning_carries_its_whole_model_under_its_digest(tuned, identified):
