@@ -48,8 +48,6 @@ def test_the_verification_has_a_stage_per_load_and_per_profile(tmp_path):
     assert sc.cem_profile is not None and sc.cem_profile.kind == "square" and sc.cem_profile.period_s == 0.1
     single = CAMPAIGN.replace("cems = [0.0, 1500.0]\nduration_s", "cems = [0.0]\nduration_s")
     one_load = Campaign(load_campaign(_write(tmp_path, single)), tmp_path)
-        load_campaign(_write(tmp_path, CAMPAIGN.replace("cems = [0.0, 1500.0]\nduration_s", "cems = [0.0]\nduration_s"))), tmp_path
-    )
     assert not any(n.startswith(("verify-square", "verify-skyhook")) for n in (s.name for s in one_load.stages))  # no range to switch over
 
 
