@@ -703,12 +703,11 @@ class Campaign:
         b = self.spec.bench
         if b.interface in INTERFACES_OFFLINE:
             from .twin import effective_params, variants
+            from .verify import drive_build
 
             truth = self.spec.verify_truth()
             assert truth is not None  # an offline bench is always a twin with a truth model
             if build is not None:  # the one build as deployed, tick by tick, on the twin's plant (its structural variants in)
-                from .verify import drive_build
-
                 return drive_build(build, truth, sc), "completed (offline twin, the build as deployed)", {}, 0
             if variants(truth):  # a tuning without a build of its own: build it as deployed
                 from .codegen.build import generate
