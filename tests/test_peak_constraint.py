@@ -130,15 +130,14 @@ def test_optimise_refuses_bad_peak_options_before_any_work(friction_model, field
 
 
 def test_the_optimised_tuning_keeps_its_commanded_peak_within_the_budget(friction_model):
-    """optimise --robust under a 50 % budget (35 A) on the friction model: the tuning records the budget,
-    the time-domain runs of the tuning (each load, and c_em switching 0 <-> 1500 at 10 Hz) command at
-    most 35 A and never reach the drive limit, and the gate accepts its build there."""
-    opts = RobustOptions(
-        cems=(0.0, 1500.0), variants=((1.0, 1.0),), starts=(1.0,), max_iter=40, progress=False, peak_command_max_fraction=0.5
-    )
+    """optimise --robust under the default 60 % budget (42 A) on the friction model, where the tuning made
+    without it commands 45-49 A (experiments/bench_deployable.py, budget 100 %): the tuning records the
+    budget, its time-domain runs (each load, and c_em switching 0 <-> 1500 at 10 Hz) command at most 42 A
+    and never reach the drive limit, and the gate accepts its build there."""
+    opts = RobustOptions(cems=(0.0, 1500.0), variants=((1.0, 1.0),), starts=(1.0,), max_iter=40, progress=False)
     tuning, info = optimise(friction_model, opts)
-    budget = 0.5 * friction_model.bench.i_sat
-    assert tuning.limits["peak_command_max_fraction"] == 0.5
+    budget = 0.6 * friction_model.bench.i_sat
+    assert tuning.limits["peak_command_max_fraction"] == 0.6
     assert tuning.limits["peak_command_max_A"] == pytest.approx(budget)
     scenarios = [Scenario(c_em_N_s_m=c, duration_s=20.0, seed=0) for c in (0.0, 1500.0)]
     scenarios.append(Scenario(cem_profile=CemProfile("square", 0.0, 1500.0, 0.1), duration_s=20.0, seed=0))

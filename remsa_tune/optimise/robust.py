@@ -678,9 +678,12 @@ def _feasible_or_raise(nlp: RobustNLP, prob: _Problem, res, viol: float, budget:
         )
     if viol > 1e-3:
         case, kind, _ = nlp.worst_violation(res.x)
-        extra = f", commanded peak budget {nlp.peak_budget:.1f} A" if kind == "commanded peak current" else ""
+        # every limit the solve left violated, the worst first (the epigraph row is a symptom, not a limit)
+        kinds = list(dict.fromkeys([kind] + [k for _, k, val, _ in nlp.rows(res.x) if val < -1e-3]))
+        kinds = [k for k in kinds if k != "fit ratio"] or kinds
         raise InfeasibleError(
-            f"no tuning meets the {kind} limit (RMS budget {budget:.2f} A{extra}) at c_em = {case.c_em:g} "
+            f"no tuning meets the {' and the '.join(kinds)} limit{'s' if len(kinds) > 1 else ''} (RMS budget {budget:.2f} A, "
+            f"commanded peak budget {nlp.peak_budget:.1f} A) at c_em = {case.c_em:g} "
             f"N*s/m (plant variant k_h x{case.variant.k_h_factor:g}, c_h x{case.variant.c_h_factor:g})"
         )
 
