@@ -220,7 +220,7 @@ def _campaign_tables(recs: dict) -> None:
             pr, me = o["predicted"], o["measured"]
             verify_rows.append(
                 [
-                    f"{o['c_em_N_s_m'] / 1000:g}",
+                    f"{o['c_em_N_s_m'] / 1000:g}" if o.get("c_em_N_s_m") is not None else str(o.get("cem_profile")),
                     f"{pr['fit_ratio_pct']:.1f}",
                     f"{pr['rms_current_A']:.2f}",
                     f"{me['fit_ratio_pct']:.1f}",
@@ -229,7 +229,7 @@ def _campaign_tables(recs: dict) -> None:
                 ]
             )
     say.table(
-        ["c_em [kN·s/m]", "predicted: g [%]", "RMS [A]", "measured on the twin: g [%]", "RMS [A]", "verdict"],
+        ["c_em [kN·s/m] or profile", "predicted: g [%]", "RMS [A]", "measured on the twin: g [%]", "RMS [A]", "verdict"],
         verify_rows,
         align="rrrrrl",
     )
