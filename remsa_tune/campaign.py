@@ -846,7 +846,11 @@ class Campaign:
                     predicted_peak_command_A=m["peak_command_A"],
                     predicted_fit_ratio_pct=m["fit_ratio_pct"],
                     feasible=bool(m["stable"] and m["saturated_pct"] <= 0.1),
-                    note="the paper's tuning (baseline; run only if the gate accepts it)"
+                    note=(
+                        "the paper's tuning (baseline; run only if the gate accepts it)"
+                        if self.spec.verify_truth() is None
+                        else "the paper's tuning (baseline; on the twin, run even where the gate refuses it, and said so)"
+                    )
                     if paper
                     else "with the campaign's tuning"
                     if tune_rec
