@@ -647,6 +647,22 @@ def test_optimise_json_has_a_verdict_per_tuned_and_held_out_load(robust_run):
     assert {r["label"] for r in v["robustness"]} == set(rep["achieved"]["robustness"])
 
 
+def test_optimise_json_reports_both_peaks_per_load_with_the_paper_beside(robust_run, tuning_dict):
+    """`peak_current`: per tuned load, the applied (`peak_current_A`) and commanded (`peak_command_A`) peak,
+    worst over the seeds, the paper tuning's beside them; the tuning records the 60 % budget it was made
+    under, and its worst commanded peak is within it."""
+    _, rep, _, _ = robust_run
+    rows = rep["peak_current"]
+    assert [r["c_em_N_s_m"] for r in rows] == list(TUNED_LOADS)
+    for r in rows:
+        table = {float(c): t for c, t in rep["tables"]["optimised"].items()}[r["c_em_N_s_m"]]
+        assert r["peak_command_A"] == table["peak_command_A_max"] and r["peak_current_A"] == table["peak_current_A_max"]
+        assert 0 < r["peak_current_A"] <= r["peak_command_A"] + 1e-9 <= 70.0
+        assert r["paper"]["peak_command_A"] > 0 and r["paper"]["peak_current_A"] > 0
+    assert tuning_dict["limits"] == {"peak_command_max_fraction": 0.6, "peak_command_max_A": pytest.approx(42.0), "saturated_max_pct": 0.01}
+    assert max(m["peak_command_A"] for m in rep["optimiser"]["peak_current"]) <= 42.0
+
+
 def test_a_stricter_target_fails_the_same_tuning(robust_run):
     from remsa_tune.optimise.workflow import tuning_verdict
     from remsa_tune.verdict import Targets
