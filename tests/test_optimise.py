@@ -382,11 +382,19 @@ def test_report_folder_has_table_1_and_figures(robust_run):
     for key in ("tracking_cem0", "tracking_cem1500", "bode"):
         assert _is_png(files[key]) and str(report_dir) in files[key]
     md = (report_dir / "report.md").read_text(encoding="utf-8")
-    assert ("| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |") in md
-    rows = [ln for ln in md.splitlines() if re.match(r"\| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \([0-9.]+\) \| [0-9.]+ \|", ln)]
+    assert (
+        "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | paper: peak applied / commanded [A] "
+        "| optimised: RMS current [A] | optimised: g [%] | optimised: peak applied / commanded [A] |"
+    ) in md
+    num = r"[0-9.]+"
+    peaks = rf"{num} / {num}"
+    row_re = rf"\| {num} \| {num} \| {num} \({num}\) \| {peaks} \| {num} \| {num} \({num}\) \| {peaks} \|"
+    rows = [ln for ln in md.splitlines() if re.match(row_re, ln)]
     assert [float(r.split("|")[1]) for r in rows] == [c / 1000 for c in TUNED_LOADS]
     opt0 = rep["tables"]["optimised"]["0.0"]
-    assert rows[0].split("|")[4].strip() == f"{opt0['rms_current_A_mean']:.2f}"
+    assert rows[0].split("|")[5].strip() == f"{opt0['rms_current_A_mean']:.2f}"
+    assert rows[0].split("|")[7].strip() == f"{opt0['peak_current_A_max']:.1f} / {opt0['peak_command_A_max']:.1f}"
+    assert "made under a commanded peak of at most 60 % of i_sat (42.0 A)" in md
 
 
 # ---------------------------------------------------------------- 5. analyse --tuning
