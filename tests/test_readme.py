@@ -283,6 +283,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
         "tests/test_one_build.py::test_the_switching_c_em_is_sent_and_followed"
     ),
     "python3 experiments/bench_deployable.py [--seeds 3] [--duration 20]": Script(("--seeds", "3", "--duration", "20")),
+    "python3 experiments/bench_deployable.py --seeds 3 --duration 20": Script(("--seeds", "3", "--duration", "20")),
     "python3 experiments/bench_deployable.py --seeds 1 --duration 20 --no-bound --peak-max-pct 60 100 70 50": Script(
         ("--seeds", "1", "--duration", "20", "--no-bound", "--peak-max-pct", "60", "100", "70", "50")
     ),
