@@ -382,11 +382,19 @@ def test_report_folder_has_table_1_and_figures(robust_run):
     for key in ("tracking_cem0", "tracking_cem1500", "bode"):
         assert _is_png(files[key]) and str(report_dir) in files[key]
     md = (report_dir / "report.md").read_text(encoding="utf-8")
-    assert ("| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | optimised: RMS current [A] | optimised: g [%] |") in md
-    rows = [ln for ln in md.splitlines() if re.match(r"\| [0-9.]+ \| [0-9.]+ \| [0-9.]+ \([0-9.]+\) \| [0-9.]+ \|", ln)]
+    assert (
+        "| c_em [kN·s/m] | paper: RMS current [A] | paper: g [%] | paper: peak applied / commanded [A] "
+        "| optimised: RMS current [A] | optimised: g [%] | optimised: peak applied / commanded [A] |"
+    ) in md
+    num = r"[0-9.]+"
+    peaks = rf"{num} / {num}"
+    row_re = rf"\| {num} \| {num} \| {num} \({num}\) \| {peaks} \| {num} \| {num} \({num}\) \| {peaks} \|"
+    rows = [ln for ln in md.splitlines() if re.match(row_re, ln)]
     assert [float(r.split("|")[1]) for r in rows] == [c / 1000 for c in TUNED_LOADS]
     opt0 = rep["tables"]["optimised"]["0.0"]
-    assert rows[0].split("|")[4].strip() == f"{opt0['rms_current_A_mean']:.2f}"
+    assert rows[0].split("|")[5].strip() == f"{opt0['rms_current_A_mean']:.2f}"
+    assert rows[0].split("|")[7].strip() == f"{opt0['peak_current_A_max']:.1f} / {opt0['peak_command_A_max']:.1f}"
+    assert "made under a commanded peak of at most 60 % of i_sat (42.0 A)" in md
 
 
 # ---------------------------------------------------------------- 5. analyse --tuning
@@ -645,6 +653,22 @@ def test_optimise_json_has_a_verdict_per_tuned_and_held_out_load(robust_run):
         assert r["pass"] == all(c["pass"] is not False for c in r["checks"])
     assert v["pass"] == all(r["pass"] for r in v["per_load"])
     assert {r["label"] for r in v["robustness"]} == set(rep["achieved"]["robustness"])
+
+
+def test_optimise_json_reports_both_peaks_per_load_with_the_paper_beside(robust_run, tuning_dict):
+    """`peak_current`: per tuned load, the applied (`peak_current_A`) and commanded (`peak_command_A`) peak,
+    worst over the seeds, the paper tuning's beside them; the tuning records the 60 % budget it was made
+    under, and its worst commanded peak is within it."""
+    _, rep, _, _ = robust_run
+    rows = rep["peak_current"]
+    assert [r["c_em_N_s_m"] for r in rows] == list(TUNED_LOADS)
+    for r in rows:
+        table = {float(c): t for c, t in rep["tables"]["optimised"].items()}[r["c_em_N_s_m"]]
+        assert r["peak_command_A"] == table["peak_command_A_max"] and r["peak_current_A"] == table["peak_current_A_max"]
+        assert 0 < r["peak_current_A"] <= r["peak_command_A"] + 1e-9 <= 70.0
+        assert r["paper"]["peak_command_A"] > 0 and r["paper"]["peak_current_A"] > 0
+    assert tuning_dict["limits"] == {"peak_command_max_fraction": 0.6, "peak_command_max_A": pytest.approx(42.0), "saturated_max_pct": 0.01}
+    assert max(m["peak_command_A"] for m in rep["optimiser"]["peak_current"]) <= 42.0
 
 
 def test_a_stricter_target_fails_the_same_tuning(robust_run):
