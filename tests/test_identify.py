@@ -237,6 +237,7 @@ def test_validation_fit_on_held_out_recording(fitted, recordings):
     assert validate(fitted.params, held) >= 95
 
 
+@pytest.mark.slow  # a joint fit of two 30 s recordings: ~40 s on 2 cores
 def test_joint_fit_of_two_recordings(recordings, eff):
     """Two recordings fitted jointly share parameters and each get their own initial state."""
     sweeps = [data.load_sweep(p, Ts=TS, i_sat=70) for p in recordings]

@@ -425,6 +425,7 @@ def test_refusals_stay_small_in_memory(tmp_path, good):
         assert peak < 64e6, (path.name, peak)
 
 
+@pytest.mark.slow  # two fits of a sign-flipped 30 s recording: ~80 s on 2 cores
 def test_plausibly_wrong_fit_is_written_with_accept_implausible(tmp_path, good, capsys):
     """--accept-implausible (not --force, which only overwrites) writes identified.toml anyway, with the
     reasons in its [meta] and the JSON warnings."""

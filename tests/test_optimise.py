@@ -426,6 +426,7 @@ def infeasible_run(tmp_path_factory):
     return code, stdout, err, out
 
 
+@pytest.mark.slow  # the solver needs its 80 iterations to prove infeasibility: ~100 s on 2 cores
 def test_infeasible_damping_exits_1_and_writes_no_tuning(infeasible_run):
     """No HiL pole can reach damping 0.5: exit 1, one stderr line, no traceback, and no tuning file."""
     code, stdout, err, out = infeasible_run
@@ -435,12 +436,14 @@ def test_infeasible_damping_exits_1_and_writes_no_tuning(infeasible_run):
     assert not out.exists()
 
 
+@pytest.mark.slow  # the solver needs its 80 iterations to prove infeasibility: ~100 s on 2 cores
 def test_infeasible_damping_message_names_the_loads(infeasible_run):
     """The infeasibility message names the loads that cannot be damped, in N*s/m."""
     _, _, err, _ = infeasible_run
     assert re.search(r"c_em = 0, 1500 N\*s/m", err), err
 
 
+@pytest.mark.slow  # the solver needs its 80 iterations to prove infeasibility: ~100 s on 2 cores
 def test_infeasible_run_leaves_no_report_folder(infeasible_run):
     """A failed optimisation leaves no report folder behind."""
     _, _, _, out = infeasible_run
