@@ -1,17 +1,18 @@
-"""Mode preview against MF (issue 16): ONE build of each, driven tick by tick on the twin.
+"""The two preview forms against MF (issue 16): ONE build of each, driven tick by tick on the twin.
 
 The twin: hot oil, 40 N seal friction, 0.2 ms drive lag, rig sensors (bench_deployable.bench_truth).
 The MF tuning: the robust optimiser (``optimise.robust``) on the twin's effective parameters (the
 truth at its oil temperature: a known model, the identify step of bench_deployable is left out to
-keep this benchmark short), or ``--tuning FILE``. The preview tuning: the same PID and G_d, mode preview, with the lead
-(``preview_lead_s``) chosen by a scan on short runs (worst g over the loads, under RMS <= 10 A and
-commanded peak <= 45 A, or 10 % above MF's own figure where MF misses them).
-Then both builds over c_em 0, 750, 1500 and the 0 <-> 1500 square at 10 Hz,
-seeds x duration; the example road files (bump, pothole, ISO 8608 class B); the C step's time per
-tick (the build's own test program, every call timed: median and worst); and, with --bound, the
-optimal-control bound beside MF and preview on the same 2 s stretches (simulate on the truth model).
+keep this benchmark short), or ``--tuning FILE``. The preview tunings: the same PID and G_d, mode
+preview (MF fed with the reference ahead) with the lead (``preview_lead_s``) and mode preview_lq (an
+LQ preview law on an internal bench model) with the weight (``preview_lq_rho``), each chosen by a
+scan on short runs (the best worst g over the loads under RMS <= 10 A and commanded peak <= 45 A).
+Then the three builds over c_em 0, 750, 1500 and the 0 <-> 1500 square at 10 Hz, seeds x duration;
+the example road files (bump, pothole, ISO 8608 class B); the C step's time per tick (the build's
+own test program, every call timed: median and worst); and, with --bound, the optimal-control
+bound beside each form on its own 2 s stretches (simulate on the truth model).
 
-    python3 experiments/bench_preview.py [--seeds 3] [--duration 20] [--tuning mf.json] [--bound]
+    python3 experiments/bench_preview.py [--seeds 3] [--duration 20] [--tuning mf.json] [--lead-ms 2] [--rho 1e-10] [--bound]
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ PROFILES = {
     "0 <-> 1500 at 10 Hz": CemProfile("square", 0.0, 1500.0, 0.1),
 }
 LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
+RHOS = (1e-9, 1e-10, 1e-11)  # mode preview_lq: the LQ cost's current weight [deg^2/A^2]
 ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0
 
@@ -65,14 +67,31 @@ def step_time(folder: Path, n: int = 400_000) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
+def scan(build, values, truth, duration_s, fmt):
+    """The scan of one preview parameter: rows, and the value with the best worst g whose RMS and
+    commanded peak stay within RMS_MAX_A and PEAK_MAX_A (None if none does)."""
+    rows, best = [], None
+    for v in values:
+        f = figures(build(v), truth, [0], duration_s)
+        worst = min(x[0] for x in f.values())
+        rms, peak = max(x[1] for x in f.values()), max(x[2] for x in f.values())
+        ok = rms <= RMS_MAX_A and peak <= PEAK_MAX_A
+        rows.append([fmt(v), worst, rms, peak, "yes" if ok else "no"])
+        if ok and (best is None or worst > best[1]):
+            best = (v, worst)
+    return rows, (best[0] if best else None)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--scan-duration", type=float, default=4.0, help="seconds per run of the lead scan (one seed)")
+    ap.add_argument("--scan-duration", type=float, default=4.0, help="seconds per run of the scans (one seed)")
     ap.add_argument("--tuning", help="an MF tuning.json (default: optimise on the truth)")
-    ap.add_argument("--lead-ms", type=float, help="skip the scan: this lead")
-    ap.add_argument("--bound", action="store_true", help="the optimal-control bound beside MF and preview (slow)")
+    ap.add_argument("--lead-ms", type=float, help="skip the lead scan: this lead")
+    ap.add_argument("--rho", type=float, help="skip the LQ weight scan: this preview_lq_rho [deg^2/A^2]")
+    ap.add_argument("--bound", action="store_true", help="the optimal-control bound beside each form on its stretches (slow)")
+    ap.add_argument("--bound-seconds", type=float, default=2.0, help="the bound's stretch [s] (from 5 s into the run)")
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
@@ -87,7 +106,7 @@ def main() -> None:
         print(f"MF optimised on the truth model in {time.perf_counter() - t0:.0f} s")
     print("MF PID " + ", ".join(f"{k} {v:.4g}" for k, v in mf.pid.items()) + "; G_d " + ", ".join(f"{k} {v:.4g}" for k, v in mf.gd.items()))
     base = mf.params_for()
-    pv = mf.with_values(compensation="preview")
+    pv, lq = mf.with_values(compensation="preview"), mf.with_values(compensation="preview_lq")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         mf_build = generate(mf, base, tmp / "mf", force=True).folder
@@ -96,70 +115,72 @@ def main() -> None:
             p = base.replace(f"lead {lead_ms:g} ms", preview_lead_s=lead_ms * 1e-3)
             return generate(pv, p, tmp / f"preview{lead_ms:g}", force=True).folder
 
-        if args.lead_ms is None:
-            rows, best = [], None
-            rms_cap, peak_cap = RMS_MAX_A, PEAK_MAX_A
-            for lead in LEADS_MS:
-                f = figures(preview_build(lead), truth, [0], args.scan_duration)
-                worst = min(v[0] for v in f.values())
-                rms, peak = max(v[1] for v in f.values()), max(v[2] for v in f.values())
-                if lead == 0:  # lead 0 is MF: where MF itself misses a target, allow 10 % above MF's figure
-                    rms_cap, peak_cap = max(RMS_MAX_A, 1.1 * rms), max(PEAK_MAX_A, 1.1 * peak)
-                ok = rms <= rms_cap and peak <= peak_cap
-                rows.append([lead, worst, rms, peak, "yes" if ok else "no"])
-                if ok and (best is None or worst > best[1]):
-                    best = (lead, worst)
-            print(f"\nlead scan (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles)")
-            caps = f"within {rms_cap:.1f} A / {peak_cap:.1f} A"
+        def lq_build(rho: float) -> Path:
+            p = base.replace(f"rho {rho:g}", preview_lq_rho=rho)
+            return generate(lq, p, tmp / f"lq{rho:g}", force=True).folder
+
+        caps = f"within {RMS_MAX_A:g} A / {PEAK_MAX_A:g} A"
+        lead, rho = args.lead_ms, args.rho
+        if lead is None:
+            rows, lead = scan(preview_build, LEADS_MS, truth, args.scan_duration, lambda v: f"{v:g}")
+            print(f"\nlead scan, mode preview (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles; 0: MF + the clip)")
             print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], floatfmt=".2f"))
-            lead = best[0] if best else 0.0
-        else:
-            lead = args.lead_ms
-        print(f"\nchosen lead {lead:g} ms (the step takes {REGISTRY['preview'].n_preview} road samples ahead)")
-        pv_build = preview_build(lead)
+            lead = 0.0 if lead is None else lead
+        if rho is None:
+            rows, rho = scan(lq_build, RHOS, truth, args.scan_duration, lambda v: f"{v:g}")
+            print(f"\nLQ weight scan, mode preview_lq (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles)")
+            print(tabulate(rows, ["rho [deg^2/A^2]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], floatfmt=".2f"))
+            rho = RHOS[0] if rho is None else rho
+        print(f"\nchosen: lead {lead:g} ms, rho {rho:g} (the steps take {REGISTRY['preview'].n_preview} road samples ahead)")
+        builds = {"MF": mf_build, f"preview, lead {lead:g} ms": preview_build(lead), f"preview_lq, rho {rho:g}": lq_build(rho)}
         t1 = time.perf_counter()
-        a = figures(mf_build, truth, seeds, args.duration)
-        b = figures(pv_build, truth, seeds, args.duration)
-        rows = [[n, *a[n], *b[n], b[n][0] - a[n][0]] for n in PROFILES]
+        res = {name: figures(b, truth, seeds, args.duration) for name, b in builds.items()}
         took = time.perf_counter() - t1
         print(f"\nthe twin (40 N, noise, 0.2 ms lag), one build each, {len(seeds)} seeds x {args.duration:g} s ({took:.0f} s)")
-        print(
-            tabulate(
-                rows,
-                ["c_em profile", "MF worst g", "MF RMS", "MF peak", "preview worst g", "preview RMS", "preview peak", "gain [points]"],
-                floatfmt=".2f",
+        rows = [[name, prof, *f[prof]] for name, f in res.items() for prof in PROFILES]
+        print(tabulate(rows, ["form", "c_em profile", "worst g [%]", "RMS max [A]", "cmd peak max [A]"], floatfmt=".2f"))
+        for name, f in res.items():
+            print(
+                f"{name}: worst g {min(v[0] for v in f.values()):.2f} %, RMS max {max(v[1] for v in f.values()):.2f} A, "
+                f"commanded peak max {max(v[2] for v in f.values()):.1f} A"
             )
-        )
-        print(
-            f"worst g: MF {min(r[1] for r in rows):.2f} %, preview {min(r[4] for r in rows):.2f} %; "
-            f"RMS max {max(r[5] for r in rows):.2f} A, commanded peak max {max(r[6] for r in rows):.1f} A"
-        )
         rows = []
         for road in ROADS:
             for c in (0.0, 1500.0):
                 path = str(data_path(road))
-                ms = [drive_build(f, truth, Scenario(c_em_N_s_m=c, duration_s=3.0, road_file=path)) for f in (mf_build, pv_build)]
-                rows.append([road, c, *(v for m in ms for v in (m["fit_ratio_pct"], m["rms_current_A"], m["peak_command_A"]))])
-        print("\nroad files on the twin (3 s; the ISO 8608 profile is correctly scaled, ~10x the paper road's amplitude)")
-        print(tabulate(rows, ["road", "c_em", "MF g", "MF RMS", "MF peak", "preview g", "preview RMS", "preview peak"], floatfmt=".2f"))
-        tm, tp = step_time(mf_build), step_time(pv_build)
+                ms = [drive_build(f, truth, Scenario(c_em_N_s_m=c, duration_s=3.0, road_file=path)) for f in builds.values()]
+                rows.append([road, c, *(f"{m['fit_ratio_pct']:.2f} / {m['rms_current_A']:.2f} / {m['peak_command_A']:.1f}" for m in ms)])
         print(
-            f"\nC step per tick (400k calls, each timed): MF median {tm[0] / 1e3:.2f} us worst {tm[1] / 1e3:.1f} us; "
-            f"preview median {tp[0] / 1e3:.2f} us worst {tp[1] / 1e3:.1f} us"
+            "\nroad files on the twin (3 s, g % / RMS A / commanded peak A; the ISO 8608 profile is correctly scaled, ~10x the paper road)"
+        )
+        print(tabulate(rows, ["road", "c_em", *builds]))
+        times = {name: step_time(b) for name, b in builds.items()}
+        print(
+            "\nC step per tick (400k calls, each timed): "
+            + "; ".join(f"{name} median {t[0] / 1e3:.2f} us worst {t[1] / 1e3:.1f} us" for name, t in times.items())
         )
         if args.bound:
             from remsa_tune.optimise.bound import tracking_bound
             from remsa_tune.twin import effective_params
 
+            plant = effective_params(truth).replace(f"lead {lead:g} ms, rho {rho:g}", preview_lead_s=lead * 1e-3, preview_lq_rho=rho)
             rows = []
-            plant = effective_params(truth)  # the twin's plant at its oil temperature
-            truth_lead = plant.replace(f"lead {lead:g} ms", preview_lead_s=lead * 1e-3)  # the preview's lead rides on the plant
             for c in (0.0, 1500.0):
-                bm = tracking_bound(plant, c, tuning=mf)
-                bp = tracking_bound(truth_lead, c, tuning=pv)
-                rows.append([c, bm["fit_ratio_pct"], bm["tuning_fit_ratio_pct"], bp["tuning_fit_ratio_pct"]])
-            print("\noptimal-control bound (2 s from 5 s, simulate on the twin's effective model) beside the tunings' g there")
-            print(tabulate(rows, ["c_em", "bound g [%]", "MF g [%]", "preview g [%]"], floatfmt=".2f"))
+                for name, t in zip(builds, (mf, pv, lq)):
+                    b = tracking_bound(plant, c, tuning=t, horizon_s=args.bound_seconds)
+                    gap = b["fit_ratio_pct"] - b["tuning_fit_ratio_pct"]
+                    rows.append(
+                        [c, name, b["fit_ratio_pct"], b["rms_current_A"], b["tuning_fit_ratio_pct"], b["tuning_rms_current_A"], gap]
+                    )
+            print(
+                f"\noptimal-control bound ({args.bound_seconds:g} s from 5 s of each form's own run, simulate on the twin's "
+                "effective model, full preview, |i| <= i_sat) beside the form's g there"
+            )
+            print(
+                tabulate(
+                    rows, ["c_em", "form", "bound g [%]", "bound RMS [A]", "form g [%]", "form RMS [A]", "gap [points]"], floatfmt=".2f"
+                )
+            )
 
 
 if __name__ == "__main__":

@@ -124,6 +124,14 @@ class CompensationParams:
             "doc": "mode preview: how far ahead the predicted stroke reference feeds MF (optional key)",
         },
     )
+    preview_lq_rho: float = field(
+        default=1e-8,
+        metadata={
+            "unit": "deg^2/A^2",
+            "check": POSITIVE,
+            "doc": "mode preview_lq: weight of the current against the angle error in the LQ preview cost (optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -269,6 +277,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "gp_cem": (0.0, 1e6),
     "gp_scheduled": (0.0, 1.0),
     "preview_lead_s": (0.0, 0.1),
+    "preview_lq_rho": (1e-16, 1e6),
     "n0": (1e-3, 10.0),
     "n_min": (1e-5, 10.0),
     "oil_temp_C": (-60.0, 250.0),

@@ -30,12 +30,15 @@ from .sim.simulate import Scenario
 Y = index_map("Output", RT_OUTPUTS)
 
 
-def drive_build(folder: str | Path, truth: Params, scenario: Scenario, road_params: Params | None = None) -> dict:
+def drive_build(
+    folder: str | Path, truth: Params, scenario: Scenario, road_params: Params | None = None, signals: dict | None = None
+) -> dict:
     """Run the build in ``folder`` for ``scenario`` (its c_em profile, road and seed) on the twin of
     ``truth``; the figures of the run (``metrics``: g, RMS, applied and commanded peaks, time at the limit).
 
     ``road_params``: the parameters the road coefficients come from (default: the truth's; the
-    road is a test input, the same for every controller)."""
+    road is a test input, the same for every controller). ``signals``: a dict that, if given, receives
+    the run's per-tick signals (the step's outputs RT_OUTPUTS, the lever angle, the applied current)."""
     sc = scenario.validate()
     rt = RtStep.from_build(folder)
     plant = twin.effective_params(truth)
@@ -53,6 +56,8 @@ def drive_build(folder: str | Path, truth: Params, scenario: Scenario, road_para
     nx = len(xb)
     noise = np.random.default_rng([sc.seed, 2]).standard_normal((n, len(twin.PLANT_INPUTS) - 1)).tolist()
     out = {k: np.empty(n) for k in ("theta_ref_rad", "theta_l_rad", "i_cmd_A", "i_in_A")}
+    if signals is not None:
+        out |= {k: np.empty(n) for k in RT_OUTPUTS}
     S, i_cmd_at = twin.S, twin.U.i_cmd_A
     done = n
     for k in range(n):
@@ -69,10 +74,15 @@ def drive_build(folder: str | Path, truth: Params, scenario: Scenario, road_para
         out["theta_l_rad"][k] = theta_l
         out["i_cmd_A"][k] = rt.y[Y.i_cmd_A]
         out["i_in_A"][k] = sens[S.i_in_A]
+        if signals is not None:
+            for j, name in enumerate(RT_OUTPUTS):
+                out[name][k] = rt.y[j]
         if not (abs(theta_l) < 1.0 and np.isfinite(i_cmd)):  # diverged (a lever beyond 57 deg)
             done = k + 1
             break
     sig = {k: v[:done] for k, v in out.items()}
+    if signals is not None:
+        signals.update(sig)
     return {
         "fit_ratio_pct": metrics.fit_ratio_pct(sig["theta_ref_rad"], sig["theta_l_rad"]) if done == n else float("nan"),
         "rms_current_A": metrics.rms(sig["i_in_A"]),

@@ -8,6 +8,7 @@ Polynomials are lists of coefficients in DESCENDING powers of s.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import cache
 
 import casadi as ca
 
@@ -121,3 +122,37 @@ def rk4(f: Callable, x, h, n_sub: int = 1):
         k4 = f(x + dt * k3)
         x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
+
+
+def dare(A, B, Q, R, iterations: int = 30):
+    """Stabilising solution P of the discrete algebraic Riccati equation
+    P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q, as a CasADi expression of A, B, Q, R.
+
+    By the structured doubling algorithm (Chu, Fan, Lin, Wang 2004): with A_0 = A, G_0 = B R^-1 B',
+    H_0 = Q, W = I + G_k H_k,
+
+        A_{k+1} = A_k W^-1 A_k,  G_{k+1} = G_k + A_k W^-1 G_k A_k',  H_{k+1} = H_k + A_k' H_k W^-1 A_k,
+
+    H_k -> P quadratically: after k steps the error is of order rho^(2^k), rho the spectral
+    radius of the closed loop, so ``iterations`` = 30 covers any rho < 1 - 3e-8. Written out
+    here (not a library call) because the step's design is a CasADi expression of the model
+    parameters that code generation emits; ``tests/test_preview_lq.py`` checks it against
+    python-control's ``dlqr``.
+    """
+    n = A.shape[0]
+    step = _sda_step(n)
+    Ak, Gk, Hk = A, ca.mtimes(B, ca.solve(R, B.T)) if B.shape[1] > 1 else ca.mtimes(B, B.T) / R, Q
+    for _ in range(iterations):
+        Ak, Gk, Hk = step.call([Ak, Gk, Hk], False, True)  # a call node: generated code holds the step once
+    return 0.5 * (Hk + Hk.T)
+
+
+@cache
+def _sda_step(n: int) -> ca.Function:
+    """One step of the structured doubling algorithm of :func:`dare` on n x n matrices."""
+    Ak, Gk, Hk = (ca.SX.sym(k, n, n) for k in "AGH")
+    W = ca.DM.eye(n) + ca.mtimes(Gk, Hk)
+    WAG = ca.solve(W, ca.horzcat(Ak, Gk))  # one factorisation of W for both
+    WA, WG = WAG[:, :n], WAG[:, n:]
+    out = [ca.mtimes(Ak, WA), Gk + ca.mtimes(ca.mtimes(Ak, WG), Ak.T), Hk + ca.mtimes(ca.mtimes(Ak.T, Hk), WA)]
+    return ca.Function(f"sda_step_{n}", [Ak, Gk, Hk], out)

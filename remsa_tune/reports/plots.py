@@ -36,10 +36,17 @@ LABELS = {
     "inverse": "inverse compensation",
     "mf": "model following",
     "preview": "model following with road preview",
+    "preview_lq": "LQ preview law on a bench model",
 }
-COLORS = {"none": OKABE_ITO["orange"], "inverse": OKABE_ITO["blue"], "mf": OKABE_ITO["vermillion"], "preview": OKABE_ITO["green"]}
-STYLES = {"none": ":", "inverse": "--", "mf": "-", "preview": "-."}
-MODE_MARKERS = {"none": "^", "inverse": "s", "mf": "o", "preview": "D"}
+COLORS = {
+    "none": OKABE_ITO["orange"],
+    "inverse": OKABE_ITO["blue"],
+    "mf": OKABE_ITO["vermillion"],
+    "preview": OKABE_ITO["green"],
+    "preview_lq": OKABE_ITO["purple"],
+}
+STYLES = {"none": ":", "inverse": "--", "mf": "-", "preview": "-.", "preview_lq": (0, (5, 1, 1, 1, 1, 1))}
+MODE_MARKERS = {"none": "^", "inverse": "s", "mf": "o", "preview": "D", "preview_lq": "v"}
 FILLS = ("full", "none", "left", "bottom", "right", "top")  # one per c_em in the pole map
 LINEAR = "linear model: no road, no sensor noise"
 LEGEND = 9  # pt: legends and axis labels

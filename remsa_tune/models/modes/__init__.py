@@ -11,10 +11,10 @@ import casadi as ca
 
 from ...errors import UserError
 from .. import control as C
-from . import inverse, mf, none, preview
+from . import inverse, mf, none, preview, preview_lq
 from .base import Compensation
 
-REGISTRY: dict[str, Compensation] = {m.name: m for m in (none.MODE, inverse.MODE, mf.MODE, preview.MODE)}
+REGISTRY: dict[str, Compensation] = {m.name: m for m in (none.MODE, inverse.MODE, mf.MODE, preview.MODE, preview_lq.MODE)}
 
 
 def modes() -> dict:

@@ -38,6 +38,12 @@ N_REFS = N_PREVIEW + 2  # theta_ref at k .. k+H+1
 #: G_d carries the bench's hydraulic mode in its numerator and rings on a kink of its input); a
 #: smootherstep fade (C2) over FADE_S is not.
 FADE_S = 0.05
+#: the feed-forward current [A] the step commands at most while it uses the preview (the share of the
+#: 45 A commanded-peak budget that the PID's few amperes leave; clipped to the drive's i_sat). The
+#: commanded peaks of the lead on the twin are feed-forward: G_p^-1 G_d's and the friction's edge at
+#: a velocity reversal (experiments/diagnose_preview.py, docs/preview.md). The fade takes the clip in
+#: and out with the preview, so with no preview the step is still MF exactly.
+FF_BUDGET_A = 42.0
 #: the force in the prediction: "model" (the REmSA force of a bench that follows, see
 #: ``hil.followed_force``) or "measured" (the load cell's F_p held over the horizon)
 PREVIEW_FORCE = "model"
@@ -47,10 +53,11 @@ class Preview(Compensation):
     def design(self, p) -> dict:
         lead = ca.fmin(ca.fmax(p.preview_lead_s / p.Ts, 0), N_REFS - 1)  # [ticks]
         w = ca.horzcat(*(ca.fmax(0, 1 - ca.fabs(j - lead)) for j in range(N_REFS)))
-        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S}
+        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S, "i_budget": ca.fmin(FF_BUDGET_A, p.i_sat)}
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
+        s = 0
         if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF
             th, a_next = theta_ref, a
         else:  # [theta_ref at k .. k+H+1, valid]
@@ -59,12 +66,15 @@ class Preview(Compensation):
             th = s * ca.mtimes(co["lead_w"], refs) + (1 - s) * refs[0]
             a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
         theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
+        i_ff = s * ca.fmin(ca.fmax(i_ff, -co["i_budget"]), co["i_budget"]) + (1 - s) * i_ff  # the budget, with the preview
         return theta_d, i_ff, ca.vertcat(x_next, a_next)
 
 
 MODE = Preview(
     "preview",
-    C.Structure("preview", mf.MODE.structure.n_mode + 1, C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1))),
+    C.Structure(
+        "preview", mf.MODE.structure.n_mode + 1, C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1), ("i_budget", 1, 1))
+    ),
     "MF fed with the stroke reference predicted preview_lead_s ahead from the road samples ahead (falls back to MF)",
     scheduled=True,
     n_preview=N_PREVIEW,
