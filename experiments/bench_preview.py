@@ -45,7 +45,7 @@ PROFILES = {
     "0 <-> 1500 at 10 Hz": CemProfile("square", 0.0, 1500.0, 0.1),
 }
 LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
-RHOS = (1e-9, 1e-10, 1e-11)  # mode preview_lq: the LQ cost's current weight [deg^2/A^2]
+RHOS = (1e-8, 1e-9, 1e-10)  # mode preview_lq: the LQ cost's current weight [deg^2/A^2]
 ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0
 
@@ -67,16 +67,16 @@ def step_time(folder: Path, n: int = 400_000) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def scan(build, values, truth, duration_s, fmt):
+def scan(build, values, truth, duration_s, rms_cap):
     """The scan of one preview parameter: rows, and the value with the best worst g whose RMS and
-    commanded peak stay within RMS_MAX_A and PEAK_MAX_A (None if none does)."""
+    commanded peak stay within rms_cap and PEAK_MAX_A (None if none does)."""
     rows, best = [], None
     for v in values:
         f = figures(build(v), truth, [0], duration_s)
         worst = min(x[0] for x in f.values())
         rms, peak = max(x[1] for x in f.values()), max(x[2] for x in f.values())
-        ok = rms <= RMS_MAX_A and peak <= PEAK_MAX_A
-        rows.append([fmt(v), worst, rms, peak, "yes" if ok else "no"])
+        ok = rms <= rms_cap and peak <= PEAK_MAX_A
+        rows.append([f"{v:g}", f"{worst:.2f}", f"{rms:.2f}", f"{peak:.1f}", "yes" if ok else "no"])
         if ok and (best is None or worst > best[1]):
             best = (v, worst)
     return rows, (best[0] if best else None)
@@ -119,17 +119,21 @@ def main() -> None:
             p = base.replace(f"rho {rho:g}", preview_lq_rho=rho)
             return generate(lq, p, tmp / f"lq{rho:g}", force=True).folder
 
-        caps = f"within {RMS_MAX_A:g} A / {PEAK_MAX_A:g} A"
+        # where MF itself runs above the RMS target, the scans allow 10 % above MF's RMS (the peak cap stays 45 A)
+        mf_scan = figures(mf_build, truth, [0], args.scan_duration)
+        rms_cap = max(RMS_MAX_A, 1.1 * max(v[1] for v in mf_scan.values()))
+        print(f"MF in the scans' runs: worst g {min(v[0] for v in mf_scan.values()):.2f} %, RMS max {rms_cap / 1.1:.2f} A")
+        caps = f"within {rms_cap:.1f} A / {PEAK_MAX_A:g} A"
         lead, rho = args.lead_ms, args.rho
         if lead is None:
-            rows, lead = scan(preview_build, LEADS_MS, truth, args.scan_duration, lambda v: f"{v:g}")
+            rows, lead = scan(preview_build, LEADS_MS, truth, args.scan_duration, rms_cap)
             print(f"\nlead scan, mode preview (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles; 0: MF + the clip)")
-            print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], floatfmt=".2f"))
+            print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], disable_numparse=True))
             lead = 0.0 if lead is None else lead
         if rho is None:
-            rows, rho = scan(lq_build, RHOS, truth, args.scan_duration, lambda v: f"{v:g}")
+            rows, rho = scan(lq_build, RHOS, truth, args.scan_duration, rms_cap)
             print(f"\nLQ weight scan, mode preview_lq (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles)")
-            print(tabulate(rows, ["rho [deg^2/A^2]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], floatfmt=".2f"))
+            print(tabulate(rows, ["rho [deg^2/A^2]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], disable_numparse=True))
             rho = RHOS[0] if rho is None else rho
         print(f"\nchosen: lead {lead:g} ms, rho {rho:g} (the steps take {REGISTRY['preview'].n_preview} road samples ahead)")
         builds = {"MF": mf_build, f"preview, lead {lead:g} ms": preview_build(lead), f"preview_lq, rho {rho:g}": lq_build(rho)}

@@ -59,9 +59,9 @@ def _response(mats, f_hz, Ts) -> np.ndarray:
 
 def test_registry_holds_every_mode_once():
     """Every mode is one registry entry; the error for an unknown one lists them from the registry."""
-    assert list(REGISTRY) == ["none", "inverse", "mf", "preview"]
+    assert list(REGISTRY) == ["none", "inverse", "mf", "preview", "preview_lq"]
     assert all(m.name == k and m.structure.mode == k for k, m in REGISTRY.items())
-    with pytest.raises(Exception, match="none, inverse, mf, preview"):
+    with pytest.raises(Exception, match="none, inverse, mf, preview, preview_lq"):
         modes.structure("preview2")
 
 

@@ -13,8 +13,9 @@ from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.codegen.binding import RtStep
 from remsa_tune.codegen.build import generate, rt_tick
-from remsa_tune.models.hil import hil_model
+from remsa_tune.models.hil import RT_OUTPUTS, hil_model
 from remsa_tune.models.modes import REGISTRY
+from remsa_tune.models.modes.preview import FF_BUDGET_A
 from remsa_tune.rig.workflow import run_rig
 from remsa_tune.road_file import load_profile, road_sequence
 from remsa_tune.sim.simulate import Scenario, simulate
@@ -43,9 +44,28 @@ def _bump(path, duration_s: float = 1.0, height_m: float = 0.004):
     return path
 
 
+def assert_mf_within_the_budget(a, b, budget):
+    """a: rt_step's outputs (x_next less the mode's own states, i_in, y) of a preview mode, b: MF's on
+    the same inputs. Where MF's feed-forward is within the budget, a is b to rounding; beyond it, the
+    mode's feed-forward is the budget's clip of MF's and the rest of the command (the PID's) is MF's.
+    Returns whether the clip was active."""
+    y = RT_OUTPUTS.index("i_ff_A")
+    if abs(b[2][y]) <= budget:
+        for u, v in zip(a, b):
+            np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
+        return False
+    assert a[2][y] == np.clip(b[2][y], -budget, budget)
+    icmd, th_d = RT_OUTPUTS.index("i_cmd_A"), RT_OUTPUTS.index("theta_d_rad")
+    assert a[2][icmd] - a[2][y] == pytest.approx(b[2][icmd] - b[2][y], abs=1e-12 * abs(b[2][y]))  # MF's i_cmd - i_ff: rounding of i_ff
+    assert a[2][th_d] == pytest.approx(b[2][th_d], rel=1e-12, abs=1e-15)
+    return True
+
+
 def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
     """rt_step of mode preview equals MF's to rounding on random states and inputs, whatever the
-    samples ahead, when the preview is not valid, and when the lead is 0 with it valid."""
+    samples ahead, when the preview is not valid, and when the lead is 0 with it valid, wherever
+    MF's feed-forward is within the mode's budget (beyond it, the feed-forward is clipped to it)."""
+    clipped = []
     pv, mf = hil_model("preview"), hil_model("mf")
     assert pv.n_road == H + 2 and mf.n_road == 1 and pv.rt_step.name_in(2) == "road_preview"
     rng = np.random.default_rng(3)
@@ -53,8 +73,8 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
         p = _params(lead)
         theta = np.array(p.vector())
         co_pv, co_mf = np.array(pv.design(theta)).ravel(), np.array(mf.design(theta)).ravel()
-        for _ in range(20):
-            x = rng.standard_normal(mf.nx_rt) * 1e-3
+        for i in range(20):
+            x = rng.standard_normal(mf.nx_rt) * (1e-3 if i % 2 else 1e-7)  # MF's feed-forward beyond the budget, or within
             fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead
             x_pv = np.r_[np.insert(x, A_AT, fade), rng.standard_normal(N_PREDICTOR) * 1e-3, rng.uniform(0, 1500, 2)]
             meas = [rng.uniform(-0.01, 0.01), rng.uniform(-500, 500)]
@@ -64,8 +84,8 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
             a = [np.array(v).ravel() for v in pv.rt_step(x_pv, meas, w, scen, theta, co_pv)]
             b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
             a[0] = np.delete(a[0][: mf.nx_rt + 1], A_AT)  # less the fade and the predictor's states
-            for u, v in zip(a, b):
-                np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-15)
+            clipped.append(assert_mf_within_the_budget(a, b, FF_BUDGET_A))
+    assert any(clipped) and not all(clipped)  # both cases were seen
 
 
 def test_the_lead_improves_tracking_over_mf_on_the_model():

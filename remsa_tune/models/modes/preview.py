@@ -14,7 +14,8 @@ loop's lag: the bench then follows theta_ref itself, not G_d theta_ref.
 The lead is interpolated linearly between ticks (weights ``lead_w`` on the H+2 references), so it
 is a continuous tuning parameter (``[compensation] preview_lead_s``) bounded by the horizon. With a
 lead of 0, or with the valid flag at 0 (a road file that ended, a gap), the step is causal MF
-exactly: the fallback never holds the last command. The step fades the preview out over FADE_S
+(its feed-forward clipped to the budget FF_BUDGET_A, as always in this mode): the fallback never
+holds the last command. The step fades the preview out over FADE_S
 once the flag drops (and in over FADE_S at the start), the reference moving from the one ahead to
 the current one.
 """
@@ -38,11 +39,11 @@ N_REFS = N_PREVIEW + 2  # theta_ref at k .. k+H+1
 #: G_d carries the bench's hydraulic mode in its numerator and rings on a kink of its input); a
 #: smootherstep fade (C2) over FADE_S is not.
 FADE_S = 0.05
-#: the feed-forward current [A] the step commands at most while it uses the preview (the share of the
-#: 45 A commanded-peak budget that the PID's few amperes leave; clipped to the drive's i_sat). The
-#: commanded peaks of the lead on the twin are feed-forward: G_p^-1 G_d's and the friction's edge at
-#: a velocity reversal (experiments/diagnose_preview.py, docs/preview.md). The fade takes the clip in
-#: and out with the preview, so with no preview the step is still MF exactly.
+#: the feed-forward current [A] the step commands at most (the share of the 45 A commanded-peak budget
+#: that the PID's 2-3 A leave; at most the drive's i_sat). The commanded peaks on the twin are
+#: feed-forward: G_p^-1 G_d's and the friction's edge at a velocity reversal, and MF's own start and
+#: c_em-switch transients (experiments/diagnose_preview.py, docs/preview.md). The clip holds with or
+#: without the preview: with no preview the step is MF, its feed-forward clipped to the budget.
 FF_BUDGET_A = 42.0
 #: the force in the prediction: "model" (the REmSA force of a bench that follows, see
 #: ``hil.followed_force``) or "measured" (the load cell's F_p held over the horizon)
@@ -57,7 +58,6 @@ class Preview(Compensation):
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
-        s = 0
         if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF
             th, a_next = theta_ref, a
         else:  # [theta_ref at k .. k+H+1, valid]
@@ -66,7 +66,7 @@ class Preview(Compensation):
             th = s * ca.mtimes(co["lead_w"], refs) + (1 - s) * refs[0]
             a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
         theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
-        i_ff = s * ca.fmin(ca.fmax(i_ff, -co["i_budget"]), co["i_budget"]) + (1 - s) * i_ff  # the budget, with the preview
+        i_ff = ca.fmin(ca.fmax(i_ff, -co["i_budget"]), co["i_budget"])  # the budget, with or without the preview
         return theta_d, i_ff, ca.vertcat(x_next, a_next)
 
 

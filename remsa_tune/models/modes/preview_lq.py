@@ -19,8 +19,9 @@ a bench of the model follow the reference with the preview, and the PID corrects
 does not have. Its loop (PID and plant) is MF's: poles, margins and noise current do not change.
 
 With no preview (a causal reference, or the valid flag at 0 after the fade) the step is causal MF
-exactly: MF runs beside the LQ model on r_k, and the step fades from one to the other over
-``preview.FADE_S`` (smootherstep), as mode ``preview`` does. It never holds the last command.
+(its feed-forward clipped to the budget, as mode preview's): MF runs beside the LQ model on r_k,
+and the step fades from one to the other over ``preview.FADE_S`` (smootherstep), as mode
+``preview`` does. It never holds the last command.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from .base import Compensation
 
 N_PREVIEW = preview.N_PREVIEW  # the same road input as mode preview (a 40-tick horizon measured no better)
 N_REFS = N_PREVIEW + 2
-#: the internal model's current is clipped to this [A]: the feed-forward's share of the 45 A budget
-FF_BUDGET_A = 40.0
+#: the internal model's current and the feed-forward are clipped to this [A]: its share of the 45 A budget
+FF_BUDGET_A = preview.FF_BUDGET_A  # 42 A
 #: 1: the internal model has the design model's seal friction (the LQ feedback in it then makes
 #: the feed-forward carry the friction: measured unstable under the budget's clip at c_em 0); 0: the
 #: internal model is frictionless and the friction is cancelled along its motion as MF does
@@ -118,6 +119,7 @@ class PreviewLQ(Compensation):
         causal = theta_ref.numel() == 1  # a sweep's reference: causal MF
         r0 = theta_ref if causal else theta_ref[0]
         theta_mf, i_mf, x_mf_next = mf.MODE.reference_and_feedforward(x_mf, r0, c_em, co, p)
+        i_mf = ca.fmin(ca.fmax(i_mf, -co["i_budget"]), co["i_budget"])  # the budget, with or without the preview
         if causal:
             return theta_mf, i_mf, ca.vertcat(x_mf_next, x[n_mf:])
         refs, valid = theta_ref[:N_REFS], theta_ref[N_REFS]
