@@ -12,7 +12,8 @@ the example road files (bump, pothole, ISO 8608 class B); the C step's time per 
 own test program, every call timed: median and worst); and, with --bound, the optimal-control
 bound beside each form on its own 2 s stretches (simulate on the truth model).
 
-    python3 experiments/bench_preview.py [--seeds 3] [--duration 20] [--tuning mf.json] [--lead-ms 2] [--rho 1e-10] [--bound]
+    python3 experiments/bench_preview.py [--seeds 3] [--duration 20] [--tuning mf.json] [--lead-ms 2] [--rho 1e-9] [--bound]
+    python3 experiments/bench_preview.py --tuning mf.json --lead-ms 2 --rho 1e-9 --withdrawn
 """
 
 from __future__ import annotations
@@ -50,11 +51,14 @@ ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0
 
 
-def figures(folder, truth, seeds, duration_s, **sc):
+def figures(folder, truth, seeds, duration_s, withdraw_preview=False, **sc):
     """profile -> (worst g, max RMS, max commanded peak) over seeds."""
     out = {}
     for name, prof in PROFILES.items():
-        ms = [drive_build(folder, truth, Scenario(cem_profile=prof, duration_s=duration_s, seed=s, **sc)) for s in seeds]
+        ms = [
+            drive_build(folder, truth, Scenario(cem_profile=prof, duration_s=duration_s, seed=s, **sc), withdraw_preview=withdraw_preview)
+            for s in seeds
+        ]
         out[name] = (min(m["fit_ratio_pct"] for m in ms), max(m["rms_current_A"] for m in ms), max(m["peak_command_A"] for m in ms))
     return out
 
@@ -92,6 +96,9 @@ def main() -> None:
     ap.add_argument("--rho", type=float, help="skip the LQ weight scan: this preview_lq_rho [deg^2/A^2]")
     ap.add_argument("--bound", action="store_true", help="the optimal-control bound beside each form on its stretches (slow)")
     ap.add_argument("--bound-seconds", type=float, default=2.0, help="the bound's stretch [s] (from 5 s into the run)")
+    ap.add_argument(
+        "--withdrawn", action="store_true", help="only: MF against the preview builds with the preview withdrawn (needs --lead-ms, --rho)"
+    )
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
@@ -120,11 +127,18 @@ def main() -> None:
             return generate(lq, p, tmp / f"lq{rho:g}", force=True).folder
 
         # where MF itself runs above the RMS target, the scans allow 10 % above MF's RMS (the peak cap stays 45 A)
-        mf_scan = figures(mf_build, truth, [0], args.scan_duration)
+        mf_scan = figures(mf_build, truth, [0], args.scan_duration) if not args.withdrawn else {"-": (0, 0, 0)}
         rms_cap = max(RMS_MAX_A, 1.1 * max(v[1] for v in mf_scan.values()))
         print(f"MF in the scans' runs: worst g {min(v[0] for v in mf_scan.values()):.2f} %, RMS max {rms_cap / 1.1:.2f} A")
         caps = f"within {rms_cap:.1f} A / {PEAK_MAX_A:g} A"
         lead, rho = args.lead_ms, args.rho
+        if args.withdrawn:
+            builds = {"MF": mf_build, f"preview, lead {lead:g} ms": preview_build(lead), f"preview_lq, rho {rho:g}": lq_build(rho)}
+            res = {n: figures(b, truth, seeds, args.duration, withdraw_preview=n != "MF") for n, b in builds.items()}
+            print(f"\nthe preview withdrawn from the first tick (no samples ahead, flag down), {len(seeds)} seeds x {args.duration:g} s")
+            rows = [[name, prof, *f[prof]] for name, f in res.items() for prof in PROFILES]
+            print(tabulate(rows, ["form", "c_em profile", "worst g [%]", "RMS max [A]", "cmd peak max [A]"], floatfmt=".2f"))
+            return
         if lead is None:
             rows, lead = scan(preview_build, LEADS_MS, truth, args.scan_duration, rms_cap)
             print(f"\nlead scan, mode preview (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles; 0: MF + the clip)")

@@ -31,14 +31,20 @@ Y = index_map("Output", RT_OUTPUTS)
 
 
 def drive_build(
-    folder: str | Path, truth: Params, scenario: Scenario, road_params: Params | None = None, signals: dict | None = None
+    folder: str | Path,
+    truth: Params,
+    scenario: Scenario,
+    road_params: Params | None = None,
+    signals: dict | None = None,
+    withdraw_preview: bool = False,
 ) -> dict:
     """Run the build in ``folder`` for ``scenario`` (its c_em profile, road and seed) on the twin of
     ``truth``; the figures of the run (``metrics``: g, RMS, applied and commanded peaks, time at the limit).
 
     ``road_params``: the parameters the road coefficients come from (default: the truth's; the
     road is a test input, the same for every controller). ``signals``: a dict that, if given, receives
-    the run's per-tick signals (the step's outputs RT_OUTPUTS, the lever angle, the applied current)."""
+    the run's per-tick signals (the step's outputs RT_OUTPUTS, the lever angle, the applied current).
+    ``withdraw_preview``: a preview step gets no samples ahead and its flag down from the first tick."""
     sc = scenario.validate()
     rt = RtStep.from_build(folder)
     plant = twin.effective_params(truth)
@@ -46,6 +52,9 @@ def drive_build(
     n = int(round(sc.duration_s / Ts))
     w, b, om, _ = road_sequence(sc, road_params or plant, n, rt.n_preview)  # rows [w_k .. w_{k+H}, valid] for a preview step
     cem = sc.cem_samples(n, Ts).tolist()
+    if withdraw_preview and rt.n_preview:
+        w = np.array(w, dtype=float)
+        w[:, 1:] = 0.0
     w = w.tolist()
     rt.set_scenario(float(cem[0]), b, om)
     nf = NativeFunction.of(twin.plant_step(twin.variants(plant)))  # (x_b, u, c_em, theta, twin) -> (x_b_next, sensors)

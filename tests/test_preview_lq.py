@@ -131,3 +131,25 @@ def test_mode_preview_clips_its_feedforward_to_the_budget_where_mf_does_not():
     k0 = int(preview.FADE_S / p.controller.Ts) + 1
     assert np.max(np.abs(mf_ff[k0:])) > preview.FF_BUDGET_A  # the case tests the clip
     assert np.max(np.abs(pv_ff[k0:])) <= preview.FF_BUDGET_A + 1e-9
+
+
+def test_the_four_way_table_has_the_bound_above_every_tuning_at_every_load(tmp_path):
+    """optimise --compensation preview's report table: at every load the bound (full preview, on the
+    preview's stretch) is at least the preview's g there; the paper's and MF's g are beside it; the
+    section is appended to the report, the report's own text kept."""
+    from remsa_tune.optimise.preview_lead import append_four_way, four_way
+
+    p = P.nominal().replace("four-way", preview_lead_s=0.0015)
+    mf = Tuning.from_params(p, "mf", scheduled=True)
+    pv = Tuning.from_params(p, "preview", scheduled=True)
+    rows = four_way(p, mf, pv, (0.0, 1500.0), start_s=0.3, horizon_s=0.1)
+    assert [r["c_em_N_s_m"] for r in rows] == [0.0, 1500.0]
+    for r in rows:
+        assert r["bound_converged"] and r["bound_g_pct"] >= r["preview_g_pct"] - 1e-6
+        assert all(np.isfinite(r[f"{k}_g_pct"]) for k in ("mf", "preview", "paper"))
+    md = tmp_path / "report.md"
+    md.write_text("# report\n\nkept\n")
+    append_four_way(md, rows)
+    text = md.read_text()
+    assert text.startswith("# report\n\nkept\n") and "| bound | causal MF | preview | paper |" in text
+    assert text.count("\n| 0 |") == 1 and text.count("\n| 1.5 |") == 1
