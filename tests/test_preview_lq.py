@@ -153,3 +153,24 @@ def test_the_four_way_table_has_the_bound_above_every_tuning_at_every_load(tmp_p
     text = md.read_text()
     assert text.startswith("# report\n\nkept\n") and "| bound | causal MF | preview | paper |" in text
     assert text.count("\n| 0 |") == 1 and text.count("\n| 1.5 |") == 1
+
+
+@pytest.mark.parametrize("mode", ["preview", "preview_lq"])
+def test_simulate_with_a_preview_tuning_on_a_road_file(tmp_path, capsys, monkeypatch, mode):
+    """`remsa-tune simulate --tuning preview.json --road FILE --json` with either preview form: g, RMS and
+    the commanded peak of the road file's run, the peak within the feed-forward budget plus the PID's."""
+    import json
+
+    from remsa_tune.cli import main
+    from remsa_tune.resources import data_path
+
+    monkeypatch.chdir(tmp_path)  # its history file goes to remsa-out/ here
+    tuning = tmp_path / "preview.json"
+    Tuning.from_params(P.nominal().replace("road", preview_lead_s=0.0015), mode, scheduled=True).write(tuning)
+    road = str(data_path("road_pothole_10mm.csv"))
+    code = main(["simulate", "--tuning", str(tuning), "--road", road, "--cem", "1500", "--duration", "1", "--json"])
+    assert code == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["settings"]["compensation"] == mode and m["preview_lost_at_s"] is None
+    assert 90.0 < m["fit_ratio_pct"] <= 100.0
+    assert 0 < m["rms_current_A"] < m["peak_current_demand_A"] <= preview.FF_BUDGET_A + 3.0

@@ -218,6 +218,13 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_preview.py --tuning mf.json --seeds 3 --duration 20 --scan-duration 4 --bound": Script(
         ("--tuning", "mf.json", "--seeds", "3", "--duration", "20", "--scan-duration", "4", "--bound")
     ),
+    "python3 experiments/bench_preview.py --tuning mf.json --seeds 3 --duration 10 --lead-ms 2 --rho 1e-9 --withdrawn": Script(
+        ("--tuning", "mf.json", "--seeds", "3", "--duration", "10", "--lead-ms", "2", "--rho", "1e-9", "--withdrawn")
+    ),
+    "python3 experiments/diagnose_preview.py --tuning mf.json --duration 4": Script(("--tuning", "mf.json", "--duration", "4")),
+    "remsa-tune simulate --tuning preview.json --road data/road_pothole_10mm.csv --cem 1500 --duration 3 --json": By(
+        "tests/test_preview_lq.py::test_simulate_with_a_preview_tuning_on_a_road_file"
+    ),
     # docs/safety.md
     "python -m can_remote -i remote -c <bench>": NotHere(
         "python-can-remote's server on the bench's own CAN interface; the suite binds it to 127.0.0.1 only"
