@@ -174,3 +174,31 @@ def test_simulate_with_a_preview_tuning_on_a_road_file(tmp_path, capsys, monkeyp
     assert m["settings"]["compensation"] == mode and m["preview_lost_at_s"] is None
     assert 90.0 < m["fit_ratio_pct"] <= 100.0
     assert 0 < m["rms_current_A"] < m["peak_current_demand_A"] <= preview.FF_BUDGET_A + 3.0
+
+
+def test_generated_preview_lq_step_equals_the_casadi_step(tmp_path):
+    """A preview_lq build: its C holds the design with the doubling step emitted once (a call node),
+    it carries the design's coefficients for its theta, and RtStep over random inputs (preview valid
+    and not) equals rt_tick('preview_lq') to 1e-9."""
+    from remsa_tune.codegen.binding import RtStep
+    from remsa_tune.codegen.build import generate, rt_tick
+
+    p = _params()
+    b = generate(Tuning.from_params(p, "preview_lq", scheduled=True), p, tmp_path / "build", force=True)
+    assert b.manifest["n_preview"] == H and b.manifest["design_function"] == "design_preview_lq"
+    assert "sda_step_5" in (b.folder / "rt_tick_preview_lq.c").read_text()  # the doubling step, once, called
+    rt = RtStep.from_build(b.folder)
+    np.testing.assert_allclose(rt.coeffs[:], np.array(hil_model("preview_lq").design(rt.theta[:])).ravel(), rtol=1e-12)
+    rt.set_scenario(700.0, 0.1, 0.5)
+    fn = rt_tick("preview_lq")
+    rng = np.random.default_rng(6)
+    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
+    for k in range(300):
+        x = list(rt.x[:])
+        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
+        w = list(rng.standard_normal(H + 2) * 0.3)
+        w[-1] = float(k % 3 != 0)
+        i = rt.step(*meas, w)
+        xn, i_ref, _, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
+        assert abs(float(i_ref) - i) <= 1e-9
+        np.testing.assert_allclose(np.array(xn).ravel(), rt.x[:], atol=1e-9, rtol=0)
