@@ -16,6 +16,7 @@ from remsa_tune.codegen.build import generate, rt_tick
 from remsa_tune.models.hil import RT_OUTPUTS, hil_model
 from remsa_tune.models.modes import REGISTRY
 from remsa_tune.models.modes.preview import FF_BUDGET_A
+from remsa_tune.resources import data_path
 from remsa_tune.rig.workflow import run_rig
 from remsa_tune.road_file import load_profile, road_sequence
 from remsa_tune.sim.simulate import Scenario, simulate
@@ -210,3 +211,24 @@ def test_choose_lead_takes_the_best_lead_within_the_caps_and_carries_it():
     assert g[0.0015] > g[0.0]
     tight, info = choose_lead(P.nominal(), mf, (0.0,), duration_s=0.5, leads=(0.0, 0.02), peak_max_A=1e-3, rms_max_A=1e-3, **QUIET)
     assert info["lead_s"] == 0.0 or info["scan"][0.02][0.0]["peak_current_demand_A_max"] <= info["caps_A"]["peak"]
+
+
+def test_a_withdrawn_preview_on_the_twin_is_the_mf_build_within_the_budget(tmp_path, preview_build):
+    """verify.drive_build with the preview withdrawn (no samples ahead, the flag down from the first
+    tick): the preview build commands what the MF build commands wherever MF's feed-forward is within
+    the budget, and the per-tick signals it returns say so."""
+    from remsa_tune.verify import drive_build
+
+    truth = P.load_params(data_path("truth_hot.toml"))
+    mf_build = generate(_tuning("mf"), _params(0.002), tmp_path / "mf", force=True)
+    sc = Scenario(c_em_N_s_m=1500.0, duration_s=0.5)
+    a, b = {}, {}
+    ma = drive_build(preview_build.folder, truth, sc, signals=a, withdraw_preview=True)
+    mb = drive_build(mf_build.folder, truth, sc, signals=b)
+    assert ma["stable"] and mb["stable"] and len(a["i_cmd_A"]) == len(b["i_cmd_A"]) == 2000
+    beyond = np.flatnonzero(np.abs(b["i_ff_A"]) > FF_BUDGET_A)
+    k1 = int(beyond[0]) if len(beyond) else len(b["i_ff_A"])  # up to MF's first tick beyond the budget
+    assert k1 > 100
+    np.testing.assert_allclose(a["i_cmd_A"][:k1], b["i_cmd_A"][:k1], atol=1e-9)
+    np.testing.assert_allclose(a["theta_d_rad"][:k1], b["theta_d_rad"][:k1], atol=1e-12)
+    assert np.max(np.abs(a["i_ff_A"])) <= FF_BUDGET_A
