@@ -59,7 +59,7 @@ def _overrides(g, base: str, example: str) -> None:
 
 #: the compensation modes (models.modes' registry, which tests/test_modes.py holds this to; listed here so
 #: that the parser is built without importing the model)
-COMPENSATIONS = ("none", "inverse", "mf", "preview")
+COMPENSATIONS = ("none", "inverse", "mf", "preview", "preview_lq")
 
 
 def _param_args(p: argparse.ArgumentParser) -> None:

@@ -136,6 +136,13 @@ def cmd_optimise(args) -> int:
         pv, scan = choose_lead(mf.params_for(), mf, cems, seeds=tuple(range(min(args.seeds, 3))), rms_max_A=args.rms_max, **road)
         pv.write(rep["tuning"], force=True)
         rep["preview"] = {**scan, "scan": {f"{k * 1e3:g} ms": {f"{c:g}": v for c, v in per.items()} for k, per in scan["scan"].items()}}
+        from ...optimise.preview_lead import append_four_way, four_way, four_way_markdown
+
+        rows = four_way(mf.params_for(), mf, pv, cems, bound=not args.no_bound, **road)  # bound, MF, preview, paper per load
+        rep["preview"]["four_way"] = rows
+        append_four_way(rep["report"]["report_md"], rows)
+        if not args.json:
+            print("\n".join(line for line in four_way_markdown(rows) if line.startswith(("|", "##"))))
     if args.json:
         print(to_json(rep))
         return 0  # the verdict is in the JSON; refusing a tuning is the deployment gate's job
