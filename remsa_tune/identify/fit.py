@@ -220,6 +220,10 @@ class _Problem:
         self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps)), g[1]])
         self.nz = self.np + self.nx * len(sweeps) + self.gain
         self.sigma = [(np.std(s.theta_rad), np.std(s.i_in_A) if opts.use_current else np.inf) for s in sweeps]
+        #: per recording, the last simulation (inputs, y, dy): a point simulated again (the LM's
+        #: accepted point, re-read by the next pass, the structure table, the c_em check and the
+        #: intervals) is not re-run; the loop is deterministic, so the numbers are the same
+        self.memo: dict[int, tuple] = {}
 
     def z0(self) -> np.ndarray:
         p0 = np.array([self.params[f] for f in self.free]) / self.pscale
@@ -234,8 +238,12 @@ class _Problem:
         """(y [n, 2], dy [n, 2, nz_local]) for recording k; dy w.r.t. unscaled (p, x0_k)."""
         sw = self.sweeps[k]
         th = self.theta(z)
-        co = design_coeffs(th, "none")
         x0 = z[self.np + k * self.nx : self.np + (k + 1) * self.nx] * self.xscale
+        key = (th.tobytes(), x0.tobytes(), float(self.c_em[k]))
+        hit = self.memo.get(k)
+        if hit is not None and hit[0] == key:
+            return hit[1], hit[2]
+        co = design_coeffs(th, "none")
         nzl = self.np + self.nx
         S0 = np.zeros((self.nx, nzl))
         S0[:, self.np :] = np.eye(self.nx)
@@ -246,10 +254,15 @@ class _Problem:
         ny = len(FIT_OUTPUTS)
         y = Y[:, :ny]
         dy = Y[:, ny:].reshape(sw.n, ny, nzl, order="F")
+        y.flags.writeable = dy.flags.writeable = False  # shared by every reader of this point
+        self.memo[k] = (key, y, dy)
         return y, dy
 
     def residuals(self, z, with_jac: bool = True):
-        rs, Js, sims = [], [], []
+        rs, sims = [], []
+        n_ch = 2 if self.opts.use_current else 1
+        J = np.zeros((n_ch * sum(sw.n for sw in self.sweeps), self.nz)) if with_jac else None
+        row = 0
         for k, sw in enumerate(self.sweeps):
             y, dy = self.simulate(z, k)
             if y is None:
@@ -257,21 +270,22 @@ class _Problem:
             sims.append(y)
             s_th, s_i = self.sigma[k]
             gain = z[-1] if self.gain else 1.0
-            chans = [(y[:, TH] - sw.theta_rad, dy[:, TH, :], s_th, None)]
+            chans = [(y[:, TH] - sw.theta_rad, TH, s_th, None)]
             if self.opts.use_current:
-                chans.append((gain * y[:, CUR] - sw.i_in_A, gain * dy[:, CUR, :], s_i, y[:, CUR]))
-            for res, d, s, dgain in chans:
+                chans.append((gain * y[:, CUR] - sw.i_in_A, CUR, s_i, y[:, CUR]))
+            for res, c, s, dgain in chans:
                 rs.append(res / s)
-                if with_jac:
-                    J = np.zeros((sw.n, self.nz))
-                    J[:, : self.np] = d[:, : self.np] * self.pscale / s
+                if J is not None:  # filled in place, block by block (no stacking copy)
+                    d = dy[:, TH, :] if c == TH else gain * dy[:, CUR, :]
+                    Jb = J[row : row + sw.n]
+                    Jb[:, : self.np] = d[:, : self.np] * self.pscale / s
                     sl = slice(self.np + k * self.nx, self.np + (k + 1) * self.nx)
-                    J[:, sl] = d[:, self.np :] * self.xscale / s
+                    Jb[:, sl] = d[:, self.np :] * self.xscale / s
                     if self.gain and dgain is not None:
-                        J[:, -1] = dgain / s
-                    Js.append(J)
+                        Jb[:, -1] = dgain / s
+                row += sw.n
         r = np.concatenate(rs)
-        return r, (np.vstack(Js) if with_jac else None), sims
+        return r, J, sims
 
 
 def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: list) -> tuple[np.ndarray, int]:
@@ -281,6 +295,7 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
     cost = 0.5 * float(r @ r)
     lam = 1e-3
     it = 0
+    accepted_memo = dict(prob.memo)  # the simulations at z (a rejected trial replaces them)
     for it in range(1, opts.max_iter + 1):
         H = J.T @ J
         g = J.T @ r
@@ -295,10 +310,12 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
                 continue
             z_new = np.clip(z + step, prob.lo, prob.hi)
             with np.errstate(over="ignore", invalid="ignore"):  # a diverging trial step is simply rejected
-                r_new, J_new, _ = prob.residuals(z_new)
+                r_new, _, _ = prob.residuals(z_new, with_jac=False)
                 trial = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
-            if math.isfinite(trial) and trial < cost:
-                accepted = True
+                if math.isfinite(trial) and trial < cost:
+                    _, J_new, _ = prob.residuals(z_new)  # the Jacobian of an accepted step only (its simulation is kept)
+                    accepted = True
+            if accepted:
                 break
             lam *= 4
         if not accepted:
@@ -306,6 +323,7 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
         cost_new = 0.5 * float(r_new @ r_new)
         rel = (cost - cost_new) / max(cost, 1e-300)
         z, r, J, cost = z_new, r_new, J_new, cost_new
+        accepted_memo = dict(prob.memo)
         lam = max(lam / 3, 1e-9)
         history.append(cost)
         if opts.progress:
@@ -313,6 +331,7 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
             log.info("  %s iter %2d  cost %.6g  %s", label, it, cost, vals)
         if rel < opts.rtol:
             break
+    prob.memo = accepted_memo
     return z, it
 
 
@@ -538,7 +557,30 @@ def _current_scale(params: Params, sweeps, opts: FitOptions, base, c_em) -> dict
     }
 
 
-def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None) -> FitResult:
+@dataclass
+class Model:
+    """The identified model before its intervals: what ``identify``'s ``on_model`` callback gets."""
+
+    params: Params  # the fitted parameters
+    c_em: list  # per recording [N*s/m], as fitted
+    x0: list  # per recording, the fitted initial state
+    structure: str  # the structure chosen
+
+
+def _model_of(prob: _Problem, z, structure: str) -> Model:
+    vals, x0s, _ = _start_of(prob, z)
+    return Model(_fitted(prob.params, vals), list(prob.c_em), [x.tolist() for x in x0s], structure)
+
+
+def _prepare_finish(opts: FitOptions) -> None:
+    """Build the loops the intervals and the figures run, in this thread (see ``_prepare``)."""
+    m = hil_model("none")
+    compiled_loop(m.bench_loop_step)
+    if opts.noise_replicates > 0:
+        compiled_loop(m.bench_loop_step_noisy)
+
+
+def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None, on_model=None) -> FitResult:
     """Fit the free parameters (and each recording's initial state) to the sweeps.
 
     ``opts.structure = "auto"`` fits the base structure and its extensions (``STRUCTURES``: a
@@ -550,6 +592,11 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     c_em: each recording's stated value (header, else ``opts.c_em``) is checked against its
     load-cell force (``estimate_c_em``) and refused if the force contradicts it; a recording that
     states none is fitted at the force's estimate.
+
+    ``on_model``, if given, is called once in this thread with the chosen, fitted :class:`Model`
+    before its intervals are computed (the closed-loop noise covariance, a few seconds): work
+    that needs only the fitted model (a figure, a validation) can start beside them. It should
+    return at once.
     """
     opts = opts or FitOptions()
     _check_free(opts.free, opts.bounds)
@@ -572,8 +619,11 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     base = _start_of(prob, z)
     diagnose = opts.use_current and "K_in" not in base_free
     jobs = {}
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        for name in names[1:]:
+    pool = ThreadPoolExecutor(max_workers=2)
+    try:
+        # the largest extension first: the two workers finish the candidates together, and the
+        # diagnostic fit (needed only at the end) runs on beside the table, the c_em check and the intervals
+        for name in sorted(names[1:], key=lambda n: -len(STRUCTURES[n])):
             extra = tuple(f for f in STRUCTURES[name] if f not in base_free)
             _prepare(base_free + extra)
             start = {**base[0], **{f: max(params[f], EXTENSION_START.get(f, 0.0)) for f in extra}}
@@ -581,31 +631,36 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         if diagnose:
             _prepare((*base_free, "K_in"))
             scale_job = pool.submit(_current_scale, params, sweeps, opts, base, c_em)
-        for name, job in jobs.items():
-            fits[name] = job.result()
+        for name in names[1:]:  # the table in the order of STRUCTURES, whatever order they ran in
+            fits[name] = jobs[name].result()
+        rows = []
+        for name, (pr, zz, _, _) in fits.items():
+            _, _, sims = pr.residuals(zz, with_jac=False)  # the fit's last point: its simulation is kept (no re-run)
+            ic = _info_criteria(pr, sims)
+            w = _whiteness(sims[0][:, TH] - sweeps[0].theta_rad)
+            rows.append(
+                {
+                    "structure": name,
+                    "free": list(pr.free),
+                    **ic,
+                    "white": w["white"],
+                    "fraction_outside": w["fraction_outside"],
+                    "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, TH]),
+                    "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist())),
+                }
+            )
+        best = min(rows, key=lambda r: r["bic"])
+        for r in rows:
+            r["delta_bic"] = r["bic"] - best["bic"]
+        prob, z, iters, history = fits[best["structure"]]
+        prob, z, iters, estimates, sources = _settle_c_em(params, sweeps, opts, prob, z, iters, history, stated)
+        if on_model is not None:
+            _prepare_finish(opts)  # (the C the intervals need is built here, before the callback's threads start)
+            on_model(_model_of(prob, z, best["structure"]))
+        res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
         current_scale = scale_job.result() if diagnose else {}
-    rows = []
-    for name, (pr, zz, _, _) in fits.items():
-        _, _, sims = pr.residuals(zz, with_jac=False)
-        ic = _info_criteria(pr, sims)
-        w = _whiteness(sims[0][:, TH] - sweeps[0].theta_rad)
-        rows.append(
-            {
-                "structure": name,
-                "free": list(pr.free),
-                **ic,
-                "white": w["white"],
-                "fraction_outside": w["fraction_outside"],
-                "fit_pct": fit_ratio_pct(sweeps[0].theta_rad, sims[0][:, TH]),
-                "values": dict(zip(pr.free, (zz[: pr.np] * pr.pscale).tolist())),
-            }
-        )
-    best = min(rows, key=lambda r: r["bic"])
-    for r in rows:
-        r["delta_bic"] = r["bic"] - best["bic"]
-    prob, z, iters, history = fits[best["structure"]]
-    prob, z, iters, estimates, sources = _settle_c_em(params, sweeps, opts, prob, z, iters, history, stated)
-    res = _finish(params, sweeps, opts, prob, z, iters, history, t0)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     res.c_em_source, res.c_em_estimate = sources, [dataclasses.asdict(e) if e else None for e in estimates]
     res.current_scale = current_scale
     if current_scale.get("contradicts_K_in"):

@@ -16,7 +16,7 @@ from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
 from .data import check_distinct, load_sweep, write_sweep
-from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, identify, validate_recording
+from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, _prepare, identify, validate_recording
 
 
 class ImplausibleIdentification(UserError):
@@ -108,13 +108,26 @@ def run_identify(
     check_distinct(sweeps, held)
     ident_path = claim(Path(out_dir) / "identified.toml", force)
     frf_path = claim(Path(out_dir) / "frf_fig9.png", force)
-    res = identify(params, sweeps, opts)
-    from .noise import estimate_sensor_noise
 
-    with ThreadPoolExecutor(max_workers=1) as pool:  # the figure is drawn beside the validation and the noise estimate
-        figure = pool.submit(_frf_figure, params, res, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name)
-        vrep = [validate_recording(res.params, h, opts.c_em) for h in held]
-        sn = estimate_sensor_noise(res.params, sweeps, res.x0, res.c_em)
+    def checks(model):
+        from .noise import estimate_sensor_noise
+
+        vrep = [validate_recording(model.params, h, opts.c_em) for h in held]
+        return vrep, estimate_sensor_noise(model.params, sweeps, model.x0, model.c_em)
+
+    def after_fit(model):  # needs the fitted model only: runs beside identify's intervals
+        if held:
+            _prepare(())  # the validation's C is built in this thread
+        jobs.append(pool.submit(_frf_figure, params, model, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name))
+        jobs.append(pool.submit(checks, model))
+
+    jobs: list = []
+    with ThreadPoolExecutor(max_workers=2) as pool:  # the figure, the validation and the noise estimate
+        res = identify(params, sweeps, opts, on_model=after_fit)
+        if not jobs:
+            after_fit(res)
+        figure, checked = jobs
+        vrep, sn = checked.result()
         meas = figure.result()
     ident = dataclasses.replace(res.params, sensors=sn.sensors)
     val = [v["fit_pct"] for v in vrep]
