@@ -652,6 +652,9 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
         best = min(rows, key=lambda r: r["bic"])
         for r in rows:
             r["delta_bic"] = r["bic"] - best["bic"]
+        for name, (pr, _, _, _) in fits.items():
+            if name != best["structure"]:
+                pr.memo.clear()  # (the structures not chosen: their simulations are no longer read)
         prob, z, iters, history = fits[best["structure"]]
         prob, z, iters, estimates, sources = _settle_c_em(params, sweeps, opts, prob, z, iters, history, stated)
         if on_model is not None:

@@ -16,7 +16,7 @@ from ..params import Params, write_params
 from ..reports import plots
 from ..reports.output import claim
 from .data import check_distinct, load_sweep, write_sweep
-from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, _prepare, identify, validate_recording
+from .fit import FIT_MIN_PCT, VALIDATION_DROP_PCT, Z95, FitOptions, _prepare, _prepare_finish, identify, stated_c_em, validate_recording
 
 
 class ImplausibleIdentification(UserError):
@@ -64,16 +64,30 @@ def _warm_imports() -> None:
         pass
 
 
-def _frf_figure(params: Params, res, sw, truth, path: Path, name: str) -> dict:
-    """The measured FRFs beside the model's (start, identified, truth), drawn to ``path``."""
+def _frf_spectra(params: Params, sw, truth, c_em: float) -> dict:
+    """What the figure draws that the fit does not change: the measured FRFs and the model's at
+    the starting parameters (and at the truth), at ``c_em``."""
     from . import frf
 
-    meas = frf.sweep_frfs(sw)
-    c0 = res.c_em[0]
-    pairs = (("model, starting parameters", params), ("model, identified", res.params))
-    models = {label: frf.simulated_frfs(p, sw, c_em=c0) for label, p in pairs}
+    out = {"c_em": c_em, "measured": frf.sweep_frfs(sw), "start": frf.simulated_frfs(params, sw, c_em=c_em)}
     if truth is not None:
-        models["model, truth"] = frf.simulated_frfs(twin.effective_params(truth), sw, c_em=c0)
+        out["truth"] = frf.simulated_frfs(twin.effective_params(truth), sw, c_em=c_em)
+    return out
+
+
+def _frf_figure(params: Params, res, sw, truth, path: Path, name: str, early=None) -> dict:
+    """The measured FRFs beside the model's (start, identified, truth), drawn to ``path``.
+    ``early``: a future of ``_frf_spectra``, used if it was made at the fitted c_em."""
+    from . import frf
+
+    c0 = res.c_em[0]
+    pre = early.result() if early is not None else None
+    if pre is None or pre["c_em"] != c0:
+        pre = _frf_spectra(params, sw, truth, c0)
+    models = {"model, starting parameters": pre["start"], "model, identified": frf.simulated_frfs(res.params, sw, c_em=c0)}
+    if truth is not None:
+        models["model, truth"] = pre["truth"]
+    meas = pre["measured"]
     plots.sweep_frf(meas, models, path, title=f"Closed-loop sweep {name} (Fig 9), c_em = {c0:.5g} N*s/m, structure {res.structure}")
     return meas
 
@@ -118,11 +132,19 @@ def run_identify(
     def after_fit(model):  # needs the fitted model only: runs beside identify's intervals
         if held:
             _prepare(())  # the validation's C is built in this thread
-        jobs.append(pool.submit(_frf_figure, params, model, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name))
+        jobs.append(pool.submit(_frf_figure, params, model, sweeps[0], truth, frf_path, Path(sweep_paths[0]).name, early))
         jobs.append(pool.submit(checks, model))
+
+    def spectra():  # beside the base fit, at the c_em the recording states (redone if the fit moves it)
+        try:
+            return _frf_spectra(params, sweeps[0], truth, stated_c_em(sweeps[0], opts)[0] or 0.0)
+        except Exception:  # (a bad input is reported by the fit; the figure then makes its own)
+            return None
 
     jobs: list = []
     with ThreadPoolExecutor(max_workers=2) as pool:  # the figure, the validation and the noise estimate
+        _prepare_finish(FitOptions(noise_replicates=0))  # the model loop the spectra run, built in this thread
+        early = pool.submit(spectra)
         res = identify(params, sweeps, opts, on_model=after_fit)
         if not jobs:
             after_fit(res)
