@@ -55,7 +55,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3, help="counted runs of each command (default 3)")
     ap.add_argument("--seed", type=int, default=1, help="sensor-noise seed of the sweep (default 1)")
-    ap.add_argument("--other", type=Path, help="another checkout (source tree) whose identify runs beside this one")
+    ap.add_argument("--other", type=Path, metavar="PATH", help="another checkout (source tree) whose identify runs beside this one")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -311,9 +311,11 @@ def test_structure_choice_finds_the_drive_lag_and_v_c(truth):
     far wider than its noise ones (its residual is not consistent with the sensor noise)."""
     t = truth.replace(tau_drive=2e-4, v_c=0.005)
     sw = data.load_sweep(data.write_sweep(twin.record_sweep(t, seed=9, duration_s=8), TMP / "lag.csv", force=True), Ts=TS, i_sat=70)
-    r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="auto"))
+    seen = []  # the model handed on before the intervals (the figure, the validation) is the one reported
+    r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="auto"), on_model=seen.append)
     assert r.structure == "lag+vc" and "lowest BIC" in r.selection_reason
-    assert {row["structure"] for row in r.selection} == {"base", "lag", "vc", "lag+vc"}
+    assert [row["structure"] for row in r.selection] == ["base", "lag", "vc", "lag+vc"]  # the table's order, however they ran
+    assert len(seen) == 1 and (seen[0].params, seen[0].c_em, seen[0].x0, seen[0].structure) == (r.params, r.c_em, r.x0, r.structure)
     assert r.values["tau_drive"] == pytest.approx(2e-4, rel=0.05) and r.values["v_c"] == pytest.approx(0.005, rel=0.05)
     assert r.trustworthy
     base = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="base"))

@@ -202,6 +202,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python experiments/identify_coverage.py [--duration 10] [--fc 0,40,80]": Script(("--duration", "10", "--fc", "0,40,80")),
     "python experiments/identify_coverage.py --duration 6": Script(("--duration", "6")),
     "remsa-tune identify sweep.csv --out A --force --quiet": Run(("identify", "sweep.csv", "--out", "A", "--force", "--quiet")),
+    "python3 experiments/bench_identify_speed.py --repeats 3": Script(("--repeats", "3")),
     # docs/monitor.md
     "python experiments/bench_monitor.py --duration 10 --repeats 3": Script(("--duration", "10", "--repeats", "3")),
     "remsa-tune monitor run.blf [--speed X] [--port P] [--exit-at-end]": (
