@@ -783,3 +783,29 @@ def test_run_refuses_a_partial_or_corrupt_build(capsys, tmp_path, good_build, da
     for n in needles:
         assert n in lines[0], (n, lines[0])
     assert not (tmp_path / "log").exists()
+
+
+# ------------------------------------------------------------------ found by the hostile pass (experiments/hostile_pass.py)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "<html><body>404 Not Found</body></html>\n",  # no section header: configparser quotes the file on 3 lines
+        None,  # the EDS cut in the middle of an entry: configparser lists the bad lines on lines of their own
+    ],
+    ids=["html", "truncated"],
+)
+def test_a_broken_eds_is_one_line(capsys, tmp_path, text):
+    from remsa_tune.resources import data_path
+
+    eds = tmp_path / "drive.eds"
+    good = data_path("remsa_drive.eds").read_text(encoding="utf-8")
+    eds.write_text(text if text is not None else good[: len(good) // 3].rsplit("=", 1)[0], encoding="utf-8")
+    tuning = Tuning.from_params(P.nominal(), "mf", scheduled=True).write(tmp_path / "tuning.json")
+    code, _, err = run_cli(
+        capsys, "run", "--tuning", tuning, "--interface", "virtual", "--transport", "canopen", "--eds", eds, "--log", tmp_path / "r.blf"
+    )
+    lines = err.splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"remsa-tune: error: EDS file {eds}: not a readable EDS file"), err
+    assert not (tmp_path / "r.blf").exists()

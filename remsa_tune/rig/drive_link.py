@@ -77,7 +77,8 @@ def load_eds(eds: str | Path, node_id: int):
     try:
         return canopen.import_od(str(path), node_id)
     except Exception as exc:  # noqa: BLE001 - the parser raises all sorts on a broken file
-        raise UserError(f"EDS file {path}: not a readable EDS file ({type(exc).__name__}: {exc})") from None
+        why = " ".join(str(exc).split())  # configparser's messages span lines (and quote the bad line): one line
+        raise UserError(f"EDS file {path}: not a readable EDS file ({type(exc).__name__}: {why[:200]})") from None
 
 
 def pdo_maps(pdo) -> list[Any]:
