@@ -724,7 +724,9 @@ def classify(c: Case, code, err: str, before: dict, after: dict, first) -> tuple
         kinds.append("overwritten")
         detail.append(f"--force touched a user's file: {(changed + gone)[:5]}")
     partial = [k for k in new if Path(k).name.startswith(".") or any(Path(k).name.endswith(s) or s + "-" in Path(k).name for s in PARTIAL)]
-    if partial:
+    if partial and code is None and c.expect != "error":
+        detail.append(f"killed at its time-out (SIGKILL), which left {partial[:3]}: not a finding")
+    elif partial:
         kinds.append("partial")
         detail.append(f"left {partial[:5]}")
     if code is not None and code != 0 and c.expect == "error" and new and not partial:
