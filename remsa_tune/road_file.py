@@ -29,6 +29,9 @@ DISTANCE_COLUMNS = ("distance_m", "z_road_m")
 
 
 def _columns(path: Path) -> dict:
+    from .inputs import regular_file
+
+    regular_file(path, "road file", max_bytes=None)  # a FIFO or /dev/zero would be read for ever
     suffix = path.name.lower()
     try:
         if suffix.endswith(".mat"):

@@ -809,3 +809,20 @@ def test_a_broken_eds_is_one_line(capsys, tmp_path, text):
     lines = err.splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"remsa-tune: error: EDS file {eds}: not a readable EDS file"), err
     assert not (tmp_path / "r.blf").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero"])
+def test_a_road_file_that_never_ends_is_refused(tmp_path, kind):
+    """simulate --road FIFO (nobody writes) or a link to /dev/zero: refused in one line, not read for ever.
+    (A subprocess with a time-out: the old code hung here.)"""
+    road = tmp_path / "road.csv"
+    os.mkfifo(road) if kind == "fifo" else road.symlink_to("/dev/zero")
+    r = subprocess.run(
+        [sys.executable, "-m", "remsa_tune.cli", "simulate", "--duration", "0.2", "--road", str(road), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = r.stderr.splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "is not a regular file" in lines[0] and str(road) in lines[0], r.stderr
+    assert not (tmp_path / "o").exists()
