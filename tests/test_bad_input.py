@@ -618,6 +618,8 @@ def test_codegen_onto_a_full_disk_names_the_build_folder(capsys, folder, small_d
     lines = err.splitlines()
     assert len(lines) == 1 and f"{small_disk / 'build'}: cannot write the codegen build (no space left" in lines[0], err
     assert not (small_disk / "build" / "manifest.json").exists()
+    # the hostile pass: the sources written before the disk filled up were left behind; a new build leaves nothing
+    assert list((small_disk / "build").iterdir()) == []
 
 
 def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_disk):

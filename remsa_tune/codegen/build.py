@@ -280,9 +280,15 @@ def _build(out: Path, *args) -> Build:
     naming the build folder (without its manifest, written last, the folder is an incomplete build)."""
     from ..reports.output import os_error
 
+    fresh = not any(out.iterdir())  # an empty folder: whatever is in it after a failure is this call's
     try:
         return _emit(out, *args)
     except OSError as exc:
+        if fresh:  # a failed new build leaves no half-written sources behind (a --force rebuild keeps its old files)
+            import shutil
+
+            for p in list(out.iterdir()):
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
         raise os_error(out, exc, "cannot write the codegen build") from None
 
 
