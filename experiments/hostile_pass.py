@@ -786,6 +786,9 @@ def main() -> int:
     ap.add_argument("--values", type=int, default=380, help="how many of the option-value cases (a seeded sample)")
     ap.add_argument("--budget-s", type=float, default=0, help="stop starting cases after this many seconds (0: none)")
     a = ap.parse_args()
+    # a shell's background job ignores SIGINT, and its children inherit that: a remsa-tune started so keeps
+    # ignoring Ctrl-C, as POSIX programs do. The signal cases need the disposition of a terminal's command.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     root = Path(a.out or tempfile.mkdtemp(prefix="hostile-pass-")).absolute()
     root.mkdir(parents=True, exist_ok=True)
     fx = REPO / ".hostile-fixtures" if False else root / "fixtures"
