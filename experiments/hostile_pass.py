@@ -779,7 +779,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="folder of the pass (default: a new temporary folder)")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--only", default="", help="run only the cases whose id contains this")
+    ap.add_argument("--only", default="", help="run only the cases whose id contains this (several: comma-separated)")
     ap.add_argument("--limit", type=int, default=0)
     ap.add_argument("--start", type=int, default=0, help="skip the first N cases (to finish a pass whose budget was spent)")
     ap.add_argument("--signals", type=int, default=36, help="how many signal cases")
@@ -814,7 +814,7 @@ def _pass(a, root: Path, fx: Path, mounts: dict, t0: float) -> int:
     cases = values + input_cases(fx) + tuning_cases() + output_cases(mounts) + signal_cases(a.signals)
     subprocess_sample(cases, 24)
     if a.only:
-        cases = [c for c in cases if a.only in c.cid]
+        cases = [c for c in cases if any(o in c.cid for o in a.only.split(","))]
     cases = cases[a.start :]
     if a.limit:
         cases = cases[: a.limit]
