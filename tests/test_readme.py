@@ -223,6 +223,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
         "python-can-remote's server on the bench's own CAN interface; the suite binds it to 127.0.0.1 only"
     ),
     "remsa-tune params": Run(("params",)),
+    "python3 experiments/hostile_pass.py --budget-s 1500": Script(("--budget-s", "1500")),
     # docs/commands.md: the synopses, and the examples of the prose
     "remsa-tune demo [--out DIR]": DEMO,
     "remsa-tune analyse [--cem N·s/m ...] [--json]": Run(ANALYSE),
