@@ -724,7 +724,9 @@ def classify(c: Case, code, err: str, before: dict, after: dict, first) -> tuple
         kinds.append("overwritten")
         detail.append(f"--force touched a user's file: {(changed + gone)[:5]}")
     partial = [k for k in new if Path(k).name.startswith(".") or any(Path(k).name.endswith(s) or s + "-" in Path(k).name for s in PARTIAL)]
-    if partial:
+    if partial and code is None and c.expect != "error":
+        detail.append(f"killed at its time-out (SIGKILL), which left {partial[:3]}: not a finding")
+    elif partial:
         kinds.append("partial")
         detail.append(f"left {partial[:5]}")
     if code is not None and code != 0 and c.expect == "error" and new and not partial:
@@ -777,13 +779,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="folder of the pass (default: a new temporary folder)")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--only", default="", help="run only the cases whose id contains this")
+    ap.add_argument("--only", default="", help="run only the cases whose id contains this (several: comma-separated)")
     ap.add_argument("--limit", type=int, default=0)
     ap.add_argument("--start", type=int, default=0, help="skip the first N cases (to finish a pass whose budget was spent)")
     ap.add_argument("--signals", type=int, default=36, help="how many signal cases")
     ap.add_argument("--values", type=int, default=380, help="how many of the option-value cases (a seeded sample)")
     ap.add_argument("--budget-s", type=float, default=0, help="stop starting cases after this many seconds (0: none)")
     a = ap.parse_args()
+    # a shell's background job ignores SIGINT, and its children inherit that: a remsa-tune started so keeps
+    # ignoring Ctrl-C, as POSIX programs do. The signal cases need the disposition of a terminal's command.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     root = Path(a.out or tempfile.mkdtemp(prefix="hostile-pass-")).absolute()
     root.mkdir(parents=True, exist_ok=True)
     fx = REPO / ".hostile-fixtures" if False else root / "fixtures"
@@ -809,7 +814,7 @@ def _pass(a, root: Path, fx: Path, mounts: dict, t0: float) -> int:
     cases = values + input_cases(fx) + tuning_cases() + output_cases(mounts) + signal_cases(a.signals)
     subprocess_sample(cases, 24)
     if a.only:
-        cases = [c for c in cases if a.only in c.cid]
+        cases = [c for c in cases if any(o in c.cid for o in a.only.split(","))]
     cases = cases[a.start :]
     if a.limit:
         cases = cases[: a.limit]

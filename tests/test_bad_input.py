@@ -618,6 +618,8 @@ def test_codegen_onto_a_full_disk_names_the_build_folder(capsys, folder, small_d
     lines = err.splitlines()
     assert len(lines) == 1 and f"{small_disk / 'build'}: cannot write the codegen build (no space left" in lines[0], err
     assert not (small_disk / "build" / "manifest.json").exists()
+    # the hostile pass: the sources written before the disk filled up were left behind; a new build leaves nothing
+    assert list((small_disk / "build").iterdir()) == []
 
 
 def test_params_write_to_full_disk_keeps_nothing_half_written(nominal, small_disk):
@@ -783,3 +785,46 @@ def test_run_refuses_a_partial_or_corrupt_build(capsys, tmp_path, good_build, da
     for n in needles:
         assert n in lines[0], (n, lines[0])
     assert not (tmp_path / "log").exists()
+
+
+# ------------------------------------------------------------------ found by the hostile pass (experiments/hostile_pass.py)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "<html><body>404 Not Found</body></html>\n",  # no section header: configparser quotes the file on 3 lines
+        None,  # the EDS cut in the middle of an entry: configparser lists the bad lines on lines of their own
+    ],
+    ids=["html", "truncated"],
+)
+def test_a_broken_eds_is_one_line(capsys, tmp_path, text):
+    from remsa_tune.resources import data_path
+
+    eds = tmp_path / "drive.eds"
+    good = data_path("remsa_drive.eds").read_text(encoding="utf-8")
+    eds.write_text(text if text is not None else good[: len(good) // 3].rsplit("=", 1)[0], encoding="utf-8")
+    tuning = Tuning.from_params(P.nominal(), "mf", scheduled=True).write(tmp_path / "tuning.json")
+    code, _, err = run_cli(
+        capsys, "run", "--tuning", tuning, "--interface", "virtual", "--transport", "canopen", "--eds", eds, "--log", tmp_path / "r.blf"
+    )
+    lines = err.splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"remsa-tune: error: EDS file {eds}: not a readable EDS file"), err
+    assert not (tmp_path / "r.blf").exists()
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev_zero"])
+def test_a_road_file_that_never_ends_is_refused(tmp_path, kind):
+    """simulate --road FIFO (nobody writes) or a link to /dev/zero: refused in one line, not read for ever.
+    (A subprocess with a time-out: the old code hung here.)"""
+    road = tmp_path / "road.csv"
+    os.mkfifo(road) if kind == "fifo" else road.symlink_to("/dev/zero")
+    r = subprocess.run(
+        [sys.executable, "-m", "remsa_tune.cli", "simulate", "--duration", "0.2", "--road", str(road), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    lines = r.stderr.splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "is not a regular file" in lines[0] and str(road) in lines[0], r.stderr
+    assert not (tmp_path / "o").exists()
