@@ -61,14 +61,23 @@ def _handler(signum: int, frame: FrameType | None) -> None:
     sys.settrace(lambda *_: None)  # tracing on (for the frame above), no frame traced besides it
 
 
-if (
-    sys.argv
-    and sys.argv[0].endswith(("remsa-tune", "cli.py", "-m"))
-    and threading.current_thread() is threading.main_thread()
-    and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-):
-    signal.signal(signal.SIGINT, _handler)
-    _installed = True
+def install() -> None:
+    """Keep Ctrl-C from now on (main thread, and only over Python's own default handler: an embedding
+    program's handler, or a SIGINT a background job ignores, is left alone)."""
+    global _installed
+    if (
+        not _installed
+        and threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    ):
+        signal.signal(signal.SIGINT, _handler)
+        _installed = True
+
+
+# the program (remsa-tune, python -m remsa_tune.cli): from the package's first import on; cli/__main__.py
+# installs it too, for a runner (runpy.run_module) whose argv[0] is not yet the program's while the package imports
+if sys.argv and sys.argv[0].endswith(("remsa-tune", "cli.py", "-m")):
+    install()
 
 
 def interrupted() -> bool:

@@ -45,7 +45,7 @@ def test_analyse_json_has_the_documented_shape(analyse_run):
     assert code == 0 and err == ""
     res = json.loads(out)
     rows = res["hil"]
-    modes = ("none", "inverse", "mf", "preview")
+    modes = ("none", "inverse", "mf", "preview", "preview_lq")
     assert sorted((r["compensation"], r["cem"]) for r in rows) == sorted((m, c) for m in modes for c in (0.0, 1500.0))
     for r in rows:
         assert set(r["frf_peak"]) >= {"freq_hz", "db"}

@@ -61,6 +61,7 @@ FLAGS = {
     "target_fit_ratio_min_pct": "--target-g",
     "target_rms_current_max_A": "--target-rms",
     "target_peak_command_max_A": "--target-peak",
+    "peak_command_max_fraction": "--peak-max-pct",
     "target_saturated_max_pct": "--target-saturated-pct",
     "target_delay_margin_min_ms": "--target-delay-ms",
     "validation": "--validate",
