@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import casadi as ca
 
+from .drive import drive_lag_step
+from .lti import rk4
+
 MECH_STATES = ("x_p_m", "omega_m_rad_s", "p_h_Pa", "v_p_m_s")
 STATES = (*MECH_STATES, "i_m_A")
 NX_MECH = len(MECH_STATES)  # eqs (1)-(3), (11)
@@ -96,3 +99,11 @@ def linearise(p, c_em, friction: bool = False, input_: str = "current"):
     B = ca.substitute(ca.jacobian(f, u), *at_rest)
     C = ca.substitute(ca.jacobian(y, x), *at_rest)
     return A, B, C
+
+
+def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
+    """Bench over one Ts with the command i_in held: the drive lag (``models.drive``, exact) and
+    RK4 of eqs (1)-(3), (11) with the step's mean applied current held."""
+    i_m_next, i_mean = drive_lag_step(xb[IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
+    xm = rk4(lambda x: bench_rhs(x, i_mean, c_em, p), xb[:NX_MECH], p.Ts, n_sub)
+    return ca.vertcat(xm, i_m_next)

@@ -25,7 +25,7 @@ import casadi as ca
 import numpy as np
 
 from . import bench, modes, quarter_car, road
-from .drive import drive_lag_step
+from .bench import bench_step  # the bench over one tick (its home is models.bench; used here by name)
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
 
@@ -52,14 +52,6 @@ MEASUREMENTS = ("theta_l_rad", "F_p_N")  # what the real-time side samples (rt_s
 #: hil_step_u's per-step input u: the road sample, the sensor noise, and the REmSA damping of the tick
 #: (a c_em profile: the plant's damping and what the self-scheduling step receives alike)
 HIL_INPUTS = ("road_white_noise", "angle_noise_rad", "force_noise_N", "c_em_N_s_m")
-
-
-def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
-    """Bench over one Ts with the command i_in held: the drive lag (``models.drive``, exact) and
-    RK4 of eqs (1)-(3), (11) with the step's mean applied current held."""
-    i_m_next, i_mean = drive_lag_step(xb[bench.IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
-    xm = rk4(lambda x: bench.bench_rhs(x, i_mean, c_em, p), xb[: bench.NX_MECH], p.Ts, n_sub)
-    return ca.vertcat(xm, i_m_next)
 
 
 def bench_measurements(xb, c_em, p):

@@ -62,7 +62,7 @@ STATE_SCALE = (1e-3, 1.0, 1e6, 0.05, 10.0)
 def discrete_bench(p, c0):
     """(A, B, C) of the bench step (``hil.bench_step``) linearised at rest, friction off, at c_em = c0, in the
     scaled state x / STATE_SCALE; C gives theta_l in degrees."""
-    from ..hil import bench_step  # models.hil imports the modes
+    from ..bench import bench_step
 
     pl = p.with_value(F_c=0)
     x, u = ca.SX.sym("x", bench.NX), ca.SX.sym("u")
@@ -111,7 +111,7 @@ class PreviewLQ(Compensation):
         }
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
-        from ..hil import bench_step
+        from ..bench import bench_step
 
         n_mf = mf.MODE.structure.n_mode
         x_mf, xm = x[:n_mf], x[n_mf : n_mf + bench.NX]
