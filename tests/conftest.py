@@ -13,6 +13,7 @@ import pytest
 from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.models.symbols import ParamView
+from remsa_tune.sim.compiled import compiler
 
 
 @pytest.fixture(scope="session")
@@ -123,3 +124,22 @@ def pytest_collection_modifyitems(config, items):
         heavy_fixture = HEAVY_FIXTURES.intersection(getattr(item, "fixturenames", ()))
         if item.path.name in HEAVY_FILES or heavy_fixture or getattr(item, "originalname", item.name) in HEAVY_TESTS:
             item.add_marker(pytest.mark.heavy)
+
+
+# --- without a C compiler --------------------------------------------------------------------------
+#: the library's refusal when gcc is missing (codegen, the twin): a test it stops is skipped with this reason
+NEEDS_CC = "needs a C compiler"
+HAVE_CC = compiler() is not None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Without gcc on PATH, a test that failed because the library refused to go on without one (its
+    one-line message, raised or printed by a command the test ran) is reported as skipped, with the reason;
+    with gcc every failure stays a failure."""
+    outcome = yield
+    rep = outcome.get_result()
+    if HAVE_CC or not rep.failed or call.excinfo is None or NEEDS_CC not in str(call.excinfo.getrepr(style="short")):
+        return
+    rep.outcome = "skipped"
+    rep.longrepr = (str(item.path), item.location[1] or 0, "Skipped: no C compiler (gcc) on PATH: install gcc to run this test")

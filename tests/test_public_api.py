@@ -305,3 +305,36 @@ def test_every_package_of_the_tree_is_installed():
     listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(root).parts) for p in (root / "remsa_tune").rglob("__init__.py")}
     assert found - listed == set(), "packages missing from pyproject.toml [tool.setuptools] packages"
+
+
+def test_without_a_c_compiler_a_test_that_needs_one_is_skipped_with_the_reason(tmp_path):
+    """No gcc on PATH (and no CC): a codegen test is skipped, saying why, instead of erroring; the library's
+    own message says what is missing (one line; no raw RuntimeWarning)."""
+    import os
+
+    root = Path(__file__).resolve().parent.parent
+    env = {k: v for k, v in os.environ.items() if k != "CC"}
+    env["PATH"] = str(tmp_path)  # no compiler: the tests' own subprocesses use sys.executable
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-n",
+            "0",
+            "-p",
+            "no:cacheprovider",
+            "-q",
+            "-rs",
+            "-o",
+            "addopts=",
+            "tests/test_rig.py::test_codegen_manifest_records_the_build",
+        ],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert "1 skipped" in r.stdout and "no C compiler (gcc) on PATH" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    assert r.returncode == 0, r.stdout[-2000:]

@@ -12,17 +12,21 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
 import tempfile
-import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+from ..errors import UserError
+
+_log = logging.getLogger(__name__)
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 
@@ -107,11 +111,21 @@ class CompiledLoop:
         return xf, Y, done
 
 
+_SAID: list[bool] = []
+
+
+def _no_compiler_said() -> None:
+    """Say once per process, on the package's log (one line on the console), that simulations run slowly."""
+    if not _SAID:
+        _SAID.append(True)
+        _log.warning("no C compiler (gcc) on PATH: simulating on CasADi's virtual machine (slower); install gcc")
+
+
 def compile_loop(fn: ca.Function) -> CompiledLoop:
     """Compile fn (signature (x, u_k, consts...) -> (x_next, y)) and its loop; cached on disk."""
     cc = compiler()
     if cc is None:
-        warnings.warn("no C compiler found: using the CasADi virtual machine (slower)", RuntimeWarning, stacklevel=1)
+        _no_compiler_said()
         return CompiledLoop(fn, None)
     with tempfile.TemporaryDirectory() as tmp:
         srcs = generate_sources(fn, Path(tmp))
@@ -123,7 +137,8 @@ def compile_loop(fn: ca.Function) -> CompiledLoop:
             out = Path(tmp) / lib.name
             res = subprocess.run([*cmd, "-I", tmp, str(srcs[0]), str(srcs[2]), "-o", str(out), "-lm"], capture_output=True, text=True)
             if res.returncode != 0:
-                warnings.warn(f"C compilation failed ({res.stderr.strip()[:300]}); using the CasADi VM", RuntimeWarning, stacklevel=1)
+                why = res.stderr.strip()[:300]
+                _log.warning("C compilation of %s failed (%s); simulating on CasADi's virtual machine (slower)", fn.name(), why)
                 return CompiledLoop(fn, None)
             tmp_lib = cache_dir() / (lib.name + f".{os.getpid()}.tmp")
             shutil.copyfile(out, tmp_lib)
@@ -173,7 +188,7 @@ class NativeFunction:
         """Compile (cached) and bind a CasADi function."""
         loop = compiled_loop(fn)
         if loop.lib_path is None:
-            raise RuntimeError("no C compiler: cannot bind a native function")
+            raise UserError("the digital twin needs a C compiler (gcc); none found on PATH")
         return NativeFunction(
             loop.lib_path,
             fn.name(),
