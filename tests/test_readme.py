@@ -634,7 +634,7 @@ def _selected(collected: dict[str, list[str]], expr: str) -> list[str]:
 def test_tier_entries_select_what_the_docs_say(collected):
     """The fast tier leaves out the heavy and slow checks, the default leaves out the slow ones, -m slow picks
     the slow ones, and a file given by name has tests."""
-    addopts = re.search(r"^addopts = \"-m '(.+)'\"", (ROOT / "pyproject.toml").read_text(encoding="utf-8"), re.M)
+    addopts = re.search(r"^addopts = \"-m '([^']+)'[^\"]*\"", (ROOT / "pyproject.toml").read_text(encoding="utf-8"), re.M)
     assert addopts is not None
     default = _selected(collected, addopts.group(1))
     for cmd, e in entries(Tier):

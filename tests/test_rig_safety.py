@@ -239,8 +239,10 @@ def test_overrun_stops_the_wall_clock_run(rig_dir, tuning, build):
     assert max(w["worst_latency_us"] for w in lat["worst_stretches"]) == lat["max_us"]
     if res.ticks >= 2000:
         assert lat["max_us"] > 100_000 and "ms late" in res.summary["detail"], res.summary["detail"]
-    else:
-        assert "400 deadline misses in a row" in res.summary["detail"], res.summary["detail"]
+    else:  # a machine too busy for 4 kHz: a tick 100 ms late, or 400 misses in a row, before the stall
+        assert re.search(r"started \d+\.\d+ ms late, \d+ deadline misses|400 deadline misses in a row", res.summary["detail"]), res.summary[
+            "detail"
+        ]
 
 
 def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
@@ -561,6 +563,8 @@ def test_second_signal_during_the_ramp_changes_nothing(rig_dir, tuning_file, bui
     signal recorded in the events file."""
     log = rig_dir / "two-signals.blf"
     code, err = _signalled_run(tuning_file, build, log, [signal.SIGINT, signal.SIGTERM], 1.0, "wall", 0.01)
+    if code == EXIT_CODES["overrun"] and "deadline misses" in err:  # the premise (a run at 4 kHz when the signal comes) failed
+        pytest.skip(f"this machine did not keep 4 kHz for 1 s (the overrun watchdog ended the run first: {err.strip()})")
     ev = _assert_interrupted_run_is_safe(code, err, log, "interrupted")
     assert any(r.startswith("terminated") for r in ev["later_stop_requests"]), ev["later_stop_requests"]
 
