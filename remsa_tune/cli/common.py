@@ -106,6 +106,25 @@ def _tuned_params(args, tuning, given):
     return tuning.params_for(given, args.plant_differs)
 
 
+def _scenario(args, compensation: str, **extra):
+    """The validated Scenario of the shared scenario options (simulate, run), for this compensation; extra
+    fields a command adds (simulate's sensor noise)."""
+    from ..scenario import Scenario
+
+    return Scenario(
+        c_em_N_s_m=args.cem,
+        cem_profile=_cem_profile(args),
+        compensation=compensation,
+        road_class=args.road_class,
+        speed_kmh=args.speed_kmh,
+        road_convention=args.road_convention,
+        duration_s=args.duration,
+        seed=args.seed,
+        road_file=args.road,
+        **extra,
+    ).validate()
+
+
 def _cem_profile(args):
     from ..cem_profile import CemProfile
 

@@ -8,13 +8,13 @@ from __future__ import annotations
 from ...errors import UserError
 from ...scenario import Scenario
 from ..common import (
-    _cem_profile,
     _deployment_gate,
     _given_params,
     _noise_seed,
     _plant,
     _rig_report,
     _rig_settings,
+    _scenario,
     _targets,
     _truth,
     _tuned_params,
@@ -112,22 +112,11 @@ def _run(args, stop) -> int:
     from ...rig.can_io import check_loop_on_bus
     from ...rig.loop import bus_config
     from ...rig.workflow import load_verified_tuning, run_rig, sensor_noise_report
-    from ...sim.simulate import Scenario
 
     given = _given_params(args)
     tuning = load_verified_tuning(args.tuning)
     params = _tuned_params(args, tuning, given)
-    sc = Scenario(
-        c_em_N_s_m=args.cem,
-        cem_profile=_cem_profile(args),
-        compensation=tuning.compensation,
-        road_class=args.road_class,
-        speed_kmh=args.speed_kmh,
-        road_convention=args.road_convention,
-        duration_s=args.duration,
-        seed=args.seed,
-        road_file=args.road,
-    ).validate()
+    sc = _scenario(args, tuning.compensation)
     limits, rt_opts, watchdog = _rig_settings(args, params)
     noise_seed = _noise_seed(args)
     targets = _targets(args, params)

@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from ..common import _cem_profile, _given_params, _plant, _plant_line, _tuned_params, _tuning, _warn
+from ..common import _given_params, _plant, _plant_line, _scenario, _tuned_params, _tuning, _warn
 from ..options import _cem_profile_arg, _out_args, _path, _scenario_args, _sensor_noise_arg, _tuned_param_args
 
 
@@ -29,24 +29,13 @@ def add_parser(sub) -> None:
 def cmd_simulate(args) -> int:
     from ...reports import plots
     from ...reports.output import claim, run_dir, to_json, write_table
-    from ...sim.simulate import Scenario, simulate
+    from ...sim.simulate import simulate
 
     given = _given_params(args)
     tuning = _tuning(args.tuning)
     params = _tuned_params(args, tuning, given)
-    sc = Scenario(
-        c_em_N_s_m=args.cem,
-        cem_profile=_cem_profile(args),
-        compensation=args.compensation,
-        road_class=args.road_class,
-        speed_kmh=args.speed_kmh,
-        road_convention=args.road_convention,
-        duration_s=args.duration,
-        seed=args.seed,
-        road_file=args.road,
-        sensor_noise_deg=args.sensor_noise[0] if args.sensor_noise else None,
-        sensor_noise_N=args.sensor_noise[1] if args.sensor_noise else None,
-    ).validate()
+    noise = args.sensor_noise or (None, None)
+    sc = _scenario(args, args.compensation, sensor_noise_deg=noise[0], sensor_noise_N=noise[1])
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
     out = run_dir(args.out, "simulate")
