@@ -139,3 +139,55 @@ def test_fmu_into_a_folder_that_is_not_empty_is_refused_without_force(fmu_build,
     code, _, err = run_cli(capsys, "codegen", tf, "--out", folder, "--fmu")
     assert_one_line_error(code, err, "--force")
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+@pytest.fixture(scope="module")
+def preview_fmu(tmp_path_factory):
+    """`codegen tuning.json --cem 500 --fmu` on a preview tuning (lead 2 ms): the step takes H samples
+    ahead and a valid flag."""
+    from remsa_tune.cli import main
+    from remsa_tune.tuning import load_tuning
+
+    d = tmp_path_factory.mktemp("fmu_preview")
+    params = P.nominal().replace("preview fmu test", preview_lead_s=0.002)
+    tf = Tuning.from_params(params, "preview", scheduled=True).write(d / "tuning.json")
+    assert main(["codegen", str(tf), "--out", str(d / "b"), "--cem", "500", "--fmu"]) == 0
+    return d / "b", json.loads((d / "b" / "manifest.json").read_text()), load_tuning(tf), params
+
+
+def test_preview_fmu_takes_the_samples_ahead_and_gives_the_step_current(preview_fmu):
+    """A preview mode's FMU has one input per road sample of the step's road input (w, w_ahead[1..H],
+    preview_valid, in the step's order), passes fmpy's validation, and driven with a `simulate` run's
+    readings and that run's road window it gives the run's drive current to 1e-9 at every tick."""
+    from remsa_tune.road_file import road_sequence
+
+    folder, man, tuning, params = preview_fmu
+    H = man["n_preview"]
+    assert H > 0
+    fmu = str(folder / man["fmu"]["file"])
+    assert validate_fmu(fmu) == []
+    md = fmpy.read_model_description(fmu)
+    road_in = ["w", *(f"w_ahead[{j}]" for j in range(1, H + 1)), "preview_valid"]
+    inputs = [v.name for v in md.modelVariables if v.causality == "input"]
+    assert inputs == ["theta_l_rad", "F_p_N", "p_a_Pa", "p_b_Pa", *road_in, "c_em_N_s_m"]
+
+    Ts = params.controller.Ts
+    sc = Scenario(c_em_N_s_m=500.0, duration_s=1.0, seed=7, sensor_noise_deg=0.0, sensor_noise_N=0.0)
+    run = simulate(params, sc, tuning=tuning)
+    s, n = run.signals, run.n_steps
+    W, _, _, _ = road_sequence(sc, tuning.plant(params), n, H)
+    assert W[:, -1].all() and np.max(np.abs(s["i_in_A"])) > 5.0  # the preview is valid throughout; the loop works
+    t = np.maximum((np.arange(n) - 0.5) * Ts, 0.0)
+    cols = {"theta_l_rad": s["theta_l_rad"], "F_p_N": s["F_p_N"], "p_a_Pa": np.full(n, PRECHARGE_PA)}
+    cols |= {"p_b_Pa": np.full(n, PRECHARGE_PA), "c_em_N_s_m": np.full(n, sc.c_em_N_s_m)}
+    cols |= {name: W[:, j] for j, name in enumerate(road_in)}
+    signals = np.zeros(n, dtype=[("time", float), *((k, float) for k in cols)])
+    signals["time"] = t
+    for k, v in cols.items():
+        signals[k] = v
+    kw = dict(start_time=0.0, stop_time=n * Ts, step_size=Ts, output_interval=Ts, output=["i_in_A"], fmi_type="CoSimulation")
+    i_fmu = fmpy.simulate_fmu(fmu, input=signals, **kw)["i_in_A"][1:]
+    assert np.max(np.abs(i_fmu - s["i_in_A"])) <= 1e-9
+    # the samples ahead matter: the same run with the preview withheld (valid 0) commands another current
+    signals["preview_valid"] = 0.0
+    assert np.max(np.abs(fmpy.simulate_fmu(fmu, input=signals, **kw)["i_in_A"][1:] - i_fmu)) > 1e-3

@@ -7,7 +7,8 @@ arguments, taking every size and position from the generated header (``REMSA_RT_
 of names that wrote those macros. The FMU carries its sources (the FMI 2.0 headers from fmpy's
 copy of the standard's), so a real-time target can rebuild it for its own platform.
 
-Value references, in this order: the measurements (inputs), the road sample ``w`` (input), the
+Value references, in this order: the measurements (inputs), the road input (``w``; for a preview
+mode also the samples ahead ``w_ahead[1]`` .. ``w_ahead[H]`` and ``preview_valid``: inputs), the
 scenario (``c_em_N_s_m`` input, the road's coefficients fixed parameters), the drive current
 ``i_in_A`` and the step's outputs ``y.*`` (outputs), the watchdog limits ``limit.*`` (tunable
 parameters); the booleans ``flag.*`` and ``any_flag`` (outputs); the string ``tuning_digest``.
@@ -79,15 +80,22 @@ def fmi_headers() -> Path:
     return d
 
 
-def variables(w_doc: str, precharge_Pa: float, scenario, limits) -> list[dict]:
-    """The FMU's variables in value-reference order (see the module docstring)."""
+def variables(w_doc: str, precharge_Pa: float, scenario, limits, n_preview: int = 0) -> list[dict]:
+    """The FMU's variables in value-reference order (see the module docstring). ``n_preview``: the
+    road samples ahead the step takes (H); the road input is then H + 2 inputs, in the step's order."""
     real_in = dict(causality="input", variability="discrete", type="Real")
     out = [
         {**real_in, "name": n, "start": precharge_Pa if n in ("p_a_Pa", "p_b_Pa") else 0.0, "description": DESCRIPTIONS.get(n, n)}
         for n in RT_MEASUREMENTS
     ]
-    what = "the road's driving noise w_k of this tick (randn x the road convention's scale, models/road.py)" if w_doc == "w" else w_doc
+    what = "the road's driving noise w_k of this tick (randn x the road convention's scale, models/road.py)"
     out.append({**real_in, "name": "w", "start": 0.0, "description": what})
+    for j in range(1, n_preview + 1):
+        what = f"the road sample w_(k+{j}), {j} ticks ahead (preview)"
+        out.append({**real_in, "name": f"w_ahead[{j}]", "start": 0.0, "description": what})
+    if n_preview:
+        what = "1 while every sample ahead is known, else 0: the step fades to causal MF (docs/preview.md)"
+        out.append({**real_in, "name": "preview_valid", "start": 0.0, "description": what})
     for n, v in zip(SCENARIO, scenario):
         kind = real_in if n == "c_em_N_s_m" else dict(causality="parameter", variability="fixed", type="Real")
         out.append({**kind, "name": n, "start": float(v), "description": DESCRIPTIONS.get(n, n)})
@@ -151,7 +159,9 @@ def model_description(model_id: str, guid: str, digest: str, Ts_s: float, source
     )
 
 
-def package(out: Path, name: str, cc: str, digest: str, Ts_s: float, precharge_Pa: float, scenario, limits, w_doc: str) -> dict:
+def package(
+    out: Path, name: str, cc: str, digest: str, Ts_s: float, precharge_Pa: float, scenario, limits, w_doc: str, n_preview: int = 0
+) -> dict:
     """Write ``out/<model id>.fmu`` around the step ``name`` already emitted into ``out``; its record
     for the manifest (file, model identifier, GUID, FMI version, platform)."""
     plat = fmi_platform()
@@ -177,7 +187,7 @@ def package(out: Path, name: str, cc: str, digest: str, Ts_s: float, precharge_P
         (src / "remsa_fmu_config.h").write_text(
             f'/* remsa-tune generated: this FMU\'s identity */\n#define REMSA_FMU_GUID "{guid}"\n#define REMSA_FMU_DIGEST "{digest}"\n'
         )
-        vars_ = variables(w_doc, precharge_Pa, scenario, limits)
+        vars_ = variables(w_doc, precharge_Pa, scenario, limits, n_preview)
         sources = ["remsa_fmu.c", f"{name}.c", "remsa_rt_data.c"]
         (root / "modelDescription.xml").write_text(model_description(model_id, guid, digest, Ts_s, sources, vars_))
         binaries = root / "binaries" / plat
