@@ -18,6 +18,8 @@ from pathlib import Path
 import can
 import pytest
 from test_rig import (  # noqa: F401 - fixtures, found by name
+    FAULT_CASES,
+    RAMP_TICKS,
     _remote_server,
     _scenario,
     _stop,
@@ -31,6 +33,7 @@ from test_rig import (  # noqa: F401 - fixtures, found by name
 from remsa_tune import params as P
 from remsa_tune.resources import data_path
 from remsa_tune.rig import drive_link as dl
+from remsa_tune.rig.can_io import FAULTS, STATES, codecs
 from remsa_tune.rig.canopen_node import EMCY_HEARTBEAT, CanopenTwinNode
 from remsa_tune.rig.safety import EXIT_CODES
 from remsa_tune.rig.workflow import run_rig
@@ -155,6 +158,74 @@ def test_canopen_fault_stop_sends_quick_stop(tuning, build, rig_dir):
     tp = [m for m in frames if m.arbitration_id == TPDO1]
     assert _tpdo1_current_permille(tp[-1]) == 0
     assert bytes([m for m in frames if m.arbitration_id == NMT][-1].data) == bytes([dl.NMT_STOP, NODE])
+
+
+@pytest.mark.parametrize("reason", [r for r in FAULT_CASES if r != "interrupted"])
+def test_every_watchdog_stop_over_canopen_is_on_the_bus(tuning, build, rig_dir, reason):
+    """Each watchdog fault of the native tests (sensor time-out, stale counter, checksum, angle, pressure and
+    current limits), now over CANopen: a listener sees the loop's ramp of the RPDO target to exactly 0 A (one
+    SYNC per step, the drive still enabled), then quick stop and disable voltage, the drive's quick stop active
+    and switch on disabled with its current 0, NMT stop, and the bench's REmSA off and STATUS fault with the
+    reason's code."""
+    kw = dict(FAULT_CASES[reason])
+    res, frames = _run(tuning, build, rig_dir, f"fault-{reason}", "canopen", scenario=_scenario(duration_s=2.0), **kw)
+    assert res.reason == reason, res.summary["detail"]
+    assert res.exit_code == EXIT_CODES[reason] == 3 and 0 < res.ticks < 8000
+    assert res.summary["safe_stop"]["ok"] is True
+    _assert_quick_stop_on_the_bus(frames, reason)
+
+
+def test_an_estop_frame_over_canopen_is_a_quick_stop_on_the_bus(tuning, build, rig_dir):
+    """An ESTOP frame from a third node while the loop drives over CANopen: reason estop, and the same safe
+    tail on the bus (ramp, quick stop, disable voltage, NMT stop, REmSA off, STATUS fault estop)."""
+    channel, done = "remsa-canopen-fault-estop", {}  # _run's channel for the name fault-estop
+    operator = can.Bus(interface="virtual", channel=channel)
+
+    def target():
+        done["result"] = _run(tuning, build, rig_dir, "fault-estop", "canopen", scenario=_scenario(duration_s=10.0))  # on channel
+
+    th = threading.Thread(target=target, daemon=True)
+    th.start()
+    try:
+        seen, bound = 0, time.monotonic() + 60  # a bound, not a timing assertion
+        while seen < 2000 and time.monotonic() < bound:
+            m = operator.recv(timeout=1.0)
+            seen += m is not None and m.arbitration_id == TPDO1
+        assert seen == 2000
+        estop = codecs()["ESTOP"]
+        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}), is_extended_id=False))
+        th.join(timeout=60)
+    finally:
+        operator.shutdown()
+    assert not th.is_alive()
+    res, frames = done["result"]
+    assert res.reason == "estop" and res.exit_code == 3 and res.summary["safe_stop"]["ok"] is True
+    _assert_quick_stop_on_the_bus(frames, "estop")
+
+
+def _assert_quick_stop_on_the_bus(frames, reason: str) -> None:
+    """A stop that is not a completion, as a second listener saw it (see the two tests above)."""
+    # the ramp: the last RPDOs with enable operation carry the target current (mA) down to exactly 0
+    rpdo = [m for m in frames if m.arbitration_id == RPDO1]
+    cw = [int.from_bytes(m.data[:2], "little") for m in rpdo]
+    last_enabled = max(i for i, c in enumerate(cw) if c == dl.CW_ENABLE_OPERATION)
+    ramp = [int.from_bytes(m.data[3:7], "little", signed=True) for m in rpdo[last_enabled - RAMP_TICKS : last_enabled + 1]]
+    assert ramp[-1] == 0 and all(abs(b) <= abs(a) for a, b in zip(ramp, ramp[1:])), ramp
+    assert cw[last_enabled + 1 :] == [dl.CW_QUICK_STOP, dl.CW_DISABLE_VOLTAGE]
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(SYNC) == ids.count(TPDO1)  # every step of the ramp and of the stop is a SYNC cycle
+    states = _states(frames)
+    assert states[-3:] == ["OPERATION ENABLED", "QUICK STOP ACTIVE", "SWITCH ON DISABLED"], states
+    tp = [m for m in frames if m.arbitration_id == TPDO1]
+    assert _tpdo1_current_permille(tp[-1]) == 0
+    assert bytes([m for m in frames if m.arbitration_id == NMT][-1].data) == bytes([dl.NMT_STOP, NODE])
+    assert TPDO1 not in ids[len(ids) - 1 - ids[::-1].index(NMT) :]  # a stopped node answers no SYNC
+    # the bench side: REmSA off, then STATUS fault with this reason's code
+    remsa, status = codecs()["REMSA_CMD"], codecs()["STATUS"]
+    last_remsa = [remsa.decode(m.data) for m in frames if m.arbitration_id == remsa.frame_id][-1]
+    last_status = [status.decode(m.data) for m in frames if m.arbitration_id == status.frame_id][-1]
+    assert last_remsa["REM_Enable"] == 0 and last_remsa["REM_Damping"] == 0.0
+    assert last_status["ST_State"] == STATES["fault"] and last_status["ST_Fault"] == FAULTS[reason]
 
 
 def test_fault_reset_brings_a_faulted_drive_to_operation_enabled():

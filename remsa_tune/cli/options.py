@@ -237,7 +237,7 @@ def _rig_args(parser: argparse.ArgumentParser, log_default: str, defaults: bool 
         help="on the virtual interface, do not start the in-process twin (another process serves it)",
     )
     p.add_argument(
-        "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .asc/.csv/.log by extension); default " + log_default
+        "--log", metavar="PATH", type=_path, help="CAN log (BLF by default; .mf4/.asc/.csv/.log by extension); default " + log_default
     )
     from ..rig.safety import Watchdog
 
