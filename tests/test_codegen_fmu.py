@@ -191,3 +191,36 @@ def test_preview_fmu_takes_the_samples_ahead_and_gives_the_step_current(preview_
     # the samples ahead matter: the same run with the preview withheld (valid 0) commands another current
     signals["preview_valid"] = 0.0
     assert np.max(np.abs(fmpy.simulate_fmu(fmu, input=signals, **kw)["i_in_A"][1:] - i_fmu)) > 1e-3
+
+
+def test_the_fmu_is_rebuilt_from_its_own_sources_by_fmpy(fmu_build, tmp_path):
+    """What a target does with the sources: the FMU without its binary, rebuilt by fmpy's own build
+    (fmpy.build, CMake, the FMU's SourceFiles list), passes validation and commands the current of the
+    shipped binary to 1e-9 on the same inputs."""
+    import shutil
+
+    if shutil.which("cmake") is None:
+        pytest.skip("fmpy's source build needs cmake, which is not on PATH")
+    from fmpy.build import build_platform_binary
+
+    folder, rep, _ = fmu_build
+    fmu = _fmu(folder, rep)
+    src = tmp_path / "unzipped"
+    zipfile.ZipFile(fmu).extractall(src)
+    shutil.rmtree(src / "binaries")
+    (tmp_path / "cmake").mkdir()
+    build_platform_binary(src, build_dir=tmp_path / "cmake")
+    md = fmpy.read_model_description(str(src))
+    assert (src / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so").is_file()
+    rebuilt = tmp_path / "rebuilt.fmu"
+    shutil.make_archive(str(rebuilt.with_suffix("")), "zip", src)
+    rebuilt.with_suffix(".zip").rename(rebuilt)
+    assert validate_fmu(str(rebuilt)) == []
+    Ts, n = float(md.defaultExperiment.stepSize), 400
+    k = np.arange(n)
+    sig = np.zeros(n, dtype=[("time", float), ("theta_l_rad", float), ("F_p_N", float), ("w", float)])
+    sig["time"], sig["theta_l_rad"] = np.maximum((k - 0.5) * Ts, 0.0), 2e-3 * np.sin(2 * np.pi * k / 80)
+    sig["F_p_N"], sig["w"] = 300.0 * np.cos(2 * np.pi * k / 50), np.random.default_rng(1).standard_normal(n) * 0.1
+    kw = dict(stop_time=n * Ts, step_size=Ts, output_interval=Ts, input=sig, output=["i_in_A"])
+    a, b = fmpy.simulate_fmu(str(fmu), **kw)["i_in_A"], fmpy.simulate_fmu(str(rebuilt), **kw)["i_in_A"]
+    assert np.max(np.abs(a)) > 1.0 and np.max(np.abs(a - b)) <= 1e-9
