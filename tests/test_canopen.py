@@ -296,6 +296,43 @@ def test_lost_master_in_process_reacts_as_0x6007_says():
             b.shutdown()
 
 
+@pytest.mark.parametrize(("option", "states"), [(2, ["SWITCH ON DISABLED"]), (3, ["QUICK STOP ACTIVE", "SWITCH ON DISABLED"])])
+def test_lost_master_with_another_abort_option(tmp_path, option, states):
+    """0x6007 = 2 (disable voltage) or 3 (quick stop) in the EDS: on the lost master the drive's current is 0 at
+    once and it goes through those states (not FAULT), with the heartbeat EMCY 0x8130 on the bus."""
+    eds = tmp_path / f"abort{option}.eds"
+    old = "[6007]\nParameterName=Abort connection option code\nObjectType=0x7\nDataType=0x0003\nAccessType=rw\nDefaultValue=1\n"
+    assert old in EDS.read_text()
+    eds.write_text(EDS.read_text().replace(old, old.replace("DefaultValue=1", f"DefaultValue={option}")))
+    ch = f"remsa-canopen-abort{option}"
+    twin_bus, master_bus, listener = (can.Bus(interface="virtual", channel=ch) for _ in range(3))
+    try:
+        twin = CanopenTwinNode(twin_bus, P.nominal(), eds)
+        assert twin.abort_option == option
+
+        def put(msg, _log):
+            master_bus.send(msg)
+            twin.service()
+
+        drive = dl.CanopenDrive(put, eds)
+        drive.start(None, lambda t: [drive.on_frame(m) for m in _drain(master_bus)])
+        for _ in range(50):
+            drive.send_current(5.0, None)
+        assert twin.current == pytest.approx(5.0) and twin.state == "OPERATION ENABLED"
+        _drain(listener)
+        assert twin.watch_master(twin.t_master + twin.timeout_s * 1.1)  # the clock of the check, not a sleep
+        assert twin.current == 0.0 and twin.state == states[-1]
+        frames = _drain(listener)
+        assert _states(frames) == states
+        assert all(int.from_bytes(m.data[2:4], "little", signed=True) == 0 for m in frames if m.arbitration_id == TPDO2)
+        emcy = [m for m in frames if m.arbitration_id == EMCY]
+        assert len(emcy) == 1 and int.from_bytes(emcy[0].data[:2], "little") == EMCY_HEARTBEAT
+    finally:
+        twin.stop()
+        for b in (twin_bus, master_bus, listener):
+            b.shutdown()
+
+
 def test_a_torque_target_carries_the_current_in_per_mille_of_the_rated_current(tmp_path):
     """An EDS whose RPDO maps the target torque 0x6071 instead of 0x2071: the master sends mode 10 (cyclic
     synchronous torque) and per mille of 0x6075, the drive applies it (to its 70 mA resolution)."""

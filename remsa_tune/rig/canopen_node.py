@@ -173,12 +173,12 @@ class CanopenTwinNode(TwinNode):
         if self.abort_option == 0:
             return
         self.current = self.target_A = 0.0
+        try:  # the heartbeat error is reported whatever the reaction (CiA 301: EMCY 0x8130)
+            self.local.emcy.send(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
+        except can.CanError:
+            pass
         if self.abort_option == 1:
             self.error_code = EMCY_HEARTBEAT
-            try:
-                self.local.emcy.send(EMCY_HEARTBEAT, ERROR_REGISTER_COMMUNICATION)
-            except can.CanError:
-                pass
             self._set_state("FAULT")
         elif self.abort_option == 3 and self.state == "OPERATION ENABLED":
             self._set_state("QUICK STOP ACTIVE")
