@@ -347,6 +347,9 @@ class Campaign:
         #: a stop request shared with the caller's signal handlers: the bench runs end on it, and no stage starts after it
         self.stop = stop
         # absolute: the stage records name their files, and a resume may run from another directory
+        from .optimise.scenarios import check_scheduler
+
+        check_scheduler(scheduler)  # before any stage, and in a dry run that never uses it
         self.spec, self.folder, self.scheduler = spec, Path(folder).absolute(), scheduler
         self.stages: list[Stage] = []
         base = {

@@ -467,6 +467,24 @@ case(
     "codegen-edited-tuning", ("codegen", "{d}/tuning_edited.json", "--out", "{d}/out"), "tuning_edited.json", "does not match the contents"
 )
 case("codegen-tuning-without-digest", ("codegen", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "tuning_nodigest.json", "no digest")
+# every command that builds or simulates a tuning's controller verifies its digest, as codegen and run do (issue 20)
+for _cmd in (SIM, ("analyse",), ("capability", "--classes", "A", "--speeds", "30")):
+    case(
+        f"{_cmd[0]}-edited-tuning",
+        (*_cmd, "--tuning", "{d}/tuning_edited.json", "--out", "{d}/out"),
+        "tuning_edited.json: digest",
+        "does not match the contents",
+    )
+    case(f"{_cmd[0]}-tuning-without-digest", (*_cmd, "--tuning", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "no digest")
+# a dry run checks the scheduler it would use, as the run does; an empty --map or --reference is refused, never skipped
+for _s in ("", "bogus"):
+    case(
+        f"campaign-dry-run-scheduler-{_s or 'empty'}",
+        ("campaign", "{d}/campaign_good.toml", "--dry-run", "--out", "{d}/out", "--scheduler", _s),
+        f"--scheduler '{_s}': not 'local', 'synchronous' or a Dask address tcp://HOST:PORT",
+    )
+case("identify-map-empty", ("identify", "{d}/none.csv", "--map", ""), "argument --map: an empty value")
+case("identify-reference-empty", ("identify", "{d}/none.csv", "--reference", " "), "argument --reference: an empty value")
 case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")
 
 # settings beyond what the hardware and the frames carry (issue 20; docs/limits.md)
@@ -506,6 +524,7 @@ def folder(tmp_path):
     t = json.loads((tmp_path / "tuning_good.json").read_text(encoding="utf-8"))
     (tmp_path / "tuning_edited.json").write_text(json.dumps({**t, "pid": {**t["pid"], "P": 30.0}}), encoding="utf-8")
     (tmp_path / "tuning_nodigest.json").write_text(json.dumps({k: v for k, v in t.items() if k != "digest"}), encoding="utf-8")
+    (tmp_path / "campaign_good.toml").write_text("[[sweeps]]\nduration_s = 2\n", encoding="utf-8")
     os.mkfifo(tmp_path / "fifo")  # a reader that opens it blocks until a writer comes
     (tmp_path / "zero").symlink_to("/dev/zero")  # endless
     return tmp_path

@@ -73,12 +73,13 @@ def _plant_line(plant: dict) -> str:
 
 
 def _tuning(path):
+    """The --tuning of a command that builds or simulates its controller: its digest verified, as run's
+    and codegen's are (a hand-edited tuning is refused; a trim goes through `tuning set`)."""
     if not path:
         return None
-    from ..rig.workflow import known_mode
-    from ..tuning import load_tuning
+    from ..rig.workflow import load_verified_tuning
 
-    return known_mode(load_tuning(path), path)
+    return load_verified_tuning(path)
 
 
 def _setup(params, mode, c_em, tuning):

@@ -63,6 +63,22 @@ CONNECT_TIMEOUT_S = 10.0
 WORKER_WAIT_S = 120.0
 
 
+def check_scheduler(scheduler: str | None) -> None:
+    """Refuse a scheduler that is neither None, "local", "synchronous" nor a Dask address with a host
+    and a port (distributed's own parser; nothing is contacted): an empty or misspelt value is one
+    UserError before anything runs, even where the scheduler is not used (a campaign's dry run)."""
+    if scheduler is None or scheduler in ("local", "synchronous"):
+        return
+    from distributed.comm.addressing import get_address_host_port
+
+    try:
+        get_address_host_port(scheduler)
+    except (ValueError, TypeError) as exc:
+        raise UserError(
+            f"scheduler {scheduler!r}: not 'local', 'synchronous' or a Dask address tcp://HOST:PORT ({exc})", "scheduler"
+        ) from None
+
+
 def _probe_scheduler(address: str, timeout_s: float) -> None:
     """Connect and handshake with a Dask scheduler within ``timeout_s`` (a port that answers
     HTTP, or anything else that accepts the connection and never handshakes, must not hang)."""
@@ -106,7 +122,7 @@ def _client(scheduler: str | None, n_cases: int, worker_wait_s: float):
         from dask.distributed import Client, LocalCluster
     except ImportError:
         raise UserError("scenario maps need dask.distributed (pip install 'dask[distributed]')") from None
-    if scheduler in (None, "", "local"):
+    if scheduler in (None, "local"):
         cluster = LocalCluster(
             n_workers=max(1, min(n_cases, os.cpu_count() or 1)),
             threads_per_worker=1,
@@ -141,6 +157,7 @@ def run_cases(cases: list[Case], scheduler: str | None = None, progress: bool = 
     ``scheduler``: None or "local" (a local cluster), "synchronous" (in-process), or the address
     of a running Dask scheduler. Progress: one tqdm line on a terminal, a log line at the end.
     """
+    check_scheduler(scheduler)
     t0 = time.perf_counter()
     with bar(len(cases), "scenarios", progress, unit="run") as pb:
         if scheduler == "synchronous":

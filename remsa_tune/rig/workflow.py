@@ -49,7 +49,7 @@ def load_verified_tuning(path: str | Path) -> Tuning:
         raw = {}
     recorded = raw.get("digest")
     if not isinstance(recorded, str) or not recorded:
-        raise UserError(f"{path}: no digest; a tuning that goes on the rig must be written by remsa-tune optimise")
+        raise UserError(f"{path}: no digest; a tuning must be written by remsa-tune optimise (or trimmed by remsa-tune tuning set)")
     as_written = {k: raw.get(k) for k in tuning.as_dict(with_figures=False)}
     own = hashlib.sha256(json.dumps(as_written, sort_keys=True).encode()).hexdigest()[:16]
     if recorded not in (own, tuning.digest()):

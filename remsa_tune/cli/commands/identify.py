@@ -5,12 +5,20 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ...errors import UserError
 from ...inputs import bounded
 from ..common import _params, _truth
 from ..options import _in_file, _param_args, _path
+
+
+def _given(text: str) -> str:
+    """--map and --reference: an empty value (an unset shell variable) is refused, never skipped."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty value (an unset variable?)")
+    return text
 
 
 def add_parser(sub) -> None:
@@ -34,6 +42,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--map",
         metavar="STD=NAME[:UNIT]",
+        type=_given,
         action="append",
         default=[],
         help="signal names and units, e.g. i_in_A=Iq:mA,theta_deg=Angle:rad,p_a_bar=PA:kPa",
@@ -41,6 +50,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--reference",
         metavar="SPEC",
+        type=_given,
         help="CAN logs: the sweep reference, chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log "
         "or a table with a theta_ref_deg column (default: the log's <stem>.signals.csv)",
     )
