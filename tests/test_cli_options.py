@@ -163,10 +163,12 @@ def test_codegen_needs_one_tuning(here, capsys, argv, needles):
 
 
 def test_every_command_that_reads_a_tuning_takes_tuning():
-    """--tuning on every command that reads a tuning file (`tuning set` edits the one it names)."""
+    """--tuning on every command that reads a tuning file (`tuning set` too, its positional TUNING kept)."""
     parser = build_parser()
     for cmd in ("analyse", "simulate", "capability", "codegen", "run"):
         assert parser.parse_args([cmd, "--tuning", "x.json"]).tuning == "x.json", cmd
+    args = parser.parse_args(["tuning", "set", "--tuning", "x.json", "pid.P=3.2", "gd.p4=600", "--out", "t.json"])
+    assert args.tuning == "x.json" and args.tuning_file == "pid.P=3.2"  # argparse's first positional: cmd_tuning sorts it
 
 
 # ------------------------------------------------------------------ --seed is the road's, --noise-seed the sensors'

@@ -258,7 +258,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     ),
     "remsa-tune monitor run.blf [--speed 4]": REPLAY,
     "remsa-tune params [--json]": Run(("params", "--json")),
-    "remsa-tune tuning set tuning.json pid.P=3.2 --out trimmed.json": TRIM,
+    "remsa-tune tuning set --tuning tuning.json pid.P=3.2 --out trimmed.json": TRIM,
     "remsa-tune campaign campaign.toml [--out DIR] [--dry-run] [--scheduler ADDR] [--json]": Run(CAMPAIGN),
     "remsa-tune sweep --interface virtual --out sweep.csv": Run(SWEEP_CAN),
     "python3 -m can_remote -i virtual -c rig -H 127.0.0.1 -p 54701": REMOTE,
@@ -305,7 +305,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "remsa-tune simulate --sensor-noise 0 0 --seed N": Run(("simulate", "--sensor-noise", "0", "0", "--seed", "0")),
     "remsa-tune simulate --json": Run(("simulate", "--json")),
     # docs/trimming.md
-    "remsa-tune tuning set tuning.json pid.P=3.2 gd.p4=600 --out trimmed.json": TRIM,
+    "remsa-tune tuning set --tuning tuning.json pid.P=3.2 gd.p4=600 --out trimmed.json": TRIM,
     "remsa-tune codegen trimmed.json --out build": TRIMMED_DEPLOYED,
     "remsa-tune run --tuning trimmed.json --interface virtual": TRIMMED_DEPLOYED,
     # docs/twin-variants.md: identify is refused there, as the page reports

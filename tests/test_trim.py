@@ -23,7 +23,7 @@ def original(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trimmed(original, tmp_path_factory):
-    """`tuning set tuning.json pid.P=3.2 gd.p4=600 --out trimmed.json`: (exit code, stdout, stderr, path, start time)."""
+    """`tuning set --tuning tuning.json pid.P=3.2 gd.p4=600 --out trimmed.json`: (exit code, stdout, stderr, path, start time)."""
     import contextlib
     import io
 
@@ -33,7 +33,7 @@ def trimmed(original, tmp_path_factory):
     t0 = datetime.now(UTC).replace(microsecond=0)
     o, e = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(o), contextlib.redirect_stderr(e):
-        code = main(["tuning", "set", str(original), "pid.P=3.2", "gd.p4=600", "--out", str(out)])
+        code = main(["tuning", "set", "--tuning", str(original), "pid.P=3.2", "gd.p4=600", "--out", str(out)])
     return code, o.getvalue(), e.getvalue(), out, t0
 
 
@@ -83,6 +83,30 @@ def test_a_trim_of_a_trim_keeps_the_history(trimmed, tmp_path, capsys):
     hist = json.loads((tmp_path / "t2.json").read_text())["history"]
     assert [list(h["changed"]) for h in hist] == [["pid.P", "gd.p4"], ["pid.D"]]
     assert hist[1]["from_digest"] == hist[0]["to_digest"]
+
+
+def test_the_positional_tuning_is_the_same_as_tuning(original, trimmed, tmp_path, capsys):
+    """`tuning set TUNING ...` (the older spelling) trims the same controller as `--tuning TUNING ...`."""
+    code, _, err = run_cli(capsys, "tuning", "set", original, "pid.P=3.2", "gd.p4=600", "--out", tmp_path / "t.json")
+    assert code == 0, err
+    assert load_verified_tuning(tmp_path / "t.json").digest() == load_verified_tuning(trimmed[3]).digest()
+
+
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (("--tuning", "{o}", "{t}", "pid.P=3.2"), ["tuning set: two tunings", "and --tuning", "give one"]),
+        (("pid.P=3.2",), ["tuning set: the following arguments are required: TUNING or --tuning FILE"]),
+        (("--tuning", "{o}", "{o}"), ["tuning set: the following arguments are required: NAME=VALUE"]),
+        (("--tuning", "", "pid.P=3.2"), ["argument --tuning: an empty path"]),
+    ],
+)
+def test_two_tunings_or_none_are_refused_in_one_line(argv, needles, original, trimmed, tmp_path, capsys):
+    out = tmp_path / "t.json"
+    args = [a.replace("{o}", str(original)).replace("{t}", str(trimmed[3])) for a in argv]
+    code, stdout, err = run_cli(capsys, "tuning", "set", *args, "--out", out)
+    assert_one_line_error(code, err, *needles)
+    assert stdout == "" and not out.exists()
 
 
 def test_a_trim_that_makes_the_loop_unstable_is_refused_by_the_gate(original, tmp_path, capsys):

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from ...errors import UserError
 from ..common import _params
 from ..options import _param_args, _path
 
@@ -13,12 +14,31 @@ def add_parser(sub) -> None:
     p = sub.add_parser("tuning", help="hand trimming of a tuning, re-checked by the deployment gate")
     tsub = p.add_subparsers(dest="tuning_command", metavar="ACTION", required=True)
     q = tsub.add_parser("set", help="apply named changes (pid.P=3.2 gd.p4=600), re-run the gate and the robustness checks, write")
-    q.add_argument("tuning", metavar="TUNING", type=_path, help="tuning.json (its digest is verified)")
+    q.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json to trim (its digest is verified)")
+    q.add_argument("tuning_file", metavar="TUNING", nargs="?", type=_path, help="the same as --tuning (the older spelling)")
     q.add_argument("changes", nargs="+", metavar="NAME=VALUE", help="pid.*, gd.*, gp.c_em_N_s_m or gp.params.* in SI units")
     q.add_argument("--out", metavar="FILE", type=_path, required=True, help="the trimmed tuning to write")
     q.add_argument("--force", action="store_true", help="allow overwriting --out")
     q.add_argument("--json", action="store_true", help="print the changes, the gate's figures and the before/after figures as JSON")
     _param_args(q)
+
+
+def _tuning_and_changes(args) -> tuple[str, list[str]]:
+    """--tuning, or the positional TUNING (the older spelling), once; and the NAME=VALUE changes.
+
+    argparse hands the first positional to TUNING whenever there are two, so a leading positional
+    without '=' is the tuning, and one with '=' is the first change."""
+    items = [*([args.tuning_file] if args.tuning_file is not None else []), *args.changes]
+    lead = items[0] if items and "=" not in items[0] else None
+    changes = items[1:] if lead is not None else items
+    given = [t for t in (args.tuning, lead) if t is not None]
+    if not given:
+        raise UserError("tuning set: the following arguments are required: TUNING or --tuning FILE (see remsa-tune tuning set --help)")
+    if len(set(given)) > 1:
+        raise UserError(f"tuning set: two tunings, {given[1]} and --tuning {given[0]}; give one (see remsa-tune tuning set --help)")
+    if not changes:
+        raise UserError("tuning set: the following arguments are required: NAME=VALUE (see remsa-tune tuning set --help)")
+    return given[0], changes
 
 
 def cmd_tuning(args) -> int:
@@ -27,6 +47,7 @@ def cmd_tuning(args) -> int:
     from ...rig.workflow import load_verified_tuning
     from ...trim import parse_changes, trim
 
+    args.tuning, args.changes = _tuning_and_changes(args)
     original, params = load_verified_tuning(args.tuning), _params(args)
     rep = trim(original, parse_changes(args.changes), params, args.out, force=args.force)
     if args.json:
