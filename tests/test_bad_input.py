@@ -483,6 +483,8 @@ for _s in ("", "bogus"):
         ("campaign", "{d}/campaign_good.toml", "--dry-run", "--out", "{d}/out", "--scheduler", _s),
         f"--scheduler '{_s}': not 'local', 'synchronous' or a Dask address tcp://HOST:PORT",
     )
+# a bare name too long for the file system is not looked up as a built-in file (os.stat's ENAMETOOLONG): one line
+case("simulate-params-name-too-long", (*SIM, "--params", "x" * 5000, "--out", "{d}/out"), "cannot read parameter file (File name too long)")
 case("identify-map-empty", ("identify", "{d}/none.csv", "--map", ""), "argument --map: an empty value")
 case("identify-reference-empty", ("identify", "{d}/none.csv", "--reference", " "), "argument --reference: an empty value")
 case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")

@@ -32,13 +32,15 @@ def _in_file(text: str) -> str:
     """An input file option: as _path, and a bare name that is no file here but a built-in data file
     (``truth_hot.toml``, ``nominal.toml``, ``road_bump_20mm.csv``, ...) is that file, as in a campaign file."""
     text = _path(text)
-    if Path(text).name == text and not Path(text).exists():
-        from ..resources import data_path
+    from ..resources import data_path
 
-        try:
+    try:
+        if Path(text).name == text and not Path(text).exists():
             return str(data_path(text))
-        except UserError:  # not a built-in file either: the command says the file is not found
-            pass
+    except UserError:  # not a built-in file either: the command says the file is not found
+        pass
+    except OSError:  # a name the file system cannot hold (too long): the command's reader says so in one line
+        pass
     return text
 
 
