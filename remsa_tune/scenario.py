@@ -52,6 +52,9 @@ class Scenario:
     road_convention: str = DEFAULT_ROAD.road_convention
     duration_s: float = 20.0
     seed: int = 0
+    #: seed of the sensor noise's own stream; None: the road seed's (``seed``). The CLI's simulate passes
+    #: its --noise-seed (default 0, as run, sweep and twin), so there a new --seed changes only the road
+    noise_seed: int | None = None
     #: std of the lever-angle [deg] and load-cell [N] readings the real-time side gets (white);
     #: None: the plant's [sensors] table, noise and quantisation (params.SensorParams)
     sensor_noise_deg: float | None = None
@@ -104,8 +107,12 @@ class Scenario:
             _bounded("sensor_noise_deg", self.sensor_noise_deg, 0.0, 10.0, "deg")
         if self.sensor_noise_N is not None:
             _bounded("sensor_noise_N", self.sensor_noise_N, 0.0, 1e5, "N")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
-            raise UserError(f"seed {self.seed!r}: must be an integer from 0 to 2**63-1", "seed")
+        for name in ("seed", "noise_seed"):
+            v = getattr(self, name)
+            if name == "noise_seed" and v is None:  # None: the road seed's stream
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v < 2**63:
+                raise UserError(f"{name} {v!r}: must be an integer from 0 to 2**63-1", name)
         return self
 
 

@@ -133,6 +133,7 @@ def test_simulate_json_has_the_documented_keys(sim_run):
         "road_convention": "paper",
         "duration_s": 2.0,
         "seed": 1,
+        "noise_seed": 0,  # --noise-seed's default, as in run, sweep and twin: not the road's --seed
         "sensor_noise_deg": pytest.approx(sn.angle_std_deg),
         "sensor_noise_N": pytest.approx(sn.force_std_N),
         "cem_profile": None,

@@ -175,15 +175,40 @@ def test_every_command_that_reads_a_tuning_takes_tuning():
 
 
 def test_the_noise_seed_is_noise_seed_everywhere():
-    """run and simulate: --seed is the road seed; sweep, twin and run: --noise-seed the sensor-noise
+    """run and simulate: --seed is the road seed; sweep, twin, run and simulate: --noise-seed the sensor-noise
     seed (sweep and twin, which drive no road, keep --seed as its older spelling)."""
     parser = build_parser()
     assert parser.parse_args(["run", "--tuning", "t.json", "--seed", "4", "--noise-seed", "5"]).seed == 4
     assert parser.parse_args(["run", "--tuning", "t.json", "--noise-seed", "5"]).noise_seed == 5
     assert parser.parse_args(["simulate", "--seed", "4"]).seed == 4
+    assert parser.parse_args(["simulate", "--seed", "4", "--noise-seed", "5"]).noise_seed == 5
     for argv in (["sweep", "--out", "s.csv"], ["twin", "--interface", "virtual"]):
         assert parser.parse_args([*argv, "--noise-seed", "7"]).noise_seed == 7
         assert parser.parse_args([*argv, "--seed", "7"]).seed == 7  # the older spelling
+
+
+def test_simulate_noise_seed_changes_the_noise_and_not_the_road(here, capsys):
+    """simulate --noise-seed: another seed is other sensor noise on the same road (z_road
+    identical, the command differs); --seed is the road; by default the noise seed is 0 (as
+    in run, sweep and twin), and a noise seed equal to the road seed is the library's default stream."""
+    import pandas as pd
+
+    from remsa_tune.scenario import Scenario
+    from remsa_tune.sim.simulate import simulate
+
+    runs = {}
+    for name, argv in (("a", ()), ("b", ("--noise-seed", "5")), ("c", ("--seed", "3")), ("d", ("--seed", "3", "--noise-seed", "3"))):
+        code, out, err = run_cli(capsys, "simulate", "--duration", "0.5", "--out", name, "--json", *argv)
+        assert code == 0, err
+        res = json.loads(out)
+        runs[name] = (res["settings"], pd.read_csv(res["files"]["history"]))
+    (sa, a), (sb, b), (sc, c), (_, d) = runs.values()
+    assert (sa["seed"], sa["noise_seed"]) == (0, 0) and (sb["seed"], sb["noise_seed"]) == (0, 5) and sc["noise_seed"] == 0
+    assert a["z_road_m"].equals(b["z_road_m"])  # the road (the quarter car's demand closes over the measured force)
+    assert not a["i_cmd_A"].equals(b["i_cmd_A"])  # the sensor noise reaches the controller's command
+    assert not a["z_road_m"].equals(c["z_road_m"])  # --seed is the road's
+    lib = simulate(P.nominal(), Scenario(duration_s=0.5, seed=3)).columns()  # noise_seed None: the road seed's stream
+    assert list(lib["i_cmd_A"]) == pytest.approx(list(d["i_cmd_A"]), abs=1e-9)
 
 
 def _data_lines(path: Path) -> list[str]:

@@ -129,9 +129,10 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         u[:, UI.road_white_noise] = W
     u[:, UI.c_em_N_s_m] = sc.cem_samples(n, Ts)
     noise_deg, noise_N = sc.sensor_noise(params)
-    sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N)  # the settings say what was used
-    if noise_deg or noise_N:  # an independent stream: the road does not change
-        angle_draw, force_draw = np.random.default_rng([sc.seed, 1]).standard_normal((n, 2)).T
+    noise_seed = sc.seed if sc.noise_seed is None else sc.noise_seed
+    sc = replace(sc, sensor_noise_deg=noise_deg, sensor_noise_N=noise_N, noise_seed=noise_seed)  # the settings say what was used
+    if noise_deg or noise_N:  # an independent stream: the road does not change, whatever its seed
+        angle_draw, force_draw = np.random.default_rng([noise_seed, 1]).standard_normal((n, 2)).T
         u[:, UI.angle_noise_rad] = angle_draw * noise_deg / DEG_PER_RAD
         u[:, UI.force_noise_N] = force_draw * noise_N
     _, Y, done = loop.run(np.zeros(model.nx), u, np.array([sc.c_em_N_s_m, b, omega0]), theta, coeffs)

@@ -5,8 +5,8 @@
 
 from __future__ import annotations
 
-from ..common import _given_params, _plant, _plant_line, _scenario, _tuned_params, _tuning, _warn
-from ..options import _cem_profile_arg, _out_args, _path, _scenario_args, _sensor_noise_arg, _tuned_param_args
+from ..common import _given_params, _noise_seed, _plant, _plant_line, _scenario, _tuned_params, _tuning, _warn
+from ..options import _cem_profile_arg, _noise_seed_args, _out_args, _path, _scenario_args, _sensor_noise_arg, _tuned_param_args
 
 
 def add_parser(sub) -> None:
@@ -19,6 +19,7 @@ def add_parser(sub) -> None:
         help="tuning.json from optimise (its controller and G_p model; default: the parameter file's own controller)",
     )
     _sensor_noise_arg(p, "of the real-time side (default: the parameter file's [sensors] table, noise and quantisation")
+    _noise_seed_args(p, "the real-time side's readings get (independent of the road's --seed)")
     _cem_profile_arg(p)
     p.add_argument("--format", default="csv", choices=("csv", "parquet"), help="time-history format (default csv)")
     p.add_argument("--plot", action="store_true", help="also draw the tracking plot (Fig 8; adds about 1 s)")
@@ -35,11 +36,12 @@ def cmd_simulate(args) -> int:
     tuning = _tuning(args.tuning)
     params = _tuned_params(args, tuning, given)
     noise = args.sensor_noise or (None, None)
-    sc = _scenario(args, args.compensation, sensor_noise_deg=noise[0], sensor_noise_N=noise[1])
+    sc = _scenario(args, args.compensation, sensor_noise_deg=noise[0], sensor_noise_N=noise[1], noise_seed=_noise_seed(args))
     res = simulate(params, sc, tuning=tuning)
     sc = res.scenario
     out = run_dir(args.out, "simulate")
     stem = f"sim_{sc.compensation}_cem{sc.c_em_N_s_m:g}_{sc.road_class.upper()}{sc.speed_kmh:g}_{sc.road_convention}_s{sc.seed}"
+    stem += f"_n{sc.noise_seed}" if sc.noise_seed else ""  # another noise seed: another file, not a clash
     files = {"history": write_table(res.columns(), claim(out / f"{stem}.{args.format}", args.force), args.force)}
     if args.plot:
         files["tracking_png"] = plots.tracking(
@@ -54,7 +56,7 @@ def cmd_simulate(args) -> int:
     m = res.metrics
     print(
         f"HiL simulation: {plots.LABELS[sc.compensation]}, c_em = {sc.c_em_N_s_m:g} N·s/m, ISO-{sc.road_class.upper()} "
-        f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}"
+        f"{sc.speed_kmh:g} km/h ({sc.road_convention} road), {sc.duration_s:g} s, seed {sc.seed}, noise seed {sc.noise_seed}"
     )
     print(f"  {_plant_line(plant)}")
     print(f"  fit ratio g vs quarter-car stroke demand : {m['fit_ratio_pct']:.2f} %")
