@@ -23,15 +23,15 @@ from .metrics import PEAK_SIGMA
 from .models import road
 from .optimise.scenarios import Case, run_cases
 from .params import Params
-from .scenario import DEFAULT_ROAD, Scenario
+from .scenario import DEFAULT_ROAD, MAP_CLASSES, MAP_SPEEDS_KMH, Scenario
 from .tuning import Tuning, controller_setup
 
 
 def capability_map(
     params: Params,
     tuning: Tuning | None = None,
-    classes=("A", "B", "C", "D"),
-    speeds_kmh=(30.0, 50.0, 70.0, 90.0, 110.0, 130.0),
+    classes=MAP_CLASSES,
+    speeds_kmh=MAP_SPEEDS_KMH,
     cems=(0.0,),
     convention: str = DEFAULT_ROAD.road_convention,
     duration_s: float = 20.0,

@@ -40,6 +40,11 @@ class Road(NamedTuple):
 #: the default road (the paper's operating point)
 DEFAULT_ROAD = Road()
 
+#: the default grid of a capability map (``capability.capability_map`` and `remsa-tune capability`):
+#: ISO 8608 classes x vehicle speeds [km/h], the low speeds included (class A saturates above ~30 km/h)
+MAP_CLASSES = ("A", "B", "C", "D")
+MAP_SPEEDS_KMH = (10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0)
+
 
 @dataclass(frozen=True)
 class Scenario:

@@ -12,6 +12,7 @@ import pytest
 from remsa_tune import capability, gate
 from remsa_tune.cli import build_parser
 from remsa_tune.optimise.robust import RobustOptions
+from remsa_tune.params import PAPER_LOADS_N_S_M
 from remsa_tune.reports.output import to_json
 from remsa_tune.scenario import DEFAULT_ROAD, Road, Scenario
 
@@ -40,6 +41,12 @@ def test_every_default_road_is_the_one_road():
     a = parser.parse_args(["simulate"])
     assert (a.cem, a.compensation, a.duration, a.seed) == (sc.c_em_N_s_m, sc.compensation, sc.duration_s, sc.seed)
     assert parser.parse_args(["capability"]).road_convention == DEFAULT_ROAD.road_convention
+    # one grid: the library's capability_map and `remsa-tune capability` map the same classes and speeds
+    sig, a = inspect.signature(capability.capability_map).parameters, parser.parse_args(["capability"])
+    assert tuple(a.classes) == tuple(sig["classes"].default) == ("A", "B", "C", "D")
+    assert tuple(a.speeds) == tuple(sig["speeds_kmh"].default) == (10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0)
+    # one declaration of the load list: analyse and optimise default to the paper's four loads
+    assert parser.parse_args(["analyse"]).cem == parser.parse_args(["optimise"]).cem == list(PAPER_LOADS_N_S_M)
 
 
 def test_json_has_no_nan_or_infinity_tokens():

@@ -87,6 +87,21 @@ def _tuned_param_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _loads_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """--cem N*s/m ...: the REmSA loads of a command that works over several (analyse, optimise),
+    default the paper's four."""
+    from ..params import PAPER_LOADS_N_S_M
+
+    p.add_argument(
+        "--cem",
+        type=float,
+        nargs="+",
+        default=list(PAPER_LOADS_N_S_M),
+        metavar="N*s/m",
+        help=f"{what} (default {' '.join(f'{c:g}' for c in PAPER_LOADS_N_S_M)})",
+    )
+
+
 def _cem_profile_arg(g) -> None:
     g.add_argument(
         "--cem-profile",

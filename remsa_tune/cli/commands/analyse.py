@@ -5,21 +5,13 @@
 
 from __future__ import annotations
 
-from ...params import PAPER_LOADS_N_S_M
 from ..common import _check, _limits, _params, _setup, _tuning
-from ..options import _out_args, _param_args, _path
+from ..options import _loads_arg, _out_args, _param_args, _path
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("analyse", aliases=["analyze"], help="bench FRF (Fig 5) and HiL poles (Fig 6)")
-    p.add_argument(
-        "--cem",
-        type=float,
-        nargs="+",
-        default=list(PAPER_LOADS_N_S_M),
-        metavar="N*s/m",
-        help="REmSA damping values (default 0 500 1000 1500)",
-    )
+    _loads_arg(p, "REmSA damping values")
     p.add_argument(
         "--tuning",
         metavar="FILE",

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from ...scenario import MAP_CLASSES, MAP_SPEEDS_KMH
 from ..common import _check, _limits, _params, _say_verdict, _targets, _tuning, _warn
 from ..options import _out_args, _param_args, _path, _road_convention_arg, _target_args
 
@@ -12,14 +13,16 @@ from ..options import _out_args, _param_args, _path, _road_convention_arg, _targ
 def add_parser(sub) -> None:
     p = sub.add_parser("capability", help="road class x speed: predicted g and current, and where the drive saturates")
     p.add_argument("--tuning", metavar="FILE", type=_path, help="tuning.json (default: the parameter file's own controller)")
-    p.add_argument("--classes", nargs="+", default=["A", "B", "C", "D"], metavar="A-H", help="ISO 8608 classes (default %(default)s)")
+    p.add_argument(
+        "--classes", nargs="+", default=list(MAP_CLASSES), metavar="A-H", help=f"ISO 8608 classes (default {' '.join(MAP_CLASSES)})"
+    )
     p.add_argument(
         "--speeds",
         type=float,
         nargs="+",
-        default=[10.0, 20.0, 30.0, 50.0, 70.0, 90.0, 130.0],
+        default=list(MAP_SPEEDS_KMH),
         metavar="KM/H",
-        help="vehicle speeds [km/h] (default %(default)s)",
+        help=f"vehicle speeds [km/h] (default {' '.join(f'{v:g}' for v in MAP_SPEEDS_KMH)})",
     )
     p.add_argument("--cem", type=float, nargs="+", default=[0.0], metavar="N*s/m", help="REmSA loads (default 0)")
     _road_convention_arg(p)

@@ -6,9 +6,8 @@
 from __future__ import annotations
 
 from ...errors import UserError
-from ...params import PAPER_LOADS_N_S_M
 from ..common import _check, _limits, _params, _say_verdict, _targets, _truth
-from ..options import _in_file, _param_args, _path, _road_args, _sensor_noise_arg, _target_args
+from ..options import _in_file, _loads_arg, _param_args, _path, _road_args, _sensor_noise_arg, _target_args
 
 
 def add_parser(sub) -> None:
@@ -22,14 +21,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--out", metavar="FILE", type=_path, default="tuning.json", help="tuning file to write (default tuning.json)")
     p.add_argument("--report", metavar="DIR", type=_path, help="report folder (default: <out>_report/ beside the tuning)")
-    p.add_argument(
-        "--cem",
-        type=float,
-        nargs="+",
-        default=list(PAPER_LOADS_N_S_M),
-        metavar="N*s/m",
-        help="loads to tune on with --robust (default 0 500 1000 1500)",
-    )
+    _loads_arg(p, "loads to tune on with --robust")
     p.add_argument("--seeds", type=int, default=5, help="road seeds of the time-domain check (default 5)")
     p.add_argument(
         "--no-schedule", action="store_true", help="one fixed G_p (its load optimised) instead of G_p scheduled on the commanded c_em"
