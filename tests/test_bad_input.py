@@ -489,6 +489,11 @@ for _s in ("", "bogus"):
 case("simulate-params-name-too-long", (*SIM, "--params", "x" * 5000, "--out", "{d}/out"), "cannot read parameter file (File name too long)")
 case("identify-map-empty", ("identify", "{d}/none.csv", "--map", ""), "argument --map: an empty value")
 case("identify-reference-empty", ("identify", "{d}/none.csv", "--reference", " "), "argument --reference: an empty value")
+for _opt in ("--free", "--fix"):
+    case(f"identify{_opt}-empty", ("identify", "{d}/none.csv", _opt, ""), f"argument {_opt}: an empty value")
+# a --reference table is checked before any work, whether or not the recordings are CAN logs (which read it)
+case("identify-reference-not-found", ("identify", "{d}/none.csv", "--reference", "{d}/nosuch"), "--reference", "table not found")
+case("identify-reference-a-folder", ("identify", "{d}/none.csv", "--reference", "{d}"), "--reference", "is a folder")
 case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")
 
 # settings beyond what the hardware and the frames carry (issue 20; docs/limits.md)

@@ -115,6 +115,16 @@ def run_identify(
     go into its [meta] and the report's ``warnings``. Recordings that share samples, with each
     other or with a validation recording, are refused."""
     opts = opts or FitOptions()
+    if reference is not None:  # checked before any work, whatever the recordings' format (only CAN logs read it)
+        from ..inputs import regular_file
+        from .formats import parse_reference
+
+        ref = parse_reference(reference)
+        if "table" in ref:
+            try:
+                regular_file(ref["table"], "theta_ref_deg table", max_bytes=None)
+            except UserError as exc:
+                raise UserError(f"reference {exc}", "reference") from None
     threading.Thread(target=_warm_imports, daemon=True).start()
     kw = {"column_map": column_map, "Ts": params.controller.Ts, "i_sat": params.bench.i_sat, "resample": resample, "reference": reference}
     sweeps = [load_sweep(p, **kw) for p in sweep_paths]

@@ -15,7 +15,7 @@ from ..options import _in_file, _param_args, _path
 
 
 def _given(text: str) -> str:
-    """--map and --reference: an empty value (an unset shell variable) is refused, never skipped."""
+    """--map, --reference, --free, --fix: an empty value (an unset shell variable) is refused, never skipped."""
     if not text.strip():
         raise argparse.ArgumentTypeError("an empty value (an unset variable?)")
     return text
@@ -35,9 +35,14 @@ def add_parser(sub) -> None:
         "--validate", metavar="SWEEP", type=_in_file, action="append", default=[], help="held-out recording(s) for the validation fit"
     )
     p.add_argument(
-        "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
+        "--free",
+        metavar="NAME",
+        type=_given,
+        action="append",
+        default=[],
+        help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)",
     )
-    p.add_argument("--fix", metavar="NAME", action="append", default=[], help="fix a default-free parameter (repeatable)")
+    p.add_argument("--fix", metavar="NAME", type=_given, action="append", default=[], help="fix a default-free parameter (repeatable)")
     p.add_argument("--bound", metavar="NAME=LO:HI", action="append", default=[], help="bound a free parameter (SI)")
     p.add_argument(
         "--map",
