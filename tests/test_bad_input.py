@@ -298,7 +298,7 @@ for argv, needles in {
     ("--sensor-noise", "0", "-1"): ["--sensor-noise"],
     ("--sensor-noise", "nan", "0"): ["--sensor-noise nan"],
     ("--sensor-noise", "100", "0"): ["--sensor-noise"],
-    ("--noise-seed=-1",): ["--noise-seed -1", "0 to 2**63-1"],
+    ("--noise-seed=-1",): ["--noise-seed -1", ">= 0"],  # as run, sweep and twin say it
     ("--noise-seed", "18446744073709551616"): ["--noise-seed"],
 }.items():
     case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
