@@ -298,6 +298,8 @@ for argv, needles in {
     ("--sensor-noise", "0", "-1"): ["--sensor-noise"],
     ("--sensor-noise", "nan", "0"): ["--sensor-noise nan"],
     ("--sensor-noise", "100", "0"): ["--sensor-noise"],
+    ("--noise-seed=-1",): ["--noise-seed -1", ">= 0"],  # as run, sweep and twin say it
+    ("--noise-seed", "18446744073709551616"): ["--noise-seed"],
 }.items():
     case(f"simulate{''.join(argv)}", (*SIM, *argv, "--out", "{d}/out"), *needles)
 
@@ -467,6 +469,31 @@ case(
     "codegen-edited-tuning", ("codegen", "{d}/tuning_edited.json", "--out", "{d}/out"), "tuning_edited.json", "does not match the contents"
 )
 case("codegen-tuning-without-digest", ("codegen", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "tuning_nodigest.json", "no digest")
+# every command that builds or simulates a tuning's controller verifies its digest, as codegen and run do (issue 20)
+for _cmd in (SIM, ("analyse",), ("capability", "--classes", "A", "--speeds", "30")):
+    case(
+        f"{_cmd[0]}-edited-tuning",
+        (*_cmd, "--tuning", "{d}/tuning_edited.json", "--out", "{d}/out"),
+        "tuning_edited.json: digest",
+        "does not match the contents",
+    )
+    case(f"{_cmd[0]}-tuning-without-digest", (*_cmd, "--tuning", "{d}/tuning_nodigest.json", "--out", "{d}/out"), "no digest")
+# a dry run checks the scheduler it would use, as the run does; an empty --map or --reference is refused, never skipped
+for _s in ("", "bogus"):
+    case(
+        f"campaign-dry-run-scheduler-{_s or 'empty'}",
+        ("campaign", "{d}/campaign_good.toml", "--dry-run", "--out", "{d}/out", "--scheduler", _s),
+        f"--scheduler '{_s}': not 'local', 'synchronous' or a Dask address tcp://HOST:PORT",
+    )
+# a bare name too long for the file system is not looked up as a built-in file (os.stat's ENAMETOOLONG): one line
+case("simulate-params-name-too-long", (*SIM, "--params", "x" * 5000, "--out", "{d}/out"), "cannot read parameter file (File name too long)")
+case("identify-map-empty", ("identify", "{d}/none.csv", "--map", ""), "argument --map: an empty value")
+case("identify-reference-empty", ("identify", "{d}/none.csv", "--reference", " "), "argument --reference: an empty value")
+for _opt in ("--free", "--fix"):
+    case(f"identify{_opt}-empty", ("identify", "{d}/none.csv", _opt, ""), f"argument {_opt}: an empty value")
+# a --reference table is checked before any work, whether or not the recordings are CAN logs (which read it)
+case("identify-reference-not-found", ("identify", "{d}/none.csv", "--reference", "{d}/nosuch"), "--reference", "table not found")
+case("identify-reference-a-folder", ("identify", "{d}/none.csv", "--reference", "{d}"), "--reference", "is a folder")
 case("simulate-speed-1e-300", (*SIM, "--speed-kmh", "1e-300", "--out", "{d}/out"), "--speed-kmh", ">= 1")
 
 # settings beyond what the hardware and the frames carry (issue 20; docs/limits.md)
@@ -506,6 +533,7 @@ def folder(tmp_path):
     t = json.loads((tmp_path / "tuning_good.json").read_text(encoding="utf-8"))
     (tmp_path / "tuning_edited.json").write_text(json.dumps({**t, "pid": {**t["pid"], "P": 30.0}}), encoding="utf-8")
     (tmp_path / "tuning_nodigest.json").write_text(json.dumps({k: v for k, v in t.items() if k != "digest"}), encoding="utf-8")
+    (tmp_path / "campaign_good.toml").write_text("[[sweeps]]\nduration_s = 2\n", encoding="utf-8")
     os.mkfifo(tmp_path / "fifo")  # a reader that opens it blocks until a writer comes
     (tmp_path / "zero").symlink_to("/dev/zero")  # endless
     return tmp_path

@@ -32,13 +32,15 @@ def _in_file(text: str) -> str:
     """An input file option: as _path, and a bare name that is no file here but a built-in data file
     (``truth_hot.toml``, ``nominal.toml``, ``road_bump_20mm.csv``, ...) is that file, as in a campaign file."""
     text = _path(text)
-    if Path(text).name == text and not Path(text).exists():
-        from ..resources import data_path
+    from ..resources import data_path
 
-        try:
+    try:
+        if Path(text).name == text and not Path(text).exists():
             return str(data_path(text))
-        except UserError:  # not a built-in file either: the command says the file is not found
-            pass
+    except UserError:  # not a built-in file either: the command says the file is not found
+        pass
+    except OSError:  # a name the file system cannot hold (too long): the command's reader says so in one line
+        pass
     return text
 
 
@@ -82,6 +84,21 @@ def _tuned_param_args(p: argparse.ArgumentParser) -> None:
         "--plant-differs",
         action="store_true",
         help="the plant is not the model the tuning was made on: use --params as the plant (refused otherwise)",
+    )
+
+
+def _loads_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """--cem N*s/m ...: the REmSA loads of a command that works over several (analyse, optimise),
+    default the paper's four."""
+    from ..params import PAPER_LOADS_N_S_M
+
+    p.add_argument(
+        "--cem",
+        type=float,
+        nargs="+",
+        default=list(PAPER_LOADS_N_S_M),
+        metavar="N*s/m",
+        help=f"{what} (default {' '.join(f'{c:g}' for c in PAPER_LOADS_N_S_M)})",
     )
 
 

@@ -5,12 +5,20 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ...errors import UserError
 from ...inputs import bounded
 from ..common import _params, _truth
 from ..options import _in_file, _param_args, _path
+
+
+def _given(text: str) -> str:
+    """--map, --reference, --free, --fix: an empty value (an unset shell variable) is refused, never skipped."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty value (an unset variable?)")
+    return text
 
 
 def add_parser(sub) -> None:
@@ -27,13 +35,19 @@ def add_parser(sub) -> None:
         "--validate", metavar="SWEEP", type=_in_file, action="append", default=[], help="held-out recording(s) for the validation fit"
     )
     p.add_argument(
-        "--free", metavar="NAME", action="append", default=[], help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)"
+        "--free",
+        metavar="NAME",
+        type=_given,
+        action="append",
+        default=[],
+        help="free one more parameter (repeatable; default free: k_h, c_h, c_p, F_c)",
     )
-    p.add_argument("--fix", metavar="NAME", action="append", default=[], help="fix a default-free parameter (repeatable)")
+    p.add_argument("--fix", metavar="NAME", type=_given, action="append", default=[], help="fix a default-free parameter (repeatable)")
     p.add_argument("--bound", metavar="NAME=LO:HI", action="append", default=[], help="bound a free parameter (SI)")
     p.add_argument(
         "--map",
         metavar="STD=NAME[:UNIT]",
+        type=_given,
         action="append",
         default=[],
         help="signal names and units, e.g. i_in_A=Iq:mA,theta_deg=Angle:rad,p_a_bar=PA:kPa",
@@ -41,6 +55,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--reference",
         metavar="SPEC",
+        type=_given,
         help="CAN logs: the sweep reference, chirp:AMP_DEG:F0_HZ:F1_HZ:lin|log "
         "or a table with a theta_ref_deg column (default: the log's <stem>.signals.csv)",
     )
