@@ -64,9 +64,11 @@ def assert_mf_within_the_budget(a, b, budget):
 
 def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
     """rt_step of mode preview equals MF's to rounding on random states and inputs, whatever the
-    samples ahead, when the preview is not valid, and when the lead is 0 with it valid, wherever
-    MF's feed-forward is within the mode's budget (beyond it, the feed-forward is clipped to it)."""
-    clipped = []
+    samples ahead: when the preview is not valid (its fade out), MF exactly, its feed-forward within
+    the mode's budget or beyond it; when the lead is 0 with it valid, wherever MF's feed-forward is
+    within the budget (beyond it, the feed-forward is clipped to it: the budget comes with the preview)."""
+    clipped, beyond = [], []
+    y = RT_OUTPUTS.index("i_ff_A")
     pv, mf = hil_model("preview"), hil_model("mf")
     assert pv.n_road == H + 2 and mf.n_road == 1 and pv.rt_step.name_in(2) == "road_preview"
     rng = np.random.default_rng(3)
@@ -85,8 +87,12 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
             a = [np.array(v).ravel() for v in pv.rt_step(x_pv, meas, w, scen, theta, co_pv)]
             b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
             a[0] = np.delete(a[0][: mf.nx_rt + 1], A_AT)  # less the fade and the predictor's states
-            clipped.append(assert_mf_within_the_budget(a, b, FF_BUDGET_A))
-    assert any(clipped) and not all(clipped)  # both cases were seen
+            if valid:
+                clipped.append(assert_mf_within_the_budget(a, b, FF_BUDGET_A))
+            else:  # withdrawn: no budget of its own, MF's law
+                assert not assert_mf_within_the_budget(a, b, np.inf)
+                beyond.append(abs(b[2][y]) > FF_BUDGET_A)
+    assert any(clipped) and not all(clipped) and any(beyond) and not all(beyond)  # both cases were seen
 
 
 def test_the_lead_improves_tracking_over_mf_on_the_model():
@@ -213,10 +219,10 @@ def test_choose_lead_takes_the_best_lead_within_the_caps_and_carries_it():
     assert info["lead_s"] == 0.0 or info["scan"][0.02][0.0]["peak_current_demand_A_max"] <= info["caps_A"]["peak"]
 
 
-def test_a_withdrawn_preview_on_the_twin_is_the_mf_build_within_the_budget(tmp_path, preview_build):
+def test_a_withdrawn_preview_on_the_twin_is_the_mf_build(tmp_path, preview_build):
     """verify.drive_build with the preview withdrawn (no samples ahead, the flag down from the first
-    tick): the preview build commands what the MF build commands wherever MF's feed-forward is within
-    the budget, and the per-tick signals it returns say so."""
+    tick): the preview build commands what the MF build of the same tuning commands, tick by tick,
+    beyond the budget too (the budget comes with the preview), and the per-tick signals say so."""
     from remsa_tune.verify import drive_build
 
     truth = P.load_params(data_path("truth_hot.toml"))
@@ -226,9 +232,6 @@ def test_a_withdrawn_preview_on_the_twin_is_the_mf_build_within_the_budget(tmp_p
     ma = drive_build(preview_build.folder, truth, sc, signals=a, withdraw_preview=True)
     mb = drive_build(mf_build.folder, truth, sc, signals=b)
     assert ma["stable"] and mb["stable"] and len(a["i_cmd_A"]) == len(b["i_cmd_A"]) == 2000
-    beyond = np.flatnonzero(np.abs(b["i_ff_A"]) > FF_BUDGET_A)
-    k1 = int(beyond[0]) if len(beyond) else len(b["i_ff_A"])  # up to MF's first tick beyond the budget
-    assert k1 > 100
-    np.testing.assert_allclose(a["i_cmd_A"][:k1], b["i_cmd_A"][:k1], atol=1e-9)
-    np.testing.assert_allclose(a["theta_d_rad"][:k1], b["theta_d_rad"][:k1], atol=1e-12)
-    assert np.max(np.abs(a["i_ff_A"])) <= FF_BUDGET_A
+    np.testing.assert_allclose(a["i_cmd_A"], b["i_cmd_A"], atol=1e-9)
+    np.testing.assert_allclose(a["theta_d_rad"], b["theta_d_rad"], atol=1e-12)
+    assert ma["fit_ratio_pct"] == pytest.approx(mb["fit_ratio_pct"], abs=1e-9)

@@ -11,7 +11,7 @@ from test_preview import assert_mf_within_the_budget
 
 from remsa_tune import metrics
 from remsa_tune import params as P
-from remsa_tune.models.hil import hil_model
+from remsa_tune.models.hil import RT_OUTPUTS, hil_model
 from remsa_tune.models.lti import dare
 from remsa_tune.models.modes import REGISTRY, preview, preview_lq
 from remsa_tune.models.symbols import ParamView
@@ -77,8 +77,8 @@ def test_with_zero_horizon_the_preview_law_is_the_causal_lq_servo():
 
 def test_preview_lq_step_with_the_flag_down_is_the_mf_step():
     """rt_step of mode preview_lq equals MF's to rounding when the preview is not valid (its fade at
-    0), wherever MF's feed-forward is within the budget (beyond it, the feed-forward is clipped)."""
-    clipped = []
+    0), MF's feed-forward within the budget or beyond it (the budget comes with the preview)."""
+    beyond = []
     lq, mf = hil_model("preview_lq"), hil_model("mf")
     assert lq.n_road == H + 2 and lq.rt_step.name_in(2) == "road_preview"
     p = _params()
@@ -98,8 +98,9 @@ def test_preview_lq_step_with_the_flag_down_is_the_mf_step():
         a = [np.array(v).ravel() for v in lq.rt_step(x_lq, meas, w, scen, theta, co_lq)]
         b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
         a[0] = np.r_[a[0][:at], a[0][at + n_lq : mf.nx_rt + n_lq]]  # less the LQ path's and the predictor's states
-        clipped.append(assert_mf_within_the_budget(a, b, preview_lq.FF_BUDGET_A))
-    assert any(clipped) and not all(clipped)  # both cases were seen
+        assert not assert_mf_within_the_budget(a, b, np.inf)
+        beyond.append(abs(b[2][RT_OUTPUTS.index("i_ff_A")]) > preview_lq.FF_BUDGET_A)
+    assert any(beyond) and not all(beyond)  # both cases were seen
 
 
 def _run(mode: str, p: P.Params, c_em: float, duration_s: float = 1.0):

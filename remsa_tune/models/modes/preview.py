@@ -13,9 +13,10 @@ loop's lag: the bench then follows theta_ref itself, not G_d theta_ref.
 
 The lead is interpolated linearly between ticks (weights ``lead_w`` on the H+2 references), so it
 is a continuous tuning parameter (``[compensation] preview_lead_s``) bounded by the horizon. With a
-lead of 0, or with the valid flag at 0 (a road file that ended, a gap), the step is causal MF
-(its feed-forward clipped to the budget FF_BUDGET_A, as always in this mode): the fallback never
-holds the last command. The step fades the preview out over FADE_S
+lead of 0 the step is causal MF with its feed-forward clipped to the budget FF_BUDGET_A; with the
+valid flag at 0 (a road file that ended, a gap, a preview withdrawn) it fades to causal MF, the MF
+law of the same tuning exactly, the budget fading out with the preview: the fallback never holds the
+last command, and a step with no preview loses nothing against MF. The step fades the preview out over FADE_S
 once the flag drops (and in over FADE_S at the start), the reference moving from the one ahead to
 the current one.
 """
@@ -42,9 +43,19 @@ FADE_S = 0.05
 #: the feed-forward current [A] the step commands at most (the share of the 45 A commanded-peak budget
 #: that the PID's 2-3 A leave; at most the drive's i_sat). The commanded peaks on the twin are
 #: feed-forward: G_p^-1 G_d's and the friction's edge at a velocity reversal, and MF's own start and
-#: c_em-switch transients (experiments/diagnose_preview.py, docs/preview.md). The clip holds with or
-#: without the preview: with no preview the step is MF, its feed-forward clipped to the budget.
+#: c_em-switch transients (experiments/diagnose_preview.py, docs/preview.md). The clip holds while
+#: the preview is valid and fades out with it (``budget``): with no preview the step is MF.
 FF_BUDGET_A = 42.0
+
+
+def budget(i_ff, co, weight):
+    """The feed-forward held to the budget ``co["i_budget"]``, by ``weight`` (0..1): 1 clips, 0 leaves
+    MF's. The weight is 1 while the preview is valid and fades out with it (the fade's smootherstep),
+    so a step that never had a preview (withdrawn from the first tick, or a causal reference) is MF
+    exactly, the same law as the MF tuning: the budget comes with the preview, as its lead does."""
+    return i_ff + weight * (ca.fmin(ca.fmax(i_ff, -co["i_budget"]), co["i_budget"]) - i_ff)
+
+
 #: the force in the prediction: "model" (the REmSA force of a bench that follows, see
 #: ``hil.followed_force``) or "measured" (the load cell's F_p held over the horizon)
 PREVIEW_FORCE = "model"
@@ -58,16 +69,16 @@ class Preview(Compensation):
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
-        if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF
-            th, a_next = theta_ref, a
+        if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF, exactly
+            th, a_next, held = theta_ref, a, 0
         else:  # [theta_ref at k .. k+H+1, valid]
             refs, valid = theta_ref[:N_REFS], theta_ref[N_REFS]
             s = a**3 * (10 - 15 * a + 6 * a**2)  # smootherstep: the fade's first two derivatives start and end at 0
             th = s * ca.mtimes(co["lead_w"], refs) + (1 - s) * refs[0]
             a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
+            held = ca.fmax(valid, s)  # the budget: on while the preview is valid, fading out with it
         theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
-        i_ff = ca.fmin(ca.fmax(i_ff, -co["i_budget"]), co["i_budget"])  # the budget, with or without the preview
-        return theta_d, i_ff, ca.vertcat(x_next, a_next)
+        return theta_d, budget(i_ff, co, held), ca.vertcat(x_next, a_next)
 
 
 MODE = Preview(

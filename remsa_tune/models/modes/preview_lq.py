@@ -18,8 +18,8 @@ step's theta_d and its current u the feed-forward i_ff, so the real bench gets t
 a bench of the model follow the reference with the preview, and the PID corrects what the model
 does not have. Its loop (PID and plant) is MF's: poles, margins and noise current do not change.
 
-With no preview (a causal reference, or the valid flag at 0 after the fade) the step is causal MF
-(its feed-forward clipped to the budget, as mode preview's): MF runs beside the LQ model on r_k,
+With no preview (a causal reference, or the valid flag at 0 after the fade) the step is causal MF,
+exactly (the budget fades out with the preview, as mode preview's): MF runs beside the LQ model on r_k,
 and the step fades from one to the other over ``preview.FADE_S`` (smootherstep), as mode
 ``preview`` does. It never holds the last command.
 """
@@ -119,8 +119,7 @@ class PreviewLQ(Compensation):
         causal = theta_ref.numel() == 1  # a sweep's reference: causal MF
         r0 = theta_ref if causal else theta_ref[0]
         theta_mf, i_mf, x_mf_next = mf.MODE.reference_and_feedforward(x_mf, r0, c_em, co, p)
-        i_mf = ca.fmin(ca.fmax(i_mf, -co["i_budget"]), co["i_budget"])  # the budget, with or without the preview
-        if causal:
+        if causal:  # MF exactly
             return theta_mf, i_mf, ca.vertcat(x_mf_next, x[n_mf:])
         refs, valid = theta_ref[:N_REFS], theta_ref[N_REFS]
         u = -ca.mtimes(co["K"], xm * co["inv_scale"].T) + ca.mtimes(co["Kf"], refs * C.DEG_PER_RAD)
@@ -137,6 +136,7 @@ class PreviewLQ(Compensation):
         i_fric, x_force_next = C.block_step(co, "force", x_force, x_fr_next)
         theta_lq = bench.lever_angle(xm, p)
         s = a**3 * (10 - 15 * a + 6 * a**2)  # smootherstep, as mode preview fades
+        i_mf = preview.budget(i_mf, co, ca.fmax(valid, s))  # MF's budget: on with the preview, as mode preview's
         a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
         x_next = ca.vertcat(x_mf_next, xm_next, x_fr_next, x_force_next, a_next)
         i_lq = ca.fmin(ca.fmax(u + i_fric, -co["i_budget"]), co["i_budget"])
