@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from .limits import LEVER_ANGLE_LIMIT_DEG
+from .limits import LEVER_ANGLE_LIMIT_DEG, Limits
 
 #: the peak of a Gaussian signal as a multiple of its RMS: the largest of ~80,000 samples (20 s at 4 kHz)
 PEAK_SIGMA = 4.3
@@ -81,6 +81,13 @@ def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: floa
         out.append(
             f"the stroke needs a lever angle of {ang:.1f} deg, beyond the bench's {angle_limit_deg:g} deg: "
             "the rig's watchdog would stop this test"
+        )
+    lo, hi = m.get("line_pressure_min_bar"), m.get("line_pressure_max_bar")
+    lim = Limits()
+    if lo is not None and np.isfinite(lo) and (lo < lim.pressure_min_bar or hi > lim.pressure_max_bar):
+        out.append(
+            f"the lines' pressure spans {lo:.1f} to {hi:.1f} bar, beyond the watchdog's {lim.pressure_min_bar:g} to "
+            f"{lim.pressure_max_bar:g} bar: the rig's watchdog would stop this test"
         )
     return out
 

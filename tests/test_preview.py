@@ -235,3 +235,52 @@ def test_a_withdrawn_preview_on_the_twin_is_the_mf_build(tmp_path, preview_build
     np.testing.assert_allclose(a["i_cmd_A"], b["i_cmd_A"], atol=1e-9)
     np.testing.assert_allclose(a["theta_d_rad"], b["theta_d_rad"], atol=1e-12)
     assert ma["fit_ratio_pct"] == pytest.approx(mb["fit_ratio_pct"], abs=1e-9)
+
+
+def test_simulate_reports_the_line_pressures_and_warns_where_the_watchdog_would_stop():
+    """The 10 mm pothole at c_em 1500 pulls one line below the watchdog's 2 bar (the rig stops there on
+    pressure_low): simulate reports the lines' lowest and highest pressure, the pre-charge +- |p_h| / 2
+    as the twin reads them, and says in one warning that the rig's watchdog would stop the test."""
+    p = P.nominal()
+    sc = Scenario(road_file=str(data_path("road_pothole_10mm.csv")), c_em_N_s_m=1500.0, duration_s=1.0, compensation="mf", **QUIET)
+    r = simulate(p, sc)
+    half = np.max(np.abs(r.signals["p_h_Pa"])) / 2e5
+    p0 = P.TwinParams().precharge_bar
+    m = r.metrics
+    assert m["line_pressure_min_bar"] == pytest.approx(p0 - half) and m["line_pressure_max_bar"] == pytest.approx(p0 + half)
+    assert m["line_pressure_min_bar"] < 2.0
+    assert [w for w in m["warnings"] if "pressure" in w] == [
+        f"the lines' pressure spans {p0 - half:.1f} to {p0 + half:.1f} bar, beyond the watchdog's 2 to 60 bar: "
+        "the rig's watchdog would stop this test"
+    ]
+
+
+@pytest.mark.heavy
+def test_optimise_robust_with_the_preview_prints_and_reports_the_four_way_table(tmp_path, capsys, monkeypatch):
+    """`remsa-tune optimise --robust --compensation preview` end to end (one load, one seed, no
+    variants, no bound: the shortest run of the command): the tuning it writes is mode preview with
+    the lead the scan chose carried in its model; the four-way section (bound, causal MF, preview,
+    the paper's tuning) is printed and appended to the report, one row per load, and the preview
+    tracks closer than causal MF on its stretch."""
+    from remsa_tune.tuning import load_tuning
+
+    from conftest import run_cli
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "preview.json"
+    argv = ("optimise", "--robust", "--compensation", "preview", "--cem", "0", "--seeds", "1", "--no-variants", "--no-bound")
+    code, text, _ = run_cli(capsys, *argv, "--scheduler", "synchronous", "--quiet", "--out", out)
+    assert code == 0, text
+    t = load_tuning(out)
+    assert t.compensation == "preview"
+    lead_ms = t.params_for().compensation.preview_lead_s * 1e3
+    assert f"preview: lead {lead_ms:g} ms" in text
+    head = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
+    assert "## Preview: the bound, causal MF, preview and the paper's tuning at every load" in text and head in text
+    (row,) = [ln for ln in text.splitlines() if ln.startswith("| 0 |")]
+    cells = row.strip("|").split("|")
+    assert cells[1].strip() == "—" and cells[5].strip() == "—"  # --no-bound
+    g = {k: float(c.split("(")[0]) for k, c in zip(("mf", "preview", "paper"), cells[2:5])}
+    assert 90.0 < g["mf"] < g["preview"] <= 100.0 and 50.0 < g["paper"] <= 100.0
+    report = (tmp_path / "preview_report" / "report.md").read_text(encoding="utf-8")
+    assert report.count(head) == 1 and row in report

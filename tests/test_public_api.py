@@ -190,10 +190,14 @@ def test_every_field_an_error_names_has_a_flag_or_is_a_file():
         ({"saturated_pct": 32.0, "peak_lever_angle_deg": 1.0}, ["saturates"]),
         ({"saturated_pct": 0.0, "peak_lever_angle_deg": 9.0}, ["lever angle of 9.0 deg"]),
         ({"saturated_pct": float("nan")}, []),
+        ({"line_pressure_min_bar": 3.0, "line_pressure_max_bar": 33.0}, []),
+        ({"line_pressure_min_bar": 1.5, "line_pressure_max_bar": 34.5}, ["pressure spans 1.5 to 34.5 bar"]),
+        ({"line_pressure_min_bar": 2.5, "line_pressure_max_bar": 61.0}, ["beyond the watchdog's 2 to 60 bar"]),
     ],
 )
 def test_result_warnings(m, expect):
-    """Saturation above 1 % and a stroke beyond the bench's lever travel are flagged, one sentence each."""
+    """Saturation above 1 %, a stroke beyond the bench's lever travel and a line pressure beyond the
+    watchdog's (cavitation, over-pressure) are flagged, one sentence each."""
     w = metrics.result_warnings(m, i_sat_A=70.0)
     assert len(w) == len(expect) and all(e in x for e, x in zip(expect, w))
 

@@ -11,7 +11,7 @@ from ..errors import UserError
 from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
 from ..names import index_map
-from ..params import Params
+from ..params import Params, TwinParams
 from ..road_file import road_sequence
 from ..scenario import MAX_CEM_N_S_M, MAX_DURATION_S, MAX_SPEED_KMH, MIN_SPEED_KMH, Road, Scenario  # noqa: F401 (re-exported)
 from ..tuning import controller_setup
@@ -98,6 +98,14 @@ def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: t
     return y.ravel()
 
 
+def _line_pressures(p_h_Pa, params: Params) -> dict:
+    """The lowest and highest line pressure [bar] of the run: the pre-charge +- p_h / 2, as the twin
+    reads the two lines (``twin``), for the watchdog's cavitation and over-pressure checks."""
+    p0 = (params.twin or TwinParams()).precharge_bar
+    half = float(np.max(np.abs(p_h_Pa))) / 2e5 if len(p_h_Pa) else float("nan")
+    return {"line_pressure_min_bar": p0 - half, "line_pressure_max_bar": p0 + half}
+
+
 def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
     """Run the HiL loop for a scenario. A diverging run is a result (``stable: False``).
 
@@ -151,6 +159,7 @@ def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
         "peak_lever_angle_deg": float(np.max(np.abs(np.r_[sig["theta_ref_rad"], sig["theta_l_rad"]]))) * DEG_PER_RAD
         if done
         else float("nan"),
+        **_line_pressures(sig["p_h_Pa"][:done], params),
         "stable": bool(finite and not unstable),
         "linear_stable": not unstable,
         "unstable_poles": [p.as_dict() for p in unstable],
