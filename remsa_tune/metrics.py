@@ -83,11 +83,11 @@ def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: floa
             "the rig's watchdog would stop this test"
         )
     lo, hi = m.get("line_pressure_min_bar"), m.get("line_pressure_max_bar")
-    lim = Limits()
-    if lo is not None and np.isfinite(lo) and (lo < lim.pressure_min_bar or hi > lim.pressure_max_bar):
+    wd = Limits()
+    if lo is not None and np.isfinite(lo) and (lo < wd.pressure_min_bar or hi > wd.pressure_max_bar):
         out.append(
-            f"the lines' pressure spans {lo:.1f} to {hi:.1f} bar, beyond the watchdog's {lim.pressure_min_bar:g} to "
-            f"{lim.pressure_max_bar:g} bar: the rig's watchdog would stop this test"
+            f"the lines' pressure spans {lo:.1f} to {hi:.1f} bar, beyond the watchdog's {wd.pressure_min_bar:g} to "
+            f"{wd.pressure_max_bar:g} bar: the rig's watchdog would stop this test"
         )
     return out
 
