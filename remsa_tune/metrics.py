@@ -84,7 +84,7 @@ def result_warnings(m: dict, i_sat_A: float | None = None, angle_limit_deg: floa
         )
     lo, hi = m.get("line_pressure_min_bar"), m.get("line_pressure_max_bar")
     wd = Limits()
-    if lo is not None and np.isfinite(lo) and (lo < wd.pressure_min_bar or hi > wd.pressure_max_bar):
+    if lo is not None and np.isfinite(lo) and (lo < wd.pressure_min_bar or (hi is not None and hi > wd.pressure_max_bar)):
         out.append(
             f"the lines' pressure spans {lo:.1f} to {hi:.1f} bar, beyond the watchdog's {wd.pressure_min_bar:g} to "
             f"{wd.pressure_max_bar:g} bar: the rig's watchdog would stop this test"
