@@ -274,7 +274,7 @@ def test_optimise_robust_with_the_preview_prints_and_reports_the_four_way_table(
     t = load_tuning(out)
     assert t.compensation == "preview"
     lead_ms = t.params_for().compensation.preview_lead_s * 1e3
-    assert f"preview: lead {lead_ms:g} ms" in text
+    assert f"preview: lead {lead_ms:g} ms" in text and "verdict above are the causal MF tuning's" in text
     head = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
     assert "## Preview: the bound, causal MF, preview and the paper's tuning at every load" in text and head in text
     (row,) = [ln for ln in text.splitlines() if ln.startswith("| 0 |")]

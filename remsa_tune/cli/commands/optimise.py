@@ -171,5 +171,7 @@ def cmd_optimise(args) -> int:
         for lead, per in pv["scan"].items():
             print(f"  {lead:>8}  " + "  ".join(f"c_em {c}: {v['fit_ratio_pct_worst']:.2f} %" for c, v in per.items()))
     _say_verdict(rep["verdict"])
+    if "preview" in rep:  # the figures and the verdict above are the MF tuning's, the preview's base
+        print("  (the figures and the verdict above are the causal MF tuning's; the preview's are its four-way table)")
     print(f"wrote {rep['tuning']} and {rep['report']['report_md']}")
     return 0
