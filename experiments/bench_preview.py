@@ -49,6 +49,7 @@ LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
 RHOS = (1e-8, 1e-9, 1e-10)  # mode preview_lq: the LQ cost's current weight [deg^2/A^2]
 ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0
+SCAN_HEAD = ("worst g [%]", "RMS max [A]", "cmd peak [A]")
 
 
 def figures(folder, truth, seeds, duration_s, withdraw_preview=False, **sc):
@@ -80,7 +81,8 @@ def scan(build, values, truth, duration_s, rms_cap):
         worst = min(x[0] for x in f.values())
         rms, peak = max(x[1] for x in f.values()), max(x[2] for x in f.values())
         ok = rms <= rms_cap and peak <= PEAK_MAX_A
-        rows.append([f"{v:g}", f"{worst:.2f}", f"{rms:.2f}", f"{peak:.1f}", "yes" if ok else "no"])
+        per = " / ".join(f"{x[0]:.2f}" for x in f.values())
+        rows.append([f"{v:g}", f"{worst:.2f}", f"{rms:.2f}", f"{peak:.1f}", "yes" if ok else "no", per])
         if ok and (best is None or worst > best[1]):
             best = (v, worst)
     return rows, (best[0] if best else None)
@@ -99,7 +101,15 @@ def main() -> None:
     ap.add_argument(
         "--withdrawn", action="store_true", help="only: MF against the preview builds with the preview withdrawn (needs --lead-ms, --rho)"
     )
+    ap.add_argument("--leads", help="the lead scan's leads [ms], comma-separated (default " + ",".join(f"{v:g}" for v in LEADS_MS) + ")")
+    ap.add_argument("--sharpen", type=float, help="mode preview's friction sharpening (default preview.FRICTION_SHARPEN)")
+    ap.add_argument("--scan-only", action="store_true", help="only MF's and the lead scan's runs")
     args = ap.parse_args()
+    if args.sharpen is not None:  # before any build: the mode's design reads it
+        from remsa_tune.models.modes import preview
+
+        preview.FRICTION_SHARPEN = args.sharpen
+    leads = tuple(float(v) for v in args.leads.split(",")) if args.leads else LEADS_MS
     seeds = list(range(args.seeds))
     truth = bench_truth()
     t0 = time.perf_counter()
@@ -140,14 +150,16 @@ def main() -> None:
             print(tabulate(rows, ["form", "c_em profile", "worst g [%]", "RMS max [A]", "cmd peak max [A]"], floatfmt=".2f"))
             return
         if lead is None:
-            rows, lead = scan(preview_build, LEADS_MS, truth, args.scan_duration, rms_cap)
+            rows, lead = scan(preview_build, leads, truth, args.scan_duration, rms_cap)
             print(f"\nlead scan, mode preview (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles; 0: MF + the clip)")
-            print(tabulate(rows, ["lead [ms]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], disable_numparse=True))
+            print(tabulate(rows, ["lead [ms]", *SCAN_HEAD, caps, "g per profile [%]"], disable_numparse=True))
             lead = 0.0 if lead is None else lead
+            if args.scan_only:
+                return
         if rho is None:
             rows, rho = scan(lq_build, RHOS, truth, args.scan_duration, rms_cap)
             print(f"\nLQ weight scan, mode preview_lq (seed 0, {args.scan_duration:g} s, worst over the four c_em profiles)")
-            print(tabulate(rows, ["rho [deg^2/A^2]", "worst g [%]", "RMS max [A]", "cmd peak [A]", caps], disable_numparse=True))
+            print(tabulate(rows, ["rho [deg^2/A^2]", *SCAN_HEAD, caps, "g per profile [%]"], disable_numparse=True))
             rho = RHOS[0] if rho is None else rho
         print(f"\nchosen: lead {lead:g} ms, rho {rho:g} (the steps take {REGISTRY['preview'].n_preview} road samples ahead)")
         builds = {"MF": mf_build, f"preview, lead {lead:g} ms": preview_build(lead), f"preview_lq, rho {rho:g}": lq_build(rho)}

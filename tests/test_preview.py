@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import casadi as ca
 import numpy as np
 import pandas as pd
 import pytest
@@ -64,18 +65,23 @@ def assert_mf_within_the_budget(a, b, budget):
 
 def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
     """rt_step of mode preview equals MF's to rounding on random states and inputs, whatever the
-    samples ahead: when the preview is not valid (its fade out), MF exactly, its feed-forward within
-    the mode's budget or beyond it; when the lead is 0 with it valid, wherever MF's feed-forward is
-    within the budget (beyond it, the feed-forward is clipped to it: the budget comes with the preview)."""
+    samples ahead, on a model with seal friction: when the preview is not valid (its fade out), MF
+    exactly, its feed-forward within the mode's budget or beyond it; when the lead is 0 with it valid
+    and the friction's sharpening at 1, wherever MF's feed-forward is within the budget (beyond it,
+    the feed-forward is clipped to it: the budget comes with the preview, as the sharpening does)."""
     clipped, beyond = [], []
     y = RT_OUTPUTS.index("i_ff_A")
     pv, mf = hil_model("preview"), hil_model("mf")
     assert pv.n_road == H + 2 and mf.n_road == 1 and pv.rt_step.name_in(2) == "road_preview"
     rng = np.random.default_rng(3)
     for lead, valid in ((0.002, 0.0), (0.0, 1.0)):
-        p = _params(lead)
+        p = _params(lead).replace("friction", F_c=40.0)
         theta = np.array(p.vector())
         co_pv, co_mf = np.array(pv.design(theta)).ravel(), np.array(mf.design(theta)).ravel()
+        if valid:  # the friction's sharpening off: MF's friction path
+            layout = REGISTRY["preview"].structure.layout
+            co = layout.unpack(ca.DM(co_pv[: layout.size]))
+            co_pv[: layout.size] = np.array(ca.evalf(layout.pack({**co, "sharpen": ca.DM(1.0)}))).ravel()
         for i in range(20):
             x = rng.standard_normal(mf.nx_rt) * (1e-3 if i % 2 else 1e-7)  # MF's feed-forward beyond the budget, or within
             fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead

@@ -48,6 +48,13 @@ FADE_S = 0.05
 FF_BUDGET_A = 42.0
 
 
+#: with the preview, MF's seal-friction feed-forward F_c tanh(v / (k v_c)) is this many times sharper
+#: (k divided by it): the reference ahead places the velocity reversals where the bench has them, so
+#: the smoothing that a causal MF needs is not needed (measured, docs/preview.md). It fades with the
+#: preview, as the budget does: with no preview the step is MF's.
+FRICTION_SHARPEN = 2.0
+
+
 def budget(i_ff, co, weight):
     """The feed-forward held to the budget ``co["i_budget"]``, by ``weight`` (0..1): 1 clips, 0 leaves
     MF's. The weight is 1 while the preview is valid and fades out with it (the fade's smootherstep),
@@ -65,7 +72,8 @@ class Preview(Compensation):
     def design(self, p) -> dict:
         lead = ca.fmin(ca.fmax(p.preview_lead_s / p.Ts, 0), N_REFS - 1)  # [ticks]
         w = ca.horzcat(*(ca.fmax(0, 1 - ca.fabs(j - lead)) for j in range(N_REFS)))
-        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S, "i_budget": ca.fmin(FF_BUDGET_A, p.i_sat)}
+        budget_A = ca.fmin(FF_BUDGET_A, p.i_sat)
+        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S, "i_budget": budget_A, "sharpen": FRICTION_SHARPEN}
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
@@ -77,6 +85,7 @@ class Preview(Compensation):
             th = s * ca.mtimes(co["lead_w"], refs) + (1 - s) * refs[0]
             a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
             held = ca.fmax(valid, s)  # the budget: on while the preview is valid, fading out with it
+        co = {**co, "inv_vc": co["inv_vc"] * (1 + (co["sharpen"] - 1) * held)}  # the friction's sharpening, with the preview
         theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
         return theta_d, budget(i_ff, co, held), ca.vertcat(x_next, a_next)
 
@@ -84,7 +93,9 @@ class Preview(Compensation):
 MODE = Preview(
     "preview",
     C.Structure(
-        "preview", mf.MODE.structure.n_mode + 1, C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1), ("i_budget", 1, 1))
+        "preview",
+        mf.MODE.structure.n_mode + 1,
+        C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1), ("i_budget", 1, 1), ("sharpen", 1, 1)),
     ),
     "MF fed with the stroke reference predicted preview_lead_s ahead from the road samples ahead (falls back to MF)",
     scheduled=True,
