@@ -45,7 +45,7 @@ PROFILES = {
     "c_em 1500": CemProfile.constant(1500.0),
     "0 <-> 1500 at 10 Hz": CemProfile("square", 0.0, 1500.0, 0.1),
 }
-LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
+LEADS_MS = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5)
 RHOS = (1e-8, 1e-9, 1e-10)  # mode preview_lq: the LQ cost's current weight [deg^2/A^2]
 ROADS = ("road_bump_20mm.csv", "road_pothole_10mm.csv", "road_iso8608_B.csv")
 RMS_MAX_A, PEAK_MAX_A = 10.0, 45.0

@@ -12,7 +12,7 @@ from __future__ import annotations
 from ..params import Params, params_tables
 from ..tuning import Tuning
 
-LEADS_S = (0.0, 0.0005, 0.001, 0.0015, 0.002, 0.0025, 0.003)
+LEADS_S = (0.0, 0.0005, 0.001, 0.0015, 0.002, 0.0025, 0.003, 0.0035)
 
 
 def choose_lead(
