@@ -23,7 +23,7 @@ from remsa_tune.road_file import load_profile, road_sequence
 from remsa_tune.sim.simulate import Scenario, simulate
 from remsa_tune.tuning import Tuning
 
-from conftest import assert_one_line_error
+from conftest import assert_one_line_error, run_cli
 
 H = REGISTRY["preview"].n_preview
 A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
@@ -261,32 +261,69 @@ def test_simulate_reports_the_line_pressures_and_warns_where_the_watchdog_would_
     ]
 
 
+#: the shortest run of `optimise --robust --compensation preview` (one load, one seed, no variants, no
+#: bound) on the built-in parameters with 40 N of seal friction, a file with no [twin] table: the
+#: in-process twin of the tuning is then its model, with the rig's sensors
+OPTIMISE_PREVIEW = (
+    "optimise", "--robust", "--compensation", "preview", "--params", str(data_path("nominal.toml")), "--set", "F_c=40",
+    "--cem", "0", "--seeds", "1", "--no-variants", "--no-bound", "--scheduler", "synchronous", "--quiet",
+)  # fmt: skip
+FOUR_WAY_HEAD = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
+
+
+def _optimise_preview(capsys, out) -> str:
+    code, text, err = run_cli(capsys, *OPTIMISE_PREVIEW, "--out", out)
+    assert code == 0, err
+    return text
+
+
 @pytest.mark.heavy
 def test_optimise_robust_with_the_preview_prints_and_reports_the_four_way_table(tmp_path, capsys, monkeypatch):
-    """`remsa-tune optimise --robust --compensation preview` end to end (one load, one seed, no
-    variants, no bound: the shortest run of the command): the tuning it writes is mode preview with
-    the lead the scan chose carried in its model; the four-way section (bound, causal MF, preview,
-    the paper's tuning) is printed and appended to the report, one row per load, and the preview
-    tracks closer than causal MF on its stretch."""
+    """`remsa-tune optimise --robust --compensation preview --params FILE --out preview.json` end to
+    end: the tuning it writes is mode preview with the lead the scan chose carried in its model; the
+    four-way section (bound, causal MF, preview, the paper's tuning) is printed and appended to the
+    report, one row per load, and the preview tracks closer than causal MF on its stretch."""
     from remsa_tune.tuning import load_tuning
-
-    from conftest import run_cli
 
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "preview.json"
-    argv = ("optimise", "--robust", "--compensation", "preview", "--cem", "0", "--seeds", "1", "--no-variants", "--no-bound")
-    code, text, _ = run_cli(capsys, *argv, "--scheduler", "synchronous", "--quiet", "--out", out)
-    assert code == 0, text
+    text = _optimise_preview(capsys, out)
     t = load_tuning(out)
     assert t.compensation == "preview"
     lead_ms = t.params_for().compensation.preview_lead_s * 1e3
     assert f"preview: lead {lead_ms:g} ms" in text and "verdict above are the causal MF tuning's" in text
-    head = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
-    assert "## Preview: the bound, causal MF, preview and the paper's tuning at every load" in text and head in text
+    assert "## Preview: the bound, causal MF, preview and the paper's tuning at every load" in text and FOUR_WAY_HEAD in text
     (row,) = [ln for ln in text.splitlines() if ln.startswith("| 0 |")]
     cells = row.strip("|").split("|")
     assert cells[1].strip() == "—" and cells[5].strip() == "—"  # --no-bound
     g = {k: float(c.split("(")[0]) for k, c in zip(("mf", "preview", "paper"), cells[2:5])}
     assert 90.0 < g["mf"] < g["preview"] <= 100.0 and 50.0 < g["paper"] <= 100.0
     report = (tmp_path / "preview_report" / "report.md").read_text(encoding="utf-8")
-    assert report.count(head) == 1 and row in report
+    assert report.count(FOUR_WAY_HEAD) == 1 and row in report
+
+
+@pytest.mark.slow
+def test_the_preview_chain_optimise_simulate_codegen_run_as_a_user_runs_it(tmp_path, capsys, monkeypatch):
+    """docs/preview.md's chain as a user runs it, in one folder: optimise --compensation preview, then
+    `simulate --tuning preview.json --road FILE --json`, `codegen preview.json --out build/` and
+    `run --tuning preview.json --build build/ --interface virtual --road FILE` on the twin of the same
+    parameter file: the rig's g is within 0.3 points of simulate's on the same road, and the preview
+    was there for the whole road (lost only where the file ends)."""
+    monkeypatch.chdir(tmp_path)
+    _optimise_preview(capsys, tmp_path / "preview.json")
+    road = str(data_path("road_pothole_10mm.csv"))
+    scen = ("--road", road, "--cem", "0", "--duration", "1")
+    code, out, err = run_cli(capsys, "simulate", "--tuning", "preview.json", *scen, "--json")
+    assert code == 0, err
+    sim = json.loads(out)
+    assert sim["settings"]["compensation"] == "preview" and sim["warnings"] == [] and sim["preview_lost_at_s"] is None
+    code, _, err = run_cli(capsys, "codegen", "preview.json", "--out", "build/")
+    assert code == 0, err
+    code, out, err = run_cli(
+        capsys, "run", "--tuning", "preview.json", "--build", "build/", "--interface", "virtual", *scen, "--log", "r.blf", "--json"
+    )
+    assert code == 0, err
+    rig = json.loads(out)
+    assert rig["reason"] == "completed" and rig["preview"]["lost"] is False
+    assert abs(rig["fit_ratio_pct"] - sim["fit_ratio_pct"]) <= 0.3, (rig["fit_ratio_pct"], sim["fit_ratio_pct"])
+    assert 95.0 < sim["fit_ratio_pct"] <= 100.0
