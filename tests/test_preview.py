@@ -261,18 +261,17 @@ def test_simulate_reports_the_line_pressures_and_warns_where_the_watchdog_would_
     ]
 
 
-#: the shortest run of `optimise --robust --compensation preview` (one load, one seed, no variants, no
-#: bound) on the built-in parameters with 40 N of seal friction, a file with no [twin] table: the
-#: in-process twin of the tuning is then its model, with the rig's sensors
-OPTIMISE_PREVIEW = (
-    "optimise", "--robust", "--compensation", "preview", "--params", str(data_path("nominal.toml")), "--set", "F_c=40",
-    "--cem", "0", "--seeds", "1", "--no-variants", "--no-bound", "--scheduler", "synchronous", "--quiet",
-)  # fmt: skip
 FOUR_WAY_HEAD = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
 
 
 def _optimise_preview(capsys, out) -> str:
-    code, text, err = run_cli(capsys, *OPTIMISE_PREVIEW, "--out", out)
+    """The shortest run of `optimise --robust --compensation preview --params FILE --out FILE` (one
+    load, one seed, no variants, no bound) on the built-in parameters with 40 N of seal friction, a
+    file with no [twin] table: the in-process twin of the tuning is then its model, with the rig's
+    sensors."""
+    argv = ("optimise", "--robust", "--compensation", "preview", "--params", data_path("nominal.toml"), "--set", "F_c=40")
+    short = ("--cem", "0", "--seeds", "1", "--no-variants", "--no-bound", "--scheduler", "synchronous", "--quiet")
+    code, text, err = run_cli(capsys, *argv, *short, "--out", out)
     assert code == 0, err
     return text
 

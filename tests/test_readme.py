@@ -63,6 +63,9 @@ COMMAND = re.compile(r"^(remsa-tune [a-z]|python3? (-m |experiments/))")
 SHELL_FENCES = {"", "bash", "sh", "console", "shell"}
 
 
+PREVIEW_CHAIN = "tests/test_preview.py::test_the_preview_chain_optimise_simulate_codegen_run_as_a_user_runs_it"
+
+
 @dataclass(frozen=True)
 class Run:
     argv: tuple[str, ...]
@@ -223,6 +226,24 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
         ("--tuning", "mf.json", "--seeds", "3", "--duration", "10", "--lead-ms", "2", "--rho", "1e-9", "--withdrawn")
     ),
     "python3 experiments/diagnose_preview.py --tuning mf.json --duration 4": Script(("--tuning", "mf.json", "--duration", "4")),
+    # docs/preview.md: the "Must show" chain as a user runs it (identify the twin's hot sweep, then the chain in one folder)
+    "remsa-tune identify data/sweep_hot.csv.gz --out ident": Slow(("identify", "data/sweep_hot.csv.gz", "--out", "ident"), 0, "load-cell"),
+    "remsa-tune optimise --robust --compensation preview --params ident/identified.toml --out preview.json": By(
+        PREVIEW_CHAIN, via=("_optimise_preview",)
+    ),
+    "remsa-tune simulate --tuning preview.json --road data/road_pothole_10mm.csv --cem 0 --duration 3 --json": By(PREVIEW_CHAIN),
+    "remsa-tune codegen preview.json --out build/": By(PREVIEW_CHAIN),
+    "remsa-tune run --tuning preview.json --build build/ --interface virtual --road data/road_pothole_10mm.csv --cem 0 --duration 3 "
+    "--json": By(PREVIEW_CHAIN),
+    "python3 experiments/bench_preview.py --tuning mf.json --seeds 3 --duration 20 --lead-ms 3 --rho 1e-9 --bound": Script(
+        ("--tuning", "mf.json", "--seeds", "3", "--duration", "20", "--lead-ms", "3", "--rho", "1e-9", "--bound")
+    ),
+    "python3 experiments/bench_preview.py --tuning mf.json --seeds 3 --duration 20 --lead-ms 3 --rho 1e-9 --withdrawn": Script(
+        ("--tuning", "mf.json", "--seeds", "3", "--duration", "20", "--lead-ms", "3", "--rho", "1e-9", "--withdrawn")
+    ),
+    "python3 experiments/bench_preview.py --tuning mf.json --sharpen 2 --leads 2.5,3 --scan-only": Script(
+        ("--tuning", "mf.json", "--sharpen", "2", "--leads", "2.5,3", "--scan-only")
+    ),
     "remsa-tune simulate --tuning preview.json --road data/road_pothole_10mm.csv --cem 1500 --duration 3 --json": By(
         "tests/test_preview_lq.py::test_simulate_with_a_preview_tuning_on_a_road_file"
     ),
