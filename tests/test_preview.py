@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import casadi as ca
 import numpy as np
 import pandas as pd
 import pytest
@@ -22,7 +23,7 @@ from remsa_tune.road_file import load_profile, road_sequence
 from remsa_tune.sim.simulate import Scenario, simulate
 from remsa_tune.tuning import Tuning
 
-from conftest import assert_one_line_error
+from conftest import assert_one_line_error, run_cli
 
 H = REGISTRY["preview"].n_preview
 A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
@@ -64,16 +65,23 @@ def assert_mf_within_the_budget(a, b, budget):
 
 def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
     """rt_step of mode preview equals MF's to rounding on random states and inputs, whatever the
-    samples ahead, when the preview is not valid, and when the lead is 0 with it valid, wherever
-    MF's feed-forward is within the mode's budget (beyond it, the feed-forward is clipped to it)."""
-    clipped = []
+    samples ahead, on a model with seal friction: when the preview is not valid (its fade out), MF
+    exactly, its feed-forward within the mode's budget or beyond it; when the lead is 0 with it valid
+    and the friction's sharpening at 1, wherever MF's feed-forward is within the budget (beyond it,
+    the feed-forward is clipped to it: the budget comes with the preview, as the sharpening does)."""
+    clipped, beyond = [], []
+    y = RT_OUTPUTS.index("i_ff_A")
     pv, mf = hil_model("preview"), hil_model("mf")
     assert pv.n_road == H + 2 and mf.n_road == 1 and pv.rt_step.name_in(2) == "road_preview"
     rng = np.random.default_rng(3)
     for lead, valid in ((0.002, 0.0), (0.0, 1.0)):
-        p = _params(lead)
+        p = _params(lead).replace("friction", F_c=40.0)
         theta = np.array(p.vector())
         co_pv, co_mf = np.array(pv.design(theta)).ravel(), np.array(mf.design(theta)).ravel()
+        if valid:  # the friction's sharpening off: MF's friction path
+            layout = REGISTRY["preview"].structure.layout
+            co = layout.unpack(ca.DM(co_pv[: layout.size]))
+            co_pv[: layout.size] = np.array(ca.evalf(layout.pack({**co, "sharpen": ca.DM(1.0)}))).ravel()
         for i in range(20):
             x = rng.standard_normal(mf.nx_rt) * (1e-3 if i % 2 else 1e-7)  # MF's feed-forward beyond the budget, or within
             fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead
@@ -85,8 +93,12 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
             a = [np.array(v).ravel() for v in pv.rt_step(x_pv, meas, w, scen, theta, co_pv)]
             b = [np.array(v).ravel() for v in mf.rt_step(x, meas, w[0], scen, theta, co_mf)]
             a[0] = np.delete(a[0][: mf.nx_rt + 1], A_AT)  # less the fade and the predictor's states
-            clipped.append(assert_mf_within_the_budget(a, b, FF_BUDGET_A))
-    assert any(clipped) and not all(clipped)  # both cases were seen
+            if valid:
+                clipped.append(assert_mf_within_the_budget(a, b, FF_BUDGET_A))
+            else:  # withdrawn: no budget of its own, MF's law
+                assert not assert_mf_within_the_budget(a, b, np.inf)
+                beyond.append(abs(b[2][y]) > FF_BUDGET_A)
+    assert any(clipped) and not all(clipped) and any(beyond) and not all(beyond)  # both cases were seen
 
 
 def test_the_lead_improves_tracking_over_mf_on_the_model():
@@ -213,10 +225,10 @@ def test_choose_lead_takes_the_best_lead_within_the_caps_and_carries_it():
     assert info["lead_s"] == 0.0 or info["scan"][0.02][0.0]["peak_current_demand_A_max"] <= info["caps_A"]["peak"]
 
 
-def test_a_withdrawn_preview_on_the_twin_is_the_mf_build_within_the_budget(tmp_path, preview_build):
+def test_a_withdrawn_preview_on_the_twin_is_the_mf_build(tmp_path, preview_build):
     """verify.drive_build with the preview withdrawn (no samples ahead, the flag down from the first
-    tick): the preview build commands what the MF build commands wherever MF's feed-forward is within
-    the budget, and the per-tick signals it returns say so."""
+    tick): the preview build commands what the MF build of the same tuning commands, tick by tick,
+    beyond the budget too (the budget comes with the preview), and the per-tick signals say so."""
     from remsa_tune.verify import drive_build
 
     truth = P.load_params(data_path("truth_hot.toml"))
@@ -226,9 +238,91 @@ def test_a_withdrawn_preview_on_the_twin_is_the_mf_build_within_the_budget(tmp_p
     ma = drive_build(preview_build.folder, truth, sc, signals=a, withdraw_preview=True)
     mb = drive_build(mf_build.folder, truth, sc, signals=b)
     assert ma["stable"] and mb["stable"] and len(a["i_cmd_A"]) == len(b["i_cmd_A"]) == 2000
-    beyond = np.flatnonzero(np.abs(b["i_ff_A"]) > FF_BUDGET_A)
-    k1 = int(beyond[0]) if len(beyond) else len(b["i_ff_A"])  # up to MF's first tick beyond the budget
-    assert k1 > 100
-    np.testing.assert_allclose(a["i_cmd_A"][:k1], b["i_cmd_A"][:k1], atol=1e-9)
-    np.testing.assert_allclose(a["theta_d_rad"][:k1], b["theta_d_rad"][:k1], atol=1e-12)
-    assert np.max(np.abs(a["i_ff_A"])) <= FF_BUDGET_A
+    np.testing.assert_allclose(a["i_cmd_A"], b["i_cmd_A"], atol=1e-9)
+    np.testing.assert_allclose(a["theta_d_rad"], b["theta_d_rad"], atol=1e-12)
+    assert ma["fit_ratio_pct"] == pytest.approx(mb["fit_ratio_pct"], abs=1e-9)
+
+
+def test_simulate_reports_the_line_pressures_and_warns_where_the_watchdog_would_stop():
+    """The 10 mm pothole at c_em 1500 pulls one line below the watchdog's 2 bar (the rig stops there on
+    pressure_low): simulate reports the lines' lowest and highest pressure, the pre-charge +- |p_h| / 2
+    as the twin reads them, and says in one warning that the rig's watchdog would stop the test."""
+    p = P.nominal()
+    sc = Scenario(road_file=str(data_path("road_pothole_10mm.csv")), c_em_N_s_m=1500.0, duration_s=1.0, compensation="mf", **QUIET)
+    r = simulate(p, sc)
+    half = np.max(np.abs(r.signals["p_h_Pa"])) / 2e5
+    p0 = P.TwinParams().precharge_bar
+    m = r.metrics
+    assert m["line_pressure_min_bar"] == pytest.approx(p0 - half) and m["line_pressure_max_bar"] == pytest.approx(p0 + half)
+    assert m["line_pressure_min_bar"] < 2.0
+    assert [w for w in m["warnings"] if "pressure" in w] == [
+        f"the lines' pressure spans {p0 - half:.1f} to {p0 + half:.1f} bar, beyond the watchdog's 2 to 60 bar: "
+        "the rig's watchdog would stop this test"
+    ]
+
+
+FOUR_WAY_HEAD = "| c_em [kN·s/m] | bound | causal MF | preview | paper | preview to bound [points] |"
+
+
+def _optimise_preview(capsys, out) -> str:
+    """The shortest run of `optimise --robust --compensation preview --params FILE --out FILE` (one
+    load, one seed, no variants, no bound) on the built-in parameters with 40 N of seal friction, a
+    file with no [twin] table: the in-process twin of the tuning is then its model, with the rig's
+    sensors."""
+    argv = ("optimise", "--robust", "--compensation", "preview", "--params", data_path("nominal.toml"), "--set", "F_c=40")
+    short = ("--cem", "0", "--seeds", "1", "--no-variants", "--no-bound", "--scheduler", "synchronous", "--quiet")
+    code, text, err = run_cli(capsys, *argv, *short, "--out", out)
+    assert code == 0, err
+    return text
+
+
+@pytest.mark.heavy
+def test_optimise_robust_with_the_preview_prints_and_reports_the_four_way_table(tmp_path, capsys, monkeypatch):
+    """`remsa-tune optimise --robust --compensation preview --params FILE --out preview.json` end to
+    end: the tuning it writes is mode preview with the lead the scan chose carried in its model; the
+    four-way section (bound, causal MF, preview, the paper's tuning) is printed and appended to the
+    report, one row per load, and the preview tracks closer than causal MF on its stretch."""
+    from remsa_tune.tuning import load_tuning
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "preview.json"
+    text = _optimise_preview(capsys, out)
+    t = load_tuning(out)
+    assert t.compensation == "preview"
+    lead_ms = t.params_for().compensation.preview_lead_s * 1e3
+    assert f"preview: lead {lead_ms:g} ms" in text and "verdict above are the causal MF tuning's" in text
+    assert "## Preview: the bound, causal MF, preview and the paper's tuning at every load" in text and FOUR_WAY_HEAD in text
+    (row,) = [ln for ln in text.splitlines() if ln.startswith("| 0 |")]
+    cells = row.strip("|").split("|")
+    assert cells[1].strip() == "—" and cells[5].strip() == "—"  # --no-bound
+    g = {k: float(c.split("(")[0]) for k, c in zip(("mf", "preview", "paper"), cells[2:5])}
+    assert 90.0 < g["mf"] < g["preview"] <= 100.0 and 50.0 < g["paper"] <= 100.0
+    report = (tmp_path / "preview_report" / "report.md").read_text(encoding="utf-8")
+    assert report.count(FOUR_WAY_HEAD) == 1 and row in report
+
+
+@pytest.mark.slow
+def test_the_preview_chain_optimise_simulate_codegen_run_as_a_user_runs_it(tmp_path, capsys, monkeypatch):
+    """docs/preview.md's chain as a user runs it, in one folder: optimise --compensation preview, then
+    `simulate --tuning preview.json --road FILE --json`, `codegen preview.json --out build/` and
+    `run --tuning preview.json --build build/ --interface virtual --road FILE` on the twin of the same
+    parameter file: the rig's g is within 0.3 points of simulate's on the same road, and the preview
+    was there for the whole road (lost only where the file ends)."""
+    monkeypatch.chdir(tmp_path)
+    _optimise_preview(capsys, tmp_path / "preview.json")
+    road = str(data_path("road_pothole_10mm.csv"))
+    scen = ("--road", road, "--cem", "0", "--duration", "1")
+    code, out, err = run_cli(capsys, "simulate", "--tuning", "preview.json", *scen, "--json")
+    assert code == 0, err
+    sim = json.loads(out)
+    assert sim["settings"]["compensation"] == "preview" and sim["warnings"] == [] and sim["preview_lost_at_s"] is None
+    code, _, err = run_cli(capsys, "codegen", "preview.json", "--out", "build/")
+    assert code == 0, err
+    code, out, err = run_cli(
+        capsys, "run", "--tuning", "preview.json", "--build", "build/", "--interface", "virtual", *scen, "--log", "r.blf", "--json"
+    )
+    assert code == 0, err
+    rig = json.loads(out)
+    assert rig["reason"] == "completed" and rig["preview"]["lost"] is False
+    assert abs(rig["fit_ratio_pct"] - sim["fit_ratio_pct"]) <= 0.3, (rig["fit_ratio_pct"], sim["fit_ratio_pct"])
+    assert 95.0 < sim["fit_ratio_pct"] <= 100.0
