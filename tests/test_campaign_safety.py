@@ -154,6 +154,7 @@ def test_a_damaged_stage_record_keeps_the_recording_beside_the_new_one(finished,
     assert json.loads((d / "stage.json").read_text(encoding="utf-8"))["key"] == d.name.rsplit("-", 1)[1]
 
 
+@pytest.mark.slow  # re-tunes and re-verifies (~60 s): slow tier; the redo of a damaged stage itself is the test above
 def test_later_stages_are_redone_when_what_they_read_changed(finished, tmp_path, capsys):
     """D2: the identify record's outputs changed (as after a redone identification): tune and every stage
     after it are redone, each earlier folder kept under superseded/; the sweeps are reused."""

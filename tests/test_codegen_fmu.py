@@ -193,6 +193,7 @@ def test_preview_fmu_takes_the_samples_ahead_and_gives_the_step_current(preview_
     assert np.max(np.abs(fmpy.simulate_fmu(fmu, input=signals, **kw)["i_in_A"][1:] - i_fmu)) > 1e-3
 
 
+@pytest.mark.slow  # a CMake build of the FMU (~15 s)
 def test_the_fmu_is_rebuilt_from_its_own_sources_by_fmpy(fmu_build, tmp_path):
     """What a target does with the sources: the FMU without its binary, rebuilt by fmpy's own build
     (fmpy.build, CMake, the FMU's SourceFiles list), passes validation and commands the current of the

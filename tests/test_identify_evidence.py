@@ -175,6 +175,7 @@ def test_distinct_recordings_share_nothing(two):
     assert data.shared_samples(a, a) == (0, 0, a.n)
 
 
+@pytest.mark.slow  # two whole identifications of a damaged recording (~35 s); the refusal itself is in the bad-input table
 def test_current_x3_is_reported_and_written_only_when_accepted(two, tmp_path, capsys):
     """A current channel scaled x3: the diagnostic fit with the motor constant free reads it x3;
     identified.toml is blocked (exit 1), and --accept-implausible writes it with the reason."""

@@ -311,6 +311,7 @@ def test_every_package_of_the_tree_is_installed():
     assert found - listed == set(), "packages missing from pyproject.toml [tool.setuptools] packages"
 
 
+@pytest.mark.slow  # a second pytest session that collects the rig tests: ~40 s on 2 cores, for a check of the suite itself
 def test_without_a_c_compiler_a_test_that_needs_one_is_skipped_with_the_reason(tmp_path):
     """No gcc on PATH (and no CC): a codegen test is skipped, saying why, instead of erroring; the library's
     own message says what is missing (one line; no raw RuntimeWarning)."""

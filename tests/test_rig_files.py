@@ -149,23 +149,25 @@ def _in_package_code(pid: int) -> bool:
         return False
 
 
-def test_ctrl_c_right_after_start_is_one_line(tmp_path, tuning_file, build):
+# a Ctrl-C at the package's first line stays in the default suite; 50 ms and 300 ms later (the argument and
+# build checks) are the slow tier: each is a whole CLI start, ~15 s on 2 cores
+@pytest.mark.parametrize("delay", [0.0, pytest.param(0.05, marks=pytest.mark.slow), pytest.param(0.3, marks=pytest.mark.slow)])
+def test_ctrl_c_right_after_start_is_one_line(tmp_path, tuning_file, build, delay):
     """U2: Ctrl-C during the imports, and soon after (argument checks, the build check): one line, exit 130,
     no traceback. (The interpreter's own start-up, before the package's first line runs, is not covered: it
     takes ~50 ms on an idle machine and up to seconds on this loaded one, so the signal waits for numpy.)"""
-    for delay in (0.0, 0.05, 0.3):
-        log = tmp_path / f"early-{delay}.blf"
-        proc = _run(tuning_file, build, log)
-        bound = time.monotonic() + 60
-        while not _in_package_code(proc.pid) and proc.poll() is None and time.monotonic() < bound:
-            time.sleep(0.001)
-        time.sleep(delay)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-        assert proc.returncode in (EXIT_CODES["interrupted"], 0), err
-        if proc.returncode == EXIT_CODES["interrupted"]:
-            assert len(err.strip().splitlines()) == 1 and "interrupted" in err, err
+    log = tmp_path / f"early-{delay}.blf"
+    proc = _run(tuning_file, build, log)
+    bound = time.monotonic() + 60
+    while not _in_package_code(proc.pid) and proc.poll() is None and time.monotonic() < bound:
+        time.sleep(0.001)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert proc.returncode in (EXIT_CODES["interrupted"], 0), err
+    if proc.returncode == EXIT_CODES["interrupted"]:
+        assert len(err.strip().splitlines()) == 1 and "interrupted" in err, err
 
 
 # ---------------------------------------------------------------- --force touches only what the tool made (D5)

@@ -549,7 +549,11 @@ def _assert_interrupted_run_is_safe(code: int, err: str, log: Path, reason: str)
     return ev
 
 
-@pytest.mark.parametrize("sig,reason", [(signal.SIGTERM, "terminated"), (signal.SIGHUP, "hangup")])
+@pytest.mark.parametrize(
+    "sig,reason",
+    # SIGHUP takes the same stop path as SIGTERM (one handler, its own exit code): slow tier, ~20 s on 2 cores
+    [(signal.SIGTERM, "terminated"), pytest.param(signal.SIGHUP, "hangup", marks=pytest.mark.slow)],
+)
 def test_sigterm_and_sighup_are_safe_stops(rig_dir, tuning_file, build, sig, reason):
     """SIGTERM (a plain kill) and SIGHUP (a closed terminal) during `run`: the same safe stop as Ctrl-C,
     exit 143 / 129, every file complete."""

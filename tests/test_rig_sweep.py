@@ -186,6 +186,7 @@ def test_both_sweep_forms_state_their_c_em_in_the_header(offline, over_can):
         assert load_sweep(path, Ts=2.5e-4, i_sat=70.0, band_hz=(1.0, 30.0)).c_em_N_s_m == SPEC.c_em_N_s_m
 
 
+@pytest.mark.slow  # identifies both recordings (~30 s); that they are the same samples is the lockstep test's
 def test_sweep_over_can_identifies_like_the_offline_sweep(offline, over_can, folder):
     """run_identify on the sweep recorded over CAN gives the offline sweep's parameters (to 1e-9)."""
     opts = FitOptions(progress=False)
