@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from pathlib import Path
 
@@ -14,6 +15,11 @@ from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.models.symbols import ParamView
 from remsa_tune.sim.compiled import compiler
+
+# the scenario maps run in-process (the commands' and the subprocesses' default): the suite's two workers
+# already use both cores, and a local Dask cluster per optimise would add its worker processes' start-up to
+# every run. The tests of the cluster itself name scheduler="local".
+os.environ.setdefault("REMSA_TUNE_SCHEDULER", "synchronous")
 
 
 @pytest.fixture(scope="session")

@@ -480,6 +480,7 @@ def no_zero_load_run(tmp_path_factory):
     return code, stdout, err, report
 
 
+@pytest.mark.slow  # a whole optimise --robust of its own (~25 s); the baseline keys of a run at 0 are checked by the module's robust run
 def test_baseline_at_cem0_is_reported_when_0_is_not_a_tuned_load(tmp_path):
     """The current budget's reference (paper tuning at c_em = 0) is reported whatever loads are tuned."""
     code, stdout, err = _main_captured(
@@ -554,10 +555,25 @@ def _few_cases(nominal):
 def test_local_cluster_gives_the_synchronous_figures_in_order(nominal):
     """run_cases on the default local Dask cluster returns exactly the in-process figures, in case order."""
     cases = _few_cases(nominal)
-    local = run_cases(cases, progress=False)
+    local = run_cases(cases, scheduler="local", progress=False)  # (the suite sets $REMSA_TUNE_SCHEDULER)
     sync = run_cases(cases, scheduler="synchronous", progress=False)
     assert [r["label"] for r in local] == ["a", "b", "c"]
     assert local == sync  # identical floats, not approximately equal ones
+
+
+def test_the_scheduler_default_comes_from_the_environment(nominal, monkeypatch):
+    """$REMSA_TUNE_SCHEDULER is the scheduler when none is given; a bad value is one error naming the variable."""
+    from remsa_tune.errors import UserError
+    from remsa_tune.optimise.scenarios import default_scheduler
+
+    monkeypatch.setenv("REMSA_TUNE_SCHEDULER", "synchronous")
+    assert default_scheduler() == "synchronous"
+    monkeypatch.setenv("REMSA_TUNE_SCHEDULER", "")
+    assert default_scheduler() is None  # unset or empty: a local cluster
+    monkeypatch.setenv("REMSA_TUNE_SCHEDULER", "bogus")
+    with pytest.raises(UserError, match=r"^\$REMSA_TUNE_SCHEDULER: scheduler 'bogus': not 'local'") as exc:
+        run_cases(_few_cases(nominal)[:1], progress=False)
+    assert exc.value.fields == ()  # not --scheduler's error: the user gave no --scheduler
 
 
 def test_local_cluster_is_silent_when_port_8787_is_taken(nominal):
@@ -569,7 +585,7 @@ def test_local_cluster_is_silent_when_port_8787_is_taken(nominal):
             sock.listen(1)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            run_cases(_few_cases(nominal)[:1], progress=False)
+            run_cases(_few_cases(nominal)[:1], scheduler="local", progress=False)
     assert not [w for w in caught if "8787" in str(w.message)]
 
 

@@ -61,6 +61,23 @@ def evaluate_case(case: Case) -> dict:
 #: how long a scheduler may take to answer a connection, and to get its first worker
 CONNECT_TIMEOUT_S = 10.0
 WORKER_WAIT_S = 120.0
+#: the environment variable that sets the scheduler when none is given (a lab's shared Dask scheduler, or
+#: "synchronous" where worker processes cost more than they give, as in a test session that already uses
+#: every core); unset or empty: a local cluster
+SCHEDULER_ENV = "REMSA_TUNE_SCHEDULER"
+
+
+def default_scheduler() -> str | None:
+    """The scheduler of $REMSA_TUNE_SCHEDULER (checked as --scheduler is, its message naming the variable), or
+    None (a local cluster)."""
+    value = os.environ.get(SCHEDULER_ENV, "").strip()
+    if not value:
+        return None
+    try:
+        check_scheduler(value)
+    except UserError as exc:
+        raise UserError(f"${SCHEDULER_ENV}: {exc}") from None
+    return value
 
 
 def check_scheduler(scheduler: str | None) -> None:
@@ -154,10 +171,12 @@ def _client(scheduler: str | None, n_cases: int, worker_wait_s: float):
 def run_cases(cases: list[Case], scheduler: str | None = None, progress: bool = True, worker_wait_s: float = WORKER_WAIT_S) -> list[dict]:
     """Evaluate every case through Dask; results in the order of ``cases``.
 
-    ``scheduler``: None or "local" (a local cluster), "synchronous" (in-process), or the address
-    of a running Dask scheduler. Progress: one tqdm line on a terminal, a log line at the end.
+    ``scheduler``: "local" (a local cluster), "synchronous" (in-process), the address of a running Dask
+    scheduler, or None: $REMSA_TUNE_SCHEDULER if set, else a local cluster. Progress: one tqdm line on a terminal, a log line at the end.
     """
     check_scheduler(scheduler)
+    if scheduler is None:
+        scheduler = default_scheduler()
     t0 = time.perf_counter()
     with bar(len(cases), "scenarios", progress, unit="run") as pb:
         if scheduler == "synchronous":

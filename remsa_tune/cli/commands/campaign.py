@@ -27,7 +27,11 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--dry-run", action="store_true", help="print the plan with the predicted current and feasibility of every run; move nothing"
     )
-    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler for the tuning's scenario maps (default: a local cluster)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="Dask scheduler for the tuning's scenario maps (default: $REMSA_TUNE_SCHEDULER, else a local cluster)",
+    )
     p.add_argument("--json", action="store_true", help="print the plan or the stage records as JSON")
 
 

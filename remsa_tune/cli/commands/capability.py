@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--max-saturated-pct", type=float, default=0.1, help="saturation share above which a scenario is infeasible (default 0.1 %%)"
     )
-    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: a local cluster)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler (default: $REMSA_TUNE_SCHEDULER, else a local cluster)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     _out_args(p)
     _target_args(p)

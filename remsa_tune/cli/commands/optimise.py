@@ -56,7 +56,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="Dask scheduler for the scenario map (default: a local cluster; 'synchronous' runs in-process)",
+        help="Dask scheduler for the scenario map (default: $REMSA_TUNE_SCHEDULER, else a local cluster; 'synchronous' runs in-process)",
     )
     _road_args(p)
     p.add_argument("--force", action="store_true", help="allow overwriting the tuning file")
