@@ -105,13 +105,35 @@ def frequency_response(L, n: int = 4000):
     return ct.frd(L(np.exp(1j * w * L.dt)), w, dt=L.dt)
 
 
-def delay_margin_s(F) -> tuple[float, float]:
-    """(smallest phase margin / crossover frequency over all gain crossovers [s], that crossover [Hz])."""
+def all_margins(F) -> tuple:
+    """python-control's ``stability_margins(F, returnall=True)``: every crossing's (GM, PM, SM, w_180, w_c,
+    w_stab). One search of the response serves the smallest margins and the delay margin."""
     import control as ct
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        _, pm, _, _, wcp, _ = ct.stability_margins(F, returnall=True)
+        return ct.stability_margins(F, returnall=True)
+
+
+def smallest_margins(every: tuple) -> tuple[float, float, float]:
+    """(gain margin, phase margin [deg], stability margin) as ``stability_margins(F)`` reduces them from
+    ``every`` = ``all_margins(F)``: the gain margin closest to 1 in log, the phase margin smallest in
+    magnitude, the smallest stability margin; inf where there is no crossing."""
+    GM, PM, SM = (np.atleast_1d(np.asarray(v, dtype=float)) for v in every[:3])
+    gm = math.inf
+    if GM.size and not np.isinf(GM).all():
+        with np.errstate(all="ignore"):
+            lg = np.abs(np.log(GM))
+        gm = float(GM[np.where(lg == np.min(lg))][0])
+    pm = float(PM[np.where(np.abs(PM) == np.amin(np.abs(PM)))[0]][0]) if PM.size else math.inf
+    sm = float(np.amin(SM)) if SM.size else math.inf
+    return gm, pm, sm
+
+
+def delay_margin_s(F, every: tuple | None = None) -> tuple[float, float]:
+    """(smallest phase margin / crossover frequency over all gain crossovers [s], that crossover [Hz]);
+    ``every``: ``all_margins(F)`` if already computed."""
+    _, pm, _, _, wcp, _ = all_margins(F) if every is None else every
     best = (math.inf, math.nan)
     for p_deg, w in zip(np.atleast_1d(pm), np.atleast_1d(wcp)):
         if not (np.isfinite(p_deg) and w > 0):
@@ -130,12 +152,11 @@ def margins(plant: Params, model: Params, mode: str, c_em: float, b: float = 0.0
 
     L = loop_transfer(plant, model, mode, c_em, b, omega0)
     F = frequency_response(L)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gm, pm, sm, _, _, _ = ct.stability_margins(F)
+    every = all_margins(F)
+    gm, pm, sm = smallest_margins(every)
     cl = ct.feedback(L, 1)
     stable = bool(np.all(np.abs(np.linalg.eigvals(cl.A)) < 1)) if cl.A.size else True
-    dm, f_c = delay_margin_s(F)
+    dm, f_c = delay_margin_s(F, every)
     gm_db = 20 * math.log10(gm) if gm is not None and np.isfinite(gm) and gm > 0 else math.inf
     return Margins(
         float(c_em),

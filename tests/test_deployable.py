@@ -138,3 +138,18 @@ def test_run_refuses_the_noisy_tuning_and_override_gate_records_it_in_the_events
     ev = json.loads(log.with_suffix(".events.json").read_text())
     assert ev["deployment_gate"]["overridden"] is True and ev["deployment_gate"]["ok"] is False
     assert ev["deployment_gate"]["overridden_by"] == "override_gate"
+
+
+@pytest.mark.parametrize("c_em", [0.0, 1500.0])
+def test_the_smallest_margins_are_python_controls_own(nominal, c_em):
+    """One search of the response (returnall) reduced to the smallest margins gives exactly what
+    ``control.stability_margins(F)`` gives, on the bench's loop at two loads and on an integrator loop."""
+    import warnings
+
+    loops = [margins.loop_transfer(nominal, nominal, "mf", c_em), ct.ss(_integrator_loop(400.0))]
+    for L in loops:
+        F = margins.frequency_response(L)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            gm, pm, sm, _, _, _ = ct.stability_margins(F)
+        assert margins.smallest_margins(margins.all_margins(F)) == (float(gm), float(pm), float(sm))
