@@ -11,10 +11,16 @@ tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) a
 Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
     python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound] [--peak-max-pct 60 [100 50 ...]]
+        [--friction-ff slew [smooth]] [--variant-features]
 
 The tuning is made under each commanded-peak budget of ``--peak-max-pct`` (% of i_sat; default 60,
 optimise's default): the first gets the whole tables, each further one its one build's rows, and
 the closing table sets the budgets beside each other (worst g, RMS, commanded peak, time at the limit).
+``--friction-ff`` tunes under each form of MF's friction feed-forward in turn (the identified
+model's ``compensation.friction_ff_form``: ``slew`` 0, the slew-limited estimate, the default;
+``smooth`` 1, the smoothing scheduled on the desired acceleration; ``models/modes/mf.py``).
+``--variant-features`` runs the first tuning's one build on the hot twin with each structural
+feature of data/truth_variant.toml switched on alone, to show which of them costs the variant its g.
 
 Prints the tables (worst over seeds where stated) and writes nothing but a temporary folder.
 """
@@ -45,6 +51,16 @@ from remsa_tune.tuning import Tuning
 from remsa_tune.verify import drive_build
 
 LOADS = (0.0, 500.0, 1000.0, 1500.0)
+#: --friction-ff names -> compensation.friction_ff_form
+FRICTION_FF_FORMS = {"slew": 0.0, "smooth": 1.0}
+#: the structural features of data/truth_variant.toml, each the [twin] keys that switch it on
+VARIANT_FEATURES = {
+    "Stribeck friction with stiction": ("breakaway_force_N", "stribeck_velocity_m_s"),
+    "one tick of sensor latency": ("sensor_latency_ticks",),
+    "second-order current loop": ("current_loop_hz", "current_loop_damping"),
+    "lever backlash": ("backlash_deg",),
+    "pressure-dependent leakage": ("leakage_L_min_bar",),
+}
 
 
 def bench_truth() -> P.Params:
@@ -87,6 +103,26 @@ def verify_one_build(folder, truth, seeds, duration_s, per_load=None):
     return rows
 
 
+def feature_rows(folder, truth, truths, seeds, duration_s) -> None:
+    """The one build on the hot twin with each structural feature of the variant switched on alone."""
+    variant = next((t for n, t in truths.items() if n.startswith("structural")), None)
+    if variant is None:
+        return
+    plants = {"none (the hot twin)": truth}
+    for name, keys in VARIANT_FEATURES.items():
+        plants[name] = dataclasses.replace(truth, twin=dataclasses.replace(truth.twin, **{k: getattr(variant.twin, k) for k in keys}))
+    plants["the variant's sensors (angle LSB)"] = dataclasses.replace(truth, sensors=variant.sensors)
+    plants["all (the variant)"] = variant
+    rows = []
+    for name, tr in plants.items():
+        r = verify_one_build(folder, tr, seeds, duration_s)
+        rows.append(
+            [name, min(x[1] for x in r), min(r, key=lambda x: x[1])[0], max(x[3] for x in r), max(x[4] for x in r), max(x[6] for x in r)]
+        )
+    print("\nthe one build on the hot twin with one structural feature of the variant at a time (worst over profiles and seeds):")
+    print(tabulate(rows, ["feature", "worst g [%]", "at", "RMS max [A]", "cmd peak [A]", "at limit [%]"], floatfmt=".2f"))
+
+
 HEAD = ["c_em profile", "worst g [%]", "mean g [%]", "RMS max [A]", "cmd peak [A]", "applied peak [A]", "at limit [%]"]
 
 
@@ -98,6 +134,14 @@ def main() -> None:
     ap.add_argument(
         "--peak-max-pct", type=float, nargs="+", default=[60.0], help="commanded-peak budgets to tune under, %% of i_sat (default 60)"
     )
+    ap.add_argument(
+        "--friction-ff",
+        nargs="+",
+        choices=tuple(FRICTION_FF_FORMS),
+        default=["slew"],
+        help="forms of MF's friction feed-forward to tune under (default slew, the model's default)",
+    )
+    ap.add_argument("--variant-features", action="store_true", help="the variant's structural features one at a time")
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
@@ -120,17 +164,20 @@ def main() -> None:
         )
         trade: list[list] = []
         first = None
-        for k, pct in enumerate(args.peak_max_pct):
+        runs = [(pct, form) for pct in args.peak_max_pct for form in args.friction_ff]
+        for k, (pct, form) in enumerate(runs):
             t0 = time.perf_counter()
+            model = ident.replace(f"{ident.source}, friction feed-forward {form}", friction_ff_form=FRICTION_FF_FORMS[form])
             try:
-                tuning, info = optimise(ident, RobustOptions(progress=False, peak_command_max_fraction=pct / 100))
+                tuning, info = optimise(model, RobustOptions(progress=False, peak_command_max_fraction=pct / 100))
             except InfeasibleError as exc:
-                print(f"\nunder a commanded peak of {pct:g} % of i_sat: {exc}")
-                trade.append([pct, "(no tuning)", None, None, None, None])
+                print(f"\nunder a commanded peak of {pct:g} % of i_sat, friction feed-forward {form}: {exc}")
+                trade.append([pct, form, "(no tuning)", None, None, None, None])
                 continue
             first = first or tuning
             print(
-                f"\noptimised under a commanded peak of {pct:g} % of i_sat ({info['peak_command_max_A']:.1f} A) in "
+                f"\nfriction feed-forward {form}: optimised under a commanded peak of {pct:g} % of i_sat "
+                f"({info['peak_command_max_A']:.1f} A) in "
                 f"{time.perf_counter() - t0:.1f} s; RMS budget {info['rms_budget_A']:.2f} A; statistical peak budget "
                 f"{info['peak_rounds'][-1]['statistical_peak_budget_A']:.1f} A after {len(info['peak_rounds']) - 1} re-solve(s); PID "
                 + ", ".join(f"{k} {v:.4g}" for k, v in tuning.pid.items())
@@ -139,7 +186,7 @@ def main() -> None:
             full = tuning is first
             per_load = (
                 {
-                    c: generate(tuning.with_values(scheduled=False, gp_cem=c), ident, Path(tmp) / f"load{c:g}", force=True).folder
+                    c: generate(tuning.with_values(scheduled=False, gp_cem=c), model, Path(tmp) / f"load{c:g}", force=True).folder
                     for c in (0.0, 750.0, 1500.0)
                 }
                 if full
@@ -150,22 +197,31 @@ def main() -> None:
             print(f"one build of tuning {tuning.digest()} ({one}), carrying the identified model; {len(seeds)} seeds x {args.duration:g} s")
             for name, tr in truths.items():
                 rows = verify_one_build(one, tr, seeds, args.duration, per_load)
-                print(f"\nthe one build ({pct:g} % peak budget) on the twin: {name}")
+                print(f"\nthe one build ({pct:g} % peak budget, friction feed-forward {form}) on the twin: {name}")
                 print(tabulate(rows, HEAD + (["per-load build worst g [%]", "one - per-load [points]"] if full else []), floatfmt=".2f"))
                 if full:
                     base = verify_one_build(paper, tr, seeds, args.duration)
                     print(f"\nthe paper tuning's one build (nominal model, G_p scheduled) on the same twin: {name}")
                     print(tabulate(base, HEAD, floatfmt=".2f"))
                 worst = min(r[1] for r in rows)
-                summary = [pct, name, worst, max(r[3] for r in rows), max(r[4] for r in rows), max(r[6] for r in rows)]
+                summary = [pct, form, name, worst, max(r[3] for r in rows), max(r[4] for r in rows), max(r[6] for r in rows)]
                 trade.append(summary)
                 print(
-                    f"\nverdict ({name}, {pct:g} %): worst g {worst:.2f} % (target >= 95), max RMS {summary[3]:.2f} A (<= 10), "
-                    f"commanded peak {summary[4]:.1f} A (<= 45), at the limit {summary[5]:.3f} % (0)"
+                    f"\nverdict ({name}, {pct:g} %, {form}): worst g {worst:.2f} % (target >= 95), max RMS {summary[4]:.2f} A (<= 10), "
+                    f"commanded peak {summary[5]:.1f} A (<= 45), at the limit {summary[6]:.3f} % (0)"
                 )
-        print("\nthe commanded-peak budget against what it costs (the one build, worst over the profiles and seeds):")
+            if args.variant_features and full:
+                feature_rows(one, truth, truths, seeds, args.duration)
         print(
-            tabulate(trade, ["peak budget [% i_sat]", "twin", "worst g [%]", "RMS max [A]", "cmd peak [A]", "at limit [%]"], floatfmt=".2f")
+            "\nthe commanded-peak budget and the friction feed-forward against what they cost",
+            "(the one build, worst over the profiles and seeds):",
+        )
+        print(
+            tabulate(
+                trade,
+                ["peak budget [% i_sat]", "friction ff", "twin", "worst g [%]", "RMS max [A]", "cmd peak [A]", "at limit [%]"],
+                floatfmt=".2f",
+            )
         )
         if first is None:
             return

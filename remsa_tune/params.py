@@ -116,6 +116,15 @@ class CompensationParams:
             "0: at gp_cem (the paper's fixed G_p; optional key)",
         },
     )
+    friction_ff_form: float = field(
+        default=0.0,
+        metadata={
+            "unit": "1",
+            "check": NONNEG,
+            "doc": "MF's seal-friction feed-forward: 0 slew-limited estimate, 1 smoothing scheduled on the desired "
+            "acceleration (docs/limits.md; optional key)",
+        },
+    )
     preview_lead_s: float = field(
         default=0.001,
         metadata={
@@ -276,6 +285,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "a4": (1e-6, 1e16),
     "gp_cem": (0.0, 1e6),
     "gp_scheduled": (0.0, 1.0),
+    "friction_ff_form": (0.0, 1.0),
     "preview_lead_s": (0.0, 0.1),
     "preview_lq_rho": (1e-16, 1e6),
     "n0": (1e-3, 10.0),

@@ -123,7 +123,14 @@ class Tuning:
             **self.gd,
             gp_cem=self.gp_cem,
             gp_scheduled=1.0 if self.scheduled else 0.0,  # a mode that cannot schedule (inverse) does not read it
+            **({"friction_ff_form": self.friction_ff_form} if self.carried else {}),
         )
+
+    @property
+    def friction_ff_form(self) -> float:
+        """The form of MF's friction feed-forward the tuning was made with (``compensation.friction_ff_form``
+        of the model it carries, under its digest; 0, slew-limited, for a tuning that carries none)."""
+        return float(self.carried.get("compensation", {}).get("friction_ff_form", 0.0))
 
     def model_params(self, plant: Params, at_load: float | None = None) -> Params:
         """The model the compensation is designed from: one design for every load. A scheduled MF

@@ -16,8 +16,19 @@ through H_F = G_thF / G_p, the current per newton of piston force (``control.for
   per-load equivalence, and checks that the filters keep their poles whatever c_em does.
 * the model's Coulomb seal friction (not in the paper): F_c tanh(v_d,T / (k v_c)), with
   v_d,T = l_r (d/dt + T_p d^2/dt^2) theta_d (T_p a short preview: pressure takes time to build)
-  and k scheduled on the tick's c_em (FRICTION_FF_VC_FACTOR), slew-limited to
-  FRICTION_SLEW_N_PER_S so that a velocity reversal is no current spike.
+  and k scheduled on the tick's c_em (FRICTION_FF_VC_FACTOR). A velocity reversal must be no
+  current spike, so the tanh's edge is softened in one of two forms, chosen by the model's
+  ``friction_ff_form`` (a parameter the tuning carries, under its digest):
+
+  - 0, **slew-limited** (the default): the estimate F_k follows the target by at most
+    FRICTION_SLEW_N_PER_S: F_k+1 = F_k + clip(F_c tanh(v_d,T / (k v_c)) - F_k, +-S Ts).
+    It lags the target, by up to 2 F_c / S after each reversal.
+  - 1, **smoothing scheduled on the desired acceleration**: memoryless,
+    F = F_c tanh(v_d,T / w), w = sqrt((k v_c)^2 + (T_r a_d,T)^2), with a_d,T = l_r (d^2/dt^2 +
+    T_p d^3/dt^3) theta_d the desired piston acceleration at the same preview and T_r =
+    FRICTION_REVERSAL_S. Through a reversal (v = a t) the force rises at F_c a / w <= F_c / T_r
+    whatever the reversal's speed, centred on the reversal instead of after it; a slow reversal
+    (small a) keeps the model's own sharpness k v_c.
 
 The speeds are read exactly off G_d's Tustin state: outputs C A and C A^2 on the same state, by the
 output equations of :func:`~remsa_tune.models.lti.tustin`. ``gp_scheduled = 0`` holds c_em at c0:
@@ -50,6 +61,12 @@ DAMPING_FILTER_S = 0.002
 #: smoothing the tanh twice as much instead costs more tracking for the same peak (93.1-94.5 %
 #: at 46-63 A), so the friction estimate is slew-limited.
 FRICTION_SLEW_N_PER_S = 8000.0
+#: friction_ff_form = 1: the time [s] over which the smoothed friction force turns at a reversal,
+#: F_c / T_r its steepest rate (docs/limits.md, "Two forms of the friction compensation").
+FRICTION_REVERSAL_S = 0.005
+#: friction_ff_form = 1: time constant [s] of the envelope of T_r |a| that sets the width (a width
+#: that followed |a| tick by tick would modulate the force at the road's high frequencies).
+FRICTION_ENVELOPE_S = 0.01
 
 LAYOUT = C.Layout(
     *C.block_fields("ref", N_REF),
@@ -63,6 +80,11 @@ LAYOUT = C.Layout(
     ("sched", 1, 1),
     ("c_alpha", 1, 1),
     ("slew", 1, 1),
+    ("Cap", 1, N_REF),  # desired piston acceleration with the friction's preview
+    ("Dap", 1, 1),
+    ("fr_form", 1, 1),
+    ("t_rev", 1, 1),
+    ("env_alpha", 1, 1),
     ("F_c", 1, 1),
     ("inv_vc", 1, 1),
 )
@@ -90,6 +112,18 @@ def speed_output(p, preview_s: float = 0.0):
     return p.l_r * Cv, p.l_r * Dv
 
 
+def acceleration_output(p, preview_s: float = 0.0):
+    """(C_a, D_a): desired piston acceleration [m/s^2] l_r (d^2/dt^2 + T_p d^3/dt^3) theta_d =
+    C_a x_ref + D_a theta_ref, exact on G_d's state (as :func:`speed_output`: C A B = C A^2 B =
+    C A^3 B = 0 too: G_d has relative degree 4)."""
+    num, den = C.gd_tf(p)
+    A, B, Cc, _ = tf2ss(num, den, 2 / p.Ts)
+    CA2 = ca.mtimes(ca.mtimes(Cc, A), A)
+    CA3 = ca.mtimes(CA2, A)
+    _, _, Ca, Da = tustin(A, B, CA2 + preview_s * CA3, ca.SX(0), p.Ts)
+    return p.l_r * Ca, p.l_r * Da
+
+
 def smoothing_factor(c_em):
     lo, hi = C.FRICTION_FF_VC_FACTOR
     return lo + (hi - lo) * ca.fmin(ca.fmax(c_em, 0) / C.FRICTION_FF_VC_CEM, 1)
@@ -99,6 +133,7 @@ class ModelFollowing(Compensation):
     def design(self, p) -> dict:
         Cv, Dv = speed_output(p, 1 / C.FRICTION_FF_BANDWIDTH)  # H_F's low-pass w_f/(s + w_f) times (1 + s/w_f) is one
         Cvp, Dvp = speed_output(p, C.FRICTION_FF_PREVIEW_S)
+        Cap, Dap = acceleration_output(p, C.FRICTION_FF_PREVIEW_S)
         return {
             **C.block_values("ref", C.tustin_tf(C.gd_tf(p), p.Ts)),
             **C.block_values("ff", C.tustin_tf(feedforward_tf(p), p.Ts)),
@@ -111,9 +146,29 @@ class ModelFollowing(Compensation):
             "sched": p.gp_scheduled,
             "c_alpha": p.Ts / (DAMPING_FILTER_S + p.Ts),
             "slew": FRICTION_SLEW_N_PER_S * p.Ts,
+            "Cap": Cap,
+            "Dap": Dap,
+            "fr_form": p.friction_ff_form,
+            "t_rev": FRICTION_REVERSAL_S,
+            "env_alpha": p.Ts / (FRICTION_ENVELOPE_S + p.Ts),
             "F_c": p.F_c,
             "inv_vc": 1 / p.v_c,
         }
+
+    @staticmethod
+    def friction_slewed(x_fr, v_dp, c, co):
+        """friction_ff_form 0: the estimate follows F_c tanh(v / (k v_c)) by at most ``slew`` a tick."""
+        f_target = co["F_c"] * ca.tanh(v_dp * co["inv_vc"] / smoothing_factor(c))
+        return x_fr + ca.fmin(ca.fmax(f_target - x_fr, -co["slew"]), co["slew"])
+
+    @staticmethod
+    def friction_smoothed(x_env, x_ref, theta_ref, v_dp, c, co):
+        """friction_ff_form 1: (F_c tanh(v / w), the envelope's next state), w = sqrt((k v_c)^2 + e^2),
+        e the envelope of T_r |a| (module docstring)."""
+        a_dp = ca.mtimes(co["Cap"], x_ref) + co["Dap"] * theta_ref
+        e = x_env + co["env_alpha"] * (co["t_rev"] * ca.fabs(a_dp) - x_env)
+        w = ca.sqrt((smoothing_factor(c) / co["inv_vc"]) ** 2 + e**2)
+        return co["F_c"] * ca.tanh(v_dp / w), e
 
     def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
         # states: G_d, G_d/G_p(c0), the damping filter, the friction estimate, H_F (a cascade: each block
@@ -125,9 +180,11 @@ class ModelFollowing(Compensation):
         i_ff0, x_ff_next = C.block_step(co, "ff", x_ff, theta_ref)
         v_d = ca.mtimes(co["Cv"], x_ref) + co["Dv"] * theta_ref  # desired piston speed, 1/w_f ahead (eq 11)
         v_dp = ca.mtimes(co["Cvp"], x_ref) + co["Dvp"] * theta_ref
-        f_target = co["F_c"] * ca.tanh(v_dp * co["inv_vc"] / smoothing_factor(c))
-        x_fr_next = x_fr + ca.fmin(ca.fmax(f_target - x_fr, -co["slew"]), co["slew"])  # the friction estimate, slew-limited
-        force = (c - co["c0"]) * v_d + x_fr_next  # resisting the motion [N]
+        f_smooth, x_env_next = self.friction_smoothed(x_fr, x_ref, theta_ref, v_dp, c, co)
+        f_slew = self.friction_slewed(x_fr, v_dp, c, co)
+        smooth = co["fr_form"] > 0.5
+        x_fr_next = ca.if_else(smooth, x_env_next, f_slew)  # form 1: the width's envelope; form 0: the estimate
+        force = (c - co["c0"]) * v_d + ca.if_else(smooth, f_smooth, f_slew)  # resisting the motion [N]
         i_force, x_force_next = C.block_step(co, "force", x_force, force)
         return theta_d, i_ff0 + i_force, ca.vertcat(x_ref_next, x_ff_next, x_c_next, x_fr_next, x_force_next)
 
