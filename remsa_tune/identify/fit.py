@@ -93,6 +93,10 @@ CEM_TOL_REL = 0.05
 #: the diagnostic fit with K_in free: a current scale beyond this factor (and outside its interval) contradicts K_in
 K_IN_FACTOR = 1.2
 WHITENESS_LAGS = 50
+#: the LM stops when the Gauss-Newton step left to take moves the estimate by less than this many
+#: of its own standard errors (``_lm``): the iterations after it change the point by less than the
+#: intervals can resolve, and each costs a simulation with sensitivities
+LM_STOP_SIGMA = 0.01
 FIT_HOPELESS_PCT = 50.0  # below this after pass 1, pass 2 is skipped
 
 
@@ -288,6 +292,22 @@ class _Problem:
         return r, J, sims
 
 
+def _converged(H: np.ndarray, g: np.ndarray, cost: float, n_res: int, nz: int, at_bound: np.ndarray) -> bool:
+    """Whether the Gauss-Newton step left, d = -H^-1 g, is shorter than LM_STOP_SIGMA standard
+    errors: its Mahalanobis length d' H d / s^2 = -g' d / s^2 under the covariance s^2 H^-1,
+    s^2 = 2 cost / (n - nz) the residual variance (so the test holds under any channel weights).
+    An unknown held at a bound that the step would push beyond it (``at_bound``) is left out."""
+    k = ~at_bound
+    try:  # (an initial state the data do not see leaves H singular: the least-squares step ignores it)
+        d = np.linalg.lstsq(H[np.ix_(k, k)], -g[k], rcond=1e-12)[0]
+    except np.linalg.LinAlgError:
+        return False
+    g = g[k]
+    s2 = 2.0 * cost / max(n_res - nz, 1)
+    m2 = float(-g @ d) / max(s2, 1e-300)
+    return bool(np.isfinite(m2)) and 0.0 <= m2 < LM_STOP_SIGMA**2
+
+
 def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: list) -> tuple[np.ndarray, int]:
     r, J, _ = prob.residuals(z)
     if r is None:
@@ -299,6 +319,9 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
     for it in range(1, opts.max_iter + 1):
         H = J.T @ J
         g = J.T @ r
+        if _converged(H, g, cost, len(r), prob.nz, ((z <= prob.lo) & (g > 0)) | ((z >= prob.hi) & (g < 0))):
+            it -= 1  # (no step taken in this one)
+            break
         dH = np.diag(H).copy()
         dH[dH <= 0] = 1.0
         accepted = False
