@@ -296,6 +296,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_deployable.py --seeds 1 --duration 20 --no-bound --peak-max-pct 60 100 70 50": Script(
         ("--seeds", "1", "--duration", "20", "--no-bound", "--peak-max-pct", "60", "100", "70", "50")
     ),
+    "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --friction-ff slew smooth --variant-features": Script(
+        ("--seeds", "3", "--duration", "20", "--no-bound", "--friction-ff", "slew", "smooth", "--variant-features")
+    ),
     # docs/results.md
     "python3 experiments/identify_coverage.py --twin matched --base": Script(("--twin", "matched", "--base")),
     "python3 experiments/bench_deployable.py": Script(),
