@@ -4,6 +4,8 @@ the tuning under its digest, and the generated C step computes it as the CasADi 
 
 from __future__ import annotations
 
+import functools
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -25,12 +27,19 @@ def _params(form: float) -> P.Params:
     return P.nominal().replace("friction ff test", F_c=F_C, friction_ff_form=form)
 
 
-def _smoothed(v, a, c_em=0.0):
-    """form 1's force at piston speed v and desired acceleration a, its envelope settled at T_r |a|."""
+@functools.cache
+def _smoothing_fn() -> ca.Function:
+    """(v, a) -> form 1's force and envelope, the envelope settled at T_r |a| (a_d = D_a theta_ref, theta_ref = 1)."""
     co = mf.LAYOUT.unpack(ca.DM(design_coeffs(_params(1.0), "mf"))[: mf.LAYOUT.size])
-    co = {**co, "Cap": ca.DM.zeros(1, mf.N_REF), "Dap": ca.DM(a)}  # a_d = D_a theta_ref with theta_ref = 1
-    f, env = mf.ModelFollowing.friction_smoothed(mf.FRICTION_REVERSAL_S * abs(a), ca.DM.zeros(mf.N_REF), 1.0, v, c_em, co)
-    return float(f), float(env)
+    v, a = ca.SX.sym("v"), ca.SX.sym("a")
+    co = {**co, "Cap": ca.DM.zeros(1, mf.N_REF), "Dap": a}
+    f, env = mf.ModelFollowing.friction_smoothed(mf.FRICTION_REVERSAL_S * ca.fabs(a), ca.DM.zeros(mf.N_REF), 1.0, v, 0.0, co)
+    return ca.Function("smoothed", [v, a], [f, env])
+
+
+def _smoothed(v, a):
+    f, env = _smoothing_fn()(np.atleast_1d(v)[None, :], np.broadcast_to(a, np.shape(np.atleast_1d(v)))[None, :])
+    return np.array(f).ravel(), np.array(env).ravel()
 
 
 @pytest.mark.parametrize("a", [0.2, 2.0, 20.0, 200.0])
@@ -39,11 +48,11 @@ def test_the_smoothed_friction_turns_at_most_at_F_c_over_T_r_through_a_reversal(
     centred on the reversal (the slew-limited estimate lags it)."""
     Ts = 1e-5
     t = np.arange(-0.05, 0.05 + Ts / 2, Ts)
-    f = np.array([_smoothed(a * tk, a)[0] for tk in t])
+    f = _smoothed(a * t, a)[0]
     rate = np.abs(np.diff(f)) / Ts
     assert rate.max() <= F_C / mf.FRICTION_REVERSAL_S * (1 + 1e-6)
     np.testing.assert_allclose(f, -f[::-1], atol=1e-9)
-    assert _smoothed(a * 0.05, a)[1] == pytest.approx(mf.FRICTION_REVERSAL_S * a)  # the envelope holds at T_r |a|
+    assert _smoothed(a * 0.05, a)[1][0] == pytest.approx(mf.FRICTION_REVERSAL_S * a)  # the envelope holds at T_r |a|
     if a >= 20.0:  # a fast reversal: the bound is what limits the rate
         assert rate.max() == pytest.approx(F_C / np.hypot(control.FRICTION_FF_VC_FACTOR[0] * 0.002 / a, mf.FRICTION_REVERSAL_S), rel=1e-3)
 
@@ -51,8 +60,8 @@ def test_the_smoothed_friction_turns_at_most_at_F_c_over_T_r_through_a_reversal(
 def test_a_slow_reversal_keeps_the_models_own_smoothing():
     """At a -> 0 the width is k v_c: the force is F_c tanh(v / (k v_c)), as the slew-limited form's target."""
     k = control.FRICTION_FF_VC_FACTOR[0]
-    for v in (-0.02, -0.004, 0.001, 0.01):
-        assert _smoothed(v, 1e-9)[0] == pytest.approx(F_C * np.tanh(v / (k * 0.002)), rel=1e-9)
+    v = np.array([-0.02, -0.004, 0.001, 0.01])
+    np.testing.assert_allclose(_smoothed(v, 1e-9)[0], F_C * np.tanh(v / (k * 0.002)), rtol=1e-9)
 
 
 def test_the_form_travels_with_the_tuning_under_its_digest(tmp_path):
