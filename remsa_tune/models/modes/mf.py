@@ -62,7 +62,10 @@ DAMPING_FILTER_S = 0.002
 #: at 46-63 A), so the friction estimate is slew-limited.
 FRICTION_SLEW_N_PER_S = 8000.0
 #: friction_ff_form = 1: the time [s] over which the smoothed friction force turns at a reversal,
-#: F_c / T_r its steepest rate (docs/limits.md, "Two forms of the friction compensation").
+#: F_c / T_r its steepest rate. Screened on the twin (paper PID, 10 s): 1-2.5 ms track as well as
+#: the unlimited tanh at its peaks (52-68 A), 5 ms tracks as the slew limit at a higher peak at
+#: 1500 N*s/m (56 against 47 A); tuned and verified it stays behind the slew limit on both twins
+#: (docs/limits.md, "Two forms of the friction compensation"), so form 0 is the default.
 FRICTION_REVERSAL_S = 0.005
 #: friction_ff_form = 1: time constant [s] of the envelope of T_r |a| that sets the width (a width
 #: that followed |a| tick by tick would modulate the force at the road's high frequencies).
