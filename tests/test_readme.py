@@ -317,6 +317,13 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_deployable.py --seeds 1 --duration 20 --no-bound --peak-max-pct 60 100 70 50": Script(
         ("--seeds", "1", "--duration", "20", "--no-bound", "--peak-max-pct", "60", "100", "70", "50")
     ),
+    "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --friction-ff slew smooth --variant-features": Script(
+        ("--seeds", "3", "--duration", "20", "--no-bound", "--friction-ff", "slew", "smooth", "--variant-features")
+    ),
+    "python3 experiments/screen_friction_ff.py --plant variant": Script(("--plant", "variant")),
+    "python3 experiments/screen_friction_ff.py --reversal-s T_R --envelope-s ENV": Script(
+        ("--reversal-s", "0.005", "--envelope-s", "0.01")
+    ),
     # docs/results.md
     "python3 experiments/identify_coverage.py --twin matched --base": Script(("--twin", "matched", "--base")),
     "python3 experiments/bench_deployable.py": Script(),
