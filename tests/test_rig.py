@@ -606,7 +606,9 @@ def test_ctrl_c_of_the_cli_run_is_a_safe_stop(rig_dir, tuning_file, build):
     assert ev["reason"] == "interrupted" and ev["ticks"] < 120000
     frames = _frames(log)
     _assert_safe_tail(frames, "interrupted")
-    df = pd.read_csv(log.with_suffix(".csv"))
+    # every value numeric (dtype=float refuses any text), also when the stop came before the first tick: a
+    # header-only CSV, which pandas alone reads as object columns (np.isfinite: TypeError)
+    df = pd.read_csv(log.with_suffix(".csv"), dtype=float)
     assert len(df) == ev["ticks"] and np.isfinite(df.to_numpy()).all()
 
 

@@ -544,7 +544,9 @@ def _assert_interrupted_run_is_safe(code: int, err: str, log: Path, reason: str)
     last = codecs()["STATUS"].decode(status[-1].data)
     assert last["ST_State"] == STATES["fault"] and last["ST_Fault"] == FAULTS[reason]
     _assert_safe_tail(_frames(log), reason)
-    df = pd.read_csv(log.with_suffix(".csv"))
+    # every value numeric (dtype=float refuses any text), also when the stop came before the first tick: a
+    # header-only CSV, which pandas alone reads as object columns (np.isfinite: TypeError)
+    df = pd.read_csv(log.with_suffix(".csv"), dtype=float)
     assert len(df) == ev["ticks"] and np.isfinite(df.to_numpy()).all()
     return ev
 
