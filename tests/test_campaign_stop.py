@@ -77,10 +77,10 @@ def _no_motion_after_stop(frames: list[can.Message], sent_at: int) -> None:
         assert not any(s == STATES["running"] for j, s in states), "a run started after the stop"
 
 
-def _logs_complete(folder: Path) -> int:
-    """Every verification run's files under folder (stages and superseded) are complete; how many runs."""
+def _logs_complete(folder: Path, kinds: tuple[str, ...] = ("verify",)) -> int:
+    """Every verification run's (or kinds' runs') files under folder (stages and superseded) are complete; how many runs."""
     n = 0
-    for ev_f in folder.glob("*/verify-*/run.events.json"):
+    for ev_f in (f for kind in kinds for f in folder.glob(f"*/{kind}-*/run.events.json")):
         ev = json.loads(ev_f.read_text())
         assert len(pd.read_csv(ev_f.with_name("run.csv"))) == ev["ticks"]
         with can.BLFReader(str(ev_f.with_name("run.blf"))) as r:
@@ -222,6 +222,16 @@ def test_a_stop_in_the_last_stage_is_never_lost(tmp_path, caught):
 
 # ---------------------------------------------------------------- the stress test over python-can-remote
 
+#: the stress campaigns' verification runs (the shortest that still has a run, a ramp and files to finish):
+#: their moments are drawn in ticks, so a shorter run is not a narrower window
+STRESS_DURATION_S = 0.5
+
+#: the stages whose runs' files are checked: the verification runs and the paper baseline's
+KINDS = ("verify", "baseline")
+
+#: the windows a signal is aimed at, each as often (shuffled in blocks); the moment inside is random
+WINDOWS = ("start", "run 1", "finalising run 1", "between runs", "run 2", "finalising run 2", "baseline runs", "report")
+
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
@@ -234,7 +244,7 @@ def bench(tmp_path_factory):
         try:
             _wait_twin(listener, twin)
             toml = d / "campaign.toml"
-            toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds="[0]", duration=2.0))
+            toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds="[0]", duration=STRESS_DURATION_S))
             r = subprocess.run(
                 [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
                 capture_output=True,
@@ -257,58 +267,312 @@ def _quiet(listener: Listener, quiet_s: float = 0.5, bound_s: float = 30.0) -> N
         time.sleep(quiet_s)
 
 
-def _stress(bench, n: int, seed: int) -> list[str]:
+def _no_run_started_after(frames: list[can.Message], sent_at: int, t_sig: float) -> None:
+    """No run begins after the stop: a STATUS running that follows a final STATUS (or is a campaign's first) and
+    came after the signal (index and the bus's own timestamp, which is later than the loop's send) is a new run."""
+    moving = False
+    for j, s in _status_states(frames):
+        if s == STATES["running"] and not moving:
+            assert j < sent_at or frames[j].timestamp <= t_sig, (
+                f"a run started {frames[j].timestamp - t_sig:.3f} s after the stop (frame {j}, the signal at frame {sent_at})"
+            )
+        moving = s not in FINAL
+
+
+def _nothing_commanded_after_stop(frames: list[can.Message], t_sig: float) -> None:
+    """When no run was moving at the signal (the last STATUS on the bus before it, by the bus's timestamps, is a
+    final one, or there is none), no DRIVE_CMD reaches the bus after it: the stop commands nothing."""
+    drive = codecs()["DRIVE_CMD"].frame_id
+    before = [s for j, s in _status_states(frames) if frames[j].timestamp <= t_sig]
+    if before and before[-1] not in FINAL:
+        return  # a run was moving: it ends in its safe stop (_no_motion_after_stop)
+    late = [m.timestamp - t_sig for m in frames if m.arbitration_id == drive and m.timestamp > t_sig]
+    assert not late, f"{len(late)} DRIVE_CMD after the stop while no run was moving (the first {late[0]:.3f} s after the signal)"
+
+
+class _Campaign:
+    """One campaign process: its progress lines (stderr, with the time and the listener's frame count at which
+    each was read) and the bus since it started (read as it comes: each STATUS with the time it was seen, the
+    index of each DRIVE_CMD)."""
+
+    def __init__(self, cmd: list[str], listener: Listener, stages: list[str]):
+        self.listener, self.stages = listener, stages
+        self.f0, self.t0 = len(listener.frames), time.monotonic()
+        self.lines: list[tuple[str, float, int]] = []
+        self.status: list[tuple[int, int, float]] = []  # (index since the start, ST_State, time seen)
+        self.drives: list[int] = []
+        self.pos = self.f0
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append((line.rstrip("\n"), time.monotonic(), len(self.listener.frames) - self.f0))
+
+    def poll_bus(self) -> None:
+        st, drive = codecs()["STATUS"], codecs()["DRIVE_CMD"].frame_id
+        now, frames = time.monotonic(), self.listener.frames
+        end = len(frames)
+        for j in range(self.pos, end):
+            m = frames[j]
+            if m.arbitration_id == st.frame_id:
+                self.status.append((j - self.f0, st.decode(m.data)["ST_State"], now))
+            elif m.arbitration_id == drive:
+                self.drives.append(j - self.f0)
+        self.pos = end
+
+    def frames(self) -> list[can.Message]:
+        return list(self.listener.frames)[self.f0 :]
+
+    def line(self, stage: str, what: str) -> tuple[float, int] | None:
+        """(time, frame count) at which the line "<stage> <what>" was read, or None."""
+        for text, t, f in list(self.lines):
+            if text.split()[:2] == [stage, what]:
+                return t, f
+        return None
+
+    def run_edges(self, k: int) -> tuple[tuple[int, float] | None, tuple[int, float] | None]:
+        """Bench stage k's run on the bus: (index and time seen of its first STATUS running, of its final STATUS)
+        (None: not yet)."""
+        at = self.line(self.stages[k], "running")
+        if at is None:
+            return None, None
+        begin = None
+        for j, s, t in self.status:
+            if j < at[1]:
+                continue
+            if begin is None and s == STATES["running"]:
+                begin = (j, t)
+            if s in FINAL:
+                return begin, (j, t)
+        return begin, None
+
+    def moment(self) -> str:
+        """Where the campaign is now, as seen from outside (its progress lines and the bus)."""
+        if self.proc.poll() is not None:
+            return "after the end"
+        done = [k for k, st in enumerate(self.stages) if self.line(st, "done") is not None]
+        inside = [k for k, st in enumerate(self.stages) if self.line(st, "running") is not None and k not in done]
+        if inside:
+            k = inside[-1]
+            if self.stages[k] == "report":
+                return "report"
+            begin, end = self.run_edges(k)
+            n = k + 1
+            return f"preparing run {n}" if begin is None and end is None else f"run {n}" if end is None else f"finalising run {n}"
+        if not done:
+            return "start"
+        k = done[-1]
+        return "after the report" if self.stages[k] == "report" else f"between runs {k + 1}-{k + 2}"
+
+
+def _due(c: _Campaign, window: str, u: float, span: dict, ticks: int) -> bool:
+    """Whether the moment aimed at (the fraction u of window) has come."""
+    now, stages = time.monotonic(), c.stages
+    if window == "start":
+        return now - c.t0 >= 0.05 + u * span.get("start", 3.0)
+    if window in ("run 1", "run 2"):  # the m-th DRIVE_CMD of the run: a moment of its ticks or its ramp
+        begin, _ = c.run_edges(int(window[-1]) - 1)
+        return begin is not None and sum(j >= begin[0] for j in c.drives) >= 1 + int(u * ticks)
+    if window.startswith("finalising"):
+        _, end = c.run_edges(int(window[-1]) - 1)
+        return end is not None and now - end[1] >= u * span[window]
+    anchor = {"between runs": (stages[0], "done"), "baseline runs": (stages[2], "running"), "report": ("report", "running")}
+    at = c.line(*anchor[window])
+    return at is not None and now - at[0] >= u * span[window]
+
+
+def _median(xs: list[float], default: float) -> float:
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if xs else default
+
+
+def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
+    """n campaigns, each stopped by a random signal at a random moment of a window of WINDOWS: every time the
+    right exit code, complete logs, no run started and no DRIVE_CMD after the stop (seen by the listener)."""
+    from collections import Counter
+
+    from remsa_tune.params import nominal
+    from remsa_tune.rig.safety import Watchdog
+
     d, channel, listener = bench
     rng = random.Random(seed)
-    failures = []
-    for j in range(n):
+    ts = nominal().controller.Ts
+    ticks = round(STRESS_DURATION_S / ts) + round(Watchdog().ramp_s / ts)  # a run's DRIVE_CMDs: its ticks and its ramp
+    failures: list[str] = []
+    hit: Counter = Counter()
+    aimed: Counter = Counter()
+    signals: Counter = Counter()
+    took: list[float] = []
+    spans: dict[str, list[float]] = {}  # seconds from a window's anchor to its end, measured on every campaign
+
+    serial = iter(range(10**6))
+
+    def toml_for() -> tuple[Path, list[str]]:
+        """A campaign file of the next two verification seeds (never used before: every stage after codegen runs)."""
+        k = next(serial)
+        a, b = 1000 * seed + 2 * k + 1, 1000 * seed + 2 * k + 2
+        toml = d / f"stress-{seed}-{k}.toml"
+        toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds=f"[{a}, {b}]", duration=STRESS_DURATION_S))
+        return toml, [f"verify-0-{a}", f"verify-0-{b}", f"baseline-0-{a}", f"baseline-0-{b}", "report"]
+
+    def cmd(toml: Path) -> list[str]:
+        return [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")]
+
+    def learn(c: _Campaign) -> None:
+        """The windows' lengths on this machine now: from the start to the first stage, a run's final STATUS to
+        its stage's end, the first run's stage end to the second run's first STATUS running, the baselines, the
+        report."""
+        first, t_end = c.line(c.stages[0], "running"), time.monotonic()
+        if first:
+            spans.setdefault("start", []).append(first[0] - c.t0)
+        for k in (0, 1):
+            _, end = c.run_edges(k)
+            fin = c.line(c.stages[k], "done")
+            if end is not None and fin is not None:
+                spans.setdefault(f"finalising run {k + 1}", []).append(fin[0] - end[1])
+        a, (b, _) = c.line(c.stages[0], "done"), c.run_edges(1)
+        if a and b:
+            spans.setdefault("between runs", []).append(b[1] - a[0])
+        b, e = c.line(c.stages[2], "running"), c.line(c.stages[3], "done")
+        if b and e:
+            spans.setdefault("baseline runs", []).append(e[0] - b[0])
+        r = c.line("report", "running")
+        if r:
+            spans.setdefault("report", []).append((c.line("report", "done") or (t_end, 0))[0] - r[0])
+
+    def faulted(c: _Campaign) -> str | None:
+        """The fault a verification run ended with by itself (no signal sent: the campaign stopped on its own),
+        checked as a safe end: exit 1, one line, its files complete, nothing sent after that run's final STATUS."""
+        err = "\n".join(t for t, _, _ in c.lines)
+        last = err.strip().splitlines()[-1] if err.strip() else ""
+        if c.proc.returncode == 0 or "the run ended with '" not in last:
+            return None
+        assert c.proc.returncode == 1 and "Traceback" not in err, err[-2000:]
+        _no_motion_after_stop(c.frames(), max((j for j, s, _ in c.status if s in FINAL), default=0))
+        _logs_complete(d / "c", KINDS)
+        return last.split("the run ended with '")[1].split("'")[0]
+
+    def ended_by_itself(c: _Campaign) -> None:
+        c.reader.join(timeout=30)
+        _quiet(listener)
+        c.poll_bus()
+
+    # a reference campaign, not signalled: it ends with exit 0, and it measures the windows
+    bench_faults: list[str] = []  # verification runs that ended in a fault of their own (a seed's road), redone
+    for _ in range(5):
+        toml, stages = toml_for()
+        ref = _Campaign(cmd(toml), listener, stages)
+        while ref.proc.poll() is None:
+            ref.poll_bus()
+            time.sleep(0.002)
+        ended_by_itself(ref)
+        fault = faulted(ref)
+        if fault is None:
+            break
+        bench_faults.append(f"{toml.name}: {fault}")
+        progress(f"reference campaign {toml.name}: a verification run ended in {fault} by itself (no signal); new seeds")
+    assert ref.proc.returncode == 0, "\n".join(t for t, _, _ in ref.lines)[-2000:]
+    _logs_complete(d / "c", KINDS)
+    learn(ref)
+    windows = ", ".join(f"{k} {v[0]:.2f}" for k, v in spans.items())
+    progress(f"reference campaign: {time.monotonic() - ref.t0:.1f} s; windows [s]: {windows}")
+
+    order: list[str] = []
+    j = 0
+    while j < n:
+        if not order:
+            order = list(WINDOWS)
+            rng.shuffle(order)
+        window = order[-1]
         sig = rng.choice([signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
         reason = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated", signal.SIGHUP: "hangup"}[sig]
-        delay = rng.uniform(0.3, 8.0)
-        toml = d / f"stress-{seed}-{j}.toml"
-        toml.write_text(
-            BENCH.format(
-                interface="remote",
-                channel=channel,
-                arm="true",
-                seeds=f"[{1000 * seed + 2 * j + 1}, {1000 * seed + 2 * j + 2}]",
-                duration=2.0,
-            )
-        )
+        u = rng.random()  # where in the window
+        toml, stages = toml_for()
+        c = _Campaign(cmd(toml), listener, stages)
+        span = {k: _median(v, 1.0) for k, v in spans.items()}
+
+        finished_first = False
+        while True:
+            c.poll_bus()
+            if c.proc.poll() is not None:
+                finished_first = True
+                break
+            if _due(c, window, u, span, ticks):
+                break
+            time.sleep(0.001)
+        moment = c.moment()
+        sent_at, t_sig = len(c.frames()), time.time()
+        if not finished_first:
+            c.proc.send_signal(sig)
+        err = ""
         try:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "remsa_tune.cli", "campaign", str(toml), "--out", str(d / "c")],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            time.sleep(delay)
-            finished_first = proc.poll() is not None
-            sent_at = len(listener.frames)
-            proc.send_signal(sig)
-            _, err = proc.communicate(timeout=300)
+            c.proc.wait(timeout=300)
+            if finished_first:  # it ended before the moment came: a run's own fault (checked, then redone), or exit 0
+                ended_by_itself(c)
+                fault = faulted(c)
+                if fault is not None:
+                    bench_faults.append(f"{toml.name}: {fault}")
+                    progress(
+                        f"campaign {j + 1}/{n} ({toml.name}): a verification run ended in {fault} by itself, before the signal; new seeds"
+                    )
+                    continue
+            c.reader.join(timeout=30)
+            err = "\n".join(t for t, _, _ in c.lines)
             _quiet(listener)  # the last frames (in flight through the server) reach the listener
             if finished_first:
-                assert proc.returncode == 0, err
+                assert c.proc.returncode == 0, err
             else:
-                assert proc.returncode in (EXIT_CODES[reason], -sig), err  # -sig: before the package's first line ran
+                # -sig: before the package's first line ran, or after the campaign returned (docs/safety.md); and there,
+                # once its last stage is done, while the interpreter frees its modules, Python runs no handler: exit 0
+                codes = (EXIT_CODES[reason], -sig) + ((0,) if c.line("report", "done") else ())
+                assert c.proc.returncode in codes, err
                 assert "Traceback" not in err, err
-                _no_motion_after_stop(list(listener.frames), sent_at)
-            _logs_complete(d / "c")
+                frames = c.frames()
+                _no_motion_after_stop(frames, sent_at)
+                _no_run_started_after(frames, sent_at, t_sig)
+                _nothing_commanded_after_stop(frames, t_sig)
+            _logs_complete(d / "c", KINDS)
+            ok = "safe"
         except AssertionError as exc:
-            failures.append(f"campaign {j} ({reason} after {delay:.2f} s, exit {proc.returncode}): {str(exc)[:200]} ... {err[-800:]}")
+            ok = "FAILED"
+            what = f"campaign {j} ({reason} aimed at {window}, hit {moment}, exit {c.proc.returncode})"
+            failures.append(f"{what}: {str(exc)[:300]} ... {err[-800:]}")
+        order.pop()
+        j += 1
+        c.poll_bus()
+        learn(c)
+        took.append(time.monotonic() - c.t0)
+        aimed[window] += 1
+        hit[moment] += 1
+        signals[signal.Signals(sig).name] += 1
+        progress(
+            f"campaign {j}/{n}: {signal.Signals(sig).name} aimed at {window}, hit {moment}, exit {c.proc.returncode}: {ok} "
+            f"({took[-1]:.1f} s; {len(failures)} failed so far)"
+        )
+    progress(f"signals: {dict(signals)}")
+    progress(f"aimed at: {dict(aimed)}")
+    progress(f"moments hit: {dict(sorted(hit.items()))}")
+    progress(f"per campaign: median {_median(took, 0.0):.1f} s, max {max(took):.1f} s, total {sum(took):.0f} s")
+    progress(f"verification runs that faulted by themselves before a signal (checked safe, campaign redone): {bench_faults}")
     return failures
 
 
-@pytest.mark.slow  # 5 minutes; its campaign 4 (SIGINT 1.02 s in) once ran to exit 0, fixed: see the sympy test above
+def _flushed(line: str) -> None:
+    print(line, flush=True)  # (run with -s to read a long run while it goes)
+
+
+@pytest.mark.slow  # about 8 minutes; its campaign 4 (SIGINT 1.02 s in) once ran to exit 0, fixed: see the sympy test above
 def test_signals_at_random_moments_of_a_campaign(bench):
-    """Five campaigns of two verification runs each, a random signal at a random moment: every time the right
-    exit code, complete logs, and no bench motion after the stop (seen by the listener)."""
-    assert _stress(bench, 5, seed=1) == []
+    """Eight campaigns of two verification runs and two baseline runs each, a random signal at a random moment
+    of each window (start, a run, its finalisation, between runs, the baselines, the report): every time the
+    right exit code, complete logs, and no bench motion after the stop (seen by the listener)."""
+    assert _stress(bench, len(WINDOWS), seed=1, progress=_flushed) == []
 
 
 @pytest.mark.slow
 def test_one_hundred_signals_at_random_moments_of_a_campaign(bench):
-    failures = _stress(bench, 100, seed=100)
-    print(f"\n{100 - len(failures)} of 100 signalled campaigns ended safely")
+    failures = _stress(bench, 100, seed=100, progress=_flushed)
+    print(f"\n{100 - len(failures)} of 100 signalled campaigns ended safely", flush=True)
     assert failures == []

@@ -245,6 +245,32 @@ def test_overrun_stops_the_wall_clock_run(rig_dir, tuning, build):
         ]
 
 
+def test_a_stop_before_the_first_tick_commands_nothing(rig_dir, tuning, build):
+    """A stop requested before a run starts (a campaign signalled while it prepares its next run, issue 20): the
+    run ends with the signal's code and its files, and the bus sees no DRIVE_CMD and no REMSA_CMD from it, only
+    its STATUS fault (a second listener): nothing was commanded, so there is nothing to ramp down."""
+    from remsa_tune.rig.safety import StopRequest
+
+    channel, log = "remsa-test-stopped-before", rig_dir / "stopped-before.blf"
+    stop = StopRequest()
+    stop.request("terminated", "SIGTERM")
+    other = Listener("virtual", channel)
+    try:
+        res = run_rig(tuning, P.nominal(), _scenario(duration_s=1.0), log_path=log, build_dir=build, channel=channel, stop_request=stop)
+        time.sleep(0.2)
+    finally:
+        other.close()
+    assert res.reason == "terminated" and res.exit_code == EXIT_CODES["terminated"] == 143 and res.ticks == 0
+    seen = other.decoded()
+    assert not [n for n, _ in seen if n in ("DRIVE_CMD", "REMSA_CMD")], seen[:5]
+    assert [(d["ST_State"], d["ST_Fault"]) for n, d in seen if n == "STATUS"] == [(STATES["fault"], FAULTS["terminated"])]
+    ev = _events(log)
+    assert ev["reason"] == "terminated" and ev["exit_code"] == 143 and ev["ticks"] == 0 and ev["safe_stop"]["ok"]
+    assert len(pd.read_csv(log.with_suffix(".csv"))) == 0
+    logged = [n for n, _ in _frames(log)]  # the log holds what was sent: the one STATUS
+    assert logged.count("STATUS") == 1 and "DRIVE_CMD" not in logged and "REMSA_CMD" not in logged, logged
+
+
 def test_operator_stop_event_and_telemetry(rig_dir, tuning, build):
     """stop_event set mid-run: reason operator_stop, exit 10, safe tail; telemetry got snapshots every 100 ticks
     with the named fields, and a last one with the stop reason."""

@@ -342,6 +342,7 @@ class RigLoop:
         n_stop = max(1, int(round(self.wd.ramp_s / self.Ts))) + int(round(REST_TIMEOUT_S / self.Ts)) + 2
         self.stop_rec = np.full((n_stop, len(COLUMNS)), np.nan)
         self.stop_rows = 0
+        self.started = False  # the run has sent its first frame (STATUS running): a stop before it commands nothing
         # how the current reaches the drive (rig.drive_link): the native DRIVE_CMD, or ``drive(put)`` (CANopen)
         self.drive = NativeDrive(self) if drive is None else drive(self._put)
         self._hold_outputs()  # last: nothing after it can fail
@@ -437,6 +438,7 @@ class RigLoop:
     def _first_sensor(self, log) -> can.Message | None:
         """Start the test (STATUS running, REmSA on) and wait for the rig's first sensor frame;
         the start frames are repeated every 0.2 s (a twin may join late)."""
+        self.started = True
         self.drive.start(log, lambda wait_s: self._receive(0, wait_s, log))
         end = time.perf_counter() + self.wd.lockstep_timeout_s
         while True:
@@ -551,6 +553,11 @@ class RigLoop:
         pacer = Pacer(self.Ts, self.rt_options.spin_s, self.lockstep)
         pacer.start()
         k0 = self.row  # the stop's rows are numbered on from the run's ticks
+        if not self.started:  # stopped before the test started: nothing was commanded, so no DRIVE_CMD, no REmSA
+            attempt(self._status, "fault", fault)  # only the outcome, for the node and a second listener
+            return {"ok": not failed, "ramp_from_A": 0.0, "ramp_ticks": 0, "final_current_A": 0.0, "failed_sends": len(failed)} | (
+                {"error": failed[0]} if failed else {}
+            )
         for j in range(n_ramp):
             pacer.wait(j)
             fresh = self._sense(log)  # what the rig sent meanwhile goes first in the log
