@@ -4,8 +4,9 @@
 A signal while a campaign's first verification run writes its files: that run's files are finished,
 events.json records the stop, the campaign exits with the signal's code, and the second run never moves
 the bench (seen by a second listener on the bus). The resume keeps the interrupted run's logs beside
-the new ones. A stress test sends SIGINT, SIGTERM or SIGHUP at random moments of a campaign's
-verification runs (over python-can-remote on 127.0.0.1, a twin process and a listener on the bus).
+the new ones. A stress test sends SIGINT, SIGTERM or SIGHUP at a random moment of each window of a
+campaign: its start, a verification run's ticks and ramp, that run's finalisation, between the runs, the
+baseline runs and the report (over python-can-remote on 127.0.0.1, a twin process and a listener on the bus).
 """
 
 from __future__ import annotations
