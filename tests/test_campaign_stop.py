@@ -241,9 +241,17 @@ def bench(tmp_path_factory):
     d = tmp_path_factory.mktemp("campaign-stress")
     with _remote_server(d) as channel:
         listener = Listener("remote", channel)
-        twin = _twin(channel, d, d / "twin.err", max_seconds=7200)  # serves the whole module
+        twins = [_twin(channel, d, d / "twin.err", max_seconds=7200)]  # serves the whole module
+
+        def restart_twin() -> None:
+            """A fresh twin process: a plant at rest (a lockstep twin steps only on commands, so between runs its
+            plant stays where the last run left it; runs that begin there may fault by themselves)."""
+            _stop(twins[-1])
+            twins.append(_twin(channel, d, d / f"twin-{len(twins)}.err", max_seconds=7200))
+            _wait_twin(listener, twins[-1])
+
         try:
-            _wait_twin(listener, twin)
+            _wait_twin(listener, twins[0])
             toml = d / "campaign.toml"
             toml.write_text(BENCH.format(interface="remote", channel=channel, arm="true", seeds="[0]", duration=STRESS_DURATION_S))
             r = subprocess.run(
@@ -253,9 +261,9 @@ def bench(tmp_path_factory):
                 timeout=900,
             )
             assert r.returncode == 0, r.stderr
-            yield d, channel, listener
+            yield d, channel, listener, restart_twin
         finally:
-            _stop(twin)
+            _stop(twins[-1])
             listener.close()
 
 
@@ -397,7 +405,7 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
     from remsa_tune.params import nominal
     from remsa_tune.rig.safety import Watchdog
 
-    d, channel, listener = bench
+    d, channel, listener, restart_twin = bench
     rng = random.Random(seed)
     ts = nominal().controller.Ts
     ticks = round(STRESS_DURATION_S / ts) + round(Watchdog().ramp_s / ts)  # a run's DRIVE_CMDs: its ticks and its ramp
@@ -473,7 +481,8 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
         if fault is None:
             break
         bench_faults.append(f"{toml.name}: {fault}")
-        progress(f"reference campaign {toml.name}: a verification run ended in {fault} by itself (no signal); new seeds")
+        progress(f"reference campaign {toml.name}: a verification run ended in {fault} by itself (no signal); a fresh twin, new seeds")
+        restart_twin()
     assert ref.proc.returncode == 0, "\n".join(t for t, _, _ in ref.lines)[-2000:]
     _logs_complete(d / "c", KINDS)
     learn(ref)
@@ -481,7 +490,7 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
     progress(f"reference campaign: {time.monotonic() - ref.t0:.1f} s; windows [s]: {windows}")
 
     order: list[str] = []
-    j = 0
+    j = again = 0
     while j < n:
         if not order:
             order = list(WINDOWS)
@@ -515,9 +524,13 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
                 fault = faulted(c)
                 if fault is not None:
                     bench_faults.append(f"{toml.name}: {fault}")
+                    again += 1
+                    assert again <= 3, f"{again} campaigns in a row faulted by themselves, each on a fresh twin: {bench_faults[-again:]}"
                     progress(
-                        f"campaign {j + 1}/{n} ({toml.name}): a verification run ended in {fault} by itself, before the signal; new seeds"
+                        f"campaign {j + 1}/{n} ({toml.name}): a verification run ended in {fault} by itself, before the signal; "
+                        "a fresh twin, new seeds"
                     )
+                    restart_twin()
                     continue
             c.reader.join(timeout=30)
             err = "\n".join(t for t, _, _ in c.lines)
@@ -541,7 +554,7 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
             what = f"campaign {j} ({reason} aimed at {window}, hit {moment}, exit {c.proc.returncode})"
             failures.append(f"{what}: {str(exc)[:300]} ... {err[-800:]}")
         order.pop()
-        j += 1
+        j, again = j + 1, 0
         c.poll_bus()
         learn(c)
         took.append(time.monotonic() - c.t0)
@@ -574,6 +587,6 @@ def test_signals_at_random_moments_of_a_campaign(bench):
 
 @pytest.mark.slow
 def test_one_hundred_signals_at_random_moments_of_a_campaign(bench):
-    failures = _stress(bench, 100, seed=100, progress=_flushed)
+    failures = _stress(bench, 100, seed=int(os.environ.get("REMSA_STRESS_SEED", "100")), progress=_flushed)
     print(f"\n{100 - len(failures)} of 100 signalled campaigns ended safely", flush=True)
     assert failures == []
