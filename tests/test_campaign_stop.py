@@ -248,7 +248,20 @@ def bench(tmp_path_factory):
             plant stays where the last run left it; runs that begin there may fault by themselves)."""
             _stop(twins[-1])
             twins.append(_twin(channel, d, d / f"twin-{len(twins)}.err", max_seconds=7200))
-            _wait_twin(listener, twins[-1])
+            drive, sensor = codecs()["DRIVE_CMD"], codecs()["SENSOR"].frame_id
+            probe = can.Message(
+                arbitration_id=drive.frame_id, data=drive.encode({"DRV_Current": 0.0, "DRV_Counter": 0}), is_extended_id=False
+            )
+            n0, bound = len(listener.frames), time.monotonic() + 120
+
+            def answered() -> bool:  # a SENSOR frame since the restart (the listener holds the old twin's too)
+                return any(m.arbitration_id == sensor for m in listener.frames[n0:])
+
+            while not answered() and time.monotonic() < bound and twins[-1].poll() is None:
+                listener.bus.send(probe)  # 0 A: a plant at rest stays at rest
+                time.sleep(0.2)
+            assert answered(), "the restarted twin never answered"
+            _quiet(listener)
 
         try:
             _wait_twin(listener, twins[0])
