@@ -590,7 +590,9 @@ def _flushed(line: str) -> None:
     print(line, flush=True)  # (run with -s to read a long run while it goes)
 
 
-@pytest.mark.slow  # about 8 minutes; its campaign 4 (SIGINT 1.02 s in) once ran to exit 0, fixed: see the sympy test above
+# 11 minutes with its bench (load 14); the 5-campaign version's campaign 4 (SIGINT 1.02 s in) once ran to exit 0:
+# fixed, see the sympy test above
+@pytest.mark.slow
 def test_signals_at_random_moments_of_a_campaign(bench):
     """Eight campaigns of two verification runs and two baseline runs each, a random signal at a random moment
     of each window (start, a run, its finalisation, between runs, the baselines, the report): every time the
