@@ -551,8 +551,9 @@ def _stress(bench, n: int, seed: int, progress=print) -> list[str]:
             if finished_first:
                 assert c.proc.returncode == 0, err
             else:
-                # -sig: before the package's first line ran, or after the campaign returned (docs/safety.md); and there,
-                # once its last stage is done, while the interpreter frees its modules, Python runs no handler: exit 0
+                # -sig: a SIGINT before the package's first line ran, a SIGTERM or SIGHUP before the campaign installs its
+                # handlers (the imports: nothing written, nothing moved), or any after the campaign returned (docs/safety.md);
+                # and there, once its last stage is done, while the interpreter frees its modules, no handler runs: exit 0
                 codes = (EXIT_CODES[reason], -sig) + ((0,) if c.line("report", "done") else ())
                 assert c.proc.returncode in codes, err
                 assert "Traceback" not in err, err
