@@ -71,6 +71,7 @@ class Case:
     delay_s: float = 0.0
     timeout_s: float = 120.0
     force: bool = False  # --force given: existing outputs may change
+    writes_nothing: bool = False  # accepted, but no file may appear (a dry run)
 
 
 @dataclass
@@ -335,6 +336,18 @@ READERS = [
 ]
 
 
+#: variants that are valid input, so accepted (a case named here is still a finding on a traceback,
+#: a message that is not one line, or a hang where "error" expected; "any" allows exit 0 or a refusal)
+VALID_VARIANTS = {
+    ("params-override", "empty"): "any",  # an override file may be empty: all parameters stay the defaults
+    ("params-override", "one_line"): "any",  # one table header and no keys: all defaults
+    ("campaign", "empty"): "any",  # an empty campaign file is the default campaign (every key has a default)
+    ("campaign", "one_line"): "any",  # one table header and no keys: the default campaign
+    ("simulate-road", "truncated"): "any",  # a road CSV cut short at a row is a shorter road
+    ("monitor-blf", "truncated"): "any",  # a BLF cut short is replayed as far as it goes; then monitor waits for a browser
+}
+
+
 def input_cases(fx: Path) -> list[Case]:
     cases = []
     for name, argv, suffix, good in READERS:
@@ -344,7 +357,7 @@ def input_cases(fx: Path) -> list[Case]:
                 Case(
                     f"file/{name}/{kind}",
                     [a.replace("{f}", f"in{suffix}") for a in argv],
-                    "error",
+                    VALID_VARIANTS.get((name, kind), "error"),
                     setup=f"variant:{good}:{suffix}:{kind}",
                     timeout_s=120,
                 )
@@ -470,6 +483,9 @@ def output_cases(mounts: dict) -> list[Case]:
     for name, argv, kind in writers:
         if kind is None:
             continue
+        # campaign --dry-run writes nothing, so it never touches --out: an --out it could not write
+        # (under a file, read-only, full) is accepted, and nothing may appear there
+        dry = name == "campaign"
         suffix = {"sweep": ".csv", "run-log": ".blf", "tuning-set": ".json"}.get(name, "")
         o = "target" + suffix
         mk = lambda argv=argv, o=o: [a.replace("{o}", o) for a in argv]  # noqa: E731
@@ -486,14 +502,25 @@ def output_cases(mounts: dict) -> list[Case]:
             out.append(Case(f"out/{name}/symlink_to_dir", mk(), "any", setup=f"outfile:{o}:symlink_dir"))
             out.append(Case(f"out/{name}/dir_with_user_file", mk(), "any", setup=f"outfile:{o}:dir_user"))
             out.append(Case(f"out/{name}/dir_with_user_file_force", [*mk(), "--force"], "any", setup=f"outfile:{o}:dir_user", force=True))
-            out.append(Case(f"out/{name}/under_a_file", [a.replace("{o}", "sweep.csv/x") for a in argv], "error"))
+            out.append(
+                Case(
+                    f"out/{name}/under_a_file",
+                    [a.replace("{o}", "sweep.csv/x") for a in argv],
+                    "any" if dry else "error",
+                    writes_nothing=dry,
+                )
+            )
         out.append(Case(f"out/{name}/name_too_long", [a.replace("{o}", "n" * 300 + suffix) for a in argv], "error"))
         out.append(Case(f"out/{name}/empty", [a.replace("{o}", "") for a in argv], "error"))
         for m in ("ro", "full"):
             if m in mounts:
                 out.append(
                     Case(
-                        f"out/{name}/{m}", [a.replace("{o}", str(Path(mounts[m]) / "{cid}" / o)) for a in argv], "error", setup=f"mount:{m}"
+                        f"out/{name}/{m}",
+                        [a.replace("{o}", str(Path(mounts[m]) / "{cid}" / o)) for a in argv],
+                        "any" if dry else "error",
+                        setup=f"mount:{m}",
+                        writes_nothing=dry,
                     )
                 )
     return out
@@ -729,6 +756,9 @@ def classify(c: Case, code, err: str, before: dict, after: dict, first) -> tuple
     elif partial:
         kinds.append("partial")
         detail.append(f"left {partial[:5]}")
+    if c.writes_nothing and new and not partial:
+        kinds.append("written")
+        detail.append(f"new files from a command that writes nothing: {new[:5]}")
     if code is not None and code != 0 and c.expect == "error" and new and not partial:
         kinds.append("written_on_refusal")
         detail.append(f"new files after a refusal: {new[:5]}")
