@@ -26,7 +26,8 @@ What counts as expected:
   (130, 143, 129), or -signal before the package's first line ran;
 and for every case: no traceback, no file that existed changed or gone (without --force), no
 temporary or partial file left (``.tmp``, ``.partial``, a hidden file), no new file at all after a
-refusal, and no hang (a case that must be refused and still runs after its time-out).
+refusal, no new file at all from a command that writes nothing (``campaign --dry-run``), and no
+hang (a case that must be refused and still runs after its time-out).
 
 Anything else is a finding. It prints a summary (cases, findings by kind) and writes every finding,
 with its command line and folder, to ``<out>/findings.json`` (and all results to ``results.json``).
