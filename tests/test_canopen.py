@@ -20,6 +20,7 @@ import pytest
 from test_rig import (  # noqa: F401 - fixtures, found by name
     FAULT_CASES,
     RAMP_TICKS,
+    _estop_after,
     _remote_server,
     _scenario,
     _stop,
@@ -186,18 +187,7 @@ def test_an_estop_frame_over_canopen_is_a_quick_stop_on_the_bus(tuning, build, r
 
     th = threading.Thread(target=target, daemon=True)
     th.start()
-    try:
-        seen, bound = 0, time.monotonic() + 60  # a bound, not a timing assertion
-        while seen < 2000 and time.monotonic() < bound:
-            m = operator.recv(timeout=1.0)
-            seen += m is not None and m.arbitration_id == TPDO1
-        assert seen == 2000
-        estop = codecs()["ESTOP"]
-        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}), is_extended_id=False))
-        th.join(timeout=60)
-    finally:
-        operator.shutdown()
-    assert not th.is_alive()
+    _estop_after(operator, th, TPDO1)
     res, frames = done["result"]
     assert res.reason == "estop" and res.exit_code == 3 and res.summary["safe_stop"]["ok"] is True
     _assert_quick_stop_on_the_bus(frames, "estop")

@@ -103,6 +103,23 @@ def _rig(tuning, build, folder: Path, name: str, sc: Scenario, **kw):
     return run_rig(tuning, P.nominal(), sc, log_path=log, build_dir=build, **kw), log
 
 
+def _estop_after(operator, th, frame_id: int, n: int = 2000) -> None:
+    """The operator's bus: after n frames of frame_id from the running loop (thread th), an ESTOP frame
+    (source 4); th must end by it. The operator's bus is shut down."""
+    try:
+        seen, bound = 0, time.monotonic() + 60  # a bound, not a timing assertion
+        while seen < n and time.monotonic() < bound:
+            m = operator.recv(timeout=1.0)
+            seen += m is not None and m.arbitration_id == frame_id
+        assert seen == n
+        estop = codecs()["ESTOP"]
+        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}), is_extended_id=False))
+        th.join(timeout=60)
+    finally:
+        operator.shutdown()
+    assert not th.is_alive()
+
+
 def _frames(blf: Path) -> list[tuple[str, dict]]:
     """Every frame of a BLF log decoded with cantools against data/remsa_rig.dbc, in log order."""
     import cantools
@@ -547,18 +564,7 @@ def test_estop_frame_stops_the_run(rig_dir, tuning, build):
 
     th = threading.Thread(target=target, daemon=True)
     th.start()
-    try:
-        seen, bound = 0, time.monotonic() + 60  # a bound, not a timing assertion
-        while seen < 2000 and time.monotonic() < bound:
-            m = operator.recv(timeout=1.0)
-            seen += m is not None and m.arbitration_id == drive_id
-        assert seen == 2000
-        estop = codecs()["ESTOP"]
-        operator.send(can.Message(arbitration_id=estop.frame_id, data=estop.encode({"ESTOP_Source": 4}), is_extended_id=False))
-        th.join(timeout=60)
-    finally:
-        operator.shutdown()
-    assert not th.is_alive()
+    _estop_after(operator, th, drive_id)
     res, log = done["result"]
     assert res.reason == "estop" and res.exit_code == 3 and 2000 <= res.ticks < 40000
     assert _events(log)["reason"] == "estop"
