@@ -162,8 +162,9 @@ def readings(th, F, p_h, noise, tv):
     the noise samples ``noise`` (PLANT_INPUTS' four): noisy, quantised angle, force, pressures."""
     th_m = _quantise(th + tv[TV.angle_noise_rad] * noise[0], tv[TV.angle_lsb_rad])
     F_m = _quantise(F + tv[TV.force_noise_N] * noise[1], tv[TV.force_lsb_N])
-    p_a = _quantise(tv[TV.precharge_Pa] + p_h / 2 + tv[TV.pressure_noise_Pa] * noise[2], tv[TV.pressure_lsb_Pa])
-    p_b = _quantise(tv[TV.precharge_Pa] - p_h / 2 + tv[TV.pressure_noise_Pa] * noise[3], tv[TV.pressure_lsb_Pa])
+    p_a, p_b = bench.line_pressures(p_h, tv[TV.precharge_Pa])
+    p_a = _quantise(p_a + tv[TV.pressure_noise_Pa] * noise[2], tv[TV.pressure_lsb_Pa])
+    p_b = _quantise(p_b + tv[TV.pressure_noise_Pa] * noise[3], tv[TV.pressure_lsb_Pa])
     return th_m, F_m, p_a, p_b
 
 

@@ -354,7 +354,7 @@ def _emit(
     if fmu:
         from .fmu import package
 
-        head = {**head, "fmu": package(out, name, cc, head.get("tuning_digest") or "", Ts_s, precharge_Pa, scenario, lim, w_doc, n_preview)}
+        head = {**head, "fmu": package(out, name, cc, head.get("tuning_digest") or "", Ts_s, precharge_Pa, scenario, lim, n_preview)}
     files = sorted(p.name for p in out.iterdir() if p.is_file() and p.name != "manifest.json")
     manifest = {
         **head,

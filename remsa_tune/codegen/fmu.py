@@ -80,7 +80,7 @@ def fmi_headers() -> Path:
     return d
 
 
-def variables(w_doc: str, precharge_Pa: float, scenario, limits, n_preview: int = 0) -> list[dict]:
+def variables(precharge_Pa: float, scenario, limits, n_preview: int = 0) -> list[dict]:
     """The FMU's variables in value-reference order (see the module docstring). ``n_preview``: the
     road samples ahead the step takes (H); the road input is then H + 2 inputs, in the step's order."""
     real_in = dict(causality="input", variability="discrete", type="Real")
@@ -159,9 +159,7 @@ def model_description(model_id: str, guid: str, digest: str, Ts_s: float, source
     )
 
 
-def package(
-    out: Path, name: str, cc: str, digest: str, Ts_s: float, precharge_Pa: float, scenario, limits, w_doc: str, n_preview: int = 0
-) -> dict:
+def package(out: Path, name: str, cc: str, digest: str, Ts_s: float, precharge_Pa: float, scenario, limits, n_preview: int = 0) -> dict:
     """Write ``out/<model id>.fmu`` around the step ``name`` already emitted into ``out``; its record
     for the manifest (file, model identifier, GUID, FMI version, platform)."""
     plat = fmi_platform()
@@ -187,7 +185,7 @@ def package(
         (src / "remsa_fmu_config.h").write_text(
             f'/* remsa-tune generated: this FMU\'s identity */\n#define REMSA_FMU_GUID "{guid}"\n#define REMSA_FMU_DIGEST "{digest}"\n'
         )
-        vars_ = variables(w_doc, precharge_Pa, scenario, limits, n_preview)
+        vars_ = variables(precharge_Pa, scenario, limits, n_preview)
         sources = ["remsa_fmu.c", f"{name}.c", "remsa_rt_data.c"]
         (root / "modelDescription.xml").write_text(model_description(model_id, guid, digest, Ts_s, sources, vars_))
         binaries = root / "binaries" / plat

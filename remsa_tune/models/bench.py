@@ -21,6 +21,13 @@ NX = len(STATES)
 IX = {n: i for i, n in enumerate(STATES)}
 
 
+def line_pressures(p_h, precharge):
+    """(p_a, p_b): the pressures of the two lines around their common pre-charge, p_h = p_a - p_b the
+    pressure across the hydraulic stiffness (state of eqs 1-3); the same units as its arguments, on
+    CasADi or numpy values."""
+    return precharge + p_h / 2, precharge - p_h / 2
+
+
 def saturate_current(i_cmd, p):
     """Eq (13) drive limit: the applied input-motor current is i_cmd clipped to +-i_sat [A]."""
     return ca.fmin(ca.fmax(i_cmd, -p.i_sat), p.i_sat)

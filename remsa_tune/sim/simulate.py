@@ -8,6 +8,7 @@ import numpy as np
 
 from .. import analysis, metrics
 from ..errors import UserError
+from ..models import bench
 from ..models.control import DEG_PER_RAD
 from ..models.hil import HIL_INPUTS, HIL_OUTPUTS, design_coeffs, hil_model
 from ..names import index_map
@@ -99,11 +100,12 @@ def gd_filtered_reference(params: Params, theta_ref) -> np.ndarray:  # params: t
 
 
 def _line_pressures(p_h_Pa, params: Params) -> dict:
-    """The lowest and highest line pressure [bar] of the run: the pre-charge +- p_h / 2, as the twin
-    reads the two lines (``twin``), for the watchdog's cavitation and over-pressure checks."""
-    p0 = (params.twin or TwinParams()).precharge_bar
-    half = float(np.max(np.abs(p_h_Pa))) / 2e5 if len(p_h_Pa) else float("nan")
-    return {"line_pressure_min_bar": p0 - half, "line_pressure_max_bar": p0 + half}
+    """The lowest and highest line pressure [bar] of the run (``bench.line_pressures``, as the twin
+    reads the two lines), for the watchdog's cavitation and over-pressure checks."""
+    if not len(p_h_Pa):
+        return {"line_pressure_min_bar": float("nan"), "line_pressure_max_bar": float("nan")}
+    lines = np.concatenate(bench.line_pressures(np.asarray(p_h_Pa), (params.twin or TwinParams()).precharge_bar * 1e5))
+    return {"line_pressure_min_bar": float(lines.min()) / 1e5, "line_pressure_max_bar": float(lines.max()) / 1e5}
 
 
 def simulate(params: Params, scenario: Scenario, tuning=None) -> SimResult:
