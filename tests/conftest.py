@@ -121,8 +121,18 @@ HEAVY_FILES = frozenset(
 )
 #: module fixtures that run a whole workflow (optimise --robust): every test using one is heavy
 HEAVY_FIXTURES = frozenset({"robust_run", "infeasible_run", "no_zero_load_run"})
-#: single tests of the other files that take a minute or more (by name)
-HEAVY_TESTS = frozenset({"test_joint_fit_of_two_recordings", "test_the_optimised_tuning_keeps_its_commanded_peak_within_the_budget"})
+#: single tests of the other files that take a minute or more (by name), each with why the fast tier
+#: still shows its behaviour
+HEAVY_TESTS = frozenset(
+    {
+        "test_joint_fit_of_two_recordings",
+        "test_the_optimised_tuning_keeps_its_commanded_peak_within_the_budget",
+        # a whole campaign over the virtual bus, twice (sweeps, identify, tune, build, runs); the fast tier keeps its
+        # parts: a campaign's stop exits with the signal's code (test_a_stop_in_the_last_stage_is_never_lost), a run's
+        # files are finished on a signal (test_rig_files), a resume keeps the earlier logs (test_campaign_safety)
+        "test_a_stop_while_the_first_run_writes_its_files_ends_the_campaign",
+    }
+)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -324,19 +324,21 @@ def test_structure_choice_finds_the_drive_lag_and_v_c(truth):
     assert all(base.std_model[n] > 10 * base.std[n] for n in DEFAULT_FREE)
 
 
-def test_fixing_a_parameter_keeps_it(recordings, eff):
-    """--fix F_c keeps F_c at its starting value; the others are still fitted."""
-    sw = data.load_sweep(recordings[0], Ts=TS, i_sat=70)
+def test_fixing_a_parameter_keeps_it(truth, eff):
+    """--fix F_c keeps F_c at its starting value; the others are still fitted (on a 6 s sweep: what is kept
+    does not depend on the length)."""
+    sw = data.load_sweep(data.write_sweep(twin.record_sweep(truth, seed=5, duration_s=6), TMP / "fix.csv", force=True), Ts=TS, i_sat=70)
     start = _start(eff).replace(F_c=eff["F_c"])
     r = identify(start, [sw], FitOptions(free=("k_h", "c_h", "c_p"), progress=False))
     assert r.params.bench.F_c == eff["F_c"] and "F_c" not in r.values
 
 
 def test_gzip_round_trip(tmp_path, good_df):
-    path = data.write_sweep(good_df, tmp_path / "r.csv.gz", ["x"])
+    df = good_df.iloc[:24000]  # 6 s: the round trip does not depend on the length
+    path = data.write_sweep(df, tmp_path / "r.csv.gz", ["x"])
     assert gzip.decompress(path.read_bytes()).startswith(b"# x\n")
     sw = data.load_sweep(path, Ts=TS, i_sat=70)
-    assert np.allclose(sw.i_in_A, good_df["i_in_A"])
+    assert sw.n == len(df) and np.allclose(sw.i_in_A, df["i_in_A"])
 
 
 @pytest.mark.slow

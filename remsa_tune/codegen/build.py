@@ -11,6 +11,7 @@ the model parameters) is emitted too, for a target that schedules G_p on c_em it
 from __future__ import annotations
 
 import hashlib
+import os
 import platform
 import subprocess
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from ..models.hil import MEASUREMENTS, RT_OUTPUTS, SCENARIO, design_coeffs, hil_
 from ..models.symbols import ParamView, theta_symbol
 from ..params import Params, TwinParams
 from ..reports.output import foreign_files, to_json, write_text
-from ..sim.compiled import compiler, emit_c
+from ..sim.compiled import cache_dir, compiler, emit_c
 from ..tuning import Tuning, differing_params
 from .abi import CFLAGS, RT_MEASUREMENTS, M  # noqa: F401 (re-exported)
 
@@ -292,6 +293,31 @@ def _build(out: Path, *args) -> Build:
         raise os_error(out, exc, "cannot write the codegen build") from None
 
 
+def _compile(out: Path, cmd: list[str]) -> None:
+    r = subprocess.run(cmd, cwd=out, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
+
+
+def _step_object(out: Path, name: str, cc: str, version: str) -> Path:
+    """The object file of the generated step ``out/<name>.c``, compiled with CFLAGS into the compiled-code
+    cache (``sim.compiled.cache_dir``), keyed by the source, its header, the command and the compiler's version.
+    The step's C depends only on the compensation mode (the build's numbers are in remsa_rt_data.c), so a
+    rebuild, another c_em or another tuning of the same mode links the object already compiled."""
+    cmd = [cc, *CFLAGS, "-c"]
+    blob = b"".join((out / f).read_bytes() for f in (f"{name}.c", f"{name}.h"))
+    key = hashlib.sha256(blob + " ".join([*cmd, version]).encode()).hexdigest()[:16]
+    obj = cache_dir() / f"{name}_{key}.o"
+    if not obj.exists():
+        tmp = cache_dir() / f"{obj.name}.{os.getpid()}.tmp.o"
+        try:
+            _compile(out, [*cmd, f"{name}.c", "-o", str(tmp)])
+            os.replace(tmp, obj)  # atomic: a concurrent build never links a half-written object
+        finally:
+            tmp.unlink(missing_ok=True)
+    return obj
+
+
 def _emit(
     out: Path,
     fn: ca.Function,
@@ -343,14 +369,13 @@ def _emit(
         raise UserError("codegen needs a C compiler (gcc); none found on PATH")
     lib = out / "libremsa_rt.so"
     exe = out / "remsa_rt_test"
-    for cmd in (
-        [cc, *CFLAGS, "-shared", f"{name}.c", "remsa_rt_data.c", "-o", lib.name, "-lm"],
-        [cc, "-O2", "remsa_rt_test.c", f"{name}.c", "remsa_rt_data.c", "-o", exe.name, "-lm"],
-    ):
-        r = subprocess.run(cmd, cwd=out, capture_output=True, text=True)
-        if r.returncode != 0:
-            raise UserError(f"{out}: compilation failed: {r.stderr.strip().splitlines()[-1] if r.stderr else r.returncode}")
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+    step = _step_object(out, name, cc, version)  # the generated step, compiled once per source (it holds no constant)
+    for cmd in (
+        [cc, *CFLAGS, "-shared", str(step), "remsa_rt_data.c", "-o", lib.name, "-lm"],
+        [cc, "-O2", "remsa_rt_test.c", str(step), "remsa_rt_data.c", "-o", exe.name, "-lm"],
+    ):
+        _compile(out, cmd)
     if fmu:
         from .fmu import package
 
