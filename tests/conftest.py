@@ -131,6 +131,10 @@ HEAVY_TESTS = frozenset(
         # parts: a campaign's stop exits with the signal's code (test_a_stop_in_the_last_stage_is_never_lost), a run's
         # files are finished on a signal (test_rig_files), a resume keeps the earlier logs (test_campaign_safety)
         "test_a_stop_while_the_first_run_writes_its_files_ends_the_campaign",
+        # a bus server, a twin process and the loop process, one of them SIGKILLed; the fast tier keeps the node's own
+        # time-out seen by a second listener (test_the_wall_clock_node_drops_its_current_after_its_time_out)
+        "test_sigkill_of_the_loop_the_node_drops_its_current",
+        "test_sigkill_of_the_bus_server_the_node_drops_its_current",
     }
 )
 
