@@ -413,3 +413,14 @@ def test_replay_plays_the_log_in_the_same_page(live, rig_dir):
         out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, err_path.read_text()
     assert re.search(r"replayed \d+ snapshots", out)
+
+
+def test_the_run_context_has_the_gates_peak_limit_and_the_twins_noise_seed(live, tuning):
+    """The monitor's peak line is the commanded peak the gate holds the build to (not a multiple of
+    the RMS budget), and the scenario the run records names the noise seed its twin drew with."""
+    from remsa_tune.gate import GateLimits, peak_limits
+
+    ctx = json.loads(live["log"].with_suffix(".events.json").read_text())["run_context"]
+    assert ctx["peak_budget_A"] == pytest.approx(peak_limits(tuning, P.nominal())[0])
+    assert ctx["peak_budget_A"] == pytest.approx(GateLimits().peak_command_fraction * P.nominal().bench.i_sat)
+    assert ctx["scenario"]["noise_seed"] == 0  # run's --noise-seed default, which the in-process twin used

@@ -153,6 +153,8 @@ def run_rig(
     interface = cfg["interface"]
     channel = channel or cfg.get("channel")
     clock = clock or ("lockstep" if interface == "virtual" else "wall")
+    if interface == "virtual" and with_twin:  # the run's record says which noise the in-process twin drew
+        scenario = dataclasses.replace(scenario, noise_seed=twin_seed)
     (watchdog or Watchdog()).checked(params.controller.Ts)
     (rt_options or RtOptions()).checked()
     rt = prepare_step(tuning, params, scenario, build_dir, limits, force=force_build)
@@ -197,8 +199,7 @@ def monitor_context(
     tuning: Tuning, params: Params, scenario: Scenario, loop: RigLoop, interface: str | None, limits: Limits | None
 ) -> dict:
     """What the live monitor's context strip and limit lines need, as JSON-able values."""
-    from ..gate import GateLimits
-    from ..metrics import PEAK_SIGMA
+    from ..gate import GateLimits, peak_limits
 
     lim = (limits or Limits()).checked(params)
     rms_budget = float((tuning.objective or {}).get("rms_budget_A") or GateLimits().rms_budget_A)
@@ -214,7 +215,7 @@ def monitor_context(
         "ramp_ticks": max(1, int(round(loop.wd.ramp_s / loop.Ts))),
         "i_sat_A": params.bench.i_sat,
         "rms_budget_A": rms_budget,
-        "peak_budget_A": PEAK_SIGMA * rms_budget,
+        "peak_budget_A": peak_limits(tuning, params)[0],  # the commanded peak the tuning was made under (the gate's)
         "angle_limit_deg": lim.angle_max_deg,
         "pressure_min_bar": lim.pressure_min_bar,
         "pressure_max_bar": lim.pressure_max_bar,
@@ -223,6 +224,9 @@ def monitor_context(
 
 
 TRANSPORTS = ("native", "canopen")
+#: the longest ``max_seconds`` a twin process takes [s]: a week. A larger figure is a typo or a
+#: stand-in for "forever", which is what leaving it out means.
+MAX_TWIN_SECONDS = 7 * 24 * 3600.0
 
 
 def drive_link_factory(transport: str, eds: str | Path | None, cycle_s: float | None = None):
@@ -331,8 +335,8 @@ def serve_twin(
     import time
 
     if max_seconds is not None:
-        why = "{label} {value}: must be a finite time > 0 s (without it the twin serves until stopped)"
-        bounded("max_seconds", max_seconds, 0.0, low_open=True, say=why)
+        why = "{label} {value}: must be a time in (0, 604800] s, a week at most (without it the twin serves until stopped)"
+        bounded("max_seconds", max_seconds, 0.0, MAX_TWIN_SECONDS, low_open=True, say=why)
     channel = channel or (DEFAULT_CHANNEL if interface == "virtual" else None)
     drive_link_factory(transport, eds)  # the same checks as the loop's
     if transport == "canopen" and clock != "lockstep":
