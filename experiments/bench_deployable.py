@@ -11,7 +11,7 @@ tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) a
 Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
     python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound] [--peak-max-pct 60 [100 50 ...]]
-        [--friction-ff slew [smooth]] [--variant-features]
+        [--friction-ff slew [smooth]] [--variant-features] [--compensation mf [preview]]
 
 The tuning is made under each commanded-peak budget of ``--peak-max-pct`` (% of i_sat; default 60,
 optimise's default): the first gets the whole tables, each further one its one build's rows, and
@@ -21,6 +21,8 @@ model's ``compensation.friction_ff_form``: ``slew`` 0, the slew-limited estimate
 ``smooth`` 1, the smoothing scheduled on the desired acceleration; ``models/modes/mf.py``).
 ``--variant-features`` runs the first tuning's one build on the hot twin with each structural
 feature of data/truth_variant.toml switched on alone, to show which of them costs the variant its g.
+``--compensation mf preview`` also scans the preview's lead on each MF tuning (as ``optimise
+--compensation preview`` does, capped at the same commanded peak) and verifies its one build alike.
 
 Prints the tables (worst over seeds where stated) and writes nothing but a temporary folder.
 """
@@ -44,6 +46,7 @@ from remsa_tune.errors import InfeasibleError
 from remsa_tune.identify.fit import FitOptions
 from remsa_tune.identify.workflow import record, run_identify
 from remsa_tune.margins import margins_over_loads
+from remsa_tune.optimise.preview_lead import choose_lead
 from remsa_tune.optimise.robust import RobustOptions, optimise
 from remsa_tune.resources import data_path
 from remsa_tune.sim.simulate import Scenario
@@ -142,6 +145,13 @@ def main() -> None:
         help="forms of MF's friction feed-forward to tune under (default slew, the model's default)",
     )
     ap.add_argument("--variant-features", action="store_true", help="the variant's structural features one at a time")
+    ap.add_argument(
+        "--compensation",
+        nargs="+",
+        choices=("mf", "preview"),
+        default=["mf"],
+        help="modes to verify (default mf); preview: the lead scanned on each MF tuning, as optimise --compensation preview does",
+    )
     args = ap.parse_args()
     seeds = list(range(args.seeds))
     truth = bench_truth()
@@ -210,6 +220,16 @@ def main() -> None:
                     f"\nverdict ({name}, {pct:g} %, {form}): worst g {worst:.2f} % (target >= 95), max RMS {summary[4]:.2f} A (<= 10), "
                     f"commanded peak {summary[5]:.1f} A (<= 45), at the limit {summary[6]:.3f} % (0)"
                 )
+            if "preview" in args.compensation:  # the lead on this MF tuning, capped as optimise caps it; ONE build
+                pv, scan = choose_lead(model, tuning, (0.0, 750.0, 1500.0), seeds=(0, 1, 2), peak_max_A=info["peak_command_max_A"])
+                pv_one = generate(pv, pv.params_for(), Path(tmp) / f"preview{k}", force=True).folder
+                print(f"\npreview: lead {scan['lead_s'] * 1e3:g} ms on tuning {tuning.digest()}; one build {pv.digest()}")
+                for name, tr in truths.items():
+                    rows = verify_one_build(pv_one, tr, seeds, args.duration)
+                    print(f"\nthe preview's one build ({pct:g} % peak budget, friction feed-forward {form}) on the twin: {name}")
+                    print(tabulate(rows, HEAD, floatfmt=".2f"))
+                    worst, rms = min(r[1] for r in rows), max(r[3] for r in rows)
+                    trade.append([pct, f"{form}, preview", name, worst, rms, max(r[4] for r in rows), max(r[6] for r in rows)])
             if args.variant_features and full:
                 feature_rows(one, truth, truths, seeds, args.duration)
         print(

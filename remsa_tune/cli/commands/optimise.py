@@ -125,7 +125,12 @@ def cmd_optimise(args) -> int:
 
         road = {"road_class": args.road_class, "speed_kmh": args.speed_kmh, "road_convention": args.road_convention}
         mf = load_tuning(rep["tuning"])
-        pv, scan = choose_lead(mf.params_for(), mf, cems, seeds=tuple(range(min(args.seeds, 3))), rms_max_A=args.rms_max, **road)
+        from ...gate import peak_limits
+
+        peak_A = peak_limits(mf, mf.params_for())[0]  # the scan's cap is the commanded peak the gate will hold the build to
+        pv, scan = choose_lead(
+            mf.params_for(), mf, cems, seeds=tuple(range(min(args.seeds, 3))), rms_max_A=args.rms_max, peak_max_A=peak_A, **road
+        )
         pv.write(rep["tuning"], force=True)
         rep["preview"] = {**scan, "scan": {f"{k * 1e3:g} ms": {f"{c:g}": v for c, v in per.items()} for k, per in scan["scan"].items()}}
         from ...optimise.preview_lead import append_four_way, four_way, four_way_markdown
