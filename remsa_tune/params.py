@@ -141,6 +141,24 @@ class CompensationParams:
             "doc": "mode preview_lq: weight of the current against the angle error in the LQ preview cost (optional key)",
         },
     )
+    dist_observer: float = field(
+        default=0.0,
+        metadata={
+            "unit": "1",
+            "check": NONNEG,
+            "doc": "mode preview: 1 cancels the disturbance force a Kalman filter estimates from the angle and the "
+            "load cell (models.observer); 0 off (optional key)",
+        },
+    )
+    dist_observer_noise_N_sqrt_s: float = field(
+        default=2000.0,
+        metadata={
+            "unit": "N/sqrt(s)",
+            "check": POSITIVE,
+            "doc": "mode preview's disturbance observer: intensity of the disturbance force's random walk, its "
+            "process noise (higher: faster, noisier estimate; optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -288,6 +306,8 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "friction_ff_form": (0.0, 1.0),
     "preview_lead_s": (0.0, 0.1),
     "preview_lq_rho": (1e-16, 1e6),
+    "dist_observer": (0.0, 1.0),
+    "dist_observer_noise_N_sqrt_s": (1e-3, 1e7),
     "n0": (1e-3, 10.0),
     "n_min": (1e-5, 10.0),
     "oil_temp_C": (-60.0, 250.0),

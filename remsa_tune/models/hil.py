@@ -24,7 +24,7 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from . import bench, modes, quarter_car, road
+from . import bench, modes, observer, quarter_car, road
 from .bench import bench_step  # the bench over one tick (its home is models.bench; used here by name)
 from .lti import rk4
 from .symbols import ParamView, theta_symbol
@@ -118,7 +118,7 @@ def preview_references(xv, F_p, w, b, omega0, p, n_preview: int):
 PREVIEW_DAMPING_FILTER_S = 0.005
 
 
-def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp):
+def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp, f_dist=None):
     """The controller step of a preview mode: (xc_next, outputs, xq_next).
 
     The references ahead come from ``xq``, a predictor's own quarter car and road that the step runs
@@ -126,7 +126,8 @@ def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp
     force of a bench that follows, or "measured", F_p). Its increments theta_ref,q(k+j) -
     theta_ref,q(k) are added to the real-time theta_ref(k). With the model force the prediction is
     a function of the road alone, so the bench's own response (the load cell's m_eq dv_p) does not
-    come back through it, amplified by the lead, into the current."""
+    come back through it, amplified by the lead, into the current. ``f_dist``: the disturbance
+    observer's force to cancel (``controller_step``'s)."""
     # the predictor's damping: c_em through two first-order filters (PREVIEW_DAMPING_FILTER_S each).
     # A switch of c_em taken at once would change the whole predicted increment in one tick, a jump
     # of the reference that G_p^-1 G_d rings on (270 A commanded at 0 <-> 1500 N*s/m, 10 Hz)
@@ -138,7 +139,7 @@ def preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp
     refs_q = preview_references(xq[:nv], force, w, b, omega0, p, comp.n_preview)
     n_refs = comp.n_preview + 2
     refs = ca.vertcat(quarter_car.stroke_reference(xv, p) + refs_q[:n_refs] - refs_q[0], refs_q[n_refs])
-    xc_next, out = modes.controller_step(xc, refs, meas[0], coeffs, st, p, c_em)
+    xc_next, out = modes.controller_step(xc, refs, meas[0], coeffs, st, p, c_em, f_dist)
     return xc_next, out, ca.vertcat(vehicle_step(xq[:nv], force, w[0], b, omega0, p), c1_next, c2_next)
 
 
@@ -158,9 +159,12 @@ class HilModel:
         #: vector road_preview = [w_k .. w_{k+H}, preview valid] (n_road = H + 2), else the scalar w
         self.n_preview = modes.compensation(mode).n_preview
         nv = quarter_car.NX + 1
+        comp = modes.compensation(mode)
+        #: the disturbance observer's states (``models.observer``; modes that declare one), last in x_rt
+        self.n_obs = observer.NX if comp.observer else 0
         #: x_rt = [vehicle + road, the controller's states, (preview modes) the predictor's vehicle + road
-        #: and its two damping filter states]
-        self.nx_rt = nv + st.nx + (nv + 2 if self.n_preview else 0)
+        #: and its two damping filter states, (observer modes) the observer's bench and disturbance]
+        self.nx_rt = nv + st.nx + (nv + 2 if self.n_preview else 0) + self.n_obs
         self.nx = bench.NX + self.nx_rt
         self.n_road = preview_size(self.n_preview)
         self.road_input = "road_preview" if self.n_preview else "w"
@@ -176,13 +180,20 @@ class HilModel:
         xv = xrt[:nv]
         xc = xrt[nv : nv + st.nx]
         theta_ref = quarter_car.stroke_reference(xv, p)
-        comp = modes.compensation(mode)
         xv_next = vehicle_step(xv, meas[1], w[0], b, omega0, p)
+        f_dist = None
+        if self.n_obs:  # the observer: corrected with this tick's readings; its force cancelled through H_F
+            co_m = st.layout.unpack(coeffs[: st.layout.size])
+            xo = observer.correct(xrt[self.nx_rt - self.n_obs :], meas, c_em, co_m, p)
+            f_dist = observer.cancelled_force(xo, co_m)
         if self.n_preview:
-            xc_next, out, xq_next = preview_controller(xv, xc, xrt[nv + st.nx :], meas, w, b, omega0, c_em, coeffs, st, p, comp)
+            xq = xrt[nv + st.nx : nv + st.nx + nv + 2]
+            xc_next, out, xq_next = preview_controller(xv, xc, xq, meas, w, b, omega0, c_em, coeffs, st, p, comp, f_dist)
             xc_next = ca.vertcat(xc_next, xq_next)
         else:
-            xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em)
+            xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em, f_dist)
+        if self.n_obs:  # predicted with the current the drive is commanded (saturated) and the tick's c_em
+            xc_next = ca.vertcat(xc_next, observer.predict(xo, out["i_in"], c_em, p))
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
             "rt_step_" + mode,
@@ -276,6 +287,11 @@ def hil_model(mode: str = "mf") -> HilModel:
 
 
 def design_coeffs(params, mode: str) -> np.ndarray:
-    """The controller coefficients that ``params`` (the design model: Params or its vector) give."""
+    """The controller coefficients that ``params`` (the design model: Params or its vector) give. A mode
+    with a disturbance observer gets its Kalman gain from Params' [sensors] (``observer.fill_gain``);
+    from a bare vector it is left 0 (an observer that never corrects)."""
     vec = params.vector() if hasattr(params, "vector") else params
-    return np.array(hil_model(mode).design(vec)).ravel()
+    coeffs = np.array(hil_model(mode).design(vec)).ravel()
+    if hil_model(mode).n_obs and hasattr(params, "sensors"):
+        coeffs = observer.fill_gain(coeffs, params, modes.structure(mode).layout)
+    return coeffs

@@ -44,20 +44,22 @@ def design_vector(p, mode: str) -> ca.SX:
     return ca.vertcat(comp.structure.layout.pack(comp.design(p)), C.PID_LAYOUT.pack(C.block_values("pid", C.pid_block(p))))
 
 
-def controller_step(xc, theta_ref, theta_meas, coeffs, st: C.Structure, p, c_em=0.0):
+def controller_step(xc, theta_ref, theta_meas, coeffs, st: C.Structure, p, c_em=0.0, f_dist=None):
     """One Ts step of the compensated position controller (Fig 4 / Fig 7).
 
     theta_ref, theta_meas in rad; ``c_em`` [N*s/m] is the REmSA damping commanded this tick (a
     self-scheduling mode designs its compensation from it). Returns (xc_next, dict of outputs);
     i_in is the current the drive applies after the eq (13) saturation, with back-calculation
-    anti-windup (gain K_aw) on the PID integrator.
+    anti-windup (gain K_aw) on the PID integrator. ``f_dist`` [N]: a force resisting the piston's
+    motion that a mode with an observer cancels besides its own (``models.observer.cancelled_force``).
     """
     comp = compensation(st.mode)
     n = st.layout.size
     co = st.layout.unpack(coeffs[:n])
     pid = C.PID_LAYOUT.unpack(coeffs[n : n + C.PID_LAYOUT.size])
     xm, xp = xc[: st.n_mode], xc[st.n_mode : st.nx]
-    theta_d, i_ff, xm_next = comp.reference_and_feedforward(xm, theta_ref, c_em, co, p)
+    extra = {} if f_dist is None else {"f_dist": f_dist}
+    theta_d, i_ff, xm_next = comp.reference_and_feedforward(xm, theta_ref, c_em, co, p, **extra)
     e_deg = (theta_d - theta_meas) * C.DEG_PER_RAD
     i_pid, xp_next = C.block_step(pid, "pid", xp, e_deg)
     i_cmd = i_pid + i_ff

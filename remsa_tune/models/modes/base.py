@@ -31,6 +31,9 @@ class Compensation:
     #: the force the preview's prediction applies to the quarter car: "measured" (F_p held) or
     #: "model" (the force of a bench that follows, ``hil.followed_force``)
     preview_force: str = "measured"
+    #: whether the step runs the disturbance observer (``models.observer``) and hands the mode its
+    #: force to cancel (``f_dist`` of reference_and_feedforward; the tuning's dist_observer switches it)
+    observer: bool = False
 
     def design(self, p) -> dict:
         raise NotImplementedError

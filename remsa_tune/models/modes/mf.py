@@ -173,7 +173,8 @@ class ModelFollowing(Compensation):
         w = ca.sqrt((smoothing_factor(c) / co["inv_vc"]) ** 2 + e**2)
         return co["F_c"] * ca.tanh(v_dp / w), e
 
-    def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
+    def reference_and_feedforward(self, x, theta_ref, c_em, co, p, f_dist=0):
+        # f_dist [N]: a force resisting the motion to cancel besides these (the disturbance observer's)
         # states: G_d, G_d/G_p(c0), the damping filter, the friction estimate, H_F (a cascade: each block
         # is driven by the ones before it only)
         x_ref, x_ff, x_c, x_fr, x_force = x[:N_REF], x[N_REF : N_REF + N_FF], x[N_REF + N_FF], x[N_REF + N_FF + 1], x[N_REF + N_FF + 2 :]
@@ -187,7 +188,7 @@ class ModelFollowing(Compensation):
         f_slew = self.friction_slewed(x_fr, v_dp, c, co)
         smooth = co["fr_form"] > 0.5
         x_fr_next = ca.if_else(smooth, x_env_next, f_slew)  # form 1: the width's envelope; form 0: the estimate
-        force = (c - co["c0"]) * v_d + ca.if_else(smooth, f_smooth, f_slew)  # resisting the motion [N]
+        force = (c - co["c0"]) * v_d + ca.if_else(smooth, f_smooth, f_slew) + f_dist  # resisting the motion [N]
         i_force, x_force_next = C.block_step(co, "force", x_force, force)
         return theta_d, i_ff0 + i_force, ca.vertcat(x_ref_next, x_ff_next, x_c_next, x_fr_next, x_force_next)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import casadi as ca
 
 from .. import control as C
+from .. import observer
 from . import mf
 from .base import Compensation
 
@@ -55,6 +56,12 @@ FF_BUDGET_A = 42.0
 FRICTION_SHARPEN = 2.0
 
 
+#: the disturbance observer's cancelled force is clipped to this [N] (``observer.cancelled_force``):
+#: a few times the twins' seal friction (40 N), where H_F's steady current is 0.2 A (0.006 A/N on
+#: the nominal bench); the budget FF_BUDGET_A bounds the total feed-forward while the preview holds
+OBSERVER_FORCE_MAX_N = 150.0
+
+
 def budget(i_ff, co, weight):
     """The feed-forward held to the budget ``co["i_budget"]``, by ``weight`` (0..1): 1 clips, 0 leaves
     MF's. The weight is 1 while the preview is valid and fades out with it (the fade's smootherstep),
@@ -73,9 +80,10 @@ class Preview(Compensation):
         lead = ca.fmin(ca.fmax(p.preview_lead_s / p.Ts, 0), N_REFS - 1)  # [ticks]
         w = ca.horzcat(*(ca.fmax(0, 1 - ca.fabs(j - lead)) for j in range(N_REFS)))
         budget_A = ca.fmin(FF_BUDGET_A, p.i_sat)
-        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S, "i_budget": budget_A, "sharpen": FRICTION_SHARPEN}
+        obs = {"obs_L": ca.SX.zeros(observer.NX, observer.NY), "obs_on": p.dist_observer, "obs_fmax": OBSERVER_FORCE_MAX_N}
+        return {**mf.MODE.design(p), "lead_w": w, "fade": p.Ts / FADE_S, "i_budget": budget_A, "sharpen": FRICTION_SHARPEN, **obs}
 
-    def reference_and_feedforward(self, x, theta_ref, c_em, co, p):
+    def reference_and_feedforward(self, x, theta_ref, c_em, co, p, f_dist=0):
         x_mf, a = x[:-1], x[-1]  # a: how much of the preview the step uses (0..1, rate-limited)
         if theta_ref.numel() == 1:  # no preview given (a sweep's reference): causal MF, exactly
             th, a_next, held = theta_ref, a, 0
@@ -86,7 +94,7 @@ class Preview(Compensation):
             a_next = ca.fmin(ca.fmax(a + co["fade"] * (2 * valid - 1), 0), 1)
             held = ca.fmax(valid, s)  # the budget: on while the preview is valid, fading out with it
         co = {**co, "inv_vc": co["inv_vc"] * (1 + (co["sharpen"] - 1) * held)}  # the friction's sharpening, with the preview
-        theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p)
+        theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p, f_dist)
         return theta_d, budget(i_ff, co, held), ca.vertcat(x_next, a_next)
 
 
@@ -95,10 +103,20 @@ MODE = Preview(
     C.Structure(
         "preview",
         mf.MODE.structure.n_mode + 1,
-        C.Layout(*mf.LAYOUT.fields, ("lead_w", 1, N_REFS), ("fade", 1, 1), ("i_budget", 1, 1), ("sharpen", 1, 1)),
+        C.Layout(
+            *mf.LAYOUT.fields,
+            ("lead_w", 1, N_REFS),
+            ("fade", 1, 1),
+            ("i_budget", 1, 1),
+            ("sharpen", 1, 1),
+            ("obs_L", observer.NX, observer.NY),  # the Kalman gain (observer.fill_gain: not an expression of theta)
+            ("obs_on", 1, 1),
+            ("obs_fmax", 1, 1),
+        ),
     ),
     "MF fed with the stroke reference predicted preview_lead_s ahead from the road samples ahead (falls back to MF)",
     scheduled=True,
     n_preview=N_PREVIEW,
     preview_force=PREVIEW_FORCE,
+    observer=True,
 )
