@@ -151,7 +151,7 @@ class CompensationParams:
         },
     )
     dist_observer_noise_N_sqrt_s: float = field(
-        default=2000.0,
+        default=30.0,
         metadata={
             "unit": "N/sqrt(s)",
             "check": POSITIVE,

@@ -57,8 +57,9 @@ FRICTION_SHARPEN = 2.0
 
 
 #: the disturbance observer's cancelled force is clipped to this [N] (``observer.cancelled_force``):
-#: a few times the twins' seal friction (40 N), where H_F's steady current is 0.2 A (0.006 A/N on
-#: the nominal bench); the budget FF_BUDGET_A bounds the total feed-forward while the preview holds
+#: a few times the twins' seal friction (40 N). H_F passes 0.006 A/N at 1 Hz but 1.4 A/N above
+#: 500 Hz (nominal bench), so the current is bounded by the budget FF_BUDGET_A instead: with the
+#: observer on it holds on the whole feed-forward with or without the preview
 OBSERVER_FORCE_MAX_N = 150.0
 
 
@@ -95,7 +96,8 @@ class Preview(Compensation):
             held = ca.fmax(valid, s)  # the budget: on while the preview is valid, fading out with it
         co = {**co, "inv_vc": co["inv_vc"] * (1 + (co["sharpen"] - 1) * held)}  # the friction's sharpening, with the preview
         theta_d, i_ff, x_next = mf.MODE.reference_and_feedforward(x_mf, th, c_em, co, p, f_dist)
-        return theta_d, budget(i_ff, co, held), ca.vertcat(x_next, a_next)
+        held_ff = held if theta_ref.numel() == 1 else ca.fmax(held, co["obs_on"])  # the observer keeps the budget on
+        return theta_d, budget(i_ff, co, held_ff), ca.vertcat(x_next, a_next)
 
 
 MODE = Preview(
