@@ -27,7 +27,7 @@ from conftest import assert_one_line_error, run_cli
 
 H = REGISTRY["preview"].n_preview
 A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
-N_PREDICTOR = 5  # then the PID's, then the predictor's quarter car + road and its two damping filters
+N_PREDICTOR = 5  # then the PID's, then the predictor's quarter car + road and its two damping filters, then the observer's
 QUIET = dict(sensor_noise_deg=0.0, sensor_noise_N=0.0)
 
 
@@ -85,7 +85,7 @@ def test_preview_step_with_the_flag_down_or_no_lead_is_the_mf_step():
         for i in range(20):
             x = rng.standard_normal(mf.nx_rt) * (1e-3 if i % 2 else 1e-7)  # MF's feed-forward beyond the budget, or within
             fade = 0.0 if valid == 0 else rng.uniform(0, 1)  # the preview's fade state: out, or anywhere with no lead
-            x_pv = np.r_[np.insert(x, A_AT, fade), rng.standard_normal(N_PREDICTOR) * 1e-3, rng.uniform(0, 1500, 2)]
+            x_pv = np.r_[np.insert(x, A_AT, fade), rng.standard_normal(N_PREDICTOR) * 1e-3, rng.uniform(0, 1500, 2), np.zeros(pv.n_obs)]
             meas = [rng.uniform(-0.01, 0.01), rng.uniform(-500, 500)]
             w = rng.standard_normal(H + 2)
             w[-1] = valid
