@@ -116,10 +116,11 @@ def test_on_a_bench_with_seal_friction_the_model_lacks_the_estimate_is_that_fric
     assert np.abs(d_known[sliding]).max() < 10.0
 
 
-@pytest.mark.parametrize("c_em", [0.0, 1500.0])
-def test_with_the_observer_on_the_loop_is_stable_with_a_millisecond_of_delay_margin(c_em):
-    """The gate's checks (gate.check): no unstable pole of the linearised loop, delay margin >= 1 ms."""
-    p = _params(dist_observer=1.0, dist_observer_noise_N_sqrt_s=300.0)
+@pytest.mark.parametrize(("c_em", "noise"), [(0.0, None), (1500.0, None), (0.0, 300.0), (1500.0, 300.0)])
+def test_with_the_observer_on_the_loop_is_stable_with_a_millisecond_of_delay_margin(c_em, noise):
+    """The gate's checks (gate.check): no unstable pole of the linearised loop, delay margin >= 1 ms, at
+    the default process noise and ten times it."""
+    p = _params(dist_observer=1.0, **({} if noise is None else {"dist_observer_noise_N_sqrt_s": noise}))
     assert not unstable_poles(hil_poles(p, "preview", c_em, model=p))
     assert margins(p, p, "preview", c_em).delay_margin_s >= 1e-3
 
