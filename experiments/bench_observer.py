@@ -11,11 +11,16 @@ but for the tuning field ``dist_observer``; the figures are worst g [%] / RMS ma
 peak max [A] over the seeds.
 
     python3 experiments/bench_observer.py --tuning mf.json [--lead-ms 3] [--seeds 3] [--duration 20] [--noise 30,100,300]
+    python3 experiments/bench_observer.py --tuning mf.json --noise 30 --features
+
+``--features``: instead, the hot twin with each structural feature of the variant switched on alone
+(bench_deployable.VARIANT_FEATURES), off against on, one seed of ``--scan-duration``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 from pathlib import Path
@@ -23,7 +28,7 @@ from pathlib import Path
 from tabulate import tabulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_deployable import bench_truth  # noqa: E402
+from bench_deployable import VARIANT_FEATURES, bench_truth  # noqa: E402
 from bench_preview import PROFILES, figures  # noqa: E402
 
 from remsa_tune import params as P  # noqa: E402
@@ -49,6 +54,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--scan-duration", type=float, default=4.0)
     ap.add_argument("--noise", help="the scan's process noises [N/sqrt(s)], comma-separated; one value skips the scan")
+    ap.add_argument("--features", action="store_true", help="the variant's structural features one at a time (one --noise)")
     args = ap.parse_args()
     noises = tuple(float(v) for v in args.noise.split(",")) if args.noise else NOISES
     mf = load_tuning(args.tuning)
@@ -73,6 +79,16 @@ def main() -> None:
             return
         q = noises[0]
         on = build(q)
+        if args.features:
+            hot, variant = truths["hot twin"], truths["variant"]
+            rows = []
+            for name, keys in VARIANT_FEATURES.items():
+                plant = dataclasses.replace(hot, twin=dataclasses.replace(hot.twin, **{k: getattr(variant.twin, k) for k in keys}))
+                runs = [worst(figures(b, plant, [0], args.scan_duration)) for b in (off, on)]
+                rows.append([name, *(cell(r) for r in runs)])
+            print(f"the hot twin with one feature of the variant: seed 0, {args.scan_duration:g} s, worst over the profiles; q = {q:g}")
+            print(tabulate(rows, ["feature alone", "observer off", "observer on"]))
+            return
         seeds = list(range(args.seeds))
         print(f"mode preview, lead {args.lead_ms:g} ms, {len(seeds)} seeds x {args.duration:g} s; observer q = {q:g} N/sqrt(s)")
         for name, truth in truths.items():

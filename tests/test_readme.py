@@ -247,6 +247,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_observer.py --tuning mf.json --noise 30 --seeds 3 --duration 20": Script(
         ("--tuning", "mf.json", "--noise", "30", "--seeds", "3", "--duration", "20")
     ),
+    "python3 experiments/bench_observer.py --tuning mf.json --noise 30 --features": Script(
+        ("--tuning", "mf.json", "--noise", "30", "--features")
+    ),
     "remsa-tune simulate --tuning preview.json --road data/road_pothole_10mm.csv --cem 1500 --duration 3 --json": By(
         "tests/test_preview_lq.py::test_simulate_with_a_preview_tuning_on_a_road_file"
     ),
