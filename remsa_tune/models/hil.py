@@ -193,7 +193,7 @@ class HilModel:
         else:
             xc_next, out = modes.controller_step(xc, theta_ref, meas[0], coeffs, st, p, c_em, f_dist)
         if self.n_obs:  # predicted with the current the drive is commanded (saturated) and the tick's c_em
-            xc_next = ca.vertcat(xc_next, observer.predict(xo, out["i_in"], c_em, p))
+            xc_next = ca.vertcat(xc_next, observer.predict(xo, out["i_in"], c_em, co_m, p))
         rt_y = ca.vertcat(theta_ref, out["theta_d"], out["i_cmd"], out["i_in"], out["i_ff"])
         self.rt_step = ca.Function(
             "rt_step_" + mode,

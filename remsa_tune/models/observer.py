@@ -27,7 +27,7 @@ whose d stays 0 (the step of ``dist_observer`` = 0).
 
 The mode (``modes.preview``) cancels -d, clipped to ``obs_fmax``, through MF's H_F (the current per
 newton of piston force, ``control.force_ff_tf``), when ``dist_observer`` = 1; with 0 the cancelled
-force is 0 exactly (the observer's states run, nothing reads them): the step of before.
+force is 0 exactly and the observer's states stay 0: the step of before.
 """
 
 from __future__ import annotations
@@ -73,11 +73,13 @@ def correct(xo, meas, c_em, co, p):
     return xo + ca.mtimes(co["obs_L"], meas - measure(xo, c_em, p))
 
 
-def predict(xo, i_in, c_em, p):
+def predict(xo, i_in, c_em, co, p):
     """The observer's state at the next tick: the model's bench with the applied current i_in [A], the
-    tick's c_em and the force d held (a random walk: its prediction is itself)."""
+    tick's c_em and the force d held (a random walk: its prediction is itself). Off (``obs_on`` = 0) the
+    state stays 0: the model's bench has a free integrator (x_p), which a current would drive without
+    bound in a linear analysis (the covariance's RMS) although nothing reads it."""
     d = xo[bench.NX]
-    return ca.vertcat(bench_step_force(xo[: bench.NX], i_in, c_em, d, p), d)
+    return ca.if_else(co["obs_on"] > 0.5, ca.vertcat(bench_step_force(xo[: bench.NX], i_in, c_em, d, p), d), ca.DM.zeros(NX))
 
 
 def cancelled_force(xo, co):
