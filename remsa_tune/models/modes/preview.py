@@ -19,6 +19,11 @@ law of the same tuning exactly, the budget fading out with the preview: the fall
 last command, and a step with no preview loses nothing against MF. The step fades the preview out over FADE_S
 once the flag drops (and in over FADE_S at the start), the reference moving from the one ahead to
 the current one.
+
+With ``[compensation] dist_observer`` = 1 the step also cancels, through MF's H_F, the disturbance
+force a Kalman filter estimates from the measured angle and load-cell force (``models.observer``,
+run by ``models.hil``; handed in as ``f_dist``), and the budget then holds with or without the
+preview. With 0 (the default) the step is the one without the observer, exactly.
 """
 
 from __future__ import annotations
