@@ -27,7 +27,8 @@ from .bins import BIN_COLUMNS, History, banner, stop_kind
 
 WINDOW_S = 10.0  # the time window the plots follow
 ROLLOVER_BINS = 480  # bins a live tab keeps (12 s at 40 bins/s; the window shows 10 s)
-PAGE_PERIOD_MS = 80  # each tab updates at 12.5 Hz: >= 10 Hz with the event loop's jitter
+PAGE_PERIOD_MS = 66  # a tab gets at most 15 updates a second (>= 10 Hz with the event loop's jitter)
+POLL_MS = 20  # how often a tab's session looks for news when its browser has drawn the last update
 DRAIN_PERIOD_MS = 25  # the loop publishes at 40 Hz
 PLOT_HEIGHT = 230
 SPEEDS: list = ["0.1", "0.25", "0.5", "1", "2", "5", "10", "100"]  # the replay's speed menu, x real time
@@ -44,6 +45,13 @@ C = {
 BADGE = {"running": "#c8f0c8", "stopping": "#ffe08a", "completed": "#c8f0c8", "operator": "#ffd27f", "fault": "#e03131"}
 ACK_TIMEOUT_S = 2.0  # an update the browser has not acknowledged by then is taken as lost
 _ACK_JS = "requestAnimationFrame(() => setTimeout(() => { ack.tags = [performance.now()]; }, 0));"
+#: a readout's text into its box's element, bypassing BokehJS's re-render: a Div's new text makes
+#: BokehJS lay the whole document out again (every plot's axes measured), which was most of the
+#: browser's time per update; the box keeps its fixed size, so nothing else moves
+_SHOW_JS = """
+const v = box.__remsa_view || (box.__remsa_view = Bokeh.index.find_one(box));
+if (v != null && v.markup_el != null) v.markup_el.innerHTML = cb_obj.text;
+"""
 _HIDE_NOTICES = """
 const hide = () => { for (const el of document.body.children) {
   if (el.shadowRoot && el.shadowRoot.querySelector('.entries')) el.style.display = 'none'; } };
@@ -409,8 +417,22 @@ def make_document(
         label="■ STOP (safe stop)" if live else "■ STOP (end the replay)", button_type="danger", name="stop", width=190, height=44
     )
     ban = Div(text="", name="banner", visible=False, sizing_mode="stretch_width")
-    context_div = Div(text="", name="context", sizing_mode="stretch_width", height=62, stylesheets=sheet)
-    figures = Div(text="", name="figures", sizing_mode="stretch_width", height=88, styles={"padding": "2px 4px"}, stylesheets=sheet)
+
+    def readout(name: str, height: int, styles: dict | None = None, ack_js: str = "") -> tuple[Any, Any]:
+        """(text, box): ``text`` a Div outside the layout that the server sets (the tests read it by
+        ``name``), ``box`` the Div on the page that shows it (see _SHOW_JS)."""
+        box = Div(text="", name=f"{name}_box", sizing_mode="stretch_width", height=height, styles=styles or {}, stylesheets=sheet)
+        text = Div(text="", name=name)
+        text.js_on_change("text", CustomJS(args={"box": box, "ack": ack}, code=_SHOW_JS + ack_js))
+        box.tags = [text]  # (in the document through the box)
+        return text, box
+
+    ack = Div(text="", name="ack")  # outside the layout too: any change to a Div on the page re-lays it out
+    context_div, context_box = readout("context", 62)
+    # flow control: the browser acknowledges each update once it has drawn it (the next animation
+    # frame); the server sends the next only then, so a slow browser gets fewer, current updates
+    # instead of a growing backlog (the stalls of seconds a push at a fixed rate gives)
+    figures, figures_box = readout("figures", 88, {"padding": "2px 4px"}, _ACK_JS)
     warn = Div(
         text="",
         name="rt_warning",
@@ -421,16 +443,15 @@ def make_document(
     summary = Div(text="", name="summary", visible=False, sizing_mode="stretch_width", stylesheets=sheet)
     summary.js_on_change("visible", CustomJS(code=_HIDE_NOTICES))
     seen: dict[str, Any] = {"seq": 0, "bins": 0, "text": {}, "acked": True, "sent": 0.0, "connected": False, "next_stream": 0.0}
-    # flow control: the browser acknowledges each update once it has drawn it (the next animation
-    # frame); the server sends the next only then, so a slow browser gets fewer, current updates
-    # instead of a growing backlog (the stalls of seconds a push at a fixed rate gives)
-    ack = Div(text="", name="ack", visible=False)
-    figures.js_on_change("text", CustomJS(args={"ack": ack}, code=_ACK_JS))
 
     def on_ack(_attr, _old, _new) -> None:
+        now = time.monotonic()
         seen["acked"] = True
         if seen.get("streamed"):  # the plots take the browser this long: at most a third of its time on them
-            seen["next_stream"] = time.monotonic() + 2 * (time.monotonic() - seen["sent"])
+            seen["next_stream"] = now + 2 * (now - seen["sent"])
+        # the next update as soon as the period allows (not at the poll's next turn: that quantised
+        # the rate to 12.5, 8.3, 6.2 Hz... whenever the browser took a little longer than a period)
+        doc.add_timeout_callback(lambda: seen["update"](), max(0.0, seen["sent"] + PAGE_PERIOD_MS / 1e3 - now) * 1e3)
 
     ack.on_change("tags", on_ack)
 
@@ -449,6 +470,11 @@ def make_document(
             if styles is not None:
                 div.styles = styles
 
+    def show_figures() -> None:
+        """The readouts, numbered: every update changes them, so the browser acknowledges every update."""
+        seen["sends"] = seen.get("sends", 0) + 1
+        figures.text = f"{seen.get('figures', '')}<!-- update {seen['sends']} -->"
+
     def render(snap: dict, t_cursor: float | None = None) -> None:
         ctx = history.context
         apply_limits(ctx)
@@ -462,7 +488,8 @@ def make_document(
             {**state.styles, "background": colour, "color": "white" if kind == "fault" else "black"},  # type: ignore[dict-item]
         )
         set_text(context_div, context_html(snap, ctx, live, link.dropped if link is not None else 0))
-        figures.text = figures_html(snap, t_cursor)
+        seen["figures"] = figures_html(snap, t_cursor)
+        show_figures()
         if snap.get("phase", "running") != "running" and live and not seen.get("freed"):
             seen["freed"] = True  # after the stop the lever may travel beyond the limit: show where it goes
             f_ang.y_range = DataRange1d(range_padding=0.08)
@@ -507,21 +534,29 @@ def make_document(
             urgent = snap is not None and snap.get("phase", "running") != seen.get("phase", "running")
             if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S and not urgent:
                 return  # the browser has not drawn the last update: no backlog, it gets the newest next
+            if now - seen["sent"] < PAGE_PERIOD_MS / 1e3 - 1e-3 and not urgent:
+                return
             if urgent:  # a stop: the banner goes out at once, ahead of any plot
                 seen["phase"] = snap["phase"] if snap is not None else None
                 seen["next_stream"] = max(seen["next_stream"], now + 0.3)
-            if n == seen["bins"] and (snap is None or snap["seq"] == seen["seq"]):
-                return
+            stream = n > seen["bins"] and now >= seen["next_stream"]
+            new = snap is not None and snap["seq"] != seen["seq"]
+            if not (stream or new):
+                return  # (an update must change the readouts, or no acknowledgement comes)
             seen["acked"], seen["sent"], seen["streamed"] = False, now, False
-            if n > seen["bins"] and now >= seen["next_stream"]:
+            if stream:
                 a = max(seen["bins"], n - ROLLOVER_BINS)
                 src.stream(history.bins_slice(a, n), rollover=ROLLOVER_BINS)
                 seen["bins"], seen["streamed"] = n, True
-            if snap is not None and snap["seq"] != seen["seq"]:
+            if new:
+                assert snap is not None
                 seen["seq"] = snap["seq"]
                 render(snap)
+            else:
+                show_figures()
 
-        doc.add_periodic_callback(update, PAGE_PERIOD_MS)
+        seen["update"] = update
+        doc.add_periodic_callback(update, POLL_MS)
         controls: list = []
         overview = None
     else:
@@ -610,11 +645,12 @@ def make_document(
                 if seen["acked"]:
                     seen["connected"] = True
                 else:
-                    seen["polls"] = seen.get("polls", 0) + 1  # a change each time: the browser acks the first it gets
-                    first = figures_html(history.snaps[0], t_start) if history.snaps else ""
-                    figures.text = f"{first}<!-- waiting for the browser {seen['polls']} -->"
+                    if now - seen.get("polled", 0.0) >= PAGE_PERIOD_MS / 1e3:  # a change each time: the browser acks the first it gets
+                        seen["polls"], seen["polled"] = seen.get("polls", 0) + 1, now
+                        first = figures_html(history.snaps[0], t_start) if history.snaps else ""
+                        figures.text = f"{first}<!-- waiting for the browser {seen['polls']} -->"
                     return
-            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S:
+            if not seen["acked"] and now - seen["sent"] < ACK_TIMEOUT_S or now - seen["sent"] < PAGE_PERIOD_MS / 1e3 - 1e-3:
                 return  # flow control, as live (the cursor's time still advances)
             seen["acked"], seen["sent"], seen["streamed"] = False, now, False
             if cur["playing"]:
@@ -627,11 +663,12 @@ def make_document(
             cur["last"] = now
             show()
 
-        doc.add_periodic_callback(update, PAGE_PERIOD_MS)
+        seen["update"] = update
+        doc.add_periodic_callback(update, POLL_MS)
 
     top = row(head, state, stop, sizing_mode="stretch_width", styles=topstyle)
     grid = gridplot([[f_ang, f_cur], [f_err, f_frc], [f_prs, None]], sizing_mode="stretch_width", toolbar_location=None, merge_tools=False)
-    body = [top, ban, context_div, warn, summary, figures, ack]
+    body = [top, ban, context_box, warn, summary, figures_box]
     if controls:  # the replay's transport: below the bar, so Stop keeps its place at 1024 px
         body.insert(1, row(*controls, sizing_mode="stretch_width"))
     if overview is not None:
