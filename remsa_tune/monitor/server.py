@@ -43,14 +43,16 @@ C = {
     "grey": "#555555",
 }
 BADGE = {"running": "#c8f0c8", "stopping": "#ffe08a", "completed": "#c8f0c8", "operator": "#ffd27f", "fault": "#e03131"}
+PLOT_WAIT_MAX_S = 1.0  # the plots redraw at least once a second (the page's first drawing is slow: it is not the measure)
 ACK_TIMEOUT_S = 2.0  # an update the browser has not acknowledged by then is taken as lost
 _ACK_JS = "requestAnimationFrame(() => setTimeout(() => { ack.tags = [performance.now()]; }, 0));"
 #: a readout's text into its box's element, bypassing BokehJS's re-render: a Div's new text makes
 #: BokehJS lay the whole document out again (every plot's axes measured), which was most of the
 #: browser's time per update; the box keeps its fixed size, so nothing else moves
 _SHOW_JS = """
-const v = box.__remsa_view || (box.__remsa_view = Bokeh.index.find_one(box));
-if (v != null && v.markup_el != null) v.markup_el.innerHTML = cb_obj.text;
+let v = box.__remsa_view;
+if (v == null || !v.el.isConnected) v = box.__remsa_view = Bokeh.index.find_one(box);
+if (v != null && v.markup_el != null) { v.markup_el.style.display = 'block'; v.markup_el.innerHTML = text.visible ? text.text : ''; }
 """
 _HIDE_NOTICES = """
 const hide = () => { for (const el of document.body.children) {
@@ -215,6 +217,13 @@ def summary_html(snap: dict, context: dict, dropped: int, live: bool = True) -> 
         + ("End of run — the monitor closes with the run; this page keeps its last view" if live else "End of the logged run (replay)")
         + f"</div><table>{body}</table></div>"
     )
+
+
+_BADGE_BOX = {"padding": "3px 10px", "border-radius": "6px", "height": "44px", "box-sizing": "border-box"}
+
+
+def _css(styles: dict) -> str:
+    return ";".join(f"{k}:{v}" for k, v in styles.items())
 
 
 def banner_style(kind: str) -> dict:
@@ -398,36 +407,28 @@ def make_document(
         name="title",
         stylesheets=sheet,
     )
-    state = Div(
-        text="waiting for the rig loop…",
-        name="watchdog_state",
-        sizing_mode="stretch_width",
-        min_width=200,
-        height=44,
-        styles={
-            "font-size": "11.5pt",
-            "line-height": "1.15",
-            "padding": "3px 10px",
-            "border-radius": "6px",
-            "background": "#ddd",
-            "overflow": "hidden",
-        },
-    )
+    state_box_styles = {"font-size": "11.5pt", "line-height": "1.15", "overflow": "hidden"}
     stop = Button(
         label="■ STOP (safe stop)" if live else "■ STOP (end the replay)", button_type="danger", name="stop", width=190, height=44
     )
-    ban = Div(text="", name="banner", visible=False, sizing_mode="stretch_width")
 
-    def readout(name: str, height: int, styles: dict | None = None, ack_js: str = "") -> tuple[Any, Any]:
-        """(text, box): ``text`` a Div outside the layout that the server sets (the tests read it by
-        ``name``), ``box`` the Div on the page that shows it (see _SHOW_JS)."""
-        box = Div(text="", name=f"{name}_box", sizing_mode="stretch_width", height=height, styles=styles or {}, stylesheets=sheet)
-        text = Div(text="", name=name)
-        text.js_on_change("text", CustomJS(args={"box": box, "ack": ack}, code=_SHOW_JS + ack_js))
+    def readout(name: str, height: int | None, styles: dict | None = None, ack_js: str = "", initial: str = "", **kw) -> tuple[Any, Any]:
+        """(text, box): ``text`` a Div outside the layout that the server sets (its text and
+        visible; the tests read it by ``name``), ``box`` the Div on the page that shows it (see
+        _SHOW_JS). ``height`` None: the box takes its content's height (a banner)."""
+        box = Div(text=initial, name=f"{name}_box", sizing_mode="stretch_width", height=height, styles=styles or {}, stylesheets=sheet)
+        box.update(**kw)
+        text = Div(text=initial, name=name, visible=height is not None)
+        show = CustomJS(args={"box": box, "text": text, "ack": ack}, code=_SHOW_JS + ack_js)
+        text.js_on_change("text", show)
+        text.js_on_change("visible", show)
         box.tags = [text]  # (in the document through the box)
         return text, box
 
     ack = Div(text="", name="ack")  # outside the layout too: any change to a Div on the page re-lays it out
+    waiting = f"<div style='{_css({'background': '#ddd', **_BADGE_BOX})}'>waiting for the rig loop…</div>"
+    state, state_box = readout("watchdog_state", 44, state_box_styles, initial=waiting, min_width=200)
+    ban, ban_box = readout("banner", None)
     context_div, context_box = readout("context", 62)
     # flow control: the browser acknowledges each update once it has drawn it (the next animation
     # frame); the server sends the next only then, so a slow browser gets fewer, current updates
@@ -448,7 +449,7 @@ def make_document(
         now = time.monotonic()
         seen["acked"] = True
         if seen.get("streamed"):  # the plots take the browser this long: at most a third of its time on them
-            seen["next_stream"] = now + 2 * (now - seen["sent"])
+            seen["next_stream"] = now + min(2 * (now - seen["sent"]), PLOT_WAIT_MAX_S)
         # the next update as soon as the period allows (not at the poll's next turn: that quantised
         # the rate to 12.5, 8.3, 6.2 Hz... whenever the browser took a little longer than a period)
         doc.add_timeout_callback(lambda: seen["update"](), max(0.0, seen["sent"] + PAGE_PERIOD_MS / 1e3 - now) * 1e3)
@@ -463,12 +464,10 @@ def make_document(
 
     stop.on_click(on_stop)
 
-    def set_text(div, text: str, styles: dict | None = None) -> None:
-        if seen["text"].get(div.name) != text:  # re-render only on a change: each costs the browser a re-layout
+    def set_text(div, text: str) -> None:
+        if seen["text"].get(div.name) != text:  # (the summary is a Div on the page: each change costs the browser a re-layout)
             seen["text"][div.name] = text
             div.text = text
-            if styles is not None:
-                div.styles = styles
 
     def show_figures() -> None:
         """The readouts, numbered: every update changes them, so the browser acknowledges every update."""
@@ -478,33 +477,30 @@ def make_document(
     def render(snap: dict, t_cursor: float | None = None) -> None:
         ctx = history.context
         apply_limits(ctx)
-        st = snap.get("watchdog_state", "")
-        status, _, _, kind = _phase_state(snap, ctx)
-        warned = kind == "running" and ":" in st  # the watchdog counts something on its way to a stop
-        colour = "#ffe08a" if warned else BADGE.get(kind, "#ddd")
-        set_text(
-            state,
-            f"watchdog: <b>{html.escape(st)}</b>",
-            {**state.styles, "background": colour, "color": "white" if kind == "fault" else "black"},  # type: ignore[dict-item]
-        )
-        set_text(context_div, context_html(snap, ctx, live, link.dropped if link is not None else 0))
-        seen["figures"] = figures_html(snap, t_cursor)
-        show_figures()
-        if snap.get("phase", "running") != "running" and live and not seen.get("freed"):
-            seen["freed"] = True  # after the stop the lever may travel beyond the limit: show where it goes
-            f_ang.y_range = DataRange1d(range_padding=0.08)
-        if snap.get("phase", "running") != "running":
-            kind, text = banner(snap, ctx.get("Ts_s", 2.5e-4))
+        if snap.get("phase", "running") != "running":  # the banner first: it goes out ahead of the rest
+            bkind, text = banner(snap, ctx.get("Ts_s", 2.5e-4))
             ss = (snap.get("safe_stop") or {}).get("at_rest")
             if snap.get("phase") == "stopping":
                 text += " &nbsp;·&nbsp; safe stop under way, recording until the plant is at rest"
             elif ss:
                 rest = "at rest after " + _fmt(ss.get("after_s"), ".2f", "s") if ss.get("reached") else f"not at rest: {ss.get('why')}"
                 text += f" &nbsp;·&nbsp; plant {rest}"
-            set_text(ban, text, banner_style(kind))
+            set_text(ban, f"<div style='{_css(banner_style(bkind))}'>{text}</div>")
             ban.visible = True
         elif not live:
             ban.visible = False
+        st = snap.get("watchdog_state", "")
+        status, _, _, kind = _phase_state(snap, ctx)
+        warned = kind == "running" and ":" in st  # the watchdog counts something on its way to a stop
+        colour = "#ffe08a" if warned else BADGE.get(kind, "#ddd")
+        badge = {"background": colour, "color": "white" if kind == "fault" else "black", **_BADGE_BOX}
+        set_text(state, f"<div style='{_css(badge)}'>watchdog: <b>{html.escape(st)}</b></div>")
+        set_text(context_div, context_html(snap, ctx, live, link.dropped if link is not None else 0))
+        seen["figures"] = figures_html(snap, t_cursor)
+        show_figures()
+        if snap.get("phase", "running") != "running" and live and not seen.get("freed"):
+            seen["freed"] = True  # after the stop the lever may travel beyond the limit: show where it goes
+            f_ang.y_range = DataRange1d(range_padding=0.08)
         if snap.get("phase") == "done":
             set_text(summary, summary_html(snap, ctx, link.dropped if link is not None else 0, live))
             summary.visible = True
@@ -666,9 +662,9 @@ def make_document(
         seen["update"] = update
         doc.add_periodic_callback(update, POLL_MS)
 
-    top = row(head, state, stop, sizing_mode="stretch_width", styles=topstyle)
+    top = row(head, state_box, stop, sizing_mode="stretch_width", styles=topstyle)
     grid = gridplot([[f_ang, f_cur], [f_err, f_frc], [f_prs, None]], sizing_mode="stretch_width", toolbar_location=None, merge_tools=False)
-    body = [top, ban, context_box, warn, summary, figures_box]
+    body = [top, ban_box, context_box, warn, summary, figures_box]
     if controls:  # the replay's transport: below the bar, so Stop keeps its place at 1024 px
         body.insert(1, row(*controls, sizing_mode="stretch_width"))
     if overview is not None:
