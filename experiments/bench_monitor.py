@@ -6,11 +6,18 @@ virtual bus against the in-process twin; the figures are medians over the repeat
 figures; asserts nothing (this machine is shared: rerun and quote medians).
 
     python experiments/bench_monitor.py [--duration 10] [--repeats 3] [--clock wall]
+
+The page alone (the synthetic 40 Hz feed, no loop), beside a baseline commit's monitor in the same
+run (alternating; each measurement in its own process with that tree's remsa_tune):
+
+    python experiments/bench_monitor.py --page-only --repeats 5 --baseline-ref 75f5dad
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import statistics
 import subprocess
@@ -67,6 +74,26 @@ def hook_cost_us(n: int = 2000) -> tuple[float, float]:
     return statistics.median(t_tick), statistics.median(t_flag)
 
 
+_RATES_JS = """const done = arguments[arguments.length - 1], secs = arguments[0];
+const doc = Bokeh.documents[0], fig = doc.get_model_by_name('figures');
+const src = Array.from(doc.all_models).find(m => m.data && m.data.iin_hi);
+const last_t = () => src.data.t.length ? src.data.t[src.data.t.length - 1] : null;
+let text = fig.text, t = last_t(), n_text = 0, n_plot = 0, worst = 0, prev = performance.now();
+const t0 = prev;
+const poll = () => { const now = performance.now();
+  if (fig.text !== text) { text = fig.text; n_text++; worst = Math.max(worst, now - prev); prev = now; }
+  if (last_t() !== t) { t = last_t(); n_plot++; }
+  if (now - t0 < secs * 1000) setTimeout(poll, 5); else done({text_hz: n_text / secs, plot_hz: n_plot / secs, worst_gap_ms: worst}); };
+poll();"""
+
+
+def page_rates(drv, seconds: float) -> dict:
+    """The page's update rate (the readouts' changes), its plots' (new bins drawn) and the longest
+    gap between updates, over ``seconds`` in the browser."""
+    drv.set_script_timeout(seconds + 30)
+    return drv.execute_async_script(_RATES_JS, seconds)
+
+
 def browser_process(url: str, seconds: float, nice: int) -> None:
     """The browser side, in its own process (selenium is not in the loop's process): open the
     page, say so, measure the page's update rate for ``seconds``, print it, stay until stdin ends."""
@@ -75,7 +102,8 @@ def browser_process(url: str, seconds: float, nice: int) -> None:
     try:
         open_page(drv, url)
         print("ready", flush=True)
-        print(f"{page_rate_hz(drv, seconds):.2f}", flush=True)
+        _wait_for_updates(drv)
+        print(json.dumps(page_rates(drv, seconds)), flush=True)
         sys.stdin.read()
     finally:
         quit_browser(drv)
@@ -92,8 +120,13 @@ def open_browser(url: str, seconds: float, nice: int = 0) -> subprocess.Popen:
     return browser
 
 
-def page_rate_without_loop(seconds: float = 4.0) -> float:
-    """The page's update rate with a synthetic 40 Hz feed and no rig loop competing for the CPU."""
+def _wait_for_updates(drv, bound_s: float = 30.0) -> None:
+    """Until the page has had its first update (the run may start after the page)."""
+    page_rate_hz(drv, 0.05, bound_s)
+
+
+def page_rate_without_loop(seconds: float = 4.0) -> dict:
+    """The page's update rates (see page_rates) with a synthetic 40 Hz feed and no rig loop competing for the CPU."""
     import threading
 
     mon = Monitor(0, title="bench, synthetic feed").start()
@@ -123,12 +156,53 @@ def page_rate_without_loop(seconds: float = 4.0) -> float:
     th.start()
     browser = open_browser(mon.url, seconds)
     try:
-        return float(browser.stdout.readline() or "nan")
+        return json.loads(browser.stdout.readline() or "{}")
     finally:
         done.set()
         browser.stdin.close()
         browser.wait(30)
         mon.close(0)
+
+
+def page_only(args) -> None:
+    """The page's rates with the synthetic feed, this tree's monitor and (with --baseline-ref) a
+    baseline commit's, alternating, each measurement in a fresh process; medians."""
+    here = Path(__file__).resolve().parents[1]
+    trees = {"this tree": here}
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.baseline_ref:
+            base = Path(tmp) / "baseline"
+            base.mkdir()
+            archive = subprocess.run(["git", "-C", str(here), "archive", args.baseline_ref, "remsa_tune"], capture_output=True, check=True)
+            subprocess.run(["tar", "-x", "-C", str(base)], input=archive.stdout, check=True)
+            trees = {f"baseline {args.baseline_ref}": base, **trees}
+        res: dict[str, list[dict]] = {k: [] for k in trees}
+        for rep in range(args.repeats):
+            for name, tree in trees.items():
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                out = subprocess.run(
+                    [sys.executable, __file__, "--page-rate", "--page-seconds", str(args.page_seconds)],
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    cwd=tmp,
+                )
+                r = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else {}
+                res[name].append(r)
+                print(f"  repeat {rep + 1}, {name}: {r} (load average {os.getloadavg()[0]:.1f})", flush=True)
+    print(
+        f"\npage with a synthetic 40 Hz feed, no loop, {args.repeats} measurements of {args.page_seconds:g} s each, "
+        f"medians (load average now {os.getloadavg()[0]:.1f}; other processes share this machine):"
+    )
+    first = None
+    for name, rs in res.items():
+        med = {k: statistics.median(r.get(k, math.nan) for r in rs) for k in ("text_hz", "plot_hz", "worst_gap_ms")}
+        first = first or med
+        print(
+            f"  {name:<22} page updates {med['text_hz']:5.1f} Hz (x{med['text_hz'] / first['text_hz']:.2f}; target >= 10), "
+            f"plots redrawn {med['plot_hz']:4.1f} Hz (x{med['plot_hz'] / max(first['plot_hz'], 1e-9):.2f}), "
+            f"longest gap {med['worst_gap_ms']:5.0f} ms"
+        )
 
 
 def main() -> None:
@@ -139,9 +213,18 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--clock", default="wall", choices=("wall", "lockstep"))
     ap.add_argument("--browser-nice", type=int, default=0, help="run Chromium at this nice value (default 0)")
+    ap.add_argument("--page-only", action="store_true", help="only the page's rates with the synthetic feed (no loop runs)")
+    ap.add_argument("--baseline-ref", help="with --page-only: alternate with this commit's monitor (git ref)")
+    ap.add_argument("--page-seconds", type=float, default=5.0, help="how long each page-rate measurement counts")
+    ap.add_argument("--page-rate", action="store_true", help=argparse.SUPPRESS)  # one measurement, JSON on stdout
     args = ap.parse_args()
     if args.browser:
         return browser_process(args.browser, args.rate_seconds, args.browser_nice)
+    if args.page_rate:
+        print(json.dumps(page_rate_without_loop(args.page_seconds)), flush=True)
+        return None
+    if args.page_only:
+        return page_only(args)
     params = P.nominal()
     tuning = Tuning.from_params(params, "mf", scheduled=True)
     sc = Scenario(road_convention="paper", duration_s=args.duration)
@@ -151,8 +234,10 @@ def main() -> None:
         f"per tick on average; Stop flag is_set() {flag:.2f} us",
         flush=True,
     )
+    r = page_rate_without_loop()
     print(
-        f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: {page_rate_without_loop():.1f} Hz (target >= 10)",
+        f"page update rate in Chromium with a synthetic 40 Hz feed, no loop running: {r['text_hz']:.1f} Hz (target >= 10); "
+        f"plots {r['plot_hz']:.1f} Hz; longest gap {r['worst_gap_ms']:.0f} ms",
         flush=True,
     )
     names = ("no monitor", "monitor, no browser", "monitor + Chromium")
@@ -181,7 +266,7 @@ def main() -> None:
                         stop_event=mon.link.stop_event if mon else None,
                     )
                     if browser is not None:
-                        rates.append(float(browser.stdout.readline() or "nan"))
+                        rates.append(json.loads(browser.stdout.readline() or "{}").get("text_hz", math.nan))
                 finally:
                     if browser is not None:
                         browser.stdin.close()

@@ -208,6 +208,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_identify_speed.py --repeats 3": Script(("--repeats", "3")),
     # docs/monitor.md
     "python experiments/bench_monitor.py --duration 10 --repeats 3": Script(("--duration", "10", "--repeats", "3")),
+    "python3 experiments/bench_monitor.py --page-only --repeats 4 --baseline-ref 75f5dad": Script(
+        ("--page-only", "--repeats", "4", "--baseline-ref", "75f5dad")
+    ),
     "remsa-tune monitor run.blf [--speed X] [--port P] [--exit-at-end]": (
         REPLAY,
         By("tests/test_monitor.py::test_replay_of_a_missing_log_is_a_one_line_error"),
