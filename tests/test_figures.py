@@ -83,3 +83,28 @@ def test_capability_map_hatches_infeasible_cells_and_labels_both_axes(tmp_path):
     # the colour scale spans the cells' own range (96.9 to 97.1 %), not 80-100 %
     ticks = [float(t) for t in re.findall(r">(9[67]\.\d+)<", svg)]
     assert ticks and min(ticks) >= 96.85 and max(ticks) <= 97.15
+
+
+def test_the_layout_is_done_once_and_the_png_is_what_savefig_writes(tmp_path):
+    """plots._save lays a figure out once, at the PNG's 300 dpi, and draws the PNG and the SVG from
+    that one layout: the PNG is byte for byte the file savefig's own constrained layout writes, and
+    the SVG is drawn at the positions of that layout."""
+
+    def figure():
+        fig = plots._figure(figsize=(6, 4))
+        axes = fig.subplots(2, 1, sharex=True)
+        f = np.logspace(0, np.log10(30), 60)
+        axes[0].semilogx(f, -20 * np.log10(f), label="a long legend label, measured")
+        axes[1].semilogx(f, -90 * np.ones_like(f))
+        axes[0].set_ylabel("magnitude [dB]")
+        axes[1].set_xlabel("frequency [Hz]")
+        axes[0].legend()
+        fig.suptitle("a title\non two lines")
+        return fig
+
+    ours, theirs = figure(), figure()
+    plots._save(ours, tmp_path / "ours.png")
+    theirs.savefig(tmp_path / "theirs.png", dpi=plots.PNG_DPI, format="png")
+    assert (tmp_path / "ours.png").read_bytes() == (tmp_path / "theirs.png").read_bytes()
+    assert [ax.get_position().bounds for ax in ours.axes] == [ax.get_position().bounds for ax in theirs.axes]
+    assert "a long legend label, measured" in _svg_text(tmp_path / "ours.png")

@@ -56,10 +56,17 @@ def record(
 
 
 def _warm_imports() -> None:
-    """Import the figure's and the spectra's libraries (about 2 s) while the fit runs in C."""
+    """Import the figure's and the spectra's libraries (about 2 s) while the fit runs in C: the
+    figure itself imports only what it draws with (the Figure, the SVG writer, the PNG encoder
+    are otherwise imported by its first use, after the fit)."""
     try:
         import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.backends.backend_svg  # noqa: F401
+        import matplotlib.figure  # noqa: F401
         import scipy.signal  # noqa: F401
+        from PIL import Image
+
+        Image.preinit()  # (the image formats' plugins, which the first PNG written loads)
     except BaseException:  # the main thread imports them again and reports any failure
         pass
 

@@ -100,14 +100,23 @@ def svg_path(path: Path) -> Path:
 def _save(fig, path: Path) -> Path:
     """``path`` as a 300 dpi PNG and ``svg_path(path)`` beside it (the SVG follows its PNG: the
     caller has claimed the PNG's name). Returns the PNG's path."""
+    import matplotlib
+
     from .output import atomic_path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    engine = fig.get_layout_engine()
+    if engine is not None:
+        # The layout once, at the PNG's resolution, as savefig would lay it out before the PNG.
+        # The PNG and the SVG then share it: savefig would redo it for each of them, each time
+        # after a draw of the whole figure (about half of the figure's time).
+        fig.set_dpi(PNG_DPI)
+        engine.execute(fig)
+        with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+            fig.set_layout_engine(None)  # (the positions stay where the layout put them)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=PNG_DPI, format="png")
-    import matplotlib
-
     # text stays text (editable, searchable in the SVG); no date: the same figure gives the same file
     with atomic_path(svg_path(path)) as tmp, matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "remsa-tune"}):
         fig.savefig(tmp, format="svg", metadata={"Date": None})
