@@ -11,7 +11,10 @@ auto to base pair by pair.
 
 `--other PATH` adds the same two commands run from another checkout of the project (a source tree
 put first on PYTHONPATH, e.g. a `git worktree` of an older commit), in the same turns: the old code
-path beside the new one, on the same recording.
+path beside the new one, on the same recording. The warm-up runs then also write the `--json`
+report, and the script says whether the two trees' results are the same: the reports (without the
+timing and the output paths), identified.toml (without its date) and the figure's PNG, byte for
+byte, with the first differences if not.
 
 The machine's load average is printed before and after: on a shared machine the wall times say
 more about the other processes than about this one; the CPU times and the ratios hold better.
@@ -22,6 +25,7 @@ more about the other processes than about this one; the CPU times and the ratios
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import statistics
@@ -34,8 +38,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(cmd: list[str], pythonpath: Path) -> tuple[float, float]:
-    """(wall s, CPU s) of one whole process."""
+def run(cmd: list[str], pythonpath: Path, out: list | None = None) -> tuple[float, float]:
+    """(wall s, CPU s) of one whole process; its stdout appended to ``out`` if given."""
     env = {**os.environ, "PYTHONPATH": str(pythonpath)}
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -44,7 +48,27 @@ def run(cmd: list[str], pythonpath: Path) -> tuple[float, float]:
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         sys.exit(f"bench_identify_speed: {' '.join(cmd)} exited {r.returncode}:\n{r.stderr[-2000:]}")
+    if out is not None:
+        out.append(r.stdout)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _results(stdout: str, out_dir: Path) -> dict:
+    """What must not change when only the speed does: the report without its timing and paths,
+    identified.toml without its date, the PNG's bytes."""
+    rep = json.loads(stdout)
+    for k in ("seconds", "files"):
+        rep.pop(k, None)
+    toml = [ln for ln in (out_dir / "identified.toml").read_text().splitlines() if not ln.startswith('"date"')]
+    return {"report": rep, "identified.toml": toml, "frf_fig9.png": (out_dir / "frf_fig9.png").read_bytes()}
+
+
+def _differences(a, b, where: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _differences(a.get(k), b.get(k), f"{where}/{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{where}[{i}]")]
+    return [] if a == b else [f"{where}: {str(a)[:60]} != {str(b)[:60]}"]
 
 
 def spread(xs: list[float]) -> str:
@@ -71,8 +95,18 @@ def main() -> None:
                 cmd = [*cli, "identify", str(sweep), "--out", str(out), "--force", "--quiet", *extra]
                 variants.append((f"{label} ({tree} tree)" if args.other else label, cmd, path))
         print(f"recording: 30 s at 4 kHz (remsa-tune sweep --seed {args.seed}); load average before: {os.getloadavg()[0]:.2f}")
-        for _, cmd, path in variants:  # warm-up: compiles and caches the C, fills the page cache
-            run(cmd, path)
+        results = {}
+        for label, cmd, path in variants:  # warm-up: compiles and caches the C, fills the page cache
+            if args.other:  # (and writes the report, to compare the two trees' results)
+                printed: list[str] = []
+                run([*cmd, "--json"], path, printed)
+                results[label] = _results(printed[0], Path(cmd[cmd.index("--out") + 1]))
+            else:
+                run(cmd, path)
+        for s in ("auto", "base") if args.other else ():
+            diff = _differences(results[f"{s} (this tree)"], results[f"{s} (other tree)"])
+            same = "the same results" if not diff else f"DIFFERENT results ({len(diff)}): " + "; ".join(diff[:5])
+            print(f"{s}: this tree and the other tree give {same} (report, identified.toml, PNG)")
         walls: dict[str, list[float]] = {v[0]: [] for v in variants}
         cpus: dict[str, list[float]] = {v[0]: [] for v in variants}
         for _ in range(args.repeats):
