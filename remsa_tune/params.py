@@ -60,6 +60,15 @@ class BenchParams:
         default=0.0,
         metadata={"unit": "s", "check": NONNEG, "doc": "drive current-loop lag, first order (not in the paper; 0 = none; optional key)"},
     )
+    C_l: float = field(
+        default=0.0,
+        metadata={
+            "unit": "m^3/(s*Pa)",
+            "check": NONNEG,
+            "doc": "internal leakage across the pump, a flow C_l p_h from line A to B (eq 2; not in the paper; "
+            "0 = none; 1 L/(min*bar) = 1.667e-10; optional key)",
+        },
+    )
 
 
 @dataclass(frozen=True)
@@ -166,7 +175,8 @@ class TwinParams:
     The keys after ``precharge_bar`` switch on structural variants of the twin's plant that the
     model does not have (each 0 = off; docs/twin-variants.md); ``twin.effective_params`` checks
     them against the rest of the file (breakaway >= F_c, a whole tick, a current loop the twin can
-    integrate).
+    integrate). The last, ``leakage_L_min_bar``, is not one: it is the truth's pump leakage in the
+    lab's unit, which the twin adds to the model's own leakage term [bench] C_l (eq 2).
     """
 
     oil_temp_C: float = _t(40.0, "degC", "oil temperature during the test", "any")
@@ -181,7 +191,10 @@ class TwinParams:
     current_loop_hz: float = _t(0.0, "Hz", "drive current loop as second order of this natural frequency, replacing tau_drive (0 = off)")
     current_loop_damping: float = _t(0.7, "1", "damping ratio of the second-order current loop")
     backlash_deg: float = _t(0.0, "deg", "play between the lever and its angle sensor: a dead zone of this width (0 = off)")
-    leakage_L_min_bar: float = _t(0.0, "L/(min*bar)", "internal leakage across the pump, per bar of p_h (0 = off)")
+    # not a structural variant: the truth's leakage, added to the model's own term [bench] C_l (eq 2)
+    leakage_L_min_bar: float = _t(
+        0.0, "L/(min*bar)", "the truth's internal leakage across the pump, per bar of p_h, added to [bench] C_l (0 = off)"
+    )
 
 
 @dataclass(frozen=True)
@@ -261,6 +274,7 @@ PLAUSIBLE: dict[str, tuple[float, float]] = {
     "F_c": (0.0, 1e5),
     "v_c": (1e-6, 1.0),
     "tau_drive": (0.0, 0.1),
+    "C_l": (0.0, 1e-8),  # 60 L/(min*bar): a pump that leaks its whole displacement at a few bar
     "l_r": (1e-3, 10.0),
     "tau_r": (1e-4, 1e2),
     "K_r": (1e-5, 1e2),

@@ -11,9 +11,11 @@ On top of eqs (1)-(3), (10), (11), (13) (``models.bench``) the twin has
 * a finer integration (RK4 with substeps) than the 1-step model the tools fit;
 * structural variants that the model does not have, each switched on in the ``[twin]`` table
   (:data:`VARIANTS`, docs/twin-variants.md): Stribeck friction with stiction, one tick of sensor
-  latency, a second-order current loop, lever backlash, pressure-dependent leakage. Each is built
-  on the model's functions (``bench_rhs`` with an external force, ``load_cell_force``,
-  ``drive_lag_step``, ``rk4``); with every variant off the twin is the plain one, bit for bit.
+  latency, a second-order current loop, lever backlash. Each is built on the model's functions
+  (``bench_rhs`` with an external force, ``load_cell_force``, ``drive_lag_step``, ``rk4``); with
+  every variant off the twin is the plain one, bit for bit;
+* the truth's internal leakage across the pump (``[twin] leakage_L_min_bar``, in the lab's unit):
+  the model's own term (``[bench] C_l``, eq 2), added to the file's C_l by :func:`effective_params`.
 
 ``plant_step`` is the reusable part: bench + sensors, driven by the current command, as the rig
 loop puts it on a CAN bus (``rig.twin_node``). ``sweep_step`` closes it with the rig's own position PID for the
@@ -57,10 +59,9 @@ TWIN_VECTOR = (
     "current_loop_rad_s",
     "current_loop_damping",
     "backlash_rad",
-    "leakage_m3_s_Pa",
 )
 #: the structural variants, in the order of their names in a function's name
-VARIANTS = ("stribeck", "latency", "current_loop", "backlash", "leakage")
+VARIANTS = ("stribeck", "latency", "current_loop", "backlash")
 #: the twin's state with a variant on: the bench's, the second-order current loop's rate, the angle
 #: the sensor sees through the backlash, and the raw readings of the last tick (sensor latency)
 HELD = ("held_theta_rad", "held_force_N", "held_p_h_Pa", "held_noise_angle", "held_noise_force", "held_noise_p_a", "held_noise_p_b")
@@ -88,7 +89,6 @@ def variants(params: Params) -> tuple[str, ...]:
         "latency": tw.sensor_latency_ticks > 0,
         "current_loop": tw.current_loop_hz > 0,
         "backlash": tw.backlash_deg > 0,
-        "leakage": tw.leakage_L_min_bar > 0,
     }
     return tuple(v for v in VARIANTS if on[v])
 
@@ -118,7 +118,9 @@ def check_variants(params: Params) -> None:
 
 
 def effective_params(params: Params) -> Params:
-    """The plant the twin really is at its oil temperature: k_h and c_h moved, [twin] kept (its
+    """The plant the twin really is at its oil temperature: k_h and c_h moved, the truth's leakage
+    ``[twin] leakage_L_min_bar`` added to the model's leakage term C_l (eq 2, m^3/(s*Pa)) and
+    zeroed in the [twin] table it returns (so it is counted once), the rest of [twin] kept (its
     variants checked, :func:`check_variants`)."""
     tw = twin_settings(params)
     check_variants(params)
@@ -127,8 +129,9 @@ def effective_params(params: Params) -> Params:
     c_h = params.bench.c_h * math.exp(-tw.c_h_per_K * dT)
     if k_h <= 0:
         raise UserError(f"{params.source}: twin.oil_temp_C = {tw.oil_temp_C} gives a non-physical k_h = {k_h:.3g}")
-    eff = params.replace(f"{params.source}: the twin at twin.oil_temp_C = {tw.oil_temp_C:g}", k_h=k_h, c_h=c_h)
-    return dataclasses.replace(eff, twin=tw)
+    C_l = params.bench.C_l + tw.leakage_L_min_bar * L_MIN_BAR
+    eff = params.replace(f"{params.source}: the twin at twin.oil_temp_C = {tw.oil_temp_C:g}", k_h=k_h, c_h=c_h, C_l=C_l)
+    return dataclasses.replace(eff, twin=dataclasses.replace(tw, leakage_L_min_bar=0.0))
 
 
 def twin_vector(params: Params) -> np.ndarray:
@@ -147,7 +150,6 @@ def twin_vector(params: Params) -> np.ndarray:
             2 * math.pi * tw.current_loop_hz,
             tw.current_loop_damping,
             tw.backlash_deg / DEG_PER_RAD,
-            tw.leakage_L_min_bar * L_MIN_BAR,
         ]
     )
 
@@ -205,16 +207,10 @@ def stribeck_friction(xm, c_em, p, tv):
 
 def mechanics_rhs(xm, i_in, c_em, p, tv, variants):
     """d/dt of the mechanical states (eqs 1-3, 11): ``bench_rhs``, with the variants' friction
-    (external force) and leakage. Leakage: a flow Q = C_l p_h across the pump, from line A to B,
-    lost to eq (2)'s continuity, d p_h/dt = k_h (D_p omega_m - A_p v_p - Q)."""
+    (external force). (The leakage is the model's own term of eq 2, C_l in theta.)"""
     if "stribeck" in variants:
-        d = bench.bench_rhs(xm, i_in, c_em, p, friction=False, f_ext=-stribeck_friction(xm, c_em, p, tv))
-    else:
-        d = bench.bench_rhs(xm, i_in, c_em, p)
-    if "leakage" in variants:
-        q_leak = tv[TV.leakage_m3_s_Pa] * xm[bench.IX["p_h_Pa"]]
-        d = d - ca.vertcat(0, 0, p.k_h * q_leak, 0)
-    return d
+        return bench.bench_rhs(xm, i_in, c_em, p, friction=False, f_ext=-stribeck_friction(xm, c_em, p, tv))
+    return bench.bench_rhs(xm, i_in, c_em, p)
 
 
 def twin_bench_step(x, i_in, c_em, p, tv, variants):
@@ -227,7 +223,7 @@ def twin_bench_step(x, i_in, c_em, p, tv, variants):
     """
     xb = x[: bench.NX]
     di = x[TX.di_m_A_s] if variants else 0
-    if not {"stribeck", "leakage", "current_loop"} & set(variants):
+    if not {"stribeck", "current_loop"} & set(variants):
         return bench_step(xb, i_in, c_em, p, n_sub=SUBSTEPS), di
     nm = bench.NX_MECH
     if "current_loop" not in variants:

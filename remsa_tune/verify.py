@@ -2,9 +2,9 @@
 
 ``drive_build`` loads a codegen build folder exactly as deployed (its own theta, coefficients and
 limits: ``codegen.binding.RtStep``) and drives it tick by tick against the digital twin's plant
-(``twin.plant_step``: the bench with its truth file's seal friction, oil temperature, drive lag,
-noisy and quantised sensors, and the structural variants the truth file selects: Stribeck
-friction with stiction, sensor latency, a second-order current loop, backlash, leakage). Nothing is
+(``twin.plant_step``: the bench with its truth file's seal friction, pump leakage, oil temperature,
+drive lag, noisy and quantised sensors, and the structural variants the truth file selects:
+Stribeck friction with stiction, sensor latency, a second-order current loop, backlash). Nothing is
 redesigned for the load: the c_em of every tick goes to the plant and to the step alike, as the
 rig sends it in REMSA_CMD. The loop is plain Python around two compiled functions, so it is
 independent of the simulation engine that the tuning was optimised on.

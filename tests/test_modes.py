@@ -12,6 +12,7 @@ from remsa_tune.models.hil import design_coeffs, hil_model
 from remsa_tune.models.modes import REGISTRY, mf
 from remsa_tune.models.symbols import ParamView
 from remsa_tune.resources import data_path
+from remsa_tune.twin import L_MIN_BAR
 
 LOADS = (0.0, 250.0, 500.0, 750.0, 1000.0, 1250.0, 1500.0, 333.0, 1111.0)
 
@@ -26,6 +27,8 @@ def _plants():
         "nominal": P.nominal(),
         "hot, 40 N friction": hot.replace("test", F_c=40.0),
         "stiff, lagging": P.nominal().replace("test", k_h=3e13, c_h=2e11, tau_drive=2e-4, c_p=900.0),
+        # pump leakage (eq 2): 0.01 L/(min*bar), 2.5x the variant truth's
+        "hot, 40 N friction, leaking": hot.replace("test", F_c=40.0, C_l=0.01 * L_MIN_BAR),
     }
 
 
@@ -117,6 +120,35 @@ def test_scheduled_mf_is_gd_over_gp_at_every_load(plant):
             np.testing.assert_allclose(i_ff, _response(per_load(load), f, Ts)[1], rtol=1e-6)  # the per-load design, to rounding
 
 
+@pytest.mark.parametrize("c_em", [0.0, 1500.0])
+def test_gp_at_dc_carries_the_leakage(c_em):
+    """The DC behaviour with leakage, from the physics: at a held current i the piston settles at the
+    speed of eqs (1)-(3) in steady state, where the pump must also deliver the leak C_l p_h,
+
+        v_p / i = K_in / (c_theta A_p / D_p + c_theta C_l c / (D_p A_p (1 + c_h C_l)) + D_p c / A_p),
+
+    c = c_p + c_eq + c_em, and G_p (the linearised bench, eq 15) has exactly that speed per ampere
+    at DC: lim s G_p(s) = v_p / (l_r i). A damped REmSA needs pressure, the pressure leaks: less
+    speed per ampere than without the leak."""
+    base = P.load_params(data_path("truth_hot.toml")).replace("test", F_c=0.0, gp_cem=c_em)
+
+    def dc_speed(params):  # lim s->0 of s G_p(s) [rad/(s*A)]: den has its root at 0 (the piston's position)
+        num, den = (_num(ca.vertcat(*x)).ravel() for x in control.gp_tf(ParamView(ca.DM(params.vector()))))
+        assert den[-1] == pytest.approx(0.0, abs=1e-12 * np.abs(den).max())
+        return num[-1] / den[-2]
+
+    def physics(params):
+        b, r = params.bench, params.remsa
+        c, C = b.c_p + r.c_eq + c_em, b.C_l
+        return b.K_in / (b.c_theta * b.A_p / b.D_p + b.c_theta * C * c / (b.D_p * b.A_p * (1 + b.c_h * C)) + b.D_p * c / b.A_p) / r.l_r
+
+    leak = base.replace("test", C_l=0.01 * L_MIN_BAR)
+    assert dc_speed(base) == pytest.approx(physics(base), rel=1e-9)
+    assert dc_speed(leak) == pytest.approx(physics(leak), rel=1e-9)
+    if c_em > 0:
+        assert dc_speed(leak) < 0.99 * dc_speed(base)
+
+
 def test_unscheduled_mf_holds_gp_at_gp_cem():
     """gp_scheduled = 0 (the paper's): the feed-forward is G_d/G_p(gp_cem) whatever c_em the tick receives."""
     params = P.nominal().replace("test", gp_cem=600.0)
@@ -143,15 +175,18 @@ def test_the_scheduled_filters_do_not_depend_on_c_em():
     assert not np.allclose(np.array(fn(1500.0)[0]), A0)  # c_em does set the force path's gains
 
 
-def test_scheduled_step_equals_the_per_load_design_in_closed_loop():
-    """The whole HiL loop: a scheduled build at c_em gives the per-load design's trajectory at every load."""
+@pytest.mark.parametrize("C_l", [0.0, 0.01 * L_MIN_BAR])
+def test_scheduled_step_equals_the_per_load_design_in_closed_loop(C_l):
+    """The whole HiL loop: a scheduled build at c_em gives the per-load design's trajectory at every load,
+    with and without the pump's leakage (eq 2) in the model."""
     from remsa_tune.sim.simulate import Scenario, simulate
 
-    sched = P.nominal().replace("test", gp_scheduled=1.0, gp_cem=0.0)
+    model = P.nominal().replace("test", C_l=C_l)
+    sched = model.replace("test", gp_scheduled=1.0, gp_cem=0.0)
     for load in (500.0, 1500.0):
         sc = Scenario(c_em_N_s_m=load, duration_s=1.0, sensor_noise_deg=0.0, sensor_noise_N=0.0)
         a = simulate(sched, sc)
-        b = simulate(P.nominal().replace("per load", gp_cem=load), sc)
+        b = simulate(model.replace("per load", gp_cem=load), sc)
         # the one build starts its damping filter at c_em = 0: 2 ms of start-up, then the same loop
         late = a.time_s > 0.5
         np.testing.assert_allclose(

@@ -242,10 +242,14 @@ def test_leakage_lowers_the_static_pressure_of_a_held_current(quiet):
 
         p_h = K_in i / (D_p (1 + c_h C_l) + c_theta (A_p^2 (1 + c_h C_l) / c_tot + C_l) / D_p),
 
-    c_tot = c_p + c_eq + c_em: the leakage lowers the pressure (C_l = 0: the plain twin)."""
+    c_tot = c_p + c_eq + c_em: the leakage lowers the pressure (C_l = 0: the plain twin). The
+    truth's leakage is the model's own term of eq (2): [twin] leakage_L_min_bar in L/(min*bar) is
+    added to [bench] C_l, no structural variant."""
     base = P.apply_overrides(quiet, {"F_c": 0.0}, "test")
     leak = with_twin(base, leakage_L_min_bar=0.01)
-    assert twin.variants(leak) == ("leakage",)
+    assert twin.variants(leak) == ()
+    assert twin.effective_params(leak).bench.C_l == pytest.approx(0.01 * twin.L_MIN_BAR, rel=1e-12)
+    assert twin.effective_params(leak).twin.leakage_L_min_bar == 0.0  # counted once
     eff = twin.effective_params(base)
     b = eff.bench
     c_tot = b.c_p + eff.remsa.c_eq
@@ -264,6 +268,19 @@ def test_leakage_lowers_the_static_pressure_of_a_held_current(quiet):
     assert p_h(base) == pytest.approx(steady(0.0), rel=2e-3)
     assert p_h(leak) == pytest.approx(steady(C_l), rel=2e-3)
     assert p_h(leak) < 0.95 * p_h(base)
+
+
+def test_the_truths_leakage_is_the_models_term(quiet):
+    """One definition: a truth that states its leakage in [twin] (L/(min*bar)) records the same sweep,
+    sample for sample, as one that states it in the model's own [bench] C_l (m^3/(s*Pa)); and the
+    model with C_l holds a lower pressure than without, at the same held motion (eq 2)."""
+    by_twin = with_twin(quiet, leakage_L_min_bar=0.004)
+    by_model = P.apply_overrides(quiet, {"C_l": 0.004 * twin.L_MIN_BAR}, "test")
+    a = twin.record_sweep(by_twin, seed=5, duration_s=0.5, c_em=1500.0)
+    b = twin.record_sweep(by_model, seed=5, duration_s=0.5, c_em=1500.0)
+    assert a.equals(b)
+    plain = twin.record_sweep(quiet, seed=5, duration_s=0.5, c_em=1500.0)
+    assert not np.array_equal(a["theta_deg"].to_numpy(), plain["theta_deg"].to_numpy())
 
 
 def _fit_second_order(y, Ts):
@@ -322,7 +339,7 @@ def test_can_twin_node_honours_the_variants_bit_for_bit(tmp_path):
         assert np.array_equal(res.frame[c].to_numpy(), off[c].to_numpy()), c
     assert not np.array_equal(off["theta_deg"].to_numpy(), plain["theta_deg"].to_numpy())
     header = [ln for ln in Path(res.files["sweep"]).read_text().splitlines() if ln.startswith("#")]
-    assert any("structural variants: stribeck, latency, current_loop, backlash, leakage" in ln for ln in header)
+    assert any("structural variants: stribeck, latency, current_loop, backlash)" in ln for ln in header)
 
 
 # ------------------------------------------------------------------------------------ bad variants

@@ -47,12 +47,15 @@ def bench_rhs(x, i_in, c_em, p, friction: bool = True, f_ext=0):
     """State derivative of the bench, eqs (1)-(3) and (11), with T_in = K_in*i_in (eq 13).
 
     (1) J_theta*d(omega_m) = -(c_theta + D_p^2 c_h) omega_m - D_p p_h + D_p A_p c_h v_p + T_in
-    (2) d(p_h)             = D_p k_h omega_m - A_p k_h v_p
+    (2) d(p_h)             = D_p k_h omega_m - A_p k_h v_p - k_h C_l p_h
     (3) (m_p + m_eq) d(v_p) = D_p A_p c_h omega_m + A_p p_h
                               - (A_p^2 c_h + c_p + c_eq + c_em) v_p  [- F_c tanh(v_p/v_c)] [+ f_ext]
     (11) d(x_p) = v_p, theta_l = x_p/l_r.
     The Coulomb seal friction F_c (smoothed by tanh over v_c) is not in the paper; it is 0 in
-    the nominal file and ``friction=False`` removes it for linear design. ``f_ext`` [N] is an
+    the nominal file and ``friction=False`` removes it for linear design. Neither is the internal
+    leakage across the pump, a flow Q = C_l p_h from line A to B lost to eq (2)'s continuity
+    (d p_h/dt = k_h (D_p omega_m - A_p v_p - Q)); 0 in the nominal file. It is linear, so the
+    linearised bench (G_p, H_F) carries it. ``f_ext`` [N] is an
     external force on the piston (0 in every simulation; the friction feed-forward's design
     differentiates with respect to it).
     """
@@ -60,7 +63,7 @@ def bench_rhs(x, i_in, c_em, p, friction: bool = True, f_ext=0):
     T_in = p.K_in * i_in
     m_eq, c_load = remsa_force_on_piston_coeffs(c_em, p)
     dw = (-(p.c_theta + p.D_p**2 * p.c_h) * w_m - p.D_p * p_h + p.D_p * p.A_p * p.c_h * v_p + T_in) / p.J_theta
-    dp = p.D_p * p.k_h * w_m - p.A_p * p.k_h * v_p
+    dp = p.D_p * p.k_h * w_m - p.A_p * p.k_h * v_p - p.k_h * p.C_l * p_h
     f_fric = p.F_c * ca.tanh(v_p / p.v_c) if friction else 0
     dv = (p.D_p * p.A_p * p.c_h * w_m + p.A_p * p_h - (p.A_p**2 * p.c_h + p.c_p + c_load) * v_p - f_fric + f_ext) / (p.m_p + m_eq)
     return ca.vertcat(v_p, dw, dp, dv)
