@@ -17,7 +17,7 @@ from remsa_tune import twin
 from remsa_tune.cli import main
 from remsa_tune.errors import UserError
 from remsa_tune.identify import data
-from remsa_tune.identify.fit import DEFAULT_FREE, FitOptions, identify, validate
+from remsa_tune.identify.fit import DEFAULT_FREE, STRUCTURES, FitOptions, identify, validate
 from remsa_tune.resources import data_path
 
 TS = 2.5e-4
@@ -315,13 +315,38 @@ def test_structure_choice_finds_the_drive_lag_and_v_c(truth):
     seen = []  # the model handed on before the intervals (the figure, the validation) is the one reported
     r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="auto"), on_model=seen.append)
     assert r.structure == "lag+vc" and "lowest BIC" in r.selection_reason
-    assert [row["structure"] for row in r.selection] == ["base", "lag", "vc", "lag+vc"]  # the table's order, however they ran
+    assert [row["structure"] for row in r.selection] == list(STRUCTURES)  # the table's order, however they ran
+    # no leakage in this twin: the leak candidates lose, and find next to none (the variant truth's is 6.7e-13)
+    for row in r.selection:
+        if "C_l" in row["free"]:
+            assert row["delta_bic"] > 0 and row["values"]["C_l"] < 5e-14, row
     assert len(seen) == 1 and (seen[0].params, seen[0].c_em, seen[0].x0, seen[0].structure) == (r.params, r.c_em, r.x0, r.structure)
     assert r.values["tau_drive"] == pytest.approx(2e-4, rel=0.05) and r.values["v_c"] == pytest.approx(0.005, rel=0.05)
     assert r.trustworthy
     base = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8, structure="base"))
     assert not base.trustworthy and base.whiteness["inflation"] > 1
     assert all(base.std_model[n] > 10 * base.std[n] for n in DEFAULT_FREE)
+
+
+def test_structure_choice_finds_the_pump_leakage(truth):
+    """On a twin whose pump leaks 0.004 L/(min*bar) (data/truth_variant.toml's), with a 0.2 ms drive lag,
+    swept at c_em = 1500 N*s/m (a damped REmSA: the piston needs pressure, the pressure leaks), the
+    automatic choice keeps lag+leak and recovers the leakage C_l (eq 2) and the lag within their
+    intervals; the structures without C_l leave a residual far from the sensor noise (their BIC)."""
+    t = truth.replace(tau_drive=2e-4)
+    t = dataclasses.replace(t, twin=dataclasses.replace(t.twin, leakage_L_min_bar=0.004))
+    C_l = twin.effective_params(t).bench.C_l
+    assert C_l == pytest.approx(0.004 * twin.L_MIN_BAR)
+    df = twin.record_sweep(t, seed=9, duration_s=6, c_em=1500.0)
+    sw = data.load_sweep(data.write_sweep(df, TMP / "leak.csv", ["c_em_N_s_m = 1500"], force=True), Ts=TS, i_sat=70)
+    r = identify(P.nominal(), [sw], FitOptions(progress=False, noise_replicates=8))
+    assert r.structure == "lag+leak" and "lowest BIC" in r.selection_reason
+    lo, hi = r.ci95["C_l"]
+    assert lo <= C_l <= hi and r.values["C_l"] == pytest.approx(C_l, rel=0.02)
+    lo, hi = r.ci95["tau_drive"]
+    assert lo <= 2e-4 <= hi
+    assert r.trustworthy and not r.implausible
+    assert min(row["delta_bic"] for row in r.selection if "C_l" not in row["free"]) > 100
 
 
 def test_fixing_a_parameter_keeps_it(recordings, eff):

@@ -56,7 +56,17 @@ log = logging.getLogger(__name__)
 DEFAULT_FREE = ("k_h", "c_h", "c_p", "F_c")
 FREEABLE_GROUPS = ("bench", "remsa")
 #: typical magnitudes used to scale parameters that may start at 0
-PARAM_FLOOR = {"F_c": 10.0, "c_p": 100.0, "c_theta": 0.01, "c_h": 1e9, "c_eq": 10.0, "m_eq": 0.1, "tau_drive": 1e-4, "v_c": 1e-3}
+PARAM_FLOOR = {
+    "F_c": 10.0,
+    "c_p": 100.0,
+    "c_theta": 0.01,
+    "c_h": 1e9,
+    "c_eq": 10.0,
+    "m_eq": 0.1,
+    "tau_drive": 1e-4,
+    "v_c": 1e-3,
+    "C_l": 1e-12,  # m^3/(s*Pa): 0.006 L/(min*bar)
+}
 #: initial-state scales of the bench states (``bench.STATES``) and the PID's [int(e) deg s, filter deg]
 BENCH_STATE_SCALE = {"x_p_m": 1e-3, "omega_m_rad_s": 1.0, "p_h_Pa": 1e5, "v_p_m_s": 1e-2, "i_m_A": 1.0}
 PID_STATE_SCALE = (1e-2, 1.0)
@@ -77,7 +87,14 @@ Z95 = 1.959963984540054
 
 
 #: model structures the fit chooses among: extra free parameters on top of ``FitOptions.free``
-STRUCTURES = {"base": (), "lag": ("tau_drive",), "vc": ("v_c",), "lag+vc": ("tau_drive", "v_c")}
+STRUCTURES = {
+    "base": (),
+    "lag": ("tau_drive",),
+    "vc": ("v_c",),
+    "lag+vc": ("tau_drive", "v_c"),
+    "leak": ("C_l",),  # the pump's internal leakage (eq 2)
+    "lag+leak": ("tau_drive", "C_l"),
+}
 #: where an extension starts when its parameter sits at 0 (d/d tau_drive vanishes at tau_drive = 0)
 EXTENSION_START = {"tau_drive": 1e-4}
 #: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force
@@ -607,7 +624,8 @@ def identify(params: Params, sweeps: list[Sweep], opts: FitOptions | None = None
     """Fit the free parameters (and each recording's initial state) to the sweeps.
 
     ``opts.structure = "auto"`` fits the base structure and its extensions (``STRUCTURES``: a
-    free drive lag tau_drive, a free friction smoothing speed v_c, both), warm-started from the
+    free drive lag tau_drive, a free friction smoothing speed v_c, both, a free pump leakage C_l,
+    the lag and the leakage), warm-started from the
     base fit with the same channel weights, and keeps the one with the lowest BIC; the residual
     whiteness of each is reported beside it. The extensions, and the diagnostic fit with K_in
     free (``_current_scale``), run in parallel threads (the compiled loops release the GIL).

@@ -68,8 +68,8 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--structure",
         default="auto",
-        choices=("auto", "base", "lag", "vc", "lag+vc"),
-        help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c; "
+        choices=("auto", "base", "lag", "vc", "lag+vc", "leak", "lag+leak"),
+        help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c, + free pump leakage C_l; "
         "auto (default) picks by BIC and reports why",
     )
     p.add_argument("--resample", action="store_true", help="resample non-uniform records onto the model's Ts grid")
