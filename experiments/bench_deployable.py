@@ -11,7 +11,7 @@ tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) a
 Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
     python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound] [--peak-max-pct 60 [100 50 ...]]
-        [--friction-ff slew [smooth]] [--variant-features]
+        [--friction-ff slew [smooth]] [--variant-features] [--rig-leakage 0.004]
 
 The tuning is made under each commanded-peak budget of ``--peak-max-pct`` (% of i_sat; default 60,
 optimise's default): the first gets the whole tables, each further one its one build's rows, and
@@ -21,6 +21,9 @@ model's ``compensation.friction_ff_form``: ``slew`` 0, the slew-limited estimate
 ``smooth`` 1, the smoothing scheduled on the desired acceleration; ``models/modes/mf.py``).
 ``--variant-features`` runs the first tuning's one build on the hot twin with each structural
 feature of data/truth_variant.toml switched on alone, to show which of them costs the variant its g.
+``--rig-leakage Q`` gives the hot twin (the rig the sweep is recorded on, and the first plant verified)
+a pump leakage of Q L/(min*bar) (``[twin] leakage_L_min_bar``; data/truth_variant.toml's is 0.004): the
+model has the term (``[bench] C_l``, eq 2), so identification can fit it and the build compensate it.
 
 Prints the tables (worst over seeds where stated) and writes nothing but a temporary folder.
 """
@@ -63,9 +66,11 @@ VARIANT_FEATURES = {
 }
 
 
-def bench_truth() -> P.Params:
+def bench_truth(leakage_L_min_bar: float = 0.0) -> P.Params:
     t = P.load_params(data_path("truth_hot.toml")).replace(tau_drive=2e-4)
-    return dataclasses.replace(t, sensors=dataclasses.replace(t.sensors, angle_lsb_deg=0.001))
+    assert t.twin is not None
+    tw = dataclasses.replace(t.twin, leakage_L_min_bar=leakage_L_min_bar)
+    return dataclasses.replace(t, sensors=dataclasses.replace(t.sensors, angle_lsb_deg=0.001), twin=tw)
 
 
 PROFILES = {
@@ -142,10 +147,14 @@ def main() -> None:
         help="forms of MF's friction feed-forward to tune under (default slew, the model's default)",
     )
     ap.add_argument("--variant-features", action="store_true", help="the variant's structural features one at a time")
+    ap.add_argument(
+        "--rig-leakage", type=float, default=0.0, metavar="L/(min*bar)", help="pump leakage of the hot twin swept and verified (default 0)"
+    )
     args = ap.parse_args()
     seeds = list(range(args.seeds))
-    truth = bench_truth()
-    truths = {"hot oil, 40 N, 0.2 ms lag, rig sensors": truth}
+    truth = bench_truth(args.rig_leakage)
+    leak = f", leaking {args.rig_leakage:g} L/(min*bar)" if args.rig_leakage > 0 else ""
+    truths = {f"hot oil, 40 N, 0.2 ms lag, rig sensors{leak}": truth}
     variant = Path(__file__).resolve().parents[1] / "data" / "truth_variant.toml"
     if variant.exists():
         truths[f"structural variant ({variant.name})"] = P.load_params(variant)
@@ -160,7 +169,11 @@ def main() -> None:
         ident = P.load_params(rep["files"]["identified"])
         print(
             f"identified in {time.perf_counter() - t0:.1f} s: "
-            + ", ".join(f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" for n, v in rep["parameters"].items())
+            + ", ".join(
+                f"{n} {v['value']:.4g} ({rep['error_pct'][n]:+.2f} %)" if rep["error_pct"][n] is not None else f"{n} {v['value']:.4g}"
+                for n, v in rep["parameters"].items()
+            )
+            + f"; structure {rep['structure']['chosen']}"
         )
         trade: list[list] = []
         first = None
