@@ -320,6 +320,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --friction-ff slew smooth --variant-features": Script(
         ("--seeds", "3", "--duration", "20", "--no-bound", "--friction-ff", "slew", "smooth", "--variant-features")
     ),
+    "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --rig-leakage 0.004": Script(
+        ("--seeds", "3", "--duration", "20", "--no-bound", "--rig-leakage", "0.004")
+    ),
     "python3 experiments/screen_friction_ff.py --plant variant": Script(("--plant", "variant")),
     "python3 experiments/screen_friction_ff.py --reversal-s T_R --envelope-s ENV": Script(
         ("--reversal-s", "0.005", "--envelope-s", "0.01")
