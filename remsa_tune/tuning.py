@@ -31,6 +31,14 @@ FORMATS = ("remsa-tune tuning 1", FORMAT)  # 1: carries only G_p's bench and rem
 PID_KEYS = ("P", "I", "D", "N", "K_aw")
 GD_KEYS = ("k2", "p3", "p4", "a3", "a4")
 MODEL_GROUPS = ("bench", "remsa")
+#: model keys added after tunings were written, with the value every earlier tuning had: a tuning
+#: leaves them out of its file, and so of its digest, at that value (a tuning written before them,
+#: or a build of it, keeps its digest; reading the file gives them that value again)
+LATE_MODEL_KEYS = {"C_l": 0.0}
+
+
+def _without_late_defaults(values: dict) -> dict:
+    return {k: v for k, v in values.items() if not (k in LATE_MODEL_KEYS and v == LATE_MODEL_KEYS[k])}
 
 
 @dataclass(frozen=True)
@@ -166,12 +174,13 @@ class Tuning:
                 "c_em_N_s_m": self.gp_cem,
                 "scheduled": self.scheduled,
                 "source": self.model_source,
-                "params": self.model,
+                "params": _without_late_defaults(self.model),
                 "friction_damping_N_s_m": self.friction_damping,
             },
         }
         if self.carried:  # the whole model; gp.params is its bench and remsa part, for a reader of G_p
-            d["model"] = {"source": self.model_source, "params": self.carried}
+            carried = {g: _without_late_defaults(t) if g in MODEL_GROUPS else t for g, t in self.carried.items()}
+            d["model"] = {"source": self.model_source, "params": carried}
         if self.limits:  # only when there are: a tuning made without them keeps its digest
             d["limits"] = self.limits
         if with_figures:

@@ -54,6 +54,21 @@ def test_tuning_carries_its_whole_model_under_its_digest(tuned, identified):
     assert load_tuning(edited).digest() != t.digest()
 
 
+def test_a_model_key_added_later_keeps_the_digest_of_a_tuning_without_it(tuned, identified, tmp_path):
+    """The pump leakage C_l (eq 2) came after tunings were written: at 0, the value they all had, a tuning
+    leaves it out of its file, so a file written before it has the digest a tuning made now gets; a
+    leaking model carries its C_l under the digest, and reads back with it."""
+    path, _ = tuned
+    d = json.loads(path.read_text())
+    assert "C_l" not in d["gp"]["params"] and "C_l" not in d["model"]["params"]["bench"]
+    t = load_tuning(path)
+    assert t.carried_params().bench.C_l == 0.0 and t.digest() == d["digest"]
+    leaking = Tuning.from_params(identified.replace("leaking", C_l=6.7e-13), "mf", scheduled=True)
+    back = load_tuning(leaking.write(tmp_path / "leaking.json"))
+    assert back.carried_params().bench.C_l == 6.7e-13 and back.model["C_l"] == 6.7e-13
+    assert back.digest() == leaking.digest() != Tuning.from_params(identified, "mf", scheduled=True).digest()
+
+
 def test_codegen_without_params_builds_the_tuning_model(tuned, identified, capsys):
     path, folder = tuned
     code, out, err = run_cli(capsys, "codegen", path, "--out", folder / "build")
