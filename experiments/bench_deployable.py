@@ -11,7 +11,7 @@ tick by tick by a separately written bench (``remsa_tune.verify.drive_build``) a
 Beside it: builds designed per load (G_p fixed at that load), and the paper tuning's one build.
 
     python3 experiments/bench_deployable.py [--seeds 3] [--duration 20] [--no-bound] [--peak-max-pct 60 [100 50 ...]]
-        [--friction-ff slew [smooth]] [--variant-features] [--rig-leakage 0.004]
+        [--friction-ff slew [smooth]] [--variant-features] [--compensation mf [preview]] [--rig-leakage 0.004]
 
 The tuning is made under each commanded-peak budget of ``--peak-max-pct`` (% of i_sat; default 60,
 optimise's default): the first gets the whole tables, each further one its one build's rows, and
@@ -21,6 +21,8 @@ model's ``compensation.friction_ff_form``: ``slew`` 0, the slew-limited estimate
 ``smooth`` 1, the smoothing scheduled on the desired acceleration; ``models/modes/mf.py``).
 ``--variant-features`` runs the first tuning's one build on the hot twin with each structural
 feature of data/truth_variant.toml switched on alone, to show which of them costs the variant its g.
+``--compensation mf preview`` also scans the preview's lead on each MF tuning (as ``optimise
+--compensation preview`` does, capped at the same commanded peak) and verifies its one build alike.
 ``--rig-leakage Q`` gives the hot twin (the rig the sweep is recorded on, and the first plant verified)
 a pump leakage of Q L/(min*bar) (``[twin] leakage_L_min_bar``; data/truth_variant.toml's is 0.004): the
 model has the term (``[bench] C_l``, eq 2), so identification can fit it and the build compensate it.
@@ -47,6 +49,7 @@ from remsa_tune.errors import InfeasibleError
 from remsa_tune.identify.fit import FitOptions
 from remsa_tune.identify.workflow import record, run_identify
 from remsa_tune.margins import margins_over_loads
+from remsa_tune.optimise.preview_lead import choose_lead
 from remsa_tune.optimise.robust import RobustOptions, optimise
 from remsa_tune.resources import data_path
 from remsa_tune.sim.simulate import Scenario
@@ -148,6 +151,13 @@ def main() -> None:
     )
     ap.add_argument("--variant-features", action="store_true", help="the variant's structural features one at a time")
     ap.add_argument(
+        "--compensation",
+        nargs="+",
+        choices=("mf", "preview"),
+        default=["mf"],
+        help="modes to verify (default mf); preview: the lead scanned on each MF tuning, as optimise --compensation preview does",
+    )
+    ap.add_argument(
         "--rig-leakage", type=float, default=0.0, metavar="L/(min*bar)", help="pump leakage of the hot twin swept and verified (default 0)"
     )
     args = ap.parse_args()
@@ -223,6 +233,16 @@ def main() -> None:
                     f"\nverdict ({name}, {pct:g} %, {form}): worst g {worst:.2f} % (target >= 95), max RMS {summary[4]:.2f} A (<= 10), "
                     f"commanded peak {summary[5]:.1f} A (<= 45), at the limit {summary[6]:.3f} % (0)"
                 )
+            if "preview" in args.compensation:  # the lead on this MF tuning, capped as optimise caps it; ONE build
+                pv, scan = choose_lead(model, tuning, (0.0, 750.0, 1500.0), seeds=(0, 1, 2), peak_max_A=info["peak_command_max_A"])
+                pv_one = generate(pv, pv.params_for(), Path(tmp) / f"preview{k}", force=True).folder
+                print(f"\npreview: lead {scan['lead_s'] * 1e3:g} ms on tuning {tuning.digest()}; one build {pv.digest()}")
+                for name, tr in truths.items():
+                    rows = verify_one_build(pv_one, tr, seeds, args.duration)
+                    print(f"\nthe preview's one build ({pct:g} % peak budget, friction feed-forward {form}) on the twin: {name}")
+                    print(tabulate(rows, HEAD, floatfmt=".2f"))
+                    worst, rms = min(r[1] for r in rows), max(r[3] for r in rows)
+                    trade.append([pct, f"{form}, preview", name, worst, rms, max(r[4] for r in rows), max(r[6] for r in rows)])
             if args.variant_features and full:
                 feature_rows(one, truth, truths, seeds, args.duration)
         print(

@@ -208,6 +208,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_identify_speed.py --repeats 3": Script(("--repeats", "3")),
     # docs/monitor.md
     "python experiments/bench_monitor.py --duration 10 --repeats 3": Script(("--duration", "10", "--repeats", "3")),
+    "python3 experiments/bench_monitor.py --page-only --repeats 4 --baseline-ref 75f5dad": Script(
+        ("--page-only", "--repeats", "4", "--baseline-ref", "75f5dad")
+    ),
     "remsa-tune monitor run.blf [--speed X] [--port P] [--exit-at-end]": (
         REPLAY,
         By("tests/test_monitor.py::test_replay_of_a_missing_log_is_a_one_line_error"),
@@ -243,6 +246,12 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     ),
     "python3 experiments/bench_preview.py --tuning mf.json --sharpen 2 --leads 2.5,3 --scan-only": Script(
         ("--tuning", "mf.json", "--sharpen", "2", "--leads", "2.5,3", "--scan-only")
+    ),
+    "python3 experiments/bench_observer.py --tuning mf.json --noise 30 --seeds 3 --duration 20": Script(
+        ("--tuning", "mf.json", "--noise", "30", "--seeds", "3", "--duration", "20")
+    ),
+    "python3 experiments/bench_observer.py --tuning mf.json --noise 30 --features": Script(
+        ("--tuning", "mf.json", "--noise", "30", "--features")
     ),
     "remsa-tune simulate --tuning preview.json --road data/road_pothole_10mm.csv --cem 1500 --duration 3 --json": By(
         "tests/test_preview_lq.py::test_simulate_with_a_preview_tuning_on_a_road_file"
