@@ -10,6 +10,7 @@ numbers).
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
 import logging
@@ -18,6 +19,7 @@ import shutil
 import subprocess
 import tempfile
 from dataclasses import dataclass
+from functools import cache
 from importlib import resources
 from pathlib import Path
 
@@ -31,10 +33,29 @@ _log = logging.getLogger(__name__)
 CFLAGS = ("-O2", "-fPIC", "-shared")
 
 
-def cache_dir() -> Path:
-    d = Path(os.environ.get("REMSA_TUNE_CACHE", Path.home() / ".cache" / "remsa-tune"))
-    d.mkdir(parents=True, exist_ok=True)
+@cache
+def _private_cache(unusable: str) -> Path:
+    """A cache for this process alone (removed at exit), when ``unusable``, the configured one, cannot be written."""
+    _log.warning(
+        "the compiled-code cache %s cannot be written: compiling into a temporary folder for this process "
+        "(set REMSA_TUNE_CACHE to a writable folder to keep compiled code between runs)",
+        unusable,
+    )
+    d = Path(tempfile.mkdtemp(prefix="remsa-tune-cache-"))
+    atexit.register(shutil.rmtree, d, True)
     return d
+
+
+def cache_dir() -> Path:
+    """The compiled-code cache: $REMSA_TUNE_CACHE, else ~/.cache/remsa-tune; a private temporary folder
+    (and one warning) where that cannot be created or written, such as a read-only home."""
+    d = Path(os.environ.get("REMSA_TUNE_CACHE", Path.home() / ".cache" / "remsa-tune"))
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        usable = os.access(d, os.W_OK | os.X_OK)
+    except OSError:
+        usable = False
+    return d if usable else _private_cache(str(d))
 
 
 def compiler() -> str | None:
