@@ -31,6 +31,7 @@ FORMATS = ("remsa-tune tuning 1", FORMAT)  # 1: carries only G_p's bench and rem
 PID_KEYS = ("P", "I", "D", "N", "K_aw")
 GD_KEYS = ("k2", "p3", "p4", "a3", "a4")
 MODEL_GROUPS = ("bench", "remsa")
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(GROUPS["compensation"])}
 
 
 @dataclass(frozen=True)
@@ -123,8 +124,17 @@ class Tuning:
             **self.gd,
             gp_cem=self.gp_cem,
             gp_scheduled=1.0 if self.scheduled else 0.0,  # a mode that cannot schedule (inverse) does not read it
-            **({"friction_ff_form": self.friction_ff_form} if self.carried else {}),
+            **({"friction_ff_form": self.friction_ff_form, **self.observer_settings} if self.carried else {}),
         )
+
+    @property
+    def observer_settings(self) -> dict:
+        """Mode preview's disturbance observer as the tuning was made with it (``compensation.dist_observer``
+        and its process noise, of the model it carries, under its digest; the defaults for a tuning
+        made before they existed): the step's switch and gain follow the tuning, not the plant's file."""
+        comp = self.carried.get("compensation", {})
+        keys = ("dist_observer", "dist_observer_noise_N_sqrt_s")
+        return {k: float(comp[k]) if k in comp else _FIELD_DEFAULTS[k] for k in keys}
 
     @property
     def friction_ff_form(self) -> float:

@@ -149,3 +149,20 @@ def test_generated_step_with_the_observer_equals_the_casadi_step(tmp_path):
         assert abs(float(i_ref) - i) <= 1e-9 * max(1.0, abs(i))
         xn = np.array(xn).ravel()
         np.testing.assert_allclose(rt.x[:], xn, rtol=1e-9, atol=1e-9 * np.abs(xn).max())
+
+
+def test_a_tuning_made_with_the_observer_keeps_it_on_a_plant_whose_file_has_it_off():
+    """The switch and the process noise are the tuning's (its carried model, under its digest), like
+    friction_ff_form: a plant file without them (a twin's truth, an identified bench: dist_observer 0)
+    neither turns the observer off nor changes its gain; a tuning made before they existed keeps 0."""
+    p = _params(dist_observer=1.0, dist_observer_noise_N_sqrt_s=300.0)
+    tuning = Tuning.from_params(p, "preview", scheduled=True)
+    plant = P.nominal().replace("another plant", k_h=1.1 * P.nominal().bench.k_h)
+    assert plant.compensation.dist_observer == 0.0
+    model = tuning.model_params(plant)
+    assert (model.compensation.dist_observer, model.compensation.dist_observer_noise_N_sqrt_s) == (1.0, 300.0)
+    assert tuning.plant(plant).compensation.dist_observer == 1.0
+    gain = observer.fill_gain(np.zeros_like(design_coeffs(model, "preview")), model, hil_model("preview").structure.layout)
+    assert np.count_nonzero(design_coeffs(model, "preview") * (gain != 0)) == observer.NX * observer.NY
+    old = dataclasses.replace(tuning, carried={**tuning.carried, "compensation": {"gp_cem": p.compensation.gp_cem}})
+    assert old.model_params(plant.replace("on", dist_observer=1.0)).compensation.dist_observer == 0.0
