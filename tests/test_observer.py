@@ -166,3 +166,20 @@ def test_a_tuning_made_with_the_observer_keeps_it_on_a_plant_whose_file_has_it_o
     assert np.count_nonzero(design_coeffs(model, "preview") * (gain != 0)) == observer.NX * observer.NY
     old = dataclasses.replace(tuning, carried={**tuning.carried, "compensation": {"gp_cem": p.compensation.gp_cem}})
     assert old.model_params(plant.replace("on", dist_observer=1.0)).compensation.dist_observer == 0.0
+
+
+def test_the_observers_prediction_is_the_one_bench_step_with_its_force():
+    """predict runs models.bench's bench_step (the drive lag, RK4, its n_sub) with d on the piston: with
+    d = 0 it is the bench the simulation steps, exactly; with d the step of bench_rhs's f_ext = d."""
+    p = _params(dist_observer=1.0, F_c=30.0)
+    pv = ParamView(ca.DM(p.vector()))
+    co = {"obs_on": 1.0}
+    rng = np.random.default_rng(7)
+    for d in (0.0, 80.0, -40.0):
+        xb = rng.standard_normal(bench.NX) * np.array([1e-3, 1.0, 1e5, 0.05, 5.0])
+        i_in, c_em = rng.uniform(-30, 30), rng.uniform(0, 1500)
+        got = np.array(ca.evalf(observer.predict(ca.DM([*xb, d]), i_in, c_em, co, pv))).ravel()
+        want = np.array(ca.evalf(bench.bench_step(ca.DM(xb), i_in, c_em, pv, f_ext=d))).ravel()
+        np.testing.assert_array_equal(got, [*want, d])
+        if d == 0.0:
+            np.testing.assert_array_equal(want, np.array(ca.evalf(bench.bench_step(ca.DM(xb), i_in, c_em, pv))).ravel())

@@ -108,9 +108,10 @@ def linearise(p, c_em, friction: bool = False, input_: str = "current"):
     return A, B, C
 
 
-def bench_step(xb, i_in, c_em, p, n_sub: int = 1):
+def bench_step(xb, i_in, c_em, p, n_sub: int = 1, f_ext=0):
     """Bench over one Ts with the command i_in held: the drive lag (``models.drive``, exact) and
-    RK4 of eqs (1)-(3), (11) with the step's mean applied current held."""
+    RK4 of eqs (1)-(3), (11) with the step's mean applied current held. ``f_ext`` [N]: a force on
+    the piston held over the tick (bench_rhs's; the disturbance observer's d)."""
     i_m_next, i_mean = drive_lag_step(xb[IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
-    xm = rk4(lambda x: bench_rhs(x, i_mean, c_em, p), xb[:NX_MECH], p.Ts, n_sub)
+    xm = rk4(lambda x: bench_rhs(x, i_mean, c_em, p, f_ext=f_ext), xb[:NX_MECH], p.Ts, n_sub)
     return ca.vertcat(xm, i_m_next)

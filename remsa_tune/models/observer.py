@@ -38,8 +38,6 @@ import casadi as ca
 import numpy as np
 
 from . import bench
-from .drive import drive_lag_step
-from .lti import rk4
 from .symbols import ParamView, theta_symbol
 
 #: the observer's state: the bench's and the lumped disturbance force d [N] on the piston
@@ -56,10 +54,8 @@ STATE_SCALE = (1e-3, 1.0, 1e6, 0.05, 10.0, 10.0)
 
 def bench_step_force(xb, i_in, c_em, f_ext, p):
     """``bench.bench_step`` with the external force f_ext [N] on the piston held over the tick (its
-    ``f_ext`` of bench_rhs, eq 3): the drive lag, then RK4 of eqs (1)-(3), (11)."""
-    i_m_next, i_mean = drive_lag_step(xb[bench.IX["i_m_A"]], i_in, p.tau_drive, p.Ts)
-    xm = rk4(lambda x: bench.bench_rhs(x, i_mean, c_em, p, f_ext=f_ext), xb[: bench.NX_MECH], p.Ts)
-    return ca.vertcat(xm, i_m_next)
+    ``f_ext`` of bench_rhs, eq 3): the drive lag, then RK4 of eqs (1)-(3), (11); the one bench step."""
+    return bench.bench_step(xb, i_in, c_em, p, f_ext=f_ext)
 
 
 def measure(xo, c_em, p):
