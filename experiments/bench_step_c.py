@@ -11,7 +11,8 @@ Beside the builds, the same harness busy-waiting as long as the longest step's m
 calling it (compiled with -DEMPTY) gives the machine's own floor, with the same exposure to
 preemption: a worst call that the floor shares is the machine preempting the process, not the step.
 ``--rt PRIORITY`` runs every harness under SCHED_FIFO, pinned to one core, with its memory locked
-(as the rig loop runs; needs root). Also times mode preview's step (MF plus the road preview).
+(as the rig loop runs; needs root). Also times mode preview's step (MF plus the road preview), without
+and with its disturbance observer (``[compensation] dist_observer``).
 
 Prints one row per build and repeat, then the medians over the repeats.
 """
@@ -128,15 +129,17 @@ def main() -> None:
     )
     args = ap.parse_args()
     params = P.nominal().replace("bench", F_c=40.0)
+    observed = params.replace("observer on", dist_observer=1.0)
     builds = {
         "MF, G_p fixed at c_em = 0 (baseline)": Tuning.from_params(params, "mf", scheduled=False),
         "MF, self-scheduling (deployed)": Tuning.from_params(params, "mf", scheduled=True),
         "preview (MF + road preview)": Tuning.from_params(params, "preview", scheduled=True),
+        "preview with its disturbance observer": Tuning.from_params(observed, "preview", scheduled=True),
     }
     with tempfile.TemporaryDirectory() as tmp:
         rows = {}
         for i, (k, t) in enumerate(builds.items()):
-            rows[k] = build_and_time(t, params, Path(tmp) / str(i), args.ticks, args.repeats, args.rt)
+            rows[k] = build_and_time(t, t.params_for(), Path(tmp) / str(i), args.ticks, args.repeats, args.rt)
         spin = max(statistics.median(r[0] for r in runs) for runs in rows.values())  # as long as the longest step
         t0 = builds["MF, G_p fixed at c_em = 0 (baseline)"]
         floor = build_and_time(t0, params, Path(tmp) / "e", args.ticks, args.repeats, args.rt, True, spin)
