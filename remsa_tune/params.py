@@ -146,6 +146,7 @@ class CompensationParams:
         metadata={
             "unit": "1",
             "check": NONNEG,
+            "switch": True,
             "doc": "mode preview: 1 cancels the disturbance force a Kalman filter estimates from the angle and the "
             "load cell (models.observer); 0 off (optional key)",
         },
@@ -416,6 +417,8 @@ def _check_value(group: str, name: str, value: Any, where: str) -> float:
         sign = f"{key} = {{value!r}} is not physical: it must be {rel} 0 {u}"
         bounded(where, value, 0.0, low_open=meta["check"] == POSITIVE, say={**basic, "*": sign})
     lo, hi = PLAUSIBLE[name]
+    if meta.get("switch"):  # an on/off field: a value between would be read as one of the two, silently
+        bounded(where, value, lo, hi, integer=True, say={**basic, "*": f"{key} = {{value!r}} is a switch: it must be 0 (off) or 1 (on)"})
     return bounded(where, value, lo, hi, u, say={**basic, "*": f"{key} = {{value!r}} is implausible: expected {{lo:g}} to {{hi:g}} {u}"})
 
 

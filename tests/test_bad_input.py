@@ -60,6 +60,7 @@ PARAM_DEFECTS = {
     "huge_k_h": (_set("bench", "k_h", 1e30), ["bench.k_h", "implausible"]),
     "tiny_mass": (_set("bench", "m_p", 1e-12), ["bench.m_p", "implausible"]),
     "huge_Ts": (_set("controller", "Ts", 5.0), ["controller.Ts", "implausible"]),
+    "half_switch": (_set("compensation", "dist_observer", 0.5), ["compensation.dist_observer = 0.5", "0 (off) or 1 (on)"]),
     "group_not_table": (lambda t: t.update(bench=5.0), ["'bench' must be a table"]),
     "not_toml": ("[bench\nk_h = = 3\n", ["not valid TOML"]),
     "latin1_byte": (b"[bench]\nk_h = 1.695e13 # \xe9\n", ["cannot read parameter file"]),
