@@ -332,3 +332,45 @@ def test_wall_clock_misses_and_figures_are_the_same_live_and_in_replay(rig_dir, 
     assert a["missed"] == res.summary["timing"]["deadline_misses"]
     n = res.ticks // 100  # the run's bins (the safe stop's come from the CAN log in the replay)
     np.testing.assert_allclose(live.bins["iin_hi"][:n], rep.bins["iin_hi"][:n], rtol=1e-6)
+
+
+_SHOWN_JS = """const d = Bokeh.documents[0], m = d.get_model_by_name(arguments[0]), b = d.get_model_by_name(arguments[0] + '_box');
+const v = b ? Bokeh.index.find_one(b) : null;
+const e = document.createElement('div'); e.innerHTML = m ? m.text : '';  // the model's text as the browser writes it
+return m && m.text && v && v.markup_el ? v.markup_el.innerHTML === e.innerHTML : false;"""
+
+
+def test_every_readout_shows_on_the_page_what_the_server_set():
+    """The readouts' boxes (server._SHOW_JS) show their models' text, the watchdog state too, which
+    the server sets once, when the first snapshot comes, and which then does not change while the
+    run goes on: a text set before the page had its views raised no change to show it by."""
+    mon = Monitor(free_port(), title="readouts").start()
+    mon.link.describe({"clock": "lockstep", "i_sat_A": 70.0, "peak_budget_A": 42.0, "angle_limit_deg": 8.0, "Ts_s": 2.5e-4})
+    done = threading.Event()
+
+    def feed() -> None:
+        from remsa_tune.rig.loop import COL, COLUMNS
+
+        k = 0
+        while not done.is_set():
+            rows = np.zeros((100, len(COLUMNS)))
+            rows[:, COL.time_s], rows[:, COL.tick] = (k * 100 + np.arange(100)) * 2.5e-4, k * 100 + np.arange(100)
+            snap = {c: float(rows[-1, getattr(COL, c)]) for c in ("time_s", "tick", "theta_ref_deg", "theta_meas_deg", "i_cmd_A", "i_in_A")}
+            snap.update(p_a_bar=18.0, p_b_bar=19.0, i_limit_A=210.0, p_min_bar=2.0, p_max_bar=60.0, watchdog_state="running")
+            mon.link.publish_rows(snap, rows, {})
+            k += 1
+            time.sleep(0.025)
+
+    th = threading.Thread(target=feed, daemon=True)
+    th.start()
+    drv = B.chromium(WINDOW)
+    try:
+        B.open_page(drv, mon.url)
+        _until(lambda: "running" in (B.model_value(drv, "watchdog_state") or ""), 30, "the watchdog state set by the server")
+        for name in ("watchdog_state", "figures", "context"):
+            _until(lambda name=name: drv.execute_script(_SHOWN_JS, name), 30, f"the {name} box showing its model's text")
+    finally:
+        done.set()
+        th.join(5)
+        B.quit_browser(drv)
+        mon.close(0)

@@ -49,10 +49,17 @@ _ACK_JS = "requestAnimationFrame(() => setTimeout(() => { ack.tags = [performanc
 #: a readout's text into its box's element, bypassing BokehJS's re-render: a Div's new text makes
 #: BokehJS lay the whole document out again (every plot's axes measured), which was most of the
 #: browser's time per update; the box keeps its fixed size, so nothing else moves
+#: Until the box's view exists (the page is still being built) it tries again every 50 ms, for 10 s
+#: at most; the page's DocumentReady runs it once for every readout, since a text the server set
+#: before the browser took the document raises no change there (a steady watchdog state was never shown)
 _SHOW_JS = """
-let v = box.__remsa_view;
-if (v == null || !v.el.isConnected) v = box.__remsa_view = Bokeh.index.find_one(box);
-if (v != null && v.markup_el != null) { v.markup_el.style.display = 'block'; v.markup_el.innerHTML = text.visible ? text.text : ''; }
+const show = (tries) => {
+  let v = box.__remsa_view;
+  if (v == null || !v.el.isConnected) v = box.__remsa_view = Bokeh.index.find_one(box);
+  if (v != null && v.markup_el != null) { v.markup_el.style.display = 'block'; v.markup_el.innerHTML = text.visible ? text.text : ''; }
+  else if (tries > 0) setTimeout(() => show(tries - 1), 50);
+};
+show(200);
 """
 _HIDE_NOTICES = """
 const hide = () => { for (const el of document.body.children) {
@@ -251,6 +258,7 @@ def banner_style(kind: str) -> dict:
 def make_document(
     doc, history: History, title: str, live: bool, link=None, player: dict | None = None, loop_pid: int | None = None
 ) -> None:
+    from bokeh.events import DocumentReady
     from bokeh.layouts import column, gridplot, row
     from bokeh.models import ColumnDataSource, CrosshairTool, CustomJS, DataRange1d, HoverTool, InlineStyleSheet, Range1d, RangeTool
     from bokeh.models.annotations import Span, Title  # bokeh.models re-exports them, but not to the type checker
@@ -422,6 +430,7 @@ def make_document(
         show = CustomJS(args={"box": box, "text": text, "ack": ack}, code=_SHOW_JS + ack_js)
         text.js_on_change("text", show)
         text.js_on_change("visible", show)
+        doc.js_on_event(DocumentReady, CustomJS(args={"box": box, "text": text}, code=_SHOW_JS))
         box.tags = [text]  # (in the document through the box)
         return text, box
 
