@@ -81,11 +81,14 @@ def set_model(drv, name: str, attr: str, value) -> None:
 
 
 def watch_banner(drv, word: str = "FAULT") -> None:
-    """Record (window.remsa_banner_ms, epoch ms) when the banner first shows ``word``; polled every 20 ms."""
+    """Record (window.remsa_banner_ms, epoch ms) when the banner first shows ``word`` on the page (its
+    model, and the box that shows it: ``server._SHOW_JS``); polled every 20 ms."""
     drv.execute_script(
         "window.remsa_banner_ms = null; const w = arguments[0];"
-        "const poll = () => { const m = Bokeh.documents[0].get_model_by_name('banner');"
-        " if (m && m.visible && m.text.includes(w)) { window.remsa_banner_ms = Date.now(); window.remsa_banner_text = m.text; return; }"
+        "const poll = () => { const d = Bokeh.documents[0], m = d.get_model_by_name('banner'), b = d.get_model_by_name('banner_box');"
+        " const v = b ? Bokeh.index.find_one(b) : null, shown = v && v.markup_el ? v.markup_el.textContent : '';"
+        " if (m && m.visible && m.text.includes(w) && shown.includes(w)) {"
+        " window.remsa_banner_ms = Date.now(); window.remsa_banner_text = m.text; return; }"
         " setTimeout(poll, 20); }; poll();",
         word,
     )
