@@ -33,6 +33,7 @@ from bench_preview import PROFILES, figures  # noqa: E402
 
 from remsa_tune import params as P  # noqa: E402
 from remsa_tune.codegen.build import generate  # noqa: E402
+from remsa_tune.params import params_tables  # noqa: E402
 from remsa_tune.tuning import load_tuning  # noqa: E402
 
 NOISES = (30.0, 100.0, 300.0, 1000.0)  # [N/sqrt(s)]
@@ -65,7 +66,8 @@ def main() -> None:
 
         def build(q: float | None) -> Path:
             p = base if q is None else base.replace(f"observer {q:g}", dist_observer=1.0, dist_observer_noise_N_sqrt_s=q)
-            return generate(pv, p, Path(tmp) / f"pv_{q}", force=True).folder
+            # the observer's settings are the tuning's (Tuning.plant): the build's tuning carries p, as choose_lead's
+            return generate(pv.with_values(carried=params_tables(p)), p, Path(tmp) / f"pv_{q}", force=True).folder
 
         off = build(None)
         if len(noises) > 1:
