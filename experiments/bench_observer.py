@@ -66,7 +66,7 @@ def main() -> None:
 
         def build(q: float | None) -> Path:
             p = base if q is None else base.replace(f"observer {q:g}", dist_observer=1.0, dist_observer_noise_N_sqrt_s=q)
-            # the observer's settings are the tuning's (Tuning.plant): the build's tuning carries p, as choose_lead's
+            # the observer's settings are the tuning's (Tuning.plant): every build's tuning carries its p (lead too), as choose_lead's
             return generate(pv.with_values(carried=params_tables(p)), p, Path(tmp) / f"pv_{q}", force=True).folder
 
         off = build(None)
