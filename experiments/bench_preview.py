@@ -34,6 +34,7 @@ from bench_deployable import bench_truth  # noqa: E402
 from remsa_tune.cem_profile import CemProfile  # noqa: E402
 from remsa_tune.codegen.build import generate  # noqa: E402
 from remsa_tune.models.modes import REGISTRY  # noqa: E402
+from remsa_tune.params import params_tables  # noqa: E402
 from remsa_tune.resources import data_path  # noqa: E402
 from remsa_tune.sim.simulate import Scenario  # noqa: E402
 from remsa_tune.tuning import load_tuning  # noqa: E402
@@ -128,13 +129,13 @@ def main() -> None:
         tmp = Path(tmp)
         mf_build = generate(mf, base, tmp / "mf", force=True).folder
 
-        def preview_build(lead_ms: float) -> Path:
+        def preview_build(lead_ms: float) -> Path:  # the tuning carries its lead (Tuning.carried_settings)
             p = base.replace(f"lead {lead_ms:g} ms", preview_lead_s=lead_ms * 1e-3)
-            return generate(pv, p, tmp / f"preview{lead_ms:g}", force=True).folder
+            return generate(pv.with_values(carried=params_tables(p)), p, tmp / f"preview{lead_ms:g}", force=True).folder
 
         def lq_build(rho: float) -> Path:
             p = base.replace(f"rho {rho:g}", preview_lq_rho=rho)
-            return generate(lq, p, tmp / f"lq{rho:g}", force=True).folder
+            return generate(lq.with_values(carried=params_tables(p)), p, tmp / f"lq{rho:g}", force=True).folder
 
         # where MF itself runs above the RMS target, the scans allow 10 % above MF's RMS (the peak cap stays 45 A)
         mf_scan = figures(mf_build, truth, [0], args.scan_duration) if not args.withdrawn else {"-": (0, 0, 0)}
@@ -194,9 +195,11 @@ def main() -> None:
             from remsa_tune.twin import effective_params
 
             plant = effective_params(truth).replace(f"lead {lead:g} ms, rho {rho:g}", preview_lead_s=lead * 1e-3, preview_lq_rho=rho)
+            settings = base.replace(f"lead {lead:g} ms, rho {rho:g}", preview_lead_s=lead * 1e-3, preview_lq_rho=rho)
+            carrying = [t.with_values(carried=params_tables(settings)) for t in (pv, lq)]  # each carries its lead / weight
             rows = []
             for c in (0.0, 1500.0):
-                for name, t in zip(builds, (mf, pv, lq)):
+                for name, t in zip(builds, (mf, *carrying)):
                     b = tracking_bound(plant, c, tuning=t, horizon_s=args.bound_seconds)
                     gap = b["fit_ratio_pct"] - b["tuning_fit_ratio_pct"]
                     rows.append(

@@ -26,6 +26,7 @@ from bench_deployable import bench_truth  # noqa: E402
 from remsa_tune import metrics  # noqa: E402
 from remsa_tune.cem_profile import CemProfile  # noqa: E402
 from remsa_tune.codegen.build import generate  # noqa: E402
+from remsa_tune.params import params_tables  # noqa: E402
 from remsa_tune.sim.simulate import Scenario  # noqa: E402
 from remsa_tune.tuning import load_tuning  # noqa: E402
 from remsa_tune.verify import drive_build  # noqa: E402
@@ -42,13 +43,17 @@ def variants(mf, base):
     """name -> (tuning, design params)."""
     no_fric = {**mf.model, "F_c": 0.0}  # the step's design model is the tuning's (Tuning.model_params)
     out = {"mf": (mf, base), "mf, no friction ff": (mf.with_values(model=no_fric), base)}
+
+    def carrying(t, p):  # a tuning carries its lead / weight (Tuning.carried_settings): the design params alone do not set it
+        return t.with_values(carried=params_tables(p)), p
+
     pv = mf.with_values(compensation="preview")
     for lead in (1.0, 2.0, 3.0):
-        out[f"preview lead {lead:g} ms"] = (pv, base.replace("lead", preview_lead_s=lead * 1e-3))
-    out["preview lead 2 ms, no friction ff"] = (pv.with_values(model=no_fric), base.replace("lead", preview_lead_s=2e-3))
+        out[f"preview lead {lead:g} ms"] = carrying(pv, base.replace("lead", preview_lead_s=lead * 1e-3))
+    out["preview lead 2 ms, no friction ff"] = carrying(pv.with_values(model=no_fric), base.replace("lead", preview_lead_s=2e-3))
     if "preview_lq" in __import__("remsa_tune.models.modes", fromlist=["REGISTRY"]).REGISTRY:
         for rho in (1e-9, 1e-10, 1e-11):
-            out[f"preview_lq rho {rho:g}"] = (mf.with_values(compensation="preview_lq"), base.replace("rho", preview_lq_rho=rho))
+            out[f"preview_lq rho {rho:g}"] = carrying(mf.with_values(compensation="preview_lq"), base.replace("rho", preview_lq_rho=rho))
     return out
 
 

@@ -42,6 +42,10 @@ def _without_late_defaults(values: dict) -> dict:
 
 
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(GROUPS["compensation"])}
+#: the [compensation] settings of a mode's step that the tuning carries and its step follows, whatever
+#: plant file it is run with (the tuning's digest covers them): MF's friction feed-forward form, the
+#: preview's lead, preview_lq's weight, and the disturbance observer's switch and process noise
+CARRIED_SETTINGS = ("friction_ff_form", "preview_lead_s", "preview_lq_rho", "dist_observer", "dist_observer_noise_N_sqrt_s")
 
 
 @dataclass(frozen=True)
@@ -134,17 +138,17 @@ class Tuning:
             **self.gd,
             gp_cem=self.gp_cem,
             gp_scheduled=1.0 if self.scheduled else 0.0,  # a mode that cannot schedule (inverse) does not read it
-            **({"friction_ff_form": self.friction_ff_form, **self.observer_settings} if self.carried else {}),
+            **(self.carried_settings if self.carried else {}),
         )
 
     @property
-    def observer_settings(self) -> dict:
-        """Mode preview's disturbance observer as the tuning was made with it (``compensation.dist_observer``
-        and its process noise, of the model it carries, under its digest; the defaults for a tuning
-        made before they existed): the step's switch and gain follow the tuning, not the plant's file."""
+    def carried_settings(self) -> dict:
+        """The compensation's own settings as the tuning was made with them (``CARRIED_SETTINGS`` of
+        the model it carries, under its digest; the defaults for a tuning made before they existed):
+        the step's friction form, preview lead and weight, and observer follow the tuning, not the
+        plant's file."""
         comp = self.carried.get("compensation", {})
-        keys = ("dist_observer", "dist_observer_noise_N_sqrt_s")
-        return {k: float(comp[k]) if k in comp else _FIELD_DEFAULTS[k] for k in keys}
+        return {k: float(comp[k]) if k in comp else _FIELD_DEFAULTS[k] for k in CARRIED_SETTINGS}
 
     @property
     def friction_ff_form(self) -> float:

@@ -14,7 +14,7 @@ from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.codegen.binding import RtStep
 from remsa_tune.codegen.build import generate, rt_tick
-from remsa_tune.models.hil import RT_OUTPUTS, hil_model
+from remsa_tune.models.hil import RT_OUTPUTS, design_coeffs, hil_model
 from remsa_tune.models.modes import REGISTRY
 from remsa_tune.models.modes.preview import FF_BUDGET_A
 from remsa_tune.resources import data_path
@@ -326,3 +326,19 @@ def test_the_preview_chain_optimise_simulate_codegen_run_as_a_user_runs_it(tmp_p
     assert rig["reason"] == "completed" and rig["preview"]["lost"] is False
     assert abs(rig["fit_ratio_pct"] - sim["fit_ratio_pct"]) <= 0.3, (rig["fit_ratio_pct"], sim["fit_ratio_pct"])
     assert 95.0 < sim["fit_ratio_pct"] <= 100.0
+
+
+@pytest.mark.parametrize(
+    "mode, key, carried, file_value", [("preview", "preview_lead_s", 0.003, 0.001), ("preview_lq", "preview_lq_rho", 1e-9, 1e-6)]
+)
+def test_the_step_follows_the_tunings_own_lead_not_the_plant_files(mode, key, carried, file_value):
+    """A tuning carries its lead (preview_lq: its weight) under its digest: run with another plant file
+    (another rig's, or identified.toml, which states the default), the design and so the build are the
+    tuning's, not the file's (the file's value used to win, the digest unchanged)."""
+    tuning = Tuning.from_params(P.nominal().replace("carried", **{key: carried}), mode, scheduled=True)
+    plant = P.nominal().replace("another plant file", k_h=1.1 * P.nominal().bench.k_h, **{key: file_value})
+    assert getattr(tuning.model_params(plant).compensation, key) == carried
+    own = tuning.model_params(plant.replace("the tuning's value", **{key: carried}))
+    np.testing.assert_array_equal(design_coeffs(tuning.model_params(plant), mode), design_coeffs(own, mode))
+    file_s = tuning.model_params(plant).replace("the file's value", **{key: file_value})
+    assert not np.array_equal(design_coeffs(file_s, mode), design_coeffs(own, mode))  # the setting matters to the design
