@@ -131,6 +131,7 @@ def feature_rows(folder, truth, truths, seeds, duration_s) -> None:
     print(tabulate(rows, ["feature", "worst g [%]", "at", "RMS max [A]", "cmd peak [A]", "at limit [%]"], floatfmt=".2f"))
 
 
+PER_LOAD_HEAD = ["per-load build worst g [%]", "one - per-load [points]"]
 HEAD = ["c_em profile", "worst g [%]", "mean g [%]", "RMS max [A]", "cmd peak [A]", "applied peak [A]", "at limit [%]"]
 
 
@@ -221,7 +222,7 @@ def main() -> None:
             for name, tr in truths.items():
                 rows = verify_one_build(one, tr, seeds, args.duration, per_load)
                 print(f"\nthe one build ({pct:g} % peak budget, friction feed-forward {form}) on the twin: {name}")
-                print(tabulate(rows, HEAD + (["per-load build worst g [%]", "one - per-load [points]"] if full else []), floatfmt=".2f"))
+                print(tabulate(rows, HEAD + (PER_LOAD_HEAD if full else []), floatfmt=".2f"))
                 if full:
                     base = verify_one_build(paper, tr, seeds, args.duration)
                     print(f"\nthe paper tuning's one build (nominal model, G_p scheduled) on the same twin: {name}")
@@ -236,11 +237,19 @@ def main() -> None:
             if "preview" in args.compensation:  # the lead on this MF tuning, capped as optimise caps it; ONE build
                 pv, scan = choose_lead(model, tuning, (0.0, 750.0, 1500.0), seeds=(0, 1, 2), peak_max_A=info["peak_command_max_A"])
                 pv_one = generate(pv, pv.params_for(), Path(tmp) / f"preview{k}", force=True).folder
+                pv_per_load = (
+                    {
+                        c: generate(pv.with_values(scheduled=False, gp_cem=c), pv.params_for(), Path(tmp) / f"pv{c:g}", force=True).folder
+                        for c in (0.0, 750.0, 1500.0)
+                    }
+                    if full
+                    else None
+                )
                 print(f"\npreview: lead {scan['lead_s'] * 1e3:g} ms on tuning {tuning.digest()}; one build {pv.digest()}")
                 for name, tr in truths.items():
-                    rows = verify_one_build(pv_one, tr, seeds, args.duration)
+                    rows = verify_one_build(pv_one, tr, seeds, args.duration, pv_per_load)
                     print(f"\nthe preview's one build ({pct:g} % peak budget, friction feed-forward {form}) on the twin: {name}")
-                    print(tabulate(rows, HEAD, floatfmt=".2f"))
+                    print(tabulate(rows, HEAD + (PER_LOAD_HEAD if full else []), floatfmt=".2f"))
                     worst, rms = min(r[1] for r in rows), max(r[3] for r in rows)
                     trade.append([pct, f"{form}, preview", name, worst, rms, max(r[4] for r in rows), max(r[6] for r in rows)])
             if args.variant_features and full:
