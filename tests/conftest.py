@@ -93,6 +93,32 @@ def assert_one_line_error(code: int, err: str, *needles: str) -> str:
     return lines[0]
 
 
+def assert_preview_build_is_the_casadi_step(rt, mode: str, n_preview: int, seed: int, ticks: int = 300, relative: bool = False) -> None:
+    """A preview build's library (``rt``, an RtStep) against the CasADi tick of ``mode``, fed the same
+    random measurements and road samples ahead (the flag down every third tick): the same current and
+    the same next state, tick after tick (1e-9; ``relative``: of the current's and the state's size)."""
+    from remsa_tune.codegen.build import rt_tick
+
+    rt.set_scenario(700.0, 0.1, 0.5)
+    fn = rt_tick(mode)
+    rng = np.random.default_rng(seed)
+    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
+    for k in range(ticks):
+        x = list(rt.x[:])
+        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
+        w = list(rng.standard_normal(n_preview + 2) * 0.3)
+        w[-1] = float(k % 3 != 0)
+        i = rt.step(*meas, w)
+        xn, i_ref, _, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
+        xn = np.array(xn).ravel()
+        if relative:
+            assert abs(float(i_ref) - i) <= 1e-9 * max(1.0, abs(i))
+            np.testing.assert_allclose(rt.x[:], xn, rtol=1e-9, atol=1e-9 * np.abs(xn).max())
+        else:
+            assert abs(float(i_ref) - i) <= 1e-9
+            np.testing.assert_allclose(xn, rt.x[:], atol=1e-9, rtol=0)
+
+
 def rms(x) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x**2)))

@@ -13,7 +13,7 @@ import pytest
 from remsa_tune import params as P
 from remsa_tune.analysis import hil_poles, unstable_poles
 from remsa_tune.codegen.binding import RtStep
-from remsa_tune.codegen.build import generate, rt_tick
+from remsa_tune.codegen.build import generate
 from remsa_tune.margins import margins
 from remsa_tune.models import bench, observer
 from remsa_tune.models.hil import HilModel, bench_measurements, design_coeffs, hil_model
@@ -22,6 +22,8 @@ from remsa_tune.models.symbols import ParamView
 from remsa_tune.road_file import road_sequence
 from remsa_tune.sim.simulate import Scenario
 from remsa_tune.tuning import Tuning
+
+from conftest import assert_preview_build_is_the_casadi_step
 
 H = REGISTRY["preview"].n_preview
 
@@ -135,20 +137,7 @@ def test_generated_step_with_the_observer_equals_the_casadi_step(tmp_path):
     np.testing.assert_allclose(rt.coeffs[:], design_coeffs(tuning.model_params(p), "preview"), rtol=1e-15)
     without_gain = np.array(hil_model("preview").design(tuning.model_params(p).vector())).ravel()  # obs_L left 0
     assert np.count_nonzero(rt.coeffs[:] != without_gain) == observer.NX * observer.NY
-    rt.set_scenario(700.0, 0.1, 0.5)
-    fn = rt_tick("preview")
-    rng = np.random.default_rng(5)
-    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
-    for k in range(300):
-        x = list(rt.x[:])
-        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
-        w = list(rng.standard_normal(H + 2) * 0.3)
-        w[-1] = float(k % 3 != 0)
-        i = rt.step(*meas, w)
-        xn, i_ref, _, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
-        assert abs(float(i_ref) - i) <= 1e-9 * max(1.0, abs(i))
-        xn = np.array(xn).ravel()
-        np.testing.assert_allclose(rt.x[:], xn, rtol=1e-9, atol=1e-9 * np.abs(xn).max())
+    assert_preview_build_is_the_casadi_step(rt, "preview", H, seed=5, relative=True)  # the observer's states are in Pa
 
 
 def test_a_tuning_made_with_the_observer_keeps_it_on_a_plant_whose_file_has_it_off():

@@ -13,7 +13,7 @@ import pytest
 from remsa_tune import params as P
 from remsa_tune.cli import main
 from remsa_tune.codegen.binding import RtStep
-from remsa_tune.codegen.build import generate, rt_tick
+from remsa_tune.codegen.build import generate
 from remsa_tune.models.hil import RT_OUTPUTS, design_coeffs, hil_model
 from remsa_tune.models.modes import REGISTRY
 from remsa_tune.models.modes.preview import FF_BUDGET_A
@@ -23,7 +23,7 @@ from remsa_tune.road_file import load_profile, road_sequence
 from remsa_tune.sim.simulate import Scenario, simulate
 from remsa_tune.tuning import Tuning
 
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, assert_preview_build_is_the_casadi_step, run_cli
 
 H = REGISTRY["preview"].n_preview
 A_AT = 5 + REGISTRY["mf"].structure.n_mode  # the preview's fade state in x_rt: after the vehicle's and MF's
@@ -172,19 +172,7 @@ def test_generated_preview_step_equals_the_casadi_step(preview_build):
     assert f"#define REMSA_RT_NPREVIEW {H}" in (preview_build.folder / "remsa_rt_data.h").read_text()
     rt = RtStep.from_build(preview_build.folder)
     assert rt.n_preview == H
-    rt.set_scenario(700.0, 0.1, 0.5)
-    fn = rt_tick("preview")
-    rng = np.random.default_rng(5)
-    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
-    for k in range(300):
-        x = list(rt.x[:])
-        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
-        w = list(rng.standard_normal(H + 2) * 0.3)
-        w[-1] = float(k % 3 != 0)
-        i = rt.step(*meas, w)
-        xn, i_ref, y, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
-        assert abs(float(i_ref) - i) <= 1e-9
-        np.testing.assert_allclose(np.array(xn).ravel(), rt.x[:], atol=1e-9, rtol=0)
+    assert_preview_build_is_the_casadi_step(rt, "preview", H, seed=5)
 
 
 def test_rig_run_with_a_road_file_that_ends_logs_the_lost_preview(tmp_path, preview_build):

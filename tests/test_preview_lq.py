@@ -18,6 +18,8 @@ from remsa_tune.models.symbols import ParamView
 from remsa_tune.sim.simulate import Scenario, simulate
 from remsa_tune.tuning import Tuning
 
+from conftest import assert_preview_build_is_the_casadi_step
+
 H = REGISTRY["preview_lq"].n_preview
 N_MF = REGISTRY["mf"].structure.n_mode
 QUIET = dict(sensor_noise_deg=0.0, sensor_noise_N=0.0)
@@ -182,7 +184,7 @@ def test_generated_preview_lq_step_equals_the_casadi_step(tmp_path):
     it carries the design's coefficients for its theta, and RtStep over random inputs (preview valid
     and not) equals rt_tick('preview_lq') to 1e-9."""
     from remsa_tune.codegen.binding import RtStep
-    from remsa_tune.codegen.build import generate, rt_tick
+    from remsa_tune.codegen.build import generate
 
     p = _params()
     b = generate(Tuning.from_params(p, "preview_lq", scheduled=True), p, tmp_path / "build", force=True)
@@ -190,16 +192,4 @@ def test_generated_preview_lq_step_equals_the_casadi_step(tmp_path):
     assert "sda_step_5" in (b.folder / "rt_tick_preview_lq.c").read_text()  # the doubling step, once, called
     rt = RtStep.from_build(b.folder)
     np.testing.assert_allclose(rt.coeffs[:], np.array(hil_model("preview_lq").design(rt.theta[:])).ravel(), rtol=1e-12)
-    rt.set_scenario(700.0, 0.1, 0.5)
-    fn = rt_tick("preview_lq")
-    rng = np.random.default_rng(6)
-    theta, co, lim = rt.theta[:], rt.coeffs[:], rt.limits[:]
-    for k in range(300):
-        x = list(rt.x[:])
-        meas = [rng.uniform(-3e-3, 3e-3), rng.uniform(-800, 800), 30e5, 30e5]
-        w = list(rng.standard_normal(H + 2) * 0.3)
-        w[-1] = float(k % 3 != 0)
-        i = rt.step(*meas, w)
-        xn, i_ref, _, _ = fn(x, meas, w, [700.0, 0.1, 0.5], theta, co, lim)
-        assert abs(float(i_ref) - i) <= 1e-9
-        np.testing.assert_allclose(np.array(xn).ravel(), rt.x[:], atol=1e-9, rtol=0)
+    assert_preview_build_is_the_casadi_step(rt, "preview_lq", H, seed=6)
