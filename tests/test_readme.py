@@ -330,6 +330,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --friction-ff slew smooth --variant-features": Script(
         ("--seeds", "3", "--duration", "20", "--no-bound", "--friction-ff", "slew", "smooth", "--variant-features")
     ),
+    "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --rig-leakage 0.004 --compensation mf preview": Script(
+        ("--seeds", "3", "--duration", "20", "--no-bound", "--rig-leakage", "0.004", "--compensation", "mf", "preview")
+    ),
     "python3 experiments/bench_deployable.py --seeds 3 --duration 20 --no-bound --rig-leakage 0.004": Script(
         ("--seeds", "3", "--duration", "20", "--no-bound", "--rig-leakage", "0.004")
     ),
