@@ -204,6 +204,7 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
     # docs/identify.md
     "python experiments/identify_coverage.py [--duration 10] [--fc 0,40,80]": Script(("--duration", "10", "--fc", "0,40,80")),
     "python experiments/identify_coverage.py --duration 6": Script(("--duration", "6")),
+    "python experiments/identify_coverage.py --json cov.json": Script(("--json", "cov.json")),
     "remsa-tune identify sweep.csv --out A --force --quiet": Run(("identify", "sweep.csv", "--out", "A", "--force", "--quiet")),
     "python3 experiments/bench_identify_speed.py --repeats 3": Script(("--repeats", "3")),
     # docs/monitor.md
