@@ -58,6 +58,8 @@ int main(int argc, char** argv) {
   unsigned long long s = 88172645463325252ULL;
   double sum = 0;
   for (long k = 0; k < n; ++k) {
+    if (k && k % 20000 == 0) { struct timespec z = {0, 20000000}; nanosleep(&z, 0); }  /* under SCHED_FIFO: stay below the
+      kernel's real-time throttling (sched_rt_runtime_us), which stops a task that runs 0.95 s in every 1 s for 50 ms */
     s ^= s << 13; s ^= s >> 7; s ^= s << 17;
     wn = ((double)(s % 2000001) / 1000000.0 - 1.0);
     for (int j = 0; j + 2 < REMSA_RT_NROAD; ++j) road[j] = road[j + 1];  /* a preview step: the samples ahead move on */
