@@ -252,7 +252,9 @@ COMMANDS: dict[str, Entry | tuple[Entry, ...]] = {
         ("--tuning", "mf.json", "--noise", "30", "--seeds", "3", "--duration", "20")
     ),
     "python3 experiments/bench_step_c.py --ticks 200000 --repeats 2": Script(("--ticks", "200000", "--repeats", "2")),
-    "python3 experiments/bench_step_c.py --ticks 1000000 --repeats 3 --rt 80": Script(("--ticks", "1000000", "--repeats", "3", "--rt", "80")),
+    "python3 experiments/bench_step_c.py --ticks 1000000 --repeats 3 --rt 80": Script(
+        ("--ticks", "1000000", "--repeats", "3", "--rt", "80")
+    ),
     "python3 experiments/bench_observer.py --tuning mf.json --noise 30 --features": Script(
         ("--tuning", "mf.json", "--noise", "30", "--features")
     ),
