@@ -349,6 +349,17 @@ def test_structure_choice_finds_the_pump_leakage(truth):
     assert min(row["delta_bic"] for row in r.selection if "C_l" not in row["free"]) > 100
 
 
+def test_a_structure_whose_extra_parameters_stay_at_their_bound_converges(truth):
+    """On a twin with neither lag nor leakage, the lag+leak fit holds tau_drive and C_l at their bound 0,
+    and the LM moves the other parameters alone: it converges in a few iterations, not at max_iter (a
+    step the bound clipped bent the others' and crawled for all 40, the base structure's fit unchanged)."""
+    df = twin.record_sweep(truth, seed=1, duration_s=30)  # (the `sweep` command's recording: where it crawled)
+    sw = data.load_sweep(data.write_sweep(df, TMP / "bound.csv", force=True), Ts=TS, i_sat=70)
+    r = identify(P.nominal(), [sw], FitOptions(progress=False, structure="lag+leak", noise_replicates=4))
+    assert r.values["tau_drive"] <= 1e-6 and r.values["C_l"] <= 1e-14  # (the variant leaks 6.7e-13)
+    assert r.iterations < FitOptions().max_iter // 2
+
+
 def test_fixing_a_parameter_keeps_it(truth, eff):
     """--fix F_c keeps F_c at its starting value; the others are still fitted (on a 6 s sweep: what is kept
     does not depend on the length)."""

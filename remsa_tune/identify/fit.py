@@ -336,15 +336,18 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
     for it in range(1, opts.max_iter + 1):
         H = J.T @ J
         g = J.T @ r
-        if _converged(H, g, cost, len(r), prob.nz, ((z <= prob.lo) & (g > 0)) | ((z >= prob.hi) & (g < 0))):
+        held = ((z <= prob.lo) & (g > 0)) | ((z >= prob.hi) & (g < 0))  # at a bound the step would push beyond
+        if _converged(H, g, cost, len(r), prob.nz, held):
             it -= 1  # (no step taken in this one)
             break
         dH = np.diag(H).copy()
         dH[dH <= 0] = 1.0
+        free = ~held  # the step moves the others only: a step that the bound clipped would bend theirs
         accepted = False
         for _ in range(12):
             try:
-                step = np.linalg.solve(H + lam * np.diag(dH), -g)
+                step = np.zeros_like(z)
+                step[free] = np.linalg.solve((H + lam * np.diag(dH))[np.ix_(free, free)], -g[free])
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
