@@ -240,6 +240,10 @@ class _Problem:
         self.lo = np.concatenate([np.array(lo) / self.pscale, -np.inf * np.ones(self.nx * len(sweeps)), g[0]])
         self.hi = np.concatenate([np.array(hi) / self.pscale, np.inf * np.ones(self.nx * len(sweeps)), g[1]])
         self.nz = self.np + self.nx * len(sweeps) + self.gain
+        #: which unknowns are a structure extension's parameters (STRUCTURES: the lag, v_c, the leak)
+        ext = {n for extra in STRUCTURES.values() for n in extra}
+        self.extension = np.zeros(self.nz, dtype=bool)
+        self.extension[: self.np] = [f in ext for f in self.free]
         self.sigma = [(np.std(s.theta_rad), np.std(s.i_in_A) if opts.use_current else np.inf) for s in sweeps]
         #: per recording, the last simulation (inputs, y, dy): a point simulated again (the LM's
         #: accepted point, re-read by the next pass, the structure table, the c_em check and the
@@ -342,7 +346,11 @@ def _lm(prob: _Problem, z: np.ndarray, opts: FitOptions, label: str, history: li
             break
         dH = np.diag(H).copy()
         dH[dH <= 0] = 1.0
-        free = ~held  # the step moves the others only: a step that the bound clipped would bend theirs
+        # an extension's parameter held at its bound (a lag or a leak at 0: the extension absent) is out of the
+        # step, which then moves the others only: the step the bound clipped bent theirs, and the fit crawled.
+        # A base parameter keeps the plain step: where the data push it to a bound, that is the evidence the
+        # plausibility check reads (a recording that is no bench sweep)
+        free = ~(held & prob.extension)
         accepted = False
         for _ in range(12):
             try:
