@@ -90,6 +90,11 @@ def _logs_complete(folder: Path, kinds: tuple[str, ...] = ("verify",)) -> int:
     return n
 
 
+# slow tier (111 s, the default suite's longest test, which took it past 10 min): a whole campaign over the
+# virtual bus, twice. The default suite keeps its parts: a campaign's stop exits with the signal's code
+# (test_a_stop_in_the_last_stage_is_never_lost), a run's files are finished on a signal (test_rig_files), a
+# resume keeps the earlier logs (test_campaign_safety); the 100-signal stress test aims at the same window
+@pytest.mark.slow
 def test_a_stop_while_the_first_run_writes_its_files_ends_the_campaign(tmp_path, capsys):
     """SIGTERM while verify-0-0 writes its signal table: its files are finished and record the stop, exit 143,
     verify-0-1 never moves the bench; the resume keeps the stopped run's logs under superseded/."""
