@@ -154,7 +154,7 @@ class Tuning:
     def friction_ff_form(self) -> float:
         """The form of MF's friction feed-forward the tuning was made with (``compensation.friction_ff_form``
         of the model it carries, under its digest; 0, slew-limited, for a tuning that carries none)."""
-        return float(self.carried.get("compensation", {}).get("friction_ff_form", 0.0))
+        return self.carried_settings["friction_ff_form"]
 
     def model_params(self, plant: Params, at_load: float | None = None) -> Params:
         """The model the compensation is designed from: one design for every load. A scheduled MF

@@ -307,9 +307,10 @@ def _step_object(out: Path, name: str, cc: str, version: str) -> Path:
     cmd = [cc, *CFLAGS, "-c"]
     blob = b"".join((out / f).read_bytes() for f in (f"{name}.c", f"{name}.h"))
     key = hashlib.sha256(blob + " ".join([*cmd, version]).encode()).hexdigest()[:16]
-    obj = cache_dir() / f"{name}_{key}.o"
+    cache = cache_dir()
+    obj = cache / f"{name}_{key}.o"
     if not obj.exists():
-        tmp = cache_dir() / f"{obj.name}.{os.getpid()}.tmp.o"
+        tmp = cache / f"{obj.name}.{os.getpid()}.tmp.o"
         try:
             _compile(out, [*cmd, f"{name}.c", "-o", str(tmp)])
             os.replace(tmp, obj)  # atomic: a concurrent build never links a half-written object

@@ -49,6 +49,7 @@ from ..models.hil import BENCH_LOOP_OUTPUTS, design_coeffs, hil_model
 from ..models.symbols import theta_symbol
 from ..params import Params, param_info
 from ..sim.compiled import compiled_loop
+from . import structures
 from .data import Sweep
 
 log = logging.getLogger(__name__)
@@ -86,15 +87,8 @@ def state_scale(nx: int) -> np.ndarray:
 Z95 = 1.959963984540054
 
 
-#: model structures the fit chooses among: extra free parameters on top of ``FitOptions.free``
-STRUCTURES = {
-    "base": (),
-    "lag": ("tau_drive",),
-    "vc": ("v_c",),
-    "lag+vc": ("tau_drive", "v_c"),
-    "leak": ("C_l",),  # the pump's internal leakage (eq 2)
-    "lag+leak": ("tau_drive", "C_l"),
-}
+#: model structures the fit chooses among (``identify.structures``)
+STRUCTURES = structures.STRUCTURES
 #: where an extension starts when its parameter sits at 0 (d/d tau_drive vanishes at tau_drive = 0)
 EXTENSION_START = {"tau_drive": 1e-4}
 #: plausibility: a fit below this (lever angle, 1 - NRMSE) is refused without force

@@ -108,11 +108,26 @@ class Layout:
                 raise ValueError(f"coefficient {name}: shape {ca.SX(mats[name]).shape}, expected {(r, c)}")
         return ca.vertcat(*[ca.vec(ca.SX(mats[name])) for name, _, _ in self.fields])
 
-    def unpack(self, coeffs) -> dict:
+    def spans(self) -> dict[str, tuple[slice, int, int]]:
+        """name -> (its slice of the coefficient vector, rows, columns)."""
         out, k = {}, 0
         for name, r, c in self.fields:
-            out[name] = ca.reshape(coeffs[k : k + r * c], r, c)
+            out[name] = (slice(k, k + r * c), r, c)
             k += r * c
+        return out
+
+    def unpack(self, coeffs) -> dict:
+        return {name: ca.reshape(coeffs[sl], r, c) for name, (sl, r, c) in self.spans().items()}
+
+    def put(self, coeffs: np.ndarray, name: str, value) -> np.ndarray:
+        """A copy of the numeric vector ``coeffs`` with the matrix ``name`` set to ``value`` (packed
+        column-major, as ``pack``)."""
+        sl, r, c = self.spans()[name]
+        value = np.asarray(value, dtype=float)
+        if value.shape != (r, c):
+            raise ValueError(f"coefficient {name}: shape {value.shape}, expected {(r, c)}")
+        out = np.array(coeffs, dtype=float)
+        out[sl] = value.ravel(order="F")
         return out
 
 

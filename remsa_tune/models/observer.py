@@ -11,7 +11,7 @@ acceleration. The observer runs the ONE bench of ``models.bench`` beside the rea
 * each tick, correct then predict. Correct with this tick's readings: x += M (y - h(x)), h = the
   sensors of the model (``bench.lever_angle``, ``bench.load_cell_force`` with d); predict over Ts with
   the current the step applies (the saturated command) and the tick's c_em, the known inputs, by the
-  model's bench over one tick (:func:`bench_step_force`, with its seal friction: d is what the
+  model's bench over one tick (``bench.bench_step`` with d as its ``f_ext``, and its seal friction: d is what the
   model does not know);
 * the gain M is the steady-state Kalman filter's, from python-control's ``dlqe`` on the bench over
   one tick linearised at rest (friction off, at the design load gp_cem; :func:`discrete_model`):
@@ -52,12 +52,6 @@ CURRENT_NOISE_A = 0.5
 STATE_SCALE = (1e-3, 1.0, 1e6, 0.05, 10.0, 10.0)
 
 
-def bench_step_force(xb, i_in, c_em, f_ext, p):
-    """``bench.bench_step`` with the external force f_ext [N] on the piston held over the tick (its
-    ``f_ext`` of bench_rhs, eq 3): the drive lag, then RK4 of eqs (1)-(3), (11); the one bench step."""
-    return bench.bench_step(xb, i_in, c_em, p, f_ext=f_ext)
-
-
 def measure(xo, c_em, p):
     """What the rig's sensors would read from the observer's state: (theta_l [rad], F_p [N]) (eqs 10, 11)."""
     xb, d = xo[: bench.NX], xo[bench.NX]
@@ -75,7 +69,7 @@ def predict(xo, i_in, c_em, co, p):
     state stays 0: the model's bench has a free integrator (x_p), which a current would drive without
     bound in a linear analysis (the covariance's RMS) although nothing reads it."""
     d = xo[bench.NX]
-    return ca.if_else(co["obs_on"] > 0.5, ca.vertcat(bench_step_force(xo[: bench.NX], i_in, c_em, d, p), d), ca.DM.zeros(NX))
+    return ca.if_else(co["obs_on"] > 0.5, ca.vertcat(bench.bench_step(xo[: bench.NX], i_in, c_em, p, f_ext=d), d), ca.DM.zeros(NX))
 
 
 def cancelled_force(xo, co):
@@ -94,7 +88,7 @@ def discrete_model() -> ca.Function:
     S = ca.DM(STATE_SCALE)
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u")
     xs = S * x
-    f = ca.vertcat(bench_step_force(xs[: bench.NX], u, p.gp_cem, xs[bench.NX], p), xs[bench.NX]) / S
+    f = ca.vertcat(bench.bench_step(xs[: bench.NX], u, p.gp_cem, p, f_ext=xs[bench.NX]), xs[bench.NX]) / S
     y = measure(xs, p.gp_cem, p)
     rest = (ca.vertcat(x, u), ca.DM.zeros(NX + 1))
     A = ca.substitute(ca.jacobian(f, x), *rest)
@@ -130,11 +124,4 @@ def fill_gain(coeffs: np.ndarray, params, layout) -> np.ndarray:
     when its ``dist_observer`` is on (off: left 0, nothing reads it)."""
     if not params.compensation.dist_observer:
         return coeffs
-    k = 0
-    for name, r, c in layout.fields:
-        if name == "obs_L":
-            out = coeffs.copy()
-            out[k : k + r * c] = kalman_gain(params).ravel(order="F")  # CasADi's column-major
-            return out
-        k += r * c
-    raise ValueError("layout has no obs_L")
+    return layout.put(coeffs, "obs_L", kalman_gain(params))

@@ -9,6 +9,7 @@ import argparse
 import sys
 
 from ...errors import UserError
+from ...identify.structures import STRUCTURES
 from ...inputs import bounded
 from ..common import _params, _truth
 from ..options import _in_file, _param_args, _path
@@ -68,7 +69,7 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--structure",
         default="auto",
-        choices=("auto", "base", "lag", "vc", "lag+vc", "leak", "lag+leak"),
+        choices=("auto", *STRUCTURES),
         help="model structure: base, + free drive lag tau_drive, + free friction smoothing v_c, + free pump leakage C_l; "
         "auto (default) picks by BIC and reports why",
     )
